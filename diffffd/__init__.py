@@ -1,0 +1,24 @@
+"""diffffd: differentiable free-form deformation of 2D textured objects.
+
+Public API (explicit re-exports; everything else is internal).
+"""
+
+from diffffd.errors import (
+    DiffffdError,
+    FileFormatError,
+    FitError,
+    GhostError,
+    ImageError,
+    KeyframeError,
+    MeshError,
+)
+
+__all__ = [
+    "DiffffdError",
+    "FileFormatError",
+    "FitError",
+    "GhostError",
+    "ImageError",
+    "KeyframeError",
+    "MeshError",
+]

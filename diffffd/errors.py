@@ -1,0 +1,47 @@
+"""Exception types of diffffd.
+
+Every error raised for bad user input is a :class:`ValueError` subclass, so
+``except ValueError`` catches all of them; the subclasses let callers tell the
+layers apart. Messages name the offending element (vertex, triangle, JSON path,
+key) and, where there is a common one, the fix.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "DiffffdError",
+    "MeshError",
+    "GhostError",
+    "ImageError",
+    "FileFormatError",
+    "KeyframeError",
+    "FitError",
+]
+
+
+class DiffffdError(ValueError):
+    """Base class of every diffffd input error."""
+
+
+class MeshError(DiffffdError):
+    """An invalid control mesh: shapes, NaN, indices, manifoldness, orientation, tags."""
+
+
+class GhostError(MeshError):
+    """Ghost points for an interpolating vertex cannot be built (names the vertex)."""
+
+
+class ImageError(DiffffdError):
+    """An image that cannot be read, is corrupt, truncated, too large or of the wrong shape."""
+
+
+class FileFormatError(DiffffdError):
+    """A malformed mesh or scene file; the message carries the JSON path (``$.triangles[12]``)."""
+
+
+class KeyframeError(DiffffdError):
+    """Keyframes out of order, duplicated, or not matching the mesh."""
+
+
+class FitError(DiffffdError):
+    """Bad input to a fit (landmarks outside the surface, mismatched shapes)."""
