@@ -3,6 +3,8 @@
 Public API (explicit re-exports; everything else is internal).
 """
 
+from diffffd.mesh import ControlMesh
+from diffffd.surface import Surface
 from diffffd.errors import (
     DiffffdError,
     FileFormatError,
@@ -14,6 +16,8 @@ from diffffd.errors import (
 )
 
 __all__ = [
+    "ControlMesh",
+    "Surface",
     "DiffffdError",
     "FileFormatError",
     "FitError",

@@ -1,0 +1,358 @@
+"""Ghost points: local interpolation with tension and normal control (SPEC §4).
+
+An *interpolating* vertex P gets ghost points, extra control points inserted by splitting its
+edges. They are functions of the control points, P's ``tension`` and its ``normal``; they are
+never free. The topology of the insertion (which edges are split, how each control triangle is
+re-triangulated) is built once here on the host; :func:`ghost_positions` evaluates the ghosts
+for any pose, in NumPy or in JAX (differentiable in points, tension and normal).
+
+Frames. ``R(alpha) = [[cos, -sin], [sin, cos]]`` acts on ``(x, y)`` columns; with y pointing
+down a positive ``normal`` turns clockwise on screen.
+
+- **Border vertex** P with boundary neighbours A (before) and B (after along its loop): ghosts
+  ``G- = P - t`` on edge (A, P) and ``G+ = P + t`` on edge (P, B), with
+  ``t = R(normal) (B - A) / (6 tension)``. P and the limit tangent direction ``t`` follow.
+- **Interior vertex** P with ordered one-ring ``q_1..q_k``: one ghost per spoke,
+  ``g_i = P + F s_i (q_i - P)_rest`` with ``F = R(normal) A / tension`` and ``A`` the
+  least-squares linear map of the rest one-ring edge vectors onto the current ones. The
+  fractions ``s_i`` (near 1/3, inside (0, 1/2)) are fixed at build time so that
+  ``sum_i s_i (q_i - P)_rest = 0``: P is then the mean of its new ring at every level.
+
+Extended vertex order: the ``n`` control points, then the ghosts: first the two ghosts
+``(G-, G+)`` of each *border* interpolating vertex in the order of ``mesh.interpolating``, then
+the ``k`` ghosts ``g_1..g_k`` (one-ring order) of each *interior* interpolating vertex in the
+order of ``mesh.interpolating``.
+
+Re-triangulation: ghosts sit on each original edge in order from one end to the other (an edge
+between two interpolating vertices carries two). Each original triangle becomes a polygon; the
+corner at every interior interpolating vertex is cut off as the triangle ghost-P-ghost; the rest
+is triangulated (exact dynamic programme over the polygon) maximising the smallest angle at
+rest, with no triangle whose three vertices lie on one original edge and none with non-positive
+rest area. Every extended triangle remembers its parent control triangle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from diffffd.errors import GhostError
+from diffffd.mesh import ControlMesh, signed_areas
+from diffffd.topology import Topology, vertex_ring
+
+__all__ = ["GhostLayout", "build_ghost_layout", "ghost_positions"]
+
+_S_MIN, _S_MAX = 0.0, 0.5
+_LP_MARGIN = 0.02
+
+
+@dataclass(frozen=True, eq=False)
+class GhostLayout:
+    """Static description of the ghost-extended control mesh of one :class:`ControlMesh`.
+
+    Attributes:
+        n_control: number of control points ``n``.
+        n_ghost: number of ghost points ``g``; extended vertex ``n + j`` is ghost ``j``.
+        n_slots: number of interpolating vertices (length of ``mesh.interpolating``).
+        triangles: ``(m_ext, 3)`` triangles of the extended mesh.
+        face_parent: ``(m_ext,)`` the control triangle each extended triangle comes from.
+        ghost_owner: ``(g,)`` the control vertex each ghost belongs to.
+        ghost_slot: ``(g,)`` index into ``mesh.interpolating`` of the owner.
+        border_slot, border_p, border_a, border_b: ``(nb,)`` per border interpolating vertex.
+        spoke_islot: ``(ns,)`` interior-vertex index (0..ni-1) of each spoke.
+        spoke_p, spoke_q: ``(ns,)`` spoke ends; ``spoke_w`` ``(ns, 2)`` least-squares
+            weights ``(E E^T)^-1 e_i``; ``spoke_se`` ``(ns, 2)`` rest offsets ``s_i e_i``.
+        interior_slot, interior_p: ``(ni,)`` per interior interpolating vertex.
+        spoke_fraction: ``(ns,)`` the fractions ``s_i``.
+    """
+
+    n_control: int
+    n_ghost: int
+    n_slots: int
+    triangles: np.ndarray
+    face_parent: np.ndarray
+    ghost_owner: np.ndarray
+    ghost_slot: np.ndarray
+    border_slot: np.ndarray
+    border_p: np.ndarray
+    border_a: np.ndarray
+    border_b: np.ndarray
+    interior_slot: np.ndarray
+    interior_p: np.ndarray
+    spoke_islot: np.ndarray
+    spoke_p: np.ndarray
+    spoke_q: np.ndarray
+    spoke_w: np.ndarray
+    spoke_se: np.ndarray
+    spoke_fraction: np.ndarray
+
+    @property
+    def n_extended(self) -> int:
+        return self.n_control + self.n_ghost
+
+
+def _segment_sum(xp, data, ids, num):
+    if xp is np:
+        out = np.zeros((num,) + data.shape[1:], dtype=data.dtype)
+        np.add.at(out, ids, data)
+        return out
+    import jax
+
+    return jax.ops.segment_sum(data, ids, num_segments=num)
+
+
+def ghost_positions(layout: GhostLayout, points, tension, normal, *, xp=np):
+    """Ghost positions ``(g, 2)`` for control ``points (n, 2)``, ``tension (k,)``, ``normal (k,)``.
+
+    ``xp`` is ``numpy`` or ``jax.numpy``; with ``jax.numpy`` the result is differentiable in
+    all three arguments. With tension and normal fixed it is linear in ``points``.
+    """
+    X = points
+    cos, sin = xp.cos(normal), xp.sin(normal)
+    inv_t = 1.0 / tension
+    parts = []
+    if layout.border_p.size:
+        sl = layout.border_slot
+        d = (X[layout.border_b] - X[layout.border_a]) / 6.0
+        c, s, it = cos[sl], sin[sl], inv_t[sl]
+        t = xp.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], axis=1) * it[:, None]
+        p = X[layout.border_p]
+        parts.append(xp.stack([p - t, p + t], axis=1).reshape(-1, 2))
+    if layout.spoke_p.size:
+        ni = layout.interior_p.size
+        dq = X[layout.spoke_q] - X[layout.spoke_p]
+        outer = dq[:, :, None] * layout.spoke_w.astype(X.dtype)[:, None, :]
+        A = _segment_sum(xp, outer, layout.spoke_islot, ni)  # (ni, 2, 2)
+        sl = layout.interior_slot
+        c, s, it = cos[sl], sin[sl], inv_t[sl]
+        R = xp.stack([xp.stack([c, -s], axis=-1), xp.stack([s, c], axis=-1)], axis=-2)
+        F = (R @ A) * it[:, None, None]
+        Fs = F[layout.spoke_islot]
+        off = xp.einsum("sij,sj->si", Fs, layout.spoke_se.astype(X.dtype))
+        parts.append(X[layout.spoke_p] + off)
+    if not parts:
+        return xp.zeros((0, 2), dtype=X.dtype)
+    return xp.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
+
+
+def interior_frames(layout: GhostLayout, points, tension, normal, *, xp=np):
+    """The frames ``F = R(normal) A / tension`` ``(ni, 2, 2)`` of the interior interpolating vertices."""
+    ni = layout.interior_p.size
+    dq = points[layout.spoke_q] - points[layout.spoke_p]
+    w = layout.spoke_w.astype(points.dtype)
+    A = _segment_sum(xp, dq[:, :, None] * w[:, None, :], layout.spoke_islot, ni)
+    sl = layout.interior_slot
+    c, s = xp.cos(normal)[sl], xp.sin(normal)[sl]
+    R = xp.stack([xp.stack([c, -s], axis=-1), xp.stack([s, c], axis=-1)], axis=-2)
+    return (R @ A) / tension[sl][:, None, None]
+
+
+def _balanced_fractions(E: np.ndarray, vertex: int) -> np.ndarray:
+    """Fractions ``s`` in (0, 1/2) near 1/3 with ``sum s_i E_i = 0`` (E: (k, 2) rest spokes)."""
+    k = E.shape[0]
+    s0 = np.full(k, 1.0 / 3.0)
+    C = E.T  # (2, k)
+    s = s0 - C.T @ np.linalg.solve(C @ C.T, C @ s0)
+    if np.all((s > _S_MIN) & (s < _S_MAX)):
+        return s
+    from scipy.optimize import linprog
+
+    # Minimise sum |s - 1/3| subject to C s = 0 and margin <= s <= 1/2 - margin.
+    c = np.concatenate([np.zeros(k), np.ones(k)])
+    eye = np.eye(k)
+    A_ub = np.block([[eye, -eye], [-eye, -eye]])
+    b_ub = np.concatenate([s0, -s0])
+    A_eq = np.concatenate([C, np.zeros((2, k))], axis=1)
+    bounds = [(_LP_MARGIN, _S_MAX - _LP_MARGIN)] * k + [(0, None)] * k
+    res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.zeros(2), bounds=bounds)
+    if not res.success:
+        raise GhostError(
+            f"interpolating vertex {vertex}: no ghost fractions inside (0, 1/2) balance its "
+            "one-ring (the vertex lies too far from the centre of its neighbours). Move it towards "
+            "the centroid of its neighbours, or do not tag it as interpolating."
+        )
+    return res.x[:k]
+
+
+def _min_angle(p: np.ndarray) -> float:
+    a, b, c = p
+    ang = []
+    for u, v, w in ((a, b, c), (b, c, a), (c, a, b)):
+        e1, e2 = v - u, w - u
+        n1, n2 = np.hypot(*e1), np.hypot(*e2)
+        if n1 == 0 or n2 == 0:
+            return 0.0
+        ang.append(np.arccos(np.clip(np.dot(e1, e2) / (n1 * n2), -1.0, 1.0)))
+    return float(min(ang))
+
+
+def _triangulate_polygon(verts, labels, pos, tiny):
+    """Max-min-angle triangulation of a weakly convex polygon, or None if none is valid."""
+    L = len(verts)
+    P = pos[verts]
+    NEG = -np.inf
+
+    def quality(i, k, j):
+        if labels[i] & labels[k] & labels[j]:
+            return NEG  # three vertices on one original edge
+        tri = P[[i, k, j]]
+        ab, ac = tri[1] - tri[0], tri[2] - tri[0]
+        if 0.5 * (ab[0] * ac[1] - ab[1] * ac[0]) <= tiny:
+            return NEG
+        return _min_angle(tri)
+
+    best = {}
+    arg = {}
+    for gap in range(1, L):
+        for i in range(0, L - gap):
+            j = i + gap
+            if gap == 1:
+                best[i, j] = np.inf
+                continue
+            b, bk = NEG, -1
+            for k in range(i + 1, j):
+                q = min(best[i, k], best[k, j], quality(i, k, j))
+                if q > b:
+                    b, bk = q, k
+            best[i, j], arg[i, j] = b, bk
+    if best[0, L - 1] == NEG:
+        return None
+    out = []
+    stack = [(0, L - 1)]
+    while stack:
+        i, j = stack.pop()
+        if j - i < 2:
+            continue
+        k = arg[i, j]
+        out.append((verts[i], verts[k], verts[j]))
+        stack.append((i, k))
+        stack.append((k, j))
+    return out
+
+
+def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> GhostLayout:
+    """Insert the ghost points of ``mesh.interpolating`` into its connectivity (host, once).
+
+    Raises:
+        GhostError: naming the vertex, if no valid fractions or no valid (non-inverted)
+            rest triangulation exists for an interpolating vertex.
+    """
+    n = mesh.n_points
+    tri = mesh.triangles
+    topo = topology if topology is not None else Topology.from_triangles(tri, n)
+    X = mesh.points
+
+    border = [(j, v) for j, v in enumerate(mesh.interpolating) if topo.is_boundary_vertex[v]]
+    interior = [(j, v) for j, v in enumerate(mesh.interpolating) if not topo.is_boundary_vertex[v]]
+
+    ghost_on: dict[tuple[int, int], int] = {}  # (owner, other end of the edge) -> ghost id
+    owner, slot = [], []
+    g = 0
+    b_slot, b_p, b_a, b_b = [], [], [], []
+    for j, v in border:
+        a, b = int(topo.boundary_prev[v]), int(topo.boundary_next[v])
+        b_slot.append(j), b_p.append(v), b_a.append(a), b_b.append(b)
+        ghost_on[(v, a)] = n + g
+        ghost_on[(v, b)] = n + g + 1
+        owner += [v, v]
+        slot += [j, j]
+        g += 2
+    i_slot, i_p = [], []
+    s_islot, s_p, s_q, s_w, s_se, s_frac = [], [], [], [], [], []
+    for local, (j, v) in enumerate(interior):
+        ring, _ = vertex_ring(tri, v)
+        E = X[ring] - X[v]
+        s = _balanced_fractions(E, v)
+        M = np.linalg.inv(E.T @ E)
+        i_slot.append(j), i_p.append(v)
+        for q, e, si in zip(ring.tolist(), E, s):
+            ghost_on[(v, q)] = n + g
+            owner.append(v), slot.append(j)
+            g += 1
+            s_islot.append(local), s_p.append(v), s_q.append(q)
+            s_w.append(M @ e), s_se.append(si * e), s_frac.append(si)
+
+    def ints(x):
+        return np.asarray(x, dtype=np.int64)
+
+    def reals(x, shape):
+        return np.asarray(x, dtype=np.float64).reshape(shape)
+
+    layout = GhostLayout(
+        n_control=n,
+        n_ghost=g,
+        n_slots=len(mesh.interpolating),
+        triangles=np.zeros((0, 3), dtype=np.int64),
+        face_parent=np.zeros(0, dtype=np.int64),
+        ghost_owner=ints(owner),
+        ghost_slot=ints(slot),
+        border_slot=ints(b_slot),
+        border_p=ints(b_p),
+        border_a=ints(b_a),
+        border_b=ints(b_b),
+        interior_slot=ints(i_slot),
+        interior_p=ints(i_p),
+        spoke_islot=ints(s_islot),
+        spoke_p=ints(s_p),
+        spoke_q=ints(s_q),
+        spoke_w=reals(s_w, (-1, 2)),
+        spoke_se=reals(s_se, (-1, 2)),
+        spoke_fraction=reals(s_frac, (-1,)),
+    )
+    if g == 0:
+        return _with_triangles(layout, tri.copy(), np.arange(tri.shape[0], dtype=np.int64))
+
+    rest = np.concatenate([X, ghost_positions(layout, X, mesh.tension, mesh.normal, xp=np)], axis=0)
+    scale = float(np.ptp(X, axis=0).max())
+    tiny = 1e-12 * scale * scale
+    interior_set = {v for _, v in interior}
+    out_tri, out_parent = [], []
+    for f in range(tri.shape[0]):
+        corners = [int(x) for x in tri[f]]
+        verts, labels = [], []
+        for jj in range(3):
+            u, w, prev = corners[jj], corners[(jj + 1) % 3], corners[(jj + 2) % 3]
+            e, e_prev = frozenset((u, w)), frozenset((prev, u))
+            verts.append(u)
+            labels.append({e, e_prev})
+            for key in ((u, w), (w, u)):
+                if key in ghost_on:
+                    verts.append(ghost_on[key])
+                    labels.append({e})
+        if len(verts) == 3:
+            out_tri.append(corners)
+            out_parent.append(f)
+            continue
+        # Cut off the corners at interior interpolating vertices.
+        for u in corners:
+            if u in interior_set:
+                i = verts.index(u)
+                L = len(verts)
+                cut = (verts[i - 1], u, verts[(i + 1) % L])
+                if signed_areas(rest, np.asarray([cut]))[0] <= tiny:
+                    raise GhostError(
+                        f"interpolating vertex {u}: its ghosts would invert the rest corner in "
+                        f"triangle {f}; lower its |normal| or untag it."
+                    )
+                out_tri.append(list(cut))
+                out_parent.append(f)
+                del verts[i], labels[i]
+        tris = _triangulate_polygon(verts, labels, rest, tiny)
+        if tris is None:
+            culprits = [v for v in corners if v in mesh.interpolating] or corners
+            raise GhostError(
+                f"interpolating vertex {culprits[0]}: its ghost points cannot be connected "
+                f"inside triangle {f} = {tuple(corners)} without inverting a rest triangle "
+                "(the border turns too sharply there, or tension/normal push a ghost across an "
+                "edge). Add control points near it, raise its tension, or do not tag it."
+            )
+        out_tri += [list(t) for t in tris]
+        out_parent += [f] * len(tris)
+    return _with_triangles(layout, ints(out_tri).reshape(-1, 3), ints(out_parent))
+
+
+def _with_triangles(layout: GhostLayout, triangles, parent) -> GhostLayout:
+    from dataclasses import replace
+
+    return replace(layout, triangles=triangles, face_parent=parent)

@@ -1,0 +1,258 @@
+"""The limit surface of a control mesh: built once per topology, evaluated in JAX for any pose.
+
+``Surface(mesh, levels=L)`` inserts the ghost points (:mod:`diffffd.ghosts`), refines the
+extended mesh ``L`` times (:mod:`diffffd.topology`), and composes the Loop level matrices and the
+limit masks (:mod:`diffffd.loop`) into two static stencils (:mod:`diffffd.stencil`):
+
+    positions = S @ [points; ghosts(points, tension, normal)]
+
+``evaluate`` is one jitted function shared by every surface; new points, tensions or normals
+never retrace it (only new array *shapes* do). It works under ``jax.grad``, ``jax.jacfwd`` and
+``jax.vmap`` and is differentiable in ``points``, ``tension`` and ``normal``.
+
+Finest vertex ``i`` is control vertex ``i`` for ``i < n`` (then the ghosts, then the edge points
+of each level, see :mod:`diffffd.topology`); finest triangle ``F`` descends from control triangle
+``surface.face_parent[F]``.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+from jaxtyping import Array, Float
+
+from diffffd.errors import GhostError, MeshError
+from diffffd.ghosts import GhostLayout, build_ghost_layout, ghost_positions, interior_frames
+from diffffd.loop import limit_matrix, subdivision_matrix
+from diffffd.mesh import ControlMesh, signed_areas
+from diffffd.stencil import Stencil, compose
+from diffffd.topology import Topology, boundary_loops
+
+__all__ = ["Surface"]
+
+_MAX_LEVELS = 8
+
+
+class _GhostArrays(NamedTuple):
+    border_slot: jax.Array
+    border_p: jax.Array
+    border_a: jax.Array
+    border_b: jax.Array
+    interior_slot: jax.Array
+    interior_p: jax.Array
+    spoke_islot: jax.Array
+    spoke_p: jax.Array
+    spoke_q: jax.Array
+    spoke_w: jax.Array
+    spoke_se: jax.Array
+
+
+class _StencilArrays(NamedTuple):
+    rows: jax.Array
+    cols: jax.Array
+    weights: jax.Array
+
+
+def _extended(ghost_arrays, points, tension, normal):
+    g = ghost_positions(ghost_arrays, points, tension, normal, xp=jnp)
+    return jnp.concatenate([points, g], axis=0)
+
+
+@partial(jax.jit, static_argnames=("n_out",))
+def _evaluate(
+    stencil: _StencilArrays, ghost_arrays: _GhostArrays, points, tension, normal, *, n_out
+):
+    x_ext = _extended(ghost_arrays, points, tension, normal)
+    w = stencil.weights.astype(points.dtype)
+    return jax.ops.segment_sum(
+        w[:, None] * x_ext[stencil.cols], stencil.rows, num_segments=n_out, indices_are_sorted=True
+    )
+
+
+class Surface:
+    """Loop limit surface (or level-``L`` mesh) of a :class:`ControlMesh` with ghost points.
+
+    Args:
+        mesh: the control mesh (its ``interpolating`` vertices get ghost points).
+        levels: number of Loop subdivision levels ``L >= 0`` of the finest mesh.
+
+    Attributes:
+        mesh: the control mesh.
+        levels: ``L``.
+        triangles: ``(M, 3)`` numpy int64, finest triangles (positive orientation).
+        rest: ``(N, 2)`` numpy float64, rest limit positions of the finest vertices (the
+            texture coordinates).
+        rest_level: ``(N, 2)`` rest positions of the level-``L`` mesh (no limit masks).
+        face_parent: ``(M,)`` control triangle each finest triangle descends from.
+        layers: ``(M,)`` layer of each finest triangle (the parent's).
+        boundary_loops: ordered finest boundary loops (lists of finest vertex indices).
+        ghost_owner: ``(g,)`` control vertex of each ghost point.
+        level_stencil, limit_stencil: the two :class:`~diffffd.stencil.Stencil` maps
+            ``(N, n + g)`` from extended control points to finest positions.
+
+    Raises:
+        MeshError, GhostError: if ``levels`` is invalid, a tag cannot get ghosts, or the rest
+            subdivided mesh would have an inverted triangle (the error names the vertex).
+    """
+
+    def __init__(self, mesh: ControlMesh, *, levels: int = 3):
+        if not isinstance(mesh, ControlMesh):
+            raise MeshError(f"`mesh` must be a diffffd.ControlMesh; got {type(mesh).__name__}.")
+        if isinstance(levels, bool) or not isinstance(levels, (int, np.integer)):
+            raise MeshError(f"`levels` must be an integer in [0, {_MAX_LEVELS}]; got {levels!r}.")
+        levels = int(levels)
+        if not 0 <= levels <= _MAX_LEVELS:
+            raise MeshError(f"`levels` must be in [0, {_MAX_LEVELS}]; got {levels}.")
+        self.mesh = mesh
+        self.levels = levels
+        self.layout: GhostLayout = build_ghost_layout(mesh)
+        n_ext = self.layout.n_extended
+
+        topo = Topology.from_triangles(self.layout.triangles, n_ext)
+        mats = []
+        for _ in range(levels):
+            mats.append(subdivision_matrix(topo))
+            topo = topo.refined()
+        self.topology = topo
+        level = compose(mats) if mats else sp.identity(n_ext, format="csr")
+        limit = limit_matrix(topo) @ level
+        self.level_stencil = Stencil.from_sparse(level)
+        self.limit_stencil = Stencil.from_sparse(limit)
+
+        self.triangles = topo.triangles
+        self.face_parent = self.layout.face_parent[np.arange(topo.n_faces) // 4**levels]
+        self.layers = mesh.layers[self.face_parent]
+        self.boundary_loops = boundary_loops(topo)
+        self.ghost_owner = self.layout.ghost_owner
+
+        x_ext = self.extended_points_numpy()
+        self.rest_level = level @ x_ext
+        self.rest = limit @ x_ext
+        for pos, what in ((self.rest_level, f"level-{levels} mesh"), (self.rest, "limit surface")):
+            self._check_not_inverted(pos, what)
+        for arr in (self.triangles, self.face_parent, self.layers, self.rest, self.rest_level):
+            arr.setflags(write=False)
+        self._device: dict = {}
+
+    # -- host helpers -----------------------------------------------------------------------
+    @property
+    def n_control(self) -> int:
+        return self.mesh.n_points
+
+    @property
+    def n_vertices(self) -> int:
+        return int(self.topology.n_vertices)
+
+    def ghost_positions(self, points=None, *, tension=None, normal=None) -> np.ndarray:
+        """Ghost points ``(g, 2)`` (NumPy, float64) of a pose (the rest pose by default)."""
+        p, t, a = self._host_pose(points, tension, normal)
+        return ghost_positions(self.layout, p, t, a, xp=np)
+
+    def extended_points_numpy(self, points=None, *, tension=None, normal=None) -> np.ndarray:
+        """Control points followed by ghost points, ``(n + g, 2)`` (NumPy, float64)."""
+        p, t, a = self._host_pose(points, tension, normal)
+        return np.concatenate([p, ghost_positions(self.layout, p, t, a, xp=np)], axis=0)
+
+    def interior_frames(self, points=None, *, tension=None, normal=None) -> np.ndarray:
+        """Frames ``F`` ``(ni, 2, 2)`` of the interior interpolating vertices (NumPy)."""
+        p, t, a = self._host_pose(points, tension, normal)
+        return interior_frames(self.layout, p, t, a, xp=np)
+
+    def _host_pose(self, points, tension, normal):
+        p = self.mesh.points if points is None else np.asarray(points, dtype=np.float64)
+        t = self.mesh.tension if tension is None else np.asarray(tension, dtype=np.float64)
+        a = self.mesh.normal if normal is None else np.asarray(normal, dtype=np.float64)
+        return p, t, a
+
+    def _check_not_inverted(self, positions: np.ndarray, what: str) -> None:
+        area = signed_areas(positions, self.triangles)
+        scale = float(np.ptp(self.mesh.points, axis=0).max())
+        bad = np.flatnonzero(area <= 1e-14 * scale * scale)
+        if bad.size == 0:
+            return
+        F = int(bad[0])
+        f = int(self.face_parent[F])
+        corners = [int(v) for v in self.mesh.triangles[f]]
+        tagged = [v for v in corners if v in self.mesh.interpolating]
+        if tagged:
+            raise GhostError(
+                f"interpolating vertex {tagged[0]} inverts the rest {what} (finest triangle {F}, "
+                f"in control triangle {f}); raise its tension, reduce |normal|, add control "
+                "points near it, or do not tag it."
+            )
+        raise MeshError(
+            f"the rest {what} has an inverted triangle {F} inside control triangle {f} = "
+            f"{tuple(corners)}; the control mesh is too skewed there. Move or add control points."
+        )
+
+    # -- device evaluation ------------------------------------------------------------------
+    def _device_arrays(self, limit: bool):
+        key = (bool(limit), bool(jax.config.read("jax_enable_x64")))
+        if key not in self._device:
+            st = self.limit_stencil if limit else self.level_stencil
+            lay = self.layout
+            gh = _GhostArrays(*(jnp.asarray(getattr(lay, name)) for name in _GhostArrays._fields))
+            self._device[key] = (
+                _StencilArrays(jnp.asarray(st.rows), jnp.asarray(st.cols), jnp.asarray(st.weights)),
+                gh,
+            )
+        return self._device[key]
+
+    def _check_pose(self, points, tension, normal):
+        x = jnp.asarray(points)
+        if not jnp.issubdtype(x.dtype, jnp.floating):
+            x = x.astype(jnp.result_type(float))
+        n = self.mesh.n_points
+        if x.shape != (n, 2):
+            raise MeshError(f"`points` must have shape ({n}, 2) for this surface; got {x.shape}.")
+        k = len(self.mesh.interpolating)
+        out = [x]
+        for name, val, own in (
+            ("tension", tension, self.mesh.tension),
+            ("normal", normal, self.mesh.normal),
+        ):
+            v = jnp.asarray(own if val is None else val, dtype=x.dtype)
+            if v.shape != (k,):
+                raise MeshError(
+                    f"`{name}` must have shape ({k},), one entry per interpolating vertex in the "
+                    f"order of `mesh.interpolating`; got {v.shape}."
+                )
+            out.append(v)
+        return out
+
+    def evaluate(
+        self, points, *, tension=None, normal=None, limit: bool = True
+    ) -> Float[Array, "N 2"]:
+        """Finest positions ``(N, 2)`` of a pose.
+
+        Args:
+            points: ``(n, 2)`` control points (pixels).
+            tension: ``(k,)`` per interpolating vertex in the order of ``mesh.interpolating``;
+                ``None`` means the mesh's own values.
+            normal: ``(k,)`` angles in radians; ``None`` means the mesh's own values.
+            limit: limit positions (default) or the level-``L`` mesh.
+
+        Differentiable in ``points``, ``tension`` and ``normal``; follows the dtype of
+        ``points``. With tension and normal fixed it is linear in ``points``.
+        """
+        x, t, a = self._check_pose(points, tension, normal)
+        stencil, gh = self._device_arrays(limit)
+        return _evaluate(stencil, gh, x, t, a, n_out=self.n_vertices)
+
+    def extended_points(self, points, *, tension=None, normal=None) -> Float[Array, "n_ext 2"]:
+        """Control points followed by their ghost points ``(n + g, 2)`` (JAX, differentiable)."""
+        x, t, a = self._check_pose(points, tension, normal)
+        _, gh = self._device_arrays(True)
+        return _extended(gh, x, t, a)
+
+    def __repr__(self) -> str:
+        return (
+            f"Surface(levels={self.levels}, control_points={self.n_control}, "
+            f"ghosts={self.layout.n_ghost}, vertices={self.n_vertices}, "
+            f"triangles={self.triangles.shape[0]})"
+        )
