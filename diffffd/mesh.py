@@ -102,6 +102,14 @@ def _face_components(triangles: np.ndarray, n: int) -> np.ndarray:
 def _check_edges(triangles: np.ndarray) -> None:
     """Fin edges, duplicate faces and inconsistent orientation (after component orientation)."""
     m = triangles.shape[0]
+    _, first, inverse = np.unique(
+        np.sort(triangles, axis=1), axis=0, return_index=True, return_inverse=True
+    )
+    dup = np.flatnonzero(first[inverse.ravel()] != np.arange(m))
+    if dup.size:
+        f1 = int(dup[0])
+        f0 = int(first[inverse.ravel()[f1]])
+        raise MeshError(f"triangles {f0} and {f1} are duplicates; remove one of them.")
     directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
     face_of = np.repeat(np.arange(m), 3)
     lo, hi = directed.min(axis=1), directed.max(axis=1)
