@@ -307,6 +307,7 @@ def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> G
     scale = float(np.ptp(X, axis=0).max())
     tiny = 1e-12 * scale * scale
     interior_set = {v for _, v in interior}
+    border_set = {v for _, v in border}
     out_tri, out_parent = [], []
     for f in range(tri.shape[0]):
         corners = [int(x) for x in tri[f]]
@@ -319,7 +320,9 @@ def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> G
             for key in ((u, w), (w, u)):
                 if key in ghost_on:
                     verts.append(ghost_on[key])
-                    labels.append({e})
+                    # Interior ghosts lie on their spoke; border ghosts lie on the tangent line
+                    # (off the edge where the border turns), guarded by the rest-area test.
+                    labels.append(set() if key[0] in border_set else {e})
         if len(verts) == 3:
             out_tri.append(corners)
             out_parent.append(f)
