@@ -9,13 +9,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["Stencil", "compose", "apply_stencil"]
+__all__ = ["Stencil", "RowBuckets", "compose", "apply_stencil", "row_buckets", "apply_row_buckets"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -71,3 +72,54 @@ def apply_stencil(rows, cols, weights, x, *, n_out: int):
 def device_arrays(stencil: Stencil):
     """``(rows, cols, weights)`` as JAX arrays (weights in the widest float JAX allows)."""
     return (jnp.asarray(stencil.rows), jnp.asarray(stencil.cols), jnp.asarray(stencil.weights))
+
+
+class RowBuckets(NamedTuple):
+    """A stencil regrouped for evaluation: rows bucketed by their number of entries.
+
+    Bucket ``b`` holds ``R_b`` rows padded to ``K_b`` entries (padding has weight 0 and column
+    0): ``cols[b]``, ``weights[b]`` of shape ``(R_b, K_b)``. The buckets' rows, concatenated,
+    are the output rows permuted; ``inverse[i]`` is where output row ``i`` sits. Applying it is
+    gathers and a dense reduction (no scatter), which is the fast path on CPU and GPU alike;
+    its derivatives are those of gathers, so it differentiates in ``x`` (and in the weights).
+    """
+
+    cols: tuple
+    weights: tuple
+    inverse: jax.Array
+
+
+def row_buckets(stencil: Stencil, *, multiple: int = 4, dtype=None) -> RowBuckets:
+    """Regroup ``stencil``'s rows into :class:`RowBuckets` (host work, once per stencil)."""
+    n_out = stencil.shape[0]
+    counts = np.bincount(stencil.rows, minlength=n_out)
+    width = np.maximum(multiple, -(-counts // multiple) * multiple)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    order = np.argsort(width, kind="stable")
+    cols_b, w_b = [], []
+    for k in np.unique(width):
+        rows_k = order[width[order] == k]
+        r = rows_k.size
+        offs = np.arange(k)[None, :]
+        valid = offs < counts[rows_k][:, None]
+        idx = np.where(valid, start[rows_k][:, None] + offs, 0)
+        c = np.where(valid, stencil.cols[idx], 0).astype(np.int32)
+        w = np.where(valid, stencil.weights[idx], 0.0)
+        cols_b.append(jnp.asarray(c.reshape(r, int(k))))
+        w_b.append(jnp.asarray(w.reshape(r, int(k)), dtype=dtype))
+    inverse = np.empty(n_out, dtype=np.int32)
+    inverse[order] = np.arange(n_out, dtype=np.int32)
+    return RowBuckets(tuple(cols_b), tuple(w_b), jnp.asarray(inverse))
+
+
+def apply_row_buckets(buckets: RowBuckets, x):
+    """``y = S x`` for ``x (n_in, d)`` with ``S`` given as :class:`RowBuckets`; dtype of ``x``.
+
+    Each coordinate column is gathered on its own (1-D gathers are XLA's fast path on CPU).
+    """
+    cols = [x[:, j] for j in range(x.shape[1])]
+    parts = []
+    for c, w in zip(buckets.cols, buckets.weights, strict=True):
+        w = w.astype(x.dtype)
+        parts.append(jnp.stack([(w * xj[c]).sum(axis=1) for xj in cols], axis=1))
+    return jnp.concatenate(parts, axis=0)[buckets.inverse]

@@ -17,7 +17,6 @@ of each level, see :mod:`diffffd.topology`); finest triangle ``F`` descends from
 
 from __future__ import annotations
 
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -30,7 +29,7 @@ from diffffd.errors import GhostError, MeshError
 from diffffd.ghosts import GhostLayout, build_ghost_layout, ghost_positions, interior_frames
 from diffffd.loop import limit_matrix, subdivision_matrix
 from diffffd.mesh import ControlMesh, signed_areas
-from diffffd.stencil import Stencil, compose
+from diffffd.stencil import RowBuckets, Stencil, apply_row_buckets, compose, row_buckets
 from diffffd.topology import Topology, boundary_loops
 
 __all__ = ["Surface"]
@@ -52,26 +51,14 @@ class _GhostArrays(NamedTuple):
     spoke_se: jax.Array
 
 
-class _StencilArrays(NamedTuple):
-    rows: jax.Array
-    cols: jax.Array
-    weights: jax.Array
-
-
 def _extended(ghost_arrays, points, tension, normal):
     g = ghost_positions(ghost_arrays, points, tension, normal, xp=jnp)
     return jnp.concatenate([points, g], axis=0)
 
 
-@partial(jax.jit, static_argnames=("n_out",))
-def _evaluate(
-    stencil: _StencilArrays, ghost_arrays: _GhostArrays, points, tension, normal, *, n_out
-):
-    x_ext = _extended(ghost_arrays, points, tension, normal)
-    w = stencil.weights.astype(points.dtype)
-    return jax.ops.segment_sum(
-        w[:, None] * x_ext[stencil.cols], stencil.rows, num_segments=n_out, indices_are_sorted=True
-    )
+@jax.jit
+def _evaluate(stencil: RowBuckets, ghost_arrays: _GhostArrays, points, tension, normal):
+    return apply_row_buckets(stencil, _extended(ghost_arrays, points, tension, normal))
 
 
 class Surface:
@@ -197,14 +184,11 @@ class Surface:
             st = self.limit_stencil if limit else self.level_stencil
             lay = self.layout
             gh = _GhostArrays(*(jnp.asarray(getattr(lay, name)) for name in _GhostArrays._fields))
-            self._device[key] = (
-                _StencilArrays(jnp.asarray(st.rows), jnp.asarray(st.cols), jnp.asarray(st.weights)),
-                gh,
-            )
+            self._device[key] = (row_buckets(st), gh)
         return self._device[key]
 
     def _check_pose(self, points, tension, normal):
-        x = jnp.asarray(points)
+        x = points if isinstance(points, jax.Array) else jnp.asarray(points)
         if not jnp.issubdtype(x.dtype, jnp.floating):
             x = x.astype(jnp.result_type(float))
         n = self.mesh.n_points
@@ -212,11 +196,12 @@ class Surface:
             raise MeshError(f"`points` must have shape ({n}, 2) for this surface; got {x.shape}.")
         k = len(self.mesh.interpolating)
         out = [x]
-        for name, val, own in (
-            ("tension", tension, self.mesh.tension),
-            ("normal", normal, self.mesh.normal),
-        ):
-            v = jnp.asarray(own if val is None else val, dtype=x.dtype)
+        for name, val in (("tension", tension), ("normal", normal)):
+            if val is None:
+                v = self._own_tags(name, x.dtype)
+            else:
+                v = val if isinstance(val, jax.Array) else jnp.asarray(val)
+                v = v.astype(x.dtype)
             if v.shape != (k,):
                 raise MeshError(
                     f"`{name}` must have shape ({k},), one entry per interpolating vertex in the "
@@ -224,6 +209,12 @@ class Surface:
                 )
             out.append(v)
         return out
+
+    def _own_tags(self, name: str, dtype):
+        key = (name, jnp.dtype(dtype))
+        if key not in self._device:
+            self._device[key] = jnp.asarray(getattr(self.mesh, name), dtype=dtype)
+        return self._device[key]
 
     def evaluate(
         self, points, *, tension=None, normal=None, limit: bool = True
@@ -242,7 +233,7 @@ class Surface:
         """
         x, t, a = self._check_pose(points, tension, normal)
         stencil, gh = self._device_arrays(limit)
-        return _evaluate(stencil, gh, x, t, a, n_out=self.n_vertices)
+        return _evaluate(stencil, gh, x, t, a)
 
     def extended_points(self, points, *, tension=None, normal=None) -> Float[Array, "n_ext 2"]:
         """Control points followed by their ghost points ``(n + g, 2)`` (JAX, differentiable)."""
