@@ -5,6 +5,7 @@ Public API (explicit re-exports; everything else is internal).
 
 from diffffd.mesh import ControlMesh
 from diffffd.surface import Surface
+from diffffd.keyframes import Keyframe, Keyframes, Pose, PoseBatch, poses_at
 from diffffd.errors import (
     DiffffdError,
     FileFormatError,
@@ -18,6 +19,11 @@ from diffffd.errors import (
 __all__ = [
     "ControlMesh",
     "Surface",
+    "Keyframe",
+    "Keyframes",
+    "Pose",
+    "PoseBatch",
+    "poses_at",
     "DiffffdError",
     "FileFormatError",
     "FitError",

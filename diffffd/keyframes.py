@@ -1,0 +1,250 @@
+"""Poses and keyframes (SPEC §8): what moves in an animation, as functions of time.
+
+A :class:`Pose` is the geometry of one frame: control points, and the tension and normal of each
+interpolating vertex (in the order of ``mesh.interpolating``). :class:`Keyframes` interpolates
+poses held at key times, per parameter:
+
+- points: linear, or a smooth cubic Hermite spline whose tangents are Catmull-Rom
+  (time-aware, ``m_i = (p_{i+1} - p_{i-1}) / (t_{i+1} - t_{i-1})``; one-sided at the ends);
+- normals: as angles (the same scheme on the angle in radians, so a key at 3 rad and one at
+  -3 rad really turn through 6 rad: write the angles you mean);
+- tensions: in log space (the same scheme on ``log(tension)``), so halving and doubling are
+  symmetric and tension stays positive.
+
+Both schemes are linear in the key values with weights that sum to one, so interpolating
+keyframes and then subdividing equals subdividing the keys and then interpolating (for fixed
+tension and normal). Outside ``[t_first, t_last]`` the first or last pose is held.
+
+A *scripted* animation is any Python function of time returning a :class:`Pose` (or a
+``(points, tension, normal)`` tuple); :func:`poses_at` samples either kind.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from diffffd.errors import KeyframeError
+from diffffd.mesh import ControlMesh
+
+__all__ = ["Pose", "Keyframe", "Keyframes", "PoseBatch", "poses_at", "rest_pose"]
+
+_METHODS = ("linear", "cubic")
+
+
+@dataclass(frozen=True, eq=False)
+class Pose:
+    """One frame's geometry: ``points (n, 2)``, ``tension (k,)``, ``normal (k,)`` (float64)."""
+
+    points: np.ndarray
+    tension: np.ndarray
+    normal: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class PoseBatch:
+    """Poses at ``T`` times: ``points (T, n, 2)``, ``tension (T, k)``, ``normal (T, k)``."""
+
+    times: np.ndarray
+    points: np.ndarray
+    tension: np.ndarray
+    normal: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.times.shape[0])
+
+    def __getitem__(self, i: int) -> Pose:
+        return Pose(self.points[i], self.tension[i], self.normal[i])
+
+
+@dataclass(frozen=True, eq=False)
+class Keyframe:
+    """A pose held at ``time`` (seconds). ``tension``/``normal`` default to the mesh's own."""
+
+    time: float
+    points: np.ndarray
+    tension: np.ndarray | None = None
+    normal: np.ndarray | None = None
+
+
+def rest_pose(mesh: ControlMesh) -> Pose:
+    """The mesh's own pose (its points, tension and normal)."""
+    return Pose(np.array(mesh.points), np.array(mesh.tension), np.array(mesh.normal))
+
+
+def _check_pose(mesh: ControlMesh, points, tension, normal, where: str) -> Pose:
+    n, k = mesh.n_points, len(mesh.interpolating)
+    try:
+        p = np.array(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise KeyframeError(f"{where}: `points` must be numeric with shape ({n}, 2).") from None
+    if p.shape != (n, 2):
+        raise KeyframeError(
+            f"{where}: `points` has shape {p.shape} but the mesh has {n} control points; "
+            f"expected ({n}, 2)."
+        )
+    if not np.isfinite(p).all():
+        i = int(np.flatnonzero(~np.isfinite(p).all(axis=1))[0])
+        raise KeyframeError(f"{where}: point {i} is not finite ({tuple(p[i])}).")
+    out = []
+    for name, val, own in (("tension", tension, mesh.tension), ("normal", normal, mesh.normal)):
+        v = np.array(own if val is None else val, dtype=np.float64)
+        if v.ndim == 0:
+            v = np.full(k, float(v))
+        if v.shape != (k,):
+            raise KeyframeError(
+                f"{where}: `{name}` has shape {v.shape}; expected ({k},), one entry per "
+                "interpolating vertex in the order of `mesh.interpolating`."
+            )
+        if not np.isfinite(v).all():
+            j = int(np.flatnonzero(~np.isfinite(v))[0])
+            raise KeyframeError(f"{where}: {name} entry {j} is not finite.")
+        out.append(v)
+    if (out[0] <= 0).any():
+        j = int(np.flatnonzero(out[0] <= 0)[0])
+        raise KeyframeError(f"{where}: tension entry {j} is {out[0][j]}; tension must be > 0.")
+    return Pose(p, out[0], out[1])
+
+
+def hermite_weights(key_times: np.ndarray, times: np.ndarray, method: str) -> np.ndarray:
+    """Weights ``W (T, K)`` such that the interpolant at ``times`` is ``W @ key_values``.
+
+    Rows sum to one; a key's value is reproduced exactly at its time.
+    """
+    kt = np.asarray(key_times, dtype=np.float64)
+    t = np.clip(np.asarray(times, dtype=np.float64), kt[0], kt[-1])
+    K = kt.size
+    W = np.zeros((t.size, K))
+    if K == 1:
+        W[:, 0] = 1.0
+        return W
+    seg = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, K - 2)
+    t0, t1 = kt[seg], kt[seg + 1]
+    h = t1 - t0
+    u = (t - t0) / h
+    rows = np.arange(t.size)
+    if method == "linear":
+        W[rows, seg] += 1 - u
+        W[rows, seg + 1] += u
+        return W
+    # Cubic Hermite basis.
+    h00 = 2 * u**3 - 3 * u**2 + 1
+    h10 = u**3 - 2 * u**2 + u
+    h01 = -2 * u**3 + 3 * u**2
+    h11 = u**3 - u**2
+    W[rows, seg] += h00
+    W[rows, seg + 1] += h01
+    # Tangent at key i as weights over keys: (p_{hi} - p_{lo}) / (t_{hi} - t_{lo}).
+    for end, hb in ((seg, h10), (seg + 1, h11)):
+        lo = np.maximum(end - 1, 0)
+        hi = np.minimum(end + 1, K - 1)
+        scale = hb * h / (kt[hi] - kt[lo])
+        np.add.at(W, (rows, hi), scale)
+        np.add.at(W, (rows, lo), -scale)
+    return W
+
+
+class Keyframes:
+    """Poses held at key times, interpolated per parameter (see the module docstring).
+
+    Args:
+        mesh: the control mesh the poses belong to (for shapes and default tags).
+        keys: :class:`Keyframe` objects (or dicts with ``time``, ``points``, and optional
+            ``tension`` / ``normal``), with strictly increasing times.
+        method: ``"cubic"`` (default, Catmull-Rom tangents) or ``"linear"``.
+
+    Raises:
+        KeyframeError: out-of-order or duplicate times, or a pose that does not match the mesh;
+            the message names the key.
+    """
+
+    def __init__(self, mesh: ControlMesh, keys: Sequence[Keyframe | dict], *, method: str = "cubic"):
+        if method not in _METHODS:
+            raise KeyframeError(f"`method` must be one of {_METHODS}; got {method!r}.")
+        if len(keys) == 0:
+            raise KeyframeError("`keys` is empty; give at least one keyframe.")
+        times, poses = [], []
+        for i, key in enumerate(keys):
+            if isinstance(key, dict):
+                unknown = set(key) - {"time", "points", "tension", "normal"}
+                if unknown or "time" not in key or "points" not in key:
+                    raise KeyframeError(
+                        f"key {i}: a keyframe needs `time` and `points` (optional `tension`, "
+                        f"`normal`); got fields {sorted(key)}."
+                    )
+                key = Keyframe(**key)
+            try:
+                t = float(key.time)
+            except (TypeError, ValueError):
+                raise KeyframeError(f"key {i}: `time` must be a number; got {key.time!r}.") from None
+            if not np.isfinite(t):
+                raise KeyframeError(f"key {i}: `time` must be finite; got {t}.")
+            if times and t <= times[-1]:
+                what = "duplicates" if t == times[-1] else "comes before"
+                raise KeyframeError(
+                    f"key {i} at time {t:g} {what} key {i - 1} at time {times[-1]:g}; key times "
+                    "must be strictly increasing."
+                )
+            times.append(t)
+            poses.append(_check_pose(mesh, key.points, key.tension, key.normal, f"key {i}"))
+        self.mesh = mesh
+        self.method = method
+        self.times = np.asarray(times)
+        self._points = np.stack([p.points for p in poses])
+        self._log_tension = np.log(np.stack([p.tension for p in poses]))
+        self._normal = np.stack([p.normal for p in poses])
+
+    @property
+    def duration(self) -> float:
+        return float(self.times[-1] - self.times[0])
+
+    def __len__(self) -> int:
+        return int(self.times.size)
+
+    def sample(self, times) -> PoseBatch:
+        """Interpolated poses at ``times`` ``(T,)`` (held constant outside the key range)."""
+        t = np.atleast_1d(np.asarray(times, dtype=np.float64))
+        W = hermite_weights(self.times, t, self.method)
+        return PoseBatch(
+            times=t,
+            points=np.einsum("tk,knd->tnd", W, self._points),
+            tension=np.exp(W @ self._log_tension),
+            normal=W @ self._normal,
+        )
+
+    def __call__(self, time: float) -> Pose:
+        return self.sample([time])[0]
+
+
+def poses_at(
+    mesh: ControlMesh, source: Keyframes | Callable[[float], Pose | tuple], times
+) -> PoseBatch:
+    """Sample a keyframed or scripted animation at ``times``.
+
+    ``source`` is :class:`Keyframes` or any function of time returning a :class:`Pose` or a
+    ``(points, tension, normal)`` tuple (``tension``/``normal`` may be ``None`` for the mesh's).
+    """
+    t = np.atleast_1d(np.asarray(times, dtype=np.float64))
+    if isinstance(source, Keyframes):
+        return source.sample(t)
+    if not callable(source):
+        raise KeyframeError("`source` must be Keyframes or a function of time returning a pose.")
+    poses = []
+    for i, ti in enumerate(t.tolist()):
+        p = source(ti)
+        if isinstance(p, Pose):
+            p = (p.points, p.tension, p.normal)
+        if not isinstance(p, tuple) or len(p) != 3:
+            raise KeyframeError(
+                f"scripted pose at time {ti:g} (frame {i}) must be a Pose or a (points, tension, "
+                f"normal) tuple; got {type(p).__name__}."
+            )
+        poses.append(_check_pose(mesh, *p, f"scripted pose at time {ti:g} (frame {i})"))
+    return PoseBatch(
+        times=t,
+        points=np.stack([p.points for p in poses]),
+        tension=np.stack([p.tension for p in poses]),
+        normal=np.stack([p.normal for p in poses]),
+    )
