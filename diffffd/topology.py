@@ -68,15 +68,21 @@ class Topology:
         lo = np.minimum(tail, head)
         hi = np.maximum(tail, head)
         key = lo * n + hi
-        uniq, inverse, counts = np.unique(key, return_inverse=True, return_counts=True)
-        n_edges = uniq.size
+        # One sort gives the edges, each side's edge index and both occurrences of each edge.
+        order = np.argsort(key)
+        ks = key[order]
+        is_first = np.empty(ks.size, dtype=bool)
+        is_first[0] = True
+        np.not_equal(ks[1:], ks[:-1], out=is_first[1:])
+        first_pos = np.flatnonzero(is_first)
+        n_edges = first_pos.size
+        counts = np.diff(np.append(first_pos, ks.size))
+        uniq = ks[first_pos]
         edges = np.stack([uniq // n, uniq % n], axis=1)
+        inverse = np.empty(ks.size, dtype=np.int64)
+        inverse[order] = np.cumsum(is_first) - 1
         face_edges = inverse.reshape(m, 3)
 
-        # Opposite vertices: first and second occurrence of each edge.
-        order = np.argsort(inverse, kind="stable")
-        first = np.zeros(n_edges, dtype=np.int64)
-        first_pos = np.searchsorted(inverse[order], np.arange(n_edges))
         first = order[first_pos]
         edge_opposite = np.empty((n_edges, 2), dtype=np.int64)
         edge_opposite[:, 0] = opp[first]
