@@ -1,0 +1,172 @@
+"""The bundled demo: the paper's Figure 6 on scikit-image's astronaut portrait.
+
+A control mesh over the head with a pinned (interpolating) border, interpolating points around
+the eyes and at the nose tip, and an explicit discontinuity (a slit) between the upper lip and
+the nose; a few keyed poses (a smile with raised eyebrows, a head tilt with a normal change at
+the nose, a wink with a tension change at an eye, an open mouth that leaves the nose alone).
+
+Only data and poses live here; :mod:`diffffd.cli` renders and writes the files.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from diffffd.authoring import cut, mesh_from_points
+from diffffd.keyframes import Keyframe, Keyframes
+from diffffd.mesh import ControlMesh
+
+__all__ = ["FaceRig", "astronaut_face_rig", "astronaut_image"]
+
+CENTRE = np.array([230.0, 102.0])
+
+# Named control points (x, y) in the 512 x 512 astronaut image.
+FEATURES = {
+    "left_eye": (205, 104),
+    "right_eye": (253, 104),
+    "left_eye_outer": (192, 104),
+    "left_eye_inner": (217, 105),
+    "right_eye_inner": (241, 105),
+    "right_eye_outer": (266, 104),
+    "left_brow": (204, 92),
+    "right_brow": (254, 92),
+    "left_lid": (205, 114),
+    "right_lid": (253, 114),
+    "bridge": (229, 110),
+    "nose_tip": (228, 126),
+    "left_nostril": (216, 130),
+    "right_nostril": (241, 130),
+    "mouth_left": (204, 144),
+    "mouth_right": (257, 144),
+    "lower_lip": (231, 154),
+    "mouth_centre": (231, 146),
+    "chin": (232, 177),
+    "left_cheek": (188, 138),
+    "right_cheek": (273, 138),
+    "left_jaw": (198, 165),
+    "right_jaw": (265, 165),
+    "forehead": (230, 72),
+    "left_temple": (190, 80),
+    "right_temple": (270, 80),
+    "crown": (230, 38),
+    "left_hair": (185, 48),
+    "right_hair": (275, 48),
+}
+# The slit between upper lip and nose, from left to right (its middle vertices are split).
+SLIT = [(210, 136), (222, 136), (234, 136), (248, 136)]
+INTERPOLATING = ["left_eye", "right_eye", "left_brow", "right_brow", "nose_tip"]
+
+
+@dataclass(frozen=True, eq=False)
+class FaceRig:
+    """The demo's control mesh, its named control points and its keyed animation."""
+
+    mesh: ControlMesh
+    index: dict  # feature name -> control point index (lip side of the slit: "lip:...")
+    keyframes: Keyframes
+    border: np.ndarray  # indices of the pinned border vertices
+
+
+def astronaut_image() -> np.ndarray:
+    """scikit-image's bundled astronaut portrait as float RGB in [0, 1], ``(512, 512, 3)``."""
+    from skimage import data
+
+    return data.astronaut().astype(np.float64) / 255.0
+
+
+def _ellipse(n: int, radii, centre, phase: float = 0.0) -> np.ndarray:
+    a = phase + 2 * np.pi * np.arange(n) / n
+    return centre + np.stack([radii[0] * np.cos(a), radii[1] * np.sin(a)], axis=1)
+
+
+def astronaut_face_rig(*, duration: float = 4.0) -> FaceRig:
+    """Build the demo's control mesh and keyframes (host work, a few milliseconds)."""
+    border = _ellipse(20, (84, 99), CENTRE)
+    ring = _ellipse(14, (58, 72), CENTRE + [0, 6], phase=np.pi / 14)
+    names = list(FEATURES)
+    pts = np.concatenate([border, ring, np.array([FEATURES[k] for k in names], float), SLIT])
+    tags = list(range(len(border))) + [len(border) + len(ring) + names.index(k) for k in INTERPOLATING]
+    mesh = mesh_from_points(pts, interpolating=tags)
+    if mesh.n_points != len(pts):  # pragma: no cover - the layout above is fixed
+        raise RuntimeError("demo mesh lost points during triangulation")
+    mesh = cut(mesh, np.array(SLIT, float))
+    index = {k: len(border) + len(ring) + i for i, k in enumerate(names)}
+    # The cut appends one copy per split path vertex, for the faces below the slit (lip side).
+    n0 = len(pts)
+    index.update({f"lip:{j}": v for j, v in enumerate(range(n0, mesh.n_points))})
+    keys = _keys(mesh, index, duration)
+    return FaceRig(mesh=mesh, index=index, keyframes=keys, border=np.arange(len(border)))
+
+
+def _keys(mesh: ControlMesh, index: dict, duration: float) -> Keyframes:
+    P = mesh.points
+    interp = list(mesh.interpolating)
+    slot = {name: interp.index(index[name]) for name in INTERPOLATING}
+    k = len(interp)
+    lip_side = [index[n] for n in index if n.startswith("lip:")]
+    lower_face = lip_side + [index[n] for n in ("mouth_left", "mouth_right", "lower_lip", "mouth_centre")]
+
+    def pose(moves: dict, *, tension=None, normal=None, rotate=0.0, pivot=(230, 120)):
+        Q = P.copy()
+        # A head tilt: turn the inner control points (not the pinned border) about a pivot, with
+        # a falloff towards the border so the picture stays seamless.
+        if rotate:
+            d = Q - pivot
+            r = np.hypot(d[:, 0] / 60, d[:, 1] / 72)
+            ang = rotate * np.clip(1.2 - r, 0, 1)
+            c, s = np.cos(ang), np.sin(ang)
+            Q = pivot + np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], 1)
+            Q[: 20] = P[: 20]
+        for name, delta in moves.items():
+            ids = name if isinstance(name, tuple) else (index[name],)
+            for i in ids:
+                Q[i] += delta
+        t = np.ones(k)
+        a = np.zeros(k)
+        for name, v in (tension or {}).items():
+            t[slot[name]] = v
+        for name, v in (normal or {}).items():
+            a[slot[name]] = v
+        return Q, t, a
+
+    smile = pose(
+        {
+            "mouth_left": (-4, -6),
+            "mouth_right": (4, -6),
+            "left_cheek": (-1, -3),
+            "right_cheek": (1, -3),
+            "left_brow": (0, -5),
+            "right_brow": (0, -5),
+            "left_lid": (0, 1),
+            "right_lid": (0, 1),
+        },
+        tension={"left_eye": 0.8, "right_eye": 0.8},
+    )
+    tilt = pose(
+        {"left_brow": (0, -2), "right_brow": (0, -3)},
+        normal={"nose_tip": 0.35, "left_eye": -0.15, "right_eye": -0.15},
+        rotate=0.10,
+    )
+    wink_open = pose(
+        {
+            tuple(lower_face): (0, 5),
+            "lower_lip": (0, 4),
+            "chin": (0, 6),
+            "left_jaw": (0, 3),
+            "right_jaw": (0, 3),
+            "right_brow": (0, 4),
+            "right_lid": (0, -4),
+        },
+        tension={"right_eye": 2.5, "left_eye": 0.9},
+        rotate=-0.05,
+    )
+    rest = (P.copy(), np.ones(k), np.zeros(k))
+    times = np.linspace(0.0, duration, 5)
+    poses = [rest, smile, tilt, wink_open, rest]
+    return Keyframes(
+        mesh,
+        [Keyframe(float(t), p, tension=ten, normal=nor) for t, (p, ten, nor) in zip(times, poses, strict=True)],
+        method="cubic",
+    )
