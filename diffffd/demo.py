@@ -87,7 +87,9 @@ def astronaut_face_rig(*, duration: float = 4.0) -> FaceRig:
     ring = _ellipse(14, (58, 72), CENTRE + [0, 6], phase=np.pi / 14)
     names = list(FEATURES)
     pts = np.concatenate([border, ring, np.array([FEATURES[k] for k in names], float), SLIT])
-    tags = list(range(len(border))) + [len(border) + len(ring) + names.index(k) for k in INTERPOLATING]
+    tags = list(range(len(border))) + [
+        len(border) + len(ring) + names.index(k) for k in INTERPOLATING
+    ]
     mesh = mesh_from_points(pts, interpolating=tags)
     if mesh.n_points != len(pts):  # pragma: no cover - the layout above is fixed
         raise RuntimeError("demo mesh lost points during triangulation")
@@ -106,7 +108,9 @@ def _keys(mesh: ControlMesh, index: dict, duration: float) -> Keyframes:
     slot = {name: interp.index(index[name]) for name in INTERPOLATING}
     k = len(interp)
     lip_side = [index[n] for n in index if n.startswith("lip:")]
-    lower_face = lip_side + [index[n] for n in ("mouth_left", "mouth_right", "lower_lip", "mouth_centre")]
+    lower_face = lip_side + [
+        index[n] for n in ("mouth_left", "mouth_right", "lower_lip", "mouth_centre")
+    ]
 
     def pose(moves: dict, *, tension=None, normal=None, rotate=0.0, pivot=(230, 120)):
         Q = P.copy()
@@ -118,7 +122,7 @@ def _keys(mesh: ControlMesh, index: dict, duration: float) -> Keyframes:
             ang = rotate * np.clip(1.2 - r, 0, 1)
             c, s = np.cos(ang), np.sin(ang)
             Q = pivot + np.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], 1)
-            Q[: 20] = P[: 20]
+            Q[:20] = P[:20]
         for name, delta in moves.items():
             ids = name if isinstance(name, tuple) else (index[name],)
             for i in ids:
@@ -167,6 +171,9 @@ def _keys(mesh: ControlMesh, index: dict, duration: float) -> Keyframes:
     poses = [rest, smile, tilt, wink_open, rest]
     return Keyframes(
         mesh,
-        [Keyframe(float(t), p, tension=ten, normal=nor) for t, (p, ten, nor) in zip(times, poses, strict=True)],
+        [
+            Keyframe(float(t), p, tension=ten, normal=nor)
+            for t, (p, ten, nor) in zip(times, poses, strict=True)
+        ],
         method="cubic",
     )

@@ -266,7 +266,7 @@ def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> G
         s = _balanced_fractions(E, v)
         M = np.linalg.inv(E.T @ E)
         i_slot.append(j), i_p.append(v)
-        for q, e, si in zip(ring.tolist(), E, s):
+        for q, e, si in zip(ring.tolist(), E, s, strict=False):
             ghost_on[(v, q)] = n + g
             owner.append(v), slot.append(j)
             g += 1

@@ -160,7 +160,9 @@ class Keyframes:
             the message names the key.
     """
 
-    def __init__(self, mesh: ControlMesh, keys: Sequence[Keyframe | dict], *, method: str = "cubic"):
+    def __init__(
+        self, mesh: ControlMesh, keys: Sequence[Keyframe | dict], *, method: str = "cubic"
+    ):
         if method not in _METHODS:
             raise KeyframeError(f"`method` must be one of {_METHODS}; got {method!r}.")
         if len(keys) == 0:
@@ -178,7 +180,9 @@ class Keyframes:
             try:
                 t = float(key.time)
             except (TypeError, ValueError):
-                raise KeyframeError(f"key {i}: `time` must be a number; got {key.time!r}.") from None
+                raise KeyframeError(
+                    f"key {i}: `time` must be a number; got {key.time!r}."
+                ) from None
             if not np.isfinite(t):
                 raise KeyframeError(f"key {i}: `time` must be finite; got {t}.")
             if times and t <= times[-1]:

@@ -145,18 +145,16 @@ def _check_edges(triangles: np.ndarray) -> None:
 
 def _check_vertex_fans(triangles: np.ndarray, n: int) -> None:
     """Each vertex's faces must form a single fan (no bowtie / pinched vertex)."""
-    m = triangles.shape[0]
     # Link of vertex v in face (v, b, c): directed edge b -> c. Orientation is consistent and
     # edges are manifold, so each link vertex has in- and out-degree <= 1: the link is a union
     # of paths and cycles; one fan means exactly one path or exactly one cycle.
     centre = triangles.ravel()
     nxt = np.roll(triangles, -1, axis=1).ravel()
     prv = np.roll(triangles, -2, axis=1).ravel()
-    del m
     faces_at = np.bincount(centre, minlength=n)
     # Boundary edges: directed edge whose reverse is absent.
     directed = set(
-        zip(triangles[:, [0, 1, 2]].ravel().tolist(), triangles[:, [1, 2, 0]].ravel().tolist())
+        zip(triangles[:, [0, 1, 2]].ravel().tolist(), triangles[:, [1, 2, 0]].ravel().tolist(), strict=False)
     )
     out_boundary = np.zeros(n, dtype=np.int64)
     for a, b in directed:
@@ -172,7 +170,7 @@ def _check_vertex_fans(triangles: np.ndarray, n: int) -> None:
         )
     # Walk each vertex's link from one start and check every face is reached.
     link_next: dict[tuple[int, int], int] = {}
-    for v, b, c in zip(centre.tolist(), nxt.tolist(), prv.tolist()):
+    for v, b, c in zip(centre.tolist(), nxt.tolist(), prv.tolist(), strict=False):
         link_next[(v, b)] = c
     starts: dict[int, int] = {}
     for v, b in link_next:

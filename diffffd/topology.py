@@ -179,7 +179,7 @@ def vertex_ring(triangles: np.ndarray, v: int) -> tuple[np.ndarray, bool]:
     tri = np.asarray(triangles)
     rows, cols = np.nonzero(tri == v)
     link = {}
-    for f, j in zip(rows.tolist(), cols.tolist()):
+    for f, j in zip(rows.tolist(), cols.tolist(), strict=False):
         link[int(tri[f, (j + 1) % 3])] = int(tri[f, (j + 2) % 3])
     targets = set(link.values())
     starts = [b for b in link if b not in targets]

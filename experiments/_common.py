@@ -48,8 +48,11 @@ def jittered_grid_mesh(n_points: int, *, size: float = 512.0, seed: int = 0):
     xs, ys = np.meshgrid(np.arange(side) * h, np.arange(side) * h)
     pts = np.stack([xs.ravel(), ys.ravel()], 1)
     rng = np.random.default_rng(seed)
-    border = (xs.ravel() == 0) | (ys.ravel() == 0) | np.isclose(xs.ravel(), size) | np.isclose(
-        ys.ravel(), size
+    border = (
+        (xs.ravel() == 0)
+        | (ys.ravel() == 0)
+        | np.isclose(xs.ravel(), size)
+        | np.isclose(ys.ravel(), size)
     )
     jitter = rng.uniform(-0.3 * h, 0.3 * h, pts.shape)
     jitter[border] = 0.0

@@ -35,7 +35,10 @@ def run_case(n_points: int, levels: int, *, n_tags: int = 8, seed: int = 0) -> d
     interior = np.flatnonzero(~topo.is_boundary_vertex)
     border = np.flatnonzero(topo.is_boundary_vertex)
     tags = np.concatenate(
-        [rng.choice(interior, n_tags // 2, replace=False), rng.choice(border, n_tags // 2, replace=False)]
+        [
+            rng.choice(interior, n_tags // 2, replace=False),
+            rng.choice(border, n_tags // 2, replace=False),
+        ]
     )
     mesh = ControlMesh(pts, tri, interpolating=tags.tolist())
 

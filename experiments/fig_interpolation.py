@@ -31,15 +31,32 @@ def example_mesh():
     """A small irregular blob: 7 border vertices, 3 interior ones."""
     pts = np.array(
         [
-            [10, 40], [30, 8], [62, 4], [92, 22], [100, 58], [70, 86], [32, 82],  # border
-            [40, 38], [68, 34], [58, 60],  # interior
+            [10, 40],
+            [30, 8],
+            [62, 4],
+            [92, 22],
+            [100, 58],
+            [70, 86],
+            [32, 82],  # border
+            [40, 38],
+            [68, 34],
+            [58, 60],  # interior
         ],
         dtype=float,
     )
     tri = np.array(
         [
-            [0, 1, 7], [1, 2, 7], [2, 8, 7], [2, 3, 8], [3, 4, 8], [4, 9, 8], [4, 5, 9],
-            [5, 6, 9], [6, 7, 9], [6, 0, 7], [7, 8, 9],
+            [0, 1, 7],
+            [1, 2, 7],
+            [2, 8, 7],
+            [2, 3, 8],
+            [3, 4, 8],
+            [4, 9, 8],
+            [4, 5, 9],
+            [5, 6, 9],
+            [6, 7, 9],
+            [6, 0, 7],
+            [7, 8, 9],
         ]
     )
     return pts, tri
@@ -95,9 +112,13 @@ def main(argv=None) -> int:
             v = mesh.interpolating[0]
             metrics[title] = {"interpolation_error_px": float(np.abs(s.rest[v] - pts[v]).max())}
         else:
-            metrics[title] = {"distance_vertex4_to_limit_px": float(np.linalg.norm(s.rest[4] - pts[4]))}
+            metrics[title] = {
+                "distance_vertex4_to_limit_px": float(np.linalg.norm(s.rest[4] - pts[4]))
+            }
     axes[1].legend(loc="lower left", fontsize=8)
-    fig.suptitle("Loop limit surface (grey), control mesh with ghosts (blue), border normals (green)")
+    fig.suptitle(
+        "Loop limit surface (grey), control mesh with ghosts (blue), border normals (green)"
+    )
     fig.tight_layout()
     _save(fig, out / "fig4_interpolation.png")
 

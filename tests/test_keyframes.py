@@ -97,13 +97,25 @@ def test_outside_the_key_range_holds_the_end_poses():
 @pytest.mark.parametrize(
     ("keys", "match"),
     [
-        ([{"time": 0.0, "points": PTS}, {"time": 0.0, "points": PTS}], r"key 1 at time 0 duplicates key 0"),
-        ([{"time": 1.0, "points": PTS}, {"time": 0.5, "points": PTS}], r"key 1 at time 0.5 comes before key 0"),
-        ([{"time": 0.0, "points": PTS[:-1]}], r"key 0: `points` has shape \(15, 2\) but the mesh has 16"),
+        (
+            [{"time": 0.0, "points": PTS}, {"time": 0.0, "points": PTS}],
+            r"key 1 at time 0 duplicates key 0",
+        ),
+        (
+            [{"time": 1.0, "points": PTS}, {"time": 0.5, "points": PTS}],
+            r"key 1 at time 0.5 comes before key 0",
+        ),
+        (
+            [{"time": 0.0, "points": PTS[:-1]}],
+            r"key 0: `points` has shape \(15, 2\) but the mesh has 16",
+        ),
         ([{"time": 0.0, "points": PTS, "tension": [1.0]}], r"key 0: `tension` has shape \(1,\)"),
         ([{"time": 0.0, "points": PTS, "tension": [1.0, -2.0]}], r"key 0: tension entry 1"),
         ([{"time": np.nan, "points": PTS}], r"key 0: `time` must be finite"),
-        ([{"time": 0.0, "points": PTS}, {"time": 1.0}], r"key 1: a keyframe needs `time` and `points`"),
+        (
+            [{"time": 0.0, "points": PTS}, {"time": 1.0}],
+            r"key 1: a keyframe needs `time` and `points`",
+        ),
         ([], r"`keys` is empty"),
     ],
 )

@@ -39,9 +39,7 @@ def test_golden_one_triangle_matrix():
         ]
     )
     np.testing.assert_allclose(s.level_stencil.to_csr().toarray(), expected, atol=1e-15)
-    np.testing.assert_array_equal(
-        s.triangles, [[0, 3, 4], [3, 1, 5], [4, 5, 2], [3, 5, 4]]
-    )
+    np.testing.assert_array_equal(s.triangles, [[0, 3, 4], [3, 1, 5], [4, 5, 2], [3, 5, 4]])
 
 
 def test_golden_valence4_vertex_row():

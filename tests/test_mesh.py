@@ -22,7 +22,9 @@ def test_slit_vertices_are_coincident_but_distinct():
     pts, tri, top, bottom = zoo.with_slit()
     mesh = ControlMesh(pts, tri)
     np.testing.assert_array_equal(mesh.points[top], mesh.points[bottom])
-    edges = {frozenset(e) for t in mesh.triangles for e in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))}
+    edges = {
+        frozenset(e) for t in mesh.triangles for e in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0]))
+    }
     for u, v in zip(top, bottom, strict=True):
         assert frozenset((u, v)) not in edges
 

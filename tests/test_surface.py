@@ -141,7 +141,9 @@ def test_interior_jacobian_at_p_equals_the_frame(grid_surface):
         np.testing.assert_allclose(T_def, frames[j] @ T_rest, atol=1e-10)
     # Under an affine map of the whole mesh the frame is that map (normal 0, tension 1).
     M = np.array([[1.1, 0.4], [-0.3, 0.8]])
-    np.testing.assert_allclose(s.interior_frames(GRID[0] @ M.T + 5), np.broadcast_to(M, frames.shape), atol=1e-12)
+    np.testing.assert_allclose(
+        s.interior_frames(GRID[0] @ M.T + 5), np.broadcast_to(M, frames.shape), atol=1e-12
+    )
 
 
 def test_rest_subdivided_mesh_has_no_inverted_triangle(grid_surface):
