@@ -6,6 +6,21 @@ Public API (explicit re-exports; everything else is internal).
 from diffffd.mesh import ControlMesh
 from diffffd.surface import Surface
 from diffffd.keyframes import Keyframe, Keyframes, Pose, PoseBatch, poses_at
+from diffffd.authoring import (
+    add_points,
+    cut,
+    flip_edge,
+    mesh_from_image,
+    mesh_from_points,
+    move_points,
+    remove_points,
+    remove_triangles,
+    set_interpolating,
+    set_layers,
+    unset_interpolating,
+)
+from diffffd.io.meshfile import Scene, load_mesh, load_scene, save_mesh, save_scene
+from diffffd.fit import FitResult, fit_image, fit_landmarks, fit_pose
 from diffffd.errors import (
     DiffffdError,
     FileFormatError,
@@ -24,6 +39,26 @@ __all__ = [
     "Pose",
     "PoseBatch",
     "poses_at",
+    "mesh_from_points",
+    "mesh_from_image",
+    "remove_triangles",
+    "cut",
+    "add_points",
+    "remove_points",
+    "move_points",
+    "flip_edge",
+    "set_interpolating",
+    "unset_interpolating",
+    "set_layers",
+    "load_mesh",
+    "save_mesh",
+    "load_scene",
+    "save_scene",
+    "Scene",
+    "fit_landmarks",
+    "fit_pose",
+    "fit_image",
+    "FitResult",
     "DiffffdError",
     "FileFormatError",
     "FitError",

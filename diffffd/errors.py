@@ -24,7 +24,16 @@ class DiffffdError(ValueError):
 
 
 class MeshError(DiffffdError):
-    """An invalid control mesh: shapes, NaN, indices, manifoldness, orientation, tags."""
+    """An invalid control mesh: shapes, NaN, indices, manifoldness, orientation, tags.
+
+    ``vertex`` / ``triangle`` hold the offending control vertex or control triangle index when
+    the error is about one (else ``None``), so callers need not parse the message.
+    """
+
+    def __init__(self, message: str, *, vertex: int | None = None, triangle: int | None = None):
+        super().__init__(message)
+        self.vertex = vertex
+        self.triangle = triangle
 
 
 class GhostError(MeshError):

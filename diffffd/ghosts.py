@@ -33,6 +33,7 @@ rest area. Every extended triangle remembers its parent control triangle.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -170,37 +171,37 @@ def _balanced_fractions(E: np.ndarray, vertex: int) -> np.ndarray:
         raise GhostError(
             f"interpolating vertex {vertex}: no ghost fractions inside (0, 1/2) balance its "
             "one-ring (the vertex lies too far from the centre of its neighbours). Move it towards "
-            "the centroid of its neighbours, or do not tag it as interpolating."
+            "the centroid of its neighbours, or do not tag it as interpolating.",
+            vertex=vertex,
         )
     return res.x[:k]
 
 
-def _min_angle(p: np.ndarray) -> float:
-    a, b, c = p
-    ang = []
+def _min_angle(a, b, c) -> float:
+    """Smallest angle (radians) of the triangle with corners ``a, b, c`` (pairs of floats)."""
+    out = math.pi
     for u, v, w in ((a, b, c), (b, c, a), (c, a, b)):
-        e1, e2 = v - u, w - u
-        n1, n2 = np.hypot(*e1), np.hypot(*e2)
-        if n1 == 0 or n2 == 0:
+        e1x, e1y, e2x, e2y = v[0] - u[0], v[1] - u[1], w[0] - u[0], w[1] - u[1]
+        n = math.hypot(e1x, e1y) * math.hypot(e2x, e2y)
+        if n == 0.0:
             return 0.0
-        ang.append(np.arccos(np.clip(np.dot(e1, e2) / (n1 * n2), -1.0, 1.0)))
-    return float(min(ang))
+        out = min(out, math.acos(max(-1.0, min(1.0, (e1x * e2x + e1y * e2y) / n))))
+    return out
 
 
 def _triangulate_polygon(verts, labels, pos, tiny):
     """Max-min-angle triangulation of a weakly convex polygon, or None if none is valid."""
     L = len(verts)
-    P = pos[verts]
-    NEG = -np.inf
+    P = [tuple(float(c) for c in pos[v]) for v in verts]
+    NEG = -math.inf
 
     def quality(i, k, j):
         if labels[i] & labels[k] & labels[j]:
             return NEG  # three vertices on one original edge
-        tri = P[[i, k, j]]
-        ab, ac = tri[1] - tri[0], tri[2] - tri[0]
-        if 0.5 * (ab[0] * ac[1] - ab[1] * ac[0]) <= tiny:
+        a, b, c = P[i], P[k], P[j]
+        if 0.5 * ((b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])) <= tiny:
             return NEG
-        return _min_angle(tri)
+        return _min_angle(a, b, c)
 
     best = {}
     arg = {}
@@ -208,7 +209,7 @@ def _triangulate_polygon(verts, labels, pos, tiny):
         for i in range(0, L - gap):
             j = i + gap
             if gap == 1:
-                best[i, j] = np.inf
+                best[i, j] = math.inf
                 continue
             b, bk = NEG, -1
             for k in range(i + 1, j):
@@ -336,7 +337,9 @@ def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> G
                 if signed_areas(rest, np.asarray([cut]))[0] <= tiny:
                     raise GhostError(
                         f"interpolating vertex {u}: its ghosts would invert the rest corner in "
-                        f"triangle {f}; lower its |normal| or untag it."
+                        f"triangle {f}; lower its |normal| or untag it.",
+                        vertex=u,
+                        triangle=f,
                     )
                 out_tri.append(list(cut))
                 out_parent.append(f)
@@ -348,7 +351,9 @@ def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> G
                 f"interpolating vertex {culprits[0]}: its ghost points cannot be connected "
                 f"inside triangle {f} = {tuple(corners)} without inverting a rest triangle "
                 "(the border turns too sharply there, or tension/normal push a ghost across an "
-                "edge). Add control points near it, raise its tension, or do not tag it."
+                "edge). Add control points near it, raise its tension, or do not tag it.",
+                vertex=culprits[0],
+                triangle=f,
             )
         out_tri += [list(t) for t in tris]
         out_parent += [f] * len(tris)

@@ -170,11 +170,14 @@ class Surface:
             raise GhostError(
                 f"interpolating vertex {tagged[0]} inverts the rest {what} (finest triangle {F}, "
                 f"in control triangle {f}); raise its tension, reduce |normal|, add control "
-                "points near it, or do not tag it."
+                "points near it, or do not tag it.",
+                vertex=tagged[0],
+                triangle=f,
             )
         raise MeshError(
             f"the rest {what} has an inverted triangle {F} inside control triangle {f} = "
-            f"{tuple(corners)}; the control mesh is too skewed there. Move or add control points."
+            f"{tuple(corners)}; the control mesh is too skewed there. Move or add control points.",
+            triangle=f,
         )
 
     # -- device evaluation ------------------------------------------------------------------

@@ -240,3 +240,11 @@ def test_slit_sides_are_independent():
     # Finest vertices above the slit (y < 20 at rest, left of the slit's end) do not move.
     above = (s.rest[:, 1] < 19.9) & (s.rest[:, 0] < 15)
     assert above.any() and not changed[above].any()
+
+
+def test_ghost_errors_carry_the_vertex_and_triangle():
+    pts, tri = zoo.grid(4, 4, alternate=True)
+    with pytest.raises(GhostError) as info:
+        Surface(ControlMesh(pts, tri, interpolating=[5], normal=[2.8]), levels=1)
+    assert info.value.vertex == 5
+    assert info.value.triangle is not None and 5 in tri[info.value.triangle]

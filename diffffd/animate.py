@@ -1,0 +1,385 @@
+"""Animation frames (SPEC §8): render a batch of poses with the push renderer.
+
+:func:`render_frames` turns a :class:`~diffffd.keyframes.PoseBatch` (keyframed or scripted,
+see :func:`~diffffd.keyframes.poses_at`) into image frames. Per frame it evaluates the limit
+surface of the pose (:meth:`Surface.evaluate`) and push-renders it
+(:class:`~diffffd.render.Renderer`); both run in one jitted function that is compiled once per
+``(surface topology, output shape, image shape and dtype, batch size, antialias)`` and reused
+for every frame and every later call with the same setup.
+
+Frames are rendered ``batch_size`` at a time with :func:`jax.vmap`; the last batch is padded
+(with copies of its last pose, whose frames are dropped) so it reuses the compiled batch. When
+JAX sees several devices (``jax.device_count() > 1``) each batch is split across them: the
+poses are placed with a :class:`jax.sharding.NamedSharding` over a one-axis device mesh
+(axis ``"frames"``) and every device renders its share with :func:`jax.shard_map` (the image
+and the topology are replicated); the batch size is rounded up to a multiple of the device
+count. While the caller handles the frames of one batch, the next batch is already computing.
+
+This module does no file I/O; :func:`diffffd.io.animation.write_animation` writes GIF, MP4 or
+PNG frames.
+
+Conventions: frames are NumPy arrays like the renderer's output -- ``(H, W)`` or
+``(H, W, C)`` floats in [0, 1] with the source image's channels (straight alpha), pixel
+``(i, j)`` centred at ``(x, y) = (j, i)``. Their dtype follows JAX's default float
+(float32 unless x64 is enabled) and the image's.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import re
+from collections.abc import Iterator, Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+from jaxtyping import Array, ArrayLike, Float
+
+from diffffd.errors import DiffffdError, ImageError, KeyframeError
+from diffffd.keyframes import Keyframe, Keyframes, PoseBatch
+from diffffd.render import Renderer
+from diffffd.stencil import RowBuckets
+from diffffd.surface import Surface, _evaluate, _GhostArrays
+
+__all__ = [
+    "FrameProgram",
+    "render_frames",
+    "frame_times",
+    "keyframes_from_scene",
+    "effective_batch_size",
+]
+
+_AXIS = "frames"
+
+
+class FrameProgram(eqx.Module):
+    """Everything one frame needs besides the pose and the image: evaluation stencil, ghost
+    layout and renderer (device arrays; static topology).
+
+    Built once per surface and output shape by :meth:`build`; call :meth:`render_batch` with
+    ``(B, n, 2)`` points. Usually used through :func:`render_frames`.
+    """
+
+    stencil: RowBuckets
+    ghosts: _GhostArrays
+    renderer: Renderer
+    n_control: int = eqx.field(static=True)
+    n_tags: int = eqx.field(static=True)
+
+    @classmethod
+    def build(cls, surface: Surface, *, shape: tuple[int, ...]) -> FrameProgram:
+        """Set up rendering ``surface`` into frames of ``shape`` ``(H, W)`` (host work)."""
+        if not isinstance(surface, Surface):
+            raise DiffffdError(
+                f"`surface` must be a diffffd.Surface; got {type(surface).__name__}."
+            )
+        stencil, ghosts = surface._device_arrays(True)
+        return cls(
+            stencil=stencil,
+            ghosts=ghosts,
+            renderer=Renderer.from_surface(surface, shape=shape),
+            n_control=surface.mesh.n_points,
+            n_tags=len(surface.mesh.interpolating),
+        )
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.renderer.shape
+
+    def render_batch(
+        self,
+        image: Float[ArrayLike, "Hs Ws *C"],
+        points: Float[ArrayLike, "B n 2"],
+        tension: Float[ArrayLike, "B k"],
+        normal: Float[ArrayLike, "B k"],
+        *,
+        background: Float[ArrayLike, " C"],
+        antialias: bool | int = False,
+        mesh: Mesh | None = None,
+    ) -> Float[Array, "B H W *C"]:
+        """Frames ``(B, H, W[, C])`` of ``B`` poses (one jitted call, vmapped over poses).
+
+        With a device ``mesh`` (one axis named ``"frames"``) the batch is split across its
+        devices; ``B`` must then be a multiple of the device count.
+        """
+        return _render_batch(
+            self, image, points, tension, normal, background, antialias=antialias, mesh=mesh
+        )
+
+
+def _frames_of(program: FrameProgram, image, points, tension, normal, background, antialias):
+    def one(p, t, a):
+        positions = _evaluate(program.stencil, program.ghosts, p, t, a)
+        return program.renderer(positions, image, background=background, antialias=antialias)
+
+    return jax.vmap(one)(points, tension, normal)
+
+
+@functools.partial(jax.jit, static_argnames=("antialias", "mesh"))
+def _render_batch(program, image, points, tension, normal, background, *, antialias, mesh):
+    if mesh is None:
+        return _frames_of(program, image, points, tension, normal, background, antialias)
+    split = P(_AXIS)
+    return jax.shard_map(
+        functools.partial(_frames_of, antialias=antialias),
+        mesh=mesh,
+        in_specs=(P(), P(), split, split, split, P()),
+        out_specs=split,
+        # Frames are independent; the renderer's error checks (equinox `error_if`) would
+        # otherwise trip the varying-manual-axes type check.
+        check_vma=False,
+    )(program, image, points, tension, normal, background)
+
+
+def _device_mesh() -> Mesh | None:
+    devices = jax.devices()
+    if len(devices) < 2:
+        return None
+    return Mesh(np.array(devices), (_AXIS,))
+
+
+def _default_background(image: Array) -> np.ndarray:
+    """The renderer's default background made explicit: 0 in every channel (black, or
+    transparent for images with alpha)."""
+    c = 1 if image.ndim == 2 else image.shape[2]
+    return np.zeros((c,))
+
+
+def _check_poses(poses: Any, program: FrameProgram) -> PoseBatch:
+    if not isinstance(poses, PoseBatch):
+        raise KeyframeError(
+            "`poses` must be a diffffd.PoseBatch (from Keyframes.sample or poses_at); got "
+            f"{type(poses).__name__}."
+        )
+    n, k = program.n_control, program.n_tags
+    t = len(poses)
+    for name, arr, want in (
+        ("points", poses.points, (t, n, 2)),
+        ("tension", poses.tension, (t, k)),
+        ("normal", poses.normal, (t, k)),
+    ):
+        if np.shape(arr) != want:
+            raise KeyframeError(
+                f"`poses.{name}` has shape {np.shape(arr)}; expected {want} for {t} frames of "
+                f"a mesh with {n} control points and {k} interpolating vertices."
+            )
+    return poses
+
+
+def _check_indices(indices: Sequence[int] | None, n_frames: int) -> list[int]:
+    if indices is None:
+        return list(range(n_frames))
+    out = []
+    for j, i in enumerate(indices):
+        if isinstance(i, bool) or not isinstance(i, int | np.integer) or not 0 <= i < n_frames:
+            raise DiffffdError(
+                f"`indices` entry {j} is {i!r}; frame indices are integers in [0, {n_frames})."
+            )
+        out.append(int(i))
+    if len(set(out)) != len(out):
+        raise DiffffdError("`indices` lists a frame twice; give each frame index once.")
+    return out
+
+
+def _check_batch_size(batch_size: Any) -> int:
+    if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer):
+        raise DiffffdError(f"`batch_size` must be a positive integer; got {batch_size!r}.")
+    if batch_size < 1:
+        raise DiffffdError(f"`batch_size` must be at least 1; got {batch_size}.")
+    return int(batch_size)
+
+
+def render_frames(
+    surface: Surface,
+    image: Float[ArrayLike, "Hs Ws *C"],
+    poses: PoseBatch,
+    *,
+    shape: tuple[int, ...] | None = None,
+    background: float | Float[ArrayLike, " C"] | None = None,
+    antialias: bool | int = False,
+    batch_size: int = 8,
+    indices: Sequence[int] | None = None,
+    progress: bool = True,
+) -> Iterator[tuple[int, Float[np.ndarray, "H W *C"]]]:
+    """Render the frames of an animation, in order, as ``(index, frame)`` pairs.
+
+    Args:
+        surface: the :class:`~diffffd.surface.Surface` of the control mesh (its rest limit
+            positions are the texture coordinates).
+        image: source ``(Hs, Ws)`` or ``(Hs, Ws, C)`` image, ``C`` in {1, 2, 3, 4}, values in
+            [0, 1] (2 and 4 channels carry straight alpha).
+        poses: ``T`` poses (:class:`~diffffd.keyframes.PoseBatch`, e.g.
+            ``Keyframes.sample(times)`` or ``poses_at(mesh, fn, times)``): ``points (T, n, 2)``
+            in output pixels, ``tension (T, k)``, ``normal (T, k)``.
+        shape: output ``(H, W)``; default the image's.
+        background: colour outside the object, scalar or ``(C,)`` (see
+            :meth:`Renderer.__call__ <diffffd.render.Renderer.__call__>`); default 0 (black,
+            or transparent for images with alpha).
+        antialias: ``False``, ``True`` (3 x 3 supersampling) or samples per axis.
+        batch_size: frames per vmapped call (rounded up to a multiple of the device count).
+        indices: render only these frames (e.g. the unfinished ones of a resumed render), in
+            the order given; default all ``range(T)``.
+        progress: show a tqdm progress bar (on stderr).
+
+    Yields:
+        ``(index, frame)``: ``frame`` is a NumPy ``(H, W)`` or ``(H, W, C)`` float array, equal
+        to ``render(surface, surface.evaluate(points, tension=..., normal=...), image)`` of
+        pose ``index``.
+
+    Raises:
+        KeyframeError: ``poses`` does not match the surface's mesh.
+        DiffffdError, ImageError: bad image, shape, background, antialias, batch size or
+            indices (checked when called, before any frame is rendered; errors of the renderer
+            itself come with the first frame).
+    """
+    image = jnp.asarray(image)
+    if image.ndim not in (2, 3):
+        raise ImageError(f"`image` must have shape (H, W) or (H, W, C); got {tuple(image.shape)}.")
+    if not jnp.issubdtype(image.dtype, jnp.floating):
+        raise DiffffdError(
+            f"`image` must be a float array in [0, 1]; got dtype {image.dtype}. Scale 8-bit "
+            "data by 1/255 first."
+        )
+    shape = tuple(image.shape[:2]) if shape is None else tuple(shape)
+    program = FrameProgram.build(surface, shape=shape)
+    poses = _check_poses(poses, program)
+    todo = _check_indices(indices, len(poses))
+    batch = _check_batch_size(batch_size)
+    bg = _default_background(image) if background is None else np.asarray(background)
+    return _frames(program, image, poses, todo, bg, antialias, batch, progress)
+
+
+def effective_batch_size(batch_size: int) -> int:
+    """``batch_size`` rounded up to a multiple of ``jax.device_count()`` (what
+    :func:`render_frames` uses). Frames are bit-identical for equal effective batch sizes,
+    wherever a frame sits in its batch; a different batch size may change the last bits."""
+    ndev = len(jax.devices())
+    return -(-_check_batch_size(batch_size) // ndev) * ndev
+
+
+def _frames(program, image, poses, todo, background, antialias, batch, progress):
+    from tqdm.auto import tqdm
+
+    mesh = _device_mesh()
+    batch = effective_batch_size(batch)
+    if mesh is not None:
+        split = NamedSharding(mesh, P(_AXIS))
+        whole = NamedSharding(mesh, P())
+        image = jax.device_put(image, whole)
+    dtype = jnp.result_type(float)
+    background = jnp.asarray(background, dtype)
+
+    def launch(chunk: list[int]):
+        sel = np.asarray(chunk + [chunk[-1]] * (batch - len(chunk)))
+        args = [np.asarray(a, dtype)[sel] for a in (poses.points, poses.tension, poses.normal)]
+        if mesh is not None:
+            args = [jax.device_put(a, split) for a in args]
+        return program.render_batch(
+            image, *args, background=background, antialias=antialias, mesh=mesh
+        )
+
+    chunks = [todo[s : s + batch] for s in range(0, len(todo), batch)]
+    bar = tqdm(total=len(todo), disable=not progress, unit="frame", desc="render", leave=False)
+    try:
+        pending = launch(chunks[0]) if chunks else None
+        for c, chunk in enumerate(chunks):
+            current = pending
+            # Dispatch the next batch before handing out this one (JAX runs asynchronously).
+            pending = launch(chunks[c + 1]) if c + 1 < len(chunks) else None
+            frames = np.asarray(current)
+            for j, index in enumerate(chunk):
+                yield index, frames[j]
+                bar.update(1)
+    finally:
+        bar.close()
+
+
+def frame_times(duration: float, fps: float, *, start: float = 0.0) -> Float[np.ndarray, " T"]:
+    """Times ``start + i / fps`` of the frames of an animation lasting ``duration`` seconds.
+
+    Both ends are included: ``T = floor(duration * fps) + 1`` frames (one frame for a
+    duration of 0), so a keyframed animation shows its last key.
+    """
+    for name, value in (("duration", duration), ("fps", fps), ("start", start)):
+        if not isinstance(value, int | float | np.number) or not math.isfinite(value):
+            raise KeyframeError(f"`{name}` must be a finite number; got {value!r}.")
+    if fps <= 0:
+        raise KeyframeError(f"`fps` must be positive; got {fps}.")
+    if duration < 0:
+        raise KeyframeError(f"`duration` must be >= 0 seconds; got {duration}.")
+    n = int(math.floor(duration * fps + 1e-9)) + 1
+    return start + np.arange(n) / float(fps)
+
+
+def keyframes_from_scene(
+    scene: Any, *, method: str = "cubic", spacing: float | None = None
+) -> Keyframes:
+    """:class:`~diffffd.keyframes.Keyframes` of the poses of a scene
+    (:class:`diffffd.io.meshfile.Scene`).
+
+    Every pose becomes a key at its ``time``; a pose without ``points`` (``tension``,
+    ``normal``) takes the mesh's own. Either every pose has a time, or none has: then pose
+    ``i`` is put at ``i * spacing`` seconds (``spacing`` must be given, except for a single
+    pose, which is put at 0).
+
+    Args:
+        scene: a scene with ``mesh`` and ``poses`` (each with ``time``, ``points``,
+            ``tension``, ``normal``, any of them ``None``).
+        method: ``"cubic"`` (Catmull-Rom) or ``"linear"``, see :class:`Keyframes`.
+        spacing: seconds between poses that have no times.
+
+    Raises:
+        KeyframeError: no poses; some poses with and some without a time; no times and no
+            ``spacing``; times not strictly increasing; poses that do not match the mesh. The
+            message names the pose (``poses[i]``, its index in the scene file).
+    """
+    mesh = getattr(scene, "mesh", None)
+    poses = tuple(getattr(scene, "poses", ()) or ())
+    if mesh is None:
+        raise KeyframeError(f"`scene` must have a mesh and poses; got {type(scene).__name__}.")
+    if not poses:
+        raise KeyframeError(
+            "the scene has no poses to animate; add poses with a `time` (seconds) each."
+        )
+    timed = [p.time is not None for p in poses]
+    if any(timed) and not all(timed):
+        i = timed.index(False)
+        raise KeyframeError(
+            f"poses[{i}] has no time but other poses have one; give every pose a `time` "
+            "(seconds) or none."
+        )
+    if all(timed):
+        times = [float(p.time) for p in poses]
+    elif len(poses) == 1:
+        times = [0.0]
+    elif spacing is None:
+        raise KeyframeError(
+            "the scene's poses have no times; give every pose a `time` (seconds), or a "
+            "spacing between poses."
+        )
+    else:
+        if not isinstance(spacing, int | float | np.number) or not (
+            math.isfinite(spacing) and spacing > 0
+        ):
+            raise KeyframeError(f"`spacing` must be a positive number of seconds; got {spacing!r}.")
+        times = [i * float(spacing) for i in range(len(poses))]
+    keys = [
+        Keyframe(
+            t,
+            mesh.points if p.points is None else p.points,
+            tension=p.tension,
+            normal=p.normal,
+        )
+        for t, p in zip(times, poses, strict=True)
+    ]
+    try:
+        return Keyframes(mesh, keys, method=method)
+    except KeyframeError as exc:
+        # Keyframes names keys by position, which is the pose's index in the scene.
+        msg = re.sub(r"\bkey (\d+)", r"poses[\1]", str(exc))
+        raise KeyframeError(f"scene: {msg}") from None

@@ -1,0 +1,668 @@
+"""Writing animations: GIF, MP4 or a folder of PNG frames, resumable and atomic.
+
+:func:`write_animation` renders the frames of a :class:`~diffffd.keyframes.PoseBatch` with
+:func:`diffffd.animate.render_frames` and writes them to ``path``:
+
+- ``*.gif``: an animated GIF (Pillow) with one **global palette** of 256 colours (255 plus a
+  transparent index for images with alpha), computed by median cut from up to 16 frames spread
+  over the animation; each pixel of every frame is mapped to its exact nearest palette colour
+  (squared RGB distance; no dithering, hence no shimmer between frames; ``dither=True`` uses
+  Pillow's Floyd-Steinberg instead), loops forever (``loop=0``). GIF times
+  are in hundredths of a second, so frame ``i`` lasts ``10 * (round(100 (i+1) / fps) -
+  round(100 i / fps))`` ms: per-frame durations that add up to the right total. (Pillow merges a
+  frame identical to the previous one into it, adding their durations; browsers slow down
+  frames shorter than 2/100 s, i.e. ``fps > 50``.) Alpha below 1/2 is transparent.
+- ``*.mp4``: H.264 (libx264, ``yuv420p``, CRF 18 by default) through the ffmpeg binary that
+  ``imageio-ffmpeg`` ships. yuv420p needs even sizes: an odd width or height is padded by
+  repeating the last column or row. Alpha is composited over black.
+- anything else without a suffix (or an existing folder): a folder of PNG frames
+  ``frame_00000.png``, ``frame_00001.png``, ... (8 bits per channel, the image's channels).
+
+**Frames folder and resuming.** Frames are always written first as PNG files (8 bits, rounded)
+into a frames folder -- the output folder itself for PNG output, ``<path>.frames/`` next to a
+GIF/MP4 -- together with ``manifest.json``::
+
+    {"format": "diffffd-frames", "version": "1.0", "scene_hash": "<sha256>",
+     "n_frames": T, "frames": {"frame_00000.png": "<sha256 of the file>", ...}}
+
+which is rewritten (atomically) after every finished frame. The GIF/MP4 is then assembled from
+the PNG files, so an interrupted and resumed render gives the same bytes as an uninterrupted
+one. ``resume=True`` reuses every frame listed in the manifest whose file exists and whose
+bytes still have the recorded hash, and renders the others; a manifest of a different scene is
+refused (:class:`ResumeError`). Without ``resume`` any previous frames in the folder are
+replaced. After a successful GIF/MP4 the frames folder is removed unless ``keep_frames``.
+
+The **scene hash** (:func:`scene_hash`) is a SHA-256 of everything the frames depend on: the
+control mesh (points, triangles, interpolating vertices, tensions, normals, layers), the
+subdivision level, the source image array (dtype, shape, bytes), the poses (times, points,
+tensions, normals), the output shape, the background, the antialiasing, the effective batch
+size and device count (XLA may round the last bits differently for another batch size), JAX's
+float dtype and version, and the frame file format. Not the frame rate: it only changes the
+GIF/MP4 timing, which is assembled anew every time.
+
+**Atomic writes.** Every file (frame, manifest, GIF, MP4) goes to a temporary file in its
+target's folder and then replaces the target with :func:`os.replace`; on failure the temporary
+file is removed and an existing target is left as it was. (No ``fsync``: a frame torn by a
+power cut has the wrong hash and is rendered again on resume.)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+import math
+import os
+import re
+import tempfile
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from jaxtyping import ArrayLike, Float
+
+from diffffd.errors import DiffffdError, FileFormatError, ImageError, KeyframeError
+from diffffd.keyframes import PoseBatch
+
+__all__ = [
+    "AnimationResult",
+    "ResumeError",
+    "output_kind",
+    "scene_hash",
+    "write_animation",
+    "MANIFEST",
+]
+
+#: Name of the manifest file in a frames folder.
+MANIFEST = "manifest.json"
+_FRAMES_FORMAT = "diffffd-frames"
+_FRAMES_VERSION = "1.0"
+_FRAME_RE = re.compile(r"^frame_(\d+)\.png$")
+_PALETTE_FRAMES = 16
+_PALETTE_PIXELS = 1 << 18
+
+
+class ResumeError(DiffffdError):
+    """A frames folder cannot be resumed: its manifest belongs to another scene or settings."""
+
+
+@dataclass(frozen=True)
+class AnimationResult:
+    """What :func:`write_animation` wrote.
+
+    Attributes:
+        path: the GIF/MP4 file or the PNG frames folder.
+        kind: ``"gif"``, ``"mp4"`` or ``"png"``.
+        n_frames: frames in the animation.
+        rendered: frames rendered by this call.
+        reused: finished frames taken over from an interrupted run (``resume=True``).
+        frames_dir: the PNG frames folder if it is still on disk, else ``None``.
+        scene_hash: the hash recorded in the manifest.
+    """
+
+    path: Path
+    kind: str
+    n_frames: int
+    rendered: int
+    reused: int
+    frames_dir: Path | None
+    scene_hash: str
+
+
+def output_kind(path: str | os.PathLike) -> str:
+    """``"gif"``, ``"mp4"`` or ``"png"`` (a frames folder) from an output path.
+
+    A path ending in ``/``, an existing folder, or a name without a suffix is a folder.
+
+    Raises:
+        FileFormatError: another suffix (e.g. ``.png``, ``.avi``).
+    """
+    text = os.fspath(path)
+    p = Path(text)
+    suffix = p.suffix.lower()
+    if suffix == ".gif":
+        return "gif"
+    if suffix == ".mp4":
+        return "mp4"
+    if text.endswith(("/", os.sep)) or p.is_dir() or suffix == "":
+        return "png"
+    raise FileFormatError(
+        f"cannot tell the animation format of {text!r}: use a .gif or .mp4 file, or a folder "
+        "(ending in '/') for PNG frames."
+    )
+
+
+# --- hashing -----------------------------------------------------------------------------------
+
+
+def _feed(h, name: str, value: Any) -> None:
+    h.update(name.encode() + b"\0")
+    if value is None:
+        h.update(b"none\0")
+        return
+    a = np.ascontiguousarray(np.asarray(value))
+    h.update(f"{a.dtype.str}{a.shape}\0".encode())
+    h.update(a.tobytes())
+
+
+def scene_hash(
+    surface: Any,
+    image: Float[ArrayLike, "Hs Ws *C"],
+    poses: Any,
+    *,
+    shape: tuple[int, ...],
+    background: Any = None,
+    antialias: bool | int = False,
+    batch_size: int = 8,
+) -> str:
+    """SHA-256 (hex) of everything the frames of an animation depend on (module docstring)."""
+    import jax
+    import jax.numpy as jnp
+
+    from diffffd.animate import effective_batch_size
+
+    h = hashlib.sha256()
+    h.update(f"{_FRAMES_FORMAT}/{_FRAMES_VERSION}\0".encode())
+    mesh = surface.mesh
+    for name in ("points", "triangles", "tension", "normal", "layers"):
+        _feed(h, f"mesh.{name}", getattr(mesh, name))
+    _feed(h, "mesh.interpolating", np.asarray(mesh.interpolating, np.int64))
+    _feed(h, "levels", np.int64(surface.levels))
+    _feed(h, "image", np.asarray(image))
+    for name in ("times", "points", "tension", "normal"):
+        _feed(h, f"poses.{name}", np.asarray(getattr(poses, name), np.float64))
+    _feed(h, "shape", np.asarray(tuple(shape)[:2], np.int64))
+    _feed(h, "background", None if background is None else np.asarray(background, np.float64))
+    samples = (3 if antialias else 1) if isinstance(antialias, bool | np.bool_) else antialias
+    _feed(
+        h,
+        "antialias",
+        np.asarray(repr(int(samples) if isinstance(samples, int | np.integer) else samples)),
+    )
+    _feed(h, "batch", np.asarray([effective_batch_size(batch_size), len(jax.devices())]))
+    _feed(h, "jax", np.asarray(f"{jax.__version__} {jnp.dtype(jnp.result_type(float))}"))
+    return h.hexdigest()
+
+
+# --- atomic files ------------------------------------------------------------------------------
+
+
+@contextmanager
+def _atomic(path: Path, *, suffix: str = ".tmp") -> Iterator[Path]:
+    """A temporary path in ``path``'s folder that replaces ``path`` on success."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.chmod(tmp, _file_mode())  # mkstemp makes 0600; use what open() would give
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _file_mode() -> int:
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def _write_bytes(path: Path, data: bytes) -> None:
+    with _atomic(path) as tmp:
+        tmp.write_bytes(data)
+
+
+# --- frames folder -----------------------------------------------------------------------------
+
+
+def _frame_name(i: int, n_frames: int) -> str:
+    return f"frame_{i:0{max(5, len(str(n_frames - 1)))}d}.png"
+
+
+def _to_uint8(frame: np.ndarray) -> np.ndarray:
+    a = np.asarray(frame, dtype=np.float64)
+    if not np.all(np.isfinite(a)):
+        raise ImageError("a rendered frame has NaN or infinite values; check the poses.")
+    return np.round(np.clip(a, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+def _png_bytes(levels: np.ndarray, compress_level: int) -> bytes:
+    from PIL import Image
+
+    if levels.ndim == 3 and levels.shape[2] == 1:
+        levels = levels[..., 0]
+    mode = {2: "L", 3: {2: "LA", 3: "RGB", 4: "RGBA"}}
+    m = mode[2] if levels.ndim == 2 else mode[3][levels.shape[2]]
+    buf = io.BytesIO()
+    Image.fromarray(levels, mode=m).save(buf, format="PNG", compress_level=compress_level)
+    return buf.getvalue()
+
+
+def _read_frame(path: Path) -> np.ndarray:
+    """A frame PNG as ``(H, W, C)`` uint8 (C = 1, 2, 3 or 4)."""
+    from PIL import Image
+
+    with Image.open(path) as im:
+        im.load()
+        a = np.asarray(im)
+    return a[..., None] if a.ndim == 2 else a
+
+
+def _sha256(data: bytes) -> str:
+    return hashlib.sha256(data).hexdigest()
+
+
+class _Manifest:
+    def __init__(self, folder: Path, digest: str, n_frames: int):
+        self.path = folder / MANIFEST
+        self.digest = digest
+        self.n_frames = n_frames
+        self.frames: dict[str, str] = {}
+
+    def save(self) -> None:
+        doc = {
+            "format": _FRAMES_FORMAT,
+            "version": _FRAMES_VERSION,
+            "scene_hash": self.digest,
+            "n_frames": self.n_frames,
+            "frames": dict(sorted(self.frames.items())),
+        }
+        _write_bytes(self.path, (json.dumps(doc, indent=1) + "\n").encode())
+
+    def load_finished(self) -> None:
+        """Take over the finished frames of an existing manifest (resume)."""
+        try:
+            doc = json.loads(self.path.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise FileFormatError(f"{self.path}: not a readable frames manifest ({exc}).") from None
+        if not isinstance(doc, dict) or doc.get("format") != _FRAMES_FORMAT:
+            raise FileFormatError(
+                f'{self.path}: $.format: expected "{_FRAMES_FORMAT}"; this is not a diffffd '
+                "frames manifest."
+            )
+        if str(doc.get("version", "")).split(".")[0] != _FRAMES_VERSION.split(".")[0]:
+            raise FileFormatError(
+                f"{self.path}: $.version: unsupported frames manifest version "
+                f"{doc.get('version')!r}; expected {_FRAMES_VERSION}."
+            )
+        frames = doc.get("frames")
+        if not isinstance(frames, dict) or not all(
+            isinstance(k, str) and isinstance(v, str) for k, v in frames.items()
+        ):
+            raise FileFormatError(f"{self.path}: $.frames: expected an object of file hashes.")
+        if doc.get("scene_hash") != self.digest or doc.get("n_frames") != self.n_frames:
+            raise ResumeError(
+                f"cannot resume into {self.path.parent}: its frames belong to a different scene "
+                f"or settings (manifest hash {str(doc.get('scene_hash'))[:12]}..., "
+                f"{doc.get('n_frames')} frames; this render {self.digest[:12]}..., "
+                f"{self.n_frames} frames). Delete the folder, choose another one, or render "
+                "without resume to overwrite it."
+            )
+        names = {_frame_name(i, self.n_frames) for i in range(self.n_frames)}
+        for name, digest in frames.items():
+            f = self.path.parent / name
+            if name in names and f.is_file() and _sha256(f.read_bytes()) == digest:
+                self.frames[name] = digest
+
+
+def _clear_frames(folder: Path) -> None:
+    """Remove this module's files (frame PNGs, manifest) from ``folder``."""
+    for f in folder.iterdir():
+        if f.is_file() and (_FRAME_RE.match(f.name) or f.name == MANIFEST):
+            f.unlink()
+
+
+# --- assembling ---------------------------------------------------------------------------------
+
+
+def gif_durations(n_frames: int, fps: float) -> list[int]:
+    """Per-frame GIF durations in ms: whole hundredths of a second adding up to ``n / fps``."""
+    ticks = np.round(100.0 * np.arange(n_frames + 1) / fps).astype(np.int64)
+    return [int(10 * d) for d in np.diff(ticks)]
+
+
+def _rgb_alpha(a: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """``(H, W, 3)`` colour and ``(H, W)`` alpha (or None) of a ``(H, W, C)`` uint8 frame."""
+    c = a.shape[2]
+    colour = np.repeat(a[..., :1], 3, axis=2) if c in (1, 2) else a[..., :3]
+    alpha = a[..., -1] if c in (2, 4) else None
+    return np.ascontiguousarray(colour), alpha
+
+
+def _global_palette(files: list[Path], has_alpha: bool) -> np.ndarray:
+    """A median-cut palette ``(P, 3)`` uint8 of distinct colours, ``P <= 256`` (255 with
+    alpha), from up to 16 frames spread over the animation (opaque pixels only), at most
+    ``2**18`` pixels sampled with a fixed stride."""
+    from PIL import Image
+
+    pick = np.unique(np.linspace(0, len(files) - 1, min(len(files), _PALETTE_FRAMES)).round())
+    pixels = []
+    for i in pick.astype(int):
+        colour, alpha = _rgb_alpha(_read_frame(files[i]))
+        px = colour.reshape(-1, 3)
+        if alpha is not None:
+            px = px[alpha.reshape(-1) >= 128]
+        pixels.append(px)
+    px = np.concatenate(pixels)
+    if px.shape[0] == 0:
+        px = np.zeros((1, 3), np.uint8)
+    step = max(1, -(-px.shape[0] // _PALETTE_PIXELS))
+    px = np.ascontiguousarray(px[::step])
+    q = Image.fromarray(px[:, None, :], mode="RGB").quantize(
+        colors=255 if has_alpha else 256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE
+    )
+    used = int(np.asarray(q).max()) + 1
+    pal = np.asarray(q.getpalette()[: 3 * used], np.uint8).reshape(-1, 3)
+    _, first = np.unique(pal, axis=0, return_index=True)
+    return pal[np.sort(first)]
+
+
+class _NearestColour:
+    """Exact nearest-palette-colour mapping (squared RGB distance), memoised per colour in a
+    table over all 2**24 colours, so later frames mostly look their colours up."""
+
+    def __init__(self, colours: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        self.tree = cKDTree(colours.astype(np.float64))
+        self.table = np.full(1 << 24, -1, np.int16)
+
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        c = rgb.astype(np.int32)
+        code = (c[..., 0] << 16) | (c[..., 1] << 8) | c[..., 2]
+        idx = self.table[code]
+        missing = idx < 0
+        if missing.any():
+            new = np.unique(code[missing])
+            query = np.stack([new >> 16, (new >> 8) & 255, new & 255], axis=1)
+            self.table[new] = self.tree.query(query.astype(np.float64))[1]
+            idx = self.table[code]
+        return idx.astype(np.uint8)
+
+
+def _stored_palette(colours: np.ndarray) -> list[int]:
+    """``colours`` extended to 256 distinct entries (so Pillow keeps every index as is)."""
+    n = colours.shape[0]
+    taken = {tuple(c) for c in colours.tolist()}
+    filler = []
+    k = 0
+    while len(filler) < 256 - n:
+        c = (k & 255, (k >> 8) & 255, 255 - ((k >> 16) & 255))
+        if c not in taken:
+            filler.append(c)
+        k += 1
+    stored = np.concatenate([colours, np.asarray(filler, np.uint8).reshape(-1, 3)])
+    return stored.astype(np.uint8).ravel().tolist()
+
+
+def _write_gif(
+    target: Path,
+    files: list[Path],
+    fps: float,
+    *,
+    dither: bool,
+    progress: bool,
+) -> None:
+    from PIL import Image
+    from tqdm.auto import tqdm
+
+    first = _read_frame(files[0])
+    has_alpha = first.shape[2] in (2, 4)
+    colours = _global_palette(files, has_alpha)
+    used = colours.shape[0]
+    stored = _stored_palette(colours)
+    if dither:
+        # Pillow's Floyd-Steinberg against the palette (entries past `used` copy entry 0).
+        pal_img = Image.new("P", (1, 1))
+        pal_img.putpalette(
+            np.concatenate([colours, np.repeat(colours[:1], 256 - used, 0)]).ravel().tolist()
+        )
+    else:
+        nearest = _NearestColour(colours)
+
+    def indexed():
+        for f in tqdm(files, disable=not progress, unit="frame", desc="gif", leave=False):
+            colour, alpha = _rgb_alpha(_read_frame(f))
+            if dither:
+                rgb = Image.fromarray(colour, mode="RGB")
+                q = rgb.quantize(palette=pal_img, dither=Image.Dither.FLOYDSTEINBERG)
+                idx = np.array(q)
+                idx[idx >= used] = 0
+            else:
+                idx = nearest(colour)
+            if has_alpha:
+                idx[alpha < 128] = 255
+            im = Image.fromarray(idx, mode="P")
+            im.putpalette(stored)
+            yield im
+
+    frames = indexed()
+    head = next(frames)
+    extra = {"transparency": 255, "disposal": 2} if has_alpha else {}
+    with _atomic(target) as tmp:
+        # `palette` makes it the global colour table, written once (no local tables).
+        head.save(
+            tmp,
+            format="GIF",
+            save_all=True,
+            append_images=frames,
+            duration=gif_durations(len(files), fps),
+            loop=0,
+            optimize=False,
+            palette=bytes(stored),
+            **extra,
+        )
+
+
+def _write_mp4(target: Path, files: list[Path], fps: float, *, crf: int, progress: bool) -> None:
+    import imageio_ffmpeg
+    from tqdm.auto import tqdm
+
+    h, w = _read_frame(files[0]).shape[:2]
+    size = (w + w % 2, h + h % 2)
+    with _atomic(target, suffix=".tmp.mp4") as tmp:
+        writer = imageio_ffmpeg.write_frames(
+            str(tmp),
+            size,
+            pix_fmt_in="rgb24",
+            pix_fmt_out="yuv420p",
+            fps=fps,
+            codec="libx264",
+            quality=None,
+            macro_block_size=1,
+            ffmpeg_log_level="error",
+            output_params=[
+                "-crf",
+                str(crf),
+                "-f",
+                "mp4",
+                "-map_metadata",
+                "-1",
+                "-fflags",
+                "+bitexact",
+                "-flags:v",
+                "+bitexact",
+            ],
+        )
+        with warnings.catch_warnings():
+            # imageio-ffmpeg starts ffmpeg with subprocess (fork + exec at once), which JAX's
+            # fork hook warns about; exec follows immediately, so no JAX state is used.
+            warnings.filterwarnings("ignore", message=r"os\.fork\(\)", category=RuntimeWarning)
+            writer.send(None)
+        try:
+            for f in tqdm(files, disable=not progress, unit="frame", desc="mp4", leave=False):
+                colour, alpha = _rgb_alpha(_read_frame(f))
+                if alpha is not None:  # composite over black
+                    colour = np.round(colour * (alpha[..., None] / 255.0)).astype(np.uint8)
+                if colour.shape[:2] != (h, w):
+                    raise ImageError(f"{f}: frame size {colour.shape[:2]} differs from {(h, w)}.")
+                colour = np.pad(colour, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+                writer.send(np.ascontiguousarray(colour).tobytes())
+        finally:
+            writer.close()
+
+
+# --- the writer ---------------------------------------------------------------------------------
+
+
+def _check_fps(fps: Any) -> float:
+    if isinstance(fps, bool) or not isinstance(fps, int | float | np.number):
+        raise DiffffdError(f"`fps` must be a positive number; got {fps!r}.")
+    if not math.isfinite(fps) or fps <= 0:
+        raise DiffffdError(f"`fps` must be positive and finite; got {fps}.")
+    return float(fps)
+
+
+def write_animation(
+    path: str | os.PathLike,
+    surface: Any,
+    image: Float[ArrayLike, "Hs Ws *C"],
+    poses: Any,
+    *,
+    fps: float = 24.0,
+    shape: tuple[int, ...] | None = None,
+    background: float | Float[ArrayLike, " C"] | None = None,
+    antialias: bool | int = False,
+    batch_size: int = 8,
+    resume: bool = False,
+    frames_dir: str | os.PathLike | None = None,
+    keep_frames: bool = False,
+    dither: bool = False,
+    crf: int = 18,
+    png_compression: int = 1,
+    progress: bool = True,
+    on_frame: Callable[[int], None] | None = None,
+) -> AnimationResult:
+    """Render an animation and write it as GIF, MP4 or PNG frames (see the module docstring).
+
+    Args:
+        path: ``*.gif``, ``*.mp4``, or a folder for PNG frames (:func:`output_kind`).
+        surface: the :class:`~diffffd.surface.Surface` to deform.
+        image: source ``(Hs, Ws)`` or ``(Hs, Ws, C)`` float image in [0, 1].
+        poses: the ``T`` frames' poses (:class:`~diffffd.keyframes.PoseBatch`).
+        fps: frames per second (GIF durations, MP4 rate).
+        shape, background, antialias, batch_size: as :func:`diffffd.animate.render_frames`.
+        resume: reuse the finished frames of an interrupted run of the same scene.
+        frames_dir: where the PNG frames and manifest go for GIF/MP4 output; default
+            ``<path>.frames`` next to ``path``.
+        keep_frames: keep the frames folder after a successful GIF/MP4.
+        dither: Floyd-Steinberg dithering against the GIF palette.
+        crf: x264 constant rate factor for MP4 (0 lossless ... 51; 18 is visually lossless).
+        png_compression: zlib level 0-9 of the PNG frames (1: fast, 9: small).
+        progress: show tqdm progress bars (on stderr).
+        on_frame: called with the frame index after each frame is on disk (and in the
+            manifest); an exception raised there stops the render, resumably.
+
+    Returns:
+        An :class:`AnimationResult`.
+
+    Raises:
+        FileFormatError: unknown output suffix, missing parent folder, broken manifest.
+        ResumeError: ``resume=True`` and the frames folder holds another scene's frames.
+        KeyframeError, ImageError, DiffffdError: bad poses, image or options.
+    """
+    from diffffd.animate import render_frames
+
+    path = Path(path)
+    kind = output_kind(path)
+    fps = _check_fps(fps)
+    if isinstance(crf, bool) or not isinstance(crf, int | np.integer) or not 0 <= crf <= 51:
+        raise DiffffdError(f"`crf` must be an integer in [0, 51]; got {crf!r}.")
+    if (
+        isinstance(png_compression, bool)
+        or not isinstance(png_compression, int | np.integer)
+        or not 0 <= png_compression <= 9
+    ):
+        raise DiffffdError(
+            f"`png_compression` must be an integer in [0, 9]; got {png_compression!r}."
+        )
+    if not isinstance(poses, PoseBatch):
+        raise KeyframeError(
+            "`poses` must be a diffffd.PoseBatch (from Keyframes.sample or poses_at); got "
+            f"{type(poses).__name__}."
+        )
+    n = len(poses)
+    if n == 0:
+        raise DiffffdError("`poses` holds no frames; sample at least one time.")
+    image_np = np.asarray(image)
+    out_shape = tuple(image_np.shape[:2]) if shape is None else tuple(shape)
+
+    if kind == "png":
+        folder = path
+        if not folder.parent.exists():
+            raise FileFormatError(f"folder {folder.parent} does not exist; create it first.")
+    else:
+        if not path.parent.exists():
+            raise FileFormatError(
+                f"folder {path.parent} does not exist; create it before writing {path}."
+            )
+        folder = (
+            Path(frames_dir) if frames_dir is not None else path.with_name(path.name + ".frames")
+        )
+        if not folder.parent.exists():
+            raise FileFormatError(f"folder {folder.parent} does not exist; create it first.")
+    if folder.exists() and not folder.is_dir():
+        raise FileFormatError(f"{folder} exists and is not a folder.")
+
+    digest = scene_hash(
+        surface,
+        image_np,
+        poses,
+        shape=out_shape,
+        background=background,
+        antialias=antialias,
+        batch_size=batch_size,
+    )
+    manifest = _Manifest(folder, digest, n)
+    if resume and (folder / MANIFEST).is_file():
+        manifest.load_finished()
+    # Start the frames iterator (validates poses, image and options) before touching files.
+    names = [_frame_name(i, n) for i in range(n)]
+    todo = [i for i in range(n) if names[i] not in manifest.frames]
+    reused = n - len(todo)
+    frames = render_frames(
+        surface,
+        image,
+        poses,
+        shape=out_shape,
+        background=background,
+        antialias=antialias,
+        batch_size=batch_size,
+        indices=todo,
+        progress=progress,
+    )
+    folder.mkdir(exist_ok=True)
+    if not manifest.frames:
+        _clear_frames(folder)
+    manifest.save()
+    for i, frame in frames:
+        data = _png_bytes(_to_uint8(frame), png_compression)
+        _write_bytes(folder / names[i], data)
+        manifest.frames[names[i]] = _sha256(data)
+        manifest.save()
+        if on_frame is not None:
+            on_frame(i)
+
+    files = [folder / name for name in names]
+    if kind == "png":
+        return AnimationResult(path, kind, n, len(todo), reused, folder, digest)
+    if kind == "gif":
+        _write_gif(path, files, fps, dither=dither, progress=progress)
+    else:
+        _write_mp4(path, files, fps, crf=int(crf), progress=progress)
+    kept: Path | None = folder
+    if not keep_frames:
+        _clear_frames(folder)
+        try:
+            folder.rmdir()
+            kept = None
+        except OSError:  # other files in it: leave the folder
+            pass
+    return AnimationResult(path, kind, n, len(todo), reused, kept, digest)

@@ -1,0 +1,635 @@
+"""Mesh and scene files: a documented JSON format (``docs/file-format.md``).
+
+A **mesh file** holds one :class:`~diffffd.mesh.ControlMesh`::
+
+    {
+      "format": "diffffd-mesh",
+      "version": "1.0",
+      "points": [[x, y], ...],                 # (n, 2) pixels, x right, y down
+      "triangles": [[a, b, c], ...],           # (m, 3) indices into points
+      "interpolating": [                       # optional, default []
+        {"vertex": 3, "tension": 1.0, "normal": 0.0}, ...   # tension/normal optional
+      ],
+      "layers": [0, 0, 1, ...]                 # optional, one integer per triangle
+    }
+
+A **scene file** holds a mesh, the image it deforms, the subdivision level and a list of
+poses::
+
+    {
+      "format": "diffffd-scene",
+      "version": "1.0",
+      "mesh": { points, triangles, interpolating, layers },   # as above, format/version optional
+      "image": "horse.png",                    # optional; relative to the scene file's folder
+      "levels": 3,                             # optional, default 3
+      "poses": [                               # optional, default []
+        {"time": 0.0, "points": [[x, y], ...], "tension": [...], "normal": [...]}, ...
+      ],
+      "metadata": {...}                        # optional, free-form, kept verbatim
+    }
+
+Every field of a pose is optional (a missing ``points``/``tension``/``normal`` means the
+mesh's own); pose objects may carry further keys (e.g. keyframe options), which are kept
+verbatim in :attr:`ScenePose.extra`.
+
+Reading validates everything and raises :class:`~diffffd.errors.FileFormatError` whose
+message starts with the file name and the JSON path of the offending value
+(``mesh.json: $.triangles[12]: expected 3 integer vertex indices, got [1, 2]``). Files of an
+unknown *major* version are refused; a newer *minor* version is read, its unknown fields
+ignored (in files of version 1.0 an unknown field is an error, which catches typos). Writing
+is atomic: the text goes to a temporary file in the target's folder, which then replaces the
+target (``os.replace``); on failure nothing is left behind.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from collections.abc import Iterator, Mapping, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from diffffd.errors import FileFormatError, KeyframeError, MeshError
+from diffffd.mesh import ControlMesh
+
+__all__ = [
+    "MESH_FORMAT",
+    "SCENE_FORMAT",
+    "FORMAT_VERSION",
+    "Scene",
+    "ScenePose",
+    "load_mesh",
+    "save_mesh",
+    "load_scene",
+    "load_scene_or_mesh",
+    "save_scene",
+    "mesh_to_json",
+    "mesh_from_json",
+]
+
+MESH_FORMAT = "diffffd-mesh"
+SCENE_FORMAT = "diffffd-scene"
+#: The version this module writes; it reads every ``1.x``.
+FORMAT_VERSION = "1.0"
+_MAJOR, _MINOR = 1, 0
+_MAX_LEVELS = 8
+
+_MESH_KEYS = ("points", "triangles", "interpolating", "layers")
+_SCENE_KEYS = ("mesh", "image", "levels", "poses", "metadata")
+_POSE_KEYS = ("time", "points", "tension", "normal")
+
+
+# =============================================================================================
+# In-memory scene
+# =============================================================================================
+
+
+@dataclass(frozen=True, eq=False)
+class ScenePose:
+    """One pose of a scene; every field is optional.
+
+    Attributes:
+        time: seconds, or ``None``.
+        points: ``(n, 2)`` control points (pixels), or ``None`` for the mesh's own.
+        tension: ``(k,)`` per interpolating vertex (order of ``mesh.interpolating``), or
+            ``None``.
+        normal: ``(k,)`` angles in radians, or ``None``.
+        extra: further JSON fields of the pose object, kept verbatim (e.g. keyframe options).
+    """
+
+    time: float | None = None
+    points: np.ndarray | None = None
+    tension: np.ndarray | None = None
+    normal: np.ndarray | None = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """A mesh, the image it deforms, a subdivision level and a list of poses.
+
+    Attributes:
+        mesh: the control mesh.
+        image: path of the source image (absolute after :func:`load_scene`, resolved against
+            the scene file's folder), or ``None``.
+        levels: subdivision levels, ``0 <= levels <= 8``.
+        poses: the poses, in file order (no ordering is imposed here; keyframe code checks
+            times).
+        metadata: free-form JSON-compatible mapping, kept verbatim.
+
+    Raises:
+        MeshError: ``mesh`` is not a ControlMesh or ``levels`` is invalid.
+        KeyframeError: a pose's arrays do not match the mesh.
+    """
+
+    mesh: ControlMesh
+    image: Path | None = None
+    levels: int = 3
+    poses: tuple[ScenePose, ...] = ()
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not isinstance(self.mesh, ControlMesh):
+            raise MeshError(
+                f"`mesh` must be a diffffd.ControlMesh; got {type(self.mesh).__name__}."
+            )
+        lv = self.levels
+        if isinstance(lv, bool) or not isinstance(lv, (int, np.integer)) or not 0 <= lv <= 8:
+            raise MeshError(f"`levels` must be an integer in [0, {_MAX_LEVELS}]; got {lv!r}.")
+        object.__setattr__(self, "levels", int(lv))
+        if self.image is not None:
+            object.__setattr__(self, "image", Path(self.image))
+        poses = tuple(self.poses)
+        n, k = self.mesh.n_points, len(self.mesh.interpolating)
+        for i, p in enumerate(poses):
+            if not isinstance(p, ScenePose):
+                raise KeyframeError(f"poses[{i}] must be a ScenePose; got {type(p).__name__}.")
+            for name, arr, shape in (
+                ("points", p.points, (n, 2)),
+                ("tension", p.tension, (k,)),
+                ("normal", p.normal, (k,)),
+            ):
+                if arr is None:
+                    continue
+                a = np.asarray(arr)
+                if a.shape != shape:
+                    raise KeyframeError(
+                        f"poses[{i}].{name} has shape {a.shape}; the mesh needs {shape}."
+                    )
+                if not np.isfinite(a).all():
+                    raise KeyframeError(f"poses[{i}].{name} has non-finite values.")
+            if p.tension is not None and (np.asarray(p.tension) <= 0).any():
+                raise KeyframeError(f"poses[{i}].tension must be > 0.")
+        object.__setattr__(self, "poses", poses)
+        object.__setattr__(self, "metadata", dict(self.metadata))
+
+
+# =============================================================================================
+# Reading: a path-aware validator
+# =============================================================================================
+
+
+def _describe(v: Any) -> str:
+    """A short description of a JSON value for error messages."""
+    if isinstance(v, float) and not math.isfinite(v):
+        return "NaN" if math.isnan(v) else ("Infinity" if v > 0 else "-Infinity")
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if v is None:
+        return "null"
+    if isinstance(v, dict):
+        return "an object" if v else "{}"
+    if isinstance(v, list):
+        if len(v) <= 4 and all(not isinstance(x, (list, dict)) for x in v):
+            return "[" + ", ".join(_describe(x) for x in v) + "]"
+        return f"a list of {len(v)} items"
+    if isinstance(v, str):
+        return json.dumps(v if len(v) <= 40 else v[:37] + "...")
+    return repr(v)
+
+
+class _Reader:
+    def __init__(self, source: str, *, strict: bool):
+        self.source = source
+        self.strict = strict
+
+    def fail(self, path: str, msg: str):
+        raise FileFormatError(f"{self.source}: {path}: {msg}")
+
+    def obj(self, v, path: str, what: str) -> dict:
+        if not isinstance(v, dict):
+            self.fail(path, f"expected {what} (a JSON object), got {_describe(v)}")
+        return v
+
+    def keys(self, v: dict, path: str, allowed: Sequence[str]) -> None:
+        if not self.strict:
+            return
+        for key in v:
+            if key not in allowed:
+                self.fail(
+                    f"{path}.{key}",
+                    f"unknown field; expected one of {', '.join(allowed)} (check the spelling)",
+                )
+
+    def required(self, v: dict, key: str, path: str, what: str):
+        if key not in v:
+            self.fail(f"{path}.{key}", f"missing; expected {what}")
+        return v[key]
+
+    def number(self, v, path: str, *, positive: bool = False) -> float:
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            self.fail(
+                path, f"expected a finite number{' > 0' if positive else ''}, got {_describe(v)}"
+            )
+        if positive and v <= 0:
+            self.fail(path, f"expected a finite number > 0, got {_describe(v)}")
+        return float(v)
+
+    def integer(self, v, path: str, what: str = "an integer") -> int:
+        if isinstance(v, bool) or not isinstance(v, int):
+            self.fail(path, f"expected {what}, got {_describe(v)}")
+        return int(v)
+
+    def array(self, v, path: str, what: str) -> list:
+        if not isinstance(v, list):
+            self.fail(path, f"expected {what} (a JSON list), got {_describe(v)}")
+        return v
+
+    def points(self, v, path: str, n: int | None = None) -> np.ndarray:
+        rows = self.array(v, path, "a list of [x, y] points")
+        if n is not None and len(rows) != n:
+            self.fail(
+                path, f"expected {n} points (one per control point of the mesh), got {len(rows)}"
+            )
+        out = np.empty((len(rows), 2), dtype=np.float64)
+        for i, r in enumerate(rows):
+            ok = (
+                isinstance(r, list)
+                and len(r) == 2
+                and all(
+                    not isinstance(x, bool) and isinstance(x, (int, float)) and math.isfinite(x)
+                    for x in r
+                )
+            )
+            if not ok:
+                self.fail(
+                    f"{path}[{i}]", f"expected [x, y] with 2 finite numbers, got {_describe(r)}"
+                )
+            out[i] = r
+        return out
+
+    def values(self, v, path: str, k: int, *, positive: bool = False) -> np.ndarray:
+        rows = self.array(v, path, "a list of numbers")
+        if len(rows) != k:
+            self.fail(
+                path,
+                f"expected {k} numbers (one per interpolating vertex, in the order of "
+                f"`interpolating`), got {len(rows)}",
+            )
+        return np.array(
+            [self.number(x, f"{path}[{i}]", positive=positive) for i, x in enumerate(rows)],
+            dtype=np.float64,
+        )
+
+
+def _check_header(r: _Reader, doc, expected: str) -> None:
+    doc = r.obj(doc, "$", f"a {expected} document")
+    fmt = r.required(doc, "format", "$", f'"{expected}"')
+    if fmt != expected:
+        hint = ""
+        if fmt == SCENE_FORMAT:
+            hint = "; this is a scene file: use load_scene(path).mesh"
+        elif fmt == MESH_FORMAT:
+            hint = "; this is a mesh file: use load_mesh"
+        r.fail("$.format", f'expected "{expected}", got {_describe(fmt)}{hint}')
+    r.strict = _check_version(
+        r, r.required(doc, "version", "$", f'"{FORMAT_VERSION}"'), "$.version"
+    )
+
+
+def _check_version(r: _Reader, version, path: str) -> bool:
+    """Validate a ``"MAJOR.MINOR"`` version; return whether unknown fields are errors."""
+    if not isinstance(version, str):
+        r.fail(path, f'expected a version string like "{FORMAT_VERSION}", got {_describe(version)}')
+    parts = version.split(".")
+    if len(parts) != 2 or not all(p.isdigit() for p in parts):
+        r.fail(
+            path,
+            f'expected a version string "MAJOR.MINOR" like "{FORMAT_VERSION}", got '
+            f"{_describe(version)}",
+        )
+    major, minor = int(parts[0]), int(parts[1])
+    if major != _MAJOR:
+        r.fail(
+            path,
+            f"version {version} is not supported: this diffffd reads version {_MAJOR}.x files "
+            f"(it writes {FORMAT_VERSION}); "
+            + ("upgrade diffffd to read it" if major > _MAJOR else "convert the file first"),
+        )
+    return minor <= _MINOR
+
+
+def _read_mesh(r: _Reader, doc: dict, path: str) -> ControlMesh:
+    r.keys(doc, path, ("format", "version", *_MESH_KEYS))
+    pts = r.points(r.required(doc, "points", path, "a list of [x, y] points"), f"{path}.points")
+    n = pts.shape[0]
+    tri_rows = r.array(
+        r.required(doc, "triangles", path, "a list of [a, b, c] vertex index triples"),
+        f"{path}.triangles",
+        "a list of [a, b, c] vertex index triples",
+    )
+    tri = np.empty((len(tri_rows), 3), dtype=np.int64)
+    for i, t in enumerate(tri_rows):
+        ok = (
+            isinstance(t, list)
+            and len(t) == 3
+            and all(isinstance(x, int) and not isinstance(x, bool) for x in t)
+        )
+        if not ok:
+            r.fail(
+                f"{path}.triangles[{i}]", f"expected 3 integer vertex indices, got {_describe(t)}"
+            )
+        for j, x in enumerate(t):
+            if not 0 <= x < n:
+                r.fail(
+                    f"{path}.triangles[{i}][{j}]",
+                    f"vertex index {x} is out of range; the mesh has {n} points (valid indices "
+                    f"0..{n - 1})",
+                )
+        tri[i] = t
+    interp, ten, nor = [], [], []
+    tags = r.array(doc.get("interpolating", []), f"{path}.interpolating", "a list of tags")
+    for i, tag in enumerate(tags):
+        tp = f"{path}.interpolating[{i}]"
+        tag = r.obj(tag, tp, 'a tag {"vertex": i, "tension": t, "normal": a}')
+        r.keys(tag, tp, ("vertex", "tension", "normal"))
+        v = r.integer(
+            r.required(tag, "vertex", tp, "a vertex index"), f"{tp}.vertex", "a vertex index"
+        )
+        if not 0 <= v < n:
+            r.fail(f"{tp}.vertex", f"vertex index {v} is out of range; the mesh has {n} points")
+        interp.append(v)
+        ten.append(r.number(tag.get("tension", 1.0), f"{tp}.tension", positive=True))
+        nor.append(r.number(tag.get("normal", 0.0), f"{tp}.normal"))
+    layers = None
+    if "layers" in doc and doc["layers"] is not None:
+        rows = r.array(doc["layers"], f"{path}.layers", "a list of integer layers")
+        if len(rows) != tri.shape[0]:
+            r.fail(
+                f"{path}.layers",
+                f"expected {tri.shape[0]} integers (one per triangle), got {len(rows)}",
+            )
+        layers = np.array(
+            [r.integer(x, f"{path}.layers[{i}]") for i, x in enumerate(rows)], dtype=np.int64
+        )
+    try:
+        return ControlMesh(
+            pts,
+            tri,
+            interpolating=interp,
+            tension=np.asarray(ten, dtype=np.float64),
+            normal=np.asarray(nor, dtype=np.float64),
+            layers=layers,
+        )
+    except MeshError as exc:
+        where = "$.mesh" if path != "$" else "$"
+        raise FileFormatError(f"{r.source}: {where}: invalid mesh: {exc}") from exc
+
+
+def _read_pose(r: _Reader, doc, path: str, mesh: ControlMesh) -> ScenePose:
+    doc = r.obj(doc, path, "a pose")
+    n, k = mesh.n_points, len(mesh.interpolating)
+    t = None if doc.get("time") is None else r.number(doc["time"], f"{path}.time")
+    pts = None if doc.get("points") is None else r.points(doc["points"], f"{path}.points", n)
+    ten = (
+        None
+        if doc.get("tension") is None
+        else r.values(doc["tension"], f"{path}.tension", k, positive=True)
+    )
+    nor = None if doc.get("normal") is None else r.values(doc["normal"], f"{path}.normal", k)
+    extra = {key: val for key, val in doc.items() if key not in _POSE_KEYS}
+    return ScenePose(time=t, points=pts, tension=ten, normal=nor, extra=extra)
+
+
+class _DuplicateKey(Exception):
+    pass
+
+
+def _no_duplicates(pairs):
+    out = {}
+    for key, val in pairs:
+        if key in out:
+            raise _DuplicateKey(key)
+        out[key] = val
+    return out
+
+
+def _parse(path: Path):
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise
+    except OSError as exc:
+        raise FileFormatError(f"{path}: cannot read the file: {exc.strerror or exc}") from None
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise FileFormatError(
+            f"{path}: not UTF-8 text (byte {exc.start}); a diffffd file is JSON text."
+        ) from None
+    try:
+        return json.loads(text, object_pairs_hook=_no_duplicates)
+    except json.JSONDecodeError as exc:
+        raise FileFormatError(
+            f"{path}: not valid JSON: {exc.msg} at line {exc.lineno}, column {exc.colno}."
+        ) from None
+    except _DuplicateKey as exc:
+        raise FileFormatError(
+            f"{path}: the key {json.dumps(str(exc.args[0]))} appears twice in one object; "
+            "each key may appear once."
+        ) from None
+
+
+def mesh_from_json(doc: Any, *, source: str = "<json>") -> ControlMesh:
+    """The mesh of a parsed mesh document (a ``dict``), validated as :func:`load_mesh` does."""
+    r = _Reader(source, strict=True)
+    _check_header(r, doc, MESH_FORMAT)
+    return _read_mesh(r, doc, "$")
+
+
+def load_mesh(path: str | os.PathLike) -> ControlMesh:
+    """Read a mesh file (``"format": "diffffd-mesh"``).
+
+    Raises:
+        FileNotFoundError: no such file.
+        FileFormatError: broken JSON (with line and column), a wrong or missing field (with
+            its JSON path and what was expected), an unsupported version, or an invalid mesh.
+    """
+    path = Path(path)
+    return mesh_from_json(_parse(path), source=str(path))
+
+
+def load_scene(path: str | os.PathLike) -> Scene:
+    """Read a scene file (``"format": "diffffd-scene"``); the image path is made absolute.
+
+    Raises:
+        FileNotFoundError: no such file.
+        FileFormatError: as :func:`load_mesh`; mesh errors carry the path ``$.mesh``.
+    """
+    path = Path(path)
+    return _scene_from_json(_parse(path), path)
+
+
+def _scene_from_json(doc: Any, path: Path) -> Scene:
+    r = _Reader(str(path), strict=True)
+    _check_header(r, doc, SCENE_FORMAT)
+    r.keys(doc, "$", ("format", "version", *_SCENE_KEYS))
+    mdoc = r.obj(r.required(doc, "mesh", "$", "a mesh object"), "$.mesh", "a mesh object")
+    if "format" in mdoc and mdoc["format"] != MESH_FORMAT:
+        r.fail(
+            "$.mesh.format",
+            f'expected "{MESH_FORMAT}" or no field, got {_describe(mdoc["format"])}',
+        )
+    if "version" in mdoc:
+        _check_version(r, mdoc["version"], "$.mesh.version")
+    mesh = _read_mesh(r, mdoc, "$.mesh")
+    image = doc.get("image")
+    if image is not None:
+        if not isinstance(image, str) or not image:
+            r.fail("$.image", f"expected a file path string or null, got {_describe(image)}")
+        image = (path.parent / image).resolve()
+    levels = 3
+    if "levels" in doc:
+        levels = r.integer(doc["levels"], "$.levels", f"an integer in [0, {_MAX_LEVELS}]")
+        if not 0 <= levels <= _MAX_LEVELS:
+            r.fail("$.levels", f"expected an integer in [0, {_MAX_LEVELS}], got {levels}")
+    poses = r.array(doc.get("poses", []), "$.poses", "a list of poses")
+    pose_list = tuple(_read_pose(r, p, f"$.poses[{i}]", mesh) for i, p in enumerate(poses))
+    metadata = r.obj(doc.get("metadata", {}), "$.metadata", "a metadata object")
+    return Scene(mesh=mesh, image=image, levels=levels, poses=pose_list, metadata=metadata)
+
+
+def load_scene_or_mesh(path: str | os.PathLike) -> Scene:
+    """Read a scene file, or a mesh file as a scene without image or poses (levels 3).
+
+    Raises:
+        FileNotFoundError, FileFormatError: as :func:`load_scene` / :func:`load_mesh`.
+    """
+    path = Path(path)
+    doc = _parse(path)
+    if isinstance(doc, dict) and doc.get("format") == SCENE_FORMAT:
+        return _scene_from_json(doc, path)
+    return Scene(mesh=mesh_from_json(doc, source=str(path)))
+
+
+# =============================================================================================
+# Writing
+# =============================================================================================
+
+
+def mesh_to_json(mesh: ControlMesh, *, header: bool = True) -> dict:
+    """The JSON document (a ``dict``) of ``mesh``; without ``format``/``version`` if not header."""
+    if not isinstance(mesh, ControlMesh):
+        raise MeshError(f"`mesh` must be a diffffd.ControlMesh; got {type(mesh).__name__}.")
+    doc: dict[str, Any] = {}
+    if header:
+        doc.update(format=MESH_FORMAT, version=FORMAT_VERSION)
+    doc["points"] = mesh.points.tolist()
+    doc["triangles"] = mesh.triangles.tolist()
+    doc["interpolating"] = [
+        {"vertex": int(v), "tension": float(t), "normal": float(a)}
+        for v, t, a in zip(mesh.interpolating, mesh.tension, mesh.normal, strict=True)
+    ]
+    doc["layers"] = mesh.layers.tolist()
+    return doc
+
+
+def _pretty(v: Any, indent: int = 0) -> str:
+    """JSON text with one row per line for lists of rows (compact but diff-friendly)."""
+    pad = "  " * indent
+    if isinstance(v, dict):
+        if not v:
+            return "{}"
+        if all(not isinstance(x, (list, dict)) for x in v.values()):
+            return json.dumps(v, allow_nan=False)
+        items = [f"{pad}  {json.dumps(k)}: {_pretty(x, indent + 1)}" for k, x in v.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(v, list):
+        if not v or all(not isinstance(x, (list, dict)) for x in v):
+            return json.dumps(v, allow_nan=False)
+        items = [f"{pad}  {_pretty(x, indent + 1)}" for x in v]
+        return "[\n" + ",\n".join(items) + "\n" + pad + "]"
+    return json.dumps(v, allow_nan=False)
+
+
+@contextmanager
+def _atomic_target(path: Path) -> Iterator[Path]:
+    """A temporary path next to ``path`` that replaces it on success (removed on failure)."""
+    if not path.parent.exists():
+        raise FileFormatError(
+            f"folder {path.parent} does not exist; create it before writing {path}."
+        )
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        yield Path(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def _write_text(path: Path, text: str) -> Path:
+    data = text.encode("utf-8")
+    with _atomic_target(path) as tmp:
+        with open(tmp, "wb") as fh:
+            fh.write(data)
+            fh.flush()
+            os.fsync(fh.fileno())
+    return path
+
+
+def save_mesh(path: str | os.PathLike, mesh: ControlMesh) -> Path:
+    """Write ``mesh`` as a mesh file (atomically). Returns the path written."""
+    text = _pretty(mesh_to_json(mesh)) + "\n"
+    return _write_text(Path(path), text)
+
+
+def _json_safe(v: Any, where: str) -> Any:
+    try:
+        json.dumps(v, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise FileFormatError(
+            f"{where} is not JSON-serialisable (finite numbers only): {exc}"
+        ) from None
+    return v
+
+
+def save_scene(path: str | os.PathLike, scene: Scene) -> Path:
+    """Write ``scene`` as a scene file (atomically); the image path is written relative to
+    the scene file's folder (absolute if no relative path exists, e.g. another drive).
+
+    Returns the path written.
+    """
+    if not isinstance(scene, Scene):
+        raise FileFormatError(f"`scene` must be a diffffd Scene; got {type(scene).__name__}.")
+    path = Path(path)
+    doc: dict[str, Any] = {"format": SCENE_FORMAT, "version": FORMAT_VERSION}
+    doc["mesh"] = mesh_to_json(scene.mesh, header=False)
+    if scene.image is None:
+        doc["image"] = None
+    else:
+        img = Path(scene.image)
+        folder = path.parent.resolve()
+        try:
+            doc["image"] = Path(os.path.relpath(img.resolve(), folder)).as_posix()
+        except ValueError:
+            doc["image"] = img.resolve().as_posix()
+    doc["levels"] = scene.levels
+    poses = []
+    for i, p in enumerate(scene.poses):
+        d: dict[str, Any] = {}
+        if p.time is not None:
+            d["time"] = float(p.time)
+        for name in ("points", "tension", "normal"):
+            arr = getattr(p, name)
+            if arr is not None:
+                d[name] = np.asarray(arr, dtype=np.float64).tolist()
+        for key, val in p.extra.items():
+            if key in _POSE_KEYS:
+                raise FileFormatError(f"poses[{i}].extra must not use the reserved key {key!r}.")
+            d[key] = _json_safe(val, f"poses[{i}].extra[{key!r}]")
+        poses.append(d)
+    doc["poses"] = poses
+    if scene.metadata:
+        doc["metadata"] = _json_safe(dict(scene.metadata), "scene.metadata")
+    return _write_text(path, _pretty(doc) + "\n")

@@ -1,0 +1,523 @@
+"""Push render: rasterize the deformed finest mesh and texture it from the source image.
+
+Every output pixel centre covered by a deformed finest triangle takes that triangle's
+barycentric combination of its vertices' rest positions (the texture coordinates) and samples
+the source image there bilinearly (:func:`diffffd.warp.sample_bilinear`). Pixel ``(i, j)`` has
+its centre at ``(x, y) = (j, i)``; deformed positions are in output pixels.
+
+**Coverage (fill rule).** A pixel centre ``p`` is in a triangle where its three edge functions
+are positive. The edge function of every edge is evaluated from the edge's canonical endpoint
+order (lower vertex index first) with one expression, so the two triangles of a shared edge see
+bit-identical values of opposite sign. A centre exactly on an edge (value 0) is decided by a
+top-left rule -- it belongs to the side the point moves into when nudged infinitesimally to the
+upper left, ``p + eps (-1, -eta)`` -- except on *boundary* edges of the mesh (one face), which
+are closed, so the silhouette keeps pixels that lie exactly on it. Hence a centre on a shared
+edge or at an interior vertex is covered exactly once: no cracks and no double coverage.
+Folded (clockwise) deformed triangles are drawn too (their edge functions are negated);
+degenerate or non-finite ones are not.
+
+**Overlap order.** Where triangles overlap (parts drawn over each other, fold-overs) the pixel
+takes the triangle with the higher ``layer``; among equal layers, the **higher triangle index**
+is on top. It is a z-buffer: an integer key ``rank + 1`` per triangle (``rank`` = position in
+the order sorted by ``(layer, index)``) scatter-maxed into the pixel grid.
+
+**Gradients.** Which triangle covers a pixel is a discrete choice (no gradient); the texture
+coordinate is then recomputed differentiably as ``uv = uv_a + J (p - a)`` with the triangle's
+affine map ``J`` from deformed to rest, so the render is differentiable in the deformed
+positions (inside triangles) and in the source image.
+
+**Alpha.** Colours are premultiplied by alpha internally (images without alpha are opaque),
+sampled, box-filtered (antialiasing) and composited over the background, then converted back
+to straight alpha for RGBA output: no dark halos. Texture samples off the source image (see
+:func:`sample_bilinear`) are transparent.
+
+**Antialiasing** (optional) is supersampling: ``k x k`` sample centres per output pixel,
+rendered as above and averaged with a box filter in premultiplied space. It smooths the
+silhouette (coverage is the fraction of covered samples) and the boundaries between
+overlapping parts alike. It costs about ``k^2`` times a plain render.
+
+**Implementation.** Everything per frame is one jitted JAX function (``jax.vmap`` over poses
+works). Each triangle's pixel bounding box is cut into ``tile x tile`` blocks; the first block
+of every triangle is tested in one dense ``(M, tile, tile)`` pass, the remaining blocks of the
+larger triangles in fixed-size chunks of a ``lax.while_loop``, so any triangle size is drawn.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, ArrayLike, Float, Int
+
+from diffffd.errors import DiffffdError, ImageError
+from diffffd.warp import _check_image, sample_bilinear
+
+__all__ = ["Renderer", "render", "render_mesh"]
+
+# Candidate pixels per while-loop step of the large-triangle pass.
+_CHUNK_PIXELS = 1 << 16
+
+
+def _edge_topology(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Canonical endpoints ``lo, hi`` ``(M, 3)``, sign ``(M, 3)`` (+1 where the triangle runs
+    lo -> hi) and the boundary flag ``(M, 3)`` of the directed edges ab, bc, ca."""
+    start = triangles
+    end = np.roll(triangles, -1, axis=1)
+    lo = np.minimum(start, end)
+    hi = np.maximum(start, end)
+    sign = np.where(start < end, 1.0, -1.0)
+    n = int(triangles.max()) + 1 if triangles.size else 1
+    code = (lo * n + hi).ravel()
+    _, inverse, counts = np.unique(code, return_inverse=True, return_counts=True)
+    boundary = (counts[inverse] == 1).reshape(triangles.shape)
+    return lo, hi, sign, boundary
+
+
+def _default_tile(rest: np.ndarray, triangles: np.ndarray, scale: float) -> int:
+    """Block size minimising a cost model of the rasterizer on the rest triangles scaled by
+    ``scale``: every triangle tests one dense block; larger ones test their extra blocks at
+    about twice the cost per pixel plus a fixed cost per block (search and gathers)."""
+    c = rest[triangles] * scale
+    bw = np.maximum(np.floor(c[..., 0].max(1)) - np.ceil(c[..., 0].min(1)) + 1.0, 1.0)
+    bh = np.maximum(np.floor(c[..., 1].max(1)) - np.ceil(c[..., 1].min(1)) + 1.0, 1.0)
+    best, best_cost = 2, np.inf
+    for tile in (2, 4, 8, 16, 32, 64):
+        blocks = np.ceil(bw / tile) * np.ceil(bh / tile)
+        cost = tile * tile * len(c) + (2.0 * tile * tile + 16.0) * np.sum(blocks - 1.0)
+        if cost < best_cost:
+            best, best_cost = tile, cost
+    return best
+
+
+class Renderer(eqx.Module):
+    """A push renderer for one finest mesh topology and output shape (host setup, JAX calls).
+
+    Build once (``Renderer.build`` or ``Renderer.from_surface``), then call
+    ``renderer(positions, image)`` per frame; the call is jitted, compiles once per
+    ``(shapes, background, antialias)`` and can be ``jax.vmap``-ped over poses.
+
+    Attributes:
+        shape: ``(H, W)`` of the output.
+        tiles: side of the rasterizer's pixel blocks for 1, 2, 3, ... samples per axis (a
+            speed knob with no effect on the output).
+        triangles, rest, key, by_key, lo, hi, sign, closed: static topology as arrays.
+    """
+
+    shape: tuple[int, int] = eqx.field(static=True)
+    tiles: tuple[int, ...] = eqx.field(static=True)
+    triangles: Int[Array, "M 3"]
+    rest: Float[Array, "N 2"]
+    key: Int[Array, " M"]
+    by_key: Int[Array, " M"]
+    lo: Int[Array, "M 3"]
+    hi: Int[Array, "M 3"]
+    sign: Float[Array, "M 3"]
+    closed: Array
+
+    @classmethod
+    def build(
+        cls,
+        rest: Float[ArrayLike, "N 2"],
+        triangles: Int[ArrayLike, "M 3"],
+        layers: Int[ArrayLike, " M"] | None = None,
+        *,
+        shape: tuple[int, ...],
+        tile: int | None = None,
+    ) -> Renderer:
+        """Set up rendering of a mesh into images of ``shape`` (host NumPy work).
+
+        Args:
+            rest: ``(N, 2)`` rest finest positions = texture coordinates in source pixels.
+            triangles: ``(M, 3)`` finest triangles, counter-clockwise at rest.
+            layers: ``(M,)`` integer layer per triangle (higher on top); default all 0.
+            shape: output ``(H, W)`` (or ``(H, W, C)``; C is ignored).
+            tile: rasterizer block size (in samples) for every sample count; default chosen
+                per sample count (1 to 8 per axis) from the rest triangle sizes by a cost
+                model.
+        """
+        rest = np.asarray(rest, dtype=np.float64)
+        tri = np.asarray(triangles)
+        if rest.ndim != 2 or rest.shape[1] != 2:
+            raise DiffffdError(f"`rest` must have shape (N, 2); got {rest.shape}.")
+        if tri.ndim != 2 or tri.shape[1] != 3 or (tri.size and tri.dtype.kind not in "iu"):
+            raise DiffffdError(f"`triangles` must be integers of shape (M, 3); got {tri.shape}.")
+        tri = tri.astype(np.int64)
+        if tri.size and (tri.min() < 0 or tri.max() >= len(rest)):
+            bad = int(np.flatnonzero((tri < 0).any(1) | (tri >= len(rest)).any(1))[0])
+            raise DiffffdError(
+                f"triangle {bad} = {tri[bad].tolist()} has a vertex index outside [0, {len(rest)})."
+            )
+        m = len(tri)
+        if m == 0:
+            raise DiffffdError("`triangles` is empty; there is nothing to render.")
+        if m >= 2**31 - 1:
+            raise DiffffdError(f"too many triangles ({m}); at most 2**31 - 2 can be rendered.")
+        if layers is None:
+            layers = np.zeros(m, np.int64)
+        layers = np.asarray(layers)
+        if layers.shape != (m,) or layers.dtype.kind not in "iu":
+            raise DiffffdError(
+                f"`layers` must be integers of shape ({m},); got {layers.dtype} {layers.shape}."
+            )
+        try:
+            h, w = (int(s) for s in tuple(shape)[:2])
+        except (TypeError, ValueError):
+            raise ImageError(f"`shape` must be (H, W) or (H, W, C); got {shape!r}.") from None
+        if h <= 0 or w <= 0:
+            raise ImageError(f"`shape` must have positive height and width; got {shape!r}.")
+        if tile is None:
+            tiles = tuple(_default_tile(rest, tri, k) for k in range(1, 9))
+        elif isinstance(tile, int | np.integer) and 1 <= tile <= 256:
+            tiles = (int(tile),) * 8
+        else:
+            raise DiffffdError(f"`tile` must be an integer in [1, 256]; got {tile!r}.")
+        order = np.lexsort((np.arange(m), layers))  # by layer, then triangle index
+        key = np.empty(m, np.int64)
+        key[order] = np.arange(1, m + 1)
+        lo, hi, sign, boundary = _edge_topology(tri)
+        return cls(
+            shape=(h, w),
+            tiles=tiles,
+            triangles=jnp.asarray(tri, jnp.int32),
+            rest=jnp.asarray(rest),
+            key=jnp.asarray(key, jnp.int32),
+            by_key=jnp.asarray(order, jnp.int32),
+            lo=jnp.asarray(lo, jnp.int32),
+            hi=jnp.asarray(hi, jnp.int32),
+            sign=jnp.asarray(sign, jnp.float32),
+            closed=jnp.asarray(boundary),
+        )
+
+    @classmethod
+    def from_surface(
+        cls, surface: Any, *, shape: tuple[int, ...], tile: int | None = None
+    ) -> Renderer:
+        """:meth:`build` from a ``diffffd.Surface`` (reads ``rest``, ``triangles``, ``layers``)."""
+        return cls.build(
+            np.asarray(surface.rest),
+            np.asarray(surface.triangles),
+            np.asarray(surface.layers),
+            shape=shape,
+            tile=tile,
+        )
+
+    def __call__(
+        self,
+        positions: Float[Array, "N 2"],
+        image: Float[ArrayLike, "Hs Ws *C"],
+        *,
+        background: float | Float[ArrayLike, " C"] | None = None,
+        antialias: bool | int = False,
+    ) -> Float[Array, "H W *C"]:
+        """Render the mesh deformed to ``positions`` (output pixels), textured by ``image``.
+
+        Args:
+            positions: ``(N, 2)`` deformed finest positions in output pixel coordinates.
+            image: source ``(Hs, Ws)`` or ``(Hs, Ws, C)``, ``C`` in {1, 2, 3, 4} (2 and 4 carry
+                straight alpha in the last channel), values in [0, 1].
+            background: colour outside the object: a scalar (all channels) or ``(C,)`` in the
+                image's channel layout (straight alpha). Default 0: black, or transparent when
+                the image has alpha.
+            antialias: ``False`` (1 sample per pixel), ``True`` (3 x 3 samples) or an integer
+                ``k`` (``k x k`` samples).
+
+        Returns:
+            ``(H, W)`` or ``(H, W, C)`` image like ``image``. Differentiable in ``positions``,
+            ``image`` and ``background``.
+        """
+        k = _samples(antialias)
+        image = jnp.asarray(image)
+        _check_image(image)
+        c = 1 if image.ndim == 2 else image.shape[2]
+        return _render_jit(self, jnp.asarray(positions), image, _background(background, c), k)
+
+    def coverage_count(self, positions: Float[Array, "N 2"]) -> Int[Array, "H W"]:
+        """How many deformed triangles cover each pixel centre ``(H, W)`` (int32), by the fill
+        rule of the renderer (a diagnostic: 1 everywhere inside a mesh without overlaps)."""
+        positions = jnp.asarray(positions)
+        _check_positions(self, positions)
+        h, w = self.shape
+        return _count_jit(self, positions).reshape(h, w)
+
+
+def _background(background, c: int) -> Array:
+    bg = jnp.zeros((c,)) if background is None else jnp.asarray(background)
+    if bg.ndim > 1 or (bg.ndim == 1 and bg.shape[0] != c):
+        raise DiffffdError(
+            f"`background` must be a scalar or have {c} values (the image's channels); "
+            f"got shape {tuple(bg.shape)}."
+        )
+    return jnp.broadcast_to(bg, (c,))
+
+
+def _check_positions(r: Renderer, positions: Array) -> None:
+    if positions.shape != (r.rest.shape[0], 2):
+        raise DiffffdError(
+            f"`positions` must have shape ({r.rest.shape[0]}, 2) like the rest mesh; "
+            f"got {tuple(positions.shape)}."
+        )
+
+
+def _samples(antialias: bool | int) -> int:
+    if isinstance(antialias, bool | np.bool_):
+        return 3 if antialias else 1
+    if isinstance(antialias, int | np.integer) and 1 <= antialias <= 16:
+        return int(antialias)
+    raise DiffffdError(
+        f"`antialias` must be False, True or a sample count per axis in [1, 16]; got {antialias!r}."
+    )
+
+
+# --- rasterization -----------------------------------------------------------------------------
+
+
+def _edge_hits(sx, sy, lx, ly, own, px, py):
+    """Inside test of pixel centres ``(px, py)`` for edge data broadcast against them.
+
+    ``sx, sy, lx, ly, own``: per edge, last axis 3; ``px, py`` float, broadcast. One
+    expression for every pass, so shared edges get bit-identical values.
+    """
+    g = sx * (py - ly) - sy * (px - lx)
+    return jnp.all((g > 0) | ((g == 0) & own), axis=-1)
+
+
+def _rasterize(
+    r: Renderer, positions: Array, h: int, w: int, tile: int, count: bool = False
+) -> Int[Array, " HW"]:
+    """Z-buffer ``(h * w,)`` int32 of the winning triangle key per pixel (0 = empty), or with
+    ``count`` the number of triangles covering each pixel."""
+    pos = jax.lax.stop_gradient(positions)
+    dtype = pos.dtype
+    m = r.triangles.shape[0]
+    x, y = pos[:, 0], pos[:, 1]
+    cx, cy = x[r.triangles], y[r.triangles]  # (M, 3)
+    finite = jnp.all(jnp.isfinite(cx) & jnp.isfinite(cy), axis=1)
+    area2 = (cx[:, 1] - cx[:, 0]) * (cy[:, 2] - cy[:, 0]) - (cy[:, 1] - cy[:, 0]) * (
+        cx[:, 2] - cx[:, 0]
+    )
+    orient = jnp.where(finite, jnp.sign(area2), 0.0).astype(dtype)  # +1, -1 (folded), 0
+
+    lx, ly = x[r.lo], y[r.lo]
+    s = r.sign.astype(dtype) * orient[:, None]
+    sx = s * (x[r.hi] - lx)
+    sy = s * (y[r.hi] - ly)
+    # Top-left rule on the effective directed edge (sx, sy); boundary edges closed.
+    own = r.closed | (sy > 0) | ((sy == 0) & (sx < 0))
+
+    big = float(max(h, w) + 1)
+    xmin = jnp.where(finite, jnp.min(cx, axis=1), big)
+    xmax = jnp.where(finite, jnp.max(cx, axis=1), -big)
+    ymin = jnp.where(finite, jnp.min(cy, axis=1), big)
+    ymax = jnp.where(finite, jnp.max(cy, axis=1), -big)
+    x0 = jnp.clip(jnp.ceil(xmin), 0, w).astype(jnp.int32)
+    x1 = jnp.clip(jnp.floor(xmax), -1, w - 1).astype(jnp.int32)
+    y0 = jnp.clip(jnp.ceil(ymin), 0, h).astype(jnp.int32)
+    y1 = jnp.clip(jnp.floor(ymax), -1, h - 1).astype(jnp.int32)
+    bw = jnp.maximum(x1 - x0 + 1, 0)
+    bh = jnp.maximum(y1 - y0 + 1, 0)
+    visible = (orient != 0) & (bh > 0)
+    bw = jnp.where(visible, bw, 0)
+    bh = jnp.where(visible, bh, 0)
+    ntx = (bw + tile - 1) // tile
+    nty = (bh + tile - 1) // tile
+
+    ax = jnp.arange(tile, dtype=jnp.int32)
+    none = h * w  # scatter index that is dropped
+
+    def block_keys(t_key, ox, oy, rw, rh, e):
+        """Keys and flat pixel indices of blocks with origins ``(ox, oy)``, shape (B, T, T)."""
+        px = ox[:, None, None] + ax[None, None, :]
+        py = oy[:, None, None] + ax[None, :, None]
+        hit = _edge_hits(
+            *(v[:, None, None, :] for v in e),
+            px.astype(dtype)[..., None],
+            py.astype(dtype)[..., None],
+        )
+        hit &= (ax[None, None, :] < rw[:, None, None]) & (ax[None, :, None] < rh[:, None, None])
+        idx = jnp.where(hit, py * w + px, none)
+        return idx.ravel(), jnp.broadcast_to(t_key[:, None, None], hit.shape).ravel()
+
+    def combine(zb, idx, keys):
+        if count:
+            return zb.at[idx].add(1, mode="drop")
+        return zb.at[idx].max(keys, mode="drop")
+
+    edges = (sx, sy, lx, ly, own)
+    zbuf = jnp.zeros(h * w, jnp.int32)
+    idx, keys = block_keys(r.key, x0, y0, jnp.minimum(bw, tile), jnp.minimum(bh, tile), edges)
+    zbuf = combine(zbuf, idx, keys)
+
+    # Remaining blocks of the triangles larger than one block.
+    extra = jnp.where(bw > 0, ntx * nty - 1, 0)
+    ends = jnp.cumsum(extra)
+    total = ends[-1]
+    too_many = jnp.sum(extra.astype(jnp.float32)) > 2.0**31 - 2.0**24
+    total = eqx.error_if(
+        total,
+        too_many,
+        "render: the deformed mesh covers more than 2**31 pixel blocks; "
+        "the positions are probably diverged.",
+    )
+    chunk = max(1, _CHUNK_PIXELS // (tile * tile))
+    lane = jnp.arange(chunk, dtype=jnp.int32)
+
+    def body(carry):
+        base, zb = carry
+        k = base + lane
+        t = jnp.clip(jnp.searchsorted(ends, k, side="right"), 0, m - 1).astype(jnp.int32)
+        ok = k < total
+        b = k - (ends[t] - extra[t]) + 1  # block number within the triangle (block 0 done)
+        bx = b % jnp.maximum(ntx[t], 1)
+        by = b // jnp.maximum(ntx[t], 1)
+        ox = x0[t] + bx * tile
+        oy = y0[t] + by * tile
+        rw = jnp.where(ok, jnp.minimum(bw[t] - bx * tile, tile), 0)
+        rh = jnp.minimum(bh[t] - by * tile, tile)
+        e = tuple(v[t] for v in edges)
+        idx, keys = block_keys(r.key[t], ox, oy, rw, rh, e)
+        return base + chunk, combine(zb, idx, keys)
+
+    _, zbuf = jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), zbuf))
+    return zbuf
+
+
+# --- shading -----------------------------------------------------------------------------------
+
+
+def _texture_maps(r: Renderer, positions: Array, dtype) -> tuple[Array, ...]:
+    """Per triangle: deformed corner ``a``, rest corner ``uv_a`` and ``J`` (deformed -> rest)."""
+    p = positions[r.triangles]  # (M, 3, 2)
+    uv = r.rest.astype(dtype)[r.triangles]
+    d1, d2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    det = d1[:, 0] * d2[:, 1] - d1[:, 1] * d2[:, 0]
+    ok = jnp.isfinite(det) & (det != 0)
+    inv = 1.0 / jnp.where(ok, det, 1.0)
+    # D^-1 = [[d2y, -d2x], [-d1y, d1x]] / det, D = [d1 d2] (columns); J = [e1 e2] D^-1.
+    i00, i01 = d2[:, 1] * inv, -d2[:, 0] * inv
+    i10, i11 = -d1[:, 1] * inv, d1[:, 0] * inv
+    j00 = e1[:, 0] * i00 + e2[:, 0] * i10
+    j01 = e1[:, 0] * i01 + e2[:, 0] * i11
+    j10 = e1[:, 1] * i00 + e2[:, 1] * i10
+    j11 = e1[:, 1] * i01 + e2[:, 1] * i11
+    zero = jnp.zeros_like(j00)
+    j00, j01, j10, j11 = (jnp.where(ok, v, zero) for v in (j00, j01, j10, j11))
+    return p[:, 0, 0], p[:, 0, 1], uv[:, 0, 0], uv[:, 0, 1], j00, j01, j10, j11
+
+
+def _premultiplied(image: Array) -> Array:
+    """``(Hs, Ws, C + 1)`` or ``(Hs, Ws, C)`` premultiplied image with alpha last."""
+    c = image.shape[2]
+    if c in (2, 4):
+        alpha = image[..., -1:]
+        return jnp.concatenate([image[..., :-1] * alpha, alpha], axis=-1)
+    return jnp.concatenate([image, jnp.ones_like(image[..., :1])], axis=-1)
+
+
+def _render(r: Renderer, positions: Array, image: Array, background: Array, k: int) -> Array:
+    _check_positions(r, positions)
+    dtype = jnp.result_type(positions.dtype, image.dtype, jnp.float32)
+    positions = positions.astype(dtype)
+    gray = image.ndim == 2
+    src = (image[..., None] if gray else image).astype(dtype)
+    c = src.shape[2]
+    has_alpha = c in (2, 4)
+    bg = background.astype(dtype)
+
+    h, w = r.shape
+    hs, ws = h * k, w * k
+    pos_k = positions * k + (k - 1) / 2.0 if k > 1 else positions
+    tile = r.tiles[min(k, len(r.tiles)) - 1]
+    zbuf = _rasterize(r, pos_k, hs, ws, tile)
+
+    covered = zbuf > 0
+    t = r.by_key[jnp.maximum(zbuf - 1, 0)]
+    ax_, ay_, u0, v0, j00, j01, j10, j11 = (m[t] for m in _texture_maps(r, pos_k, dtype))
+    pix = jnp.arange(hs * ws, dtype=jnp.int32)
+    dx = (pix % ws).astype(dtype) - ax_
+    dy = (pix // ws).astype(dtype) - ay_
+    uv = jnp.stack([u0 + j00 * dx + j01 * dy, v0 + j10 * dx + j11 * dy], axis=-1)
+    pre_src = _premultiplied(src)
+    value, valid = sample_bilinear(pre_src, uv, fill=0.0)
+    pre = jnp.where((covered & valid)[:, None], value, 0.0)  # (hs*ws, c') premultiplied
+    pre = pre.reshape(hs, ws, -1)
+    if k > 1:
+        pre = pre.reshape(h, k, w, k, -1).mean(axis=(1, 3))
+
+    bg_pre = _premultiplied(bg[None, None, :])[0, 0]
+    alpha = pre[..., -1:]
+    out = pre + (1.0 - alpha) * bg_pre
+    if has_alpha:
+        a = out[..., -1:]
+        ok = a > 0
+        colour = jnp.where(ok, out[..., :-1] / jnp.where(ok, a, 1.0), 0.0)
+        out = jnp.concatenate([colour, a], axis=-1)
+    else:
+        out = out[..., :-1]
+    return out[..., 0] if gray else out
+
+
+_render_jit = jax.jit(_render, static_argnames=("k",))
+
+
+@jax.jit
+def _count_jit(r: Renderer, positions: Array) -> Array:
+    h, w = r.shape
+    return _rasterize(r, positions, h, w, r.tiles[0], count=True)
+
+
+# --- convenience -------------------------------------------------------------------------------
+
+
+def render_mesh(
+    positions: Float[ArrayLike, "N 2"],
+    image: Float[ArrayLike, "Hs Ws *C"],
+    rest: Float[ArrayLike, "N 2"],
+    triangles: Int[ArrayLike, "M 3"],
+    layers: Int[ArrayLike, " M"] | None = None,
+    *,
+    shape: tuple[int, ...] | None = None,
+    background: float | Float[ArrayLike, " C"] | None = None,
+    antialias: bool | int = False,
+) -> Float[Array, "H W *C"]:
+    """Array core of :func:`render`: push-render a finest mesh given as arrays.
+
+    Builds a :class:`Renderer` (host work) and calls it; for many frames of one mesh build the
+    :class:`Renderer` once instead. ``shape`` is the output ``(H, W)``, default the image's.
+    See :meth:`Renderer.__call__` for the other arguments.
+    """
+    image = jnp.asarray(image)
+    _check_image(image)
+    shape = tuple(image.shape[:2]) if shape is None else shape
+    renderer = Renderer.build(rest, triangles, layers, shape=shape)
+    return renderer(jnp.asarray(positions), image, background=background, antialias=antialias)
+
+
+def render(
+    surface: Any,
+    positions: Float[ArrayLike, "N 2"],
+    image: Float[ArrayLike, "Hs Ws *C"],
+    *,
+    shape: tuple[int, ...] | None = None,
+    background: float | Float[ArrayLike, " C"] | None = None,
+    antialias: bool | int = False,
+) -> Float[Array, "H W *C"]:
+    """Push-render ``surface`` deformed to ``positions`` (e.g. ``surface.evaluate(...)``).
+
+    Reads ``surface.rest``, ``surface.triangles`` and ``surface.layers`` only. ``shape`` is
+    the output ``(H, W)``, default the image's; see :meth:`Renderer.__call__` for the rest.
+    Differentiable in ``positions`` and ``image``.
+    """
+    return render_mesh(
+        positions,
+        image,
+        np.asarray(surface.rest),
+        np.asarray(surface.triangles),
+        np.asarray(surface.layers),
+        shape=shape,
+        background=background,
+        antialias=antialias,
+    )

@@ -1,0 +1,498 @@
+"""Animation frames and output (SPEC §8): diffffd.animate, diffffd.io.animation, `animate` CLI."""
+
+import json
+import os
+import re
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+import zoo
+from PIL import Image
+
+from diffffd import ControlMesh, FileFormatError, KeyframeError, Surface
+from diffffd.animate import (
+    _render_batch,
+    frame_times,
+    keyframes_from_scene,
+    render_frames,
+)
+from diffffd.cli import main as cli_main
+from diffffd.errors import DiffffdError
+from diffffd.io.animation import (
+    MANIFEST,
+    ResumeError,
+    gif_durations,
+    output_kind,
+    write_animation,
+)
+from diffffd.keyframes import Keyframe, Keyframes, PoseBatch
+from diffffd.render import render
+
+PTS, TRI = zoo.jittered_grid(4, 4, h=12.0, seed=1)
+PTS = PTS + 5.0
+MESH = ControlMesh(PTS, TRI, interpolating=[5, 1])
+SHAPE = (44, 48)
+
+
+def _poses(n_frames=7, seed=0, scale=2.0):
+    rng = np.random.default_rng(seed)
+    keys = [
+        Keyframe(
+            t,
+            PTS + rng.normal(scale=scale, size=PTS.shape),
+            tension=rng.uniform(0.6, 1.6, 2),
+            normal=rng.uniform(-0.4, 0.4, 2),
+        )
+        for t in (0.0, 0.5, 1.0)
+    ]
+    return Keyframes(MESH, keys).sample(np.linspace(0.0, 1.0, n_frames))
+
+
+@pytest.fixture(scope="module")
+def surface():
+    return Surface(MESH, levels=2)
+
+
+@pytest.fixture(scope="module")
+def image():
+    # Smooth colours: GIF quantization and bilinear sampling behave as on real images.
+    y, x = np.mgrid[0 : SHAPE[0], 0 : SHAPE[1]] / 40.0
+    return np.stack([0.5 + 0.4 * np.sin(3 * x), 0.5 + 0.4 * np.cos(2 * y), 0.3 + 0.5 * x * y], -1)
+
+
+def _ffmpeg_runs() -> bool:
+    try:
+        import imageio_ffmpeg
+
+        exe = imageio_ffmpeg.get_ffmpeg_exe()
+        return subprocess.run([exe, "-version"], capture_output=True, timeout=30).returncode == 0
+    except Exception:  # noqa: BLE001 - any failure means: no usable ffmpeg
+        return False
+
+
+needs_ffmpeg = pytest.mark.skipif(
+    not _ffmpeg_runs(), reason="the ffmpeg of imageio-ffmpeg cannot run"
+)
+
+
+# --- frames ------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "channels, antialias, background",
+    [(3, False, None), (4, True, None), (1, False, 0.25), (3, 2, (0.1, 0.2, 0.3))],
+)
+def test_frames_equal_individual_renders(surface, image, channels, antialias, background):
+    img = {1: image[..., 0], 3: image, 4: np.concatenate([image, image[..., :1]], -1)}[channels]
+    poses = _poses(5)
+    frames = dict(
+        render_frames(
+            surface, img, poses, batch_size=2, antialias=antialias, background=background,
+            progress=False,
+        )
+    )  # fmt: skip
+    assert sorted(frames) == list(range(5))
+    for i in range(5):
+        positions = surface.evaluate(
+            poses.points[i], tension=poses.tension[i], normal=poses.normal[i]
+        )
+        ref = np.asarray(
+            render(surface, positions, img, antialias=antialias, background=background)
+        )
+        assert frames[i].shape == ref.shape
+        np.testing.assert_allclose(frames[i], ref, atol=1e-9)
+
+
+def test_output_shape_and_indices(surface, image):
+    poses = _poses(6)
+    got = list(render_frames(surface, image, poses, shape=(30, 20), indices=[4, 1], progress=False))
+    assert [i for i, _ in got] == [4, 1]
+    assert got[0][1].shape == (30, 20, 3)
+    full = dict(render_frames(surface, image, poses, shape=(30, 20), progress=False))
+    np.testing.assert_array_equal(got[0][1], full[4])
+    np.testing.assert_array_equal(got[1][1], full[1])
+
+
+def test_batches_compile_once(surface, image):
+    list(render_frames(surface, image, _poses(3), batch_size=3, progress=False))  # warm
+    before = _render_batch._cache_size()
+    # 3 batches (the last padded), new poses, a subset: no new compilation.
+    list(render_frames(surface, image, _poses(8, seed=3), batch_size=3, progress=False))
+    list(
+        render_frames(
+            surface, image, _poses(5, seed=4), batch_size=3, indices=[4, 0], progress=False
+        )
+    )
+    assert _render_batch._cache_size() == before
+
+
+def test_frames_do_not_depend_on_position_in_batch(surface, image):
+    poses = _poses(9, seed=5)
+    a = dict(render_frames(surface, image, poses, batch_size=4, progress=False))
+    b = dict(
+        render_frames(surface, image, poses, batch_size=4, indices=[8, 3, 0, 5, 1], progress=False)
+    )
+    for i, f in b.items():
+        np.testing.assert_array_equal(f, a[i])
+
+
+def test_bad_frame_inputs(surface, image):
+    poses = _poses(3)
+    with pytest.raises(KeyframeError, match="PoseBatch"):
+        render_frames(surface, image, poses.points)
+    bad = PoseBatch(poses.times, poses.points[:, :-1], poses.tension, poses.normal)
+    with pytest.raises(KeyframeError, match=r"poses.points.*expected \(3, 16, 2\)"):
+        render_frames(surface, image, bad)
+    with pytest.raises(DiffffdError, match="batch_size"):
+        render_frames(surface, image, poses, batch_size=0)
+    with pytest.raises(DiffffdError, match="indices"):
+        render_frames(surface, image, poses, indices=[3])
+    with pytest.raises(DiffffdError, match="float"):
+        render_frames(surface, (image * 255).astype(np.uint8), poses)
+
+
+def test_frame_times():
+    np.testing.assert_allclose(frame_times(1.0, 4), [0, 0.25, 0.5, 0.75, 1.0])
+    np.testing.assert_allclose(frame_times(0.0, 24, start=2.0), [2.0])
+    assert len(frame_times(2.0, 24)) == 49
+    with pytest.raises(KeyframeError, match="fps"):
+        frame_times(1.0, 0)
+    with pytest.raises(KeyframeError, match="duration"):
+        frame_times(-1.0, 24)
+
+
+# --- sharding ----------------------------------------------------------------------------------
+
+_SHARDED = textwrap.dedent(
+    """
+    import os, sys
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    import jax
+    jax.config.update("jax_enable_x64", True)
+    assert jax.device_count() == 2, jax.devices()
+    sys.path.insert(0, sys.argv[1])
+    import numpy as np
+    import test_animate as t
+    from diffffd import Surface
+    from diffffd.animate import render_frames
+    surface = Surface(t.MESH, levels=2)
+    y, x = np.mgrid[0 : t.SHAPE[0], 0 : t.SHAPE[1]] / 40.0
+    image = np.stack([0.5 + 0.4 * np.sin(3 * x), 0.5 + 0.4 * np.cos(2 * y), 0.3 + 0.5 * x * y], -1)
+    frames = dict(render_frames(surface, image, t._poses(7), batch_size=3, progress=False))
+    np.save(sys.argv[2], np.stack([frames[i] for i in range(7)]))
+    """
+)
+
+
+def test_sharded_frames_equal_single_device(surface, image, tmp_path):
+    out = tmp_path / "sharded.npy"
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"}
+    env["JAX_PLATFORMS"] = "cpu"
+    proc = subprocess.run(
+        [sys.executable, "-c", _SHARDED, str(Path(__file__).parent), str(out)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    sharded = np.load(out)
+    single = dict(render_frames(surface, image, _poses(7), batch_size=4, progress=False))
+    for i in range(7):
+        np.testing.assert_allclose(sharded[i], single[i], atol=1e-9)
+
+
+# --- output ------------------------------------------------------------------------------------
+
+
+def test_output_kind(tmp_path):
+    assert output_kind("a.gif") == "gif" and output_kind("a.GIF") == "gif"
+    assert output_kind("a.mp4") == "mp4"
+    assert output_kind("frames/") == "png" and output_kind("frames") == "png"
+    assert output_kind(tmp_path) == "png"
+    with pytest.raises(FileFormatError, match=r"\.gif or \.mp4"):
+        output_kind("a.avi")
+
+
+def test_gif_durations_add_up():
+    d = gif_durations(48, 24.0)
+    assert sum(d) == 2000 and set(d) <= {40, 50}
+    assert gif_durations(3, 10.0) == [100, 100, 100]
+
+
+def _gif_blocks(data: bytes):
+    """(global table size, [local table flags]) of a GIF file."""
+    assert data[:6] == b"GIF89a"
+    gct = 2 ** ((data[10] & 7) + 1) if data[10] & 0x80 else 0
+    pos, local = 13 + 3 * gct, []
+    while data[pos] != 0x3B:
+        if data[pos] == 0x21:
+            pos += 2
+        else:
+            assert data[pos] == 0x2C
+            flags = data[pos + 9]
+            local.append(bool(flags & 0x80))
+            pos += 10 + (3 * 2 ** ((flags & 7) + 1) if flags & 0x80 else 0) + 1
+        while data[pos]:
+            pos += data[pos] + 1
+        pos += 1
+    return gct, local
+
+
+def test_gif(surface, image, tmp_path):
+    poses = _poses(6)
+    out = tmp_path / "a.gif"
+    res = write_animation(out, surface, image, poses, fps=12.0, progress=False, keep_frames=True)
+    assert res.kind == "gif" and res.n_frames == 6 and res.rendered == 6
+    with Image.open(out) as im:
+        assert im.n_frames == 6
+        assert im.info["loop"] == 0
+        pal = np.asarray(im.getpalette()[:768]).reshape(-1, 3)  # the global colour table
+        durations = []
+        for i in range(6):
+            im.seek(i)
+            durations.append(im.info["duration"])
+            got = np.asarray(im.convert("RGB")).astype(int)
+            png = np.asarray(Image.open(res.frames_dir / f"frame_{i:05d}.png")).astype(int)
+            # No dithering: each pixel is its nearest colour of the one global palette.
+            d2 = ((png[:, :, None, :] - pal[None, None]) ** 2).sum(-1)
+            best = d2.min(-1)
+            np.testing.assert_array_equal(((got - png) ** 2).sum(-1), best)
+    assert durations == gif_durations(6, 12.0)
+    gct, local = _gif_blocks(out.read_bytes())
+    assert gct == 256 and len(local) == 6 and not any(local)  # one global palette
+    assert oct(out.stat().st_mode & 0o777) != "0o600"  # not mkstemp's private mode
+
+
+def test_gif_with_alpha_is_transparent_outside(surface, image, tmp_path):
+    rgba = np.concatenate([image, np.ones_like(image[..., :1])], -1)
+    out = tmp_path / "a.gif"
+    write_animation(out, surface, rgba, _poses(3), shape=(60, 60), progress=False)
+    with Image.open(out) as im:
+        assert im.info.get("transparency") == 255
+        a = np.asarray(im.convert("RGBA"))
+        assert a[59, 59, 3] == 0 and a[25, 25, 3] == 255
+
+
+@needs_ffmpeg
+@pytest.mark.filterwarnings("ignore:os.fork:RuntimeWarning")  # imageio's reader starts ffmpeg
+def test_mp4(surface, image, tmp_path):
+    import imageio.v2 as imageio
+
+    out = tmp_path / "a.mp4"
+    res = write_animation(out, surface, image, _poses(5), shape=(33, 45), fps=10, progress=False)
+    assert res.frames_dir is None and not (tmp_path / "a.mp4.frames").exists()
+    with imageio.get_reader(out, format="FFMPEG") as reader:
+        frames = np.stack(list(reader.iter_data()))
+        meta = reader.get_meta_data()
+    assert frames.shape == (5, 34, 46, 3)  # padded to even sizes
+    assert meta["fps"] == pytest.approx(10.0)
+    assert "yuv420p" in meta.get("pix_fmt", "yuv420p")
+    assert [p.name for p in tmp_path.iterdir()] == ["a.mp4"]
+
+
+def test_png_folder(surface, image, tmp_path):
+    poses = _poses(4)
+    out = tmp_path / "frames"
+    res = write_animation(str(out) + "/", surface, image, poses, progress=False)
+    names = sorted(p.name for p in out.iterdir())
+    assert names == [f"frame_{i:05d}.png" for i in range(4)] + [MANIFEST]
+    frames = dict(render_frames(surface, image, poses, progress=False))
+    for i in range(4):
+        png = np.asarray(Image.open(out / f"frame_{i:05d}.png"))
+        np.testing.assert_array_equal(png, np.round(frames[i] * 255).astype(np.uint8))
+    man = json.loads((out / MANIFEST).read_text())
+    assert man["format"] == "diffffd-frames" and man["n_frames"] == 4
+    assert man["scene_hash"] == res.scene_hash and len(man["frames"]) == 4
+
+
+class _Stop(Exception):
+    pass
+
+
+def _stop_after(k):
+    seen = []
+
+    def on_frame(i):
+        seen.append(i)
+        if len(seen) == k:
+            raise _Stop
+
+    return on_frame
+
+
+@pytest.mark.parametrize("suffix", [".gif", pytest.param(".mp4", marks=needs_ffmpeg), "/"])
+def test_resume_gives_identical_bytes(surface, image, tmp_path, suffix):
+    poses = _poses(11, seed=7)
+    kw = dict(fps=8.0, batch_size=4, progress=False, keep_frames=True)
+    ref = tmp_path / "ref"
+    ref.mkdir()
+    write_animation(str(ref / "out") + suffix, surface, image, poses, **kw)
+
+    run = tmp_path / "run"
+    run.mkdir()
+    out = str(run / "out") + suffix
+    with pytest.raises(_Stop):
+        write_animation(out, surface, image, poses, on_frame=_stop_after(5), **kw)
+    if suffix != "/":
+        assert not Path(out).exists()  # nothing half-written
+    frames_dir = Path(out + ".frames") if suffix != "/" else Path(out)
+    man = json.loads((frames_dir / MANIFEST).read_text())
+    assert len(man["frames"]) == 5
+    assert not [p for p in run.rglob(".*")]  # no temporary files left
+
+    res = write_animation(out, surface, image, poses, resume=True, **kw)
+    assert (res.rendered, res.reused) == (6, 5)
+    ref_frames = ref / ("out" + suffix + ".frames" if suffix != "/" else "out")
+    for i in range(11):
+        name = f"frame_{i:05d}.png"
+        assert (frames_dir / name).read_bytes() == (ref_frames / name).read_bytes(), name
+    if suffix != "/":
+        assert Path(out).read_bytes() == (ref / ("out" + suffix)).read_bytes()
+
+
+def test_resume_rerenders_damaged_frames_and_refuses_other_scenes(surface, image, tmp_path):
+    poses = _poses(5)
+    out = tmp_path / "frames"
+    write_animation(out, surface, image, poses, progress=False)
+    good = (out / "frame_00002.png").read_bytes()
+    (out / "frame_00002.png").write_bytes(b"garbage")
+    (out / "frame_00003.png").unlink()
+    res = write_animation(out, surface, image, poses, resume=True, progress=False)
+    assert (res.rendered, res.reused) == (2, 3)
+    assert (out / "frame_00002.png").read_bytes() == good
+
+    with pytest.raises(ResumeError, match="different scene"):
+        write_animation(out, surface, image * 0.5, poses, resume=True, progress=False)
+    with pytest.raises(ResumeError):
+        write_animation(out, surface, image, _poses(5, seed=9), resume=True, progress=False)
+    # Without resume the folder is simply rewritten.
+    res = write_animation(out, surface, image, _poses(3, seed=9), progress=False)
+    assert res.rendered == 3
+    assert sorted(p.name for p in out.iterdir())[:-1] == [f"frame_{i:05d}.png" for i in range(3)]
+
+    (out / MANIFEST).write_text("{not json")
+    with pytest.raises(FileFormatError, match="manifest"):
+        write_animation(out, surface, image, poses, resume=True, progress=False)
+
+
+def test_failed_render_leaves_existing_output_untouched(surface, image, tmp_path):
+    out = tmp_path / "a.gif"
+    out.write_bytes(b"old")
+    with pytest.raises(_Stop):
+        write_animation(out, surface, image, _poses(4), on_frame=_stop_after(2), progress=False)
+    assert out.read_bytes() == b"old"
+
+
+def test_bad_output_arguments(surface, image, tmp_path):
+    poses = _poses(2)
+    with pytest.raises(FileFormatError, match="animation format"):
+        write_animation(tmp_path / "a.png", surface, image, poses, progress=False)
+    with pytest.raises(FileFormatError, match="does not exist"):
+        write_animation(tmp_path / "no" / "a.gif", surface, image, poses, progress=False)
+    with pytest.raises(DiffffdError, match="fps"):
+        write_animation(tmp_path / "a.gif", surface, image, poses, fps=0, progress=False)
+    with pytest.raises(KeyframeError):
+        write_animation(tmp_path / "a.gif", surface, image, poses.points, progress=False)
+    assert list(tmp_path.iterdir()) == []
+
+
+# --- scenes and the CLI ------------------------------------------------------------------------
+
+
+def _scene(tmp_path, poses, *, image=True):
+    from diffffd.io.images import write_image
+    from diffffd.io.meshfile import Scene, ScenePose, save_scene
+
+    y, x = np.mgrid[0 : SHAPE[0], 0 : SHAPE[1]] / 40.0
+    write_image(
+        tmp_path / "img.png", np.stack([np.sin(3 * x) ** 2, np.cos(2 * y) ** 2, x * y / 2], -1)
+    )
+    scene = Scene(
+        mesh=MESH,
+        image=tmp_path / "img.png" if image else None,
+        levels=2,
+        poses=tuple(ScenePose(**p) for p in poses),
+    )
+    save_scene(tmp_path / "scene.json", scene)
+    return tmp_path / "scene.json", scene
+
+
+def test_keyframes_from_scene(tmp_path):
+    rng = np.random.default_rng(0)
+    p1 = PTS + rng.normal(size=PTS.shape)
+    _, scene = _scene(tmp_path, [dict(time=0.0), dict(time=2.0, points=p1, normal=[0.1, 0.2])])
+    kf = keyframes_from_scene(scene, method="linear")
+    np.testing.assert_allclose(kf.times, [0.0, 2.0])
+    mid = kf(1.0)
+    np.testing.assert_allclose(mid.points, (PTS + p1) / 2)
+    np.testing.assert_allclose(mid.normal, [0.05, 0.1])
+
+    _, untimed = _scene(tmp_path, [dict(), dict(points=p1)])
+    with pytest.raises(KeyframeError, match="no times"):
+        keyframes_from_scene(untimed)
+    np.testing.assert_allclose(keyframes_from_scene(untimed, spacing=0.5).times, [0.0, 0.5])
+    _, mixed = _scene(tmp_path, [dict(time=0.0), dict(points=p1)])
+    with pytest.raises(KeyframeError, match=r"poses\[1\] has no time"):
+        keyframes_from_scene(mixed)
+    _, backwards = _scene(tmp_path, [dict(time=1.0), dict(time=0.5)])
+    with pytest.raises(KeyframeError, match=r"poses\[1\] at time 0.5 comes before poses\[0\]"):
+        keyframes_from_scene(backwards)
+    _, empty = _scene(tmp_path, [])
+    with pytest.raises(KeyframeError, match="no poses"):
+        keyframes_from_scene(empty)
+
+
+def test_cli_animate(tmp_path, capsys):
+    rng = np.random.default_rng(1)
+    poses = [dict(time=t, points=PTS + rng.normal(scale=2, size=PTS.shape)) for t in (0, 0.5, 1)]
+    scene, _ = _scene(tmp_path, poses)
+    out = tmp_path / "a.gif"
+    rc = cli_main(["animate", str(scene), "-o", str(out), "--fps", "6", "--no-progress"])
+    assert rc == 0
+    assert "7 frames at 6 fps (7 rendered, 0 reused)" in capsys.readouterr().out
+    with Image.open(out) as im:
+        assert im.n_frames == 7
+    rc = cli_main(
+        ["animate", str(scene), "-o", str(tmp_path / "f/"), "--fps", "6", "--duration", "0.5",
+         "--antialias", "--batch-size", "2", "--no-progress"]
+    )  # fmt: skip
+    assert rc == 0 and len(list((tmp_path / "f").glob("frame_*.png"))) == 4
+    rc = cli_main(["animate", str(scene), "-o", str(tmp_path / "f/"), "--fps", "6",
+                   "--duration", "0.5", "--antialias", "--batch-size", "2", "--resume",
+                   "--no-progress"])  # fmt: skip
+    assert rc == 0 and "(0 rendered, 4 reused)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize(
+    "edit, message",
+    [
+        (lambda d: d.update(version="2.0"), "version 2.0 is not supported"),
+        (lambda d: d["poses"][1].update(time=-1.0), r"poses\[1\] at time -1 comes before"),
+        (lambda d: d["poses"][0].update(points=[[0, 0]]), r"\$\.poses\[0\]\.points: expected 16"),
+        (lambda d: d.update(image=None), "names no image"),
+        (lambda d: d.update(poses=[]), "no poses"),
+    ],
+)
+def test_cli_animate_bad_scene(tmp_path, capsys, edit, message):
+    scene, _ = _scene(tmp_path, [dict(time=0.0), dict(time=1.0)])
+    doc = json.loads(scene.read_text())
+    edit(doc)
+    scene.write_text(json.dumps(doc))
+    rc = cli_main(["animate", str(scene), "-o", str(tmp_path / "a.gif"), "--no-progress"])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("diffffd animate: error:")
+    assert re.search(message, err), err
+    assert not (tmp_path / "a.gif").exists()
+
+
+def test_cli_animate_not_json(tmp_path, capsys):
+    bad = tmp_path / "scene.json"
+    bad.write_text("{ nope")
+    assert cli_main(["animate", str(bad), "-o", str(tmp_path / "a.gif")]) == 2
+    assert "not valid JSON" in capsys.readouterr().err
