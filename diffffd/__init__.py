@@ -5,6 +5,10 @@ Public API (explicit re-exports; everything else is internal).
 
 from diffffd.mesh import ControlMesh
 from diffffd.surface import Surface
+from diffffd.locate import Location, locate_pixels, locate_points
+from diffffd.warp import PullWarp, sample_bilinear
+from diffffd.render import Renderer, render, render_mesh
+from diffffd.io.images import read_image, write_image
 from diffffd.keyframes import Keyframe, Keyframes, Pose, PoseBatch, poses_at
 from diffffd.authoring import (
     add_points,
@@ -21,6 +25,8 @@ from diffffd.authoring import (
 )
 from diffffd.io.meshfile import Scene, load_mesh, load_scene, save_mesh, save_scene
 from diffffd.fit import FitResult, fit_image, fit_landmarks, fit_pose
+from diffffd.animate import frame_times, keyframes_from_scene, render_frames
+from diffffd.io.animation import AnimationResult, ResumeError, write_animation
 from diffffd.errors import (
     DiffffdError,
     FileFormatError,
@@ -34,6 +40,16 @@ from diffffd.errors import (
 __all__ = [
     "ControlMesh",
     "Surface",
+    "Location",
+    "locate_points",
+    "locate_pixels",
+    "PullWarp",
+    "sample_bilinear",
+    "Renderer",
+    "render",
+    "render_mesh",
+    "read_image",
+    "write_image",
     "Keyframe",
     "Keyframes",
     "Pose",
@@ -59,6 +75,12 @@ __all__ = [
     "fit_pose",
     "fit_image",
     "FitResult",
+    "render_frames",
+    "frame_times",
+    "keyframes_from_scene",
+    "write_animation",
+    "AnimationResult",
+    "ResumeError",
     "DiffffdError",
     "FileFormatError",
     "FitError",

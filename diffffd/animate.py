@@ -4,13 +4,19 @@
 see :func:`~diffffd.keyframes.poses_at`) into image frames. Per frame it evaluates the limit
 surface of the pose (:meth:`Surface.evaluate`) and push-renders it
 (:class:`~diffffd.render.Renderer`); both run in one jitted function that is compiled once per
-``(surface topology, output shape, image shape and dtype, batch size, antialias)`` and reused
-for every frame and every later call with the same setup.
+surface topology, output shape, image shape and dtype, batch size, antialias and ``vmap``, and
+reused for every frame and every later call with the same setup.
 
-Frames are rendered ``batch_size`` at a time with :func:`jax.vmap`; the last batch is padded
-(with copies of its last pose, whose frames are dropped) so it reuses the compiled batch. When
-JAX sees several devices (``jax.device_count() > 1``) each batch is split across them: the
-poses are placed with a :class:`jax.sharding.NamedSharding` over a one-axis device mesh
+Frames are rendered ``batch_size`` at a time, one compiled call per batch; the last batch is
+padded (with copies of its last pose, whose frames are dropped) so it reuses the compiled batch.
+Within a batch the frames are vectorized with :func:`jax.vmap` on GPU/TPU; on CPU they run one
+after another inside the same call (:func:`jax.lax.map`), because there a vmapped frame was
+measured to cost about 1.5 times a sequential one (the batched rasterizer loops as long as its
+slowest frame and scatters into a batch of z-buffers; ``experiments/bench_animation.py``). The
+accelerator default is not measured here; ``vmap=True``/``False`` overrides the choice.
+
+When JAX sees several devices (``jax.device_count() > 1``) each batch is split across them:
+the poses are placed with a :class:`jax.sharding.NamedSharding` over a one-axis device mesh
 (axis ``"frames"``) and every device renders its share with :func:`jax.shard_map` (the image
 and the topology are replicated); the batch size is rounded up to a multiple of the device
 count. While the caller handles the frames of one batch, the next batch is already computing.
@@ -52,6 +58,7 @@ __all__ = [
     "frame_times",
     "keyframes_from_scene",
     "effective_batch_size",
+    "use_vmap",
 ]
 
 _AXIS = "frames"
@@ -100,33 +107,45 @@ class FrameProgram(eqx.Module):
         *,
         background: Float[ArrayLike, " C"],
         antialias: bool | int = False,
+        vmap: bool = True,
         mesh: Mesh | None = None,
     ) -> Float[Array, "B H W *C"]:
-        """Frames ``(B, H, W[, C])`` of ``B`` poses (one jitted call, vmapped over poses).
+        """Frames ``(B, H, W[, C])`` of ``B`` poses in one jitted call: vmapped over the poses,
+        or (``vmap=False``) one after the other with :func:`jax.lax.map`.
 
         With a device ``mesh`` (one axis named ``"frames"``) the batch is split across its
         devices; ``B`` must then be a multiple of the device count.
         """
         return _render_batch(
-            self, image, points, tension, normal, background, antialias=antialias, mesh=mesh
+            self,
+            image,
+            points,
+            tension,
+            normal,
+            background,
+            antialias=antialias,
+            vmap=bool(vmap),
+            mesh=mesh,
         )
 
 
-def _frames_of(program: FrameProgram, image, points, tension, normal, background, antialias):
+def _frames_of(program, image, points, tension, normal, background, antialias, vmap):
     def one(p, t, a):
         positions = _evaluate(program.stencil, program.ghosts, p, t, a)
         return program.renderer(positions, image, background=background, antialias=antialias)
 
-    return jax.vmap(one)(points, tension, normal)
+    if vmap:
+        return jax.vmap(one)(points, tension, normal)
+    return jax.lax.map(lambda pose: one(*pose), (points, tension, normal))
 
 
-@functools.partial(jax.jit, static_argnames=("antialias", "mesh"))
-def _render_batch(program, image, points, tension, normal, background, *, antialias, mesh):
+@functools.partial(jax.jit, static_argnames=("antialias", "vmap", "mesh"))
+def _render_batch(program, image, points, tension, normal, background, *, antialias, vmap, mesh):
     if mesh is None:
-        return _frames_of(program, image, points, tension, normal, background, antialias)
+        return _frames_of(program, image, points, tension, normal, background, antialias, vmap)
     split = P(_AXIS)
     return jax.shard_map(
-        functools.partial(_frames_of, antialias=antialias),
+        functools.partial(_frames_of, antialias=antialias, vmap=vmap),
         mesh=mesh,
         in_specs=(P(), P(), split, split, split, P()),
         out_specs=split,
@@ -204,6 +223,7 @@ def render_frames(
     antialias: bool | int = False,
     batch_size: int = 8,
     indices: Sequence[int] | None = None,
+    vmap: bool | None = None,
     progress: bool = True,
 ) -> Iterator[tuple[int, Float[np.ndarray, "H W *C"]]]:
     """Render the frames of an animation, in order, as ``(index, frame)`` pairs.
@@ -221,9 +241,12 @@ def render_frames(
             :meth:`Renderer.__call__ <diffffd.render.Renderer.__call__>`); default 0 (black,
             or transparent for images with alpha).
         antialias: ``False``, ``True`` (3 x 3 supersampling) or samples per axis.
-        batch_size: frames per vmapped call (rounded up to a multiple of the device count).
+        batch_size: frames per compiled call (rounded up to a multiple of the device count).
         indices: render only these frames (e.g. the unfinished ones of a resumed render), in
             the order given; default all ``range(T)``.
+        vmap: vectorize the frames of a batch with :func:`jax.vmap` (``True``) or render them
+            one after the other in the same call (``False``); default (``None``):
+            :func:`use_vmap`, i.e. vmap except on CPU.
         progress: show a tqdm progress bar (on stderr).
 
     Yields:
@@ -251,7 +274,14 @@ def render_frames(
     todo = _check_indices(indices, len(poses))
     batch = _check_batch_size(batch_size)
     bg = _default_background(image) if background is None else np.asarray(background)
-    return _frames(program, image, poses, todo, bg, antialias, batch, progress)
+    vmap = use_vmap() if vmap is None else bool(vmap)
+    return _frames(program, image, poses, todo, bg, antialias, batch, vmap, progress)
+
+
+def use_vmap() -> bool:
+    """Whether :func:`render_frames` vmaps the frames of a batch by default: on every backend
+    but CPU (see the module docstring)."""
+    return jax.default_backend() != "cpu"
 
 
 def effective_batch_size(batch_size: int) -> int:
@@ -262,7 +292,7 @@ def effective_batch_size(batch_size: int) -> int:
     return -(-_check_batch_size(batch_size) // ndev) * ndev
 
 
-def _frames(program, image, poses, todo, background, antialias, batch, progress):
+def _frames(program, image, poses, todo, background, antialias, batch, vmap, progress):
     from tqdm.auto import tqdm
 
     mesh = _device_mesh()
@@ -280,7 +310,7 @@ def _frames(program, image, poses, todo, background, antialias, batch, progress)
         if mesh is not None:
             args = [jax.device_put(a, split) for a in args]
         return program.render_batch(
-            image, *args, background=background, antialias=antialias, mesh=mesh
+            image, *args, background=background, antialias=antialias, vmap=vmap, mesh=mesh
         )
 
     chunks = [todo[s : s + batch] for s in range(0, len(todo), batch)]

@@ -18,7 +18,13 @@ from diffffd.authoring import cut, mesh_from_points
 from diffffd.keyframes import Keyframe, Keyframes
 from diffffd.mesh import ControlMesh
 
-__all__ = ["FaceRig", "astronaut_face_rig", "astronaut_image"]
+__all__ = [
+    "FaceRig",
+    "astronaut_face_rig",
+    "astronaut_image",
+    "contact_sheet_figure",
+    "overlay_figure",
+]
 
 CENTRE = np.array([230.0, 102.0])
 
@@ -137,33 +143,33 @@ def _keys(mesh: ControlMesh, index: dict, duration: float) -> Keyframes:
 
     smile = pose(
         {
-            "mouth_left": (-4, -6),
-            "mouth_right": (4, -6),
-            "left_cheek": (-1, -3),
-            "right_cheek": (1, -3),
-            "left_brow": (0, -5),
-            "right_brow": (0, -5),
+            "mouth_left": (-6, -9),
+            "mouth_right": (6, -9),
+            "left_cheek": (-2, -5),
+            "right_cheek": (2, -5),
+            "left_brow": (0, -8),
+            "right_brow": (0, -8),
             "left_lid": (0, 1),
             "right_lid": (0, 1),
         },
-        tension={"left_eye": 0.8, "right_eye": 0.8},
+        tension={"left_eye": 0.7, "right_eye": 0.7},
     )
     tilt = pose(
         {"left_brow": (0, -2), "right_brow": (0, -3)},
-        normal={"nose_tip": 0.35, "left_eye": -0.15, "right_eye": -0.15},
-        rotate=0.10,
+        normal={"nose_tip": 0.5, "left_eye": -0.2, "right_eye": -0.2},
+        rotate=0.16,
     )
     wink_open = pose(
         {
-            tuple(lower_face): (0, 5),
-            "lower_lip": (0, 4),
-            "chin": (0, 6),
+            tuple(lower_face): (0, 8),
+            "lower_lip": (0, 6),
+            "chin": (0, 9),
             "left_jaw": (0, 3),
             "right_jaw": (0, 3),
-            "right_brow": (0, 4),
-            "right_lid": (0, -4),
+            "right_brow": (0, 6),
+            "right_lid": (0, -6),
         },
-        tension={"right_eye": 2.5, "left_eye": 0.9},
+        tension={"right_eye": 3.0, "left_eye": 0.85},
         rotate=-0.05,
     )
     rest = (P.copy(), np.ones(k), np.zeros(k))
@@ -177,3 +183,70 @@ def _keys(mesh: ControlMesh, index: dict, duration: float) -> Keyframes:
         ],
         method="cubic",
     )
+
+
+# Head region of the portrait for the pictures: (x0, x1, y0, y1) in pixels.
+VIEW = (135, 325, 0, 210)
+
+
+def overlay_figure(surface, image, deformed, pose):
+    """Side by side: the control mesh on the rest image, and the posed mesh on the deformed one."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    from diffffd.plot import draw_mesh_overlay
+
+    fig = Figure(figsize=(10, 5.6), dpi=120)
+    axes = fig.subplots(1, 2)
+    draw_mesh_overlay(axes[0], surface.mesh, image=image, surface=surface)
+    draw_mesh_overlay(axes[1], surface.mesh, image=deformed, surface=surface, points=pose.points)
+    for ax, title in zip(
+        axes, ("rest pose: control mesh, ghosts, limit border", "posed"), strict=True
+    ):
+        ax.set_xlim(VIEW[0], VIEW[1])
+        ax.set_ylim(VIEW[3], VIEW[2])
+        ax.set_title(title, fontsize=10)
+        ax.set_xticks([])
+        ax.set_yticks([])
+    fig.tight_layout()
+    return fig
+
+
+def contact_sheet_figure(frames, times, surface, poses, *, mesh_on: int = 2, columns: int = 4):
+    """A grid of frames (cropped to the head) with the posed control mesh drawn on one of them."""
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    from matplotlib.figure import Figure
+
+    from diffffd.plot import draw_mesh_overlay
+
+    rows = -(-len(frames) // columns)
+    fig = Figure(figsize=(3.0 * columns, 3.3 * rows), dpi=110)
+    axes = np.atleast_2d(fig.subplots(rows, columns))
+    for i, ax in enumerate(axes.ravel()):
+        ax.set_xticks([])
+        ax.set_yticks([])
+        if i >= len(frames):
+            ax.set_axis_off()
+            continue
+        if i == mesh_on:
+            draw_mesh_overlay(
+                ax,
+                surface.mesh,
+                image=frames[i],
+                surface=surface,
+                points=poses.points[i],
+                show_ghosts=False,
+                linewidth=0.5,
+                markersize=6,
+            )
+        else:
+            ax.imshow(np.clip(frames[i], 0, 1), interpolation="nearest")
+        ax.set_xlim(VIEW[0], VIEW[1])
+        ax.set_ylim(VIEW[3], VIEW[2])
+        ax.set_title(f"t = {times[i]:.2f} s", fontsize=9)
+    fig.tight_layout()
+    return fig

@@ -335,8 +335,8 @@ def _half_cost(y, problem: _Problem):
     return 0.5 * sum(jnp.sum(v**2) for v in jax.tree_util.tree_leaves(r))
 
 
-@eqx.filter_jit
 def _report(y, problem: _Problem):
+    """Raw 2-norm of every term and the weighted cost (without the solver's gain)."""
     pose = problem.pose(y)
     raw = {name: term(pose) for name, term in problem.terms.items()}
     norms = {name: jnp.sqrt(jnp.sum(v**2)) for name, v in raw.items()}
@@ -378,6 +378,36 @@ def _cg(cg_steps: int, dtype) -> lx.AbstractLinearSolver:
     return _TruncatedCG(lx.Normal(lx.CG(rtol=tol, atol=0.0, norm=optx.two_norm, max_steps=cg_steps)))
 
 
+def _step_small(solver, y, state):
+    """MINPACK's ``xtol`` test: the step the solver proposes next is below ``atol``.
+
+    After rejected steps, Levenberg-Marquardt proposes ever shorter steps from the best point
+    so far; once the proposal is shorter than ``atol`` (max norm, parameter units: pixels of
+    displacement, log-tension, radians) no step the model trusts can improve the fit, and the
+    solve has converged at the last accepted point. (optimistix's own Cauchy test only looks
+    at *accepted* steps, so near a kink of the bilinear objective it would wait for a tiny
+    step to be accepted by chance.)
+    """
+    diff = jax.tree_util.tree_map(lambda a, b: a - b, state.y_eval, y)
+    return jnp.invert(state.first_step) & (solver.norm(diff) < solver.atol)
+
+
+class _LevenbergMarquardt(optx.LevenbergMarquardt):
+    """``optx.LevenbergMarquardt`` that also stops on MINPACK's step test (:func:`_step_small`)."""
+
+    def terminate(self, fn, y, args, options, state, tags):
+        terminate, result = super().terminate(fn, y, args, options, state, tags)
+        return terminate | _step_small(self, y, state), result
+
+
+class _GaussNewton(optx.GaussNewton):
+    """``optx.GaussNewton`` that also stops when its (full) step is below ``atol``."""
+
+    def terminate(self, fn, y, args, options, state, tags):
+        terminate, result = super().terminate(fn, y, args, options, state, tags)
+        return terminate | _step_small(self, y, state), result
+
+
 def _make_solver(name: str, linear: str, n_res: int, n_par: int, rtol, atol, cg_steps, dtype):
     if name == "bfgs":
         return optx.BFGS(rtol=rtol, atol=atol)
@@ -390,8 +420,8 @@ def _make_solver(name: str, linear: str, n_res: int, n_par: int, rtol, atol, cg_
     else:
         raise FitError(f"`linear_solver` must be 'auto', 'qr' or 'cg'; got {linear!r}.")
     if name == "lm":
-        return optx.LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=ls)
-    return optx.GaussNewton(rtol=rtol, atol=atol, linear_solver=ls)
+        return _LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=ls)
+    return _GaussNewton(rtol=rtol, atol=atol, linear_solver=ls)
 
 
 @eqx.filter_jit
@@ -404,7 +434,8 @@ def _solve(solver, y0, problem: _Problem, max_steps: int):
         sol = optx.least_squares(
             _weighted_residuals, solver, y0, problem, max_steps=max_steps, throw=False
         )
-    return sol.value, sol.result, sol.stats["num_steps"]
+    norms, cost = _report(sol.value, problem)
+    return sol.value, sol.result, sol.stats["num_steps"], norms, cost
 
 
 def _tree_finite(tree) -> bool:
@@ -473,7 +504,7 @@ def _regulariser_terms(surface: Surface, smoothness, rigidity, foldover, fractio
     mesh = surface.mesh
     terms, scales = {}, {}
     if smoothness > 0:
-        L = _cached(surface, "laplacian", lambda: laplacian_matrix(mesh.triangles, mesh.n_points))
+        L = _cached(surface, "laplacian", lambda: laplacian_matrix(mesh.triangles, mesh.n_points, mesh.points))
         coo = L.tocoo()
         terms["smoothness"] = Smoothness(
             jnp.asarray(coo.row, jnp.int32),
@@ -509,9 +540,9 @@ def _regulariser_terms(surface: Surface, smoothness, rigidity, foldover, fractio
     return terms, scales
 
 
-def _finish(problem, setup, y, result, steps, history, prefix="") -> FitResult:
+def _finish(setup, solved, steps, history, prefix="") -> FitResult:
+    y, result, _, norms, cost = solved
     p, t, a = setup.unpack(y)
-    norms, cost = _report(y, problem)
     norms = {k: float(v) for k, v in norms.items()}
     cost = float(cost)
     return _result(p, t, a, result, int(steps), norms, cost, history, prefix)
@@ -568,12 +599,63 @@ class _Observations:
         )
 
 
+class _TriangleBuckets:
+    """Cached candidate lists: finest triangles whose rest bounding box meets a grid cell.
+
+    Lets repeated landmark fits on one surface hand :func:`diffffd.locate.locate_points` only
+    the few triangles near the query points instead of rebuilding its index over all of them.
+    """
+
+    def __init__(self, rest: np.ndarray, triangles: np.ndarray, per_cell: float = 4.0):
+        corners = rest[triangles]
+        lo, hi = corners.min(axis=1), corners.max(axis=1)
+        self.origin = lo.min(axis=0)
+        extent = np.maximum(hi.max(axis=0) - self.origin, 1e-12)
+        self.cell = float(max(np.sqrt(extent[0] * extent[1] * per_cell / len(triangles)), 1e-12))
+        self.shape = (np.floor(extent / self.cell).astype(np.int64) + 1)[::-1]  # (ny, nx)
+        c0 = np.floor((lo - self.origin) / self.cell).astype(np.int64)
+        c1 = np.minimum(np.floor((hi - self.origin) / self.cell).astype(np.int64), self.shape[::-1] - 1)
+        wx, wy = c1[:, 0] - c0[:, 0] + 1, c1[:, 1] - c0[:, 1] + 1
+        owner = np.repeat(np.arange(len(triangles)), wx * wy)
+        local = np.arange(owner.size) - np.repeat(np.cumsum(wx * wy) - wx * wy, wx * wy)
+        cells = (c0[owner, 1] + local // wx[owner]) * self.shape[1] + c0[owner, 0] + local % wx[owner]
+        order = np.argsort(cells, kind="stable")
+        self.tris = owner[order]
+        self.starts = np.concatenate([[0], np.cumsum(np.bincount(cells, minlength=int(np.prod(self.shape))))])
+
+    def candidates(self, points: np.ndarray) -> np.ndarray:
+        """Sorted unique triangle indices whose cell lists cover ``points (P, 2)``."""
+        c = np.floor((points - self.origin) / self.cell).astype(np.int64)
+        ok = (c >= 0).all(axis=1) & (c[:, 0] < self.shape[1]) & (c[:, 1] < self.shape[0])
+        cells = np.unique(c[ok, 1] * self.shape[1] + c[ok, 0])
+        if cells.size == 0:
+            return np.zeros(0, np.int64)
+        parts = [self.tris[self.starts[k] : self.starts[k + 1]] for k in cells]
+        return np.unique(np.concatenate(parts))
+
+
+def _locate(surface: Surface, points: np.ndarray):
+    """:func:`locate_points` in the finest rest triangles, with a per-surface candidate cache.
+
+    Same answer as ``locate_points(points, surface.rest, surface.triangles)`` (triangle index,
+    barycentric weights, inside mask; lowest-index tie rule, because candidates are sorted).
+    """
+    buckets = _cached(
+        surface, "buckets", lambda: _TriangleBuckets(np.asarray(surface.rest), surface.triangles)
+    )
+    cand = buckets.candidates(points)
+    if cand.size == 0:
+        return locate_points(points, surface.rest, surface.triangles[:0])
+    loc = locate_points(points, surface.rest, surface.triangles[cand])
+    return dataclasses.replace(loc, triangle=np.where(loc.inside, cand[loc.triangle], 0))
+
+
 def _landmark_observations(surface, source_points, target_points, row_weights, name):
     src = _as_xy("source_points", source_points)
     tgt = _as_xy("target_points", target_points, rows=src.shape[0])
     if src.shape[0] == 0:
         raise FitError("no landmarks: `source_points` is empty.")
-    loc = locate_points(src, surface.rest, surface.triangles)
+    loc = _locate(surface, src)
     if not loc.inside.all():
         i = int(np.flatnonzero(~loc.inside)[0])
         raise FitError(
@@ -606,66 +688,94 @@ def _linear_solve(setup: _Setup, obs_list, weights, smoothness):
     """Positions-only fit with quadratic terms: one sparse linear least-squares solve.
 
     Minimises ``sum_t w_t / count_t ||A_t u + b_t||^2`` over the free control displacement
-    ``u``; returns the new control points and the host residual norms.
+    ``u`` (float64, host); returns the new control points, the raw residual norms and the
+    cost. When the ghost map does not mix x and y (no interpolating vertex with a non-zero
+    normal) the two coordinates share one ``(n, n)`` system with two right-hand sides;
+    otherwise the flattened ``(2n, 2n)`` system is solved.
     """
     surface = setup.surface
     n = surface.n_control
-    X0 = setup.points0.ravel()
-    cols = (2 * setup.free[:, None] + np.arange(2)).ravel()
     key = ("ext", setup.tension0.tobytes(), setup.normal0.tobytes())
     E = _cached(surface, key, lambda: extended_point_map(surface, setup.tension0, setup.normal0))
-    blocks, rhs, raw = [], [], {}
-    for obs, w in zip(obs_list, weights):
-        A = observation_matrix(surface, obs.rows, E)  # (2P, 2n)
-        r0 = A @ X0 - obs.target.ravel()
-        s = np.sqrt(w / obs.count) * np.repeat(np.sqrt(obs.row_weights), 2)
-        blocks.append(sp.diags(s) @ A[:, cols])
-        rhs.append(s * r0)
-        raw[obs.name] = (A, 0.0, obs.target.ravel(), np.repeat(np.sqrt(obs.row_weights), 2))
+    E1 = _cached(surface, key + ("scalar",), lambda: _scalar_map(E))
+    S = _cached(surface, "limit_csr", lambda: surface.limit_stencil.to_csr())
+    L = None
     if smoothness > 0:
-        L = _cached(
-            surface, "laplacian", lambda: laplacian_matrix(surface.mesh.triangles, n)
-        )
-        Lk = _cached(surface, "laplacian2", lambda: sp.kron(L, sp.identity(2), format="csr"))
-        ref = surface.mesh.points.ravel()
-        s = np.sqrt(smoothness / n)
-        blocks.append(s * Lk[:, cols])
-        rhs.append(s * (Lk @ (X0 - ref)))
-        raw["smoothness"] = (Lk, ref, 0.0, 1.0)
-    A = sp.vstack(blocks, format="csr")
-    b = np.concatenate(rhs)
-    u = _min_norm_least_squares(A, -b)
+        L = _cached(surface, "laplacian", lambda: laplacian_matrix(surface.mesh.triangles, n, surface.mesh.points))
+    ref = surface.mesh.points
+    if E1 is not None:  # coordinates decouple: X is (n, 2), matrices act on rows
+        X0 = setup.points0.copy()
+        cols = setup.free
+        obs_mats = [sp.csr_matrix(obs.rows @ S @ E1) for obs in obs_list]
+        targets = [obs.target for obs in obs_list]
+        row_w = [np.sqrt(obs.row_weights) for obs in obs_list]
+        Lm = L
+    else:  # flattened (x0, y0, x1, y1, ...), X is (2n, 1)
+        X0 = setup.points0.reshape(-1, 1).copy()
+        cols = (2 * setup.free[:, None] + np.arange(2)).ravel()
+        obs_mats = [observation_matrix(surface, obs.rows, E) for obs in obs_list]
+        targets = [obs.target.reshape(-1, 1) for obs in obs_list]
+        row_w = [np.repeat(np.sqrt(obs.row_weights), 2) for obs in obs_list]
+        Lm = None if L is None else sp.kron(L, sp.identity(2), format="csr")
+        ref = ref.reshape(-1, 1)
+    terms = []  # (name, weight, count, matrix, offset, target, row weights)
+    for obs, w, M, t, rw in zip(obs_list, weights, obs_mats, targets, row_w):
+        terms.append((obs.name, w, obs.count, M, 0.0, t, rw))
+    if Lm is not None:
+        terms.append(("smoothness", smoothness, n, Lm, ref, 0.0, np.ones(Lm.shape[0])))
+    blocks, rhs = [], []
+    for _, w, count, M, offset, t, rw in terms:
+        sc = np.sqrt(w / count) * rw
+        blocks.append(sp.diags(sc) @ M[:, cols])
+        rhs.append(sc[:, None] * (M @ (X0 - offset) - t))
+    u = _min_norm_least_squares(sp.vstack(blocks, format="csr"), -np.concatenate(rhs))
     X = X0.copy()
     X[cols] += u
     norms, cost = {}, 0.0
-    for (name, (M, offset, t, rw)), w in zip(raw.items(), [*weights, smoothness]):
-        r = (M @ (X - offset) - t) * rw
+    for name, w, count, M, offset, t, rw in terms:
+        r = rw[:, None] * (M @ (X - offset) - t)
         norms[name] = float(np.linalg.norm(r))
-        count = n if name == "smoothness" else r.size // 2
-        cost += w / count * float(r @ r)
+        cost += w / count * float(np.sum(r**2))
     return X.reshape(n, 2), norms, cost
 
 
-def _min_norm_least_squares(A: sp.csr_matrix, b: np.ndarray, iterations: int = 8) -> np.ndarray:
-    """``argmin ||A u - b||`` of smallest norm, by iterated Tikhonov on the normal equations.
+def _scalar_map(E: sp.csr_matrix) -> sp.csr_matrix | None:
+    """``E1`` with ``E = kron(E1, I2)`` if the ghost map treats x and y alike, else None."""
+    xx, yy = E[0::2, 0::2], E[1::2, 1::2]
+    if E[0::2, 1::2].count_nonzero() or E[1::2, 0::2].count_nonzero():
+        return None
+    if abs(xx - yy).max() > 0:
+        return None
+    return sp.csr_matrix(xx)
 
-    ``H = A^T A`` is factored once as ``H + eps I`` (sparse LU); each refinement
-    ``u += (H + eps I)^-1 (A^T b - H u)`` shrinks the error along an eigenvector of ``H`` with
-    eigenvalue ``lam`` by ``eps / (lam + eps)``, so it converges to the minimum-norm solution
-    in a few steps; directions with no data stay at zero displacement.
+
+def _min_norm_least_squares(A: sp.csr_matrix, b: np.ndarray, iterations: int = 8) -> np.ndarray:
+    """``argmin ||A u - b||`` of smallest norm (``b`` ``(m, k)``: ``k`` right-hand sides).
+
+    Iterated Tikhonov on the normal equations: ``H = A^T A`` is factored once as
+    ``H + eps I`` (sparse LU); each refinement ``u += (H + eps I)^-1 (A^T b - H u)`` shrinks
+    the error along an eigenvector of ``H`` with eigenvalue ``lam`` by ``eps / (lam + eps)``,
+    so it converges to the minimum-norm solution in a few steps; directions with no data stay
+    at zero displacement.
     """
     H = (A.T @ A).tocsc()
-    g = A.T @ b
+    g = np.asarray(A.T @ b)
     if not (np.all(np.isfinite(H.data)) and np.all(np.isfinite(g))):
-        return np.full(H.shape[0], np.nan)
+        return np.full(g.shape, np.nan)
     diag = H.diagonal()
     eps = 1e-12 * max(float(diag.max(initial=0.0)), 1e-300)
-    lu = spla.splu((H + eps * sp.identity(H.shape[0], format="csc")).tocsc())
-    u = np.zeros(H.shape[0])
+    # H + eps I is symmetric positive definite: symmetric mode, no pivoting.
+    lu = spla.splu(
+        (H + eps * sp.identity(H.shape[0], format="csc")).tocsc(),
+        permc_spec="MMD_AT_PLUS_A",
+        diag_pivot_thresh=0.0,
+        options={"SymmetricMode": True},
+    )
+    u = np.zeros(g.shape)
     for _ in range(iterations):
         du = lu.solve(g - H @ u)
         u += du
-        if np.linalg.norm(du) <= 1e-15 * (np.linalg.norm(u) + 1e-300):
+        if np.linalg.norm(du) <= 1e-13 * (np.linalg.norm(u) + 1e-300):
             break
     return u
 
@@ -709,8 +819,9 @@ def _fit_observations(
     rtol = (1e-10 if dtype == jnp.float64 else 1e-6) if rtol is None else rtol
     atol = (1e-10 if dtype == jnp.float64 else 1e-6) if atol is None else atol
     opt = _make_solver(solver, linear_solver, n_res, n_par, rtol, atol, cg_steps, dtype)
-    y, result, steps = _solve(opt, y0, problem, max_steps)
-    out = _finish(problem, setup, y, result, steps, history)
+    solved = _solve(opt, y0, problem, max_steps)
+    steps = int(solved[2])
+    out = _finish(setup, solved, steps, history)
     history.append({"stage": solver, "steps": int(steps), "cost": out.cost, "message": out.message})
     return dataclasses.replace(out, history=tuple(history))
 
@@ -936,7 +1047,7 @@ def fit_image(
     fit_tension: bool | Sequence[int] = False,
     fit_normal: bool | Sequence[int] = False,
     photometric: float = 1.0,
-    smoothness: float = 1e-5,
+    smoothness: float = 1e-4,
     rigidity: float = 0.0,
     foldover: float = 1e-3,
     foldover_fraction: float = 0.2,
@@ -950,7 +1061,7 @@ def fit_image(
     normal0=None,
     rtol: float | None = None,
     atol: float | None = None,
-    cg_steps: int = 20,
+    cg_steps: int = 10,
     image_gradient: str = "central",
     progress: bool = True,
 ) -> FitResult:
@@ -1048,7 +1159,7 @@ def fit_image(
     ta_pyr = _pyramid(alphas[1], levels) if alphas[1] is not None else None
     dtype = _dtype()
     rtol = 1e-4 if rtol is None else rtol
-    atol = 1e-4 if atol is None else atol
+    atol = 1e-3 if atol is None else atol
 
     y = setup.y0(dtype=dtype)
     history, total = [], 0
@@ -1107,11 +1218,11 @@ def fit_image(
             {k: jnp.asarray(v, dtype) for k, v in scales.items()},
         )
         opt = _make_solver(solver, "cg", 0, 0, rtol, atol, cg_steps, dtype)
-        y, result, steps = _solve(opt, y, problem, max_steps)
-        steps = int(steps)
+        solved = _solve(opt, y, problem, max_steps)
+        y, steps = solved[0], int(solved[2])
         total += steps
         shape = f"{S_l.shape[1]}x{S_l.shape[0]}"
-        out = _finish(problem, lsetup, y, result, total, [], prefix=f"level {shape}: ")
+        out = _finish(lsetup, solved, total, [], prefix=f"level {shape}: ")
         history.append(
             {
                 "stage": f"level {lv}",

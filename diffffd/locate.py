@@ -21,8 +21,8 @@ nearest triangle. Their fill values are ``triangle = 0`` and ``barycentric = (0,
 weights are zero (finite, and visibly not a valid combination, whose weights sum to 1), so
 forgetting the mask gives zeros rather than a plausible wrong point.
 
-**Zero-area triangles** contain no points (their neighbours cover their edges); clockwise
-triangles are an error.
+**Zero-area triangles** contain no points (their neighbours cover their edges); inverted
+triangles (negative signed area) are an error.
 
 Spatial index: a uniform grid of square cells (about one triangle per cell); each cell lists
 the triangles whose bounding box meets it in increasing index order. :func:`locate_pixels`
@@ -144,7 +144,7 @@ def _edges(rest: np.ndarray, tri: np.ndarray) -> _Edges:
     if np.any(area2 < 0):
         bad = int(np.flatnonzero(area2 < 0)[0])
         raise DiffffdError(
-            f"triangle {bad} = {tri[bad].tolist()} is clockwise (signed area {area2[bad] / 2:.3g});"
+            f"triangle {bad} = {tri[bad].tolist()} is inverted (signed area {area2[bad] / 2:.3g});"
             " rest triangles must satisfy cross(b - a, c - a) > 0 in (x, y) pixel coordinates."
         )
     return _Edges(np.concatenate([lo_x, lo_y, sd_x, sd_y], axis=1), area2)
@@ -244,7 +244,8 @@ def locate_points(
     Args:
         points: ``(P, 2)`` query points ``(x, y)`` in pixels. Non-finite points are outside.
         rest: ``(N, 2)`` rest vertex positions (texture coordinates), pixels.
-        triangles: ``(M, 3)`` vertex indices, counter-clockwise (``cross(b - a, c - a) > 0``).
+        triangles: ``(M, 3)`` vertex indices with positive signed area
+            (``cross(b - a, c - a) > 0``).
 
     Returns:
         A :class:`Location`; see the module docstring for the closed inside test, the
@@ -252,7 +253,7 @@ def locate_points(
         differentiable.
 
     Raises:
-        DiffffdError: bad shapes, non-finite rest positions, out-of-range indices, clockwise
+        DiffffdError: bad shapes, non-finite rest positions, out-of-range indices, inverted
             triangles.
     """
     rest, tri = _check_mesh(rest, triangles)

@@ -9,12 +9,18 @@ its centre at ``(x, y) = (j, i)``; deformed positions are in output pixels.
 are positive. The edge function of every edge is evaluated from the edge's canonical endpoint
 order (lower vertex index first) with one expression, so the two triangles of a shared edge see
 bit-identical values of opposite sign. A centre exactly on an edge (value 0) is decided by a
-top-left rule -- it belongs to the side the point moves into when nudged infinitesimally to the
-upper left, ``p + eps (-1, -eta)`` -- except on *boundary* edges of the mesh (one face), which
-are closed, so the silhouette keeps pixels that lie exactly on it. Hence a centre on a shared
-edge or at an interior vertex is covered exactly once: no cracks and no double coverage.
-Folded (clockwise) deformed triangles are drawn too (their edge functions are negated);
-degenerate or non-finite ones are not.
+top-left rule: it belongs to the triangle that holds the point nudged infinitesimally right
+and, by far less, down, ``p + eps (1, eta)``, so a triangle owns its left edges and its
+horizontal top edges. *Boundary* edges of the mesh (one face) are closed instead, so the
+silhouette keeps the pixels that lie exactly on it. Hence a centre on a shared edge or at an
+interior vertex is covered exactly once: no cracks, no double coverage. (Only a centre exactly
+at a boundary vertex may be claimed twice; the overlap order below picks one.) The values are
+bit-identical within one compiled pass; the passes for small and large triangles are separate
+XLA fusions, which could round a product differently only for a centre within float rounding
+of an edge through non-representable coordinates.
+
+Folded (inverted, negative signed area) deformed triangles are drawn too, with their edge
+functions negated; degenerate and non-finite triangles are not drawn.
 
 **Overlap order.** Where triangles overlap (parts drawn over each other, fold-overs) the pixel
 takes the triangle with the higher ``layer``; among equal layers, the **higher triangle index**
@@ -36,14 +42,18 @@ rendered as above and averaged with a box filter in premultiplied space. It smoo
 silhouette (coverage is the fraction of covered samples) and the boundaries between
 overlapping parts alike. It costs about ``k^2`` times a plain render.
 
-**Implementation.** Everything per frame is one jitted JAX function (``jax.vmap`` over poses
-works). Each triangle's pixel bounding box is cut into ``tile x tile`` blocks; the first block
-of every triangle is tested in one dense ``(M, tile, tile)`` pass, the remaining blocks of the
-larger triangles in fixed-size chunks of a ``lax.while_loop``, so any triangle size is drawn.
+**Implementation.** Everything per frame is one jitted JAX function. Each triangle's pixel
+bounding box is cut into ``tile x tile`` blocks; the first block of every triangle is tested in
+dense ``(m, tile, tile)`` pieces, the remaining blocks of the larger triangles in fixed-size
+chunks of a ``lax.while_loop``, so a triangle of any size is drawn; the keys are scatter-maxed
+into an int32 z-buffer. Shading (texture coordinates, bilinear sampling, compositing) runs on
+bands of rows for large outputs. Under ``jax.vmap`` (a batch of poses) the z-buffer is built
+pose by pose (a ``lax.map``: batched scatters are slower on CPU) and the shading is batched.
 """
 
 from __future__ import annotations
 
+import functools
 from typing import Any
 
 import equinox as eqx
@@ -57,8 +67,12 @@ from diffffd.warp import _check_image, sample_bilinear
 
 __all__ = ["Renderer", "render", "render_mesh"]
 
-# Candidate pixels per while-loop step of the large-triangle pass.
+# Candidate pixels per while-loop step of the large-triangle pass, and at most per piece of the
+# first pass.
 _CHUNK_PIXELS = 1 << 16
+_FIRST_PASS_PIXELS = 1 << 22
+# Samples shaded at once; larger outputs are shaded in bands of rows.
+_SHADE_SAMPLES = 1 << 20
 
 
 def _edge_topology(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -131,17 +145,20 @@ class Renderer(eqx.Module):
 
         Args:
             rest: ``(N, 2)`` rest finest positions = texture coordinates in source pixels.
-            triangles: ``(M, 3)`` finest triangles, counter-clockwise at rest.
+            triangles: ``(M, 3)`` finest triangles, positive signed area at rest.
             layers: ``(M,)`` integer layer per triangle (higher on top); default all 0.
             shape: output ``(H, W)`` (or ``(H, W, C)``; C is ignored).
             tile: rasterizer block size (in samples) for every sample count; default chosen
-                per sample count (1 to 8 per axis) from the rest triangle sizes by a cost
-                model.
+                per sample count (1 to 4 per axis; more samples use the choice for 4) from the
+                rest triangle sizes by a cost model.
         """
         rest = np.asarray(rest, dtype=np.float64)
         tri = np.asarray(triangles)
         if rest.ndim != 2 or rest.shape[1] != 2:
             raise DiffffdError(f"`rest` must have shape (N, 2); got {rest.shape}.")
+        if not np.all(np.isfinite(rest)):
+            bad = int(np.flatnonzero(~np.all(np.isfinite(rest), axis=1))[0])
+            raise DiffffdError(f"`rest` vertex {bad} is not finite ({rest[bad].tolist()}).")
         if tri.ndim != 2 or tri.shape[1] != 3 or (tri.size and tri.dtype.kind not in "iu"):
             raise DiffffdError(f"`triangles` must be integers of shape (M, 3); got {tri.shape}.")
         tri = tri.astype(np.int64)
@@ -169,9 +186,9 @@ class Renderer(eqx.Module):
         if h <= 0 or w <= 0:
             raise ImageError(f"`shape` must have positive height and width; got {shape!r}.")
         if tile is None:
-            tiles = tuple(_default_tile(rest, tri, k) for k in range(1, 9))
+            tiles = tuple(_default_tile(rest, tri, k) for k in range(1, 5))
         elif isinstance(tile, int | np.integer) and 1 <= tile <= 256:
-            tiles = (int(tile),) * 8
+            tiles = (int(tile),)
         else:
             raise DiffffdError(f"`tile` must be an integer in [1, 256]; got {tile!r}.")
         order = np.lexsort((np.arange(m), layers))  # by layer, then triangle index
@@ -218,9 +235,11 @@ class Renderer(eqx.Module):
             positions: ``(N, 2)`` deformed finest positions in output pixel coordinates.
             image: source ``(Hs, Ws)`` or ``(Hs, Ws, C)``, ``C`` in {1, 2, 3, 4} (2 and 4 carry
                 straight alpha in the last channel), values in [0, 1].
-            background: colour outside the object: a scalar (all channels) or ``(C,)`` in the
-                image's channel layout (straight alpha). Default 0: black, or transparent when
-                the image has alpha.
+            background: what shows outside the object: a scalar (all channels), a ``(C,)``
+                colour in the image's channel layout (straight alpha), or a backdrop image
+                ``(H, W)`` / ``(H, W, C)`` of the output's shape (e.g. the source itself, so a
+                deformed part is composited back into its picture). Default 0: black, or
+                transparent when the image has alpha.
             antialias: ``False`` (1 sample per pixel), ``True`` (3 x 3 samples) or an integer
                 ``k`` (``k x k`` samples).
 
@@ -232,7 +251,8 @@ class Renderer(eqx.Module):
         image = jnp.asarray(image)
         _check_image(image)
         c = 1 if image.ndim == 2 else image.shape[2]
-        return _render_jit(self, jnp.asarray(positions), image, _background(background, c), k)
+        bg = _background(background, c, image.dtype, self.shape)
+        return _render_jit(self, jnp.asarray(positions), image, bg, k)
 
     def coverage_count(self, positions: Float[Array, "N 2"]) -> Int[Array, "H W"]:
         """How many deformed triangles cover each pixel centre ``(H, W)`` (int32), by the fill
@@ -243,12 +263,23 @@ class Renderer(eqx.Module):
         return _count_jit(self, positions).reshape(h, w)
 
 
-def _background(background, c: int) -> Array:
-    bg = jnp.zeros((c,)) if background is None else jnp.asarray(background)
-    if bg.ndim > 1 or (bg.ndim == 1 and bg.shape[0] != c):
+def _background(background, c: int, like, shape: tuple[int, int]) -> Array:
+    """``(C,)`` colour, or ``(H, W, C)`` image for a backdrop picture of the output's shape."""
+    # A concrete (not weakly typed) dtype, so 0.3 and None share one compiled render.
+    dtype = like if jnp.issubdtype(like, jnp.floating) else jnp.result_type(float)
+    bg = jnp.zeros((c,), dtype) if background is None else jnp.asarray(background, dtype)
+    if bg.ndim >= 2:
+        img = bg[..., None] if bg.ndim == 2 else bg
+        if img.ndim != 3 or tuple(img.shape[:2]) != tuple(shape) or img.shape[2] != c:
+            raise DiffffdError(
+                f"a background image must have the output's shape {tuple(shape)} and the "
+                f"source's {c} channel(s); got shape {tuple(bg.shape)}."
+            )
+        return img
+    if bg.ndim == 1 and bg.shape[0] != c:
         raise DiffffdError(
-            f"`background` must be a scalar or have {c} values (the image's channels); "
-            f"got shape {tuple(bg.shape)}."
+            f"`background` must be a scalar, {c} values (the image's channels) or an image of "
+            f"the output's shape; got shape {tuple(bg.shape)}."
         )
     return jnp.broadcast_to(bg, (c,))
 
@@ -304,8 +335,10 @@ def _rasterize(
     s = r.sign.astype(dtype) * orient[:, None]
     sx = s * (x[r.hi] - lx)
     sy = s * (y[r.hi] - ly)
-    # Top-left rule on the effective directed edge (sx, sy); boundary edges closed.
-    own = r.closed | (sy > 0) | ((sy == 0) & (sx < 0))
+    # Top-left rule on the effective directed edge (sx, sy): a centre on the edge belongs to
+    # the side of p + eps (1, eta), i.e. g(p + eps d) = eps (eta sx - sy) > 0. Boundary edges
+    # are closed.
+    own = r.closed | (sy < 0) | ((sy == 0) & (sx > 0))
 
     big = float(max(h, w) + 1)
     xmin = jnp.where(finite, jnp.min(cx, axis=1), big)
@@ -347,8 +380,25 @@ def _rasterize(
 
     edges = (sx, sy, lx, ly, own)
     zbuf = jnp.zeros(h * w, jnp.int32)
-    idx, keys = block_keys(r.key, x0, y0, jnp.minimum(bw, tile), jnp.minimum(bh, tile), edges)
-    zbuf = combine(zbuf, idx, keys)
+
+    # First block of every triangle, in pieces of at most _FIRST_PASS_PIXELS candidates (one
+    # piece is faster than a loop; the bound keeps the temporaries of huge renders small).
+    first = (r.key, x0, y0, jnp.minimum(bw, tile), jnp.minimum(bh, tile), *edges)
+    per = max(1, _FIRST_PASS_PIXELS // (tile * tile))
+    if per >= m:
+        idx, keys = block_keys(*first[:5], first[5:])
+        zbuf = combine(zbuf, idx, keys)
+    else:
+        pieces = -(-m // per)
+        pad = pieces * per - m
+        first = tuple(jnp.pad(v, [(0, pad)] + [(0, 0)] * (v.ndim - 1)) for v in first)
+
+        def first_blocks(i, zb):
+            part = tuple(jax.lax.dynamic_slice_in_dim(v, i * per, per) for v in first)
+            idx, keys = block_keys(*part[:5], part[5:])
+            return combine(zb, idx, keys)
+
+        zbuf = jax.lax.fori_loop(0, pieces, first_blocks, zbuf)
 
     # Remaining blocks of the triangles larger than one block.
     extra = jnp.where(bw > 0, ntx * nty - 1, 0)
@@ -409,12 +459,9 @@ def _texture_maps(r: Renderer, positions: Array, dtype) -> tuple[Array, ...]:
 
 
 def _premultiplied(image: Array) -> Array:
-    """``(Hs, Ws, C + 1)`` or ``(Hs, Ws, C)`` premultiplied image with alpha last."""
-    c = image.shape[2]
-    if c in (2, 4):
-        alpha = image[..., -1:]
-        return jnp.concatenate([image[..., :-1] * alpha, alpha], axis=-1)
-    return jnp.concatenate([image, jnp.ones_like(image[..., :1])], axis=-1)
+    """``(..., C)`` image with straight alpha last -> premultiplied."""
+    alpha = image[..., -1:]
+    return jnp.concatenate([image[..., :-1] * alpha, alpha], axis=-1)
 
 
 def _render(r: Renderer, positions: Array, image: Array, background: Array, k: int) -> Array:
@@ -426,37 +473,65 @@ def _render(r: Renderer, positions: Array, image: Array, background: Array, k: i
     c = src.shape[2]
     has_alpha = c in (2, 4)
     bg = background.astype(dtype)
+    bg_image = bg.ndim == 3
 
     h, w = r.shape
     hs, ws = h * k, w * k
     pos_k = positions * k + (k - 1) / 2.0 if k > 1 else positions
     tile = r.tiles[min(k, len(r.tiles)) - 1]
-    zbuf = _rasterize(r, pos_k, hs, ws, tile)
+    zbuf = _zbuffer(hs, ws, tile, False)(r, jax.lax.stop_gradient(pos_k))
+    maps = _texture_maps(r, pos_k, dtype)
+    pre_src = _premultiplied(src) if has_alpha else src
+    bg_pre = _premultiplied(bg) if has_alpha else bg
 
-    covered = zbuf > 0
-    t = r.by_key[jnp.maximum(zbuf - 1, 0)]
-    ax_, ay_, u0, v0, j00, j01, j10, j11 = (m[t] for m in _texture_maps(r, pos_k, dtype))
-    pix = jnp.arange(hs * ws, dtype=jnp.int32)
-    dx = (pix % ws).astype(dtype) - ax_
-    dy = (pix // ws).astype(dtype) - ay_
-    uv = jnp.stack([u0 + j00 * dx + j01 * dy, v0 + j10 * dx + j11 * dy], axis=-1)
-    pre_src = _premultiplied(src)
-    value, valid = sample_bilinear(pre_src, uv, fill=0.0)
-    pre = jnp.where((covered & valid)[:, None], value, 0.0)  # (hs*ws, c') premultiplied
-    pre = pre.reshape(hs, ws, -1)
-    if k > 1:
-        pre = pre.reshape(h, k, w, k, -1).mean(axis=(1, 3))
+    band = max(1, _SHADE_SAMPLES // (k * k * w))
+    bands = 1 if band >= h else -(-h // band)
+    if bg_image:
+        bg_rows = jnp.pad(bg, ((0, bands * min(band, h) - h), (0, 0), (0, 0)))
+        bg_pre_rows = _premultiplied(bg_rows) if has_alpha else bg_rows
 
-    bg_pre = _premultiplied(bg[None, None, :])[0, 0]
-    alpha = pre[..., -1:]
-    out = pre + (1.0 - alpha) * bg_pre
-    if has_alpha:
-        a = out[..., -1:]
-        ok = a > 0
-        colour = jnp.where(ok, out[..., :-1] / jnp.where(ok, a, 1.0), 0.0)
-        out = jnp.concatenate([colour, a], axis=-1)
+    def shade(z: Array, row0) -> Array:
+        """Output rows ``(R, w, c)`` from the z-buffer ``z`` of supersampled rows from row0."""
+        rows = z.shape[0] // ws
+        if bg_image:
+            zero = jnp.zeros((), jnp.int32)
+            start = (jnp.asarray(row0 // k, jnp.int32), zero, zero)
+            bg_, bg_pre_ = (
+                jax.lax.dynamic_slice(b, start, (rows // k, w, c)) for b in (bg_rows, bg_pre_rows)
+            )
+        else:
+            bg_, bg_pre_ = bg, bg_pre
+        t = r.by_key[jnp.maximum(z - 1, 0)]
+        ax_, ay_, u0, v0, j00, j01, j10, j11 = (m[t] for m in maps)
+        pix = jnp.arange(z.shape[0], dtype=jnp.int32)
+        dx = (pix % ws).astype(dtype) - ax_
+        dy = (row0 + pix // ws).astype(dtype) - ay_
+        uv = jnp.stack([u0 + j00 * dx + j01 * dy, v0 + j10 * dx + j11 * dy], axis=-1)
+        value, valid = sample_bilinear(pre_src, uv)
+        mask = (z > 0) & valid
+        if not has_alpha and k == 1:  # opaque texture, one sample: alpha is the coverage
+            flat_bg = bg_.reshape(-1, c) if bg_image else bg_
+            return jnp.where(mask[:, None], value, flat_bg).reshape(rows, w, c)
+        cover = mask.astype(dtype)[:, None]
+        pre = (value * cover).reshape(rows // k, k, w, k, c).mean(axis=(1, 3))
+        if has_alpha:
+            out = pre + (1.0 - pre[..., -1:]) * bg_pre_
+            a = out[..., -1:]
+            ok = a > 0
+            colour = jnp.where(ok, out[..., :-1] / jnp.where(ok, a, 1.0), 0.0)
+            return jnp.concatenate([colour, a], axis=-1)
+        alpha = cover.reshape(rows // k, k, w, k, 1).mean(axis=(1, 3))
+        return pre + (1.0 - alpha) * bg_
+
+    # Shade in bands of output rows so that large outputs keep small temporaries.
+    if bands == 1:
+        out = shade(zbuf, 0)
     else:
-        out = out[..., :-1]
+        z = jnp.pad(zbuf, (0, bands * band * k * ws - zbuf.shape[0]))
+        z = z.reshape(bands, band * k * ws)
+        starts = jnp.arange(bands, dtype=jnp.int32) * (band * k)
+        out = jax.lax.map(lambda a: shade(*a), (z, starts))
+        out = out.reshape(bands * band, w, c)[:h]
     return out[..., 0] if gray else out
 
 
@@ -466,7 +541,32 @@ _render_jit = jax.jit(_render, static_argnames=("k",))
 @jax.jit
 def _count_jit(r: Renderer, positions: Array) -> Array:
     h, w = r.shape
-    return _rasterize(r, positions, h, w, r.tiles[0], count=True)
+    return _zbuffer(h, w, r.tiles[0], True)(r, jax.lax.stop_gradient(positions))
+
+
+@functools.cache
+def _zbuffer(h: int, w: int, tile: int, count: bool):
+    """:func:`_rasterize` for one static configuration, vmapped as a sequential ``lax.map``.
+
+    Batched scatters and gathers are about three times slower on CPU than a loop over the
+    batch, so ``jax.vmap`` of a render (an animation) rasterizes frame by frame. The z-buffer
+    is integer and carries no gradient.
+    """
+
+    @jax.custom_batching.custom_vmap
+    def zbuffer(r, positions):
+        return _rasterize(r, positions, h, w, tile, count)
+
+    @zbuffer.def_vmap
+    def zbuffer_vmap(axis_size, in_batched, r, positions):
+        def batched(x, b):
+            return x if b else jnp.broadcast_to(x, (axis_size, *x.shape))
+
+        r_b, p_b = in_batched
+        args = (jax.tree.map(batched, r, r_b), batched(positions, p_b))
+        return jax.lax.map(lambda a: zbuffer(*a), args), True
+
+    return zbuffer
 
 
 # --- convenience -------------------------------------------------------------------------------

@@ -15,8 +15,9 @@ Terms (shapes for ``P`` landmarks / pixels, ``n`` control points, ``m`` control 
   finest vertices) minus targets. PoseState residuals are the same term with one vertex per row.
 - :class:`Photometric` ``(P, C)`` intensity: the target image sampled bilinearly at the deformed
   positions of the source object's pixels minus the source values (the pull warp, SPEC §6).
-- :class:`Smoothness` ``(n, 2)`` px: umbrella graph Laplacian of the control displacement
-  ``u = points - reference`` over control edges, ``u_i - mean_{j ~ i} u_j``.
+- :class:`Smoothness` ``(n, 2)`` px: graph Laplacian of the control displacement
+  ``u = points - reference`` over control edges, ``u_i - sum_{j ~ i} w_ij u_j`` with
+  affine-precise weights (:func:`laplacian_matrix`): zero for any affine displacement.
 - :class:`Rigidity` ``(m, 4)`` px: as-rigid-as-possible, ``sqrt(area_f) (J_f - R(J_f))`` with
   ``J_f`` the deformation gradient of control triangle ``f`` from its reference shape and
   ``R(J)`` the closest rotation (polar factor).
@@ -232,10 +233,11 @@ def _sample_with_gradient_image_jvp(primals, tangents):
 
 
 class Smoothness(eqx.Module):
-    """Umbrella Laplacian of the displacement ``u = points - reference``: ``(n, 2)`` px.
+    """Graph Laplacian of the displacement ``u = points - reference``: ``(n, 2)`` px.
 
-    ``(L u)_i = u_i - mean_{j in N(i)} u_j`` over the control edges; zero for a translation.
-    The COO triple ``(rows, cols, values)`` is :func:`laplacian_matrix`.
+    ``(L u)_i = u_i - sum_{j in N(i)} w_ij u_j`` over the control edges; the COO triple
+    ``(rows, cols, values)`` is :func:`laplacian_matrix` (affine-precise weights in the
+    fits: zero for any affine displacement).
     """
 
     rows: Int[Array, " nnz"]
@@ -307,16 +309,41 @@ class Foldover(eqx.Module):
 # --- host builders -----------------------------------------------------------------------------
 
 
-def laplacian_matrix(triangles: np.ndarray, n: int) -> sp.csr_matrix:
-    """Umbrella Laplacian ``(n, n)`` over the edges of ``triangles``: ``I - D^-1 A``."""
+def laplacian_matrix(triangles: np.ndarray, n: int, points: np.ndarray | None = None):
+    """Graph Laplacian ``(n, n)`` over the control edges of ``triangles`` (CSR, float64).
+
+    Row ``i`` is ``u_i - sum_j w_ij u_j`` over the neighbours ``j`` of ``i``. Without
+    ``points`` the weights are uniform (``1 / valence``, the umbrella operator). With the rest
+    ``points (n, 2)`` they are *affine-precise*: the weights closest to uniform (least squares)
+    with ``sum_j w_ij = 1`` and ``sum_j w_ij x_j = x_i``, so that ``L u = 0`` for every affine
+    displacement ``u`` and the smoothness term never fights a rotation, scaling or shear (like
+    a thin-plate spline's bending energy). Where a vertex's neighbours are collinear with it the
+    constraints are met in the least-squares sense.
+    """
     t = np.asarray(triangles, dtype=np.int64)
     i = np.concatenate([t[:, 0], t[:, 1], t[:, 2], t[:, 1], t[:, 2], t[:, 0]])
     j = np.concatenate([t[:, 1], t[:, 2], t[:, 0], t[:, 0], t[:, 1], t[:, 2]])
     A = sp.csr_matrix((np.ones(i.size), (i, j)), shape=(n, n))
     A.data[:] = 1.0  # each undirected edge once per direction
-    deg = np.asarray(A.sum(axis=1)).ravel()
-    inv = np.divide(1.0, deg, out=np.zeros_like(deg), where=deg > 0)
-    return (sp.identity(n, format="csr") - sp.diags(inv) @ A).tocsr()
+    A.sort_indices()
+    if points is None:
+        deg = np.asarray(A.sum(axis=1)).ravel()
+        inv = np.divide(1.0, deg, out=np.zeros_like(deg), where=deg > 0)
+        return (sp.identity(n, format="csr") - sp.diags(inv) @ A).tocsr()
+    x = np.asarray(points, dtype=np.float64)
+    data = np.empty(A.nnz)
+    for v in range(n):
+        lo, hi = A.indptr[v], A.indptr[v + 1]
+        nb = A.indices[lo:hi]
+        k = nb.size
+        w0 = np.full(k, 1.0 / k)
+        C = np.vstack([np.ones(k), (x[nb] - x[v]).T])  # (3, k): sum w = 1, sum w e = 0
+        rhs = np.array([1.0, 0.0, 0.0])
+        # w = w0 + C^T z with C C^T z = rhs - C w0 (minimum-norm correction; lstsq if singular)
+        z = np.linalg.lstsq(C @ C.T, rhs - C @ w0, rcond=None)[0]
+        data[lo:hi] = w0 + C.T @ z
+    W = sp.csr_matrix((data, A.indices.copy(), A.indptr.copy()), shape=(n, n))
+    return (sp.identity(n, format="csr") - W).tocsr()
 
 
 def rigidity_arrays(points: np.ndarray, triangles: np.ndarray):

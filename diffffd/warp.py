@@ -35,6 +35,11 @@ def _check_image(image: Array) -> None:
         )
     if image.shape[0] == 0 or image.shape[1] == 0:
         raise ImageError(f"`image` must not be empty; got shape {tuple(image.shape)}.")
+    if not jnp.issubdtype(image.dtype, jnp.floating):
+        raise ImageError(
+            f"`image` must be a float array with values in [0, 1]; got dtype {image.dtype} "
+            "(divide 8-bit data by 255, or use diffffd.read_image)."
+        )
 
 
 def sample_bilinear(
@@ -42,7 +47,7 @@ def sample_bilinear(
     xy: Float[ArrayLike, "*P 2"],
     *,
     fill: float | Float[ArrayLike, " C"] = 0.0,
-) -> tuple[Float[Array, "..."], Bool[Array, " *P"]]:
+) -> tuple[Float[Array, "*P C"] | Float[Array, " *P"], Bool[Array, " *P"]]:
     """Sample ``image`` bilinearly at points ``xy``.
 
     A sample is *valid* where it lies on the image, i.e. in the union of the pixel squares:
@@ -130,7 +135,7 @@ class PullWarp(eqx.Module):
 
         Args:
             rest: ``(N, 2)`` rest finest positions = texture coordinates, pixels.
-            triangles: ``(M, 3)`` counter-clockwise finest triangles.
+            triangles: ``(M, 3)`` finest triangles (positive signed area).
             shape: ``(H, W)`` or ``(H, W, C)`` of the source image.
         """
         loc = locate_pixels(shape, np.asarray(rest), np.asarray(triangles))

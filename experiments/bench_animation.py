@@ -8,8 +8,10 @@ points (a jittered grid, Delaunay-triangulated) at subdivision level 3, through 
 poses of a travelling wave. Measured in one process, on the same poses:
 
 - **render**: :func:`diffffd.render_frames` (surface evaluation + push render, jitted once,
-  vmapped batches), frames delivered as NumPy arrays; per batch size, median of ``--repeat``
-  runs after a warm-up run (compilation reported separately);
+  one call per batch), frames delivered as NumPy arrays; per batch size and per batching mode
+  (``vmap=True``: frames of a batch vectorized with ``jax.vmap``; ``vmap=False``: one after
+  another in the same call, ``lax.map``, the CPU default), median of ``--repeat`` runs after a
+  warm-up run (compilation reported separately);
 - **render + GIF** / **render + MP4**: :func:`diffffd.write_animation` end to end (render,
   PNG frames with manifest, GIF with a global palette / H.264 MP4), median of ``--repeat``;
 - **peer**: per frame, ``skimage.transform.PiecewiseAffineTransform.estimate`` on the same
@@ -36,7 +38,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import jittered_grid_mesh, machine, results_dir, write_json  # noqa: E402
 
 from diffffd import ControlMesh, PoseBatch, Surface  # noqa: E402
-from diffffd.animate import render_frames  # noqa: E402
+from diffffd.animate import render_frames, use_vmap  # noqa: E402
 from diffffd.io.animation import write_animation  # noqa: E402
 
 
@@ -86,23 +88,27 @@ def main(argv=None) -> dict:
     poses = wave_poses(pts, args.frames, size=float(size), amplitude=12.0)
     load_before = os.getloadavg()
 
-    def run_render(batch: int):
-        for _ in render_frames(surface, image, poses, batch_size=batch, progress=False):
+    def run_render(batch: int, vmap: bool):
+        frames = render_frames(surface, image, poses, batch_size=batch, vmap=vmap, progress=False)
+        for _ in frames:
             pass
 
     render = {}
-    for b in args.batch_sizes:
-        t0 = time.perf_counter()
-        run_render(b)
-        first = time.perf_counter() - t0
-        steady = _median_time(lambda b=b: run_render(b), args.repeat)
-        render[b] = {
-            "seconds": steady,
-            "fps": args.frames / steady,
-            "first_run_s": first,
-            "compile_s_estimate": max(0.0, first - steady),
-        }
-    best_b = max(render, key=lambda b: render[b]["fps"])
+    for vmap in (False, True):
+        for b in args.batch_sizes:
+            t0 = time.perf_counter()
+            run_render(b, vmap)
+            first = time.perf_counter() - t0
+            steady = _median_time(lambda b=b, v=vmap: run_render(b, v), args.repeat)
+            render[(b, vmap)] = {
+                "seconds": steady,
+                "fps": args.frames / steady,
+                "first_run_s": first,
+                "compile_s_estimate": max(0.0, first - steady),
+            }
+    default = use_vmap()
+    best_b = max(args.batch_sizes, key=lambda b: render[(b, default)]["fps"])
+    best = render[(best_b, default)]
 
     with tempfile.TemporaryDirectory() as tmp:
         outputs = {"gif": Path(tmp) / "out.gif"}
@@ -127,8 +133,12 @@ def main(argv=None) -> dict:
     n_peer = args.frames if args.peer_frames is None else min(args.peer_frames, args.frames)
     t0 = time.perf_counter()
     for i in range(n_peer):
-        tform = PiecewiseAffineTransform()
-        tform.estimate(poses.points[i], pts)  # output (deformed) coords -> input (rest) coords
+        # warp's inverse map: output (deformed) coordinates -> input (rest) coordinates
+        if hasattr(PiecewiseAffineTransform, "from_estimate"):
+            tform = PiecewiseAffineTransform.from_estimate(poses.points[i], pts)
+        else:  # scikit-image < 0.26
+            tform = PiecewiseAffineTransform()
+            tform.estimate(poses.points[i], pts)
         warp(image, tform, order=1, output_shape=image.shape[:2])
     peer_s = (time.perf_counter() - t0) * args.frames / n_peer
     load_after = os.getloadavg()
@@ -137,18 +147,19 @@ def main(argv=None) -> dict:
     metrics = {
         "surface": repr(surface),
         "build_s": build_s,
-        "render": {str(b): v for b, v in render.items()},
+        "render": {f"batch={b},vmap={v}": r for (b, v), r in render.items()},
+        "default_vmap": default,
         "best_batch_size": best_b,
-        "render_fps": render[best_b]["fps"],
+        "render_fps": best["fps"],
         "encoded": encoded,
         "peer_fps": peer_fps,
         "peer_frames_timed": n_peer,
-        "render_speedup_over_peer": render[best_b]["fps"] / peer_fps,
+        "render_speedup_over_peer": best["fps"] / peer_fps,
         "gif_speedup_over_peer": encoded["gif"]["fps"] / peer_fps,
         "load_average_before": load_before,
         "load_average_after": load_after,
-        "targets": {"render_fps>=20": render[best_b]["fps"] >= 20,
-                    "speedup>=10": render[best_b]["fps"] / peer_fps >= 10},
+        "targets": {"render_fps>=20": best["fps"] >= 20,
+                    "speedup>=10": best["fps"] / peer_fps >= 10},
     }  # fmt: skip
     config = {
         "frames": args.frames,
@@ -167,15 +178,15 @@ def main(argv=None) -> dict:
 
     print(f"{surface}; {args.frames} frames of {size}x{size} RGB; load {load_before[0]:.2f}")
     print(f"{'what':<28}{'s':>9}{'frames/s':>10}{'x peer':>9}")
-    for b, v in render.items():
-        name = f"render, batch {b}"
+    for (b, vmap), v in render.items():
+        name = f"render, batch {b}, {'vmap' if vmap else 'map'}"
         print(f"{name:<28}{v['seconds']:>9.3f}{v['fps']:>10.1f}{v['fps'] / peer_fps:>9.1f}")
     for kind, v in encoded.items():
         name = f"render + {kind.upper()} (batch {best_b})"
         print(f"{name:<28}{v['seconds']:>9.3f}{v['fps']:>10.1f}{v['fps'] / peer_fps:>9.1f}")
     name = "skimage piecewise affine"
     print(f"{name:<28}{peer_s:>9.3f}{peer_fps:>10.2f}{1.0:>9.1f}")
-    print(f"compile (estimate, batch {best_b}): {render[best_b]['compile_s_estimate']:.2f} s; "
+    print(f"compile (estimate, batch {best_b}): {best['compile_s_estimate']:.2f} s; "
           f"load average {load_before[0]:.2f} -> {load_after[0]:.2f}")  # fmt: skip
     return metrics
 

@@ -118,6 +118,9 @@ def run_diffffd(args, src, tgt, grid, phi, mask):
     pts, tri = control_grid(args.size, args.spacing)
     surface = Surface(ControlMesh(pts, tri), levels=args.subdiv)
     kw = dict(levels=args.levels, solver=args.solver, max_steps=args.max_steps, progress=False)
+    for name in ("atol", "rtol", "cg_steps", "smoothness", "rigidity", "foldover"):
+        if getattr(args, name) is not None:
+            kw[name] = getattr(args, name)
     t0 = time.perf_counter()
     r = fit_image(surface, src, tgt, **kw)
     cold = time.perf_counter() - t0
@@ -205,6 +208,12 @@ def main(argv=None) -> dict:
     p.add_argument("--levels", type=int, default=3, help="pyramid levels")
     p.add_argument("--solver", default="lm", choices=["lm", "gn", "bfgs"])
     p.add_argument("--max-steps", type=int, default=100)
+    p.add_argument("--atol", type=float, default=None, help="fit_image atol (default: its own)")
+    p.add_argument("--rtol", type=float, default=None)
+    p.add_argument("--cg-steps", dest="cg_steps", type=int, default=None)
+    p.add_argument("--smoothness", type=float, default=None)
+    p.add_argument("--rigidity", type=float, default=None)
+    p.add_argument("--foldover", type=float, default=None)
     p.add_argument("--repeats", type=int, default=3, help="warm diffffd repeats")
     p.add_argument("--margin", type=int, default=8)
     p.add_argument("--no-itk", action="store_true")

@@ -25,6 +25,7 @@ import argparse
 import os
 import sys
 import time
+import warnings
 
 import jax
 import jax.numpy as jnp
@@ -41,10 +42,14 @@ NAME = "bench_render"
 
 
 def astronaut(size: int) -> np.ndarray:
-    from skimage import data, transform
+    """``skimage.data.astronaut()`` (512 x 512 RGB) resized (bicubic) to size^2, float32."""
+    from PIL import Image
+    from skimage import data
 
-    img = transform.resize(data.astronaut(), (size, size), anti_aliasing=True)
-    return img.astype(np.float32)
+    img = Image.fromarray(data.astronaut())
+    if size != img.width:
+        img = img.resize((size, size), Image.Resampling.BICUBIC)
+    return np.asarray(img, np.float32) / np.float32(255)
 
 
 def swirl(points: np.ndarray, size: int, amount: float = 0.35) -> np.ndarray:
@@ -109,10 +114,17 @@ def bench_size(size: int, args) -> dict:
     out["render_batch"] = batch
     out["render_batch_s"] = timeit(lambda: batched(poses, img_j).block_until_ready(), repeat=5)
 
-    # scikit-image: inverse map output (deformed) -> input (rest) from the same vertex pairs.
+    if args.no_skimage:
+        return _pull_and_rates(out, surface, positions, img, img_j, size, batch)
+    # scikit-image: the inverse map output (deformed) -> input (rest) estimated from the same
+    # vertex pairs (it triangulates the deformed vertices itself, by Delaunay).
     t0 = time.perf_counter()
+    # The deprecated ``estimate`` tolerates the sliver triangles Delaunay adds along the
+    # (straight) border; ``from_estimate`` fails as a whole on them.
     tform = PiecewiseAffineTransform()
-    tform.estimate(pos_np, rest)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        tform.estimate(pos_np, rest)
     out["skimage_estimate_s"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     ref = warp(img, tform, order=1, output_shape=(size, size))
@@ -125,7 +137,10 @@ def bench_size(size: int, args) -> dict:
     diff = np.abs(frame - ref)[both]
     out["max_abs_diff_vs_skimage"] = float(np.percentile(diff, 99.9)) if diff.size else None
     out["median_abs_diff_vs_skimage"] = float(np.median(diff)) if diff.size else None
+    return _pull_and_rates(out, surface, positions, img, img_j, size, batch)
 
+
+def _pull_and_rates(out, surface, positions, img, img_j, size, batch) -> dict:
     # Pull warp versus map_coordinates on the same coordinates.
     t0 = time.perf_counter()
     pull = PullWarp.from_surface(surface, (size, size))
@@ -203,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--levels", type=int, default=3)
     parser.add_argument("--batch", type=int, default=4)
     parser.add_argument("--locate-size", type=int, default=1024)
+    parser.add_argument("--no-skimage", action="store_true", help="skip the slow peer")
     parser.add_argument("--peak-memory", action="store_true")
     parser.add_argument("--peak-size", type=int, default=4096)
     args = parser.parse_args(argv)
@@ -233,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"{r['size']:>6} {r['triangles']:>7} {1e3 * r['render_s']:>10.1f} {r['fps']:>6.1f} "
             f"{1e3 * r['render_with_surface_s']:>12.1f} {r['fps_batched']:>10.1f} "
-            f"{r['skimage_total_s']:>10.2f} {r['speedup_vs_skimage_total']:>7.0f} "
+            f"{r.get('skimage_total_s', float('nan')):>10.2f} "
+            f"{r.get('speedup_vs_skimage_total', float('nan')):>7.0f} "
             f"{1e3 * r['pull_warp_s']:>8.1f} {1e3 * r['map_coordinates_s']:>13.1f} "
             f"{r['pull_speedup_vs_map_coordinates']:>6.1f}"
         )

@@ -8,6 +8,7 @@ import sys
 import textwrap
 from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 import zoo
@@ -19,6 +20,7 @@ from diffffd.animate import (
     frame_times,
     keyframes_from_scene,
     render_frames,
+    use_vmap,
 )
 from diffffd.cli import main as cli_main
 from diffffd.errors import DiffffdError
@@ -83,16 +85,22 @@ needs_ffmpeg = pytest.mark.skipif(
 
 
 @pytest.mark.parametrize(
-    "channels, antialias, background",
-    [(3, False, None), (4, True, None), (1, False, 0.25), (3, 2, (0.1, 0.2, 0.3))],
+    "channels, antialias, background, vmap",
+    [
+        (3, False, None, False),
+        (3, False, None, True),
+        (4, True, None, None),
+        (1, False, 0.25, None),
+        (3, 2, (0.1, 0.2, 0.3), True),
+    ],
 )
-def test_frames_equal_individual_renders(surface, image, channels, antialias, background):
+def test_frames_equal_individual_renders(surface, image, channels, antialias, background, vmap):
     img = {1: image[..., 0], 3: image, 4: np.concatenate([image, image[..., :1]], -1)}[channels]
     poses = _poses(5)
     frames = dict(
         render_frames(
             surface, img, poses, batch_size=2, antialias=antialias, background=background,
-            progress=False,
+            vmap=vmap, progress=False,
         )
     )  # fmt: skip
     assert sorted(frames) == list(range(5))
@@ -117,27 +125,29 @@ def test_output_shape_and_indices(surface, image):
     np.testing.assert_array_equal(got[1][1], full[1])
 
 
-def test_batches_compile_once(surface, image):
-    list(render_frames(surface, image, _poses(3), batch_size=3, progress=False))  # warm
+@pytest.mark.parametrize("vmap", [False, True])
+def test_batches_compile_once(surface, image, vmap):
+    kw = dict(batch_size=3, vmap=vmap, progress=False)
+    list(render_frames(surface, image, _poses(3), **kw))  # warm
     before = _render_batch._cache_size()
     # 3 batches (the last padded), new poses, a subset: no new compilation.
-    list(render_frames(surface, image, _poses(8, seed=3), batch_size=3, progress=False))
-    list(
-        render_frames(
-            surface, image, _poses(5, seed=4), batch_size=3, indices=[4, 0], progress=False
-        )
-    )
+    list(render_frames(surface, image, _poses(8, seed=3), **kw))
+    list(render_frames(surface, image, _poses(5, seed=4), indices=[4, 0], **kw))
     assert _render_batch._cache_size() == before
 
 
-def test_frames_do_not_depend_on_position_in_batch(surface, image):
+@pytest.mark.parametrize("vmap", [False, True])
+def test_frames_do_not_depend_on_position_in_batch(surface, image, vmap):
     poses = _poses(9, seed=5)
-    a = dict(render_frames(surface, image, poses, batch_size=4, progress=False))
-    b = dict(
-        render_frames(surface, image, poses, batch_size=4, indices=[8, 3, 0, 5, 1], progress=False)
-    )
+    kw = dict(batch_size=4, vmap=vmap, progress=False)
+    a = dict(render_frames(surface, image, poses, **kw))
+    b = dict(render_frames(surface, image, poses, indices=[8, 3, 0, 5, 1], **kw))
     for i, f in b.items():
         np.testing.assert_array_equal(f, a[i])
+
+
+def test_vmap_default_is_off_on_cpu():
+    assert use_vmap() is (jax.default_backend() != "cpu")
 
 
 def test_bad_frame_inputs(surface, image):
@@ -153,6 +163,13 @@ def test_bad_frame_inputs(surface, image):
         render_frames(surface, image, poses, indices=[3])
     with pytest.raises(DiffffdError, match="float"):
         render_frames(surface, (image * 255).astype(np.uint8), poses)
+
+
+def test_progress_bar(surface, image, capsys):
+    list(render_frames(surface, image, _poses(3), progress=True))
+    assert "render" in capsys.readouterr().err
+    list(render_frames(surface, image, _poses(3), progress=False))
+    assert capsys.readouterr().err == ""
 
 
 def test_frame_times():
@@ -182,8 +199,12 @@ _SHARDED = textwrap.dedent(
     surface = Surface(t.MESH, levels=2)
     y, x = np.mgrid[0 : t.SHAPE[0], 0 : t.SHAPE[1]] / 40.0
     image = np.stack([0.5 + 0.4 * np.sin(3 * x), 0.5 + 0.4 * np.cos(2 * y), 0.3 + 0.5 * x * y], -1)
-    frames = dict(render_frames(surface, image, t._poses(7), batch_size=3, progress=False))
-    np.save(sys.argv[2], np.stack([frames[i] for i in range(7)]))
+    out = []
+    for vmap in (False, True):
+        kw = dict(batch_size=3, vmap=vmap, progress=False)
+        frames = dict(render_frames(surface, image, t._poses(7), **kw))
+        out.append(np.stack([frames[i] for i in range(7)]))
+    np.save(sys.argv[2], np.stack(out))
     """
 )
 
@@ -201,9 +222,11 @@ def test_sharded_frames_equal_single_device(surface, image, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     sharded = np.load(out)
-    single = dict(render_frames(surface, image, _poses(7), batch_size=4, progress=False))
-    for i in range(7):
-        np.testing.assert_allclose(sharded[i], single[i], atol=1e-9)
+    for k, vmap in enumerate((False, True)):
+        kw = dict(batch_size=4, vmap=vmap, progress=False)
+        single = dict(render_frames(surface, image, _poses(7), **kw))
+        for i in range(7):
+            np.testing.assert_allclose(sharded[k, i], single[i], atol=1e-9)
 
 
 # --- output ------------------------------------------------------------------------------------

@@ -191,7 +191,7 @@ def test_zero_area_triangle_contains_nothing():
         (np.zeros((3, 2)), np.zeros((3, 3)), [[0, 1, 2]], "rest"),
         (np.zeros((3, 2)), [[0, 0], [1, 0], [np.nan, 1]], [[0, 1, 2]], "not finite"),
         (np.zeros((3, 2)), [[0, 0], [1, 0], [0, 1]], [[0, 1, 3]], "outside"),
-        (np.zeros((3, 2)), [[0, 0], [1, 0], [0, 1]], [[0, 2, 1]], "clockwise"),
+        (np.zeros((3, 2)), [[0, 0], [1, 0], [0, 1]], [[0, 2, 1]], "inverted"),
         (np.zeros((3, 2)), [[0, 0], [1, 0], [0, 1]], [[0, 1]], "triangles"),
         (np.zeros((3, 2)), [[0, 0], [1, 0], [0, 1]], [[0.0, 1.0, 2.0]], "integer"),
     ],

@@ -155,7 +155,9 @@ def test_every_pixel_covered_exactly_once():
     np.testing.assert_array_equal(count32, 1)
 
 
-def test_coverage_of_random_deformation_matches_locate(mesh, renderer):
+def test_coverage_of_random_deformation_matches_locate(monkeypatch, mesh, renderer):
+    import sys
+
     rest, tri = mesh
     rng = np.random.default_rng(9)
     moved = rest + rng.uniform(-0.4, 0.4, rest.shape)
@@ -163,6 +165,10 @@ def test_coverage_of_random_deformation_matches_locate(mesh, renderer):
     inside = object_mask(mesh, moved)
     assert count.max() == 1
     np.testing.assert_array_equal(count == 1, inside)
+    # The first pass in several pieces (a loop) gives the same coverage.
+    monkeypatch.setattr(sys.modules["diffffd.render"], "_FIRST_PASS_PIXELS", 10 * 3 * 3)
+    pieces = Renderer.build(rest, tri, shape=(H, W), tile=3)  # new static config: retraced
+    np.testing.assert_array_equal(np.asarray(pieces.coverage_count(jnp.asarray(moved))), count)
 
 
 def test_large_triangles_use_extra_blocks():
@@ -212,7 +218,7 @@ def test_folded_triangles_are_drawn():
     rest = np.array([[2.0, 2.0], [14.0, 2.0], [2.0, 14.0]])
     tri = np.array([[0, 1, 2]])
     img = np.ones((16, 16))
-    flipped = rest[:, ::-1].copy()  # mirror: clockwise on screen
+    flipped = rest[:, ::-1].copy()  # mirror: negative signed area
     r = Renderer.build(rest, tri, shape=(16, 16))
     a = np.asarray(r(jnp.asarray(rest), img))
     b = np.asarray(r(jnp.asarray(flipped), img))
@@ -234,7 +240,7 @@ def test_degenerate_and_nonfinite_positions_draw_nothing(mesh, renderer, image):
 # --- channels, alpha, background ---------------------------------------------------------------
 
 
-@pytest.mark.parametrize("channels", [None, 1, 3, 4])
+@pytest.mark.parametrize("channels", [None, 4])  # (H, W, 3) is the identity test above
 def test_channel_layouts(mesh, renderer, channels):
     rest, _ = mesh
     img = smooth_image(H, W, 1 if channels is None else channels)
@@ -254,6 +260,35 @@ def test_background_colour(mesh, renderer, image):
     np.testing.assert_allclose(out[~inside], np.tile([0.1, 0.2, 0.3], ((~inside).sum(), 1)))
     out = np.asarray(renderer(jnp.asarray(rest), image, background=1.0))
     np.testing.assert_array_equal(out[~inside], 1.0)
+
+
+@pytest.mark.parametrize("antialias", [False, 2])
+def test_background_image_is_a_backdrop(mesh, renderer, image, antialias):
+    rest, _ = mesh
+    pos = jnp.asarray(rest) * 0.8 + 3.0  # shrink the object: more backdrop shows
+    backdrop = jnp.asarray(smooth_image(H, W, seed=9))
+    plain = np.asarray(renderer(pos, image, background=0.0, antialias=antialias))
+    over = np.asarray(renderer(pos, image, background=backdrop, antialias=antialias))
+    alpha = np.asarray(renderer(pos, jnp.ones((H, W)), background=0.0, antialias=antialias))
+    expected = plain + (1 - alpha[..., None]) * np.asarray(backdrop)
+    np.testing.assert_allclose(over, expected, atol=1e-6)
+    with pytest.raises(ValueError, match=r"background image must have the output's shape"):
+        renderer(pos, image, background=jnp.zeros((H + 1, W, 3)))
+
+
+@pytest.mark.parametrize("channels", [1, 4])
+def test_background_image_banded_and_with_alpha(monkeypatch, small, channels):
+    import sys
+
+    module = sys.modules["diffffd.render"]
+    rest, tri, pos = small
+    r = Renderer.build(rest, tri, shape=(15, 16))
+    img = jnp.asarray(smooth_image(16, 16, channels, seed=6))
+    bg = jnp.asarray(smooth_image(15, 16, channels, seed=2)).reshape(15, 16, channels)
+    whole = jax.jit(lambda p: module._render(r, p, img, bg, 2))(jnp.asarray(pos))
+    monkeypatch.setattr(module, "_SHADE_SAMPLES", 4 * 16 * 4)  # bands of 4 rows
+    banded = jax.jit(lambda p: module._render(r, p, img, bg, 2))(jnp.asarray(pos))
+    np.testing.assert_allclose(np.asarray(banded), np.asarray(whole), atol=1e-12)
 
 
 def test_rgba_no_dark_halo():
@@ -295,6 +330,21 @@ def test_antialias_coverage_on_silhouette():
     np.testing.assert_allclose(soft[2, 2, 3], 0.25)  # corner
     np.testing.assert_allclose(soft[5:9, 3:9, 3], 1.0)
     np.testing.assert_allclose(soft[..., :3][soft[..., 3] > 0], 1.0)  # colour unchanged
+
+
+@pytest.mark.parametrize("channels, k", [(4, 2)])
+def test_banded_shading_equals_one_band(monkeypatch, small, channels, k):
+    import sys
+
+    module = sys.modules["diffffd.render"]
+    rest, tri, pos = small
+    r = Renderer.build(rest, tri, shape=(15, 16))
+    img = jnp.asarray(smooth_image(16, 16, channels, seed=6))
+    bg = jnp.full((channels,), 0.5)
+    whole = jax.jit(lambda p: module._render(r, p, img, bg, k))(jnp.asarray(pos))
+    monkeypatch.setattr(module, "_SHADE_SAMPLES", 4 * 16 * k * k)  # bands of 4 rows
+    banded = jax.jit(lambda p: module._render(r, p, img, bg, k))(jnp.asarray(pos))
+    np.testing.assert_allclose(np.asarray(banded), np.asarray(whole), atol=1e-12)
 
 
 def test_antialias_argument():
@@ -375,14 +425,14 @@ def test_vmap_over_poses(mesh, renderer, image):
 
 
 def test_new_positions_do_not_recompile(mesh, renderer, image):
-    from diffffd import render as render_module
+    from diffffd.render import _render_jit
 
     rest, _ = mesh
     renderer(jnp.asarray(rest), image)
-    before = render_module._render_jit._cache_size()
+    before = _render_jit._cache_size()
     renderer(jnp.asarray(rest + 0.5), image)
-    renderer(jnp.asarray(rest - 0.25), image * 0.5)
-    assert render_module._render_jit._cache_size() == before
+    renderer(jnp.asarray(rest - 0.25), image * 0.5, background=0.3)
+    assert _render_jit._cache_size() == before
 
 
 def test_render_surface_wrapper(mesh, image):
@@ -415,3 +465,5 @@ def test_bad_input(mesh, renderer, image):
         Renderer.build(rest, tri + 1000, shape=(8, 8))
     with pytest.raises(ImageError, match="shape"):
         Renderer.build(rest, tri, shape=(0, 8))
+    with pytest.raises(DiffffdError, match="not finite"):
+        Renderer.build(np.where(rest > 40, np.nan, rest), tri, shape=(8, 8))

@@ -137,6 +137,11 @@ def test_sample_bad_image(shape):
         sample_bilinear(np.zeros(shape), np.zeros((2, 2)))
 
 
+def test_sample_integer_image_rejected():
+    with pytest.raises(ImageError, match="float"):
+        sample_bilinear(np.zeros((3, 3), np.uint8), np.zeros((2, 2)))
+
+
 def test_sample_bad_points():
     with pytest.raises(ImageError, match="xy"):
         sample_bilinear(np.zeros((3, 3)), np.zeros((2, 3)))

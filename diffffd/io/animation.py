@@ -3,15 +3,16 @@
 :func:`write_animation` renders the frames of a :class:`~diffffd.keyframes.PoseBatch` with
 :func:`diffffd.animate.render_frames` and writes them to ``path``:
 
-- ``*.gif``: an animated GIF (Pillow) with one **global palette** of 256 colours (255 plus a
-  transparent index for images with alpha), computed by median cut from up to 16 frames spread
-  over the animation; each pixel of every frame is mapped to its exact nearest palette colour
-  (squared RGB distance; no dithering, hence no shimmer between frames; ``dither=True`` uses
-  Pillow's Floyd-Steinberg instead), loops forever (``loop=0``). GIF times
-  are in hundredths of a second, so frame ``i`` lasts ``10 * (round(100 (i+1) / fps) -
-  round(100 i / fps))`` ms: per-frame durations that add up to the right total. (Pillow merges a
-  frame identical to the previous one into it, adding their durations; browsers slow down
-  frames shorter than 2/100 s, i.e. ``fps > 50``.) Alpha below 1/2 is transparent.
+- ``*.gif``: an animated GIF (Pillow) that loops forever (``loop=0``), with one **global
+  palette** of 256 colours (255 plus a transparent index for images with alpha; alpha below
+  1/2 is transparent), computed by median cut from up to 16 frames spread over the animation.
+  Every pixel is mapped to its exact nearest palette colour (squared RGB distance) without
+  dithering, so nothing shimmers between frames; ``dither=True`` uses Pillow's Floyd-Steinberg
+  instead. GIF times are in hundredths of a second, so frame ``i`` lasts
+  ``10 * (round(100 (i + 1) / fps) - round(100 i / fps))`` ms: per-frame durations that add up
+  to the right total (:func:`gif_durations`). Pillow merges a frame identical to the previous
+  one into it, adding their durations; browsers slow down frames shorter than 2/100 s
+  (``fps > 50``).
 - ``*.mp4``: H.264 (libx264, ``yuv420p``, CRF 18 by default) through the ffmpeg binary that
   ``imageio-ffmpeg`` ships. yuv420p needs even sizes: an odd width or height is padded by
   repeating the last column or row. Alpha is composited over black.
@@ -36,9 +37,9 @@ The **scene hash** (:func:`scene_hash`) is a SHA-256 of everything the frames de
 control mesh (points, triangles, interpolating vertices, tensions, normals, layers), the
 subdivision level, the source image array (dtype, shape, bytes), the poses (times, points,
 tensions, normals), the output shape, the background, the antialiasing, the effective batch
-size and device count (XLA may round the last bits differently for another batch size), JAX's
-float dtype and version, and the frame file format. Not the frame rate: it only changes the
-GIF/MP4 timing, which is assembled anew every time.
+size, device count and vmap choice (XLA may round the last bits differently otherwise), JAX's
+float dtype and version, the frame file format and the PNG compression level. Not the frame
+rate: it only changes the GIF/MP4 timing, which is assembled anew every time.
 
 **Atomic writes.** Every file (frame, manifest, GIF, MP4) goes to a temporary file in its
 target's folder and then replaces the target with :func:`os.replace`; on failure the temporary
@@ -49,13 +50,14 @@ power cut has the wrong hash and is rendered again on resume.)
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import math
 import os
 import re
+import struct
 import tempfile
 import warnings
+import zlib
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -71,6 +73,7 @@ from diffffd.keyframes import PoseBatch
 __all__ = [
     "AnimationResult",
     "ResumeError",
+    "gif_durations",
     "output_kind",
     "scene_hash",
     "write_animation",
@@ -100,7 +103,8 @@ class AnimationResult:
         n_frames: frames in the animation.
         rendered: frames rendered by this call.
         reused: finished frames taken over from an interrupted run (``resume=True``).
-        frames_dir: the PNG frames folder if it is still on disk, else ``None``.
+        frames_dir: the folder holding the PNG frames, or ``None`` once they are removed
+            (GIF/MP4 without ``keep_frames``).
         scene_hash: the hash recorded in the manifest.
     """
 
@@ -158,12 +162,14 @@ def scene_hash(
     background: Any = None,
     antialias: bool | int = False,
     batch_size: int = 8,
+    vmap: bool | None = None,
+    png_compression: int = 1,
 ) -> str:
     """SHA-256 (hex) of everything the frames of an animation depend on (module docstring)."""
     import jax
     import jax.numpy as jnp
 
-    from diffffd.animate import effective_batch_size
+    from diffffd.animate import effective_batch_size, use_vmap
 
     h = hashlib.sha256()
     h.update(f"{_FRAMES_FORMAT}/{_FRAMES_VERSION}\0".encode())
@@ -183,7 +189,10 @@ def scene_hash(
         "antialias",
         np.asarray(repr(int(samples) if isinstance(samples, int | np.integer) else samples)),
     )
-    _feed(h, "batch", np.asarray([effective_batch_size(batch_size), len(jax.devices())]))
+    vmapped = use_vmap() if vmap is None else bool(vmap)
+    batching = [effective_batch_size(batch_size), len(jax.devices()), int(vmapped)]
+    _feed(h, "batch", np.asarray(batching))
+    _feed(h, "png_compression", np.int64(png_compression))
     _feed(h, "jax", np.asarray(f"{jax.__version__} {jnp.dtype(jnp.result_type(float))}"))
     return h.hexdigest()
 
@@ -233,16 +242,29 @@ def _to_uint8(frame: np.ndarray) -> np.ndarray:
     return np.round(np.clip(a, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
-def _png_bytes(levels: np.ndarray, compress_level: int) -> bytes:
-    from PIL import Image
+def _png_chunk(kind: bytes, body: bytes) -> bytes:
+    crc = zlib.crc32(kind + body) & 0xFFFFFFFF
+    return struct.pack(">I", len(body)) + kind + body + struct.pack(">I", crc)
 
-    if levels.ndim == 3 and levels.shape[2] == 1:
-        levels = levels[..., 0]
-    mode = {2: "L", 3: {2: "LA", 3: "RGB", 4: "RGBA"}}
-    m = mode[2] if levels.ndim == 2 else mode[3][levels.shape[2]]
-    buf = io.BytesIO()
-    Image.fromarray(levels, mode=m).save(buf, format="PNG", compress_level=compress_level)
-    return buf.getvalue()
+
+def _png_bytes(levels: np.ndarray, compress_level: int) -> bytes:
+    """An 8-bit PNG of ``(H, W)`` or ``(H, W, C)`` uint8 levels (gray, gray + alpha, RGB,
+    RGBA): the "Up" filter on every row and zlib at ``compress_level`` -- as small as Pillow's
+    adaptive filters on rendered frames at about half the time, and the same bytes for the
+    same frame on every run."""
+    a = levels if levels.ndim == 3 else levels[..., None]
+    h, w, c = a.shape
+    rows = a.reshape(h, w * c)
+    up = rows.copy()
+    up[1:] -= rows[:-1]  # modulo 256
+    raw = np.concatenate([np.full((h, 1), 2, np.uint8), up], axis=1).tobytes()
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, {1: 0, 2: 4, 3: 2, 4: 6}[c], 0, 0, 0)
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + _png_chunk(b"IHDR", ihdr)
+        + _png_chunk(b"IDAT", zlib.compress(raw, compress_level))
+        + _png_chunk(b"IEND", b"")
+    )
 
 
 def _read_frame(path: Path) -> np.ndarray:
@@ -531,6 +553,7 @@ def write_animation(
     background: float | Float[ArrayLike, " C"] | None = None,
     antialias: bool | int = False,
     batch_size: int = 8,
+    vmap: bool | None = None,
     resume: bool = False,
     frames_dir: str | os.PathLike | None = None,
     keep_frames: bool = False,
@@ -548,7 +571,8 @@ def write_animation(
         image: source ``(Hs, Ws)`` or ``(Hs, Ws, C)`` float image in [0, 1].
         poses: the ``T`` frames' poses (:class:`~diffffd.keyframes.PoseBatch`).
         fps: frames per second (GIF durations, MP4 rate).
-        shape, background, antialias, batch_size: as :func:`diffffd.animate.render_frames`.
+        shape, background, antialias, batch_size, vmap: as
+            :func:`diffffd.animate.render_frames`.
         resume: reuse the finished frames of an interrupted run of the same scene.
         frames_dir: where the PNG frames and manifest go for GIF/MP4 output; default
             ``<path>.frames`` next to ``path``.
@@ -619,6 +643,8 @@ def write_animation(
         background=background,
         antialias=antialias,
         batch_size=batch_size,
+        vmap=vmap,
+        png_compression=int(png_compression),
     )
     manifest = _Manifest(folder, digest, n)
     if resume and (folder / MANIFEST).is_file():
@@ -635,6 +661,7 @@ def write_animation(
         background=background,
         antialias=antialias,
         batch_size=batch_size,
+        vmap=vmap,
         indices=todo,
         progress=progress,
     )
@@ -657,12 +684,11 @@ def write_animation(
         _write_gif(path, files, fps, dither=dither, progress=progress)
     else:
         _write_mp4(path, files, fps, crf=int(crf), progress=progress)
-    kept: Path | None = folder
-    if not keep_frames:
-        _clear_frames(folder)
-        try:
-            folder.rmdir()
-            kept = None
-        except OSError:  # other files in it: leave the folder
-            pass
-    return AnimationResult(path, kind, n, len(todo), reused, kept, digest)
+    if keep_frames:
+        return AnimationResult(path, kind, n, len(todo), reused, folder, digest)
+    _clear_frames(folder)
+    try:
+        folder.rmdir()
+    except OSError:  # the folder holds other files too: leave them
+        pass
+    return AnimationResult(path, kind, n, len(todo), reused, None, digest)

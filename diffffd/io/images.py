@@ -176,45 +176,34 @@ def _png_chunks(data: bytes, path: Path):
 
 
 def _unfilter(raw: np.ndarray, rows: int, stride: int, bpp: int, path: Path) -> np.ndarray:
-    """Undo the PNG scanline filters of ``rows`` rows of ``stride`` bytes (+1 filter byte)."""
+    """Undo the PNG scanline filters of ``rows`` rows of ``stride`` bytes (+1 filter byte).
+
+    Pixel ``(r, i)`` depends on its left, upper and upper-left neighbours only, so whole
+    anti-diagonals ``r + i = d`` are decoded at once (``rows + width - 1`` vector steps).
+    """
     raw = raw.reshape(rows, stride + 1)
-    filters = raw[:, 0]
-    data = raw[:, 1:].astype(np.int32)
-    out = np.zeros((rows, stride), np.int32)
-    prev = np.zeros(stride, np.int32)
-    for r in range(rows):
-        f, line = int(filters[r]), data[r]
-        if f == 0:
-            cur = line
-        elif f == 1:  # Sub: cumulative sum per byte lane, modulo 256
-            lanes = line.reshape(-1, bpp)
-            cur = (np.cumsum(lanes, axis=0) & 0xFF).reshape(-1)
-        elif f == 2:  # Up
-            cur = (line + prev) & 0xFF
-        elif f in (3, 4):  # Average, Paeth: sequential along the row
-            cur = np.empty(stride, np.int32)
-            lanes = line.reshape(-1, bpp)
-            up = prev.reshape(-1, bpp)
-            left = np.zeros(bpp, np.int32)
-            upleft = np.zeros(bpp, np.int32)
-            res = cur.reshape(-1, bpp)
-            for i in range(lanes.shape[0]):
-                if f == 3:
-                    v = (lanes[i] + ((left + up[i]) >> 1)) & 0xFF
-                else:
-                    p = left + up[i] - upleft
-                    pa, pb, pc = np.abs(p - left), np.abs(p - up[i]), np.abs(p - upleft)
-                    pred = np.where(
-                        (pa <= pb) & (pa <= pc), left, np.where(pb <= pc, up[i], upleft)
-                    )
-                    v = (lanes[i] + pred) & 0xFF
-                res[i] = v
-                left, upleft = v, up[i]
-        else:
-            raise ImageError(f"{path}: corrupt PNG (unknown filter type {f}).")
-        out[r] = cur
-        prev = cur
-    return out.astype(np.uint8)
+    filters = raw[:, 0].astype(np.int32)
+    if filters.size and filters.max() > 4:
+        bad = int(np.flatnonzero(filters > 4)[0])
+        raise ImageError(f"{path}: corrupt PNG (unknown filter type {filters[bad]} in row {bad}).")
+    width = stride // bpp
+    data = raw[:, 1:].astype(np.int32).reshape(rows, width, bpp)
+    # One zero row above and one zero column to the left stand for the missing neighbours.
+    out = np.zeros((rows + 1, width + 1, bpp), np.int32)
+    for d in range(rows + width - 1):
+        r = np.arange(max(0, d - width + 1), min(rows, d + 1))
+        i = d - r
+        x = data[r, i]
+        left = out[r + 1, i]
+        up = out[r, i + 1]
+        upleft = out[r, i]
+        p = left + up - upleft
+        pa, pb, pc = np.abs(p - left), np.abs(p - up), np.abs(p - upleft)
+        paeth = np.where((pa <= pb) & (pa <= pc), left, np.where(pb <= pc, up, upleft))
+        preds = np.stack([np.zeros_like(x), left, up, (left + up) >> 1, paeth])
+        f = filters[r]
+        out[r + 1, i + 1] = (x + preds[f, np.arange(len(r))]) & 0xFF
+    return out[1:, 1:].reshape(rows, stride).astype(np.uint8)
 
 
 _ADAM7 = (

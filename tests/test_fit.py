@@ -1,0 +1,544 @@
+"""Fitting (SPEC §7): landmarks, poses, images; residual terms, gradients, failure paths, CLI."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optimistix as optx
+import pytest
+import zoo
+from jax.test_util import check_grads
+from scipy.ndimage import gaussian_filter, map_coordinates
+
+import diffffd
+import diffffd.fit as fitmod
+from diffffd import ControlMesh, FitError, Surface, fit_image, fit_landmarks, fit_pose
+from diffffd.locate import locate_points
+from diffffd.residuals import (
+    Foldover,
+    Landmarks,
+    Photometric,
+    PoseState,
+    Rigidity,
+    Smoothness,
+    SurfaceArrays,
+    extended_point_map,
+    finest_positions,
+    laplacian_matrix,
+    observation_matrix,
+    rigidity_arrays,
+)
+from diffffd.warp import PullWarp
+
+# A jittered 6x6 grid (spacing 10) with border (2, 3, 30) and interior (7, 8, 14, 21)
+# interpolating vertices, as in test_surface.py.
+GRID = zoo.jittered_grid(6, 6, amount=0.15, seed=4)
+TAGS = [2, 3, 30, 7, 8, 14, 21]
+INTERIOR_TAGS = [7, 8, 14, 21]
+
+
+@pytest.fixture(scope="module")
+def tagged():
+    pts, tri = GRID
+    return Surface(ControlMesh(pts, tri, interpolating=TAGS), levels=2)
+
+
+@pytest.fixture(scope="module")
+def tagged_turned():
+    """Non-zero normals: the ghost map mixes x and y (the coupled linear path)."""
+    pts, tri = GRID
+    k = len(TAGS)
+    mesh = ControlMesh(pts, tri, interpolating=TAGS, normal=np.linspace(-0.3, 0.3, k))
+    return Surface(mesh, levels=1)
+
+
+def _random_pose(surface, seed, scale=1.5):
+    rng = np.random.default_rng(seed)
+    k = len(surface.mesh.interpolating)
+    points = surface.mesh.points + rng.normal(scale=scale, size=surface.mesh.points.shape)
+    return points, rng.uniform(0.6, 1.6, k), rng.uniform(-0.4, 0.4, k)
+
+
+# --- linear maps -------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("which", ["tagged", "tagged_turned"])
+def test_linear_maps_match_the_surface(which, request):
+    s = request.getfixturevalue(which)
+    points, tension, normal = _random_pose(s, 1)
+    E = extended_point_map(s, tension, normal)
+    want = s.extended_points_numpy(points, tension=tension, normal=normal)
+    np.testing.assert_allclose((E @ points.ravel()).reshape(-1, 2), want, atol=1e-11)
+    arrays = SurfaceArrays.from_surface(s, jnp.float64)
+    fin = finest_positions(arrays, jnp.asarray(points), jnp.asarray(tension), jnp.asarray(normal))
+    ref = s.evaluate(points, tension=tension, normal=normal)
+    np.testing.assert_allclose(np.asarray(fin), np.asarray(ref), atol=1e-11)
+    rows = np.eye(s.n_vertices)[[0, 5, 17]]
+    B = observation_matrix(s, rows, E)
+    np.testing.assert_allclose((B @ points.ravel()).reshape(-1, 2), np.asarray(ref)[[0, 5, 17]])
+
+
+def test_affine_precise_laplacian_annihilates_affine_maps():
+    pts, tri = zoo.random_delaunay(30, seed=3)
+    L = laplacian_matrix(tri, len(pts), pts)
+    A = np.array([[1.2, 0.3], [-0.4, 0.9]])
+    np.testing.assert_allclose(L @ (pts @ A.T + [5.0, -2.0]), 0.0, atol=1e-10)
+    U = laplacian_matrix(tri, len(pts))
+    np.testing.assert_allclose(U @ np.ones(len(pts)), 0.0, atol=1e-12)
+    assert not np.allclose(U @ pts, 0.0)  # the uniform umbrella is not affine-precise
+
+
+# --- landmarks ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("which", ["tagged", "tagged_turned"])
+def test_landmarks_at_interpolating_vertices_are_hit_exactly(which, request):
+    s = request.getfixturevalue(which)
+    rng = np.random.default_rng(2)
+    src = s.mesh.points[TAGS]
+    tgt = src + rng.normal(scale=2.0, size=src.shape)
+    r = fit_landmarks(s, src, tgt, smoothness=0.0)
+    assert r.success and r.result == optx.RESULTS.successful
+    assert r.steps == 1 and r.message.startswith("linear")
+    out = np.asarray(s.evaluate(r.points, tension=r.tension, normal=r.normal))
+    np.testing.assert_allclose(out[TAGS], tgt, atol=1e-9)
+    assert r.residuals["landmarks"] < 1e-9
+    # The default (small) smoothness still interpolates to well below a pixel.
+    r = fit_landmarks(s, src, tgt)
+    assert r.success and r.residuals["landmarks"] < 1e-3
+    assert set(r.residuals) == {"landmarks", "smoothness"}
+
+
+def test_landmarks_anywhere_and_minimum_norm(tagged):
+    s = tagged
+    rng = np.random.default_rng(3)
+    inside = rng.uniform(15, 35, (6, 2))
+    tgt = inside + rng.normal(scale=1.0, size=inside.shape)
+    r = fit_landmarks(s, inside, tgt, smoothness=0.0, weights=np.full(6, 2.0))
+    loc = locate_points(inside, s.rest, s.triangles)
+    fin = np.asarray(s.evaluate(r.points))
+    got = np.einsum("pk,pkd->pd", loc.barycentric, fin[s.triangles[loc.triangle]])
+    np.testing.assert_allclose(got, tgt, atol=1e-8)
+    # Points with no influence on any landmark do not move (minimum-norm displacement).
+    assert np.allclose(r.points[[0, 5, 30, 35]], s.mesh.points[[0, 5, 30, 35]])
+
+
+def test_linear_fit_is_the_least_squares_optimum(tagged):
+    s = tagged
+    rng = np.random.default_rng(4)
+    src = rng.uniform(12, 38, (5, 2))
+    tgt = src + rng.normal(scale=2.0, size=src.shape)
+    free = np.arange(6, 30)
+    r = fit_landmarks(s, src, tgt, smoothness=0.5, free=free)
+    assert np.array_equal(r.points[:6], s.mesh.points[:6])  # pinned
+    setup = fitmod._Setup(s, free, False, False, None, None, None)
+    obs = fitmod._landmark_observations(s, src, tgt, None, "landmarks")
+    problem = fitmod._observation_problem(
+        setup, [obs], [1.0], (0.5, 0.0, 0.0, 0.2), jnp.float64
+    )
+    y = setup.y0(points=r.points, dtype=jnp.float64)
+    grad = jax.grad(fitmod._half_cost)(y, problem)
+    assert float(jnp.max(jnp.abs(grad["displacement"]))) < 1e-10
+
+
+def test_nonlinear_landmark_terms(tagged):
+    s = tagged
+    rng = np.random.default_rng(5)
+    src = s.mesh.points[INTERIOR_TAGS]
+    tgt = src + rng.normal(scale=2.0, size=src.shape)
+    r = fit_landmarks(s, src, tgt, rigidity=1e-2, foldover=1.0)
+    assert r.success, r.message
+    assert set(r.residuals) == {"landmarks", "smoothness", "rigidity", "foldover"}
+    assert [h["stage"] for h in r.history] == ["linear", "lm"]
+    assert r.residuals["landmarks"] < 0.5
+    r2 = fit_landmarks(s, src, tgt, rigidity=1e-2, solver="bfgs", max_steps=500)
+    assert r2.residuals["landmarks"] < 0.5
+
+
+def test_landmark_outside_the_surface_raises(tagged):
+    src = np.array([[20.0, 20.0], [25.0, 25.0], [-40.0, 10.0]])
+    with pytest.raises(FitError, match="landmark 2 "):
+        fit_landmarks(tagged, src, src)
+    with pytest.raises(ValueError):  # FitError is a ValueError
+        fit_landmarks(tagged, src[:2], src)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "match"),
+    [
+        (dict(source_points=np.zeros((3, 3)), target_points=np.zeros((3, 3))), r"\(P, 2\)"),
+        (dict(free=[0, 99]), "outside"),
+        (dict(free=[1, 1]), "repeats"),
+        (dict(fit_tension=[0]), "not interpolating"),
+        (dict(weights=np.ones(5)), "one per landmark"),
+        (dict(smoothness=-1.0), "non-negative"),
+        (dict(solver="adam", fit_normal=True), "solver"),
+        (dict(points0=np.zeros((3, 2))), "points0"),
+        (dict(free=[], fit_tension=False), "nothing to fit"),
+    ],
+)
+def test_landmark_input_errors(tagged, kwargs, match):
+    src = tagged.mesh.points[[7, 8]]
+    args = dict(source_points=src, target_points=src + 1.0) | kwargs
+    with pytest.raises(FitError, match=match):
+        fit_landmarks(tagged, **args)
+
+
+# --- poses -------------------------------------------------------------------------------------
+
+
+def test_pose_with_tension_and_normal_is_recovered(tagged):
+    s = tagged
+    points, tension, normal = _random_pose(s, 6)
+    target = np.asarray(s.evaluate(points, tension=tension, normal=normal))
+    r = fit_pose(s, target, fit_tension=True, fit_normal=True)
+    assert r.success, r.message
+    np.testing.assert_allclose(r.points, points, atol=1e-8)
+    np.testing.assert_allclose(r.tension, tension, atol=1e-8)
+    np.testing.assert_allclose(r.normal, normal, atol=1e-8)
+    assert r.residuals["pose"] < 1e-8
+    # The fitted mesh is a valid ControlMesh with the fitted tags.
+    m = r.mesh(s.mesh)
+    np.testing.assert_allclose(m.tension, r.tension)
+
+
+def test_pose_positions_only_is_linear_and_exact(tagged):
+    s = tagged
+    points, _, _ = _random_pose(s, 7)
+    target = np.asarray(s.evaluate(points))
+    r = fit_pose(s, target)
+    assert r.success and r.steps == 1
+    np.testing.assert_allclose(r.points, points, atol=1e-9)
+    verts = np.arange(0, s.n_vertices, 3)
+    r = fit_pose(s, target[verts], vertices=verts, weights=np.ones(verts.size))
+    np.testing.assert_allclose(np.asarray(s.evaluate(r.points))[verts], target[verts], atol=1e-8)
+    with pytest.raises(FitError, match="outside"):
+        fit_pose(s, target[:2], vertices=[0, s.n_vertices])
+    with pytest.raises(FitError, match=r"\(2, 2\)"):
+        fit_pose(s, target[:3], vertices=[0, 1])
+
+
+# --- failure paths -------------------------------------------------------------------------------
+
+
+def test_nan_start_is_a_nonfinite_result(tagged):
+    s = tagged
+    bad = s.mesh.points.copy()
+    bad[3] = np.nan
+    src = s.mesh.points[[7, 8]]
+    r = fit_landmarks(s, src, src + 1.0, points0=bad, free=np.arange(4, 36))
+    assert not r.success and r.result == optx.RESULTS.nonfinite
+    assert "onfinite" in r.message
+    target = np.asarray(s.evaluate(s.mesh.points))
+    r = fit_pose(s, target, points0=bad, fit_tension=True)
+    assert not r.success and r.result == optx.RESULTS.nonfinite
+
+
+def test_unreachable_target_hits_max_steps(tagged):
+    s = tagged
+    points, tension, normal = _random_pose(s, 8, scale=4.0)
+    target = np.asarray(s.evaluate(points, tension=tension, normal=normal))
+    r = fit_pose(s, target, fit_tension=True, fit_normal=True, max_steps=2)
+    assert not r.success
+    assert r.result == optx.RESULTS.nonlinear_max_steps_reached
+    assert "maximum number of steps" in r.message
+
+
+# --- gradients of every residual term -----------------------------------------------------------
+
+
+def _pose_fn(surface):
+    arrays = SurfaceArrays.from_surface(surface, jnp.float64)
+
+    def pose(points, tension, normal):
+        return PoseState(points, tension, normal, finest_positions(arrays, points, tension, normal))
+
+    return pose
+
+
+def test_gradients_of_geometric_terms(tagged):
+    s = tagged
+    pose = _pose_fn(s)
+    points, tension, normal = (jnp.asarray(a) for a in _random_pose(s, 9, scale=0.5))
+    rng = np.random.default_rng(9)
+    loc = locate_points(rng.uniform(15, 35, (4, 2)), s.rest, s.triangles)
+    terms = {
+        "landmarks": Landmarks(
+            jnp.asarray(s.triangles[loc.triangle]),
+            jnp.asarray(loc.barycentric),
+            jnp.asarray(rng.uniform(15, 35, (4, 2))),
+            jnp.ones(4),
+        ),
+        "smoothness": Smoothness(
+            *(
+                jnp.asarray(a)
+                for a in (lambda c: (c.row, c.col, c.data))(
+                    laplacian_matrix(s.mesh.triangles, s.mesh.n_points, s.mesh.points).tocoo()
+                )
+            ),
+            jnp.asarray(s.mesh.points),
+        ),
+        "rigidity": Rigidity(
+            jnp.asarray(s.mesh.triangles),
+            *(jnp.asarray(a) for a in rigidity_arrays(s.mesh.points, s.mesh.triangles)),
+        ),
+    }
+    for name, term in terms.items():
+
+        def f(p, t, a, term=term):
+            return term(pose(p, t, a))
+
+        check_grads(f, (points, tension, normal), order=2, modes=["fwd", "rev"], eps=1e-5)
+
+
+def test_gradient_of_the_foldover_barrier():
+    pts, tri = zoo.grid(4, 4)
+    s = Surface(ControlMesh(pts, tri), levels=1)
+    pose = _pose_fn(s)
+    rest_area = np.abs(np.linalg.det(np.stack([s.rest[s.triangles[:, i]] - s.rest[s.triangles[:, 0]] for i in (1, 2)], -1))) / 2
+    term = Foldover(jnp.asarray(s.triangles), jnp.asarray(1.0 / rest_area), jnp.asarray(0.6))
+    # Squash the mesh in x: areas drop to 0.3-0.5 of rest, well inside the active region.
+    squash = jnp.asarray(pts * [0.4, 1.0] + np.random.default_rng(0).normal(scale=0.2, size=pts.shape))
+    r = term(pose(squash, jnp.zeros(0), jnp.zeros(0)))
+    assert np.all(np.asarray(r) > 0)
+    assert np.all(np.asarray(term(pose(jnp.asarray(pts), jnp.zeros(0), jnp.zeros(0)))) == 0)
+    check_grads(
+        lambda p: term(pose(p, jnp.zeros(0), jnp.zeros(0))), (squash,), order=2, eps=1e-5
+    )
+    # Through fold-over (negative area) the barrier and its gradient stay finite.
+    flipped = jnp.asarray(pts * [-1.0, 1.0])
+    g = jax.jacfwd(lambda p: term(pose(p, jnp.zeros(0), jnp.zeros(0))))(flipped)
+    assert np.all(np.isfinite(np.asarray(g)))
+
+
+def _smooth_image(shape, seed=0, sigma=2.5):
+    rng = np.random.default_rng(seed)
+    img = gaussian_filter(rng.random(shape), sigma)
+    return (img - img.min()) / (img.max() - img.min())
+
+
+def test_gradient_of_the_photometric_term(tagged):
+    s = tagged
+    pose = _pose_fn(s)
+    warp = PullWarp.from_surface(s, (50, 50))
+    target = jnp.asarray(_smooth_image((50, 50, 1)))
+    source = jnp.asarray(np.random.default_rng(1).random((warp.n_pixels, 1)))
+    term = Photometric(warp, source, target, jnp.ones(2), jnp.ones(warp.n_pixels))
+    # A pose that keeps every pixel strictly inside a bilinear cell and inside its triangle.
+    points, tension, normal = _random_pose(s, 10, scale=0.3)
+    points = jnp.asarray(points + 0.123)
+    q = np.asarray(term.positions(pose(points, jnp.asarray(tension), jnp.asarray(normal))))
+    frac = q - np.floor(q)
+    assert np.min(np.minimum(frac, 1 - frac)) > 1e-4
+    check_grads(
+        lambda p, t, a: term(pose(p, t, a)),
+        (points, jnp.asarray(tension), jnp.asarray(normal)),
+        order=1,
+        modes=["fwd", "rev"],
+        eps=1e-6,
+    )
+
+
+def test_central_difference_jacobian_is_exact_for_a_linear_image(tagged):
+    s = tagged
+    pose = _pose_fn(s)
+    warp = PullWarp.from_surface(s, (50, 50))
+    yy, xx = np.mgrid[0:50, 0:50]
+    ramp = (0.01 * xx - 0.004 * yy + 0.3)[:, :, None]
+    grad = np.stack(np.gradient(ramp, axis=(1, 0)), -1)
+    args = (warp, jnp.zeros((warp.n_pixels, 1)), jnp.asarray(ramp), jnp.ones(2))
+    exact = Photometric(*args, jnp.ones(warp.n_pixels))
+    central = Photometric(*args, jnp.ones(warp.n_pixels), jnp.asarray(grad))
+    points, tension, normal = (jnp.asarray(a) for a in _random_pose(s, 11, scale=0.3))
+    inner = np.asarray(
+        (warp.rest_positions() > 2).all(axis=1) & (warp.rest_positions() < 47).all(axis=1)
+    )
+    for term in (exact, central):
+        assert np.allclose(term(pose(points, tension, normal)), exact(pose(points, tension, normal)))
+    je = jax.jacfwd(lambda p: exact(pose(p, tension, normal)))(points)
+    jc = jax.jacfwd(lambda p: central(pose(p, tension, normal)))(points)
+    np.testing.assert_allclose(np.asarray(jc)[inner], np.asarray(je)[inner], atol=1e-12)
+
+
+def test_gradient_of_the_assembled_objective(tagged):
+    """The solver's pytree (displacement, log-tension, normal) differentiates end to end."""
+    s = tagged
+    points, tension, normal = _random_pose(s, 12, scale=0.5)
+    setup = fitmod._Setup(s, None, True, [7, 14], points, tension, normal)
+    obs = fitmod._landmark_observations(
+        s, s.mesh.points[[7, 8, 20]], s.mesh.points[[7, 8, 20]] + 1.0, None, "landmarks"
+    )
+    problem = fitmod._observation_problem(
+        setup, [obs], [1.0], (1e-2, 1e-2, 1.0, 0.9), jnp.float64
+    )
+    y = setup.y0(dtype=jnp.float64)
+    assert set(y) == {"displacement", "log_tension", "normal"}
+    check_grads(lambda y: fitmod._weighted_residuals(y, problem), (y,), order=1, eps=1e-6)
+
+
+# --- images ------------------------------------------------------------------------------------
+
+H = W = 48
+
+
+def _warp_field(p):
+    x, y = p[..., 0], p[..., 1]
+    return np.stack([1.2 * np.sin(2 * np.pi * y / 60), 0.9 * np.cos(2 * np.pi * x / 70)], -1)
+
+
+@pytest.fixture(scope="module")
+def image_pair():
+    """Source, target = source pulled through phi^-1 (phi(p) = p + d(p)), and phi on pixels."""
+    src = _smooth_image((H, W), seed=3)
+    yy, xx = np.mgrid[0:H, 0:W].astype(float)
+    p = np.stack([xx, yy], -1)
+    q = p.copy()
+    for _ in range(60):  # q = phi^-1(p): q + d(q) = p
+        q = p - _warp_field(q)
+    tgt = map_coordinates(src, [q[..., 1], q[..., 0]], order=3, mode="nearest")
+    return src, tgt
+
+
+@pytest.fixture(scope="module")
+def image_surface():
+    pts, tri = zoo.grid(6, 6, h=11.0)
+    return Surface(ControlMesh(pts - 4.0, tri), levels=1)
+
+
+def _pixel_error(surface, result, shape):
+    warp = PullWarp.from_surface(surface, shape)
+    fin = surface.evaluate(result.points, tension=result.tension, normal=result.normal)
+    pos = np.asarray(warp.positions(fin))
+    rest = np.asarray(warp.rest_positions())
+    err = np.linalg.norm(pos - (rest + _warp_field(rest)), axis=1)
+    inner = (rest > 4).all(axis=1) & (rest < shape[0] - 5).all(axis=1)
+    return err[inner].mean()
+
+
+@pytest.fixture(scope="module")
+def lm_fit(image_pair, image_surface):
+    src, tgt = image_pair
+    return fit_image(image_surface, src, tgt, levels=2, progress=False, max_steps=50)
+
+
+def test_image_pair_is_registered_to_subpixel_accuracy(lm_fit, image_surface):
+    r = lm_fit
+    assert r.success, r.message
+    assert _pixel_error(image_surface, r, (H, W)) < 0.15
+    assert len(r.history) == 2 and r.steps == sum(h["steps"] for h in r.history)
+    assert {"photometric", "smoothness", "foldover"} <= set(r.residuals)
+
+
+@pytest.mark.parametrize("solver", ["gn", "bfgs"])
+def test_other_solvers_register_too(solver, image_pair, image_surface):
+    src, tgt = image_pair
+    r = fit_image(image_surface, src, tgt, levels=1, solver=solver, max_steps=200, progress=False)
+    assert _pixel_error(image_surface, r, (H, W)) < 0.3
+
+
+def test_image_fit_compiles_once_per_level(image_pair, image_surface, lm_fit, monkeypatch):
+    calls = []
+    inner = fitmod._weighted_residuals
+
+    def counting(y, problem):
+        calls.append(1)
+        return inner(y, problem)
+
+    src, tgt = image_pair
+    monkeypatch.setattr(fitmod, "_weighted_residuals", counting)
+    fit_image(image_surface, src, tgt, levels=2, progress=False, max_steps=3)
+    traced = len(calls)
+    assert traced > 0
+    fit_image(image_surface, src * 0.9 + 0.05, tgt, levels=2, progress=False, max_steps=3)
+    assert len(calls) == traced  # same shapes: no retrace
+
+
+def test_image_fit_failures(image_pair, image_surface):
+    src, tgt = image_pair
+    r = fit_image(image_surface, src, tgt, levels=1, max_steps=1, progress=False)
+    assert not r.success and r.result == optx.RESULTS.nonlinear_max_steps_reached
+    bad = image_surface.mesh.points.copy()
+    bad[0] = np.nan
+    r = fit_image(image_surface, src, tgt, levels=1, points0=bad, progress=False)
+    assert not r.success and r.result == optx.RESULTS.nonfinite
+    with pytest.raises(FitError, match="channels"):
+        fit_image(image_surface, src, np.stack([tgt] * 3, -1), progress=False)
+    with pytest.raises(FitError, match="NaN"):
+        fit_image(image_surface, src * np.nan, tgt, progress=False)
+    with pytest.raises(FitError, match="too small"):
+        fit_image(image_surface, src[:6, :6], tgt[:6, :6], levels=3, progress=False)
+    with pytest.raises(FitError, match="image_gradient"):
+        fit_image(image_surface, src, tgt, image_gradient="sobel", progress=False)
+
+
+def test_silhouette_and_landmark_terms(image_surface):
+    """A disc moved by (2, -1) px: the alpha term and two landmarks pull the mesh along."""
+    yy, xx = np.mgrid[0:H, 0:W].astype(float)
+    disc = lambda cx, cy: 1.0 / (1.0 + np.exp((np.hypot(xx - cx, yy - cy) - 12.0) / 1.2))  # noqa: E731
+    sa, ta = disc(24.0, 24.0), disc(26.0, 23.0)
+    lm = (np.array([[24.0, 24.0], [30.0, 20.0]]), np.array([[26.0, 23.0], [32.0, 19.0]]))
+    r = fit_image(
+        image_surface,
+        sa,
+        ta,
+        levels=1,
+        photometric=0.0,
+        source_alpha=sa,
+        target_alpha=ta,
+        landmarks=lm,
+        max_steps=50,
+        progress=False,
+    )
+    assert {"mask", "landmarks"} <= set(r.residuals)
+    fin = np.asarray(image_surface.evaluate(r.points))
+    loc = locate_points(lm[0], image_surface.rest, image_surface.triangles)
+    got = np.einsum("pk,pkd->pd", loc.barycentric, fin[image_surface.triangles[loc.triangle]])
+    np.testing.assert_allclose(got, lm[1], atol=0.5)
+
+
+def test_public_api_exports():
+    for name in ("fit_landmarks", "fit_pose", "fit_image", "FitResult"):
+        assert name in diffffd.__all__ and hasattr(diffffd, name)
+
+
+# --- CLI ---------------------------------------------------------------------------------------
+
+
+def test_cli_fit(tmp_path, image_pair, image_surface, capsys):
+    from diffffd.cli import main
+    from diffffd.io.images import read_image, write_image
+    from diffffd.io.meshfile import load_scene, save_mesh
+
+    src, tgt = image_pair
+    save_mesh(tmp_path / "mesh.json", image_surface.mesh)
+    write_image(tmp_path / "a.png", src)
+    write_image(tmp_path / "b.png", tgt)
+    (tmp_path / "pairs.csv").write_text("sx,sy,tx,ty\n20,20,20.5,20.2\n")
+    base = [
+        "fit",
+        "--mesh",
+        str(tmp_path / "mesh.json"),
+        "--source",
+        str(tmp_path / "a.png"),
+        "--target",
+        str(tmp_path / "b.png"),
+        "--subdiv",
+        "1",
+        "--levels",
+        "1",
+        "--no-progress",
+    ]
+    out = tmp_path / "fitted.json"
+    assert main([*base, "--landmarks", str(tmp_path / "pairs.csv"), "-o", str(out)]) == 0
+    scene = load_scene(out)
+    assert len(scene.poses) == 2 and scene.metadata["fit"]["success"] is True
+    assert not np.allclose(scene.poses[1].points, image_surface.mesh.points)
+    assert read_image(tmp_path / "fitted.warped.png").shape[:2] == (H, W)
+    assert read_image(tmp_path / "fitted.diff.png").shape[:2] == (H, W)
+    # The solver not succeeding: exit code 1, files still written.
+    assert main([*base, "--max-steps", "1", "-o", str(tmp_path / "short.json")]) == 1
+    assert (tmp_path / "short.json").exists()
+    # Bad input: exit code 2.
+    (tmp_path / "bad.csv").write_text("1,2,3\n")
+    assert main([*base, "--landmarks", str(tmp_path / "bad.csv"), "-o", str(out)]) == 2
+    assert main([*base[:4], str(tmp_path / "missing.png"), *base[5:], "-o", str(out)]) == 2
+    assert "error" in capsys.readouterr().err
