@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 from diffffd.errors import ImageError
-from diffffd.io.meshfile import _atomic_target
+from diffffd.io.atomic import atomic_path
 
 __all__ = ["save_figure"]
 
@@ -34,8 +34,6 @@ def save_figure(fig, path: str | os.PathLike, *, dpi: float | None = None) -> Pa
             f"cannot tell the figure format from the suffix of {path}; use one of "
             f"{sorted(_FORMATS)}."
         )
-    if not path.parent.exists():
-        raise ImageError(f"folder {path.parent} does not exist; create it before writing {path}.")
-    with _atomic_target(path) as tmp:
+    with atomic_path(path, error=ImageError) as tmp:
         fig.savefig(tmp, format=fmt, dpi=dpi)
     return path

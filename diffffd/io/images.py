@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import os
 import struct
-import tempfile
 import warnings
 import zlib
 from pathlib import Path
@@ -29,6 +28,7 @@ import numpy as np
 from jaxtyping import Float
 
 from diffffd.errors import ImageError
+from diffffd.io.atomic import atomic_path
 
 __all__ = ["read_image", "write_image", "MAX_PIXELS"]
 
@@ -354,22 +354,14 @@ def write_image(
         payload = None
         levels = np.round(a * 255.0).astype(np.uint8)
 
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as fh:
+    with atomic_path(path, error=ImageError) as tmp:
+        with open(tmp, "wb") as fh:
             if payload is not None:
                 fh.write(payload)
             else:
                 _save_pillow(fh, levels, fmt, quality)
             fh.flush()
             os.fsync(fh.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
     return path
 
 

@@ -46,9 +46,7 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
-from collections.abc import Iterator, Mapping, Sequence
-from contextlib import contextmanager
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -56,6 +54,7 @@ from typing import Any
 import numpy as np
 
 from diffffd.errors import FileFormatError, KeyframeError, MeshError
+from diffffd.io.atomic import write_bytes_atomic
 from diffffd.mesh import ControlMesh
 
 __all__ = [
@@ -548,34 +547,8 @@ def _pretty(v: Any, indent: int = 0) -> str:
     return json.dumps(v, allow_nan=False)
 
 
-@contextmanager
-def _atomic_target(path: Path) -> Iterator[Path]:
-    """A temporary path next to ``path`` that replaces it on success (removed on failure)."""
-    if not path.parent.exists():
-        raise FileFormatError(
-            f"folder {path.parent} does not exist; create it before writing {path}."
-        )
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
 def _write_text(path: Path, text: str) -> Path:
-    data = text.encode("utf-8")
-    with _atomic_target(path) as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-    return path
+    return write_bytes_atomic(path, text.encode("utf-8"), error=FileFormatError)
 
 
 def save_mesh(path: str | os.PathLike, mesh: ControlMesh) -> Path:
