@@ -49,8 +49,7 @@ from jaxtyping import Array, ArrayLike, Float
 from diffffd.errors import DiffffdError, ImageError, KeyframeError
 from diffffd.keyframes import Keyframe, Keyframes, PoseBatch
 from diffffd.render import Renderer
-from diffffd.stencil import RowBuckets
-from diffffd.surface import Surface, _evaluate, _GhostArrays
+from diffffd.surface import Surface, SurfaceMap, evaluate_map
 
 __all__ = [
     "FrameProgram",
@@ -72,8 +71,7 @@ class FrameProgram(eqx.Module):
     ``(B, n, 2)`` points. Usually used through :func:`render_frames`.
     """
 
-    stencil: RowBuckets
-    ghosts: _GhostArrays
+    surface_map: SurfaceMap
     renderer: Renderer
     n_control: int = eqx.field(static=True)
     n_tags: int = eqx.field(static=True)
@@ -85,10 +83,8 @@ class FrameProgram(eqx.Module):
             raise DiffffdError(
                 f"`surface` must be a diffffd.Surface; got {type(surface).__name__}."
             )
-        stencil, ghosts = surface._device_arrays(True)
         return cls(
-            stencil=stencil,
-            ghosts=ghosts,
+            surface_map=surface.surface_map(),
             renderer=Renderer.from_surface(surface, shape=shape),
             n_control=surface.mesh.n_points,
             n_tags=len(surface.mesh.interpolating),
@@ -131,7 +127,7 @@ class FrameProgram(eqx.Module):
 
 def _frames_of(program, image, points, tension, normal, background, antialias, vmap):
     def one(p, t, a):
-        positions = _evaluate(program.stencil, program.ghosts, p, t, a)
+        positions = evaluate_map(program.surface_map, p, t, a)
         return program.renderer(positions, image, background=background, antialias=antialias)
 
     if vmap:

@@ -16,6 +16,7 @@ __all__ = [
     "FileFormatError",
     "KeyframeError",
     "FitError",
+    "ResumeError",
 ]
 
 
@@ -50,6 +51,10 @@ class FileFormatError(DiffffdError):
 
 class KeyframeError(DiffffdError):
     """Keyframes out of order, duplicated, or not matching the mesh."""
+
+
+class ResumeError(DiffffdError):
+    """A frames folder cannot be resumed: its manifest belongs to another scene or settings."""
 
 
 class FitError(DiffffdError):

@@ -11,17 +11,18 @@ Three entry points share one machinery:
 **Parameters.** Any subset of the control points (``free``; the rest stay at their start
 values), and optionally the tension and normal of chosen interpolating vertices. The solver sees
 one pytree ``{"displacement": (n_free, 2), "log_tension": (k_t,), "normal": (k_n,)}`` (keys
-present only when fitted); points are optimised as displacements from the start pose, so that
-the step tolerance ``atol`` is in pixels whatever the image origin. Tension is optimised as ``log(tension)``: it stays positive without bounds,
-and equal ratios (x2, /2) are equal steps, which suits its multiplicative role in the ghost
-frames. Normals are angles in radians, optimised directly.
+present only when fitted). Points are optimised as displacements from the start pose, so the
+step tolerance ``atol`` is in pixels wherever the image origin is. Tension is optimised as
+``log(tension)``: it stays positive without bounds, and equal ratios (x2, /2) are equal steps,
+which suits its multiplicative role in the ghost frames. Normals are angles in radians.
 
 **Objective.** A weighted sum of *mean* squared residuals (see :mod:`diffffd.residuals`):
 ``cost = sum_t weight_t * mean_t ||r_t||^2``. Means make the weights independent of the number
-of pixels, landmarks, control points and pyramid level. Units: landmarks, pose, smoothness and
+of pixels, landmarks, control points and pyramid level. Units: landmark, pose, smoothness and
 rigidity residuals are pixels; photometric residuals are intensities (images in [0, 1]), so an
-image-fit regulariser weight of ``1e-3`` trades a mean squared intensity error of ``1e-3``
-against a mean squared Laplacian of one pixel.
+image-fit regulariser weight of ``1e-4`` trades a mean squared intensity error of ``1e-4``
+against a mean squared Laplacian of one pixel. The smoothness Laplacian is affine-precise
+(:func:`diffffd.residuals.laplacian_matrix`): affine motions of the mesh cost nothing.
 
 **Solvers.**
 
@@ -30,24 +31,33 @@ against a mean squared Laplacian of one pixel.
   the limit stencil rows and the (linear) ghost map, and one sparse solve of the normal
   equations (LU of ``B^T B + eps I`` with iterated-Tikhonov refinement, which converges to the
   minimum-norm solution when the data leave directions free) gives the answer. No iterations,
-  no compilation.
+  no compilation; per-surface topology (stencil CSR, ghost map, Laplacian, a triangle bucket
+  grid for locating landmarks) is cached.
 - *Nonlinear*: ``optx.LevenbergMarquardt`` (``solver="lm"``, default), ``optx.GaussNewton``
   (``"gn"``) or ``optx.BFGS`` (``"bfgs"``, on ``cost / 2``). Least-squares steps use a
   matrix-free linear solver for images — CG on the normal equations (``lx.Normal(lx.CG)``),
   whose Jacobian products are JAX JVPs/VJPs, so the pixels x parameters Jacobian is never
   stored — and, for landmark/pose problems, dense QR when the Jacobian is small. CG is
   truncated (an inexact Newton step: reaching ``cg_steps`` is not a failure; the trust region
-  of LM judges the step). Landmark/pose fits with tension, normal, rigidity or the fold-over
+  of LM judges the step). LM and GN also stop on MINPACK's step test (the next proposed step
+  is shorter than ``atol``). Before solving, the objective is multiplied by a constant that
+  makes the mean diagonal of ``J^T J`` one (estimated with four random probes), so the
+  solvers' scale-dependent defaults (LM's initial damping, BFGS's initial Hessian) fit any
+  image size or weight. Landmark/pose fits with tension, normal, rigidity or the fold-over
   barrier start from the linear solution.
 - *Coarse to fine* (images): a Gaussian pyramid (``skimage.transform.pyramid_gaussian``); level
   ``l`` has pixel coordinates ``x_l = (x + 1/2) / s - 1/2`` (``s`` = full-resolution pixels per
-  level pixel), the same parameters carry from level to level, and one compiled solve is reused
-  for every fit with the same shapes.
+  level pixel); the same parameters carry from level to level (and across subdivision levels
+  with ``surface_levels``). Each level compiles one solve, reused by every later fit with the
+  same shapes. By default the Jacobian of the photometric term interpolates central-difference
+  image gradients (``image_gradient="central"``, as ITK does), which is continuous across
+  pixel cells; ``"bilinear"`` uses the exact derivative of the bilinear samples.
 
 **Results.** Every fit returns a :class:`FitResult`; ``success`` is False (with a ``message``)
-when the optimistix result is not ``successful`` (max steps, divergence, non-finite values), or
-when the fitted parameters or residuals are not finite. Nothing is printed; a tqdm bar over the
-pyramid levels shows progress of image fits (``progress=False`` hides it).
+when the optimistix result of the (finest) solve is not ``successful`` (max steps, divergence,
+non-finite values), or when the fitted parameters or residuals are not finite. Coarse pyramid
+levels are warm starts: their results are kept in ``history``. Nothing is printed; a tqdm bar
+over the pyramid levels shows the progress of image fits (``progress=False`` hides it).
 """
 
 from __future__ import annotations
@@ -299,7 +309,9 @@ class _Problem(eqx.Module):
 
     def pose(self, y) -> PoseState:
         points, tension, normal = self.pose_map(y)
-        return PoseState(points, tension, normal, finest_positions(self.surface, points, tension, normal))
+        return PoseState(
+            points, tension, normal, finest_positions(self.surface, points, tension, normal)
+        )
 
 
 def _weighted_residuals(y, problem: _Problem):
@@ -320,7 +332,8 @@ def _jacobian_gain(y0, problem: _Problem, probes: int = 4):
     leaves, treedef = jax.tree_util.tree_flatten(y0)
     keys = jax.random.split(jax.random.PRNGKey(0), len(leaves))
     vs = [
-        jax.random.rademacher(k, (probes, *x.shape), dtype=x.dtype) for k, x in zip(keys, leaves)
+        jax.random.rademacher(k, (probes, *x.shape), dtype=x.dtype)
+        for k, x in zip(keys, leaves, strict=True)
     ]
     out = jax.vmap(lambda *v: lin(jax.tree_util.tree_unflatten(treedef, v)))(*vs)
     trace = sum(jnp.sum(o**2) for o in jax.tree_util.tree_leaves(out)) / probes
@@ -375,7 +388,9 @@ class _TruncatedCG(lx.AbstractLinearSolver):
 
 def _cg(cg_steps: int, dtype) -> lx.AbstractLinearSolver:
     tol = 1e-6 if dtype == jnp.float64 else 1e-4
-    return _TruncatedCG(lx.Normal(lx.CG(rtol=tol, atol=0.0, norm=optx.two_norm, max_steps=cg_steps)))
+    return _TruncatedCG(
+        lx.Normal(lx.CG(rtol=tol, atol=0.0, norm=optx.two_norm, max_steps=cg_steps))
+    )
 
 
 def _step_small(solver, y, state):
@@ -504,7 +519,11 @@ def _regulariser_terms(surface: Surface, smoothness, rigidity, foldover, fractio
     mesh = surface.mesh
     terms, scales = {}, {}
     if smoothness > 0:
-        L = _cached(surface, "laplacian", lambda: laplacian_matrix(mesh.triangles, mesh.n_points, mesh.points))
+        L = _cached(
+            surface,
+            "laplacian",
+            lambda: laplacian_matrix(mesh.triangles, mesh.n_points, mesh.points),
+        )
         coo = L.tocoo()
         terms["smoothness"] = Smoothness(
             jnp.asarray(coo.row, jnp.int32),
@@ -614,14 +633,20 @@ class _TriangleBuckets:
         self.cell = float(max(np.sqrt(extent[0] * extent[1] * per_cell / len(triangles)), 1e-12))
         self.shape = (np.floor(extent / self.cell).astype(np.int64) + 1)[::-1]  # (ny, nx)
         c0 = np.floor((lo - self.origin) / self.cell).astype(np.int64)
-        c1 = np.minimum(np.floor((hi - self.origin) / self.cell).astype(np.int64), self.shape[::-1] - 1)
+        c1 = np.minimum(
+            np.floor((hi - self.origin) / self.cell).astype(np.int64), self.shape[::-1] - 1
+        )
         wx, wy = c1[:, 0] - c0[:, 0] + 1, c1[:, 1] - c0[:, 1] + 1
         owner = np.repeat(np.arange(len(triangles)), wx * wy)
         local = np.arange(owner.size) - np.repeat(np.cumsum(wx * wy) - wx * wy, wx * wy)
-        cells = (c0[owner, 1] + local // wx[owner]) * self.shape[1] + c0[owner, 0] + local % wx[owner]
+        cells = (
+            (c0[owner, 1] + local // wx[owner]) * self.shape[1] + c0[owner, 0] + local % wx[owner]
+        )
         order = np.argsort(cells, kind="stable")
         self.tris = owner[order]
-        self.starts = np.concatenate([[0], np.cumsum(np.bincount(cells, minlength=int(np.prod(self.shape))))])
+        self.starts = np.concatenate(
+            [[0], np.cumsum(np.bincount(cells, minlength=int(np.prod(self.shape))))]
+        )
 
     def candidates(self, points: np.ndarray) -> np.ndarray:
         """Sorted unique triangle indices whose cell lists cover ``points (P, 2)``."""
@@ -650,12 +675,66 @@ def _locate(surface: Surface, points: np.ndarray):
     return dataclasses.replace(loc, triangle=np.where(loc.inside, cand[loc.triangle], 0))
 
 
+class _BorderEdges:
+    """Finest boundary edges ``(a, b)`` with the triangle that owns each (host, cached)."""
+
+    def __init__(self, surface: Surface):
+        tri = surface.triangles
+        owner = {}
+        for f, (i, j, k) in enumerate(tri.tolist()):
+            owner[(i, j)] = owner[(j, k)] = owner[(k, i)] = f
+        edges = []
+        for loop in surface.boundary_loops:
+            loop = list(loop)
+            for a, b in zip(loop, loop[1:] + loop[:1], strict=True):
+                f = owner.get((a, b), owner.get((b, a)))
+                if f is not None:
+                    edges.append((a, b, f))
+        e = np.asarray(edges, dtype=np.int64).reshape(-1, 3)
+        self.a, self.b, self.face = e[:, 0], e[:, 1], e[:, 2]
+
+
+def _snap_to_border(surface: Surface, points: np.ndarray, loc, tol: float):
+    """Treat points within ``tol`` px of the rest border (float rounding) as on it.
+
+    A landmark placed exactly on a pinned border vertex or on the border line can land a
+    rounding error outside the rest surface; such points get the barycentric weights of their
+    projection onto the nearest boundary edge. Farther points stay outside.
+    """
+    out = np.flatnonzero(~loc.inside)
+    if out.size == 0:
+        return loc
+    be = _cached(surface, "border_edges", lambda: _BorderEdges(surface))
+    if be.a.size == 0:
+        return loc
+    rest = np.asarray(surface.rest)
+    A, B = rest[be.a], rest[be.b]
+    d = B - A
+    tri, bary, inside = loc.triangle.copy(), loc.barycentric.copy(), loc.inside.copy()
+    for i in out:
+        p = points[i]
+        t = np.clip(np.einsum("ed,ed->e", p - A, d) / np.maximum((d**2).sum(1), 1e-300), 0, 1)
+        dist = np.linalg.norm(A + t[:, None] * d - p, axis=1)
+        e = int(np.argmin(dist))
+        if not dist[e] <= tol:
+            continue
+        f = int(be.face[e])
+        w = np.zeros(3)
+        corners = surface.triangles[f].tolist()
+        w[corners.index(int(be.a[e]))] = 1.0 - t[e]
+        w[corners.index(int(be.b[e]))] = t[e]
+        tri[i], bary[i], inside[i] = f, w, True
+    return dataclasses.replace(loc, triangle=tri, barycentric=bary, inside=inside)
+
+
 def _landmark_observations(surface, source_points, target_points, row_weights, name):
     src = _as_xy("source_points", source_points)
     tgt = _as_xy("target_points", target_points, rows=src.shape[0])
     if src.shape[0] == 0:
         raise FitError("no landmarks: `source_points` is empty.")
     loc = _locate(surface, src)
+    scale = max(1.0, float(np.ptp(np.asarray(surface.rest), axis=0).max()))
+    loc = _snap_to_border(surface, src, loc, 1e-9 * scale)
     if not loc.inside.all():
         i = int(np.flatnonzero(~loc.inside)[0])
         raise FitError(
@@ -675,7 +754,7 @@ def _landmark_observations(surface, source_points, target_points, row_weights, n
 def _observation_problem(setup, obs_list, weights, reg, dtype) -> _Problem:
     surface = setup.surface
     terms, scales = _regulariser_terms(surface, *reg, dtype)
-    for obs, w in zip(obs_list, weights):
+    for obs, w in zip(obs_list, weights, strict=True):
         if w > 0:
             terms[obs.name] = obs.term(dtype)
             scales[obs.name] = np.sqrt(w / obs.count)
@@ -701,7 +780,11 @@ def _linear_solve(setup: _Setup, obs_list, weights, smoothness):
     S = _cached(surface, "limit_csr", lambda: surface.limit_stencil.to_csr())
     L = None
     if smoothness > 0:
-        L = _cached(surface, "laplacian", lambda: laplacian_matrix(surface.mesh.triangles, n, surface.mesh.points))
+        L = _cached(
+            surface,
+            "laplacian",
+            lambda: laplacian_matrix(surface.mesh.triangles, n, surface.mesh.points),
+        )
     ref = surface.mesh.points
     if E1 is not None:  # coordinates decouple: X is (n, 2), matrices act on rows
         X0 = setup.points0.copy()
@@ -719,7 +802,7 @@ def _linear_solve(setup: _Setup, obs_list, weights, smoothness):
         Lm = None if L is None else sp.kron(L, sp.identity(2), format="csr")
         ref = ref.reshape(-1, 1)
     terms = []  # (name, weight, count, matrix, offset, target, row weights)
-    for obs, w, M, t, rw in zip(obs_list, weights, obs_mats, targets, row_w):
+    for obs, w, M, t, rw in zip(obs_list, weights, obs_mats, targets, row_w, strict=True):
         terms.append((obs.name, w, obs.count, M, 0.0, t, rw))
     if Lm is not None:
         terms.append(("smoothness", smoothness, n, Lm, ref, 0.0, np.ones(Lm.shape[0])))
@@ -815,7 +898,9 @@ def _fit_observations(
     problem = _observation_problem(setup, obs_list, weights, reg, dtype)
     y0 = setup.y0(points=points, dtype=dtype)
     n_par = sum(int(np.size(v)) for v in y0.values())
-    n_res = sum(int(np.prod(t.shape)) for t in jax.eval_shape(_weighted_residuals, y0, problem).values())
+    n_res = sum(
+        int(np.prod(t.shape)) for t in jax.eval_shape(_weighted_residuals, y0, problem).values()
+    )
     rtol = (1e-10 if dtype == jnp.float64 else 1e-6) if rtol is None else rtol
     atol = (1e-10 if dtype == jnp.float64 else 1e-6) if atol is None else atol
     opt = _make_solver(solver, linear_solver, n_res, n_par, rtol, atol, cg_steps, dtype)
@@ -1092,11 +1177,12 @@ def fit_image(
         source_alpha, target_alpha: optional ``(H, W)`` alpha/mask images in [0, 1]. With
             ``source_alpha``, pixels are weighted by it; with both, a silhouette term
             ``mask * mean_p (target_alpha(q_p) - source_alpha_p)^2`` pulls the object inside the
-            target silhouette.
+            target silhouette (``target_alpha`` alone is not used).
         landmarks: optional ``(source_points (P, 2), target_points (P, 2))`` to add a landmark
             term with weight ``landmark_weight`` (mean squared px).
-        rtol, atol: optimistix tolerances (default ``1e-5``; max norm over parameters in
-            pixels and over residuals).
+        rtol, atol: optimistix tolerances (defaults ``1e-4`` and ``1e-3``): the solve stops
+            when the next step is below ``atol`` (pixels of displacement, log-tension,
+            radians; max norm), or by optimistix's Cauchy test on accepted steps.
         cg_steps: CG iterations per Gauss-Newton/LM step (truncated CG).
         image_gradient: ``"central"`` (default): the Jacobian samples the central-difference
             gradient of each target level bilinearly, which is continuous in position, so
@@ -1210,7 +1296,9 @@ def fit_image(
             scales["landmarks"] = np.sqrt(weights["landmarks"] / obs.count)
         if not terms:
             raise FitError("every term has weight 0; nothing to fit.")
-        arrays = _cached(surf, ("arrays", dtype), lambda s=surf: SurfaceArrays.from_surface(s, dtype))
+        arrays = _cached(
+            surf, ("arrays", dtype), lambda s=surf: SurfaceArrays.from_surface(s, dtype)
+        )
         problem = _Problem(
             lsetup.pose_map(dtype),
             arrays,

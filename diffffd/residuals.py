@@ -317,8 +317,8 @@ def laplacian_matrix(triangles: np.ndarray, n: int, points: np.ndarray | None = 
     ``points (n, 2)`` they are *affine-precise*: the weights closest to uniform (least squares)
     with ``sum_j w_ij = 1`` and ``sum_j w_ij x_j = x_i``, so that ``L u = 0`` for every affine
     displacement ``u`` and the smoothness term never fights a rotation, scaling or shear (like
-    a thin-plate spline's bending energy). Where a vertex's neighbours are collinear with it the
-    constraints are met in the least-squares sense.
+    a thin-plate spline's bending energy). A vertex whose neighbours admit no such weights (a
+    corner with two neighbours) gets a zero row; its neighbours' rows still involve it.
     """
     t = np.asarray(triangles, dtype=np.int64)
     i = np.concatenate([t[:, 0], t[:, 1], t[:, 2], t[:, 1], t[:, 2], t[:, 0]])
@@ -332,6 +332,7 @@ def laplacian_matrix(triangles: np.ndarray, n: int, points: np.ndarray | None = 
         return (sp.identity(n, format="csr") - sp.diags(inv) @ A).tocsr()
     x = np.asarray(points, dtype=np.float64)
     data = np.empty(A.nnz)
+    keep = np.ones(n, dtype=bool)
     for v in range(n):
         lo, hi = A.indptr[v], A.indptr[v + 1]
         nb = A.indices[lo:hi]
@@ -341,9 +342,13 @@ def laplacian_matrix(triangles: np.ndarray, n: int, points: np.ndarray | None = 
         rhs = np.array([1.0, 0.0, 0.0])
         # w = w0 + C^T z with C C^T z = rhs - C w0 (minimum-norm correction; lstsq if singular)
         z = np.linalg.lstsq(C @ C.T, rhs - C @ w0, rcond=None)[0]
-        data[lo:hi] = w0 + C.T @ z
+        w = w0 + C.T @ z
+        scale = max(float(np.abs(x[nb] - x[v]).max()), 1e-300)
+        if np.abs(C @ w - rhs).max() > 1e-9 * max(scale, 1.0):
+            keep[v] = False  # e.g. a corner with two neighbours: no affine-precise weights
+        data[lo:hi] = w
     W = sp.csr_matrix((data, A.indices.copy(), A.indptr.copy()), shape=(n, n))
-    return (sp.identity(n, format="csr") - W).tocsr()
+    return (sp.diags(keep.astype(np.float64)) @ (sp.identity(n, format="csr") - W)).tocsr()
 
 
 def rigidity_arrays(points: np.ndarray, triangles: np.ndarray):

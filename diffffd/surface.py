@@ -32,7 +32,7 @@ from diffffd.mesh import ControlMesh, signed_areas
 from diffffd.stencil import RowBuckets, Stencil, apply_row_buckets, compose, row_buckets
 from diffffd.topology import Topology, boundary_loops
 
-__all__ = ["Surface"]
+__all__ = ["Surface", "SurfaceMap", "evaluate_map"]
 
 _MAX_LEVELS = 8
 
@@ -56,9 +56,31 @@ def _extended(ghost_arrays, points, tension, normal):
     return jnp.concatenate([points, g], axis=0)
 
 
-@jax.jit
-def _evaluate(stencil: RowBuckets, ghost_arrays: _GhostArrays, points, tension, normal):
-    return apply_row_buckets(stencil, _extended(ghost_arrays, points, tension, normal))
+class SurfaceMap(NamedTuple):
+    """The device arrays of a surface's map from control points to finest positions.
+
+    A pytree of arrays (no Python objects), so it can be passed into ``jit``, ``vmap``,
+    ``shard_map`` or an ``eqx.Module`` and evaluated with :func:`evaluate_map`; get one from
+    :meth:`Surface.surface_map`.
+    """
+
+    stencil: RowBuckets
+    ghosts: _GhostArrays
+
+
+def evaluate_map(surface_map: SurfaceMap, points, tension, normal):
+    """Finest positions ``(N, 2)`` of a pose through ``surface_map`` (pure, unchecked).
+
+    The traceable core of :meth:`Surface.evaluate`: ``points (n, 2)``, ``tension (k,)`` and
+    ``normal (k,)`` must already be arrays of the right shapes and one float dtype.
+    Differentiable in all three.
+    """
+    return apply_row_buckets(
+        surface_map.stencil, _extended(surface_map.ghosts, points, tension, normal)
+    )
+
+
+_evaluate = jax.jit(evaluate_map)
 
 
 class Surface:
@@ -181,13 +203,15 @@ class Surface:
         )
 
     # -- device evaluation ------------------------------------------------------------------
-    def _device_arrays(self, limit: bool):
+    def surface_map(self, *, limit: bool = True) -> SurfaceMap:
+        """The device arrays of this surface's map (limit or level-``L``), for
+        :func:`evaluate_map` inside your own jitted code. Built once and cached."""
         key = (bool(limit), bool(jax.config.read("jax_enable_x64")))
         if key not in self._device:
             st = self.limit_stencil if limit else self.level_stencil
             lay = self.layout
             gh = _GhostArrays(*(jnp.asarray(getattr(lay, name)) for name in _GhostArrays._fields))
-            self._device[key] = (row_buckets(st), gh)
+            self._device[key] = SurfaceMap(row_buckets(st), gh)
         return self._device[key]
 
     def _check_pose(self, points, tension, normal):
@@ -235,14 +259,12 @@ class Surface:
         ``points``. With tension and normal fixed it is linear in ``points``.
         """
         x, t, a = self._check_pose(points, tension, normal)
-        stencil, gh = self._device_arrays(limit)
-        return _evaluate(stencil, gh, x, t, a)
+        return _evaluate(self.surface_map(limit=limit), x, t, a)
 
     def extended_points(self, points, *, tension=None, normal=None) -> Float[Array, "n_ext 2"]:
         """Control points followed by their ghost points ``(n + g, 2)`` (JAX, differentiable)."""
         x, t, a = self._check_pose(points, tension, normal)
-        _, gh = self._device_arrays(True)
-        return _extended(gh, x, t, a)
+        return _extended(self.surface_map().ghosts, x, t, a)
 
     def __repr__(self) -> str:
         return (

@@ -220,7 +220,18 @@ def main(argv=None) -> dict:
     p.add_argument("--itk-iterations", type=int, default=100)
     p.add_argument("--itk-gradient-tolerance", type=float, default=1e-5)
     p.add_argument("--name", default="bench_fit_image")
+    p.add_argument(
+        "--jax-cache",
+        default=None,
+        metavar="DIR",
+        help="JAX persistent compilation cache folder (a second process then skips compiling)",
+    )
     args = p.parse_args(argv)
+    if args.jax_cache:
+        import jax
+
+        jax.config.update("jax_compilation_cache_dir", args.jax_cache)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 
     src, tgt, grid, phi = make_pair(args)
     m = args.margin

@@ -190,8 +190,7 @@ def main(argv=None) -> dict:
         allm = f"{m['all']['mean_px']:.3f}" if "all" in m else "-"
         ms = f"{m['fit_ms']:.1f}" if "fit_ms" in m else "-"
         print(
-            f"{name:<18} {m['hull']['mean_px']:>9.3f} {m['hull']['max_px']:>9.3f} "
-            f"{allm:>9} {ms:>8}"
+            f"{name:<18} {m['hull']['mean_px']:>9.3f} {m['hull']['max_px']:>9.3f} {allm:>9} {ms:>8}"
         )
     d, t = metrics["diffffd"], metrics["tps"]
     print(

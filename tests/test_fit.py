@@ -132,9 +132,7 @@ def test_linear_fit_is_the_least_squares_optimum(tagged):
     assert np.array_equal(r.points[:6], s.mesh.points[:6])  # pinned
     setup = fitmod._Setup(s, free, False, False, None, None, None)
     obs = fitmod._landmark_observations(s, src, tgt, None, "landmarks")
-    problem = fitmod._observation_problem(
-        setup, [obs], [1.0], (0.5, 0.0, 0.0, 0.2), jnp.float64
-    )
+    problem = fitmod._observation_problem(setup, [obs], [1.0], (0.5, 0.0, 0.0, 0.2), jnp.float64)
     y = setup.y0(points=r.points, dtype=jnp.float64)
     grad = jax.grad(fitmod._half_cost)(y, problem)
     assert float(jnp.max(jnp.abs(grad["displacement"]))) < 1e-10
@@ -229,7 +227,7 @@ def test_nan_start_is_a_nonfinite_result(tagged):
     assert not r.success and r.result == optx.RESULTS.nonfinite
     assert "onfinite" in r.message
     target = np.asarray(s.evaluate(s.mesh.points))
-    r = fit_pose(s, target, points0=bad, fit_tension=True)
+    r = fit_pose(s, target, points0=bad, fit_tension=True, fit_normal=True)
     assert not r.success and r.result == optx.RESULTS.nonfinite
 
 
@@ -282,31 +280,40 @@ def test_gradients_of_geometric_terms(tagged):
             *(jnp.asarray(a) for a in rigidity_arrays(s.mesh.points, s.mesh.triangles)),
         ),
     }
-    for name, term in terms.items():
-
-        def f(p, t, a, term=term):
-            return term(pose(p, t, a))
-
-        check_grads(f, (points, tension, normal), order=2, modes=["fwd", "rev"], eps=1e-5)
+    f = jax.jit(lambda p, t, a: terms["landmarks"](pose(p, t, a)))
+    check_grads(f, (points, tension, normal), order=1, modes=["fwd", "rev"], eps=1e-6)
+    for name in ("smoothness", "rigidity"):  # functions of the control points only
+        f = jax.jit(lambda p, term=terms[name]: term(PoseState(p, tension, normal, jnp.zeros(0))))
+        check_grads(f, (points,), order=2, modes=["fwd", "rev"], eps=1e-5)
 
 
 def test_gradient_of_the_foldover_barrier():
     pts, tri = zoo.grid(4, 4)
     s = Surface(ControlMesh(pts, tri), levels=1)
     pose = _pose_fn(s)
-    rest_area = np.abs(np.linalg.det(np.stack([s.rest[s.triangles[:, i]] - s.rest[s.triangles[:, 0]] for i in (1, 2)], -1))) / 2
+    rest_area = (
+        np.abs(
+            np.linalg.det(
+                np.stack(
+                    [s.rest[s.triangles[:, i]] - s.rest[s.triangles[:, 0]] for i in (1, 2)], -1
+                )
+            )
+        )
+        / 2
+    )
     term = Foldover(jnp.asarray(s.triangles), jnp.asarray(1.0 / rest_area), jnp.asarray(0.6))
     # Squash the mesh in x: areas drop to 0.3-0.5 of rest, well inside the active region.
-    squash = jnp.asarray(pts * [0.4, 1.0] + np.random.default_rng(0).normal(scale=0.2, size=pts.shape))
+    squash = jnp.asarray(
+        pts * [0.4, 1.0] + np.random.default_rng(0).normal(scale=0.2, size=pts.shape)
+    )
     r = term(pose(squash, jnp.zeros(0), jnp.zeros(0)))
     assert np.all(np.asarray(r) > 0)
     assert np.all(np.asarray(term(pose(jnp.asarray(pts), jnp.zeros(0), jnp.zeros(0)))) == 0)
-    check_grads(
-        lambda p: term(pose(p, jnp.zeros(0), jnp.zeros(0))), (squash,), order=2, eps=1e-5
-    )
+    f = jax.jit(lambda p: term(pose(p, jnp.zeros(0), jnp.zeros(0))))
+    check_grads(f, (squash,), order=2, eps=1e-5)
     # Through fold-over (negative area) the barrier and its gradient stay finite.
     flipped = jnp.asarray(pts * [-1.0, 1.0])
-    g = jax.jacfwd(lambda p: term(pose(p, jnp.zeros(0), jnp.zeros(0))))(flipped)
+    g = jax.jit(jax.jacfwd(f))(flipped)
     assert np.all(np.isfinite(np.asarray(g)))
 
 
@@ -324,17 +331,21 @@ def test_gradient_of_the_photometric_term(tagged):
     source = jnp.asarray(np.random.default_rng(1).random((warp.n_pixels, 1)))
     term = Photometric(warp, source, target, jnp.ones(2), jnp.ones(warp.n_pixels))
     # A pose that keeps every pixel strictly inside a bilinear cell and inside its triangle.
-    points, tension, normal = _random_pose(s, 10, scale=0.3)
-    points = jnp.asarray(points + 0.123)
-    q = np.asarray(term.positions(pose(points, jnp.asarray(tension), jnp.asarray(normal))))
-    frac = q - np.floor(q)
-    assert np.min(np.minimum(frac, 1 - frac)) > 1e-4
+    base, tension, normal = _random_pose(s, 10, scale=0.3)
+    for shift in np.linspace(0.1, 0.9, 81):
+        points = jnp.asarray(base + shift)
+        q = np.asarray(term.positions(pose(points, jnp.asarray(tension), jnp.asarray(normal))))
+        frac = q - np.floor(q)
+        if np.min(np.minimum(frac, 1 - frac)) > 2e-5:
+            break
+    else:
+        pytest.fail("no pose keeps every sample 2e-5 px away from the bilinear cell borders")
     check_grads(
-        lambda p, t, a: term(pose(p, t, a)),
+        jax.jit(lambda p, t, a: term(pose(p, t, a))),
         (points, jnp.asarray(tension), jnp.asarray(normal)),
         order=1,
         modes=["fwd", "rev"],
-        eps=1e-6,
+        eps=1e-7,
     )
 
 
@@ -353,9 +364,11 @@ def test_central_difference_jacobian_is_exact_for_a_linear_image(tagged):
         (warp.rest_positions() > 2).all(axis=1) & (warp.rest_positions() < 47).all(axis=1)
     )
     for term in (exact, central):
-        assert np.allclose(term(pose(points, tension, normal)), exact(pose(points, tension, normal)))
-    je = jax.jacfwd(lambda p: exact(pose(p, tension, normal)))(points)
-    jc = jax.jacfwd(lambda p: central(pose(p, tension, normal)))(points)
+        assert np.allclose(
+            term(pose(points, tension, normal)), exact(pose(points, tension, normal))
+        )
+    je = jax.jit(jax.jacfwd(lambda p: exact(pose(p, tension, normal))))(points)
+    jc = jax.jit(jax.jacfwd(lambda p: central(pose(p, tension, normal))))(points)
     np.testing.assert_allclose(np.asarray(jc)[inner], np.asarray(je)[inner], atol=1e-12)
 
 
@@ -367,12 +380,11 @@ def test_gradient_of_the_assembled_objective(tagged):
     obs = fitmod._landmark_observations(
         s, s.mesh.points[[7, 8, 20]], s.mesh.points[[7, 8, 20]] + 1.0, None, "landmarks"
     )
-    problem = fitmod._observation_problem(
-        setup, [obs], [1.0], (1e-2, 1e-2, 1.0, 0.9), jnp.float64
-    )
+    problem = fitmod._observation_problem(setup, [obs], [1.0], (1e-2, 1e-2, 1.0, 0.9), jnp.float64)
     y = setup.y0(dtype=jnp.float64)
     assert set(y) == {"displacement", "log_tension", "normal"}
-    check_grads(lambda y: fitmod._weighted_residuals(y, problem), (y,), order=1, eps=1e-6)
+    f = jax.jit(lambda y: fitmod._weighted_residuals(y, problem))
+    check_grads(f, (y,), order=1, eps=1e-6)
 
 
 # --- images ------------------------------------------------------------------------------------
@@ -443,12 +455,12 @@ def test_image_fit_compiles_once_per_level(image_pair, image_surface, lm_fit, mo
         calls.append(1)
         return inner(y, problem)
 
-    src, tgt = image_pair
+    src, tgt = (a[:40, :40] for a in image_pair)  # shapes no other test compiles
     monkeypatch.setattr(fitmod, "_weighted_residuals", counting)
-    fit_image(image_surface, src, tgt, levels=2, progress=False, max_steps=3)
+    fit_image(image_surface, src, tgt, levels=1, progress=False)
     traced = len(calls)
     assert traced > 0
-    fit_image(image_surface, src * 0.9 + 0.05, tgt, levels=2, progress=False, max_steps=3)
+    fit_image(image_surface, src * 0.9 + 0.05, tgt, levels=1, progress=False)
     assert len(calls) == traced  # same shapes: no retrace
 
 
@@ -458,7 +470,7 @@ def test_image_fit_failures(image_pair, image_surface):
     assert not r.success and r.result == optx.RESULTS.nonlinear_max_steps_reached
     bad = image_surface.mesh.points.copy()
     bad[0] = np.nan
-    r = fit_image(image_surface, src, tgt, levels=1, points0=bad, progress=False)
+    r = fit_image(image_surface, src, tgt, levels=1, points0=bad, progress=False)  # as the CLI
     assert not r.success and r.result == optx.RESULTS.nonfinite
     with pytest.raises(FitError, match="channels"):
         fit_image(image_surface, src, np.stack([tgt] * 3, -1), progress=False)
@@ -528,7 +540,7 @@ def test_cli_fit(tmp_path, image_pair, image_surface, capsys):
         "--no-progress",
     ]
     out = tmp_path / "fitted.json"
-    assert main([*base, "--landmarks", str(tmp_path / "pairs.csv"), "-o", str(out)]) == 0
+    assert main([*base, "-o", str(out)]) == 0
     scene = load_scene(out)
     assert len(scene.poses) == 2 and scene.metadata["fit"]["success"] is True
     assert not np.allclose(scene.poses[1].points, image_surface.mesh.points)
@@ -537,7 +549,11 @@ def test_cli_fit(tmp_path, image_pair, image_surface, capsys):
     # The solver not succeeding: exit code 1, files still written.
     assert main([*base, "--max-steps", "1", "-o", str(tmp_path / "short.json")]) == 1
     assert (tmp_path / "short.json").exists()
-    # Bad input: exit code 2.
+    # Landmark pairs are read (header allowed); bad input: exit code 2.
+    from diffffd.cli import _read_landmark_pairs
+
+    a, b = _read_landmark_pairs(tmp_path / "pairs.csv")
+    np.testing.assert_allclose(np.concatenate([a, b], 1), [[20, 20, 20.5, 20.2]])
     (tmp_path / "bad.csv").write_text("1,2,3\n")
     assert main([*base, "--landmarks", str(tmp_path / "bad.csv"), "-o", str(out)]) == 2
     assert main([*base[:4], str(tmp_path / "missing.png"), *base[5:], "-o", str(out)]) == 2

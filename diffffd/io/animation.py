@@ -55,11 +55,9 @@ import math
 import os
 import re
 import struct
-import tempfile
 import warnings
 import zlib
-from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -67,7 +65,8 @@ from typing import Any
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from diffffd.errors import DiffffdError, FileFormatError, ImageError, KeyframeError
+from diffffd.errors import DiffffdError, FileFormatError, ImageError, KeyframeError, ResumeError
+from diffffd.io.atomic import atomic_path, write_bytes_atomic
 from diffffd.keyframes import PoseBatch
 
 __all__ = [
@@ -88,9 +87,6 @@ _FRAME_RE = re.compile(r"^frame_(\d+)\.png$")
 _PALETTE_FRAMES = 16
 _PALETTE_PIXELS = 1 << 18
 
-
-class ResumeError(DiffffdError):
-    """A frames folder cannot be resumed: its manifest belongs to another scene or settings."""
 
 
 @dataclass(frozen=True)
@@ -200,32 +196,8 @@ def scene_hash(
 # --- atomic files ------------------------------------------------------------------------------
 
 
-@contextmanager
-def _atomic(path: Path, *, suffix: str = ".tmp") -> Iterator[Path]:
-    """A temporary path in ``path``'s folder that replaces ``path`` on success."""
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=suffix)
-    os.close(fd)
-    try:
-        yield Path(tmp)
-        os.chmod(tmp, _file_mode())  # mkstemp makes 0600; use what open() would give
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-
-
-def _file_mode() -> int:
-    mask = os.umask(0o022)
-    os.umask(mask)
-    return 0o666 & ~mask
-
-
 def _write_bytes(path: Path, data: bytes) -> None:
-    with _atomic(path) as tmp:
-        tmp.write_bytes(data)
+    write_bytes_atomic(path, data, fsync=False, error=FileFormatError)
 
 
 # --- frames folder -----------------------------------------------------------------------------
@@ -468,7 +440,7 @@ def _write_gif(
     frames = indexed()
     head = next(frames)
     extra = {"transparency": 255, "disposal": 2} if has_alpha else {}
-    with _atomic(target) as tmp:
+    with atomic_path(target, error=FileFormatError) as tmp:
         # `palette` makes it the global colour table, written once (no local tables).
         head.save(
             tmp,
@@ -489,7 +461,7 @@ def _write_mp4(target: Path, files: list[Path], fps: float, *, crf: int, progres
 
     h, w = _read_frame(files[0]).shape[:2]
     size = (w + w % 2, h + h % 2)
-    with _atomic(target, suffix=".tmp.mp4") as tmp:
+    with atomic_path(target, suffix=".tmp.mp4", error=FileFormatError) as tmp:
         writer = imageio_ffmpeg.write_frames(
             str(tmp),
             size,

@@ -51,12 +51,18 @@ def atomic_path(
 
 
 def write_bytes_atomic(
-    path: str | os.PathLike, data: bytes, *, error: type[DiffffdError] = DiffffdError
+    path: str | os.PathLike,
+    data: bytes,
+    *,
+    fsync: bool = True,
+    error: type[DiffffdError] = DiffffdError,
 ) -> Path:
-    """Write ``data`` to ``path`` atomically (fsynced before the rename)."""
+    """Write ``data`` to ``path`` atomically (fsynced before the rename unless ``fsync=False``,
+    for files whose content is verified on reading anyway, such as hashed animation frames)."""
     with atomic_path(path, error=error) as tmp:
         with open(tmp, "wb") as fh:
             fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
+            if fsync:
+                fh.flush()
+                os.fsync(fh.fileno())
     return Path(path)
