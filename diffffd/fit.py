@@ -18,8 +18,10 @@ which suits its multiplicative role in the ghost frames. Normals are angles in r
 
 **Objective.** A weighted sum of *mean* squared residuals (see :mod:`diffffd.residuals`):
 ``cost = sum_t weight_t * mean_t ||r_t||^2``. Means make the weights independent of the number
-of pixels, landmarks, control points and pyramid level. Units: landmark, pose, smoothness and
-rigidity residuals are pixels; photometric residuals are intensities (images in [0, 1]), so an
+of pixels, landmarks, control points and pyramid level. Units: landmark, pose and smoothness
+residuals are pixels; the rigidity term is the area-weighted mean of ``||J_f - R_f||_F^2``
+over control triangles (dimensionless); the fold-over barrier is the mean over finest
+triangles; photometric residuals are intensities (images in [0, 1]), so an
 image-fit regulariser weight of ``1e-4`` trades a mean squared intensity error of ``1e-4``
 against a mean squared Laplacian of one pixel. The smoothness Laplacian is affine-precise
 (:func:`diffffd.residuals.laplacian_matrix`): affine motions of the mesh cost nothing.
