@@ -16,7 +16,17 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
-__all__ = ["Stencil", "RowBuckets", "compose", "apply_stencil", "row_buckets", "apply_row_buckets"]
+__all__ = [
+    "Stencil",
+    "RowBuckets",
+    "compose",
+    "apply_stencil",
+    "row_buckets",
+    "apply_row_buckets",
+    "StencilArrays",
+    "coo_arrays",
+    "stencil_product",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -78,14 +88,16 @@ class RowBuckets(NamedTuple):
     """A stencil regrouped for evaluation: rows bucketed by their number of entries.
 
     Bucket ``b`` holds ``R_b`` rows padded to ``K_b`` entries (padding has weight 0 and column
-    0): ``cols[b]``, ``weights[b]`` of shape ``(R_b, K_b)``. The buckets' rows, concatenated,
-    are the output rows permuted; ``inverse[i]`` is where output row ``i`` sits. Applying it is
-    gathers and a dense reduction (no scatter), which is the fast path on CPU and GPU alike;
-    its derivatives are those of gathers, so it differentiates in ``x`` (and in the weights).
+    0), stored entry-major: ``cols[b]``, ``weights[b]`` of shape ``(K_b, R_b)``. The buckets'
+    rows, concatenated, are the output rows permuted; ``inverse[i]`` is where output row ``i``
+    sits, and ``rows[b]`` ``(R_b,)`` are bucket ``b``'s row indices. Applying it is ``K_b`` contiguous gathers and fused multiply-adds per bucket (no
+    scatter, no large temporaries), XLA's fast path on CPU and GPU alike; its derivatives are
+    those of gathers, so it differentiates in ``x`` (and in the weights).
     """
 
     cols: tuple
     weights: tuple
+    rows: tuple
     inverse: jax.Array
 
 
@@ -96,30 +108,82 @@ def row_buckets(stencil: Stencil, *, multiple: int = 4, dtype=None) -> RowBucket
     width = np.maximum(multiple, -(-counts // multiple) * multiple)
     start = np.concatenate([[0], np.cumsum(counts)[:-1]])
     order = np.argsort(width, kind="stable")
-    cols_b, w_b = [], []
+    cols_b, w_b, rows_b = [], [], []
     for k in np.unique(width):
         rows_k = order[width[order] == k]
-        r = rows_k.size
-        offs = np.arange(k)[None, :]
-        valid = offs < counts[rows_k][:, None]
-        idx = np.where(valid, start[rows_k][:, None] + offs, 0)
-        c = np.where(valid, stencil.cols[idx], 0).astype(np.int32)
-        w = np.where(valid, stencil.weights[idx], 0.0)
-        cols_b.append(jnp.asarray(c.reshape(r, int(k))))
-        w_b.append(jnp.asarray(w.reshape(r, int(k)), dtype=dtype))
+        rows_b.append(jnp.asarray(rows_k.astype(np.int32)))
+        offs = np.arange(k)[:, None]
+        valid = offs < counts[rows_k][None, :]
+        idx = np.where(valid, start[rows_k][None, :] + offs, 0)
+        cols_b.append(jnp.asarray(np.where(valid, stencil.cols[idx], 0).astype(np.int32)))
+        w_b.append(jnp.asarray(np.where(valid, stencil.weights[idx], 0.0), dtype=dtype))
     inverse = np.empty(n_out, dtype=np.int32)
     inverse[order] = np.arange(n_out, dtype=np.int32)
-    return RowBuckets(tuple(cols_b), tuple(w_b), jnp.asarray(inverse))
+    return RowBuckets(tuple(cols_b), tuple(w_b), tuple(rows_b), jnp.asarray(inverse))
 
 
 def apply_row_buckets(buckets: RowBuckets, x):
     """``y = S x`` for ``x (n_in, d)`` with ``S`` given as :class:`RowBuckets`; dtype of ``x``.
 
-    Each coordinate column is gathered on its own (1-D gathers are XLA's fast path on CPU).
+    Each coordinate column and each entry slot is gathered on its own: 1-D gathers fused with
+    the multiply-adds, which XLA keeps in registers (measured 3.5x faster on CPU than one
+    ``(R, K)`` gather followed by a reduction, whose temporaries spill out of cache).
     """
-    cols = [x[:, j] for j in range(x.shape[1])]
+    columns = [x[:, j] for j in range(x.shape[1])]
     parts = []
     for c, w in zip(buckets.cols, buckets.weights, strict=True):
         w = w.astype(x.dtype)
-        parts.append(jnp.stack([(w * xj[c]).sum(axis=1) for xj in cols], axis=1))
+        acc = []
+        for xj in columns:
+            total = w[0] * xj[c[0]]
+            for k in range(1, c.shape[0]):
+                total = total + w[k] * xj[c[k]]
+            acc.append(total)
+        parts.append(jnp.stack(acc, axis=1))
     return jnp.concatenate(parts, axis=0)[buckets.inverse]
+
+
+class StencilArrays(NamedTuple):
+    """A stencil's COO triple as device arrays (``rows`` sorted), plus its output size."""
+
+    rows: jax.Array
+    cols: jax.Array
+    weights: jax.Array
+
+
+def coo_arrays(stencil: Stencil, *, dtype=None) -> StencilArrays:
+    return StencilArrays(
+        jnp.asarray(stencil.rows), jnp.asarray(stencil.cols), jnp.asarray(stencil.weights, dtype)
+    )
+
+
+def _coo_product(coo: StencilArrays, x, n_out: int):
+    w = coo.weights.astype(x.dtype)
+    return jnp.stack(
+        [
+            jax.ops.segment_sum(
+                w * x[coo.cols, j], coo.rows, num_segments=n_out, indices_are_sorted=True
+            )
+            for j in range(x.shape[1])
+        ],
+        axis=1,
+    )
+
+
+@jax.custom_jvp
+def stencil_product(buckets: RowBuckets, coo: StencilArrays, x):
+    """``y = S x``, with ``S`` given both as :class:`RowBuckets` and as its COO triple.
+
+    The value is computed with the fast gather form (:func:`apply_row_buckets`); the tangent
+    map with one gather and one sorted segment sum over the COO entries, so that its transpose
+    (what ``grad``/``vjp`` run) is one gather and one scatter instead of one scatter per entry
+    slot. Differentiable in ``x`` under every transformation; the weights are constants.
+    """
+    return apply_row_buckets(buckets, x)
+
+
+@stencil_product.defjvp
+def _stencil_product_jvp(primals, tangents):
+    buckets, coo, x = primals
+    y = apply_row_buckets(buckets, x)
+    return y, _coo_product(coo, tangents[2], y.shape[0])

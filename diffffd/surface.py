@@ -29,7 +29,15 @@ from diffffd.errors import GhostError, MeshError
 from diffffd.ghosts import GhostLayout, build_ghost_layout, ghost_positions, interior_frames
 from diffffd.loop import limit_matrix, subdivision_matrix
 from diffffd.mesh import ControlMesh, signed_areas
-from diffffd.stencil import RowBuckets, Stencil, apply_row_buckets, compose, row_buckets
+from diffffd.stencil import (
+    RowBuckets,
+    Stencil,
+    StencilArrays,
+    compose,
+    coo_arrays,
+    row_buckets,
+    stencil_product,
+)
 from diffffd.topology import Topology, boundary_loops
 
 __all__ = ["Surface", "SurfaceMap", "evaluate_map"]
@@ -65,6 +73,7 @@ class SurfaceMap(NamedTuple):
     """
 
     stencil: RowBuckets
+    coo: StencilArrays
     ghosts: _GhostArrays
 
 
@@ -75,9 +84,8 @@ def evaluate_map(surface_map: SurfaceMap, points, tension, normal):
     ``normal (k,)`` must already be arrays of the right shapes and one float dtype.
     Differentiable in all three.
     """
-    return apply_row_buckets(
-        surface_map.stencil, _extended(surface_map.ghosts, points, tension, normal)
-    )
+    x_ext = _extended(surface_map.ghosts, points, tension, normal)
+    return stencil_product(surface_map.stencil, surface_map.coo, x_ext)
 
 
 _evaluate = jax.jit(evaluate_map)
@@ -211,7 +219,7 @@ class Surface:
             st = self.limit_stencil if limit else self.level_stencil
             lay = self.layout
             gh = _GhostArrays(*(jnp.asarray(getattr(lay, name)) for name in _GhostArrays._fields))
-            self._device[key] = SurfaceMap(row_buckets(st), gh)
+            self._device[key] = SurfaceMap(row_buckets(st), coo_arrays(st), gh)
         return self._device[key]
 
     def _check_pose(self, points, tension, normal):
