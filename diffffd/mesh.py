@@ -154,7 +154,11 @@ def _check_vertex_fans(triangles: np.ndarray, n: int) -> None:
     faces_at = np.bincount(centre, minlength=n)
     # Boundary edges: directed edge whose reverse is absent.
     directed = set(
-        zip(triangles[:, [0, 1, 2]].ravel().tolist(), triangles[:, [1, 2, 0]].ravel().tolist(), strict=False)
+        zip(
+            triangles[:, [0, 1, 2]].ravel().tolist(),
+            triangles[:, [1, 2, 0]].ravel().tolist(),
+            strict=False,
+        )
     )
     out_boundary = np.zeros(n, dtype=np.int64)
     for a, b in directed:

@@ -38,7 +38,9 @@ def main(argv=None) -> int:
     times = np.linspace(0.0, rig.keyframes.duration, args.frames, endpoint=False)
     poses = rig.keyframes.sample(times)
     frames = [f for _, f in render_frames(surface, image, poses, background=image, progress=False)]
-    save_figure(contact_sheet_figure(frames, times, surface, poses, mesh_on=2), out / "fig6_frames.png")
+    save_figure(
+        contact_sheet_figure(frames, times, surface, poses, mesh_on=2), out / "fig6_frames.png"
+    )
 
     tags = list(rig.mesh.interpolating)
     errors = []

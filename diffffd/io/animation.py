@@ -88,7 +88,6 @@ _PALETTE_FRAMES = 16
 _PALETTE_PIXELS = 1 << 18
 
 
-
 @dataclass(frozen=True)
 class AnimationResult:
     """What :func:`write_animation` wrote.
