@@ -121,16 +121,8 @@ def ghost_positions(layout: GhostLayout, points, tension, normal, *, xp=np):
         p = X[layout.border_p]
         parts.append(xp.stack([p - t, p + t], axis=1).reshape(-1, 2))
     if layout.spoke_p.size:
-        ni = layout.interior_p.size
-        dq = X[layout.spoke_q] - X[layout.spoke_p]
-        outer = dq[:, :, None] * layout.spoke_w.astype(X.dtype)[:, None, :]
-        A = _segment_sum(xp, outer, layout.spoke_islot, ni)  # (ni, 2, 2)
-        sl = layout.interior_slot
-        c, s, it = cos[sl], sin[sl], inv_t[sl]
-        R = xp.stack([xp.stack([c, -s], axis=-1), xp.stack([s, c], axis=-1)], axis=-2)
-        F = (R @ A) * it[:, None, None]
-        Fs = F[layout.spoke_islot]
-        off = xp.einsum("sij,sj->si", Fs, layout.spoke_se.astype(X.dtype))
+        F = interior_frames(layout, X, tension, normal, xp=xp)
+        off = xp.einsum("sij,sj->si", F[layout.spoke_islot], layout.spoke_se.astype(X.dtype))
         parts.append(X[layout.spoke_p] + off)
     if not parts:
         return xp.zeros((0, 2), dtype=X.dtype)

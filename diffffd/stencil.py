@@ -8,7 +8,6 @@ differentiates in both operands and works under ``jit``, ``grad``, ``jacfwd`` an
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -20,7 +19,6 @@ __all__ = [
     "Stencil",
     "RowBuckets",
     "compose",
-    "apply_stencil",
     "row_buckets",
     "apply_row_buckets",
     "StencilArrays",
@@ -68,20 +66,6 @@ def compose(matrices: list[sp.spmatrix]) -> sp.csr_matrix:
     for m in matrices[1:]:
         out = sp.csr_matrix(m) @ out
     return out
-
-
-@partial(jax.jit, static_argnames=("n_out",))
-def apply_stencil(rows, cols, weights, x, *, n_out: int):
-    """``y = S x`` for ``x (n_in, d)``; ``y (n_out, d)`` in the dtype of ``x``."""
-    w = weights.astype(x.dtype)
-    return jax.ops.segment_sum(
-        w[:, None] * x[cols], rows, num_segments=n_out, indices_are_sorted=True
-    )
-
-
-def device_arrays(stencil: Stencil):
-    """``(rows, cols, weights)`` as JAX arrays (weights in the widest float JAX allows)."""
-    return (jnp.asarray(stencil.rows), jnp.asarray(stencil.cols), jnp.asarray(stencil.weights))
 
 
 class RowBuckets(NamedTuple):

@@ -7,17 +7,10 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 from scipy.spatial import Delaunay
+from zoo import oriented
 
 from diffffd.errors import DiffffdError
 from diffffd.locate import locate_pixels, locate_points
-
-
-def oriented(pts, tri):
-    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    tri = tri.copy()
-    tri[area < 0] = tri[area < 0][:, [0, 2, 1]]
-    return tri
 
 
 def delaunay_mesh(n=9, size=40.0, seed=0):

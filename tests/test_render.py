@@ -10,6 +10,7 @@ from jax.test_util import check_grads
 from scipy.ndimage import binary_erosion
 from scipy.spatial import Delaunay
 from skimage.transform import AffineTransform, warp
+from zoo import oriented
 
 from diffffd.errors import DiffffdError, ImageError
 from diffffd.render import Renderer, render, render_mesh
@@ -17,14 +18,6 @@ from diffffd.render import Renderer, render, render_mesh
 jax.config.update("jax_enable_x64", True)
 
 H = W = 48
-
-
-def oriented(pts, tri):
-    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    tri = tri.copy()
-    tri[area < 0] = tri[area < 0][:, [0, 2, 1]]
-    return tri
 
 
 def smooth_image(h, w, c=3, seed=0):

@@ -9,20 +9,13 @@ import pytest
 from jax.test_util import check_grads
 from scipy.ndimage import map_coordinates
 from scipy.spatial import Delaunay
+from zoo import oriented
 
 from diffffd.errors import ImageError
 from diffffd.locate import locate_pixels
 from diffffd.warp import PullWarp, sample_bilinear
 
 jax.config.update("jax_enable_x64", True)
-
-
-def oriented(pts, tri):
-    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
-    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
-    tri = tri.copy()
-    tri[area < 0] = tri[area < 0][:, [0, 2, 1]]
-    return tri
 
 
 def smooth_image(h, w, c=None, seed=0):

@@ -6,6 +6,15 @@ import numpy as np
 from scipy.spatial import Delaunay
 
 
+def oriented(pts, tri):
+    """``tri`` with every face turned to positive signed area (for raw Delaunay output)."""
+    a, b, c = pts[tri[:, 0]], pts[tri[:, 1]], pts[tri[:, 2]]
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    tri = tri.copy()
+    tri[area < 0] = tri[area < 0][:, [0, 2, 1]]
+    return tri
+
+
 def fan(k: int, radius: float = 10.0):
     """One interior vertex (0) of valence k; the ring vertices are border vertices of valence 3."""
     ang = 2 * np.pi * np.arange(k) / k
