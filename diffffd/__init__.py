@@ -6,7 +6,7 @@ animation -> files. Everything else is internal.
 """
 # ruff: noqa: I001  (imports are listed in layer order on purpose)
 
-from diffffd.errors import (
+from diffffd._errors import (
     DiffffdError,
     FileFormatError,
     FitError,
@@ -16,9 +16,9 @@ from diffffd.errors import (
     MeshError,
     ResumeError,
 )
-from diffffd.mesh import ControlMesh
-from diffffd.surface import Surface, SurfaceMap, evaluate_map
-from diffffd.authoring import (
+from diffffd._mesh import ControlMesh
+from diffffd._surface import Surface, SurfaceMap, evaluate_map
+from diffffd._authoring import (
     add_points,
     cut,
     flip_edge,
@@ -31,15 +31,15 @@ from diffffd.authoring import (
     set_layers,
     unset_interpolating,
 )
-from diffffd.locate import Location, locate_pixels, locate_points
-from diffffd.warp import PullWarp, sample_bilinear
-from diffffd.render import Renderer, render, render_mesh
-from diffffd.fit import FitResult, fit_image, fit_landmarks, fit_pose
-from diffffd.keyframes import Keyframe, Keyframes, Pose, PoseBatch, poses_at
-from diffffd.animate import frame_times, keyframes_from_scene, render_frames
-from diffffd.io.images import read_image, write_image
-from diffffd.io.meshfile import Scene, load_mesh, load_scene, save_mesh, save_scene
-from diffffd.io.animation import AnimationResult, write_animation
+from diffffd._locate import Location, locate_pixels, locate_points
+from diffffd._warp import PullWarp, sample_bilinear
+from diffffd._render import Renderer, render, render_mesh
+from diffffd._fit import FitResult, fit_image, fit_landmarks, fit_pose
+from diffffd._keyframes import Keyframe, Keyframes, Pose, PoseBatch, poses_at
+from diffffd._animate import frame_times, keyframes_from_scene, render_frames
+from diffffd._io.images import read_image, write_image
+from diffffd._io.meshfile import Scene, load_mesh, load_scene, save_mesh, save_scene
+from diffffd._io.animation import AnimationResult, write_animation
 
 __all__ = [
     # errors

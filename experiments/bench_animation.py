@@ -38,8 +38,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import jittered_grid_mesh, machine, results_dir, write_json  # noqa: E402
 
 from diffffd import ControlMesh, PoseBatch, Surface  # noqa: E402
-from diffffd.animate import render_frames, use_vmap  # noqa: E402
-from diffffd.io.animation import write_animation  # noqa: E402
+from diffffd._animate import render_frames, use_vmap  # noqa: E402
+from diffffd._io.animation import write_animation  # noqa: E402
 
 
 def wave_poses(points: np.ndarray, n_frames: int, *, size: float, amplitude: float) -> PoseBatch:

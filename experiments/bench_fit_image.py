@@ -96,7 +96,7 @@ def control_grid(size: int, spacing: float):
 
 
 def score(src, tgt, grid, phi, estimate, mask):
-    from diffffd.warp import sample_bilinear
+    from diffffd._warp import sample_bilinear
 
     err = np.linalg.norm(estimate - phi, axis=1)[mask]
     vals, _ = sample_bilinear(tgt, estimate)
@@ -113,7 +113,7 @@ def run_diffffd(args, src, tgt, grid, phi, mask):
     import jax
 
     from diffffd import ControlMesh, Surface, fit_image
-    from diffffd.warp import PullWarp
+    from diffffd._warp import PullWarp
 
     pts, tri = control_grid(args.size, args.spacing)
     surface = Surface(ControlMesh(pts, tri), levels=args.subdiv)

@@ -54,7 +54,7 @@ def smooth_warp(max_disp: float, *, seed: int = 0):
 
 def sample_on_surface(surface, n: int, rng) -> np.ndarray:
     """``n`` uniform points inside the rest limit surface (rejection sampling)."""
-    from diffffd.locate import locate_points
+    from diffffd._locate import locate_points
 
     out = []
     while sum(len(o) for o in out) < n:
@@ -65,7 +65,7 @@ def sample_on_surface(surface, n: int, rng) -> np.ndarray:
 
 
 def diffffd_positions(surface, result, points):
-    from diffffd.locate import locate_points
+    from diffffd._locate import locate_points
 
     loc = locate_points(points, surface.rest, surface.triangles)
     finest = np.asarray(surface.evaluate(result.points), dtype=np.float64)

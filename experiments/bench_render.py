@@ -34,9 +34,9 @@ import numpy as np
 sys.path.insert(0, os.path.dirname(__file__))
 from _common import jittered_grid_mesh, machine, results_dir, timeit, write_json  # noqa: E402
 
-from diffffd.locate import locate_pixels, locate_points  # noqa: E402
-from diffffd.render import Renderer  # noqa: E402
-from diffffd.warp import PullWarp, sample_bilinear  # noqa: E402
+from diffffd._locate import locate_pixels, locate_points  # noqa: E402
+from diffffd._render import Renderer  # noqa: E402
+from diffffd._warp import PullWarp, sample_bilinear  # noqa: E402
 
 NAME = "bench_render"
 

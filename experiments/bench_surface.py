@@ -29,7 +29,7 @@ def run_case(n_points: int, levels: int, *, n_tags: int = 8, seed: int = 0) -> d
     pts, tri = jittered_grid_mesh(n_points, seed=seed)
     mesh0 = ControlMesh(pts, tri)
     rng = np.random.default_rng(seed)
-    from diffffd.topology import Topology
+    from diffffd._topology import Topology
 
     topo = Topology.from_triangles(mesh0.triangles, mesh0.n_points)
     interior = np.flatnonzero(~topo.is_boundary_vertex)

@@ -2,7 +2,7 @@
 
     python experiments/fig6_animation.py [--levels 3] [--frames 8]
 
-The demo's face rig (``diffffd.demo``): interpolating points around the eyes and at the nose,
+The demo's face rig (``diffffd._demo``): interpolating points around the eyes and at the nose,
 a slit between upper lip and nose, keyed poses with tension and normal changes. Writes
 ``fig6_frames.png`` (a contact sheet with the control mesh drawn on one frame) and
 ``config.json`` / ``metrics.json`` (interpolation error at the tagged vertices in every key, and
@@ -22,8 +22,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import results_dir, write_json  # noqa: E402
 
 from diffffd import Surface, render_frames  # noqa: E402
-from diffffd.demo import astronaut_face_rig, astronaut_image, contact_sheet_figure  # noqa: E402
-from diffffd.io.figures import save_figure  # noqa: E402
+from diffffd._demo import astronaut_face_rig, astronaut_image, contact_sheet_figure  # noqa: E402
+from diffffd._io.figures import save_figure  # noqa: E402
 
 
 def main(argv=None) -> int:

@@ -1,4 +1,4 @@
-"""Animation frames and output (SPEC §8): diffffd.animate, diffffd.io.animation, `animate` CLI."""
+"""Animation frames and output (SPEC §8): diffffd._animate, diffffd._io.animation, `animate` CLI."""
 
 import json
 import os
@@ -15,24 +15,24 @@ import zoo
 from PIL import Image
 
 from diffffd import ControlMesh, FileFormatError, KeyframeError, Surface
-from diffffd.animate import (
+from diffffd._animate import (
     _render_batch,
     frame_times,
     keyframes_from_scene,
     render_frames,
     use_vmap,
 )
-from diffffd.cli import main as cli_main
-from diffffd.errors import DiffffdError
-from diffffd.io.animation import (
+from diffffd._cli import main as cli_main
+from diffffd._errors import DiffffdError
+from diffffd._io.animation import (
     MANIFEST,
     ResumeError,
     gif_durations,
     output_kind,
     write_animation,
 )
-from diffffd.keyframes import Keyframe, Keyframes, PoseBatch
-from diffffd.render import render
+from diffffd._keyframes import Keyframe, Keyframes, PoseBatch
+from diffffd._render import render
 
 PTS, TRI = zoo.jittered_grid(4, 4, h=12.0, seed=1)
 PTS = PTS + 5.0
@@ -195,7 +195,7 @@ _SHARDED = textwrap.dedent(
     import numpy as np
     import test_animate as t
     from diffffd import Surface
-    from diffffd.animate import render_frames
+    from diffffd._animate import render_frames
     surface = Surface(t.MESH, levels=2)
     y, x = np.mgrid[0 : t.SHAPE[0], 0 : t.SHAPE[1]] / 40.0
     image = np.stack([0.5 + 0.4 * np.sin(3 * x), 0.5 + 0.4 * np.cos(2 * y), 0.3 + 0.5 * x * y], -1)
@@ -428,8 +428,8 @@ def test_bad_output_arguments(surface, image, tmp_path):
 
 
 def _scene(tmp_path, poses, *, image=True):
-    from diffffd.io.images import write_image
-    from diffffd.io.meshfile import Scene, ScenePose, save_scene
+    from diffffd._io.images import write_image
+    from diffffd._io.meshfile import Scene, ScenePose, save_scene
 
     y, x = np.mgrid[0 : SHAPE[0], 0 : SHAPE[1]] / 40.0
     write_image(

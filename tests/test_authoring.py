@@ -1,4 +1,4 @@
-"""Mesh authoring and editing (diffffd.authoring): valid meshes from points and images, slits
+"""Mesh authoring and editing (diffffd._authoring): valid meshes from points and images, slits
 that keep two sides independent, and edits that raise on bad input and never touch their input."""
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ from diffffd import (
     set_layers,
     unset_interpolating,
 )
-from diffffd.authoring import _boundary_loops_of, cut_path, object_mask
+from diffffd._authoring import _boundary_loops_of, cut_path, object_mask
 
 # --------------------------------------------------------------------------------------------
 # helpers
@@ -166,7 +166,7 @@ def test_border_slivers_are_peeled():
     pts = np.concatenate([pts, [[15.0, -0.05]]])  # nearly on the top border: a hull sliver
     mesh, rep = mesh_from_points(pts, return_report=True)
     assert rep.n_slivers >= 1
-    from diffffd.authoring import _min_angles
+    from diffffd._authoring import _min_angles
 
     assert _min_angles(mesh.points, mesh.triangles).min() > 0.5
 
@@ -493,7 +493,7 @@ def test_add_points_is_locally_delaunay():
     out = add_points(mesh, [(21.0, 19.0)])
     p = out.points
     # every interior edge is locally Delaunay: opposite angles sum to at most pi
-    from diffffd.authoring import _Faces, _incircle
+    from diffffd._authoring import _Faces, _incircle
 
     faces = _Faces(out.triangles, out.layers)
     for (a, b), f in faces.side.items():

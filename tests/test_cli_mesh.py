@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from diffffd import Scene, load_mesh, save_scene
-from diffffd.cli import main
-from diffffd.io.images import write_image
+from diffffd._cli import main
+from diffffd._io.images import write_image
 
 
 @pytest.fixture

@@ -4,8 +4,8 @@ import numpy as np
 from PIL import Image
 
 from diffffd import Surface
-from diffffd.cli import main
-from diffffd.demo import astronaut_face_rig
+from diffffd._cli import main
+from diffffd._demo import astronaut_face_rig
 
 
 def test_rig_slit_keeps_the_nose_still_when_the_lip_moves():

@@ -10,10 +10,10 @@ from jax.test_util import check_grads
 from scipy.ndimage import gaussian_filter, map_coordinates
 
 import diffffd
-import diffffd.fit as fitmod
+import diffffd._fit as fitmod
 from diffffd import ControlMesh, FitError, Surface, fit_image, fit_landmarks, fit_pose
-from diffffd.locate import locate_points
-from diffffd.residuals import (
+from diffffd._locate import locate_points
+from diffffd._residuals import (
     Foldover,
     Landmarks,
     Photometric,
@@ -27,7 +27,7 @@ from diffffd.residuals import (
     observation_matrix,
     rigidity_arrays,
 )
-from diffffd.warp import PullWarp
+from diffffd._warp import PullWarp
 
 # A jittered 6x6 grid (spacing 10) with border (2, 3, 30) and interior (7, 8, 14, 21)
 # interpolating vertices, as in test_surface.py.
@@ -516,9 +516,9 @@ def test_public_api_exports():
 
 
 def test_cli_fit(tmp_path, image_pair, image_surface, capsys):
-    from diffffd.cli import main
-    from diffffd.io.images import read_image, write_image
-    from diffffd.io.meshfile import load_scene, save_mesh
+    from diffffd._cli import main
+    from diffffd._io.images import read_image, write_image
+    from diffffd._io.meshfile import load_scene, save_mesh
 
     src, tgt = image_pair
     save_mesh(tmp_path / "mesh.json", image_surface.mesh)
@@ -550,7 +550,7 @@ def test_cli_fit(tmp_path, image_pair, image_surface, capsys):
     assert main([*base, "--max-steps", "1", "-o", str(tmp_path / "short.json")]) == 1
     assert (tmp_path / "short.json").exists()
     # Landmark pairs are read (header allowed); bad input: exit code 2.
-    from diffffd.cli import _read_landmark_pairs
+    from diffffd._cli import _read_landmark_pairs
 
     a, b = _read_landmark_pairs(tmp_path / "pairs.csv")
     np.testing.assert_allclose(np.concatenate([a, b], 1), [[20, 20, 20.5, 20.2]])

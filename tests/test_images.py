@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from diffffd.errors import ImageError
-from diffffd.io import images
-from diffffd.io.images import read_image, write_image
+from diffffd._errors import ImageError
+from diffffd._io import images
+from diffffd._io.images import read_image, write_image
 
 
 def random_image(shape, seed=0):

@@ -7,7 +7,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from diffffd import ControlMesh, KeyframeError, Surface
-from diffffd.keyframes import Keyframe, Keyframes, Pose, hermite_weights, poses_at
+from diffffd._keyframes import Keyframe, Keyframes, Pose, hermite_weights, poses_at
 
 PTS, TRI = zoo.jittered_grid(4, 4, seed=2)
 MESH = ControlMesh(PTS, TRI, interpolating=[5, 1])

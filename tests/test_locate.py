@@ -9,8 +9,8 @@ from hypothesis import strategies as st
 from scipy.spatial import Delaunay
 from zoo import oriented
 
-from diffffd.errors import DiffffdError
-from diffffd.locate import locate_pixels, locate_points
+from diffffd._errors import DiffffdError
+from diffffd._locate import locate_pixels, locate_points
 
 
 def delaunay_mesh(n=9, size=40.0, seed=0):
@@ -202,7 +202,7 @@ def test_bad_shape_for_pixels(mesh):
 
 def test_large_triangle_and_chunks(monkeypatch):
     """One triangle much larger than the pixel tiles and work pieces gives the same answer."""
-    import diffffd.locate as locate
+    import diffffd._locate as locate
 
     rest = np.array([[-3.0, -2.0], [150.0, 10.0], [20.0, 140.0], [200.0, 200.0]])
     tri = np.array([[0, 1, 2], [1, 3, 2]])

@@ -9,8 +9,8 @@ from oracle import plain_limit_positions, plain_loop_step, same_point_sets
 from scipy.interpolate import BSpline
 
 from diffffd import ControlMesh, Surface
-from diffffd.loop import limit_chi, loop_beta
-from diffffd.topology import Topology, boundary_loops
+from diffffd._loop import limit_chi, loop_beta
+from diffffd._topology import Topology, boundary_loops
 
 
 def _host_positions(surface, points=None, *, limit):

@@ -1,4 +1,4 @@
-"""Mesh and scene files (diffffd.io.meshfile): exact round trips, documented errors with JSON
+"""Mesh and scene files (diffffd._io.meshfile): exact round trips, documented errors with JSON
 paths for malformed files, atomic writes."""
 
 from __future__ import annotations
@@ -24,8 +24,8 @@ from diffffd import (
     save_mesh,
     save_scene,
 )
-from diffffd.io import meshfile
-from diffffd.io.meshfile import ScenePose, load_scene_or_mesh, mesh_to_json
+from diffffd._io import meshfile
+from diffffd._io.meshfile import ScenePose, load_scene_or_mesh, mesh_to_json
 
 
 def small_mesh() -> ControlMesh:

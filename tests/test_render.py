@@ -12,8 +12,8 @@ from scipy.spatial import Delaunay
 from skimage.transform import AffineTransform, warp
 from zoo import oriented
 
-from diffffd.errors import DiffffdError, ImageError
-from diffffd.render import Renderer, render, render_mesh
+from diffffd._errors import DiffffdError, ImageError
+from diffffd._render import Renderer, render, render_mesh
 
 jax.config.update("jax_enable_x64", True)
 
@@ -61,7 +61,7 @@ def image():
 
 
 def object_mask(mesh, positions, shape=(H, W)):
-    from diffffd.locate import locate_pixels
+    from diffffd._locate import locate_pixels
 
     return locate_pixels(shape, np.asarray(positions), mesh[1]).inside.reshape(shape)
 
@@ -159,7 +159,7 @@ def test_coverage_of_random_deformation_matches_locate(monkeypatch, mesh, render
     assert count.max() == 1
     np.testing.assert_array_equal(count == 1, inside)
     # The first pass in several pieces (a loop) gives the same coverage.
-    monkeypatch.setattr(sys.modules["diffffd.render"], "_FIRST_PASS_PIXELS", 10 * 3 * 3)
+    monkeypatch.setattr(sys.modules["diffffd._render"], "_FIRST_PASS_PIXELS", 10 * 3 * 3)
     pieces = Renderer.build(rest, tri, shape=(H, W), tile=3)  # new static config: retraced
     np.testing.assert_array_equal(np.asarray(pieces.coverage_count(jnp.asarray(moved))), count)
 
@@ -273,7 +273,7 @@ def test_background_image_is_a_backdrop(mesh, renderer, image, antialias):
 def test_background_image_banded_and_with_alpha(monkeypatch, small, channels):
     import sys
 
-    module = sys.modules["diffffd.render"]
+    module = sys.modules["diffffd._render"]
     rest, tri, pos = small
     r = Renderer.build(rest, tri, shape=(15, 16))
     img = jnp.asarray(smooth_image(16, 16, channels, seed=6))
@@ -329,7 +329,7 @@ def test_antialias_coverage_on_silhouette():
 def test_banded_shading_equals_one_band(monkeypatch, small, channels, k):
     import sys
 
-    module = sys.modules["diffffd.render"]
+    module = sys.modules["diffffd._render"]
     rest, tri, pos = small
     r = Renderer.build(rest, tri, shape=(15, 16))
     img = jnp.asarray(smooth_image(16, 16, channels, seed=6))
@@ -341,7 +341,7 @@ def test_banded_shading_equals_one_band(monkeypatch, small, channels, k):
 
 
 def test_antialias_argument():
-    from diffffd.render import _samples
+    from diffffd._render import _samples
 
     assert (_samples(False), _samples(True), _samples(5)) == (1, 3, 5)
 
@@ -418,7 +418,7 @@ def test_vmap_over_poses(mesh, renderer, image):
 
 
 def test_new_positions_do_not_recompile(mesh, renderer, image):
-    from diffffd.render import _render_jit
+    from diffffd._render import _render_jit
 
     rest, _ = mesh
     renderer(jnp.asarray(rest), image)

@@ -10,9 +10,9 @@ from hypothesis import strategies as st
 from jax.test_util import check_grads
 
 from diffffd import ControlMesh, GhostError, MeshError, Surface
-from diffffd.loop import tangent_masks
-from diffffd.surface import _evaluate
-from diffffd.topology import vertex_ring
+from diffffd._loop import tangent_masks
+from diffffd._surface import _evaluate
+from diffffd._topology import vertex_ring
 
 # A jittered 6x6 grid: border vertices 0, 2, 3 (3 and 2 adjacent), interior 7, 8 (adjacent),
 # 14, 21, and the interior triangle (14, 15, 21)/(14, 20, 21) corners.

@@ -11,9 +11,9 @@ from scipy.ndimage import map_coordinates
 from scipy.spatial import Delaunay
 from zoo import oriented
 
-from diffffd.errors import ImageError
-from diffffd.locate import locate_pixels
-from diffffd.warp import PullWarp, sample_bilinear
+from diffffd._errors import ImageError
+from diffffd._locate import locate_pixels
+from diffffd._warp import PullWarp, sample_bilinear
 
 jax.config.update("jax_enable_x64", True)
 

@@ -13,7 +13,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from diffffd.errors import DiffffdError
+from diffffd._errors import DiffffdError
 
 __all__ = ["atomic_path", "write_bytes_atomic"]
 

@@ -2,7 +2,7 @@
 
 Every output pixel centre covered by a deformed finest triangle takes that triangle's
 barycentric combination of its vertices' rest positions (the texture coordinates) and samples
-the source image there bilinearly (:func:`diffffd.warp.sample_bilinear`). Pixel ``(i, j)`` has
+the source image there bilinearly (:func:`diffffd._warp.sample_bilinear`). Pixel ``(i, j)`` has
 its centre at ``(x, y) = (j, i)``; deformed positions are in output pixels.
 
 **Coverage (fill rule).** A pixel centre ``p`` is in a triangle where its three edge functions
@@ -62,8 +62,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Float, Int
 
-from diffffd.errors import DiffffdError, ImageError
-from diffffd.warp import _check_image, sample_bilinear
+from diffffd._errors import DiffffdError, ImageError
+from diffffd._warp import _check_image, sample_bilinear
 
 __all__ = ["Renderer", "render", "render_mesh"]
 

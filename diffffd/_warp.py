@@ -2,7 +2,7 @@
 
 The *pull warp* follows every source pixel inside the rest surface to where the deformation
 takes it: pixel ``p`` has fixed barycentric weights ``w`` in a fixed finest rest triangle
-``(i, j, k)`` (found once on the host by :func:`diffffd.locate.locate_pixels`), and its deformed
+``(i, j, k)`` (found once on the host by :func:`diffffd._locate.locate_pixels`), and its deformed
 position is ``w_0 X_i + w_1 X_j + w_2 X_k`` for deformed finest positions ``X``. Sampling a
 target image there (:func:`sample_bilinear`) is differentiable in ``X`` -- hence in control
 points, tensions and normals through ``Surface.evaluate`` -- and in the target image.
@@ -21,8 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int
 
-from diffffd.errors import ImageError
-from diffffd.locate import locate_pixels
+from diffffd._errors import ImageError
+from diffffd._locate import locate_pixels
 
 __all__ = ["PullWarp", "sample_bilinear"]
 
@@ -110,7 +110,7 @@ class PullWarp(eqx.Module):
     Build it once on the host with :meth:`build` (or :meth:`from_surface`); then
     :meth:`positions` maps deformed finest positions to the deformed positions of the object's
     pixels, in JAX. The object is the set of pixel centres inside the rest mesh (closed
-    triangles, see :mod:`diffffd.locate`).
+    triangles, see :mod:`diffffd._locate`).
 
     Attributes:
         shape: ``(H, W)`` of the source image grid.

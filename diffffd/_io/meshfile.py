@@ -1,6 +1,6 @@
 """Mesh and scene files: a documented JSON format (``docs/file-format.md``).
 
-A **mesh file** holds one :class:`~diffffd.mesh.ControlMesh`::
+A **mesh file** holds one :class:`~diffffd._mesh.ControlMesh`::
 
     {
       "format": "diffffd-mesh",
@@ -32,7 +32,7 @@ Every field of a pose is optional (a missing ``points``/``tension``/``normal`` m
 mesh's own); pose objects may carry further keys (e.g. keyframe options), which are kept
 verbatim in :attr:`ScenePose.extra`.
 
-Reading validates everything and raises :class:`~diffffd.errors.FileFormatError` whose
+Reading validates everything and raises :class:`~diffffd._errors.FileFormatError` whose
 message starts with the file name and the JSON path of the offending value
 (``mesh.json: $.triangles[12]: expected 3 integer vertex indices, got [1, 2]``). Files of an
 unknown *major* version are refused; a newer *minor* version is read, its unknown fields
@@ -53,9 +53,9 @@ from typing import Any
 
 import numpy as np
 
-from diffffd.errors import FileFormatError, KeyframeError, MeshError
-from diffffd.io.atomic import write_bytes_atomic
-from diffffd.mesh import ControlMesh
+from diffffd._errors import FileFormatError, KeyframeError, MeshError
+from diffffd._io.atomic import write_bytes_atomic
+from diffffd._mesh import ControlMesh
 
 __all__ = [
     "MESH_FORMAT",

@@ -2,7 +2,7 @@
 
 Everything draws on a given ``Axes`` or builds a :class:`matplotlib.figure.Figure` with the Agg
 canvas directly (no ``pyplot``, no GUI backend). Files are written by
-:func:`diffffd.io.figures.save_figure`.
+:func:`diffffd._io.figures.save_figure`.
 
 Coordinates are diffffd's: ``(x, y)`` pixels, y down, pixel centres at integers; an image of
 shape ``(H, W)`` spans ``[-0.5, W - 0.5] x [-0.5, H - 0.5]``.
@@ -13,8 +13,8 @@ from __future__ import annotations
 import numpy as np
 from jaxtyping import Float
 
-from diffffd.errors import ImageError, MeshError
-from diffffd.mesh import ControlMesh
+from diffffd._errors import ImageError, MeshError
+from diffffd._mesh import ControlMesh
 
 __all__ = ["draw_mesh_overlay", "mesh_overlay_figure"]
 
@@ -65,7 +65,7 @@ def draw_mesh_overlay(
         mesh: the control mesh (drawn in the pose ``points``, default its own points).
         image: optional ``(H, W)`` / ``(H, W, C)`` image in [0, 1] drawn underneath (pixel
             centres at integer coordinates).
-        surface: optional :class:`~diffffd.surface.Surface` of ``mesh``: gives the limit
+        surface: optional :class:`~diffffd._surface.Surface` of ``mesh``: gives the limit
             border (``surface.boundary_loops``, in the pose) and the ghost points
             (``surface.ghost_positions``) joined to their owners.
         points: ``(n, 2)`` pose to draw (default ``mesh.points``).

@@ -4,15 +4,15 @@ Building:
 
 - :func:`mesh_from_points` — Delaunay triangulation of user points, optionally restricted to a
   polygon set (outer borders and holes) or a boolean mask, cleaned up into a valid
-  :class:`~diffffd.mesh.ControlMesh` in a documented way (see its docstring).
+  :class:`~diffffd._mesh.ControlMesh` in a documented way (see its docstring).
 - :func:`mesh_from_image` — outline(s) of an object in an image (alpha, mask or threshold),
   resampled to a control density, interior points on a jittered hexagonal lattice, triangulated
   with :func:`mesh_from_points`, border pinned (interpolating) so the limit border follows the
   outline; returns the mesh and an :class:`ImageMeshReport` (border error in pixels, measured
-  on a :class:`~diffffd.surface.Surface`, which also checks the ghost points).
+  on a :class:`~diffffd._surface.Surface`, which also checks the ghost points).
 
 Editing (each returns a **new** validated mesh and leaves its input unchanged; an invalid edit
-raises :class:`~diffffd.errors.MeshError` naming the offending index, in the *input* mesh's
+raises :class:`~diffffd._errors.MeshError` naming the offending index, in the *input* mesh's
 numbering): :func:`remove_triangles`, :func:`cut`, :func:`add_points`, :func:`remove_points`,
 :func:`move_points`, :func:`flip_edge`, :func:`set_interpolating`, :func:`unset_interpolating`,
 :func:`set_layers`.
@@ -24,7 +24,7 @@ vertex copy (bowtie split, cut) inherits the tag of its original (appended at th
 vertices keep their relative order and new vertices are appended at the end.
 
 Orientation: every triangle produced here has positive signed area in ``(x, y)`` (the
-orientation of :mod:`diffffd.mesh`); "right of a path" below means right-hand side on screen
+orientation of :mod:`diffffd._mesh`); "right of a path" below means right-hand side on screen
 (y down) when walking along the path, which is the side where ``(q - p) x (r - p) > 0``.
 """
 
@@ -40,8 +40,8 @@ from scipy.sparse import coo_matrix, csr_matrix
 from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
-from diffffd.errors import GhostError, ImageError, MeshError
-from diffffd.mesh import ControlMesh, signed_areas
+from diffffd._errors import GhostError, ImageError, MeshError
+from diffffd._mesh import ControlMesh, signed_areas
 
 __all__ = [
     "TriangulationReport",
@@ -622,7 +622,7 @@ class ImageMeshReport:
         pinned: number of interpolating border vertices.
         unpinned: border vertices left approximating: slit tips, sharp corners (the outline
             turns by more than 75 degrees there) and their two neighbours, and vertices whose
-            ghost points failed to build (:class:`~diffffd.errors.GhostError`).
+            ghost points failed to build (:class:`~diffffd._errors.GhostError`).
         n_peeled: border triangles removed because the rest subdivided mesh inverted in them
             (a slot or spike of the outline narrower than the spacing).
         border_fitted: (unpinned meshes) whether the border control points were moved so the
@@ -1014,7 +1014,7 @@ def _surface_with_repairs(mesh: ControlMesh, *, levels: int, unpinned, unfitted)
     the named control triangle if it is on the border (the border there is finer than the
     spacing: a slot or spike narrower than it).
     """
-    from diffffd.surface import Surface
+    from diffffd._surface import Surface
 
     flags = np.zeros(mesh.n_points, dtype=bool)
     flags[list(unpinned)] = True
@@ -1085,8 +1085,8 @@ def mesh_from_image(
        outside the object dropped; bowties split), then ``cuts`` are applied with :func:`cut`.
     5. ``pin_border=True``: every border vertex is tagged interpolating (so the limit border
        passes through the outline samples), except slit tips (whose two border neighbours
-       coincide). If building the :class:`~diffffd.surface.Surface` fails with a
-       :class:`~diffffd.errors.GhostError` naming a vertex, that vertex is untagged and the
+       coincide). If building the :class:`~diffffd._surface.Surface` fails with a
+       :class:`~diffffd._errors.GhostError` naming a vertex, that vertex is untagged and the
        build retried (listed in ``report.unpinned``). ``pin_border=False``: the border control
        points are instead moved so the boundary limit curve (a cubic B-spline) passes through
        the samples (``report.border_fitted``).

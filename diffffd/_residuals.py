@@ -2,7 +2,7 @@
 
 Every term is a small :class:`equinox.Module` holding static topology as arrays (built once
 on the host) and returning its *raw* residual from a :class:`PoseState` (control points, tensions,
-normals and the finest limit positions they give). :mod:`diffffd.fit` multiplies each term by
+normals and the finest limit positions they give). :mod:`diffffd._fit` multiplies each term by
 ``sqrt(weight / count)``, so that the objective is a weighted sum of **mean** squared residuals
 and weights do not depend on the number of pixels, landmarks or control points:
 
@@ -47,9 +47,9 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float, Int
 
-from diffffd.ghosts import ghost_positions
-from diffffd.surface import Surface
-from diffffd.warp import PullWarp, sample_bilinear
+from diffffd._ghosts import ghost_positions
+from diffffd._surface import Surface
+from diffffd._warp import PullWarp, sample_bilinear
 
 __all__ = [
     "PoseState",
@@ -177,7 +177,7 @@ class Photometric(eqx.Module):
     """Pull-warp residual ``target(q_p) - source_p``, ``(P, C)`` (intensity units).
 
     ``q_p`` is the deformed position of source pixel ``p`` (fixed barycentric weights in a
-    fixed finest rest triangle, :class:`diffffd.warp.PullWarp`), in full-resolution pixels;
+    fixed finest rest triangle, :class:`diffffd._warp.PullWarp`), in full-resolution pixels;
     it is mapped into the pixel grid of ``target`` by ``q_level = (q + 1/2) / scale - 1/2``
     (``scale (2,)`` = full-resolution pixels per ``target`` pixel along x and y; SPEC §1 pixel
     centres) and clamped to the image, so that off-image samples repeat the border (finite,
@@ -422,7 +422,7 @@ def extended_point_map(surface: Surface, tension, normal) -> sp.csr_matrix:
     scale = max(float(np.abs(rest).max()), 1.0)
     if not np.allclose(got, want, rtol=0.0, atol=1e-9 * scale):
         raise RuntimeError(
-            "diffffd.residuals.extended_point_map disagrees with diffffd.ghosts.ghost_positions; "
+            "diffffd._residuals.extended_point_map disagrees with diffffd._ghosts.ghost_positions; "
             "the ghost formulas changed without this linear map."
         )
     return E

@@ -16,7 +16,7 @@ step tolerance ``atol`` is in pixels wherever the image origin is. Tension is op
 ``log(tension)``: it stays positive without bounds, and equal ratios (x2, /2) are equal steps,
 which suits its multiplicative role in the ghost frames. Normals are angles in radians.
 
-**Objective.** A weighted sum of *mean* squared residuals (see :mod:`diffffd.residuals`):
+**Objective.** A weighted sum of *mean* squared residuals (see :mod:`diffffd._residuals`):
 ``cost = sum_t weight_t * mean_t ||r_t||^2``. Means make the weights independent of the number
 of pixels, landmarks, control points and pyramid level. Units: landmark, pose and smoothness
 residuals are pixels; the rigidity term is the area-weighted mean of ``||J_f - R_f||_F^2``
@@ -24,7 +24,7 @@ over control triangles (dimensionless); the fold-over barrier is the mean over f
 triangles; photometric residuals are intensities (images in [0, 1]), so an
 image-fit regulariser weight of ``1e-4`` trades a mean squared intensity error of ``1e-4``
 against a mean squared Laplacian of one pixel. The smoothness Laplacian is affine-precise
-(:func:`diffffd.residuals.laplacian_matrix`): affine motions of the mesh cost nothing.
+(:func:`diffffd._residuals.laplacian_matrix`): affine motions of the mesh cost nothing.
 
 **Solvers.**
 
@@ -79,10 +79,10 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from jaxtyping import Array, Float
 
-from diffffd.errors import FitError
-from diffffd.locate import locate_points
-from diffffd.mesh import ControlMesh, signed_areas
-from diffffd.residuals import (
+from diffffd._errors import FitError
+from diffffd._locate import locate_points
+from diffffd._mesh import ControlMesh, signed_areas
+from diffffd._residuals import (
     Foldover,
     Landmarks,
     Photometric,
@@ -96,8 +96,8 @@ from diffffd.residuals import (
     observation_matrix,
     rigidity_arrays,
 )
-from diffffd.surface import Surface
-from diffffd.warp import PullWarp
+from diffffd._surface import Surface
+from diffffd._warp import PullWarp
 
 __all__ = ["FitResult", "fit_landmarks", "fit_pose", "fit_image"]
 
@@ -144,7 +144,7 @@ class FitResult:
 
     def mesh(self, mesh: ControlMesh) -> ControlMesh:
         """``mesh`` with the fitted points, tensions and normals (validated; may raise
-        :class:`~diffffd.errors.MeshError` if the fit folded a control triangle)."""
+        :class:`~diffffd._errors.MeshError` if the fit folded a control triangle)."""
         return mesh.replace(points=self.points, tension=self.tension, normal=self.normal)
 
 
@@ -623,7 +623,7 @@ class _Observations:
 class _TriangleBuckets:
     """Cached candidate lists: finest triangles whose rest bounding box meets a grid cell.
 
-    Lets repeated landmark fits on one surface hand :func:`diffffd.locate.locate_points` only
+    Lets repeated landmark fits on one surface hand :func:`diffffd._locate.locate_points` only
     the few triangles near the query points instead of rebuilding its index over all of them.
     """
 
@@ -1190,7 +1190,7 @@ def fit_image(
             gradient of each target level bilinearly, which is continuous in position, so
             LM/GN converge in a few steps (ITK's metrics do the same); ``"bilinear"``: the
             exact derivative of the bilinear samples (piecewise constant per pixel cell; LM
-            creeps near the optimum). See :class:`diffffd.residuals.Photometric`.
+            creeps near the optimum). See :class:`diffffd._residuals.Photometric`.
         progress: show a tqdm bar over pyramid levels.
 
     Returns:

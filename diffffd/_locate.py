@@ -3,7 +3,7 @@
 Which finest rest triangle holds a point is topology, not geometry: it is computed once on the
 host with NumPy (float64) and is not differentiable. The barycentric coordinates it returns are
 fixed weights; combining them with deformed vertex positions in JAX is what carries gradients
-(see :mod:`diffffd.warp`).
+(see :mod:`diffffd._warp`).
 
 Conventions (those of the whole package): points are ``(x, y)`` in pixel units, x to the right,
 y down, the centre of the top-left pixel is ``(0, 0)``. Triangles are oriented so that the signed
@@ -37,7 +37,7 @@ import dataclasses
 import numpy as np
 from jaxtyping import Bool, Float, Int
 
-from diffffd.errors import DiffffdError
+from diffffd._errors import DiffffdError
 
 __all__ = ["Location", "locate_points", "locate_pixels"]
 

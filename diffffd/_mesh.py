@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from jaxtyping import Float, Int
 
-from diffffd.errors import MeshError
+from diffffd._errors import MeshError
 
 __all__ = ["ControlMesh"]
 

@@ -1,8 +1,8 @@
 """Command-line interface: ``diffffd SUBCOMMAND ...``.
 
 Exit codes: 0 success, 1 the job ran but did not succeed (e.g. a fit whose solver
-failed), 2 bad input (any :class:`diffffd.errors.DiffffdError`, bad arguments).
-Only this module (and :mod:`diffffd.io`) touches argv, stdout and exit codes.
+failed), 2 bad input (any :class:`diffffd._errors.DiffffdError`, bad arguments).
+Only this module (and :mod:`diffffd._io`) touches argv, stdout and exit codes.
 
 Each subcommand is a pair ``_add_NAME(subparsers)`` / ``_run_NAME(args) -> int``
 registered in ``_COMMANDS``.
@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from diffffd.errors import DiffffdError
+from diffffd._errors import DiffffdError
 
 # --- subcommands -----------------------------------------------------------------------------
 # (each section below is owned by the module it drives; keep them independent)
@@ -21,7 +21,7 @@ from diffffd.errors import DiffffdError
 _COMMANDS: list = []  # (name, add_parser, run)
 
 
-# --- mesh, show (diffffd.authoring, diffffd.io.meshfile, diffffd.plot) ------------------------
+# --- mesh, show (diffffd._authoring, diffffd._io.meshfile, diffffd._plot) ------------------------
 
 
 def _polyline_arg(text: str):
@@ -40,7 +40,7 @@ def _polyline_arg(text: str):
 
 
 def _read_image_file(path: str):
-    from diffffd.io.images import read_image
+    from diffffd._io.images import read_image
 
     return read_image(path)
 
@@ -91,8 +91,8 @@ def _add_mesh(sub):
 
 
 def _run_mesh(args) -> int:
-    from diffffd.authoring import mesh_from_image
-    from diffffd.io.meshfile import save_mesh
+    from diffffd._authoring import mesh_from_image
+    from diffffd._io.meshfile import save_mesh
 
     image = _read_image_file(args.image)
     mesh, report = mesh_from_image(
@@ -110,9 +110,9 @@ def _run_mesh(args) -> int:
     print(report.summary())
     print(f"wrote {args.output}")
     if args.overlay:
-        from diffffd.io.figures import save_figure
-        from diffffd.plot import mesh_overlay_figure
-        from diffffd.surface import Surface
+        from diffffd._io.figures import save_figure
+        from diffffd._plot import mesh_overlay_figure
+        from diffffd._surface import Surface
 
         fig = mesh_overlay_figure(mesh, image=image, surface=Surface(mesh, levels=args.levels))
         save_figure(fig, args.overlay)
@@ -141,10 +141,10 @@ def _add_show(sub):
 
 
 def _run_show(args) -> int:
-    from diffffd.io.figures import save_figure
-    from diffffd.io.meshfile import load_scene_or_mesh
-    from diffffd.plot import mesh_overlay_figure
-    from diffffd.surface import Surface
+    from diffffd._io.figures import save_figure
+    from diffffd._io.meshfile import load_scene_or_mesh
+    from diffffd._plot import mesh_overlay_figure
+    from diffffd._surface import Surface
 
     scene = load_scene_or_mesh(args.mesh)
     image_path = args.image if args.image is not None else scene.image
@@ -176,7 +176,7 @@ def _run_show(args) -> int:
 _COMMANDS.append(("mesh", _add_mesh, _run_mesh))
 _COMMANDS.append(("show", _add_show, _run_show))
 
-# --- animate (diffffd.animate, diffffd.io.animation) -----------------------------------------
+# --- animate (diffffd._animate, diffffd._io.animation) -----------------------------------------
 
 
 def _add_animate(sub):
@@ -219,12 +219,12 @@ def _add_animate(sub):
 
 
 def _run_animate(args) -> int:
-    from diffffd.animate import frame_times, keyframes_from_scene
-    from diffffd.errors import FileFormatError
-    from diffffd.io.animation import write_animation
-    from diffffd.io.images import read_image
-    from diffffd.io.meshfile import load_scene
-    from diffffd.surface import Surface
+    from diffffd._animate import frame_times, keyframes_from_scene
+    from diffffd._errors import FileFormatError
+    from diffffd._io.animation import write_animation
+    from diffffd._io.images import read_image
+    from diffffd._io.meshfile import load_scene
+    from diffffd._surface import Surface
 
     scene = load_scene(args.scene)
     if scene.image is None:
@@ -262,7 +262,7 @@ def _run_animate(args) -> int:
 _COMMANDS.append(("animate", _add_animate, _run_animate))
 
 
-# --- render (diffffd.render) -----------------------------------------------------------------
+# --- render (diffffd._render) -----------------------------------------------------------------
 
 
 def _add_render(sub):
@@ -294,10 +294,10 @@ def _add_render(sub):
 def _run_render(args) -> int:
     import numpy as np
 
-    from diffffd.io.images import read_image, write_image
-    from diffffd.io.meshfile import load_scene_or_mesh
-    from diffffd.render import Renderer
-    from diffffd.surface import Surface
+    from diffffd._io.images import read_image, write_image
+    from diffffd._io.meshfile import load_scene_or_mesh
+    from diffffd._render import Renderer
+    from diffffd._surface import Surface
 
     scene = load_scene_or_mesh(args.scene)
     image_path = args.image or scene.image
@@ -339,7 +339,7 @@ def _run_render(args) -> int:
 _COMMANDS.append(("render", _add_render, _run_render))
 
 
-# --- demo (diffffd.demo) ---------------------------------------------------------------------
+# --- demo (diffffd._demo) ---------------------------------------------------------------------
 
 
 def _add_demo(sub):
@@ -371,18 +371,18 @@ def _run_demo(args) -> int:
 
     import numpy as np
 
-    from diffffd.animate import render_frames
-    from diffffd.demo import (
+    from diffffd._animate import render_frames
+    from diffffd._demo import (
         astronaut_face_rig,
         astronaut_image,
         contact_sheet_figure,
         overlay_figure,
     )
-    from diffffd.io.animation import write_animation
-    from diffffd.io.figures import save_figure
-    from diffffd.io.images import write_image
-    from diffffd.io.meshfile import Scene, ScenePose, save_scene
-    from diffffd.surface import Surface
+    from diffffd._io.animation import write_animation
+    from diffffd._io.figures import save_figure
+    from diffffd._io.images import write_image
+    from diffffd._io.meshfile import Scene, ScenePose, save_scene
+    from diffffd._surface import Surface
 
     if not args.duration > 0 or not args.fps > 0:
         raise DiffffdError("--duration and --fps must be positive.")
@@ -451,7 +451,7 @@ def _run_demo(args) -> int:
 _COMMANDS.append(("demo", _add_demo, _run_demo))
 
 
-# --- fit (diffffd.fit, diffffd.io.meshfile, diffffd.io.images) -------------------------------
+# --- fit (diffffd._fit, diffffd._io.meshfile, diffffd._io.images) -------------------------------
 
 
 def _add_fit(sub):
@@ -506,7 +506,7 @@ def _read_landmark_pairs(path: str):
 
     import numpy as np
 
-    from diffffd.errors import FitError
+    from diffffd._errors import FitError
 
     text = Path(path).read_text().splitlines()
     rows = []
@@ -549,11 +549,11 @@ def _run_fit(args) -> int:
 
     import numpy as np
 
-    from diffffd.fit import fit_image
-    from diffffd.io.images import read_image, write_image
-    from diffffd.io.meshfile import Scene, ScenePose, load_scene_or_mesh, save_scene
-    from diffffd.render import render
-    from diffffd.surface import Surface
+    from diffffd._fit import fit_image
+    from diffffd._io.images import read_image, write_image
+    from diffffd._io.meshfile import Scene, ScenePose, load_scene_or_mesh, save_scene
+    from diffffd._render import render
+    from diffffd._surface import Surface
 
     scene = load_scene_or_mesh(args.mesh)
     source_image = read_image(args.source)

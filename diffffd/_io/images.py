@@ -5,7 +5,7 @@ straight alpha) float32 arrays with values in [0, 1], whatever the file's bit de
 mode (bilevel, grayscale, grayscale + alpha, palette, RGB, RGBA, CMYK, ...) or EXIF orientation
 (applied, so the array is upright). A file that cannot be decoded completely -- corrupt,
 truncated, larger than ``max_pixels`` (decompression bomb) -- raises
-:class:`~diffffd.errors.ImageError`; a partial image is never returned.
+:class:`~diffffd._errors.ImageError`; a partial image is never returned.
 
 :func:`write_image` writes 8 bits per channel by default, or 16 bits for PNG, atomically: the
 data goes to a temporary file next to the target, which then replaces the target
@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 from jaxtyping import Float
 
-from diffffd.errors import ImageError
-from diffffd.io.atomic import atomic_path
+from diffffd._errors import ImageError
+from diffffd._io.atomic import atomic_path
 
 __all__ = ["read_image", "write_image", "MAX_PIXELS"]
 

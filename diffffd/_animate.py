@@ -1,9 +1,9 @@
 """Animation frames (SPEC §8): render a batch of poses with the push renderer.
 
-:func:`render_frames` turns a :class:`~diffffd.keyframes.PoseBatch` (keyframed or scripted,
-see :func:`~diffffd.keyframes.poses_at`) into image frames. Per frame it evaluates the limit
+:func:`render_frames` turns a :class:`~diffffd._keyframes.PoseBatch` (keyframed or scripted,
+see :func:`~diffffd._keyframes.poses_at`) into image frames. Per frame it evaluates the limit
 surface of the pose (:meth:`Surface.evaluate`) and push-renders it
-(:class:`~diffffd.render.Renderer`); both run in one jitted function that is compiled once per
+(:class:`~diffffd._render.Renderer`); both run in one jitted function that is compiled once per
 surface topology, output shape, image shape and dtype, batch size, antialias and ``vmap``, and
 reused for every frame and every later call with the same setup.
 
@@ -21,7 +21,7 @@ the poses are placed with a :class:`jax.sharding.NamedSharding` over a one-axis 
 and the topology are replicated); the batch size is rounded up to a multiple of the device
 count. While the caller handles the frames of one batch, the next batch is already computing.
 
-This module does no file I/O; :func:`diffffd.io.animation.write_animation` writes GIF, MP4 or
+This module does no file I/O; :func:`diffffd._io.animation.write_animation` writes GIF, MP4 or
 PNG frames.
 
 Conventions: frames are NumPy arrays like the renderer's output -- ``(H, W)`` or
@@ -46,10 +46,10 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
 
-from diffffd.errors import DiffffdError, ImageError, KeyframeError
-from diffffd.keyframes import Keyframe, Keyframes, PoseBatch
-from diffffd.render import Renderer
-from diffffd.surface import Surface, SurfaceMap, evaluate_map
+from diffffd._errors import DiffffdError, ImageError, KeyframeError
+from diffffd._keyframes import Keyframe, Keyframes, PoseBatch
+from diffffd._render import Renderer
+from diffffd._surface import Surface, SurfaceMap, evaluate_map
 
 __all__ = [
     "FrameProgram",
@@ -225,16 +225,16 @@ def render_frames(
     """Render the frames of an animation, in order, as ``(index, frame)`` pairs.
 
     Args:
-        surface: the :class:`~diffffd.surface.Surface` of the control mesh (its rest limit
+        surface: the :class:`~diffffd._surface.Surface` of the control mesh (its rest limit
             positions are the texture coordinates).
         image: source ``(Hs, Ws)`` or ``(Hs, Ws, C)`` image, ``C`` in {1, 2, 3, 4}, values in
             [0, 1] (2 and 4 channels carry straight alpha).
-        poses: ``T`` poses (:class:`~diffffd.keyframes.PoseBatch`, e.g.
+        poses: ``T`` poses (:class:`~diffffd._keyframes.PoseBatch`, e.g.
             ``Keyframes.sample(times)`` or ``poses_at(mesh, fn, times)``): ``points (T, n, 2)``
             in output pixels, ``tension (T, k)``, ``normal (T, k)``.
         shape: output ``(H, W)``; default the image's.
         background: colour outside the object, scalar or ``(C,)`` (see
-            :meth:`Renderer.__call__ <diffffd.render.Renderer.__call__>`); default 0 (black,
+            :meth:`Renderer.__call__ <diffffd._render.Renderer.__call__>`); default 0 (black,
             or transparent for images with alpha).
         antialias: ``False``, ``True`` (3 x 3 supersampling) or samples per axis.
         batch_size: frames per compiled call (rounded up to a multiple of the device count).
@@ -345,8 +345,8 @@ def frame_times(duration: float, fps: float, *, start: float = 0.0) -> Float[np.
 def keyframes_from_scene(
     scene: Any, *, method: str = "cubic", spacing: float | None = None
 ) -> Keyframes:
-    """:class:`~diffffd.keyframes.Keyframes` of the poses of a scene
-    (:class:`diffffd.io.meshfile.Scene`).
+    """:class:`~diffffd._keyframes.Keyframes` of the poses of a scene
+    (:class:`diffffd._io.meshfile.Scene`).
 
     Every pose becomes a key at its ``time``; a pose without ``points`` (``tension``,
     ``normal``) takes the mesh's own. Either every pose has a time, or none has: then pose

@@ -5,7 +5,7 @@ the eyes and at the nose tip, and an explicit discontinuity (a slit) between the
 the nose; a few keyed poses (a smile with raised eyebrows, a head tilt with a normal change at
 the nose, a wink with a tension change at an eye, an open mouth that leaves the nose alone).
 
-Only data and poses live here; :mod:`diffffd.cli` renders and writes the files.
+Only data and poses live here; :mod:`diffffd._cli` renders and writes the files.
 """
 
 from __future__ import annotations
@@ -14,9 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffffd.authoring import cut, mesh_from_points
-from diffffd.keyframes import Keyframe, Keyframes
-from diffffd.mesh import ControlMesh
+from diffffd._authoring import cut, mesh_from_points
+from diffffd._keyframes import Keyframe, Keyframes
+from diffffd._mesh import ControlMesh
 
 __all__ = [
     "FaceRig",
@@ -196,7 +196,7 @@ def overlay_figure(surface, image, deformed, pose):
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
 
-    from diffffd.plot import draw_mesh_overlay
+    from diffffd._plot import draw_mesh_overlay
 
     fig = Figure(figsize=(10, 5.6), dpi=120)
     axes = fig.subplots(1, 2)
@@ -221,7 +221,7 @@ def contact_sheet_figure(frames, times, surface, poses, *, mesh_on: int = 2, col
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
 
-    from diffffd.plot import draw_mesh_overlay
+    from diffffd._plot import draw_mesh_overlay
 
     rows = -(-len(frames) // columns)
     fig = Figure(figsize=(3.0 * columns, 3.3 * rows), dpi=110)

@@ -1,8 +1,8 @@
 """The limit surface of a control mesh: built once per topology, evaluated in JAX for any pose.
 
-``Surface(mesh, levels=L)`` inserts the ghost points (:mod:`diffffd.ghosts`), refines the
-extended mesh ``L`` times (:mod:`diffffd.topology`), and composes the Loop level matrices and the
-limit masks (:mod:`diffffd.loop`) into two static stencils (:mod:`diffffd.stencil`):
+``Surface(mesh, levels=L)`` inserts the ghost points (:mod:`diffffd._ghosts`), refines the
+extended mesh ``L`` times (:mod:`diffffd._topology`), and composes the Loop level matrices and the
+limit masks (:mod:`diffffd._loop`) into two static stencils (:mod:`diffffd._stencil`):
 
     positions = S @ [points; ghosts(points, tension, normal)]
 
@@ -11,7 +11,7 @@ never retrace it (only new array *shapes* do). It works under ``jax.grad``, ``ja
 ``jax.vmap`` and is differentiable in ``points``, ``tension`` and ``normal``.
 
 Finest vertex ``i`` is control vertex ``i`` for ``i < n`` (then the ghosts, then the edge points
-of each level, see :mod:`diffffd.topology`); finest triangle ``F`` descends from control triangle
+of each level, see :mod:`diffffd._topology`); finest triangle ``F`` descends from control triangle
 ``surface.face_parent[F]``.
 """
 
@@ -25,11 +25,11 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float
 
-from diffffd.errors import GhostError, MeshError
-from diffffd.ghosts import GhostLayout, build_ghost_layout, ghost_positions, interior_frames
-from diffffd.loop import limit_matrix, subdivision_matrix
-from diffffd.mesh import ControlMesh, signed_areas
-from diffffd.stencil import (
+from diffffd._errors import GhostError, MeshError
+from diffffd._ghosts import GhostLayout, build_ghost_layout, ghost_positions, interior_frames
+from diffffd._loop import limit_matrix, subdivision_matrix
+from diffffd._mesh import ControlMesh, signed_areas
+from diffffd._stencil import (
     RowBuckets,
     Stencil,
     StencilArrays,
@@ -38,7 +38,7 @@ from diffffd.stencil import (
     row_buckets,
     stencil_product,
 )
-from diffffd.topology import Topology, boundary_loops
+from diffffd._topology import Topology, boundary_loops
 
 __all__ = ["Surface", "SurfaceMap", "evaluate_map"]
 
@@ -109,7 +109,7 @@ class Surface:
         layers: ``(M,)`` layer of each finest triangle (the parent's).
         boundary_loops: ordered finest boundary loops (lists of finest vertex indices).
         ghost_owner: ``(g,)`` control vertex of each ghost point.
-        level_stencil, limit_stencil: the two :class:`~diffffd.stencil.Stencil` maps
+        level_stencil, limit_stencil: the two :class:`~diffffd._stencil.Stencil` maps
             ``(N, n + g)`` from extended control points to finest positions.
 
     Raises:

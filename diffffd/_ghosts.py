@@ -38,9 +38,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffffd.errors import GhostError
-from diffffd.mesh import ControlMesh, signed_areas
-from diffffd.topology import Topology, vertex_ring
+from diffffd._errors import GhostError
+from diffffd._mesh import ControlMesh, signed_areas
+from diffffd._topology import Topology, vertex_ring
 
 __all__ = ["GhostLayout", "build_ghost_layout", "ghost_positions"]
 

@@ -1,7 +1,7 @@
 """Loop subdivision rules as sparse matrices (host, float64).
 
 The weights are small pure functions named by rule (OpenSubdiv's ``Sdc`` masks); the matrix
-builders apply them to a :class:`~diffffd.topology.Topology` (SPEC §3):
+builders apply them to a :class:`~diffffd._topology.Topology` (SPEC §3):
 
 - interior edge point ``E = 3/8 (v0 + v1) + 1/8 (v2 + v3)``;
 - boundary edge point ``E = 1/2 (v0 + v1)``;
@@ -19,7 +19,7 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from diffffd.topology import Topology
+from diffffd._topology import Topology
 
 __all__ = [
     "loop_beta",

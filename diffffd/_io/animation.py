@@ -1,7 +1,7 @@
 """Writing animations: GIF, MP4 or a folder of PNG frames, resumable and atomic.
 
-:func:`write_animation` renders the frames of a :class:`~diffffd.keyframes.PoseBatch` with
-:func:`diffffd.animate.render_frames` and writes them to ``path``:
+:func:`write_animation` renders the frames of a :class:`~diffffd._keyframes.PoseBatch` with
+:func:`diffffd._animate.render_frames` and writes them to ``path``:
 
 - ``*.gif``: an animated GIF (Pillow) that loops forever (``loop=0``), with one **global
   palette** of 256 colours (255 plus a transparent index for images with alpha; alpha below
@@ -65,9 +65,9 @@ from typing import Any
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from diffffd.errors import DiffffdError, FileFormatError, ImageError, KeyframeError, ResumeError
-from diffffd.io.atomic import atomic_path, write_bytes_atomic
-from diffffd.keyframes import PoseBatch
+from diffffd._errors import DiffffdError, FileFormatError, ImageError, KeyframeError, ResumeError
+from diffffd._io.atomic import atomic_path, write_bytes_atomic
+from diffffd._keyframes import PoseBatch
 
 __all__ = [
     "AnimationResult",
@@ -164,7 +164,7 @@ def scene_hash(
     import jax
     import jax.numpy as jnp
 
-    from diffffd.animate import effective_batch_size, use_vmap
+    from diffffd._animate import effective_batch_size, use_vmap
 
     h = hashlib.sha256()
     h.update(f"{_FRAMES_FORMAT}/{_FRAMES_VERSION}\0".encode())
@@ -538,12 +538,12 @@ def write_animation(
 
     Args:
         path: ``*.gif``, ``*.mp4``, or a folder for PNG frames (:func:`output_kind`).
-        surface: the :class:`~diffffd.surface.Surface` to deform.
+        surface: the :class:`~diffffd._surface.Surface` to deform.
         image: source ``(Hs, Ws)`` or ``(Hs, Ws, C)`` float image in [0, 1].
-        poses: the ``T`` frames' poses (:class:`~diffffd.keyframes.PoseBatch`).
+        poses: the ``T`` frames' poses (:class:`~diffffd._keyframes.PoseBatch`).
         fps: frames per second (GIF durations, MP4 rate).
         shape, background, antialias, batch_size, vmap: as
-            :func:`diffffd.animate.render_frames`.
+            :func:`diffffd._animate.render_frames`.
         resume: reuse the finished frames of an interrupted run of the same scene.
         frames_dir: where the PNG frames and manifest go for GIF/MP4 output; default
             ``<path>.frames`` next to ``path``.
@@ -563,7 +563,7 @@ def write_animation(
         ResumeError: ``resume=True`` and the frames folder holds another scene's frames.
         KeyframeError, ImageError, DiffffdError: bad poses, image or options.
     """
-    from diffffd.animate import render_frames
+    from diffffd._animate import render_frames
 
     path = Path(path)
     kind = output_kind(path)

@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from diffffd.errors import ImageError
-from diffffd.io.atomic import atomic_path
+from diffffd._errors import ImageError
+from diffffd._io.atomic import atomic_path
 
 __all__ = ["save_figure"]
 

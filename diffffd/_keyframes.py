@@ -26,8 +26,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from diffffd.errors import KeyframeError
-from diffffd.mesh import ControlMesh
+from diffffd._errors import KeyframeError
+from diffffd._mesh import ControlMesh
 
 __all__ = ["Pose", "Keyframe", "Keyframes", "PoseBatch", "poses_at", "rest_pose"]
 

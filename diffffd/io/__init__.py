@@ -1,1 +1,0 @@
-"""File input and output. Only this package (and :mod:`diffffd.cli`) touches files."""
