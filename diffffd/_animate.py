@@ -1,4 +1,5 @@
-"""Animation frames (SPEC §8): render a batch of poses with the push renderer.
+"""Animation frames: render a batch of poses with the push renderer (docs/method.md §Keyframes
+and animation).
 
 :func:`render_frames` turns a :class:`~diffffd._keyframes.PoseBatch` (keyframed or scripted,
 see :func:`~diffffd._keyframes.poses_at`) into image frames. Per frame it evaluates the limit
@@ -55,7 +56,12 @@ __all__ = [
     "FrameProgram",
     "render_frames",
     "frame_times",
+    "check_frame_count",
+    "MAX_FRAMES",
     "keyframes_from_scene",
+    "playback_times",
+    "scene_pose",
+    "render_scene",
     "effective_batch_size",
     "use_vmap",
 ]
@@ -338,8 +344,28 @@ def frame_times(duration: float, fps: float, *, start: float = 0.0) -> Float[np.
         raise KeyframeError(f"`fps` must be positive; got {fps}.")
     if duration < 0:
         raise KeyframeError(f"`duration` must be >= 0 seconds; got {duration}.")
-    n = int(math.floor(duration * fps + 1e-9)) + 1
+    n = math.floor(duration * fps + 1e-9) + 1
+    check_frame_count(n, f"{duration:g} s at {fps:g} fps")
     return start + np.arange(n) / float(fps)
+
+
+#: At most this many frames in one animation (about 70 minutes at 24 fps); more is taken for a
+#: mistake in the key times (e.g. milliseconds given as seconds).
+MAX_FRAMES = 100_000
+
+
+def check_frame_count(n: int, how: str) -> None:
+    """Refuse an animation of more than :data:`MAX_FRAMES` frames before allocating anything.
+
+    Raises:
+        KeyframeError: naming the count and ``how`` it arose (``"1e+09 s at 24 fps"``).
+    """
+    if n > MAX_FRAMES:
+        raise KeyframeError(
+            f"the animation would have {n} frames ({how}); at most {MAX_FRAMES} are allowed. "
+            "Check the key times (seconds, not milliseconds or frames), or give a shorter "
+            "duration or a lower fps."
+        )
 
 
 def keyframes_from_scene(
@@ -409,3 +435,84 @@ def keyframes_from_scene(
         # Keyframes names keys by position, which is the pose's index in the scene.
         msg = re.sub(r"\bkey (\d+)", r"poses[\1]", str(exc))
         raise KeyframeError(f"scene: {msg}") from None
+
+
+def playback_times(keys: Keyframes, playback: Any) -> Float[np.ndarray, " T"]:
+    """Frame times of ``keys`` played by ``playback`` (a :class:`diffffd.Playback`).
+
+    ``playback.frames`` frames from the first key, ``1 / fps`` apart; without ``frames``,
+    :func:`frame_times` over ``playback.duration`` (default: up to the last key).
+
+    Raises:
+        KeyframeError: more than :data:`MAX_FRAMES` frames (counted before allocating).
+    """
+    t0 = float(keys.times[0])
+    if playback.frames is not None:
+        check_frame_count(playback.frames, f"frames = {playback.frames}")
+        return t0 + np.arange(playback.frames) / playback.fps
+    duration = keys.duration if playback.duration is None else playback.duration
+    return frame_times(duration, playback.fps, start=t0)
+
+
+def scene_pose(scene: Any, index: int | None = None):
+    """The :class:`~diffffd._keyframes.Pose` of ``scene.poses[index]`` (default: the last
+    pose; the rest pose when the scene has none), missing fields taken from the mesh.
+
+    Raises:
+        KeyframeError: ``index`` out of range (the message says how many poses there are).
+    """
+    from diffffd._keyframes import Pose
+
+    mesh = scene.mesh
+    poses = tuple(scene.poses)
+    if not poses:
+        if index not in (None, 0, -1):
+            raise KeyframeError(f"pose {index}: the scene has no poses (only the rest pose).")
+        return Pose(np.array(mesh.points), np.array(mesh.tension), np.array(mesh.normal))
+    i = len(poses) - 1 if index is None else index
+    if isinstance(i, bool) or not isinstance(i, int | np.integer) or not -len(poses) <= i < len(
+        poses
+    ):
+        raise KeyframeError(
+            f"pose {index!r} is out of range: the scene has {len(poses)} poses "
+            f"(0..{len(poses) - 1}, or negative from the end)."
+        )
+    p = poses[i]
+    return Pose(
+        np.array(mesh.points if p.points is None else p.points, np.float64),
+        np.array(mesh.tension if p.tension is None else p.tension, np.float64),
+        np.array(mesh.normal if p.normal is None else p.normal, np.float64),
+    )
+
+
+def render_scene(
+    scene: Any,
+    image: Float[ArrayLike, "Hs Ws *C"],
+    *,
+    pose: int | None = None,
+    levels: int | None = None,
+    background: float | Float[ArrayLike, " C"] | str | None = None,
+    antialias: bool | int = False,
+) -> Float[np.ndarray, "Hs Ws *C"]:
+    """Render one pose of a scene (what ``diffffd render`` does): ``image`` deformed to
+    ``scene.poses[pose]`` (default the last; the rest pose without poses), on the image's grid.
+
+    Args:
+        scene: a :class:`diffffd.Scene`.
+        image: the scene's source image, float in [0, 1].
+        pose: pose index (negative counts from the end).
+        levels: subdivision levels (default the scene's).
+        background: as :meth:`Renderer.__call__ <diffffd._render.Renderer.__call__>`, or
+            ``"source"`` for ``image`` itself as the backdrop.
+        antialias: ``False``, ``True`` (3 x 3) or samples per axis.
+
+    Raises:
+        KeyframeError: ``pose`` out of range; others as :class:`Surface` and the renderer.
+    """
+    p = scene_pose(scene, pose)
+    surface = Surface(scene.mesh, levels=scene.levels if levels is None else levels)
+    image = jnp.asarray(image)
+    bg = image if isinstance(background, str) and background == "source" else background
+    renderer = Renderer.from_surface(surface, shape=tuple(image.shape[:2]))
+    positions = surface.evaluate(p.points, tension=p.tension, normal=p.normal)
+    return np.asarray(renderer(positions, image, background=bg, antialias=antialias))

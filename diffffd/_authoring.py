@@ -915,8 +915,8 @@ def _pinnable_border(points: np.ndarray, tri: np.ndarray, pinned: np.ndarray, pr
 
     A pre-check that saves failed Surface builds (the build stays the authority): for every
     triangle, the polygon of its corners and the border ghosts on its edges
-    (``G = P +- (B - A) / 6``, SPEC §4, tension 1, normal 0) must have a fan triangulation
-    with positive areas. Where it has none, the tagged corner with the sharpest border turn
+    (``G = P +- (B - A) / 6``, docs/method.md §Ghost points, tension 1, normal 0) must have a
+    fan triangulation with positive areas. Where it has none, the tagged corner with the sharpest border turn
     is untagged, until every triangle passes. Returns the new ``pinned`` mask.
     """
     pinned = pinned.copy()
@@ -955,7 +955,8 @@ def _pinnable_border(points: np.ndarray, tri: np.ndarray, pinned: np.ndarray, pr
 def _fit_border(mesh: ControlMesh) -> tuple[ControlMesh, bool]:
     """Move border control points so each boundary limit curve passes through them.
 
-    The boundary limit mask is ``(a + 4 v + b) / 6`` (SPEC §3); the cyclic tridiagonal system
+    The boundary limit mask is ``(a + 4 v + b) / 6`` (docs/method.md §Limit masks and limit
+    tangents); the cyclic tridiagonal system
     of each loop is solved for control points whose limits are the current positions. A loop
     whose move would invert or flatten a control triangle takes half or a quarter of the
     move, or stays. Returns the mesh and whether any loop moved.
@@ -1368,7 +1369,9 @@ def cut_path(mesh: ControlMesh, polyline: Float[np.ndarray, "p 2"]) -> Int[np.nd
 
 
 def cut(mesh: ControlMesh, polyline: Float[np.ndarray, "p 2"]) -> ControlMesh:
-    """``mesh`` with a slit cut along ``polyline`` (an explicit discontinuity, SPEC §2).
+    """``mesh`` with a slit cut along ``polyline`` (an explicit discontinuity).
+
+    Slits are described in docs/method.md §Control mesh.
 
     The polyline is snapped to a path of interior mesh edges (:func:`cut_path`). Those edges are
     opened: each path vertex is split into one vertex per fan of triangles that remains

@@ -634,6 +634,14 @@ def _run_fit(args) -> int:
 _COMMANDS.append(("fit", _add_fit, _run_fit))
 
 
+# --- edit (diffffd._editor; parsing lives there, the server is imported when it runs) -----------
+
+from diffffd._editor.cli import add_edit_parser as _add_edit  # noqa: E402
+from diffffd._editor.cli import run_edit as _run_edit  # noqa: E402
+
+_COMMANDS.append(("edit", _add_edit, _run_edit))
+
+
 def _build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="diffffd",

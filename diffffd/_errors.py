@@ -17,6 +17,7 @@ __all__ = [
     "KeyframeError",
     "FitError",
     "ResumeError",
+    "PinError",
 ]
 
 
@@ -59,3 +60,20 @@ class ResumeError(DiffffdError):
 
 class FitError(DiffffdError):
     """Bad input to a fit (landmarks outside the surface, mismatched shapes)."""
+
+
+class PinError(DiffffdError):
+    """Bad input to :class:`diffffd.Pins`: pin indices, stiffness, targets or an unpinned part.
+
+    ``vertex`` holds the offending control vertex when the error is about one (else ``None``).
+    """
+
+    def __init__(self, message: str, *, vertex: int | None = None):
+        super().__init__(message)
+        self.vertex = vertex
+
+
+class OutputError(DiffffdError):
+    """An output that cannot be written: a missing or read-only folder, a folder where a file
+    is wanted, a suffix that does not match what is written, or an operating-system error while
+    writing (permission denied, read-only file system, disk full)."""

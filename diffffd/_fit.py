@@ -1,12 +1,12 @@
-"""Fitting control meshes to landmarks, target poses and target images (SPEC §7).
+"""Fitting control meshes to landmarks, target poses and target images (docs/method.md §Fitting).
 
 Three entry points share one machinery:
 
 - :func:`fit_landmarks` — source points (located once in the rest surface: barycentric rows over
   finest vertices) whose deformed positions should hit target points.
 - :func:`fit_pose` — deformed positions of chosen finest vertices (or all) against a target pose.
-- :func:`fit_image` — the pull warp (SPEC §6) of a target image against the source image, coarse
-  to fine over an image pyramid (and optionally over subdivision levels).
+- :func:`fit_image` — the pull warp (docs/method.md §Pull warp) of a target image against the
+  source image, coarse to fine over an image pyramid (and optionally over subdivision levels).
 
 **Parameters.** Any subset of the control points (``free``; the rest stay at their start
 values), and optionally the tension and normal of chosen interpolating vertices. The solver sees

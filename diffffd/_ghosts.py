@@ -1,4 +1,4 @@
-"""Ghost points: local interpolation with tension and normal control (SPEC §4).
+"""Ghost points: local interpolation with tension and normal (docs/method.md §Ghost points).
 
 An *interpolating* vertex P gets ghost points, extra control points inserted by splitting its
 edges. They are functions of the control points, P's ``tension`` and its ``normal``; they are
@@ -35,17 +35,18 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from types import ModuleType
 
 import numpy as np
+from jaxtyping import ArrayLike, Float
 
 from diffffd._errors import GhostError
 from diffffd._mesh import ControlMesh, signed_areas
 from diffffd._topology import Topology, vertex_ring
 
-__all__ = ["GhostLayout", "build_ghost_layout", "ghost_positions"]
+__all__ = ["GhostLayout", "build_ghost_layout", "ghost_positions", "with_spread"]
 
-_S_MIN, _S_MAX = 0.0, 0.5
-_LP_MARGIN = 0.02
+_S_MAX = 0.5
 
 
 @dataclass(frozen=True, eq=False)
@@ -65,7 +66,12 @@ class GhostLayout:
         spoke_p, spoke_q: ``(ns,)`` spoke ends; ``spoke_w`` ``(ns, 2)`` least-squares
             weights ``(E E^T)^-1 e_i``; ``spoke_se`` ``(ns, 2)`` rest offsets ``s_i e_i``.
         interior_slot, interior_p: ``(ni,)`` per interior interpolating vertex.
-        spoke_fraction: ``(ns,)`` the fractions ``s_i``.
+        spoke_fraction: ``(ns,)`` the fractions ``s_i`` (rest spread included).
+        spoke_e: ``(ns, 2)`` rest spoke vectors ``e_i = (q_i - P)_rest``.
+        border_spread: ``(nb,)`` rest spread factor of each border interpolating vertex
+            (multiplies its tangent ``t``; 1 by default).
+        spread: ``(k,)`` rest spread factor of every interpolating vertex (1 by default; less
+            where the default ghosts would fold the rest surface, see :func:`with_spread`).
     """
 
     n_control: int
@@ -87,6 +93,9 @@ class GhostLayout:
     spoke_w: np.ndarray
     spoke_se: np.ndarray
     spoke_fraction: np.ndarray
+    spoke_e: np.ndarray
+    border_spread: np.ndarray
+    spread: np.ndarray
 
     @property
     def n_extended(self) -> int:
@@ -103,11 +112,19 @@ def _segment_sum(xp, data, ids, num):
     return jax.ops.segment_sum(data, ids, num_segments=num)
 
 
-def ghost_positions(layout: GhostLayout, points, tension, normal, *, xp=np):
+def ghost_positions(
+    layout: GhostLayout | tuple,
+    points: Float[ArrayLike, "n 2"],
+    tension: Float[ArrayLike, " k"],
+    normal: Float[ArrayLike, " k"],
+    *,
+    xp: ModuleType = np,
+) -> Float[ArrayLike, "g 2"]:
     """Ghost positions ``(g, 2)`` for control ``points (n, 2)``, ``tension (k,)``, ``normal (k,)``.
 
-    ``xp`` is ``numpy`` or ``jax.numpy``; with ``jax.numpy`` the result is differentiable in
-    all three arguments. With tension and normal fixed it is linear in ``points``.
+    ``layout`` is a :class:`GhostLayout` or its device arrays (a NamedTuple of the fields read
+    here, see ``Surface.surface_map``). ``xp`` is ``numpy`` or ``jax.numpy``; with
+    ``jax.numpy`` the result is differentiable in all three arguments. With tension and normal fixed it is linear in ``points``.
     """
     X = points
     cos, sin = xp.cos(normal), xp.sin(normal)
@@ -116,7 +133,8 @@ def ghost_positions(layout: GhostLayout, points, tension, normal, *, xp=np):
     if layout.border_p.size:
         sl = layout.border_slot
         d = (X[layout.border_b] - X[layout.border_a]) / 6.0
-        c, s, it = cos[sl], sin[sl], inv_t[sl]
+        c, s = cos[sl], sin[sl]
+        it = inv_t[sl] * layout.border_spread.astype(d.dtype)
         t = xp.stack([c * d[:, 0] - s * d[:, 1], s * d[:, 0] + c * d[:, 1]], axis=1) * it[:, None]
         p = X[layout.border_p]
         parts.append(xp.stack([p - t, p + t], axis=1).reshape(-1, 2))
@@ -129,7 +147,14 @@ def ghost_positions(layout: GhostLayout, points, tension, normal, *, xp=np):
     return xp.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
 
 
-def interior_frames(layout: GhostLayout, points, tension, normal, *, xp=np):
+def interior_frames(
+    layout: GhostLayout | tuple,
+    points: Float[ArrayLike, "n 2"],
+    tension: Float[ArrayLike, " k"],
+    normal: Float[ArrayLike, " k"],
+    *,
+    xp: ModuleType = np,
+) -> Float[ArrayLike, "ni 2 2"]:
     """The frames ``F = R(normal) A / tension`` ``(ni, 2, 2)`` of the interior interpolating vertices."""
     ni = layout.interior_p.size
     dq = points[layout.spoke_q] - points[layout.spoke_p]
@@ -141,32 +166,61 @@ def interior_frames(layout: GhostLayout, points, tension, normal, *, xp=np):
     return (R @ A) / tension[sl][:, None, None]
 
 
-def _balanced_fractions(E: np.ndarray, vertex: int) -> np.ndarray:
-    """Fractions ``s`` in (0, 1/2) near 1/3 with ``sum s_i E_i = 0`` (E: (k, 2) rest spokes)."""
-    k = E.shape[0]
-    s0 = np.full(k, 1.0 / 3.0)
-    C = E.T  # (2, k)
-    s = s0 - C.T @ np.linalg.solve(C @ C.T, C @ s0)
-    if np.all((s > _S_MIN) & (s < _S_MAX)):
-        return s
-    from scipy.optimize import linprog
+def _most_uniform_balance(E: np.ndarray, floor: float) -> np.ndarray | None:
+    """The ``s`` closest to all-ones with ``sum_i s_i E_i = 0`` and ``s >= floor``, or None.
 
-    # Minimise sum |s - 1/3| subject to C s = 0 and margin <= s <= 1/2 - margin.
-    c = np.concatenate([np.zeros(k), np.ones(k)])
-    eye = np.eye(k)
-    A_ub = np.block([[eye, -eye], [-eye, -eye]])
-    b_ub = np.concatenate([s0, -s0])
-    A_eq = np.concatenate([C, np.zeros((2, k))], axis=1)
-    bounds = [(_LP_MARGIN, _S_MAX - _LP_MARGIN)] * k + [(0, None)] * k
-    res = linprog(c, A_ub=A_ub, b_ub=b_ub, A_eq=A_eq, b_eq=np.zeros(2), bounds=bounds)
-    if not res.success:
+    A least-distance problem solved exactly through NNLS (Lawson & Hanson, ch. 23): with ``N``
+    an orthonormal basis of the null space of ``E^T``, ``s = N (x + N^T 1)`` where ``x`` is the
+    shortest vector with ``N x >= floor - N N^T 1``. The balance holds to rounding whatever
+    NNLS returns, because ``s`` lies in the null space by construction.
+    """
+    from scipy.linalg import null_space
+    from scipy.optimize import nnls
+
+    k = E.shape[0]
+    N = null_space(E.T)  # (k, k - 2) for a ring that spans the plane
+    if N.shape[1] == 0:
+        return None
+    z0 = N.T @ np.ones(k)
+    G = N
+    h = floor - N @ z0
+    # LDP min ||x|| s.t. G x >= h  <=>  NNLS of [G^T; h^T] u = [0; 1].
+    A = np.vstack([G.T, h[None, :]])
+    b = np.zeros(A.shape[0])
+    b[-1] = 1.0
+    u, _ = nnls(A, b, maxiter=50 * A.shape[1])
+    r = A @ u - b
+    if abs(r[-1]) < 1e-12:
+        return None  # infeasible
+    x = -r[:-1] / r[-1]
+    s = N @ (x + z0)
+    if not np.all(s > 0.5 * floor):
+        return None
+    return s
+
+
+def _balanced_fractions(E: np.ndarray, vertex: int) -> np.ndarray:
+    """Fractions ``s`` with ``sum s_i E_i = 0`` and ``0 < s_i <= 1/2`` (E: (k, 2) rest spokes).
+
+    docs/method.md §Ghost points: the balance condition is homogeneous in ``s``, and an interior
+    vertex of a valid mesh lies strictly inside the convex hull of its neighbours, so positive
+    solutions exist. Take the most uniform one (closest to all-ones, with every entry at
+    least 0.1 of the mean where possible) and scale it to mean 1/3, or down until the largest
+    is 1/2. A regular ring gets 1/3 everywhere.
+    """
+    s = None
+    for floor in (0.1, 1e-3):
+        s = _most_uniform_balance(E, floor)
+        if s is not None:
+            break
+    if s is None:
         raise GhostError(
-            f"interpolating vertex {vertex}: no ghost fractions inside (0, 1/2) balance its "
-            "one-ring (the vertex lies too far from the centre of its neighbours). Move it towards "
-            "the centroid of its neighbours, or do not tag it as interpolating.",
+            f"interpolating vertex {vertex}: its neighbours do not surround it (it lies on or "
+            "outside the convex hull of its one-ring), so no positive ghost fractions balance "
+            "its ring. Move it inside its neighbours, or do not tag it.",
             vertex=vertex,
         )
-    return res.x[:k]
+    return s * min(1.0 / 3.0, _S_MAX / float(s.max()))
 
 
 def _min_angle(a, b, c) -> float:
@@ -224,14 +278,23 @@ def _triangulate_polygon(verts, labels, pos, tiny):
     return out
 
 
-def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> GhostLayout:
+def build_ghost_layout(
+    mesh: ControlMesh, topology: Topology | None = None, *, spread=None
+) -> GhostLayout:
     """Insert the ghost points of ``mesh.interpolating`` into its connectivity (host, once).
+
+    ``spread`` ``(k,)`` scales the rest offsets of each interpolating vertex's ghosts (default
+    1): the border tangent ``t`` and the interior fractions ``s_i``. Interpolation is exact for
+    every positive spread (docs/method.md §Ghost points); a smaller one keeps the ghosts closer to
+    their vertex, which is how :class:`~diffffd._surface.Surface` avoids rest folds.
 
     Raises:
         GhostError: naming the vertex, if no valid fractions or no valid (non-inverted)
             rest triangulation exists for an interpolating vertex.
     """
     n = mesh.n_points
+    k_tags = len(mesh.interpolating)
+    spread = np.ones(k_tags) if spread is None else np.asarray(spread, dtype=np.float64)
     tri = mesh.triangles
     topo = topology if topology is not None else Topology.from_triangles(tri, n)
     X = mesh.points
@@ -242,8 +305,9 @@ def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> G
     ghost_on: dict[tuple[int, int], int] = {}  # (owner, other end of the edge) -> ghost id
     owner, slot = [], []
     g = 0
-    b_slot, b_p, b_a, b_b = [], [], [], []
+    b_slot, b_p, b_a, b_b, b_spread = [], [], [], [], []
     for j, v in border:
+        b_spread.append(spread[j])
         a, b = int(topo.boundary_prev[v]), int(topo.boundary_next[v])
         b_slot.append(j), b_p.append(v), b_a.append(a), b_b.append(b)
         ghost_on[(v, a)] = n + g
@@ -252,11 +316,11 @@ def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> G
         slot += [j, j]
         g += 2
     i_slot, i_p = [], []
-    s_islot, s_p, s_q, s_w, s_se, s_frac = [], [], [], [], [], []
+    s_islot, s_p, s_q, s_w, s_se, s_frac, s_e = [], [], [], [], [], [], []
     for local, (j, v) in enumerate(interior):
         ring, _ = vertex_ring(tri, v)
         E = X[ring] - X[v]
-        s = _balanced_fractions(E, v)
+        s = _balanced_fractions(E, v) * spread[j]
         M = np.linalg.inv(E.T @ E)
         i_slot.append(j), i_p.append(v)
         for q, e, si in zip(ring.tolist(), E, s, strict=False):
@@ -264,7 +328,7 @@ def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> G
             owner.append(v), slot.append(j)
             g += 1
             s_islot.append(local), s_p.append(v), s_q.append(q)
-            s_w.append(M @ e), s_se.append(si * e), s_frac.append(si)
+            s_w.append(M @ e), s_se.append(si * e), s_frac.append(si), s_e.append(e)
 
     def ints(x):
         return np.asarray(x, dtype=np.int64)
@@ -292,6 +356,9 @@ def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> G
         spoke_w=reals(s_w, (-1, 2)),
         spoke_se=reals(s_se, (-1, 2)),
         spoke_fraction=reals(s_frac, (-1,)),
+        spoke_e=reals(s_e, (-1, 2)),
+        border_spread=reals(b_spread, (-1,)),
+        spread=spread.copy(),
     )
     if g == 0:
         return _with_triangles(layout, tri.copy(), np.arange(tri.shape[0], dtype=np.int64))
@@ -350,6 +417,24 @@ def build_ghost_layout(mesh: ControlMesh, topology: Topology | None = None) -> G
         out_tri += [list(t) for t in tris]
         out_parent += [f] * len(tris)
     return _with_triangles(layout, ints(out_tri).reshape(-1, 3), ints(out_parent))
+
+
+def with_spread(layout: GhostLayout, spread) -> GhostLayout:
+    """``layout`` with new rest spreads ``(k,)`` (same connectivity, rescaled rest offsets)."""
+    from dataclasses import replace
+
+    spread = np.asarray(spread, dtype=np.float64)
+    old = layout.spread
+    ratio = spread / np.where(old > 0, old, 1.0)
+    islot = layout.interior_slot[layout.spoke_islot] if layout.spoke_islot.size else layout.spoke_islot
+    frac = layout.spoke_fraction * ratio[islot]
+    return replace(
+        layout,
+        border_spread=spread[layout.border_slot],
+        spoke_fraction=frac,
+        spoke_se=frac[:, None] * layout.spoke_e,
+        spread=spread.copy(),
+    )
 
 
 def _with_triangles(layout: GhostLayout, triangles, parent) -> GhostLayout:

@@ -1,4 +1,6 @@
-"""Poses and keyframes (SPEC §8): what moves in an animation, as functions of time.
+"""Poses and keyframes: what moves in an animation, as functions of time.
+
+The interpolation rules are those of docs/method.md §Keyframes and animation.
 
 A :class:`Pose` is the geometry of one frame: control points, and the tension and normal of each
 interpolating vertex (in the order of ``mesh.interpolating``). :class:`Keyframes` interpolates
@@ -27,7 +29,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from diffffd._errors import KeyframeError
-from diffffd._mesh import ControlMesh
+from diffffd._mesh import TENSION_RULE, ControlMesh, tension_ok
 
 __all__ = ["Pose", "Keyframe", "Keyframes", "PoseBatch", "poses_at", "rest_pose"]
 
@@ -102,9 +104,9 @@ def _check_pose(mesh: ControlMesh, points, tension, normal, where: str) -> Pose:
             j = int(np.flatnonzero(~np.isfinite(v))[0])
             raise KeyframeError(f"{where}: {name} entry {j} is not finite.")
         out.append(v)
-    if (out[0] <= 0).any():
-        j = int(np.flatnonzero(out[0] <= 0)[0])
-        raise KeyframeError(f"{where}: tension entry {j} is {out[0][j]}; tension must be > 0.")
+    if not tension_ok(out[0]).all():
+        j = int(np.flatnonzero(~tension_ok(out[0]))[0])
+        raise KeyframeError(f"{where}: tension entry {j} is {out[0][j]}; {TENSION_RULE}.")
     return Pose(p, out[0], out[1])
 
 
@@ -196,6 +198,12 @@ class Keyframes:
         self.mesh = mesh
         self.method = method
         self.times = np.asarray(times)
+        #: The checked keys (float64 arrays, tension and normal filled in), e.g. to write them
+        #: to a scene file that replays exactly these keyframes.
+        self.keys = tuple(
+            Keyframe(t, p.points, tension=p.tension, normal=p.normal)
+            for t, p in zip(times, poses, strict=True)
+        )
         self._points = np.stack([p.points for p in poses])
         self._log_tension = np.log(np.stack([p.tension for p in poses]))
         self._normal = np.stack([p.normal for p in poses])

@@ -1,7 +1,8 @@
 """Loop subdivision rules as sparse matrices (host, float64).
 
 The weights are small pure functions named by rule (OpenSubdiv's ``Sdc`` masks); the matrix
-builders apply them to a :class:`~diffffd._topology.Topology` (SPEC §3):
+builders apply them to a :class:`~diffffd._topology.Topology` (docs/method.md §Loop rules,
+§Border rules, §Limit masks and limit tangents):
 
 - interior edge point ``E = 3/8 (v0 + v1) + 1/8 (v2 + v3)``;
 - boundary edge point ``E = 1/2 (v0 + v1)``;

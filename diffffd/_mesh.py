@@ -26,9 +26,26 @@ from jaxtyping import Float, Int
 
 from diffffd._errors import MeshError
 
-__all__ = ["ControlMesh"]
+__all__ = ["ControlMesh", "TENSION_MIN", "TENSION_MAX", "TENSION_RULE", "tension_ok"]
 
 _REL_AREA_EPS = 1e-12
+
+#: The accepted tension range (docs/file-format.md): tension divides the rest spread of the
+#: ghost points, so 1e-3 already spreads them a thousand times wider than at rest; outside
+#: this range a limit surface is a spike thousands of times the mesh's size, or collapses.
+TENSION_MIN = 1e-3
+TENSION_MAX = 1e3
+TENSION_RULE = (
+    f"tension must be a finite number in [{TENSION_MIN:g}, {TENSION_MAX:g}] (1 is the rest "
+    "spread; larger pulls the surface tighter to the vertex)"
+)
+
+
+def tension_ok(tension) -> np.ndarray:
+    """Elementwise: finite and within ``[TENSION_MIN, TENSION_MAX]`` (host NumPy)."""
+    t = np.asarray(tension, dtype=np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(t) & (t >= TENSION_MIN) & (t <= TENSION_MAX)
 
 
 def _as_points(points) -> np.ndarray:
@@ -99,8 +116,23 @@ def _face_components(triangles: np.ndarray, n: int) -> np.ndarray:
     return labels
 
 
-def _check_edges(triangles: np.ndarray) -> None:
-    """Fin edges, duplicate faces and inconsistent orientation (after component orientation)."""
+def _edge_runs(triangles: np.ndarray):
+    """Directed edges grouped by undirected edge: ``(directed, face_of, lo, order, start,
+    counts)`` (``order`` sorts the directed edges by edge; run ``j`` starts at ``start[j]``)."""
+    m = triangles.shape[0]
+    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
+    face_of = np.repeat(np.arange(m), 3)
+    lo, hi = directed.min(axis=1), directed.max(axis=1)
+    key = lo * (int(triangles.max()) + 1) + hi
+    order = np.argsort(key, kind="stable")
+    _, start, counts = np.unique(key[order], return_index=True, return_counts=True)
+    return directed, face_of, lo, order, start, counts
+
+
+def _check_fins(triangles: np.ndarray) -> None:
+    """Non-manifold (fin) edges, in three or more triangles. Checked before orientation, whose
+    messages would otherwise blame a "flipped" triangle around the fin. Duplicate triangles
+    too (one listed in the other orientation would look flipped)."""
     m = triangles.shape[0]
     _, first, inverse = np.unique(
         np.sort(triangles, axis=1), axis=0, return_index=True, return_inverse=True
@@ -109,23 +141,28 @@ def _check_edges(triangles: np.ndarray) -> None:
     if dup.size:
         f1 = int(dup[0])
         f0 = int(first[inverse.ravel()[f1]])
-        raise MeshError(f"triangles {f0} and {f1} are duplicates; remove one of them.")
-    directed = triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)
-    face_of = np.repeat(np.arange(m), 3)
-    lo, hi = directed.min(axis=1), directed.max(axis=1)
-    key = lo * (int(triangles.max()) + 1) + hi
-    order = np.argsort(key, kind="stable")
-    ks = key[order]
-    uniq, start, counts = np.unique(ks, return_index=True, return_counts=True)
+        raise MeshError(
+            f"triangles {f0} and {f1} are duplicates; remove one of them.", triangle=f1
+        )
+    directed, face_of, _, order, start, counts = _edge_runs(triangles)
     fin = np.flatnonzero(counts > 2)
     if fin.size:
         j = fin[0]
         faces = sorted(int(f) for f in face_of[order[start[j] : start[j] + counts[j]]])
-        e = (int(lo[order[start[j]]]), int(hi[order[start[j]]]))
+        a, b = directed[order[start[j]]]
+        e = (int(min(a, b)), int(max(a, b)))
         raise MeshError(
-            f"edge {e} is shared by {counts[j]} triangles {faces}; a Loop control mesh must be "
-            "manifold (every edge in one or two triangles). Remove the extra triangles."
+            f"non-manifold edge {e}: it is shared by {counts[j]} triangles {faces}; a Loop "
+            "control mesh must be manifold (every edge in one or two triangles). Remove the "
+            "extra triangles, or split them off with their own copies of the edge's vertices.",
+            triangle=faces[2],
         )
+
+
+def _check_edges(triangles: np.ndarray) -> None:
+    """Inconsistent orientation (after component orientation; fins and duplicates are
+    checked before, by :func:`_check_fins`)."""
+    directed, face_of, lo, order, start, counts = _edge_runs(triangles)
     two = np.flatnonzero(counts == 2)
     i0, i1 = order[start[two]], order[start[two] + 1]
     same_dir = directed[i0, 0] == directed[i1, 0]
@@ -211,8 +248,10 @@ class ControlMesh:
         triangles: ``(m, 3)`` vertex indices. A component in clockwise-in-math orientation
             (negative signed area) is re-oriented as a whole.
         interpolating: vertex indices made locally interpolating with ghost points (border or
-            interior vertices, SPEC §4). Order matters: ``tension`` and ``normal`` follow it.
-        tension: ``(k,)`` positive tension per interpolating vertex (default 1, the rest spread).
+            interior vertices, docs/method.md §Ghost points). Order matters: ``tension`` and
+            ``normal`` follow it.
+        tension: ``(k,)`` tension per interpolating vertex, in ``[1e-3, 1e3]`` (default 1, the
+            rest spread).
         normal: ``(k,)`` angle in radians added to the frame the mesh implies (default 0).
         layers: ``(m,)`` integer layer per triangle (default 0); higher is drawn on top.
 
@@ -253,6 +292,7 @@ class ControlMesh:
                 "collinear or coincident); remove it or move a vertex."
             )
 
+        _check_fins(tri)
         labels = _face_components(tri, n)
         flipped_components = []
         for comp in np.unique(labels):
@@ -284,12 +324,13 @@ class ControlMesh:
         interp = _as_interpolating(interpolating, n)
         k = len(interp)
         ten = _as_per_tag(tension, k, "tension", default=1.0)
-        bad = ~(np.isfinite(ten) & (ten > 0))
+        bad = ~tension_ok(ten)
         if bad.any():
             j = int(np.flatnonzero(bad)[0])
             raise MeshError(
-                f"tension of interpolating vertex {interp[j]} (entry {j}) is {ten[j]}; tension "
-                "must be finite and positive (1 is the rest spread)."
+                f"tension of interpolating vertex {interp[j]} (entry {j}) is {ten[j]}; "
+                f"{TENSION_RULE}.",
+                vertex=interp[j],
             )
         nor = _as_per_tag(normal, k, "normal", default=0.0)
         bad = ~np.isfinite(nor)

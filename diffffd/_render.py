@@ -212,7 +212,10 @@ class Renderer(eqx.Module):
     def from_surface(
         cls, surface: Any, *, shape: tuple[int, ...], tile: int | None = None
     ) -> Renderer:
-        """:meth:`build` from a ``diffffd.Surface`` (reads ``rest``, ``triangles``, ``layers``)."""
+        """:meth:`build` from a ``diffffd.Surface`` (reads ``rest``, ``triangles``, ``layers``).
+
+        Raises MeshError (naming the control triangle) if the surface's rest folds."""
+        _check_rest(surface, "rendering")
         return cls.build(
             np.asarray(surface.rest),
             np.asarray(surface.triangles),
@@ -572,6 +575,13 @@ def _zbuffer(h: int, w: int, tile: int, count: bool):
 # --- convenience -------------------------------------------------------------------------------
 
 
+def _check_rest(surface: Any, purpose: str) -> None:
+    """Refuse a surface whose rest folds (invariant rest-pose, docs/method.md), naming it."""
+    check = getattr(surface, "check_rest", None)
+    if check is not None:
+        check(purpose)
+
+
 def render_mesh(
     positions: Float[ArrayLike, "N 2"],
     image: Float[ArrayLike, "Hs Ws *C"],
@@ -609,8 +619,10 @@ def render(
 
     Reads ``surface.rest``, ``surface.triangles`` and ``surface.layers`` only. ``shape`` is
     the output ``(H, W)``, default the image's; see :meth:`Renderer.__call__` for the rest.
-    Differentiable in ``positions`` and ``image``.
+    Differentiable in ``positions`` and ``image``. Raises MeshError (naming the control
+    triangle) if the surface's rest folds (``surface.rest_folds``).
     """
+    _check_rest(surface, "rendering")
     return render_mesh(
         positions,
         image,

@@ -1,4 +1,6 @@
-"""Residual terms of the fits (SPEC §7), and the linear maps behind the linear fits.
+"""Residual terms of the fits, and the linear maps behind the linear fits.
+
+The energies are those of docs/method.md §Fitting energies.
 
 Every term is a small :class:`equinox.Module` holding static topology as arrays (built once
 on the host) and returning its *raw* residual from a :class:`PoseState` (control points, tensions,
@@ -14,7 +16,8 @@ Terms (shapes for ``P`` landmarks / pixels, ``n`` control points, ``m`` control 
 - :class:`Landmarks` ``(P, 2)`` px: deformed source landmarks (fixed barycentric rows over
   finest vertices) minus targets. PoseState residuals are the same term with one vertex per row.
 - :class:`Photometric` ``(P, C)`` intensity: the target image sampled bilinearly at the deformed
-  positions of the source object's pixels minus the source values (the pull warp, SPEC §6).
+  positions of the source object's pixels minus the source values (the pull warp,
+  docs/method.md §Pull warp).
 - :class:`Smoothness` ``(n, 2)`` px: graph Laplacian of the control displacement
   ``u = points - reference`` over control edges, ``u_i - sum_{j ~ i} w_ij u_j`` with
   affine-precise weights (:func:`laplacian_matrix`): zero for any affine displacement.
@@ -179,10 +182,10 @@ class Photometric(eqx.Module):
     ``q_p`` is the deformed position of source pixel ``p`` (fixed barycentric weights in a
     fixed finest rest triangle, :class:`diffffd._warp.PullWarp`), in full-resolution pixels;
     it is mapped into the pixel grid of ``target`` by ``q_level = (q + 1/2) / scale - 1/2``
-    (``scale (2,)`` = full-resolution pixels per ``target`` pixel along x and y; SPEC §1 pixel
-    centres) and clamped to the image, so that off-image samples repeat the border (finite,
-    continuous; zero gradient off the image). ``pixel_scale (P,)`` weighs each pixel (the
-    source alpha, or 1).
+    (``scale (2,)`` = full-resolution pixels per ``target`` pixel along x and y; pixel centres
+    as in docs/method.md §Conventions) and clamped to the image, so that off-image samples
+    repeat the border (finite, continuous; zero gradient off the image). ``pixel_scale (P,)``
+    weighs each pixel (the source alpha, or 1).
 
     Derivatives in the sample position: with ``gradient=None`` the exact derivative of the
     bilinear interpolant (piecewise constant across pixel cells: Gauss-Newton models jump
@@ -368,9 +371,9 @@ def extended_point_map(surface: Surface, tension, normal) -> sp.csr_matrix:
     """The linear map ``(2 (n + g), 2 n)`` from control points to control-plus-ghost points.
 
     For fixed ``tension (k,)`` and ``normal (k,)`` the ghosts are linear in the control points
-    (SPEC §4); rows and columns are flattened ``(x0, y0, x1, y1, ...)``. Checked against
-    :meth:`Surface.extended_points_numpy` on the rest pose when built (``RuntimeError`` if the
-    ghost formulas ever disagree).
+    (docs/method.md §Ghost points); rows and columns are flattened ``(x0, y0, x1, y1, ...)``.
+    Checked against :meth:`Surface.extended_points_numpy` on the rest pose when built
+    (``RuntimeError`` if the ghost formulas ever disagree).
     """
     lay = surface.layout
     n, g = lay.n_control, lay.n_ghost

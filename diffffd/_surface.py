@@ -23,10 +23,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
-from jaxtyping import Array, Float
+from jaxtyping import Array, ArrayLike, Float, Int
 
 from diffffd._errors import GhostError, MeshError
-from diffffd._ghosts import GhostLayout, build_ghost_layout, ghost_positions, interior_frames
+from diffffd._ghosts import (
+    GhostLayout,
+    build_ghost_layout,
+    ghost_positions,
+    interior_frames,
+    with_spread,
+)
 from diffffd._loop import limit_matrix, subdivision_matrix
 from diffffd._mesh import ControlMesh, signed_areas
 from diffffd._stencil import (
@@ -43,6 +49,7 @@ from diffffd._topology import Topology, boundary_loops
 __all__ = ["Surface", "SurfaceMap", "evaluate_map"]
 
 _MAX_LEVELS = 8
+_MAX_SHRINK = 5  # the rest ghost spread is halved at most this many times (down to 1/32)
 
 
 class _GhostArrays(NamedTuple):
@@ -57,6 +64,66 @@ class _GhostArrays(NamedTuple):
     spoke_q: jax.Array
     spoke_w: jax.Array
     spoke_se: jax.Array
+    border_spread: jax.Array
+
+
+def _untagged(mesh: ControlMesh) -> ControlMesh:
+    return mesh.replace(interpolating=(), tension=None, normal=None)
+
+
+def _tags_near_triangles(mesh: ControlMesh) -> list[list[int]]:
+    """Per control triangle, the tagged vertices among its corners and their neighbours
+    (corners first): the ghosts that can move its rest surface."""
+    tags = set(mesh.interpolating)
+    tri = mesh.triangles
+    nbrs: dict[int, set[int]] = {}
+    for a, b, c in tri.tolist():
+        for u, w in ((a, b), (b, c), (c, a)):
+            nbrs.setdefault(u, set()).add(w)
+            nbrs.setdefault(w, set()).add(u)
+    out = []
+    for corners in tri.tolist():
+        first = [v for v in corners if v in tags]
+        ring = sorted({w for v in corners for w in nbrs[v] if w in tags} - set(first))
+        out.append(first + ring)
+    return out
+
+
+def untagged_rest_folds(mesh: ControlMesh, levels: int = 3) -> list[int]:
+    """Control triangles where the rest surface of ``mesh`` without tags folds at some level.
+
+    The union over levels ``1..levels`` of the folds of the level mesh and of its limit
+    positions (what :attr:`Surface.rest_folds` reports for each of those levels), computed in
+    one pass of sparse products (no stencil composition): the builders' real test.
+    """
+    topo = Topology.from_triangles(mesh.triangles, mesh.n_points)
+    pos = mesh.points
+    scale = float(np.ptp(pos, axis=0).max())
+    tiny = 1e-14 * scale * scale
+    bad = np.zeros(mesh.n_triangles, dtype=bool)
+    for level in range(1, levels + 1):
+        pos = subdivision_matrix(topo) @ pos
+        topo = topo.refined()
+        parent = np.arange(topo.n_faces) // 4**level
+        for p in (pos, limit_matrix(topo) @ pos):
+            folded = signed_areas(p, topo.triangles) <= tiny
+            bad[parent[folded]] = True
+    return np.flatnonzero(bad).tolist()
+
+
+def _layout_with_spread(mesh: ControlMesh, topo: Topology) -> GhostLayout:
+    """The ghost layout, halving the rest spread of a tag whose ghosts cannot be connected."""
+    spread = np.ones(len(mesh.interpolating))
+    slot = {v: j for j, v in enumerate(mesh.interpolating)}
+    for attempt in range(_MAX_SHRINK + 1):
+        try:
+            return build_ghost_layout(mesh, topo, spread=spread)
+        except GhostError as exc:
+            j = slot.get(exc.vertex)
+            if j is None or attempt == _MAX_SHRINK:
+                raise
+            spread[j] *= 0.5
+    raise AssertionError("unreachable")
 
 
 def _extended(ghost_arrays, points, tension, normal):
@@ -112,9 +179,17 @@ class Surface:
         level_stencil, limit_stencil: the two :class:`~diffffd._stencil.Stencil` maps
             ``(N, n + g)`` from extended control points to finest positions.
 
+        rest_folds: control triangles (sorted) where the rest level-``L`` or limit mesh
+            inverts or flattens. Subdivision is defined for every valid mesh, so the surface
+            builds and evaluates anyway; what textures from the rest pose (locate, render,
+            fitting) refuses it (:meth:`check_rest`). Empty for meshes from
+            :func:`~diffffd.mesh_from_points` and :func:`~diffffd.mesh_from_image`.
+        layout.spread: ``(k,)`` rest ghost spread per interpolating vertex (1 by default;
+            halved, down to 1/32, where the default ghosts would fold the rest surface).
+
     Raises:
-        MeshError, GhostError: if ``levels`` is invalid, a tag cannot get ghosts, or the rest
-            subdivided mesh would have an inverted triangle (the error names the vertex).
+        MeshError, GhostError: if ``levels`` is invalid, or a tag cannot get ghosts without a
+            rest fold the untagged mesh does not have, at any spread (names the vertex).
     """
 
     def __init__(self, mesh: ControlMesh, *, levels: int = 3):
@@ -127,10 +202,11 @@ class Surface:
             raise MeshError(f"`levels` must be in [0, {_MAX_LEVELS}]; got {levels}.")
         self.mesh = mesh
         self.levels = levels
-        self.layout: GhostLayout = build_ghost_layout(mesh)
-        n_ext = self.layout.n_extended
+        topo0 = Topology.from_triangles(mesh.triangles, mesh.n_points)
+        layout = _layout_with_spread(mesh, topo0)
+        n_ext = layout.n_extended
 
-        topo = Topology.from_triangles(self.layout.triangles, n_ext)
+        topo = Topology.from_triangles(layout.triangles, n_ext)
         mats = []
         for _ in range(levels):
             mats.append(subdivision_matrix(topo))
@@ -142,19 +218,107 @@ class Surface:
         self.limit_stencil = Stencil.from_sparse(limit)
 
         self.triangles = topo.triangles
-        self.face_parent = self.layout.face_parent[np.arange(topo.n_faces) // 4**levels]
+        self.face_parent = layout.face_parent[np.arange(topo.n_faces) // 4**levels]
         self.layers = mesh.layers[self.face_parent]
         self.boundary_loops = boundary_loops(topo)
-        self.ghost_owner = self.layout.ghost_owner
+        self.ghost_owner = layout.ghost_owner
 
-        x_ext = self.extended_points_numpy()
-        self.rest_level = level @ x_ext
-        self.rest = limit @ x_ext
-        for pos, what in ((self.rest_level, f"level-{levels} mesh"), (self.rest, "limit surface")):
-            self._check_not_inverted(pos, what)
+        self.layout = layout
+        self.rest_level, self.rest = self._rest_positions(level, limit)
+        folds = self._folded_controls()
+        if folds and mesh.interpolating:
+            own = set(Surface(_untagged(mesh), levels=levels).rest_folds)
+            if set(folds) - own:
+                self._shrink_ghosts(level, limit, own)
+                folds = self._folded_controls()
+        self.rest_folds: tuple[int, ...] = tuple(folds)
         for arr in (self.triangles, self.face_parent, self.layers, self.rest, self.rest_level):
             arr.setflags(write=False)
         self._device: dict = {}
+
+    # -- rest folds -------------------------------------------------------------------------
+    def _rest_positions(self, level, limit):
+        x_ext = self.extended_points_numpy()
+        return level @ x_ext, limit @ x_ext
+
+    def _fold_mask(self, positions: np.ndarray) -> np.ndarray:
+        area = signed_areas(positions, self.triangles)
+        scale = float(np.ptp(self.mesh.points, axis=0).max())
+        return area <= 1e-14 * scale * scale
+
+    def _folded_controls(self) -> list[int]:
+        bad = self._fold_mask(self.rest_level) | self._fold_mask(self.rest)
+        return sorted(set(self.face_parent[bad].tolist()))
+
+    def _shrink_ghosts(self, level, limit, own: set[int]) -> None:
+        """Halve the rest spread of the tags next to folds the ghosts made, until none is left.
+
+        Interpolation is exact for any spread (docs/method.md §Ghost points), so only the rest
+        geometry changes. Raises GhostError, naming the vertex, where even 1/32 of the default
+        spread folds the rest surface (a fold the untagged mesh does not have, ``own``).
+        """
+        mesh = self.mesh
+        slot = {v: j for j, v in enumerate(mesh.interpolating)}
+        near = _tags_near_triangles(mesh)
+        spread = self.layout.spread.copy()
+        for _ in range(_MAX_SHRINK + 1):
+            extra = [f for f in self._folded_controls() if f not in own]
+            if not extra:
+                return
+            suspects = sorted({slot[v] for f in extra for v in near[f]})
+            if not suspects or spread[suspects].max() <= 0.5**_MAX_SHRINK:
+                break
+            spread[suspects] *= 0.5
+            self.layout = with_spread(self.layout, spread)
+            self.rest_level, self.rest = self._rest_positions(level, limit)
+        f = extra[0]
+        corners = [int(v) for v in mesh.triangles[f]]
+        culprit = next((v for v in corners if v in slot), None)
+        if culprit is None:
+            culprit = near[f][0] if near[f] else corners[0]
+        raise GhostError(
+            f"interpolating vertex {culprit} folds the rest surface in control triangle {f} = "
+            f"{tuple(corners)} even with its ghosts at 1/{2**_MAX_SHRINK} of the default spread "
+            "(the border turns back on itself there, or `normal` turns the ghosts across an "
+            "edge); reduce |normal|, add control points near it, or do not tag it.",
+            vertex=culprit,
+            triangle=f,
+        )
+
+    def check_rest(self, purpose: str = "texturing from the rest pose") -> None:
+        """Raise :class:`~diffffd.MeshError` if the rest surface folds (``rest_folds``).
+
+        What textures from the rest pose (locate, render, ``fit_image``, landmark location)
+        needs a one-to-one rest surface; subdivision itself does not (invariant rest-pose,
+        docs/method.md).
+        """
+        if not self.rest_folds:
+            return
+        f = self.rest_folds[0]
+        corners = tuple(int(v) for v in self.mesh.triangles[f])
+        more = f" (and {len(self.rest_folds) - 1} more)" if len(self.rest_folds) > 1 else ""
+        raise MeshError(
+            f"{purpose} needs an unfolded rest surface, but the rest level-{self.levels} or "
+            f"limit mesh inverts in control triangle {f} = {corners}{more}. Build the mesh with "
+            "diffffd.mesh_from_points or mesh_from_image (they remove such border slivers), "
+            f"remove triangle {f} (diffffd.remove_triangles), or move its vertices.",
+            triangle=f,
+        )
+
+    def folds(self, positions: Float[ArrayLike, "N 2"]) -> Int[np.ndarray, " F"]:
+        """Finest triangles ``(F,)`` that are inverted or flat in a pose (sorted, host int64).
+
+        ``positions`` ``(N, 2)`` are finest positions, e.g. ``surface.evaluate(points)``;
+        ``surface.face_parent[folds]`` gives their control triangles. Not differentiable.
+        """
+        pos = np.asarray(positions, dtype=np.float64)
+        if pos.shape != (self.n_vertices, 2):
+            raise MeshError(
+                f"`positions` must have shape ({self.n_vertices}, 2), the finest vertices of this "
+                f"surface (surface.evaluate(points)); got {pos.shape}."
+            )
+        bad = ~(signed_areas(pos, self.triangles) > 0)
+        return np.flatnonzero(bad).astype(np.int64)
 
     # -- host helpers -----------------------------------------------------------------------
     @property
@@ -185,30 +349,6 @@ class Surface:
         t = self.mesh.tension if tension is None else np.asarray(tension, dtype=np.float64)
         a = self.mesh.normal if normal is None else np.asarray(normal, dtype=np.float64)
         return p, t, a
-
-    def _check_not_inverted(self, positions: np.ndarray, what: str) -> None:
-        area = signed_areas(positions, self.triangles)
-        scale = float(np.ptp(self.mesh.points, axis=0).max())
-        bad = np.flatnonzero(area <= 1e-14 * scale * scale)
-        if bad.size == 0:
-            return
-        F = int(bad[0])
-        f = int(self.face_parent[F])
-        corners = [int(v) for v in self.mesh.triangles[f]]
-        tagged = [v for v in corners if v in self.mesh.interpolating]
-        if tagged:
-            raise GhostError(
-                f"interpolating vertex {tagged[0]} inverts the rest {what} (finest triangle {F}, "
-                f"in control triangle {f}); raise its tension, reduce |normal|, add control "
-                "points near it, or do not tag it.",
-                vertex=tagged[0],
-                triangle=f,
-            )
-        raise MeshError(
-            f"the rest {what} has an inverted triangle {F} inside control triangle {f} = "
-            f"{tuple(corners)}; the control mesh is too skewed there. Move or add control points.",
-            triangle=f,
-        )
 
     # -- device evaluation ------------------------------------------------------------------
     def surface_map(self, *, limit: bool = True) -> SurfaceMap:

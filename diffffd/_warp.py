@@ -13,16 +13,16 @@ Image convention: ``(H, W)`` or ``(H, W, C)`` arrays; the pixel ``(i, j)`` has i
 
 from __future__ import annotations
 
-from typing import Any
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Bool, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 from diffffd._errors import ImageError
 from diffffd._locate import locate_pixels
+from diffffd._surface import Surface
+from diffffd._typing import ArrayInput
 
 __all__ = ["PullWarp", "sample_bilinear"]
 
@@ -43,10 +43,10 @@ def _check_image(image: Array) -> None:
 
 
 def sample_bilinear(
-    image: Float[ArrayLike, "H W *C"],
-    xy: Float[ArrayLike, "*P 2"],
+    image: Float[ArrayLike, "H W *C"] | ArrayInput,
+    xy: Real[ArrayLike, "*P 2"] | ArrayInput,
     *,
-    fill: float | Float[ArrayLike, " C"] = 0.0,
+    fill: float | int | Float[ArrayLike, " C"] | ArrayInput = 0.0,
 ) -> tuple[Float[Array, "*P C"] | Float[Array, " *P"], Bool[Array, " *P"]]:
     """Sample ``image`` bilinearly at points ``xy``.
 
@@ -127,8 +127,8 @@ class PullWarp(eqx.Module):
     @classmethod
     def build(
         cls,
-        rest: Float[ArrayLike, "N 2"],
-        triangles: Int[ArrayLike, "M 3"],
+        rest: Real[ArrayLike, "N 2"] | ArrayInput,
+        triangles: Int[ArrayLike, "M 3"] | ArrayInput,
         shape: tuple[int, ...],
     ) -> PullWarp:
         """Locate the pixel centres of an image of ``shape`` in the rest mesh (host NumPy).
@@ -149,7 +149,7 @@ class PullWarp(eqx.Module):
         )
 
     @classmethod
-    def from_surface(cls, surface: Any, shape: tuple[int, ...]) -> PullWarp:
+    def from_surface(cls, surface: Surface, shape: tuple[int, ...]) -> PullWarp:
         """:meth:`build` from a ``diffffd.Surface`` (reads ``rest`` and ``triangles`` only)."""
         return cls.build(np.asarray(surface.rest), np.asarray(surface.triangles), shape)
 
@@ -169,7 +169,7 @@ class PullWarp(eqx.Module):
         w = self.shape[1]
         return jnp.stack([self.pixels % w, self.pixels // w], axis=-1).astype(self.weights.dtype)
 
-    def positions(self, positions: Float[Array, "N 2"]) -> Float[Array, "P 2"]:
+    def positions(self, positions: Float[ArrayLike, "N 2"]) -> Float[Array, "P 2"]:
         """Deformed positions ``(P, 2)`` of the object's pixels, pixels.
 
         Args:
@@ -184,10 +184,10 @@ class PullWarp(eqx.Module):
 
     def sample(
         self,
-        image: Float[ArrayLike, "H2 W2 *C"],
-        positions: Float[Array, "N 2"],
+        image: Float[ArrayLike, "H2 W2 *C"] | ArrayInput,
+        positions: Float[ArrayLike, "N 2"],
         *,
-        fill: float | Float[ArrayLike, " C"] = 0.0,
+        fill: float | int | Float[ArrayLike, " C"] | ArrayInput = 0.0,
     ) -> tuple[Float[Array, " P *C"], Bool[Array, " P"]]:
         """Sample a (target) image at the deformed object pixels.
 
@@ -197,7 +197,7 @@ class PullWarp(eqx.Module):
         """
         return sample_bilinear(image, self.positions(positions), fill=fill)
 
-    def source(self, image: Float[ArrayLike, "H W *C"]) -> Float[Array, " P *C"]:
+    def source(self, image: Float[ArrayLike, "H W *C"] | ArrayInput) -> Float[Array, " P *C"]:
         """Values ``(P,)`` or ``(P, C)`` of a source-grid image at the object's pixels."""
         image = jnp.asarray(image)
         _check_image(image)
@@ -209,7 +209,7 @@ class PullWarp(eqx.Module):
         return image.reshape(self.shape[0] * self.shape[1], *image.shape[2:])[self.pixels]
 
     def to_image(
-        self, values: Float[ArrayLike, " P *C"], *, fill: float = 0.0
+        self, values: Float[ArrayLike, " P *C"] | ArrayInput, *, fill: float | int = 0.0
     ) -> Float[Array, "H W *C"]:
         """Scatter per-pixel ``values`` ``(P,)`` or ``(P, C)`` back into an ``(H, W[, C])``
         image, ``fill`` elsewhere. Differentiable in ``values``."""

@@ -1,4 +1,5 @@
-"""A plain, per-vertex implementation of one Loop step (SPEC §3): the oracle for the stencils.
+"""A plain, per-vertex implementation of one Loop step (docs/method.md §Loop rules and §Border
+rules): the oracle for the stencils (invariant loop-oracle).
 
 Written independently of diffffd's topology and matrix code: dictionaries and loops only.
 """
@@ -56,7 +57,8 @@ def plain_loop_step(points, triangles):
 
 
 def plain_limit_positions(points, triangles):
-    """Limit positions of the vertices of a mesh (SPEC §3 masks), plain loops."""
+    """Limit positions of the vertices of a mesh (docs/method.md §Limit masks and limit tangents),
+    plain loops."""
     P = np.asarray(points, dtype=float)
     count = defaultdict(int)
     neighbours = defaultdict(set)

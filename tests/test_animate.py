@@ -1,4 +1,6 @@
-"""Animation frames and output (SPEC §8): diffffd._animate, diffffd._io.animation, `animate` CLI."""
+"""Animation frames and output (docs/method.md §Keyframes and animation): diffffd._animate,
+diffffd._io.animation, `animate` CLI.
+"""
 
 import json
 import os

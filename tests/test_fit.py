@@ -1,4 +1,6 @@
-"""Fitting (SPEC §7): landmarks, poses, images; residual terms, gradients, failure paths, CLI."""
+"""Fitting (docs/method.md §Fitting): landmarks, poses, images; residual terms, gradients, failure
+paths, CLI.
+"""
 
 import jax
 import jax.numpy as jnp

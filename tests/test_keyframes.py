@@ -1,4 +1,7 @@
-"""Keyframes and scripted poses (SPEC §8)."""
+"""Keyframes and scripted poses (docs/method.md §Keyframes and animation).
+
+Invariant (docs/method.md §Invariants): keyframe-commutes.
+"""
 
 import numpy as np
 import pytest

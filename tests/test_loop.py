@@ -1,4 +1,8 @@
-"""Loop stencils (SPEC §3, §5): oracle comparison (I2), golden values, I1 row sums, I3 limits."""
+"""Loop stencils (docs/method.md §Loop rules, §Border rules, §Limit masks and limit tangents,
+§Stencils): oracle comparison, golden values, row sums, limits.
+
+Invariants (docs/method.md §Invariants): loop-oracle, affine-invariance, limit-positions.
+"""
 
 import numpy as np
 import pytest
@@ -132,7 +136,8 @@ def test_stencil_rows_sum_to_one(case, levels):
 @given(tagged_meshes(), st.floats(-2, 2), st.floats(0.3, 3), st.floats(-40, 40))
 def test_affine_reproduction(case, shear, scale, shift):
     pts, tri, tags, tension, _ = case
-    # I1 holds with the default auto frames (normal 0); tension commutes with linear maps.
+    # affine-invariance (docs/method.md) holds with the default frames (normal 0); tension
+    # commutes with linear maps.
     s = _surface_or_reject(pts, tri, tags, tension, np.zeros(len(tags)), levels=2)
     M = np.array([[scale, shear], [0.3, 1.1]])
     b = np.array([shift, -shift / 2])

@@ -1,4 +1,4 @@
-"""ControlMesh validation (SPEC §2): the zoo is valid; every bad input is named."""
+"""ControlMesh validation (docs/method.md §Control mesh): the zoo is valid; bad input is named."""
 
 import numpy as np
 import pytest
@@ -64,7 +64,7 @@ def test_bowtie_vertex_is_rejected():
 
 
 def test_fin_edge_is_rejected():
-    msg = _raises(r"edge \(0, 1\) is shared by 3 triangles", *zoo.fin())
+    msg = _raises(r"non-manifold edge \(0, 1\): it is shared by 3 triangles", *zoo.fin())
     assert "manifold" in msg
 
 

@@ -181,7 +181,7 @@ _MESH_CASES = [
     (
         ("interpolating", 1, "tension"),
         -2.0,
-        r"\$\.interpolating\[1\]\.tension: expected a finite number > 0",
+        r"\$\.interpolating\[1\]\.tension: expected a finite number in \[0.001, 1000\] \(a tension\)",
     ),
     (("interpolating", 1, "tension"), "big", r"\$\.interpolating\[1\]\.tension: expected a finite"),
     (("interpolating", 1, "spin"), 1, r"\$\.interpolating\[1\]\.spin: unknown field"),
@@ -289,7 +289,7 @@ _SCENE_CASES = [
     (
         ("poses", 0, "tension"),
         [1.0, 0.0],
-        r"\$\.poses\[0\]\.tension\[1\]: expected a finite number > 0",
+        r"\$\.poses\[0\]\.tension\[1\]: expected a finite number in \[0.001, 1000\] \(a tension\)",
     ),
     (
         ("poses", 0, "normal", 1),
@@ -320,7 +320,7 @@ def test_scene_constructor_checks_poses():
     mesh = small_mesh()
     with pytest.raises(KeyframeError, match=r"poses\[0\]\.points has shape"):
         Scene(mesh=mesh, poses=(ScenePose(points=np.zeros((3, 2))),))
-    with pytest.raises(KeyframeError, match="tension must be > 0"):
+    with pytest.raises(KeyframeError, match=r"tension\[1\] is -1.0; tension must be a finite"):
         Scene(mesh=mesh, poses=(ScenePose(tension=[1.0, -1.0]),))
 
 

@@ -1,4 +1,8 @@
-"""Push render: identity (I8), affine (I9), coverage, layers, alpha, antialiasing, gradients."""
+"""Push render (docs/method.md §Push render): identity, affine, coverage, layers, alpha, antialias.
+
+Invariants (docs/method.md §Invariants): identity-render, affine-render, slit-independence,
+crack-free-coverage, gradients, no-retrace.
+"""
 
 from __future__ import annotations
 
@@ -66,7 +70,7 @@ def object_mask(mesh, positions, shape=(H, W)):
     return locate_pixels(shape, np.asarray(positions), mesh[1]).inside.reshape(shape)
 
 
-# --- I8, I9 ------------------------------------------------------------------------------------
+# --- invariants identity-render, affine-render (docs/method.md) ---------------------------------
 
 
 def test_identity_reproduces_image_I8(mesh, renderer, image):

@@ -1,4 +1,8 @@
-"""Local interpolation with ghosts (SPEC §4: I4-I7), gradients (I6), JAX behaviour."""
+"""Local interpolation with ghosts (docs/method.md §Ghost points), gradients, JAX behaviour.
+
+Invariants (docs/method.md §Invariants): exact-interpolation, tangent-and-frame, gradients,
+rest-pose, slit-independence, no-retrace.
+"""
 
 import jax
 import jax.numpy as jnp
@@ -163,9 +167,13 @@ def test_a_tag_that_inverts_the_rest_mesh_fails_naming_the_vertex():
     remap[used] = np.arange(used.size)
     pts, tri = pts[used], remap[tri]
     reflex = int(np.flatnonzero((pts[:, 0] == 20) & (pts[:, 1] == 10))[0])
-    Surface(ControlMesh(pts, tri, interpolating=[reflex]), levels=2)
-    with pytest.raises(GhostError, match=rf"interpolating vertex {reflex}\b"):
-        Surface(ControlMesh(pts, tri, interpolating=[reflex], tension=[0.15]), levels=2)
+    assert Surface(ControlMesh(pts, tri, interpolating=[reflex]), levels=2).rest_folds == ()
+    # Loose ghosts (tension 0.15) would fold the rest mesh: their rest spread shrinks instead.
+    loose = Surface(ControlMesh(pts, tri, interpolating=[reflex], tension=[0.15]), levels=2)
+    assert loose.rest_folds == () and loose.layout.spread[0] < 1
+    pose = pts + np.random.default_rng(0).normal(size=pts.shape)
+    np.testing.assert_allclose(np.asarray(loose.evaluate(pose))[reflex], pose[reflex], atol=1e-12)
+    # A normal that turns the ghosts across the border folds it at every spread: refused.
     straight = int(np.flatnonzero((pts[:, 0] == 0) & (pts[:, 1] == 20))[0])
     with pytest.raises(GhostError, match=rf"interpolating vertex {straight}\b"):
         Surface(ControlMesh(pts, tri, interpolating=[straight], normal=[2.8]), levels=2)

@@ -14,8 +14,10 @@
   one into it, adding their durations; browsers slow down frames shorter than 2/100 s
   (``fps > 50``).
 - ``*.mp4``: H.264 (libx264, ``yuv420p``, CRF 18 by default) through the ffmpeg binary that
-  ``imageio-ffmpeg`` ships. yuv420p needs even sizes: an odd width or height is padded by
-  repeating the last column or row. Alpha is composited over black.
+  ``imageio-ffmpeg`` ships. yuv420p needs even sizes: an odd width or height is padded with
+  one column at the right or one row at the bottom in the background colour (the last
+  column or row repeated when the background is a backdrop image), and
+  :attr:`AnimationResult.padded` says so. Alpha is composited over black.
 - anything else without a suffix (or an existing folder): a folder of PNG frames
   ``frame_00000.png``, ``frame_00001.png``, ... (8 bits per channel, the image's channels).
 
@@ -66,7 +68,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from diffffd._errors import DiffffdError, FileFormatError, ImageError, KeyframeError, ResumeError
-from diffffd._io.atomic import atomic_path, write_bytes_atomic
+from diffffd._io.atomic import atomic_path, check_output, write_bytes_atomic
 from diffffd._keyframes import PoseBatch
 
 __all__ = [
@@ -76,6 +78,7 @@ __all__ = [
     "output_kind",
     "scene_hash",
     "write_animation",
+    "write_scene_animation",
     "MANIFEST",
 ]
 
@@ -101,6 +104,8 @@ class AnimationResult:
         frames_dir: the folder holding the PNG frames, or ``None`` once they are removed
             (GIF/MP4 without ``keep_frames``).
         scene_hash: the hash recorded in the manifest.
+        padded: ``(H, W)`` of an MP4 whose odd frame size was padded to even with the
+            background (one row at the bottom / one column at the right), else ``None``.
     """
 
     path: Path
@@ -110,6 +115,7 @@ class AnimationResult:
     reused: int
     frames_dir: Path | None
     scene_hash: str
+    padded: tuple[int, int] | None = None
 
 
 def output_kind(path: str | os.PathLike) -> str:
@@ -454,7 +460,31 @@ def _write_gif(
         )
 
 
-def _write_mp4(target: Path, files: list[Path], fps: float, *, crf: int, progress: bool) -> None:
+def _pad_colour(background: Any, channels: int) -> np.ndarray | None:
+    """The uint8 RGB a background colour shows as in an MP4 (alpha over black); ``None`` for a
+    backdrop image (padding repeats the edge then)."""
+    if background is None:
+        return np.zeros(3, np.uint8)
+    bg = np.asarray(background, np.float64)
+    if bg.ndim >= 2:
+        return None
+    bg = np.broadcast_to(bg, (channels,)).astype(np.float64)
+    level = np.round(np.clip(bg, 0.0, 1.0) * 255.0)
+    colour = np.repeat(level[:1], 3) if channels in (1, 2) else level[:3]
+    if channels in (2, 4):
+        colour = np.round(colour * (level[-1] / 255.0))
+    return colour.astype(np.uint8)
+
+
+def _write_mp4(
+    target: Path,
+    files: list[Path],
+    fps: float,
+    *,
+    crf: int,
+    progress: bool,
+    pad: np.ndarray | None = None,
+) -> None:
     import imageio_ffmpeg
     from tqdm.auto import tqdm
 
@@ -496,7 +526,14 @@ def _write_mp4(target: Path, files: list[Path], fps: float, *, crf: int, progres
                     colour = np.round(colour * (alpha[..., None] / 255.0)).astype(np.uint8)
                 if colour.shape[:2] != (h, w):
                     raise ImageError(f"{f}: frame size {colour.shape[:2]} differs from {(h, w)}.")
-                colour = np.pad(colour, ((0, h % 2), (0, w % 2), (0, 0)), mode="edge")
+                widths = ((0, h % 2), (0, w % 2), (0, 0))
+                if pad is None:
+                    colour = np.pad(colour, widths, mode="edge")
+                else:
+                    full = np.empty((h + h % 2, w + w % 2, 3), np.uint8)
+                    full[...] = pad
+                    full[:h, :w] = colour
+                    colour = full
                 writer.send(np.ascontiguousarray(colour).tobytes())
         finally:
             writer.close()
@@ -591,20 +628,12 @@ def write_animation(
 
     if kind == "png":
         folder = path
-        if not folder.parent.exists():
-            raise FileFormatError(f"folder {folder.parent} does not exist; create it first.")
     else:
-        if not path.parent.exists():
-            raise FileFormatError(
-                f"folder {path.parent} does not exist; create it before writing {path}."
-            )
+        check_output(path, what=f"a .{kind} animation", error=FileFormatError)
         folder = (
             Path(frames_dir) if frames_dir is not None else path.with_name(path.name + ".frames")
         )
-        if not folder.parent.exists():
-            raise FileFormatError(f"folder {folder.parent} does not exist; create it first.")
-    if folder.exists() and not folder.is_dir():
-        raise FileFormatError(f"{folder} exists and is not a folder.")
+    check_output(folder, folder=True, what="the PNG frames folder", error=FileFormatError)
 
     digest = scene_hash(
         surface,
@@ -649,17 +678,123 @@ def write_animation(
             on_frame(i)
 
     files = [folder / name for name in names]
+    padded = None
     if kind == "png":
         return AnimationResult(path, kind, n, len(todo), reused, folder, digest)
     if kind == "gif":
         _write_gif(path, files, fps, dither=dither, progress=progress)
     else:
-        _write_mp4(path, files, fps, crf=int(crf), progress=progress)
+        channels = 1 if image_np.ndim == 2 else image_np.shape[2]
+        pad = _pad_colour(background, channels)
+        _write_mp4(path, files, fps, crf=int(crf), progress=progress, pad=pad)
+        h, w = out_shape[:2]
+        if h % 2 or w % 2:
+            padded = (h + h % 2, w + w % 2)
     if keep_frames:
-        return AnimationResult(path, kind, n, len(todo), reused, folder, digest)
+        return AnimationResult(path, kind, n, len(todo), reused, folder, digest, padded)
     _clear_frames(folder)
     try:
         folder.rmdir()
     except OSError:  # the folder holds other files too: leave them
         pass
-    return AnimationResult(path, kind, n, len(todo), reused, None, digest)
+    return AnimationResult(path, kind, n, len(todo), reused, None, digest, padded)
+
+
+_UNSET: Any = object()
+
+
+def write_scene_animation(
+    path: str | os.PathLike,
+    scene: Any,
+    *,
+    image: Float[ArrayLike, "Hs Ws *C"] | None = None,
+    fps: float | None = None,
+    frames: int | None = None,
+    duration: float | None = None,
+    background: Any = _UNSET,
+    antialias: bool | int | None = None,
+    method: str | None = None,
+    batch_size: int = 8,
+    resume: bool = False,
+    frames_dir: str | os.PathLike | None = None,
+    keep_frames: bool = False,
+    progress: bool = True,
+    on_frame: Callable[[int], None] | None = None,
+) -> AnimationResult:
+    """Play a scene's poses as keyframes and write the film (what ``diffffd animate`` does).
+
+    The scene's :class:`~diffffd._io.meshfile.Playback` (or the defaults: 24 fps up to the last
+    pose, black background, no antialiasing, cubic) decides frame times, background,
+    antialiasing and interpolation; every keyword given here overrides one field of it.
+
+    Args:
+        path: ``*.gif``, ``*.mp4`` or a folder (see :func:`write_animation`).
+        scene: a :class:`diffffd.Scene` with poses (and an image unless ``image`` is given).
+        image: the source image (default: read from ``scene.image``).
+        fps, frames, duration, background, antialias, method: override the playback fields.
+        batch_size, resume, frames_dir, keep_frames, progress, on_frame: as
+            :func:`write_animation`.
+
+    Raises:
+        FileFormatError: the scene names no image and none is given.
+        KeyframeError: no poses, bad times, a playback value out of range, too many frames.
+        ImageError, DiffffdError: as :func:`write_animation`.
+    """
+    import dataclasses
+
+    from diffffd._animate import keyframes_from_scene, playback_times
+    from diffffd._io.images import read_image
+    from diffffd._io.meshfile import Playback
+    from diffffd._surface import Surface
+
+    pb = scene.playback if scene.playback is not None else Playback()
+    changes = {
+        k: v
+        for k, v in (
+            ("fps", fps),
+            ("frames", frames),
+            ("duration", duration),
+            ("antialias", antialias),
+            ("method", method),
+        )
+        if v is not None
+    }
+    if background is not _UNSET:
+        changes["background"] = background
+    if "duration" in changes and "frames" not in changes:
+        changes["frames"] = None  # a new duration decides the count
+    pb = dataclasses.replace(pb, **changes)
+    if image is None:
+        if scene.image is None:
+            raise FileFormatError("the scene names no image to animate; give it an image path.")
+        image = read_image(scene.image)
+    image_np = np.asarray(image)
+    channels = 1 if image_np.ndim == 2 else image_np.shape[2]
+    bg = pb.background
+    if isinstance(bg, tuple) and len(bg) not in (1, channels):
+        raise DiffffdError(
+            f"the background has {len(bg)} values but the image has {channels} channel(s); "
+            f"give 1 or {channels} values."
+        )
+    n_poses = len(scene.poses)
+    spacing = 1.0
+    if pb.duration is not None and n_poses > 1 and pb.duration > 0:
+        spacing = pb.duration / (n_poses - 1)
+    keys = keyframes_from_scene(scene, method=pb.method, spacing=spacing)
+    poses = keys.sample(playback_times(keys, pb))
+    surface = Surface(scene.mesh, levels=scene.levels)
+    return write_animation(
+        path,
+        surface,
+        image_np,
+        poses,
+        fps=pb.fps,
+        background=image_np if bg == "source" else bg,
+        antialias=pb.antialias,
+        batch_size=batch_size,
+        resume=resume,
+        frames_dir=frames_dir,
+        keep_frames=keep_frames,
+        progress=progress,
+        on_frame=on_frame,
+    )

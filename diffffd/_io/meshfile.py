@@ -55,12 +55,13 @@ import numpy as np
 
 from diffffd._errors import FileFormatError, KeyframeError, MeshError
 from diffffd._io.atomic import write_bytes_atomic
-from diffffd._mesh import ControlMesh
+from diffffd._mesh import TENSION_MAX, TENSION_MIN, TENSION_RULE, ControlMesh, tension_ok
 
 __all__ = [
     "MESH_FORMAT",
     "SCENE_FORMAT",
     "FORMAT_VERSION",
+    "Playback",
     "Scene",
     "ScenePose",
     "load_mesh",
@@ -74,13 +75,18 @@ __all__ = [
 
 MESH_FORMAT = "diffffd-mesh"
 SCENE_FORMAT = "diffffd-scene"
-#: The version this module writes; it reads every ``1.x``.
-FORMAT_VERSION = "1.0"
-_MAJOR, _MINOR = 1, 0
+#: The newest version this module writes (scene files); it reads every ``1.x``. Mesh files
+#: are still written as ``1.0``: version 1.1 only adds the scene's optional ``playback``.
+FORMAT_VERSION = "1.1"
+MESH_VERSION = "1.0"
+_MAJOR, _MINOR = 1, 1
 _MAX_LEVELS = 8
 
 _MESH_KEYS = ("points", "triangles", "interpolating", "layers")
 _SCENE_KEYS = ("mesh", "image", "levels", "poses", "metadata")
+_SCENE_KEYS_1_1 = ("playback",)
+_PLAYBACK_KEYS = ("fps", "frames", "duration", "background", "antialias", "method")
+_METHODS = ("cubic", "linear")
 _POSE_KEYS = ("time", "points", "tension", "normal")
 
 
@@ -109,9 +115,119 @@ class ScenePose:
     extra: Mapping[str, Any] = field(default_factory=dict)
 
 
+def _is_number(v: Any) -> bool:
+    return not isinstance(v, bool) and isinstance(v, int | float | np.integer | np.floating)
+
+
+@dataclass(frozen=True)
+class Playback:
+    """How a scene's poses play back as an animation (format 1.1, ``"playback"``), so that
+    ``diffffd animate scene.json`` replays a film frame for frame.
+
+    Frame ``i`` is at ``t0 + i / fps`` (``t0``: the first pose's time), for ``frames`` frames;
+    without ``frames``, ``floor(duration * fps) + 1`` frames (both ends), and without
+    ``duration`` up to the last pose.
+
+    Attributes:
+        fps: frames per second, ``0 < fps <= 1000``.
+        frames: frame count ``>= 1``, or ``None``.
+        duration: seconds from the first pose, ``>= 0``, or ``None`` (to the last pose).
+        background: what shows outside the object: ``None`` (black, or transparent with
+            alpha), a number in [0, 1] for every channel, a tuple of channel values in [0, 1],
+            or ``"source"`` (the scene's own image as backdrop).
+        antialias: samples per pixel and axis, ``1`` (off) to ``16``.
+        method: pose interpolation, ``"cubic"`` or ``"linear"``.
+
+    Raises:
+        KeyframeError: a value outside its range (the message names the field).
+    """
+
+    fps: float = 24.0
+    frames: int | None = None
+    duration: float | None = None
+    background: float | tuple[float, ...] | str | None = None
+    antialias: int = 1
+    method: str = "cubic"
+
+    def __post_init__(self):
+        fps = self.fps
+        if not _is_number(fps) or not (math.isfinite(fps) and 0 < fps <= 1000):
+            raise KeyframeError(f"playback `fps` must be a number in (0, 1000]; got {fps!r}.")
+        object.__setattr__(self, "fps", float(fps))
+        f = self.frames
+        if f is not None:
+            if isinstance(f, bool) or not isinstance(f, int | np.integer) or f < 1:
+                raise KeyframeError(f"playback `frames` must be an integer >= 1; got {f!r}.")
+            object.__setattr__(self, "frames", int(f))
+        d = self.duration
+        if d is not None:
+            if not _is_number(d) or not (math.isfinite(d) and d >= 0):
+                raise KeyframeError(
+                    f"playback `duration` must be a finite number of seconds >= 0; got {d!r}."
+                )
+            object.__setattr__(self, "duration", float(d))
+        object.__setattr__(self, "background", _check_background(self.background))
+        a = self.antialias
+        if isinstance(a, bool):
+            a = 3 if a else 1
+        if not isinstance(a, int | np.integer) or not 1 <= a <= 16:
+            raise KeyframeError(
+                f"playback `antialias` must be a sample count per axis in [1, 16] (1: off); "
+                f"got {self.antialias!r}."
+            )
+        object.__setattr__(self, "antialias", int(a))
+        if self.method not in _METHODS:
+            raise KeyframeError(
+                f"playback `method` must be one of {', '.join(_METHODS)}; got {self.method!r}."
+            )
+
+
+def _check_background(bg: Any) -> float | tuple[float, ...] | str | None:
+    """A valid background value of :class:`Playback` (raises KeyframeError)."""
+    if bg is None or bg == "source":
+        return bg
+    fix = (
+        'use a number in [0, 1], a list of channel values in [0, 1] (1 to 4 of them), "source" '
+        "or null"
+    )
+    if isinstance(bg, str):
+        raise KeyframeError(f"playback `background` {bg!r} is not understood; {fix}.")
+    if _is_number(bg):
+        vals = [bg]
+    elif isinstance(bg, list | tuple | np.ndarray) and all(_is_number(v) for v in bg):
+        vals = list(bg)
+    else:
+        raise KeyframeError(f"playback `background` {bg!r} is not understood; {fix}.")
+    vals = [float(v) for v in vals]
+    if not 1 <= len(vals) <= 4 or not all(math.isfinite(v) and 0 <= v <= 1 for v in vals):
+        raise KeyframeError(f"playback `background` {bg!r} is out of range; {fix}.")
+    return vals[0] if _is_number(bg) else tuple(vals)
+
+
+def _as_scene_pose(p: Any, i: int) -> ScenePose:
+    """A :class:`ScenePose` from a ScenePose, a pose/keyframe object or a plain dict."""
+    if isinstance(p, ScenePose):
+        return p
+    if isinstance(p, Mapping):
+        d = dict(p)
+        extra = dict(d.pop("extra", {}) or {})
+        fields = {key: d.pop(key) for key in _POSE_KEYS if key in d}
+        extra.update(d)  # other keys are extension fields, as in a file
+        return ScenePose(**fields, extra=extra)
+    if all(hasattr(p, name) for name in ("points", "tension", "normal")):
+        # diffffd.Pose, Keyframe (with a time), or anything shaped like them.
+        return ScenePose(
+            time=getattr(p, "time", None), points=p.points, tension=p.tension, normal=p.normal
+        )
+    raise KeyframeError(
+        f"poses[{i}] must be a ScenePose, a Pose or Keyframe, or a dict with any of time, "
+        f"points, tension, normal; got {type(p).__name__}."
+    )
+
+
 @dataclass(frozen=True, eq=False)
 class Scene:
-    """A mesh, the image it deforms, a subdivision level and a list of poses.
+    """A mesh, the image it deforms, a subdivision level, a list of poses and how they play.
 
     Attributes:
         mesh: the control mesh.
@@ -119,12 +235,17 @@ class Scene:
             the scene file's folder), or ``None``.
         levels: subdivision levels, ``0 <= levels <= 8``.
         poses: the poses, in file order (no ordering is imposed here; keyframe code checks
-            times).
+            times). Given as :class:`ScenePose`, :class:`~diffffd.Pose` /
+            :class:`~diffffd.Keyframe` objects or plain dicts (``{"time": 0.0, "points":
+            ...}``); stored as ScenePose.
         metadata: free-form JSON-compatible mapping, kept verbatim.
+        playback: how the poses play as an animation (:class:`Playback`), or ``None`` (the
+            defaults of ``diffffd animate``).
 
     Raises:
         MeshError: ``mesh`` is not a ControlMesh or ``levels`` is invalid.
-        KeyframeError: a pose's arrays do not match the mesh.
+        KeyframeError: a pose's arrays do not match the mesh, or are not finite, or a tension
+            is outside [1e-3, 1e3]; ``playback`` is not a Playback (or a dict of its fields).
     """
 
     mesh: ControlMesh
@@ -132,6 +253,7 @@ class Scene:
     levels: int = 3
     poses: tuple[ScenePose, ...] = ()
     metadata: Mapping[str, Any] = field(default_factory=dict)
+    playback: Playback | None = None
 
     def __post_init__(self):
         if not isinstance(self.mesh, ControlMesh):
@@ -144,11 +266,9 @@ class Scene:
         object.__setattr__(self, "levels", int(lv))
         if self.image is not None:
             object.__setattr__(self, "image", Path(self.image))
-        poses = tuple(self.poses)
+        poses = tuple(_as_scene_pose(p, i) for i, p in enumerate(self.poses))
         n, k = self.mesh.n_points, len(self.mesh.interpolating)
         for i, p in enumerate(poses):
-            if not isinstance(p, ScenePose):
-                raise KeyframeError(f"poses[{i}] must be a ScenePose; got {type(p).__name__}.")
             for name, arr, shape in (
                 ("points", p.points, (n, 2)),
                 ("tension", p.tension, (k,)),
@@ -156,17 +276,45 @@ class Scene:
             ):
                 if arr is None:
                     continue
-                a = np.asarray(arr)
+                try:
+                    a = np.asarray(arr, dtype=np.float64)
+                except (TypeError, ValueError):
+                    raise KeyframeError(
+                        f"poses[{i}].{name} must be numbers of shape {shape}."
+                    ) from None
                 if a.shape != shape:
                     raise KeyframeError(
                         f"poses[{i}].{name} has shape {a.shape}; the mesh needs {shape}."
                     )
                 if not np.isfinite(a).all():
-                    raise KeyframeError(f"poses[{i}].{name} has non-finite values.")
-            if p.tension is not None and (np.asarray(p.tension) <= 0).any():
-                raise KeyframeError(f"poses[{i}].tension must be > 0.")
+                    raise KeyframeError(
+                        f"poses[{i}].{name} has non-finite values (NaN or infinity); give "
+                        "finite numbers."
+                    )
+            if p.tension is not None and not tension_ok(p.tension).all():
+                j = int(np.flatnonzero(~tension_ok(p.tension))[0])
+                raise KeyframeError(
+                    f"poses[{i}].tension[{j}] is {np.asarray(p.tension)[j]}; {TENSION_RULE}."
+                )
+            if p.time is not None and not (_is_number(p.time) and math.isfinite(p.time)):
+                raise KeyframeError(f"poses[{i}].time must be a finite number; got {p.time!r}.")
         object.__setattr__(self, "poses", poses)
         object.__setattr__(self, "metadata", dict(self.metadata))
+        pb = self.playback
+        if isinstance(pb, Mapping):
+            unknown = set(pb) - set(_PLAYBACK_KEYS)
+            if unknown:
+                raise KeyframeError(
+                    f"`playback` has unknown fields {sorted(unknown)}; expected some of "
+                    f"{', '.join(_PLAYBACK_KEYS)}."
+                )
+            pb = Playback(**pb)
+        if pb is not None and not isinstance(pb, Playback):
+            raise KeyframeError(
+                f"`playback` must be a Playback, a dict of its fields or None; got "
+                f"{type(pb).__name__}."
+            )
+        object.__setattr__(self, "playback", pb)
 
 
 # =============================================================================================
@@ -197,6 +345,7 @@ class _Reader:
     def __init__(self, source: str, *, strict: bool):
         self.source = source
         self.strict = strict
+        self.minor = _MINOR
 
     def fail(self, path: str, msg: str):
         raise FileFormatError(f"{self.source}: {path}: {msg}")
@@ -221,13 +370,16 @@ class _Reader:
             self.fail(f"{path}.{key}", f"missing; expected {what}")
         return v[key]
 
-    def number(self, v, path: str, *, positive: bool = False) -> float:
+    def number(self, v, path: str, *, tension: bool = False) -> float:
+        want = (
+            f"a finite number in [{TENSION_MIN:g}, {TENSION_MAX:g}] (a tension)"
+            if tension
+            else "a finite number"
+        )
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-            self.fail(
-                path, f"expected a finite number{' > 0' if positive else ''}, got {_describe(v)}"
-            )
-        if positive and v <= 0:
-            self.fail(path, f"expected a finite number > 0, got {_describe(v)}")
+            self.fail(path, f"expected {want}, got {_describe(v)}")
+        if tension and not TENSION_MIN <= v <= TENSION_MAX:
+            self.fail(path, f"expected {want}; 1 is the rest spread; got {_describe(v)}")
         return float(v)
 
     def integer(self, v, path: str, what: str = "an integer") -> int:
@@ -263,7 +415,7 @@ class _Reader:
             out[i] = r
         return out
 
-    def values(self, v, path: str, k: int, *, positive: bool = False) -> np.ndarray:
+    def values(self, v, path: str, k: int, *, tension: bool = False) -> np.ndarray:
         rows = self.array(v, path, "a list of numbers")
         if len(rows) != k:
             self.fail(
@@ -272,7 +424,7 @@ class _Reader:
                 f"`interpolating`), got {len(rows)}",
             )
         return np.array(
-            [self.number(x, f"{path}[{i}]", positive=positive) for i, x in enumerate(rows)],
+            [self.number(x, f"{path}[{i}]", tension=tension) for i, x in enumerate(rows)],
             dtype=np.float64,
         )
 
@@ -287,9 +439,9 @@ def _check_header(r: _Reader, doc, expected: str) -> None:
         elif fmt == MESH_FORMAT:
             hint = "; this is a mesh file: use load_mesh"
         r.fail("$.format", f'expected "{expected}", got {_describe(fmt)}{hint}')
-    r.strict = _check_version(
-        r, r.required(doc, "version", "$", f'"{FORMAT_VERSION}"'), "$.version"
-    )
+    version = r.required(doc, "version", "$", f'"{FORMAT_VERSION}"')
+    r.strict = _check_version(r, version, "$.version")
+    r.minor = int(version.split(".")[1])
 
 
 def _check_version(r: _Reader, version, path: str) -> bool:
@@ -354,7 +506,7 @@ def _read_mesh(r: _Reader, doc: dict, path: str) -> ControlMesh:
         if not 0 <= v < n:
             r.fail(f"{tp}.vertex", f"vertex index {v} is out of range; the mesh has {n} points")
         interp.append(v)
-        ten.append(r.number(tag.get("tension", 1.0), f"{tp}.tension", positive=True))
+        ten.append(r.number(tag.get("tension", 1.0), f"{tp}.tension", tension=True))
         nor.append(r.number(tag.get("normal", 0.0), f"{tp}.normal"))
     layers = None
     if "layers" in doc and doc["layers"] is not None:
@@ -389,7 +541,7 @@ def _read_pose(r: _Reader, doc, path: str, mesh: ControlMesh) -> ScenePose:
     ten = (
         None
         if doc.get("tension") is None
-        else r.values(doc["tension"], f"{path}.tension", k, positive=True)
+        else r.values(doc["tension"], f"{path}.tension", k, tension=True)
     )
     nor = None if doc.get("normal") is None else r.values(doc["normal"], f"{path}.normal", k)
     extra = {key: val for key, val in doc.items() if key not in _POSE_KEYS}
@@ -468,7 +620,7 @@ def load_scene(path: str | os.PathLike) -> Scene:
 def _scene_from_json(doc: Any, path: Path) -> Scene:
     r = _Reader(str(path), strict=True)
     _check_header(r, doc, SCENE_FORMAT)
-    r.keys(doc, "$", ("format", "version", *_SCENE_KEYS))
+    r.keys(doc, "$", ("format", "version", *_SCENE_KEYS, *(_SCENE_KEYS_1_1 if r.minor else ())))
     mdoc = r.obj(r.required(doc, "mesh", "$", "a mesh object"), "$.mesh", "a mesh object")
     if "format" in mdoc and mdoc["format"] != MESH_FORMAT:
         r.fail(
@@ -491,7 +643,40 @@ def _scene_from_json(doc: Any, path: Path) -> Scene:
     poses = r.array(doc.get("poses", []), "$.poses", "a list of poses")
     pose_list = tuple(_read_pose(r, p, f"$.poses[{i}]", mesh) for i, p in enumerate(poses))
     metadata = r.obj(doc.get("metadata", {}), "$.metadata", "a metadata object")
-    return Scene(mesh=mesh, image=image, levels=levels, poses=pose_list, metadata=metadata)
+    playback = None
+    if r.minor >= 1 and doc.get("playback") is not None:
+        playback = _read_playback(r, doc["playback"], "$.playback")
+    return Scene(
+        mesh=mesh,
+        image=image,
+        levels=levels,
+        poses=pose_list,
+        metadata=metadata,
+        playback=playback,
+    )
+
+
+def _read_playback(r: _Reader, doc, path: str) -> Playback:
+    doc = r.obj(doc, path, "a playback object")
+    r.keys(doc, path, _PLAYBACK_KEYS)
+    fields: dict[str, Any] = {}
+    if doc.get("fps") is not None:
+        fields["fps"] = r.number(doc["fps"], f"{path}.fps")
+    if doc.get("frames") is not None:
+        fields["frames"] = r.integer(doc["frames"], f"{path}.frames", "an integer >= 1")
+    if doc.get("duration") is not None:
+        fields["duration"] = r.number(doc["duration"], f"{path}.duration")
+    if doc.get("antialias") is not None:
+        fields["antialias"] = r.integer(doc["antialias"], f"{path}.antialias", "an integer")
+    for key in ("background", "method"):
+        if doc.get(key) is not None:
+            fields[key] = doc[key]
+    for key, value in fields.items():
+        try:
+            Playback(**{key: value})
+        except KeyframeError as exc:
+            r.fail(f"{path}.{key}", str(exc).replace("playback ", "", 1))
+    return Playback(**fields)
 
 
 def load_scene_or_mesh(path: str | os.PathLike) -> Scene:
@@ -518,7 +703,7 @@ def mesh_to_json(mesh: ControlMesh, *, header: bool = True) -> dict:
         raise MeshError(f"`mesh` must be a diffffd.ControlMesh; got {type(mesh).__name__}.")
     doc: dict[str, Any] = {}
     if header:
-        doc.update(format=MESH_FORMAT, version=FORMAT_VERSION)
+        doc.update(format=MESH_FORMAT, version=MESH_VERSION)
     doc["points"] = mesh.points.tolist()
     doc["triangles"] = mesh.triangles.tolist()
     doc["interpolating"] = [
@@ -605,4 +790,16 @@ def save_scene(path: str | os.PathLike, scene: Scene) -> Path:
     doc["poses"] = poses
     if scene.metadata:
         doc["metadata"] = _json_safe(dict(scene.metadata), "scene.metadata")
+    if scene.playback is not None:
+        pb = scene.playback
+        d = {"fps": pb.fps}
+        if pb.frames is not None:
+            d["frames"] = pb.frames
+        if pb.duration is not None:
+            d["duration"] = pb.duration
+        bg = pb.background
+        d["background"] = list(bg) if isinstance(bg, tuple) else bg
+        d["antialias"] = pb.antialias
+        d["method"] = pb.method
+        doc["playback"] = d
     return _write_text(path, _pretty(doc) + "\n")

@@ -1,0 +1,626 @@
+"""The editor's document: one immutable :class:`State` (mesh, pose, tags, keys, pins), an
+undo history of states, and every edit as a function ``State -> State`` that either returns a
+valid new state or raises a :class:`~diffffd.DiffffdError` (the document is then untouched).
+
+What the server derives from a state (the :class:`~diffffd.Surface`, its finest positions)
+is cached here by mesh and never stored in the document. The document's JSON
+(:meth:`Document.to_json`) is the single description used for saving, for undo tests and for
+the page.
+
+Poses are absolute control point positions (pixels, ``(x, y)``, y down). When the topology
+changes, the pose and every key are carried over to the new vertices: a vertex at the same
+rest position as an old one takes that vertex's pose; a new vertex is placed by the
+barycentric coordinates of its rest position in the old rest control triangle holding it
+(nearest old vertex's displacement when it lies outside the old mesh).
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+from collections import OrderedDict
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+import diffffd
+from diffffd import ControlMesh, DiffffdError, MeshError, Surface
+
+__all__ = ["Key", "State", "Document", "EditorError", "MAX_UNDO"]
+
+MAX_UNDO = 200  # at least 100 steps are promised
+METHODS = ("cubic", "linear")
+
+
+class EditorError(DiffffdError):
+    """An edit the document refuses (bad message content, no mesh yet, ...)."""
+
+
+@dataclass(frozen=True, eq=False)
+class Key:
+    """A keyframe: a pose held at ``time`` seconds."""
+
+    time: float
+    points: np.ndarray
+    tension: np.ndarray
+    normal: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class State:
+    """One version of the document (never mutated; edits make new states)."""
+
+    mesh: ControlMesh | None = None
+    points: np.ndarray | None = None  # pose (n, 2)
+    tension: np.ndarray | None = None  # pose (k,)
+    normal: np.ndarray | None = None  # pose (k,)
+    keys: tuple[Key, ...] = ()
+    pins: tuple[int, ...] = ()
+    method: str = "cubic"
+
+
+def _frozen(a, dtype=np.float64) -> np.ndarray:
+    out = np.array(a, dtype=dtype)
+    out.setflags(write=False)
+    return out
+
+
+def rest_state(mesh: ControlMesh, *, method: str = "cubic") -> State:
+    """The state of ``mesh`` posed at rest, with no keys and no pins."""
+    return State(
+        mesh=mesh,
+        points=_frozen(mesh.points),
+        tension=_frozen(mesh.tension),
+        normal=_frozen(mesh.normal),
+        method=method,
+    )
+
+
+# --- carrying poses across topology changes -------------------------------------------------
+
+
+def _vertex_map(old: ControlMesh, new: ControlMesh):
+    """For each new vertex: ``(old index or -1, barycentric (3,), old triangle or -1)``."""
+    lookup = {(float(x), float(y)): i for i, (x, y) in enumerate(old.points)}
+    n = new.n_points
+    same = np.full(n, -1, dtype=np.int64)
+    for i, (x, y) in enumerate(new.points):
+        same[i] = lookup.get((float(x), float(y)), -1)
+    return same
+
+
+def _carry_points(old: ControlMesh, new: ControlMesh, points: np.ndarray, same: np.ndarray):
+    """Pose ``points`` of ``old`` carried to the vertices of ``new`` (see the module doc)."""
+    out = np.array(new.points, dtype=np.float64)
+    hit = same >= 0
+    out[hit] = points[same[hit]]
+    miss = np.flatnonzero(~hit)
+    if miss.size:
+        disp = points - old.points
+        tri = old.triangles
+        a, b, c = (old.points[tri[:, j]] for j in range(3))
+        for i in miss:
+            q = new.points[i]
+            d = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
+            l1 = ((b[:, 1] - c[:, 1]) * (q[0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (q[1] - c[:, 1])) / d
+            l2 = ((c[:, 1] - a[:, 1]) * (q[0] - c[:, 0]) + (a[:, 0] - c[:, 0]) * (q[1] - c[:, 1])) / d
+            l3 = 1.0 - l1 - l2
+            inside = np.flatnonzero((l1 >= -1e-9) & (l2 >= -1e-9) & (l3 >= -1e-9))
+            if inside.size:
+                f = int(inside[0])
+                w = np.array([l1[f], l2[f], l3[f]])
+                out[i] = q + w @ disp[tri[f]]
+            else:
+                j = int(np.argmin(((old.points - q) ** 2).sum(axis=1)))
+                out[i] = q + disp[j]
+    return out
+
+
+def _carry_tags(old: ControlMesh, new: ControlMesh, tension, normal, same: np.ndarray):
+    """Pose tension/normal of ``old``'s tags carried to ``new``'s tags (new tags: own values)."""
+    slot = {v: j for j, v in enumerate(old.interpolating)}
+    ten = np.array(new.tension, dtype=np.float64)
+    nor = np.array(new.normal, dtype=np.float64)
+    for j, v in enumerate(new.interpolating):
+        o = int(same[v])
+        if o >= 0 and o in slot:
+            ten[j] = tension[slot[o]]
+            nor[j] = normal[slot[o]]
+    return ten, nor
+
+
+def carry_state(state: State, new: ControlMesh, *, keep_tags_of_pose: bool = True) -> State:
+    """``state`` with its pose, keys and pins carried onto the new mesh ``new``."""
+    old = state.mesh
+    if old is None:
+        return rest_state(new, method=state.method)
+    same = _vertex_map(old, new)
+    pts = _carry_points(old, new, state.points, same)
+    if keep_tags_of_pose:
+        ten, nor = _carry_tags(old, new, state.tension, state.normal, same)
+    else:
+        ten, nor = np.array(new.tension), np.array(new.normal)
+    keys = []
+    for k in state.keys:
+        kt, kn = _carry_tags(old, new, k.tension, k.normal, same)
+        keys.append(
+            Key(k.time, _frozen(_carry_points(old, new, k.points, same)), _frozen(kt), _frozen(kn))
+        )
+    inverse = {int(o): i for i, o in enumerate(same) if o >= 0}
+    pins = tuple(sorted({inverse[p] for p in state.pins if p in inverse}))
+    return replace(
+        state,
+        mesh=new,
+        points=_frozen(pts),
+        tension=_frozen(ten),
+        normal=_frozen(nor),
+        keys=tuple(keys),
+        pins=pins,
+    )
+
+
+# --- JSON -------------------------------------------------------------------------------------
+
+
+def _pose_json(points, tension, normal) -> dict:
+    return {
+        "points": np.asarray(points, dtype=np.float64).tolist(),
+        "tension": np.asarray(tension, dtype=np.float64).tolist(),
+        "normal": np.asarray(normal, dtype=np.float64).tolist(),
+    }
+
+
+def state_json(state: State, *, levels: int, image: str | None) -> dict:
+    """The document JSON of a state (exact: floats round-trip through ``repr``)."""
+    from diffffd._io.meshfile import mesh_to_json
+
+    doc: dict[str, Any] = {"image": image, "levels": levels, "method": state.method}
+    if state.mesh is None:
+        doc.update(mesh=None, pose=None, keys=[], pins=[])
+        return doc
+    doc["mesh"] = mesh_to_json(state.mesh, header=False)
+    doc["pose"] = _pose_json(state.points, state.tension, state.normal)
+    doc["keys"] = [{"time": k.time, **_pose_json(k.points, k.tension, k.normal)} for k in state.keys]
+    doc["pins"] = list(state.pins)
+    return doc
+
+
+# --- the document -----------------------------------------------------------------------------
+
+
+@dataclass
+class Document:
+    """The edited document: source image, subdivision levels, current state, undo history.
+
+    Args:
+        image: source image ``(H, W[, C])`` float in [0, 1] (the texture).
+        image_path: its file (written into saved scenes).
+        levels: subdivision levels of the surface.
+        state: the initial state.
+    """
+
+    image: np.ndarray
+    image_path: Path
+    levels: int = 3
+    state: State = field(default_factory=State)
+    undo_stack: list = field(default_factory=list)
+    redo_stack: list = field(default_factory=list)
+    version: int = 0  # bumps on every change of the state
+    saved_version: int = 0
+
+    def __post_init__(self):
+        self._surfaces: OrderedDict = OrderedDict()
+        self._pins_cache: OrderedDict = OrderedDict()
+        self._lock = threading.Lock()
+        self._drag_before: State | None = None
+
+    # -- derived data (cached per mesh) ---------------------------------------------------
+    def surface(self, mesh: ControlMesh | None = None) -> Surface:
+        mesh = self.state.mesh if mesh is None else mesh
+        if mesh is None:
+            raise EditorError("there is no mesh yet; make one (Auto-mesh or click points).")
+        with self._lock:
+            key = id(mesh)
+            hit = self._surfaces.get(key)
+            if hit is not None and hit.mesh is mesh:
+                self._surfaces.move_to_end(key)
+                return hit
+        surface = Surface(mesh, levels=self.levels)
+        with self._lock:
+            self._surfaces[key] = surface
+            while len(self._surfaces) > 6:
+                self._surfaces.popitem(last=False)
+        return surface
+
+    def positions(self, state: State | None = None) -> np.ndarray:
+        """Finest limit positions ``(N, 2)`` of a state's pose (float64 NumPy)."""
+        s = self.state if state is None else state
+        surf = self.surface(s.mesh)
+        return np.asarray(surf.evaluate(s.points, tension=s.tension, normal=s.normal))
+
+    def ghosts(self, state: State | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """``(ghosts (g, 2), handle bases (k, 2))`` of a state's pose: the ghost points, and for
+        each tag the offset of its first ghost at tension 1 and normal 0 (the handle's base)."""
+        s = self.state if state is None else state
+        surf = self.surface(s.mesh)
+        g = surf.ghost_positions(s.points, tension=s.tension, normal=s.normal)
+        k = len(s.mesh.interpolating)
+        if k == 0:
+            return g, np.zeros((0, 2))
+        g1 = surf.ghost_positions(s.points, tension=np.ones(k), normal=np.zeros(k))
+        owner = np.asarray(surf.layout.ghost_owner)
+        slot = np.asarray(surf.layout.ghost_slot)
+        bases = np.zeros((k, 2))
+        seen = np.zeros(k, dtype=bool)
+        for j in range(len(owner)):
+            if not seen[slot[j]]:
+                seen[slot[j]] = True
+                bases[slot[j]] = g1[j] - s.points[owner[j]]
+        return g, bases
+
+    # -- history ---------------------------------------------------------------------------
+    def commit(self, new: State) -> State:
+        """Make ``new`` the current state (after building its surface: a state whose mesh has no
+        valid surface is refused); the old one goes on the undo stack."""
+        if new.mesh is not None:
+            self.surface(new.mesh)
+        self.undo_stack.append(self.state)
+        del self.undo_stack[:-MAX_UNDO]
+        self.redo_stack.clear()
+        self.state = new
+        self.version += 1
+        return new
+
+    def undo(self) -> bool:
+        if not self.undo_stack:
+            return False
+        self.redo_stack.append(self.state)
+        self.state = self.undo_stack.pop()
+        self.version += 1
+        return True
+
+    def redo(self) -> bool:
+        if not self.redo_stack:
+            return False
+        self.undo_stack.append(self.state)
+        self.state = self.redo_stack.pop()
+        self.version += 1
+        return True
+
+    @property
+    def dirty(self) -> bool:
+        return self.version != self.saved_version
+
+    def to_json(self, state: State | None = None) -> dict:
+        return state_json(
+            self.state if state is None else state, levels=self.levels, image=str(self.image_path)
+        )
+
+    def _require_mesh(self) -> ControlMesh:
+        if self.state.mesh is None:
+            raise EditorError("there is no mesh yet; make one (Auto-mesh or click points).")
+        return self.state.mesh
+
+    # -- drags (one undo step per drag) ------------------------------------------------------
+    def drag(self, phase: str, vertex: int, x: float, y: float, *, mode: str) -> State:
+        """Move control point ``vertex`` to ``(x, y)``: in ``"pose"`` mode the pose (with the
+        pins, as-rigid-as-possible when :class:`diffffd.Pins` exists); in ``"rest"`` mode the
+        rest mesh (the texture coordinates), applied when the drag ends."""
+        mesh = self._require_mesh()
+        _check_vertex(vertex, mesh.n_points)
+        if phase == "start" or self._drag_before is None:
+            self._drag_before = self.state
+        before = self._drag_before
+        if mode == "pose":
+            pts = self._posed_points(before, vertex, np.array([x, y], dtype=np.float64))
+            cur = replace(self.state, points=_frozen(pts))
+            self.state = cur
+            if phase == "end":
+                self._drag_before = None
+                self.state = before
+                if not np.array_equal(before.points, cur.points):
+                    self.commit(cur)
+            else:
+                self.version += 1
+            return self.state
+        # rest mode: nothing changes until the end; then move the rest point (and the pose of
+        # that vertex by the same amount, so an unposed vertex stays unposed).
+        if phase != "end":
+            return self.state
+        self._drag_before = None
+        delta = np.array([x, y]) - mesh.points[vertex]
+        if not np.any(delta):
+            return self.state
+        new_mesh = diffffd.move_points(mesh, [vertex], np.array([[x, y]], dtype=np.float64))
+        pts = np.array(self.state.points)
+        pts[vertex] += delta
+        new = replace(self.state, mesh=new_mesh, points=_frozen(pts))
+        return self.commit(new)
+
+    def _posed_points(self, before: State, vertex: int, target: np.ndarray) -> np.ndarray:
+        pins = [p for p in before.pins if p != vertex]
+        pts = np.array(before.points, dtype=np.float64)
+        if pins and hasattr(diffffd, "Pins"):
+            solver = self._pins_solver(before.mesh, tuple(pins) + (vertex,))
+            targets = np.concatenate([pts[pins], target[None, :]], axis=0)
+            return np.array(solver(targets), dtype=np.float64)
+        pts[vertex] = target
+        return pts
+
+    def _pins_solver(self, mesh: ControlMesh, pins: tuple[int, ...]):
+        key = (id(mesh), pins)
+        hit = self._pins_cache.get(key)
+        if hit is not None and hit[0] is mesh:
+            return hit[1]
+        solver = diffffd.Pins(mesh, list(pins))
+        self._pins_cache[key] = (mesh, solver)
+        while len(self._pins_cache) > 4:
+            self._pins_cache.popitem(last=False)
+        return solver
+
+    def tag_drag(self, phase: str, vertex: int, tension: float, normal: float) -> State:
+        """Set the pose tension and normal of tagged ``vertex`` (one undo step per drag)."""
+        mesh = self._require_mesh()
+        j = _slot(mesh, vertex)
+        _check_tension(tension)
+        if phase == "start" or self._drag_before is None:
+            self._drag_before = self.state
+        before = self._drag_before
+        ten = np.array(self.state.tension)
+        nor = np.array(self.state.normal)
+        ten[j], nor[j] = tension, normal
+        cur = replace(self.state, tension=_frozen(ten), normal=_frozen(nor))
+        self.state = cur
+        if phase == "end":
+            self._drag_before = None
+            self.state = before
+            changed = not (
+                np.array_equal(before.tension, cur.tension)
+                and np.array_equal(before.normal, cur.normal)
+            )
+            if changed:
+                self.commit(cur)
+        else:
+            self.version += 1
+        return self.state
+
+    def cancel_drag(self) -> None:
+        if self._drag_before is not None:
+            self.state = self._drag_before
+            self._drag_before = None
+            self.version += 1
+
+    # -- tags -------------------------------------------------------------------------------
+    def set_tag(self, vertex: int, *, tension: float, normal: float, target: str) -> State:
+        """Set tension/normal of tagged ``vertex`` on the pose (``target="pose"``) or on the
+        rest mesh (``"rest"``: changes the rest surface)."""
+        mesh = self._require_mesh()
+        j = _slot(mesh, vertex)
+        _check_tension(tension)
+        if target == "pose":
+            ten, nor = np.array(self.state.tension), np.array(self.state.normal)
+            ten[j], nor[j] = tension, normal
+            return self.commit(replace(self.state, tension=_frozen(ten), normal=_frozen(nor)))
+        new_mesh = diffffd.set_interpolating(mesh, [vertex], tension=tension, normal=normal)
+        return self.commit(replace(self.state, mesh=new_mesh))
+
+    def toggle_tag(self, vertex: int) -> State:
+        mesh = self._require_mesh()
+        _check_vertex(vertex, mesh.n_points)
+        if vertex in mesh.interpolating:
+            new = diffffd.unset_interpolating(mesh, [vertex])
+        else:
+            new = diffffd.set_interpolating(mesh, [vertex])
+        return self.commit(carry_state(self.state, new))
+
+    # -- topology ---------------------------------------------------------------------------
+    def auto_mesh(self, *, n_points: int, pin_border: bool) -> State:
+        mesh, _ = diffffd.mesh_from_image(
+            self.image, n_points=n_points, pin_border=pin_border, levels=self.levels
+        )
+        return self.commit(rest_state(mesh, method=self.state.method))
+
+    def triangulate(self, points: np.ndarray) -> State:
+        if len(points) < 3:
+            raise EditorError(f"click at least 3 points to triangulate; got {len(points)}.")
+        mesh = diffffd.mesh_from_points(points)
+        return self.commit(rest_state(mesh, method=self.state.method))
+
+    def add_point(self, x: float, y: float) -> State:
+        mesh = self._require_mesh()
+        new = diffffd.add_points(mesh, np.array([[x, y]], dtype=np.float64))
+        return self.commit(carry_state(self.state, new))
+
+    def remove_point(self, vertex: int) -> State:
+        mesh = self._require_mesh()
+        _check_vertex(vertex, mesh.n_points)
+        new = diffffd.remove_points(mesh, [vertex])
+        return self.commit(carry_state(self.state, new))
+
+    def flip(self, a: int, b: int) -> State:
+        mesh = self._require_mesh()
+        _check_vertex(a, mesh.n_points)
+        _check_vertex(b, mesh.n_points)
+        return self.commit(carry_state(self.state, diffffd.flip_edge(mesh, (a, b))))
+
+    def cut(self, polyline: np.ndarray) -> State:
+        mesh = self._require_mesh()
+        return self.commit(carry_state(self.state, diffffd.cut(mesh, polyline)))
+
+    def set_layer(self, face: int, layer: int, *, part: bool) -> State:
+        mesh = self._require_mesh()
+        if not 0 <= face < mesh.n_triangles:
+            raise EditorError(f"triangle {face} does not exist; the mesh has {mesh.n_triangles}.")
+        faces = _component(mesh, face) if part else [face]
+        return self.commit(carry_state(self.state, diffffd.set_layers(mesh, faces, layer)))
+
+    def toggle_pin(self, vertex: int) -> State:
+        mesh = self._require_mesh()
+        _check_vertex(vertex, mesh.n_points)
+        pins = set(self.state.pins) ^ {vertex}
+        return self.commit(replace(self.state, pins=tuple(sorted(pins))))
+
+    # -- keys -------------------------------------------------------------------------------
+    def set_key(self, time: float) -> State:
+        """Key the current pose at ``time`` (replacing a key at the same time)."""
+        self._require_mesh()
+        s = self.state
+        key = Key(float(time), s.points, s.tension, s.normal)
+        keys = [k for k in s.keys if k.time != key.time] + [key]
+        keys.sort(key=lambda k: k.time)
+        return self.commit(replace(s, keys=tuple(keys)))
+
+    def delete_key(self, time: float) -> State:
+        keys = tuple(k for k in self.state.keys if k.time != float(time))
+        if len(keys) == len(self.state.keys):
+            raise EditorError(f"there is no key at time {time:g}.")
+        return self.commit(replace(self.state, keys=keys))
+
+    def set_method(self, method: str) -> State:
+        return self.commit(replace(self.state, method=method))
+
+    def keyframes(self, state: State | None = None):
+        s = self.state if state is None else state
+        if not s.keys:
+            raise EditorError("there are no keys yet; set a key first (K).")
+        return diffffd.keyframes_from_scene(self.scene(s), method=s.method)
+
+    def pose_at(self, time: float) -> State:
+        """The current state posed by the keys at ``time`` (not committed; a preview)."""
+        s = self.state
+        pose = self.keyframes(s)(float(time))
+        return replace(
+            s, points=_frozen(pose.points), tension=_frozen(pose.tension), normal=_frozen(pose.normal)
+        )
+
+    def go_to(self, time: float) -> State:
+        """Pose the document at ``time`` of the keys (undoable)."""
+        return self.commit(self.pose_at(time))
+
+    def set_pose(self, points, tension, normal) -> State:
+        """Replace the pose (e.g. with a fit result); undoable."""
+        s = self.state
+        return self.commit(
+            replace(s, points=_frozen(points), tension=_frozen(tension), normal=_frozen(normal))
+        )
+
+    # -- files ------------------------------------------------------------------------------
+    def scene(self, state: State | None = None):
+        """The :class:`diffffd.Scene` of a state: its keys as timed poses (or, with no key, the
+        current pose as the one untimed pose); the editor's own fields in ``metadata``."""
+        from diffffd._io.meshfile import Scene, ScenePose
+
+        s = self.state if state is None else state
+        if s.mesh is None:
+            raise EditorError("there is no mesh to save yet; make one first.")
+        if s.keys:
+            poses = tuple(
+                ScenePose(time=k.time, points=k.points, tension=k.tension, normal=k.normal)
+                for k in s.keys
+            )
+        else:
+            poses = (ScenePose(points=s.points, tension=s.tension, normal=s.normal),)
+        meta = {
+            "editor": {
+                "pose": _pose_json(s.points, s.tension, s.normal),
+                "pins": list(s.pins),
+                "method": s.method,
+            }
+        }
+        return Scene(s.mesh, image=self.image_path, levels=self.levels, poses=poses, metadata=meta)
+
+    def save(self, path: Path) -> Path:
+        from diffffd._io.meshfile import save_scene
+
+        out = save_scene(path, self.scene())
+        self.saved_version = self.version
+        return out
+
+    def load_scene(self, scene) -> State:
+        """Replace the document by a loaded :class:`diffffd.Scene` (undoable)."""
+        return self.commit(state_from_scene(scene))
+
+
+def state_from_scene(scene) -> State:
+    """The state a scene file describes (inverse of :meth:`Document.scene`)."""
+    mesh = scene.mesh
+    base = rest_state(mesh)
+    meta = dict(scene.metadata or {}).get("editor", {})
+    method = meta.get("method", "cubic") if isinstance(meta, dict) else "cubic"
+    if method not in METHODS:
+        method = "cubic"
+    keys = []
+    for p in scene.poses:
+        if p.time is None:
+            continue
+        keys.append(
+            Key(
+                float(p.time),
+                _frozen(mesh.points if p.points is None else p.points),
+                _frozen(mesh.tension if p.tension is None else p.tension),
+                _frozen(mesh.normal if p.normal is None else p.normal),
+            )
+        )
+    keys.sort(key=lambda k: k.time)
+    state = replace(base, keys=tuple(keys), method=method)
+    pose = meta.get("pose") if isinstance(meta, dict) else None
+    n, k = mesh.n_points, len(mesh.interpolating)
+    try:
+        pts = np.array(pose["points"], dtype=np.float64)
+        ten = np.array(pose["tension"], dtype=np.float64)
+        nor = np.array(pose["normal"], dtype=np.float64)
+        ok = pts.shape == (n, 2) and ten.shape == (k,) and nor.shape == (k,)
+        ok = ok and np.isfinite(pts).all() and np.isfinite(nor).all() and (ten > 0).all()
+    except (TypeError, KeyError, ValueError):
+        ok = False
+    if not ok and scene.poses:
+        p = scene.poses[-1]
+        pts = mesh.points if p.points is None else np.asarray(p.points)
+        ten = mesh.tension if p.tension is None else np.asarray(p.tension)
+        nor = mesh.normal if p.normal is None else np.asarray(p.normal)
+        ok = True
+    if ok:
+        state = replace(state, points=_frozen(pts), tension=_frozen(ten), normal=_frozen(nor))
+    pins = meta.get("pins", []) if isinstance(meta, dict) else []
+    if isinstance(pins, list) and all(isinstance(v, int) and 0 <= v < n for v in pins):
+        state = replace(state, pins=tuple(sorted(set(pins))))
+    return state
+
+
+def _check_vertex(v: int, n: int) -> None:
+    if not 0 <= v < n:
+        raise EditorError(f"vertex {v} does not exist; the mesh has {n} control points.")
+
+
+def _slot(mesh: ControlMesh, vertex: int) -> int:
+    _check_vertex(vertex, mesh.n_points)
+    if vertex not in mesh.interpolating:
+        raise EditorError(f"vertex {vertex} is not interpolating; tag it first (T).")
+    return mesh.interpolating.index(vertex)
+
+
+def _check_tension(t: float) -> None:
+    if not (math.isfinite(t) and t > 0):
+        raise MeshError(f"tension must be a finite positive number; got {t}.")
+
+
+def _component(mesh: ControlMesh, face: int) -> list[int]:
+    """Triangles connected to ``face`` through shared edges (a part: slits separate parts)."""
+    tri = mesh.triangles
+    by_edge: dict[tuple[int, int], list[int]] = {}
+    for f, t in enumerate(tri):
+        for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0])):
+            by_edge.setdefault((min(a, b), max(a, b)), []).append(f)
+    seen = {face}
+    todo = [face]
+    while todo:
+        f = todo.pop()
+        t = tri[f]
+        for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0])):
+            for g in by_edge[(min(a, b), max(a, b))]:
+                if g not in seen:
+                    seen.add(g)
+                    todo.append(g)
+    return sorted(seen)

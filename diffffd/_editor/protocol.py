@@ -1,0 +1,216 @@
+"""The page <-> server protocol: validation of every message, and the binary frames.
+
+Page -> server: one JSON object per text message, ``{"op": NAME, "seq": int, ...fields}``,
+at most :data:`MAX_MESSAGE_BYTES`. :func:`parse_message` checks it against :data:`OPS` (the
+exact field set, types, ranges, list lengths, finite numbers) and raises
+:class:`ProtocolError` otherwise; the server answers ``{"type": "error", ...}`` and touches
+nothing.
+
+Server -> page: JSON text messages (``doc``, ``error``, ``progress``, ``notice``, ``ack``) and
+binary frames, little-endian, a header of 8 ``uint32`` then the payload:
+
+- ``FRAME_POSE`` ``[1, seq, topology, N, n, g, k, 0]`` then float32: finest positions
+  ``(N, 2)``, control points ``(n, 2)``, ghosts ``(g, 2)``, handle bases ``(k, 2)``.
+- ``FRAME_TOPOLOGY`` ``[2, seq, topology, N, M, L, nloops, g]`` then uint32 triangles
+  ``(M, 3)`` in drawing order (by layer, then index), float32 rest positions ``(N, 2)``
+  (texture coordinates, source pixels), uint32 loop lengths ``(nloops,)``, uint32 loop
+  vertices ``(L,)`` (finest boundary loops), uint32 ghost owners ``(g,)``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from typing import Any
+
+import numpy as np
+
+from diffffd import DiffffdError
+
+__all__ = ["ProtocolError", "parse_message", "pose_frame", "topology_frame", "MAX_MESSAGE_BYTES"]
+
+MAX_MESSAGE_BYTES = 1 << 20
+MAX_POLYLINE = 2000
+MAX_CLICK_POINTS = 20000
+MAX_PATH = 4096
+FRAME_POSE = 1
+FRAME_TOPOLOGY = 2
+
+
+class ProtocolError(DiffffdError):
+    """A message the server does not accept (malformed, oversized, unknown op)."""
+
+
+# Field kinds: ("int", lo, hi), ("num", lo, hi), ("bool",), ("str", max_len),
+# ("enum", values), ("xy", max_rows) (list of [x, y] finite numbers).
+_VERTEX = ("int", 0, 10_000_000)
+_COORD = ("num", -1e7, 1e7)
+_PHASE = ("enum", ("start", "move", "end"))
+
+OPS: dict[str, dict[str, tuple]] = {
+    "hello": {},
+    "undo": {},
+    "redo": {},
+    "drag": {
+        "phase": _PHASE,
+        "vertex": _VERTEX,
+        "x": _COORD,
+        "y": _COORD,
+        "mode": ("enum", ("pose", "rest")),
+    },
+    "tag_drag": {
+        "phase": _PHASE,
+        "vertex": _VERTEX,
+        "tension": ("num", 1e-3, 1e3),
+        "normal": ("num", -4 * math.pi, 4 * math.pi),
+    },
+    "set_tag": {
+        "vertex": _VERTEX,
+        "tension": ("num", 1e-3, 1e3),
+        "normal": ("num", -4 * math.pi, 4 * math.pi),
+        "target": ("enum", ("pose", "rest")),
+    },
+    "toggle_tag": {"vertex": _VERTEX},
+    "toggle_pin": {"vertex": _VERTEX},
+    "auto_mesh": {"n_points": ("int", 8, 20000), "pin_border": ("bool",)},
+    "triangulate": {"points": ("xy", MAX_CLICK_POINTS)},
+    "add_point": {"x": _COORD, "y": _COORD},
+    "remove_point": {"vertex": _VERTEX},
+    "flip_edge": {"a": _VERTEX, "b": _VERTEX},
+    "cut": {"polyline": ("xy", MAX_POLYLINE)},
+    "set_layer": {"face": _VERTEX, "layer": ("int", -1000, 1000), "part": ("bool",)},
+    "set_key": {"time": ("num", 0.0, 1e5)},
+    "delete_key": {"time": ("num", 0.0, 1e5)},
+    "set_method": {"method": ("enum", ("cubic", "linear"))},
+    "scrub": {"time": ("num", -1e5, 1e5)},
+    "go_to": {"time": ("num", -1e5, 1e5)},
+    "save": {"path": ("str", MAX_PATH)},
+    "open": {"path": ("str", MAX_PATH)},
+    "recover": {},
+    "export": {"path": ("str", MAX_PATH), "fps": ("num", 0.1, 240.0)},
+    "fit": {
+        "target": ("str", MAX_PATH),
+        "landmarks": ("xy4", 1000),
+        "max_steps": ("int", 1, 500),
+    },
+    "fit_pose": {},
+}
+
+# Fields that may be left out (with their default).
+OPTIONAL: dict[str, dict[str, Any]] = {
+    "save": {"path": ""},
+    "export": {"fps": 12.0},
+    "fit": {"landmarks": [], "max_steps": 20},
+}
+
+
+def _fail(op: str, msg: str):
+    raise ProtocolError(f"message {op!r}: {msg}")
+
+
+def _number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def _check_field(op: str, name: str, v, kind: tuple):
+    t = kind[0]
+    if t == "int":
+        if not isinstance(v, int) or isinstance(v, bool) or not kind[1] <= v <= kind[2]:
+            _fail(op, f"`{name}` must be an integer in [{kind[1]}, {kind[2]}]; got {v!r:.60}.")
+        return v
+    if t == "num":
+        if not _number(v) or not kind[1] <= v <= kind[2]:
+            _fail(op, f"`{name}` must be a finite number in [{kind[1]:g}, {kind[2]:g}]; got {v!r:.60}.")
+        return float(v)
+    if t == "bool":
+        if not isinstance(v, bool):
+            _fail(op, f"`{name}` must be true or false; got {v!r:.60}.")
+        return v
+    if t == "str":
+        if not isinstance(v, str) or len(v) > kind[1] or "\x00" in v:
+            _fail(op, f"`{name}` must be a string of at most {kind[1]} characters.")
+        return v
+    if t == "enum":
+        if v not in kind[1]:
+            _fail(op, f"`{name}` must be one of {list(kind[1])}; got {v!r:.60}.")
+        return v
+    if t in ("xy", "xy4"):
+        width = 2 if t == "xy" else 4
+        if not isinstance(v, list) or len(v) > kind[1]:
+            _fail(op, f"`{name}` must be a list of at most {kind[1]} rows.")
+        for i, row in enumerate(v):
+            ok = isinstance(row, list) and len(row) == width and all(_number(c) for c in row)
+            if not ok or not all(abs(c) <= 1e7 for c in row):
+                _fail(op, f"`{name}[{i}]` must be {width} finite numbers (pixels).")
+        return np.array(v, dtype=np.float64).reshape(-1, width)
+    raise AssertionError(t)  # pragma: no cover (a bug in OPS)
+
+
+def parse_message(text: str | bytes) -> tuple[str, int, dict]:
+    """``(op, seq, fields)`` of a page message, or :class:`ProtocolError`."""
+    if isinstance(text, bytes):
+        raise ProtocolError("binary messages are not accepted; send JSON text.")
+    if len(text) > MAX_MESSAGE_BYTES:
+        raise ProtocolError(
+            f"message of {len(text)} characters refused; at most {MAX_MESSAGE_BYTES} are accepted."
+        )
+    try:
+        msg = json.loads(text, parse_constant=_no_constant)
+    except (ValueError, RecursionError):
+        raise ProtocolError("message is not valid JSON.") from None
+    if not isinstance(msg, dict):
+        raise ProtocolError("message must be a JSON object with an `op` field.")
+    op = msg.get("op")
+    if not isinstance(op, str) or op not in OPS:
+        raise ProtocolError(f"unknown op {op!r:.60}; known ops: {', '.join(sorted(OPS))}.")
+    seq = msg.get("seq", 0)
+    if not isinstance(seq, int) or isinstance(seq, bool) or not 0 <= seq < 2**32:
+        _fail(op, "`seq` must be an integer in [0, 2**32).")
+    spec = OPS[op]
+    optional = OPTIONAL.get(op, {})
+    extra = set(msg) - set(spec) - {"op", "seq"}
+    if extra:
+        _fail(op, f"unknown fields {sorted(extra)[:5]}.")
+    fields = {}
+    for name, kind in spec.items():
+        if name not in msg:
+            if name in optional:
+                fields[name] = optional[name]
+                continue
+            _fail(op, f"missing field `{name}`.")
+        fields[name] = _check_field(op, name, msg[name], kind)
+    return op, seq, fields
+
+
+def _no_constant(name: str):
+    raise ValueError(name)
+
+
+def _header(*values: int) -> bytes:
+    h = np.zeros(8, dtype="<u4")
+    h[: len(values)] = values
+    return h.tobytes()
+
+
+def pose_frame(
+    seq: int, topology: int, finest, control, ghosts, bases
+) -> bytes:
+    """The binary ``FRAME_POSE`` message (see the module docstring)."""
+    parts = [np.asarray(a, dtype="<f4").reshape(-1, 2) for a in (finest, control, ghosts, bases)]
+    head = _header(FRAME_POSE, seq, topology, *(len(p) for p in parts))
+    return head + b"".join(p.tobytes() for p in parts)
+
+
+def topology_frame(seq: int, topology: int, surface) -> bytes:
+    """The binary ``FRAME_TOPOLOGY`` message of a :class:`diffffd.Surface`."""
+    tri = np.asarray(surface.triangles)
+    layers = np.asarray(surface.layers)
+    order = np.lexsort((np.arange(len(tri)), layers))
+    tri = tri[order].astype("<u4")
+    rest = np.asarray(surface.rest, dtype="<f4")
+    loops = [np.asarray(lp, dtype="<u4") for lp in surface.boundary_loops]
+    lens = np.array([len(lp) for lp in loops], dtype="<u4")
+    verts = np.concatenate(loops) if loops else np.zeros(0, "<u4")
+    owner = np.asarray(surface.ghost_owner, dtype="<u4")
+    head = _header(FRAME_TOPOLOGY, seq, topology, len(rest), len(tri), len(verts), len(lens), len(owner))
+    return head + tri.tobytes() + rest.tobytes() + lens.tobytes() + verts.tobytes() + owner.tobytes()

@@ -1,0 +1,204 @@
+// The editor page: wires the socket, the document mirror, the WebGL drawer, the overlay,
+// the tools, the timeline and the side panel.
+
+import { Net } from './net.js';
+import { S, changed, hasMesh, onChange, setDoc, tagSlot } from './doc.js';
+import { Drawer } from './gl.js';
+import { Overlay } from './overlay.js';
+import { Tools } from './tools.js';
+import { Timeline } from './timeline.js';
+
+const $ = (id) => document.getElementById(id);
+const token = new URLSearchParams(location.search).get('token') || '';
+const hooks = { ready: false, frames: 0, lastSeq: 0, errors: [], notices: [], version: -1, done: [] };
+window.__diffffd = hooks;
+
+class UI {
+  constructor(net) { this.net = net; }
+
+  status(text, error = false) {
+    const el = $('status');
+    el.textContent = text;
+    el.classList.toggle('error', !!error);
+  }
+
+  int(id, dflt) { const v = parseInt($(id).value, 10); return Number.isFinite(v) ? v : dflt; }
+  checked(id) { return $(id).checked; }
+
+  setTool(tool) {
+    S.tool = tool;
+    for (const b of document.querySelectorAll('#tools button')) b.classList.toggle('active', b.dataset.tool === tool);
+    if (tool !== 'cut') S.polyline = [];
+    changed('tool');
+  }
+
+  setMode(mode) {
+    S.mode = mode;
+    document.body.classList.toggle('mode-rest', mode === 'rest');
+    document.body.classList.toggle('mode-pose', mode === 'pose');
+    $('mode-banner').textContent = mode === 'rest'
+      ? 'REST: editing the net (texture coordinates)' : 'POSE: deforming the picture';
+    $('mode-rest').classList.toggle('active', mode === 'rest');
+    $('mode-pose').classList.toggle('active', mode === 'pose');
+    changed('mode');
+  }
+
+  save() { this.net.send('save', { path: $('file-path').value.trim() }); }
+  setKey() { this.timeline.setKey(); }
+  togglePlay() { this.timeline.togglePlay(); }
+}
+
+function loadImage(src) {
+  return new Promise((resolve, reject) => {
+    const img = new Image();
+    img.onload = () => resolve(img);
+    img.onerror = () => reject(new Error('the source picture could not be loaded'));
+    img.src = src;
+  });
+}
+
+async function start() {
+  const net = new Net(token);
+  const ui = new UI(net);
+  const drawer = new Drawer($('gl'));
+  const overlay = new Overlay($('overlay'));
+  const tools = new Tools($('overlay'), net, overlay, ui);
+  const timeline = new Timeline(net, ui);
+  ui.timeline = timeline;
+  hooks.tools = tools;
+  hooks.S = S;
+
+  const img = await loadImage(`/api/image?token=${encodeURIComponent(token)}`);
+  drawer.setImage(img);
+  S.size = [img.naturalWidth, img.naturalHeight];
+  drawer.setSize(S.size[0], S.size[1]);
+
+  const layout = () => {
+    const box = $('stage').getBoundingClientRect();
+    const availW = Math.max(100, box.width - 20), availH = Math.max(100, window.innerHeight - box.top - 80);
+    const zoom = Math.max(0.1, Math.min(4, availW / S.size[0], availH / S.size[1]));
+    const w = Math.round(S.size[0] * zoom), h = Math.round(S.size[1] * zoom);
+    $('gl').style.width = `${w}px`;
+    $('gl').style.height = `${h}px`;
+    overlay.resize(w, h);
+    redraw();
+  };
+
+  let scheduled = false;
+  const redraw = () => {
+    drawer.draw(S.mode === 'pose' && hasMesh() ? 'mesh' : 'picture');
+    overlay.draw();
+  };
+  const schedule = () => {
+    if (scheduled) return;
+    scheduled = true;
+    requestAnimationFrame(() => { scheduled = false; overlay.draw(); });
+  };
+
+  net.on('doc', (m) => {
+    setDoc(m);
+    hooks.version = m.version;
+    $('undo').disabled = !m.undo;
+    $('redo').disabled = !m.redo;
+    $('history').textContent = `${m.undo} / ${m.redo}${m.dirty ? ' (unsaved)' : ''}`;
+    $('recover').hidden = !m.recovery;
+    if (!$('file-path').value) $('file-path').value = m.output;
+    showSelection();
+    if (!hasMesh()) redraw();
+    else schedule();
+  });
+  net.on('frame', (f) => {
+    if (f.kind === 2) {
+      S.topology = f;
+      drawer.setTopology(f.triangles, f.rest);
+      return;
+    }
+    if (!S.topology || f.topology !== S.topology.topology) return;
+    S.frame = f;
+    if (!drawer.setPositions(f.finest)) return;
+    drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture');
+    overlay.draw();
+    hooks.frames += 1;
+    hooks.lastSeq = f.seq;
+    tools.frameDrawn(f.seq);
+    timeline.frameDrawn(f.seq);
+    showSelection();
+  });
+  net.on('error', (m) => {
+    hooks.errors.push(m.message);
+    ui.status(m.message, true);
+    // a refused edit: forget the local drag and redraw from the document
+    S.drag = null;
+    tools.inflight = null;
+    timeline.scrubInflight = null;
+    schedule();
+  });
+  net.on('notice', (m) => { hooks.notices.push(m.message); ui.status(m.message); });
+  net.on('ack', () => {});
+  net.on('done', (m) => { hooks.done.push(m); ui.status(m.message); });
+  net.on('closed', () => ui.status('disconnected from the editor server; restart `diffffd edit`', true));
+
+  onChange((what) => {
+    if (what === 'mode') redraw();
+    else if (what !== 'doc') schedule();
+  });
+
+  const showSelection = () => {
+    const v = S.selected;
+    const j = tagSlot(v);
+    if (v < 0 || !hasMesh()) { $('sel-info').textContent = 'none selected'; return; }
+    const tag = j >= 0 ? (S.mode === 'pose' ? 'interpolating (pose values)' : 'interpolating (rest values)') : 'not interpolating';
+    $('sel-info').textContent = `vertex ${v}: ${tag}`;
+    const src = S.mode === 'pose' ? S.doc.pose : null;
+    const t = j < 0 ? '' : (src ? src.tension[j] : S.doc.mesh.interpolating[j].tension);
+    const n = j < 0 ? '' : (src ? src.normal[j] : S.doc.mesh.interpolating[j].normal);
+    if (document.activeElement !== $('tension')) $('tension').value = t === '' ? '' : String(+t.toFixed(6));
+    if (document.activeElement !== $('normal')) $('normal').value = n === '' ? '' : String(+n.toFixed(6));
+  };
+  onChange((what) => { if (what === 'selection' || what === 'mode') showSelection(); });
+
+  // panel
+  for (const b of document.querySelectorAll('#tools button')) b.addEventListener('click', () => ui.setTool(b.dataset.tool));
+  $('mode-rest').addEventListener('click', () => ui.setMode('rest'));
+  $('mode-pose').addEventListener('click', () => ui.setMode('pose'));
+  $('undo').addEventListener('click', () => net.send('undo'));
+  $('redo').addEventListener('click', () => net.send('redo'));
+  $('auto-mesh').addEventListener('click', () => {
+    const n = ui.int('n-points', 60);
+    ui.status('meshing ...');
+    net.send('auto_mesh', { n_points: n, pin_border: ui.checked('pin-border') });
+  });
+  $('triangulate').addEventListener('click', () => tools.finish());
+  $('apply-tag').addEventListener('click', () => {
+    const v = S.selected;
+    if (tagSlot(v) < 0) { ui.status('select an interpolating vertex first (Tag tool: T)', true); return; }
+    const tension = Number($('tension').value), normal = Number($('normal').value);
+    if (!(tension > 0) || !Number.isFinite(normal)) { ui.status('tension must be > 0 and normal a number', true); return; }
+    net.send('set_tag', { vertex: v, tension, normal, target: S.mode });
+  });
+  for (const name of ['mesh', 'ghosts', 'border', 'folds']) {
+    $(`ov-${name}`).addEventListener('change', () => { S.overlays[name] = $(`ov-${name}`).checked; schedule(); });
+  }
+  $('save').addEventListener('click', () => ui.save());
+  $('open').addEventListener('click', () => net.send('open', { path: $('file-path').value.trim() }));
+  $('recover').addEventListener('click', () => net.send('recover'));
+  $('fit').addEventListener('click', () => {
+    $('fit-progress').value = 0;
+    net.send('fit', { target: $('fit-target').value.trim(), landmarks: S.landmarks, max_steps: ui.int('fit-steps', 20) });
+  });
+  $('clear-landmarks').addEventListener('click', () => { S.landmarks = []; S.landmarkHalf = null; schedule(); });
+  window.addEventListener('resize', layout);
+
+  ui.setMode('pose');
+  ui.setTool('drag');
+  layout();
+  await net.connect();
+  net.send('hello');
+  hooks.ready = true;
+}
+
+start().catch((err) => {
+  const el = document.getElementById('status');
+  if (el) { el.textContent = `the editor could not start: ${err.message}`; el.classList.add('error'); }
+  hooks.fatal = String(err && err.message);
+});

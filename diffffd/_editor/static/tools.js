@@ -1,0 +1,256 @@
+// Pointer and keyboard interaction: each tool turns clicks and drags on the overlay into
+// messages to the server. Drag moves are flow-controlled: one in flight at a time, the
+// newest pending move replaces older ones, so the picture follows the pointer without a queue.
+
+import { S, changed, hasMesh, shownPoints, tagSlot } from './doc.js';
+import { handleGeometry, handleValues } from './overlay.js';
+
+const PICK_PX = 10;       // pick radius in CSS pixels
+const NET_TOOLS = new Set(['add', 'remove', 'flip', 'cut', 'layer', 'points']);
+
+export class Tools {
+  constructor(canvas, net, overlay, ui) {
+    this.canvas = canvas;
+    this.net = net;
+    this.overlay = overlay;
+    this.ui = ui;
+    this.inflight = null;  // seq of the move awaiting its frame
+    this.pending = null;   // {op, fields, t0}
+    this.sentAt = new Map();
+    this.latencies = [];   // [{event_to_drawn, event_to_presented}] in ms
+    canvas.addEventListener('pointerdown', (e) => this.down(e));
+    canvas.addEventListener('pointermove', (e) => this.move(e));
+    canvas.addEventListener('pointerup', (e) => this.up(e));
+    canvas.addEventListener('pointercancel', (e) => this.up(e));
+    canvas.addEventListener('dblclick', (e) => { e.preventDefault(); this.finish(); });
+    canvas.addEventListener('contextmenu', (e) => e.preventDefault());
+    window.addEventListener('keydown', (e) => this.key(e));
+  }
+
+  // CSS px per image px
+  zoom() { return this.canvas.getBoundingClientRect().width / S.size[0]; }
+
+  toImage(e) {
+    const r = this.canvas.getBoundingClientRect();
+    return [(e.clientX - r.left) / r.width * S.size[0] - 0.5,
+            (e.clientY - r.top) / r.height * S.size[1] - 0.5];
+  }
+
+  nearestVertex(x, y) {
+    const pts = shownPoints();
+    let best = -1, bd = (PICK_PX / this.zoom()) ** 2;
+    for (let i = 0; i < pts.length; i++) {
+      const d = (pts[i][0] - x) ** 2 + (pts[i][1] - y) ** 2;
+      if (d < bd) { bd = d; best = i; }
+    }
+    return best;
+  }
+
+  nearestEdge(x, y) {
+    const pts = S.doc.mesh.points;
+    let best = null, bd = PICK_PX / this.zoom();
+    for (const [a, b, c] of S.doc.mesh.triangles) {
+      for (const [u, v] of [[a, b], [b, c], [c, a]]) {
+        const d = segDist(x, y, pts[u], pts[v]);
+        if (d < bd) { bd = d; best = [u, v]; }
+      }
+    }
+    return best;
+  }
+
+  faceAt(x, y) {
+    const pts = S.doc.mesh.points;
+    const tri = S.doc.mesh.triangles;
+    for (let f = tri.length - 1; f >= 0; f--) {
+      const [a, b, c] = tri[f];
+      if (inTriangle(x, y, pts[a], pts[b], pts[c])) return f;
+    }
+    return -1;
+  }
+
+  down(e) {
+    if (e.button !== 0) return;
+    const [x, y] = this.toImage(e);
+    const tool = S.tool;
+    if (NET_TOOLS.has(tool) && S.mode !== 'rest') {
+      this.ui.status('switch to Rest mode (R) to edit the net', true);
+      return;
+    }
+    if (tool === 'points') { S.clicks.push([x, y]); changed('clicks'); return; }
+    if (tool === 'cut') { S.polyline.push([x, y]); changed('clicks'); return; }
+    if (tool === 'landmark') { this.landmark(x, y); return; }
+    if (!hasMesh()) { this.ui.status('make a net first: Auto-mesh, or Points then Triangulate', true); return; }
+    if (tool === 'add') { this.net.send('add_point', { x, y }); return; }
+    if (tool === 'layer') {
+      const f = this.faceAt(x, y);
+      if (f < 0) return;
+      this.net.send('set_layer', { face: f, layer: this.ui.int('layer', 0), part: this.ui.checked('layer-part') });
+      return;
+    }
+    if (tool === 'flip') {
+      const edge = this.nearestEdge(x, y);
+      if (edge) this.net.send('flip_edge', { a: edge[0], b: edge[1] });
+      return;
+    }
+    if (tool === 'drag' && S.mode === 'pose') {
+      const h = handleGeometry(shownPoints(), this.overlay.scale);
+      if (h && Math.hypot(h.knob[0] - x, h.knob[1] - y) * this.zoom() < PICK_PX) {
+        S.handle = { hs: h.hs, vertex: S.selected };
+        this.canvas.setPointerCapture(e.pointerId);
+        const v = handleValues(h, x, y);
+        if (v) this.send('tag_drag', { phase: 'start', vertex: S.selected, ...v }, e.timeStamp, true);
+        return;
+      }
+    }
+    const v = this.nearestVertex(x, y);
+    if (v < 0) { S.selected = -1; changed('selection'); return; }
+    if (tool === 'remove') { this.net.send('remove_point', { vertex: v }); return; }
+    if (tool === 'tag') { S.selected = v; this.net.send('toggle_tag', { vertex: v }); changed('selection'); return; }
+    if (tool === 'pin') { this.net.send('toggle_pin', { vertex: v }); return; }
+    // drag
+    S.selected = v;
+    const p = shownPoints()[v];
+    S.drag = { vertex: v, dx: p[0] - x, dy: p[1] - y, x: p[0], y: p[1], moved: false };
+    this.canvas.setPointerCapture(e.pointerId);
+    this.send('drag', { phase: 'start', vertex: v, x: p[0], y: p[1], mode: S.mode }, e.timeStamp, true);
+    changed('selection');
+  }
+
+  move(e) {
+    if (!S.drag && !S.handle) return;
+    const events = e.getCoalescedEvents ? e.getCoalescedEvents() : [];
+    const last = events.length ? events[events.length - 1] : e;
+    const [x, y] = this.toImage(last);
+    if (S.handle) {
+      const h = handleGeometry(shownPoints(), this.overlay.scale);
+      const v = h && handleValues(h, x, y);
+      if (v) this.send('tag_drag', { phase: 'move', vertex: S.handle.vertex, ...v }, e.timeStamp);
+      return;
+    }
+    const d = S.drag;
+    d.x = x + d.dx; d.y = y + d.dy; d.moved = true;
+    if (S.mode === 'rest') { changed('drag'); return; }
+    this.send('drag', { phase: 'move', vertex: d.vertex, x: d.x, y: d.y, mode: 'pose' }, e.timeStamp);
+  }
+
+  up(e) {
+    if (S.handle) {
+      const [x, y] = this.toImage(e);
+      const h = handleGeometry(shownPoints(), this.overlay.scale);
+      const v = (h && handleValues(h, x, y)) || {};
+      const j = tagSlot(S.handle.vertex);
+      const fields = { phase: 'end', vertex: S.handle.vertex,
+        tension: v.tension ?? S.doc.pose.tension[j], normal: v.normal ?? S.doc.pose.normal[j] };
+      this.flushThen('tag_drag', fields);
+      S.handle = null;
+      return;
+    }
+    const d = S.drag;
+    if (!d) return;
+    if (e.type === 'pointerup') {
+      const [x, y] = this.toImage(e);
+      d.x = x + d.dx; d.y = y + d.dy;
+    }
+    this.flushThen('drag', { phase: 'end', vertex: d.vertex, x: d.x, y: d.y, mode: S.mode });
+    S.drag = null;
+  }
+
+  // The end of a drag goes after any pending move (never dropped).
+  flushThen(op, fields) {
+    this.pending = null;
+    this.inflight = null;
+    this.net.send(op, fields);
+  }
+
+  send(op, fields, t0, force = false) {
+    if (this.inflight !== null && !force) { this.pending = { op, fields, t0 }; return; }
+    const seq = this.net.send(op, fields);
+    if (!(op === 'drag' && fields.mode === 'rest')) {
+      this.inflight = seq;
+      this.sentAt.set(seq, t0);
+    }
+  }
+
+  // Called by main after a pose frame is drawn.
+  frameDrawn(seq) {
+    const t0 = this.sentAt.get(seq);
+    if (t0 !== undefined) {
+      this.sentAt.delete(seq);
+      const drawn = performance.now() - t0;
+      requestAnimationFrame(() => {
+        this.latencies.push({ drawn, presented: performance.now() - t0 });
+        if (this.latencies.length > 5000) this.latencies.shift();
+      });
+    }
+    if (this.inflight !== null && seq >= this.inflight) {
+      this.inflight = null;
+      if (this.pending) {
+        const p = this.pending;
+        this.pending = null;
+        this.send(p.op, p.fields, p.t0);
+      }
+    }
+  }
+
+  landmark(x, y) {
+    if (!S.landmarkHalf) { S.landmarkHalf = [x, y]; this.ui.status('landmark: now click its target'); }
+    else { S.landmarks.push([...S.landmarkHalf, x, y]); S.landmarkHalf = null; this.ui.status(`${S.landmarks.length} landmark pairs`); }
+    changed('clicks');
+  }
+
+  finish() {
+    if (S.tool === 'cut' && S.polyline.length >= 2) {
+      this.net.send('cut', { polyline: S.polyline });
+      S.polyline = [];
+      changed('clicks');
+    } else if (S.tool === 'points' && S.clicks.length >= 3) {
+      this.net.send('triangulate', { points: S.clicks });
+      S.clicks = [];
+      changed('clicks');
+    }
+  }
+
+  cancel() {
+    S.polyline = []; S.clicks = []; S.landmarkHalf = null;
+    changed('clicks');
+  }
+
+  key(e) {
+    const t = e.target;
+    if (t && (t.tagName === 'INPUT' || t.tagName === 'SELECT' || t.tagName === 'TEXTAREA')) {
+      if (e.key === 'Enter' && t.tagName === 'INPUT') t.dispatchEvent(new Event('change'));
+      return;
+    }
+    const k = e.key.toLowerCase();
+    const mod = e.ctrlKey || e.metaKey;
+    if (mod && k === 'z') { e.preventDefault(); this.net.send(e.shiftKey ? 'redo' : 'undo'); return; }
+    if (mod && k === 'y') { e.preventDefault(); this.net.send('redo'); return; }
+    if (mod && k === 's') { e.preventDefault(); this.ui.save(); return; }
+    if (mod || e.altKey) return;
+    const tools = { v: 'drag', t: 'tag', n: 'pin', a: 'add', x: 'remove', f: 'flip', c: 'cut', l: 'layer', d: 'points', m: 'landmark' };
+    if (k in tools) { this.ui.setTool(tools[k]); return; }
+    if (k === 'r') { this.ui.setMode('rest'); return; }
+    if (k === 'p') { this.ui.setMode('pose'); return; }
+    if (k === 'k') { this.ui.setKey(); return; }
+    if (k === ' ') { e.preventDefault(); this.ui.togglePlay(); return; }
+    if (k === 'enter') { this.finish(); return; }
+    if (k === 'escape') { this.cancel(); return; }
+    if ((k === 'delete' || k === 'backspace') && S.selected >= 0 && S.mode === 'rest') {
+      this.net.send('remove_point', { vertex: S.selected });
+    }
+  }
+}
+
+function segDist(x, y, p, q) {
+  const dx = q[0] - p[0], dy = q[1] - p[1];
+  const L = dx * dx + dy * dy;
+  let u = L > 0 ? ((x - p[0]) * dx + (y - p[1]) * dy) / L : 0;
+  u = Math.max(0, Math.min(1, u));
+  return Math.hypot(p[0] + u * dx - x, p[1] + u * dy - y);
+}
+
+function inTriangle(x, y, a, b, c) {
+  const s = (p, q) => (q[0] - p[0]) * (y - p[1]) - (q[1] - p[1]) * (x - p[0]);
+  const d1 = s(a, b), d2 = s(b, c), d3 = s(c, a);
+  return (d1 >= 0 && d2 >= 0 && d3 >= 0) || (d1 <= 0 && d2 <= 0 && d3 <= 0);
+}

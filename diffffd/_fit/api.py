@@ -1,0 +1,395 @@
+"""The fitting entry points (docs/method.md §Fitting).
+
+:func:`fit` is the general form -- a surface, data terms (:class:`LandmarkTerm`,
+:class:`PoseTerm`, :class:`ImageTerm`), unknowns, regularisation and a solver -- and
+:func:`fit_landmarks`, :func:`fit_pose` and :func:`fit_image` are thin wrappers that build its
+terms. Settings are small immutable objects (:mod:`diffffd._fit.options`); each of their fields
+may also be given as a keyword (``smoothness=1e-3``, ``free=...``, ``max_steps=50``).
+
+How a fit is solved:
+
+- positions only, quadratic terms (landmarks/pose + smoothness): one sparse linear
+  least-squares solve on the host (:mod:`diffffd._fit.linear`), no compilation;
+- otherwise a nonlinear optimistix solve (:mod:`diffffd._fit.solve`), for landmark and pose
+  fits started from the linear solution;
+- with an image term, coarse to fine over a Gaussian pyramid (:mod:`diffffd._fit.image`).
+
+Every fit returns a :class:`FitResult`: ``success`` is False, with a message that names the
+stage (pyramid level) and what to change, when a solve did not succeed (step limit, divergence,
+non-finite values). Nothing is printed; a tqdm bar over the pyramid levels shows the progress of
+image fits (``progress=False`` hides it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from jaxtyping import ArrayLike, Float
+
+from diffffd._errors import FitError
+from diffffd._fit.image import fit_images
+from diffffd._fit.observations import _landmark_observations, fit_observations, pose_observations
+from diffffd._fit.options import (
+    Pyramid,
+    Regularisation,
+    SolverOptions,
+    Unknowns,
+    as_solver_options,
+    merge_shorthands,
+)
+from diffffd._fit.problem import _as_weight, _Setup, check_surface
+from diffffd._fit.report import FitResult
+from diffffd._fit.terms import ImageTerm, LandmarkTerm, PoseTerm
+from diffffd._surface import Surface
+
+__all__ = ["fit", "fit_landmarks", "fit_pose", "fit_image"]
+
+
+def fit(
+    surface: Surface,
+    terms: Sequence[LandmarkTerm | PoseTerm | ImageTerm],
+    *,
+    unknowns: Unknowns | None = None,
+    regularisation: Regularisation | None = None,
+    solver: str | SolverOptions | object = "lm",
+    pyramid: Pyramid | None = None,
+    points0: Float[ArrayLike, "n 2"] | None = None,
+    tension0: Float[ArrayLike, " k"] | None = None,
+    normal0: Float[ArrayLike, " k"] | None = None,
+    progress: bool = True,
+    **options,
+) -> FitResult:
+    """Fit the control mesh of ``surface`` to data terms: the general form.
+
+    Args:
+        surface: the rest surface (its rest pose lives in the source image for image terms).
+        terms: data terms: any landmark and pose terms, or one :class:`ImageTerm` with any
+            landmark terms (fitted coarse to fine over ``pyramid``).
+        unknowns: what may change (default: every control point, no tension or normal).
+        regularisation: regulariser weights (default :class:`Regularisation()`).
+        solver: ``"lm"``, ``"gn"``, ``"bfgs"``, an optimistix solver instance, or
+            :class:`SolverOptions`.
+        pyramid: pyramid levels of an image fit (default :class:`Pyramid()`).
+        points0, tension0, normal0: start pose (default: the mesh's own values).
+        progress: show a tqdm bar over pyramid levels (image fits).
+        **options: any field of the option objects by name (``smoothness``, ``free``,
+            ``levels``, ``max_steps``, ...; see :func:`diffffd._fit.options.merge_shorthands`).
+
+    Returns:
+        A :class:`FitResult`.
+
+    Raises:
+        FitError: bad terms, shapes or weights; TypeError: an unknown keyword.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [20.0, 20.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> term = diffffd.LandmarkTerm([[10.0, 10.0]], [[11.0, 10.0]])
+        >>> r = diffffd.fit(surface, [term], regularisation=diffffd.Regularisation(smoothness=0))
+        >>> r.success, r.message
+        (True, 'linear: converged in 1 step')
+    """
+    surface = check_surface(surface)
+    regularisation = Regularisation() if regularisation is None else regularisation
+    unknowns = Unknowns() if unknowns is None else unknowns
+    pyramid = Pyramid() if pyramid is None else pyramid
+    for name, obj, cls in (
+        ("regularisation", regularisation, Regularisation),
+        ("unknowns", unknowns, Unknowns),
+        ("pyramid", pyramid, Pyramid),
+    ):
+        if not isinstance(obj, cls):
+            raise FitError(f"`{name}` must be a diffffd.{cls.__name__}; got {type(obj).__name__}.")
+    regularisation, unknowns, options_, pyramid = merge_shorthands(
+        "fit",
+        options,
+        regularisation=regularisation,
+        unknowns=unknowns,
+        solver=as_solver_options(solver),
+        pyramid=pyramid,
+    )
+    terms = list(terms)
+    if not terms:
+        raise FitError("`terms` is empty; give at least one LandmarkTerm, PoseTerm or ImageTerm.")
+    for i, t in enumerate(terms):
+        if not isinstance(t, (LandmarkTerm, PoseTerm, ImageTerm)):
+            raise FitError(
+                f"`terms[{i}]` must be a LandmarkTerm, PoseTerm or ImageTerm; got "
+                f"{type(t).__name__}."
+            )
+    setup = _Setup(surface, unknowns, points0, tension0, normal0)
+    images = [t for t in terms if isinstance(t, ImageTerm)]
+    if images:
+        if len(images) > 1:
+            raise FitError(f"one ImageTerm per fit; got {len(images)}.")
+        if any(isinstance(t, PoseTerm) for t in terms):
+            raise FitError("a PoseTerm cannot be combined with an ImageTerm; use landmarks.")
+        landmarks = [t for t in terms if isinstance(t, LandmarkTerm)]
+        return fit_images(
+            setup, images[0], landmarks, regularisation, pyramid, options_, progress=progress
+        )
+    obs, weights = [], []
+    n_lm = n_pose = 0
+    for t in terms:
+        w = _as_weight("weight", t.weight)
+        if isinstance(t, LandmarkTerm):
+            name = "landmarks" if n_lm == 0 else f"landmarks_{n_lm}"
+            n_lm += 1
+            obs.append(
+                _landmark_observations(surface, t.source_points, t.target_points, t.weights, name)
+            )
+        else:
+            name = "pose" if n_pose == 0 else f"pose_{n_pose}"
+            n_pose += 1
+            obs.append(pose_observations(surface, t.target_positions, t.vertices, t.weights, name))
+        weights.append(w)
+    from dataclasses import replace
+
+    return replace(fit_observations(setup, obs, weights, regularisation, options_), surface=surface)
+
+
+def fit_landmarks(
+    surface: Surface,
+    source_points: Float[ArrayLike, "P 2"],
+    target_points: Float[ArrayLike, "P 2"],
+    *,
+    weights: Float[ArrayLike, " P"] | None = None,
+    unknowns: Unknowns | None = None,
+    regularisation: Regularisation | None = None,
+    solver: str | SolverOptions | object = "lm",
+    points0: Float[ArrayLike, "n 2"] | None = None,
+    tension0: Float[ArrayLike, " k"] | None = None,
+    normal0: Float[ArrayLike, " k"] | None = None,
+    **options,
+) -> FitResult:
+    """Fit the control mesh so that deformed source landmarks hit target points.
+
+    Args:
+        surface: the rest surface; source landmarks are located in its rest limit surface
+            (texture coordinates) once, on the host.
+        source_points: ``(P, 2)`` landmarks on the object in the source (rest) image, pixels.
+        target_points: ``(P, 2)`` where each should go, pixels.
+        weights: ``(P,)`` non-negative per-landmark weights (default 1).
+        unknowns: what may change (:class:`Unknowns`; or the keywords ``free`` -- control
+            points to fit, ``None``: all, a bool mask ``(n,)`` or indices --, ``fit_tension``,
+            ``fit_normal`` -- all (``True``) or the listed interpolating vertices).
+        regularisation: :class:`Regularisation` (or the keywords ``smoothness`` (default
+            ``1e-4``, relative to the mean squared landmark error, both px^2; ``0`` gives the
+            minimum-norm displacement), ``rigidity``, ``foldover``, ``foldover_fraction``).
+        solver: ``"lm"``, ``"gn"``, ``"bfgs"``, an optimistix solver or :class:`SolverOptions`
+            (or the keywords ``max_steps`` (200), ``rtol``, ``atol`` (``1e-10`` in float64,
+            ``1e-6`` in float32), ``linear_solver`` (``"auto"``: dense QR for small Jacobians,
+            else truncated CG; ``"qr"``, ``"cg"``), ``cg_steps`` (50)).
+        points0, tension0, normal0: start pose (default: the mesh's own values).
+
+    Positions-only fits with ``rigidity = foldover = 0`` are linear and solved in one sparse
+    least-squares solve (float64, host); others run the nonlinear solver from that solution.
+
+    Returns:
+        A :class:`FitResult`; ``residuals["landmarks"]`` is the 2-norm of the landmark errors
+        (pixels).
+
+    Raises:
+        FitError: bad shapes or weights, or a source landmark outside the rest surface (the
+            message names the landmark index).
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [20.0, 20.0], [10.0, 10.0]],
+        ...     [[0, 1, 4], [1, 3, 4], [3, 2, 4], [2, 0, 4]],
+        ...     interpolating=[4],
+        ... )
+        >>> surface = diffffd.Surface(mesh, levels=2)
+        >>> r = diffffd.fit_landmarks(surface, [[10.0, 10.0]], [[12.0, 9.0]], smoothness=0.0)
+        >>> r.success, r.steps
+        (True, 1)
+        >>> np.round(r.points[4], 6).tolist()  # the interpolating vertex is hit exactly
+        [12.0, 9.0]
+    """
+    return fit(
+        surface,
+        [LandmarkTerm(source_points, target_points, 1.0, weights)],
+        unknowns=unknowns,
+        regularisation=regularisation,
+        solver=solver,
+        points0=points0,
+        tension0=tension0,
+        normal0=normal0,
+        **options,
+    )
+
+
+def fit_pose(
+    surface: Surface,
+    target_positions: Float[ArrayLike, "V 2"],
+    *,
+    vertices=None,
+    weights: Float[ArrayLike, " V"] | None = None,
+    unknowns: Unknowns | None = None,
+    regularisation: Regularisation | None = None,
+    solver: str | SolverOptions | object = "lm",
+    points0: Float[ArrayLike, "n 2"] | None = None,
+    tension0: Float[ArrayLike, " k"] | None = None,
+    normal0: Float[ArrayLike, " k"] | None = None,
+    **options,
+) -> FitResult:
+    """Fit the control mesh so that finest limit positions match a target pose.
+
+    Args:
+        surface: the surface whose finest vertices are compared.
+        target_positions: ``(V, 2)`` target positions (pixels) of ``vertices``.
+        vertices: ``(V,)`` finest vertex indices (default: all ``N``, in order). Finest vertex
+            ``i < n`` is control vertex ``i``.
+        weights: ``(V,)`` per-vertex weights (default 1).
+
+    The other arguments are those of :func:`fit_landmarks` (``smoothness`` defaults to 0
+    here: a full pose usually determines every control point). Returns a :class:`FitResult`
+    with ``residuals["pose"]`` in pixels.
+    """
+    if regularisation is None:
+        regularisation = Regularisation(smoothness=0.0)
+    return fit(
+        surface,
+        [PoseTerm(target_positions, vertices, 1.0, weights)],
+        unknowns=unknowns,
+        regularisation=regularisation,
+        solver=solver,
+        points0=points0,
+        tension0=tension0,
+        normal0=normal0,
+        **options,
+    )
+
+
+def fit_image(
+    surface: Surface,
+    source: Float[ArrayLike, "H W *C"],
+    target: Float[ArrayLike, "H2 W2 *C"],
+    *,
+    photometric: float = 1.0,
+    penalty: str = "l2",
+    penalty_scale: float = 0.05,
+    pixel_weights: Float[ArrayLike, "H W"] | None = None,
+    source_alpha: Float[ArrayLike, "H W"] | None = None,
+    target_alpha: Float[ArrayLike, "H2 W2"] | None = None,
+    mask: float = 1.0,
+    landmarks=None,
+    landmark_weight: float = 1e-3,
+    image_gradient: str = "central",
+    unknowns: Unknowns | None = None,
+    regularisation: Regularisation | None = None,
+    pyramid: Pyramid | None = None,
+    solver: str | SolverOptions | object = "lm",
+    points0: Float[ArrayLike, "n 2"] | None = None,
+    tension0: Float[ArrayLike, " k"] | None = None,
+    normal0: Float[ArrayLike, " k"] | None = None,
+    progress: bool = True,
+    **options,
+) -> FitResult:
+    """Register ``source`` onto ``target`` by deforming the control mesh (pull warp).
+
+    The surface's rest pose lives in the source image: the object is the set of source pixels
+    inside the rest limit surface. The fit minimises, coarse to fine,
+    ``photometric * mean_p rho(||target(q_p) - source_p||)`` (``q_p`` the deformed position
+    of object pixel ``p``, bilinear sampling, edge-replicated off the image; ``rho`` the
+    penalty) plus the regularisers, optional alpha and landmark terms.
+
+    Args:
+        surface: rest surface in source pixel coordinates.
+        source, target: float images ``(H, W)`` or ``(H, W, C)`` in [0, 1] (they may differ in
+            size; both in their own pixel grids).
+        photometric: weight of the photometric term.
+        penalty, penalty_scale: ``"l2"``, or a robust ``"charbonnier"`` / ``"huber"`` penalty
+            that turns linear above ``penalty_scale`` (intensity): occluded or changed pixels
+            then pull with a bounded force (see :class:`ImageTerm`).
+        pixel_weights: optional ``(H, W)`` non-negative source-grid weights (0 ignores a pixel).
+        source_alpha, target_alpha: optional ``(H, W)`` alpha/mask images in [0, 1]. With
+            ``source_alpha``, pixels are weighted by it; with both, a silhouette term
+            ``mask * mean_p (target_alpha(q_p) - source_alpha_p)^2`` pulls the object inside the
+            target silhouette (``target_alpha`` alone is not used).
+        landmarks: optional ``(source_points (P, 2), target_points (P, 2))`` to add a landmark
+            term with weight ``landmark_weight`` (mean squared px).
+        image_gradient: ``"central"`` (default): the Jacobian samples the central-difference
+            gradient of each target level bilinearly, which is continuous in position, so
+            LM/GN converge in a few steps (ITK's metrics do the same); ``"bilinear"``: the
+            exact derivative of the bilinear samples.
+        unknowns: :class:`Unknowns` (or ``free``, ``fit_tension``, ``fit_normal``).
+        regularisation: :class:`Regularisation` (default ``smoothness=1e-4, foldover=1e-3``;
+            or the keywords ``smoothness``, ``rigidity``, ``foldover``, ``foldover_fraction``).
+        pyramid: :class:`Pyramid` (or ``levels`` (3), ``surface_levels``, ``pad``).
+        solver: ``"lm"`` (Levenberg-Marquardt), ``"gn"`` (Gauss-Newton) -- both with truncated
+            CG on the normal equations, matrix-free -- ``"bfgs"``, an optimistix solver, or
+            :class:`SolverOptions` (or the keywords ``max_steps`` -- steps *per level*, 30 --,
+            ``rtol`` (``1e-4``), ``atol`` (``1e-3`` px), ``cg_steps`` (10)). Reaching
+            ``max_steps`` at the finest level gives ``success=False`` (coarse levels are warm
+            starts; see ``history``).
+        points0, tension0, normal0: start pose (default: the mesh's own values).
+        progress: show a tqdm bar over pyramid levels.
+
+    Returns:
+        A :class:`FitResult` whose ``residuals`` are the finest level's (``"photometric"``:
+        2-norm of the penalised intensity differences over object pixels and channels);
+        :meth:`FitResult.field` gives its displacement field.
+
+    Raises:
+        FitError: bad images, shapes, weights, an object with no pixels, or landmarks outside
+            the rest surface.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> yy, xx = np.mgrid[0:24, 0:24]
+        >>> source = 0.5 + 0.4 * np.sin(xx / 3.0) * np.cos(yy / 4.0)
+        >>> target = 0.5 + 0.4 * np.sin((xx - 1.0) / 3.0) * np.cos(yy / 4.0)  # moved right 1 px
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[-4.0, -4.0], [28.0, -4.0], [-4.0, 28.0], [28.0, 28.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> r = diffffd.fit_image(diffffd.Surface(mesh, levels=1), source, target,
+        ...                       levels=1, progress=False)
+        >>> r.success, bool(np.allclose(r.points - mesh.points, [1.0, 0.0], atol=0.05))
+        (True, True)
+    """
+    if regularisation is None:
+        regularisation = Regularisation(smoothness=1e-4, foldover=1e-3)
+    terms: list = [
+        ImageTerm(
+            source,
+            target,
+            weight=photometric,
+            penalty=penalty,
+            penalty_scale=penalty_scale,
+            pixel_weights=pixel_weights,
+            source_alpha=source_alpha,
+            target_alpha=target_alpha,
+            mask=mask,
+            image_gradient=image_gradient,
+        )
+    ]
+    if landmarks is not None:
+        try:
+            ls, lt = landmarks
+        except (TypeError, ValueError):
+            raise FitError(
+                "`landmarks` must be a pair (source_points (P, 2), target_points (P, 2))."
+            ) from None
+        terms.append(LandmarkTerm(ls, lt, landmark_weight))
+    return fit(
+        surface,
+        terms,
+        unknowns=unknowns,
+        regularisation=regularisation,
+        solver=solver,
+        pyramid=pyramid,
+        points0=points0,
+        tension0=tension0,
+        normal0=normal0,
+        progress=progress,
+        **options,
+    )

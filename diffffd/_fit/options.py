@@ -1,0 +1,248 @@
+"""Settings of a fit, grouped as small immutable objects (docs/method.md §Fitting).
+
+Settings that travel together are one object, the way diffrax passes ``SaveAt`` or a step-size
+controller and optimistix keeps tolerances on the solver:
+
+- :class:`Regularisation`: the weights of the smoothness, rigidity and fold-over terms;
+- :class:`Unknowns`: which control points, tensions and normals the solver may change;
+- :class:`Pyramid`: image pyramid and subdivision levels of an image fit;
+- :class:`SolverOptions`: the nonlinear solver (a name or an optimistix solver instance), its
+  step limit per pyramid level and tolerances.
+
+Every fit function also accepts each field as a keyword (``smoothness=1e-3``, ``levels=2``,
+``max_steps=50``, and the older spellings ``free``, ``fit_tension``, ``fit_normal``); a keyword
+overrides the field of the object passed (:func:`merge_shorthands`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from diffffd._errors import FitError
+
+__all__ = ["Regularisation", "Unknowns", "Pyramid", "SolverOptions", "merge_shorthands"]
+
+SOLVER_NAMES = ("lm", "gn", "bfgs")
+RIGIDITY_MODELS = ("triangles",)
+
+
+def _weight(name: str, value) -> float:
+    try:
+        w = float(value)
+    except (TypeError, ValueError):
+        raise FitError(f"`{name}` must be a finite non-negative number; got {value!r}.") from None
+    if not np.isfinite(w) or w < 0:
+        raise FitError(f"`{name}` must be a finite non-negative number; got {value!r}.")
+    return w
+
+
+@dataclasses.dataclass(frozen=True)
+class Regularisation:
+    """Weights of the regularisers (docs/method.md §Fitting energies).
+
+    Attributes:
+        smoothness: weight of the affine-precise Laplacian of the control displacement (px^2
+            against the data term's mean squared error).
+        rigidity: weight of as-rigid-as-possible on the control triangles (nonlinear).
+        foldover: weight of the fold-over barrier on finest triangles (nonlinear), active where
+            a triangle keeps less than ``foldover_fraction`` of its rest area.
+        foldover_fraction: the barrier's threshold, in (0, 1].
+        rigidity_model: how ``rigidity`` is measured: ``"triangles"`` (per control triangle,
+            the default). Further models (e.g. ARAP pins) plug in here and in
+            :func:`diffffd._fit.problem.regulariser_terms`.
+    """
+
+    smoothness: float = 1e-4
+    rigidity: float = 0.0
+    foldover: float = 0.0
+    foldover_fraction: float = 0.2
+    rigidity_model: str = "triangles"
+
+    def __post_init__(self):
+        for name in ("smoothness", "rigidity", "foldover"):
+            object.__setattr__(self, name, _weight(name, getattr(self, name)))
+        f = self.foldover_fraction
+        if not isinstance(f, (int, float, np.floating)) or not 0 < float(f) <= 1:
+            raise FitError(f"`foldover_fraction` must be in (0, 1]; got {f!r}.")
+        object.__setattr__(self, "foldover_fraction", float(f))
+        if self.rigidity_model not in RIGIDITY_MODELS:
+            raise FitError(
+                f"`rigidity_model` must be one of {RIGIDITY_MODELS}; got {self.rigidity_model!r}."
+            )
+
+    @property
+    def linear(self) -> bool:
+        """True when only quadratic terms remain (no rigidity, no fold-over barrier)."""
+        return self.rigidity == 0 and self.foldover == 0
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Unknowns:
+    """What the solver may change; everything else stays at its start value.
+
+    Attributes:
+        points: control points to fit: ``None`` (all), a bool mask ``(n,)`` or indices.
+        tension: also fit the tension (in log space) of all (``True``) or the listed
+            interpolating vertices.
+        normal: also fit the normal (radians) of all (``True``) or the listed interpolating
+            vertices.
+    """
+
+    points: Any = None
+    tension: bool | Sequence[int] = False
+    normal: bool | Sequence[int] = False
+
+
+@dataclasses.dataclass(frozen=True)
+class Pyramid:
+    """Coarse-to-fine levels of an image fit (docs/method.md §Pyramids).
+
+    Attributes:
+        levels: Gaussian pyramid levels (1: no pyramid); level ``l`` is downscaled by ``2^l``.
+        surface_levels: optional subdivision level per pyramid level, coarse to fine.
+        pad: pad every level's pixel rows and images to the finest level's sizes, so that one
+            compiled solve serves every level (fewer compilations, more work per coarse step);
+            only where the levels share one surface.
+    """
+
+    levels: int = 3
+    surface_levels: tuple[int, ...] | None = None
+    pad: bool = False
+
+    def __post_init__(self):
+        lv = self.levels
+        if isinstance(lv, bool) or not isinstance(lv, (int, np.integer)) or lv < 1:
+            raise FitError(f"`levels` must be a positive integer; got {lv!r}.")
+        object.__setattr__(self, "levels", int(lv))
+        if self.surface_levels is not None:
+            sl = tuple(int(v) for v in self.surface_levels)
+            if len(sl) != self.levels:
+                raise FitError(
+                    f"`surface_levels` must give one subdivision level per pyramid level "
+                    f"({self.levels}), coarse to fine; got {len(sl)}."
+                )
+            object.__setattr__(self, "surface_levels", sl)
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverOptions:
+    """The nonlinear solver and its limits.
+
+    Attributes:
+        method: ``"lm"`` (Levenberg-Marquardt, default), ``"gn"`` (Gauss-Newton), ``"bfgs"``,
+            or an optimistix solver instance (an ``optx.AbstractLeastSquaresSolver`` or
+            ``optx.AbstractMinimiser``, used as given: its own tolerances, norm and linear
+            solver; ``rtol``, ``atol``, ``linear_solver`` and ``cg_steps`` are then ignored).
+        max_steps: step limit of each solve (per pyramid level); ``None``: the fit's default
+            (200 for landmarks and poses, 30 for images).
+        rtol, atol: optimistix tolerances; ``None``: the fit's default.
+        linear_solver: ``"auto"``, ``"qr"`` or ``"cg"`` (landmark and pose fits; image fits use
+            truncated CG).
+        cg_steps: CG iterations per step; ``None``: 50 for landmarks and poses, 10 for images.
+    """
+
+    method: Any = "lm"
+    max_steps: int | None = None
+    rtol: float | None = None
+    atol: float | None = None
+    linear_solver: str = "auto"
+    cg_steps: int | None = None
+
+    def __post_init__(self):
+        import optimistix as optx
+
+        m = self.method
+        if isinstance(m, str):
+            if m not in SOLVER_NAMES:
+                raise FitError(
+                    f"`solver` must be one of {SOLVER_NAMES} or an optimistix solver; got {m!r}."
+                )
+        elif not isinstance(m, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
+            raise FitError(
+                f"`solver` must be one of {SOLVER_NAMES}, an optimistix least-squares solver or "
+                f"minimiser; got {type(m).__name__}."
+            )
+        ms = self.max_steps
+        if ms is not None and (
+            isinstance(ms, bool) or not isinstance(ms, (int, np.integer)) or ms < 1
+        ):
+            raise FitError(f"`max_steps` must be a positive integer; got {ms!r}.")
+        if self.linear_solver not in ("auto", "qr", "cg"):
+            raise FitError(
+                f"`linear_solver` must be 'auto', 'qr' or 'cg'; got {self.linear_solver!r}."
+            )
+        cg = self.cg_steps
+        if cg is not None and (
+            isinstance(cg, bool) or not isinstance(cg, (int, np.integer)) or cg < 1
+        ):
+            raise FitError(f"`cg_steps` must be a positive integer; got {cg!r}.")
+
+    @property
+    def name(self) -> str:
+        """The method's name (``"lm"``, ``"gn"``, ``"bfgs"``, or the optimistix class name)."""
+        return self.method if isinstance(self.method, str) else type(self.method).__name__
+
+
+# keyword -> (object, field)
+_SHORTHANDS = {
+    "smoothness": ("regularisation", "smoothness"),
+    "rigidity": ("regularisation", "rigidity"),
+    "foldover": ("regularisation", "foldover"),
+    "foldover_fraction": ("regularisation", "foldover_fraction"),
+    "rigidity_model": ("regularisation", "rigidity_model"),
+    "free": ("unknowns", "points"),
+    "fit_tension": ("unknowns", "tension"),
+    "fit_normal": ("unknowns", "normal"),
+    "levels": ("pyramid", "levels"),
+    "surface_levels": ("pyramid", "surface_levels"),
+    "pad": ("pyramid", "pad"),
+    "max_steps": ("solver", "max_steps"),
+    "rtol": ("solver", "rtol"),
+    "atol": ("solver", "atol"),
+    "linear_solver": ("solver", "linear_solver"),
+    "cg_steps": ("solver", "cg_steps"),
+}
+
+
+def as_solver_options(solver) -> SolverOptions:
+    """A :class:`SolverOptions` from a name, an optimistix solver or options."""
+    if isinstance(solver, SolverOptions):
+        return solver
+    return SolverOptions(method=solver)
+
+
+def merge_shorthands(
+    function: str,
+    shorthands: dict,
+    *,
+    regularisation: Regularisation,
+    unknowns: Unknowns,
+    solver: SolverOptions,
+    pyramid: Pyramid | None = None,
+) -> tuple[Regularisation, Unknowns, SolverOptions, Pyramid | None]:
+    """Apply field keywords (``smoothness=...``, ``free=...``, ...) to the option objects."""
+    groups = {
+        "regularisation": regularisation,
+        "unknowns": unknowns,
+        "solver": solver,
+        "pyramid": pyramid,
+    }
+    changes: dict[str, dict] = {k: {} for k in groups}
+    for key, value in shorthands.items():
+        if key not in _SHORTHANDS or (_SHORTHANDS[key][0] == "pyramid" and pyramid is None):
+            known = sorted(k for k, (g, _) in _SHORTHANDS.items() if groups[g] is not None)
+            raise TypeError(
+                f"{function}() got an unexpected keyword argument {key!r}; the option keywords "
+                f"are {', '.join(known)}."
+            )
+        group, field = _SHORTHANDS[key]
+        changes[group][field] = value
+    out = {
+        g: (dataclasses.replace(obj, **changes[g]) if changes[g] else obj)
+        for g, obj in groups.items()
+    }
+    return out["regularisation"], out["unknowns"], out["solver"], out["pyramid"]

@@ -1,0 +1,358 @@
+"""The problem a solver sees: parameters, pose map, weighted residuals (docs/method.md §Fitting).
+
+**Parameters.** Any subset of the control points (``Unknowns.points``; the rest stay at their
+start values), and optionally the tension and normal of chosen interpolating vertices. The
+solver sees one pytree ``{"displacement": (n_free, 2), "log_tension": (k_t,), "normal": (k_n,)}``
+(keys present only when fitted). Points are optimised as displacements from the start pose, so
+the step tolerance ``atol`` is in pixels wherever the image origin is. Tension is optimised as
+``log(tension)``: it stays positive without bounds, and equal ratios (x2, /2) are equal steps.
+Normals are angles in radians.
+
+**Objective.** A weighted sum of *mean* squared residuals (see :mod:`diffffd._fit.residuals`):
+``cost = sum_t weight_t * mean_t ||r_t||^2``. Means make the weights independent of the number
+of pixels, landmarks, control points and pyramid level. Units: landmark, pose and smoothness
+residuals are pixels; the rigidity term is the area-weighted mean of ``||J_f - R_f||_F^2``
+over control triangles (dimensionless); the fold-over barrier is the mean over finest
+triangles; photometric residuals are intensities (images in [0, 1]).
+
+Host-side data built from a surface's topology (Laplacian, rigidity arrays, rest areas, device
+stencil arrays) is cached per surface (weakly) in :func:`cached`.
+"""
+
+from __future__ import annotations
+
+import weakref
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array
+
+from diffffd._errors import FitError
+from diffffd._fit.options import Regularisation, Unknowns
+from diffffd._fit.residuals import (
+    Foldover,
+    PoseState,
+    Rigidity,
+    Smoothness,
+    SurfaceArrays,
+    finest_positions,
+    laplacian_matrix,
+    rigidity_arrays,
+)
+from diffffd._mesh import ControlMesh, signed_areas
+from diffffd._surface import Surface
+
+# --- host-side caches per surface (topology only) --------------------------------------------
+
+
+_CACHE: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def cached(surface: Surface, key, build):
+    per = _CACHE.setdefault(surface, {})
+    if key not in per:
+        per[key] = build()
+    return per[key]
+
+
+def default_dtype():
+    return jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
+
+
+# --- input checks ------------------------------------------------------------------------------
+
+
+def check_surface(surface) -> Surface:
+    if not isinstance(surface, Surface):
+        raise FitError(f"`surface` must be a diffffd.Surface; got {type(surface).__name__}.")
+    return surface
+
+
+def _as_xy(name: str, value, rows: int | None = None) -> np.ndarray:
+    try:
+        a = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise FitError(f"`{name}` must be a numeric array of shape (P, 2).") from None
+    if a.ndim != 2 or a.shape[1] != 2:
+        raise FitError(f"`{name}` must have shape (P, 2); got {a.shape}.")
+    if rows is not None and a.shape[0] != rows:
+        raise FitError(f"`{name}` must have shape ({rows}, 2); got {a.shape}.")
+    bad = ~np.isfinite(a).all(axis=1)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise FitError(f"`{name}` row {i} is not finite: {tuple(a[i])}.")
+    return a
+
+
+def _as_weight(name: str, value) -> float:
+    try:
+        w = float(value)
+    except (TypeError, ValueError):
+        raise FitError(f"`{name}` must be a finite non-negative number; got {value!r}.") from None
+    if not np.isfinite(w) or w < 0:
+        raise FitError(f"`{name}` must be a finite non-negative number; got {value!r}.")
+    return w
+
+
+def _as_row_weights(value, p: int) -> np.ndarray:
+    if value is None:
+        return np.ones(p)
+    w = np.asarray(value, dtype=np.float64)
+    if w.shape != (p,):
+        raise FitError(f"`weights` must have shape ({p},), one per landmark; got {w.shape}.")
+    if not np.all(np.isfinite(w) & (w >= 0)):
+        i = int(np.flatnonzero(~(np.isfinite(w) & (w >= 0)))[0])
+        raise FitError(f"`weights[{i}]` = {w[i]} must be finite and non-negative.")
+    return w
+
+
+def _free_points(free, n: int) -> np.ndarray:
+    if free is None:
+        return np.arange(n)
+    f = np.asarray(free)
+    if f.dtype == bool:
+        if f.shape != (n,):
+            raise FitError(f"`free` as a mask must have shape ({n},); got {f.shape}.")
+        return np.flatnonzero(f)
+    if f.ndim != 1 or (f.size and not np.issubdtype(f.dtype, np.integer)):
+        raise FitError("`free` must be None, a bool mask (n,) or control vertex indices (k,).")
+    f = f.astype(np.int64)
+    if f.size and (f.min() < 0 or f.max() >= n):
+        bad = int(f[(f < 0) | (f >= n)][0])
+        raise FitError(f"`free` holds control vertex {bad}, outside [0, {n}).")
+    if np.unique(f).size != f.size:
+        raise FitError("`free` repeats a control vertex index.")
+    return np.sort(f)
+
+
+def _tag_slots(name: str, value, mesh: ControlMesh) -> np.ndarray:
+    k = len(mesh.interpolating)
+    if value is False or value is None:
+        return np.zeros(0, np.int64)
+    if value is True:
+        return np.arange(k)
+    slot = {v: j for j, v in enumerate(mesh.interpolating)}
+    out = []
+    for v in np.asarray(value).ravel().tolist():
+        if v not in slot:
+            raise FitError(
+                f"`{name}` names vertex {v}, which is not interpolating; tension and normal "
+                f"exist only for mesh.interpolating = {list(mesh.interpolating)}."
+            )
+        out.append(slot[v])
+    return np.asarray(sorted(set(out)), np.int64)
+
+
+def _start(surface: Surface, points0, tension0, normal0):
+    mesh = surface.mesh
+    k = len(mesh.interpolating)
+    p = mesh.points if points0 is None else np.asarray(points0, dtype=np.float64)
+    t = mesh.tension if tension0 is None else np.asarray(tension0, dtype=np.float64)
+    a = mesh.normal if normal0 is None else np.asarray(normal0, dtype=np.float64)
+    if p.shape != (mesh.n_points, 2):
+        raise FitError(f"`points0` must have shape ({mesh.n_points}, 2); got {p.shape}.")
+    for name, v in (("tension0", t), ("normal0", a)):
+        if v.shape != (k,):
+            raise FitError(f"`{name}` must have shape ({k},); got {v.shape}.")
+    # NaN starts are allowed on purpose: they give a non-finite *result*, not an exception.
+    if np.any(np.isfinite(t) & (t <= 0)):
+        raise FitError("`tension0` must be positive.")
+    return p, t, a
+
+
+# --- parameters ------------------------------------------------------------------------------
+
+
+class _PoseMap(eqx.Module):
+    """Parameters ``y`` -> full control pose; everything not in ``y`` stays at ``base_*``."""
+
+    base_points: Array
+    base_tension: Array
+    base_normal: Array
+    free: Array
+    tension_slots: Array
+    normal_slots: Array
+
+    def __call__(self, y: dict):
+        points, tension, normal = self.base_points, self.base_tension, self.base_normal
+        if "displacement" in y:
+            points = points.at[self.free].add(y["displacement"])
+        if "log_tension" in y:
+            tension = tension.at[self.tension_slots].set(jnp.exp(y["log_tension"]))
+        if "normal" in y:
+            normal = normal.at[self.normal_slots].set(y["normal"])
+        return points, tension, normal
+
+
+class _Problem(eqx.Module):
+    pose_map: _PoseMap
+    surface: SurfaceArrays
+    terms: dict
+    scales: dict
+    gain: Array = eqx.field(default_factory=lambda: jnp.ones(()))
+
+    def pose(self, y) -> PoseState:
+        points, tension, normal = self.pose_map(y)
+        return PoseState(
+            points, tension, normal, finest_positions(self.surface, points, tension, normal)
+        )
+
+
+def _weighted_residuals(y, problem: _Problem):
+    pose = problem.pose(y)
+    g = problem.gain
+    return {name: term(pose) * (problem.scales[name] * g) for name, term in problem.terms.items()}
+
+
+def _jacobian_gain(y0, problem: _Problem, probes: int = 4):
+    """``1 / sqrt(mean diag(J^T J))`` at ``y0`` (Hutchinson estimate, Rademacher probes).
+
+    The objective is multiplied by this constant before solving. It does not move the
+    minimiser; it makes the Gauss-Newton matrix O(1), so that Levenberg-Marquardt's initial
+    damping (1), BFGS's initial Hessian (I) and the step-based termination are meaningful
+    whatever the image size, intensity scale or weights.
+    """
+    _, lin = jax.linearize(lambda y: _weighted_residuals(y, problem), y0)
+    leaves, treedef = jax.tree_util.tree_flatten(y0)
+    keys = jax.random.split(jax.random.PRNGKey(0), len(leaves))
+    vs = [
+        jax.random.rademacher(k, (probes, *x.shape), dtype=x.dtype)
+        for k, x in zip(keys, leaves, strict=True)
+    ]
+    out = jax.vmap(lambda *v: lin(jax.tree_util.tree_unflatten(treedef, v)))(*vs)
+    trace = sum(jnp.sum(o**2) for o in jax.tree_util.tree_leaves(out)) / probes
+    n_par = sum(x.size for x in leaves)
+    mean_diag = trace / n_par
+    ok = jnp.isfinite(mean_diag) & (mean_diag > 0)
+    return jnp.where(ok, jax.lax.rsqrt(jnp.where(ok, mean_diag, 1.0)), 1.0)
+
+
+def _half_cost(y, problem: _Problem):
+    r = _weighted_residuals(y, problem)
+    return 0.5 * sum(jnp.sum(v**2) for v in jax.tree_util.tree_leaves(r))
+
+
+def _report(y, problem: _Problem):
+    """Raw 2-norm of every term and the weighted cost (without the solver's gain)."""
+    pose = problem.pose(y)
+    raw = {name: term(pose) for name, term in problem.terms.items()}
+    norms = {name: jnp.sqrt(jnp.sum(v**2)) for name, v in raw.items()}
+    cost = sum(jnp.sum((v * problem.scales[name]) ** 2) for name, v in raw.items())
+    return norms, cost
+
+
+# --- problem assembly --------------------------------------------------------------------------
+
+
+class _Setup:
+    """Host description of one fit: which parameters, start pose, regulariser weights."""
+
+    def __init__(self, surface, unknowns: Unknowns, points0=None, tension0=None, normal0=None):
+        mesh = surface.mesh
+        self.surface = surface
+        self.free = _free_points(unknowns.points, mesh.n_points)
+        self.tension_slots = _tag_slots("fit_tension", unknowns.tension, mesh)
+        self.normal_slots = _tag_slots("fit_normal", unknowns.normal, mesh)
+        if not (self.free.size or self.tension_slots.size or self.normal_slots.size):
+            raise FitError("nothing to fit: `free` is empty and no tension or normal is fitted.")
+        self.points0, self.tension0, self.normal0 = _start(surface, points0, tension0, normal0)
+
+    @property
+    def linear_possible(self) -> bool:
+        return not (self.tension_slots.size or self.normal_slots.size)
+
+    def y0(self, points=None, tension=None, normal=None, dtype=None) -> dict:
+        p = self.points0 if points is None else points
+        t = self.tension0 if tension is None else tension
+        a = self.normal0 if normal is None else normal
+        y = {}
+        if self.free.size:
+            y["displacement"] = jnp.asarray(p[self.free] - self.points0[self.free], dtype)
+        if self.tension_slots.size:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                y["log_tension"] = jnp.asarray(np.log(t[self.tension_slots]), dtype)
+        if self.normal_slots.size:
+            y["normal"] = jnp.asarray(a[self.normal_slots], dtype)
+        return y
+
+    def pose_map(self, dtype) -> _PoseMap:
+        return _PoseMap(
+            jnp.asarray(self.points0, dtype),
+            jnp.asarray(self.tension0, dtype),
+            jnp.asarray(self.normal0, dtype),
+            jnp.asarray(self.free, jnp.int32),
+            jnp.asarray(self.tension_slots, jnp.int32),
+            jnp.asarray(self.normal_slots, jnp.int32),
+        )
+
+    def unpack(self, y) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        p = self.points0.copy()
+        t = self.tension0.copy()
+        a = self.normal0.copy()
+        if "displacement" in y:
+            p[self.free] += np.asarray(y["displacement"], np.float64)
+        if "log_tension" in y:
+            t[self.tension_slots] = np.exp(np.asarray(y["log_tension"], np.float64))
+        if "normal" in y:
+            a[self.normal_slots] = np.asarray(y["normal"], np.float64)
+        return p, t, a
+
+    def relevel(self, surface: Surface) -> _Setup:
+        """The same parameters and start pose on another subdivision level of the same mesh."""
+        new = object.__new__(_Setup)
+        new.__dict__.update(self.__dict__)
+        new.surface = surface
+        return new
+
+
+def regulariser_terms(surface: Surface, reg: Regularisation, dtype):
+    """Smoothness / rigidity / fold-over terms with their ``sqrt(weight / count)`` scales.
+
+    ``reg.rigidity_model`` selects how rigidity is measured; ``"triangles"`` is the
+    as-rigid-as-possible term on control triangles. Another model adds its term here under
+    the name ``"rigidity"``.
+    """
+    mesh = surface.mesh
+    smoothness, rigidity, foldover = reg.smoothness, reg.rigidity, reg.foldover
+    fraction = reg.foldover_fraction
+    terms, scales = {}, {}
+    if smoothness > 0:
+        L = cached(
+            surface,
+            "laplacian",
+            lambda: laplacian_matrix(mesh.triangles, mesh.n_points, mesh.points),
+        )
+        coo = L.tocoo()
+        terms["smoothness"] = Smoothness(
+            jnp.asarray(coo.row, jnp.int32),
+            jnp.asarray(coo.col, jnp.int32),
+            jnp.asarray(coo.data, dtype),
+            jnp.asarray(mesh.points, dtype),
+        )
+        scales["smoothness"] = np.sqrt(smoothness / mesh.n_points)
+    if rigidity > 0:
+        inv, sqa = cached(
+            surface, "rigidity", lambda: rigidity_arrays(mesh.points, mesh.triangles)
+        )
+        # Normalise by the mean area so the weight is per triangle, in px^2 of displacement.
+        mean_area = float(np.mean(sqa**2))
+        terms["rigidity"] = Rigidity(
+            jnp.asarray(mesh.triangles, jnp.int32),
+            jnp.asarray(inv, dtype),
+            jnp.asarray(sqa, dtype),
+        )
+        scales["rigidity"] = np.sqrt(rigidity / (mesh.n_triangles * mean_area))
+    if foldover > 0:
+        rest_area = cached(
+            surface, "rest_area", lambda: signed_areas(surface.rest, surface.triangles)
+        )
+        terms["foldover"] = Foldover(
+            jnp.asarray(surface.triangles, jnp.int32),
+            jnp.asarray(1.0 / rest_area, dtype),
+            jnp.asarray(fraction, dtype),
+        )
+        scales["foldover"] = np.sqrt(foldover / surface.triangles.shape[0])
+    return terms, scales
+

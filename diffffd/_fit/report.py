@@ -1,0 +1,174 @@
+"""The result of a fit and its report in plain words (docs/method.md §Results).
+
+:class:`FitResult` holds the fitted pose, one :class:`LevelReport`-like dict per stage (pyramid
+level or linear/nonlinear stage) with the steps *of that stage*, and a message that says what
+went wrong and what to change. :meth:`FitResult.report` is the JSON-ready summary the CLI
+stores; :meth:`FitResult.summary` the lines it prints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import jax
+import numpy as np
+import optimistix as optx
+from jaxtyping import Float
+
+from diffffd._mesh import ControlMesh
+
+__all__ = ["FitResult", "FitWarning", "plain_message", "tree_finite"]
+
+
+class FitWarning(UserWarning):
+    """A fit ran, but its input looks wrong (e.g. the mesh does not lie over the image)."""
+
+
+def tree_finite(tree) -> bool:
+    return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
+
+
+def plain_message(result, *, where: str, max_steps: int | None, solver: str) -> str:
+    """What a non-successful optimistix result means, and what to change, in plain words."""
+    if result == optx.RESULTS.nonlinear_max_steps_reached:
+        return (
+            f"{where}: stopped at the step limit (max_steps={max_steps}, the maximum number of "
+            "steps per level) before converging. Raise `max_steps`, loosen `atol`/`rtol`, or "
+            "start closer to the answer (more pyramid levels, landmarks)."
+        )
+    if result == optx.RESULTS.nonfinite:
+        return (
+            f"{where}: the fit became non-finite (NaN or inf). Check the start pose "
+            "(`points0`, `tension0`, `normal0`) and the images for NaN; if the mesh folds, "
+            "raise `foldover` or `smoothness`."
+        )
+    if result == optx.RESULTS.nonlinear_divergence:
+        return (
+            f"{where}: the {solver} solver diverged. Raise `smoothness` or `foldover`, use "
+            "more pyramid levels, or try solver='lm'."
+        )
+    if result == optx.RESULTS.singular:
+        return (
+            f"{where}: the linear system of a step was singular (some parameters are not "
+            "determined by the data). Raise `smoothness`, or fit fewer unknowns."
+        )
+    return f"{where}: the {solver} solver failed ({optx.RESULTS[result]})."
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class FitResult:
+    """The fitted pose and a report.
+
+    Attributes:
+        points: ``(n, 2)`` fitted control points (pixels), NumPy float64.
+        tension: ``(k,)`` fitted tensions (the start values where not fitted).
+        normal: ``(k,)`` fitted normals in radians.
+        result: the optimistix ``RESULTS`` item of the last solve (``optx.RESULTS[result]``
+            is optimistix's own message). Linear fits give ``successful`` or ``nonfinite``.
+        success: True only if every solve succeeded and everything is finite.
+        steps: solver steps of the last (finest) solve; never more than its ``max_steps``
+            (1 for a linear solve). ``steps_per_level`` has the others.
+        residuals: final 2-norm of each term's *raw* residual (unweighted; pixels for
+            landmarks, pose, smoothness, rigidity; intensity for photometric and mask).
+        cost: final weighted objective ``sum_t weight_t mean_t rho(r_t)``.
+        message: a short success note, or what failed (which level) and what to change.
+        history: one dict per stage (pyramid level coarse to fine, or linear/nonlinear stage)
+            with its ``steps`` (of that stage alone), ``cost``, ``message``, ``success``.
+        warnings: plain-words warnings about the input (also issued as :class:`FitWarning`).
+        surface: the surface the fit was made on (for :meth:`field`), or None.
+        source_shape, target_shape: ``(H, W)`` of the images of an image fit, else None.
+
+    ``surface.evaluate(r.points, tension=r.tension, normal=r.normal)`` is the fitted pose.
+    """
+
+    points: Float[np.ndarray, "n 2"]
+    tension: Float[np.ndarray, " k"]
+    normal: Float[np.ndarray, " k"]
+    result: Any
+    success: bool
+    steps: int
+    residuals: dict
+    cost: float
+    message: str
+    history: tuple = ()
+    warnings: tuple[str, ...] = ()
+    surface: Any = None
+    source_shape: tuple[int, int] | None = None
+    target_shape: tuple[int, int] | None = None
+
+    @property
+    def steps_per_level(self) -> tuple[int, ...]:
+        """Steps of each stage (pyramid levels coarse to fine), each within its limit."""
+        return tuple(int(h["steps"]) for h in self.history) or (self.steps,)
+
+    def mesh(self, mesh: ControlMesh) -> ControlMesh:
+        """``mesh`` with the fitted points, tensions and normals (validated; may raise
+        :class:`~diffffd._errors.MeshError` if the fit folded a control triangle)."""
+        return mesh.replace(points=self.points, tension=self.tension, normal=self.normal)
+
+    def field(self, shape: tuple[int, int] | None = None, *, target_shape=None):
+        """The fit's dense displacement field on pixel grids (both directions).
+
+        Args:
+            shape: ``(H, W)`` source grid (default: the source image's, for image fits).
+            target_shape: ``(H, W)`` target grid of the inverse map (default: the target
+                image's, else ``shape``).
+
+        Returns:
+            A :class:`diffffd.DisplacementField`.
+        """
+        from diffffd._fit.field import displacement_field
+
+        if self.surface is None:
+            raise ValueError("this FitResult holds no surface; pass it to displacement_field().")
+        shape = self.source_shape if shape is None else shape
+        if shape is None:
+            raise ValueError("`shape` is required for a fit without images.")
+        if target_shape is None:
+            target_shape = self.target_shape if self.target_shape is not None else shape
+        return displacement_field(
+            self.surface,
+            self.points,
+            tension=self.tension,
+            normal=self.normal,
+            shape=shape,
+            target_shape=target_shape,
+        )
+
+    def report(self) -> dict:
+        """A JSON-ready summary: success, message, steps per level, cost, residuals, history."""
+
+        def clean(v):
+            if isinstance(v, dict):
+                return {k: clean(x) for k, x in v.items()}
+            if isinstance(v, (tuple, list)):
+                return [clean(x) for x in v]
+            if isinstance(v, (np.floating, float)):
+                return float(v)
+            if isinstance(v, (np.integer, int)) and not isinstance(v, bool):
+                return int(v)
+            if isinstance(v, (bool, np.bool_)):
+                return bool(v)
+            return v if isinstance(v, (str, type(None))) else str(v)
+
+        return clean(
+            {
+                "success": self.success,
+                "message": self.message,
+                "steps": self.steps,
+                "steps_per_level": list(self.steps_per_level),
+                "cost": self.cost,
+                "residuals": self.residuals,
+                "history": [dict(h) for h in self.history],
+                "warnings": list(self.warnings),
+            }
+        )
+
+    def summary(self) -> str:
+        """Two or three lines a person can read: the outcome, steps per level, residuals."""
+        res = ", ".join(f"{k} {v:.4g}" for k, v in self.residuals.items())
+        steps = " + ".join(str(s) for s in self.steps_per_level)
+        lines = [f"fit: {self.message}", f"steps per level: {steps}; residual norms: {res}"]
+        lines += [f"warning: {w}" for w in self.warnings]
+        return "\n".join(lines)

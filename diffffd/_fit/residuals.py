@@ -1,0 +1,510 @@
+"""Residual terms of the fits (docs/method.md §Fitting energies), and the linear maps behind the
+linear fits.
+
+Every term is a small :class:`equinox.Module` holding static topology as arrays (built once
+on the host) and returning its *raw* residual from a :class:`PoseState` (control points, tensions,
+normals and the finest limit positions they give). :mod:`diffffd._fit.problem` multiplies each term by
+``sqrt(weight / count)``, so that the objective is a weighted sum of **mean** squared residuals
+and weights do not depend on the number of pixels, landmarks or control points:
+
+    cost = sum_t weight_t * mean_t ||r_t||^2      (each term's mean over its elements)
+
+Terms (shapes for ``P`` landmarks / pixels, ``n`` control points, ``m`` control triangles,
+``M`` finest triangles, ``C`` channels):
+
+- :class:`Landmarks` ``(P, 2)`` px: deformed source landmarks (fixed barycentric rows over
+  finest vertices) minus targets. PoseState residuals are the same term with one vertex per row.
+- :class:`Photometric` ``(P, C)`` intensity: the target image sampled bilinearly at the deformed
+  positions of the source object's pixels minus the source values (the pull warp, docs/method.md §Pull warp); optionally through a robust penalty
+  (Charbonnier or Huber, :func:`robust_residual`) that limits the pull of outliers (occlusions).
+- :class:`Smoothness` ``(n, 2)`` px: graph Laplacian of the control displacement
+  ``u = points - reference`` over control edges, ``u_i - sum_{j ~ i} w_ij u_j`` with
+  affine-precise weights (:func:`laplacian_matrix`): zero for any affine displacement.
+- :class:`Rigidity` ``(m, 4)`` px: as-rigid-as-possible, ``sqrt(area_f) (J_f - R(J_f))`` with
+  ``J_f`` the deformation gradient of control triangle ``f`` from its reference shape and
+  ``R(J)`` the closest rotation (polar factor).
+- :class:`Foldover` ``(M,)``: a smooth barrier on the signed area of finest triangles,
+  ``max(0, tau - a/a_rest)^2 / tau`` (zero above the fraction ``tau`` of the rest area, C1,
+  finite gradients everywhere, growing quadratically through fold-over).
+
+All terms are differentiable in the control points, tensions and normals (through
+:func:`finest_positions`); the bilinear sampling has a piecewise-constant gradient in the
+sample position (exact inside pixel cells).
+
+Host helpers build the *linear* maps used when a fit is linear (positions only, quadratic
+terms): :func:`extended_point_map` (control points to control-plus-ghost points for fixed
+tension and normal, flattened ``x0, y0, x1, y1, ...``), :func:`observation_matrix` (control
+points to any fixed barycentric combination of finest limit positions) and
+:func:`laplacian_matrix`.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.sparse as sp
+from jaxtyping import Array, Float, Int
+
+from diffffd._ghosts import ghost_positions
+from diffffd._surface import Surface
+from diffffd._warp import PullWarp, sample_bilinear
+
+__all__ = [
+    "PoseState",
+    "SurfaceArrays",
+    "finest_positions",
+    "Landmarks",
+    "Photometric",
+    "Smoothness",
+    "Rigidity",
+    "Foldover",
+    "PixelRows",
+    "PENALTIES",
+    "robust_residual",
+    "extended_point_map",
+    "observation_matrix",
+    "laplacian_matrix",
+]
+
+_GHOST_FIELDS = (
+    "border_slot",
+    "border_p",
+    "border_a",
+    "border_b",
+    "interior_slot",
+    "interior_p",
+    "spoke_islot",
+    "spoke_p",
+    "spoke_q",
+    "spoke_w",
+    "spoke_se",
+)
+
+
+class _Ghosts(NamedTuple):
+    border_slot: Array
+    border_p: Array
+    border_a: Array
+    border_b: Array
+    interior_slot: Array
+    interior_p: Array
+    spoke_islot: Array
+    spoke_p: Array
+    spoke_q: Array
+    spoke_w: Array
+    spoke_se: Array
+
+
+class SurfaceArrays(eqx.Module):
+    """Device copy of one surface's limit stencil and ghost layout (a pytree of arrays).
+
+    Passed as an argument (not closed over) so that jitted fits compile once per shape.
+    """
+
+    rows: Int[Array, " nnz"]
+    cols: Int[Array, " nnz"]
+    weights: Float[Array, " nnz"]
+    ghosts: _Ghosts
+    n_out: int = eqx.field(static=True)
+
+    @classmethod
+    def from_surface(cls, surface: Surface, dtype) -> SurfaceArrays:
+        st = surface.limit_stencil
+        lay = surface.layout
+        gh = _Ghosts(
+            *(
+                jnp.asarray(getattr(lay, f), dtype=dtype)
+                if getattr(lay, f).dtype.kind == "f"
+                else jnp.asarray(getattr(lay, f).astype(np.int32))
+                for f in _GHOST_FIELDS
+            )
+        )
+        return cls(
+            jnp.asarray(st.rows),
+            jnp.asarray(st.cols),
+            jnp.asarray(st.weights, dtype=dtype),
+            gh,
+            surface.n_vertices,
+        )
+
+
+def finest_positions(arrays: SurfaceArrays, points, tension, normal) -> Float[Array, "N 2"]:
+    """Finest limit positions ``(N, 2)``; the same map as :meth:`Surface.evaluate`.
+
+    Differentiable in ``points (n, 2)``, ``tension (k,)`` and ``normal (k,)``.
+    """
+    g = ghost_positions(arrays.ghosts, points, tension, normal, xp=jnp)
+    x_ext = jnp.concatenate([points, g], axis=0)
+    w = arrays.weights.astype(points.dtype)
+    return jax.ops.segment_sum(
+        w[:, None] * x_ext[arrays.cols],
+        arrays.rows,
+        num_segments=arrays.n_out,
+        indices_are_sorted=True,
+    )
+
+
+class PoseState(eqx.Module):
+    """What every residual term reads: control pose and its finest limit positions."""
+
+    points: Float[Array, "n 2"]
+    tension: Float[Array, " k"]
+    normal: Float[Array, " k"]
+    finest: Float[Array, "N 2"]
+
+
+# --- residual terms ----------------------------------------------------------------------------
+
+
+class Landmarks(eqx.Module):
+    """``sum_k weights[p, k] * finest[vertices[p, k]] - target[p]``, ``(P, 2)`` px.
+
+    Landmarks use ``K = 3`` (barycentric rows of a finest rest triangle); pose residuals use
+    ``K = 1`` (the finest vertices themselves). ``row_scale (P,)`` holds per-row weights
+    (square roots of the user's per-landmark weights).
+    """
+
+    vertices: Int[Array, "P K"]
+    weights: Float[Array, "P K"]
+    target: Float[Array, "P 2"]
+    row_scale: Float[Array, " P"]
+
+    def __call__(self, pose: PoseState) -> Float[Array, "P 2"]:
+        pos = jnp.einsum("pk,pkd->pd", self.weights, pose.finest[self.vertices])
+        return (pos - self.target) * self.row_scale[:, None]
+
+
+PENALTIES = ("l2", "charbonnier", "huber")
+
+
+def robust_residual(r: Float[Array, "P C"], penalty: str, scale) -> Float[Array, "P C"]:
+    """Residual rows ``r_p`` rescaled so that ``||r~_p||^2 = rho(||r_p||)``.
+
+    ``rho`` is the penalty of a pixel's residual vector (over its channels), with ``s`` =
+    ``scale`` (intensity units):
+
+    - ``"l2"``: ``rho(t) = t^2`` (``r~ = r``);
+    - ``"charbonnier"``: ``rho(t) = 2 s^2 (sqrt(1 + t^2 / s^2) - 1)``, quadratic below ``s``
+      and linear (``~ 2 s t``) above; ``r~ = r sqrt(2 / (1 + sqrt(1 + t^2 / s^2)))``, smooth
+      everywhere;
+    - ``"huber"``: ``rho(t) = t^2`` for ``t <= s``, ``2 s t - s^2`` above; ``r~ = r`` inside,
+      ``r sqrt(2 s / t - s^2 / t^2)`` outside (C1).
+
+    A least-squares solver on ``r~`` minimises ``sum_p rho(||r_p||)``: the Gauss-Newton form of
+    iteratively reweighted least squares. Outliers (occluded or changed pixels) then pull with
+    a bounded force (``~ s``) instead of ``||r_p||``. Finite gradients everywhere (double
+    ``where`` around the norm).
+    """
+    if penalty == "l2":
+        return r
+    t2 = jnp.sum(r * r, axis=-1, keepdims=True)
+    s = jnp.asarray(scale, r.dtype)
+    if penalty == "charbonnier":
+        return r * jnp.sqrt(2.0 / (1.0 + jnp.sqrt(1.0 + t2 / (s * s))))
+    if penalty == "huber":
+        big = t2 > s * s
+        t = jnp.sqrt(jnp.where(big, t2, 1.0))
+        factor = jnp.where(big, jnp.sqrt(jnp.maximum(2.0 * s / t - (s / t) ** 2, 0.0)), 1.0)
+        return r * factor
+    raise ValueError(f"unknown penalty {penalty!r}")
+
+
+class PixelRows(eqx.Module):
+    """The pull warp's barycentric rows without its image shape (no static fields).
+
+    Two pyramid levels whose (padded) rows have equal sizes are then the same pytree
+    structure, so one compiled solve serves both.
+    """
+
+    vertices: Int[Array, "P 3"]
+    weights: Float[Array, "P 3"]
+
+    def positions(self, positions: Float[Array, "N 2"]) -> Float[Array, "P 2"]:
+        w = self.weights.astype(positions.dtype)
+        return jnp.einsum("pk,pkd->pd", w, positions[self.vertices])
+
+
+class Photometric(eqx.Module):
+    """Pull-warp residual ``target(q_p) - source_p``, ``(P, C)`` (intensity units).
+
+    ``q_p`` is the deformed position of source pixel ``p`` (fixed barycentric weights in a
+    fixed finest rest triangle, :class:`diffffd._warp.PullWarp` or :class:`PixelRows`), in
+    full-resolution pixels; it is mapped into the pixel grid of ``target`` by
+    ``q_level = (q + 1/2) / scale - 1/2`` (``scale (2,)`` = full-resolution pixels per
+    ``target`` pixel along x and y; docs/method.md §Conventions) and clamped to the image, so
+    that off-image samples repeat the border (finite, continuous; zero gradient off the image).
+    ``pixel_scale (P,)`` weighs each pixel (the source alpha times per-pixel weights, or 1;
+    ``0`` for padding rows). ``extent (2,)``, when given, is the ``(W, H)`` of the image inside
+    a padded ``target`` (padding repeats the border).
+
+    ``penalty`` (``"l2"``, ``"charbonnier"``, ``"huber"``) and ``penalty_scale`` choose the
+    robust penalty applied to each pixel's residual (:func:`robust_residual`).
+
+    Derivatives in the sample position: with ``gradient=None`` the exact derivative of the
+    bilinear interpolant (piecewise constant across pixel cells: Gauss-Newton models jump
+    where a sample crosses a cell border); with ``gradient`` ``(H, W, C, 2)`` (the image's
+    central-difference ``(d/dx, d/dy)``, as ITK's metrics use) its bilinear interpolation,
+    which is continuous in position. The latter is a deliberate approximation of the
+    Jacobian (exact for images that are linear in x and y), not the derivative of the sampled
+    values, and ``target`` then carries no gradient.
+    """
+
+    warp: PixelRows | PullWarp
+    source: Float[Array, "P C"]
+    target: Float[Array, "H W C"]
+    scale: Float[Array, " 2"]
+    pixel_scale: Float[Array, " P"]
+    gradient: Float[Array, "H W C 2"] | None = None
+    extent: Float[Array, " 2"] | None = None
+    penalty: str = eqx.field(default="l2", static=True)
+    penalty_scale: Float[Array, ""] | float = 0.05
+
+    def positions(self, pose: PoseState) -> Float[Array, "P 2"]:
+        """Deformed pixel positions ``(P, 2)`` in the grid of ``target``."""
+        q = (self.warp.positions(pose.finest) + 0.5) / self.scale - 0.5
+        if self.extent is None:
+            h, w = self.target.shape[0], self.target.shape[1]
+            hi = jnp.asarray([w - 0.5, h - 0.5], q.dtype)
+        else:
+            hi = self.extent.astype(q.dtype) - 0.5
+        return jnp.clip(q, -0.5, hi)
+
+    def raw(self, pose: PoseState) -> Float[Array, "P C"]:
+        """Intensity differences ``target(q_p) - source_p`` (no penalty, no pixel weight)."""
+        q = self.positions(pose)
+        if self.gradient is None:
+            values, _ = sample_bilinear(self.target, q)
+        else:
+            values = _sample_with_gradient_image(self.target, self.gradient, q)
+        return values - self.source
+
+    def __call__(self, pose: PoseState) -> Float[Array, "P C"]:
+        r = robust_residual(self.raw(pose), self.penalty, self.penalty_scale)
+        return r * self.pixel_scale[:, None].astype(r.dtype)
+
+
+@jax.custom_jvp
+def _sample_with_gradient_image(image, gradient, xy):
+    """Bilinear samples of ``image`` whose JVP in ``xy`` interpolates ``gradient``."""
+    return sample_bilinear(image, xy)[0]
+
+
+@_sample_with_gradient_image.defjvp
+def _sample_with_gradient_image_jvp(primals, tangents):
+    image, gradient, xy = primals
+    _, _, dxy = tangents
+    value = sample_bilinear(image, xy)[0]
+    g, _ = sample_bilinear(gradient.reshape(*gradient.shape[:2], -1), xy)
+    g = g.reshape(xy.shape[0], image.shape[2], 2)
+    return value, jnp.einsum("pcd,pd->pc", g, dxy)
+
+
+class Smoothness(eqx.Module):
+    """Graph Laplacian of the displacement ``u = points - reference``: ``(n, 2)`` px.
+
+    ``(L u)_i = u_i - sum_{j in N(i)} w_ij u_j`` over the control edges; the COO triple
+    ``(rows, cols, values)`` is :func:`laplacian_matrix` (affine-precise weights in the
+    fits: zero for any affine displacement).
+    """
+
+    rows: Int[Array, " nnz"]
+    cols: Int[Array, " nnz"]
+    values: Float[Array, " nnz"]
+    reference: Float[Array, "n 2"]
+
+    def __call__(self, pose: PoseState) -> Float[Array, "n 2"]:
+        u = pose.points - self.reference
+        v = self.values.astype(u.dtype)[:, None] * u[self.cols]
+        return jax.ops.segment_sum(v, self.rows, num_segments=u.shape[0])
+
+
+def _safe_rotation(a, b, c, d):
+    """Closest rotation ``(cos, sin)`` to ``[[a, b], [c, d]]`` with a finite gradient.
+
+    ``(cos, sin)`` is ``(a + d, c - b)`` normalised; where that vanishes (a reflection-like
+    or zero matrix, no unique rotation) the identity is used (double ``where``).
+    """
+    cx, sx = a + d, c - b
+    n2 = cx * cx + sx * sx
+    ok = n2 > jnp.finfo(n2.dtype).tiny * 1e6
+    inv = jax.lax.rsqrt(jnp.where(ok, n2, 1.0))
+    return jnp.where(ok, cx * inv, 1.0), jnp.where(ok, sx * inv, 0.0)
+
+
+class Rigidity(eqx.Module):
+    """As-rigid-as-possible on control triangles: ``(m, 4)`` px.
+
+    ``J_f = D_f @ rest_inverse_f`` maps the reference edge vectors ``(x1 - x0, x2 - x0)`` of
+    triangle ``f`` onto the current ones; the residual is ``sqrt(area_f) * (J_f - R_f)``
+    flattened row-major, with ``R_f`` the rotation closest to ``J_f``.
+    """
+
+    triangles: Int[Array, "m 3"]
+    rest_inverse: Float[Array, "m 2 2"]
+    sqrt_area: Float[Array, " m"]
+
+    def __call__(self, pose: PoseState) -> Float[Array, "m 4"]:
+        x = pose.points[self.triangles]  # (m, 3, 2)
+        D = jnp.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]], axis=-1)  # columns are edges
+        J = D @ self.rest_inverse.astype(D.dtype)
+        a, b, c, d = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]
+        cos, sin = _safe_rotation(a, b, c, d)
+        r = jnp.stack([a - cos, b + sin, c - sin, d - cos], axis=-1)
+        return r * self.sqrt_area.astype(r.dtype)[:, None]
+
+
+class Foldover(eqx.Module):
+    """Fold-over barrier on finest triangles: ``max(0, tau - a / a_rest)^2 / tau``, ``(M,)``.
+
+    ``a`` is the signed area of a finest triangle in the pose, ``a_rest`` its rest area and
+    ``tau = fraction`` in (0, 1]. Zero while every triangle keeps at least ``tau`` of its rest
+    area; smooth (C1 residual, C3 cost) with finite gradients everywhere.
+    """
+
+    triangles: Int[Array, "M 3"]
+    inverse_rest_area: Float[Array, " M"]
+    fraction: Float[Array, ""]
+
+    def __call__(self, pose: PoseState) -> Float[Array, " M"]:
+        x = pose.finest[self.triangles]
+        e1, e2 = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]
+        area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        ratio = area * self.inverse_rest_area.astype(area.dtype)
+        return jnp.maximum(self.fraction - ratio, 0.0) ** 2 / self.fraction
+
+
+# --- host builders -----------------------------------------------------------------------------
+
+
+def laplacian_matrix(triangles: np.ndarray, n: int, points: np.ndarray | None = None):
+    """Graph Laplacian ``(n, n)`` over the control edges of ``triangles`` (CSR, float64).
+
+    Row ``i`` is ``u_i - sum_j w_ij u_j`` over the neighbours ``j`` of ``i``. Without
+    ``points`` the weights are uniform (``1 / valence``, the umbrella operator). With the rest
+    ``points (n, 2)`` they are *affine-precise*: the weights closest to uniform (least squares)
+    with ``sum_j w_ij = 1`` and ``sum_j w_ij x_j = x_i``, so that ``L u = 0`` for every affine
+    displacement ``u`` and the smoothness term never fights a rotation, scaling or shear (like
+    a thin-plate spline's bending energy). A vertex whose neighbours admit no such weights (a
+    corner with two neighbours) gets a zero row; its neighbours' rows still involve it.
+    """
+    t = np.asarray(triangles, dtype=np.int64)
+    i = np.concatenate([t[:, 0], t[:, 1], t[:, 2], t[:, 1], t[:, 2], t[:, 0]])
+    j = np.concatenate([t[:, 1], t[:, 2], t[:, 0], t[:, 0], t[:, 1], t[:, 2]])
+    A = sp.csr_matrix((np.ones(i.size), (i, j)), shape=(n, n))
+    A.data[:] = 1.0  # each undirected edge once per direction
+    A.sort_indices()
+    if points is None:
+        deg = np.asarray(A.sum(axis=1)).ravel()
+        inv = np.divide(1.0, deg, out=np.zeros_like(deg), where=deg > 0)
+        return (sp.identity(n, format="csr") - sp.diags(inv) @ A).tocsr()
+    x = np.asarray(points, dtype=np.float64)
+    data = np.empty(A.nnz)
+    keep = np.ones(n, dtype=bool)
+    for v in range(n):
+        lo, hi = A.indptr[v], A.indptr[v + 1]
+        nb = A.indices[lo:hi]
+        k = nb.size
+        w0 = np.full(k, 1.0 / k)
+        C = np.vstack([np.ones(k), (x[nb] - x[v]).T])  # (3, k): sum w = 1, sum w e = 0
+        rhs = np.array([1.0, 0.0, 0.0])
+        # w = w0 + C^T z with C C^T z = rhs - C w0 (minimum-norm correction; lstsq if singular)
+        z = np.linalg.lstsq(C @ C.T, rhs - C @ w0, rcond=None)[0]
+        w = w0 + C.T @ z
+        scale = max(float(np.abs(x[nb] - x[v]).max()), 1e-300)
+        if np.abs(C @ w - rhs).max() > 1e-9 * max(scale, 1.0):
+            keep[v] = False  # e.g. a corner with two neighbours: no affine-precise weights
+        data[lo:hi] = w
+    W = sp.csr_matrix((data, A.indices.copy(), A.indptr.copy()), shape=(n, n))
+    return (sp.diags(keep.astype(np.float64)) @ (sp.identity(n, format="csr") - W)).tocsr()
+
+
+def rigidity_arrays(points: np.ndarray, triangles: np.ndarray):
+    """``(rest_inverse (m, 2, 2), sqrt_area (m,))`` of the reference control triangles."""
+    x = np.asarray(points, dtype=np.float64)[triangles]
+    E = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]], axis=-1)
+    area = 0.5 * np.abs(np.linalg.det(E))
+    return np.linalg.inv(E), np.sqrt(area)
+
+
+def _rotation_blocks(normal: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    c, s = np.cos(normal), np.sin(normal)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2) * scale[:, None, None]
+
+
+def extended_point_map(surface: Surface, tension, normal) -> sp.csr_matrix:
+    """The linear map ``(2 (n + g), 2 n)`` from control points to control-plus-ghost points.
+
+    For fixed ``tension (k,)`` and ``normal (k,)`` the ghosts are linear in the control points
+    (docs/method.md §Ghost points); rows and columns are flattened ``(x0, y0, x1, y1, ...)``. Checked against
+    :meth:`Surface.extended_points_numpy` on the rest pose when built (``RuntimeError`` if the
+    ghost formulas ever disagree).
+    """
+    lay = surface.layout
+    n, g = lay.n_control, lay.n_ghost
+    tension = np.asarray(tension, dtype=np.float64)
+    normal = np.asarray(normal, dtype=np.float64)
+    rows, cols, vals = [], [], []
+
+    def block(r_vertex, c_vertex, mats):
+        # Add 2x2 blocks mats (B, 2, 2) at (r_vertex, c_vertex) (B,) each.
+        rr = 2 * np.asarray(r_vertex)[:, None, None] + np.arange(2)[None, :, None]
+        cc = 2 * np.asarray(c_vertex)[:, None, None] + np.arange(2)[None, None, :]
+        rows.append(np.broadcast_to(rr, mats.shape).ravel())
+        cols.append(np.broadcast_to(cc, mats.shape).ravel())
+        vals.append(mats.ravel())
+
+    eye = np.eye(2)
+    block(np.arange(n), np.arange(n), np.broadcast_to(eye, (n, 2, 2)))
+    nb = lay.border_p.size
+    if nb:
+        sl = lay.border_slot
+        T = _rotation_blocks(normal[sl], 1.0 / (6.0 * tension[sl]))
+        I = np.broadcast_to(eye, (nb, 2, 2))
+        gm = n + 2 * np.arange(nb)  # G- ; G+ is gm + 1
+        for ghost, sign in ((gm, -1.0), (gm + 1, 1.0)):
+            block(ghost, lay.border_p, I)
+            block(ghost, lay.border_b, sign * T)
+            block(ghost, lay.border_a, -sign * T)
+    ns = lay.spoke_p.size
+    if ns:
+        # g_s = P + (R/t) sum_{s' ~ s} (w_{s'} . se_s) (q_{s'} - P)
+        base = n + 2 * nb
+        sl = lay.interior_slot[lay.spoke_islot]
+        RT = _rotation_blocks(normal[sl], 1.0 / tension[sl])  # (ns, 2, 2) per spoke s
+        block(base + np.arange(ns), lay.spoke_p, np.broadcast_to(eye, (ns, 2, 2)))
+        same = lay.spoke_islot[:, None] == lay.spoke_islot[None, :]
+        s_idx, t_idx = np.nonzero(same)
+        coef = np.einsum("ij,ij->i", lay.spoke_w[t_idx], lay.spoke_se[s_idx])
+        M = RT[s_idx] * coef[:, None, None]
+        block(base + s_idx, lay.spoke_q[t_idx], M)
+        block(base + s_idx, lay.spoke_p[s_idx], -M)
+    E = sp.csr_matrix(
+        (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+        shape=(2 * (n + g), 2 * n),
+    )
+    E.sum_duplicates()
+    rest = surface.mesh.points
+    want = surface.extended_points_numpy(rest, tension=tension, normal=normal)
+    got = (E @ rest.ravel()).reshape(-1, 2)
+    scale = max(float(np.abs(rest).max()), 1.0)
+    if not np.allclose(got, want, rtol=0.0, atol=1e-9 * scale):
+        raise RuntimeError(
+            "diffffd._residuals.extended_point_map disagrees with diffffd._ghosts.ghost_positions; "
+            "the ghost formulas changed without this linear map."
+        )
+    return E
+
+
+def observation_matrix(surface: Surface, rows: sp.spmatrix, extended_map: sp.spmatrix):
+    """``(2 P, 2 n)`` map from flattened control points to ``rows @ finest`` (flattened).
+
+    ``rows (P, N)`` are fixed combinations of finest vertices (barycentric rows of landmarks,
+    or a selection of vertices for a pose); ``extended_map`` is :func:`extended_point_map`.
+    """
+    S = surface.limit_stencil.to_csr()
+    M = sp.csr_matrix(rows) @ S  # (P, n + g)
+    return (sp.kron(M, sp.identity(2), format="csr") @ extended_map).tocsr()

@@ -1,0 +1,488 @@
+"""As-rigid-as-possible pins on the control mesh (Sorkine & Alexa 2007, local-global).
+
+Drag some control points (the *pins*) to targets; the others follow as rigidly as the mesh
+allows. The energy of control points ``p`` against the rest points ``x`` of the mesh is
+
+    E(p) = sum_f  s_f * a_f * min_{R in SO(2)} ||J_f(p) - R||_F^2,
+
+with ``J_f`` the linear map taking the rest edge vectors of triangle ``f`` onto the posed
+ones, ``a_f`` its rest area and ``s_f > 0`` an optional per-triangle *stiffness* ("starch":
+large values keep a region rigid, small ones let it give). For one triangle,
+``a_f ||J_f - R||_F^2 = 1/2 sum_k cot(theta_k) ||e'_k - R e_k||^2`` over its edges, so this is
+libigl's 2D "elements" ARAP energy with cotangent weights.
+
+Each iteration of the local-global solve:
+
+- *local step*: per triangle, the rotation closest to ``J_f`` (the polar factor; in 2D the
+  angle ``atan2(J_10 - J_01, J_00 + J_11)``, identity where ``J_f`` is a pure reflection);
+- *global step*: the control points minimising ``E`` for those rotations with the pins at their
+  targets, a linear solve with the stiffness-weighted cotangent Laplacian ``L`` restricted to the
+  free vertices. x and y share the matrix; it is prefactored on the host once per
+  :class:`Pins` (the dense inverse of ``L_ff`` in float64), so an iteration is a gather, a
+  scatter and one ``(n_free, n_free) @ (n_free, 2)`` product.
+
+The iterations run in one jitted ``lax.fori_loop``, compiled once per mesh size, pin count,
+dtype and iteration count, and reused for every new target (and by every other
+:class:`Pins` of the same sizes). The result is differentiable in the targets (and the initial
+guess) by unrolling the fixed iterations. Pins are control points: for an interpolating vertex
+the surface passes through its pin; for a plain Loop vertex the surface only follows it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import scipy.linalg
+import scipy.sparse as sp
+from jaxtyping import Array, ArrayLike, Float, Int
+from scipy.sparse.csgraph import connected_components
+
+from diffffd._errors import PinError
+from diffffd._mesh import ControlMesh
+
+__all__ = ["Pins", "arap_energy"]
+
+# Most matrix entries the prefactored global step may hold (8 bytes each in float64).
+_MAX_ENTRIES = 40_000_000
+
+# Number of times the jitted solve has been traced (tests check that new targets never retrace).
+_TRACES = {"solve": 0}
+
+
+def _triangle_gradients(points: np.ndarray, triangles: np.ndarray):
+    """``(H (m, 3, 2), area (m,))`` with ``J_f = P_f @ H_f`` (``P_f``: the ``(2, 3)`` corners)."""
+    x = points[triangles]
+    E = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]], axis=-1)  # columns are rest edges
+    area = 0.5 * np.abs(np.linalg.det(E))
+    G = np.linalg.inv(E)  # (m, 2, 2): J = D @ G, D = P @ Q, Q = [[-1, -1], [1, 0], [0, 1]]
+    H = np.stack([-G[:, 0] - G[:, 1], G[:, 0], G[:, 1]], axis=1)
+    return H, area
+
+
+def _closest_rotation(J):
+    """``(cos, sin)`` of the rotation closest to each ``J (..., 2, 2)`` (identity if none is)."""
+    u = J[..., 0, 0] + J[..., 1, 1]
+    v = J[..., 1, 0] - J[..., 0, 1]
+    norm2 = u * u + v * v
+    ok = norm2 > jnp.finfo(J.dtype).tiny
+    inv = jax.lax.rsqrt(jnp.where(ok, norm2, 1.0))
+    return jnp.where(ok, u * inv, 1.0), jnp.where(ok, v * inv, 0.0)
+
+
+def _jacobians(points, triangles, H):
+    P = points[triangles]  # (m, 3, 2): corner k, coordinate r
+    return jnp.einsum("mkr,mkc->mrc", P, H)
+
+
+def _energy(points, triangles, H, weight):
+    J = _jacobians(points, triangles, H)
+    cos, sin = _closest_rotation(J)
+    R = jnp.stack([jnp.stack([cos, -sin], -1), jnp.stack([sin, cos], -1)], -2)
+    return jnp.sum(weight * jnp.sum((J - R) ** 2, axis=(-2, -1)))
+
+
+def arap_energy(
+    mesh: ControlMesh,
+    points: Float[ArrayLike, "n 2"],
+    *,
+    stiffness: Float[ArrayLike, " m"] | None = None,
+) -> Float[Array, ""]:
+    """The as-rigid-as-possible energy of ``points`` against the rest points of ``mesh``.
+
+    ``sum_f stiffness_f * rest_area_f * min_R ||J_f - R||_F^2`` (px^2; zero exactly for rigid
+    motions of the rest mesh). Differentiable in ``points``.
+    """
+    H, area = _triangle_gradients(mesh.points, mesh.triangles)
+    weight = area * _as_stiffness(stiffness, mesh.n_triangles)
+    pts = jnp.asarray(points)
+    if pts.shape != (mesh.n_points, 2):
+        raise PinError(
+            f"`points` must have shape ({mesh.n_points}, 2), one row per control point; "
+            f"got {pts.shape}."
+        )
+    dt = pts.dtype if jnp.issubdtype(pts.dtype, jnp.floating) else jnp.result_type(float)
+    return _energy(
+        pts.astype(dt), jnp.asarray(mesh.triangles), jnp.asarray(H, dt), jnp.asarray(weight, dt)
+    )
+
+
+def _as_pins(pins, mesh: ControlMesh) -> np.ndarray:
+    n = mesh.n_points
+    if isinstance(pins, str):
+        if pins != "interpolating":
+            raise PinError(
+                f'`pins` must be vertex indices or "interpolating"; got the string {pins!r}.'
+            )
+        if not mesh.interpolating:
+            raise PinError(
+                '`pins="interpolating"` but the mesh has no interpolating vertex; tag some with '
+                "`set_interpolating` or pass vertex indices."
+            )
+        return np.asarray(mesh.interpolating, dtype=np.int64)
+    arr = np.asarray(pins)
+    if arr.ndim != 1 or not (arr.size == 0 or np.issubdtype(arr.dtype, np.integer)):
+        raise PinError(
+            f"`pins` must be a 1-D sequence of integer vertex indices; got {np.asarray(pins)!r}."
+        )
+    if arr.size == 0:
+        raise PinError("`pins` is empty; pin at least one vertex (one per mesh component).")
+    arr = arr.astype(np.int64)
+    bad = (arr < 0) | (arr >= n)
+    if bad.any():
+        j = int(np.flatnonzero(bad)[0])
+        raise PinError(
+            f"`pins` entry {j} is vertex {int(arr[j])}, which does not exist; valid vertices are "
+            f"0..{n - 1}.",
+            vertex=int(arr[j]),
+        )
+    seen: dict[int, int] = {}
+    for j, v in enumerate(arr.tolist()):
+        if v in seen:
+            raise PinError(
+                f"`pins` lists vertex {v} twice (entries {seen[v]} and {j}); pin each vertex once.",
+                vertex=v,
+            )
+        seen[v] = j
+    return arr
+
+
+def _as_stiffness(stiffness, m: int) -> np.ndarray:
+    if stiffness is None:
+        return np.ones(m)
+    try:
+        s = np.asarray(stiffness, dtype=np.float64)
+    except (TypeError, ValueError):
+        raise PinError("`stiffness` must be numeric, one positive weight per triangle.") from None
+    if s.ndim == 0:
+        s = np.full(m, float(s))
+    if s.shape != (m,):
+        raise PinError(
+            f"`stiffness` must have shape ({m},), one weight per control triangle; got {s.shape}."
+        )
+    bad = ~(np.isfinite(s) & (s > 0))
+    if bad.any():
+        f = int(np.flatnonzero(bad)[0])
+        raise PinError(
+            f"`stiffness` of triangle {f} is {s[f]}; stiffness must be finite and positive "
+            "(1 is the default; use a small value such as 1e-3 for a soft region)."
+        )
+    return s
+
+
+def _bisect(points: np.ndarray, parts: int) -> np.ndarray:
+    """Labels ``0..parts-1`` (``parts`` a power of 2): recursive median cuts, longer side first."""
+    label = np.zeros(points.shape[0], dtype=np.int64)
+
+    def split(idx: np.ndarray, first: int, count: int) -> None:
+        if count == 1 or idx.size == 0:
+            label[idx] = first
+            return
+        p = points[idx]
+        axis = int(np.argmax(np.ptp(p, axis=0)))
+        order = idx[np.argsort(p[:, axis], kind="stable")]
+        half = order.size // 2
+        split(order[:half], first, count // 2)
+        split(order[half:], first + count // 2, count // 2)
+
+    split(np.arange(points.shape[0]), 0, parts)
+    return label
+
+
+@dataclasses.dataclass(frozen=True)
+class _FreeSolve:
+    """The global step's solve ``L_ff x = b`` as one level of nested dissection, prefactored.
+
+    The free vertices are cut into ``parts`` blocks of at most ``s`` interior vertices that share
+    no edge, plus a separator of ``c`` vertices (one endpoint of every cut edge). With
+    ``W_k = L_kk^-1 L_kc`` and the Schur complement ``S = L_cc - sum_k L_ck W_k``:
+    ``x_c = S^-1 (b_c - sum_k W_k^T b_k)``, ``x_k = L_kk^-1 b_k - W_k x_c``. All blocks are dense
+    float64 inverses, so a solve is three batched products; the entries held,
+    ``parts s^2 + parts s c + c^2``, are a fraction of the ``n_free^2`` of a plain inverse (so the
+    products stay in cache). ``parts = 1`` is the plain dense inverse.
+
+    Layout: values live in ``size = parts * s + c`` slots (block ``k`` at ``k s``, padded; the
+    separator last); ``position[j]`` is the slot of free vertex ``free[j]``.
+    """
+
+    position: np.ndarray
+    size: int
+    block_inverse: np.ndarray  # (parts, s, s)
+    separator_coupling: np.ndarray  # (parts, s, c): W_k
+    schur_inverse: np.ndarray  # (c, c)
+    pin_coupling: np.ndarray  # (size, k): L_ff^-1 L_fp in the layout
+
+    @staticmethod
+    def build(L: sp.csr_matrix, free: np.ndarray, pinned: np.ndarray, points: np.ndarray):
+        nf = free.size
+        L_ff = L[free][:, free].tocsr()
+        coo = sp.triu(L_ff, k=1).tocoo()
+        best = None
+        for parts in (1, 2, 4, 8, 16, 32, 64):
+            if parts > 1 and nf < 128 * parts:
+                break
+            label = _bisect(points[free], parts)
+            cut = label[coo.row] != label[coo.col]
+            sep = np.zeros(nf, dtype=bool)
+            for u, v in zip(coo.row[cut].tolist(), coo.col[cut].tolist()):
+                if not (sep[u] or sep[v]):
+                    sep[min(u, v, key=lambda w: (label[w], w))] = True
+            counts = np.bincount(label[~sep], minlength=parts)
+            s_, c_ = int(counts.max(initial=0)), int(sep.sum())
+            cost = parts * s_ * s_ + parts * s_ * c_ + c_ * c_
+            if best is None or cost < best[0]:
+                best = (cost, parts, label, sep, s_, c_)
+        cost, parts, label, sep, s_, c_ = best
+        if cost > _MAX_ENTRIES:
+            raise PinError(
+                f"the prefactored ARAP solve of this mesh would hold {cost:,} matrix entries "
+                f"(more than {_MAX_ENTRIES:,}); use a coarser control mesh or pin more vertices."
+            )
+        position = np.empty(nf, dtype=np.int64)
+        members = []
+        for k in range(parts):
+            idx = np.flatnonzero((label == k) & ~sep)
+            members.append(idx)
+            position[idx] = k * s_ + np.arange(idx.size)
+        sep_idx = np.flatnonzero(sep)
+        position[sep_idx] = parts * s_ + np.arange(c_)
+        size = parts * s_ + c_
+
+        L_cc = L_ff[sep_idx][:, sep_idx].toarray()
+        blocks = np.zeros((parts, s_, s_))
+        W = np.zeros((parts, s_, c_))
+        schur = L_cc.copy()
+        for k, idx in enumerate(members):
+            inv = np.eye(s_)
+            if idx.size:
+                factor = scipy.linalg.cho_factor(L_ff[idx][:, idx].toarray(), lower=True)
+                inv[: idx.size, : idx.size] = scipy.linalg.cho_solve(factor, np.eye(idx.size))
+                inv = 0.5 * (inv + inv.T)
+                L_kc = L_ff[idx][:, sep_idx].toarray()
+                W[k, : idx.size] = inv[: idx.size, : idx.size] @ L_kc
+                schur -= L_kc.T @ W[k, : idx.size]
+            blocks[k] = inv
+        if c_:
+            factor = scipy.linalg.cho_factor(schur, lower=True)
+            schur_inverse = scipy.linalg.cho_solve(factor, np.eye(c_))
+            schur_inverse = 0.5 * (schur_inverse + schur_inverse.T)
+        else:
+            schur_inverse = np.zeros((0, 0))
+        solve = _FreeSolve(position, size, blocks, W, schur_inverse, np.zeros((size, 0)))
+        L_fp = L[free][:, pinned].toarray()
+        rhs = np.zeros((size, pinned.size))
+        rhs[position] = L_fp
+        return dataclasses.replace(solve, pin_coupling=solve.apply_numpy(rhs))
+
+    def apply_numpy(self, b: np.ndarray) -> np.ndarray:
+        """``L_ff^-1 b`` for ``b (size, r)`` in the layout (host, float64)."""
+        parts, s_, _ = self.block_inverse.shape
+        bi = b[: parts * s_].reshape(parts, s_, -1)
+        W = self.separator_coupling
+        xc = self.schur_inverse @ (b[parts * s_ :] - np.einsum("ksc,ksr->cr", W, bi))
+        xi = np.einsum("kij,kjr->kir", self.block_inverse, bi) - W @ xc
+        return np.concatenate([xi.reshape(parts * s_, -1), xc])
+
+
+def _apply_free_solve(pins: Pins, b):
+    """``L_ff^-1 b`` for ``b (size, 2)`` in the layout of :class:`_FreeSolve` (JAX)."""
+    parts, s_, _ = pins.block_inverse.shape
+    W = pins.separator_coupling
+    bi = b[: parts * s_].reshape(parts, s_, 2)
+    xc = pins.schur_inverse @ (b[parts * s_ :] - jnp.einsum("ksc,ksr->cr", W, bi))
+    xi = jnp.einsum("kij,kjr->kir", pins.block_inverse, bi) - W @ xc
+    return jnp.concatenate([xi.reshape(parts * s_, 2), xc])
+
+
+class Pins(eqx.Module):
+    """A prefactored as-rigid-as-possible solve with some control points pinned.
+
+    Args:
+        mesh: the control mesh; its points are the rest shape.
+        pins: vertex indices to pin, or ``"interpolating"`` for the mesh's interpolating
+            vertices (in the order of ``mesh.interpolating``). Every connected component of the
+            mesh needs at least one pin.
+        stiffness: ``(m,)`` positive weight per control triangle (or one scalar); default 1.
+        iterations: local-global iterations per call (fixed, so calls cost the same).
+        dtype: floating dtype of the solve (default: JAX's default float).
+
+    Calling ``pins(targets)`` with ``targets (k, 2)`` (pixels, one row per pin, in the order of
+    ``pins.pins``) returns the control points ``(n, 2)``, every pin exactly at its target. The
+    first local step runs on ``initial`` (default: the rest shape, whose rotations are all the
+    identity, so the first global step is the Laplacian-editing solution and translations of
+    all pins come out exact); pins enter in the global steps. Pass ``initial=`` (e.g. the
+    previous result while dragging) to warm-start. ``iterations=0`` returns ``initial`` with
+    the pins moved. Differentiable in ``targets`` and ``initial``.
+
+    Raises:
+        PinError: for bad pins, stiffness or targets; the message names the entry and the fix.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[0.0, 0.0], [1.0, 0.0], [2.0, 0.0], [0.0, 1.0], [1.0, 1.0], [2.0, 1.0]],
+        ...     [[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4]],
+        ... )
+        >>> pins = diffffd.Pins(mesh, [0, 3])
+        >>> shifted = pins(np.array([[5.0, 0.0], [5.0, 1.0]]))  # move the left side by 5 px
+        >>> np.round(np.asarray(shifted), 6)[:, 0].tolist()
+        [5.0, 6.0, 7.0, 5.0, 6.0, 7.0]
+        >>> float(pins.energy(shifted)) < 1e-12
+        True
+    """
+
+    pins: tuple[int, ...] = eqx.field(static=True)
+    iterations: int = eqx.field(static=True)
+    rest: Float[Array, "n 2"]
+    triangles: Int[Array, "m 3"]
+    gradients: Float[Array, "m 3 2"]
+    weight: Float[Array, " m"]
+    corner_slot: Int[Array, "m 3"]
+    block_inverse: Float[Array, "b s s"]
+    separator_coupling: Float[Array, "b s c"]
+    schur_inverse: Float[Array, "c c"]
+    pin_coupling: Float[Array, "l k"]
+    assemble: Int[Array, " n"]
+
+    def __init__(
+        self,
+        mesh: ControlMesh,
+        pins: Sequence[int] | Int[np.ndarray, " k"] | str,
+        *,
+        stiffness: Float[ArrayLike, " m"] | float | None = None,
+        iterations: int = 10,
+        dtype=None,
+    ):
+        if not isinstance(mesh, ControlMesh):
+            raise PinError(f"`mesh` must be a ControlMesh; got {type(mesh).__name__}.")
+        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)):
+            raise PinError(f"`iterations` must be a non-negative int; got {iterations!r}.")
+        if iterations < 0:
+            raise PinError(f"`iterations` must be a non-negative int; got {iterations}.")
+        dt = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
+        if not jnp.issubdtype(dt, jnp.floating):
+            raise PinError(f"`dtype` must be a floating dtype; got {dt}.")
+        n, m = mesh.n_points, mesh.n_triangles
+        pinned = _as_pins(pins, mesh)
+        weight = _as_stiffness(stiffness, m)
+        tri = mesh.triangles
+        H, area = _triangle_gradients(mesh.points, tri)
+        weight = weight * area
+
+        is_pin = np.zeros(n, dtype=bool)
+        is_pin[pinned] = True
+        graph = sp.coo_matrix(
+            (np.ones(3 * m), (tri.ravel(), tri[:, [1, 2, 0]].ravel())), shape=(n, n)
+        )
+        n_comp, label = connected_components(graph, directed=False)
+        if n_comp > 1:
+            pinned_comp = np.zeros(n_comp, dtype=bool)
+            pinned_comp[label[pinned]] = True
+            if not pinned_comp.all():
+                c = int(np.flatnonzero(~pinned_comp)[0])
+                v = int(np.flatnonzero(label == c)[0])
+                raise PinError(
+                    f"the mesh component containing vertex {v} has no pin, so it could drift "
+                    "anywhere; pin one of its vertices.",
+                    vertex=v,
+                )
+        free = np.flatnonzero(~is_pin)
+
+        # Stiffness-weighted cotangent Laplacian L = sum_f w_f H_f H_f^T (x and y share it).
+        block = weight[:, None, None] * np.einsum("mkc,mlc->mkl", H, H)
+        rows = np.repeat(tri, 3, axis=1).ravel()
+        cols = np.tile(tri, (1, 3)).ravel()
+        L = sp.csr_matrix((block.ravel(), (rows, cols)), shape=(n, n))
+        solver = _FreeSolve.build(L, free, pinned, mesh.points)
+
+        slot = np.full(n, solver.size, dtype=np.int64)  # pinned corners go to a dropped slot
+        slot[free] = solver.position
+        assemble = np.empty(n, dtype=np.int64)  # full = concat(layout values, targets)[assemble]
+        assemble[free] = solver.position
+        assemble[pinned] = solver.size + np.arange(pinned.size)
+
+        self.pins = tuple(int(v) for v in pinned)
+        self.iterations = int(iterations)
+        self.rest = jnp.asarray(mesh.points, dt)
+        self.triangles = jnp.asarray(tri, jnp.int32)
+        self.gradients = jnp.asarray(H, dt)
+        self.weight = jnp.asarray(weight, dt)
+        self.corner_slot = jnp.asarray(slot[tri], jnp.int32)
+        self.block_inverse = jnp.asarray(solver.block_inverse, dt)
+        self.separator_coupling = jnp.asarray(solver.separator_coupling, dt)
+        self.schur_inverse = jnp.asarray(solver.schur_inverse, dt)
+        self.pin_coupling = jnp.asarray(solver.pin_coupling, dt)
+        self.assemble = jnp.asarray(assemble, jnp.int32)
+
+    @property
+    def n_points(self) -> int:
+        return int(self.rest.shape[0])
+
+    def __call__(
+        self,
+        targets: Float[ArrayLike, "k 2"],
+        *,
+        initial: Float[ArrayLike, "n 2"] | None = None,
+    ) -> Float[Array, "n 2"]:
+        targets = self._checked("targets", targets, (len(self.pins), 2))
+        initial = self.rest if initial is None else self._checked("initial", initial, None)
+        return _solve(self, targets, initial)
+
+    def energy(self, points: Float[ArrayLike, "n 2"]) -> Float[Array, ""]:
+        """The (stiffness-weighted) ARAP energy of control points ``points (n, 2)``, px^2."""
+        pts = self._checked("points", points, None)
+        return _energy(pts, self.triangles, self.gradients, self.weight)
+
+    def _checked(self, name: str, value, shape) -> Array:
+        shape = (self.n_points, 2) if shape is None else shape
+        what = "one row per pin" if name == "targets" else "one row per control point"
+        if isinstance(value, jax.core.Tracer):
+            arr = value
+        else:
+            try:
+                arr = value if isinstance(value, jax.Array) else np.asarray(value, np.float64)
+            except (TypeError, ValueError):
+                raise PinError(f"`{name}` must be a numeric array of shape {shape}.") from None
+        if tuple(arr.shape) != shape:
+            raise PinError(f"`{name}` must have shape {shape}, {what}; got {tuple(arr.shape)}.")
+        if not isinstance(arr, jax.core.Tracer):
+            finite = np.isfinite(np.asarray(arr))
+            if not finite.all():
+                j = int(np.flatnonzero(~finite.all(axis=1))[0])
+                who = f"pin of vertex {self.pins[j]}" if name == "targets" else f"vertex {j}"
+                raise PinError(
+                    f"`{name}` row {j} ({who}) is not finite: {np.asarray(arr)[j].tolist()}; "
+                    "give finite pixel coordinates."
+                )
+        return jnp.asarray(arr, self.rest.dtype)
+
+
+@jax.jit
+def _solve(pins: Pins, targets, initial):
+    _TRACES["solve"] += 1
+    tri, H, w = pins.triangles, pins.gradients, pins.weight
+    size = pins.pin_coupling.shape[0]
+    offset = -pins.pin_coupling @ targets  # the pins' pull on the free vertices, fixed
+
+    def step(_, points):
+        J = _jacobians(points, tri, H)
+        cos, sin = _closest_rotation(J)
+        hx, hy = H[..., 0], H[..., 1]  # right-hand side w_f R_f h_fk per corner (m, 3, 2)
+        rhs = jnp.stack(
+            [cos[:, None] * hx - sin[:, None] * hy, sin[:, None] * hx + cos[:, None] * hy], -1
+        )
+        rhs = rhs * w[:, None, None]
+        b = jax.ops.segment_sum(
+            rhs.reshape(-1, 2), pins.corner_slot.reshape(-1), num_segments=size + 1
+        )[:size]
+        free_points = _apply_free_solve(pins, b) + offset
+        return jnp.concatenate([free_points, targets])[pins.assemble]
+
+    if pins.iterations == 0:
+        return initial.at[jnp.asarray(pins.pins, jnp.int32)].set(targets)
+    return jax.lax.fori_loop(0, pins.iterations, step, initial)

@@ -1,0 +1,32 @@
+"""The array vocabulary of diffffd's annotations (jaxtyping shapes, checked while the tests run).
+
+The test suite runs with jaxtyping's import hook and beartype
+(``--jaxtyping-packages=diffffd,beartype.beartype``), so every annotation in the package is
+checked at each call, shapes included: a dimension name (``n``, ``M``, ``H W``) must mean one
+size across the parameters and the return value of one call. Three kinds of array appear:
+
+- ``Float[Array, "N 2"]``: a JAX array (what jitted code returns, and every traced value).
+- ``Float[np.ndarray, "N 2"]``: a host NumPy array (topology, point location, files).
+- ``Float[ArrayLike, "N 2"]``: either of them (functions that run in NumPy or in JAX).
+
+A public entry point that converts and validates an argument itself -- shape, dtype,
+finiteness, raising :class:`~diffffd.DiffffdError` subclasses whose messages name the
+offender and the fix -- annotates it as ``Real[ArrayLike, "n 2"] | ArrayInput``: the shape
+says what it expects, and :data:`ArrayInput` (anything :func:`numpy.asarray` reads, nested
+lists included) lets a wrong shape through to the function's own check and message instead
+of a type-checker error. What it returns, and the functions it calls after validation, carry
+strict shapes.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import TypeAlias
+
+from jaxtyping import ArrayLike
+
+__all__ = ["ArrayInput"]
+
+#: Array input checked by the function itself: NumPy or JAX arrays, NumPy or Python scalars,
+#: nested lists or tuples of numbers.
+ArrayInput: TypeAlias = ArrayLike | Sequence
