@@ -11,6 +11,10 @@ animation -> files. Everything else is internal.
 # on first use; type checkers read the imports below.
 from typing import TYPE_CHECKING
 
+from diffffd import _cache
+
+_cache.configure()  # persistent JAX compilation cache (no JAX import; DIFFFFD_NO_COMPILE_CACHE=1)
+
 if TYPE_CHECKING:
     from diffffd._errors import (
         DiffffdError,
@@ -44,6 +48,19 @@ if TYPE_CHECKING:
     from diffffd._render import Renderer, render, render_mesh
     from diffffd._pins import Pins, arap_energy
     from diffffd._fit import FitResult, fit_image, fit_landmarks, fit_pose
+    from diffffd._fit import (
+        DisplacementField,
+        FitWarning,
+        ImageTerm,
+        LandmarkTerm,
+        PoseTerm,
+        Pyramid,
+        Regularisation,
+        SolverOptions,
+        Unknowns,
+        displacement_field,
+        fit,
+    )
     from diffffd._keyframes import Keyframe, Keyframes, Pose, PoseBatch, poses_at
     from diffffd._animate import frame_times, keyframes_from_scene, render_frames
     from diffffd._io.images import read_image, write_image
@@ -98,6 +115,17 @@ _LAZY = {
     "fit_image": "diffffd._fit",
     "fit_landmarks": "diffffd._fit",
     "fit_pose": "diffffd._fit",
+    "fit": "diffffd._fit",
+    "DisplacementField": "diffffd._fit",
+    "displacement_field": "diffffd._fit",
+    "FitWarning": "diffffd._fit",
+    "ImageTerm": "diffffd._fit",
+    "LandmarkTerm": "diffffd._fit",
+    "PoseTerm": "diffffd._fit",
+    "Pyramid": "diffffd._fit",
+    "Regularisation": "diffffd._fit",
+    "SolverOptions": "diffffd._fit",
+    "Unknowns": "diffffd._fit",
     "Keyframe": "diffffd._keyframes",
     "Keyframes": "diffffd._keyframes",
     "Pose": "diffffd._keyframes",
@@ -181,6 +209,17 @@ __all__ = [
     "fit_image",
     "fit_landmarks",
     "fit_pose",
+    "fit",
+    "DisplacementField",
+    "displacement_field",
+    "FitWarning",
+    "ImageTerm",
+    "LandmarkTerm",
+    "PoseTerm",
+    "Pyramid",
+    "Regularisation",
+    "SolverOptions",
+    "Unknowns",
     # animation
     "Keyframe",
     "Keyframes",

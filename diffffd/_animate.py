@@ -51,6 +51,7 @@ from diffffd._errors import DiffffdError, ImageError, KeyframeError
 from diffffd._keyframes import Keyframe, Keyframes, PoseBatch
 from diffffd._render import Renderer
 from diffffd._surface import Surface, SurfaceMap, evaluate_map
+from diffffd._typing import ArrayInput
 
 __all__ = [
     "FrameProgram",
@@ -107,7 +108,7 @@ class FrameProgram(eqx.Module):
         tension: Float[ArrayLike, "B k"],
         normal: Float[ArrayLike, "B k"],
         *,
-        background: Float[ArrayLike, " C"],
+        background: Float[ArrayLike, ""] | Float[ArrayLike, " C"] | Float[ArrayLike, "H W *C"],
         antialias: bool | int = False,
         vmap: bool = True,
         mesh: Mesh | None = None,
@@ -171,7 +172,7 @@ def _default_background(image: Array) -> np.ndarray:
     return np.zeros((c,))
 
 
-def _check_poses(poses: Any, program: FrameProgram) -> PoseBatch:
+def _check_poses(poses: object, program: FrameProgram) -> PoseBatch:
     if not isinstance(poses, PoseBatch):
         raise KeyframeError(
             "`poses` must be a diffffd.PoseBatch (from Keyframes.sample or poses_at); got "
@@ -207,7 +208,7 @@ def _check_indices(indices: Sequence[int] | None, n_frames: int) -> list[int]:
     return out
 
 
-def _check_batch_size(batch_size: Any) -> int:
+def _check_batch_size(batch_size: object) -> int:
     if isinstance(batch_size, bool) or not isinstance(batch_size, int | np.integer):
         raise DiffffdError(f"`batch_size` must be a positive integer; got {batch_size!r}.")
     if batch_size < 1:
@@ -217,11 +218,11 @@ def _check_batch_size(batch_size: Any) -> int:
 
 def render_frames(
     surface: Surface,
-    image: Float[ArrayLike, "Hs Ws *C"],
-    poses: PoseBatch,
+    image: Float[ArrayLike, "Hs Ws *C"] | ArrayInput,
+    poses: PoseBatch | object,
     *,
     shape: tuple[int, ...] | None = None,
-    background: float | Float[ArrayLike, " C"] | None = None,
+    background: float | int | Float[ArrayLike, " C"] | ArrayInput | None = None,
     antialias: bool | int = False,
     batch_size: int = 8,
     indices: Sequence[int] | None = None,
@@ -331,7 +332,9 @@ def _frames(program, image, poses, todo, background, antialias, batch, vmap, pro
         bar.close()
 
 
-def frame_times(duration: float, fps: float, *, start: float = 0.0) -> Float[np.ndarray, " T"]:
+def frame_times(
+    duration: float | int, fps: float | int, *, start: float | int = 0.0
+) -> Float[np.ndarray, " T"]:
     """Times ``start + i / fps`` of the frames of an animation lasting ``duration`` seconds.
 
     Both ends are included: ``T = floor(duration * fps) + 1`` frames (one frame for a

@@ -70,6 +70,7 @@ _SAMPLE_MIN_SPACING = 0.25
 _MAX_PIN_TURN = 75.0  # degrees: sharper border corners (and their neighbours) are not pinned
 _MAX_EAR_TURN = 20.0  # degrees: ear tips (border vertices in one triangle) turning more: not pinned
 _MAX_REPAIRS = 40  # failed Surface builds mesh_from_image repairs before giving up
+_MAX_FOLD_PEELS = 60  # rounds of peeling folding border triangles in mesh_from_points
 
 
 # =============================================================================================
@@ -383,6 +384,8 @@ class TriangulationReport:
         n_slivers: border triangles dropped (peeled) for a smallest angle below ``min_angle``.
         split_vertices: input indices of bowtie vertices that were split into one copy per fan.
         dropped_tags: input indices of ``interpolating`` vertices that were dropped.
+        folded: border triangles (as input point indices) removed because the rest surface
+            (levels 1 to ``fold_levels``, level meshes and limits) folded in or next to them.
     """
 
     source_index: Int[np.ndarray, " n"]
@@ -392,6 +395,7 @@ class TriangulationReport:
     n_slivers: int = 0
     split_vertices: tuple[int, ...] = ()
     dropped_tags: tuple[int, ...] = ()
+    folded: tuple[tuple[int, int, int], ...] = ()
 
     def __str__(self) -> str:
         parts = [f"{len(self.source_index)} vertices kept"]
@@ -404,6 +408,8 @@ class TriangulationReport:
         ):
             if k:
                 parts.append(f"{k} {what} triangles dropped")
+        if self.folded:
+            parts.append(f"{len(self.folded)} folding border triangles peeled")
         if self.split_vertices:
             parts.append(f"{len(self.split_vertices)} bowtie vertices split")
         if self.dropped_tags:
@@ -460,6 +466,8 @@ def mesh_from_points(
     normal=None,
     min_angle: float = 1.0,
     bowtie: str = "split",
+    check_folds: bool = True,
+    fold_levels: int = 3,
     return_report: bool = False,
 ):
     """A control mesh from the Delaunay triangulation of ``points``.
@@ -479,7 +487,12 @@ def mesh_from_points(
     5. Bowtie vertices (one vertex joining separate fans of triangles, e.g. two limbs touching
        at a corner) are split into one copy per fan (``bowtie="split"``, the copies coincide
        in the rest pose: a slit) or reported as a :class:`MeshError` (``bowtie="raise"``).
-    6. Points left in no triangle are dropped and the rest re-indexed in input order.
+    6. Rest folds (the real test, docs/method.md I7): the untagged rest surface is subdivided
+       (levels 1 to ``fold_levels``, level meshes and limit positions); a border triangle
+       where it folds is peeled, and so are the border triangles at the corners of a folded
+       inner triangle (the border moved across that corner). Steps 5-6 repeat until nothing
+       folds; the peeled triangles are listed in ``report.folded``.
+    7. Points left in no triangle are dropped and the rest re-indexed in input order.
 
     Args:
         points: ``(p, 2)`` control points ``(x, y)`` in pixels.
@@ -491,6 +504,8 @@ def mesh_from_points(
         tension, normal: one value or one per entry of ``interpolating`` (defaults 1 and 0).
         min_angle: border sliver threshold in degrees (0 disables peeling).
         bowtie: ``"split"`` (default) or ``"raise"``.
+        check_folds: peel border triangles where the rest surface folds (step 6; default).
+        fold_levels: deepest subdivision level checked for folds (default 3).
         return_report: also return a :class:`TriangulationReport`.
 
     Returns:
@@ -499,11 +514,25 @@ def mesh_from_points(
 
     Raises:
         MeshError: bad input, all points collinear, or no triangle left in the region.
+
+    Examples:
+        >>> import numpy as np
+        >>> from diffffd import Surface, mesh_from_points
+        >>> pts = np.random.default_rng(0).uniform(0, 100, (30, 2))
+        >>> mesh, report = mesh_from_points(pts, return_report=True)
+        >>> Surface(mesh).rest_folds
+        ()
+        >>> mesh.n_points == len(report.source_index)
+        True
     """
     pts = _as_xy(points, "points", min_rows=3)
     p = pts.shape[0]
     if bowtie not in ("split", "raise"):
         raise MeshError(f"`bowtie` must be 'split' or 'raise'; got {bowtie!r}.")
+    if isinstance(fold_levels, bool) or not isinstance(fold_levels, (int, np.integer)) or not (
+        1 <= fold_levels <= 6
+    ):
+        raise MeshError(f"`fold_levels` must be an integer in [1, 6]; got {fold_levels!r}.")
     if not (isinstance(min_angle, (int, float)) and 0 <= min_angle < 60):
         raise MeshError(f"`min_angle` must be a number of degrees in [0, 60); got {min_angle!r}.")
     tags = _as_indices(interpolating, p, "interpolating", allow_empty=True)
@@ -555,21 +584,42 @@ def mesh_from_points(
             "(check that the region covers the points and that (x, y) is not swapped)."
         )
 
-    labels = _fan_labels(tri, p)
-    multi = _multi_fan_vertices(tri, labels)
-    if multi.size and bowtie == "raise":
+    folded: list[tuple[int, int, int]] = []
+    for _ in range(_MAX_FOLD_PEELS):
+        if tri.shape[0] == 0:
+            break
+        labels = _fan_labels(tri, p)
+        multi = _multi_fan_vertices(tri, labels)
+        if multi.size and bowtie == "raise":
+            raise MeshError(
+                f"point {int(multi[0])} joins separate fans of triangles (a bowtie); move it, "
+                "add points near it, or pass bowtie='split' to give each fan its own copy."
+            )
+        split, source = _split_by_labels(tri, p, labels)
+        used = np.zeros(source.size, dtype=bool)
+        used[split.ravel()] = True
+        remap = np.full(source.size, -1, dtype=np.int64)
+        remap[used] = np.arange(int(used.sum()))
+        split = remap[split]
+        source = source[used]
+        if not check_folds:
+            break
+        peel = _fold_peel(pts[source], split, fold_levels)
+        if peel.size == 0:
+            break
+        folded += [tuple(int(v) for v in t) for t in tri[peel]]
+        tri = np.delete(tri, peel, axis=0)
+    else:
         raise MeshError(
-            f"point {int(multi[0])} joins separate fans of triangles (a bowtie); move it, add "
-            "points near it, or pass bowtie='split' to give each fan its own copy."
+            f"the rest surface still folds after peeling {len(folded)} border triangles; the "
+            "points are too irregular near the border. Add points along the border."
         )
-    tri, source = _split_by_labels(tri, p, labels)
-
-    used = np.zeros(source.size, dtype=bool)
-    used[tri.ravel()] = True
-    remap = np.full(source.size, -1, dtype=np.int64)
-    remap[used] = np.arange(int(used.sum()))
-    tri = remap[tri]
-    source = source[used]
+    if tri.shape[0] == 0:
+        raise MeshError(
+            "no triangle is left after removing the border triangles whose rest surface "
+            f"folds ({len(folded)}); add points, or pass check_folds=False."
+        )
+    tri = split
 
     kept = np.zeros(p, dtype=bool)
     kept[source] = True
@@ -599,8 +649,32 @@ def mesh_from_points(
         n_slivers=n_slivers,
         split_vertices=tuple(int(v) for v in multi),
         dropped_tags=tuple(dropped_tags),
+        folded=tuple(folded),
     )
     return mesh, report
+
+
+def _fold_peel(points: np.ndarray, tri: np.ndarray, levels: int) -> np.ndarray:
+    """Faces of a valid net to peel because its untagged rest surface folds near them.
+
+    A folded face with a border edge is peeled itself. A folded face without one folds
+    because the border moved across one of its corners (the corner sits just inside a border
+    sliver): the border faces at its corners are peeled instead (or, if it has none, itself).
+    """
+    from diffffd._surface import untagged_rest_folds
+
+    folds = untagged_rest_folds(ControlMesh(points, tri), levels)
+    if not folds:
+        return np.zeros(0, dtype=np.int64)
+    border = _boundary_side_mask(tri, points.shape[0]).reshape(-1, 3).any(axis=1)
+    peel = set()
+    for f in folds:
+        if border[f]:
+            peel.add(f)
+            continue
+        near = np.flatnonzero(border & np.isin(tri, tri[f]).any(axis=1))
+        peel.update(near.tolist() if near.size else [f])
+    return np.asarray(sorted(peel), dtype=np.int64)
 
 
 # =============================================================================================
@@ -1024,7 +1098,6 @@ def _surface_with_repairs(mesh: ControlMesh, *, levels: int, unpinned, unfitted)
     for _ in range(_MAX_REPAIRS):
         try:
             surface = Surface(mesh, levels=levels)
-            return surface, mesh, tuple(int(v) for v in np.flatnonzero(flags)), n_peeled, fitted
         except GhostError as exc:
             v = _error_index(exc, "vertex")
             if v is None or v not in mesh.interpolating:
@@ -1032,21 +1105,24 @@ def _surface_with_repairs(mesh: ControlMesh, *, levels: int, unpinned, unfitted)
             flags[v] = True
             keep = [u for u in mesh.interpolating if u != v]
             mesh = mesh.replace(interpolating=keep, tension=None, normal=None)
-        except MeshError as exc:
-            if fitted:
-                mesh, fitted = mesh.replace(points=unfitted.points), False
-                continue
-            f = _error_index(exc, "triangle")
-            if f is None or mesh.n_triangles <= 1:
-                raise
-            border = _boundary_side_mask(mesh.triangles, mesh.n_points).reshape(-1, 3)[f].any()
-            if not border:
-                raise MeshError(
-                    f"the rest subdivided mesh inverts inside control triangle {f}: {exc} "
-                    "Raise n_points or smooth the mask more."
-                ) from exc
-            mesh, flags = _peel_face(mesh, f, flags)
-            n_peeled += 1
+            continue
+        if not surface.rest_folds:
+            return surface, mesh, tuple(int(v) for v in np.flatnonzero(flags)), n_peeled, fitted
+        if fitted:
+            mesh, fitted = mesh.replace(points=unfitted.points), False
+            continue
+        f = int(surface.rest_folds[0])
+        if mesh.n_triangles <= 1:
+            surface.check_rest("mesh_from_image")
+        border = _boundary_side_mask(mesh.triangles, mesh.n_points).reshape(-1, 3)[f].any()
+        if not border:
+            raise MeshError(
+                f"the rest subdivided mesh folds inside control triangle {f}, which is not on "
+                "the border; raise n_points or smooth the mask more.",
+                triangle=f,
+            )
+        mesh, flags = _peel_face(mesh, f, flags)
+        n_peeled += 1
     raise MeshError(
         f"could not build a surface without inverted rest triangles after {_MAX_REPAIRS} "
         "repairs; raise n_points, smooth the mask more, or use pin_border=False."
@@ -1116,6 +1192,15 @@ def mesh_from_image(
     Raises:
         ImageError: unusable image or empty mask. MeshError: bad options, or no mesh could be
         built (e.g. ``n_points`` too small for the object).
+
+    Examples:
+        >>> import numpy as np
+        >>> from diffffd import Surface, mesh_from_image
+        >>> yy, xx = np.mgrid[:40, :40]
+        >>> disk = (xx - 20) ** 2 + (yy - 20) ** 2 < 15**2
+        >>> mesh, report = mesh_from_image(disk, n_points=30)
+        >>> report.border_error_max < 0.5, Surface(mesh).rest_folds
+        (True, ())
     """
     if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 8:
         raise MeshError(f"`n_points` must be an integer >= 8; got {n_points!r}.")

@@ -1,11 +1,16 @@
 """Command-line interface: ``diffffd SUBCOMMAND ...``.
 
 Exit codes: 0 success, 1 the job ran but did not succeed (e.g. a fit whose solver
-failed), 2 bad input (any :class:`diffffd._errors.DiffffdError`, bad arguments).
+failed), 2 bad input (any :class:`diffffd._errors.DiffffdError`, bad arguments, an output
+that cannot be written, an operating-system error while writing), 130 interrupted (Ctrl-C,
+SIGINT), 143 terminated (SIGTERM). Every failure is one line on stderr, never a traceback.
 Only this module (and :mod:`diffffd._io`) touches argv, stdout and exit codes.
 
 Each subcommand is a pair ``_add_NAME(subparsers)`` / ``_run_NAME(args) -> int``
-registered in ``_COMMANDS``.
+registered in ``_COMMANDS``. A run function checks its options and outputs, then calls one
+library function and reports. This module imports nothing heavy at import time (no JAX, no
+NumPy), so ``diffffd --help`` and argument errors are instant: library modules are imported
+inside the run functions.
 """
 
 from __future__ import annotations
@@ -19,6 +24,116 @@ from diffffd._errors import DiffffdError
 # (each section below is owned by the module it drives; keep them independent)
 
 _COMMANDS: list = []  # (name, add_parser, run)
+
+
+# --- option types shared by the sections below (argparse only; checked before any work) -------
+
+_IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".gif", ".webp")
+_FIGURE_SUFFIXES = (".png", ".pdf", ".svg", ".jpg", ".jpeg")
+
+
+def _positive_int(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a positive integer; got {text!r}") from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive integer; got {text!r}")
+    return v
+
+
+def _levels_arg(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 0 <= v <= 8:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, 8]; got {text!r}")
+    return v
+
+
+def _number_arg(low: float, high: float, *, low_open: bool = True):
+    """argparse type: a finite number in ``(low, high]`` (or ``[low, high]``)."""
+
+    def parse(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            v = float("nan")
+        ok = (v > low if low_open else v >= low) and v <= high
+        if not ok:  # also NaN
+            lo = "(" if low_open else "["
+            raise argparse.ArgumentTypeError(f"expected a number in {lo}{low:g}, {high:g}]; got {text!r}")
+        return v
+
+    return parse
+
+
+def _antialias_arg(text: str) -> int:
+    """``--antialias K``: K x K samples per pixel, 1 to 16 (0 and 1 are off)."""
+    try:
+        v = int(text)
+    except ValueError:
+        v = -1
+    if not 0 <= v <= 16:
+        raise argparse.ArgumentTypeError(
+            f"expected a sample count per axis in [0, 16] (0 or 1: off, 3: 3 x 3); got {text!r}"
+        )
+    return max(v, 1)
+
+
+def _add_antialias(p, *, default: int | None = 1) -> None:
+    """The one meaning of ``--antialias`` in every command: ``K`` samples per pixel and axis;
+    bare ``--antialias`` means 3 (3 x 3)."""
+    p.add_argument(
+        "--antialias",
+        type=_antialias_arg,
+        nargs="?",
+        const=3,
+        default=default,
+        metavar="K",
+        help="K x K supersampling per pixel (bare --antialias: 3; 0 or 1: off)"
+        + ("" if default is None else f" ({default})"),
+    )
+
+
+def _background_arg(text: str):
+    """``--background``: one value or comma-separated channel values in [0, 1], or 'source'."""
+    if text == "source":
+        return "source"
+    try:
+        vals = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        vals = ()
+    if not vals or len(vals) > 4 or not all(0.0 <= v <= 1.0 for v in vals):
+        raise argparse.ArgumentTypeError(
+            "expected one value or 1 to 4 comma-separated channel values in [0, 1] (e.g. 0.5 or "
+            f"1,1,1), or 'source' (the source image as backdrop); got {text!r}"
+        )
+    return vals[0] if len(vals) == 1 else vals
+
+
+def _add_background(p, *, default) -> None:
+    p.add_argument(
+        "--background",
+        type=_background_arg,
+        default=default,
+        metavar="C",
+        help="background: one value, comma-separated channel values in [0, 1], or 'source' "
+        "(the source image as backdrop)"
+        + (" (default: the scene's, else 0)" if default is None else f" ({default})"),
+    )
+
+
+def _check_output(path: str, *, suffixes=None, what: str, option: str = "-o", folder=False):
+    from diffffd._io.atomic import check_output
+
+    return check_output(path, suffixes=suffixes, what=what, option=option, folder=folder)
+
+
+def _set_interrupt_hint(args, text: str) -> None:
+    """What to print after 'interrupted' (e.g. how to resume)."""
+    args._interrupt_hint = text
 
 
 # --- mesh, show (diffffd._authoring, diffffd._io.meshfile, diffffd._plot) ------------------------
@@ -36,6 +151,8 @@ def _polyline_arg(text: str):
         raise argparse.ArgumentTypeError(
             f"a cut needs an even number (>= 4) of coordinates x0,y0,x1,y1[,...]; got {text!r}"
         )
+    if not all(abs(v) < float("inf") for v in vals):
+        raise argparse.ArgumentTypeError(f"a cut needs finite coordinates; got {text!r}")
     return [(vals[i], vals[i + 1]) for i in range(0, len(vals), 2)]
 
 
@@ -58,7 +175,9 @@ def _add_mesh(sub):
     )
     p.add_argument("image", metavar="IMAGE", help="image file (PNG with alpha, or any image)")
     p.add_argument("-o", "--output", required=True, metavar="MESH.json", help="mesh file to write")
-    p.add_argument("--points", type=int, default=500, metavar="N", help="about N control points")
+    p.add_argument(
+        "--points", type=_positive_int, default=500, metavar="N", help="about N control points"
+    )
     p.add_argument(
         "--pin-border",
         action=argparse.BooleanOptionalAction,
@@ -67,7 +186,7 @@ def _add_mesh(sub):
     )
     p.add_argument(
         "--threshold",
-        type=float,
+        type=_number_arg(0.0, 1.0, low_open=False),
         default=None,
         metavar="T",
         help="threshold in [0, 1] on alpha (default 0.5) or gray level (default: Otsu)",
@@ -81,8 +200,11 @@ def _add_mesh(sub):
         metavar="x0,y0,x1,y1[,...]",
         help="cut a slit along this polyline (pixels); repeat for several cuts",
     )
-    p.add_argument("--levels", type=int, default=3, metavar="L", help="subdivision levels (3)")
-    p.add_argument("--smooth", type=float, default=None, metavar="PX", help="mask smoothing (px)")
+    p.add_argument("--levels", type=_levels_arg, default=3, metavar="L", help="subdivision levels (3)")
+    p.add_argument(
+        "--smooth", type=_number_arg(0.0, 1e4, low_open=False), default=None, metavar="PX",
+        help="mask smoothing (px)",
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of the interior point jitter")
     p.add_argument(
         "--overlay", metavar="PNG", default=None, help="also draw the mesh over the image"
@@ -91,12 +213,17 @@ def _add_mesh(sub):
 
 
 def _run_mesh(args) -> int:
-    from diffffd._authoring import mesh_from_image
-    from diffffd._io.meshfile import save_mesh
+    _check_output(args.output, suffixes=(".json",), what="a mesh file (JSON)")
+    if args.overlay:
+        _check_output(
+            args.overlay, suffixes=_FIGURE_SUFFIXES, what="a figure", option="--overlay"
+        )
+    from diffffd._io.meshfile import write_mesh_from_image
 
-    image = _read_image_file(args.image)
-    mesh, report = mesh_from_image(
-        image,
+    _, report = write_mesh_from_image(
+        args.image,
+        args.output,
+        overlay=args.overlay,
         n_points=args.points,
         threshold=args.threshold,
         dark=args.dark,
@@ -106,16 +233,9 @@ def _run_mesh(args) -> int:
         smooth=args.smooth,
         seed=args.seed,
     )
-    save_mesh(args.output, mesh)
     print(report.summary())
     print(f"wrote {args.output}")
     if args.overlay:
-        from diffffd._io.figures import save_figure
-        from diffffd._plot import mesh_overlay_figure
-        from diffffd._surface import Surface
-
-        fig = mesh_overlay_figure(mesh, image=image, surface=Surface(mesh, levels=args.levels))
-        save_figure(fig, args.overlay)
         print(f"wrote {args.overlay}")
     return 0
 
@@ -123,52 +243,51 @@ def _run_mesh(args) -> int:
 def _add_show(sub):
     p = sub.add_parser(
         "show",
-        help="draw a mesh (or scene) over its image",
+        help="draw a mesh (or a scene's pose) over its image",
         description=(
             "Draw the control mesh of MESH (a diffffd-mesh or diffffd-scene file), its limit "
-            "border, ghost points and interpolating vertices over an image, to a PNG/PDF/SVG."
+            "border, ghost points and interpolating vertices over an image, to a PNG/PDF/SVG. "
+            "With --pose I, draw the scene's pose I (its control points, over the image "
+            "rendered in that pose)."
         ),
     )
     p.add_argument("mesh", metavar="MESH", help="mesh or scene file (JSON)")
     p.add_argument("-o", "--output", required=True, metavar="OVERLAY.png", help="figure to write")
     p.add_argument("--image", default=None, help="image to draw under (default: the scene's)")
-    p.add_argument("--levels", type=int, default=None, metavar="L", help="levels (scene's or 3)")
+    p.add_argument("--pose", type=int, default=None, metavar="I", help="draw the scene's pose I")
+    p.add_argument(
+        "--levels", type=_levels_arg, default=None, metavar="L", help="levels (scene's or 3)"
+    )
     p.add_argument("--indices", action="store_true", help="label control points with indices")
     p.add_argument("--no-ghosts", action="store_true", help="do not draw ghost points")
-    p.add_argument("--width", type=float, default=6.0, help="figure width in inches (6)")
-    p.add_argument("--dpi", type=float, default=150.0, help="figure resolution (150)")
+    p.add_argument(
+        "--width", type=_number_arg(0.0, 100.0), default=6.0, help="figure width in inches (6)"
+    )
+    p.add_argument(
+        "--dpi", type=_number_arg(0.0, 1200.0), default=150.0, help="figure resolution (150)"
+    )
     return p
 
 
 def _run_show(args) -> int:
-    from diffffd._io.figures import save_figure
-    from diffffd._io.meshfile import load_scene_or_mesh
-    from diffffd._plot import mesh_overlay_figure
-    from diffffd._surface import Surface
+    _check_output(args.output, suffixes=_FIGURE_SUFFIXES, what="a figure")
+    from diffffd._plot import write_overlay
 
-    scene = load_scene_or_mesh(args.mesh)
-    image_path = args.image if args.image is not None else scene.image
-    image = None if image_path is None else _read_image_file(str(image_path))
-    levels = scene.levels if args.levels is None else args.levels
-    status = 0
-    try:
-        surface = Surface(scene.mesh, levels=levels)
-    except DiffffdError as exc:
-        print(
-            f"diffffd show: warning: no limit surface ({exc}); drawing the control mesh only.",
-            file=sys.stderr,
-        )
-        surface, status = None, 1
-    fig = mesh_overlay_figure(
-        scene.mesh,
-        image=image,
-        surface=surface,
+    warning = write_overlay(
+        args.mesh,
+        args.output,
+        image=args.image,
+        pose=args.pose,
+        levels=args.levels,
         width=args.width,
         dpi=args.dpi,
         show_indices=args.indices,
         show_ghosts=not args.no_ghosts,
     )
-    save_figure(fig, args.output)
+    status = 0
+    if warning:
+        print(f"diffffd show: warning: {warning}", file=sys.stderr)
+        status = 1
     print(f"wrote {args.output}")
     return status
 
@@ -179,15 +298,39 @@ _COMMANDS.append(("show", _add_show, _run_show))
 # --- animate (diffffd._animate, diffffd._io.animation) -----------------------------------------
 
 
+def _animation_output(path: str, frames_dir: str | None):
+    """Check an animation output (and its frames folder) before any work; its kind."""
+    import os
+    from pathlib import Path
+
+    from diffffd._errors import OutputError
+
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix in (".gif", ".mp4"):
+        _check_output(path, suffixes=(suffix,), what=f"a {suffix} animation")
+        frames = Path(frames_dir) if frames_dir else p.with_name(p.name + ".frames")
+        _check_output(str(frames), folder=True, what="the PNG frames folder", option="--frames-dir")
+        return suffix[1:], frames
+    if path.endswith(("/", os.sep)) or p.is_dir() or suffix == "":
+        _check_output(path, folder=True, what="a folder of PNG frames")
+        return "png", p
+    raise OutputError(
+        f"-o {path}: the suffix {p.suffix!r} is not an animation format; use a .gif or .mp4 "
+        "file, or a folder (ending in '/') for PNG frames."
+    )
+
+
 def _add_animate(sub):
     p = sub.add_parser(
         "animate",
         help="render a scene's keyframed poses as GIF, MP4 or PNG frames",
         description=(
             "Interpolate the poses of SCENE (a diffffd-scene file with times) as keyframes and "
-            "render its image deformed through them, FPS frames per second from the first key "
-            "to the last (or for --duration seconds), to a .gif, a .mp4 or a folder of PNG "
-            "frames. Frames are kept as PNGs with a manifest while rendering, so an "
+            "render its image deformed through them, as the scene's playback says (frame rate, "
+            "frame count or duration, background, antialiasing; version 1.1 scenes record it, "
+            "e.g. the demo's) or as the options below override, to a .gif, a .mp4 or a folder "
+            "of PNG frames. Frames are kept as PNGs with a manifest while rendering, so an "
             "interrupted render continues with --resume."
         ),
     )
@@ -195,21 +338,28 @@ def _add_animate(sub):
     p.add_argument(
         "-o", "--output", required=True, metavar="OUT", help="out.gif, out.mp4 or outdir/"
     )
-    p.add_argument("--fps", type=float, default=24.0, help="frames per second (24)")
+    p.add_argument(
+        "--fps", type=_number_arg(0.0, 1000.0), default=None,
+        help="frames per second (default: the scene's, else 24)",
+    )
     p.add_argument(
         "--duration",
-        type=float,
+        type=_number_arg(0.0, 1e7, low_open=False),
         default=None,
         metavar="S",
-        help="seconds to render from the first key (default: to the last key); poses without "
-        "times are spread evenly over it (default 1 s apart)",
+        help="seconds to render from the first key (default: the scene's, else to the last "
+        "key); poses without times are spread evenly over it (default 1 s apart)",
     )
     p.add_argument(
-        "--method", choices=("cubic", "linear"), default="cubic", help="interpolation (cubic)"
+        "--method", choices=("cubic", "linear"), default=None,
+        help="interpolation (default: the scene's, else cubic)",
     )
+    _add_background(p, default=None)
+    _add_antialias(p, default=None)
     p.add_argument("--resume", action="store_true", help="reuse frames of an interrupted render")
-    p.add_argument("--antialias", action="store_true", help="antialias edges (3 x 3 supersampling)")
-    p.add_argument("--batch-size", type=int, default=8, metavar="N", help="frames per batch (8)")
+    p.add_argument(
+        "--batch-size", type=_positive_int, default=8, metavar="N", help="frames per batch (8)"
+    )
     p.add_argument(
         "--frames-dir", default=None, metavar="DIR", help="PNG frames folder (OUT.frames)"
     )
@@ -219,43 +369,43 @@ def _add_animate(sub):
 
 
 def _run_animate(args) -> int:
-    from diffffd._animate import frame_times, keyframes_from_scene
-    from diffffd._errors import FileFormatError
-    from diffffd._io.animation import write_animation
-    from diffffd._io.images import read_image
+    kind, frames = _animation_output(args.output, args.frames_dir)
+    from diffffd._io.animation import write_scene_animation
     from diffffd._io.meshfile import load_scene
-    from diffffd._surface import Surface
 
     scene = load_scene(args.scene)
-    if scene.image is None:
-        raise FileFormatError(f"{args.scene}: $.image: the scene names no image to animate.")
-    if args.duration is not None and not args.duration >= 0:
-        raise DiffffdError(f"--duration must be >= 0 seconds; got {args.duration}.")
-    spacing = 1.0
-    if args.duration is not None and len(scene.poses) > 1:
-        spacing = args.duration / (len(scene.poses) - 1)
-    keys = keyframes_from_scene(scene, method=args.method, spacing=spacing or None)
-    duration = keys.duration if args.duration is None else args.duration
-    poses = keys.sample(frame_times(duration, args.fps, start=float(keys.times[0])))
-    image = read_image(scene.image)
-    surface = Surface(scene.mesh, levels=scene.levels)
-    result = write_animation(
+    options = {}
+    if args.background is not None:
+        options["background"] = args.background
+    _set_interrupt_hint(
+        args,
+        f"the finished frames are kept in {frames}; run the same command with --resume to "
+        "continue.",
+    )
+    result = write_scene_animation(
         args.output,
-        surface,
-        image,
-        poses,
+        scene,
         fps=args.fps,
+        duration=args.duration,
         antialias=args.antialias,
+        method=args.method,
         batch_size=args.batch_size,
         resume=args.resume,
         frames_dir=args.frames_dir,
         keep_frames=args.keep_frames,
         progress=not args.no_progress,
+        **options,
     )
+    fps = args.fps if args.fps is not None else (scene.playback.fps if scene.playback else 24.0)
     print(
-        f"wrote {result.path}: {result.n_frames} frames at {args.fps:g} fps "
+        f"wrote {result.path}: {result.n_frames} frames at {fps:g} fps "
         f"({result.rendered} rendered, {result.reused} reused)"
     )
+    if result.padded is not None:
+        print(
+            f"note: the MP4 is {result.padded[1]} x {result.padded[0]} pixels: H.264 needs even "
+            "sizes, so the odd frame size was padded with the background."
+        )
     return 0
 
 
@@ -279,60 +429,54 @@ def _add_render(sub):
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="output image (.png, ...)")
     p.add_argument("--image", default=None, help="source image (default: the scene's)")
     p.add_argument("--pose", type=int, default=None, metavar="I", help="pose index (default: last)")
-    p.add_argument("--levels", type=int, default=None, help="subdivision levels (scene's, or 3)")
-    p.add_argument("--antialias", type=int, default=0, metavar="K", help="K x K supersampling")
     p.add_argument(
-        "--background",
-        default="0",
-        metavar="C",
-        help="background: one value, comma-separated channel values, or 'source' (0)",
+        "--levels", type=_levels_arg, default=None, help="subdivision levels (scene's, or 3)"
     )
+    _add_antialias(p, default=1)
+    _add_background(p, default=0.0)
     p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bits per channel (8)")
     return p
 
 
 def _run_render(args) -> int:
-    import numpy as np
+    from pathlib import Path
 
-    from diffffd._io.images import read_image, write_image
+    _check_output(args.output, suffixes=_IMAGE_SUFFIXES, what="an image")
+    if args.bits == 16 and Path(args.output).suffix.lower() != ".png":
+        from diffffd._errors import OutputError
+
+        raise OutputError(f"-o {args.output}: --bits 16 needs a .png output.")
+    from diffffd._animate import scene_pose
     from diffffd._io.meshfile import load_scene_or_mesh
-    from diffffd._render import Renderer
-    from diffffd._surface import Surface
 
     scene = load_scene_or_mesh(args.scene)
     image_path = args.image or scene.image
     if image_path is None:
         raise DiffffdError(f"{args.scene} names no image; pass --image PATH.")
-    image = read_image(image_path)
-    mesh = scene.mesh
-    points, tension, normal = mesh.points, None, None
-    if scene.poses:
-        i = len(scene.poses) - 1 if args.pose is None else args.pose
-        if not -len(scene.poses) <= i < len(scene.poses):
-            raise DiffffdError(
-                f"--pose {i} is out of range: the scene has {len(scene.poses)} poses."
-            )
-        pose = scene.poses[i]
-        points = mesh.points if pose.points is None else pose.points
-        tension, normal = pose.tension, pose.normal
-    elif args.pose not in (None, 0):
-        raise DiffffdError(f"--pose {args.pose}: {args.scene} has no poses.")
-    surface = Surface(mesh, levels=scene.levels if args.levels is None else args.levels)
-    if args.background == "source":
-        background = image
-    else:
-        try:
-            background = np.array([float(v) for v in args.background.split(",")])
-        except ValueError:
-            raise DiffffdError(
-                f"--background must be numbers separated by commas or 'source'; got {args.background!r}."
-            ) from None
-        background = background[0] if background.size == 1 else background
-    renderer = Renderer.from_surface(surface, shape=image.shape[:2])
-    positions = surface.evaluate(points, tension=tension, normal=normal)
-    out = renderer(positions, image, background=background, antialias=args.antialias or False)
-    write_image(args.output, np.asarray(out), bits=args.bits)
-    print(f"wrote {args.output} ({surface})")
+    try:
+        scene_pose(scene, args.pose)  # checks --pose before any work
+    except DiffffdError as exc:
+        raise type(exc)(f"--pose: {exc}") from None
+    image = _read_image_file(str(image_path))
+    channels = 1 if image.ndim == 2 else image.shape[2]
+    if isinstance(args.background, tuple) and len(args.background) != channels:
+        raise DiffffdError(
+            f"--background has {len(args.background)} values but {image_path} has {channels} "
+            f"channel(s); give 1 or {channels} values."
+        )
+    from diffffd._animate import render_scene
+    from diffffd._io.images import write_image
+
+    out = render_scene(
+        scene,
+        image,
+        pose=args.pose,
+        levels=args.levels,
+        background=args.background,
+        antialias=args.antialias,
+    )
+    write_image(args.output, out, bits=args.bits)
+    print(f"wrote {args.output}")
     return 0
 
 
@@ -352,99 +496,45 @@ def _add_demo(sub):
             "lip and nose), key a few poses with tension and normal changes, and write into "
             "OUTDIR: deformed.png, overlay.png (control mesh at rest and posed), "
             "contact_sheet.png, animation.gif (and .mp4 with --mp4), and scene.json + "
-            "astronaut.png for `diffffd animate`."
+            "astronaut.png: `diffffd animate OUTDIR/scene.json -o replay.gif` replays the "
+            "animation frame for frame. All files or none are written."
         ),
     )
     p.add_argument("-o", "--outdir", default="diffffd-demo", help="output folder (diffffd-demo)")
-    p.add_argument("--levels", type=int, default=3, help="subdivision levels (3)")
-    p.add_argument("--fps", type=float, default=12.0, help="frames per second (12)")
-    p.add_argument("--duration", type=float, default=4.0, help="seconds of animation (4)")
+    p.add_argument("--levels", type=_levels_arg, default=3, help="subdivision levels (3)")
+    p.add_argument(
+        "--fps", type=_number_arg(0.0, 1000.0), default=12.0, help="frames per second (12)"
+    )
+    p.add_argument(
+        "--duration", type=_number_arg(0.0, 3600.0), default=4.0, help="seconds of animation (4)"
+    )
     p.add_argument("--mp4", action="store_true", help="also write animation.mp4")
     p.add_argument("--no-animation", action="store_true", help="only the still pictures")
-    p.add_argument("--antialias", action="store_true", help="antialias edges (3 x 3 supersampling)")
+    _add_antialias(p, default=1)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     return p
 
 
 def _run_demo(args) -> int:
-    from pathlib import Path
+    from diffffd._demo import check_demo_options, write_demo
 
-    import numpy as np
-
-    from diffffd._animate import render_frames
-    from diffffd._demo import (
-        astronaut_face_rig,
-        astronaut_image,
-        contact_sheet_figure,
-        overlay_figure,
+    check_demo_options(
+        levels=args.levels, fps=args.fps, duration=args.duration, antialias=args.antialias
     )
-    from diffffd._io.animation import write_animation
-    from diffffd._io.figures import save_figure
-    from diffffd._io.images import write_image
-    from diffffd._io.meshfile import Scene, ScenePose, save_scene
-    from diffffd._surface import Surface
-
-    if not args.duration > 0 or not args.fps > 0:
-        raise DiffffdError("--duration and --fps must be positive.")
-    out = Path(args.outdir)
-    out.mkdir(parents=True, exist_ok=True)
-    image = astronaut_image()
-    rig = astronaut_face_rig(duration=args.duration)
-    surface = Surface(rig.mesh, levels=args.levels)
-    keys = rig.keyframes
-    progress = not args.no_progress
-
-    write_image(out / "astronaut.png", image)
-    poses = [
-        ScenePose(time=float(t), points=p.points, tension=p.tension, normal=p.normal)
-        for t, p in zip(keys.times, (keys(t) for t in keys.times), strict=True)
-    ]
-    save_scene(
-        out / "scene.json",
-        Scene(rig.mesh, image=out / "astronaut.png", levels=args.levels, poses=tuple(poses)),
+    _check_output(args.outdir, folder=True, what="the demo's files")
+    written, surface = write_demo(
+        args.outdir,
+        levels=args.levels,
+        fps=args.fps,
+        duration=args.duration,
+        animation=not args.no_animation,
+        mp4=args.mp4,
+        antialias=args.antialias,
+        progress=not args.no_progress,
     )
-
-    # Stills: the most expressive key, the control mesh at rest and posed, a contact sheet.
-    sheet_times = np.linspace(0.0, args.duration, 8, endpoint=False)
-    sheet = keys.sample(sheet_times)
-    frames = dict(
-        render_frames(
-            surface, image, sheet, background=image, antialias=args.antialias, progress=False
-        )
-    )
-    key = keys.sample([keys.times[1]])
-    ((_, deformed),) = render_frames(
-        surface, image, key, background=image, antialias=args.antialias, progress=False
-    )
-    write_image(out / "deformed.png", deformed)
-    save_figure(overlay_figure(surface, image, deformed, key[0]), out / "overlay.png")
-    save_figure(
-        contact_sheet_figure(
-            [frames[i] for i in range(len(sheet_times))], sheet_times, surface, sheet, mesh_on=2
-        ),
-        out / "contact_sheet.png",
-    )
-    written = ["astronaut.png", "scene.json", "deformed.png", "overlay.png", "contact_sheet.png"]
-    if not args.no_animation:
-        # A loop: the last key is the rest pose again, so stop one frame before it.
-        times = np.arange(max(1, round(args.duration * args.fps))) / args.fps
-        batch = keys.sample(times)
-        targets = ["animation.gif"] + (["animation.mp4"] if args.mp4 else [])
-        for name in targets:
-            write_animation(
-                out / name,
-                surface,
-                image,
-                batch,
-                fps=args.fps,
-                background=image,
-                antialias=args.antialias,
-                progress=progress,
-            )
-            written.append(name)
     print(f"diffffd demo: {surface}")
-    for name in written:
-        print(f"wrote {out / name}")
+    for path in written:
+        print(f"wrote {path}")
     return 0
 
 
@@ -654,17 +744,63 @@ def _build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+class _Terminated(BaseException):
+    """Raised in the main thread by SIGTERM (like KeyboardInterrupt for SIGINT), so that the
+    same cleanup runs: temporary files removed, no partial output."""
+
+
+def _on_sigterm(signum, frame):
+    raise _Terminated()
+
+
 def main(argv: list[str] | None = None) -> int:
+    """Run ``diffffd`` with ``argv`` (default ``sys.argv[1:]``); returns the exit code."""
+    import signal
+    import threading
+
     parser = _build_parser()
     args = parser.parse_args(argv)
+    name = args._name
+    in_main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGTERM, _on_sigterm) if in_main else None
     try:
         return int(args._run(args) or 0)
+    except KeyboardInterrupt:
+        hint = getattr(args, "_interrupt_hint", None) or "nothing was written."
+        print(f"diffffd {name}: interrupted; {hint}", file=sys.stderr)
+        return 130
+    except _Terminated:
+        hint = getattr(args, "_interrupt_hint", None) or "nothing was written."
+        print(f"diffffd {name}: terminated; {hint}", file=sys.stderr)
+        return 143
     except DiffffdError as exc:
-        print(f"diffffd {args._name}: error: {exc}", file=sys.stderr)
+        print(f"diffffd {name}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except FileNotFoundError as exc:
-        print(f"diffffd {args._name}: error: {exc}", file=sys.stderr)
+        print(f"diffffd {name}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
+    except OSError as exc:
+        from diffffd._io.atomic import os_error_message
+
+        print(f"diffffd {name}: error: {os_error_message(exc)}", file=sys.stderr)
+        return 2
+    except MemoryError:
+        print(
+            f"diffffd {name}: error: out of memory; use smaller inputs or settings (fewer "
+            "points, levels, frames or a smaller image).",
+            file=sys.stderr,
+        )
+        return 2
+    finally:
+        if in_main:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc)
+    if isinstance(exc, FileNotFoundError) and exc.filename is not None and exc.strerror:
+        text = f"{exc.filename}: no such file"
+    return " ".join(text.split())
 
 
 if __name__ == "__main__":  # pragma: no cover

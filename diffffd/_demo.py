@@ -5,12 +5,15 @@ the eyes and at the nose tip, and an explicit discontinuity (a slit) between the
 the nose; a few keyed poses (a smile with raised eyebrows, a head tilt with a normal change at
 the nose, a wink with a tension change at an eye, an open mouth that leaves the nose alone).
 
-Only data and poses live here; :mod:`diffffd._cli` renders and writes the files.
+:func:`write_demo` renders and writes every file of ``diffffd demo`` (the CLI only parses its
+arguments), so Python users get the same outputs.
 """
 
 from __future__ import annotations
 
+import os
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -19,6 +22,8 @@ from diffffd._keyframes import Keyframe, Keyframes
 from diffffd._mesh import ControlMesh
 
 __all__ = [
+    "DEMO_FILES",
+    "write_demo",
     "FaceRig",
     "astronaut_face_rig",
     "astronaut_image",
@@ -250,3 +255,146 @@ def contact_sheet_figure(frames, times, surface, poses, *, mesh_on: int = 2, col
         ax.set_title(f"t = {times[i]:.2f} s", fontsize=9)
     fig.tight_layout()
     return fig
+
+
+#: The files :func:`write_demo` writes (animation.gif unless ``animation=False``,
+#: animation.mp4 with ``mp4=True``).
+DEMO_FILES = (
+    "astronaut.png",
+    "scene.json",
+    "deformed.png",
+    "overlay.png",
+    "contact_sheet.png",
+    "animation.gif",
+    "animation.mp4",
+)
+
+
+def check_demo_options(
+    *, levels: int = 3, fps: float = 12.0, duration: float = 4.0, antialias: int = 1
+) -> None:
+    """Check the demo's settings before any work (raises a named ``KeyframeError`` /
+    ``MeshError``)."""
+    import math
+
+    from diffffd._animate import check_frame_count
+    from diffffd._errors import KeyframeError, MeshError
+
+    if isinstance(levels, bool) or not isinstance(levels, int) or not 0 <= levels <= 8:
+        raise MeshError(f"`levels` must be an integer in [0, 8]; got {levels!r}.")
+    for name, v in (("fps", fps), ("duration", duration)):
+        if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+            raise KeyframeError(f"`{name}` must be a positive finite number; got {v!r}.")
+    if fps > 1000:
+        raise KeyframeError(f"`fps` must be at most 1000; got {fps!r}.")
+    check_frame_count(max(1, round(duration * fps)), f"{duration:g} s at {fps:g} fps")
+    if isinstance(antialias, bool) or not isinstance(antialias, int) or not 1 <= antialias <= 16:
+        raise KeyframeError(
+            f"`antialias` must be a sample count per axis in [1, 16] (1: off); got {antialias!r}."
+        )
+
+
+def write_demo(
+    outdir: str | os.PathLike = "diffffd-demo",
+    *,
+    levels: int = 3,
+    fps: float = 12.0,
+    duration: float = 4.0,
+    animation: bool = True,
+    mp4: bool = False,
+    antialias: int = 1,
+    progress: bool = True,
+) -> tuple[list[Path], object]:
+    """Write the demo into ``outdir`` (created if missing): astronaut.png, scene.json,
+    deformed.png, overlay.png, contact_sheet.png, animation.gif (and .mp4).
+
+    All files or none: everything is written to temporary files first, which replace the
+    targets only when all succeeded (an interrupt or error leaves ``outdir`` as it was).
+    ``scene.json`` records the playback (fps, frame count, the source as backdrop,
+    antialiasing), so ``diffffd animate scene.json -o replay.gif`` gives the same frames.
+
+    Returns:
+        ``(paths written, surface)``.
+
+    Raises:
+        KeyframeError, MeshError: bad settings (checked before any work);
+        OutputError: ``outdir`` cannot be written.
+    """
+    from diffffd._animate import render_frames
+    from diffffd._io.animation import write_animation
+    from diffffd._io.atomic import OutputSet, check_output
+    from diffffd._io.figures import save_figure
+    from diffffd._io.images import write_image
+    from diffffd._io.meshfile import Playback, Scene, ScenePose, save_scene
+    from diffffd._surface import Surface
+
+    check_demo_options(levels=levels, fps=fps, duration=duration, antialias=antialias)
+    out = check_output(outdir, folder=True, what="the demo's files")
+    out.mkdir(exist_ok=True)
+    names = [n for n in DEMO_FILES[:5]]
+    if animation:
+        names.append("animation.gif")
+        if mp4:
+            names.append("animation.mp4")
+
+    image = astronaut_image()
+    rig = astronaut_face_rig(duration=duration)
+    surface = Surface(rig.mesh, levels=levels)
+    keys = rig.keyframes
+    # A loop: the last key is the rest pose again, so stop one frame before it.
+    n_frames = max(1, round(duration * fps))
+    playback = Playback(
+        fps=fps, frames=n_frames, background="source", antialias=antialias, method=keys.method
+    )
+    with OutputSet() as outputs:
+        staged = {name: outputs.stage(out / name) for name in names}
+        write_image(staged["astronaut.png"], image)
+        poses = [
+            ScenePose(time=float(k.time), points=k.points, tension=k.tension, normal=k.normal)
+            for k in keys.keys
+        ]
+        scene = Scene(
+            rig.mesh,
+            image=out / "astronaut.png",
+            levels=levels,
+            poses=tuple(poses),
+            playback=playback,
+        )
+        save_scene(staged["scene.json"], scene)
+
+        # Stills: the most expressive key, the control mesh at rest and posed, a contact sheet.
+        sheet_times = np.linspace(0.0, duration, 8, endpoint=False)
+        sheet = keys.sample(sheet_times)
+        frames = dict(
+            render_frames(
+                surface, image, sheet, background=image, antialias=antialias, progress=False
+            )
+        )
+        key = keys.sample([keys.times[1]])
+        ((_, deformed),) = render_frames(
+            surface, image, key, background=image, antialias=antialias, progress=False
+        )
+        write_image(staged["deformed.png"], deformed)
+        save_figure(overlay_figure(surface, image, deformed, key[0]), staged["overlay.png"])
+        save_figure(
+            contact_sheet_figure(
+                [frames[i] for i in range(len(sheet_times))], sheet_times, surface, sheet, mesh_on=2
+            ),
+            staged["contact_sheet.png"],
+        )
+        if animation:
+            batch = keys.sample(np.arange(n_frames) / fps)
+            scratch = outputs.scratch(out)
+            for name in names[5:]:
+                write_animation(
+                    staged[name],
+                    surface,
+                    image,
+                    batch,
+                    fps=fps,
+                    background=image,
+                    antialias=antialias,
+                    frames_dir=scratch / name,
+                    progress=progress,
+                )
+    return [out / name for name in names], surface

@@ -44,7 +44,7 @@ from diffffd._errors import GhostError
 from diffffd._mesh import ControlMesh, signed_areas
 from diffffd._topology import Topology, vertex_ring
 
-__all__ = ["GhostLayout", "build_ghost_layout", "ghost_positions", "with_spread"]
+__all__ = ["GhostLayout", "build_ghost_layout", "ghost_positions"]
 
 _S_MAX = 0.5
 
@@ -124,7 +124,8 @@ def ghost_positions(
 
     ``layout`` is a :class:`GhostLayout` or its device arrays (a NamedTuple of the fields read
     here, see ``Surface.surface_map``). ``xp`` is ``numpy`` or ``jax.numpy``; with
-    ``jax.numpy`` the result is differentiable in all three arguments. With tension and normal fixed it is linear in ``points``.
+    ``jax.numpy`` the result is differentiable in all three arguments. With tension and
+    normal fixed it is linear in ``points``.
     """
     X = points
     cos, sin = xp.cos(normal), xp.sin(normal)
@@ -368,6 +369,20 @@ def build_ghost_layout(
     tiny = 1e-12 * scale * scale
     interior_set = {v for _, v in interior}
     border_set = {v for _, v in border}
+    # Two ghosts on one edge must keep their order along it (docs/method.md §Ghosts).
+    for (u, w), gu in ghost_on.items():
+        gw = ghost_on.get((w, u))
+        if gw is None or u > w:
+            continue
+        d = X[w] - X[u]
+        if float((rest[gu] - X[u]) @ d) >= float((rest[gw] - X[u]) @ d):
+            faces = np.flatnonzero((tri == u).any(axis=1) & (tri == w).any(axis=1))
+            raise GhostError(
+                f"interpolating vertices {u} and {w}: their ghosts cross on the short edge "
+                f"({u}, {w}); raise their tension, or do not tag both.",
+                vertex=u,
+                triangle=int(faces[0]),
+            )
     out_tri, out_parent = [], []
     for f in range(tri.shape[0]):
         corners = [int(x) for x in tri[f]]
@@ -417,24 +432,6 @@ def build_ghost_layout(
         out_tri += [list(t) for t in tris]
         out_parent += [f] * len(tris)
     return _with_triangles(layout, ints(out_tri).reshape(-1, 3), ints(out_parent))
-
-
-def with_spread(layout: GhostLayout, spread) -> GhostLayout:
-    """``layout`` with new rest spreads ``(k,)`` (same connectivity, rescaled rest offsets)."""
-    from dataclasses import replace
-
-    spread = np.asarray(spread, dtype=np.float64)
-    old = layout.spread
-    ratio = spread / np.where(old > 0, old, 1.0)
-    islot = layout.interior_slot[layout.spoke_islot] if layout.spoke_islot.size else layout.spoke_islot
-    frac = layout.spoke_fraction * ratio[islot]
-    return replace(
-        layout,
-        border_spread=spread[layout.border_slot],
-        spoke_fraction=frac,
-        spoke_se=frac[:, None] * layout.spoke_e,
-        spread=spread.copy(),
-    )
 
 
 def _with_triangles(layout: GhostLayout, triangles, parent) -> GhostLayout:

@@ -27,9 +27,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from jaxtyping import ArrayLike, Float, Real
 
 from diffffd._errors import KeyframeError
 from diffffd._mesh import TENSION_RULE, ControlMesh, tension_ok
+from diffffd._typing import ArrayInput
 
 __all__ = ["Pose", "Keyframe", "Keyframes", "PoseBatch", "poses_at", "rest_pose"]
 
@@ -38,21 +40,26 @@ _METHODS = ("linear", "cubic")
 
 @dataclass(frozen=True, eq=False)
 class Pose:
-    """One frame's geometry: ``points (n, 2)``, ``tension (k,)``, ``normal (k,)`` (float64)."""
+    """One frame's geometry: ``points (n, 2)``, ``tension (k,)``, ``normal (k,)``.
 
-    points: np.ndarray
-    tension: np.ndarray
-    normal: np.ndarray
+    Float64 NumPy arrays where diffffd makes it (:meth:`PoseBatch.__getitem__`,
+    :func:`rest_pose`); a scripted animation may return one of anything array-like, which
+    :func:`poses_at` converts and checks against the mesh.
+    """
+
+    points: Float[np.ndarray, "n 2"] | ArrayInput
+    tension: Float[np.ndarray, " k"] | ArrayInput | None
+    normal: Float[np.ndarray, " k"] | ArrayInput | None
 
 
 @dataclass(frozen=True, eq=False)
 class PoseBatch:
     """Poses at ``T`` times: ``points (T, n, 2)``, ``tension (T, k)``, ``normal (T, k)``."""
 
-    times: np.ndarray
-    points: np.ndarray
-    tension: np.ndarray
-    normal: np.ndarray
+    times: Float[np.ndarray, " T"]
+    points: Float[np.ndarray, "T n 2"]
+    tension: Float[np.ndarray, "T k"]
+    normal: Float[np.ndarray, "T k"]
 
     def __len__(self) -> int:
         return int(self.times.shape[0])
@@ -65,10 +72,10 @@ class PoseBatch:
 class Keyframe:
     """A pose held at ``time`` (seconds). ``tension``/``normal`` default to the mesh's own."""
 
-    time: float
-    points: np.ndarray
-    tension: np.ndarray | None = None
-    normal: np.ndarray | None = None
+    time: float | int | np.number
+    points: Real[ArrayLike, "n 2"] | ArrayInput
+    tension: Real[ArrayLike, " k"] | ArrayInput | None = None
+    normal: Real[ArrayLike, " k"] | ArrayInput | None = None
 
 
 def rest_pose(mesh: ControlMesh) -> Pose:
@@ -110,7 +117,9 @@ def _check_pose(mesh: ControlMesh, points, tension, normal, where: str) -> Pose:
     return Pose(p, out[0], out[1])
 
 
-def hermite_weights(key_times: np.ndarray, times: np.ndarray, method: str) -> np.ndarray:
+def hermite_weights(
+    key_times: Float[ArrayLike, " K"], times: Float[ArrayLike, " T"], method: str
+) -> Float[np.ndarray, "T K"]:
     """Weights ``W (T, K)`` such that the interpolant at ``times`` is ``W @ key_values``.
 
     Rows sum to one; a key's value is reproduced exactly at its time.
@@ -215,7 +224,7 @@ class Keyframes:
     def __len__(self) -> int:
         return int(self.times.size)
 
-    def sample(self, times) -> PoseBatch:
+    def sample(self, times: float | int | Real[ArrayLike, " T"] | ArrayInput) -> PoseBatch:
         """Interpolated poses at ``times`` ``(T,)`` (held constant outside the key range)."""
         t = np.atleast_1d(np.asarray(times, dtype=np.float64))
         W = hermite_weights(self.times, t, self.method)
@@ -226,12 +235,14 @@ class Keyframes:
             normal=W @ self._normal,
         )
 
-    def __call__(self, time: float) -> Pose:
+    def __call__(self, time: float | int) -> Pose:
         return self.sample([time])[0]
 
 
 def poses_at(
-    mesh: ControlMesh, source: Keyframes | Callable[[float], Pose | tuple], times
+    mesh: ControlMesh,
+    source: Keyframes | Callable[[float], Pose | tuple],
+    times: float | int | Real[ArrayLike, " T"] | ArrayInput,
 ) -> PoseBatch:
     """Sample a keyframed or scripted animation at ``times``.
 

@@ -35,9 +35,10 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from jaxtyping import Bool, Float, Int
+from jaxtyping import ArrayLike, Bool, Float, Int, Real
 
 from diffffd._errors import DiffffdError
+from diffffd._typing import ArrayInput
 
 __all__ = ["Location", "locate_points", "locate_pixels"]
 
@@ -64,7 +65,7 @@ class Location:
     barycentric: Float[np.ndarray, "P 3"]
     inside: Bool[np.ndarray, " P"]
 
-    def vertices(self, triangles: Int[np.ndarray, "M 3"]) -> Int[np.ndarray, "P 3"]:
+    def vertices(self, triangles: Int[ArrayLike, "M 3"]) -> Int[np.ndarray, "P 3"]:
         """Vertex indices ``(P, 3)`` of each point's triangle (rows of outside points: those of
         triangle 0, paired with zero weights)."""
         return np.asarray(triangles)[self.triangle]
@@ -73,7 +74,9 @@ class Location:
 # --- validation --------------------------------------------------------------------------------
 
 
-def _check_mesh(rest, triangles) -> tuple[np.ndarray, np.ndarray]:
+def _check_mesh(
+    rest: ArrayInput, triangles: ArrayInput
+) -> tuple[Float[np.ndarray, "N 2"], Int[np.ndarray, "M 3"]]:
     rest = np.asarray(rest, dtype=np.float64)
     if rest.ndim != 2 or rest.shape[1] != 2:
         raise DiffffdError(f"`rest` must have shape (N, 2); got {rest.shape}.")
@@ -94,14 +97,14 @@ def _check_mesh(rest, triangles) -> tuple[np.ndarray, np.ndarray]:
     return rest, tri
 
 
-def _check_points(points) -> np.ndarray:
+def _check_points(points: ArrayInput) -> Float[np.ndarray, "P 2"]:
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
         raise DiffffdError(f"`points` must have shape (P, 2); got {pts.shape}.")
     return pts
 
 
-def _check_shape(shape) -> tuple[int, int]:
+def _check_shape(shape: object) -> tuple[int, int]:
     try:
         h, w = (int(s) for s in tuple(shape)[:2])
     except (TypeError, ValueError):
@@ -235,9 +238,9 @@ def _grid(rest: np.ndarray, tri: np.ndarray, e: _Edges) -> _Grid:
 
 
 def locate_points(
-    points: Float[np.ndarray, "P 2"],
-    rest: Float[np.ndarray, "N 2"],
-    triangles: Int[np.ndarray, "M 3"],
+    points: Real[ArrayLike, "P 2"] | ArrayInput,
+    rest: Real[ArrayLike, "N 2"] | ArrayInput,
+    triangles: Int[ArrayLike, "M 3"] | ArrayInput,
 ) -> Location:
     """Find the rest triangle and barycentric coordinates of each point.
 
@@ -301,8 +304,8 @@ def locate_points(
 
 def locate_pixels(
     shape: tuple[int, ...],
-    rest: Float[np.ndarray, "N 2"],
-    triangles: Int[np.ndarray, "M 3"],
+    rest: Real[ArrayLike, "N 2"] | ArrayInput,
+    triangles: Int[ArrayLike, "M 3"] | ArrayInput,
 ) -> Location:
     """Locate every pixel centre of an image of ``shape`` (``(H, W)`` or ``(H, W, C)``).
 

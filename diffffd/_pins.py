@@ -31,7 +31,6 @@ the surface passes through its pin; for a plain Loop vertex the surface only fol
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 
 import equinox as eqx
 import jax
@@ -39,11 +38,12 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 from scipy.sparse.csgraph import connected_components
 
 from diffffd._errors import PinError
 from diffffd._mesh import ControlMesh
+from diffffd._typing import ArrayInput
 
 __all__ = ["Pins", "arap_energy"]
 
@@ -88,9 +88,9 @@ def _energy(points, triangles, H, weight):
 
 def arap_energy(
     mesh: ControlMesh,
-    points: Float[ArrayLike, "n 2"],
+    points: Real[ArrayLike, "n 2"] | ArrayInput,
     *,
-    stiffness: Float[ArrayLike, " m"] | None = None,
+    stiffness: Real[ArrayLike, " m"] | ArrayInput | None = None,
 ) -> Float[Array, ""]:
     """The as-rigid-as-possible energy of ``points`` against the rest points of ``mesh``.
 
@@ -336,8 +336,8 @@ class Pins(eqx.Module):
         True
     """
 
-    pins: tuple[int, ...] = eqx.field(static=True)
     iterations: int = eqx.field(static=True)
+    pinned: Int[Array, " k"]
     rest: Float[Array, "n 2"]
     triangles: Int[Array, "m 3"]
     gradients: Float[Array, "m 3 2"]
@@ -352,9 +352,9 @@ class Pins(eqx.Module):
     def __init__(
         self,
         mesh: ControlMesh,
-        pins: Sequence[int] | Int[np.ndarray, " k"] | str,
+        pins: Int[ArrayLike, " k"] | ArrayInput | str,
         *,
-        stiffness: Float[ArrayLike, " m"] | float | None = None,
+        stiffness: Real[ArrayLike, " m"] | ArrayInput | None = None,
         iterations: int = 10,
         dtype=None,
     ):
@@ -406,7 +406,7 @@ class Pins(eqx.Module):
         assemble[free] = solver.position
         assemble[pinned] = solver.size + np.arange(pinned.size)
 
-        self.pins = tuple(int(v) for v in pinned)
+        self.pinned = jnp.asarray(pinned, jnp.int32)
         self.iterations = int(iterations)
         self.rest = jnp.asarray(mesh.points, dt)
         self.triangles = jnp.asarray(tri, jnp.int32)
@@ -420,25 +420,30 @@ class Pins(eqx.Module):
         self.assemble = jnp.asarray(assemble, jnp.int32)
 
     @property
+    def pins(self) -> tuple[int, ...]:
+        """The pinned vertices, in the order of the rows of ``targets``."""
+        return tuple(int(v) for v in np.asarray(self.pinned))
+
+    @property
     def n_points(self) -> int:
         return int(self.rest.shape[0])
 
     def __call__(
         self,
-        targets: Float[ArrayLike, "k 2"],
+        targets: Real[ArrayLike, "k 2"] | ArrayInput,
         *,
-        initial: Float[ArrayLike, "n 2"] | None = None,
+        initial: Real[ArrayLike, "n 2"] | ArrayInput | None = None,
     ) -> Float[Array, "n 2"]:
-        targets = self._checked("targets", targets, (len(self.pins), 2))
+        targets = self._checked("targets", targets, (self.pinned.shape[0], 2))
         initial = self.rest if initial is None else self._checked("initial", initial, None)
         return _solve(self, targets, initial)
 
-    def energy(self, points: Float[ArrayLike, "n 2"]) -> Float[Array, ""]:
+    def energy(self, points: Real[ArrayLike, "n 2"] | ArrayInput) -> Float[Array, ""]:
         """The (stiffness-weighted) ARAP energy of control points ``points (n, 2)``, px^2."""
         pts = self._checked("points", points, None)
         return _energy(pts, self.triangles, self.gradients, self.weight)
 
-    def _checked(self, name: str, value, shape) -> Array:
+    def _checked(self, name: str, value, shape) -> Float[ArrayLike, "..."]:
         shape = (self.n_points, 2) if shape is None else shape
         what = "one row per pin" if name == "targets" else "one row per control point"
         if isinstance(value, jax.core.Tracer):
@@ -459,7 +464,9 @@ class Pins(eqx.Module):
                     f"`{name}` row {j} ({who}) is not finite: {np.asarray(arr)[j].tolist()}; "
                     "give finite pixel coordinates."
                 )
-        return jnp.asarray(arr, self.rest.dtype)
+        if isinstance(arr, np.ndarray):  # jit takes NumPy input directly (cheaper than a copy)
+            return arr.astype(self.rest.dtype, copy=False)
+        return arr.astype(self.rest.dtype)
 
 
 @jax.jit
@@ -484,5 +491,5 @@ def _solve(pins: Pins, targets, initial):
         return jnp.concatenate([free_points, targets])[pins.assemble]
 
     if pins.iterations == 0:
-        return initial.at[jnp.asarray(pins.pins, jnp.int32)].set(targets)
+        return initial.at[pins.pinned].set(targets)
     return jax.lax.fori_loop(0, pins.iterations, step, initial)

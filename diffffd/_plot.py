@@ -13,10 +13,10 @@ from __future__ import annotations
 import numpy as np
 from jaxtyping import Float
 
-from diffffd._errors import ImageError, MeshError
+from diffffd._errors import DiffffdError, ImageError, MeshError
 from diffffd._mesh import ControlMesh
 
-__all__ = ["draw_mesh_overlay", "mesh_overlay_figure"]
+__all__ = ["draw_mesh_overlay", "mesh_overlay_figure", "write_overlay"]
 
 
 def _edges(triangles: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
@@ -46,6 +46,8 @@ def draw_mesh_overlay(
     image=None,
     surface=None,
     points: Float[np.ndarray, "n 2"] | None = None,
+    tension: Float[np.ndarray, " k"] | None = None,
+    normal: Float[np.ndarray, " k"] | None = None,
     show_mesh: bool = True,
     show_border: bool = True,
     show_ghosts: bool = True,
@@ -69,6 +71,8 @@ def draw_mesh_overlay(
             border (``surface.boundary_loops``, in the pose) and the ghost points
             (``surface.ghost_positions``) joined to their owners.
         points: ``(n, 2)`` pose to draw (default ``mesh.points``).
+        tension, normal: ``(k,)`` the pose's tags (default the mesh's), for its limit border
+            and ghost points.
         show_mesh, show_border, show_ghosts, show_interpolating, show_indices: what to draw
             (border and ghosts need ``surface``).
         mesh_color, border_color, ghost_color, interpolating_color: matplotlib colours.
@@ -111,16 +115,20 @@ def draw_mesh_overlay(
             LineCollection(segs[border], colors=mesh_color, linewidths=2 * linewidth, zorder=2)
         )
     if surface is not None and show_border:
-        if points is None:
+        if points is None and tension is None and normal is None:
             fine = np.asarray(surface.rest)
         else:
-            fine = np.asarray(surface.evaluate(pts))
+            fine = np.asarray(surface.evaluate(pts, tension=tension, normal=normal))
         loops = [np.concatenate([fine[lp], fine[lp[:1]]]) for lp in surface.boundary_loops]
         out["limit_border"] = ax.add_collection(
             LineCollection(loops, colors=border_color, linewidths=1.5 * linewidth, zorder=3)
         )
     if surface is not None and show_ghosts and len(surface.ghost_owner):
-        g = np.asarray(surface.ghost_positions(None if points is None else pts))
+        g = np.asarray(
+            surface.ghost_positions(
+                None if points is None else pts, tension=tension, normal=normal
+            )
+        )
         owner = np.asarray(surface.ghost_owner)
         links = np.stack([pts[owner], g], axis=1)
         out["ghost_links"] = ax.add_collection(
@@ -198,3 +206,73 @@ def mesh_overlay_figure(
     if title:
         ax.set_title(title, fontsize=9)
     return fig
+
+
+def write_overlay(
+    source,
+    path,
+    *,
+    image=None,
+    pose: int | None = None,
+    levels: int | None = None,
+    width: float = 6.0,
+    dpi: float = 150.0,
+    show_indices: bool = False,
+    show_ghosts: bool = True,
+) -> str | None:
+    """Draw a mesh or scene file (what ``diffffd show`` does) and write the figure to ``path``.
+
+    Args:
+        source: a mesh or scene file path, or a :class:`diffffd.Scene`.
+        image: image path (or array) to draw under; default the scene's image.
+        pose: draw the scene's pose ``pose`` (its control points over the image rendered in
+            that pose); default the rest mesh over the image.
+        levels: subdivision levels for the limit border and ghosts (default the scene's).
+
+    Returns:
+        ``None``, or a warning when the limit surface cannot be built (then only the control
+        mesh is drawn, and the figure is still written).
+
+    Raises:
+        FileFormatError, ImageError, KeyframeError: bad file, image or pose index.
+    """
+    from diffffd._io.figures import save_figure
+    from diffffd._io.images import read_image
+    from diffffd._io.meshfile import Scene, load_scene_or_mesh
+    from diffffd._surface import Surface
+
+    scene = source if isinstance(source, Scene) else load_scene_or_mesh(source)
+    posed = None
+    if pose is not None:
+        from diffffd._animate import scene_pose
+
+        posed = scene_pose(scene, pose)  # checks the index before any work
+    image = scene.image if image is None else image
+    if image is not None and not hasattr(image, "shape"):
+        image = read_image(image)
+    levels = scene.levels if levels is None else levels
+    warning = None
+    try:
+        surface = Surface(scene.mesh, levels=levels)
+    except DiffffdError as exc:
+        warning = f"no limit surface ({exc}); drawing the control mesh only."
+        surface = None
+    extra = {}
+    if posed is not None:
+        extra = dict(points=posed.points, tension=posed.tension, normal=posed.normal)
+        if image is not None and surface is not None:
+            from diffffd._animate import render_scene
+
+            image = render_scene(scene, image, pose=pose, levels=levels, background="source")
+    fig = mesh_overlay_figure(
+        scene.mesh,
+        image=image,
+        surface=surface,
+        width=width,
+        dpi=dpi,
+        show_indices=show_indices,
+        show_ghosts=show_ghosts,
+        **extra,
+    )
+    save_figure(fig, path)
+    return warning

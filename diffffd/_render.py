@@ -60,9 +60,11 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 from diffffd._errors import DiffffdError, ImageError
+from diffffd._typing import ArrayInput, LayeredRestMesh
+from diffffd._checks import checked_finite, checked_unit_range
 from diffffd._warp import _check_image, sample_bilinear
 
 __all__ = ["Renderer", "render", "render_mesh"]
@@ -73,9 +75,18 @@ _CHUNK_PIXELS = 1 << 16
 _FIRST_PASS_PIXELS = 1 << 22
 # Samples shaded at once; larger outputs are shaded in bands of rows.
 _SHADE_SAMPLES = 1 << 20
+# The largest output Renderer.build accepts (8192 x 8192); larger is taken for a mistake.
+_MAX_OUTPUT_PIXELS = 1 << 26
 
 
-def _edge_topology(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _edge_topology(
+    triangles: Int[np.ndarray, "M 3"],
+) -> tuple[
+    Int[np.ndarray, "M 3"],
+    Int[np.ndarray, "M 3"],
+    Float[np.ndarray, "M 3"],
+    Bool[np.ndarray, "M 3"],
+]:
     """Canonical endpoints ``lo, hi`` ``(M, 3)``, sign ``(M, 3)`` (+1 where the triangle runs
     lo -> hi) and the boundary flag ``(M, 3)`` of the directed edges ab, bc, ca."""
     start = triangles
@@ -90,7 +101,9 @@ def _edge_topology(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.nd
     return lo, hi, sign, boundary
 
 
-def _default_tile(rest: np.ndarray, triangles: np.ndarray, scale: float) -> int:
+def _default_tile(
+    rest: Float[np.ndarray, "N 2"], triangles: Int[np.ndarray, "M 3"], scale: float | int
+) -> int:
     """Block size minimising a cost model of the rasterizer on the rest triangles scaled by
     ``scale``: every triangle tests one dense block; larger ones test their extra blocks at
     about twice the cost per pixel plus a fixed cost per block (search and gathers)."""
@@ -129,14 +142,14 @@ class Renderer(eqx.Module):
     lo: Int[Array, "M 3"]
     hi: Int[Array, "M 3"]
     sign: Float[Array, "M 3"]
-    closed: Array
+    closed: Bool[Array, "M 3"]
 
     @classmethod
     def build(
         cls,
-        rest: Float[ArrayLike, "N 2"],
-        triangles: Int[ArrayLike, "M 3"],
-        layers: Int[ArrayLike, " M"] | None = None,
+        rest: Real[ArrayLike, "N 2"] | ArrayInput,
+        triangles: Int[ArrayLike, "M 3"] | ArrayInput,
+        layers: Int[ArrayLike, " M"] | ArrayInput | None = None,
         *,
         shape: tuple[int, ...],
         tile: int | None = None,
@@ -185,6 +198,11 @@ class Renderer(eqx.Module):
             raise ImageError(f"`shape` must be (H, W) or (H, W, C); got {shape!r}.") from None
         if h <= 0 or w <= 0:
             raise ImageError(f"`shape` must have positive height and width; got {shape!r}.")
+        if h * w > _MAX_OUTPUT_PIXELS:
+            raise ImageError(
+                f"`shape` {h} x {w} is {h * w} pixels; at most {_MAX_OUTPUT_PIXELS} "
+                "(8192 x 8192) can be rendered. Give a smaller output shape."
+            )
         if tile is None:
             tiles = tuple(_default_tile(rest, tri, k) for k in range(1, 5))
         elif isinstance(tile, int | np.integer) and 1 <= tile <= 256:
@@ -210,7 +228,7 @@ class Renderer(eqx.Module):
 
     @classmethod
     def from_surface(
-        cls, surface: Any, *, shape: tuple[int, ...], tile: int | None = None
+        cls, surface: LayeredRestMesh, *, shape: tuple[int, ...], tile: int | None = None
     ) -> Renderer:
         """:meth:`build` from a ``diffffd.Surface`` (reads ``rest``, ``triangles``, ``layers``).
 
@@ -226,10 +244,12 @@ class Renderer(eqx.Module):
 
     def __call__(
         self,
-        positions: Float[Array, "N 2"],
-        image: Float[ArrayLike, "Hs Ws *C"],
+        positions: Real[ArrayLike, "N 2"] | ArrayInput,
+        image: Float[ArrayLike, "Hs Ws *C"] | ArrayInput,
         *,
-        background: float | Float[ArrayLike, " C"] | None = None,
+        background: (
+            float | int | Float[ArrayLike, " C"] | Float[ArrayLike, "H W *C"] | ArrayInput | None
+        ) = None,
         antialias: bool | int = False,
     ) -> Float[Array, "H W *C"]:
         """Render the mesh deformed to ``positions`` (output pixels), textured by ``image``.
@@ -253,11 +273,22 @@ class Renderer(eqx.Module):
         k = _samples(antialias)
         image = jnp.asarray(image)
         _check_image(image)
+        image = checked_unit_range(image, "image", ImageError)
         c = 1 if image.ndim == 2 else image.shape[2]
         bg = _background(background, c, image.dtype, self.shape)
-        return _render_jit(self, jnp.asarray(positions), image, bg, k)
+        positions = jnp.asarray(positions)
+        _check_positions(self, positions)
+        positions = checked_finite(
+            positions,
+            "positions",
+            DiffffdError,
+            "the deformed positions must be finite (check the pose: points, tension, normal).",
+        )
+        return _render_jit(self, positions, image, bg, k)
 
-    def coverage_count(self, positions: Float[Array, "N 2"]) -> Int[Array, "H W"]:
+    def coverage_count(
+        self, positions: Real[ArrayLike, "N 2"] | ArrayInput
+    ) -> Int[Array, "H W"]:
         """How many deformed triangles cover each pixel centre ``(H, W)`` (int32), by the fill
         rule of the renderer (a diagnostic: 1 everywhere inside a mesh without overlaps)."""
         positions = jnp.asarray(positions)
@@ -583,14 +614,16 @@ def _check_rest(surface: Any, purpose: str) -> None:
 
 
 def render_mesh(
-    positions: Float[ArrayLike, "N 2"],
-    image: Float[ArrayLike, "Hs Ws *C"],
-    rest: Float[ArrayLike, "N 2"],
-    triangles: Int[ArrayLike, "M 3"],
-    layers: Int[ArrayLike, " M"] | None = None,
+    positions: Real[ArrayLike, "N 2"] | ArrayInput,
+    image: Float[ArrayLike, "Hs Ws *C"] | ArrayInput,
+    rest: Real[ArrayLike, "N 2"] | ArrayInput,
+    triangles: Int[ArrayLike, "M 3"] | ArrayInput,
+    layers: Int[ArrayLike, " M"] | ArrayInput | None = None,
     *,
     shape: tuple[int, ...] | None = None,
-    background: float | Float[ArrayLike, " C"] | None = None,
+    background: (
+        float | int | Float[ArrayLike, " C"] | Float[ArrayLike, "H W *C"] | ArrayInput | None
+    ) = None,
     antialias: bool | int = False,
 ) -> Float[Array, "H W *C"]:
     """Array core of :func:`render`: push-render a finest mesh given as arrays.
@@ -607,12 +640,14 @@ def render_mesh(
 
 
 def render(
-    surface: Any,
-    positions: Float[ArrayLike, "N 2"],
-    image: Float[ArrayLike, "Hs Ws *C"],
+    surface: LayeredRestMesh,
+    positions: Real[ArrayLike, "N 2"] | ArrayInput,
+    image: Float[ArrayLike, "Hs Ws *C"] | ArrayInput,
     *,
     shape: tuple[int, ...] | None = None,
-    background: float | Float[ArrayLike, " C"] | None = None,
+    background: (
+        float | int | Float[ArrayLike, " C"] | Float[ArrayLike, "H W *C"] | ArrayInput | None
+    ) = None,
     antialias: bool | int = False,
 ) -> Float[Array, "H W *C"]:
     """Push-render ``surface`` deformed to ``positions`` (e.g. ``surface.evaluate(...)``).

@@ -25,13 +25,13 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, ArrayLike, Float, Int
 
+from diffffd._checks import checked_finite, checked_tension
 from diffffd._errors import GhostError, MeshError
 from diffffd._ghosts import (
     GhostLayout,
     build_ghost_layout,
     ghost_positions,
     interior_frames,
-    with_spread,
 )
 from diffffd._loop import limit_matrix, subdivision_matrix
 from diffffd._mesh import ControlMesh, signed_areas
@@ -119,10 +119,13 @@ def _layout_with_spread(mesh: ControlMesh, topo: Topology) -> GhostLayout:
         try:
             return build_ghost_layout(mesh, topo, spread=spread)
         except GhostError as exc:
-            j = slot.get(exc.vertex)
-            if j is None or attempt == _MAX_SHRINK:
+            involved = [exc.vertex]
+            if exc.triangle is not None:
+                involved += [int(v) for v in mesh.triangles[exc.triangle]]
+            js = sorted({slot[v] for v in involved if v in slot})
+            if not js or attempt == _MAX_SHRINK:
                 raise
-            spread[j] *= 0.5
+            spread[js] *= 0.5
     raise AssertionError("unreachable")
 
 
@@ -150,6 +153,10 @@ def evaluate_map(surface_map: SurfaceMap, points, tension, normal):
     The traceable core of :meth:`Surface.evaluate`: ``points (n, 2)``, ``tension (k,)`` and
     ``normal (k,)`` must already be arrays of the right shapes and one float dtype.
     Differentiable in all three.
+
+    Unchecked, on purpose (it runs inside solver and animation loops): NaN or infinite
+    points, tensions outside [1e-3, 1e3] or wrong shapes give garbage positions, not an
+    error. :meth:`Surface.evaluate` is the checked entry point.
     """
     x_ext = _extended(surface_map.ghosts, points, tension, normal)
     return stencil_product(surface_map.stencil, surface_map.coo, x_ext)
@@ -202,8 +209,22 @@ class Surface:
             raise MeshError(f"`levels` must be in [0, {_MAX_LEVELS}]; got {levels}.")
         self.mesh = mesh
         self.levels = levels
-        topo0 = Topology.from_triangles(mesh.triangles, mesh.n_points)
-        layout = _layout_with_spread(mesh, topo0)
+        self._topo0 = Topology.from_triangles(mesh.triangles, mesh.n_points)
+        self._build(_layout_with_spread(mesh, self._topo0))
+        folds = self._folded_controls()
+        if folds and mesh.interpolating:
+            own = set(Surface(_untagged(mesh), levels=levels).rest_folds)
+            if set(folds) - own:
+                self._shrink_ghosts(own)
+                folds = self._folded_controls()
+        self.rest_folds: tuple[int, ...] = tuple(folds)
+        for arr in (self.triangles, self.face_parent, self.layers, self.rest, self.rest_level):
+            arr.setflags(write=False)
+        self._device: dict = {}
+
+    def _build(self, layout: GhostLayout) -> None:
+        """Subdivide the ghost-extended mesh ``layout`` and compute the rest positions."""
+        mesh, levels = self.mesh, self.levels
         n_ext = layout.n_extended
 
         topo = Topology.from_triangles(layout.triangles, n_ext)
@@ -224,22 +245,10 @@ class Surface:
         self.ghost_owner = layout.ghost_owner
 
         self.layout = layout
-        self.rest_level, self.rest = self._rest_positions(level, limit)
-        folds = self._folded_controls()
-        if folds and mesh.interpolating:
-            own = set(Surface(_untagged(mesh), levels=levels).rest_folds)
-            if set(folds) - own:
-                self._shrink_ghosts(level, limit, own)
-                folds = self._folded_controls()
-        self.rest_folds: tuple[int, ...] = tuple(folds)
-        for arr in (self.triangles, self.face_parent, self.layers, self.rest, self.rest_level):
-            arr.setflags(write=False)
-        self._device: dict = {}
+        x_ext = self.extended_points_numpy()
+        self.rest_level, self.rest = level @ x_ext, limit @ x_ext
 
     # -- rest folds -------------------------------------------------------------------------
-    def _rest_positions(self, level, limit):
-        x_ext = self.extended_points_numpy()
-        return level @ x_ext, limit @ x_ext
 
     def _fold_mask(self, positions: np.ndarray) -> np.ndarray:
         area = signed_areas(positions, self.triangles)
@@ -250,7 +259,7 @@ class Surface:
         bad = self._fold_mask(self.rest_level) | self._fold_mask(self.rest)
         return sorted(set(self.face_parent[bad].tolist()))
 
-    def _shrink_ghosts(self, level, limit, own: set[int]) -> None:
+    def _shrink_ghosts(self, own: set[int]) -> None:
         """Halve the rest spread of the tags next to folds the ghosts made, until none is left.
 
         Interpolation is exact for any spread (docs/method.md §Ghost points), so only the rest
@@ -269,8 +278,10 @@ class Surface:
             if not suspects or spread[suspects].max() <= 0.5**_MAX_SHRINK:
                 break
             spread[suspects] *= 0.5
-            self.layout = with_spread(self.layout, spread)
-            self.rest_level, self.rest = self._rest_positions(level, limit)
+            try:
+                self._build(build_ghost_layout(mesh, self._topo0, spread=spread))
+            except GhostError:
+                continue  # this spread cannot be connected; a smaller one may
         f = extra[0]
         corners = [int(v) for v in mesh.triangles[f]]
         culprit = next((v for v in corners if v in slot), None)
@@ -278,9 +289,11 @@ class Surface:
             culprit = near[f][0] if near[f] else corners[0]
         raise GhostError(
             f"interpolating vertex {culprit} folds the rest surface in control triangle {f} = "
-            f"{tuple(corners)} even with its ghosts at 1/{2**_MAX_SHRINK} of the default spread "
-            "(the border turns back on itself there, or `normal` turns the ghosts across an "
-            "edge); reduce |normal|, add control points near it, or do not tag it.",
+            f"{tuple(corners)} even with its ghosts at 1/{2**_MAX_SHRINK} of the default spread, "
+            "where the mesh without tags does not fold: the control triangles around it are too "
+            "thin or uneven for its ghosts (or the border turns back on itself there, or "
+            "`normal` turns the ghosts across an edge). Add or move control points near it to "
+            "make its triangles rounder, reduce |normal|, or do not tag it.",
             vertex=culprit,
             triangle=f,
         )
@@ -370,7 +383,9 @@ class Surface:
         if x.shape != (n, 2):
             raise MeshError(f"`points` must have shape ({n}, 2) for this surface; got {x.shape}.")
         k = len(self.mesh.interpolating)
-        out = [x]
+        # Value checks (docs/file-format.md: tension range): host checks on concrete arrays,
+        # equinox `error_if` with the same words under jit.
+        out = [checked_finite(x, "points", MeshError, "give finite control points (pixels).")]
         for name, val in (("tension", tension), ("normal", normal)):
             if val is None:
                 v = self._own_tags(name, x.dtype)
@@ -382,6 +397,10 @@ class Surface:
                     f"`{name}` must have shape ({k},), one entry per interpolating vertex in the "
                     f"order of `mesh.interpolating`; got {v.shape}."
                 )
+            if val is not None and name == "tension":
+                v = checked_tension(v, "tension", MeshError)
+            elif val is not None:
+                v = checked_finite(v, "normal", MeshError, "give finite angles in radians.")
             out.append(v)
         return out
 

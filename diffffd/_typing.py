@@ -21,12 +21,34 @@ strict shapes.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TypeAlias
+from typing import Protocol, TypeAlias, runtime_checkable
 
-from jaxtyping import ArrayLike
+from jaxtyping import ArrayLike, Int, Real
 
-__all__ = ["ArrayInput"]
+__all__ = ["ArrayInput", "RestMesh", "LayeredRestMesh"]
 
 #: Array input checked by the function itself: NumPy or JAX arrays, NumPy or Python scalars,
 #: nested lists or tuples of numbers.
 ArrayInput: TypeAlias = ArrayLike | Sequence
+
+
+@runtime_checkable
+class RestMesh(Protocol):
+    """What the image code reads of a :class:`~diffffd.Surface`: its finest rest mesh.
+
+    Any object with these attributes will do (the image layer does not depend on how the mesh
+    was made).
+    """
+
+    #: ``(N, 2)`` rest finest positions = texture coordinates, pixels.
+    rest: Real[ArrayLike, "N 2"]
+    #: ``(M, 3)`` finest triangles, positive signed area at rest.
+    triangles: Int[ArrayLike, "M 3"]
+
+
+@runtime_checkable
+class LayeredRestMesh(RestMesh, Protocol):
+    """A :class:`RestMesh` with a drawing layer per triangle (what the renderer reads)."""
+
+    #: ``(M,)`` integer layer of each finest triangle (higher on top).
+    layers: Int[ArrayLike, " M"]

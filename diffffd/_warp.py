@@ -21,8 +21,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 from diffffd._errors import ImageError
 from diffffd._locate import locate_pixels
-from diffffd._surface import Surface
-from diffffd._typing import ArrayInput
+from diffffd._typing import ArrayInput, RestMesh
 
 __all__ = ["PullWarp", "sample_bilinear"]
 
@@ -149,7 +148,7 @@ class PullWarp(eqx.Module):
         )
 
     @classmethod
-    def from_surface(cls, surface: Surface, shape: tuple[int, ...]) -> PullWarp:
+    def from_surface(cls, surface: RestMesh, shape: tuple[int, ...]) -> PullWarp:
         """:meth:`build` from a ``diffffd.Surface`` (reads ``rest`` and ``triangles`` only)."""
         return cls.build(np.asarray(surface.rest), np.asarray(surface.triangles), shape)
 

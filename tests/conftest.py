@@ -3,6 +3,10 @@
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# No persistent JAX compilation cache in the tests: the user's cache stays clean and the suite
+# does not pay for writing thousands of small entries (tests/test_fit_cache.py checks the cache
+# in child processes with a folder of their own).
+os.environ["DIFFFFD_NO_COMPILE_CACHE"] = "1"
 
 import jax  # noqa: E402
 

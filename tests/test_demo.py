@@ -3,7 +3,9 @@
 import numpy as np
 from PIL import Image
 
-from diffffd import Surface
+import pytest
+
+from diffffd import Surface, load_scene
 from diffffd._cli import main
 from diffffd._demo import astronaut_face_rig
 
@@ -57,21 +59,45 @@ def test_demo_command_writes_its_files(tmp_path, capsys):
     # Outside the head the backdrop is the source itself; inside the face it moved.
     np.testing.assert_allclose(deformed[400:, :100], source[400:, :100], atol=1 / 255)
     assert np.abs(deformed[80:160, 190:270] - source[80:160, 190:270]).max() > 0.1
-    # The written scene reproduces through `diffffd animate`.
-    rc = main(
-        [
-            "animate",
-            str(out / "scene.json"),
-            "-o",
-            str(tmp_path / "again.gif"),
-            "--fps",
-            "2",
-            "--no-progress",
-        ]
-    )
+    # The written scene replays frame for frame through `diffffd animate` (same frame rate,
+    # frame count, backdrop and antialiasing, recorded in the scene's playback).
+    scene = load_scene(out / "scene.json")
+    assert scene.playback.fps == 4 and scene.playback.frames == 4
+    assert scene.playback.background == "source"
+    replay = tmp_path / "replay.gif"
+    frames = tmp_path / "replay"
+    rc = main(["animate", str(out / "scene.json"), "-o", str(frames) + "/", "--no-progress"])
+    assert rc == 0
+    rc = main(["animate", str(out / "scene.json"), "-o", str(replay), "--no-progress"])
     assert rc == 0
     assert "wrote" in capsys.readouterr().out
+    assert replay.read_bytes() == (out / "animation.gif").read_bytes()
+    with Image.open(out / "animation.gif") as gif:
+        gif.seek(2)
+        demo_frame = np.asarray(gif.convert("RGB"), dtype=float) / 255
+    with Image.open(frames / "frame_00002.png") as png:
+        replay_frame = np.asarray(png.convert("RGB"), dtype=float) / 255
+    # The GIF palette quantizes; the PNG frame is the exact render.
+    assert np.abs(demo_frame - replay_frame).mean() < 0.02
 
 
-def test_demo_rejects_bad_options(tmp_path):
-    assert main(["demo", "-o", str(tmp_path / "x"), "--fps", "0"]) == 2
+def test_write_demo_from_python_writes_all_or_nothing(tmp_path, monkeypatch):
+    import diffffd._demo as demo
+
+    out = tmp_path / "d"
+
+    def boom(*args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("diffffd._io.figures.save_figure", boom)
+    with pytest.raises(KeyboardInterrupt):
+        demo.write_demo(out, levels=1, duration=1, fps=2, animation=False, progress=False)
+    assert sorted(p.name for p in out.iterdir()) == []  # no file, no temporary, no scratch
+
+
+def test_demo_rejects_bad_options(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["demo", "-o", str(tmp_path / "x"), "--fps", "0"])
+    assert info.value.code == 2
+    assert "argument --fps: expected a number in (0, 1000]" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()

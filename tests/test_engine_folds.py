@@ -84,7 +84,7 @@ def test_pose_folds_lists_the_inverted_finest_triangles():
     s = Surface(ControlMesh(pts, tri), levels=2)
     assert s.folds(s.rest).size == 0
     pose = pts.copy()
-    pose[5] = pts[10] + [4.0, 4.0]  # drag an interior vertex across its neighbour
+    pose[5] = [45.0, 45.0]  # drag an interior vertex across the mesh
     fine = np.asarray(s.evaluate(jnp.asarray(pose)))
     folds = s.folds(fine)
     area = signed_areas(fine, s.triangles)

@@ -12,10 +12,21 @@ from jax.test_util import check_grads
 from scipy.ndimage import gaussian_filter, map_coordinates
 
 import diffffd
-import diffffd._fit as fitmod
-from diffffd import ControlMesh, FitError, Surface, fit_image, fit_landmarks, fit_pose
+import diffffd._fit.observations as obsmod
+import diffffd._fit.problem as fitmod
+import diffffd._fit.solve as solvemod
+from diffffd import (
+    ControlMesh,
+    FitError,
+    Regularisation,
+    Surface,
+    Unknowns,
+    fit_image,
+    fit_landmarks,
+    fit_pose,
+)
 from diffffd._locate import locate_points
-from diffffd._residuals import (
+from diffffd._fit.residuals import (
     Foldover,
     Landmarks,
     Photometric,
@@ -132,9 +143,11 @@ def test_linear_fit_is_the_least_squares_optimum(tagged):
     free = np.arange(6, 30)
     r = fit_landmarks(s, src, tgt, smoothness=0.5, free=free)
     assert np.array_equal(r.points[:6], s.mesh.points[:6])  # pinned
-    setup = fitmod._Setup(s, free, False, False, None, None, None)
-    obs = fitmod._landmark_observations(s, src, tgt, None, "landmarks")
-    problem = fitmod._observation_problem(setup, [obs], [1.0], (0.5, 0.0, 0.0, 0.2), jnp.float64)
+    setup = fitmod._Setup(s, Unknowns(points=free))
+    obs = obsmod._landmark_observations(s, src, tgt, None, "landmarks")
+    problem = obsmod._observation_problem(
+        setup, [obs], [1.0], Regularisation(smoothness=0.5), jnp.float64
+    )
     y = setup.y0(points=r.points, dtype=jnp.float64)
     grad = jax.grad(fitmod._half_cost)(y, problem)
     assert float(jnp.max(jnp.abs(grad["displacement"]))) < 1e-10
@@ -227,7 +240,7 @@ def test_nan_start_is_a_nonfinite_result(tagged):
     src = s.mesh.points[[7, 8]]
     r = fit_landmarks(s, src, src + 1.0, points0=bad, free=np.arange(4, 36))
     assert not r.success and r.result == optx.RESULTS.nonfinite
-    assert "onfinite" in r.message
+    assert "non-finite" in r.message and "points0" in r.message  # what to check, in words
     target = np.asarray(s.evaluate(s.mesh.points))
     r = fit_pose(s, target, points0=bad, fit_tension=True, fit_normal=True)
     assert not r.success and r.result == optx.RESULTS.nonfinite
@@ -378,11 +391,12 @@ def test_gradient_of_the_assembled_objective(tagged):
     """The solver's pytree (displacement, log-tension, normal) differentiates end to end."""
     s = tagged
     points, tension, normal = _random_pose(s, 12, scale=0.5)
-    setup = fitmod._Setup(s, None, True, [7, 14], points, tension, normal)
-    obs = fitmod._landmark_observations(
+    setup = fitmod._Setup(s, Unknowns(tension=True, normal=[7, 14]), points, tension, normal)
+    obs = obsmod._landmark_observations(
         s, s.mesh.points[[7, 8, 20]], s.mesh.points[[7, 8, 20]] + 1.0, None, "landmarks"
     )
-    problem = fitmod._observation_problem(setup, [obs], [1.0], (1e-2, 1e-2, 1.0, 0.9), jnp.float64)
+    reg = Regularisation(smoothness=1e-2, rigidity=1e-2, foldover=1.0, foldover_fraction=0.9)
+    problem = obsmod._observation_problem(setup, [obs], [1.0], reg, jnp.float64)
     y = setup.y0(dtype=jnp.float64)
     assert set(y) == {"displacement", "log_tension", "normal"}
     f = jax.jit(lambda y: fitmod._weighted_residuals(y, problem))
@@ -438,7 +452,9 @@ def test_image_pair_is_registered_to_subpixel_accuracy(lm_fit, image_surface):
     r = lm_fit
     assert r.success, r.message
     assert _pixel_error(image_surface, r, (H, W)) < 0.15
-    assert len(r.history) == 2 and r.steps == sum(h["steps"] for h in r.history)
+    assert len(r.history) == 2 and r.steps == r.history[-1]["steps"]  # per level, not summed
+    assert r.steps_per_level == tuple(h["steps"] for h in r.history)
+    assert all(0 < n <= 50 for n in r.steps_per_level)
     assert {"photometric", "smoothness", "foldover"} <= set(r.residuals)
 
 

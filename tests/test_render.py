@@ -223,15 +223,16 @@ def test_folded_triangles_are_drawn():
     assert a.sum() > 50
 
 
-def test_degenerate_and_nonfinite_positions_draw_nothing(mesh, renderer, image):
+def test_degenerate_positions_draw_nothing_and_nonfinite_are_refused(mesh, renderer, image):
     rest, _ = mesh
     flat = np.zeros_like(rest)
     flat[:, 0] = rest[:, 0]  # everything on the line y = 0
     assert np.asarray(renderer.coverage_count(jnp.asarray(flat))).sum() <= W
     bad = rest.copy()
     bad[:, :] = np.nan
-    out = np.asarray(renderer(jnp.asarray(bad), image))
-    np.testing.assert_array_equal(out, 0.0)
+    # NaN positions are refused (issue 13: no silent blank picture).
+    with pytest.raises(ValueError, match="`positions` has NaN or infinite values"):
+        renderer(jnp.asarray(bad), image)
 
 
 # --- channels, alpha, background ---------------------------------------------------------------

@@ -345,7 +345,7 @@ class Document:
         if pins and hasattr(diffffd, "Pins"):
             solver = self._pins_solver(before.mesh, tuple(pins) + (vertex,))
             targets = np.concatenate([pts[pins], target[None, :]], axis=0)
-            return np.array(solver(targets), dtype=np.float64)
+            return np.array(solver(targets, initial=pts), dtype=np.float64)
         pts[vertex] = target
         return pts
 

@@ -50,7 +50,7 @@ import scipy.sparse as sp
 from jaxtyping import Array, Float, Int
 
 from diffffd._ghosts import ghost_positions
-from diffffd._surface import Surface
+from diffffd._surface import Surface, _GhostArrays
 from diffffd._warp import PullWarp, sample_bilinear
 
 __all__ = [
@@ -70,35 +70,6 @@ __all__ = [
     "laplacian_matrix",
 ]
 
-_GHOST_FIELDS = (
-    "border_slot",
-    "border_p",
-    "border_a",
-    "border_b",
-    "interior_slot",
-    "interior_p",
-    "spoke_islot",
-    "spoke_p",
-    "spoke_q",
-    "spoke_w",
-    "spoke_se",
-)
-
-
-class _Ghosts(NamedTuple):
-    border_slot: Array
-    border_p: Array
-    border_a: Array
-    border_b: Array
-    interior_slot: Array
-    interior_p: Array
-    spoke_islot: Array
-    spoke_p: Array
-    spoke_q: Array
-    spoke_w: Array
-    spoke_se: Array
-
-
 class SurfaceArrays(eqx.Module):
     """Device copy of one surface's limit stencil and ghost layout (a pytree of arrays).
 
@@ -108,19 +79,19 @@ class SurfaceArrays(eqx.Module):
     rows: Int[Array, " nnz"]
     cols: Int[Array, " nnz"]
     weights: Float[Array, " nnz"]
-    ghosts: _Ghosts
+    ghosts: _GhostArrays
     n_out: int = eqx.field(static=True)
 
     @classmethod
     def from_surface(cls, surface: Surface, dtype) -> SurfaceArrays:
         st = surface.limit_stencil
         lay = surface.layout
-        gh = _Ghosts(
+        gh = _GhostArrays(
             *(
                 jnp.asarray(getattr(lay, f), dtype=dtype)
                 if getattr(lay, f).dtype.kind == "f"
                 else jnp.asarray(getattr(lay, f).astype(np.int32))
-                for f in _GHOST_FIELDS
+                for f in _GhostArrays._fields
             )
         )
         return cls(
@@ -462,7 +433,8 @@ def extended_point_map(surface: Surface, tension, normal) -> sp.csr_matrix:
     nb = lay.border_p.size
     if nb:
         sl = lay.border_slot
-        T = _rotation_blocks(normal[sl], 1.0 / (6.0 * tension[sl]))
+        spread = getattr(lay, "border_spread", np.ones(nb))
+        T = _rotation_blocks(normal[sl], spread / (6.0 * tension[sl]))
         I = np.broadcast_to(eye, (nb, 2, 2))
         gm = n + 2 * np.arange(nb)  # G- ; G+ is gm + 1
         for ghost, sign in ((gm, -1.0), (gm + 1, 1.0)):

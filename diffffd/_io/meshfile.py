@@ -71,6 +71,7 @@ __all__ = [
     "save_scene",
     "mesh_to_json",
     "mesh_from_json",
+    "write_mesh_from_image",
 ]
 
 MESH_FORMAT = "diffffd-mesh"
@@ -803,3 +804,44 @@ def save_scene(path: str | os.PathLike, scene: Scene) -> Path:
         d["method"] = pb.method
         doc["playback"] = d
     return _write_text(path, _pretty(doc) + "\n")
+
+
+def write_mesh_from_image(
+    image: str | os.PathLike,
+    path: str | os.PathLike,
+    *,
+    overlay: str | os.PathLike | None = None,
+    levels: int = 3,
+    **options: Any,
+):
+    """Build a control mesh for the object in an image file and write it (what ``diffffd mesh``
+    does): the mesh file ``path`` and, optionally, a figure of the mesh over the image at
+    ``overlay`` -- both or neither (nothing is written if anything fails).
+
+    Args:
+        image: image file path.
+        path: mesh file (JSON) to write.
+        overlay: optional figure path (.png, .pdf, .svg, .jpg).
+        levels: subdivision levels (of the border check and the overlay).
+        options: passed to :func:`diffffd.mesh_from_image` (``n_points``, ``threshold``,
+            ``dark``, ``pin_border``, ``cuts``, ``smooth``, ``seed``).
+
+    Returns:
+        ``(mesh, report)`` as :func:`diffffd.mesh_from_image`.
+    """
+    from diffffd._authoring import mesh_from_image
+    from diffffd._io.atomic import OutputSet
+    from diffffd._io.images import read_image
+
+    picture = read_image(image)
+    mesh, report = mesh_from_image(picture, levels=levels, **options)
+    with OutputSet() as outputs:
+        save_mesh(outputs.stage(path), mesh)
+        if overlay is not None:
+            from diffffd._io.figures import save_figure
+            from diffffd._plot import mesh_overlay_figure
+            from diffffd._surface import Surface
+
+            fig = mesh_overlay_figure(mesh, image=picture, surface=Surface(mesh, levels=levels))
+            save_figure(fig, outputs.stage(overlay))
+    return mesh, report

@@ -2,9 +2,9 @@
 // the tools, the timeline and the side panel.
 
 import { Net } from './net.js';
-import { S, changed, hasMesh, onChange, setDoc, tagSlot } from './doc.js';
+import { S, changed, hasMesh, onChange, setDoc, shownPoints, tagSlot } from './doc.js';
 import { Drawer } from './gl.js';
-import { Overlay } from './overlay.js';
+import { Overlay, foldedTriangles, handleGeometry } from './overlay.js';
 import { Tools } from './tools.js';
 import { Timeline } from './timeline.js';
 
@@ -67,6 +67,8 @@ async function start() {
   ui.timeline = timeline;
   hooks.tools = tools;
   hooks.S = S;
+  hooks.handle = () => handleGeometry(shownPoints(), overlay.scale);
+  hooks.folds = () => foldedTriangles().length;
 
   const img = await loadImage(`/api/image?token=${encodeURIComponent(token)}`);
   drawer.setImage(img);
@@ -96,14 +98,16 @@ async function start() {
   };
 
   net.on('doc', (m) => {
+    const prev = hooks.version;
     setDoc(m);
-    hooks.version = m.version;
     $('undo').disabled = !m.undo;
     $('redo').disabled = !m.redo;
     $('history').textContent = `${m.undo} / ${m.redo}${m.dirty ? ' (unsaved)' : ''}`;
     $('recover').hidden = !m.recovery;
     if (!$('file-path').value) $('file-path').value = m.output;
     showSelection();
+    if (!$('status').classList.contains('error') || m.version !== prev) ui.status('');
+    hooks.version = m.version;
     if (!hasMesh()) redraw();
     else schedule();
   });

@@ -13,7 +13,8 @@ export class Timeline {
     this.scrubInflight = null;
     this.scrubPending = null;
     $('set-key').addEventListener('click', () => this.setKey());
-    $('time').addEventListener('change', () => this.setTime(Number($('time').value), true));
+    // the time field only says when the next key goes; it does not move the pose
+    $('time').addEventListener('change', () => { const t = Number($('time').value); if (t >= 0) S.time = t; });
     $('scrub').addEventListener('input', () => this.setTime(Number($('scrub').value), false));
     $('scrub').addEventListener('change', () => this.setTime(Number($('scrub').value), true));
     $('method').addEventListener('change', () => this.net.send('set_method', { method: $('method').value }));

@@ -70,6 +70,7 @@ export class Tools {
 
   down(e) {
     if (e.button !== 0) return;
+    this.canvas.focus({ preventScroll: true });
     const [x, y] = this.toImage(e);
     const tool = S.tool;
     if (NET_TOOLS.has(tool) && S.mode !== 'rest') {
@@ -217,12 +218,12 @@ export class Tools {
 
   key(e) {
     const t = e.target;
-    if (t && (t.tagName === 'INPUT' || t.tagName === 'SELECT' || t.tagName === 'TEXTAREA')) {
-      if (e.key === 'Enter' && t.tagName === 'INPUT') t.dispatchEvent(new Event('change'));
-      return;
-    }
     const k = e.key.toLowerCase();
     const mod = e.ctrlKey || e.metaKey;
+    if (t && (t.tagName === 'INPUT' || t.tagName === 'SELECT' || t.tagName === 'TEXTAREA')) {
+      if (mod && k === 's') { e.preventDefault(); this.ui.save(); }
+      return;
+    }
     if (mod && k === 'z') { e.preventDefault(); this.net.send(e.shiftKey ? 'redo' : 'undo'); return; }
     if (mod && k === 'y') { e.preventDefault(); this.net.send('redo'); return; }
     if (mod && k === 's') { e.preventDefault(); this.ui.save(); return; }

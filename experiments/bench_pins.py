@@ -1,0 +1,210 @@
+"""Benchmark: ``diffffd.Pins`` versus libigl's ``arap_solve`` (as-rigid-as-possible pins).
+
+    python experiments/bench_pins.py [--points 1000] [--pins 12] [--iterations 10] [--updates 40]
+
+A control mesh is built with ``diffffd.mesh_from_points`` from ``--points`` random points in a
+disc of radius 256 px. ``--pins`` vertices near a circle of radius 0.8 R are pinned: those on
+the left stay, those on the right are dragged along a path of ``--updates`` target sets
+(rotated up to 40 degrees about their centre and moved up to 80 px), as a user drags a handle.
+
+Both solvers do ``--iterations`` local-global iterations per update from the rest shape:
+diffffd ``Pins(mesh, pins, iterations=...)(targets)`` in float32 (JAX's default) and in
+float64, libigl ``arap_solve(targets, data, V)`` (``ARAPData.max_iter``; libigl's 2D default
+energy is the per-triangle "elements" energy with cotangent weights, the energy Pins minimises).
+Time per update: the median over ``--repeat`` passes over all target sets, each call blocking
+until its result is ready (host input to host-readable output). The ARAP energy of every
+result is evaluated by one common NumPy function (``sum_f area_f min_R ||J_f - R||_F^2`` with
+``R`` from an SVD); also reported: the energy after 500 iterations (near the minimum) for the
+last target set. Writes ``config.json`` and ``metrics.json`` under
+``experiments/results/bench_pins/``. libigl is an optional benchmark dependency
+(``pip install -e '.[bench]'``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import machine, results_dir, write_json  # noqa: E402
+
+RADIUS = 256.0
+
+
+def arap_energy_numpy(rest: np.ndarray, triangles: np.ndarray, points: np.ndarray) -> float:
+    """``sum_f area_f min_R ||J_f - R||_F^2`` (R in SO(2) from an SVD), px^2."""
+    x, p = rest[triangles], np.asarray(points, np.float64)[triangles]
+    E = np.stack([x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]], -1)
+    D = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]], -1)
+    J = D @ np.linalg.inv(E)
+    U, _, Vt = np.linalg.svd(J)
+    flip = np.linalg.det(U @ Vt) < 0
+    U[flip, :, -1] *= -1
+    R = U @ Vt
+    area = 0.5 * np.abs(np.linalg.det(E))
+    return float(np.sum(area * np.sum((J - R) ** 2, axis=(-2, -1))))
+
+
+def disc_points(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    r = RADIUS * np.sqrt(rng.uniform(0, 1, n))
+    t = rng.uniform(0, 2 * np.pi, n)
+    return np.stack([RADIUS + r * np.cos(t), RADIUS + r * np.sin(t)], 1)
+
+
+def choose_pins(points: np.ndarray, k: int) -> np.ndarray:
+    angles = 2 * np.pi * (np.arange(k) + 0.5) / k
+    ring = RADIUS + 0.8 * RADIUS * np.stack([np.cos(angles), np.sin(angles)], 1)
+    pins = []
+    for c in ring:
+        d = ((points - c) ** 2).sum(1)
+        d[pins] = np.inf
+        pins.append(int(np.argmin(d)))
+    return np.array(pins)
+
+
+def drag_path(points: np.ndarray, pins: np.ndarray, updates: int) -> np.ndarray:
+    """``(updates, k, 2)`` targets: right-hand pins rotated and moved, left-hand ones fixed."""
+    base = points[pins]
+    handle = base[:, 0] > RADIUS
+    centre = base[handle].mean(0)
+    out = np.repeat(base[None], updates, 0)
+    for u in range(updates):
+        s = (u + 1) / updates
+        a = np.deg2rad(40.0) * s
+        rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        out[u, handle] = (base[handle] - centre) @ rot.T + centre + s * np.array([80.0, -40.0])
+    return out
+
+
+def _median_time(fn, path, repeat):
+    for t in path[:2]:
+        fn(t)
+    times = []
+    for _ in range(repeat):
+        for t in path:
+            t0 = time.perf_counter()
+            fn(t)
+            times.append(time.perf_counter() - t0)
+    return float(np.median(times))
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--points", type=int, default=1000)
+    ap.add_argument("--pins", type=int, default=12)
+    ap.add_argument("--iterations", type=int, default=10)
+    ap.add_argument("--updates", type=int, default=40)
+    ap.add_argument("--repeat", type=int, default=5)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import jax.numpy as jnp
+
+    import diffffd
+
+    try:
+        import igl
+    except ImportError:
+        igl = None
+        print("libigl not installed (pip install -e '.[bench]'): diffffd only")
+
+    mesh = diffffd.mesh_from_points(disc_points(args.points, args.seed))
+    V, F = mesh.points, mesh.triangles
+    pins = choose_pins(V, args.pins)
+    path = drag_path(V, pins, args.updates)
+    out = results_dir("bench_pins")
+    config = {**vars(args), "n_points": mesh.n_points, "n_triangles": mesh.n_triangles}
+    write_json(out / "config.json", {**config, "machine": machine()})
+
+    metrics: dict = {**config}
+    results = {}
+    for name, dtype in (("diffffd_float32", jnp.float32), ("diffffd_float64", jnp.float64)):
+        t0 = time.perf_counter()
+        solver = diffffd.Pins(mesh, pins, iterations=args.iterations, dtype=dtype)
+        build = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        solver(path[0]).block_until_ready()
+        first = time.perf_counter() - t0
+
+        def call(t, solver=solver):
+            return np.asarray(solver(t))
+
+        per_update = _median_time(call, path, args.repeat)
+        res = [call(t) for t in path]
+        results[name] = res
+        metrics[name] = {
+            "prefactor_s": build,
+            "first_call_s": first,
+            "update_ms": 1e3 * per_update,
+            "blocks": list(solver.block_inverse.shape),
+            "separator": int(solver.schur_inverse.shape[0]),
+            "max_pin_error_px": float(max(np.abs(r[pins] - t).max() for r, t in zip(res, path))),
+        }
+    if igl is not None:
+        data = igl.ARAPData()
+        data.max_iter = args.iterations
+        t0 = time.perf_counter()
+        igl.arap_precomputation(
+            np.ascontiguousarray(V, np.float64), F.astype(np.int64), 2, pins.astype(np.int32), data
+        )
+        build = time.perf_counter() - t0
+        V64 = np.ascontiguousarray(V, np.float64)
+
+        def call_igl(t):
+            return igl.arap_solve(np.ascontiguousarray(t, np.float64), data, V64)
+
+        per_update = _median_time(call_igl, path, args.repeat)
+        res = [call_igl(t) for t in path]
+        results["libigl"] = res
+        metrics["libigl"] = {
+            "precomputation_s": build,
+            "update_ms": 1e3 * per_update,
+            "max_pin_error_px": float(max(np.abs(r[pins] - t).max() for r, t in zip(res, path))),
+        }
+
+    for name, res in results.items():
+        e = np.array([arap_energy_numpy(V, F, r) for r in res])
+        metrics[name]["energy_mean"] = float(e.mean())
+        metrics[name]["energy_last"] = float(e[-1])
+        metrics[name]["_energies"] = e
+    converged = diffffd.Pins(mesh, pins, iterations=500, dtype=jnp.float64)(path[-1])
+    metrics["energy_last_500_iterations"] = arap_energy_numpy(V, F, np.asarray(converged))
+    if "libigl" in results:
+        e_igl = metrics["libigl"]["_energies"]
+        for name in ("diffffd_float32", "diffffd_float64"):
+            m = metrics[name]
+            m["time_ratio_vs_libigl"] = m["update_ms"] / metrics["libigl"]["update_ms"]
+            ratio = m["_energies"] / e_igl
+            m["energy_ratio_vs_libigl_mean"] = float(ratio.mean())
+            m["energy_ratio_vs_libigl_max"] = float(ratio.max())
+    for name in results:
+        del metrics[name]["_energies"]
+    write_json(out / "metrics.json", metrics)
+
+    print(
+        f"mesh: {mesh.n_points} points, {mesh.n_triangles} triangles; {len(pins)} pins; "
+        f"{args.iterations} iterations; {args.updates} updates"
+    )
+    print(f"{'solver':<17}{'ms/update':>10}{'vs libigl':>11}{'mean E':>12}{'E / libigl':>12}")
+    for name in results:
+        m = metrics[name]
+        print(
+            f"{name:<17}{m['update_ms']:>10.2f}{m.get('time_ratio_vs_libigl', 1.0):>11.2f}"
+            f"{m['energy_mean']:>12.2f}{m.get('energy_ratio_vs_libigl_mean', 1.0):>12.5f}"
+        )
+    last = ", ".join(f"{k} {metrics[k]['energy_last']:.2f}" for k in results)
+    print(f"last update energy: {last}; 500 iterations: {metrics['energy_last_500_iterations']:.2f}")
+    print(f"wrote {out / 'metrics.json'}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,373 @@
+"""The editor's server without a browser: message validation, the document and its undo
+history, files, the security guards (token, Host, Origin, traversal, malformed and oversized
+messages) and the command line."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import numpy as np
+import pytest
+import websockets.sync.client as wsc
+
+import diffffd
+from diffffd._editor.document import MAX_UNDO, Document, State, rest_state, state_from_scene
+from diffffd._editor.protocol import MAX_MESSAGE_BYTES, ProtocolError, parse_message
+from diffffd._editor.server import EditorApp, start_in_thread
+
+
+def disk_image(size: int = 96) -> np.ndarray:
+    """A textured disk on black (RGB in [0, 1]); the object is bright enough to threshold."""
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float64)
+    c = size / 2
+    img = np.stack(
+        [0.4 + 0.6 * xx / size, 0.4 + 0.6 * yy / size, 0.7 + 0.3 * np.sin(xx / 4) * np.cos(yy / 5)],
+        axis=-1,
+    )
+    img[(xx - c) ** 2 + (yy - c) ** 2 >= (0.36 * size) ** 2] = 0.0
+    return img
+
+
+@pytest.fixture(scope="module")
+def image_file(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("editor") / "disk.png"
+    diffffd.write_image(path, disk_image())
+    return path
+
+
+def make_document(image_file: Path, n_points: int = 30) -> Document:
+    doc = Document(image=diffffd.read_image(image_file), image_path=image_file.resolve(), levels=2)
+    doc.auto_mesh(n_points=n_points, pin_border=True)
+    return doc
+
+
+# --- messages ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("not json", "not valid JSON"),
+        ("[1, 2]", "JSON object"),
+        ('{"op": "explode"}', "unknown op"),
+        ('{"op": "drag", "phase": "move", "vertex": 0, "x": 1, "y": 2}', "missing field `mode`"),
+        ('{"op": "drag", "phase": "move", "vertex": "a", "x": 1, "y": 2, "mode": "pose"}', "`vertex`"),
+        ('{"op": "drag", "phase": "move", "vertex": 0, "x": NaN, "y": 2, "mode": "pose"}', "not valid JSON"),
+        ('{"op": "drag", "phase": "jump", "vertex": 0, "x": 1, "y": 2, "mode": "pose"}', "`phase`"),
+        ('{"op": "undo", "rm": "-rf"}', "unknown fields"),
+        ('{"op": "undo", "seq": -1}', "`seq`"),
+        ('{"op": "cut", "polyline": [[0, 0], [1]]}', "`polyline[1]`"),
+        ('{"op": "auto_mesh", "n_points": true, "pin_border": true}', "`n_points`"),
+        ('{"op": "set_tag", "vertex": 1, "tension": 0, "normal": 0, "target": "pose"}', "`tension`"),
+    ],
+)
+def test_parse_message_refuses_malformed(text, words):
+    with pytest.raises(ProtocolError, match=None) as info:
+        parse_message(text)
+    assert words in str(info.value)
+
+
+def test_parse_message_refuses_oversized_and_binary():
+    with pytest.raises(ProtocolError, match="refused"):
+        parse_message('{"op": "undo", "pad": "' + "x" * MAX_MESSAGE_BYTES + '"}')
+    with pytest.raises(ProtocolError, match="binary"):
+        parse_message(b'{"op": "undo"}')
+
+
+def test_parse_message_accepts_and_fills_defaults():
+    op, seq, f = parse_message('{"op": "save", "seq": 7}')
+    assert (op, seq, f) == ("save", 7, {"path": ""})
+    op, _, f = parse_message('{"op": "cut", "polyline": [[0, 1], [2.5, 3]]}')
+    np.testing.assert_array_equal(f["polyline"], [[0, 1], [2.5, 3]])
+
+
+# --- the document -----------------------------------------------------------------------------
+
+
+def test_undo_redo_restore_exact_documents(image_file):
+    doc = make_document(image_file)
+    mesh = doc.state.mesh
+    interior = [v for v in range(mesh.n_points) if v not in mesh.interpolating]
+    snapshots = [json.dumps(doc.to_json())]
+    rng = np.random.default_rng(0)
+    for i in range(120):  # more than the 100 steps the editor promises
+        v = int(interior[i % len(interior)])
+        x, y = doc.state.points[v] + rng.normal(scale=0.3, size=2)
+        doc.drag("start", v, *doc.state.points[v], mode="pose")
+        doc.drag("move", v, x, y, mode="pose")
+        doc.drag("end", v, x, y, mode="pose")
+        snapshots.append(json.dumps(doc.to_json()))
+    assert len(doc.undo_stack) == 121  # auto-mesh + 120 drags
+    for want in reversed(snapshots[:-1]):
+        assert doc.undo()
+        assert json.dumps(doc.to_json()) == want
+    for want in snapshots[1:]:
+        assert doc.redo()
+        assert json.dumps(doc.to_json()) == want
+    assert MAX_UNDO >= 100
+
+
+def test_drag_is_one_undo_step_and_rest_drag_moves_texture(image_file):
+    doc = make_document(image_file)
+    n0 = len(doc.undo_stack)
+    mesh = doc.state.mesh
+    v = next(v for v in range(mesh.n_points) if v not in mesh.interpolating)
+    p = mesh.points[v]
+    for phase, dx in (("start", 0.0), ("move", 0.5), ("move", 1.0), ("end", 1.5)):
+        doc.drag(phase, v, p[0] + dx, p[1], mode="rest")
+    assert len(doc.undo_stack) == n0 + 1
+    assert doc.state.mesh.points[v][0] == p[0] + 1.5
+    assert doc.state.points[v][0] == doc.state.mesh.points[v][0]  # unposed stays unposed
+
+
+def test_topology_edit_carries_pose_and_keys(image_file):
+    doc = make_document(image_file)
+    mesh = doc.state.mesh
+    v = next(v for v in range(mesh.n_points) if v not in mesh.interpolating)
+    doc.set_key(0.0)
+    pts = np.array(doc.state.points)
+    pts[v] += [2.0, -1.0]
+    doc.set_pose(pts, doc.state.tension, doc.state.normal)
+    doc.set_key(1.0)
+    c = mesh.points.mean(axis=0) + 0.37
+    doc.add_point(*c)
+    new = doc.state.mesh
+    assert new.n_points == mesh.n_points + 1
+    np.testing.assert_array_equal(doc.state.points[: mesh.n_points], pts)
+    assert [k.time for k in doc.state.keys] == [0.0, 1.0]
+    np.testing.assert_array_equal(doc.state.keys[1].points[v], pts[v])
+    # the new point follows the posed triangle it was inserted into (barycentric)
+    assert np.all(np.isfinite(doc.state.points[-1]))
+
+
+def test_refused_edit_leaves_document_untouched(image_file):
+    doc = make_document(image_file)
+    before = json.dumps(doc.to_json())
+    n = len(doc.undo_stack)
+    with pytest.raises(diffffd.MeshError):
+        doc.add_point(-500.0, -500.0)  # outside every triangle
+    with pytest.raises(diffffd.DiffffdError, match="not interpolating"):
+        v = next(v for v in range(doc.state.mesh.n_points) if v not in doc.state.mesh.interpolating)
+        doc.tag_drag("start", v, 2.0, 0.0)
+    assert json.dumps(doc.to_json()) == before
+    assert len(doc.undo_stack) == n
+
+
+def test_save_then_load_gives_the_same_document(image_file, tmp_path):
+    doc = make_document(image_file)
+    mesh = doc.state.mesh
+    pts = np.array(doc.state.points) + 0.25
+    doc.set_pose(pts, doc.state.tension * 1.5, doc.state.normal + 0.1)
+    doc.toggle_pin(3)
+    doc.set_key(0.0)
+    doc.set_method("linear")
+    want = doc.to_json()
+    doc.save(tmp_path / "s.json")
+    assert not doc.dirty
+    scene = diffffd.load_scene(tmp_path / "s.json")
+    assert scene.mesh.n_points == mesh.n_points
+    other = Document(image=doc.image, image_path=doc.image_path, levels=doc.levels, state=State())
+    other.load_scene(scene)
+    assert other.to_json() == want
+    assert state_from_scene(scene).method == "linear"
+    assert rest_state(mesh).keys == ()
+
+
+# --- the live server: security ----------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def live(image_file, tmp_path_factory):
+    out = tmp_path_factory.mktemp("editor-out") / "out.json"
+    doc = make_document(image_file)
+    app = EditorApp(doc, output=out, recovery=out.with_suffix(".recovery.json"))
+    url, stop = start_in_thread(app)
+    yield app, url
+    stop()
+
+
+def _base(url: str) -> str:
+    return url.split("/?")[0]
+
+
+def _ws_url(app) -> str:
+    return f"ws://127.0.0.1:{app.port}/ws?token={app.token}"
+
+
+def _origin(app) -> str:
+    return f"http://127.0.0.1:{app.port}"
+
+
+def test_http_needs_token_and_loopback_host(live):
+    app, url = live
+    base = _base(url)
+    get = httpx.get  # no cookie jar between requests
+    assert get(url).status_code == 200
+    assert get(base + "/").status_code == 403
+    assert get(base + "/?token=wrong").status_code == 403
+    assert get(base + "/api/document").status_code == 403
+    assert get(base + "/static/main.js").status_code == 403
+    r = get(url, headers={"Host": "evil.example:80"})
+    assert r.status_code == 403 and "Host" in r.text
+    assert get(url, headers={"Host": f"localhost:{app.port}"}).status_code == 200
+    tok = f"?token={app.token}"
+    assert get(base + "/static/main.js" + tok).status_code == 200
+    assert get(base + "/api/document" + tok).json()["doc"]["mesh"] is not None
+    png = get(base + "/api/image" + tok)
+    assert png.status_code == 200 and png.content[:4] == b"\x89PNG"
+    # the page sets the cookie that the module imports then carry
+    page = get(url)
+    assert "HttpOnly" in page.headers["set-cookie"]
+    assert "script-src 'self'" in page.headers["content-security-policy"]
+    with httpx.Client() as c:
+        c.get(url)
+        assert c.get(base + "/static/main.js").status_code == 200  # by cookie
+        assert c.get(base + "/static/main.js", headers={"Host": "evil.example"}).status_code == 403
+
+
+@pytest.mark.parametrize(
+    "path",
+    ["/static/../server.py", "/static/%2e%2e/server.py", "/static/..%2fserver.py",
+     "/static/%2e%2e/%2e%2e/_cli.py", "/static//etc/passwd", "/static/index.html%00.js"],
+)
+def test_static_files_cannot_escape_the_folder(live, path):
+    app, url = live
+    with httpx.Client() as c:
+        raw = httpx.URL(_base(url) + path.split("?")[0], params={"token": app.token})
+        r = c.get(raw)
+        assert r.status_code in (403, 404)
+        assert b"import" not in r.content and b"root:" not in r.content
+
+
+def test_websocket_needs_token_and_origin(live):
+    app, _ = live
+    bad = [
+        dict(uri=f"ws://127.0.0.1:{app.port}/ws", origin=_origin(app)),
+        dict(uri=_ws_url(app).replace(app.token, "nope"), origin=_origin(app)),
+        dict(uri=_ws_url(app), origin="http://evil.example"),
+        dict(uri=_ws_url(app), origin=f"http://127.0.0.1:{app.port + 1}"),
+        dict(uri=_ws_url(app), origin=None),
+    ]
+    for kw in bad:
+        with pytest.raises(Exception):  # noqa: B017 (handshake refused: InvalidStatus)
+            with wsc.connect(kw["uri"], origin=kw["origin"], open_timeout=5) as ws:
+                ws.recv(timeout=2)
+    with pytest.raises(Exception):  # noqa: B017
+        with wsc.connect(_ws_url(app), origin=_origin(app), additional_headers={"Host": "evil.example"}):
+            pass
+
+
+def _recv_json(ws, kind: str, timeout: float = 30.0) -> dict:
+    deadline = time.monotonic() + timeout
+    while True:
+        msg = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+        if isinstance(msg, str):
+            obj = json.loads(msg)
+            if obj.get("type") == kind:
+                return obj
+
+
+def test_malformed_and_oversized_messages_get_errors(live):
+    app, url = live
+    before = json.dumps(app.document.to_json())
+    version = app.document.version
+    with wsc.connect(_ws_url(app), origin=_origin(app), max_size=None) as ws:
+        for text in [
+            "{{{",
+            '{"op": "remove_point", "vertex": 99999}',
+            '{"op": "drag", "phase": "move", "vertex": 0, "x": 1e308, "y": 0, "mode": "pose"}',
+            '{"op": "cut", "polyline": "x"}',
+            '{"op": "open", "path": "/etc/passwd"}',
+            '{"op": "save", "path": "/tmp/evil.sh"}',
+            '{"op": "undo", "pad": "' + "x" * (MAX_MESSAGE_BYTES + 10) + '"}',
+        ]:
+            ws.send(text)
+            err = _recv_json(ws, "error")
+            assert err["message"]
+        ws.send(b"\x00\x01binary")
+        assert "binary" in _recv_json(ws, "error")["message"]
+        ws.send('{"op": "hello", "seq": 5}')
+        assert _recv_json(ws, "doc")["version"] == version
+    # far too big: the connection is closed, the server keeps serving
+    with wsc.connect(_ws_url(app), origin=_origin(app), max_size=None) as ws:
+        with pytest.raises(Exception):  # noqa: B017 (closed by the server: 1009)
+            ws.send("x" * (5 * MAX_MESSAGE_BYTES))
+            ws.recv(timeout=10)
+    assert json.dumps(app.document.to_json()) == before
+    with httpx.Client() as c:
+        assert c.get(url).status_code == 200
+
+
+def test_websocket_drag_returns_a_frame(live):
+    app, _ = live
+    doc = app.document
+    v = next(v for v in range(doc.state.mesh.n_points) if v not in doc.state.mesh.interpolating)
+    x, y = (float(c) for c in doc.state.points[v])
+    with wsc.connect(_ws_url(app), origin=_origin(app), max_size=None) as ws:
+        ws.send(json.dumps({"op": "hello", "seq": 1}))
+        _recv_json(ws, "doc")
+        for phase, dx in (("start", 0.0), ("move", 1.0), ("end", 1.0)):
+            ws.send(json.dumps({"op": "drag", "seq": 2, "phase": phase, "vertex": v,
+                                "x": x + dx, "y": y, "mode": "pose"}))
+        frames, docs = [], []
+        while not docs:  # the drag's end publishes the document after its frames
+            m = ws.recv(timeout=30)
+            if isinstance(m, bytes):
+                frames.append(np.frombuffer(m[:32], "<u4"))
+            elif json.loads(m)["type"] == "doc":
+                docs.append(json.loads(m))
+        assert frames[-1][0] == 1 and frames[-1][3] == doc.surface().n_vertices
+        assert docs[0]["doc"]["pose"]["points"][v] == [x + 1.0, y]
+        ws.send(json.dumps({"op": "undo", "seq": 3}))
+        _recv_json(ws, "doc")
+    assert doc.state.points[v][0] == x
+
+
+# --- command line -----------------------------------------------------------------------------
+
+
+def test_cli_bad_input_exits_2(tmp_path, capsys):
+    from diffffd._cli import main
+
+    assert main(["edit", str(tmp_path / "missing.png"), "--no-browser"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "missing.png" in err[0]
+    mesh = diffffd.ControlMesh([[0, 0], [10, 0], [0, 10]], [[0, 1, 2]])
+    diffffd.save_mesh(tmp_path / "m.json", mesh)
+    assert main(["edit", str(tmp_path / "m.json"), "--no-browser"]) == 2
+    assert "--image" in capsys.readouterr().err
+
+
+def test_cli_prints_url_first_and_stops_cleanly_on_ctrl_c(image_file, tmp_path):
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "diffffd", "edit", str(image_file), "--no-browser", "--port", "0",
+         "-o", str(tmp_path / "o.json")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+    )
+    try:
+        line = proc.stdout.readline().strip()
+        assert line.startswith("http://127.0.0.1:") and "token=" in line
+        with httpx.Client() as c:
+            deadline = time.monotonic() + 60
+            while True:
+                try:
+                    assert c.get(line).status_code == 200
+                    break
+                except httpx.ConnectError:
+                    assert time.monotonic() < deadline
+                    time.sleep(0.2)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err
