@@ -83,17 +83,15 @@ def _antialias_arg(text: str) -> int:
 
 
 def _add_antialias(p, *, default: int | None = 1) -> None:
-    """The one meaning of ``--antialias`` in every command: ``K`` samples per pixel and axis;
-    bare ``--antialias`` means 3 (3 x 3)."""
+    """The one meaning of ``--antialias K`` in every command: ``K x K`` samples per pixel
+    (a value is always required, so the option never swallows a file name)."""
     p.add_argument(
         "--antialias",
         type=_antialias_arg,
-        nargs="?",
-        const=3,
         default=default,
         metavar="K",
-        help="K x K supersampling per pixel (bare --antialias: 3; 0 or 1: off)"
-        + ("" if default is None else f" ({default})"),
+        help="K x K supersampling per pixel (3 is smooth; 0 or 1: off)"
+        + (" (default: the scene's, else off)" if default is None else " (off)"),
     )
 
 
@@ -568,24 +566,53 @@ def _add_fit(sub):
         help="optional landmark pairs, one per line: source_x,source_y,target_x,target_y "
         "(pixels; a header line is allowed)",
     )
-    p.add_argument("--levels", type=int, default=3, metavar="L", help="pyramid levels (3)")
+    p.add_argument(
+        "--levels", type=_positive_int, default=3, metavar="L", help="pyramid levels (3)"
+    )
     p.add_argument(
         "--subdiv",
-        type=int,
+        type=_levels_arg,
         default=None,
         metavar="S",
         help="subdivision levels (default: the scene's, 3 for a mesh file)",
     )
     p.add_argument("--solver", choices=("lm", "gn", "bfgs"), default="lm", help="solver (lm)")
-    p.add_argument("--max-steps", type=int, default=30, metavar="N", help="steps per level (30)")
-    p.add_argument("--smoothness", type=float, default=1e-4, help="smoothness weight (1e-4)")
-    p.add_argument("--rigidity", type=float, default=0.0, help="as-rigid-as-possible weight (0)")
     p.add_argument(
-        "--landmark-weight", type=float, default=1e-3, help="landmark term weight (1e-3)"
+        "--max-steps", type=_positive_int, default=30, metavar="N", help="steps per level (30)"
+    )
+    weight = _number_arg(0.0, float("inf"), low_open=False)
+    p.add_argument("--smoothness", type=weight, default=1e-4, help="smoothness weight (1e-4)")
+    p.add_argument("--rigidity", type=weight, default=0.0, help="as-rigid-as-possible weight (0)")
+    p.add_argument("--foldover", type=weight, default=1e-3, help="fold-over barrier weight (1e-3)")
+    p.add_argument(
+        "--landmark-weight", type=weight, default=1e-3, help="landmark term weight (1e-3)"
+    )
+    p.add_argument(
+        "--penalty",
+        choices=("l2", "charbonnier", "huber"),
+        default="l2",
+        help="photometric penalty: l2, or robust charbonnier/huber for occlusions (l2)",
+    )
+    p.add_argument(
+        "--penalty-scale",
+        type=_number_arg(0.0, float("inf")),
+        default=0.05,
+        metavar="S",
+        help="intensity where the robust penalty turns linear (0.05)",
     )
     p.add_argument("--fit-tension", action="store_true", help="also fit tensions")
     p.add_argument("--fit-normal", action="store_true", help="also fit normals")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-compile-cache",
+        action="store_true",
+        help="do not use the persistent compilation cache (as DIFFFFD_NO_COMPILE_CACHE=1)",
+    )
+    p.add_argument(
+        "--field",
+        metavar="FIELD.npz",
+        help="also write the dense displacement field (both directions) as .npz",
+    )
     p.add_argument("-o", "--output", required=True, metavar="OUT", help="fitted scene (.json)")
     return p
 
@@ -635,11 +662,27 @@ def _split_alpha(image):
 
 
 def _run_fit(args) -> int:
+    import os
+
+    if args.no_compile_cache:
+        os.environ["DIFFFFD_NO_COMPILE_CACHE"] = "1"
+        from diffffd._cache import configure
+
+        configure()
+    # Every output path is checked before any work (a bad path must not cost a fit).
+    out = _check_output(args.output, suffixes=(".json",), what="the fitted scene (JSON)")
+    stem = out.with_suffix("")
+    for extra in (f"{stem}.warped.png", f"{stem}.diff.png"):
+        _check_output(extra, suffixes=(".png",), what="an image", option="-o (derived)")
+    if args.field:
+        _check_output(args.field, suffixes=(".npz",), what="the displacement field", option="--field")
+
+    import warnings
     from pathlib import Path
 
     import numpy as np
 
-    from diffffd._fit import fit_image
+    from diffffd._fit import FitWarning, fit_image
     from diffffd._io.images import read_image, write_image
     from diffffd._io.meshfile import Scene, ScenePose, load_scene_or_mesh, save_scene
     from diffffd._render import render
@@ -657,35 +700,36 @@ def _run_fit(args) -> int:
     landmarks = _read_landmark_pairs(args.landmarks) if args.landmarks else None
     levels = scene.levels if args.subdiv is None else args.subdiv
     surface = Surface(scene.mesh, levels=levels)
-    result = fit_image(
-        surface,
-        src,
-        tgt,
-        levels=args.levels,
-        solver=args.solver,
-        max_steps=args.max_steps,
-        smoothness=args.smoothness,
-        rigidity=args.rigidity,
-        source_alpha=src_alpha,
-        target_alpha=tgt_alpha,
-        landmarks=landmarks,
-        landmark_weight=args.landmark_weight,
-        fit_tension=args.fit_tension,
-        fit_normal=args.fit_normal,
-        progress=not args.no_progress,
-    )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)  # printed below from result.warnings
+        result = fit_image(
+            surface,
+            src,
+            tgt,
+            levels=args.levels,
+            solver=args.solver,
+            max_steps=args.max_steps,
+            smoothness=args.smoothness,
+            rigidity=args.rigidity,
+            foldover=args.foldover,
+            penalty=args.penalty,
+            penalty_scale=args.penalty_scale,
+            source_alpha=src_alpha,
+            target_alpha=tgt_alpha,
+            landmarks=landmarks,
+            landmark_weight=args.landmark_weight,
+            fit_tension=args.fit_tension,
+            fit_normal=args.fit_normal,
+            progress=not args.no_progress,
+        )
 
-    out = Path(args.output)
     report = {
-        "success": result.success,
-        "message": result.message,
-        "steps": result.steps,
-        "cost": result.cost,
-        "residuals": result.residuals,
+        **result.report(),
         "source": str(Path(args.source).resolve()),
         "target": str(Path(args.target).resolve()),
         "levels": args.levels,
         "solver": args.solver,
+        "penalty": args.penalty,
     }
     fitted = Scene(
         mesh=scene.mesh,
@@ -703,7 +747,6 @@ def _run_fit(args) -> int:
     h, w = target_image.shape[:2]
     warped = np.asarray(render(surface, finest, source_image, shape=(h, w)))
     warped = np.clip(np.nan_to_num(warped), 0.0, 1.0)
-    stem = out.with_suffix("")
     warped_path = write_image(f"{stem}.warped.png", warped)
     wc, _ = _split_alpha(warped)
     tc, _ = _split_alpha(target_image)
@@ -711,10 +754,13 @@ def _run_fit(args) -> int:
         wc, tc = wc.mean(axis=2, keepdims=True), tc.mean(axis=2, keepdims=True)
     diff = np.clip(np.abs(wc - tc), 0.0, 1.0)
     diff_path = write_image(f"{stem}.diff.png", diff[:, :, 0] if diff.shape[2] == 1 else diff)
+    written = [str(out), str(warped_path), str(diff_path)]
+    if args.field:
+        result.field().save(args.field)
+        written.append(str(args.field))
 
-    res = ", ".join(f"{k} {v:.4g}" for k, v in result.residuals.items())
-    print(f"wrote {out}, {warped_path} and {diff_path}")
-    print(f"fit: {result.message} ({result.steps} steps; residual norms: {res})")
+    print(f"wrote {', '.join(written)}")
+    print(result.summary())
     if not result.success:
         print(f"diffffd fit: the solver did not succeed: {result.message}", file=sys.stderr)
         return 1

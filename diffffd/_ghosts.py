@@ -38,11 +38,12 @@ from dataclasses import dataclass
 from types import ModuleType
 
 import numpy as np
-from jaxtyping import ArrayLike, Float
+from jaxtyping import Float
 
 from diffffd._errors import GhostError
 from diffffd._mesh import ControlMesh, signed_areas
 from diffffd._topology import Topology, vertex_ring
+from diffffd._typing import AnyArray
 
 __all__ = ["GhostLayout", "build_ghost_layout", "ghost_positions"]
 
@@ -114,12 +115,12 @@ def _segment_sum(xp, data, ids, num):
 
 def ghost_positions(
     layout: GhostLayout | tuple,
-    points: Float[ArrayLike, "n 2"],
-    tension: Float[ArrayLike, " k"],
-    normal: Float[ArrayLike, " k"],
+    points: Float[AnyArray, "n 2"],
+    tension: Float[AnyArray, " k"],
+    normal: Float[AnyArray, " k"],
     *,
     xp: ModuleType = np,
-) -> Float[ArrayLike, "g 2"]:
+) -> Float[AnyArray, "g 2"]:
     """Ghost positions ``(g, 2)`` for control ``points (n, 2)``, ``tension (k,)``, ``normal (k,)``.
 
     ``layout`` is a :class:`GhostLayout` or its device arrays (a NamedTuple of the fields read
@@ -150,12 +151,12 @@ def ghost_positions(
 
 def interior_frames(
     layout: GhostLayout | tuple,
-    points: Float[ArrayLike, "n 2"],
-    tension: Float[ArrayLike, " k"],
-    normal: Float[ArrayLike, " k"],
+    points: Float[AnyArray, "n 2"],
+    tension: Float[AnyArray, " k"],
+    normal: Float[AnyArray, " k"],
     *,
     xp: ModuleType = np,
-) -> Float[ArrayLike, "ni 2 2"]:
+) -> Float[AnyArray, "ni 2 2"]:
     """The frames ``F = R(normal) A / tension`` ``(ni, 2, 2)`` of the interior interpolating vertices."""
     ni = layout.interior_p.size
     dq = points[layout.spoke_q] - points[layout.spoke_p]

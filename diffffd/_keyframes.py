@@ -27,11 +27,11 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from jaxtyping import ArrayLike, Float, Real
+from jaxtyping import Float, Real
 
 from diffffd._errors import KeyframeError
 from diffffd._mesh import TENSION_RULE, ControlMesh, tension_ok
-from diffffd._typing import ArrayInput
+from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = ["Pose", "Keyframe", "Keyframes", "PoseBatch", "poses_at", "rest_pose"]
 
@@ -73,9 +73,9 @@ class Keyframe:
     """A pose held at ``time`` (seconds). ``tension``/``normal`` default to the mesh's own."""
 
     time: float | int | np.number
-    points: Real[ArrayLike, "n 2"] | ArrayInput
-    tension: Real[ArrayLike, " k"] | ArrayInput | None = None
-    normal: Real[ArrayLike, " k"] | ArrayInput | None = None
+    points: Real[AnyArray, "n 2"] | ArrayInput
+    tension: Real[AnyArray, " k"] | ArrayInput | None = None
+    normal: Real[AnyArray, " k"] | ArrayInput | None = None
 
 
 def rest_pose(mesh: ControlMesh) -> Pose:
@@ -118,7 +118,7 @@ def _check_pose(mesh: ControlMesh, points, tension, normal, where: str) -> Pose:
 
 
 def hermite_weights(
-    key_times: Float[ArrayLike, " K"], times: Float[ArrayLike, " T"], method: str
+    key_times: Float[AnyArray, " K"], times: Float[AnyArray, " T"], method: str
 ) -> Float[np.ndarray, "T K"]:
     """Weights ``W (T, K)`` such that the interpolant at ``times`` is ``W @ key_values``.
 
@@ -224,7 +224,7 @@ class Keyframes:
     def __len__(self) -> int:
         return int(self.times.size)
 
-    def sample(self, times: float | int | Real[ArrayLike, " T"] | ArrayInput) -> PoseBatch:
+    def sample(self, times: float | int | Real[AnyArray, " T"] | ArrayInput) -> PoseBatch:
         """Interpolated poses at ``times`` ``(T,)`` (held constant outside the key range)."""
         t = np.atleast_1d(np.asarray(times, dtype=np.float64))
         W = hermite_weights(self.times, t, self.method)
@@ -242,7 +242,7 @@ class Keyframes:
 def poses_at(
     mesh: ControlMesh,
     source: Keyframes | Callable[[float], Pose | tuple],
-    times: float | int | Real[ArrayLike, " T"] | ArrayInput,
+    times: float | int | Real[AnyArray, " T"] | ArrayInput,
 ) -> PoseBatch:
     """Sample a keyframed or scripted animation at ``times``.
 

@@ -35,10 +35,10 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from jaxtyping import ArrayLike, Bool, Float, Int, Real
+from jaxtyping import Bool, Float, Int, Real
 
 from diffffd._errors import DiffffdError
-from diffffd._typing import ArrayInput
+from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = ["Location", "locate_points", "locate_pixels"]
 
@@ -65,7 +65,7 @@ class Location:
     barycentric: Float[np.ndarray, "P 3"]
     inside: Bool[np.ndarray, " P"]
 
-    def vertices(self, triangles: Int[ArrayLike, "M 3"]) -> Int[np.ndarray, "P 3"]:
+    def vertices(self, triangles: Int[AnyArray, "M 3"]) -> Int[np.ndarray, "P 3"]:
         """Vertex indices ``(P, 3)`` of each point's triangle (rows of outside points: those of
         triangle 0, paired with zero weights)."""
         return np.asarray(triangles)[self.triangle]
@@ -238,9 +238,9 @@ def _grid(rest: np.ndarray, tri: np.ndarray, e: _Edges) -> _Grid:
 
 
 def locate_points(
-    points: Real[ArrayLike, "P 2"] | ArrayInput,
-    rest: Real[ArrayLike, "N 2"] | ArrayInput,
-    triangles: Int[ArrayLike, "M 3"] | ArrayInput,
+    points: Real[AnyArray, "P 2"] | ArrayInput,
+    rest: Real[AnyArray, "N 2"] | ArrayInput,
+    triangles: Int[AnyArray, "M 3"] | ArrayInput,
 ) -> Location:
     """Find the rest triangle and barycentric coordinates of each point.
 
@@ -304,8 +304,8 @@ def locate_points(
 
 def locate_pixels(
     shape: tuple[int, ...],
-    rest: Real[ArrayLike, "N 2"] | ArrayInput,
-    triangles: Int[ArrayLike, "M 3"] | ArrayInput,
+    rest: Real[AnyArray, "N 2"] | ArrayInput,
+    triangles: Int[AnyArray, "M 3"] | ArrayInput,
 ) -> Location:
     """Locate every pixel centre of an image of ``shape`` (``(H, W)`` or ``(H, W, C)``).
 

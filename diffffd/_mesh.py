@@ -22,10 +22,10 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
-from jaxtyping import ArrayLike, Float, Int, Real
+from jaxtyping import Float, Int, Real
 
 from diffffd._errors import MeshError
-from diffffd._typing import ArrayInput
+from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = ["ControlMesh", "TENSION_MIN", "TENSION_MAX", "TENSION_RULE", "tension_ok"]
 
@@ -98,8 +98,8 @@ def _as_triangles(triangles, n: int) -> np.ndarray:
 
 
 def signed_areas(
-    points: Real[ArrayLike, "N 2"], triangles: Int[ArrayLike, "M 3"]
-) -> Float[ArrayLike, " M"]:
+    points: Real[AnyArray, "N 2"], triangles: Int[AnyArray, "M 3"]
+) -> Float[AnyArray, " M"]:
     """Signed areas ``((b - a) x (c - a)) / 2`` of ``triangles`` (positive = diffffd's orientation)."""
     a, b, c = points[triangles[:, 0]], points[triangles[:, 1]], points[triangles[:, 2]]
     ab, ac = b - a, c - a
@@ -272,13 +272,13 @@ class ControlMesh:
 
     def __init__(
         self,
-        points: Real[ArrayLike, "n 2"] | ArrayInput,
-        triangles: Int[ArrayLike, "m 3"] | ArrayInput,
+        points: Real[AnyArray, "n 2"] | ArrayInput,
+        triangles: Int[AnyArray, "m 3"] | ArrayInput,
         *,
         interpolating: Sequence[int | np.integer] | Int[np.ndarray, " k"] = (),
-        tension: float | Real[ArrayLike, " k"] | ArrayInput | None = None,
-        normal: float | Real[ArrayLike, " k"] | ArrayInput | None = None,
-        layers: Int[ArrayLike, " m"] | ArrayInput | None = None,
+        tension: float | Real[AnyArray, " k"] | ArrayInput | None = None,
+        normal: float | Real[AnyArray, " k"] | ArrayInput | None = None,
+        layers: Int[AnyArray, " m"] | ArrayInput | None = None,
     ):
         pts = _as_points(points)
         n = pts.shape[0]

@@ -11,22 +11,26 @@ shape ``(H, W)`` spans ``[-0.5, W - 0.5] x [-0.5, H - 0.5]``.
 from __future__ import annotations
 
 import numpy as np
-from jaxtyping import Float
+from jaxtyping import Bool, Int, Real
 
 from diffffd._errors import DiffffdError, ImageError, MeshError
 from diffffd._mesh import ControlMesh
+from diffffd._surface import Surface
+from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = ["draw_mesh_overlay", "mesh_overlay_figure", "write_overlay"]
 
 
-def _edges(triangles: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+def _edges(
+    triangles: Int[np.ndarray, "m 3"], n: int
+) -> tuple[Int[np.ndarray, "E 2"], Bool[np.ndarray, " E"]]:
     """Unique edges ``(E, 2)`` and whether each is a border edge (in one triangle)."""
     e = np.sort(triangles[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
     uniq, counts = np.unique(e, axis=0, return_counts=True)
     return uniq, counts == 1
 
 
-def _as_image(image) -> np.ndarray:
+def _as_image(image: ArrayInput) -> np.ndarray:
     img = np.asarray(image)
     if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (1, 3, 4)):
         raise ImageError(
@@ -43,11 +47,11 @@ def draw_mesh_overlay(
     ax,
     mesh: ControlMesh,
     *,
-    image=None,
-    surface=None,
-    points: Float[np.ndarray, "n 2"] | None = None,
-    tension: Float[np.ndarray, " k"] | None = None,
-    normal: Float[np.ndarray, " k"] | None = None,
+    image: Real[AnyArray, "H W *C"] | ArrayInput | None = None,
+    surface: Surface | None = None,
+    points: Real[AnyArray, "n 2"] | ArrayInput | None = None,
+    tension: Real[AnyArray, " k"] | ArrayInput | None = None,
+    normal: Real[AnyArray, " k"] | ArrayInput | None = None,
     show_mesh: bool = True,
     show_border: bool = True,
     show_ghosts: bool = True,
@@ -57,8 +61,8 @@ def draw_mesh_overlay(
     border_color: str = "tab:red",
     ghost_color: str = "tab:orange",
     interpolating_color: str = "tab:red",
-    linewidth: float = 0.7,
-    markersize: float = 12.0,
+    linewidth: float | int = 0.7,
+    markersize: float | int = 12.0,
 ) -> dict:
     """Draw the control mesh, its limit border, ghost points and interpolating vertices.
 
@@ -172,10 +176,10 @@ def draw_mesh_overlay(
 def mesh_overlay_figure(
     mesh: ControlMesh,
     *,
-    image=None,
-    surface=None,
-    width: float = 6.0,
-    dpi: float = 150.0,
+    image: Real[AnyArray, "H W *C"] | ArrayInput | None = None,
+    surface: Surface | None = None,
+    width: float | int = 6.0,
+    dpi: float | int = 150.0,
     title: str | None = None,
     **draw_options,
 ):

@@ -24,6 +24,8 @@ __all__ = [
     "StencilArrays",
     "coo_arrays",
     "stencil_product",
+    "size_bucket",
+    "padded_arrays",
 ]
 
 
@@ -171,3 +173,54 @@ def _stencil_product_jvp(primals, tangents):
     buckets, coo, x = primals
     y = apply_row_buckets(buckets, x)
     return y, _coo_product(coo, tangents[2], y.shape[0])
+
+
+# --- size buckets: one compiled evaluation for many topologies ---------------------------------
+
+
+def size_bucket(n: int, minimum: int = 8) -> int:
+    """The smallest size of the form ``2**e`` or ``3 * 2**(e - 1)`` that is at least ``n``.
+
+    Arrays padded to these sizes (ratio at most 1.5 between neighbours) give a new topology of
+    similar size the shapes of the last one, so jitted evaluation and rendering are reused
+    instead of recompiled.
+    """
+    n = max(int(n), int(minimum))
+    p = 1 << (n - 1).bit_length()  # power of two >= n
+    q = 3 * p // 4
+    return q if q >= n else p
+
+
+def padded_arrays(
+    stencil: Stencil, *, n_out: int, cols, width: int, nnz: int, dtype=None
+) -> tuple[RowBuckets, StencilArrays]:
+    """``stencil`` as one fixed-width bucket of ``n_out`` rows and a COO triple of ``nnz``
+    entries, columns renumbered by ``cols`` (old column -> new), padding with weight 0.
+
+    The shapes depend only on ``(n_out, width, nnz)`` (and the input size), so stencils of
+    different topologies padded to the same buckets share one compiled evaluation.
+    """
+    rows, w = stencil.rows, stencil.weights
+    c = np.asarray(cols, dtype=np.int32)[stencil.cols]
+    counts = np.bincount(rows, minlength=stencil.shape[0])
+    if counts.size and counts.max() > width:
+        raise ValueError(f"a stencil row has {counts.max()} entries; `width` is {width}")
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(rows.size) - start[rows]
+    ell_c = np.zeros((width, n_out), dtype=np.int32)
+    ell_w = np.zeros((width, n_out), dtype=np.float64)
+    ell_c[slot, rows] = c
+    ell_w[slot, rows] = w
+    buckets = RowBuckets(
+        (jnp.asarray(ell_c),),
+        (jnp.asarray(ell_w, dtype=dtype),),
+        (jnp.arange(n_out, dtype=jnp.int32),),
+        jnp.arange(n_out, dtype=jnp.int32),
+    )
+    pad = nnz - rows.size
+    coo = StencilArrays(
+        jnp.asarray(np.concatenate([rows, np.full(pad, n_out - 1, np.int32)]).astype(np.int32)),
+        jnp.asarray(np.concatenate([c, np.zeros(pad, np.int32)])),
+        jnp.asarray(np.concatenate([w, np.zeros(pad)]), dtype=dtype),
+    )
+    return buckets, coo

@@ -309,12 +309,18 @@ def test_mp4(surface, image, tmp_path):
     import imageio.v2 as imageio
 
     out = tmp_path / "a.mp4"
-    res = write_animation(out, surface, image, _poses(5), shape=(33, 45), fps=10, progress=False)
+    res = write_animation(
+        out, surface, image, _poses(5), shape=(33, 45), fps=10, background=1.0, progress=False
+    )
     assert res.frames_dir is None and not (tmp_path / "a.mp4.frames").exists()
+    assert res.padded == (34, 46)  # said in the result (the CLI prints it)
     with imageio.get_reader(out, format="FFMPEG") as reader:
         frames = np.stack(list(reader.iter_data()))
         meta = reader.get_meta_data()
     assert frames.shape == (5, 34, 46, 3)  # padded to even sizes
+    # ... with the background (white here), not a copy of the last row / column.
+    assert frames[:, 33, 10:35].mean() > 200 and frames[:, 5:28, 45].mean() > 200
+    assert frames[:, 32, 10:35].mean() < 200  # the last row is the object: edge repeat differs
     assert meta["fps"] == pytest.approx(10.0)
     assert "yuv420p" in meta.get("pix_fmt", "yuv420p")
     assert [p.name for p in tmp_path.iterdir()] == ["a.mp4"]
@@ -484,11 +490,11 @@ def test_cli_animate(tmp_path, capsys):
         assert im.n_frames == 7
     rc = cli_main(
         ["animate", str(scene), "-o", str(tmp_path / "f/"), "--fps", "6", "--duration", "0.5",
-         "--antialias", "--batch-size", "2", "--no-progress"]
+         "--antialias", "3", "--batch-size", "2", "--no-progress"]
     )  # fmt: skip
     assert rc == 0 and len(list((tmp_path / "f").glob("frame_*.png"))) == 4
     rc = cli_main(["animate", str(scene), "-o", str(tmp_path / "f/"), "--fps", "6",
-                   "--duration", "0.5", "--antialias", "--batch-size", "2", "--resume",
+                   "--duration", "0.5", "--antialias", "3", "--batch-size", "2", "--resume",
                    "--no-progress"])  # fmt: skip
     assert rc == 0 and "(0 rendered, 4 reused)" in capsys.readouterr().out
 

@@ -132,7 +132,7 @@ def editor(server, browser):
     page = ctx.new_page()
     ed = Editor(page, app)
     page.goto(url)
-    page.wait_for_function("window.__diffffd && window.__diffffd.ready", timeout=60_000)
+    page.wait_for_function("window.__diffffd && window.__diffffd.version >= 0", timeout=60_000)
     yield ed
     ed.no_console_errors()
     ctx.close()
@@ -144,11 +144,33 @@ def reference(app) -> tuple[np.ndarray, np.ndarray]:
     s = doc.state
     surface = doc.surface()
     pos = surface.evaluate(s.points, tension=s.tension, normal=s.normal)
-    out = np.asarray(diffffd.render(surface, pos, doc.image))
-    renderer = diffffd.Renderer.from_surface(surface, shape=doc.image.shape[:2])
-    covered = np.asarray(renderer.coverage_count(pos)) == 1
+    out = np.asarray(diffffd.render(surface, pos, doc.image, background=-1.0))
+    covered = (out >= 0).all(axis=-1)  # the background (-1) shows where nothing covers
     inside = ndimage.binary_erosion(covered, iterations=2)
     return out, inside
+
+
+def covered_pixels(positions: np.ndarray, triangles: np.ndarray, shape) -> np.ndarray:
+    """Pixel centres inside any of ``triangles`` at ``positions`` (a plain NumPy test)."""
+    h, w = shape
+    mask = np.zeros((h, w), dtype=bool)
+    for t in triangles:
+        p = positions[t]
+        x0, y0 = np.floor(p.min(axis=0)).astype(int)
+        x1, y1 = np.ceil(p.max(axis=0)).astype(int)
+        x0, y0, x1, y1 = max(x0, 0), max(y0, 0), min(x1, w - 1), min(y1, h - 1)
+        if x1 < x0 or y1 < y0:
+            continue
+        yy, xx = np.mgrid[y0 : y1 + 1, x0 : x1 + 1]
+        q = np.stack([xx, yy], axis=-1).astype(np.float64)
+        sides = []
+        for i in range(3):
+            a, b = p[i], p[(i + 1) % 3]
+            sides.append((b[0] - a[0]) * (q[..., 1] - a[1]) - (b[1] - a[1]) * (q[..., 0] - a[0]))
+        sides = np.stack(sides)
+        inside = (sides >= 0).all(axis=0) | (sides <= 0).all(axis=0)
+        mask[y0 : y1 + 1, x0 : x1 + 1] |= inside
+    return mask
 
 
 def psnr(a: np.ndarray, b: np.ndarray, mask: np.ndarray) -> float:
@@ -350,8 +372,8 @@ def test_slit_moving_one_side_leaves_the_other_unchanged(editor):
     assert right.size
     finest_right = np.isin(surface.face_parent, right)
     assert np.array_equal(pos0[surface.triangles[finest_right]], pos1[surface.triangles[finest_right]])
-    r = diffffd.Renderer.build(surface.rest, surface.triangles[finest_right], shape=(SIZE, SIZE))
-    mask = ndimage.binary_erosion(np.asarray(r.coverage_count(pos0)) == 1, iterations=1)
+    mask = covered_pixels(pos0, surface.triangles[finest_right], (SIZE, SIZE))
+    mask = ndimage.binary_erosion(mask, iterations=1)
     assert mask.sum() > 30
     np.testing.assert_array_equal(after_img[mask], before_img[mask])
     assert np.abs(after_img - before_img).max() > 0.1  # the left side did move

@@ -371,3 +371,15 @@ def test_cli_prints_url_first_and_stops_cleanly_on_ctrl_c(image_file, tmp_path):
             proc.kill()
     assert proc.returncode == 0, err
     assert "Traceback" not in err
+
+
+def test_host_positions_equal_surface_evaluate(image_file):
+    doc = make_document(image_file)
+    mesh = doc.state.mesh
+    rng = np.random.default_rng(1)
+    pts = mesh.points + rng.normal(scale=1.0, size=mesh.points.shape)
+    k = len(mesh.interpolating)
+    doc.set_pose(pts, 0.5 + rng.random(k), rng.normal(scale=0.3, size=k))
+    s = doc.state
+    want = np.asarray(doc.surface().evaluate(s.points, tension=s.tension, normal=s.normal))
+    np.testing.assert_allclose(doc.positions(), want, rtol=0, atol=1e-9)

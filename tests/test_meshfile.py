@@ -373,3 +373,64 @@ def test_the_examples_in_the_format_doc_load(tmp_path):
     scene = load_scene(write(tmp_path, blocks[1], "scene.json"))
     assert scene.image == (tmp_path / "images" / "face.png").resolve()
     assert scene.poses[2].extra == {"interpolation": "cubic"}
+
+
+# --------------------------------------------------------------------------------------------
+# version 1.1: playback; scenes from plain poses
+
+
+def test_scene_from_plain_dicts_and_pose_objects():
+    from diffffd import Keyframe, Pose
+
+    mesh = small_mesh()
+    k = len(mesh.interpolating)
+    s = Scene(
+        mesh,
+        poses=[
+            {"time": 0.0},
+            {"time": 1.0, "points": mesh.points + 1, "interpolation": "cubic"},
+            Keyframe(2.0, mesh.points * 1.0, tension=np.full(k, 2.0)),
+            Pose(mesh.points * 1.0, np.ones(k), np.zeros(k)),
+        ],
+    )
+    assert all(isinstance(p, ScenePose) for p in s.poses)
+    assert s.poses[1].extra == {"interpolation": "cubic"}
+    assert s.poses[2].time == 2.0 and s.poses[3].time is None
+    np.testing.assert_array_equal(s.poses[2].tension, np.full(k, 2.0))
+
+
+def test_playback_round_trips_and_is_written_as_version_1_1(tmp_path):
+    from diffffd import Playback
+
+    pb = Playback(fps=12, frames=48, background=(0.2, 0.4, 0.6), antialias=3, method="linear")
+    s = Scene(small_mesh(), poses=[{"time": 0.0}], playback=pb)
+    p = save_scene(tmp_path / "s.json", s)
+    doc = json.loads(p.read_text())
+    assert doc["version"] == "1.1"
+    assert doc["playback"] == {
+        "fps": 12.0,
+        "frames": 48,
+        "background": [0.2, 0.4, 0.6],
+        "antialias": 3,
+        "method": "linear",
+    }
+    back = load_scene(p).playback
+    assert back == pb
+    assert Scene(small_mesh(), playback={"fps": 5, "background": "source"}).playback == Playback(
+        fps=5.0, background="source"
+    )
+
+
+def test_version_1_0_scenes_still_load_without_playback(tmp_path):
+    p = save_scene(tmp_path / "s.json", Scene(small_mesh(), poses=[{"time": 0.0}]))
+    doc = json.loads(p.read_text())
+    doc["version"] = "1.0"
+    p.write_text(json.dumps(doc))
+    s = load_scene(p)
+    assert s.playback is None and len(s.poses) == 1
+    # A newer minor version's unknown fields are ignored.
+    doc["version"] = "1.7"
+    doc["playback"] = {"fps": 10, "shutter": 0.5}
+    doc["lights"] = []
+    p.write_text(json.dumps(doc))
+    assert load_scene(p).playback.fps == 10.0

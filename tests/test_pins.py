@@ -9,7 +9,7 @@ from jax.test_util import check_grads
 from diffffd._errors import PinError
 from diffffd._mesh import ControlMesh
 from diffffd._pins import _TRACES, Pins, _bisect, arap_energy
-from tests.zoo import grid, jittered_grid, two_components
+from zoo import grid, jittered_grid, two_components
 
 
 def reference_arap(points, triangles, pins, targets, iterations, stiffness=None, initial=None):

@@ -213,6 +213,7 @@ class Document:
     def __post_init__(self):
         self._surfaces: OrderedDict = OrderedDict()
         self._pins_cache: OrderedDict = OrderedDict()
+        self._csr: OrderedDict = OrderedDict()
         self._lock = threading.Lock()
         self._drag_before: State | None = None
 
@@ -235,10 +236,24 @@ class Document:
         return surface
 
     def positions(self, state: State | None = None) -> np.ndarray:
-        """Finest limit positions ``(N, 2)`` of a state's pose (float64 NumPy)."""
+        """Finest limit positions ``(N, 2)`` of a state's pose (float64 NumPy).
+
+        The surface's own limit stencil (``Surface.limit_stencil``, the map
+        :meth:`diffffd.Surface.evaluate` applies) times the ghost-extended control points, on
+        the host: a sparse product costs about a millisecond and, unlike the jitted
+        evaluation, never compiles, so a topology edit does not stall the next frame.
+        """
         s = self.state if state is None else state
         surf = self.surface(s.mesh)
-        return np.asarray(surf.evaluate(s.points, tension=s.tension, normal=s.normal))
+        with self._lock:
+            csr = self._csr.get(id(surf))
+            if csr is None or csr[0] is not surf:
+                csr = (surf, surf.limit_stencil.to_csr())
+                self._csr[id(surf)] = csr
+                while len(self._csr) > 6:
+                    self._csr.popitem(last=False)
+        ext = surf.extended_points_numpy(s.points, tension=s.tension, normal=s.normal)
+        return csr[1] @ ext
 
     def ghosts(self, state: State | None = None) -> tuple[np.ndarray, np.ndarray]:
         """``(ghosts (g, 2), handle bases (k, 2))`` of a state's pose: the ghost points, and for

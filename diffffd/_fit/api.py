@@ -188,7 +188,12 @@ def fit_landmarks(
         points0, tension0, normal0: start pose (default: the mesh's own values).
 
     Positions-only fits with ``rigidity = foldover = 0`` are linear and solved in one sparse
-    least-squares solve (float64, host); others run the nonlinear solver from that solution.
+    least-squares solve (float64, host); others run the nonlinear solver from that solution,
+    except positions-only fits with ``rigidity > 0`` and ``foldover = 0``: with the default
+    ``rigidity_model="arap"`` they minimise the same objective by :class:`diffffd.Pins`-style
+    local-global iterations (:mod:`diffffd._fit.arap`; milliseconds, no compilation;
+    ``max_steps`` caps the iterations, 500, and ``atol`` is the step test, ``1e-6`` px).
+    ``rigidity_model="triangles"`` runs the nonlinear solver instead.
 
     Returns:
         A :class:`FitResult`; ``residuals["landmarks"]`` is the 2-norm of the landmark errors

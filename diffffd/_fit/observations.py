@@ -18,6 +18,7 @@ import optimistix as optx
 import scipy.sparse as sp
 
 from diffffd._errors import FitError
+from diffffd._fit.arap import arap_solve
 from diffffd._fit.linear import linear_solve
 from diffffd._fit.options import Regularisation, SolverOptions
 from diffffd._fit.problem import (
@@ -252,6 +253,8 @@ def fit_observations(
                 points, setup.tension0, setup.normal0, res, 1, norms, cost, history,
                 where="linear", max_steps=1, solver="linear",
             )
+        if reg.rigidity_model == "arap" and setup.linear_possible and reg.foldover == 0:
+            return arap_solve(setup, obs_list, weights, reg, options, points, history)
     dtype = default_dtype()
     problem = _observation_problem(setup, obs_list, weights, reg, dtype)
     y0 = setup.y0(points=points, dtype=dtype)

@@ -27,7 +27,7 @@ from diffffd._errors import FitError
 __all__ = ["Regularisation", "Unknowns", "Pyramid", "SolverOptions", "merge_shorthands"]
 
 SOLVER_NAMES = ("lm", "gn", "bfgs")
-RIGIDITY_MODELS = ("triangles",)
+RIGIDITY_MODELS = ("triangles", "arap")
 
 
 def _weight(name: str, value) -> float:
@@ -51,8 +51,12 @@ class Regularisation:
         foldover: weight of the fold-over barrier on finest triangles (nonlinear), active where
             a triangle keeps less than ``foldover_fraction`` of its rest area.
         foldover_fraction: the barrier's threshold, in (0, 1].
-        rigidity_model: how ``rigidity`` is measured: ``"triangles"`` (per control triangle,
-            the default). Further models (e.g. ARAP pins) plug in here and in
+        rigidity_model: how ``rigidity`` is measured and minimised. Both models measure
+            as-rigid-as-possible per control triangle (``sum_f area_f ||J_f - R_f||_F^2``).
+            ``"arap"`` (default): landmark and pose fits with positions only and no fold-over
+            barrier minimise it by :class:`diffffd.Pins`' local-global iterations
+            (:mod:`diffffd._fit.arap`; milliseconds, no compilation); every other fit as
+            ``"triangles"``: the nonlinear solver. Further models plug in here and in
             :func:`diffffd._fit.problem.regulariser_terms`.
     """
 
@@ -60,7 +64,7 @@ class Regularisation:
     rigidity: float = 0.0
     foldover: float = 0.0
     foldover_fraction: float = 0.2
-    rigidity_model: str = "triangles"
+    rigidity_model: str = "arap"
 
     def __post_init__(self):
         for name in ("smoothness", "rigidity", "foldover"):

@@ -128,8 +128,13 @@ def make_solver(options: SolverOptions, n_res: int, n_par: int, *, rtol, atol, c
     return _GaussNewton(rtol=rtol, atol=atol, linear_solver=ls)
 
 
+TRACES = {"solve": 0}  # how often :func:`solve` was traced (each trace is one compilation)
+
+
 @eqx.filter_jit
 def solve(solver, y0, problem: _Problem, max_steps: int):
+    """One nonlinear solve: ``(y, result, steps, raw norms, cost)``, compiled per shapes."""
+    TRACES["solve"] += 1  # runs while tracing only
     gain = jax.lax.stop_gradient(_jacobian_gain(y0, problem))
     problem = eqx.tree_at(lambda p: p.gain, problem, gain.astype(problem.gain.dtype))
     if isinstance(solver, optx.AbstractMinimiser):

@@ -70,6 +70,8 @@ from jaxtyping import ArrayLike, Float
 from diffffd._errors import DiffffdError, FileFormatError, ImageError, KeyframeError, ResumeError
 from diffffd._io.atomic import atomic_path, check_output, write_bytes_atomic
 from diffffd._keyframes import PoseBatch
+from diffffd._surface import Surface
+from diffffd._typing import ArrayInput
 
 __all__ = [
     "AnimationResult",
@@ -144,7 +146,7 @@ def output_kind(path: str | os.PathLike) -> str:
 # --- hashing -----------------------------------------------------------------------------------
 
 
-def _feed(h, name: str, value: Any) -> None:
+def _feed(h, name: str, value: ArrayInput | None) -> None:
     h.update(name.encode() + b"\0")
     if value is None:
         h.update(b"none\0")
@@ -155,12 +157,12 @@ def _feed(h, name: str, value: Any) -> None:
 
 
 def scene_hash(
-    surface: Any,
-    image: Float[ArrayLike, "Hs Ws *C"],
-    poses: Any,
+    surface: Surface,
+    image: Float[ArrayLike, "Hs Ws *C"] | ArrayInput,
+    poses: PoseBatch,
     *,
     shape: tuple[int, ...],
-    background: Any = None,
+    background: ArrayInput | None = None,
     antialias: bool | int = False,
     batch_size: int = 8,
     vmap: bool | None = None,
@@ -542,7 +544,7 @@ def _write_mp4(
 # --- the writer ---------------------------------------------------------------------------------
 
 
-def _check_fps(fps: Any) -> float:
+def _check_fps(fps: object) -> float:
     if isinstance(fps, bool) or not isinstance(fps, int | float | np.number):
         raise DiffffdError(f"`fps` must be a positive number; got {fps!r}.")
     if not math.isfinite(fps) or fps <= 0:
@@ -552,13 +554,13 @@ def _check_fps(fps: Any) -> float:
 
 def write_animation(
     path: str | os.PathLike,
-    surface: Any,
-    image: Float[ArrayLike, "Hs Ws *C"],
-    poses: Any,
+    surface: Surface,
+    image: Float[ArrayLike, "Hs Ws *C"] | ArrayInput,
+    poses: PoseBatch | object,
     *,
-    fps: float = 24.0,
+    fps: float | int = 24.0,
     shape: tuple[int, ...] | None = None,
-    background: float | Float[ArrayLike, " C"] | None = None,
+    background: float | int | Float[ArrayLike, " C"] | ArrayInput | None = None,
     antialias: bool | int = False,
     batch_size: int = 8,
     vmap: bool | None = None,

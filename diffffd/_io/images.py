@@ -29,6 +29,7 @@ from jaxtyping import Float
 
 from diffffd._errors import ImageError
 from diffffd._io.atomic import atomic_path
+from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = ["read_image", "write_image", "MAX_PIXELS"]
 
@@ -305,7 +306,7 @@ def _orient(a: np.ndarray, orientation: int) -> np.ndarray:
 
 def write_image(
     path: str | os.PathLike,
-    image: Float[np.ndarray, "H W *C"],
+    image: Float[AnyArray, "H W *C"] | ArrayInput,
     *,
     bits: int = 8,
     quality: int = 95,
@@ -365,7 +366,7 @@ def write_image(
     return path
 
 
-def _check_for_writing(image) -> np.ndarray:
+def _check_for_writing(image: ArrayInput) -> np.ndarray:
     try:
         a = np.asarray(image)
     except Exception as exc:  # noqa: BLE001 - anything that is not array-like

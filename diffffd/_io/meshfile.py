@@ -18,15 +18,20 @@ poses::
 
     {
       "format": "diffffd-scene",
-      "version": "1.0",
+      "version": "1.1",
       "mesh": { points, triangles, interpolating, layers },   # as above, format/version optional
       "image": "horse.png",                    # optional; relative to the scene file's folder
       "levels": 3,                             # optional, default 3
       "poses": [                               # optional, default []
         {"time": 0.0, "points": [[x, y], ...], "tension": [...], "normal": [...]}, ...
       ],
-      "metadata": {...}                        # optional, free-form, kept verbatim
+      "metadata": {...},                       # optional, free-form, kept verbatim
+      "playback": {"fps": 12, "frames": 48,    # optional (version 1.1): how the poses play
+                   "background": "source", "antialias": 3, "method": "cubic"}
     }
+
+Scenes are written as version 1.1 (which added ``playback``), meshes as 1.0; both versions
+are read.
 
 Every field of a pose is optional (a missing ``points``/``tension``/``normal`` means the
 mesh's own); pose objects may carry further keys (e.g. keyframe options), which are kept
@@ -36,7 +41,7 @@ Reading validates everything and raises :class:`~diffffd._errors.FileFormatError
 message starts with the file name and the JSON path of the offending value
 (``mesh.json: $.triangles[12]: expected 3 integer vertex indices, got [1, 2]``). Files of an
 unknown *major* version are refused; a newer *minor* version is read, its unknown fields
-ignored (in files of version 1.0 an unknown field is an error, which catches typos). Writing
+ignored (in files of versions 1.0 and 1.1 an unknown field is an error, which catches typos). Writing
 is atomic: the text goes to a temporary file in the target's folder, which then replaces the
 target (``os.replace``); on failure nothing is left behind.
 """
@@ -52,10 +57,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from jaxtyping import Real
 
 from diffffd._errors import FileFormatError, KeyframeError, MeshError
 from diffffd._io.atomic import write_bytes_atomic
 from diffffd._mesh import TENSION_MAX, TENSION_MIN, TENSION_RULE, ControlMesh, tension_ok
+from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = [
     "MESH_FORMAT",
@@ -109,10 +116,10 @@ class ScenePose:
         extra: further JSON fields of the pose object, kept verbatim (e.g. keyframe options).
     """
 
-    time: float | None = None
-    points: np.ndarray | None = None
-    tension: np.ndarray | None = None
-    normal: np.ndarray | None = None
+    time: float | int | np.number | None = None
+    points: Real[AnyArray, "n 2"] | ArrayInput | None = None
+    tension: Real[AnyArray, " k"] | ArrayInput | None = None
+    normal: Real[AnyArray, " k"] | ArrayInput | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)
 
 
@@ -143,11 +150,13 @@ class Playback:
         KeyframeError: a value outside its range (the message names the field).
     """
 
-    fps: float = 24.0
+    # (Annotations are loose on purpose: __post_init__ checks every value and says what is
+    # wrong, with the field's name, rather than a bare type error.)
+    fps: float | int = 24.0
     frames: int | None = None
-    duration: float | None = None
-    background: float | tuple[float, ...] | str | None = None
-    antialias: int = 1
+    duration: float | int | None = None
+    background: Any = None
+    antialias: int | bool = 1
     method: str = "cubic"
 
     def __post_init__(self):
@@ -250,11 +259,11 @@ class Scene:
     """
 
     mesh: ControlMesh
-    image: Path | None = None
+    image: Path | str | os.PathLike | None = None
     levels: int = 3
-    poses: tuple[ScenePose, ...] = ()
+    poses: Sequence[ScenePose | Mapping[str, Any] | object] = ()
     metadata: Mapping[str, Any] = field(default_factory=dict)
-    playback: Playback | None = None
+    playback: Playback | Mapping[str, Any] | None = None
 
     def __post_init__(self):
         if not isinstance(self.mesh, ControlMesh):

@@ -1,0 +1,194 @@
+"""Pointer-event -> redrawn-frame latency of ``diffffd edit`` in headless Chromium.
+
+Two scenes on scikit-image's 512² astronaut: the demo's face mesh (level 3), and a jittered
+grid of about 1 000 control points (level 3). For each, a control point near the middle is
+dragged along a circle with real mouse events at about 60 Hz; the page records, per pose
+frame it draws, the time from the pointer event (``event.timeStamp``) to the end of the WebGL
+draw (``drawn``) and to the next animation frame after it (``presented``). Moves that arrive
+while a frame is in flight are coalesced (the newest wins), as in the editor.
+
+Peers in the same run: the server's host evaluation (the limit stencil as a sparse product)
+against the jitted ``Surface.evaluate`` on the same pose. Writes config.json and metrics.json
+under experiments/results/bench_editor/; ``--screenshot PATH`` also saves the editor page of
+the demo scene (the README's picture).
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import jittered_grid_mesh, machine, results_dir, write_json  # noqa: E402
+
+ARGS = [
+    "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--no-first-run",
+]
+
+
+def scenes(levels: int):
+    import diffffd
+    from diffffd._demo import astronaut_face_rig, astronaut_image
+
+    image = astronaut_image()
+    demo = astronaut_face_rig().mesh
+    pts, tri = jittered_grid_mesh(1000, size=511.0, seed=0)
+    grid = diffffd.ControlMesh(pts, tri)
+    return image, {"demo": demo, "grid1000": grid}
+
+
+def _timeit(fn, repeat: int) -> float:
+    fn()
+    t = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        t.append(time.perf_counter() - t0)
+    return float(np.median(t))
+
+
+def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, screenshot=None):
+    import diffffd
+    from diffffd._editor.document import Document, rest_state
+    from diffffd._editor.server import EditorApp, start_in_thread
+
+    doc = Document(image=image, image_path=image_path, levels=levels, state=rest_state(mesh))
+    t0 = time.perf_counter()
+    surface = doc.surface()
+    build_s = time.perf_counter() - t0
+    out = results_dir("bench_editor")
+    app = EditorApp(doc, output=out / f"{name}.scene.json")
+    url, stop = start_in_thread(app)
+    ctx = browser.new_context(viewport={"width": 1280, "height": 900}, bypass_csp=True)
+    page = ctx.new_page()
+    errors = []
+    page.on("console", lambda m: m.type == "error" and errors.append(m.text))
+    page.on("pageerror", lambda e: errors.append(str(e)))
+    page.goto(url)
+    page.wait_for_function("window.__diffffd && window.__diffffd.frames > 0", timeout=120_000)
+    box = page.locator("#overlay").bounding_box()
+    h, w = image.shape[:2]
+
+    def screen(x, y):
+        return box["x"] + (x + 0.5) / w * box["width"], box["y"] + (y + 0.5) / h * box["height"]
+
+    pts = mesh.points
+    centre = pts.mean(axis=0)
+    free = [v for v in range(mesh.n_points) if v not in mesh.interpolating]
+    v = min(free, key=lambda i: float(((pts[i] - centre) ** 2).sum()))
+    p = pts[v]
+    radius = 6.0
+
+    def drag(n):
+        page.mouse.move(*screen(*p))
+        page.mouse.down()
+        period = 1.0 / hz
+        nxt = time.perf_counter()
+        for i in range(1, n + 1):
+            a = 2 * np.pi * i / n  # a full circle: the point ends where it started
+            page.mouse.move(*screen(p[0] + radius * np.sin(a), p[1] + radius * (1 - np.cos(a))))
+            nxt += period
+            time.sleep(max(0.0, nxt - time.perf_counter()))
+        page.mouse.up()
+        page.wait_for_timeout(300)
+
+    drag(20)  # warm-up (first frames, JIT of nothing: the host evaluation does not compile)
+    page.evaluate("window.__diffffd.tools.latencies.length = 0")
+    drag(moves)
+    lat = page.evaluate("window.__diffffd.tools.latencies")
+    drawn = np.array([x["drawn"] for x in lat])
+    presented = np.array([x["presented"] for x in lat])
+
+    # peers on the server side, same pose: host sparse product vs jitted Surface.evaluate
+    s = doc.state
+    host = _timeit(lambda: doc.positions(s), 50)
+    ghosts = _timeit(lambda: doc.ghosts(s), 50)
+    jitted = _timeit(
+        lambda: np.asarray(surface.evaluate(s.points, tension=s.tension, normal=s.normal)), 50
+    )
+    if screenshot:
+        tagged = list(mesh.interpolating)
+        if tagged:  # select an interpolating vertex so its tension/normal handle shows
+            q = doc.state.points[tagged[len(tagged) // 2]]
+            page.mouse.click(*screen(*q))
+            page.wait_for_timeout(300)
+        Path(screenshot).parent.mkdir(parents=True, exist_ok=True)
+        page.screenshot(path=str(screenshot))
+    ctx.close()
+    stop()
+    del diffffd
+    return {
+        "control_points": mesh.n_points,
+        "finest_vertices": surface.n_vertices,
+        "finest_triangles": int(surface.triangles.shape[0]),
+        "levels": levels,
+        "image": [h, w],
+        "moves": moves,
+        "frames_drawn": int(len(lat)),
+        "event_to_drawn_ms": {"p50": float(np.percentile(drawn, 50)), "p95": float(np.percentile(drawn, 95))},
+        "event_to_presented_ms": {
+            "p50": float(np.percentile(presented, 50)),
+            "p95": float(np.percentile(presented, 95)),
+        },
+        "server_host_positions_ms": 1e3 * host,
+        "server_ghosts_ms": 1e3 * ghosts,
+        "peer_jitted_surface_evaluate_ms": 1e3 * jitted,
+        "ratio_jitted_over_host": jitted / host,
+        "surface_build_s": build_s,
+        "console_errors": errors,
+    }
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--moves", type=int, default=240, help="pointer moves per scene (240)")
+    ap.add_argument("--hz", type=float, default=60.0, help="pointer event rate (60)")
+    ap.add_argument("--levels", type=int, default=3)
+    ap.add_argument("--scenes", nargs="+", default=["demo", "grid1000"])
+    ap.add_argument("--screenshot", default=None, help="save the demo scene's editor page here")
+    args = ap.parse_args(argv)
+
+    import diffffd
+    from playwright.sync_api import sync_playwright
+
+    chromium = shutil.which("chromium")
+    if chromium is None:
+        print("bench_editor: chromium is not installed (apt-get install chromium)")
+        return 2
+    out = results_dir("bench_editor")
+    image, meshes = scenes(args.levels)
+    image_path = out / "astronaut.png"
+    diffffd.write_image(image_path, image)
+    config = {**vars(args), "machine": machine(), "browser": "chromium (SwiftShader WebGL2)"}
+    write_json(out / "config.json", config)
+    metrics = {}
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=chromium, args=ARGS, headless=True)
+        for name in args.scenes:
+            shot = args.screenshot if name == "demo" else None
+            metrics[name] = run_scene(
+                name, meshes[name], image, image_path.resolve(), levels=args.levels,
+                moves=args.moves, hz=args.hz, browser=browser, screenshot=shot,
+            )
+        browser.close()
+    write_json(out / "metrics.json", metrics)
+    print(f"{'scene':10s} {'points':>7s} {'finest tri':>10s} {'frames':>6s} {'drawn p50/p95 ms':>17s} "
+          f"{'presented p50/p95 ms':>21s} {'host eval ms':>12s} {'jit eval ms':>11s}")
+    for name, m in metrics.items():
+        d, pr = m["event_to_drawn_ms"], m["event_to_presented_ms"]
+        print(f"{name:10s} {m['control_points']:7d} {m['finest_triangles']:10d} {m['frames_drawn']:6d} "
+              f"{d['p50']:8.1f}/{d['p95']:<8.1f} {pr['p50']:10.1f}/{pr['p95']:<10.1f} "
+              f"{m['server_host_positions_ms']:12.2f} {m['peer_jitted_surface_evaluate_ms']:11.2f}")
+    print(f"wrote {out / 'metrics.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
