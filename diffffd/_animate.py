@@ -262,6 +262,19 @@ def render_frames(
         DiffffdError, ImageError: bad image, shape, background, antialias, batch size or
             indices (checked when called, before any frame is rendered; errors of the renderer
             itself come with the first frame).
+
+    Examples:
+        >>> import numpy as np
+        >>> from diffffd import ControlMesh, Surface, poses_at, render_frames
+        >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
+        >>> mesh = ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> image = np.linspace(0, 1, 16 * 16, dtype=np.float32).reshape(16, 16)
+        >>> poses = poses_at(mesh, lambda t: (points + [t, 0.0], None, None), [0.0, 1.0, 2.0])
+        >>> frames = dict(render_frames(Surface(mesh, levels=1), image, poses, progress=False))
+        >>> sorted(frames), frames[2].shape
+        ([0, 1, 2], (16, 16))
+        >>> print(round(float(frames[2][8, 9]), 4), round(float(image[8, 7]), 4))  # 2 px right
+        0.5294 0.5294
     """
     image = jnp.asarray(image)
     if image.ndim not in (2, 3):

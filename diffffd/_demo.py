@@ -246,7 +246,7 @@ def contact_sheet_figure(frames, times, surface, poses, *, mesh_on: int = 2, col
                 points=poses.points[i],
                 show_ghosts=False,
                 linewidth=0.5,
-                markersize=6,
+                markersize=6.0,
             )
         else:
             ax.imshow(np.clip(frames[i], 0, 1), interpolation="nearest")
@@ -271,7 +271,7 @@ DEMO_FILES = (
 
 
 def check_demo_options(
-    *, levels: int = 3, fps: float = 12.0, duration: float = 4.0, antialias: int = 1
+    *, levels: int = 3, fps: float | int = 12.0, duration: float | int = 4.0, antialias: int = 1
 ) -> None:
     """Check the demo's settings before any work (raises a named ``KeyframeError`` /
     ``MeshError``)."""
@@ -298,8 +298,8 @@ def write_demo(
     outdir: str | os.PathLike = "diffffd-demo",
     *,
     levels: int = 3,
-    fps: float = 12.0,
-    duration: float = 4.0,
+    fps: float | int = 12.0,
+    duration: float | int = 4.0,
     animation: bool = True,
     mp4: bool = False,
     antialias: int = 1,
@@ -329,6 +329,7 @@ def write_demo(
     from diffffd._surface import Surface
 
     check_demo_options(levels=levels, fps=fps, duration=duration, antialias=antialias)
+    fps, duration = float(fps), float(duration)
     out = check_output(outdir, folder=True, what="the demo's files")
     out.mkdir(exist_ok=True)
     names = [n for n in DEMO_FILES[:5]]

@@ -169,6 +169,20 @@ class Keyframes:
     Raises:
         KeyframeError: out-of-order or duplicate times, or a pose that does not match the mesh;
             the message names the key.
+
+    Examples:
+        >>> import numpy as np
+        >>> from diffffd import ControlMesh, Keyframe, Keyframes
+        >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
+        >>> mesh = ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> keys = [Keyframe(0.0, points), Keyframe(1.0, points + [4.0, 0.0])]
+        >>> poses = Keyframes(mesh, keys, method="linear").sample([0.0, 0.5, 1.0])
+        >>> poses.points.shape  # (T, n, 2)
+        (3, 5, 2)
+        >>> print(poses.points[:, 4])  # the centre vertex slides right
+        [[ 7.5  7.5]
+         [ 9.5  7.5]
+         [11.5  7.5]]
     """
 
     def __init__(
@@ -248,6 +262,17 @@ def poses_at(
 
     ``source`` is :class:`Keyframes` or any function of time returning a :class:`Pose` or a
     ``(points, tension, normal)`` tuple (``tension``/``normal`` may be ``None`` for the mesh's).
+
+    Examples:
+        A scripted animation, the mesh sliding right one pixel per second:
+
+        >>> import numpy as np
+        >>> from diffffd import ControlMesh, poses_at
+        >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
+        >>> mesh = ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> poses = poses_at(mesh, lambda t: (points + [t, 0.0], None, None), [0.0, 1.0, 2.0])
+        >>> print(poses.times, poses.points[:, 4, 0])
+        [0. 1. 2.] [7.5 8.5 9.5]
     """
     t = np.atleast_1d(np.asarray(times, dtype=np.float64))
     if isinstance(source, Keyframes):

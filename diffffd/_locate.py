@@ -258,6 +258,17 @@ def locate_points(
     Raises:
         DiffffdError: bad shapes, non-finite rest positions, out-of-range indices, inverted
             triangles.
+
+    Examples:
+        >>> import numpy as np
+        >>> from diffffd import locate_points
+        >>> rest = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]])
+        >>> loc = locate_points([[1.0, 1.0], [5.0, 5.0]], rest, np.array([[0, 1, 2]]))
+        >>> loc.inside
+        array([ True, False])
+        >>> print(np.round(loc.barycentric, 3))  # outside points get zero weights
+        [[0.5  0.25 0.25]
+         [0.   0.   0.  ]]
     """
     rest, tri = _check_mesh(rest, triangles)
     pts = _check_points(points)

@@ -56,7 +56,11 @@ def _vertex_rule_coo(topo: Topology, self_w, nbr_w, boundary_self, boundary_nbr)
     bv = topo.is_boundary_vertex
     verts = np.arange(n)
     # Self weights.
-    w_self = np.where(bv, boundary_self, self_w(k))
+    # The weights depend on the valence only: evaluate them once per valence.
+    table = np.arange(int(k.max()) + 1 if k.size else 1, dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        self_t, nbr_t = self_w(np.maximum(table, 1)), nbr_w(np.maximum(table, 1))
+    w_self = np.where(bv, boundary_self, self_t[k])
     rows = [verts]
     cols = [verts]
     vals = [w_self]
@@ -66,7 +70,7 @@ def _vertex_rule_coo(topo: Topology, self_w, nbr_w, boundary_self, boundary_nbr)
         keep = ~bv[u]
         rows.append(u[keep])
         cols.append(v[keep])
-        vals.append(nbr_w(k[u[keep]]))
+        vals.append(nbr_t[k[u[keep]]])
     # Boundary neighbours.
     b = np.flatnonzero(bv)
     for nb in (topo.boundary_prev[b], topo.boundary_next[b]):

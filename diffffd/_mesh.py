@@ -260,6 +260,23 @@ class ControlMesh:
 
     Raises:
         MeshError: for any invalid input; the message names the offending index and the fix.
+
+    Examples:
+        A square of four triangles around a centre vertex, made locally interpolating:
+
+        >>> from diffffd import ControlMesh
+        >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
+        >>> triangles = [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]
+        >>> mesh = ControlMesh(points, triangles, interpolating=[4])
+        >>> mesh
+        ControlMesh(n_points=5, n_triangles=4, interpolating=[4])
+        >>> mesh.tension, mesh.normal  # one entry per interpolating vertex
+        (array([1.]), array([0.]))
+
+        Edits return a new, validated mesh:
+
+        >>> mesh.replace(points=mesh.points * 2).points[4]
+        array([15., 15.])
     """
 
     points: Float[np.ndarray, "n 2"]

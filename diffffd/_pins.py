@@ -17,9 +17,12 @@ Each iteration of the local-global solve:
   angle ``atan2(J_10 - J_01, J_00 + J_11)``, identity where ``J_f`` is a pure reflection);
 - *global step*: the control points minimising ``E`` for those rotations with the pins at their
   targets, a linear solve with the stiffness-weighted cotangent Laplacian ``L`` restricted to the
-  free vertices. x and y share the matrix; it is prefactored on the host once per
-  :class:`Pins` (the dense inverse of ``L_ff`` in float64), so an iteration is a gather, a
-  scatter and one ``(n_free, n_free) @ (n_free, 2)`` product.
+  free vertices (the pins eliminated). x and y share the matrix; it is prefactored on the host
+  once per :class:`Pins` in float64 as one level of nested dissection (dense inverses of
+  interior blocks and of the separator's Schur complement, :class:`_FreeSolve`), so an
+  iteration is a gather, a scatter and three batched dense products that stay in cache
+  (for 1 000 points: 4 blocks of 250 and a separator of about 80, a third of the entries of
+  the plain inverse of ``L_ff``).
 
 The iterations run in one jitted ``lax.fori_loop``, compiled once per mesh size, pin count,
 dtype and iteration count, and reused for every new target (and by every other

@@ -65,6 +65,8 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 from diffffd._errors import DiffffdError, ImageError
 from diffffd._typing import ArrayInput, LayeredRestMesh
 from diffffd._checks import checked_finite, checked_unit_range
+from diffffd._stencil import size_bucket
+from diffffd._surface import _pad_rows
 from diffffd._warp import _check_image, sample_bilinear
 
 __all__ = ["Renderer", "render", "render_mesh"]
@@ -213,17 +215,23 @@ class Renderer(eqx.Module):
         key = np.empty(m, np.int64)
         key[order] = np.arange(1, m + 1)
         lo, hi, sign, boundary = _edge_topology(tri)
+        # Converted on the host and transferred (jnp.asarray with a dtype compiles one small
+        # XLA conversion per array shape: a stall for every new topology).
+        def dev(a, dtype):
+            return jax.device_put(np.ascontiguousarray(a, dtype=dtype))
+
+        i32, real = np.int32, jnp.dtype(jnp.result_type(float))
         return cls(
             shape=(h, w),
             tiles=tiles,
-            triangles=jnp.asarray(tri, jnp.int32),
-            rest=jnp.asarray(rest),
-            key=jnp.asarray(key, jnp.int32),
-            by_key=jnp.asarray(order, jnp.int32),
-            lo=jnp.asarray(lo, jnp.int32),
-            hi=jnp.asarray(hi, jnp.int32),
-            sign=jnp.asarray(sign, jnp.float32),
-            closed=jnp.asarray(boundary),
+            triangles=dev(tri, i32),
+            rest=dev(rest, real),
+            key=dev(key, i32),
+            by_key=dev(order, i32),
+            lo=dev(lo, i32),
+            hi=dev(hi, i32),
+            sign=dev(sign, np.float32),
+            closed=dev(boundary, bool),
         )
 
     @classmethod
@@ -656,15 +664,59 @@ def render(
     the output ``(H, W)``, default the image's; see :meth:`Renderer.__call__` for the rest.
     Differentiable in ``positions`` and ``image``. Raises MeshError (naming the control
     triangle) if the surface's rest folds (``surface.rest_folds``).
+
+    Examples:
+        Move a 16 x 16 gradient two pixels right and one down:
+
+        >>> import numpy as np
+        >>> from diffffd import ControlMesh, Surface, render
+        >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
+        >>> triangles = [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]
+        >>> surface = Surface(ControlMesh(points, triangles), levels=1)
+        >>> image = np.linspace(0, 1, 16 * 16, dtype=np.float32).reshape(16, 16)
+        >>> out = render(surface, surface.evaluate(points + [2.0, 1.0]), image)
+        >>> out.shape
+        (16, 16)
+        >>> print(round(float(out[8, 9]), 4), round(float(image[7, 7]), 4))
+        0.4667 0.4667
     """
     _check_rest(surface, "rendering")
-    return render_mesh(
-        positions,
-        image,
-        np.asarray(surface.rest),
-        np.asarray(surface.triangles),
-        np.asarray(surface.layers),
-        shape=shape,
-        background=background,
-        antialias=antialias,
-    )
+    image = jnp.asarray(image)
+    _check_image(image)
+    shape = tuple(image.shape[:2]) if shape is None else shape
+    renderer, n = _surface_renderer(surface, shape)
+    pos = positions if isinstance(positions, jax.Array) else jnp.asarray(positions)
+    if pos.shape != (n, 2):
+        raise DiffffdError(
+            f"`positions` must have shape ({n}, 2) like the rest mesh; got {tuple(pos.shape)}."
+        )
+    pos = _pad_rows(pos, renderer.rest.shape[0], 0.0)
+    return renderer(pos, image, background=background, antialias=antialias)
+
+
+def _surface_renderer(surface: Any, shape: tuple[int, ...]) -> tuple[Renderer, int]:
+    """The renderer of ``surface`` for output ``shape``, built once per surface and padded to
+    size buckets (:func:`diffffd._stencil.size_bucket`): a new surface of similar size reuses
+    the compiled render of the last one. Padded triangles are degenerate (never drawn) and
+    padded vertices unreferenced. Returns it and the real vertex count."""
+    cache = surface.__dict__.setdefault("_renderers", {}) if hasattr(surface, "__dict__") else {}
+    h, w = (int(v) for v in tuple(shape)[:2])
+    if (h, w) not in cache:
+        rest = np.asarray(surface.rest)
+        tri = np.asarray(surface.triangles)
+        r = Renderer.build(rest, tri, np.asarray(surface.layers), shape=(h, w))
+        n_b, m_b = size_bucket(len(rest)), size_bucket(len(tri))
+
+        def pad(a, size):
+            a = np.asarray(a)
+            extra = np.zeros((size - a.shape[0],) + a.shape[1:], dtype=a.dtype)
+            return jax.device_put(np.concatenate([a, extra]))
+
+        fields = ("triangles", "rest", "key", "by_key", "lo", "hi", "sign", "closed")
+        r = eqx.tree_at(
+            lambda r: tuple(getattr(r, f) for f in fields),
+            r,
+            tuple(pad(getattr(r, f), n_b if f == "rest" else m_b) for f in fields),
+        )
+        cache[(h, w)] = (r, len(rest))
+    return cache[(h, w)]

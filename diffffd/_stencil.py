@@ -192,13 +192,14 @@ def size_bucket(n: int, minimum: int = 8) -> int:
 
 
 def padded_arrays(
-    stencil: Stencil, *, n_out: int, cols, width: int, nnz: int, dtype=None
+    stencil: Stencil, *, n_out: int, cols, width: int, dtype=None
 ) -> tuple[RowBuckets, StencilArrays]:
-    """``stencil`` as one fixed-width bucket of ``n_out`` rows and a COO triple of ``nnz``
-    entries, columns renumbered by ``cols`` (old column -> new), padding with weight 0.
+    """``stencil`` as one bucket of ``n_out`` rows of ``width`` entries, and the same entries
+    as a row-major COO triple (for the tangent map), columns renumbered by ``cols`` (old
+    column -> new), padding with weight 0 and column 0.
 
-    The shapes depend only on ``(n_out, width, nnz)`` (and the input size), so stencils of
-    different topologies padded to the same buckets share one compiled evaluation.
+    The shapes depend only on ``(n_out, width)``, so stencils of different topologies padded
+    to the same buckets share one compiled evaluation.
     """
     rows, w = stencil.rows, stencil.weights
     c = np.asarray(cols, dtype=np.int32)[stencil.cols]
@@ -212,15 +213,15 @@ def padded_arrays(
     ell_c[slot, rows] = c
     ell_w[slot, rows] = w
     buckets = RowBuckets(
-        (jnp.asarray(ell_c),),
-        (jnp.asarray(ell_w, dtype=dtype),),
-        (jnp.arange(n_out, dtype=jnp.int32),),
-        jnp.arange(n_out, dtype=jnp.int32),
+        (jax.device_put(ell_c),),
+        (jax.device_put(ell_w if dtype is None else ell_w.astype(dtype)),),
+        (jax.device_put(np.arange(n_out, dtype=np.int32)),),
+        jax.device_put(np.arange(n_out, dtype=np.int32)),
     )
-    pad = nnz - rows.size
+    # The same entries, row-major, as the COO triple of the tangent map (rows sorted).
     coo = StencilArrays(
-        jnp.asarray(np.concatenate([rows, np.full(pad, n_out - 1, np.int32)]).astype(np.int32)),
-        jnp.asarray(np.concatenate([c, np.zeros(pad, np.int32)])),
-        jnp.asarray(np.concatenate([w, np.zeros(pad)]), dtype=dtype),
+        jax.device_put(np.repeat(np.arange(n_out, dtype=np.int32), width)),
+        jax.device_put(np.ascontiguousarray(ell_c.T).ravel()),
+        jax.device_put(np.ascontiguousarray(ell_w.T).ravel().astype(dtype or np.float64)),
     )
     return buckets, coo

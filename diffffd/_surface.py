@@ -23,7 +23,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
-from jaxtyping import Array, ArrayLike, Float, Int
+from jaxtyping import Array, ArrayLike, Float, Int, Real
 
 from diffffd._checks import checked_finite, checked_tension
 from diffffd._errors import GhostError, MeshError
@@ -41,10 +41,13 @@ from diffffd._stencil import (
     StencilArrays,
     compose,
     coo_arrays,
+    padded_arrays,
     row_buckets,
+    size_bucket,
     stencil_product,
 )
 from diffffd._topology import Topology, boundary_loops
+from diffffd._typing import ArrayInput
 
 __all__ = ["Surface", "SurfaceMap", "evaluate_map"]
 
@@ -65,6 +68,15 @@ class _GhostArrays(NamedTuple):
     spoke_w: jax.Array
     spoke_se: jax.Array
     border_spread: jax.Array
+
+
+def _areas(positions: np.ndarray, tri_t: np.ndarray) -> np.ndarray:
+    """Signed areas of triangles given transposed ``(3, M)`` (contiguous gathers, host)."""
+    x = np.ascontiguousarray(positions[:, 0])
+    y = np.ascontiguousarray(positions[:, 1])
+    x0, x1, x2 = x[tri_t[0]], x[tri_t[1]], x[tri_t[2]]
+    y0, y1, y2 = y[tri_t[0]], y[tri_t[1]], y[tri_t[2]]
+    return 0.5 * ((x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0))
 
 
 def _untagged(mesh: ControlMesh) -> ControlMesh:
@@ -147,7 +159,12 @@ class SurfaceMap(NamedTuple):
     ghosts: _GhostArrays
 
 
-def evaluate_map(surface_map: SurfaceMap, points, tension, normal):
+def evaluate_map(
+    surface_map: SurfaceMap,
+    points: Float[ArrayLike, "n 2"],
+    tension: Float[ArrayLike, " k"],
+    normal: Float[ArrayLike, " k"],
+) -> Float[Array, "N 2"]:
     """Finest positions ``(N, 2)`` of a pose through ``surface_map`` (pure, unchecked).
 
     The traceable core of :meth:`Surface.evaluate`: ``points (n, 2)``, ``tension (k,)`` and
@@ -163,6 +180,40 @@ def evaluate_map(surface_map: SurfaceMap, points, tension, normal):
 
 
 _evaluate = jax.jit(evaluate_map)
+
+
+def _to_device(a, dtype=None):
+    """A host value as a device array, converted on the host (``jnp.asarray`` with a new
+    dtype compiles one small XLA conversion per shape: a stall for each new topology)."""
+    arr = np.asarray(a)
+    if dtype is None:
+        if arr.dtype.kind != "f":
+            return jnp.asarray(arr)
+        dtype = jax.dtypes.canonicalize_dtype(arr.dtype)  # float64 -> float32 without x64
+    return jax.device_put(np.asarray(arr, dtype=jnp.dtype(dtype)))
+
+
+def _pad_rows(x, rows: int, fill: float):
+    """``x`` with rows of ``fill`` appended up to ``rows`` (host copy for concrete arrays, so
+    no per-shape eager XLA op is compiled; traced ops under a transformation)."""
+    if x.shape[0] == rows:
+        return x
+    if isinstance(x, jax.core.Tracer):
+        extra = jnp.full((rows - x.shape[0],) + x.shape[1:], fill, dtype=x.dtype)
+        return jnp.concatenate([x, extra], axis=0)
+    host = np.asarray(x)
+    out = np.full((rows,) + host.shape[1:], fill, dtype=host.dtype)
+    out[: host.shape[0]] = host
+    return jax.device_put(out)
+
+
+def _take_rows(x, rows: int):
+    """The first ``rows`` rows of ``x`` (a host copy for concrete arrays, see _pad_rows)."""
+    if x.shape[0] == rows:
+        return x
+    if isinstance(x, jax.core.Tracer):
+        return x[:rows]
+    return jax.device_put(np.ascontiguousarray(np.asarray(x)[:rows]))
 
 
 class Surface:
@@ -197,6 +248,18 @@ class Surface:
     Raises:
         MeshError, GhostError: if ``levels`` is invalid, or a tag cannot get ghosts without a
             rest fold the untagged mesh does not have, at any spread (names the vertex).
+
+    Examples:
+        >>> from diffffd import ControlMesh, Surface
+        >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
+        >>> triangles = [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]
+        >>> surface = Surface(ControlMesh(points, triangles, interpolating=[4]), levels=2)
+        >>> surface.rest.shape == (surface.n_vertices, 2)
+        True
+        >>> surface.rest[4]  # finest vertex 4 is control vertex 4, interpolated at rest
+        array([7.5, 7.5])
+        >>> bool((surface.face_parent < 4).all())  # each finest triangle's control triangle
+        True
     """
 
     def __init__(self, mesh: ControlMesh, *, levels: int = 3):
@@ -228,15 +291,20 @@ class Surface:
         n_ext = layout.n_extended
 
         topo = Topology.from_triangles(layout.triangles, n_ext)
+        self.layout = layout
+        x = self.extended_points_numpy()
         mats = []
         for _ in range(levels):
             mats.append(subdivision_matrix(topo))
+            x = mats[-1] @ x  # rest positions level by level (cheaper than the composition)
             topo = topo.refined()
         self.topology = topo
-        level = compose(mats) if mats else sp.identity(n_ext, format="csr")
-        limit = limit_matrix(topo) @ level
-        self.level_stencil = Stencil.from_sparse(level)
-        self.limit_stencil = Stencil.from_sparse(limit)
+        mask = limit_matrix(topo)
+        self._level_matrices = mats
+        self._level_stencil = None
+        self._tri_t = None
+        self.limit_stencil = Stencil.from_sparse(compose(mats + [mask]))
+        self.rest_level, self.rest = x, mask @ x
 
         self.triangles = topo.triangles
         self.face_parent = layout.face_parent[np.arange(topo.n_faces) // 4**levels]
@@ -244,14 +312,20 @@ class Surface:
         self.boundary_loops = boundary_loops(topo)
         self.ghost_owner = layout.ghost_owner
 
-        self.layout = layout
-        x_ext = self.extended_points_numpy()
-        self.rest_level, self.rest = level @ x_ext, limit @ x_ext
+    @property
+    def level_stencil(self) -> Stencil:
+        """The ``(N, n + g)`` map to the level-``L`` mesh (composed on first use)."""
+        if self._level_stencil is None:
+            mats = self._level_matrices
+            n_ext = self.layout.n_extended
+            level = compose(mats) if mats else sp.identity(n_ext, format="csr")
+            self._level_stencil = Stencil.from_sparse(level)
+        return self._level_stencil
 
     # -- rest folds -------------------------------------------------------------------------
 
     def _fold_mask(self, positions: np.ndarray) -> np.ndarray:
-        area = signed_areas(positions, self.triangles)
+        area = _areas(positions, self._triangles_t())
         scale = float(np.ptp(self.mesh.points, axis=0).max())
         return area <= 1e-14 * scale * scale
 
@@ -330,8 +404,13 @@ class Surface:
                 f"`positions` must have shape ({self.n_vertices}, 2), the finest vertices of this "
                 f"surface (surface.evaluate(points)); got {pos.shape}."
             )
-        bad = ~(signed_areas(pos, self.triangles) > 0)
+        bad = ~(_areas(pos, self._triangles_t()) > 0)
         return np.flatnonzero(bad).astype(np.int64)
+
+    def _triangles_t(self) -> np.ndarray:
+        if getattr(self, "_tri_t", None) is None or self._tri_t.shape[1] != len(self.triangles):
+            self._tri_t = np.ascontiguousarray(self.triangles.T)
+        return self._tri_t
 
     # -- host helpers -----------------------------------------------------------------------
     @property
@@ -342,17 +421,35 @@ class Surface:
     def n_vertices(self) -> int:
         return int(self.topology.n_vertices)
 
-    def ghost_positions(self, points=None, *, tension=None, normal=None) -> np.ndarray:
+    def ghost_positions(
+        self,
+        points: Real[ArrayLike, "n 2"] | ArrayInput | None = None,
+        *,
+        tension: Real[ArrayLike, " k"] | ArrayInput | None = None,
+        normal: Real[ArrayLike, " k"] | ArrayInput | None = None,
+    ) -> Float[np.ndarray, "g 2"]:
         """Ghost points ``(g, 2)`` (NumPy, float64) of a pose (the rest pose by default)."""
         p, t, a = self._host_pose(points, tension, normal)
         return ghost_positions(self.layout, p, t, a, xp=np)
 
-    def extended_points_numpy(self, points=None, *, tension=None, normal=None) -> np.ndarray:
+    def extended_points_numpy(
+        self,
+        points: Real[ArrayLike, "n 2"] | ArrayInput | None = None,
+        *,
+        tension: Real[ArrayLike, " k"] | ArrayInput | None = None,
+        normal: Real[ArrayLike, " k"] | ArrayInput | None = None,
+    ) -> Float[np.ndarray, "n_ext 2"]:
         """Control points followed by ghost points, ``(n + g, 2)`` (NumPy, float64)."""
         p, t, a = self._host_pose(points, tension, normal)
         return np.concatenate([p, ghost_positions(self.layout, p, t, a, xp=np)], axis=0)
 
-    def interior_frames(self, points=None, *, tension=None, normal=None) -> np.ndarray:
+    def interior_frames(
+        self,
+        points: Real[ArrayLike, "n 2"] | ArrayInput | None = None,
+        *,
+        tension: Real[ArrayLike, " k"] | ArrayInput | None = None,
+        normal: Real[ArrayLike, " k"] | ArrayInput | None = None,
+    ) -> Float[np.ndarray, "ni 2 2"]:
         """Frames ``F`` ``(ni, 2, 2)`` of the interior interpolating vertices (NumPy)."""
         p, t, a = self._host_pose(points, tension, normal)
         return interior_frames(self.layout, p, t, a, xp=np)
@@ -375,8 +472,59 @@ class Surface:
             self._device[key] = SurfaceMap(row_buckets(st), coo_arrays(st), gh)
         return self._device[key]
 
+    def _padded_map(self, limit: bool) -> tuple[SurfaceMap, int, int]:
+        """This surface's map with every array padded to a size bucket, and the padded control
+        point and tag counts: surfaces of similar size share one compiled :func:`evaluate_map`.
+
+        Padded control points are zeros, padded tags have tension 1 and normal 0, padded ghosts
+        sit on control point 0 and no stencil column refers to them; padded output rows are
+        zero rows, cut off by :meth:`evaluate`.
+        """
+        key = ("padded", bool(limit), bool(jax.config.read("jax_enable_x64")))
+        if key in self._device:
+            return self._device[key]
+        lay = self.layout
+        n, k = self.mesh.n_points, len(self.mesh.interpolating)
+        nb, ni, ns = lay.border_p.size, lay.interior_p.size, lay.spoke_p.size
+        n_b, k_b = size_bucket(n), size_bucket(k)
+        nb_b, ni_b, ns_b = size_bucket(nb), size_bucket(ni), size_bucket(ns)
+
+        def pad(a, size, fill=0):
+            a = np.asarray(a)
+            extra = np.full((size - a.shape[0],) + a.shape[1:], fill, dtype=a.dtype)
+            return jax.device_put(np.concatenate([a, extra]))
+
+        gh = _GhostArrays(
+            border_slot=pad(lay.border_slot, nb_b),
+            border_p=pad(lay.border_p, nb_b),
+            border_a=pad(lay.border_a, nb_b),
+            border_b=pad(lay.border_b, nb_b),
+            interior_slot=pad(lay.interior_slot, ni_b),
+            interior_p=pad(lay.interior_p, ni_b),
+            spoke_islot=pad(lay.spoke_islot, ns_b),
+            spoke_p=pad(lay.spoke_p, ns_b),
+            spoke_q=pad(lay.spoke_q, ns_b),
+            spoke_w=pad(lay.spoke_w, ns_b),
+            spoke_se=pad(lay.spoke_se, ns_b),
+            border_spread=pad(lay.border_spread, nb_b),
+        )
+        # Extended columns: points (n_b), then 2 nb_b border ghosts, then ns_b spoke ghosts.
+        cols = np.concatenate(
+            [np.arange(n), n_b + np.arange(2 * nb), n_b + 2 * nb_b + np.arange(ns)]
+        )
+        st = self.limit_stencil if limit else self.level_stencil
+        width = size_bucket(int(np.bincount(st.rows).max()) if st.nnz else 1, 8)
+        stencil, coo = padded_arrays(
+            st,
+            n_out=size_bucket(self.n_vertices),
+            cols=cols,
+            width=width,
+        )
+        self._device[key] = (SurfaceMap(stencil, coo, gh), n_b, k_b)
+        return self._device[key]
+
     def _check_pose(self, points, tension, normal):
-        x = points if isinstance(points, jax.Array) else jnp.asarray(points)
+        x = points if isinstance(points, jax.Array) else _to_device(points)
         if not jnp.issubdtype(x.dtype, jnp.floating):
             x = x.astype(jnp.result_type(float))
         n = self.mesh.n_points
@@ -390,8 +538,8 @@ class Surface:
             if val is None:
                 v = self._own_tags(name, x.dtype)
             else:
-                v = val if isinstance(val, jax.Array) else jnp.asarray(val)
-                v = v.astype(x.dtype)
+                v = val if isinstance(val, jax.Array) else _to_device(val, x.dtype)
+                v = v if v.dtype == x.dtype else v.astype(x.dtype)
             if v.shape != (k,):
                 raise MeshError(
                     f"`{name}` must have shape ({k},), one entry per interpolating vertex in the "
@@ -407,11 +555,16 @@ class Surface:
     def _own_tags(self, name: str, dtype):
         key = (name, jnp.dtype(dtype))
         if key not in self._device:
-            self._device[key] = jnp.asarray(getattr(self.mesh, name), dtype=dtype)
+            self._device[key] = _to_device(getattr(self.mesh, name), dtype)
         return self._device[key]
 
     def evaluate(
-        self, points, *, tension=None, normal=None, limit: bool = True
+        self,
+        points: Real[ArrayLike, "n 2"] | ArrayInput,
+        *,
+        tension: Real[ArrayLike, " k"] | ArrayInput | None = None,
+        normal: Real[ArrayLike, " k"] | ArrayInput | None = None,
+        limit: bool = True,
     ) -> Float[Array, "N 2"]:
         """Finest positions ``(N, 2)`` of a pose.
 
@@ -424,11 +577,36 @@ class Surface:
 
         Differentiable in ``points``, ``tension`` and ``normal``; follows the dtype of
         ``points``. With tension and normal fixed it is linear in ``points``.
+
+        Examples:
+            >>> import numpy as np
+            >>> from diffffd import ControlMesh, Surface
+            >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
+            >>> triangles = [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]
+            >>> surface = Surface(ControlMesh(points, triangles, interpolating=[4]), levels=2)
+            >>> moved = points.copy()
+            >>> moved[4] = [9.0, 7.0]  # drag the interpolating centre vertex
+            >>> x = surface.evaluate(moved)
+            >>> x.shape == (surface.n_vertices, 2)
+            True
+            >>> print(np.round(np.asarray(x[4]), 3))  # the surface passes through it exactly
+            [9. 7.]
+            >>> x = surface.evaluate(points, tension=[2.0], normal=[0.3])
+            >>> print(np.round(np.asarray(x[4]), 3))  # tension and normal keep it interpolated
+            [7.5 7.5]
         """
         x, t, a = self._check_pose(points, tension, normal)
-        return _evaluate(self.surface_map(limit=limit), x, t, a)
+        padded, n_b, k_b = self._padded_map(limit)
+        out = _evaluate(padded, _pad_rows(x, n_b, 0.0), _pad_rows(t, k_b, 1.0), _pad_rows(a, k_b, 0.0))
+        return _take_rows(out, self.n_vertices)
 
-    def extended_points(self, points, *, tension=None, normal=None) -> Float[Array, "n_ext 2"]:
+    def extended_points(
+        self,
+        points: Real[ArrayLike, "n 2"] | ArrayInput,
+        *,
+        tension: Real[ArrayLike, " k"] | ArrayInput | None = None,
+        normal: Real[ArrayLike, " k"] | ArrayInput | None = None,
+    ) -> Float[Array, "n_ext 2"]:
         """Control points followed by their ghost points ``(n + g, 2)`` (JAX, differentiable)."""
         x, t, a = self._check_pose(points, tension, normal)
         return _extended(self.surface_map().ghosts, x, t, a)

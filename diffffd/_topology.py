@@ -5,8 +5,13 @@ Nothing here knows positions; it is computed once per topology and reused for ev
 
 Orders (documented conventions used by every level):
 
-- **Edge order**: the edges of a mesh are its unique undirected vertex pairs ``(lo, hi)``,
-  ``lo < hi``, sorted lexicographically.
+- **Edge order**: the edges of a mesh built from triangles (:meth:`Topology.from_triangles`,
+  the control level) are its unique undirected vertex pairs ``(lo, hi)``, ``lo < hi``, sorted
+  lexicographically. A refined level (:meth:`Topology.refined`, built directly, no sort) lists
+  first the two halves of every coarse edge ``e = (lo, hi)`` (edge ``2e`` is ``(lo, p)``, edge
+  ``2e + 1`` is ``(hi, p)``, with ``p`` the edge point of ``e``), then the three inner edges
+  of every coarse face ``f`` (edge ``2E + 3f + i`` joins ``(ab, bc)``, ``(bc, ca)``,
+  ``(ca, ab)`` for ``i = 0, 1, 2``); every edge is still stored as ``(lo, hi)``, ``lo < hi``.
 - **Face edges**: ``face_edges[f] = (edge(v0, v1), edge(v1, v2), edge(v2, v0))`` for face
   ``f = (v0, v1, v2)``.
 - **Refined vertex order**: the ``n`` old vertices first (vertex points, same indices), then one
@@ -44,6 +49,8 @@ class Topology:
         boundary_prev, boundary_next: ``(n,)`` the boundary neighbours before and after a
             boundary vertex along its loop (loops follow the face orientation); equal to the
             vertex itself for interior vertices.
+        edge_faces, edge_sides: ``(E, 2)`` the (up to) two faces of each edge and the side
+            ``j`` (``0..2``) the edge is in each; slot 1 repeats slot 0 on the boundary.
     """
 
     n_vertices: int
@@ -56,6 +63,8 @@ class Topology:
     is_boundary_vertex: np.ndarray
     boundary_prev: np.ndarray
     boundary_next: np.ndarray
+    edge_faces: np.ndarray
+    edge_sides: np.ndarray
 
     @classmethod
     def from_triangles(cls, triangles: np.ndarray, n_vertices: int) -> Topology:
@@ -90,6 +99,10 @@ class Topology:
         second_mask = counts == 2
         edge_opposite[second_mask, 1] = opp[order[first_pos[second_mask] + 1]]
         edge_is_boundary = counts == 1
+        second = first.copy()
+        second[second_mask] = order[first_pos[second_mask] + 1]
+        edge_faces = np.stack([first // 3, second // 3], axis=1)
+        edge_sides = np.stack([first % 3, second % 3], axis=1)
 
         valence = np.bincount(edges.ravel(), minlength=n).astype(np.int64)
         is_bv = np.zeros(n, dtype=bool)
@@ -113,6 +126,8 @@ class Topology:
             is_boundary_vertex=is_bv,
             boundary_prev=prev,
             boundary_next=nxt,
+            edge_faces=edge_faces,
+            edge_sides=edge_sides,
         )
 
     @property
@@ -124,10 +139,89 @@ class Topology:
         return int(self.edges.shape[0])
 
     def refined(self) -> Topology:
-        """Topology after one Loop (1-to-4) refinement step."""
-        return Topology.from_triangles(
-            refine_triangles(self.triangles, self.face_edges, self.n_vertices),
-            self.n_vertices + self.n_edges,
+        """Topology after one Loop (1-to-4) refinement step, built directly from this one.
+
+        Linear time (no sort): the children of every face, edge and vertex are known (see the
+        module docstring for the refined edge order). Equal, up to that edge order, to
+        ``Topology.from_triangles`` of the refined triangles.
+        """
+        n, n_e, m = self.n_vertices, self.n_edges, self.n_faces
+        tri, fe, edges = self.triangles, self.face_edges, self.edges
+        f_idx = np.arange(m)
+        # Half edge of side j of face f at its tail / head corner.
+        is_lo_tail = tri == edges[fe, 0]
+        h_tail = 2 * fe + (~is_lo_tail)
+        h_head = 2 * fe + is_lo_tail  # the head is the other end
+        inner = 2 * n_e + 3 * f_idx[:, None] + np.arange(3)[None, :]
+        child_fe = np.stack(
+            [
+                np.stack([h_tail[:, 0], inner[:, 2], h_head[:, 2]], axis=1),
+                np.stack([h_head[:, 0], h_tail[:, 1], inner[:, 0]], axis=1),
+                np.stack([inner[:, 1], h_head[:, 1], h_tail[:, 2]], axis=1),
+                inner,
+            ],
+            axis=1,
+        ).reshape(-1, 3)
+        new_tri = refine_triangles(tri, fe, n)
+        pts = n + np.arange(n_e)
+        half = np.empty((2 * n_e, 2), dtype=np.int64)
+        half[0::2, 0], half[1::2, 0] = edges[:, 0], edges[:, 1]
+        half[:, 1] = np.repeat(pts, 2)
+        ab, bc, ca = (n + fe[:, j] for j in range(3))
+        pairs = np.stack([np.stack([ab, bc], 1), np.stack([bc, ca], 1), np.stack([ca, ab], 1)], 1)
+        inner_edges = np.sort(pairs.reshape(-1, 2), axis=1)
+        new_edges = np.concatenate([half, inner_edges])
+
+        # Faces and sides of each new edge.
+        ef, es = self.edge_faces, self.edge_sides
+        tail_is_lo = tri[ef, es] == edges[:, 0][:, None]  # (E, 2) per slot
+        hf = np.empty((2 * n_e, 2), dtype=np.int64)
+        hs = np.empty((2 * n_e, 2), dtype=np.int64)
+        face_tail, face_head = 4 * ef + es, 4 * ef + (es + 1) % 3
+        # the lo half (2e) is at the tail where the tail is lo, else at the head
+        hf[0::2] = np.where(tail_is_lo, face_tail, face_head)
+        hf[1::2] = np.where(tail_is_lo, face_head, face_tail)
+        hs[0::2] = es
+        hs[1::2] = es
+        i3 = np.arange(3)
+        inf = np.stack(
+            [(4 * f_idx[:, None] + np.array([1, 2, 0])[None, :]), np.broadcast_to(4 * f_idx[:, None] + 3, (m, 3))],
+            axis=-1,
+        ).reshape(-1, 2)
+        ins = np.stack(
+            [np.broadcast_to(np.array([2, 0, 1]), (m, 3)), np.broadcast_to(i3, (m, 3))], axis=-1
+        ).reshape(-1, 2)
+        edge_faces = np.concatenate([hf, inf])
+        edge_sides = np.concatenate([hs, ins])
+        edge_opposite = new_tri[edge_faces, (edge_sides + 2) % 3]
+        edge_is_boundary = np.concatenate(
+            [np.repeat(self.edge_is_boundary, 2), np.zeros(3 * m, dtype=bool)]
+        )
+        n_new = n + n_e
+        valence = np.concatenate(
+            [self.valence, np.where(self.edge_is_boundary, 4, 6).astype(np.int64)]
+        )
+        is_bv = np.concatenate([self.is_boundary_vertex, self.edge_is_boundary])
+        prev = np.arange(n_new, dtype=np.int64)
+        nxt = np.arange(n_new, dtype=np.int64)
+        b = np.flatnonzero(self.edge_is_boundary)
+        bf, bs = ef[b, 0], es[b, 0]
+        t, h, p = tri[bf, bs], tri[bf, (bs + 1) % 3], n + b
+        nxt[t], nxt[p] = p, h
+        prev[p], prev[h] = t, p
+        return Topology(
+            n_vertices=n_new,
+            triangles=new_tri,
+            edges=new_edges,
+            face_edges=child_fe,
+            edge_opposite=edge_opposite,
+            edge_is_boundary=edge_is_boundary,
+            valence=valence,
+            is_boundary_vertex=is_bv,
+            boundary_prev=prev,
+            boundary_next=nxt,
+            edge_faces=edge_faces,
+            edge_sides=edge_sides,
         )
 
 

@@ -65,6 +65,17 @@ def sample_bilinear(
         ``(values, valid)``: values ``(...)`` for a 2-D image or ``(..., C)``, and the bool
         mask ``(...)`` of valid samples. Differentiable in ``xy`` and ``image``, with finite
         gradients everywhere (zero for invalid samples and across the border extension).
+
+    Examples:
+        >>> import numpy as np
+        >>> from diffffd import sample_bilinear
+        >>> image = np.arange(12.0, dtype=np.float32).reshape(3, 4)  # value = 4 y + x
+        >>> xy = np.array([[0.5, 0.0], [1.0, 1.5], [9.0, 0.0]])
+        >>> values, valid = sample_bilinear(image, xy)
+        >>> print(np.round(np.asarray(values), 3))  # the last point is off the image: fill 0
+        [0.5 7.  0. ]
+        >>> np.asarray(valid)
+        array([ True,  True, False])
     """
     image = jnp.asarray(image)
     _check_image(image)

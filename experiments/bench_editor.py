@@ -16,6 +16,7 @@ the demo scene (the README's picture).
 from __future__ import annotations
 
 import argparse
+import os
 import shutil
 import sys
 import time
@@ -27,8 +28,13 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import jittered_grid_mesh, machine, results_dir, write_json  # noqa: E402
 
 ARGS = [
-    "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--no-sandbox",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
     "--no-first-run",
 ]
 
@@ -105,6 +111,7 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
     lat = page.evaluate("window.__diffffd.tools.latencies")
     drawn = np.array([x["drawn"] for x in lat])
     presented = np.array([x["presented"] for x in lat])
+    arrived = np.array([x["arrived"] for x in lat])
 
     # peers on the server side, same pose: host sparse product vs jitted Surface.evaluate
     s = doc.state
@@ -132,10 +139,17 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
         "image": [h, w],
         "moves": moves,
         "frames_drawn": int(len(lat)),
-        "event_to_drawn_ms": {"p50": float(np.percentile(drawn, 50)), "p95": float(np.percentile(drawn, 95))},
+        "event_to_drawn_ms": {
+            "p50": float(np.percentile(drawn, 50)),
+            "p95": float(np.percentile(drawn, 95)),
+        },
         "event_to_presented_ms": {
             "p50": float(np.percentile(presented, 50)),
             "p95": float(np.percentile(presented, 95)),
+        },
+        "event_to_frame_arrived_ms": {
+            "p50": float(np.percentile(arrived, 50)),
+            "p95": float(np.percentile(arrived, 95)),
         },
         "server_host_positions_ms": 1e3 * host,
         "server_ghosts_ms": 1e3 * ghosts,
@@ -143,6 +157,7 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
         "ratio_jitted_over_host": jitted / host,
         "surface_build_s": build_s,
         "console_errors": errors,
+        "load_average_1min_after": os.getloadavg()[0],
     }
 
 
@@ -155,8 +170,9 @@ def main(argv=None) -> int:
     ap.add_argument("--screenshot", default=None, help="save the demo scene's editor page here")
     args = ap.parse_args(argv)
 
-    import diffffd
     from playwright.sync_api import sync_playwright
+
+    import diffffd
 
     chromium = shutil.which("chromium")
     if chromium is None:
@@ -174,18 +190,29 @@ def main(argv=None) -> int:
         for name in args.scenes:
             shot = args.screenshot if name == "demo" else None
             metrics[name] = run_scene(
-                name, meshes[name], image, image_path.resolve(), levels=args.levels,
-                moves=args.moves, hz=args.hz, browser=browser, screenshot=shot,
+                name,
+                meshes[name],
+                image,
+                image_path.resolve(),
+                levels=args.levels,
+                moves=args.moves,
+                hz=args.hz,
+                browser=browser,
+                screenshot=shot,
             )
         browser.close()
     write_json(out / "metrics.json", metrics)
-    print(f"{'scene':10s} {'points':>7s} {'finest tri':>10s} {'frames':>6s} {'drawn p50/p95 ms':>17s} "
-          f"{'presented p50/p95 ms':>21s} {'host eval ms':>12s} {'jit eval ms':>11s}")
+    print(
+        f"{'scene':10s} {'points':>7s} {'finest tri':>10s} {'frames':>6s} {'drawn p50/p95 ms':>17s} "
+        f"{'presented p50/p95 ms':>21s} {'host eval ms':>12s} {'jit eval ms':>11s}"
+    )
     for name, m in metrics.items():
         d, pr = m["event_to_drawn_ms"], m["event_to_presented_ms"]
-        print(f"{name:10s} {m['control_points']:7d} {m['finest_triangles']:10d} {m['frames_drawn']:6d} "
-              f"{d['p50']:8.1f}/{d['p95']:<8.1f} {pr['p50']:10.1f}/{pr['p95']:<10.1f} "
-              f"{m['server_host_positions_ms']:12.2f} {m['peer_jitted_surface_evaluate_ms']:11.2f}")
+        print(
+            f"{name:10s} {m['control_points']:7d} {m['finest_triangles']:10d} {m['frames_drawn']:6d} "
+            f"{d['p50']:8.1f}/{d['p95']:<8.1f} {pr['p50']:10.1f}/{pr['p95']:<10.1f} "
+            f"{m['server_host_positions_ms']:12.2f} {m['peer_jitted_surface_evaluate_ms']:11.2f}"
+        )
     print(f"wrote {out / 'metrics.json'}")
     return 0
 

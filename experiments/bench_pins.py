@@ -15,7 +15,10 @@ Time per update: the median over ``--repeat`` passes over all target sets, each 
 until its result is ready (host input to host-readable output). The ARAP energy of every
 result is evaluated by one common NumPy function (``sum_f area_f min_R ||J_f - R||_F^2`` with
 ``R`` from an SVD); also reported: the energy after 500 iterations (near the minimum) for the
-last target set. Writes ``config.json`` and ``metrics.json`` under
+last target set. Then ``fit_pose`` with ``rigidity=1`` on a ``--fit-points`` mesh (level 2, 20
+observed finest vertices): the local-global path (``rigidity_model="arap"``, the default)
+versus Levenberg-Marquardt (``"triangles"``; ``--no-lm`` skips it), cold and warm call times,
+costs and the largest control point difference. Writes ``config.json`` and ``metrics.json`` under
 ``experiments/results/bench_pins/``. libigl is an optional benchmark dependency
 (``pip install -e '.[bench]'``).
 """
@@ -93,6 +96,45 @@ def _median_time(fn, path, repeat):
     return float(np.median(times))
 
 
+def fit_comparison(args, diffffd) -> dict:
+    """``fit_pose`` with rigidity: local-global (``rigidity_model="arap"``) versus the nonlinear
+    solver (``"triangles"``, Levenberg-Marquardt) on the same surface, pose and weights."""
+    mesh = diffffd.mesh_from_points(disc_points(args.fit_points, args.seed + 1))
+    surface = diffffd.Surface(mesh, levels=2)
+    rest = np.asarray(surface.rest)
+    rng = np.random.default_rng(args.seed)
+    vertices = rng.choice(rest.shape[0], 20, replace=False)
+    a = np.deg2rad(15.0)
+    rot = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    targets = (rest[vertices] - RADIUS) @ rot.T + RADIUS + rng.normal(0, 4.0, (20, 2))
+    out = {"n_points": mesh.n_points, "levels": 2, "observed_vertices": 20, "rigidity": 1.0}
+    models = ["arap"] + ([] if args.no_lm else ["triangles"])
+    for model in models:
+        runs = []
+        for shift in (0.0, 0.5):
+            t0 = time.perf_counter()
+            r = diffffd.fit_pose(
+                surface, targets + shift, vertices=vertices, rigidity=1.0, rigidity_model=model
+            )
+            runs.append((time.perf_counter() - t0, r))
+        out[model] = {
+            "cold_seconds": runs[0][0],
+            "seconds": runs[1][0],
+            "cost": float(runs[1][1].cost),
+            "steps": int(runs[1][1].steps),
+            "success": bool(runs[1][1].success),
+            "points": runs[1][1].points,
+        }
+    if "triangles" in out:
+        out["max_point_difference_px"] = float(
+            np.abs(out["arap"]["points"] - out["triangles"]["points"]).max()
+        )
+        out["time_ratio_arap_vs_lm"] = out["arap"]["seconds"] / out["triangles"]["seconds"]
+    for model in models:
+        del out[model]["points"]
+    return out
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--points", type=int, default=1000)
@@ -101,6 +143,10 @@ def main(argv=None) -> dict:
     ap.add_argument("--updates", type=int, default=40)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--fit-points", type=int, default=100, help="fit_pose comparison mesh size (0: skip)"
+    )
+    ap.add_argument("--no-lm", action="store_true", help="skip the slow nonlinear fit_pose peer")
     args = ap.parse_args(argv)
 
     import jax
@@ -187,6 +233,8 @@ def main(argv=None) -> dict:
             m["energy_ratio_vs_libigl_max"] = float(ratio.max())
     for name in results:
         del metrics[name]["_energies"]
+    if args.fit_points:
+        metrics["fit_pose_rigidity"] = fit_comparison(args, diffffd)
     write_json(out / "metrics.json", metrics)
 
     print(
@@ -200,8 +248,20 @@ def main(argv=None) -> dict:
             f"{name:<17}{m['update_ms']:>10.2f}{m.get('time_ratio_vs_libigl', 1.0):>11.2f}"
             f"{m['energy_mean']:>12.2f}{m.get('energy_ratio_vs_libigl_mean', 1.0):>12.5f}"
         )
+    if args.fit_points:
+        f = metrics["fit_pose_rigidity"]
+        print(
+            f"fit_pose with rigidity, {f['n_points']} control points, level {f['levels']}: "
+            + "; ".join(
+                f"{k} {v['seconds']:.3f} s (cold {v['cold_seconds']:.2f} s), cost {v['cost']:.6g}, "
+                f"{v['steps']} steps"
+                for k, v in f.items()
+                if isinstance(v, dict)
+            )
+        )
     last = ", ".join(f"{k} {metrics[k]['energy_last']:.2f}" for k in results)
-    print(f"last update energy: {last}; 500 iterations: {metrics['energy_last_500_iterations']:.2f}")
+    e500 = metrics["energy_last_500_iterations"]
+    print(f"last update energy: {last}; 500 iterations: {e500:.2f}")
     print(f"wrote {out / 'metrics.json'}")
     return metrics
 

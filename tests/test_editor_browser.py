@@ -23,13 +23,20 @@ from diffffd._editor.server import EditorApp, start_in_thread
 
 CHROMIUM = shutil.which("chromium")
 if CHROMIUM is None and not os.environ.get("CI"):
-    pytest.skip("Debian's chromium is not installed (apt-get install chromium)", allow_module_level=True)
+    pytest.skip(
+        "Debian's chromium is not installed (apt-get install chromium)", allow_module_level=True
+    )
 
 playwright_api = pytest.importorskip("playwright.sync_api")
 
 ARGS = [
-    "--no-sandbox", "--use-gl=angle", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-    "--disable-background-networking", "--disable-component-update", "--disable-sync",
+    "--no-sandbox",
+    "--use-gl=angle",
+    "--use-angle=swiftshader",
+    "--enable-unsafe-swiftshader",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
     "--no-first-run",
 ]
 SIZE = 128
@@ -96,7 +103,10 @@ class Editor:
 
     def screen(self, x: float, y: float) -> tuple[float, float]:
         box = self.page.locator("#overlay").bounding_box()
-        return (box["x"] + (x + 0.5) / SIZE * box["width"], box["y"] + (y + 0.5) / SIZE * box["height"])
+        return (
+            box["x"] + (x + 0.5) / SIZE * box["width"],
+            box["y"] + (y + 0.5) / SIZE * box["height"],
+        )
 
     def click(self, x: float, y: float):
         self.page.mouse.click(*self.screen(x, y))
@@ -250,7 +260,9 @@ def test_save_then_open_gives_the_same_json(editor, folder):
     page.keyboard.press("Control+s")
     page.wait_for_function(f"window.__diffffd.notices.length > {n}", timeout=30_000)
     saved = editor.doc()
-    assert target.exists() and diffffd.load_scene(target).mesh.n_points == len(saved["mesh"]["points"])
+    assert target.exists() and diffffd.load_scene(target).mesh.n_points == len(
+        saved["mesh"]["points"]
+    )
     # change something, then open the saved file again
     v = interior_vertices(saved)[5]
     p = saved["pose"]["points"][v]
@@ -371,7 +383,9 @@ def test_slit_moving_one_side_leaves_the_other_unchanged(editor):
     right = np.flatnonzero((tri >= n_old).any(axis=1))
     assert right.size
     finest_right = np.isin(surface.face_parent, right)
-    assert np.array_equal(pos0[surface.triangles[finest_right]], pos1[surface.triangles[finest_right]])
+    assert np.array_equal(
+        pos0[surface.triangles[finest_right]], pos1[surface.triangles[finest_right]]
+    )
     mask = covered_pixels(pos0, surface.triangles[finest_right], (SIZE, SIZE))
     mask = ndimage.binary_erosion(mask, iterations=1)
     assert mask.sum() > 30
@@ -420,13 +434,107 @@ def test_keys_export_equals_diffffd_animate(editor, folder):
     page.click("#save")
     page.wait_for_function("window.__diffffd.notices.some(m => m.includes('keys.json'))")
     other = folder / "animate.gif"
-    assert main(["animate", str(scene), "-o", str(other), "--fps", "4", "--method", "linear",
-                 "--no-progress"]) == 0
+    assert (
+        main(
+            [
+                "animate",
+                str(scene),
+                "-o",
+                str(other),
+                "--fps",
+                "4",
+                "--method",
+                "linear",
+                "--no-progress",
+            ]
+        )
+        == 0
+    )
     a = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(Image.open(gif))]
     b = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(Image.open(other))]
     assert len(a) == len(b) == 5
     for fa, fb in zip(a, b, strict=True):
         np.testing.assert_array_equal(fa, fb)
+    editor.no_console_errors()
+
+
+def _flippable_edge(doc: dict):
+    mesh = diffffd.ControlMesh(
+        doc["mesh"]["points"], doc["mesh"]["triangles"], layers=doc["mesh"]["layers"]
+    )
+    tri = mesh.triangles
+    count: dict[tuple[int, int], int] = {}
+    for t in tri:
+        for a, b in ((t[0], t[1]), (t[1], t[2]), (t[2], t[0])):
+            key = (int(min(a, b)), int(max(a, b)))
+            count[key] = count.get(key, 0) + 1
+    for e, k in sorted(count.items()):
+        if k == 2:
+            try:
+                return e, diffffd.flip_edge(mesh, e)
+            except diffffd.MeshError:
+                continue
+    raise AssertionError("no flippable edge")
+
+
+def test_net_tools_add_remove_flip_layer_points(editor):
+    page = editor.page
+    page.locator("#overlay").focus()
+    page.keyboard.press("r")
+    doc = editor.doc()
+    pts = np.array(doc["mesh"]["points"])
+    tri = np.array(doc["mesh"]["triangles"])
+    n = len(pts)
+    # add a point at the centroid of the largest triangle, then remove it again
+    e1, e2 = pts[tri[:, 1]] - pts[tri[:, 0]], pts[tri[:, 2]] - pts[tri[:, 0]]
+    area = np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    c = pts[tri[int(np.argmax(area))]].mean(axis=0)
+    page.keyboard.press("a")
+    before = editor.version()
+    editor.click(*c)
+    editor.wait_version(before)
+    doc = editor.doc()
+    assert len(doc["mesh"]["points"]) == n + 1
+    np.testing.assert_allclose(doc["mesh"]["points"][n], c, atol=0.5)
+    assert len(doc["pose"]["points"]) == n + 1
+    page.keyboard.press("x")
+    before = editor.version()
+    editor.click(*doc["mesh"]["points"][n])
+    editor.wait_version(before)
+    assert len(editor.doc()["mesh"]["points"]) == n
+    # flip an edge by clicking its middle
+    (a, b), want = _flippable_edge(editor.doc())
+    mid = (np.array(editor.doc()["mesh"]["points"][a]) + editor.doc()["mesh"]["points"][b]) / 2
+    page.keyboard.press("f")
+    before = editor.version()
+    editor.click(*mid)
+    editor.wait_version(before)
+    assert editor.doc()["mesh"]["triangles"] == want.triangles.tolist()
+    # move the clicked part to layer 2
+    page.keyboard.press("l")
+    page.fill("#layer", "2")
+    page.locator("#overlay").focus()
+    t0 = np.array(editor.doc()["mesh"]["points"])[editor.doc()["mesh"]["triangles"][0]].mean(axis=0)
+    before = editor.version()
+    editor.click(*t0)
+    editor.wait_version(before)
+    assert 2 in editor.doc()["mesh"]["layers"]
+    # click points and triangulate (Delaunay), then undo back to the net
+    kept = editor.doc()
+    page.keyboard.press("d")
+    for q in [(30, 30), (100, 30), (100, 100), (30, 100), (64, 60)]:
+        editor.click(*q)
+    before = editor.version()
+    page.keyboard.press("Enter")
+    editor.wait_version(before)
+    made = editor.doc()["mesh"]
+    assert len(made["points"]) == 5 and len(made["triangles"]) == 4
+    before = editor.version()
+    page.keyboard.press("Control+z")
+    editor.wait_version(before)
+    assert editor.doc() == kept
+    page.keyboard.press("p")
+    page.keyboard.press("v")
     editor.no_console_errors()
 
 
@@ -439,7 +547,10 @@ def test_hostile_requests_are_refused_while_the_page_works(editor):
     with httpx.Client() as c:
         assert c.get(base + "/").status_code == 403
         assert c.get(base + "/?token=x").status_code == 403
-        assert c.get(f"{base}/?token={app.token}", headers={"Host": "rebind.example"}).status_code == 403
+        assert (
+            c.get(f"{base}/?token={app.token}", headers={"Host": "rebind.example"}).status_code
+            == 403
+        )
         assert c.get(f"{base}/static/%2e%2e/server.py?token={app.token}").status_code == 404
     ws_url = f"ws://127.0.0.1:{app.port}/ws?token={app.token}"
     with pytest.raises(Exception):  # noqa: B017
@@ -447,8 +558,12 @@ def test_hostile_requests_are_refused_while_the_page_works(editor):
             pass
     before = json.dumps(editor.doc())
     with wsc.connect(ws_url, origin=base, max_size=None) as ws:
-        for text in ["nope", '{"op": "flip_edge", "a": 0, "b": 0}', "{" * 100000,
-                     '{"op": "undo", "pad": "' + "x" * (1 << 21) + '"}']:
+        for text in [
+            "nope",
+            '{"op": "flip_edge", "a": 0, "b": 0}',
+            "{" * 100000,
+            '{"op": "undo", "pad": "' + "x" * (1 << 21) + '"}',
+        ]:
             ws.send(text)
             while True:
                 m = ws.recv(timeout=30)

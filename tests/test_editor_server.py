@@ -58,14 +58,23 @@ def make_document(image_file: Path, n_points: int = 30) -> Document:
         ("[1, 2]", "JSON object"),
         ('{"op": "explode"}', "unknown op"),
         ('{"op": "drag", "phase": "move", "vertex": 0, "x": 1, "y": 2}', "missing field `mode`"),
-        ('{"op": "drag", "phase": "move", "vertex": "a", "x": 1, "y": 2, "mode": "pose"}', "`vertex`"),
-        ('{"op": "drag", "phase": "move", "vertex": 0, "x": NaN, "y": 2, "mode": "pose"}', "not valid JSON"),
+        (
+            '{"op": "drag", "phase": "move", "vertex": "a", "x": 1, "y": 2, "mode": "pose"}',
+            "`vertex`",
+        ),
+        (
+            '{"op": "drag", "phase": "move", "vertex": 0, "x": NaN, "y": 2, "mode": "pose"}',
+            "not valid JSON",
+        ),
         ('{"op": "drag", "phase": "jump", "vertex": 0, "x": 1, "y": 2, "mode": "pose"}', "`phase`"),
         ('{"op": "undo", "rm": "-rf"}', "unknown fields"),
         ('{"op": "undo", "seq": -1}', "`seq`"),
         ('{"op": "cut", "polyline": [[0, 0], [1]]}', "`polyline[1]`"),
         ('{"op": "auto_mesh", "n_points": true, "pin_border": true}', "`n_points`"),
-        ('{"op": "set_tag", "vertex": 1, "tension": 0, "normal": 0, "target": "pose"}', "`tension`"),
+        (
+            '{"op": "set_tag", "vertex": 1, "tension": 0, "normal": 0, "target": "pose"}',
+            "`tension`",
+        ),
     ],
 )
 def test_parse_message_refuses_malformed(text, words):
@@ -234,8 +243,14 @@ def test_http_needs_token_and_loopback_host(live):
 
 @pytest.mark.parametrize(
     "path",
-    ["/static/../server.py", "/static/%2e%2e/server.py", "/static/..%2fserver.py",
-     "/static/%2e%2e/%2e%2e/_cli.py", "/static//etc/passwd", "/static/index.html%00.js"],
+    [
+        "/static/../server.py",
+        "/static/%2e%2e/server.py",
+        "/static/..%2fserver.py",
+        "/static/%2e%2e/%2e%2e/_cli.py",
+        "/static//etc/passwd",
+        "/static/index.html%00.js",
+    ],
 )
 def test_static_files_cannot_escape_the_folder(live, path):
     app, url = live
@@ -260,7 +275,9 @@ def test_websocket_needs_token_and_origin(live):
             with wsc.connect(kw["uri"], origin=kw["origin"], open_timeout=5) as ws:
                 ws.recv(timeout=2)
     with pytest.raises(Exception):  # noqa: B017
-        with wsc.connect(_ws_url(app), origin=_origin(app), additional_headers={"Host": "evil.example"}):
+        with wsc.connect(
+            _ws_url(app), origin=_origin(app), additional_headers={"Host": "evil.example"}
+        ):
             pass
 
 
@@ -314,8 +331,19 @@ def test_websocket_drag_returns_a_frame(live):
         ws.send(json.dumps({"op": "hello", "seq": 1}))
         _recv_json(ws, "doc")
         for phase, dx in (("start", 0.0), ("move", 1.0), ("end", 1.0)):
-            ws.send(json.dumps({"op": "drag", "seq": 2, "phase": phase, "vertex": v,
-                                "x": x + dx, "y": y, "mode": "pose"}))
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "drag",
+                        "seq": 2,
+                        "phase": phase,
+                        "vertex": v,
+                        "x": x + dx,
+                        "y": y,
+                        "mode": "pose",
+                    }
+                )
+            )
         frames, docs = [], []
         while not docs:  # the drag's end publishes the document after its frames
             m = ws.recv(timeout=30)
@@ -348,9 +376,22 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
 def test_cli_prints_url_first_and_stops_cleanly_on_ctrl_c(image_file, tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     proc = subprocess.Popen(
-        [sys.executable, "-m", "diffffd", "edit", str(image_file), "--no-browser", "--port", "0",
-         "-o", str(tmp_path / "o.json")],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+        [
+            sys.executable,
+            "-m",
+            "diffffd",
+            "edit",
+            str(image_file),
+            "--no-browser",
+            "--port",
+            "0",
+            "-o",
+            str(tmp_path / "o.json"),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env=env,
     )
     try:
         line = proc.stdout.readline().strip()
@@ -383,3 +424,65 @@ def test_host_positions_equal_surface_evaluate(image_file):
     s = doc.state
     want = np.asarray(doc.surface().evaluate(s.points, tension=s.tension, normal=s.normal))
     np.testing.assert_allclose(doc.positions(), want, rtol=0, atol=1e-9)
+
+
+def test_recovery_file_keeps_unsaved_work(image_file, tmp_path):
+    doc = make_document(image_file)
+    out = tmp_path / "o.json"
+    app = EditorApp(doc, output=out, recovery=out.with_suffix(".recovery.json"))
+    app.write_recovery()
+    assert app.recovery.exists()  # the auto-mesh is unsaved work
+    scene = diffffd.load_scene(app.recovery)
+    assert scene.mesh.n_points == doc.state.mesh.n_points
+    # the next session offers it; restoring gives the unsaved document back
+    fresh = Document(image=doc.image, image_path=doc.image_path, levels=doc.levels)
+    nxt = EditorApp(fresh, output=out, recovery=app.recovery, recovery_found=app.recovery)
+    assert nxt._doc_message()["recovery"] == str(app.recovery)
+    nxt._open(app.recovery)
+    assert fresh.to_json() == doc.to_json()
+    doc.save(out)
+    app.write_recovery()
+    assert not app.recovery.exists()
+
+
+def test_fit_landmarks_job_gives_a_pose_to_key(live):
+    app, _ = live
+    doc = app.document
+    pts = doc.state.mesh.points
+    c = pts.mean(axis=0)
+    src = np.array([c, c + [10.0, 0.0], c + [0.0, 10.0]])
+    lm = np.concatenate([src, src + [3.0, 1.0]], axis=1).tolist()
+    n_undo = len(doc.undo_stack)
+    with wsc.connect(_ws_url(app), origin=_origin(app), max_size=None) as ws:
+        ws.send(json.dumps({"op": "fit", "seq": 9, "target": "", "landmarks": lm}))
+        done = _recv_json(ws, "done", timeout=120)
+        assert done["job"] == "fit"
+    assert len(doc.undo_stack) == n_undo + 1
+    moved = doc.state.points - pts
+    assert np.abs(moved).max() > 1.0  # the landmarks pulled the mesh
+    doc.undo()
+
+
+def test_drag_with_pins_is_as_rigid_as_possible(image_file):
+    doc = make_document(image_file)
+    mesh = doc.state.mesh
+    if not hasattr(diffffd, "Pins"):
+        pytest.skip("diffffd.Pins is not available")
+    pts = mesh.points
+    left, right = int(np.argmin(pts[:, 0])), int(np.argmax(pts[:, 0]))
+    doc.toggle_pin(left)
+    doc.toggle_pin(right)
+    free = [v for v in range(mesh.n_points) if v not in (left, right)]
+    v = min(free, key=lambda i: float(((pts[i] - pts.mean(axis=0)) ** 2).sum()))
+    target = pts[v] + [0.0, 6.0]
+    doc.drag("start", v, *pts[v], mode="pose")
+    doc.drag("end", v, *target, mode="pose")
+    got = doc.state.points
+    np.testing.assert_allclose(got[v], target, atol=1e-6)
+    np.testing.assert_allclose(got[[left, right]], pts[[left, right]], atol=1e-6)
+    others = [i for i in free if i != v]
+    assert np.abs(got[others] - pts[others]).max() > 0.5  # the net followed, not one point
+    want = np.asarray(
+        diffffd.Pins(mesh, [left, right, v])(np.stack([pts[left], pts[right], target]))
+    )
+    np.testing.assert_allclose(got, want, atol=1e-6)

@@ -558,8 +558,16 @@ def test_cli_fit(tmp_path, image_pair, image_surface, capsys):
         "--no-progress",
     ]
     out = tmp_path / "fitted.json"
-    assert main([*base, "-o", str(out)]) == 0
+    # Output paths are checked before the solve: nothing is fitted or written.
+    assert main([*base, "-o", str(tmp_path / "missing" / "x.json")]) == 2
+    assert main([*base, "--field", str(tmp_path / "f.txt"), "-o", str(out)]) == 2
+    assert "--field" in capsys.readouterr().err
+    assert not out.exists()
+    assert main([*base, "--field", str(tmp_path / "f.npz"), "-o", str(out)]) == 0
+    with np.load(tmp_path / "f.npz") as z:
+        assert z["target_to_source"].shape == (H, W, 2) and z["source_valid"].any()
     scene = load_scene(out)
+    assert scene.metadata["fit"]["steps_per_level"] == [scene.metadata["fit"]["steps"]]
     assert len(scene.poses) == 2 and scene.metadata["fit"]["success"] is True
     assert not np.allclose(scene.poses[1].points, image_surface.mesh.points)
     assert read_image(tmp_path / "fitted.warped.png").shape[:2] == (H, W)

@@ -16,23 +16,35 @@ TAGS = [2, 3, 30, 7, 8, 14, 21]
 @pytest.fixture(scope="module")
 def tagged():
     pts, tri = zoo.jittered_grid(6, 6, amount=0.15, seed=4)
-    return Surface(ControlMesh(pts, tri, interpolating=TAGS), levels=2)
+    return Surface(ControlMesh(pts, tri, interpolating=TAGS), levels=1)
+
+
+@pytest.fixture(scope="module")
+def turned():
+    """Non-zero normals: the ghost map mixes x and y."""
+    pts, tri = zoo.jittered_grid(6, 6, amount=0.15, seed=4)
+    normal = np.linspace(-0.3, 0.3, len(TAGS))
+    return Surface(ControlMesh(pts, tri, interpolating=TAGS, normal=normal), levels=1)
 
 
 def _objective(surface, obs, reg):
     """The fit's own (JAX) cost and its gradient in the control points."""
     setup = fitmod._Setup(surface, Unknowns())
     problem = obsmod._observation_problem(setup, [obs], [1.0], reg, jnp.float64)
+    cost_and_grad = jax.jit(
+        lambda y: (fitmod._report(y, problem)[1], jax.grad(fitmod._half_cost)(y, problem))
+    )
 
     def at(points):
-        y = setup.y0(points=np.asarray(points), dtype=jnp.float64)
-        grad = jax.grad(fitmod._half_cost)(y, problem)["displacement"]
-        return float(fitmod._report(y, problem)[1]), np.asarray(grad)
+        cost, grad = cost_and_grad(setup.y0(points=np.asarray(points), dtype=jnp.float64))
+        return float(cost), np.asarray(grad["displacement"])
 
     return at
 
 
-def test_landmark_fit_with_rigidity_is_a_stationary_point(tagged):
+@pytest.mark.parametrize("name", ["tagged", "turned"])
+def test_landmark_fit_with_rigidity_is_a_stationary_point(name, request):
+    tagged = request.getfixturevalue(name)
     rng = np.random.default_rng(0)
     src = rng.uniform(8, 42, (8, 2))
     tgt = src + rng.normal(scale=3.0, size=src.shape)
@@ -69,4 +81,4 @@ def test_iteration_cap_is_reported(tagged):
     r = fit_landmarks(tagged, src, src + 5.0 * rng.normal(size=src.shape), rigidity=1.0,
                       max_steps=2)
     assert not r.success and r.steps == 2
-    assert "arap" in r.message
+    assert "arap" in r.message and "maximum number of steps" in r.message

@@ -26,14 +26,22 @@ def fitted():
     return surface, r, (img - img.min()) / (img.max() - img.min())
 
 
+def _lands_on_source(field):
+    """Target pixels whose source position is on the source image, half a pixel inside (where
+    every resampler agrees: no border rule is involved)."""
+    yy, xx = np.mgrid[0:H, 0:W].astype(float)
+    back = np.stack([xx, yy], -1) + field.target_to_source
+    return (back >= 0.5).all(-1) & (back[..., 0] <= W - 1.5) & (back[..., 1] <= H - 1.5)
+
+
 def test_warping_the_source_with_the_field_gives_the_fitted_render(fitted):
     surface, r, src = fitted
     field = r.field((H, W))
     assert field.source_to_target.shape == (H, W, 2) and field.target_to_source.shape == (H, W, 2)
     warped = warp(src, field.inverse_map, output_shape=(H, W), order=1)
     rendered = np.asarray(render(surface, surface.evaluate(r.points), src, shape=(H, W)))
-    inside = field.target_valid
-    assert inside.sum() > 0.8 * H * W
+    inside = field.target_valid & _lands_on_source(field)
+    assert inside.sum() > 0.7 * H * W
     np.testing.assert_allclose(warped[inside], rendered[inside], atol=1e-9)
 
 
@@ -60,8 +68,7 @@ def test_simpleitk_reads_the_exported_transform(fitted):
     moving = sitk.GetImageFromArray(src)
     out = sitk.Resample(moving, moving, field.to_sitk(), sitk.sitkLinear, 0.0, sitk.sitkFloat64)
     warped = warp(src, field.inverse_map, output_shape=(H, W), order=1)
-    inside = field.target_valid.copy()
-    inside[[0, -1]] = inside[:, [0, -1]] = False
+    inside = field.target_valid & _lands_on_source(field)
     np.testing.assert_allclose(sitk.GetArrayFromImage(out)[inside], warped[inside], atol=1e-6)
 
 

@@ -23,13 +23,17 @@ def add_edit_parser(sub):
     p.add_argument("input", metavar="IMAGE|MESH.json|SCENE.json", help="what to edit")
     p.add_argument("--image", default=None, help="source image (for a mesh file, or to override)")
     p.add_argument(
-        "-o", "--output", default=None, metavar="OUT.json",
+        "-o",
+        "--output",
+        default=None,
+        metavar="OUT.json",
         help="scene file that Save writes (default: SCENE.json itself, else INPUT.scene.json)",
     )
     p.add_argument("--levels", type=int, default=None, metavar="L", help="subdivision levels (3)")
     p.add_argument("--port", type=int, default=0, metavar="N", help="port (0: a free one)")
     p.add_argument(
-        "--host", default="127.0.0.1",
+        "--host",
+        default="127.0.0.1",
         help="interface to serve on (default 127.0.0.1; anything else is reachable by others)",
     )
     p.add_argument("--no-browser", action="store_true", help="do not open a browser")
@@ -91,7 +95,8 @@ def run_edit(args) -> int:
             file=sys.stderr,
         )
         allowed.add(args.host)
-    app = EditorApp(doc, output=output, recovery=recovery, recovery_found=found, allowed_hosts=allowed)
+    app = EditorApp(
+        doc, output=output, recovery=recovery, recovery_found=found, allowed_hosts=allowed
+    )
     serve(app, host=args.host, port=args.port, open_browser=not args.no_browser)
     return 0
-

@@ -103,9 +103,15 @@ def _carry_points(old: ControlMesh, new: ControlMesh, points: np.ndarray, same: 
         a, b, c = (old.points[tri[:, j]] for j in range(3))
         for i in miss:
             q = new.points[i]
-            d = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (a[:, 1] - c[:, 1])
-            l1 = ((b[:, 1] - c[:, 1]) * (q[0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (q[1] - c[:, 1])) / d
-            l2 = ((c[:, 1] - a[:, 1]) * (q[0] - c[:, 0]) + (a[:, 0] - c[:, 0]) * (q[1] - c[:, 1])) / d
+            d = (b[:, 1] - c[:, 1]) * (a[:, 0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (
+                a[:, 1] - c[:, 1]
+            )
+            l1 = (
+                (b[:, 1] - c[:, 1]) * (q[0] - c[:, 0]) + (c[:, 0] - b[:, 0]) * (q[1] - c[:, 1])
+            ) / d
+            l2 = (
+                (c[:, 1] - a[:, 1]) * (q[0] - c[:, 0]) + (a[:, 0] - c[:, 0]) * (q[1] - c[:, 1])
+            ) / d
             l3 = 1.0 - l1 - l2
             inside = np.flatnonzero((l1 >= -1e-9) & (l2 >= -1e-9) & (l3 >= -1e-9))
             if inside.size:
@@ -182,7 +188,9 @@ def state_json(state: State, *, levels: int, image: str | None) -> dict:
         return doc
     doc["mesh"] = mesh_to_json(state.mesh, header=False)
     doc["pose"] = _pose_json(state.points, state.tension, state.normal)
-    doc["keys"] = [{"time": k.time, **_pose_json(k.points, k.tension, k.normal)} for k in state.keys]
+    doc["keys"] = [
+        {"time": k.time, **_pose_json(k.points, k.tension, k.normal)} for k in state.keys
+    ]
     doc["pins"] = list(state.pins)
     return doc
 
@@ -507,7 +515,10 @@ class Document:
         s = self.state
         pose = self.keyframes(s)(float(time))
         return replace(
-            s, points=_frozen(pose.points), tension=_frozen(pose.tension), normal=_frozen(pose.normal)
+            s,
+            points=_frozen(pose.points),
+            tension=_frozen(pose.tension),
+            normal=_frozen(pose.normal),
         )
 
     def go_to(self, time: float) -> State:

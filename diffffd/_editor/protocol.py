@@ -120,7 +120,10 @@ def _check_field(op: str, name: str, v, kind: tuple):
         return v
     if t == "num":
         if not _number(v) or not kind[1] <= v <= kind[2]:
-            _fail(op, f"`{name}` must be a finite number in [{kind[1]:g}, {kind[2]:g}]; got {v!r:.60}.")
+            _fail(
+                op,
+                f"`{name}` must be a finite number in [{kind[1]:g}, {kind[2]:g}]; got {v!r:.60}.",
+            )
         return float(v)
     if t == "bool":
         if not isinstance(v, bool):
@@ -192,9 +195,7 @@ def _header(*values: int) -> bytes:
     return h.tobytes()
 
 
-def pose_frame(
-    seq: int, topology: int, finest, control, ghosts, bases
-) -> bytes:
+def pose_frame(seq: int, topology: int, finest, control, ghosts, bases) -> bytes:
     """The binary ``FRAME_POSE`` message (see the module docstring)."""
     parts = [np.asarray(a, dtype="<f4").reshape(-1, 2) for a in (finest, control, ghosts, bases)]
     head = _header(FRAME_POSE, seq, topology, *(len(p) for p in parts))
@@ -212,5 +213,9 @@ def topology_frame(seq: int, topology: int, surface) -> bytes:
     lens = np.array([len(lp) for lp in loops], dtype="<u4")
     verts = np.concatenate(loops) if loops else np.zeros(0, "<u4")
     owner = np.asarray(surface.ghost_owner, dtype="<u4")
-    head = _header(FRAME_TOPOLOGY, seq, topology, len(rest), len(tri), len(verts), len(lens), len(owner))
-    return head + tri.tobytes() + rest.tobytes() + lens.tobytes() + verts.tobytes() + owner.tobytes()
+    head = _header(
+        FRAME_TOPOLOGY, seq, topology, len(rest), len(tri), len(verts), len(lens), len(owner)
+    )
+    return (
+        head + tri.tobytes() + rest.tobytes() + lens.tobytes() + verts.tobytes() + owner.tobytes()
+    )

@@ -151,7 +151,8 @@ class EditorApp:
         self.lock = asyncio.Lock()
         self.topology = 0
         self._sent_surface = None
-        self._recovery_version = document.version
+        self._recovery_version: int | None = None
+        self._wrote_recovery = False
         self.jobs: dict[str, str] = {}  # running background jobs (export, fit)
         self.loop: asyncio.AbstractEventLoop | None = None
         routes = [
@@ -189,13 +190,16 @@ class EditorApp:
                 print(f"diffffd edit: warning: recovery file not written: {exc}", file=sys.stderr)
 
     def write_recovery(self) -> None:
-        """Keep unsaved work in the recovery file; remove it once everything is saved."""
+        """Keep unsaved work in the recovery file; remove the file this session wrote once
+        everything is saved (an earlier session's file stays until it is restored or
+        overwritten)."""
         doc = self.document
         if self.recovery is None:
             return
         if not doc.dirty:
-            if self.recovery.exists() and self._recovery_version != -1:
+            if self._wrote_recovery:
                 self.recovery.unlink(missing_ok=True)
+                self._wrote_recovery = False
             self._recovery_version = doc.version
             return
         if doc.version == self._recovery_version or doc.state.mesh is None:
@@ -204,6 +208,7 @@ class EditorApp:
 
         save_scene(self.recovery, doc.scene())
         self._recovery_version = doc.version
+        self._wrote_recovery = True
 
     # -- HTTP -------------------------------------------------------------------------------
     def _authorized(self, request) -> bool:
@@ -307,8 +312,10 @@ class EditorApp:
                 data = inbox.popleft()
                 try:
                     op, seq, fields = parse_message(data)
-                    while inbox and op in ("drag", "tag_drag", "scrub") and (
-                        op == "scrub" or fields["phase"] == "move"
+                    while (
+                        inbox
+                        and op in ("drag", "tag_drag", "scrub")
+                        and (op == "scrub" or fields["phase"] == "move")
                     ):
                         try:
                             op2, seq2, fields2 = parse_message(inbox[0])
@@ -325,7 +332,9 @@ class EditorApp:
                     await self._send_json(ws, {"type": "error", "seq": seq, "message": str(exc)})
                 except Exception as exc:  # a bug must not take the server down
                     seq = _seq_of(data)
-                    msg = f"internal error ({type(exc).__name__}: {exc}); the document is unchanged."
+                    msg = (
+                        f"internal error ({type(exc).__name__}: {exc}); the document is unchanged."
+                    )
                     await self._send_json(ws, {"type": "error", "seq": seq, "message": msg})
 
     async def _send_json(self, ws: WebSocket, obj) -> None:
@@ -427,7 +436,9 @@ class EditorApp:
                     raise EditorError(f"save to a .json scene file; got {str(path)!r}.")
                 written = await asyncio.to_thread(d.save, path)
                 self.output = path
-                await self._send_json(ws, {"type": "notice", "seq": seq, "message": f"saved {written}"})
+                await self._send_json(
+                    ws, {"type": "notice", "seq": seq, "message": f"saved {written}"}
+                )
             elif op == "open":
                 await asyncio.to_thread(self._open, Path(f["path"]))
             elif op == "recover":
@@ -482,7 +493,10 @@ class EditorApp:
         if path.suffix.lower() != ".json":
             raise EditorError(f"open a .json mesh or scene file; got {str(path)!r}.")
         scene = load_scene_or_mesh(path)
-        if scene.image is not None and Path(scene.image).resolve() != self.document.image_path.resolve():
+        if (
+            scene.image is not None
+            and Path(scene.image).resolve() != self.document.image_path.resolve()
+        ):
             raise EditorError(
                 f"{path} deforms another image ({scene.image}); start `diffffd edit {path}` for it."
             )
@@ -498,8 +512,14 @@ class EditorApp:
         loop = asyncio.get_running_loop()
 
         def progress(done: int, total: int, message: str = "") -> None:
-            msg = {"type": "progress", "job": op, "seq": seq, "done": done, "total": total,
-                   "message": message}
+            msg = {
+                "type": "progress",
+                "job": op,
+                "seq": seq,
+                "done": done,
+                "total": total,
+                "message": message,
+            }
             loop.call_soon_threadsafe(asyncio.ensure_future, self._broadcast_json(msg))
 
         self.jobs[op] = "running"
@@ -516,7 +536,12 @@ class EditorApp:
                         self.document.set_pose(*result)
                         await self._publish(seq)
                     await self._broadcast_json(
-                        {"type": "done", "job": op, "seq": seq, "message": "fit applied as the pose"}
+                        {
+                            "type": "done",
+                            "job": op,
+                            "seq": seq,
+                            "message": "fit applied as the pose",
+                        }
                     )
             except Exception as exc:
                 await self._broadcast_json(

@@ -25,7 +25,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import numpy as np
-from jaxtyping import ArrayLike, Float
+from jaxtyping import Real
 
 from diffffd._errors import FitError
 from diffffd._fit.image import fit_images
@@ -42,21 +42,22 @@ from diffffd._fit.problem import _as_weight, _Setup, check_surface
 from diffffd._fit.report import FitResult
 from diffffd._fit.terms import ImageTerm, LandmarkTerm, PoseTerm
 from diffffd._surface import Surface
+from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = ["fit", "fit_landmarks", "fit_pose", "fit_image"]
 
 
 def fit(
     surface: Surface,
-    terms: Sequence[LandmarkTerm | PoseTerm | ImageTerm],
+    terms: Sequence,  # of LandmarkTerm, PoseTerm, ImageTerm (checked below, with a message)
     *,
     unknowns: Unknowns | None = None,
     regularisation: Regularisation | None = None,
     solver: str | SolverOptions | object = "lm",
     pyramid: Pyramid | None = None,
-    points0: Float[ArrayLike, "n 2"] | None = None,
-    tension0: Float[ArrayLike, " k"] | None = None,
-    normal0: Float[ArrayLike, " k"] | None = None,
+    points0: Real[AnyArray, "n 2"] | ArrayInput | None = None,
+    tension0: Real[AnyArray, " k"] | ArrayInput | None = None,
+    normal0: Real[AnyArray, " k"] | ArrayInput | None = None,
     progress: bool = True,
     **options,
 ) -> FitResult:
@@ -155,16 +156,16 @@ def fit(
 
 def fit_landmarks(
     surface: Surface,
-    source_points: Float[ArrayLike, "P 2"],
-    target_points: Float[ArrayLike, "P 2"],
+    source_points: Real[AnyArray, "P 2"] | ArrayInput,
+    target_points: Real[AnyArray, "P 2"] | ArrayInput,
     *,
-    weights: Float[ArrayLike, " P"] | None = None,
+    weights: Real[AnyArray, " P"] | ArrayInput | None = None,
     unknowns: Unknowns | None = None,
     regularisation: Regularisation | None = None,
     solver: str | SolverOptions | object = "lm",
-    points0: Float[ArrayLike, "n 2"] | None = None,
-    tension0: Float[ArrayLike, " k"] | None = None,
-    normal0: Float[ArrayLike, " k"] | None = None,
+    points0: Real[AnyArray, "n 2"] | ArrayInput | None = None,
+    tension0: Real[AnyArray, " k"] | ArrayInput | None = None,
+    normal0: Real[AnyArray, " k"] | ArrayInput | None = None,
     **options,
 ) -> FitResult:
     """Fit the control mesh so that deformed source landmarks hit target points.
@@ -233,16 +234,16 @@ def fit_landmarks(
 
 def fit_pose(
     surface: Surface,
-    target_positions: Float[ArrayLike, "V 2"],
+    target_positions: Real[AnyArray, "V 2"] | ArrayInput,
     *,
     vertices=None,
-    weights: Float[ArrayLike, " V"] | None = None,
+    weights: Real[AnyArray, " V"] | ArrayInput | None = None,
     unknowns: Unknowns | None = None,
     regularisation: Regularisation | None = None,
     solver: str | SolverOptions | object = "lm",
-    points0: Float[ArrayLike, "n 2"] | None = None,
-    tension0: Float[ArrayLike, " k"] | None = None,
-    normal0: Float[ArrayLike, " k"] | None = None,
+    points0: Real[AnyArray, "n 2"] | ArrayInput | None = None,
+    tension0: Real[AnyArray, " k"] | ArrayInput | None = None,
+    normal0: Real[AnyArray, " k"] | ArrayInput | None = None,
     **options,
 ) -> FitResult:
     """Fit the control mesh so that finest limit positions match a target pose.
@@ -275,15 +276,15 @@ def fit_pose(
 
 def fit_image(
     surface: Surface,
-    source: Float[ArrayLike, "H W *C"],
-    target: Float[ArrayLike, "H2 W2 *C"],
+    source: Real[AnyArray, "H W *C"] | ArrayInput,
+    target: Real[AnyArray, "H2 W2 *C"] | ArrayInput,
     *,
     photometric: float = 1.0,
     penalty: str = "l2",
     penalty_scale: float = 0.05,
-    pixel_weights: Float[ArrayLike, "H W"] | None = None,
-    source_alpha: Float[ArrayLike, "H W"] | None = None,
-    target_alpha: Float[ArrayLike, "H2 W2"] | None = None,
+    pixel_weights: Real[AnyArray, "H W"] | ArrayInput | None = None,
+    source_alpha: Real[AnyArray, "H W"] | ArrayInput | None = None,
+    target_alpha: Real[AnyArray, "H2 W2"] | ArrayInput | None = None,
     mask: float = 1.0,
     landmarks=None,
     landmark_weight: float = 1e-3,
@@ -292,9 +293,9 @@ def fit_image(
     regularisation: Regularisation | None = None,
     pyramid: Pyramid | None = None,
     solver: str | SolverOptions | object = "lm",
-    points0: Float[ArrayLike, "n 2"] | None = None,
-    tension0: Float[ArrayLike, " k"] | None = None,
-    normal0: Float[ArrayLike, " k"] | None = None,
+    points0: Real[AnyArray, "n 2"] | ArrayInput | None = None,
+    tension0: Real[AnyArray, " k"] | ArrayInput | None = None,
+    normal0: Real[AnyArray, " k"] | ArrayInput | None = None,
     progress: bool = True,
     **options,
 ) -> FitResult:

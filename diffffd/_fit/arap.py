@@ -111,7 +111,7 @@ def arap_solve(setup: _Setup, obs_list, weights, reg, options, start: np.ndarray
     max_steps = 500 if options.max_steps is None else options.max_steps
     atol = 1e-6 if options.atol is None else options.atol
     X = np.array(start, np.float64).ravel()
-    result, steps = optx.RESULTS.max_steps_reached, max_steps
+    result, steps = optx.RESULTS.nonlinear_max_steps_reached, max_steps
     for k in range(max_steps):
         # One refinement step from the current point: the ``eps I`` shift (for components no
         # data term holds) damps the step but not the fixed point, which solves K u = rhs.

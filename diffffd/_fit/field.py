@@ -24,11 +24,12 @@ import functools
 import os
 
 import numpy as np
-from jaxtyping import Bool, Float
+from jaxtyping import Bool, Float, Real
 
 from diffffd._errors import FitError
 from diffffd._locate import locate_pixels
 from diffffd._surface import Surface
+from diffffd._typing import AnyArray, ArrayInput
 from diffffd._warp import PullWarp
 
 __all__ = ["DisplacementField", "displacement_field"]
@@ -80,7 +81,7 @@ class DisplacementField:
     def _inverse_filled(self) -> np.ndarray:
         return _nearest_filled(self.target_to_source, self.target_valid)
 
-    def inverse_map(self, coords: Float[np.ndarray, "K 2"]) -> Float[np.ndarray, "K 2"]:
+    def inverse_map(self, coords: Real[AnyArray, "K 2"] | ArrayInput) -> Float[np.ndarray, "K 2"]:
         """Target ``(x, y)`` = ``(col, row)`` points ``(K, 2)`` -> source points ``(K, 2)``.
 
         The callable ``skimage.transform.warp(source, field.inverse_map)`` wants. The
@@ -127,10 +128,10 @@ class DisplacementField:
 
 def displacement_field(
     surface: Surface,
-    points: Float[np.ndarray, "n 2"],
+    points: Real[AnyArray, "n 2"] | ArrayInput,
     *,
-    tension: Float[np.ndarray, " k"] | None = None,
-    normal: Float[np.ndarray, " k"] | None = None,
+    tension: Real[AnyArray, " k"] | ArrayInput | None = None,
+    normal: Real[AnyArray, " k"] | ArrayInput | None = None,
     shape: tuple[int, ...],
     target_shape: tuple[int, ...] | None = None,
 ) -> DisplacementField:

@@ -601,6 +601,25 @@ def write_animation(
         FileFormatError: unknown output suffix, missing parent folder, broken manifest.
         ResumeError: ``resume=True`` and the frames folder holds another scene's frames.
         KeyframeError, ImageError, DiffffdError: bad poses, image or options.
+
+    Examples:
+        A three-frame GIF of a 16 x 16 gradient sliding right:
+
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import numpy as np
+        >>> from diffffd import ControlMesh, Surface, poses_at, write_animation
+        >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
+        >>> mesh = ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> image = np.linspace(0, 1, 16 * 16, dtype=np.float32).reshape(16, 16)
+        >>> poses = poses_at(mesh, lambda t: (points + [t, 0.0], None, None), [0.0, 1.0, 2.0])
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     result = write_animation(
+        ...         Path(folder) / "slide.gif", Surface(mesh, levels=1), image, poses, fps=2,
+        ...         progress=False,
+        ...     )
+        ...     print(result.kind, result.n_frames, result.path.name, result.path.is_file())
+        gif 3 slide.gif True
     """
     from diffffd._animate import render_frames
 

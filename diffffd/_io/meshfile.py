@@ -611,6 +611,19 @@ def load_mesh(path: str | os.PathLike) -> ControlMesh:
         FileNotFoundError: no such file.
         FileFormatError: broken JSON (with line and column), a wrong or missing field (with
             its JSON path and what was expected), an unsupported version, or an invalid mesh.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> from diffffd import load_mesh
+        >>> doc = {"format": "diffffd-mesh", "version": "1.0",
+        ...        "points": [[0, 0], [15, 0], [0, 15]], "triangles": [[0, 1, 2]]}
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = Path(folder) / "mesh.json"
+        ...     _ = path.write_text(json.dumps(doc))
+        ...     mesh = load_mesh(path)
+        >>> mesh
+        ControlMesh(n_points=3, n_triangles=1, interpolating=[])
     """
     path = Path(path)
     return mesh_from_json(_parse(path), source=str(path))
@@ -622,6 +635,20 @@ def load_scene(path: str | os.PathLike) -> Scene:
     Raises:
         FileNotFoundError: no such file.
         FileFormatError: as :func:`load_mesh`; mesh errors carry the path ``$.mesh``.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from diffffd import ControlMesh, Scene, load_scene, save_scene
+        >>> mesh = ControlMesh([[0, 0], [15, 0], [0, 15]], [[0, 1, 2]])
+        >>> poses = [{"time": 0.0}, {"time": 1.0, "points": mesh.points + 2.0}]
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = save_scene(Path(folder) / "scene.json", Scene(mesh, levels=1, poses=poses))
+        ...     scene = load_scene(path)
+        >>> scene.levels, len(scene.poses), scene.poses[1].time
+        (1, 2, 1.0)
+        >>> scene.poses[1].points[2]
+        array([ 2., 17.])
     """
     path = Path(path)
     return _scene_from_json(_parse(path), path)
@@ -747,7 +774,19 @@ def _write_text(path: Path, text: str) -> Path:
 
 
 def save_mesh(path: str | os.PathLike, mesh: ControlMesh) -> Path:
-    """Write ``mesh`` as a mesh file (atomically). Returns the path written."""
+    """Write ``mesh`` as a mesh file (atomically). Returns the path written.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> from diffffd import ControlMesh, load_mesh, save_mesh
+        >>> mesh = ControlMesh([[0, 0], [15, 0], [0, 15]], [[0, 1, 2]], interpolating=[1])
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = save_mesh(Path(folder) / "mesh.json", mesh)
+        ...     back = load_mesh(path)
+        >>> path.name, back.interpolating, bool((back.points == mesh.points).all())
+        ('mesh.json', (1,), True)
+    """
     text = _pretty(mesh_to_json(mesh)) + "\n"
     return _write_text(Path(path), text)
 
@@ -767,6 +806,18 @@ def save_scene(path: str | os.PathLike, scene: Scene) -> Path:
     the scene file's folder (absolute if no relative path exists, e.g. another drive).
 
     Returns the path written.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> from diffffd import ControlMesh, Scene, save_scene
+        >>> mesh = ControlMesh([[0, 0], [15, 0], [0, 15]], [[0, 1, 2]])
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     scene = Scene(mesh, image=Path(folder) / "images" / "horse.png")
+        ...     path = save_scene(Path(folder) / "scene.json", scene)
+        ...     doc = json.loads(path.read_text())
+        >>> doc["format"], doc["image"], doc["levels"]  # the image path relative to the file
+        ('diffffd-scene', 'images/horse.png', 3)
     """
     if not isinstance(scene, Scene):
         raise FileFormatError(f"`scene` must be a diffffd Scene; got {type(scene).__name__}.")

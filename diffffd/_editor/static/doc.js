@@ -20,7 +20,7 @@ export const S = {
   landmarks: [],      // [sx, sy, tx, ty] pairs; a half pair in landmarkHalf
   landmarkHalf: null,
   time: 0,
-  overlays: { mesh: true, ghosts: true, border: true, folds: true },
+  overlays: { mesh: true, ghosts: true, border: true, folds: true, backdrop: false },
 };
 
 const listeners = new Set();

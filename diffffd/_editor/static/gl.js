@@ -124,8 +124,9 @@ export class Drawer {
     return true;
   }
 
-  // what: 'mesh' (the deformed picture) or 'picture' (the source itself, rest mode).
-  draw(what) {
+  // what: 'mesh' (the deformed picture) or 'picture' (the source itself, rest mode);
+  // backdrop: draw the source picture behind the deformed one (as render(background=image)).
+  draw(what, backdrop = false) {
     const gl = this.gl;
     gl.viewport(0, 0, this.canvas.width, this.canvas.height);
     gl.clearColor(0, 0, 0, 1);
@@ -137,6 +138,10 @@ export class Drawer {
     gl.bindTexture(gl.TEXTURE_2D, this.tex);
     gl.uniform1i(this.loc.img, 0);
     const useMesh = what === 'mesh' && this.count > 0;
+    if (useMesh && backdrop) {
+      gl.bindVertexArray(this.quad.vao);
+      gl.drawElements(gl.TRIANGLES, 6, gl.UNSIGNED_INT, 0);
+    }
     const v = useMesh ? this.mesh : this.quad;
     gl.bindVertexArray(v.vao);
     gl.drawElements(gl.TRIANGLES, useMesh ? this.count : 6, gl.UNSIGNED_INT, 0);

@@ -88,7 +88,7 @@ async function start() {
 
   let scheduled = false;
   const redraw = () => {
-    drawer.draw(S.mode === 'pose' && hasMesh() ? 'mesh' : 'picture');
+    drawer.draw(S.mode === 'pose' && hasMesh() ? 'mesh' : 'picture', S.overlays.backdrop);
     overlay.draw();
   };
   const schedule = () => {
@@ -112,6 +112,7 @@ async function start() {
     else schedule();
   });
   net.on('frame', (f) => {
+    const arrived = performance.now();
     if (f.kind === 2) {
       S.topology = f;
       drawer.setTopology(f.triangles, f.rest);
@@ -120,11 +121,11 @@ async function start() {
     if (!S.topology || f.topology !== S.topology.topology) return;
     S.frame = f;
     if (!drawer.setPositions(f.finest)) return;
-    drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture');
+    drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture', S.overlays.backdrop);
     overlay.draw();
     hooks.frames += 1;
     hooks.lastSeq = f.seq;
-    tools.frameDrawn(f.seq);
+    tools.frameDrawn(f.seq, arrived);
     timeline.frameDrawn(f.seq);
     showSelection();
   });
@@ -180,8 +181,8 @@ async function start() {
     if (!(tension > 0) || !Number.isFinite(normal)) { ui.status('tension must be > 0 and normal a number', true); return; }
     net.send('set_tag', { vertex: v, tension, normal, target: S.mode });
   });
-  for (const name of ['mesh', 'ghosts', 'border', 'folds']) {
-    $(`ov-${name}`).addEventListener('change', () => { S.overlays[name] = $(`ov-${name}`).checked; schedule(); });
+  for (const name of ['mesh', 'ghosts', 'border', 'folds', 'backdrop']) {
+    $(`ov-${name}`).addEventListener('change', () => { S.overlays[name] = $(`ov-${name}`).checked; redraw(); });
   }
   $('save').addEventListener('click', () => ui.save());
   $('open').addEventListener('click', () => net.send('open', { path: $('file-path').value.trim() }));

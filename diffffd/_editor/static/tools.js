@@ -173,13 +173,13 @@ export class Tools {
   }
 
   // Called by main after a pose frame is drawn.
-  frameDrawn(seq) {
+  frameDrawn(seq, arrived) {
     const t0 = this.sentAt.get(seq);
     if (t0 !== undefined) {
       this.sentAt.delete(seq);
       const drawn = performance.now() - t0;
       requestAnimationFrame(() => {
-        this.latencies.push({ drawn, presented: performance.now() - t0 });
+        this.latencies.push({ drawn, presented: performance.now() - t0, arrived: arrived - t0 });
         if (this.latencies.length > 5000) this.latencies.shift();
       });
     }
