@@ -675,7 +675,9 @@ def _run_fit(args) -> int:
     for extra in (f"{stem}.warped.png", f"{stem}.diff.png"):
         _check_output(extra, suffixes=(".png",), what="an image", option="-o (derived)")
     if args.field:
-        _check_output(args.field, suffixes=(".npz",), what="the displacement field", option="--field")
+        _check_output(
+            args.field, suffixes=(".npz",), what="the displacement field", option="--field"
+        )
 
     import warnings
     from pathlib import Path

@@ -231,7 +231,7 @@ class _FreeSolve:
             label = _bisect(points[free], parts)
             cut = label[coo.row] != label[coo.col]
             sep = np.zeros(nf, dtype=bool)
-            for u, v in zip(coo.row[cut].tolist(), coo.col[cut].tolist()):
+            for u, v in zip(coo.row[cut].tolist(), coo.col[cut].tolist(), strict=True):
                 if not (sep[u] or sep[v]):
                     sep[min(u, v, key=lambda w: (label[w], w))] = True
             counts = np.bincount(label[~sep], minlength=parts)
@@ -446,7 +446,7 @@ class Pins(eqx.Module):
         pts = self._checked("points", points, None)
         return _energy(pts, self.triangles, self.gradients, self.weight)
 
-    def _checked(self, name: str, value, shape) -> Float[ArrayLike, "..."]:
+    def _checked(self, name: str, value, shape) -> Float[ArrayLike, "*dims"]:
         shape = (self.n_points, 2) if shape is None else shape
         what = "one row per pin" if name == "targets" else "one row per control point"
         if isinstance(value, jax.core.Tracer):

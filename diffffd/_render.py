@@ -65,7 +65,7 @@ from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 from diffffd._errors import DiffffdError, ImageError
 from diffffd._typing import ArrayInput, LayeredRestMesh
 from diffffd._checks import checked_finite, checked_unit_range
-from diffffd._stencil import size_bucket
+from diffffd._stencil import shared_buckets
 from diffffd._surface import _pad_rows
 from diffffd._warp import _check_image, sample_bilinear
 
@@ -705,7 +705,7 @@ def _surface_renderer(surface: Any, shape: tuple[int, ...]) -> tuple[Renderer, i
         rest = np.asarray(surface.rest)
         tri = np.asarray(surface.triangles)
         r = Renderer.build(rest, tri, np.asarray(surface.layers), shape=(h, w))
-        n_b, m_b = size_bucket(len(rest)), size_bucket(len(tri))
+        n_b, m_b = shared_buckets(("render", (h, w), r.tiles), (len(rest), len(tri)))
 
         def pad(a, size):
             a = np.asarray(a)

@@ -7,6 +7,7 @@ differentiates in both operands and works under ``jit``, ``grad``, ``jacfwd`` an
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -25,6 +26,7 @@ __all__ = [
     "coo_arrays",
     "stencil_product",
     "size_bucket",
+    "shared_buckets",
     "padded_arrays",
 ]
 
@@ -189,6 +191,32 @@ def size_bucket(n: int, minimum: int = 8) -> int:
     p = 1 << (n - 1).bit_length()  # power of two >= n
     q = 3 * p // 4
     return q if q >= n else p
+
+
+_HEADROOM = 1.15
+_SEEN_BUCKETS: dict = {}  # kind -> padded size tuples already used (compiled) in this process
+
+
+def shared_buckets(kind, sizes, *, minimum: int = 8, slack: float = 2.0) -> tuple[int, ...]:
+    """Padded sizes for arrays of ``sizes``: a tuple already used for ``kind`` if one fits
+    (every entry at least the size and at most ``slack`` times it), else the
+    :func:`size_bucket` of each size, remembered for the next call.
+
+    The module-level registry is what keeps an editing session compiled: a mesh that grows
+    past a bucket boundary and shrinks back, or a tag that adds a few hundred finest vertices,
+    lands on shapes that were compiled before instead of on a fresh neighbouring bucket.
+    ``kind`` names the jitted program (and its static settings) the shapes are for.
+    """
+    need = tuple(max(int(n), int(minimum)) for n in sizes)
+    seen = _SEEN_BUCKETS.setdefault(kind, [])
+    fits = [c for c in seen if all(n <= b <= slack * n for n, b in zip(need, c, strict=True))]
+    if fits:
+        return min(fits, key=lambda c: sum(c))
+    # New shapes keep some room above the sizes, so the next small growth (a tag adds a few
+    # hundred finest vertices) still fits them.
+    out = tuple(size_bucket(math.ceil(n * _HEADROOM), minimum) for n in need)
+    seen.append(out)
+    return out
 
 
 def padded_arrays(

@@ -43,7 +43,7 @@ from diffffd._stencil import (
     coo_arrays,
     padded_arrays,
     row_buckets,
-    size_bucket,
+    shared_buckets,
     stencil_product,
 )
 from diffffd._topology import Topology, boundary_loops
@@ -486,8 +486,11 @@ class Surface:
         lay = self.layout
         n, k = self.mesh.n_points, len(self.mesh.interpolating)
         nb, ni, ns = lay.border_p.size, lay.interior_p.size, lay.spoke_p.size
-        n_b, k_b = size_bucket(n), size_bucket(k)
-        nb_b, ni_b, ns_b = size_bucket(nb), size_bucket(ni), size_bucket(ns)
+        st = self.limit_stencil if limit else self.level_stencil
+        width = int(np.bincount(st.rows).max()) if st.nnz else 1
+        n_b, k_b, nb_b, ni_b, ns_b, n_out, width = shared_buckets(
+            ("evaluate", bool(limit)), (n, k, nb, ni, ns, self.n_vertices, width)
+        )
 
         def pad(a, size, fill=0):
             a = np.asarray(a)
@@ -512,14 +515,7 @@ class Surface:
         cols = np.concatenate(
             [np.arange(n), n_b + np.arange(2 * nb), n_b + 2 * nb_b + np.arange(ns)]
         )
-        st = self.limit_stencil if limit else self.level_stencil
-        width = size_bucket(int(np.bincount(st.rows).max()) if st.nnz else 1, 8)
-        stencil, coo = padded_arrays(
-            st,
-            n_out=size_bucket(self.n_vertices),
-            cols=cols,
-            width=width,
-        )
+        stencil, coo = padded_arrays(st, n_out=n_out, cols=cols, width=width)
         self._device[key] = (SurfaceMap(stencil, coo, gh), n_b, k_b)
         return self._device[key]
 

@@ -121,11 +121,19 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
         lambda: np.asarray(surface.evaluate(s.points, tension=s.tension, normal=s.normal)), 50
     )
     if screenshot:
+        # a posed face over its own picture, an interpolating vertex selected (its handle shows)
+        page.check("#ov-backdrop")
+        page.mouse.move(*screen(*p))
+        page.mouse.down()
+        for k in range(1, 11):
+            page.mouse.move(*screen(p[0] + 0.8 * k, p[1] + 1.4 * k))
+        page.mouse.up()
+        page.wait_for_timeout(500)
         tagged = list(mesh.interpolating)
-        if tagged:  # select an interpolating vertex so its tension/normal handle shows
-            q = doc.state.points[tagged[len(tagged) // 2]]
+        if tagged:
+            q = doc.state.points[tagged[len(tagged) // 3]]
             page.mouse.click(*screen(*q))
-            page.wait_for_timeout(300)
+            page.wait_for_timeout(500)
         Path(screenshot).parent.mkdir(parents=True, exist_ok=True)
         page.screenshot(path=str(screenshot))
     ctx.close()

@@ -41,8 +41,9 @@ from _common import machine, results_dir, write_json  # noqa: E402
 
 def _child_image(args) -> dict:
     t0 = time.perf_counter()
-    import diffffd
     from bench_fit_image import control_grid, score
+
+    import diffffd
     from diffffd._warp import PullWarp
 
     t_import = time.perf_counter() - t0
@@ -89,8 +90,9 @@ def _child_itk(args) -> dict:
 
 def _child_landmarks(args) -> dict:
     t0 = time.perf_counter()
-    import diffffd
     from _common import jittered_grid_mesh
+
+    import diffffd
 
     t_import = time.perf_counter() - t0
     pts, tri = jittered_grid_mesh(100, size=256.0, seed=0)
@@ -191,11 +193,15 @@ def main(argv=None) -> dict:
     write_json(out / "metrics.json", metrics)
     print(f"{args.image} {args.size}^2, pad={args.pad}; process wall = spawn to exit")
     print(f"{'run':<18} {'wall s':>8} {'in-process fit s':>17} {'mean err px':>12}")
-    print(f"{'SimpleITK':<18} {itk:>8.2f} {itk_fit:>17.2f} {itk and metrics['itk']['mean_error_px']:>12.4f}")
+    print(
+        f"{'SimpleITK':<18} {itk:>8.2f} {itk_fit:>17.2f} {itk and metrics['itk']['mean_error_px']:>12.4f}"
+    )
     for key in ("first", "repeat"):
         r = metrics[key]
-        print(f"{'diffffd ' + key:<18} {r['process_wall_s']:>8.2f} {r['first_fit_s']:>17.2f} "
-              f"{r['mean_error_px']:>12.4f}")
+        print(
+            f"{'diffffd ' + key:<18} {r['process_wall_s']:>8.2f} {r['first_fit_s']:>17.2f} "
+            f"{r['mean_error_px']:>12.4f}"
+        )
     print(f"{'diffffd warm':<18} {'':>8} {warm:>17.2f}")
     for key in ("landmarks_first", "landmarks_repeat"):
         r = metrics[key]

@@ -54,7 +54,9 @@ def stereo_pair(scale: int):
     shape = (a.shape[0] // scale, a.shape[1] // scale)
     a = transform.resize(a, shape, anti_aliasing=True)
     b = transform.resize(b, shape, anti_aliasing=True)
-    d = np.asarray(disp, np.float64)[scale // 2 :: scale, scale // 2 :: scale][: shape[0], : shape[1]]
+    d = np.asarray(disp, np.float64)[scale // 2 :: scale, scale // 2 :: scale][
+        : shape[0], : shape[1]
+    ]
     valid = np.isfinite(d)
     flow = np.zeros((*shape, 2))
     flow[..., 0] = np.where(valid, -d / scale, 0.0)
@@ -226,15 +228,15 @@ def main(argv=None) -> dict:
         row = {"kind": kind, "shape": list(src.shape), "valid_pixels": int(valid.sum())}
         row["identity"] = {"epe_px": epe(np.zeros_like(flow), flow, valid, args.margin)}
         runs = [
-            ("diffffd_l2", lambda: run_diffffd(src, tgt, args, "l2")),
-            ("diffffd_charbonnier", lambda: run_diffffd(src, tgt, args, "charbonnier")),
-            ("tvl1", lambda: run_tvl1(src, tgt)),
-            ("ilk", lambda: run_ilk(src, tgt)),
+            ("diffffd_l2", run_diffffd, (src, tgt, args, "l2")),
+            ("diffffd_charbonnier", run_diffffd, (src, tgt, args, "charbonnier")),
+            ("tvl1", run_tvl1, (src, tgt)),
+            ("ilk", run_ilk, (src, tgt)),
         ]
         if not args.no_itk:
-            runs.append(("simpleitk", lambda: run_itk(src, tgt, args)))
-        for method, fn in runs:
-            est, info = fn()
+            runs.append(("simpleitk", run_itk, (src, tgt, args)))
+        for method, fn, fn_args in runs:
+            est, info = fn(*fn_args)
             info["epe_px"] = epe(est, flow, valid, args.margin)
             row[method] = info
         metrics[name] = row
@@ -243,7 +245,9 @@ def main(argv=None) -> dict:
     write_json(out / "config.json", {**vars(args), "machine": machine()})
     write_json(out / "metrics.json", metrics)
     for name, row in metrics.items():
-        print(f"{name} {row['shape']} ({row['kind']}); identity EPE {row['identity']['epe_px']:.3f}")
+        print(
+            f"{name} {row['shape']} ({row['kind']}); identity EPE {row['identity']['epe_px']:.3f}"
+        )
         tv = row["tvl1"]
         for method, info in row.items():
             if not isinstance(info, dict) or "time_s" not in info:

@@ -192,7 +192,9 @@ def main(argv=None) -> dict:
             "update_ms": 1e3 * per_update,
             "blocks": list(solver.block_inverse.shape),
             "separator": int(solver.schur_inverse.shape[0]),
-            "max_pin_error_px": float(max(np.abs(r[pins] - t).max() for r, t in zip(res, path))),
+            "max_pin_error_px": float(
+                max(np.abs(r[pins] - t).max() for r, t in zip(res, path, strict=True))
+            ),
         }
     if igl is not None:
         data = igl.ARAPData()
@@ -213,7 +215,9 @@ def main(argv=None) -> dict:
         metrics["libigl"] = {
             "precomputation_s": build,
             "update_ms": 1e3 * per_update,
-            "max_pin_error_px": float(max(np.abs(r[pins] - t).max() for r, t in zip(res, path))),
+            "max_pin_error_px": float(
+                max(np.abs(r[pins] - t).max() for r, t in zip(res, path, strict=True))
+            ),
         }
 
     for name, res in results.items():

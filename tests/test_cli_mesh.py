@@ -108,3 +108,38 @@ def test_show_draws_the_control_mesh_when_the_surface_cannot_be_built(tmp_path, 
     assert main(["show", str(p), "-o", str(png)]) == 1
     assert "warning: no limit surface" in capsys.readouterr().err
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_show_pose_draws_the_posed_scene(tmp_path, rgba_png, capsys):
+    mesh_path = tmp_path / "m.json"
+    assert main(["mesh", str(rgba_png), "-o", str(mesh_path), "--points", "60"]) == 0
+    mesh = load_mesh(mesh_path)
+    moved = mesh.points + np.array([6.0, -3.0])
+    scene = tmp_path / "scene.json"
+    save_scene(
+        scene,
+        Scene(mesh, image=rgba_png, levels=1, poses=({"time": 0.0}, {"time": 1, "points": moved})),
+    )
+    rest, posed = tmp_path / "rest.png", tmp_path / "posed.png"
+    assert main(["show", str(scene), "-o", str(rest)]) == 0
+    assert main(["show", str(scene), "-o", str(posed), "--pose", "1"]) == 0
+    assert main(["show", str(scene), "-o", str(tmp_path / "p0.png"), "--pose", "0"]) == 0
+    from PIL import Image
+
+    a = np.asarray(Image.open(rest), dtype=float)
+    b = np.asarray(Image.open(posed), dtype=float)
+    c = np.asarray(Image.open(tmp_path / "p0.png"), dtype=float)
+    assert a.shape == b.shape and np.abs(a - b).mean() > 1.0  # the pose moved mesh and picture
+    assert np.abs(a - c).mean() < np.abs(a - b).mean()
+    capsys.readouterr()
+    assert main(["show", str(scene), "-o", str(tmp_path / "x.png"), "--pose", "2"]) == 2
+    assert "pose 2 is out of range: the scene has 2 poses" in capsys.readouterr().err
+    assert not (tmp_path / "x.png").exists()
+
+
+def test_mesh_writes_nothing_when_the_overlay_cannot_be_written(tmp_path, rgba_png, capsys):
+    out = tmp_path / "m.json"
+    rc = main(["mesh", str(rgba_png), "-o", str(out), "--overlay", str(tmp_path / "o.json")])
+    assert rc == 2
+    assert "--overlay" in capsys.readouterr().err
+    assert not out.exists()

@@ -14,7 +14,6 @@ from scipy.ndimage import gaussian_filter, map_coordinates
 import diffffd
 import diffffd._fit.observations as obsmod
 import diffffd._fit.problem as fitmod
-import diffffd._fit.solve as solvemod
 from diffffd import (
     ControlMesh,
     FitError,
@@ -25,7 +24,6 @@ from diffffd import (
     fit_landmarks,
     fit_pose,
 )
-from diffffd._locate import locate_points
 from diffffd._fit.residuals import (
     Foldover,
     Landmarks,
@@ -40,6 +38,7 @@ from diffffd._fit.residuals import (
     observation_matrix,
     rigidity_arrays,
 )
+from diffffd._locate import locate_points
 from diffffd._warp import PullWarp
 
 # A jittered 6x6 grid (spacing 10) with border (2, 3, 30) and interior (7, 8, 14, 21)

@@ -67,8 +67,9 @@ def test_pose_fit_with_stiff_data_matches_pins(tagged):
     # fit of those finest vertices with a tiny rigidity weight is the hard-pinned ARAP problem.
     mesh = tagged.mesh
     targets = mesh.points[TAGS] + np.array([[4.0, -2.0]] * 3 + [[-3.0, 1.0]] * 4)
-    np.testing.assert_allclose(np.asarray(tagged.evaluate(mesh.points))[TAGS], mesh.points[TAGS],
-                               atol=1e-9)
+    np.testing.assert_allclose(
+        np.asarray(tagged.evaluate(mesh.points))[TAGS], mesh.points[TAGS], atol=1e-9
+    )
     r = fit_pose(tagged, targets, vertices=TAGS, rigidity=1e-6, atol=1e-11, max_steps=5000)
     assert r.success, r.message
     hard = np.asarray(Pins(mesh, TAGS, iterations=5000)(targets))
@@ -78,7 +79,8 @@ def test_pose_fit_with_stiff_data_matches_pins(tagged):
 def test_iteration_cap_is_reported(tagged):
     rng = np.random.default_rng(1)
     src = rng.uniform(8, 42, (6, 2))
-    r = fit_landmarks(tagged, src, src + 5.0 * rng.normal(size=src.shape), rigidity=1.0,
-                      max_steps=2)
+    r = fit_landmarks(
+        tagged, src, src + 5.0 * rng.normal(size=src.shape), rigidity=1.0, max_steps=2
+    )
     assert not r.success and r.steps == 2
     assert "arap" in r.message and "maximum number of steps" in r.message

@@ -30,7 +30,10 @@ def _child(tmp_path, **env):
     e.update(env)
     e.setdefault("XDG_CACHE_HOME", str(tmp_path / "xdg"))
     p = subprocess.Popen(
-        [sys.executable, "-c", CHILD], env=e, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+        [sys.executable, "-c", CHILD],
+        env=e,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
         text=True,
     )
     return p

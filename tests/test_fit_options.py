@@ -102,8 +102,9 @@ def test_option_objects_check_their_fields(make, error, match):
 
 def test_keywords_override_fields_and_unknown_keywords_are_named(surface):
     src = surface.mesh.points[TAGS]
-    r = fit_landmarks(surface, src, src + 1.0, regularisation=Regularisation(smoothness=1.0),
-                      smoothness=0.0)
+    r = fit_landmarks(
+        surface, src, src + 1.0, regularisation=Regularisation(smoothness=1.0), smoothness=0.0
+    )
     assert r.residuals["landmarks"] < 1e-8  # smoothness=0 won: exact interpolation
     with pytest.raises(TypeError, match="smoothnes'.*smoothness"):
         fit_landmarks(surface, src, src, smoothnes=0.0)

@@ -51,8 +51,18 @@ def test_a_robust_penalty_sees_through_an_occluding_patch():
     surface = Surface(ControlMesh(pts - 4.0, tri), levels=1)
     errors = {}
     for penalty in ("l2", "charbonnier"):
-        r = fit_image(surface, src, tgt, levels=1, penalty=penalty, penalty_scale=0.05,
-                      smoothness=1e-3, max_steps=60, pad=True, progress=False)
+        r = fit_image(
+            surface,
+            src,
+            tgt,
+            levels=1,
+            penalty=penalty,
+            penalty_scale=0.05,
+            smoothness=1e-3,
+            max_steps=60,
+            pad=True,
+            progress=False,
+        )
         pw = PullWarp.from_surface(surface, (H, W))
         pos = np.asarray(pw.positions(surface.evaluate(r.points)))
         rest = np.asarray(pw.rest_positions())

@@ -4,12 +4,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from hypothesis.extra import numpy as hnp
 from jax.test_util import check_grads
+from zoo import grid, jittered_grid, two_components
 
 from diffffd._errors import PinError
 from diffffd._mesh import ControlMesh
 from diffffd._pins import _TRACES, Pins, _bisect, arap_energy
-from zoo import grid, jittered_grid, two_components
 
 
 def reference_arap(points, triangles, pins, targets, iterations, stiffness=None, initial=None):
@@ -182,7 +185,7 @@ def test_energy_no_worse_than_initial_guess():
         float(arap_energy(mesh, Pins(mesh, PINS, iterations=k)(targets))) for k in (0, 1, 2, 5, 10)
     ]
     # Iteration 0 is the rest shape with the pins moved; local-global never increases E after.
-    assert all(b <= a * (1 + 1e-12) for a, b in zip(energies[1:], energies[2:]))
+    assert all(b <= a * (1 + 1e-12) for a, b in zip(energies[1:], energies[2:], strict=False))
     assert energies[-1] < energies[0]
     # A warm start that already satisfies the pins: the result is no worse than it.
     rng = np.random.default_rng(0)
@@ -333,3 +336,22 @@ def test_bad_initial_and_iterations():
         p(mesh.points[PINS], initial=bad)
     with pytest.raises(PinError, match="non-negative int"):
         Pins(mesh, PINS, iterations=-1)
+
+
+_PROPERTY_MESH = ControlMesh(*jittered_grid(6, 5, seed=7))
+_PROPERTY_PINS = Pins(_PROPERTY_MESH, [0, 5, 24, 29], iterations=4)
+
+
+@given(
+    moves=hnp.arrays(np.float64, (4, 2), elements=st.floats(-15, 15)),
+    shift=hnp.arrays(np.float64, (2,), elements=st.floats(-1e3, 1e3)),
+)
+def test_translation_equivariance_and_descent(moves, shift):
+    mesh, p = _PROPERTY_MESH, _PROPERTY_PINS
+    targets = mesh.points[[0, 5, 24, 29]] + moves
+    out = np.asarray(p(targets))
+    np.testing.assert_array_equal(out[[0, 5, 24, 29]], targets)
+    np.testing.assert_allclose(np.asarray(p(targets + shift)), out + shift, atol=1e-8)
+    # One more iteration from the result never raises the energy.
+    again = p(targets, initial=out)
+    assert float(p.energy(again)) <= float(p.energy(out)) * (1 + 1e-12) + 1e-12

@@ -24,7 +24,6 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-import numpy as np
 from jaxtyping import Real
 
 from diffffd._errors import FitError
@@ -279,15 +278,15 @@ def fit_image(
     source: Real[AnyArray, "H W *C"] | ArrayInput,
     target: Real[AnyArray, "H2 W2 *C"] | ArrayInput,
     *,
-    photometric: float = 1.0,
+    photometric: float | int = 1.0,
     penalty: str = "l2",
-    penalty_scale: float = 0.05,
+    penalty_scale: float | int = 0.05,
     pixel_weights: Real[AnyArray, "H W"] | ArrayInput | None = None,
     source_alpha: Real[AnyArray, "H W"] | ArrayInput | None = None,
     target_alpha: Real[AnyArray, "H2 W2"] | ArrayInput | None = None,
-    mask: float = 1.0,
+    mask: float | int = 1.0,
     landmarks=None,
-    landmark_weight: float = 1e-3,
+    landmark_weight: float | int = 1e-3,
     image_gradient: str = "central",
     unknowns: Unknowns | None = None,
     regularisation: Regularisation | None = None,

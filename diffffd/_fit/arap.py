@@ -1,4 +1,4 @@
-"""Landmark and pose fits with rigidity by local-global iterations (``rigidity_model="arap"``).
+"""Landmark and pose fits with rigidity by local-global iterations (docs/method.md §Solvers).
 
 With positions only and no fold-over barrier, every term of a landmark or pose fit but the
 rigidity is quadratic in the control points ``X``, and the rigidity is the as-rigid-as-possible
@@ -77,9 +77,7 @@ def arap_solve(setup: _Setup, obs_list, weights, reg, options, start: np.ndarray
             (obs.name, w / obs.count, M, 0.0, obs.target.ravel(), np.repeat(obs.row_weights, 2))
         )
     if reg.smoothness > 0:
-        L = cached(
-            surface, "laplacian", lambda: laplacian_matrix(mesh.triangles, n, mesh.points)
-        )
+        L = cached(surface, "laplacian", lambda: laplacian_matrix(mesh.triangles, n, mesh.points))
         L2 = sp.kron(L, eye2, format="csr")
         terms.append(("smoothness", reg.smoothness / n, L2, mesh.points.ravel(), 0.0, 1.0))
     rigid = reg.rigidity / (mesh.n_triangles * float(np.mean(area)))
@@ -147,6 +145,15 @@ def arap_solve(setup: _Setup, obs_list, weights, reg, options, start: np.ndarray
         }
     )
     return result_of(
-        X.reshape(n, 2), setup.tension0, setup.normal0, result, steps, norms, cost, history,
-        where="arap", max_steps=max_steps, solver="arap (local-global)",
+        X.reshape(n, 2),
+        setup.tension0,
+        setup.normal0,
+        result,
+        steps,
+        norms,
+        cost,
+        history,
+        where="arap",
+        max_steps=max_steps,
+        solver="arap (local-global)",
     )

@@ -24,8 +24,14 @@ import numpy as np
 from diffffd._errors import FitError
 from diffffd._fit.observations import _landmark_observations
 from diffffd._fit.options import Pyramid, Regularisation, SolverOptions
-from diffffd._fit.problem import _as_weight, _Problem, _Setup, cached, default_dtype
-from diffffd._fit.problem import regulariser_terms
+from diffffd._fit.problem import (
+    _as_weight,
+    _Problem,
+    _Setup,
+    cached,
+    default_dtype,
+    regulariser_terms,
+)
 from diffffd._fit.report import FitResult, FitWarning, tree_finite
 from diffffd._fit.residuals import PENALTIES, Photometric, PixelRows, SurfaceArrays
 from diffffd._fit.solve import finish, make_solver, solve
@@ -257,13 +263,16 @@ def fit_images(
         for i, (lt, w) in enumerate(zip(landmarks, lm_weights, strict=True)):
             if w > 0:
                 key = "landmarks" if i == 0 else f"landmarks_{i}"
-                obs = _landmark_observations(surf, lt.source_points, lt.target_points,
-                                             lt.weights, key)
+                obs = _landmark_observations(
+                    surf, lt.source_points, lt.target_points, lt.weights, key
+                )
                 terms[key] = obs.term(dtype)
                 scales[key] = np.sqrt(w / obs.count)
         if not terms:
             raise FitError("every term has weight 0; nothing to fit.")
-        arrays = cached(surf, ("arrays", dtype), lambda s=surf: SurfaceArrays.from_surface(s, dtype))
+        arrays = cached(
+            surf, ("arrays", dtype), lambda s=surf: SurfaceArrays.from_surface(s, dtype)
+        )
         problem = _Problem(
             lsetup.pose_map(dtype),
             arrays,

@@ -18,6 +18,7 @@ import scipy.sparse.linalg as spla
 from diffffd._fit.problem import _Setup, cached
 from diffffd._fit.residuals import extended_point_map, laplacian_matrix, observation_matrix
 
+
 def linear_solve(setup: _Setup, obs_list, weights, smoothness):
     """Positions-only fit with quadratic terms: one sparse linear least-squares solve.
 
@@ -116,4 +117,3 @@ def _min_norm_least_squares(A: sp.csr_matrix, b: np.ndarray, iterations: int = 8
         if np.linalg.norm(du) <= 1e-13 * (np.linalg.norm(u) + 1e-300):
             break
     return u
-

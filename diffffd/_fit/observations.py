@@ -19,6 +19,7 @@ import scipy.sparse as sp
 
 from diffffd._errors import FitError
 from diffffd._fit.arap import arap_solve
+from diffffd._fit.dense import DENSE_LIMIT, dense_solve
 from diffffd._fit.linear import linear_solve
 from diffffd._fit.options import Regularisation, SolverOptions
 from diffffd._fit.problem import (
@@ -209,7 +210,6 @@ def _observation_problem(setup, obs_list, weights, reg: Regularisation, dtype) -
     return _Problem(setup.pose_map(dtype), arrays, terms, scales)
 
 
-
 def pose_observations(surface: Surface, target_positions, vertices, weights, name="pose"):
     """Finest vertices ``vertices`` (default all) against ``target_positions``."""
     N = surface.n_vertices
@@ -250,8 +250,17 @@ def fit_observations(
         )
         if linear or not ok:
             return result_of(
-                points, setup.tension0, setup.normal0, res, 1, norms, cost, history,
-                where="linear", max_steps=1, solver="linear",
+                points,
+                setup.tension0,
+                setup.normal0,
+                res,
+                1,
+                norms,
+                cost,
+                history,
+                where="linear",
+                max_steps=1,
+                solver="linear",
             )
         if reg.rigidity_model == "arap" and setup.linear_possible and reg.foldover == 0:
             return arap_solve(setup, obs_list, weights, reg, options, points, history)
@@ -263,8 +272,20 @@ def fit_observations(
         int(np.prod(t.shape)) for t in jax.eval_shape(_weighted_residuals, y0, problem).values()
     )
     tol = 1e-10 if dtype == jnp.float64 else 1e-6
-    opt = make_solver(options, n_res, n_par, rtol=tol, atol=tol, cg_steps=50, dtype=dtype)
-    solved = solve(opt, y0, problem, max_steps)
+    if (
+        isinstance(options.method, str)
+        and options.method in ("lm", "gn")
+        and options.linear_solver in ("auto", "qr")
+        and n_res * n_par <= DENSE_LIMIT
+    ):  # small: a host loop around one compiled Jacobian (fast to compile)
+        rtol = tol if options.rtol is None else options.rtol
+        atol = tol if options.atol is None else options.atol
+        solved = dense_solve(
+            y0, problem, method=options.method, max_steps=max_steps, rtol=rtol, atol=atol
+        )
+    else:
+        opt = make_solver(options, n_res, n_par, rtol=tol, atol=tol, cg_steps=50, dtype=dtype)
+        solved = solve(opt, y0, problem, max_steps)
     out = finish(setup, solved, history, where=name, max_steps=max_steps, solver=name)
     history.append(
         {

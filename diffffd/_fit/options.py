@@ -60,10 +60,10 @@ class Regularisation:
             :func:`diffffd._fit.problem.regulariser_terms`.
     """
 
-    smoothness: float = 1e-4
-    rigidity: float = 0.0
-    foldover: float = 0.0
-    foldover_fraction: float = 0.2
+    smoothness: float | int = 1e-4
+    rigidity: float | int = 0.0
+    foldover: float | int = 0.0
+    foldover_fraction: float | int = 0.2
     rigidity_model: str = "arap"
 
     def __post_init__(self):

@@ -333,9 +333,7 @@ def regulariser_terms(surface: Surface, reg: Regularisation, dtype):
         )
         scales["smoothness"] = np.sqrt(smoothness / mesh.n_points)
     if rigidity > 0:
-        inv, sqa = cached(
-            surface, "rigidity", lambda: rigidity_arrays(mesh.points, mesh.triangles)
-        )
+        inv, sqa = cached(surface, "rigidity", lambda: rigidity_arrays(mesh.points, mesh.triangles))
         # Normalise by the mean area so the weight is per triangle, in px^2 of displacement.
         mean_area = float(np.mean(sqa**2))
         terms["rigidity"] = Rigidity(
@@ -355,4 +353,3 @@ def regulariser_terms(surface: Surface, reg: Regularisation, dtype):
         )
         scales["foldover"] = np.sqrt(foldover / surface.triangles.shape[0])
     return terms, scales
-

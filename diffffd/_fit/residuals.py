@@ -40,8 +40,6 @@ points to any fixed barycentric combination of finest limit positions) and
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -69,6 +67,7 @@ __all__ = [
     "observation_matrix",
     "laplacian_matrix",
 ]
+
 
 class SurfaceArrays(eqx.Module):
     """Device copy of one surface's limit stencil and ghost layout (a pytree of arrays).

@@ -38,6 +38,7 @@ from diffffd._fit.report import FitResult, plain_message, tree_finite
 
 _DENSE_JACOBIAN_LIMIT = 4_000_000  # residuals x parameters for dense QR in "auto"
 
+
 class _TruncatedCG(lx.AbstractLinearSolver):
     """``lx.Normal(lx.CG)`` whose ``max_steps`` is a truncation, not a failure.
 
@@ -104,8 +105,17 @@ class _GaussNewton(optx.GaussNewton):
         return terminate | _step_small(self, y, state), result
 
 
-def make_solver(options: SolverOptions, n_res: int, n_par: int, *, rtol, atol, cg_steps, dtype,
-                linear: str | None = None):
+def make_solver(
+    options: SolverOptions,
+    n_res: int,
+    n_par: int,
+    *,
+    rtol,
+    atol,
+    cg_steps,
+    dtype,
+    linear: str | None = None,
+):
     """The optimistix solver for ``options`` (an instance in ``options.method`` is used as is).
 
     ``rtol``, ``atol``, ``cg_steps`` are the resolved defaults of the calling fit; ``linear``
@@ -153,8 +163,17 @@ def finish(setup, solved, history, *, where: str, max_steps, solver: str) -> Fit
     p, t, a = setup.unpack(y)
     norms = {k: float(v) for k, v in norms.items()}
     return result_of(
-        p, t, a, result, int(steps), norms, float(cost), history,
-        where=where, max_steps=max_steps, solver=solver,
+        p,
+        t,
+        a,
+        result,
+        int(steps),
+        norms,
+        float(cost),
+        history,
+        where=where,
+        max_steps=max_steps,
+        solver=solver,
     )
 
 

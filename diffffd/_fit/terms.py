@@ -27,7 +27,7 @@ class LandmarkTerm:
 
     source_points: Any
     target_points: Any
-    weight: float = 1.0
+    weight: float | int = 1.0
     weights: Any = None
 
 
@@ -44,7 +44,7 @@ class PoseTerm:
 
     target_positions: Any
     vertices: Any = None
-    weight: float = 1.0
+    weight: float | int = 1.0
     weights: Any = None
 
 
@@ -75,11 +75,11 @@ class ImageTerm:
 
     source: Any
     target: Any
-    weight: float = 1.0
+    weight: float | int = 1.0
     penalty: str = "l2"
-    penalty_scale: float = 0.05
+    penalty_scale: float | int = 0.05
     pixel_weights: Any = None
     source_alpha: Any = None
     target_alpha: Any = None
-    mask: float = 1.0
+    mask: float | int = 1.0
     image_gradient: str = "central"
