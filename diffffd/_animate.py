@@ -37,7 +37,7 @@ import functools
 import math
 import re
 from collections.abc import Iterator, Sequence
-from typing import Any
+from typing import Any, Protocol, runtime_checkable
 
 import equinox as eqx
 import jax
@@ -47,8 +47,10 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
 
+from diffffd._checks import checked_unit_range
 from diffffd._errors import DiffffdError, ImageError, KeyframeError
 from diffffd._keyframes import Keyframe, Keyframes, PoseBatch
+from diffffd._mesh import ControlMesh
 from diffffd._render import Renderer
 from diffffd._surface import Surface, SurfaceMap, evaluate_map
 from diffffd._typing import ArrayInput
@@ -68,6 +70,16 @@ __all__ = [
 ]
 
 _AXIS = "frames"
+
+
+@runtime_checkable
+class PosedScene(Protocol):
+    """What :func:`keyframes_from_scene` reads of a :class:`diffffd.Scene`: its ``mesh`` and
+    its ``poses``, each with ``time``, ``points``, ``tension`` and ``normal`` (any of them
+    ``None``). (The animation layer does not import the file layer that defines ``Scene``.)"""
+
+    mesh: ControlMesh
+    poses: Sequence
 
 
 class FrameProgram(eqx.Module):
@@ -284,6 +296,7 @@ def render_frames(
             f"`image` must be a float array in [0, 1]; got dtype {image.dtype}. Scale 8-bit "
             "data by 1/255 first."
         )
+    image = checked_unit_range(image, "image", ImageError)  # before any frame is rendered
     shape = tuple(image.shape[:2]) if shape is None else tuple(shape)
     program = FrameProgram.build(surface, shape=shape)
     poses = _check_poses(poses, program)
@@ -385,7 +398,7 @@ def check_frame_count(n: int, how: str) -> None:
 
 
 def keyframes_from_scene(
-    scene: Any, *, method: str = "cubic", spacing: float | None = None
+    scene: PosedScene, *, method: str = "cubic", spacing: float | int | None = None
 ) -> Keyframes:
     """:class:`~diffffd._keyframes.Keyframes` of the poses of a scene
     (:class:`diffffd._io.meshfile.Scene`).
@@ -486,8 +499,10 @@ def scene_pose(scene: Any, index: int | None = None):
             raise KeyframeError(f"pose {index}: the scene has no poses (only the rest pose).")
         return Pose(np.array(mesh.points), np.array(mesh.tension), np.array(mesh.normal))
     i = len(poses) - 1 if index is None else index
-    if isinstance(i, bool) or not isinstance(i, int | np.integer) or not -len(poses) <= i < len(
-        poses
+    if (
+        isinstance(i, bool)
+        or not isinstance(i, int | np.integer)
+        or not -len(poses) <= i < len(poses)
     ):
         raise KeyframeError(
             f"pose {index!r} is out of range: the scene has {len(poses)} poses "

@@ -41,7 +41,7 @@ from scipy.sparse.csgraph import connected_components, dijkstra
 from scipy.spatial import Delaunay, QhullError, cKDTree
 
 from diffffd._errors import GhostError, ImageError, MeshError
-from diffffd._mesh import ControlMesh, signed_areas
+from diffffd._mesh import ControlMesh, _face_components, signed_areas
 
 __all__ = [
     "TriangulationReport",
@@ -70,6 +70,8 @@ _SAMPLE_MIN_SPACING = 0.25
 _MAX_PIN_TURN = 75.0  # degrees: sharper border corners (and their neighbours) are not pinned
 _MAX_EAR_TURN = 20.0  # degrees: ear tips (border vertices in one triangle) turning more: not pinned
 _MAX_REPAIRS = 40  # failed Surface builds mesh_from_image repairs before giving up
+_SHORT_TIP = 0.25  # a cut tip closer than this (median edge lengths) to its last crossing merges
+_BORDER_REACH = 0.5  # cut ends this close to the border (in median edge lengths) reach it
 _MAX_FOLD_PEELS = 60  # rounds of peeling folding border triangles in mesh_from_points
 
 
@@ -708,6 +710,8 @@ class ImageMeshReport:
             (large if part of the object is not covered, e.g. a limb thinner than the spacing).
         triangulation: the :class:`TriangulationReport` of the underlying
             :func:`mesh_from_points` call.
+        n_components: connected parts of the final mesh (after the cuts: a cut across the
+            object makes two).
     """
 
     n_points: int
@@ -726,6 +730,7 @@ class ImageMeshReport:
     border_error_mean: float
     outline_error_max: float
     triangulation: TriangulationReport = field(repr=False)
+    n_components: int = 1
 
     def summary(self) -> str:
         """A few human-readable lines (what ``diffffd mesh`` prints)."""
@@ -735,6 +740,7 @@ class ImageMeshReport:
             f"spacing:         {self.spacing:.2f} px",
             f"outlines:        {self.n_outlines} outer, {self.n_holes} holes"
             + (f" ({self.n_dropped_outlines} specks dropped)" if self.n_dropped_outlines else ""),
+            f"components:      {self.n_components}",
             f"pinned border:   {self.pinned} vertices"
             + (f", {len(self.unpinned)} left unpinned" if self.unpinned else "")
             + (f", {self.n_peeled} border triangles peeled" if self.n_peeled else ""),
@@ -908,6 +914,15 @@ def _segments(polylines: Sequence[np.ndarray], closed: bool) -> tuple[np.ndarray
     if not a:
         return np.zeros((0, 2)), np.zeros((0, 2))
     return np.concatenate(a), np.concatenate(b)
+
+
+def _densified(pl: np.ndarray, step: float) -> np.ndarray:
+    """The open polyline ``pl`` with points added so no segment is longer than ``step``."""
+    out = [pl[:1]]
+    for p, q in zip(pl[:-1], pl[1:], strict=True):
+        k = max(1, int(math.ceil(float(np.linalg.norm(q - p)) / step)))
+        out.append(p + (q - p) * (np.arange(1, k + 1) / k)[:, None])
+    return np.concatenate(out)
 
 
 def _distance_to_segments(q: np.ndarray, a: np.ndarray, b: np.ndarray, k: int = 8) -> np.ndarray:
@@ -1277,7 +1292,7 @@ def mesh_from_image(
     cut_paths = []
     for j, c in enumerate(cuts):
         pl = _as_xy(c, f"cuts[{j}]", min_rows=2)
-        cut_paths.append(mesh.points[cut_path(mesh, pl)])
+        cut_paths.append(_densified(pl, h / 4.0))  # the slit follows the polyline (see cut)
         mesh = cut(mesh, pl)
 
     unpinned: list[int] = []
@@ -1338,6 +1353,7 @@ def mesh_from_image(
         border_error_mean=float(d.mean()) if d.size else 0.0,
         outline_error_max=float(d_back.max()) if d_back.size else 0.0,
         triangulation=tri_report,
+        n_components=int(np.unique(_face_components(mesh.triangles, mesh.n_points)).size),
     )
     return mesh, report
 
@@ -1453,28 +1469,299 @@ def cut_path(mesh: ControlMesh, polyline: Float[np.ndarray, "p 2"]) -> Int[np.nd
     return arr
 
 
+def _cross2(o, a, b) -> float:
+    return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+
+
+def _split_edge_at(faces: _Faces, pts: list, u: int, w: int, x) -> int:
+    """Insert the point ``x`` on edge ``(u, w)``: each face of the edge splits in two."""
+    v = len(pts)
+    pts.append(np.asarray(x, dtype=np.float64))
+    for a, b in ((u, w), (w, u)):
+        f = faces.side.get((a, b))
+        if f is None:
+            continue
+        t = faces.tri[f]
+        c = t[(t.index(a) + 2) % 3]
+        layer = faces.layer[f]
+        faces.replace(f, (a, v, c))
+        faces.add((v, b, c), layer)
+    return v
+
+
+def _insert_station(faces: _Faces, pts: list, q, snap: float) -> int:
+    """The vertex at ``q``: an existing one within ``snap``, else a new one splitting the
+    face (or edge) that holds ``q``. Raises MeshError if ``q`` is in no face."""
+    P = np.asarray(pts)
+    d = np.linalg.norm(P - q, axis=1)
+    alive = [i for i in range(len(pts)) if faces.at.get(i)]
+    near = min(alive, key=lambda i: d[i])
+    if d[near] <= snap:
+        return int(near)
+    alive = np.array([f for f, t in enumerate(faces.tri) if t is not None])
+    T = np.array([faces.tri[f] for f in alive])
+    a, b, c = P[T[:, 0]], P[T[:, 1]], P[T[:, 2]]
+
+    def cr(u, w, z):
+        return (w[:, 0] - u[:, 0]) * (z[1] - u[:, 1]) - (w[:, 1] - u[:, 1]) * (z[0] - u[:, 0])
+
+    area = (b[:, 0] - a[:, 0]) * (c[:, 1] - a[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - a[:, 0])
+    lam = np.stack([cr(b, c, q), cr(c, a, q), cr(a, b, q)], axis=1) / area[:, None]
+    hold = np.flatnonzero(lam.min(axis=1) >= -1e-9)
+    if hold.size:
+        k = int(hold[np.argmax(lam[hold].min(axis=1))])
+        f, t = int(alive[k]), faces.tri[int(alive[k])]
+        on = np.flatnonzero(lam[k] < 1e-9)
+        if on.size:  # on the edge opposite corner on[0]
+            i = int(on[0])
+            return _split_edge_at(faces, pts, t[(i + 1) % 3], t[(i + 2) % 3], q)
+        v = len(pts)
+        pts.append(np.asarray(q, dtype=np.float64))
+        layer = faces.layer[f]
+        faces.replace(f, (t[0], t[1], v))
+        faces.add((t[1], t[2], v), layer)
+        faces.add((t[2], t[0], v), layer)
+        return v
+    raise MeshError(f"the cut point {tuple(np.round(q, 3))} lies outside the mesh.")
+
+
+def _walk_segment(faces: _Faces, pts: list, a: int, b: int, tol: float) -> list[int]:
+    """Vertices from ``a`` to ``b`` along the straight segment between them, splitting every
+    edge the segment crosses at the crossing (so the path is straight)."""
+    out = [a]
+    B = np.asarray(pts[b])
+    guard = 0
+    while a != b:
+        guard += 1
+        if guard > 100000:
+            raise MeshError("the cut could not be traced through the mesh.")
+        A = np.asarray(pts[a])
+        d = B - A
+        length = float(np.hypot(*d))
+        nxt = None
+        for f in faces.at.get(a, ()):
+            t = faces.tri[f]
+            j = t.index(a)
+            for w in (t[(j + 1) % 3], t[(j + 2) % 3]):
+                e = np.asarray(pts[w]) - A
+                if abs(_cross2((0, 0), d, e)) <= tol * length and float(e @ d) > 0:
+                    nxt = w if nxt is None or np.hypot(*e) < np.hypot(*(pts[nxt] - A)) else nxt
+        if nxt is not None:
+            a = int(nxt)
+            out.append(a)
+            continue
+        for f in sorted(faces.at.get(a, ())):
+            t = faces.tri[f]
+            j = t.index(a)
+            u, w = t[(j + 1) % 3], t[(j + 2) % 3]
+            U, W = np.asarray(pts[u]) - A, np.asarray(pts[w]) - A
+            if _cross2((0, 0), U, d) > 0 and _cross2((0, 0), d, W) > 0:
+                # A + s d = U + r (W - U)  (relative to A)
+                r = _cross2((0, 0), d, U) / _cross2((0, 0), W - U, d)
+                if faces.side.get((w, u)) is None:
+                    raise MeshError(
+                        f"the cut leaves the mesh across its border edge ({u}, {w}) between two "
+                        "of its points; a straight cut must stay inside the mesh (add a "
+                        "polyline corner inside, or cut in two pieces)."
+                    )
+                if r <= 1e-4 or r >= 1 - 1e-4:  # through a vertex, as far as rounding goes
+                    a = int(u if r <= 1e-4 else w)
+                else:
+                    a = _split_edge_at(faces, pts, u, w, np.asarray(pts[u]) + r * (W - U))
+                out.append(a)
+                break
+        else:
+            raise MeshError("the cut could not be traced through the mesh.")
+    return out
+
+
+def _clip_to_mesh(mesh: ControlMesh, pl: np.ndarray) -> list[np.ndarray]:
+    """The piece of ``pl`` inside the mesh as a list of points: polyline corners inside and
+    the points where it crosses the border. Raises MeshError if it leaves and comes back."""
+    tri = mesh.triangles
+    X = mesh.points
+    bnd = _boundary_side_mask(tri, mesh.n_points)
+    tail, head, _ = _side_keys(tri, mesh.n_points)
+    ba, bb = X[tail[bnd]], X[head[bnd]]
+    pieces: list[list[np.ndarray]] = []
+    cur: list[np.ndarray] = []
+
+    def inside(q) -> bool:
+        return bool(_locate_face(mesh, q) >= 0)
+
+    was_in = inside(pl[0])
+    if was_in:
+        cur.append(pl[0])
+    for p, q in zip(pl[:-1], pl[1:], strict=True):
+        d = q - p
+        den = d[0] * (bb[:, 1] - ba[:, 1]) - d[1] * (bb[:, 0] - ba[:, 0])
+        ok = np.abs(den) > 1e-300
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = ((ba[:, 0] - p[0]) * (bb[:, 1] - ba[:, 1]) - (ba[:, 1] - p[1]) * (bb[:, 0] - ba[:, 0])) / den
+            r = ((ba[:, 0] - p[0]) * d[1] - (ba[:, 1] - p[1]) * d[0]) / den
+        hit = ok & (t > 1e-12) & (t < 1 - 1e-12) & (r >= 0) & (r <= 1)
+        ts = np.sort(t[hit])
+        ts = ts[np.concatenate([[True], np.diff(ts) > 1e-12])] if ts.size else ts
+        for tt in ts.tolist():
+            x = p + tt * d
+            mid_after = p + min(tt + 1e-7, 1.0) * d
+            now_in = inside(mid_after)
+            if now_in and not was_in:
+                cur = [x]
+            elif was_in and not now_in:
+                cur.append(x)
+                pieces.append(cur)
+                cur = []
+            was_in = now_in
+        if was_in:
+            cur.append(q)
+    if cur:
+        pieces.append(cur)
+    if not pieces:
+        raise MeshError("the cut polyline does not pass through the mesh.")
+    if len(pieces) > 1:
+        raise MeshError(
+            "the cut polyline leaves the mesh and comes back; cut each piece separately."
+        )
+    out = pieces[0]
+    # An end inside the mesh but just short of the border (a polyline drawn to the object's
+    # outline) is extended along its segment to the border, so the slit opens there.
+    edge_len = np.linalg.norm(X[tail] - X[head], axis=1)
+    reach = _BORDER_REACH * float(np.median(edge_len))
+    for end, other in ((0, 1), (-1, -2)):
+        if len(out) < 2 or not np.array_equal(out[end], pl[end]):
+            continue
+        p, d = out[end], out[end] - out[other]
+        norm = float(np.hypot(*d))
+        if norm == 0:
+            continue
+        t = _ray_hit(p, d / norm, ba, bb)
+        if t <= reach:
+            out[end] = p + t * d / norm
+    return out
+
+
+def _ray_hit(p, d, a, b) -> float:
+    """Distance from ``p`` along unit ``d`` to the nearest segment ``a[i]-b[i]`` (inf if none)."""
+    e = b - a
+    den = d[0] * e[:, 1] - d[1] * e[:, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = ((a[:, 0] - p[0]) * e[:, 1] - (a[:, 1] - p[1]) * e[:, 0]) / den
+        r = ((a[:, 0] - p[0]) * d[1] - (a[:, 1] - p[1]) * d[0]) / den
+    ok = (np.abs(den) > 1e-300) & (t > 0) & (r >= 0) & (r <= 1)
+    return float(t[ok].min()) if ok.any() else math.inf
+
+
+def _locate_face(mesh: ControlMesh, q) -> int:
+    P = mesh.points
+    a, b, c = P[mesh.triangles[:, 0]], P[mesh.triangles[:, 1]], P[mesh.triangles[:, 2]]
+
+    def cr(u, w):
+        return (w[:, 0] - u[:, 0]) * (q[1] - u[:, 1]) - (w[:, 1] - u[:, 1]) * (q[0] - u[:, 0])
+
+    scale = float(np.ptp(P, axis=0).max()) or 1.0
+    eps = -1e-12 * scale * scale
+    hit = np.flatnonzero((cr(a, b) >= eps) & (cr(b, c) >= eps) & (cr(c, a) >= eps))
+    return int(hit[0]) if hit.size else -1
+
+
+def _insert_polyline(mesh: ControlMesh, pl: np.ndarray) -> tuple[ControlMesh, np.ndarray]:
+    """``mesh`` with the polyline (clipped to the mesh) inserted as a path of edges whose
+    vertices lie on it: its corners and border crossings become vertices, and every edge a
+    segment crosses is split at the crossing. Returns the new mesh (new vertices appended in
+    path order, untagged) and the path of vertex indices."""
+    stations = _clip_to_mesh(mesh, pl)
+    P = mesh.points
+    scale = float(np.ptp(P, axis=0).max()) or 1.0
+    faces = _Faces(mesh.triangles, mesh.layers)
+    pts = [p for p in P]
+    snap = 1e-6 * scale
+    tol = 1e-9 * scale
+    path: list[int] = []
+    prev = None
+    for q in stations:
+        v = _insert_station(faces, pts, np.asarray(q, dtype=np.float64), snap)
+        if prev is None:
+            path.append(v)
+        elif v != prev:
+            path.extend(_walk_segment(faces, pts, prev, v, tol)[1:])
+        prev = v
+    # A tip inserted inside the mesh just past the last edge the cut crossed would leave a
+    # tiny end edge (a sliver tip that bulges under subdivision): end at the crossing instead.
+    edge_len = float(np.median(np.linalg.norm(P[mesh.triangles] - P[np.roll(mesh.triangles, 1, 1)], axis=2)))
+    n0 = mesh.n_points
+    for end, inner in ((-1, -2), (0, 1)):
+        if len(path) < 3:
+            break
+        tip, before = path[end], path[inner]
+        ring, is_open = faces.link(tip)
+        if tip < n0 or is_open or before not in ring:
+            continue  # only a fresh interior tip
+        if np.linalg.norm(pts[tip] - pts[before]) >= _SHORT_TIP * edge_len:
+            continue
+        fan = sorted(faces.at[tip])
+        layer = faces.layer[fan[0]]
+        for f in fan:
+            faces.remove(f)
+        fill = _ear_fill(np.asarray(pts), ring, faces, 1e-12 * scale * scale, closing_new=False)
+        if fill is None:
+            raise MeshError("the cut's tip cannot be placed; move its end point a little.")
+        for t_ in fill:
+            faces.add(t_, layer)
+        pts[tip] = pts[before]  # unused now; dropped by _rebuild
+        del path[end]
+    if len(path) < 2:
+        raise MeshError(
+            f"the cut is shorter than the snapping distance: every point lands on vertex "
+            f"{path[0]}; make the polyline longer."
+        )
+    arr = np.asarray(path, dtype=np.int64)
+    body = arr[:-1] if arr[0] == arr[-1] and arr.size > 3 else arr
+    vals, counts = np.unique(body, return_counts=True)
+    if (counts > 1).any():
+        v = int(vals[np.flatnonzero(counts > 1)[0]])
+        raise MeshError(
+            f"the cut path passes vertex {v} twice (the polyline doubles back or crosses "
+            "itself); split it into separate cuts."
+        )
+    tri, layers = faces.arrays()
+    source = np.concatenate([np.arange(n0), np.full(len(pts) - n0, -1)])
+    used = np.zeros(len(pts), dtype=bool)
+    used[tri.ravel()] = True
+    new = _rebuild(mesh, np.asarray(pts), tri, layers, source, context="cut")
+    remap = np.cumsum(used) - 1  # _rebuild drops unused (collapsed) vertices, keeping order
+    return new, remap[arr]
+
+
 def cut(mesh: ControlMesh, polyline: Float[np.ndarray, "p 2"]) -> ControlMesh:
-    """``mesh`` with a slit cut along ``polyline`` (an explicit discontinuity).
+    """``mesh`` with a straight slit cut along ``polyline`` (an explicit discontinuity).
 
     Slits are described in docs/method.md §Control mesh.
 
-    The polyline is snapped to a path of interior mesh edges (:func:`cut_path`). Those edges are
-    opened: each path vertex is split into one vertex per fan of triangles that remains
-    connected around it once the path edges are cut. Interior path vertices get one copy; a
-    path end inside the mesh is not duplicated (the slit's tip); a path end on the border is
-    duplicated (the slit opens to the border, e.g. a mouth). The two sides then share no
-    vertex along the slit and move independently.
+    The part of the polyline inside the mesh is inserted first: its corners and the points
+    where it crosses the border become vertices (an existing vertex within ``1e-6`` of the
+    mesh size is used instead), and every edge a segment crosses is split at the crossing,
+    so the slit follows the polyline exactly (a straight cut gives a straight slit). Those
+    path edges are then opened: each path vertex is split into one vertex per fan of
+    triangles that remains connected around it once the path edges are cut. Interior path
+    vertices get one copy; a path end inside the mesh is not duplicated (the slit's tip); a
+    path end on the border is duplicated (the slit opens to the border, e.g. a mouth). The two
+    sides then share no vertex along the slit and move independently.
 
     Numbering: ``mesh``'s vertices keep their indices (and positions) and stay in the faces to
     the **left** of the path (on screen, y down, walking from the first polyline point to the
-    last); the faces to the **right** are re-indexed to copies appended at the end, in path
-    order. Copies inherit tags (appended to ``interpolating``); faces and layers are unchanged.
+    last); the inserted path vertices are appended next (in path order, untagged), then the
+    copies used by the faces to the **right**, in path order. Copies inherit tags (appended to
+    ``interpolating``); split faces keep their layer.
 
     Raises:
-        MeshError: see :func:`cut_path`.
+        MeshError: a bad polyline, one that misses the mesh, leaves it and comes back, passes
+            a vertex twice, or opens nothing (a path of one edge with both ends inside);
+            ``mesh`` is left unchanged.
     """
     mesh = _require_mesh(mesh)
-    path = cut_path(mesh, polyline)
+    pl = _as_xy(polyline, "polyline", min_rows=2)
+    mesh, path = _insert_polyline(mesh, pl)
     n = mesh.n_points
     tri = mesh.triangles
     tail, head, key = _side_keys(tri, n)
@@ -1514,6 +1801,12 @@ def cut(mesh: ControlMesh, polyline: Float[np.ndarray, "p 2"]) -> ControlMesh:
     inv = np.empty_like(perm)
     inv[perm] = np.arange(source.size)
     source = source[inv]
+    if source.size == n:
+        raise MeshError(
+            "the cut opens nothing: its path is a single edge with both ends inside the mesh "
+            f"(from {tuple(float(c) for c in np.round(pl[0], 2))}); make it longer or start it "
+            "on the border."
+        )
     return _rebuild(mesh, mesh.points[source], new_tri, mesh.layers, source, context="cut")
 
 

@@ -30,7 +30,9 @@ def _traced(x) -> bool:
 def checked_finite(x, name: str, error: type[DiffffdError], fix: str):
     """``x`` after checking that every value is finite (NaN and infinities are refused)."""
     if _traced(x):
-        return eqx.error_if(x, ~jnp.all(jnp.isfinite(x)), f"`{name}` has NaN or infinite values; {fix}")
+        return eqx.error_if(
+            x, ~jnp.all(jnp.isfinite(x)), f"`{name}` has NaN or infinite values; {fix}"
+        )
     a = np.asarray(x)
     ok = np.isfinite(a)
     if not ok.all():

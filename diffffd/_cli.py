@@ -63,7 +63,9 @@ def _number_arg(low: float, high: float, *, low_open: bool = True):
         ok = (v > low if low_open else v >= low) and v <= high
         if not ok:  # also NaN
             lo = "(" if low_open else "["
-            raise argparse.ArgumentTypeError(f"expected a number in {lo}{low:g}, {high:g}]; got {text!r}")
+            raise argparse.ArgumentTypeError(
+                f"expected a number in {lo}{low:g}, {high:g}]; got {text!r}"
+            )
         return v
 
     return parse
@@ -198,9 +200,14 @@ def _add_mesh(sub):
         metavar="x0,y0,x1,y1[,...]",
         help="cut a slit along this polyline (pixels); repeat for several cuts",
     )
-    p.add_argument("--levels", type=_levels_arg, default=3, metavar="L", help="subdivision levels (3)")
     p.add_argument(
-        "--smooth", type=_number_arg(0.0, 1e4, low_open=False), default=None, metavar="PX",
+        "--levels", type=_levels_arg, default=3, metavar="L", help="subdivision levels (3)"
+    )
+    p.add_argument(
+        "--smooth",
+        type=_number_arg(0.0, 1e4, low_open=False),
+        default=None,
+        metavar="PX",
         help="mask smoothing (px)",
     )
     p.add_argument("--seed", type=int, default=0, help="seed of the interior point jitter")
@@ -213,9 +220,7 @@ def _add_mesh(sub):
 def _run_mesh(args) -> int:
     _check_output(args.output, suffixes=(".json",), what="a mesh file (JSON)")
     if args.overlay:
-        _check_output(
-            args.overlay, suffixes=_FIGURE_SUFFIXES, what="a figure", option="--overlay"
-        )
+        _check_output(args.overlay, suffixes=_FIGURE_SUFFIXES, what="a figure", option="--overlay")
     from diffffd._io.meshfile import write_mesh_from_image
 
     _, report = write_mesh_from_image(
@@ -337,7 +342,9 @@ def _add_animate(sub):
         "-o", "--output", required=True, metavar="OUT", help="out.gif, out.mp4 or outdir/"
     )
     p.add_argument(
-        "--fps", type=_number_arg(0.0, 1000.0), default=None,
+        "--fps",
+        type=_number_arg(0.0, 1000.0),
+        default=None,
         help="frames per second (default: the scene's, else 24)",
     )
     p.add_argument(
@@ -349,7 +356,9 @@ def _add_animate(sub):
         "key); poses without times are spread evenly over it (default 1 s apart)",
     )
     p.add_argument(
-        "--method", choices=("cubic", "linear"), default=None,
+        "--method",
+        choices=("cubic", "linear"),
+        default=None,
         help="interpolation (default: the scene's, else cubic)",
     )
     _add_background(p, default=None)
@@ -431,7 +440,7 @@ def _add_render(sub):
         "--levels", type=_levels_arg, default=None, help="subdivision levels (scene's, or 3)"
     )
     _add_antialias(p, default=1)
-    _add_background(p, default=0.0)
+    _add_background(p, default=None)
     p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bits per channel (8)")
     return p
 
@@ -462,6 +471,16 @@ def _run_render(args) -> int:
             f"--background has {len(args.background)} values but {image_path} has {channels} "
             f"channel(s); give 1 or {channels} values."
         )
+    if channels in (2, 4) and Path(args.output).suffix.lower() in (".jpg", ".jpeg"):
+        from diffffd._errors import OutputError
+
+        raise OutputError(
+            f"-o {args.output}: JPEG cannot store the alpha channel of {image_path}; write a "
+            ".png instead."
+        )
+    background = args.background
+    if background is None and getattr(scene, "playback", None) is not None:
+        background = scene.playback.background  # the scene's, like `animate`
     from diffffd._animate import render_scene
     from diffffd._io.images import write_image
 
@@ -470,7 +489,7 @@ def _run_render(args) -> int:
         image,
         pose=args.pose,
         levels=args.levels,
-        background=args.background,
+        background=background,
         antialias=args.antialias,
     )
     write_image(args.output, out, bits=args.bits)

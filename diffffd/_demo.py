@@ -320,24 +320,46 @@ def write_demo(
         KeyframeError, MeshError: bad settings (checked before any work);
         OutputError: ``outdir`` cannot be written.
     """
+    from diffffd._io.atomic import check_output
+
+    check_demo_options(levels=levels, fps=fps, duration=duration, antialias=antialias)
+    fps, duration = float(fps), float(duration)
+    out = check_output(outdir, folder=True, what="the demo's files")
+    created = not out.exists()
+    out.mkdir(exist_ok=True)
+    try:
+        return _write_demo_files(
+            out, _names_for(animation, mp4), levels, fps, duration, antialias, progress
+        )
+    except BaseException:
+        if created:  # leave no empty folder behind either
+            try:
+                out.rmdir()
+            except OSError:
+                pass
+        raise
+
+
+def _names_for(animation: bool, mp4: bool) -> list[str]:
+    """The file names :func:`write_demo` writes for these options."""
+    names = list(DEMO_FILES[:5])
+    if animation:
+        names.append("animation.gif")
+        if mp4:
+            names.append("animation.mp4")
+    return names
+
+
+def _write_demo_files(out: Path, names, levels, fps, duration, antialias, progress):
     from diffffd._animate import render_frames
     from diffffd._io.animation import write_animation
-    from diffffd._io.atomic import OutputSet, check_output
+    from diffffd._io.atomic import OutputSet
     from diffffd._io.figures import save_figure
     from diffffd._io.images import write_image
     from diffffd._io.meshfile import Playback, Scene, ScenePose, save_scene
     from diffffd._surface import Surface
 
-    check_demo_options(levels=levels, fps=fps, duration=duration, antialias=antialias)
-    fps, duration = float(fps), float(duration)
-    out = check_output(outdir, folder=True, what="the demo's files")
-    out.mkdir(exist_ok=True)
-    names = [n for n in DEMO_FILES[:5]]
-    if animation:
-        names.append("animation.gif")
-        if mp4:
-            names.append("animation.mp4")
-
+    animation = "animation.gif" in names
     image = astronaut_image()
     rig = astronaut_face_rig(duration=duration)
     surface = Surface(rig.mesh, levels=levels)

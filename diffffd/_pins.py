@@ -82,6 +82,7 @@ def _jacobians(points, triangles, H):
     return jnp.einsum("mkr,mkc->mrc", P, H)
 
 
+@jax.jit
 def _energy(points, triangles, H, weight):
     J = _jacobians(points, triangles, H)
     cos, sin = _closest_rotation(J)
@@ -205,8 +206,9 @@ class _FreeSolve:
     ``W_k = L_kk^-1 L_kc`` and the Schur complement ``S = L_cc - sum_k L_ck W_k``:
     ``x_c = S^-1 (b_c - sum_k W_k^T b_k)``, ``x_k = L_kk^-1 b_k - W_k x_c``. All blocks are dense
     float64 inverses, so a solve is three batched products; the entries held,
-    ``parts s^2 + parts s c + c^2``, are a fraction of the ``n_free^2`` of a plain inverse (so the
-    products stay in cache). ``parts = 1`` is the plain dense inverse.
+    ``parts s^2 + 2 parts s c + c^2`` (``W`` is kept transposed too: XLA's CPU products are slow
+    when they contract the leading axis), are a fraction of the ``n_free^2`` of a plain inverse
+    (so the products stay in cache). ``parts = 1`` is the plain dense inverse.
 
     Layout: values live in ``size = parts * s + c`` slots (block ``k`` at ``k s``, padded; the
     separator last); ``position[j]`` is the slot of free vertex ``free[j]``.
@@ -236,7 +238,7 @@ class _FreeSolve:
                     sep[min(u, v, key=lambda w: (label[w], w))] = True
             counts = np.bincount(label[~sep], minlength=parts)
             s_, c_ = int(counts.max(initial=0)), int(sep.sum())
-            cost = parts * s_ * s_ + parts * s_ * c_ + c_ * c_
+            cost = parts * s_ * s_ + 2 * parts * s_ * c_ + c_ * c_
             if best is None or cost < best[0]:
                 best = (cost, parts, label, sep, s_, c_)
         cost, parts, label, sep, s_, c_ = best
@@ -294,11 +296,11 @@ class _FreeSolve:
 def _apply_free_solve(pins: Pins, b):
     """``L_ff^-1 b`` for ``b (size, 2)`` in the layout of :class:`_FreeSolve` (JAX)."""
     parts, s_, _ = pins.block_inverse.shape
-    W = pins.separator_coupling
-    bi = b[: parts * s_].reshape(parts, s_, 2)
-    xc = pins.schur_inverse @ (b[parts * s_ :] - jnp.einsum("ksc,ksr->cr", W, bi))
-    xi = jnp.einsum("kij,kjr->kir", pins.block_inverse, bi) - W @ xc
-    return jnp.concatenate([xi.reshape(parts * s_, 2), xc])
+    W = pins.separator_coupling.reshape(parts * s_, -1)  # (parts s, c)
+    bi = b[: parts * s_]
+    xc = pins.schur_inverse @ (b[parts * s_ :] - pins.separator_coupling_t @ bi)
+    yi = jnp.einsum("kij,kjr->kir", pins.block_inverse, bi.reshape(parts, s_, 2))
+    return jnp.concatenate([yi.reshape(parts * s_, 2) - W @ xc, xc])
 
 
 class Pins(eqx.Module):
@@ -348,6 +350,7 @@ class Pins(eqx.Module):
     corner_slot: Int[Array, "m 3"]
     block_inverse: Float[Array, "b s s"]
     separator_coupling: Float[Array, "b s c"]
+    separator_coupling_t: Float[Array, "c bs"]
     schur_inverse: Float[Array, "c c"]
     pin_coupling: Float[Array, "l k"]
     assemble: Int[Array, " n"]
@@ -418,6 +421,10 @@ class Pins(eqx.Module):
         self.corner_slot = jnp.asarray(slot[tri], jnp.int32)
         self.block_inverse = jnp.asarray(solver.block_inverse, dt)
         self.separator_coupling = jnp.asarray(solver.separator_coupling, dt)
+        W = solver.separator_coupling
+        self.separator_coupling_t = jnp.asarray(
+            np.ascontiguousarray(W.reshape(-1, W.shape[2]).T), dt
+        )
         self.schur_inverse = jnp.asarray(solver.schur_inverse, dt)
         self.pin_coupling = jnp.asarray(solver.pin_coupling, dt)
         self.assemble = jnp.asarray(assemble, jnp.int32)

@@ -129,9 +129,7 @@ def draw_mesh_overlay(
         )
     if surface is not None and show_ghosts and len(surface.ghost_owner):
         g = np.asarray(
-            surface.ghost_positions(
-                None if points is None else pts, tension=tension, normal=normal
-            )
+            surface.ghost_positions(None if points is None else pts, tension=tension, normal=normal)
         )
         owner = np.asarray(surface.ghost_owner)
         links = np.stack([pts[owner], g], axis=1)

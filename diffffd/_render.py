@@ -62,11 +62,11 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
-from diffffd._errors import DiffffdError, ImageError
-from diffffd._typing import ArrayInput, LayeredRestMesh
 from diffffd._checks import checked_finite, checked_unit_range
+from diffffd._errors import DiffffdError, ImageError
 from diffffd._stencil import shared_buckets
 from diffffd._surface import _pad_rows
+from diffffd._typing import ArrayInput, LayeredRestMesh
 from diffffd._warp import _check_image, sample_bilinear
 
 __all__ = ["Renderer", "render", "render_mesh"]

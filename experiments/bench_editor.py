@@ -72,13 +72,18 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
     out = results_dir("bench_editor")
     app = EditorApp(doc, output=out / f"{name}.scene.json")
     url, stop = start_in_thread(app)
-    ctx = browser.new_context(viewport={"width": 1280, "height": 900}, bypass_csp=True)
+    ctx = browser.new_context(viewport={"width": 1100, "height": 760}, bypass_csp=True)
     page = ctx.new_page()
     errors = []
     page.on("console", lambda m: m.type == "error" and errors.append(m.text))
     page.on("pageerror", lambda e: errors.append(str(e)))
-    page.goto(url)
+    page.goto(url + "&zoom=1")  # one CSS pixel per image pixel
     page.wait_for_function("window.__diffffd && window.__diffffd.frames > 0", timeout=120_000)
+    idle_frame_ms = page.evaluate(
+        """() => new Promise((done) => { let n = 0; const t0 = performance.now();
+           const f = () => { n += 1; if (performance.now() - t0 < 1000) requestAnimationFrame(f);
+           else done((performance.now() - t0) / n); }; requestAnimationFrame(f); })"""
+    )
     box = page.locator("#overlay").bounding_box()
     h, w = image.shape[:2]
 
@@ -120,6 +125,14 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
     jitted = _timeit(
         lambda: np.asarray(surface.evaluate(s.points, tension=s.tension, normal=s.normal)), 50
     )
+    # a mesh edit (insert a point: new topology, new Surface), to its first positions
+    tri = doc.state.mesh.triangles
+    q = doc.state.mesh.points[tri[len(tri) // 2]].mean(axis=0)
+    t0 = time.perf_counter()
+    doc.add_point(*q)
+    doc.positions()
+    edit_s = time.perf_counter() - t0
+    doc.undo()
     if screenshot:
         # a posed face over its own picture, an interpolating vertex selected (its handle shows)
         page.check("#ov-backdrop")
@@ -164,8 +177,10 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
         "peer_jitted_surface_evaluate_ms": 1e3 * jitted,
         "ratio_jitted_over_host": jitted / host,
         "surface_build_s": build_s,
+        "add_point_to_first_positions_s": edit_s,
         "console_errors": errors,
         "load_average_1min_after": os.getloadavg()[0],
+        "idle_animation_frame_interval_ms": idle_frame_ms,
     }
 
 

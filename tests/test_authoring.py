@@ -282,7 +282,9 @@ def test_image_cuts_make_slits():
     mesh0, _ = mesh_from_image(mask, n_points=200)
     mesh, rep = mesh_from_image(mask, n_points=200, cuts=[[(10, 60), (60, 60)]])
     assert mesh.n_points > mesh0.n_points
-    assert rep.border_error_max < 1.5
+    # (the straight slit ends inside a control triangle: its unpinned tip rounds off by a
+    # fraction of the 7.9 px spacing)
+    assert rep.border_error_max < 2.0
 
 
 @pytest.mark.parametrize(
@@ -435,7 +437,8 @@ def test_pinned_slit_sides_move_independently():
 @pytest.mark.parametrize(
     "polyline, match",
     [
-        ([(11, 21), (12, 22)], "snaps to vertex"),
+        ([(11, 21), (12, 22)], "opens nothing"),
+        ([(-5, -5), (-1, -9)], "does not pass through the mesh"),
         ([(0, 20), (40, 20), (10, 20)], "twice"),
         ([(0, np.nan), (30, 20)], "not finite"),
         ([(0, 20)], "at least 2"),
@@ -566,7 +569,7 @@ _BAD_EDITS = [
     (remove_triangles, ([99],), "triangle 99"),
     (remove_triangles, ([0, 0],), "more than once"),
     (remove_triangles, (list(range(18)),), "empty mesh"),
-    (cut, ([(11, 11), (11.5, 11.5)],), "snaps"),
+    (cut, ([(11, 11), (11.5, 11.5)],), "opens nothing"),
     (add_points, ([(500.0, 5.0)],), "outside every triangle"),
     (add_points, ([(10.0, 10.0)],), "coincides with vertex 5"),
     (add_points, ([(np.inf, 1.0)],), "not finite"),

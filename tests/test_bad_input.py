@@ -30,8 +30,8 @@ from diffffd import (
     FileFormatError,
     ImageError,
     Keyframe,
-    Keyframes,
     KeyframeError,
+    Keyframes,
     MeshError,
     OutputError,
     Playback,
@@ -116,82 +116,168 @@ def run_cli(argv: list[str]) -> int:
 
 CLI_CASES = [
     # render: option values blamed by name, before any work
-    (["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--background", "2"], 2,
-     "argument --background: expected one value or 1 to 4 comma-separated channel values in [0, 1]"),
-    (["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--background", "red"], 2,
-     "argument --background"),
-    (["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--background", "0.5,0.5"], 2,
-     "--background has 2 values but"),
-    (["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--antialias", "99"], 2,
-     "argument --antialias: expected a sample count per axis in [0, 16]"),
-    (["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--antialias", "x"], 2,
-     "argument --antialias"),
-    (["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--levels", "9"], 2,
-     "argument --levels: expected an integer in [0, 8]"),
-    (["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--pose", "7"], 2,
-     "--pose: pose 7 is out of range: the scene has 2 poses"),
-    (["render", "{ws}/rest.json", "-o", "{ws}/o.png", "--pose", "3"], 2,
-     "the scene has no poses"),
-    (["render", "{ws}/scene.json", "-o", "{ws}/o.json"], 2,
-     "-o {ws}/o.json: the suffix '.json' does not match an image"),
-    (["render", "{ws}/scene.json", "-o", "{ws}/nodir/o.png"], 2,
-     "folder {ws}/nodir does not exist; create it"),
+    (
+        ["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--background", "2"],
+        2,
+        "argument --background: expected one value or 1 to 4 comma-separated channel values in [0, 1]",
+    ),
+    (
+        ["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--background", "red"],
+        2,
+        "argument --background",
+    ),
+    (
+        ["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--background", "0.5,0.5"],
+        2,
+        "--background has 2 values but",
+    ),
+    (
+        ["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--antialias", "99"],
+        2,
+        "argument --antialias: expected a sample count per axis in [0, 16]",
+    ),
+    (
+        ["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--antialias", "x"],
+        2,
+        "argument --antialias",
+    ),
+    (
+        ["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--levels", "9"],
+        2,
+        "argument --levels: expected an integer in [0, 8]",
+    ),
+    (
+        ["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--pose", "7"],
+        2,
+        "--pose: pose 7 is out of range: the scene has 2 poses",
+    ),
+    (["render", "{ws}/rest.json", "-o", "{ws}/o.png", "--pose", "3"], 2, "the scene has no poses"),
+    (
+        ["render", "{ws}/scene.json", "-o", "{ws}/o.json"],
+        2,
+        "-o {ws}/o.json: the suffix '.json' does not match an image",
+    ),
+    (
+        ["render", "{ws}/scene.json", "-o", "{ws}/nodir/o.png"],
+        2,
+        "folder {ws}/nodir does not exist; create it",
+    ),
     (["render", "{ws}/scene.json", "-o", "{ws}/sub"], 2, "is a folder; an image is a file"),
     (["render", "{ws}/scene.json", "-o", "{ws}/sub/"], 2, "is a folder"),
-    (["render", "{ws}/scene.json", "-o", "{ws}/o.jpg", "--bits", "16"], 2,
-     "--bits 16 needs a .png output"),
+    (
+        ["render", "{ws}/scene.json", "-o", "{ws}/o.jpg", "--bits", "16"],
+        2,
+        "--bits 16 needs a .png output",
+    ),
     (["render", "{ws}/missing.json", "-o", "{ws}/o.png"], 2, "missing.json"),
     (["render", "{ws}/mesh.json", "-o", "{ws}/o.png"], 2, "names no image; pass --image PATH"),
     (["render", "{ws}/broken.json", "-o", "{ws}/o.png"], 2, "not valid JSON"),
-    (["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--image", "{ws}/nope.png"], 2,
-     "nope.png"),
+    (["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--image", "{ws}/nope.png"], 2, "nope.png"),
     # mesh: outputs checked before any work, the overlay too
-    (["mesh", "{ws}/img.png", "-o", "{ws}/m.png"], 2,
-     "the suffix '.png' does not match a mesh file (JSON); use a name ending in .json"),
-    (["mesh", "{ws}/img.png", "-o", "{ws}/m.json", "--overlay", "{ws}/ov.txt"], 2,
-     "--overlay {ws}/ov.txt: the suffix '.txt' does not match a figure"),
-    (["mesh", "{ws}/img.png", "-o", "{ws}/nodir/m.json", "--overlay", "{ws}/ov.png"], 2,
-     "does not exist"),
-    (["mesh", "{ws}/img.png", "-o", "{ws}", "--points", "20"], 2,
-     "is a folder; a mesh file (JSON) is a file"),
-    (["mesh", "{ws}/img.png", "-o", "{ws}/m.json", "--points", "0"], 2,
-     "argument --points: expected a positive integer"),
-    (["mesh", "{ws}/img.png", "-o", "{ws}/m.json", "--threshold", "2"], 2,
-     "argument --threshold: expected a number in [0, 1]"),
-    (["mesh", "{ws}/img.png", "-o", "{ws}/m.json", "--cut", "1,2,3"], 2,
-     "a cut needs an even number"),
-    (["mesh", "{ws}/img.png", "-o", "{ws}/m.json", "--cut", "1,2,inf,4"], 2,
-     "a cut needs finite coordinates"),
+    (
+        ["mesh", "{ws}/img.png", "-o", "{ws}/m.png"],
+        2,
+        "the suffix '.png' does not match a mesh file (JSON); use a name ending in .json",
+    ),
+    (
+        ["mesh", "{ws}/img.png", "-o", "{ws}/m.json", "--overlay", "{ws}/ov.txt"],
+        2,
+        "--overlay {ws}/ov.txt: the suffix '.txt' does not match a figure",
+    ),
+    (
+        ["mesh", "{ws}/img.png", "-o", "{ws}/nodir/m.json", "--overlay", "{ws}/ov.png"],
+        2,
+        "does not exist",
+    ),
+    (
+        ["mesh", "{ws}/img.png", "-o", "{ws}", "--points", "20"],
+        2,
+        "is a folder; a mesh file (JSON) is a file",
+    ),
+    (
+        ["mesh", "{ws}/img.png", "-o", "{ws}/m.json", "--points", "0"],
+        2,
+        "argument --points: expected a positive integer",
+    ),
+    (
+        ["mesh", "{ws}/img.png", "-o", "{ws}/m.json", "--threshold", "2"],
+        2,
+        "argument --threshold: expected a number in [0, 1]",
+    ),
+    (
+        ["mesh", "{ws}/img.png", "-o", "{ws}/m.json", "--cut", "1,2,3"],
+        2,
+        "a cut needs an even number",
+    ),
+    (
+        ["mesh", "{ws}/img.png", "-o", "{ws}/m.json", "--cut", "1,2,inf,4"],
+        2,
+        "a cut needs finite coordinates",
+    ),
     (["mesh", "{ws}/none.png", "-o", "{ws}/m.json"], 2, "none.png"),
     # show
-    (["show", "{ws}/mesh.json", "-o", "{ws}/x.bmpx"], 2, "the suffix '.bmpx' does not match a figure"),
-    (["show", "{ws}/scene.json", "-o", "{ws}/x.png", "--pose", "5"], 2,
-     "pose 5 is out of range: the scene has 2 poses"),
+    (
+        ["show", "{ws}/mesh.json", "-o", "{ws}/x.bmpx"],
+        2,
+        "the suffix '.bmpx' does not match a figure",
+    ),
+    (
+        ["show", "{ws}/scene.json", "-o", "{ws}/x.png", "--pose", "5"],
+        2,
+        "pose 5 is out of range: the scene has 2 poses",
+    ),
     (["show", "{ws}/mesh.json", "-o", "{ws}/x.png", "--dpi", "0"], 2, "argument --dpi"),
     (["show", "{ws}/broken.json", "-o", "{ws}/x.png"], 2, "not valid JSON"),
     # animate
-    (["animate", "{ws}/scene.json", "-o", "{ws}/out.avi"], 2,
-     "the suffix '.avi' is not an animation format; use a .gif or .mp4"),
-    (["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--fps", "0"], 2,
-     "argument --fps: expected a number in (0, 1000]"),
+    (
+        ["animate", "{ws}/scene.json", "-o", "{ws}/out.avi"],
+        2,
+        "the suffix '.avi' is not an animation format; use a .gif or .mp4",
+    ),
+    (
+        ["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--fps", "0"],
+        2,
+        "argument --fps: expected a number in (0, 1000]",
+    ),
     (["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--fps", "nan"], 2, "argument --fps"),
-    (["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--duration", "-1"], 2,
-     "argument --duration"),
-    (["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--background", "2"], 2,
-     "argument --background"),
-    (["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--background", "1,0"], 2,
-     "the background has 2 values but the image has 3 channel(s)"),
-    (["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--antialias", "17"], 2,
-     "argument --antialias"),
-    (["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--batch-size", "0"], 2,
-     "argument --batch-size"),
-    (["animate", "{ws}/longtimes.json", "-o", "{ws}/out.gif"], 2,
-     "the animation would have 24000000121 frames (1e+09 s at 24 fps); at most 100000"),
+    (
+        ["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--duration", "-1"],
+        2,
+        "argument --duration",
+    ),
+    (
+        ["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--background", "2"],
+        2,
+        "argument --background",
+    ),
+    (
+        ["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--background", "1,0"],
+        2,
+        "the background has 2 values but the image has 3 channel(s)",
+    ),
+    (
+        ["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--antialias", "17"],
+        2,
+        "argument --antialias",
+    ),
+    (
+        ["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--batch-size", "0"],
+        2,
+        "argument --batch-size",
+    ),
+    (
+        ["animate", "{ws}/longtimes.json", "-o", "{ws}/out.gif"],
+        2,
+        "the animation would have 24000000121 frames (1e+09 s at 24 fps); at most 100000",
+    ),
     (["animate", "{ws}/rest.json", "-o", "{ws}/out.gif"], 2, "the scene has no poses to animate"),
     (["animate", "{ws}/noimage.json", "-o", "{ws}/out.gif"], 2, "the scene names no image"),
     (["animate", "{ws}/scene.json", "-o", "{ws}/nodir/out.gif"], 2, "does not exist"),
-    (["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--frames-dir", "{ws}/afile"], 2,
-     "--frames-dir {ws}/afile: exists and is not a folder"),
+    (
+        ["animate", "{ws}/scene.json", "-o", "{ws}/out.gif", "--frames-dir", "{ws}/afile"],
+        2,
+        "--frames-dir {ws}/afile: exists and is not a folder",
+    ),
     (["animate", "{ws}/scene.json", "-o", "{ws}/afile/"], 2, "exists and is not a folder"),
     (["animate", "{ws}/mesh.json", "-o", "{ws}/out.gif"], 2, 'expected "diffffd-scene"'),
     # demo
@@ -246,7 +332,10 @@ def test_unwritable_folder_is_refused_before_work(ws, capsys, monkeypatch):
 
 @pytest.mark.parametrize(
     "code, words",
-    [(errno.ENOSPC, "no space left on the device (disk full)"), (errno.EROFS, "read-only file system")],
+    [
+        (errno.ENOSPC, "no space left on the device (disk full)"),
+        (errno.EROFS, "read-only file system"),
+    ],
 )
 def test_os_errors_while_writing_are_one_line(ws, capsys, monkeypatch, code, words):
     def failing_replace(src, dst):
@@ -290,8 +379,11 @@ def _set(doc, path, value):
 _DELETE = object()
 
 MESH_FILE_CASES = [
-    (("interpolating", 0, "tension"), 1e-9,
-     "$.interpolating[0].tension: expected a finite number in [0.001, 1000] (a tension)"),
+    (
+        ("interpolating", 0, "tension"),
+        1e-9,
+        "$.interpolating[0].tension: expected a finite number in [0.001, 1000] (a tension)",
+    ),
     (("interpolating", 0, "tension"), 1e9, "got 1000000000.0"),
     (("interpolating", 0, "tension"), 0, "(a tension); 1 is the rest spread; got 0"),
     (("interpolating", 0, "normal"), "up", "$.interpolating[0].normal: expected a finite number"),
@@ -299,20 +391,27 @@ MESH_FILE_CASES = [
     (("triangles", 0), [0, 1, 99], "vertex index 99 is out of range"),
     (("version",), "2.0", "version 2.0 is not supported"),
     (("format",), "diffffd-scene", 'expected "diffffd-mesh"'),
-    (("triangles",), [[0, 1, 4], [1, 0, 3], [0, 1, 2], [1, 0, 5]],
-     "non-manifold edge (0, 1): it is shared by 4 triangles"),
+    (
+        ("triangles",),
+        [[0, 1, 4], [1, 0, 3], [0, 1, 2], [1, 0, 5]],
+        "non-manifold edge (0, 1): it is shared by 4 triangles",
+    ),
 ]
 
 
 @pytest.fixture
 def mesh_doc(tmp_path):
-    doc = json.loads(json.dumps({
-        "format": "diffffd-mesh",
-        "version": "1.0",
-        "points": [[0, 0], [10, 0], [5, 8], [5, -8], [12, 5.0], [4, -12.0]],
-        "triangles": [[0, 1, 2], [1, 0, 3], [1, 4, 2], [3, 5, 1]],
-        "interpolating": [{"vertex": 2, "tension": 1.0, "normal": 0.0}],
-    }))
+    doc = json.loads(
+        json.dumps(
+            {
+                "format": "diffffd-mesh",
+                "version": "1.0",
+                "points": [[0, 0], [10, 0], [5, 8], [5, -8], [12, 5.0], [4, -12.0]],
+                "triangles": [[0, 1, 2], [1, 0, 3], [1, 4, 2], [3, 5, 1]],
+                "interpolating": [{"vertex": 2, "tension": 1.0, "normal": 0.0}],
+            }
+        )
+    )
     return doc
 
 
@@ -402,63 +501,175 @@ def _keys(**kw):
 
 
 API_CASES = [
-    ("mesh NaN point", lambda s: ControlMesh(_nan_points(), small_mesh().triangles), MeshError,
-     "not finite"),
-    ("mesh tension 1e-9", lambda s: ControlMesh(*zoo.grid(3, 3), interpolating=[4], tension=[1e-9]),
-     MeshError, "tension of interpolating vertex 4 (entry 0) is 1e-09; tension must be a finite "
-     "number in [0.001, 1000]"),
-    ("mesh tension 0", lambda s: ControlMesh(*zoo.grid(3, 3), interpolating=[4], tension=[0.0]),
-     MeshError, "tension must be a finite number in [0.001, 1000]"),
-    ("mesh tension -1", lambda s: ControlMesh(*zoo.grid(3, 3), interpolating=[4], tension=[-1.0]),
-     MeshError, "is -1.0"),
-    ("mesh tension inf", lambda s: ControlMesh(*zoo.grid(3, 3), interpolating=[4],
-                                               tension=[np.inf]), MeshError, "is inf"),
-    ("mesh tension 1e4", lambda s: ControlMesh(*zoo.grid(3, 3), interpolating=[4],
-                                               tension=[1e4]), MeshError, "[0.001, 1000]"),
+    (
+        "mesh NaN point",
+        lambda s: ControlMesh(_nan_points(), small_mesh().triangles),
+        MeshError,
+        "not finite",
+    ),
+    (
+        "mesh tension 1e-9",
+        lambda s: ControlMesh(*zoo.grid(3, 3), interpolating=[4], tension=[1e-9]),
+        MeshError,
+        "tension of interpolating vertex 4 (entry 0) is 1e-09; tension must be a finite "
+        "number in [0.001, 1000]",
+    ),
+    (
+        "mesh tension 0",
+        lambda s: ControlMesh(*zoo.grid(3, 3), interpolating=[4], tension=[0.0]),
+        MeshError,
+        "tension must be a finite number in [0.001, 1000]",
+    ),
+    (
+        "mesh tension -1",
+        lambda s: ControlMesh(*zoo.grid(3, 3), interpolating=[4], tension=[-1.0]),
+        MeshError,
+        "is -1.0",
+    ),
+    (
+        "mesh tension inf",
+        lambda s: ControlMesh(*zoo.grid(3, 3), interpolating=[4], tension=[np.inf]),
+        MeshError,
+        "is inf",
+    ),
+    (
+        "mesh tension 1e4",
+        lambda s: ControlMesh(*zoo.grid(3, 3), interpolating=[4], tension=[1e4]),
+        MeshError,
+        "[0.001, 1000]",
+    ),
     ("fin edge", lambda s: ControlMesh(*zoo.fin()), MeshError, "non-manifold edge (0, 1)"),
-    ("fin edge, not flipped", lambda s: ControlMesh(*_fin_flipped()), MeshError,
-     "non-manifold edge (0, 1): it is shared by 3 triangles"),
-    ("evaluate NaN points", lambda s: s.evaluate(_nan_points()), MeshError,
-     "`points` has NaN or infinite values (row 3 is"),
-    ("evaluate tension 1e-9", lambda s: s.evaluate(s.mesh.points, tension=[1e-9]), MeshError,
-     "`tension` entry 0 is 1e-09; tension must be a finite number in [0.001, 1000]"),
-    ("evaluate tension 0", lambda s: s.evaluate(s.mesh.points, tension=[0.0]), MeshError,
-     "`tension` entry 0 is 0.0"),
-    ("evaluate tension nan", lambda s: s.evaluate(s.mesh.points, tension=[np.nan]), MeshError,
-     "`tension` entry 0 is nan"),
-    ("evaluate normal inf", lambda s: s.evaluate(s.mesh.points, normal=[np.inf]), MeshError,
-     "`normal` has NaN or infinite values"),
-    ("render NaN positions", lambda s: render(s, np.full((s.n_vertices, 2), np.nan), _img()),
-     DiffffdError, "`positions` has NaN or infinite values"),
-    ("render image 0-255", lambda s: render(s, s.rest, _img() * 255), ImageError,
-     "outside [0, 1]; an image holds floats in [0, 1]: divide 8-bit data (0-255) by 255"),
-    ("render image NaN", lambda s: render(s, s.rest, _img() * np.nan), ImageError,
-     "`image` has NaN or infinite values"),
-    ("render image negative", lambda s: render(s, s.rest, _img() - 0.5), ImageError,
-     "outside [0, 1]"),
-    ("render absurd size", lambda s: render(s, s.rest, _img(), shape=(100_000, 100_000)),
-     ImageError, "is 10000000000 pixels; at most 67108864"),
-    ("keyframe tension 1e-9", lambda s: _keys(tension=[1e-9]), KeyframeError,
-     "key 0: tension entry 0 is 1e-09; tension must be a finite number in [0.001, 1000]"),
-    ("keyframe NaN point", lambda s: _keys(points=_nan_points()), KeyframeError,
-     "key 0: point 3 is not finite"),
-    ("frame count", lambda s: __import__("diffffd").frame_times(1e9, 24.0), KeyframeError,
-     "the animation would have 24000000001 frames (1e+09 s at 24 fps)"),
+    (
+        "fin edge, not flipped",
+        lambda s: ControlMesh(*_fin_flipped()),
+        MeshError,
+        "non-manifold edge (0, 1): it is shared by 3 triangles",
+    ),
+    (
+        "evaluate NaN points",
+        lambda s: s.evaluate(_nan_points()),
+        MeshError,
+        "`points` has NaN or infinite values (row 3 is",
+    ),
+    (
+        "evaluate tension 1e-9",
+        lambda s: s.evaluate(s.mesh.points, tension=[1e-9]),
+        MeshError,
+        "`tension` entry 0 is 1e-09; tension must be a finite number in [0.001, 1000]",
+    ),
+    (
+        "evaluate tension 0",
+        lambda s: s.evaluate(s.mesh.points, tension=[0.0]),
+        MeshError,
+        "`tension` entry 0 is 0.0",
+    ),
+    (
+        "evaluate tension nan",
+        lambda s: s.evaluate(s.mesh.points, tension=[np.nan]),
+        MeshError,
+        "`tension` entry 0 is nan",
+    ),
+    (
+        "evaluate normal inf",
+        lambda s: s.evaluate(s.mesh.points, normal=[np.inf]),
+        MeshError,
+        "`normal` has NaN or infinite values",
+    ),
+    (
+        "render NaN positions",
+        lambda s: render(s, np.full((s.n_vertices, 2), np.nan), _img()),
+        DiffffdError,
+        "`positions` has NaN or infinite values",
+    ),
+    (
+        "render image 0-255",
+        lambda s: render(s, s.rest, _img() * 255),
+        ImageError,
+        "outside [0, 1]; an image holds floats in [0, 1]: divide 8-bit data (0-255) by 255",
+    ),
+    (
+        "render image NaN",
+        lambda s: render(s, s.rest, _img() * np.nan),
+        ImageError,
+        "`image` has NaN or infinite values",
+    ),
+    (
+        "render image negative",
+        lambda s: render(s, s.rest, _img() - 0.5),
+        ImageError,
+        "outside [0, 1]",
+    ),
+    (
+        "frames image 0-255",
+        lambda s: __import__("diffffd").render_frames(
+            s, _img() * 255, Keyframes(s.mesh, [Keyframe(0.0, s.mesh.points)]).sample([0.0])
+        ),
+        ImageError,
+        "`image` has values in [0",
+    ),
+    (
+        "render absurd size",
+        lambda s: render(s, s.rest, _img(), shape=(100_000, 100_000)),
+        ImageError,
+        "is 10000000000 pixels; at most 67108864",
+    ),
+    (
+        "keyframe tension 1e-9",
+        lambda s: _keys(tension=[1e-9]),
+        KeyframeError,
+        "key 0: tension entry 0 is 1e-09; tension must be a finite number in [0.001, 1000]",
+    ),
+    (
+        "keyframe NaN point",
+        lambda s: _keys(points=_nan_points()),
+        KeyframeError,
+        "key 0: point 3 is not finite",
+    ),
+    (
+        "frame count",
+        lambda s: __import__("diffffd").frame_times(1e9, 24.0),
+        KeyframeError,
+        "the animation would have 24000000001 frames (1e+09 s at 24 fps)",
+    ),
     ("playback fps", lambda s: Playback(fps=0), KeyframeError, "playback `fps` must be a number"),
     ("playback frames", lambda s: Playback(frames=0), KeyframeError, "`frames` must be an integer"),
-    ("playback background", lambda s: Playback(background=2.0), KeyframeError,
-     "`background` 2.0 is out of range"),
-    ("playback antialias", lambda s: Playback(antialias=0), KeyframeError,
-     "`antialias` must be a sample count per axis in [1, 16]"),
+    (
+        "playback background",
+        lambda s: Playback(background=2.0),
+        KeyframeError,
+        "`background` 2.0 is out of range",
+    ),
+    (
+        "playback antialias",
+        lambda s: Playback(antialias=0),
+        KeyframeError,
+        "`antialias` must be a sample count per axis in [1, 16]",
+    ),
     ("playback method", lambda s: Playback(method="spline"), KeyframeError, "`method` must be one"),
-    ("scene pose dict NaN", lambda s: Scene(small_mesh(), poses=[{"points": _nan_points()}]),
-     KeyframeError, "poses[0].points has non-finite values"),
-    ("scene pose object", lambda s: Scene(small_mesh(), poses=[object()]), KeyframeError,
-     "poses[0] must be a ScenePose, a Pose or Keyframe, or a dict"),
-    ("scene pose tension", lambda s: Scene(small_mesh(), poses=[{"tension": [1e-9]}]),
-     KeyframeError, "poses[0].tension[0] is 1e-09"),
-    ("scene playback field", lambda s: Scene(small_mesh(), playback={"fsp": 12}), KeyframeError,
-     "`playback` has unknown fields ['fsp']"),
+    (
+        "scene pose dict NaN",
+        lambda s: Scene(small_mesh(), poses=[{"points": _nan_points()}]),
+        KeyframeError,
+        "poses[0].points has non-finite values",
+    ),
+    (
+        "scene pose object",
+        lambda s: Scene(small_mesh(), poses=[object()]),
+        KeyframeError,
+        "poses[0] must be a ScenePose, a Pose or Keyframe, or a dict",
+    ),
+    (
+        "scene pose tension",
+        lambda s: Scene(small_mesh(), poses=[{"tension": [1e-9]}]),
+        KeyframeError,
+        "poses[0].tension[0] is 1e-09",
+    ),
+    (
+        "scene playback field",
+        lambda s: Scene(small_mesh(), playback={"fsp": 12}),
+        KeyframeError,
+        "`playback` has unknown fields ['fsp']",
+    ),
 ]
 
 
@@ -589,16 +800,28 @@ def _long_scene(ws: Path) -> Path:
     return p
 
 
-@pytest.mark.parametrize("sig, code, word", [(signal.SIGINT, 130, "interrupted"),
-                                             (signal.SIGTERM, 143, "terminated")])
+@pytest.mark.parametrize(
+    "sig, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
+)
 def test_signals_stop_animate_cleanly_and_say_how_to_resume(ws, sig, code, word):
     scene = _long_scene(ws)
     out = ws / "film.gif"
     frames = ws / "film.gif.frames"
-    cmd = [sys.executable, "-m", "diffffd", "animate", str(scene), "-o", str(out),
-           "--no-progress", "--batch-size", "1"]
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=_env(), cwd=ws)
+    cmd = [
+        sys.executable,
+        "-m",
+        "diffffd",
+        "animate",
+        str(scene),
+        "-o",
+        str(out),
+        "--no-progress",
+        "--batch-size",
+        "1",
+    ]
+    proc = subprocess.Popen(
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ws
+    )
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
         if len(list(frames.glob("frame_*.png"))) >= 2:
@@ -619,8 +842,9 @@ def test_signals_stop_animate_cleanly_and_say_how_to_resume(ws, sig, code, word)
     assert done >= 2
 
 
-@pytest.mark.parametrize("how, code, word", [("sigint", 130, "interrupted"),
-                                             ("sigterm", 143, "terminated")])
+@pytest.mark.parametrize(
+    "how, code, word", [("sigint", 130, "interrupted"), ("sigterm", 143, "terminated")]
+)
 def test_interrupted_render_writes_nothing(ws, capsys, monkeypatch, how, code, word):
     import diffffd._animate
 

@@ -143,3 +143,31 @@ def test_mesh_writes_nothing_when_the_overlay_cannot_be_written(tmp_path, rgba_p
     assert rc == 2
     assert "--overlay" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_render_writes_the_pose_and_uses_the_scene_playback_background(tmp_path, rgba_png):
+    from diffffd import Playback, read_image
+    from diffffd._animate import render_scene
+
+    mesh_path = tmp_path / "m.json"
+    assert main(["mesh", str(rgba_png), "-o", str(mesh_path), "--points", "60"]) == 0
+    mesh = load_mesh(mesh_path)
+    scene_path = tmp_path / "scene.json"
+    scene = Scene(
+        mesh,
+        image=rgba_png,
+        levels=1,
+        poses=({"time": 0.0}, {"time": 1, "points": mesh.points + [4.0, 2.0]}),
+        playback=Playback(background=(1.0, 1.0, 1.0, 1.0)),
+    )
+    save_scene(scene_path, scene)
+    out = tmp_path / "out.png"
+    assert main(["render", str(scene_path), "-o", str(out), "--antialias", "2"]) == 0
+    got = read_image(out)
+    want = render_scene(
+        scene, read_image(rgba_png), background=(1.0, 1.0, 1.0, 1.0), antialias=2
+    )
+    np.testing.assert_allclose(got, want, atol=0.5 / 255 + 1e-9)
+    assert got[0, 0, 3] == 1.0  # outside the object: the scene's opaque white background
+    assert main(["render", str(scene_path), "-o", str(out), "--background", "0"]) == 0
+    assert read_image(out)[0, 0, 3] == 0.0  # the option overrides the scene

@@ -1,9 +1,8 @@
 """The bundled demo: the rig is valid and the command writes every file (small settings)."""
 
 import numpy as np
-from PIL import Image
-
 import pytest
+from PIL import Image
 
 from diffffd import Surface, load_scene
 from diffffd._cli import main
@@ -92,7 +91,12 @@ def test_write_demo_from_python_writes_all_or_nothing(tmp_path, monkeypatch):
     monkeypatch.setattr("diffffd._io.figures.save_figure", boom)
     with pytest.raises(KeyboardInterrupt):
         demo.write_demo(out, levels=1, duration=1, fps=2, animation=False, progress=False)
-    assert sorted(p.name for p in out.iterdir()) == []  # no file, no temporary, no scratch
+    assert not out.exists()  # no file, no temporary, no scratch folder, no empty folder
+    out.mkdir()
+    (out / "keep.txt").write_text("mine")
+    with pytest.raises(KeyboardInterrupt):
+        demo.write_demo(out, levels=1, duration=1, fps=2, animation=False, progress=False)
+    assert sorted(p.name for p in out.iterdir()) == ["keep.txt"]
 
 
 def test_demo_rejects_bad_options(tmp_path, capsys):

@@ -455,7 +455,23 @@ def test_keys_export_equals_diffffd_animate(editor, folder):
     assert len(a) == len(b) == 5
     for fa, fb in zip(a, b, strict=True):
         np.testing.assert_array_equal(fa, fb)
+    # play (Space) draws interpolated frames; Space again stops at the shown time
+    page.locator("#overlay").focus()
+    frames = page.evaluate("window.__diffffd.frames")
+    page.keyboard.press(" ")
+    page.wait_for_function(f"window.__diffffd.frames > {frames + 3}", timeout=60_000)
+    before = editor.version()
+    page.keyboard.press(" ")
+    editor.wait_version(before)
+    t = page.evaluate("window.__diffffd.S.time")
+    assert 0 < t < 1
+    want = app_pose_at(editor.app, t)
+    np.testing.assert_allclose(editor.doc()["pose"]["points"], want, atol=1e-9)
     editor.no_console_errors()
+
+
+def app_pose_at(app, t: float) -> np.ndarray:
+    return np.asarray(app.document.keyframes()(t).points)
 
 
 def _flippable_edge(doc: dict):

@@ -405,6 +405,14 @@ def test_cli_prints_url_first_and_stops_cleanly_on_ctrl_c(image_file, tmp_path):
                 except httpx.ConnectError:
                     assert time.monotonic() < deadline
                     time.sleep(0.2)
+        # some unsaved work, then Ctrl-C: it waits in the recovery file
+        port = int(line.split(":")[2].split("/")[0])
+        token = line.split("token=")[1]
+        with wsc.connect(
+            f"ws://127.0.0.1:{port}/ws?token={token}", origin=f"http://127.0.0.1:{port}"
+        ) as ws:
+            ws.send(json.dumps({"op": "auto_mesh", "seq": 1, "n_points": 20, "pin_border": True}))
+            assert _recv_json(ws, "doc", timeout=120)["doc"]["mesh"] is not None
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
     finally:
@@ -412,6 +420,8 @@ def test_cli_prints_url_first_and_stops_cleanly_on_ctrl_c(image_file, tmp_path):
             proc.kill()
     assert proc.returncode == 0, err
     assert "Traceback" not in err
+    recovery = tmp_path / "o.recovery.json"
+    assert diffffd.load_scene(recovery).mesh.n_points > 8
 
 
 def test_host_positions_equal_surface_evaluate(image_file):
@@ -486,3 +496,22 @@ def test_drag_with_pins_is_as_rigid_as_possible(image_file):
         diffffd.Pins(mesh, [left, right, v])(np.stack([pts[left], pts[right], target]))
     )
     np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_save_mesh_file_and_open_it(live, tmp_path):
+    app, _ = live
+    doc = app.document
+    target = tmp_path / "net.mesh.json"
+    with wsc.connect(_ws_url(app), origin=_origin(app), max_size=None) as ws:
+        ws.send(json.dumps({"op": "save", "seq": 1, "path": str(target)}))
+        assert "saved" in _recv_json(ws, "notice")["message"]
+        _recv_json(ws, "doc")
+        mesh = diffffd.load_mesh(target)
+        np.testing.assert_array_equal(mesh.points, doc.state.mesh.points)
+        before = len(doc.undo_stack)
+        ws.send(json.dumps({"op": "open", "seq": 2, "path": str(target)}))
+        _recv_json(ws, "doc")
+        assert len(doc.undo_stack) == before + 1
+        np.testing.assert_array_equal(doc.state.points, mesh.points)  # a mesh opens at rest
+        ws.send(json.dumps({"op": "undo", "seq": 3}))
+        _recv_json(ws, "doc")

@@ -7,6 +7,7 @@ import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
 import pytest
+import scipy.sparse as sp
 import zoo
 from jax.test_util import check_grads
 from scipy.ndimage import gaussian_filter, map_coordinates
@@ -84,7 +85,7 @@ def test_linear_maps_match_the_surface(which, request):
     fin = finest_positions(arrays, jnp.asarray(points), jnp.asarray(tension), jnp.asarray(normal))
     ref = s.evaluate(points, tension=tension, normal=normal)
     np.testing.assert_allclose(np.asarray(fin), np.asarray(ref), atol=1e-11)
-    rows = np.eye(s.n_vertices)[[0, 5, 17]]
+    rows = sp.csr_matrix(np.eye(s.n_vertices)[[0, 5, 17]])
     B = observation_matrix(s, rows, E)
     np.testing.assert_allclose((B @ points.ravel()).reshape(-1, 2), np.asarray(ref)[[0, 5, 17]])
 

@@ -202,12 +202,13 @@ def test_gradients_in_targets():
     targets = jnp.asarray(_drag(mesh, pins, angle=0.3))
     weights = jnp.asarray(np.random.default_rng(0).normal(size=(mesh.n_points, 2)))
 
-    def loss(t):
-        return jnp.sum(p(t) * weights) + p.energy(p(t))
+    @jax.jit
+    def loss(t, x0):
+        out = p(t, initial=x0)
+        return jnp.sum(out * weights) + p.energy(out)
 
-    check_grads(loss, (targets,), order=1, modes=("fwd", "rev"))
-    check_grads(lambda t: p(t), (targets,), order=1, modes=("rev",))
-    check_grads(lambda x0: p(targets, initial=x0), (jnp.asarray(mesh.points),), 1, ("rev",))
+    x0 = jnp.asarray(mesh.points)
+    check_grads(loss, (targets, x0), order=1, modes=("fwd", "rev"))
 
 
 def test_works_under_jit_and_vmap():

@@ -434,8 +434,15 @@ class EditorApp:
                 path = Path(f["path"]) if f["path"] else self.output
                 if path.suffix.lower() != ".json":
                     raise EditorError(f"save to a .json scene file; got {str(path)!r}.")
-                written = await asyncio.to_thread(d.save, path)
-                self.output = path
+                if path.name.lower().endswith(".mesh.json"):  # the rest mesh alone
+                    from diffffd._io.meshfile import save_mesh
+
+                    if d.state.mesh is None:
+                        raise EditorError("there is no mesh to save yet; make one first.")
+                    written = await asyncio.to_thread(save_mesh, path, d.state.mesh)
+                else:
+                    written = await asyncio.to_thread(d.save, path)
+                    self.output = path
                 await self._send_json(
                     ws, {"type": "notice", "seq": seq, "message": f"saved {written}"}
                 )

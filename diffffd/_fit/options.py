@@ -109,13 +109,16 @@ class Pyramid:
         levels: Gaussian pyramid levels (1: no pyramid); level ``l`` is downscaled by ``2^l``.
         surface_levels: optional subdivision level per pyramid level, coarse to fine.
         pad: pad every level's pixel rows and images to the finest level's sizes, so that one
-            compiled solve serves every level (fewer compilations, more work per coarse step);
-            only where the levels share one surface.
+            compiled solve serves every level (default; only where the levels share one
+            surface). A fresh process then compiles one program instead of one per level (on
+            a 2-core CPU, 256^2: a first run of 73 s instead of 193 s under load, see
+            ``experiments/bench_fit_cold.py``), at the price of coarse steps as costly as fine
+            ones (a warm fit 1.6x slower): set False for many fits of one size in one process.
     """
 
     levels: int = 3
     surface_levels: tuple[int, ...] | None = None
-    pad: bool = False
+    pad: bool = True
 
     def __post_init__(self):
         lv = self.levels

@@ -50,9 +50,7 @@ def os_error_message(exc: OSError, path: str | os.PathLike | None = None) -> str
     return f"cannot write {where}: {why}." if where is not None else f"cannot write: {why}."
 
 
-def _probe_writable(
-    folder: Path, target: Path, error: type[DiffffdError] = OutputError
-) -> None:
+def _probe_writable(folder: Path, target: Path, error: type[DiffffdError] = OutputError) -> None:
     """Create and remove a file in ``folder``: the only test that sees read-only mounts and
     permissions (``os.access`` says yes to root on a read-only bind mount)."""
     try:
@@ -112,8 +110,7 @@ def check_output(
         if p.suffix.lower() not in allowed:
             got = f"the suffix {p.suffix!r}" if p.suffix else "no suffix"
             raise error(
-                f"{by}: {got} does not match {what}; use a name ending in "
-                f"{', '.join(allowed)}."
+                f"{by}: {got} does not match {what}; use a name ending in {', '.join(allowed)}."
             )
     parent = p.parent
     if not parent.exists():

@@ -78,7 +78,8 @@ async function start() {
   const layout = () => {
     const box = $('stage').getBoundingClientRect();
     const availW = Math.max(100, box.width - 20), availH = Math.max(100, window.innerHeight - box.top - 80);
-    const zoom = Math.max(0.1, Math.min(4, availW / S.size[0], availH / S.size[1]));
+    const fixed = Number(new URLSearchParams(location.search).get('zoom'));
+    const zoom = fixed > 0 ? fixed : Math.max(0.1, Math.min(4, availW / S.size[0], availH / S.size[1]));
     const w = Math.round(S.size[0] * zoom), h = Math.round(S.size[1] * zoom);
     $('gl').style.width = `${w}px`;
     $('gl').style.height = `${h}px`;

@@ -1,0 +1,73 @@
+"""Straight slits: ``cut`` splits the edges the polyline crosses and puts vertices on it."""
+
+import numpy as np
+import pytest
+import zoo
+from hypothesis import given
+from hypothesis import strategies as st
+
+from diffffd import ControlMesh, MeshError, Surface, cut, mesh_from_image
+from diffffd._authoring import _boundary_loops_of
+
+
+def _distance_to_line(p, a, b):
+    d = (b - a) / np.linalg.norm(b - a)
+    r = p - a
+    return np.abs(r[:, 0] * d[1] - r[:, 1] * d[0])
+
+
+def _slit_vertices(before: ControlMesh, after: ControlMesh):
+    """Vertices of ``after`` on its border that are new or copies (the slit's two sides)."""
+    is_b = np.zeros(after.n_points, dtype=bool)
+    for loop in _boundary_loops_of(after.triangles, after.n_points):
+        is_b[loop] = True
+    return np.flatnonzero(is_b & (np.arange(after.n_points) >= before.n_points))
+
+
+@given(st.integers(0, 10**6), st.floats(-0.6, 0.6))
+def test_a_straight_cut_gives_a_straight_slit(seed, slope):
+    pts, tri = zoo.jittered_grid(8, 8, amount=0.2, seed=seed % 1000)
+    mesh = ControlMesh(pts, tri)
+    a = np.array([-5.0, 35.0 - 20 * slope])  # outside, left of the mesh: opens to the border
+    b = np.array([45.0, 35.0 + 30 * slope])  # inside
+    out = cut(mesh, [a, b])
+    new = _slit_vertices(mesh, out)
+    assert new.size >= 6
+    assert _distance_to_line(out.points[new], a, b).max() < 1e-9
+    # the old vertices did not move, and the slit is open: its sides are separate vertices
+    np.testing.assert_array_equal(out.points[: mesh.n_points], mesh.points)
+    assert len(_boundary_loops_of(out.triangles, out.n_points)) == 1
+    Surface(out, levels=1)
+
+
+def test_straight_cut_across_a_grid_splits_crossed_edges():
+    pts, tri = zoo.grid(6, 6)  # spacing 10: the line y = 23 crosses vertical and diagonal edges
+    mesh = ControlMesh(pts, tri)
+    out = cut(mesh, [(-3.0, 23.0), (53.0, 23.0)])
+    new = np.arange(mesh.n_points, out.n_points)
+    np.testing.assert_allclose(out.points[new, 1], 23.0, atol=1e-12)
+    assert len(_boundary_loops_of(out.triangles, out.n_points)) == 2  # two parts
+    assert abs(sum(abs(a) for a in [out.n_triangles]) - mesh.n_triangles) > 0
+
+
+def test_mesh_report_counts_components_after_a_cut():
+    mask = np.zeros((100, 100), dtype=bool)
+    mask[10:90, 10:90] = True
+    _, rep = mesh_from_image(mask, n_points=120, cuts=[[(0.0, 50.0), (100.0, 50.0)]])
+    assert rep.n_components == 2 and "components:      2" in rep.summary()
+    _, rep1 = mesh_from_image(mask, n_points=120)
+    assert rep1.n_components == 1
+
+
+@pytest.mark.parametrize(
+    "polyline, match",
+    [
+        ([(-5, 25), (3, 25), (-5, 26), (3, 26)], "leaves the mesh and comes back|passes vertex"),
+        ([(-9, -9), (-1, -5)], "does not pass through the mesh"),
+    ],
+)
+def test_bad_straight_cuts_are_refused(polyline, match):
+    pts, tri = zoo.grid(6, 6)
+    mesh = ControlMesh(pts, tri)
+    with pytest.raises(MeshError, match=match):
+        cut(mesh, polyline)
