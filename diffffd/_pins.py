@@ -22,11 +22,14 @@ Each iteration of the local-global solve:
   interior blocks and of the separator's Schur complement, :class:`_FreeSolve`), so an
   iteration is a gather, a scatter and three batched dense products that stay in cache
   (for 1 000 points: 4 blocks of 250 and a separator of about 80, a third of the entries of
-  the plain inverse of ``L_ff``).
+  the plain inverse of ``L_ff``). Above 2 000 free vertices (or with ``solver="sparse"``) the
+  dense blocks would outgrow the cache, and the solve is a sparse LU of ``L_ff`` on the host
+  (SuperLU), called back once per iteration through ``jax.pure_callback`` inside
+  ``lax.custom_linear_solve`` (so it still differentiates and batches).
 
 The iterations run in one jitted ``lax.fori_loop``, compiled once per mesh size, pin count,
-dtype and iteration count, and reused for every new target (and by every other
-:class:`Pins` of the same sizes). The result is differentiable in the targets (and the initial
+dtype and iteration count, and reused for every new target (with the dense solve, also by
+every other :class:`Pins` of the same sizes; a sparse one compiles once per :class:`Pins`). The result is differentiable in the targets (and the initial
 guess) by unrolling the fixed iterations. Pins are control points: for an interpolating vertex
 the surface passes through its pin; for a plain Loop vertex the surface only follows it.
 """
@@ -41,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
 import scipy.sparse as sp
+import scipy.sparse.linalg
 from jaxtyping import Array, ArrayLike, Float, Int, Real
 from scipy.sparse.csgraph import connected_components
 
@@ -50,8 +54,11 @@ from diffffd._typing import ArrayInput
 
 __all__ = ["Pins", "arap_energy"]
 
-# Most matrix entries the prefactored global step may hold (8 bytes each in float64).
+# Most matrix entries the prefactored dense global step may hold (8 bytes each in float64).
 _MAX_ENTRIES = 40_000_000
+# Above this many free vertices, solver="auto" solves the global step with a sparse LU on the
+# host (a callback per iteration) instead of dense blocks in JAX (measured crossover ~2 000).
+_DENSE_POINTS = 2000
 
 # Number of times the jitted solve has been traced (tests check that new targets never retrace).
 _TRACES = {"solve": 0}
@@ -197,6 +204,29 @@ def _bisect(points: np.ndarray, parts: int) -> np.ndarray:
     return label
 
 
+class _HostLU:
+    """``L_ff^-1`` by a sparse LU on the host (scipy SuperLU), callable on ``(..., n, 2)``.
+
+    Hashed by identity: a :class:`Pins` holding one compiles its solve once for itself.
+    """
+
+    def __init__(self, L_ff: sp.csr_matrix):
+        self.n = L_ff.shape[0]
+        self.lu = scipy.sparse.linalg.splu(
+            sp.csc_matrix(L_ff),
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
+
+    def __call__(self, b):
+        b = np.asarray(b)
+        cols = np.moveaxis(b.reshape(-1, self.n, b.shape[-1]), 0, 1).reshape(self.n, -1)
+        x = self.lu.solve(cols.astype(np.float64))
+        x = np.moveaxis(x.reshape(self.n, -1, b.shape[-1]), 1, 0).reshape(b.shape)
+        return x.astype(b.dtype)
+
+
 @dataclasses.dataclass(frozen=True)
 class _FreeSolve:
     """The global step's solve ``L_ff x = b`` as one level of nested dissection, prefactored.
@@ -220,11 +250,28 @@ class _FreeSolve:
     separator_coupling: np.ndarray  # (parts, s, c): W_k
     schur_inverse: np.ndarray  # (c, c)
     pin_coupling: np.ndarray  # (size, k): L_ff^-1 L_fp in the layout
+    host: _HostLU | None = None  # sparse mode: the host LU (then the blocks are empty)
+    sparse: tuple = ()  # sparse mode: (rows, cols, values) of L_ff
 
     @staticmethod
-    def build(L: sp.csr_matrix, free: np.ndarray, pinned: np.ndarray, points: np.ndarray):
+    def build(L, free: np.ndarray, pinned: np.ndarray, points: np.ndarray, solver: str = "auto"):
         nf = free.size
         L_ff = L[free][:, free].tocsr()
+        L_fp = L[free][:, pinned].toarray()
+        if solver == "sparse" or (solver == "auto" and nf > _DENSE_POINTS):
+            host = _HostLU(L_ff)
+            coo = L_ff.tocoo()
+            empty = np.zeros((0, 0, 0))
+            return _FreeSolve(
+                np.arange(nf),
+                nf,
+                empty,
+                empty,
+                np.zeros((0, 0)),
+                host(L_fp),
+                host,
+                (coo.row, coo.col, coo.data),
+            )
         coo = sp.triu(L_ff, k=1).tocoo()
         best = None
         for parts in (1, 2, 4, 8, 16, 32, 64):
@@ -244,8 +291,8 @@ class _FreeSolve:
         cost, parts, label, sep, s_, c_ = best
         if cost > _MAX_ENTRIES:
             raise PinError(
-                f"the prefactored ARAP solve of this mesh would hold {cost:,} matrix entries "
-                f"(more than {_MAX_ENTRIES:,}); use a coarser control mesh or pin more vertices."
+                f"the prefactored dense ARAP solve of this mesh would hold {cost:,} matrix "
+                f'entries (more than {_MAX_ENTRIES:,}); use solver="sparse" (or "auto").'
             )
         position = np.empty(nf, dtype=np.int64)
         members = []
@@ -278,7 +325,6 @@ class _FreeSolve:
         else:
             schur_inverse = np.zeros((0, 0))
         solve = _FreeSolve(position, size, blocks, W, schur_inverse, np.zeros((size, 0)))
-        L_fp = L[free][:, pinned].toarray()
         rhs = np.zeros((size, pinned.size))
         rhs[position] = L_fp
         return dataclasses.replace(solve, pin_coupling=solve.apply_numpy(rhs))
@@ -295,12 +341,26 @@ class _FreeSolve:
 
 def _apply_free_solve(pins: Pins, b):
     """``L_ff^-1 b`` for ``b (size, 2)`` in the layout of :class:`_FreeSolve` (JAX)."""
-    parts, s_, _ = pins.block_inverse.shape
-    W = pins.separator_coupling.reshape(parts * s_, -1)  # (parts s, c)
+    parts, s_, c_ = pins.separator_coupling.shape
+    W = pins.separator_coupling.reshape(parts * s_, c_)
     bi = b[: parts * s_]
     xc = pins.schur_inverse @ (b[parts * s_ :] - pins.separator_coupling_t @ bi)
     yi = jnp.einsum("kij,kjr->kir", pins.block_inverse, bi.reshape(parts, s_, 2))
     return jnp.concatenate([yi.reshape(parts * s_, 2) - W @ xc, xc])
+
+
+def _sparse_free_solve(pins: Pins, b):
+    """``L_ff^-1 b`` by the host LU, as a linear solve JAX can differentiate and batch."""
+    rows, cols, values = pins.sparse_rows, pins.sparse_cols, pins.sparse_values
+
+    def matvec(x):
+        return jax.ops.segment_sum(values[:, None] * x[cols], rows, num_segments=x.shape[0])
+
+    def solve(_, rhs):
+        shape = jax.ShapeDtypeStruct(rhs.shape, rhs.dtype)
+        return jax.pure_callback(pins.host_solve, shape, rhs, vmap_method="broadcast_all")
+
+    return jax.lax.custom_linear_solve(matvec, b, solve, symmetric=True)
 
 
 class Pins(eqx.Module):
@@ -313,6 +373,10 @@ class Pins(eqx.Module):
             mesh needs at least one pin.
         stiffness: ``(m,)`` positive weight per control triangle (or one scalar); default 1.
         iterations: local-global iterations per call (fixed, so calls cost the same).
+        solver: the global step's prefactored solve: ``"dense"`` (dense blocks in JAX, see
+            :class:`_FreeSolve`; fastest up to about 2 000 free vertices), ``"sparse"`` (a
+            sparse LU on the host, called back once per iteration; larger meshes) or
+            ``"auto"`` (default: dense up to 2 000 free vertices).
         dtype: floating dtype of the solve (default: JAX's default float).
 
     Calling ``pins(targets)`` with ``targets (k, 2)`` (pixels, one row per pin, in the order of
@@ -342,6 +406,7 @@ class Pins(eqx.Module):
     """
 
     iterations: int = eqx.field(static=True)
+    host_solve: _HostLU | None = eqx.field(static=True)
     pinned: Int[Array, " k"]
     rest: Float[Array, "n 2"]
     triangles: Int[Array, "m 3"]
@@ -354,6 +419,9 @@ class Pins(eqx.Module):
     schur_inverse: Float[Array, "c c"]
     pin_coupling: Float[Array, "l k"]
     assemble: Int[Array, " n"]
+    sparse_rows: Int[Array, " z"]
+    sparse_cols: Int[Array, " z"]
+    sparse_values: Float[Array, " z"]
 
     def __init__(
         self,
@@ -362,6 +430,7 @@ class Pins(eqx.Module):
         *,
         stiffness: Real[ArrayLike, " m"] | ArrayInput | None = None,
         iterations: int = 10,
+        solver: str = "auto",
         dtype=None,
     ):
         if not isinstance(mesh, ControlMesh):
@@ -370,6 +439,8 @@ class Pins(eqx.Module):
             raise PinError(f"`iterations` must be a non-negative int; got {iterations!r}.")
         if iterations < 0:
             raise PinError(f"`iterations` must be a non-negative int; got {iterations}.")
+        if solver not in ("auto", "dense", "sparse"):
+            raise PinError(f'`solver` must be "auto", "dense" or "sparse"; got {solver!r}.')
         dt = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
         if not jnp.issubdtype(dt, jnp.floating):
             raise PinError(f"`dtype` must be a floating dtype; got {dt}.")
@@ -404,7 +475,7 @@ class Pins(eqx.Module):
         rows = np.repeat(tri, 3, axis=1).ravel()
         cols = np.tile(tri, (1, 3)).ravel()
         L = sp.csr_matrix((block.ravel(), (rows, cols)), shape=(n, n))
-        solver = _FreeSolve.build(L, free, pinned, mesh.points)
+        solver = _FreeSolve.build(L, free, pinned, mesh.points, solver)
 
         slot = np.full(n, solver.size, dtype=np.int64)  # pinned corners go to a dropped slot
         slot[free] = solver.position
@@ -423,11 +494,16 @@ class Pins(eqx.Module):
         self.separator_coupling = jnp.asarray(solver.separator_coupling, dt)
         W = solver.separator_coupling
         self.separator_coupling_t = jnp.asarray(
-            np.ascontiguousarray(W.reshape(-1, W.shape[2]).T), dt
+            np.ascontiguousarray(W.reshape(W.shape[0] * W.shape[1], W.shape[2]).T), dt
         )
         self.schur_inverse = jnp.asarray(solver.schur_inverse, dt)
         self.pin_coupling = jnp.asarray(solver.pin_coupling, dt)
         self.assemble = jnp.asarray(assemble, jnp.int32)
+        self.host_solve = solver.host
+        rows, cols, values = solver.sparse or (np.zeros(0), np.zeros(0), np.zeros(0))
+        self.sparse_rows = jnp.asarray(rows, jnp.int32)
+        self.sparse_cols = jnp.asarray(cols, jnp.int32)
+        self.sparse_values = jnp.asarray(values, dt)
 
     @property
     def pins(self) -> tuple[int, ...]:
@@ -497,7 +573,10 @@ def _solve(pins: Pins, targets, initial):
         b = jax.ops.segment_sum(
             rhs.reshape(-1, 2), pins.corner_slot.reshape(-1), num_segments=size + 1
         )[:size]
-        free_points = _apply_free_solve(pins, b) + offset
+        if pins.host_solve is None:
+            free_points = _apply_free_solve(pins, b) + offset
+        else:
+            free_points = _sparse_free_solve(pins, b) + offset
         return jnp.concatenate([free_points, targets])[pins.assemble]
 
     if pins.iterations == 0:

@@ -7,8 +7,18 @@ limit masks (:mod:`diffffd._loop`) into two static stencils (:mod:`diffffd._sten
     positions = S @ [points; ghosts(points, tension, normal)]
 
 ``evaluate`` is one jitted function shared by every surface; new points, tensions or normals
-never retrace it (only new array *shapes* do). It works under ``jax.grad``, ``jax.jacfwd`` and
-``jax.vmap`` and is differentiable in ``points``, ``tension`` and ``normal``.
+never retrace it. Its arrays (control points, tags, ghosts, the stencil as one fixed-width
+bucket of rows) are padded to size buckets shared by the whole process
+(:func:`diffffd._stencil.shared_buckets`), so a new topology of similar size -- the next edit
+in an editor -- reuses the compiled evaluation instead of recompiling. It works under
+``jax.grad``, ``jax.jacfwd`` and ``jax.vmap`` and is differentiable in ``points``,
+``tension`` and ``normal``.
+
+Every valid mesh subdivides: where the rest surface folds (a raw Delaunay net's border
+slivers), the surface still builds and lists the folded control triangles in ``rest_folds``;
+what textures from the rest pose refuses it (:meth:`Surface.check_rest`). Tagged vertices whose
+default ghosts would fold the rest surface get a smaller rest spread (docs/method.md §Ghosts,
+I7). ``Surface.folds(positions)`` lists the inverted finest triangles of a pose.
 
 Finest vertex ``i`` is control vertex ``i`` for ``i < n`` (then the ghosts, then the edge points
 of each level, see :mod:`diffffd._topology`); finest triangle ``F`` descends from control triangle

@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["Topology", "refine_triangles", "boundary_loops", "vertex_ring"]
+__all__ = ["Topology", "refine_triangles", "boundary_loops", "vertex_ring", "ring_from_links"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -275,6 +275,15 @@ def vertex_ring(triangles: np.ndarray, v: int) -> tuple[np.ndarray, bool]:
     link = {}
     for f, j in zip(rows.tolist(), cols.tolist(), strict=False):
         link[int(tri[f, (j + 1) % 3])] = int(tri[f, (j + 2) % 3])
+    ring, boundary = ring_from_links(link)
+    return np.asarray(ring, dtype=np.int64), boundary
+
+
+def ring_from_links(link: dict[int, int]) -> tuple[list[int], bool]:
+    """The one-ring walk: ``link`` maps ``b -> c`` for every face ``(v, b, c)`` around a
+    vertex ``v``; returns the ring in face order and whether it is open (a border vertex,
+    whose ring starts at its next border neighbour and ends at the previous one). The one
+    implementation used by the ghosts (:func:`vertex_ring`) and the mesh edits."""
     targets = set(link.values())
     starts = [b for b in link if b not in targets]
     boundary = bool(starts)
@@ -284,4 +293,4 @@ def vertex_ring(triangles: np.ndarray, v: int) -> tuple[np.ndarray, bool]:
     while w is not None and w != start:
         ring.append(w)
         w = link.get(w)
-    return np.asarray(ring, dtype=np.int64), boundary
+    return ring, boundary

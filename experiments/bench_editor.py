@@ -18,6 +18,8 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
+import signal
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -63,15 +65,37 @@ def _timeit(fn, repeat: int) -> float:
 def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, screenshot=None):
     import diffffd
     from diffffd._editor.document import Document, rest_state
-    from diffffd._editor.server import EditorApp, start_in_thread
 
     doc = Document(image=image, image_path=image_path, levels=levels, state=rest_state(mesh))
     t0 = time.perf_counter()
     surface = doc.surface()
     build_s = time.perf_counter() - t0
     out = results_dir("bench_editor")
-    app = EditorApp(doc, output=out / f"{name}.scene.json")
-    url, stop = start_in_thread(app)
+    # the editor as a user runs it: `diffffd edit SCENE --no-browser` in its own process
+    scene = out / f"{name}.scene.json"
+    doc.save(scene)
+    proc = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "diffffd",
+            "edit",
+            str(scene),
+            "--no-browser",
+            "--port",
+            "0",
+            "-o",
+            str(out / f"{name}.edited.json"),
+        ],
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    url = proc.stdout.readline().strip()
+
+    def stop():
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+
     ctx = browser.new_context(viewport={"width": 1100, "height": 760}, bypass_csp=True)
     page = ctx.new_page()
     errors = []
@@ -79,6 +103,7 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
     page.on("pageerror", lambda e: errors.append(str(e)))
     page.goto(url + "&zoom=1")  # one CSS pixel per image pixel
     page.wait_for_function("window.__diffffd && window.__diffffd.frames > 0", timeout=120_000)
+    page.wait_for_timeout(1000)
     idle_frame_ms = page.evaluate(
         """() => new Promise((done) => { let n = 0; const t0 = performance.now();
            const f = () => { n += 1; if (performance.now() - t0 < 1000) requestAnimationFrame(f);

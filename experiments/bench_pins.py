@@ -15,7 +15,8 @@ Time per update: the median over ``--repeat`` passes over all target sets, each 
 until its result is ready (host input to host-readable output). The ARAP energy of every
 result is evaluated by one common NumPy function (``sum_f area_f min_R ||J_f - R||_F^2`` with
 ``R`` from an SVD); also reported: the energy after 500 iterations (near the minimum) for the
-last target set. Then ``fit_pose`` with ``rigidity=1`` on a ``--fit-points`` mesh (level 2, 20
+last target set. Then, float64 only, the same on larger meshes (``--scale-sizes``, where
+``solver="auto"`` switches to the sparse host LU). Then ``fit_pose`` with ``rigidity=1`` on a ``--fit-points`` mesh (level 2, 20
 observed finest vertices): the local-global path (``rigidity_model="arap"``, the default)
 versus Levenberg-Marquardt (``"triangles"``; ``--no-lm`` skips it), cold and warm call times,
 costs and the largest control point difference. Writes ``config.json`` and ``metrics.json`` under
@@ -96,6 +97,33 @@ def _median_time(fn, path, repeat):
     return float(np.median(times))
 
 
+def scaling(n_points: int, args, diffffd, igl) -> dict:
+    """Float64 time per update of ``Pins`` (``solver="auto"``) and libigl on a larger mesh."""
+    import jax.numpy as jnp
+
+    mesh = diffffd.mesh_from_points(disc_points(n_points, args.seed))
+    pins = choose_pins(mesh.points, args.pins)
+    path = drag_path(mesh.points, pins, 10)
+    t0 = time.perf_counter()
+    solver = diffffd.Pins(mesh, pins, iterations=args.iterations, dtype=jnp.float64)
+    out = {
+        "n_points": mesh.n_points,
+        "solver": "sparse" if solver.host_solve is not None else "dense",
+        "prefactor_s": time.perf_counter() - t0,
+        "update_ms": 1e3 * _median_time(lambda t: np.asarray(solver(t)), path, 3),
+    }
+    if igl is not None:
+        data = igl.ARAPData()
+        data.max_iter = args.iterations
+        V = np.ascontiguousarray(mesh.points, np.float64)
+        igl.arap_precomputation(V, mesh.triangles.astype(np.int64), 2, pins.astype(np.int32), data)
+        out["libigl_update_ms"] = 1e3 * _median_time(
+            lambda t: igl.arap_solve(np.ascontiguousarray(t, np.float64), data, V), path, 3
+        )
+        out["time_ratio_vs_libigl"] = out["update_ms"] / out["libigl_update_ms"]
+    return out
+
+
 def fit_comparison(args, diffffd) -> dict:
     """``fit_pose`` with rigidity: local-global (``rigidity_model="arap"``) versus the nonlinear
     solver (``"triangles"``, Levenberg-Marquardt) on the same surface, pose and weights."""
@@ -147,6 +175,9 @@ def main(argv=None) -> dict:
         "--fit-points", type=int, default=100, help="fit_pose comparison mesh size (0: skip)"
     )
     ap.add_argument("--no-lm", action="store_true", help="skip the slow nonlinear fit_pose peer")
+    ap.add_argument(
+        "--scale-sizes", type=int, nargs="*", default=[3000, 10000], help="larger meshes"
+    )
     args = ap.parse_args(argv)
 
     import jax
@@ -237,6 +268,7 @@ def main(argv=None) -> dict:
             m["energy_ratio_vs_libigl_max"] = float(ratio.max())
     for name in results:
         del metrics[name]["_energies"]
+    metrics["scaling"] = [scaling(n, args, diffffd, igl) for n in args.scale_sizes]
     if args.fit_points:
         metrics["fit_pose_rigidity"] = fit_comparison(args, diffffd)
     write_json(out / "metrics.json", metrics)
@@ -251,6 +283,12 @@ def main(argv=None) -> dict:
         print(
             f"{name:<17}{m['update_ms']:>10.2f}{m.get('time_ratio_vs_libigl', 1.0):>11.2f}"
             f"{m['energy_mean']:>12.2f}{m.get('energy_ratio_vs_libigl_mean', 1.0):>12.5f}"
+        )
+    for row in metrics["scaling"]:
+        peer = f", libigl {row['libigl_update_ms']:.1f} ms" if "libigl_update_ms" in row else ""
+        print(
+            f"{row['n_points']} points ({row['solver']} solve, prefactor "
+            f"{row['prefactor_s']:.2f} s): {row['update_ms']:.1f} ms/update{peer}"
         )
     if args.fit_points:
         f = metrics["fit_pose_rigidity"]

@@ -29,7 +29,9 @@ from diffffd import (
     set_layers,
     unset_interpolating,
 )
-from diffffd._authoring import _boundary_loops_of, cut_path, object_mask
+from diffffd._authoring import object_mask
+from diffffd._authoring._shared import _boundary_loops_of
+from diffffd._authoring.editing import _insert_polyline
 
 # --------------------------------------------------------------------------------------------
 # helpers
@@ -166,7 +168,7 @@ def test_border_slivers_are_peeled():
     pts = np.concatenate([pts, [[15.0, -0.05]]])  # nearly on the top border: a hull sliver
     mesh, rep = mesh_from_points(pts, return_report=True)
     assert rep.n_slivers >= 1
-    from diffffd._authoring import _min_angles
+    from diffffd._authoring._shared import _min_angles
 
     assert _min_angles(mesh.points, mesh.triangles).min() > 0.5
 
@@ -309,7 +311,8 @@ def test_mesh_from_image_rejects_bad_input(image, kw, error, match):
 
 def test_cut_from_the_border_duplicates_the_path_but_not_its_tip():
     mesh = grid_mesh(6, 5)
-    path = cut_path(mesh, [(0, 20), (30, 20)])
+    with_path, path = _insert_polyline(mesh, np.array([(0.0, 20.0), (30.0, 20.0)]))
+    assert with_path.n_points == mesh.n_points  # the line runs along existing edges
     np.testing.assert_array_equal(mesh.points[path], [[0, 20], [10, 20], [20, 20], [30, 20]])
     out = cut(mesh, [(0, 20), (30, 20)])
     assert out.n_points == mesh.n_points + 3  # border end + 2 inner path vertices; tip kept
@@ -496,7 +499,8 @@ def test_add_points_is_locally_delaunay():
     out = add_points(mesh, [(21.0, 19.0)])
     p = out.points
     # every interior edge is locally Delaunay: opposite angles sum to at most pi
-    from diffffd._authoring import _Faces, _incircle
+    from diffffd._authoring._shared import _Faces
+    from diffffd._authoring.editing import _incircle
 
     faces = _Faces(out.triangles, out.layers)
     for (a, b), f in faces.side.items():

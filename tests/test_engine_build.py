@@ -28,7 +28,9 @@ def _points(kind: str, n: int, seed: int) -> np.ndarray:
     return np.stack([100 + 80 * np.cos(ang), 100 + 60 * np.sin(ang)], 1) + rng.normal(0, 2, (n, 2))
 
 
-@given(st.sampled_from(["uniform", "clustered", "ring"]), st.integers(12, 160), st.integers(0, 10**6))
+@given(
+    st.sampled_from(["uniform", "clustered", "ring"]), st.integers(12, 160), st.integers(0, 10**6)
+)
 def test_every_random_point_set_builds_without_rest_folds(kind, n, seed):
     pts = _points(kind, n, seed)
     mesh, report = mesh_from_points(pts, return_report=True)

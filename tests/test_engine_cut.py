@@ -7,7 +7,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from diffffd import ControlMesh, MeshError, Surface, cut, mesh_from_image
-from diffffd._authoring import _boundary_loops_of
+from diffffd._authoring._shared import _boundary_loops_of
 
 
 def _distance_to_line(p, a, b):

@@ -33,7 +33,14 @@ def _edit_once(mesh, image):
 
 def test_size_buckets():
     assert [size_bucket(n) for n in (1, 8, 9, 13, 17, 25, 100, 6400)] == [
-        8, 8, 12, 16, 24, 32, 128, 8192
+        8,
+        8,
+        12,
+        16,
+        24,
+        32,
+        128,
+        8192,
     ]
     for n in range(1, 3000, 7):
         b = size_bucket(n)

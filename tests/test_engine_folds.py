@@ -37,7 +37,8 @@ def test_a_folded_net_builds_and_lists_its_folds():
     p2, t2 = plain_loop_step(p1, t1)
     parent = np.repeat(np.arange(mesh.n_triangles), 16)
     plain = sorted(
-        set(_plain_folds(p2, t2, parent)) | set(_plain_folds(plain_limit_positions(p2, t2), t2, parent))
+        set(_plain_folds(p2, t2, parent))
+        | set(_plain_folds(plain_limit_positions(p2, t2), t2, parent))
     )
     assert list(s.rest_folds) == plain
     assert all(0 <= f < mesh.n_triangles for f in s.rest_folds)

@@ -298,7 +298,9 @@ def test_gradients_of_geometric_terms(tagged):
     f = jax.jit(lambda p, t, a: terms["landmarks"](pose(p, t, a)))
     check_grads(f, (points, tension, normal), order=1, modes=["fwd", "rev"], eps=1e-6)
     for name in ("smoothness", "rigidity"):  # functions of the control points only
-        f = jax.jit(lambda p, term=terms[name]: term(PoseState(p, tension, normal, jnp.zeros(0))))
+        f = jax.jit(
+            lambda p, term=terms[name]: term(PoseState(p, tension, normal, jnp.zeros((0, 2))))
+        )
         check_grads(f, (points,), order=2, modes=["fwd", "rev"], eps=1e-5)
 
 

@@ -141,3 +141,26 @@ def test_scripted_poses():
         poses_at(MESH, lambda t: PTS, [0.0])
     with pytest.raises(KeyframeError, match=r"scripted pose at time 0 \(frame 0\): `points`"):
         poses_at(MESH, lambda t: (PTS[:3], None, None), [0.0])
+
+
+def test_checked_keys_are_kept_and_rebuild_the_same_keyframes():
+    keys = _keys([0.0, 0.5, 1.25])
+    kf = Keyframes(MESH, keys)
+    assert [k.time for k in kf.keys] == [0.0, 0.5, 1.25]
+    for mine, given_key in zip(kf.keys, keys, strict=True):
+        np.testing.assert_array_equal(mine.points, given_key.points)
+        np.testing.assert_array_equal(mine.tension, given_key.tension)
+    again = Keyframes(MESH, kf.keys)  # e.g. after a scene file round trip
+    t = np.linspace(-0.2, 1.5, 17)
+    a, b = kf.sample(t), again.sample(t)
+    for name in ("points", "tension", "normal"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))  # bit for bit
+    # Defaults filled in: a key without tension/normal takes the mesh's own.
+    plain = Keyframes(MESH, [Keyframe(0.0, MESH.points)])
+    np.testing.assert_array_equal(plain.keys[0].tension, MESH.tension)
+
+
+@pytest.mark.parametrize("tension", [1e-9, 0.0, -1.0, 2e3])
+def test_tension_outside_the_documented_range_is_refused(tension):
+    with pytest.raises(KeyframeError, match=r"tension must be a finite number in \[0.001, 1000\]"):
+        Keyframes(MESH, [Keyframe(0.0, MESH.points, tension=[1.0, tension])])

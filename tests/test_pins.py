@@ -140,6 +140,24 @@ def test_nested_dissection_solve_matches_reference():
     np.testing.assert_allclose(np.asarray(p(targets)), ref, rtol=0, atol=1e-8)
 
 
+def test_sparse_host_solver_matches_reference_gradients_and_vmap():
+    mesh = _mesh(seed=5)
+    targets = _drag(mesh, PINS, angle=0.4)
+    p = Pins(mesh, PINS, iterations=4, solver="sparse")
+    assert p.host_solve is not None
+    ref = reference_arap(mesh.points, mesh.triangles, PINS, targets, 4)
+    np.testing.assert_allclose(np.asarray(p(targets)), ref, rtol=0, atol=1e-9)
+    batch = jnp.asarray(np.stack([targets, targets + 3.0]))
+    np.testing.assert_allclose(np.asarray(jax.vmap(p)(batch))[1], ref + 3.0, atol=1e-9)
+    weights = jnp.asarray(np.random.default_rng(2).normal(size=(mesh.n_points, 2)))
+    check_grads(
+        jax.jit(lambda t: jnp.sum(p(t) * weights)), (jnp.asarray(targets),), 1, ("fwd", "rev")
+    )
+    before = _TRACES["solve"]
+    p(targets + 1.0).block_until_ready()
+    assert _TRACES["solve"] == before
+
+
 def test_bisect_balances_parts():
     pts = np.random.default_rng(0).uniform(0, 100, (1000, 2))
     label = _bisect(pts, 8)
@@ -337,6 +355,8 @@ def test_bad_initial_and_iterations():
         p(mesh.points[PINS], initial=bad)
     with pytest.raises(PinError, match="non-negative int"):
         Pins(mesh, PINS, iterations=-1)
+    with pytest.raises(PinError, match='`solver` must be "auto", "dense" or "sparse"'):
+        Pins(mesh, PINS, solver="cholmod")
 
 
 _PROPERTY_MESH = ControlMesh(*jittered_grid(6, 5, seed=7))

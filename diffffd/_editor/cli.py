@@ -66,7 +66,7 @@ def open_document(input_path: str, *, image: str | None = None, levels: int | No
     img = read_image(image_path)
     if state is None:
         state = State()
-    elif state.mesh is not None and not (0 <= lv <= 8):
+    if not 0 <= lv <= 8:
         raise DiffffdError(f"--levels must be in [0, 8]; got {lv}.")
     doc = Document(image=img, image_path=Path(image_path).resolve(), levels=lv, state=state)
     if state.mesh is not None:

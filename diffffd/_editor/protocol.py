@@ -93,7 +93,6 @@ OPS: dict[str, dict[str, tuple]] = {
         "landmarks": ("xy4", 1000),
         "max_steps": ("int", 1, 500),
     },
-    "fit_pose": {},
 }
 
 # Fields that may be left out (with their default).

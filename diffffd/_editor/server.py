@@ -489,8 +489,6 @@ class EditorApp:
             d.set_method(f["method"])
         elif op == "go_to":
             d.go_to(f["time"])
-        elif op == "fit_pose":
-            raise EditorError("no fit result to apply; run a fit first.")
         else:  # pragma: no cover (OPS and this switch disagree)
             raise EditorError(f"op {op!r} is not handled.")
 

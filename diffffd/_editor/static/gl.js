@@ -17,7 +17,7 @@ precision highp float;
 in vec2 uv;
 uniform sampler2D img;
 out vec4 color;
-void main() { color = texture(img, uv); }`;
+void main() { vec4 c = texture(img, uv); color = vec4(c.rgb * c.a, 1.0); }  // over black`;
 
 function compile(gl, type, src) {
   const s = gl.createShader(type);
