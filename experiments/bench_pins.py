@@ -12,7 +12,8 @@ diffffd ``Pins(mesh, pins, iterations=...)(targets)`` in float32 (JAX's default)
 float64, libigl ``arap_solve(targets, data, V)`` (``ARAPData.max_iter``; libigl's 2D default
 energy is the per-triangle "elements" energy with cotangent weights, the energy Pins minimises).
 Time per update: the median over ``--repeat`` passes over all target sets, each call blocking
-until its result is ready (host input to host-readable output). The ARAP energy of every
+until its result is ready (host input to host-readable output); the solvers take turns call by
+call, so a busy shared machine slows them alike. The ARAP energy of every
 result is evaluated by one common NumPy function (``sum_f area_f min_R ||J_f - R||_F^2`` with
 ``R`` from an SVD); also reported: the energy after 500 iterations (near the minimum) for the
 last target set. Then, float64 only, the same on larger meshes (``--scale-sizes``, where
@@ -85,16 +86,20 @@ def drag_path(points: np.ndarray, pins: np.ndarray, updates: int) -> np.ndarray:
     return out
 
 
-def _median_time(fn, path, repeat):
-    for t in path[:2]:
-        fn(t)
-    times = []
+def _median_times(fns: dict, path, repeat) -> dict:
+    """Median seconds per call of each ``fns[name](targets)``, interleaved call by call so that
+    every solver sees the same machine load (this machine is shared)."""
+    for fn in fns.values():
+        for t in path[:2]:
+            fn(t)
+    times = {name: [] for name in fns}
     for _ in range(repeat):
         for t in path:
-            t0 = time.perf_counter()
-            fn(t)
-            times.append(time.perf_counter() - t0)
-    return float(np.median(times))
+            for name, fn in fns.items():
+                t0 = time.perf_counter()
+                fn(t)
+                times[name].append(time.perf_counter() - t0)
+    return {name: float(np.median(v)) for name, v in times.items()}
 
 
 def scaling(n_points: int, args, diffffd, igl) -> dict:
@@ -110,16 +115,18 @@ def scaling(n_points: int, args, diffffd, igl) -> dict:
         "n_points": mesh.n_points,
         "solver": "sparse" if solver.host_solve is not None else "dense",
         "prefactor_s": time.perf_counter() - t0,
-        "update_ms": 1e3 * _median_time(lambda t: np.asarray(solver(t)), path, 3),
     }
+    fns = {"diffffd": lambda t: np.asarray(solver(t))}
     if igl is not None:
         data = igl.ARAPData()
         data.max_iter = args.iterations
         V = np.ascontiguousarray(mesh.points, np.float64)
         igl.arap_precomputation(V, mesh.triangles.astype(np.int64), 2, pins.astype(np.int32), data)
-        out["libigl_update_ms"] = 1e3 * _median_time(
-            lambda t: igl.arap_solve(np.ascontiguousarray(t, np.float64), data, V), path, 3
-        )
+        fns["libigl"] = lambda t: igl.arap_solve(np.ascontiguousarray(t, np.float64), data, V)
+    med = _median_times(fns, path, 3)
+    out["update_ms"] = 1e3 * med["diffffd"]
+    if igl is not None:
+        out["libigl_update_ms"] = 1e3 * med["libigl"]
         out["time_ratio_vs_libigl"] = out["update_ms"] / out["libigl_update_ms"]
     return out
 
@@ -202,7 +209,7 @@ def main(argv=None) -> dict:
     write_json(out / "config.json", {**config, "machine": machine()})
 
     metrics: dict = {**config}
-    results = {}
+    results, fns = {}, {}
     for name, dtype in (("diffffd_float32", jnp.float32), ("diffffd_float64", jnp.float64)):
         t0 = time.perf_counter()
         solver = diffffd.Pins(mesh, pins, iterations=args.iterations, dtype=dtype)
@@ -214,13 +221,12 @@ def main(argv=None) -> dict:
         def call(t, solver=solver):
             return np.asarray(solver(t))
 
-        per_update = _median_time(call, path, args.repeat)
+        fns[name] = call
         res = [call(t) for t in path]
         results[name] = res
         metrics[name] = {
             "prefactor_s": build,
             "first_call_s": first,
-            "update_ms": 1e3 * per_update,
             "blocks": list(solver.block_inverse.shape),
             "separator": int(solver.schur_inverse.shape[0]),
             "max_pin_error_px": float(
@@ -240,17 +246,18 @@ def main(argv=None) -> dict:
         def call_igl(t):
             return igl.arap_solve(np.ascontiguousarray(t, np.float64), data, V64)
 
-        per_update = _median_time(call_igl, path, args.repeat)
+        fns["libigl"] = call_igl
         res = [call_igl(t) for t in path]
         results["libigl"] = res
         metrics["libigl"] = {
             "precomputation_s": build,
-            "update_ms": 1e3 * per_update,
             "max_pin_error_px": float(
                 max(np.abs(r[pins] - t).max() for r, t in zip(res, path, strict=True))
             ),
         }
 
+    for name, seconds in _median_times(fns, path, args.repeat).items():
+        metrics[name]["update_ms"] = 1e3 * seconds
     for name, res in results.items():
         e = np.array([arap_energy_numpy(V, F, r) for r in res])
         metrics[name]["energy_mean"] = float(e.mean())

@@ -75,3 +75,33 @@ def test_a_robust_penalty_sees_through_an_occluding_patch():
         fit_image(surface, src, tgt, penalty="cauchy", progress=False)
     with pytest.raises(FitError, match="pixel_weights"):
         fit_image(surface, src, tgt, pixel_weights=-np.ones((H, W)), progress=False)
+
+
+def test_a_slit_lets_the_fit_follow_discontinuous_motion():
+    """Two halves that move apart (left down, right up): a mesh cut between them fits both."""
+    from diffffd import cut
+
+    rng = np.random.default_rng(6)
+    src = gaussian_filter(rng.random((H, W)), 2.0)
+    src = (src - src.min()) / (src.max() - src.min())
+    yy, xx = np.mgrid[0:H, 0:W].astype(float)
+    left = xx < 20.5
+    dy = np.where(left, 1.5, -1.5)
+    # target(x, y + dy) = source(x, y), halves apart; sampled with cubic splines.
+    tgt = map_coordinates(src, [yy - dy, xx], order=3, mode="nearest")
+    pts, tri = zoo.grid(5, 5, h=11.0)
+    whole = ControlMesh(pts - 4.0, tri)
+    slit = cut(whole, [[20.5, -10.0], [20.5, 50.0]])
+    errors = {}
+    for name, mesh in (("whole", whole), ("slit", slit)):
+        s = Surface(mesh, levels=2)
+        r = fit_image(s, src, tgt, levels=1, smoothness=1e-4, max_steps=60, progress=False)
+        pw = PullWarp.from_surface(s, (H, W))
+        pos = np.asarray(pw.positions(s.evaluate(r.points)))
+        rest = np.asarray(pw.rest_positions())
+        want = np.where(rest[:, 0] < 20.5, 1.5, -1.5)
+        err = np.hypot(pos[:, 0] - rest[:, 0], pos[:, 1] - rest[:, 1] - want)
+        keep = (np.abs(rest[:, 0] - 20.5) > 3) & (rest > 4).all(1) & (rest < H - 5).all(1)
+        errors[name] = float(err[keep].mean())
+    assert errors["slit"] < 0.5 * errors["whole"], errors
+    assert errors["slit"] < 0.3, errors

@@ -95,6 +95,16 @@ def run_edit(args) -> int:
             file=sys.stderr,
         )
         allowed.add(args.host)
+        if args.host in ("0.0.0.0", "::"):  # every interface: accept this machine's names
+            import socket
+
+            names = {socket.gethostname(), socket.getfqdn()}
+            for name in list(names):
+                try:
+                    names.update(a[4][0] for a in socket.getaddrinfo(name, None))
+                except OSError:
+                    pass
+            allowed.update(n.lower() for n in names if n)
     app = EditorApp(
         doc, output=output, recovery=recovery, recovery_found=found, allowed_hosts=allowed
     )

@@ -651,7 +651,8 @@ def serve(app: EditorApp, *, host: str = "127.0.0.1", port: int = 0, open_browse
 
     sock = _bind(host, port)
     app.port = sock.getsockname()[1]
-    url = _url(host, app.port, app.token)
+    shown = socket.gethostname() if host in ("0.0.0.0", "::") else host
+    url = _url(shown, app.port, app.token)
     print(url, flush=True)
     if open_browser:
         import webbrowser

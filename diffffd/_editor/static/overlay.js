@@ -7,7 +7,7 @@ import { S, hasMesh, shownPoints, tagSlot } from './doc.js';
 export class Overlay {
   constructor(canvas) {
     this.canvas = canvas;
-    this.ctx = canvas.getContext('2d');
+    this.ctx = canvas.getContext('2d', { willReadFrequently: true });
     this.scale = 1;
   }
 
@@ -47,12 +47,23 @@ export class Overlay {
     const layers = S.doc.mesh.layers;
     c.lineWidth = 1 * this.dpr;
     c.strokeStyle = 'rgba(120, 220, 255, 0.75)';
+    if (this.edgesOf !== S.doc.mesh) {  // each edge once (cached per mesh)
+      const seen = new Set(), edges = [];
+      const n = pts.length;
+      for (const [a, b, d] of tri) {
+        for (const [u, v] of [[a, b], [b, d], [d, a]]) {
+          const key = u < v ? u * n + v : v * n + u;
+          if (!seen.has(key)) { seen.add(key); edges.push(u, v); }
+        }
+      }
+      this.edges = edges;
+      this.edgesOf = S.doc.mesh;
+    }
+    const E = this.edges;
     c.beginPath();
-    for (const [a, b, d] of tri) {
-      c.moveTo(this.X(pts[a][0]), this.Y(pts[a][1]));
-      c.lineTo(this.X(pts[b][0]), this.Y(pts[b][1]));
-      c.lineTo(this.X(pts[d][0]), this.Y(pts[d][1]));
-      c.closePath();
+    for (let i = 0; i < E.length; i += 2) {
+      c.moveTo(this.X(pts[E[i]][0]), this.Y(pts[E[i]][1]));
+      c.lineTo(this.X(pts[E[i + 1]][0]), this.Y(pts[E[i + 1]][1]));
     }
     c.stroke();
     if (S.mode === 'rest' && layers.some((l) => l !== 0)) {
@@ -75,19 +86,22 @@ export class Overlay {
     const r = 3 * this.dpr;
     const tagged = new Set(S.doc.mesh.interpolating.map((t) => t.vertex));
     const pins = new Set(S.doc.pins);
+    // one path per kind of mark (a draw call each, not one per point)
+    const plain = new Path2D(), tags = new Path2D(), pinned = new Path2D();
     for (let i = 0; i < pts.length; i++) {
       const x = this.X(pts[i][0]), y = this.Y(pts[i][1]);
-      c.fillStyle = tagged.has(i) ? '#ffcc33' : '#66ddff';
-      if (tagged.has(i)) c.fillRect(x - r, y - r, 2 * r, 2 * r);
-      else { c.beginPath(); c.arc(x, y, r * 0.8, 0, 2 * Math.PI); c.fill(); }
-      if (pins.has(i)) {
-        c.strokeStyle = '#ff5555'; c.lineWidth = 2 * this.dpr;
-        c.beginPath(); c.arc(x, y, r * 2, 0, 2 * Math.PI); c.stroke();
-      }
-      if (i === S.selected) {
-        c.strokeStyle = '#ffffff'; c.lineWidth = 1.5 * this.dpr;
-        c.strokeRect(x - 2 * r, y - 2 * r, 4 * r, 4 * r);
-      }
+      if (tagged.has(i)) tags.rect(x - r, y - r, 2 * r, 2 * r);
+      else { plain.moveTo(x + r * 0.8, y); plain.arc(x, y, r * 0.8, 0, 2 * Math.PI); }
+      if (pins.has(i)) { pinned.moveTo(x + 2 * r, y); pinned.arc(x, y, 2 * r, 0, 2 * Math.PI); }
+    }
+    c.fillStyle = '#66ddff'; c.fill(plain);
+    c.fillStyle = '#ffcc33'; c.fill(tags);
+    c.strokeStyle = '#ff5555'; c.lineWidth = 2 * this.dpr; c.stroke(pinned);
+    const v = S.selected;
+    if (v >= 0 && v < pts.length) {
+      const x = this.X(pts[v][0]), y = this.Y(pts[v][1]);
+      c.strokeStyle = '#ffffff'; c.lineWidth = 1.5 * this.dpr;
+      c.strokeRect(x - 2 * r, y - 2 * r, 4 * r, 4 * r);
     }
   }
 
