@@ -522,7 +522,7 @@ def render_scene(
     *,
     pose: int | None = None,
     levels: int | None = None,
-    background: float | Float[ArrayLike, " C"] | str | None = None,
+    background: float | tuple[float, ...] | Float[ArrayLike, " C"] | str | None = None,
     antialias: bool | int = False,
 ) -> Float[np.ndarray, "Hs Ws *C"]:
     """Render one pose of a scene (what ``diffffd render`` does): ``image`` deformed to
@@ -543,7 +543,17 @@ def render_scene(
     p = scene_pose(scene, pose)
     surface = Surface(scene.mesh, levels=scene.levels if levels is None else levels)
     image = jnp.asarray(image)
-    bg = image if isinstance(background, str) and background == "source" else background
+    if isinstance(background, str):
+        if background != "source":
+            raise DiffffdError(
+                f"`background` {background!r} is not understood; give a number, channel "
+                "values or 'source'."
+            )
+        bg = image
+    elif isinstance(background, tuple | list):
+        bg = np.asarray(background, dtype=np.float64)
+    else:
+        bg = background
     renderer = Renderer.from_surface(surface, shape=tuple(image.shape[:2]))
     positions = surface.evaluate(p.points, tension=p.tension, normal=p.normal)
     return np.asarray(renderer(positions, image, background=bg, antialias=antialias))

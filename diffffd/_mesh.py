@@ -144,9 +144,7 @@ def _check_fins(triangles: np.ndarray) -> None:
     if dup.size:
         f1 = int(dup[0])
         f0 = int(first[inverse.ravel()[f1]])
-        raise MeshError(
-            f"triangles {f0} and {f1} are duplicates; remove one of them.", triangle=f1
-        )
+        raise MeshError(f"triangles {f0} and {f1} are duplicates; remove one of them.", triangle=f1)
     directed, face_of, _, order, start, counts = _edge_runs(triangles)
     fin = np.flatnonzero(counts > 2)
     if fin.size:

@@ -53,6 +53,7 @@ pose by pose (a ``lax.map``: batched scatters are slower on CPU) and the shading
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any
 
@@ -694,6 +695,9 @@ def render(
     return renderer(pos, image, background=background, antialias=antialias)
 
 
+_BUCKET_TILES: dict = {}
+
+
 def _surface_renderer(surface: Any, shape: tuple[int, ...]) -> tuple[Renderer, int]:
     """The renderer of ``surface`` for output ``shape``, built once per surface and padded to
     size buckets (:func:`diffffd._stencil.size_bucket`): a new surface of similar size reuses
@@ -704,8 +708,17 @@ def _surface_renderer(surface: Any, shape: tuple[int, ...]) -> tuple[Renderer, i
     if (h, w) not in cache:
         rest = np.asarray(surface.rest)
         tri = np.asarray(surface.triangles)
-        r = Renderer.build(rest, tri, np.asarray(surface.layers), shape=(h, w))
-        n_b, m_b = shared_buckets(("render", (h, w), r.tiles), (len(rest), len(tri)))
+        n_b, m_b = shared_buckets(("render", (h, w)), (len(rest), len(tri)))
+        # The tile sizes (static) of the first mesh in these buckets serve the later ones:
+        # one compiled render per bucket, and no cost model per edit.
+        tiles = _BUCKET_TILES.get((h, w, n_b, m_b))
+        layers = np.asarray(surface.layers)
+        if tiles is None:
+            r = Renderer.build(rest, tri, layers, shape=(h, w))
+            _BUCKET_TILES[(h, w, n_b, m_b)] = r.tiles
+        else:
+            r = Renderer.build(rest, tri, layers, shape=(h, w), tile=tiles[0])
+            r = dataclasses.replace(r, tiles=tiles)
 
         def pad(a, size):
             a = np.asarray(a)

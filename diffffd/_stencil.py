@@ -7,6 +7,7 @@ differentiates in both operands and works under ``jit``, ``grad``, ``jacfwd`` an
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import NamedTuple
@@ -219,6 +220,12 @@ def shared_buckets(kind, sizes, *, minimum: int = 8, slack: float = 2.0) -> tupl
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _repeated_rows(n_out: int, width: int) -> jax.Array:
+    """``repeat(arange(n_out), width)`` on the device, shared by every stencil of that shape."""
+    return jax.device_put(np.repeat(np.arange(n_out, dtype=np.int32), width))
+
+
 def padded_arrays(
     stencil: Stencil, *, n_out: int, cols, width: int, dtype=None
 ) -> tuple[RowBuckets, StencilArrays]:
@@ -248,7 +255,7 @@ def padded_arrays(
     )
     # The same entries, row-major, as the COO triple of the tangent map (rows sorted).
     coo = StencilArrays(
-        jax.device_put(np.repeat(np.arange(n_out, dtype=np.int32), width)),
+        _repeated_rows(n_out, width),
         jax.device_put(np.ascontiguousarray(ell_c.T).ravel()),
         jax.device_put(np.ascontiguousarray(ell_w.T).ravel().astype(dtype or np.float64)),
     )

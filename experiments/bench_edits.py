@@ -87,7 +87,11 @@ def run_size(n_points, levels, n_edits, peer, seed=0):
     for i in range(n_edits):
         for kind, edited in _edits(mesh, np.random.default_rng(seed + i)).items():
             ev, rd = _evaluate._cache_size(), _render_jit._cache_size()
-            _, wall, cpu = _timed(lambda e=edited: _ours(e, image, levels))
+            try:
+                _, wall, cpu = _timed(lambda e=edited: _ours(e, image, levels))
+            except diffffd.MeshError as exc:  # e.g. an edit whose rest surface folds
+                rows.append({"edit": kind, "refused": str(exc)})
+                continue
             rows.append(
                 {
                     "edit": kind,
@@ -97,7 +101,9 @@ def run_size(n_points, levels, n_edits, peer, seed=0):
                     "n_points": edited.n_points,
                 }
             )
-        mesh = diffffd.add_points(mesh, rng.uniform(60, 200, (1, 2)))  # next round: new net
+        mesh = diffffd.add_points(mesh, rng.uniform(100, 156, (1, 2)))  # next round: new net
+    refused = [r for r in rows if "refused" in r]
+    rows = [r for r in rows if "refused" not in r]
     walls = np.array([r["wall_s"] for r in rows])
     out = {
         "n_points": n_points,
@@ -108,6 +114,7 @@ def run_size(n_points, levels, n_edits, peer, seed=0):
         "median_cpu_s": float(np.median([r["cpu_s"] for r in rows])),
         "recompiled_edits": int(sum(r["compiles"] > 0 for r in rows)),
         "n_edits": len(rows),
+        "refused": refused,
     }
     if peer:
         peer_rows = []

@@ -527,3 +527,27 @@ def test_cli_animate_not_json(tmp_path, capsys):
     bad.write_text("{ nope")
     assert cli_main(["animate", str(bad), "-o", str(tmp_path / "a.gif")]) == 2
     assert "not valid JSON" in capsys.readouterr().err
+
+
+def test_write_scene_animation_follows_the_playback_and_its_overrides(tmp_path):
+    import dataclasses
+
+    from diffffd import Playback, read_image
+    from diffffd._io.animation import write_scene_animation
+
+    rng = np.random.default_rng(3)
+    poses = [dict(time=t, points=PTS + rng.normal(scale=2, size=PTS.shape)) for t in (0, 1)]
+    _, scene = _scene(tmp_path, poses)
+    scene = dataclasses.replace(
+        scene, playback=Playback(fps=5.0, frames=3, background=(1.0, 1.0, 1.0))
+    )
+    res = write_scene_animation(tmp_path / "f/", scene, progress=False)
+    assert res.n_frames == 3
+    first = read_image(tmp_path / "f" / "frame_00000.png")
+    assert np.all(first[0, 0] == 1.0)  # the playback's white background
+    # An override replaces one field; a duration replaces the recorded frame count.
+    res = write_scene_animation(
+        tmp_path / "g/", scene, duration=1.0, fps=2.0, background=None, progress=False
+    )
+    assert res.n_frames == 3  # floor(1 s * 2 fps) + 1
+    assert np.all(read_image(tmp_path / "g" / "frame_00000.png")[0, 0] == 0.0)

@@ -164,9 +164,7 @@ def test_render_writes_the_pose_and_uses_the_scene_playback_background(tmp_path,
     out = tmp_path / "out.png"
     assert main(["render", str(scene_path), "-o", str(out), "--antialias", "2"]) == 0
     got = read_image(out)
-    want = render_scene(
-        scene, read_image(rgba_png), background=(1.0, 1.0, 1.0, 1.0), antialias=2
-    )
+    want = render_scene(scene, read_image(rgba_png), background=(1.0, 1.0, 1.0, 1.0), antialias=2)
     np.testing.assert_allclose(got, want, atol=0.5 / 255 + 1e-9)
     assert got[0, 0, 3] == 1.0  # outside the object: the scene's opaque white background
     assert main(["render", str(scene_path), "-o", str(out), "--background", "0"]) == 0

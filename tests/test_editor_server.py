@@ -515,3 +515,58 @@ def test_save_mesh_file_and_open_it(live, tmp_path):
         np.testing.assert_array_equal(doc.state.points, mesh.points)  # a mesh opens at rest
         ws.send(json.dumps({"op": "undo", "seq": 3}))
         _recv_json(ws, "doc")
+
+
+def _apply_frame(finest, data: bytes):
+    h = np.frombuffer(data[:32], "<u4")
+    if h[0] == 1:
+        return np.frombuffer(data[32 : 32 + 8 * h[3]], "<f4").reshape(-1, 2).copy()
+    assert h[0] == 3 and finest is not None and len(finest) == h[7]
+    m = h[3]
+    idx = np.frombuffer(data[32 : 32 + 4 * m], "<u4")
+    val = np.frombuffer(data[32 + 4 * m : 32 + 12 * m], "<f4").reshape(-1, 2)
+    out = finest.copy()
+    out[idx] = val
+    return out
+
+
+def test_delta_frames_rebuild_the_exact_positions(live):
+    app, _ = live
+    doc = app.document
+    mesh = doc.state.mesh
+    v = next(v for v in range(mesh.n_points) if v not in mesh.interpolating)
+    x, y = (float(c) for c in doc.state.points[v])
+    kinds = []
+    with wsc.connect(_ws_url(app), origin=_origin(app), max_size=None) as ws:
+        ws.send(json.dumps({"op": "hello", "seq": 1}))
+        finest = None
+        while finest is None:
+            m = ws.recv(timeout=30)
+            if isinstance(m, bytes) and m[0] == 1:
+                finest = _apply_frame(None, m)
+        for i, phase in enumerate(("start", "move", "move", "end")):
+            ws.send(
+                json.dumps(
+                    {
+                        "op": "drag",
+                        "seq": 10 + i,
+                        "phase": phase,
+                        "vertex": v,
+                        "x": x + 0.5 * i,
+                        "y": y - 0.25 * i,
+                        "mode": "pose",
+                    }
+                )
+            )
+            while True:
+                m = ws.recv(timeout=30)
+                if isinstance(m, bytes):
+                    kinds.append(int(m[0]))
+                    finest = _apply_frame(finest, m)
+                    break
+            want = np.asarray(doc.positions(), dtype=np.float32)
+            np.testing.assert_array_equal(finest, want)
+        _recv_json(ws, "doc")
+        ws.send(json.dumps({"op": "undo", "seq": 20}))
+        _recv_json(ws, "doc")
+    assert 3 in kinds  # one point moved: only its neighbourhood is sent

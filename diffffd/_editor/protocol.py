@@ -11,6 +11,9 @@ binary frames, little-endian, a header of 8 ``uint32`` then the payload:
 
 - ``FRAME_POSE`` ``[1, seq, topology, N, n, g, k, 0]`` then float32: finest positions
   ``(N, 2)``, control points ``(n, 2)``, ghosts ``(g, 2)``, handle bases ``(k, 2)``.
+- ``FRAME_DELTA`` ``[3, seq, topology, m, n, g, k, N]`` then uint32 indices ``(m,)`` of the
+  finest vertices that moved since the last pose frame, float32 their positions ``(m, 2)``,
+  then control points, ghosts and handle bases as in ``FRAME_POSE``.
 - ``FRAME_TOPOLOGY`` ``[2, seq, topology, N, M, L, nloops, g]`` then uint32 triangles
   ``(M, 3)`` in drawing order (by layer, then index), float32 rest positions ``(N, 2)``
   (texture coordinates, source pixels), uint32 loop lengths ``(nloops,)``, uint32 loop
@@ -27,7 +30,14 @@ import numpy as np
 
 from diffffd import DiffffdError
 
-__all__ = ["ProtocolError", "parse_message", "pose_frame", "topology_frame", "MAX_MESSAGE_BYTES"]
+__all__ = [
+    "ProtocolError",
+    "parse_message",
+    "pose_frame",
+    "delta_frame",
+    "topology_frame",
+    "MAX_MESSAGE_BYTES",
+]
 
 MAX_MESSAGE_BYTES = 1 << 20
 MAX_POLYLINE = 2000
@@ -35,6 +45,7 @@ MAX_CLICK_POINTS = 20000
 MAX_PATH = 4096
 FRAME_POSE = 1
 FRAME_TOPOLOGY = 2
+FRAME_DELTA = 3
 
 
 class ProtocolError(DiffffdError):
@@ -199,6 +210,16 @@ def pose_frame(seq: int, topology: int, finest, control, ghosts, bases) -> bytes
     parts = [np.asarray(a, dtype="<f4").reshape(-1, 2) for a in (finest, control, ghosts, bases)]
     head = _header(FRAME_POSE, seq, topology, *(len(p) for p in parts))
     return head + b"".join(p.tobytes() for p in parts)
+
+
+def delta_frame(
+    seq: int, topology: int, indices, values, control, ghosts, bases, n_finest: int
+) -> bytes:
+    """The binary ``FRAME_DELTA`` message (see the module docstring)."""
+    idx = np.asarray(indices, dtype="<u4")
+    parts = [np.asarray(a, dtype="<f4").reshape(-1, 2) for a in (values, control, ghosts, bases)]
+    head = _header(FRAME_DELTA, seq, topology, len(idx), *(len(p) for p in parts[1:]), n_finest)
+    return head + idx.tobytes() + b"".join(p.tobytes() for p in parts)
 
 
 def topology_frame(seq: int, topology: int, surface) -> bytes:

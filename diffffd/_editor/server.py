@@ -43,6 +43,7 @@ from diffffd._editor.document import Document, EditorError
 from diffffd._editor.protocol import (
     MAX_MESSAGE_BYTES,
     ProtocolError,
+    delta_frame,
     parse_message,
     pose_frame,
     topology_frame,
@@ -151,6 +152,7 @@ class EditorApp:
         self.lock = asyncio.Lock()
         self.topology = 0
         self._sent_surface = None
+        self._last_finest: np.ndarray | None = None
         self._recovery_version: int | None = None
         self._wrote_recovery = False
         self.jobs: dict[str, str] = {}  # running background jobs (export, fit)
@@ -367,25 +369,46 @@ class EditorApp:
             "doc": d.to_json(),
         }
 
-    def _frames(self, seq: int, state=None, *, force_topology: bool = False) -> list[bytes]:
-        """Binary frames for a state: topology (when its surface changed) then the pose."""
+    def _frames(self, seq: int, state=None, *, hello: bool = False) -> tuple[list[bytes], bool]:
+        """``(frames, for everybody)`` of a state: the topology when its surface changed (for
+        every client), or for a new client (``hello``); then the pose, as a delta against
+        the last pose every client has when few finest vertices moved, else in full."""
         d = self.document
         s = d.state if state is None else state
         if s.mesh is None:
-            return []
+            return [], False
         surface = d.surface(s.mesh)
         out = []
-        if force_topology or surface is not self._sent_surface:
+        everybody = False
+        if surface is not self._sent_surface:
             self.topology += 1
             self._sent_surface = surface
+            self._last_finest = None
+            everybody = True
             out.append(topology_frame(seq, self.topology, surface))
-        finest = d.positions(s)
+        elif hello:
+            out.append(topology_frame(seq, self.topology, surface))
+        finest = np.asarray(d.positions(s), dtype="<f4")
         ghosts, bases = d.ghosts(s)
-        out.append(pose_frame(seq, self.topology, finest, s.points, ghosts, bases))
-        return out
+        prev = None if hello else self._last_finest
+        frame = None
+        if prev is not None and prev.shape == finest.shape:
+            moved = np.flatnonzero((prev != finest).any(axis=1))
+            if 3 * moved.size < len(finest):
+                frame = delta_frame(
+                    seq, self.topology, moved, finest[moved], s.points, ghosts, bases, len(finest)
+                )
+        if frame is None:
+            frame = pose_frame(seq, self.topology, finest, s.points, ghosts, bases)
+        out.append(frame)
+        # a new client's full frame is not what the others hold: the next pose goes in full
+        self._last_finest = None if (hello and not everybody) else finest
+        return out, everybody
 
-    async def _publish(self, seq: int, *, doc: bool = True, state=None, ws=None, full=False):
-        frames = self._frames(seq, state, force_topology=full)
+    async def _publish(self, seq: int, *, doc: bool = True, state=None, ws=None):
+        """Send the document (``doc``) and the frames of a state to every client, or to the
+        new client ``ws`` only (a topology change still goes to everybody)."""
+        frames, everybody = self._frames(seq, state, hello=ws is not None)
         if doc:
             msg = self._doc_message()
             if ws is None:
@@ -393,7 +416,7 @@ class EditorApp:
             else:
                 await self._send_json(ws, msg)
         for f in frames:
-            if ws is None:
+            if ws is None or everybody:
                 await self._broadcast_bytes(f)
             else:
                 with contextlib.suppress(Exception):
@@ -403,9 +426,7 @@ class EditorApp:
         d = self.document
         if op == "hello":
             async with self.lock:
-                if self._sent_surface is not None:
-                    self._sent_surface = None
-                await self._publish(seq, ws=ws, full=True)
+                await self._publish(seq, ws=ws)
             return
         if op in ("export", "fit"):
             await self._start_job(ws, op, seq, f)
@@ -641,6 +662,7 @@ def _config(app):
         ws_max_size=4 * MAX_MESSAGE_BYTES,
         lifespan="on",
         ws="websockets-sansio",
+        ws_per_message_deflate=False,  # deflating ~0.5 MB of float32 per frame costs ~50 ms
         access_log=False,
     )
 

@@ -810,7 +810,9 @@ def write_scene_animation(
         image_np,
         poses,
         fps=pb.fps,
-        background=image_np if bg == "source" else bg,
+        background=image_np
+        if bg == "source"
+        else (np.asarray(bg, np.float64) if isinstance(bg, tuple) else bg),
         antialias=pb.antialias,
         batch_size=batch_size,
         resume=resume,

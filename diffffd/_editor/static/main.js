@@ -130,6 +130,16 @@ async function start() {
       return;
     }
     if (!S.topology || f.topology !== S.topology.topology) return;
+    if (f.kind === 3) {  // a delta against the last pose frame
+      const prev = S.frame && S.frame.finest;
+      if (!prev || prev.length !== 2 * f.nFinest) { net.send('hello'); return; }
+      const P = new Float32Array(prev);
+      for (let i = 0; i < f.indices.length; i++) {
+        P[2 * f.indices[i]] = f.values[2 * i];
+        P[2 * f.indices[i] + 1] = f.values[2 * i + 1];
+      }
+      f.finest = P;
+    }
     S.frame = f;
     if (!drawer.setPositions(f.finest)) return;
     drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture', S.overlays.backdrop);

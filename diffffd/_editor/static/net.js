@@ -3,6 +3,7 @@
 
 export const FRAME_POSE = 1;
 export const FRAME_TOPOLOGY = 2;
+export const FRAME_DELTA = 3;
 
 export function parseFrame(buf) {
   if (!(buf instanceof ArrayBuffer) || buf.byteLength < 32) return null;
@@ -15,6 +16,16 @@ export function parseFrame(buf) {
     const take = (m) => { const a = new Float32Array(buf, o, 2 * m); o += 8 * m; return a; };
     return { kind, seq: h[1], topology: h[2], finest: take(N), control: take(n),
              ghosts: take(g), bases: take(k) };
+  }
+  if (kind === FRAME_DELTA) {
+    const [m, n, g, k, N] = [h[3], h[4], h[5], h[6], h[7]];
+    if (buf.byteLength !== 32 + 4 * m + 8 * (m + n + g + k)) return null;
+    const indices = new Uint32Array(buf, 32, m);
+    for (let i = 0; i < m; i++) if (indices[i] >= N) return null;
+    let o = 32 + 4 * m;
+    const take = (c) => { const a = new Float32Array(buf, o, 2 * c); o += 8 * c; return a; };
+    return { kind, seq: h[1], topology: h[2], nFinest: N, indices, values: take(m),
+             control: take(n), ghosts: take(g), bases: take(k) };
   }
   if (kind === FRAME_TOPOLOGY) {
     const [N, M, L, nl, g] = [h[3], h[4], h[5], h[6], h[7]];

@@ -168,18 +168,19 @@ export class Tools {
     const seq = this.net.send(op, fields);
     if (!(op === 'drag' && fields.mode === 'rest')) {
       this.inflight = seq;
-      this.sentAt.set(seq, t0);
+      this.sentAt.set(seq, [t0, performance.now()]);
     }
   }
 
   // Called by main after a pose frame is drawn.
   frameDrawn(seq, arrived) {
-    const t0 = this.sentAt.get(seq);
-    if (t0 !== undefined) {
+    const sent = this.sentAt.get(seq);
+    if (sent !== undefined) {
       this.sentAt.delete(seq);
+      const [t0, ts] = sent;  // pointer event time, time the message left
       const drawn = performance.now() - t0;
       requestAnimationFrame(() => {
-        this.latencies.push({ drawn, presented: performance.now() - t0, arrived: arrived - t0 });
+        this.latencies.push({ drawn, presented: performance.now() - t0, arrived: arrived - t0, sent: ts - t0 });
         if (this.latencies.length > 5000) this.latencies.shift();
       });
     }
