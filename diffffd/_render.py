@@ -216,6 +216,7 @@ class Renderer(eqx.Module):
         key = np.empty(m, np.int64)
         key[order] = np.arange(1, m + 1)
         lo, hi, sign, boundary = _edge_topology(tri)
+
         # Converted on the host and transferred (jnp.asarray with a dtype compiles one small
         # XLA conversion per array shape: a stall for every new topology).
         def dev(a, dtype):

@@ -603,7 +603,9 @@ class Surface:
         """
         x, t, a = self._check_pose(points, tension, normal)
         padded, n_b, k_b = self._padded_map(limit)
-        out = _evaluate(padded, _pad_rows(x, n_b, 0.0), _pad_rows(t, k_b, 1.0), _pad_rows(a, k_b, 0.0))
+        out = _evaluate(
+            padded, _pad_rows(x, n_b, 0.0), _pad_rows(t, k_b, 1.0), _pad_rows(a, k_b, 0.0)
+        )
         return _take_rows(out, self.n_vertices)
 
     def extended_points(

@@ -185,7 +185,10 @@ class Topology:
         hs[1::2] = es
         i3 = np.arange(3)
         inf = np.stack(
-            [(4 * f_idx[:, None] + np.array([1, 2, 0])[None, :]), np.broadcast_to(4 * f_idx[:, None] + 3, (m, 3))],
+            [
+                (4 * f_idx[:, None] + np.array([1, 2, 0])[None, :]),
+                np.broadcast_to(4 * f_idx[:, None] + 3, (m, 3)),
+            ],
             axis=-1,
         ).reshape(-1, 2)
         ins = np.stack(

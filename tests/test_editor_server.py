@@ -560,13 +560,13 @@ def test_delta_frames_rebuild_the_exact_positions(live):
             )
             while True:
                 m = ws.recv(timeout=30)
+                assert isinstance(m, bytes) or json.loads(m)["type"] != "error", m
                 if isinstance(m, bytes):
                     kinds.append(int(m[0]))
                     finest = _apply_frame(finest, m)
                     break
             want = np.asarray(doc.positions(), dtype=np.float32)
             np.testing.assert_array_equal(finest, want)
-        _recv_json(ws, "doc")
         ws.send(json.dumps({"op": "undo", "seq": 20}))
         _recv_json(ws, "doc")
-    assert 3 in kinds  # one point moved: only its neighbourhood is sent
+    assert 3 in kinds  # at least the drag start (nothing moved) went as a delta

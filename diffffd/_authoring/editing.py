@@ -280,7 +280,9 @@ def _locate_face(mesh: ControlMesh, q) -> int:
     return int(hit[0]) if hit.size else -1
 
 
-def _insert_polyline(mesh: ControlMesh, pl: np.ndarray) -> tuple[ControlMesh, np.ndarray]:
+def _insert_polyline(
+    mesh: ControlMesh, pl: np.ndarray, short_tip: float = _SHORT_TIP
+) -> tuple[ControlMesh, np.ndarray]:
     """``mesh`` with the polyline (clipped to the mesh) inserted as a path of edges whose
     vertices lie on it: its corners and border crossings become vertices, and every edge a
     segment crosses is split at the crossing. Returns the new mesh (new vertices appended in
@@ -314,7 +316,7 @@ def _insert_polyline(mesh: ControlMesh, pl: np.ndarray) -> tuple[ControlMesh, np
         ring, is_open = faces.link(tip)
         if tip < n0 or is_open or before not in ring:
             continue  # only a fresh interior tip
-        if np.linalg.norm(pts[tip] - pts[before]) >= _SHORT_TIP * edge_len:
+        if np.linalg.norm(pts[tip] - pts[before]) >= short_tip * edge_len:
             continue
         fan = sorted(faces.at[tip])
         layer = faces.layer[fan[0]]
@@ -371,6 +373,10 @@ def cut(mesh: ControlMesh, polyline: Real[AnyArray, "p 2"] | ArrayInput) -> Cont
     copies used by the faces to the **right**, in path order. Copies inherit tags (appended to
     ``interpolating``); split faces keep their layer.
 
+    A slit tip inside the mesh retracts under Loop's border rule; where the triangles behind
+    it are thin the rest surface can fold there: ``Surface(result).rest_folds`` lists it (and
+    rendering refuses it), so end such a cut a little further on, or on the border.
+
     Raises:
         MeshError: a bad polyline, one that misses the mesh, leaves it and comes back, passes
             a vertex twice, or opens nothing (a path of one edge with both ends inside);
@@ -378,7 +384,11 @@ def cut(mesh: ControlMesh, polyline: Real[AnyArray, "p 2"] | ArrayInput) -> Cont
     """
     mesh = _require_mesh(mesh)
     pl = _as_xy(polyline, "polyline", min_rows=2)
-    mesh, path = _insert_polyline(mesh, pl)
+    return _cut_once(mesh, pl, _SHORT_TIP)
+
+
+def _cut_once(mesh: ControlMesh, pl: np.ndarray, short_tip: float) -> ControlMesh:
+    mesh, path = _insert_polyline(mesh, pl, short_tip)
     n = mesh.n_points
     tri = mesh.triangles
     tail, head, key = _side_keys(tri, n)
