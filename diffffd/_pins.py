@@ -42,7 +42,6 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
-import scipy.linalg
 import scipy.sparse as sp
 import scipy.sparse.linalg
 from jaxtyping import Array, ArrayLike, Float, Int, Real
@@ -208,7 +207,10 @@ def _bisect(points: np.ndarray, parts: int) -> np.ndarray:
 
 
 class _HostLU:
-    """``L_ff^-1`` by a sparse LU on the host (scipy SuperLU), callable on ``(..., n, 2)``.
+    """``L_ff^-1`` by a sparse LU on the host (scipy SuperLU), callable on ``(..., n, r)``.
+
+    Also factors the dense blocks of :class:`_FreeSolve`: on a busy 2-core machine SuperLU is
+    5-20x faster there than a threaded LAPACK Cholesky.
 
     Hashed by identity: a :class:`Pins` holding one compiles its solve once for itself.
     """
@@ -224,9 +226,12 @@ class _HostLU:
 
     def __call__(self, b):
         b = np.asarray(b)
-        cols = np.moveaxis(b.reshape(-1, self.n, b.shape[-1]), 0, 1).reshape(self.n, -1)
-        x = self.lu.solve(cols.astype(np.float64))
-        x = np.moveaxis(x.reshape(self.n, -1, b.shape[-1]), 1, 0).reshape(b.shape)
+        if b.size == 0:
+            return np.zeros_like(b)
+        batch, r = int(np.prod(b.shape[:-2])), b.shape[-1]
+        cols = np.moveaxis(b.reshape(batch, self.n, r), 0, 1).reshape(self.n, batch * r)
+        x = self.lu.solve(np.ascontiguousarray(cols, np.float64))
+        x = np.moveaxis(x.reshape(self.n, batch, r), 1, 0).reshape(b.shape)
         return x.astype(b.dtype)
 
 
@@ -314,16 +319,15 @@ class _FreeSolve:
         for k, idx in enumerate(members):
             inv = np.eye(s_)
             if idx.size:
-                factor = scipy.linalg.cho_factor(L_ff[idx][:, idx].toarray(), lower=True)
-                inv[: idx.size, : idx.size] = scipy.linalg.cho_solve(factor, np.eye(idx.size))
-                inv = 0.5 * (inv + inv.T)
+                lu = _HostLU(L_ff[idx][:, idx])
                 L_kc = L_ff[idx][:, sep_idx].toarray()
-                W[k, : idx.size] = inv[: idx.size, : idx.size] @ L_kc
+                inv[: idx.size, : idx.size] = lu(np.eye(idx.size))
+                inv = 0.5 * (inv + inv.T)
+                W[k, : idx.size] = lu(L_kc)
                 schur -= L_kc.T @ W[k, : idx.size]
             blocks[k] = inv
         if c_:
-            factor = scipy.linalg.cho_factor(schur, lower=True)
-            schur_inverse = scipy.linalg.cho_solve(factor, np.eye(c_))
+            schur_inverse = _HostLU(sp.csr_matrix(schur))(np.eye(c_))
             schur_inverse = 0.5 * (schur_inverse + schur_inverse.T)
         else:
             schur_inverse = np.zeros((0, 0))

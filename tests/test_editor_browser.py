@@ -217,6 +217,7 @@ def test_auto_mesh_then_drag_matches_render(editor):
     editor.wait_version(before)
     after = editor.doc()["pose"]["points"][v]
     assert abs(after[0] - (p[0] + 7)) < 0.5 and abs(after[1] - (p[1] - 5)) < 0.5
+    assert page.evaluate("window.__diffffd.deltas") > 0  # moves went as delta frames
     shown = editor.shown()
     want, inside = reference(editor.app)
     assert psnr(shown, want, inside) >= 30

@@ -8,6 +8,7 @@ from hypothesis import strategies as st
 
 from diffffd import ControlMesh, MeshError, Surface, cut, mesh_from_image
 from diffffd._authoring._shared import _boundary_loops_of
+from diffffd._authoring.editing import _insert_polyline
 
 
 def _distance_to_line(p, a, b):
@@ -24,19 +25,26 @@ def _slit_vertices(before: ControlMesh, after: ControlMesh):
     return np.flatnonzero(is_b & (np.arange(after.n_points) >= before.n_points))
 
 
-@given(st.integers(0, 10**6), st.floats(-0.6, 0.6))
-def test_a_straight_cut_gives_a_straight_slit(seed, slope):
+@given(st.integers(0, 10**6), st.floats(-0.6, 0.6), st.booleans())
+def test_a_straight_cut_gives_a_straight_slit(seed, slope, across):
     pts, tri = zoo.jittered_grid(8, 8, amount=0.2, seed=seed % 1000)
     mesh = ControlMesh(pts, tri)
     a = np.array([-5.0, 35.0 - 20 * slope])  # outside, left of the mesh: opens to the border
-    b = np.array([45.0, 35.0 + 30 * slope])  # inside
+    b = np.array([85.0 if across else 45.0, 35.0 + (70 if across else 30) * slope])
+    with_path, path = _insert_polyline(mesh, np.array([a, b]))
+    # An end inside the mesh may snap to a vertex within half an edge: the slit then runs
+    # straight to that vertex.
+    end = b if across else with_path.points[path[-1]]
+    assert np.linalg.norm(end - b) <= 0.5 * 10.0 * 1.5
+    on_path = with_path.points[path]
+    assert path.size >= 6
+    assert _distance_to_line(on_path, a, end).max() < 1e-9
     out = cut(mesh, [a, b])
     new = _slit_vertices(mesh, out)
-    assert new.size >= 6
-    assert _distance_to_line(out.points[new], a, b).max() < 1e-9
-    # the old vertices did not move, and the slit is open: its sides are separate vertices
+    assert _distance_to_line(out.points[new], a, end).max() < 1e-9
+    # the old vertices did not move; the slit is open: one border loop, or two parts across
     np.testing.assert_array_equal(out.points[: mesh.n_points], mesh.points)
-    assert len(_boundary_loops_of(out.triangles, out.n_points)) == 1
+    assert len(_boundary_loops_of(out.triangles, out.n_points)) == (2 if across else 1)
     Surface(out, levels=1)
 
 

@@ -267,6 +267,16 @@ def _ray_hit(p, d, a, b) -> float:
     return float(t[ok].min()) if ok.any() else math.inf
 
 
+def _on_border(mesh: ControlMesh, q) -> bool:
+    tail, head, _ = _side_keys(mesh.triangles, mesh.n_points)
+    bnd = _boundary_side_mask(mesh.triangles, mesh.n_points)
+    a, b = mesh.points[tail[bnd]], mesh.points[head[bnd]]
+    d = b - a
+    t = np.clip(((q - a) * d).sum(1) / np.maximum((d * d).sum(1), 1e-300), 0, 1)
+    dist = np.linalg.norm(a + t[:, None] * d - q, axis=1)
+    return bool(dist.min() <= 1e-9 * (float(np.ptp(mesh.points, axis=0).max()) or 1.0))
+
+
 def _locate_face(mesh: ControlMesh, q) -> int:
     P = mesh.points
     a, b, c = P[mesh.triangles[:, 0]], P[mesh.triangles[:, 1]], P[mesh.triangles[:, 2]]
@@ -278,6 +288,9 @@ def _locate_face(mesh: ControlMesh, q) -> int:
     eps = -1e-12 * scale * scale
     hit = np.flatnonzero((cr(a, b) >= eps) & (cr(b, c) >= eps) & (cr(c, a) >= eps))
     return int(hit[0]) if hit.size else -1
+
+
+_TIP_SNAP = 0.5  # an end inside the mesh snaps to a vertex this close (median edge lengths)
 
 
 def _insert_polyline(
@@ -296,8 +309,15 @@ def _insert_polyline(
     tol = 1e-9 * scale
     path: list[int] = []
     prev = None
-    for q in stations:
-        v = _insert_station(faces, pts, np.asarray(q, dtype=np.float64), snap)
+    med = float(
+        np.median(np.linalg.norm(P[mesh.triangles] - P[np.roll(mesh.triangles, 1, 1)], axis=2))
+    )
+    for i, q in enumerate(stations):
+        q = np.asarray(q, dtype=np.float64)
+        end_inside = (
+            i in (0, len(stations) - 1) and _locate_face(mesh, q) >= 0 and not _on_border(mesh, q)
+        )
+        v = _insert_station(faces, pts, q, _TIP_SNAP * med if end_inside else snap)
         if prev is None:
             path.append(v)
         elif v != prev:
@@ -359,7 +379,9 @@ def cut(mesh: ControlMesh, polyline: Real[AnyArray, "p 2"] | ArrayInput) -> Cont
 
     The part of the polyline inside the mesh is inserted first: its corners and the points
     where it crosses the border become vertices (an existing vertex within ``1e-6`` of the
-    mesh size is used instead), and every edge a segment crosses is split at the crossing,
+    mesh size is used instead; an end inside the mesh ends at a vertex within half a median
+    edge length, where a slit tip folds the rest surface less often), and every edge a
+    segment crosses is split at the crossing,
     so the slit follows the polyline exactly (a straight cut gives a straight slit). Those
     path edges are then opened: each path vertex is split into one vertex per fan of
     triangles that remains connected around it once the path edges are cut. Interior path

@@ -74,6 +74,11 @@ async function start() {
     for (let i = 0; i < n; i++) { drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture', S.overlays.backdrop); drawer.finish(); }
     return (performance.now() - t0) / n;
   };
+  hooks.redrawForBench = (withOverlay) => {  // upload the positions again and draw (benchmarks)
+    if (S.frame) drawer.setPositions(S.frame.finest);
+    drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture', S.overlays.backdrop);
+    if (withOverlay) overlay.draw();
+  };
   hooks.timeOverlay = (n = 5) => {
     const t0 = performance.now();
     for (let i = 0; i < n; i++) { overlay.draw(); overlay.ctx.getImageData(0, 0, 1, 1); }
@@ -139,6 +144,7 @@ async function start() {
         P[2 * f.indices[i] + 1] = f.values[2 * i + 1];
       }
       f.finest = P;
+      if (f.indices.length) hooks.deltas = (hooks.deltas || 0) + 1;
     }
     S.frame = f;
     if (!drawer.setPositions(f.finest)) return;
