@@ -267,6 +267,27 @@ def _ray_hit(p, d, a, b) -> float:
     return float(t[ok].min()) if ok.any() else math.inf
 
 
+def _snap_inner_ends(mesh: ControlMesh, pl: np.ndarray) -> np.ndarray:
+    """``pl`` with each end that lies inside the mesh (not on its border) moved onto the
+    nearest vertex within ``_TIP_SNAP`` median edge lengths: a slit tip at a vertex, with its
+    whole fan around it, folds the rest surface less often than one inside a triangle."""
+    P = mesh.points
+    tri = mesh.triangles
+    med = float(np.median(np.linalg.norm(P[tri] - P[np.roll(tri, 1, axis=1)], axis=2)))
+    out = pl.copy()
+    for end in (0, -1):
+        q = pl[end]
+        if _locate_face(mesh, q) < 0 or _on_border(mesh, q):
+            continue
+        d = np.linalg.norm(P - q, axis=1)
+        v = int(np.argmin(d))
+        if d[v] <= _TIP_SNAP * med and not _on_border(mesh, P[v]):
+            out[end] = P[v]
+    if np.array_equal(out[0], out[-1]) and not np.array_equal(pl[0], pl[-1]):
+        return pl  # both ends on one vertex: keep the user's points (and their message)
+    return out
+
+
 def _on_border(mesh: ControlMesh, q) -> bool:
     tail, head, _ = _side_keys(mesh.triangles, mesh.n_points)
     bnd = _boundary_side_mask(mesh.triangles, mesh.n_points)
@@ -300,8 +321,9 @@ def _insert_polyline(
     vertices lie on it: its corners and border crossings become vertices, and every edge a
     segment crosses is split at the crossing. Returns the new mesh (new vertices appended in
     path order, untagged) and the path of vertex indices."""
-    stations = _clip_to_mesh(mesh, pl)
     P = mesh.points
+    pl = _snap_inner_ends(mesh, pl)
+    stations = _clip_to_mesh(mesh, pl)
     scale = float(np.ptp(P, axis=0).max()) or 1.0
     faces = _Faces(mesh.triangles, mesh.layers)
     pts = [p for p in P]
@@ -309,15 +331,8 @@ def _insert_polyline(
     tol = 1e-9 * scale
     path: list[int] = []
     prev = None
-    med = float(
-        np.median(np.linalg.norm(P[mesh.triangles] - P[np.roll(mesh.triangles, 1, 1)], axis=2))
-    )
-    for i, q in enumerate(stations):
-        q = np.asarray(q, dtype=np.float64)
-        end_inside = (
-            i in (0, len(stations) - 1) and _locate_face(mesh, q) >= 0 and not _on_border(mesh, q)
-        )
-        v = _insert_station(faces, pts, q, _TIP_SNAP * med if end_inside else snap)
+    for q in stations:
+        v = _insert_station(faces, pts, np.asarray(q, dtype=np.float64), snap)
         if prev is None:
             path.append(v)
         elif v != prev:

@@ -27,7 +27,7 @@ from diffffd._authoring._shared import (
     _rebuild,
     _split_by_labels,
 )
-from diffffd._authoring.editing import cut
+from diffffd._authoring.editing import _insert_polyline, cut
 from diffffd._authoring.points import (
     TriangulationReport,
     _inside_mask,
@@ -617,7 +617,8 @@ def mesh_from_image(
     cut_paths = []
     for j, c in enumerate(cuts):
         pl = _as_xy(c, f"cuts[{j}]", min_rows=2)
-        cut_paths.append(_densified(pl, h / 4.0))  # the slit follows the polyline (see cut)
+        with_path, path = _insert_polyline(mesh, pl)  # the slit, exactly as cut makes it
+        cut_paths.append(_densified(with_path.points[path], h / 4.0))
         mesh = cut(mesh, pl)
 
     unpinned: list[int] = []
