@@ -74,6 +74,8 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
     # the editor as a user runs it: `diffffd edit SCENE --no-browser` in its own process
     scene = out / f"{name}.scene.json"
     doc.save(scene)
+    recovery = out / f"{name}.edited.recovery.json"
+    recovery.unlink(missing_ok=True)  # the bench's drags are unsaved work: no stale offers
     proc = subprocess.Popen(
         [
             sys.executable,
@@ -159,7 +161,14 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
     edit_s = time.perf_counter() - t0
     doc.undo()
     if screenshot:
-        # a posed face over its own picture, an interpolating vertex selected (its handle shows)
+        # a posed face over its own picture, an interpolating vertex selected (its handle
+        # shows), on a fresh page at the editor's own zoom
+        ctx.close()
+        ctx = browser.new_context(viewport={"width": 1280, "height": 900}, bypass_csp=True)
+        page = ctx.new_page()
+        page.goto(url)
+        page.wait_for_function("window.__diffffd && window.__diffffd.frames > 0", timeout=120_000)
+        box = page.locator("#overlay").bounding_box()
         page.check("#ov-backdrop")
         page.mouse.move(*screen(*p))
         page.mouse.down()
@@ -176,6 +185,7 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
         page.screenshot(path=str(screenshot))
     ctx.close()
     stop()
+    recovery.unlink(missing_ok=True)
     del diffffd
     return {
         "control_points": mesh.n_points,
