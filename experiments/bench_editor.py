@@ -141,6 +141,13 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
     page.evaluate("window.__diffffd.tools.latencies.length = 0")
     drag(moves)
     lat = page.evaluate("window.__diffffd.tools.latencies")
+    # the page alone: upload the positions and draw (WebGL + overlay) every animation frame
+    local_frame_ms = page.evaluate(
+        """() => new Promise((done) => { const h = window.__diffffd; let n = 0;
+           const t0 = performance.now(); const f = () => { n += 1; h.redrawForBench(true);
+           if (performance.now() - t0 < 2000) requestAnimationFrame(f);
+           else done((performance.now() - t0) / n); }; requestAnimationFrame(f); })"""
+    )
     drawn = np.array([x["drawn"] for x in lat])
     presented = np.array([x["presented"] for x in lat])
     arrived = np.array([x["arrived"] for x in lat])
@@ -216,6 +223,7 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
         "console_errors": errors,
         "load_average_1min_after": os.getloadavg()[0],
         "idle_animation_frame_interval_ms": idle_frame_ms,
+        "page_only_redraw_frame_interval_ms": local_frame_ms,
     }
 
 

@@ -544,12 +544,13 @@ def test_delta_frames_rebuild_the_exact_positions(live):
             m = ws.recv(timeout=30)
             if isinstance(m, bytes) and m[0] == 1:
                 finest = _apply_frame(None, m)
-        for i, phase in enumerate(("start", "move", "move", "end")):
+        # the second move repeats the first: nothing moved, an empty delta
+        for i, phase in ((0, "start"), (1, "move"), (2, "move"), (2, "move"), (3, "end")):
             ws.send(
                 json.dumps(
                     {
                         "op": "drag",
-                        "seq": 10 + i,
+                        "seq": 10 + len(kinds),
                         "phase": phase,
                         "vertex": v,
                         "x": x + 0.5 * i,
@@ -569,4 +570,4 @@ def test_delta_frames_rebuild_the_exact_positions(live):
             np.testing.assert_array_equal(finest, want)
         ws.send(json.dumps({"op": "undo", "seq": 20}))
         _recv_json(ws, "doc")
-    assert 3 in kinds  # at least the drag start (nothing moved) went as a delta
+    assert kinds[3] == 3  # the repeated move went as a delta

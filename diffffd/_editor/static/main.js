@@ -69,21 +69,12 @@ async function start() {
   hooks.S = S;
   hooks.handle = () => handleGeometry(shownPoints(), overlay.scale);
   hooks.folds = () => foldedTriangles().length;
-  hooks.timeDraw = (n = 5) => {  // ms per WebGL draw of the current frame, waited for (gl.finish)
-    const t0 = performance.now();
-    for (let i = 0; i < n; i++) { drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture', S.overlays.backdrop); drawer.finish(); }
-    return (performance.now() - t0) / n;
-  };
   hooks.redrawForBench = (withOverlay) => {  // upload the positions again and draw (benchmarks)
     if (S.frame) drawer.setPositions(S.frame.finest);
     drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture', S.overlays.backdrop);
     if (withOverlay) overlay.draw();
   };
-  hooks.timeOverlay = (n = 5) => {
-    const t0 = performance.now();
-    for (let i = 0; i < n; i++) { overlay.draw(); overlay.ctx.getImageData(0, 0, 1, 1); }
-    return (performance.now() - t0) / n;
-  };
+
 
   const img = await loadImage(`/api/image?token=${encodeURIComponent(token)}`);
   drawer.setImage(img);
@@ -152,7 +143,6 @@ async function start() {
     overlay.draw();
     hooks.frames += 1;
     hooks.lastSeq = f.seq;
-    hooks.handlerMs = performance.now() - arrived;
     tools.frameDrawn(f.seq, arrived);
     timeline.frameDrawn(f.seq);
     showSelection();
