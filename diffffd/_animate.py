@@ -36,6 +36,7 @@ from __future__ import annotations
 import functools
 import math
 import re
+import warnings
 from collections.abc import Iterator, Sequence
 from typing import Any, Protocol, runtime_checkable
 
@@ -48,7 +49,7 @@ from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
 
 from diffffd._checks import checked_unit_range
-from diffffd._errors import DiffffdError, ImageError, KeyframeError
+from diffffd._errors import DiffffdError, FoldWarning, ImageError, KeyframeError
 from diffffd._keyframes import Keyframe, Keyframes, PoseBatch
 from diffffd._mesh import ControlMesh
 from diffffd._render import Renderer
@@ -556,4 +557,7 @@ def render_scene(
         bg = background
     renderer = Renderer.from_surface(surface, shape=tuple(image.shape[:2]))
     positions = surface.evaluate(p.points, tension=p.tension, normal=p.normal)
+    folded = surface.fold_message(positions)
+    if folded:
+        warnings.warn(folded, FoldWarning, stacklevel=2)
     return np.asarray(renderer(positions, image, background=bg, antialias=antialias))

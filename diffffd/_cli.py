@@ -16,6 +16,7 @@ inside the run functions.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 
 from diffffd._errors import DiffffdError
@@ -123,6 +124,23 @@ def _add_background(p, *, default) -> None:
         "(the source image as backdrop)"
         + (" (default: the scene's, else 0)" if default is None else f" ({default})"),
     )
+
+
+@contextlib.contextmanager
+def _fold_warnings(name: str):
+    """Print each :class:`~diffffd.FoldWarning` raised inside as one ``warning:`` line."""
+    import warnings
+
+    from diffffd._errors import FoldWarning
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", FoldWarning)
+        yield
+    for w in caught:
+        if issubclass(w.category, FoldWarning):
+            print(f"diffffd {name}: warning: {w.message}", file=sys.stderr)
+        else:
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
 
 
 def _check_output(path: str, *, suffixes=None, what: str, option: str = "-o", folder=False):
@@ -276,17 +294,18 @@ def _run_show(args) -> int:
     _check_output(args.output, suffixes=_FIGURE_SUFFIXES, what="a figure")
     from diffffd._plot import write_overlay
 
-    warning = write_overlay(
-        args.mesh,
+    with _fold_warnings("show"):
+        warning = write_overlay(
+            args.mesh,
         args.output,
-        image=args.image,
-        pose=args.pose,
-        levels=args.levels,
-        width=args.width,
-        dpi=args.dpi,
-        show_indices=args.indices,
-        show_ghosts=not args.no_ghosts,
-    )
+            image=args.image,
+            pose=args.pose,
+            levels=args.levels,
+            width=args.width,
+            dpi=args.dpi,
+            show_indices=args.indices,
+            show_ghosts=not args.no_ghosts,
+        )
     status = 0
     if warning:
         print(f"diffffd show: warning: {warning}", file=sys.stderr)
@@ -484,14 +503,15 @@ def _run_render(args) -> int:
     from diffffd._animate import render_scene
     from diffffd._io.images import write_image
 
-    out = render_scene(
-        scene,
-        image,
-        pose=args.pose,
-        levels=args.levels,
-        background=background,
-        antialias=args.antialias,
-    )
+    with _fold_warnings("render"):
+        out = render_scene(
+            scene,
+            image,
+            pose=args.pose,
+            levels=args.levels,
+            background=background,
+            antialias=args.antialias,
+        )
     write_image(args.output, out, bits=args.bits)
     print(f"wrote {args.output}")
     return 0

@@ -77,3 +77,11 @@ class OutputError(DiffffdError):
     """An output that cannot be written: a missing or read-only folder, a folder where a file
     is wanted, a suffix that does not match what is written, or an operating-system error while
     writing (permission denied, read-only file system, disk full)."""
+
+
+class FoldWarning(UserWarning):
+    """A pose folds the surface over itself (inverted finest triangles); it still renders.
+
+    Issued by ``diffffd render`` and ``show`` (one line on stderr) and by
+    :func:`diffffd._animate.render_scene`; see :meth:`diffffd.Surface.folds`.
+    """

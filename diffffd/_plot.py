@@ -266,6 +266,15 @@ def write_overlay(
             from diffffd._animate import render_scene
 
             image = render_scene(scene, image, pose=pose, levels=levels, background="source")
+        elif surface is not None:
+            import warnings
+
+            from diffffd._errors import FoldWarning
+
+            limit = surface.evaluate(posed.points, tension=posed.tension, normal=posed.normal)
+            folded = surface.fold_message(limit)
+            if folded:
+                warnings.warn(folded, FoldWarning, stacklevel=2)
     fig = mesh_overlay_figure(
         scene.mesh,
         image=image,

@@ -29,6 +29,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -201,6 +203,18 @@ def _to_device(a, dtype=None):
             return jnp.asarray(arr)
         dtype = jax.dtypes.canonicalize_dtype(arr.dtype)  # float64 -> float32 without x64
     return jax.device_put(np.asarray(arr, dtype=jnp.dtype(dtype)))
+
+
+def _eager(method):
+    """Run a caching method outside any trace: the device arrays it stores on the surface must
+    be concrete, also when the first ``evaluate`` happens inside the caller's ``jax.jit``."""
+
+    @functools.wraps(method)
+    def wrapper(*args, **kwargs):
+        with jax.ensure_compile_time_eval():
+            return method(*args, **kwargs)
+
+    return wrapper
 
 
 def _pad_rows(x, rows: int, fill: float):
@@ -417,6 +431,20 @@ class Surface:
         bad = ~(_areas(pos, self._triangles_t()) > 0)
         return np.flatnonzero(bad).astype(np.int64)
 
+    def fold_message(self, positions: Float[ArrayLike, "N 2"]) -> str | None:
+        """One line naming the folds of a pose (:meth:`folds`), or ``None`` if it has none."""
+        bad = self.folds(positions)
+        if bad.size == 0:
+            return None
+        parents = np.unique(np.asarray(self.face_parent)[bad])
+        shown = ", ".join(str(int(t)) for t in parents[:8])
+        more = f" and {parents.size - 8} more" if parents.size > 8 else ""
+        return (
+            f"the pose folds the surface over itself: {bad.size} of {len(self.triangles)} finest "
+            f"triangles are inverted, in control triangles {shown}{more}; move those control "
+            "points apart or raise the tension there."
+        )
+
     def _triangles_t(self) -> np.ndarray:
         if getattr(self, "_tri_t", None) is None or self._tri_t.shape[1] != len(self.triangles):
             self._tri_t = np.ascontiguousarray(self.triangles.T)
@@ -471,6 +499,7 @@ class Surface:
         return p, t, a
 
     # -- device evaluation ------------------------------------------------------------------
+    @_eager
     def surface_map(self, *, limit: bool = True) -> SurfaceMap:
         """The device arrays of this surface's map (limit or level-``L``), for
         :func:`evaluate_map` inside your own jitted code. Built once and cached."""
@@ -482,6 +511,7 @@ class Surface:
             self._device[key] = SurfaceMap(row_buckets(st), coo_arrays(st), gh)
         return self._device[key]
 
+    @_eager
     def _padded_map(self, limit: bool) -> tuple[SurfaceMap, int, int]:
         """This surface's map with every array padded to a size bucket, and the padded control
         point and tag counts: surfaces of similar size share one compiled :func:`evaluate_map`.
@@ -558,6 +588,7 @@ class Surface:
             out.append(v)
         return out
 
+    @_eager
     def _own_tags(self, name: str, dtype):
         key = (name, jnp.dtype(dtype))
         if key not in self._device:

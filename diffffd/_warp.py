@@ -160,7 +160,11 @@ class PullWarp(eqx.Module):
 
     @classmethod
     def from_surface(cls, surface: RestMesh, shape: tuple[int, ...]) -> PullWarp:
-        """:meth:`build` from a ``diffffd.Surface`` (reads ``rest`` and ``triangles`` only)."""
+        """:meth:`build` from a ``diffffd.Surface`` (reads ``rest`` and ``triangles``; refuses a
+        surface whose rest folds, naming the control triangle, when it has ``check_rest``)."""
+        check = getattr(surface, "check_rest", None)
+        if check is not None:
+            check("the pull warp")
         return cls.build(np.asarray(surface.rest), np.asarray(surface.triangles), shape)
 
     @property

@@ -709,9 +709,12 @@ def test_check_output_cases(tmp_path):
 
 
 def test_checks_inside_jit_use_the_same_words(surface):
+    surface = Surface(surface.mesh, levels=surface.levels)  # fresh: nothing cached yet
     pts = jnp.asarray(surface.mesh.points)
-    # Build the device arrays outside jit first (Surface caches them on first use; built
-    # under a trace the cache would hold tracers).
+    # The first evaluate happens under the caller's jit: the cached device arrays must be
+    # concrete, so a second jitted call (and an eager one) still works.
+    jax.jit(lambda p: surface.evaluate(p))(pts).block_until_ready()
+    jax.jit(lambda p: surface.evaluate(2 * p))(pts).block_until_ready()
     surface.evaluate(pts)
     with pytest.raises(Exception, match="`points` has NaN or infinite values"):
         jax.jit(lambda p: surface.evaluate(p))(pts.at[0, 0].set(jnp.nan)).block_until_ready()

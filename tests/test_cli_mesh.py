@@ -169,3 +169,26 @@ def test_render_writes_the_pose_and_uses_the_scene_playback_background(tmp_path,
     assert got[0, 0, 3] == 1.0  # outside the object: the scene's opaque white background
     assert main(["render", str(scene_path), "-o", str(out), "--background", "0"]) == 0
     assert read_image(out)[0, 0, 3] == 0.0  # the option overrides the scene
+
+
+def test_render_and_show_warn_in_one_line_about_a_folded_pose(tmp_path, rgba_png, capsys):
+    mesh_path = tmp_path / "m.json"
+    assert main(["mesh", str(rgba_png), "-o", str(mesh_path), "--points", "60"]) == 0
+    mesh = load_mesh(mesh_path)
+    folded = mesh.points.copy()
+    folded[:, 0] = 2 * folded[:, 0].mean() - folded[:, 0]  # a mirror folds every triangle
+    scene = Scene(mesh, image=rgba_png, levels=1, poses=({"time": 0.0, "points": folded},))
+    scene_path = tmp_path / "scene.json"
+    save_scene(scene_path, scene)
+    capsys.readouterr()
+    assert main(["render", str(scene_path), "-o", str(tmp_path / "r.png")]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("diffffd render: warning: the pose folds")
+    assert "control triangles" in err[0]
+    assert main(["show", str(scene_path), "-o", str(tmp_path / "s.png"), "--pose", "0"]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("diffffd show: warning: the pose folds")
+    # The rest pose does not fold: no warning.
+    argv = ["render", str(mesh_path), "--image", str(rgba_png), "-o", str(tmp_path / "r2.png")]
+    assert main(argv) == 0
+    assert capsys.readouterr().err == ""

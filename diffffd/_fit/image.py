@@ -177,6 +177,8 @@ def fit_images(
     w_mask = _as_weight("mask", term.mask)
     lm_weights = [_as_weight("landmark_weight", t.weight) for t in landmarks]
     surfaces = _level_surfaces(surface, pyramid)
+    for s in surfaces:
+        s.check_rest("fit_image")  # the pull warp textures from the rest pose
     pad = pyramid.pad and all(s is surface for s in surfaces)
     src_pyr, tgt_pyr = _pyramid(src, levels), _pyramid(tgt, levels)
     sa_pyr = _pyramid(sa, levels) if sa is not None else None

@@ -179,6 +179,7 @@ def _landmark_observations(surface, source_points, target_points, row_weights, n
     tgt = _as_xy("target_points", target_points, rows=src.shape[0])
     if src.shape[0] == 0:
         raise FitError("no landmarks: `source_points` is empty.")
+    surface.check_rest("landmark location")
     loc = _locate(surface, src)
     scale = max(1.0, float(np.ptp(np.asarray(surface.rest), axis=0).max()))
     loc = _snap_to_border(surface, src, loc, 1e-9 * scale)
