@@ -297,7 +297,7 @@ def _run_show(args) -> int:
     with _fold_warnings("show"):
         warning = write_overlay(
             args.mesh,
-        args.output,
+            args.output,
             image=args.image,
             pose=args.pose,
             levels=args.levels,

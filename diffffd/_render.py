@@ -296,9 +296,7 @@ class Renderer(eqx.Module):
         )
         return _render_jit(self, positions, image, bg, k)
 
-    def coverage_count(
-        self, positions: Real[ArrayLike, "N 2"] | ArrayInput
-    ) -> Int[Array, "H W"]:
+    def coverage_count(self, positions: Real[ArrayLike, "N 2"] | ArrayInput) -> Int[Array, "H W"]:
         """How many deformed triangles cover each pixel centre ``(H, W)`` (int32), by the fill
         rule of the renderer (a diagnostic: 1 everywhere inside a mesh without overlaps)."""
         positions = jnp.asarray(positions)

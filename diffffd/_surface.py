@@ -27,9 +27,8 @@ of each level, see :mod:`diffffd._topology`); finest triangle ``F`` descends fro
 
 from __future__ import annotations
 
-from typing import NamedTuple
-
 import functools
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
