@@ -13,7 +13,8 @@ Security (a local server is still a server):
   and changes nothing.
 
 The page gets ``doc`` messages (the document JSON) after each change, and binary pose /
-topology frames (finest positions evaluated here by :meth:`diffffd.Surface.evaluate`).
+topology frames (finest positions: the surface's own limit stencil applied on the host, the
+map :meth:`diffffd.Surface.evaluate` applies; see :meth:`Document.positions`).
 """
 
 from __future__ import annotations
