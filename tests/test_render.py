@@ -16,6 +16,7 @@ from scipy.spatial import Delaunay
 from skimage.transform import AffineTransform, warp
 from zoo import oriented
 
+import diffffd._render as render_module
 from diffffd._errors import DiffffdError, ImageError
 from diffffd._render import Renderer, render, render_mesh
 
@@ -153,7 +154,6 @@ def test_every_pixel_covered_exactly_once():
 
 
 def test_coverage_of_random_deformation_matches_locate(monkeypatch, mesh, renderer):
-    import sys
 
     rest, tri = mesh
     rng = np.random.default_rng(9)
@@ -163,7 +163,7 @@ def test_coverage_of_random_deformation_matches_locate(monkeypatch, mesh, render
     assert count.max() == 1
     np.testing.assert_array_equal(count == 1, inside)
     # The first pass in several pieces (a loop) gives the same coverage.
-    monkeypatch.setattr(sys.modules["diffffd._render"], "_FIRST_PASS_PIXELS", 10 * 3 * 3)
+    monkeypatch.setattr(render_module, "_FIRST_PASS_PIXELS", 10 * 3 * 3)
     pieces = Renderer.build(rest, tri, shape=(H, W), tile=3)  # new static config: retraced
     np.testing.assert_array_equal(np.asarray(pieces.coverage_count(jnp.asarray(moved))), count)
 
@@ -276,9 +276,7 @@ def test_background_image_is_a_backdrop(mesh, renderer, image, antialias):
 
 @pytest.mark.parametrize("channels", [1, 4])
 def test_background_image_banded_and_with_alpha(monkeypatch, small, channels):
-    import sys
-
-    module = sys.modules["diffffd._render"]
+    module = render_module
     rest, tri, pos = small
     r = Renderer.build(rest, tri, shape=(15, 16))
     img = jnp.asarray(smooth_image(16, 16, channels, seed=6))
@@ -332,9 +330,7 @@ def test_antialias_coverage_on_silhouette():
 
 @pytest.mark.parametrize("channels, k", [(4, 2)])
 def test_banded_shading_equals_one_band(monkeypatch, small, channels, k):
-    import sys
-
-    module = sys.modules["diffffd._render"]
+    module = render_module
     rest, tri, pos = small
     r = Renderer.build(rest, tri, shape=(15, 16))
     img = jnp.asarray(smooth_image(16, 16, channels, seed=6))
