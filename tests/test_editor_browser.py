@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image, ImageSequence
 from scipy import ndimage
+from zoo import textured_disk
 
 import diffffd
 from diffffd._editor.document import Document
@@ -43,14 +44,7 @@ SIZE = 128
 
 
 def disk_image(size: int = SIZE) -> np.ndarray:
-    yy, xx = np.mgrid[0:size, 0:size].astype(np.float64)
-    c = size / 2
-    img = np.stack(
-        [0.4 + 0.6 * xx / size, 0.4 + 0.6 * yy / size, 0.7 + 0.3 * np.sin(xx / 4) * np.cos(yy / 5)],
-        axis=-1,
-    )
-    img[(xx - c) ** 2 + (yy - c) ** 2 >= (0.36 * size) ** 2] = 0.0
-    return img
+    return textured_disk(size)
 
 
 @pytest.fixture(scope="module")

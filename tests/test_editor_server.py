@@ -16,6 +16,7 @@ import httpx
 import numpy as np
 import pytest
 import websockets.sync.client as wsc
+from zoo import textured_disk
 
 import diffffd
 from diffffd._editor.document import MAX_UNDO, Document, State, rest_state, state_from_scene
@@ -24,15 +25,7 @@ from diffffd._editor.server import EditorApp, start_in_thread
 
 
 def disk_image(size: int = 96) -> np.ndarray:
-    """A textured disk on black (RGB in [0, 1]); the object is bright enough to threshold."""
-    yy, xx = np.mgrid[0:size, 0:size].astype(np.float64)
-    c = size / 2
-    img = np.stack(
-        [0.4 + 0.6 * xx / size, 0.4 + 0.6 * yy / size, 0.7 + 0.3 * np.sin(xx / 4) * np.cos(yy / 5)],
-        axis=-1,
-    )
-    img[(xx - c) ** 2 + (yy - c) ** 2 >= (0.36 * size) ** 2] = 0.0
-    return img
+    return textured_disk(size)
 
 
 @pytest.fixture(scope="module")

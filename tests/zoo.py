@@ -171,3 +171,16 @@ VALID = {
     "two_components": two_components,
     "delaunay": lambda: random_delaunay(40, 1),
 }
+
+
+def textured_disk(size: int) -> np.ndarray:
+    """A textured disk on black, ``(size, size, 3)`` RGB in [0, 1] (the editor tests' picture;
+    the object is bright enough to threshold)."""
+    yy, xx = np.mgrid[0:size, 0:size].astype(np.float64)
+    c = size / 2
+    img = np.stack(
+        [0.4 + 0.6 * xx / size, 0.4 + 0.6 * yy / size, 0.7 + 0.3 * np.sin(xx / 4) * np.cos(yy / 5)],
+        axis=-1,
+    )
+    img[(xx - c) ** 2 + (yy - c) ** 2 >= (0.36 * size) ** 2] = 0.0
+    return img

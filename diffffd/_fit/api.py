@@ -35,9 +35,10 @@ from diffffd._fit.options import (
     SolverOptions,
     Unknowns,
     as_solver_options,
+    as_weight,
     merge_shorthands,
 )
-from diffffd._fit.problem import _as_weight, _Setup, check_surface
+from diffffd._fit.problem import _Setup, check_surface
 from diffffd._fit.report import FitResult
 from diffffd._fit.terms import ImageTerm, LandmarkTerm, PoseTerm
 from diffffd._surface import Surface
@@ -136,7 +137,7 @@ def fit(
     obs, weights = [], []
     n_lm = n_pose = 0
     for t in terms:
-        w = _as_weight("weight", t.weight)
+        w = as_weight("weight", t.weight)
         if isinstance(t, LandmarkTerm):
             name = "landmarks" if n_lm == 0 else f"landmarks_{n_lm}"
             n_lm += 1

@@ -23,9 +23,8 @@ import numpy as np
 
 from diffffd._errors import FitError
 from diffffd._fit.observations import _landmark_observations
-from diffffd._fit.options import Pyramid, Regularisation, SolverOptions
+from diffffd._fit.options import Pyramid, Regularisation, SolverOptions, as_weight
 from diffffd._fit.problem import (
-    _as_weight,
     _Problem,
     _Setup,
     cached,
@@ -116,7 +115,7 @@ def _check_image_term(term: ImageTerm):
         )
     if term.penalty not in PENALTIES:
         raise FitError(f"`penalty` must be one of {PENALTIES}; got {term.penalty!r}.")
-    scale = _as_weight("penalty_scale", term.penalty_scale)
+    scale = as_weight("penalty_scale", term.penalty_scale)
     if scale <= 0:
         raise FitError(f"`penalty_scale` must be positive; got {term.penalty_scale!r}.")
     alphas = []
@@ -173,9 +172,9 @@ def fit_images(
     src, tgt, (sa, ta, pw), penalty_scale = _check_image_term(term)
     if min(src.shape[0], src.shape[1], tgt.shape[0], tgt.shape[1]) < 2**levels:
         raise FitError(f"images are too small for {levels} pyramid levels.")
-    w_photo = _as_weight("photometric", term.weight)
-    w_mask = _as_weight("mask", term.mask)
-    lm_weights = [_as_weight("landmark_weight", t.weight) for t in landmarks]
+    w_photo = as_weight("photometric", term.weight)
+    w_mask = as_weight("mask", term.mask)
+    lm_weights = [as_weight("landmark_weight", t.weight) for t in landmarks]
     surfaces = _level_surfaces(surface, pyramid)
     for s in surfaces:
         s.check_rest("fit_image")  # the pull warp textures from the rest pose

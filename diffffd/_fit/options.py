@@ -24,13 +24,21 @@ import numpy as np
 
 from diffffd._errors import FitError
 
-__all__ = ["Regularisation", "Unknowns", "Pyramid", "SolverOptions", "merge_shorthands"]
+__all__ = [
+    "Regularisation",
+    "Unknowns",
+    "Pyramid",
+    "SolverOptions",
+    "as_weight",
+    "merge_shorthands",
+]
 
 SOLVER_NAMES = ("lm", "gn", "bfgs")
 RIGIDITY_MODELS = ("triangles", "arap")
 
 
-def _weight(name: str, value) -> float:
+def as_weight(name: str, value) -> float:
+    """``value`` as a finite non-negative float, or a :class:`FitError` naming ``name``."""
     try:
         w = float(value)
     except (TypeError, ValueError):
@@ -68,7 +76,7 @@ class Regularisation:
 
     def __post_init__(self):
         for name in ("smoothness", "rigidity", "foldover"):
-            object.__setattr__(self, name, _weight(name, getattr(self, name)))
+            object.__setattr__(self, name, as_weight(name, getattr(self, name)))
         f = self.foldover_fraction
         if not isinstance(f, (int, float, np.floating)) or not 0 < float(f) <= 1:
             raise FitError(f"`foldover_fraction` must be in (0, 1]; got {f!r}.")

@@ -86,16 +86,6 @@ def _as_xy(name: str, value, rows: int | None = None) -> np.ndarray:
     return a
 
 
-def _as_weight(name: str, value) -> float:
-    try:
-        w = float(value)
-    except (TypeError, ValueError):
-        raise FitError(f"`{name}` must be a finite non-negative number; got {value!r}.") from None
-    if not np.isfinite(w) or w < 0:
-        raise FitError(f"`{name}` must be a finite non-negative number; got {value!r}.")
-    return w
-
-
 def _as_row_weights(value, p: int) -> np.ndarray:
     if value is None:
         return np.ones(p)
