@@ -20,13 +20,16 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sp
 
-from diffffd._topology import Topology
+from diffffd._stencil import Factor
+from diffffd._topology import Topology, VertexRings
 
 __all__ = [
     "loop_beta",
     "limit_chi",
     "subdivision_matrix",
     "limit_matrix",
+    "subdivision_factor",
+    "limit_factor",
     "tangent_masks",
 ]
 
@@ -49,69 +52,90 @@ def tangent_masks(k: int) -> tuple[np.ndarray, np.ndarray]:
     return np.cos(2 * np.pi * i / k), np.sin(2 * np.pi * i / k)
 
 
-def _vertex_rule_coo(topo: Topology, self_w, nbr_w, boundary_self, boundary_nbr):
-    """COO entries of a per-vertex rule (smooth mask on interior, boundary mask on the border)."""
-    n = topo.n_vertices
-    k = topo.valence
-    bv = topo.is_boundary_vertex
-    verts = np.arange(n)
-    # Self weights.
+def _vertex_rule_rows(rings: VertexRings, self_w, nbr_w, boundary_self, boundary_nbr):
+    """Columns and weights of a per-vertex rule, one entry-major ``(1 + K, rows)`` pair per block of
+    ``rings.neighbours``: the vertex first, then its neighbours (the smooth mask on interior
+    vertices, the boundary mask's two border neighbours on the border), padding with weight
+    0 on the vertex itself."""
+    k = rings.valence
+    bv = rings.is_boundary_vertex
     # The weights depend on the valence only: evaluate them once per valence.
     table = np.arange(int(k.max()) + 1 if k.size else 1, dtype=np.float64)
     with np.errstate(divide="ignore", invalid="ignore"):
         self_t, nbr_t = self_w(np.maximum(table, 1)), nbr_w(np.maximum(table, 1))
-    w_self = np.where(bv, boundary_self, self_t[k])
-    rows = [verts]
-    cols = [verts]
-    vals = [w_self]
-    # Interior neighbours through edges (both directions).
-    e0, e1 = topo.edges[:, 0], topo.edges[:, 1]
-    for u, v in ((e0, e1), (e1, e0)):
-        keep = ~bv[u]
-        rows.append(u[keep])
-        cols.append(v[keep])
-        vals.append(nbr_t[k[u[keep]]])
-    # Boundary neighbours.
-    b = np.flatnonzero(bv)
-    for nb in (topo.boundary_prev[b], topo.boundary_next[b]):
-        rows.append(b)
-        cols.append(nb)
-        vals.append(np.full(b.size, boundary_nbr))
-    return np.concatenate(rows), np.concatenate(cols), np.concatenate(vals)
+    out = []
+    first = 0
+    for nb in rings.neighbours:
+        width, rows = nb.shape
+        sl = slice(first, first + rows)
+        verts = np.arange(first, first + rows)
+        kb, bvb = k[sl], bv[sl]
+        invalid = nb < 0
+        cols = np.empty((1 + width, rows), dtype=np.int64)
+        cols[0] = verts
+        cols[1:] = nb
+        # (np.copyto with a mask and plain broadcasting products: np.where broadcasting a
+        # row along the entries is ten times slower here)
+        np.copyto(cols[1:], np.broadcast_to(verts, nb.shape), where=invalid)
+        w = np.empty((1 + width, rows), dtype=np.float64)
+        w[0] = np.where(bvb, boundary_self, self_t[kb])
+        np.multiply(~invalid, nbr_t[kb] * ~bvb, out=w[1:])
+        b = np.flatnonzero(bvb)
+        vb = first + b
+        cols[1, b], cols[2, b] = rings.boundary_prev[vb], rings.boundary_next[vb]
+        cols[3:, b] = vb
+        w[1:3, b] = boundary_nbr
+        out.append((cols, w))
+        first += rows
+    return out
 
 
-def subdivision_matrix(topo: Topology) -> sp.csr_matrix:
-    """The ``(n + E, n)`` matrix of one Loop step (vertex points, then edge points)."""
-    n, n_e = topo.n_vertices, topo.n_edges
-    vr, vc, vv = _vertex_rule_coo(
-        topo,
+def subdivision_factor(topo: Topology, rings: VertexRings | None = None) -> Factor:
+    """One Loop step as a :class:`~diffffd._stencil.Factor` ``(n + E, n)``: blocks of vertex
+    points (one per block of rings), then a block of edge points (width 4). ``rings`` are ``topo``'s
+    :class:`~diffffd._topology.VertexRings` (computed, with one sort, if not given)."""
+    if rings is None:
+        rings = topo.vertex_rings(topo.edge_rings())
+    blocks = _vertex_rule_rows(
+        rings,
         self_w=lambda k: 1.0 - k * loop_beta(k),
         nbr_w=loop_beta,
         boundary_self=0.75,
         boundary_nbr=0.125,
     )
-    er = n + np.arange(n_e)
     bnd = topo.edge_is_boundary
-    ends_w = np.where(bnd, 0.5, 0.375)
-    opp_w = np.where(bnd, 0.0, 0.125)
-    rows = np.concatenate([vr, er, er, er, er])
-    cols = np.concatenate(
-        [vc, topo.edges[:, 0], topo.edges[:, 1], topo.edge_opposite[:, 0], topo.edge_opposite[:, 1]]
-    )
-    vals = np.concatenate([vv, ends_w, ends_w, opp_w, opp_w])
-    keep = vals != 0.0
-    mat = sp.coo_matrix((vals[keep], (rows[keep], cols[keep])), shape=(n + n_e, n))
-    return mat.tocsr()
+    ec = np.concatenate([topo.edges.T, topo.edge_opposite.T])
+    ew = np.empty((4, topo.n_edges))
+    ew[:2] = np.where(bnd, 0.5, 0.375)
+    ew[2:] = np.where(bnd, 0.0, 0.125)
+    blocks.append((ec, ew))
+    return _factor(blocks, topo.n_vertices)
 
 
-def limit_matrix(topo: Topology) -> sp.csr_matrix:
-    """The ``(n, n)`` limit-position masks of the vertices of ``topo``."""
-    n = topo.n_vertices
-    r, c, v = _vertex_rule_coo(
-        topo,
+def limit_factor(rings: VertexRings) -> Factor:
+    """The limit-position masks of the vertices of ``rings`` as a
+    :class:`~diffffd._stencil.Factor` ``(n, n)`` (one block per block of rings)."""
+    blocks = _vertex_rule_rows(
+        rings,
         self_w=lambda k: 1.0 - k * limit_chi(k),
         nbr_w=limit_chi,
         boundary_self=2.0 / 3.0,
         boundary_nbr=1.0 / 6.0,
     )
-    return sp.coo_matrix((v, (r, c)), shape=(n, n)).tocsr()
+    return _factor(blocks, rings.n_vertices)
+
+
+def _factor(blocks, n_in: int) -> Factor:
+    """A :class:`~diffffd._stencil.Factor` of the non-empty ``(cols, weights)`` blocks."""
+    blocks = [(c, w) for c, w in blocks if c.shape[1]]
+    return Factor(tuple(c for c, _ in blocks), tuple(w for _, w in blocks), n_in)
+
+
+def subdivision_matrix(topo: Topology) -> sp.csr_matrix:
+    """The ``(n + E, n)`` matrix of one Loop step (vertex points, then edge points)."""
+    return subdivision_factor(topo).to_csr()
+
+
+def limit_matrix(topo: Topology) -> sp.csr_matrix:
+    """The ``(n, n)`` limit-position masks of the vertices of ``topo``."""
+    return limit_factor(topo.vertex_rings(topo.edge_rings())).to_csr()

@@ -19,6 +19,10 @@ import scipy.sparse as sp
 
 __all__ = [
     "Stencil",
+    "Factor",
+    "FactorArrays",
+    "factor_arrays",
+    "factor_product",
     "RowBuckets",
     "compose",
     "row_buckets",
@@ -63,6 +67,132 @@ class Stencil:
 
     def row_sums(self) -> np.ndarray:
         return np.bincount(self.rows, weights=self.weights, minlength=self.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
+class Factor:
+    """A ``(n_out, n_in)`` sparse linear map as blocks of rows of fixed width (ELL), host.
+
+    Block ``b`` holds the next ``R_b`` output rows, stored entry-major: ``cols[b]`` and
+    ``weights[b]`` of shape ``(K_b, R_b)`` (entry ``k`` of every row is contiguous, so
+    applying a block is ``K_b`` contiguous gathers and multiply-adds); padding entries have
+    weight 0 (and some valid column). One Loop step is a few blocks (vertex points, width
+    the largest valence; edge points, width 4), built without sorting; a surface keeps its
+    map as factors, one per level and the limit masks, and applies them one after the other
+    (factorized stencils: the composed map of a deep level has several times the entries of
+    its factors together).
+    """
+
+    cols: tuple[np.ndarray, ...]
+    weights: tuple[np.ndarray, ...]
+    n_in: int
+
+    @property
+    def n_out(self) -> int:
+        return int(sum(c.shape[1] for c in self.cols))
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return (self.n_out, int(self.n_in))
+
+    def apply(self, x: np.ndarray) -> np.ndarray:
+        """``S x`` on the host (``x`` ``(n_in, d)``, float64)."""
+        out = np.empty((self.n_out, x.shape[1]), dtype=np.float64)
+        columns = [np.ascontiguousarray(x[:, j], dtype=np.float64) for j in range(x.shape[1])]
+        first = 0
+        for c, w in zip(self.cols, self.weights, strict=True):
+            for j, xj in enumerate(columns):
+                acc = w[0] * xj[c[0]]
+                for k in range(1, c.shape[0]):
+                    acc += w[k] * xj[c[k]]
+                out[first : first + c.shape[1], j] = acc
+            first += c.shape[1]
+        return out
+
+    def to_csr(self) -> sp.csr_matrix:
+        """The same map as a CSR matrix (padding dropped, duplicates summed)."""
+        blocks = []
+        for c, w in zip(self.cols, self.weights, strict=True):
+            k, r = c.shape
+            indptr = np.arange(r + 1, dtype=np.int64) * k
+            m = sp.csr_matrix((w.T.ravel(), c.T.ravel(), indptr), shape=(r, self.n_in))
+            blocks.append(m)
+        out = sp.vstack(blocks, format="csr") if blocks else sp.csr_matrix((0, self.n_in))
+        out.sum_duplicates()
+        out.eliminate_zeros()
+        return out
+
+
+class FactorArrays(NamedTuple):
+    """A :class:`Factor` on the device: per block, entry-major ``cols``/``weights``
+    ``(K_b, R_b)`` for the value and the same entries as a row-major COO triple (block-local
+    rows) for the tangent map."""
+
+    cols: tuple
+    weights: tuple
+    coo: tuple
+
+
+def factor_arrays(
+    factor: Factor, *, rows=None, widths=None, col_map=None, dtype=None
+) -> FactorArrays:
+    """``factor`` as :class:`FactorArrays`, each block padded to ``rows[b]`` rows of
+    ``widths[b]`` entries (weight 0, column 0) and its columns renumbered by ``col_map``
+    (old column -> new). Stencils padded to the same sizes share one compiled evaluation."""
+    cols_b, w_b, coo_b = [], [], []
+    for b, (c, w) in enumerate(zip(factor.cols, factor.weights, strict=True)):
+        k, r = c.shape
+        rb = r if rows is None else int(rows[b])
+        kb = k if widths is None else int(widths[b])
+        if rb < r or kb < k:
+            raise ValueError(f"block {b} is ({r}, {k}); it cannot be padded to ({rb}, {kb})")
+        cc = np.zeros((kb, rb), dtype=np.int32)
+        ww = np.zeros((kb, rb), dtype=dtype or np.float64)
+        cc[:k, :r] = c if col_map is None else np.asarray(col_map, dtype=np.int32)[c]
+        ww[:k, :r] = w
+        cols_b.append(jax.device_put(cc))
+        w_b.append(jax.device_put(ww))
+        coo_b.append(
+            StencilArrays(
+                _repeated_rows(rb, kb),
+                jax.device_put(np.ascontiguousarray(cc.T).ravel()),
+                jax.device_put(np.ascontiguousarray(ww.T).ravel()),
+            )
+        )
+    return FactorArrays(tuple(cols_b), tuple(w_b), tuple(coo_b))
+
+
+def _ell_apply(cols, weights, x):
+    """``sum_k w[k] * x[c[k]]`` per output row, one 1-D gather per coordinate and slot."""
+    w = weights.astype(x.dtype)
+    acc = []
+    for j in range(x.shape[1]):
+        xj = x[:, j]
+        total = w[0] * xj[cols[0]]
+        for k in range(1, cols.shape[0]):
+            total = total + w[k] * xj[cols[k]]
+        acc.append(total)
+    return jnp.stack(acc, axis=1)
+
+
+@jax.custom_jvp
+def factor_product(arrays: FactorArrays, x):
+    """``y = S x`` for a :class:`Factor` given as :class:`FactorArrays` (see
+    :func:`stencil_product`: fast gathers for the value, one gather and one sorted segment
+    sum per block for the tangent map, so ``grad`` runs one scatter per block)."""
+    parts = [_ell_apply(c, w, x) for c, w in zip(arrays.cols, arrays.weights, strict=True)]
+    return jnp.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
+
+
+@factor_product.defjvp
+def _factor_product_jvp(primals, tangents):
+    arrays, x = primals
+    y = factor_product(arrays, x)
+    t = tangents[1]
+    parts = [
+        _coo_product(coo, t, c.shape[1]) for coo, c in zip(arrays.coo, arrays.cols, strict=True)
+    ]
+    return y, jnp.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
 
 
 def compose(matrices: list[sp.spmatrix]) -> sp.csr_matrix:

@@ -44,20 +44,18 @@ from diffffd._ghosts import (
     ghost_positions,
     interior_frames,
 )
-from diffffd._loop import limit_matrix, subdivision_matrix
-from diffffd._mesh import ControlMesh, signed_areas
+from diffffd._loop import limit_factor, subdivision_factor
+from diffffd._mesh import ControlMesh
 from diffffd._stencil import (
-    RowBuckets,
+    Factor,
+    FactorArrays,
     Stencil,
-    StencilArrays,
     compose,
-    coo_arrays,
-    padded_arrays,
-    row_buckets,
+    factor_arrays,
+    factor_product,
     shared_buckets,
-    stencil_product,
 )
-from diffffd._topology import Topology, boundary_loops
+from diffffd._topology import Topology, boundary_loops, refine_triangles
 from diffffd._typing import ArrayInput
 
 __all__ = ["Surface", "SurfaceMap", "evaluate_map"]
@@ -120,16 +118,21 @@ def untagged_rest_folds(mesh: ControlMesh, levels: int = 3) -> list[int]:
     one pass of sparse products (no stencil composition): the builders' real test.
     """
     topo = Topology.from_triangles(mesh.triangles, mesh.n_points)
+    rings = topo.edge_rings()
     pos = mesh.points
     scale = float(np.ptp(pos, axis=0).max())
     tiny = 1e-14 * scale * scale
     bad = np.zeros(mesh.n_triangles, dtype=bool)
     for level in range(1, levels + 1):
-        pos = subdivision_matrix(topo) @ pos
-        topo = topo.refined()
-        parent = np.arange(topo.n_faces) // 4**level
-        for p in (pos, limit_matrix(topo) @ pos):
-            folded = signed_areas(p, topo.triangles) <= tiny
+        pos = subdivision_factor(topo, topo.vertex_rings(rings)).apply(pos)
+        finest = topo.refined_vertex_rings(rings)
+        tri = refine_triangles(topo.triangles, topo.face_edges, topo.n_vertices)
+        if level < levels:
+            rings, topo = topo.refined_edge_rings(rings), topo.refined()
+        parent = np.arange(tri.shape[0]) // 4**level
+        tri_t = np.ascontiguousarray(tri.T)
+        for p in (pos, limit_factor(finest).apply(pos)):
+            folded = _areas(p, tri_t) <= tiny
             bad[parent[folded]] = True
     return np.flatnonzero(bad).tolist()
 
@@ -162,12 +165,14 @@ class SurfaceMap(NamedTuple):
 
     A pytree of arrays (no Python objects), so it can be passed into ``jit``, ``vmap``,
     ``shard_map`` or an ``eqx.Module`` and evaluated with :func:`evaluate_map`; get one from
-    :meth:`Surface.surface_map`.
+    :meth:`Surface.surface_map`. ``stages`` are the factors of the map, applied in order
+    (one per level, then the limit masks); ``order``, where not ``None``, gathers the finest
+    vertices out of the last stage's padded rows.
     """
 
-    stencil: RowBuckets
-    coo: StencilArrays
+    stages: tuple[FactorArrays, ...]
     ghosts: _GhostArrays
+    order: jax.Array | None = None
 
 
 def evaluate_map(
@@ -186,8 +191,10 @@ def evaluate_map(
     points, tensions outside [1e-3, 1e3] or wrong shapes give garbage positions, not an
     error. :meth:`Surface.evaluate` is the checked entry point.
     """
-    x_ext = _extended(surface_map.ghosts, points, tension, normal)
-    return stencil_product(surface_map.stencil, surface_map.coo, x_ext)
+    x = _extended(surface_map.ghosts, points, tension, normal)
+    for stage in surface_map.stages:
+        x = factor_product(stage, x)
+    return x if surface_map.order is None else x[surface_map.order]
 
 
 _evaluate = jax.jit(evaluate_map)
@@ -309,41 +316,73 @@ class Surface:
         self._device: dict = {}
 
     def _build(self, layout: GhostLayout) -> None:
-        """Subdivide the ghost-extended mesh ``layout`` and compute the rest positions."""
+        """Subdivide the ghost-extended mesh ``layout`` and compute the rest positions.
+
+        The map is kept factorized (one :class:`~diffffd._stencil.Factor` per level and the
+        limit masks), built from padded one-rings without sorting; the finest level's edges
+        are never built (its vertex rings follow from the level above).
+        """
         mesh, levels = self.mesh, self.levels
         n_ext = layout.n_extended
 
         topo = Topology.from_triangles(layout.triangles, n_ext)
+        rings = topo.edge_rings()
         self.layout = layout
         x = self.extended_points_numpy()
-        mats = []
-        for _ in range(levels):
-            mats.append(subdivision_matrix(topo))
-            x = mats[-1] @ x  # rest positions level by level (cheaper than the composition)
-            topo = topo.refined()
-        self.topology = topo
-        mask = limit_matrix(topo)
-        self._level_matrices = mats
+        factors = []
+        triangles = topo.triangles
+        finest = topo.vertex_rings(rings) if levels == 0 else None
+        for level in range(levels):
+            factors.append(subdivision_factor(topo, topo.vertex_rings(rings)))
+            x = factors[-1].apply(x)  # rest positions level by level
+            if level == levels - 1:
+                finest = topo.refined_vertex_rings(rings)
+                triangles = refine_triangles(topo.triangles, topo.face_edges, topo.n_vertices)
+            else:
+                rings, topo = topo.refined_edge_rings(rings), topo.refined()
+        self.level_factors: tuple[Factor, ...] = tuple(factors)
+        self.limit_factor: Factor = limit_factor(finest)
+        self._n_vertices = finest.n_vertices
         self._level_stencil = None
+        self._limit_stencil = None
         self._tri_t = None
-        self.limit_stencil = Stencil.from_sparse(compose(mats + [mask]))
-        self.rest_level, self.rest = x, mask @ x
+        self.rest_level, self.rest = x, self.limit_factor.apply(x)
 
-        self.triangles = topo.triangles
-        self.face_parent = layout.face_parent[np.arange(topo.n_faces) // 4**levels]
+        self.triangles = triangles
+        self.face_parent = layout.face_parent[np.arange(len(triangles)) // 4**levels]
         self.layers = mesh.layers[self.face_parent]
-        self.boundary_loops = boundary_loops(topo)
+        self.boundary_loops = boundary_loops(finest)
         self.ghost_owner = layout.ghost_owner
 
     @property
+    def topology(self) -> Topology:
+        """The finest level's full :class:`~diffffd._topology.Topology` (built on first use;
+        the surface itself never needs the finest edges)."""
+        if getattr(self, "_topology", None) is None:
+            topo = Topology.from_triangles(self.layout.triangles, self.layout.n_extended)
+            for _ in range(self.levels):
+                topo = topo.refined()
+            self._topology = topo
+        return self._topology
+
+    @property
     def level_stencil(self) -> Stencil:
-        """The ``(N, n + g)`` map to the level-``L`` mesh (composed on first use)."""
+        """The ``(N, n + g)`` map to the level-``L`` mesh, composed on first use (host CSR
+        work; evaluation applies the factors instead)."""
         if self._level_stencil is None:
-            mats = self._level_matrices
+            mats = [f.to_csr() for f in self.level_factors]
             n_ext = self.layout.n_extended
             level = compose(mats) if mats else sp.identity(n_ext, format="csr")
             self._level_stencil = Stencil.from_sparse(level)
         return self._level_stencil
+
+    @property
+    def limit_stencil(self) -> Stencil:
+        """The ``(N, n + g)`` map to the limit positions, composed on first use."""
+        if self._limit_stencil is None:
+            mats = [f.to_csr() for f in self.level_factors + (self.limit_factor,)]
+            self._limit_stencil = Stencil.from_sparse(compose(mats))
+        return self._limit_stencil
 
     # -- rest folds -------------------------------------------------------------------------
 
@@ -456,7 +495,7 @@ class Surface:
 
     @property
     def n_vertices(self) -> int:
-        return int(self.topology.n_vertices)
+        return int(self._n_vertices)
 
     def ghost_positions(
         self,
@@ -498,16 +537,19 @@ class Surface:
         return p, t, a
 
     # -- device evaluation ------------------------------------------------------------------
+    def _factors(self, limit: bool) -> tuple[Factor, ...]:
+        return self.level_factors + ((self.limit_factor,) if limit else ())
+
     @_eager
     def surface_map(self, *, limit: bool = True) -> SurfaceMap:
         """The device arrays of this surface's map (limit or level-``L``), for
         :func:`evaluate_map` inside your own jitted code. Built once and cached."""
         key = (bool(limit), bool(jax.config.read("jax_enable_x64")))
         if key not in self._device:
-            st = self.limit_stencil if limit else self.level_stencil
             lay = self.layout
             gh = _GhostArrays(*(jnp.asarray(getattr(lay, name)) for name in _GhostArrays._fields))
-            self._device[key] = SurfaceMap(row_buckets(st), coo_arrays(st), gh)
+            stages = tuple(factor_arrays(f) for f in self._factors(limit))
+            self._device[key] = SurfaceMap(stages, gh)
         return self._device[key]
 
     @_eager
@@ -516,8 +558,10 @@ class Surface:
         point and tag counts: surfaces of similar size share one compiled :func:`evaluate_map`.
 
         Padded control points are zeros, padded tags have tension 1 and normal 0, padded ghosts
-        sit on control point 0 and no stencil column refers to them; padded output rows are
-        zero rows, cut off by :meth:`evaluate`.
+        sit on control point 0 and no stencil column refers to them; each stage's blocks of
+        rows are padded (zero rows), and ``order`` gathers the finest vertices, in order, out
+        of the last stage's padded rows (its own padding repeats row 0, cut off by
+        :meth:`evaluate`).
         """
         key = ("padded", bool(limit), bool(jax.config.read("jax_enable_x64")))
         if key in self._device:
@@ -525,11 +569,16 @@ class Surface:
         lay = self.layout
         n, k = self.mesh.n_points, len(self.mesh.interpolating)
         nb, ni, ns = lay.border_p.size, lay.interior_p.size, lay.spoke_p.size
-        st = self.limit_stencil if limit else self.level_stencil
-        width = int(np.bincount(st.rows).max()) if st.nnz else 1
-        n_b, k_b, nb_b, ni_b, ns_b, n_out, width = shared_buckets(
-            ("evaluate", bool(limit)), (n, k, nb, ni, ns, self.n_vertices, width)
-        )
+        factors = self._factors(limit)
+        shapes = [c.shape for f in factors for c in f.cols]  # (width, rows) of every block
+        sizes = (n, k, nb, ni, ns, self.n_vertices) + tuple(x for sh in shapes for x in sh)
+        padded = shared_buckets(("evaluate", bool(limit), self.levels), sizes)
+        n_b, k_b, nb_b, ni_b, ns_b, n_out = padded[:6]
+        # Blocks whose width is fixed by the rules (4, 7) stay as they are.
+        blocks = [
+            (w if w in (4, 7) else pw, pr)
+            for (w, _), pw, pr in zip(shapes, padded[6::2], padded[7::2], strict=True)
+        ]
 
         def pad(a, size, fill=0):
             a = np.asarray(a)
@@ -551,11 +600,27 @@ class Surface:
             border_spread=pad(lay.border_spread, nb_b),
         )
         # Extended columns: points (n_b), then 2 nb_b border ghosts, then ns_b spoke ghosts.
-        cols = np.concatenate(
+        where = np.concatenate(
             [np.arange(n), n_b + np.arange(2 * nb), n_b + 2 * nb_b + np.arange(ns)]
         )
-        stencil, coo = padded_arrays(st, n_out=n_out, cols=cols, width=width)
-        self._device[key] = (SurfaceMap(stencil, coo, gh), n_b, k_b)
+        stages, i = [], 0
+        for f in factors:
+            size = blocks[i : i + len(f.cols)]
+            i += len(f.cols)
+            stages.append(
+                factor_arrays(
+                    f, rows=[r for _, r in size], widths=[w for w, _ in size], col_map=where
+                )
+            )
+            # Where each output row of this stage sits in its padded output.
+            starts = np.cumsum([0] + [r for _, r in size[:-1]])
+            where = np.concatenate(
+                [s0 + np.arange(c.shape[1]) for s0, c in zip(starts, f.cols, strict=True)]
+            )
+        order = np.zeros(n_out, dtype=np.int32)
+        order[: where.size] = where
+        sm = SurfaceMap(tuple(stages), gh, jax.device_put(order))
+        self._device[key] = (sm, n_b, k_b)
         return self._device[key]
 
     def _check_pose(self, points, tension, normal):

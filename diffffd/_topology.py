@@ -26,10 +26,19 @@ Orders (documented conventions used by every level):
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["Topology", "refine_triangles", "boundary_loops", "vertex_ring", "ring_from_links"]
+__all__ = [
+    "Topology",
+    "Rings",
+    "VertexRings",
+    "refine_triangles",
+    "boundary_loops",
+    "vertex_ring",
+    "ring_from_links",
+]
 
 
 @dataclass(frozen=True, eq=False)
@@ -200,20 +209,12 @@ class Topology:
         edge_is_boundary = np.concatenate(
             [np.repeat(self.edge_is_boundary, 2), np.zeros(3 * m, dtype=bool)]
         )
-        n_new = n + n_e
         valence = np.concatenate(
             [self.valence, np.where(self.edge_is_boundary, 4, 6).astype(np.int64)]
         )
-        is_bv = np.concatenate([self.is_boundary_vertex, self.edge_is_boundary])
-        prev = np.arange(n_new, dtype=np.int64)
-        nxt = np.arange(n_new, dtype=np.int64)
-        b = np.flatnonzero(self.edge_is_boundary)
-        bf, bs = ef[b, 0], es[b, 0]
-        t, h, p = tri[bf, bs], tri[bf, (bs + 1) % 3], n + b
-        nxt[t], nxt[p] = p, h
-        prev[p], prev[h] = t, p
+        is_bv, prev, nxt = self._refined_border()
         return Topology(
-            n_vertices=n_new,
+            n_vertices=n + n_e,
             triangles=new_tri,
             edges=new_edges,
             face_edges=child_fe,
@@ -227,25 +228,166 @@ class Topology:
             edge_sides=edge_sides,
         )
 
+    def _refined_border(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``is_boundary_vertex``, ``boundary_prev`` and ``boundary_next`` of the refined level."""
+        n, tri = self.n_vertices, self.triangles
+        n_new = n + self.n_edges
+        is_bv = np.concatenate([self.is_boundary_vertex, self.edge_is_boundary])
+        prev = np.arange(n_new, dtype=np.int64)
+        nxt = np.arange(n_new, dtype=np.int64)
+        b = np.flatnonzero(self.edge_is_boundary)
+        bf, bs = self.edge_faces[b, 0], self.edge_sides[b, 0]
+        t, h, p = tri[bf, bs], tri[bf, (bs + 1) % 3], n + b
+        nxt[t], nxt[p] = p, h
+        prev[p], prev[h] = t, p
+        return is_bv, prev, nxt
+
+    # -- one-rings as padded arrays (vertex rules without sorting) ---------------------------
+    #
+    # Rings are stored entry-major, ``(K, rows)``, in two blocks of rows: ``head``, the
+    # vertices of the level the rings were first computed for (width: their largest
+    # valence), and ``tail``, every vertex that refinement added since (width 6: an edge
+    # point has valence 6, or 4 on the border, and keeps it). Most rows of a deep level are
+    # in the narrow tail.
+
+    def edge_rings(self) -> Rings:
+        """The incident edges of every vertex (all in ``head``), padded with ``-1``, in no
+        particular order. One sort; the refined levels' rings follow from these without one
+        (:meth:`refined_edge_rings`)."""
+        n = self.n_vertices
+        ends = self.edges.ravel()  # entry 2 e + j is end j of edge e
+        order = np.argsort(ends, kind="stable")
+        counts = self.valence
+        width = max(int(counts.max()) if n else 1, 1)
+        start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+        slot = np.arange(ends.size) - np.repeat(start, counts)
+        head = np.full((width, n), -1, dtype=np.int64)
+        head[slot, ends[order]] = order // 2
+        return Rings(head, np.empty((_TAIL, 0), dtype=np.int64))
+
+    def _old_edge_rows(self, block: np.ndarray, first: int) -> np.ndarray:
+        """Rings ``block`` of vertices ``first, first + 1, ...``: their edges after refinement
+        (the half of each old edge at the vertex's end)."""
+        valid = block >= 0
+        e = np.where(valid, block, 0)
+        me = np.arange(first, first + block.shape[1])
+        return np.where(valid, 2 * e + (self.edges[e, 0] != me), -1)
+
+    def refined_edge_rings(self, rings: Rings) -> Rings:
+        """The :meth:`edge_rings` of :meth:`refined`, from this level's ``rings`` (no sort).
+
+        An old vertex keeps its valence: its edges are the halves of its old edges at its end.
+        The edge point of edge ``e`` has the two halves of ``e`` and, in each face of ``e``,
+        the two inner edges that touch it (module docstring's refined edge order).
+        """
+        n_e = self.n_edges
+        new = np.empty((_TAIL, n_e), dtype=np.int64)
+        new[0] = 2 * np.arange(n_e)
+        new[1] = new[0] + 1
+        ef, es = self.edge_faces, self.edge_sides
+        base = 2 * n_e + 3 * ef
+        bnd = self.edge_is_boundary
+        new[2], new[3] = base[:, 0] + es[:, 0], base[:, 0] + (es[:, 0] + 2) % 3
+        new[4] = np.where(bnd, -1, base[:, 1] + es[:, 1])
+        new[5] = np.where(bnd, -1, base[:, 1] + (es[:, 1] + 2) % 3)
+        nh = rings.head.shape[1]
+        return Rings(
+            self._old_edge_rows(rings.head, 0),
+            np.concatenate([self._old_edge_rows(rings.tail, nh), new], axis=1),
+        )
+
+    def vertex_rings(self, rings: Rings) -> VertexRings:
+        """This level's :class:`VertexRings` from its :meth:`edge_rings` ``rings``."""
+        nh = rings.head.shape[1]
+        lo, hi = self.edges[:, 0], self.edges[:, 1]
+
+        def other(block, first):
+            valid = block >= 0
+            e = np.where(valid, block, 0)
+            me = np.arange(first, first + block.shape[1])
+            return np.where(valid, lo[e] + hi[e] - me, -1)
+
+        return VertexRings(
+            Rings(other(rings.head, 0), other(rings.tail, nh)),
+            self.is_boundary_vertex,
+            self.boundary_prev,
+            self.boundary_next,
+        )
+
+    def refined_vertex_rings(self, rings: Rings) -> VertexRings:
+        """The :class:`VertexRings` of :meth:`refined`, from this level's :meth:`edge_rings`,
+        without building the refined level's edges (what the finest level needs)."""
+        n, n_e = self.n_vertices, self.n_edges
+        new = np.empty((_TAIL, n_e), dtype=np.int64)
+        new[0], new[1] = self.edges[:, 0], self.edges[:, 1]
+        ef, es, fe = self.edge_faces, self.edge_sides, self.face_edges
+        bnd = self.edge_is_boundary
+        for slot, row in ((0, 2), (1, 4)):
+            f, s = ef[:, slot], es[:, slot]
+            a, b = n + fe[f, (s + 1) % 3], n + fe[f, (s + 2) % 3]
+            new[row] = a if slot == 0 else np.where(bnd, -1, a)
+            new[row + 1] = b if slot == 0 else np.where(bnd, -1, b)
+        head = np.where(rings.head >= 0, n + rings.head, -1)
+        tail = np.concatenate([np.where(rings.tail >= 0, n + rings.tail, -1), new], axis=1)
+        is_bv, prev, nxt = self._refined_border()
+        return VertexRings(Rings(head, tail), is_bv, prev, nxt)
+
+
+_TAIL = 6  # ring width of the vertices refinement adds (valence 6, or 4 on the border)
+
+
+class Rings(NamedTuple):
+    """Per-vertex lists padded with ``-1``, entry-major: ``head`` ``(K, h)`` for vertices
+    ``0..h-1``, then ``tail`` ``(6, n - h)`` for the rest (see :meth:`Topology.edge_rings`)."""
+
+    head: np.ndarray
+    tail: np.ndarray
+
+    @property
+    def n_rows(self) -> int:
+        return int(self.head.shape[1] + self.tail.shape[1])
+
+
+@dataclass(frozen=True, eq=False)
+class VertexRings:
+    """The neighbours of every vertex of one level: what the vertex rules (Loop's vertex
+    points, the limit masks) need, without the level's edges.
+
+    Attributes:
+        neighbours: :class:`Rings` of neighbour vertices, padded with ``-1``, in no order.
+        is_boundary_vertex, boundary_prev, boundary_next: as in :class:`Topology`.
+    """
+
+    neighbours: Rings
+    is_boundary_vertex: np.ndarray
+    boundary_prev: np.ndarray
+    boundary_next: np.ndarray
+
+    @property
+    def n_vertices(self) -> int:
+        return self.neighbours.n_rows
+
+    @property
+    def valence(self) -> np.ndarray:
+        return np.concatenate([(b >= 0).sum(axis=0) for b in self.neighbours])
+
 
 def refine_triangles(triangles: np.ndarray, face_edges: np.ndarray, n_vertices: int) -> np.ndarray:
     """Child faces of a 1-to-4 split, in the child-face order of the module docstring."""
-    a, b, c = triangles[:, 0], triangles[:, 1], triangles[:, 2]
-    ab, bc, ca = (n_vertices + face_edges[:, j] for j in range(3))
-    children = np.stack(
-        [
-            np.stack([a, ab, ca], axis=1),
-            np.stack([ab, b, bc], axis=1),
-            np.stack([ca, bc, c], axis=1),
-            np.stack([ab, bc, ca], axis=1),
-        ],
-        axis=1,
-    )
+    m = triangles.shape[0]
+    points = n_vertices + face_edges  # ab, bc, ca
+    children = np.empty((m, 4, 3), dtype=np.int64)
+    children[:, 0, 0], children[:, 1, 1], children[:, 2, 2] = triangles.T
+    children[:, 3] = points
+    children[:, 0, 1], children[:, 1, 0] = points[:, 0], points[:, 0]  # ab
+    children[:, 1, 2], children[:, 2, 1] = points[:, 1], points[:, 1]  # bc
+    children[:, 2, 0], children[:, 0, 2] = points[:, 2], points[:, 2]  # ca
     return children.reshape(-1, 3)
 
 
-def boundary_loops(topology: Topology) -> list[np.ndarray]:
-    """The boundary loops as ordered vertex index arrays, following the face orientation.
+def boundary_loops(topology: Topology | VertexRings) -> list[np.ndarray]:
+    """The boundary loops as ordered vertex index arrays, following the face orientation
+    (of a :class:`Topology`, or of the :class:`VertexRings` of a level without its edges).
 
     Loops are listed by their smallest vertex index, each starting at that vertex.
     """
