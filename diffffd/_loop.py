@@ -68,10 +68,10 @@ def _vertex_rule_rows(rings: VertexRings, self_w, nbr_w, boundary_self, boundary
     for nb in rings.neighbours:
         width, rows = nb.shape
         sl = slice(first, first + rows)
-        verts = np.arange(first, first + rows)
+        verts = np.arange(first, first + rows, dtype=np.int32)
         kb, bvb = k[sl], bv[sl]
         invalid = nb < 0
-        cols = np.empty((1 + width, rows), dtype=np.int64)
+        cols = np.empty((1 + width, rows), dtype=np.int32)
         cols[0] = verts
         cols[1:] = nb
         # (np.copyto with a mask and plain broadcasting products: np.where broadcasting a
@@ -104,7 +104,7 @@ def subdivision_factor(topo: Topology, rings: VertexRings | None = None) -> Fact
         boundary_nbr=0.125,
     )
     bnd = topo.edge_is_boundary
-    ec = np.concatenate([topo.edges.T, topo.edge_opposite.T])
+    ec = np.concatenate([topo.edges.T, topo.edge_opposite.T]).astype(np.int32)
     ew = np.empty((4, topo.n_edges))
     ew[:2] = np.where(bnd, 0.5, 0.375)
     ew[2:] = np.where(bnd, 0.0, 0.125)

@@ -28,6 +28,7 @@ of each level, see :mod:`diffffd._topology`); finest triangle ``F`` descends fro
 from __future__ import annotations
 
 import functools
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 import jax
@@ -79,13 +80,13 @@ class _GhostArrays(NamedTuple):
     border_spread: jax.Array
 
 
-def _areas(positions: np.ndarray, tri_t: np.ndarray) -> np.ndarray:
-    """Signed areas of triangles given transposed ``(3, M)`` (contiguous gathers, host)."""
-    x = np.ascontiguousarray(positions[:, 0])
-    y = np.ascontiguousarray(positions[:, 1])
-    x0, x1, x2 = x[tri_t[0]], x[tri_t[1]], x[tri_t[2]]
-    y0, y1, y2 = y[tri_t[0]], y[tri_t[1]], y[tri_t[2]]
-    return 0.5 * ((x1 - x0) * (y2 - y0) - (y1 - y0) * (x2 - x0))
+def _areas(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Signed areas of ``(M, 3)`` triangles (host): one gather per coordinate, then columns."""
+    x = np.ascontiguousarray(positions[:, 0])[triangles]
+    y = np.ascontiguousarray(positions[:, 1])[triangles]
+    return 0.5 * (
+        (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (y[:, 1] - y[:, 0]) * (x[:, 2] - x[:, 0])
+    )
 
 
 def _untagged(mesh: ControlMesh) -> ControlMesh:
@@ -130,9 +131,8 @@ def untagged_rest_folds(mesh: ControlMesh, levels: int = 3) -> list[int]:
         if level < levels:
             rings, topo = topo.refined_edge_rings(rings), topo.refined()
         parent = np.arange(tri.shape[0]) // 4**level
-        tri_t = np.ascontiguousarray(tri.T)
         for p in (pos, limit_factor(finest).apply(pos)):
-            folded = _areas(p, tri_t) <= tiny
+            folded = _areas(p, tri) <= tiny
             bad[parent[folded]] = True
     return np.flatnonzero(bad).tolist()
 
@@ -330,27 +330,39 @@ class Surface:
         self.layout = layout
         x = self.extended_points_numpy()
         factors = []
-        triangles = topo.triangles
-        finest = topo.vertex_rings(rings) if levels == 0 else None
-        for level in range(levels):
+        for _ in range(levels - 1):
             factors.append(subdivision_factor(topo, topo.vertex_rings(rings)))
             x = factors[-1].apply(x)  # rest positions level by level
-            if level == levels - 1:
-                finest = topo.refined_vertex_rings(rings)
-                triangles = refine_triangles(topo.triangles, topo.face_edges, topo.n_vertices)
-            else:
-                rings, topo = topo.refined_edge_rings(rings), topo.refined()
+            rings, topo = topo.refined_edge_rings(rings), topo.refined()
+        if levels:
+            factors.append(subdivision_factor(topo, topo.vertex_rings(rings)))
+            x = factors[-1].apply(x)
+        last = topo
+
+        def finest_triangles():  # and where the rest level-L mesh folds
+            tri = last.triangles
+            if levels:
+                tri = refine_triangles(last.triangles, last.face_edges, last.n_vertices)
+            return tri, self._fold_mask(x, tri)
+
+        # The finest level's two halves run side by side (NumPy releases the GIL): its
+        # triangles and the level-L fold test in a thread, its vertex rings, limit masks and
+        # rest limit positions here.
+        with ThreadPoolExecutor(max_workers=1) as pool:
+            job = pool.submit(finest_triangles)
+            finest = topo.refined_vertex_rings(rings) if levels else topo.vertex_rings(rings)
+            self.limit_factor: Factor = limit_factor(finest)
+            rest = self.limit_factor.apply(x)
+            triangles, self._level_folds = job.result()
         self.level_factors: tuple[Factor, ...] = tuple(factors)
-        self.limit_factor: Factor = limit_factor(finest)
         self._n_vertices = finest.n_vertices
         self._level_stencil = None
         self._limit_stencil = None
-        self._tri_t = None
-        self.rest_level, self.rest = x, self.limit_factor.apply(x)
+        self.rest_level, self.rest = x, rest
 
         self.triangles = triangles
-        self.face_parent = layout.face_parent[np.arange(len(triangles)) // 4**levels]
-        self.layers = mesh.layers[self.face_parent]
+        self.face_parent = np.repeat(layout.face_parent, 4**levels)  # child-face order
+        self.layers = np.repeat(mesh.layers[layout.face_parent], 4**levels)
         self.boundary_loops = boundary_loops(finest)
         self.ghost_owner = layout.ghost_owner
 
@@ -386,14 +398,14 @@ class Surface:
 
     # -- rest folds -------------------------------------------------------------------------
 
-    def _fold_mask(self, positions: np.ndarray) -> np.ndarray:
-        area = _areas(positions, self._triangles_t())
+    def _fold_mask(self, positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+        area = _areas(positions, triangles)
         scale = float(np.ptp(self.mesh.points, axis=0).max())
         return area <= 1e-14 * scale * scale
 
     def _folded_controls(self) -> list[int]:
-        bad = self._fold_mask(self.rest_level) | self._fold_mask(self.rest)
-        return sorted(set(self.face_parent[bad].tolist()))
+        bad = self._level_folds | self._fold_mask(self.rest, self.triangles)
+        return np.unique(self.face_parent[bad]).tolist()
 
     def _shrink_ghosts(self, own: set[int]) -> None:
         """Halve the rest spread of the tags next to folds the ghosts made, until none is left.
@@ -466,7 +478,7 @@ class Surface:
                 f"`positions` must have shape ({self.n_vertices}, 2), the finest vertices of this "
                 f"surface (surface.evaluate(points)); got {pos.shape}."
             )
-        bad = ~(_areas(pos, self._triangles_t()) > 0)
+        bad = ~(_areas(pos, self.triangles) > 0)
         return np.flatnonzero(bad).astype(np.int64)
 
     def fold_message(self, positions: Float[ArrayLike, "N 2"]) -> str | None:
@@ -482,11 +494,6 @@ class Surface:
             f"triangles are inverted, in control triangles {shown}{more}; move those control "
             "points apart or raise the tension there."
         )
-
-    def _triangles_t(self) -> np.ndarray:
-        if getattr(self, "_tri_t", None) is None or self._tri_t.shape[1] != len(self.triangles):
-            self._tri_t = np.ascontiguousarray(self.triangles.T)
-        return self._tri_t
 
     # -- host helpers -----------------------------------------------------------------------
     @property

@@ -156,56 +156,59 @@ class Topology:
         """
         n, n_e, m = self.n_vertices, self.n_edges, self.n_faces
         tri, fe, edges = self.triangles, self.face_edges, self.edges
-        f_idx = np.arange(m)
+        # (Preallocated outputs filled column by column and flat gathers: a refinement of a
+        # few million faces is memory-bound, so every temporary counts.)
         # Half edge of side j of face f at its tail / head corner.
-        is_lo_tail = tri == edges[fe, 0]
+        is_lo_tail = tri == edges[:, 0][fe]
         h_tail = 2 * fe + (~is_lo_tail)
         h_head = 2 * fe + is_lo_tail  # the head is the other end
-        inner = 2 * n_e + 3 * f_idx[:, None] + np.arange(3)[None, :]
-        child_fe = np.stack(
-            [
-                np.stack([h_tail[:, 0], inner[:, 2], h_head[:, 2]], axis=1),
-                np.stack([h_head[:, 0], h_tail[:, 1], inner[:, 0]], axis=1),
-                np.stack([inner[:, 1], h_head[:, 1], h_tail[:, 2]], axis=1),
-                inner,
-            ],
-            axis=1,
-        ).reshape(-1, 3)
+        inner = (2 * n_e + 3 * np.arange(m))[:, None] + np.arange(3)
+        child_fe = np.empty((m, 4, 3), dtype=np.int64)
+        child_fe[:, 0, 0], child_fe[:, 0, 1], child_fe[:, 0, 2] = (
+            h_tail[:, 0],
+            inner[:, 2],
+            h_head[:, 2],
+        )
+        child_fe[:, 1, 0], child_fe[:, 1, 1], child_fe[:, 1, 2] = (
+            h_head[:, 0],
+            h_tail[:, 1],
+            inner[:, 0],
+        )
+        child_fe[:, 2, 0], child_fe[:, 2, 1], child_fe[:, 2, 2] = (
+            inner[:, 1],
+            h_head[:, 1],
+            h_tail[:, 2],
+        )
+        child_fe[:, 3] = inner
+        child_fe = child_fe.reshape(-1, 3)
         new_tri = refine_triangles(tri, fe, n)
-        pts = n + np.arange(n_e)
-        half = np.empty((2 * n_e, 2), dtype=np.int64)
-        half[0::2, 0], half[1::2, 0] = edges[:, 0], edges[:, 1]
-        half[:, 1] = np.repeat(pts, 2)
-        ab, bc, ca = (n + fe[:, j] for j in range(3))
-        pairs = np.stack([np.stack([ab, bc], 1), np.stack([bc, ca], 1), np.stack([ca, ab], 1)], 1)
-        inner_edges = np.sort(pairs.reshape(-1, 2), axis=1)
-        new_edges = np.concatenate([half, inner_edges])
+        new_edges = np.empty((2 * n_e + 3 * m, 2), dtype=np.int64)
+        new_edges[0 : 2 * n_e : 2, 0], new_edges[1 : 2 * n_e : 2, 0] = edges[:, 0], edges[:, 1]
+        new_edges[: 2 * n_e, 1] = np.repeat(n + np.arange(n_e), 2)
+        pts = n + fe  # ab, bc, ca
+        nxt_pts = pts[:, [1, 2, 0]]  # inner edge i joins points i and i + 1
+        inner_edges = new_edges[2 * n_e :].reshape(m, 3, 2)
+        np.minimum(pts, nxt_pts, out=inner_edges[:, :, 0])
+        np.maximum(pts, nxt_pts, out=inner_edges[:, :, 1])
 
         # Faces and sides of each new edge.
         ef, es = self.edge_faces, self.edge_sides
-        tail_is_lo = tri[ef, es] == edges[:, 0][:, None]  # (E, 2) per slot
-        hf = np.empty((2 * n_e, 2), dtype=np.int64)
-        hs = np.empty((2 * n_e, 2), dtype=np.int64)
+        tail_is_lo = tri.ravel()[3 * ef + es] == edges[:, 0][:, None]  # (E, 2) per slot
+        edge_faces = np.empty((2 * n_e + 3 * m, 2), dtype=np.int64)
+        edge_sides = np.empty((2 * n_e + 3 * m, 2), dtype=np.int64)
         face_tail, face_head = 4 * ef + es, 4 * ef + (es + 1) % 3
         # the lo half (2e) is at the tail where the tail is lo, else at the head
-        hf[0::2] = np.where(tail_is_lo, face_tail, face_head)
-        hf[1::2] = np.where(tail_is_lo, face_head, face_tail)
-        hs[0::2] = es
-        hs[1::2] = es
-        i3 = np.arange(3)
-        inf = np.stack(
-            [
-                (4 * f_idx[:, None] + np.array([1, 2, 0])[None, :]),
-                np.broadcast_to(4 * f_idx[:, None] + 3, (m, 3)),
-            ],
-            axis=-1,
-        ).reshape(-1, 2)
-        ins = np.stack(
-            [np.broadcast_to(np.array([2, 0, 1]), (m, 3)), np.broadcast_to(i3, (m, 3))], axis=-1
-        ).reshape(-1, 2)
-        edge_faces = np.concatenate([hf, inf])
-        edge_sides = np.concatenate([hs, ins])
-        edge_opposite = new_tri[edge_faces, (edge_sides + 2) % 3]
+        edge_faces[0 : 2 * n_e : 2] = np.where(tail_is_lo, face_tail, face_head)
+        edge_faces[1 : 2 * n_e : 2] = np.where(tail_is_lo, face_head, face_tail)
+        edge_sides[0 : 2 * n_e : 2] = es
+        edge_sides[1 : 2 * n_e : 2] = es
+        inf = edge_faces[2 * n_e :].reshape(m, 3, 2)
+        ins = edge_sides[2 * n_e :].reshape(m, 3, 2)
+        inf[:, :, 0] = (4 * np.arange(m))[:, None] + np.array([1, 2, 0])
+        inf[:, :, 1] = (4 * np.arange(m) + 3)[:, None]
+        ins[:, :, 0] = np.array([2, 0, 1])
+        ins[:, :, 1] = np.arange(3)
+        edge_opposite = new_tri.ravel()[3 * edge_faces + (edge_sides + 2) % 3]
         edge_is_boundary = np.concatenate(
             [np.repeat(self.edge_is_boundary, 2), np.zeros(3 * m, dtype=bool)]
         )
@@ -261,17 +264,17 @@ class Topology:
         width = max(int(counts.max()) if n else 1, 1)
         start = np.concatenate([[0], np.cumsum(counts)[:-1]])
         slot = np.arange(ends.size) - np.repeat(start, counts)
-        head = np.full((width, n), -1, dtype=np.int64)
+        head = np.full((width, n), -1, dtype=np.int32)
         head[slot, ends[order]] = order // 2
-        return Rings(head, np.empty((_TAIL, 0), dtype=np.int64))
+        return Rings(head, np.empty((_TAIL, 0), dtype=np.int32))
 
     def _old_edge_rows(self, block: np.ndarray, first: int) -> np.ndarray:
         """Rings ``block`` of vertices ``first, first + 1, ...``: their edges after refinement
         (the half of each old edge at the vertex's end)."""
         valid = block >= 0
         e = np.where(valid, block, 0)
-        me = np.arange(first, first + block.shape[1])
-        return np.where(valid, 2 * e + (self.edges[e, 0] != me), -1)
+        me = np.arange(first, first + block.shape[1], dtype=np.int32)
+        return np.where(valid, 2 * e + (self.edges[:, 0][e] != me), -1)
 
     def refined_edge_rings(self, rings: Rings) -> Rings:
         """The :meth:`edge_rings` of :meth:`refined`, from this level's ``rings`` (no sort).
@@ -281,7 +284,7 @@ class Topology:
         the two inner edges that touch it (module docstring's refined edge order).
         """
         n_e = self.n_edges
-        new = np.empty((_TAIL, n_e), dtype=np.int64)
+        new = np.empty((_TAIL, n_e), dtype=np.int32)
         new[0] = 2 * np.arange(n_e)
         new[1] = new[0] + 1
         ef, es = self.edge_faces, self.edge_sides
@@ -299,12 +302,12 @@ class Topology:
     def vertex_rings(self, rings: Rings) -> VertexRings:
         """This level's :class:`VertexRings` from its :meth:`edge_rings` ``rings``."""
         nh = rings.head.shape[1]
-        lo, hi = self.edges[:, 0], self.edges[:, 1]
+        lo, hi = self.edges[:, 0].astype(np.int32), self.edges[:, 1].astype(np.int32)
 
         def other(block, first):
             valid = block >= 0
             e = np.where(valid, block, 0)
-            me = np.arange(first, first + block.shape[1])
+            me = np.arange(first, first + block.shape[1], dtype=np.int32)
             return np.where(valid, lo[e] + hi[e] - me, -1)
 
         return VertexRings(
@@ -318,13 +321,15 @@ class Topology:
         """The :class:`VertexRings` of :meth:`refined`, from this level's :meth:`edge_rings`,
         without building the refined level's edges (what the finest level needs)."""
         n, n_e = self.n_vertices, self.n_edges
-        new = np.empty((_TAIL, n_e), dtype=np.int64)
+        new = np.empty((_TAIL, n_e), dtype=np.int32)
         new[0], new[1] = self.edges[:, 0], self.edges[:, 1]
         ef, es, fe = self.edge_faces, self.edge_sides, self.face_edges
         bnd = self.edge_is_boundary
+        fe_flat = fe.ravel()
         for slot, row in ((0, 2), (1, 4)):
-            f, s = ef[:, slot], es[:, slot]
-            a, b = n + fe[f, (s + 1) % 3], n + fe[f, (s + 2) % 3]
+            at = 3 * ef[:, slot]
+            s = es[:, slot]
+            a, b = n + fe_flat[at + (s + 1) % 3], n + fe_flat[at + (s + 2) % 3]
             new[row] = a if slot == 0 else np.where(bnd, -1, a)
             new[row + 1] = b if slot == 0 else np.where(bnd, -1, b)
         head = np.where(rings.head >= 0, n + rings.head, -1)
@@ -337,7 +342,7 @@ _TAIL = 6  # ring width of the vertices refinement adds (valence 6, or 4 on the 
 
 
 class Rings(NamedTuple):
-    """Per-vertex lists padded with ``-1``, entry-major: ``head`` ``(K, h)`` for vertices
+    """Per-vertex lists (int32) padded with ``-1``, entry-major: ``head`` ``(K, h)`` for vertices
     ``0..h-1``, then ``tail`` ``(6, n - h)`` for the rest (see :meth:`Topology.edge_rings`)."""
 
     head: np.ndarray
@@ -354,7 +359,8 @@ class VertexRings:
     points, the limit masks) need, without the level's edges.
 
     Attributes:
-        neighbours: :class:`Rings` of neighbour vertices, padded with ``-1``, in no order.
+        neighbours: :class:`Rings` of neighbour vertices (int32), padded with ``-1``, in no
+            order.
         is_boundary_vertex, boundary_prev, boundary_next: as in :class:`Topology`.
     """
 
