@@ -77,6 +77,7 @@ _AXIS = "frames"
 class PosedScene(Protocol):
     """What :func:`keyframes_from_scene` reads of a :class:`diffffd.Scene`: its ``mesh`` and
     its ``poses``, each with ``time``, ``points``, ``tension`` and ``normal`` (any of them
+    ``None``), and optionally ``method`` (the interpolation from this pose to the next, or
     ``None``). (The animation layer does not import the file layer that defines ``Scene``.)"""
 
     mesh: ControlMesh
@@ -405,14 +406,15 @@ def keyframes_from_scene(
     (:class:`diffffd._io.meshfile.Scene`).
 
     Every pose becomes a key at its ``time``; a pose without ``points`` (``tension``,
-    ``normal``) takes the mesh's own. Either every pose has a time, or none has: then pose
-    ``i`` is put at ``i * spacing`` seconds (``spacing`` must be given, except for a single
-    pose, which is put at 0).
+    ``normal``) takes the mesh's own, one without ``method`` the ``method`` given here. Either
+    every pose has a time, or none has: then pose ``i`` is put at ``i * spacing`` seconds
+    (``spacing`` must be given, except for a single pose, which is put at 0).
 
     Args:
         scene: a scene with ``mesh`` and ``poses`` (each with ``time``, ``points``,
             ``tension``, ``normal``, any of them ``None``).
-        method: ``"cubic"`` (Catmull-Rom) or ``"linear"``, see :class:`Keyframes`.
+        method: ``"cubic"`` (Catmull-Rom) or ``"linear"``, see :class:`Keyframes`: the
+            interpolation after each pose that names none (a pose's own ``method`` wins).
         spacing: seconds between poses that have no times.
 
     Raises:
@@ -456,6 +458,7 @@ def keyframes_from_scene(
             mesh.points if p.points is None else p.points,
             tension=p.tension,
             normal=p.normal,
+            method=getattr(p, "method", None),
         )
         for t, p in zip(times, poses, strict=True)
     ]

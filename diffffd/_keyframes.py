@@ -4,10 +4,15 @@ The interpolation rules are those of docs/method.md §Keyframes and animation.
 
 A :class:`Pose` is the geometry of one frame: control points, and the tension and normal of each
 interpolating vertex (in the order of ``mesh.interpolating``). :class:`Keyframes` interpolates
-poses held at key times, per parameter:
+poses held at key times, per parameter, and per segment: the segment from key ``i`` to key
+``i + 1`` uses key ``i``'s method (the last key's is kept but unused):
 
-- points: linear, or a smooth cubic Hermite spline whose tangents are Catmull-Rom
-  (time-aware, ``m_i = (p_{i+1} - p_{i-1}) / (t_{i+1} - t_{i-1})``; one-sided at the ends);
+- points: linear, or a smooth cubic Hermite segment whose end tangents are Catmull-Rom
+  (time-aware, ``m_i = (p_{i+1} - p_{i-1}) / (t_{i+1} - t_{i-1})``; one-sided at the ends). At a
+  key whose other segment is linear the cubic takes that line's slope instead
+  (``(p_i - p_{i-1}) / (t_i - t_{i-1})`` before it, ``(p_{i+1} - p_i) / (t_{i+1} - t_i)``
+  after it), so a cubic segment joins a linear one C1; every key is C0 (each segment
+  interpolates both its keys);
 - normals: as angles (the same scheme on the angle in radians, so a key at 3 rad and one at
   -3 rad really turn through 6 rad: write the angles you mean);
 - tensions: in log space (the same scheme on ``log(tension)``), so halving and doubling are
@@ -70,12 +75,17 @@ class PoseBatch:
 
 @dataclass(frozen=True, eq=False)
 class Keyframe:
-    """A pose held at ``time`` (seconds). ``tension``/``normal`` default to the mesh's own."""
+    """A pose held at ``time`` (seconds). ``tension``/``normal`` default to the mesh's own.
+
+    ``method`` (``"linear"`` or ``"cubic"``) is the interpolation of the segment that starts at
+    this key; ``None`` takes the ``method`` of :class:`Keyframes`.
+    """
 
     time: float | int | np.number
     points: Real[AnyArray, "n 2"] | ArrayInput
     tension: Real[AnyArray, " k"] | ArrayInput | None = None
     normal: Real[AnyArray, " k"] | ArrayInput | None = None
+    method: str | None = None
 
 
 def rest_pose(mesh: ControlMesh) -> Pose:
@@ -118,42 +128,64 @@ def _check_pose(mesh: ControlMesh, points, tension, normal, where: str) -> Pose:
 
 
 def hermite_weights(
-    key_times: Float[AnyArray, " K"], times: Float[AnyArray, " T"], method: str
+    key_times: Float[AnyArray, " K"],
+    times: Float[AnyArray, " T"],
+    method: str | Sequence[str],
 ) -> Float[np.ndarray, "T K"]:
     """Weights ``W (T, K)`` such that the interpolant at ``times`` is ``W @ key_values``.
 
-    Rows sum to one; a key's value is reproduced exactly at its time.
+    ``method`` is one method for every segment, or one per key (``K`` of them): the segment
+    from key ``i`` to ``i + 1`` uses ``method[i]`` (see the module docstring for the tangents
+    of a cubic segment next to a linear one). Rows sum to one; a key's value is reproduced
+    exactly at its time.
     """
     kt = np.asarray(key_times, dtype=np.float64)
     t = np.clip(np.asarray(times, dtype=np.float64), kt[0], kt[-1])
     K = kt.size
+    methods = [method] * K if isinstance(method, str) else list(method)
+    if len(methods) != K or any(m not in _METHODS for m in methods):
+        raise KeyframeError(
+            f"`method` must be one of {_METHODS} or a list of them, one per key ({K}); got "
+            f"{method!r:.80}."
+        )
     W = np.zeros((t.size, K))
     if K == 1:
         W[:, 0] = 1.0
         return W
+    linear = np.array([m == "linear" for m in methods])
     seg = np.clip(np.searchsorted(kt, t, side="right") - 1, 0, K - 2)
     t0, t1 = kt[seg], kt[seg + 1]
     h = t1 - t0
     u = (t - t0) / h
     rows = np.arange(t.size)
-    if method == "linear":
-        W[rows, seg] += 1 - u
-        W[rows, seg + 1] += u
-        return W
-    # Cubic Hermite basis.
-    h00 = 2 * u**3 - 3 * u**2 + 1
-    h10 = u**3 - 2 * u**2 + u
-    h01 = -2 * u**3 + 3 * u**2
-    h11 = u**3 - u**2
-    W[rows, seg] += h00
-    W[rows, seg + 1] += h01
-    # Tangent at key i as weights over keys: (p_{hi} - p_{lo}) / (t_{hi} - t_{lo}).
-    for end, hb in ((seg, h10), (seg + 1, h11)):
-        lo = np.maximum(end - 1, 0)
-        hi = np.minimum(end + 1, K - 1)
-        scale = hb * h / (kt[hi] - kt[lo])
-        np.add.at(W, (rows, hi), scale)
-        np.add.at(W, (rows, lo), -scale)
+    lin = linear[seg]
+    # Linear segments.
+    r, s, uu = rows[lin], seg[lin], u[lin]
+    W[r, s] += 1 - uu
+    W[r, s + 1] += uu
+    # Cubic segments: the Hermite basis.
+    cub = ~lin
+    r, s, uu, hh = rows[cub], seg[cub], u[cub], h[cub]
+    h00 = 2 * uu**3 - 3 * uu**2 + 1
+    h10 = uu**3 - 2 * uu**2 + uu
+    h01 = -2 * uu**3 + 3 * uu**2
+    h11 = uu**3 - uu**2
+    W[r, s] += h00
+    W[r, s + 1] += h01
+    # Tangent at key j as weights over keys: (p_hi - p_lo) / (t_hi - t_lo); Catmull-Rom
+    # (lo, hi) = (j - 1, j + 1), one-sided at the ends, and at a key whose other segment is
+    # linear the slope of that line.
+    lo_a = np.maximum(s - 1, 0)
+    hi_a = s + 1
+    hi_a = np.where((s >= 1) & linear[np.maximum(s - 1, 0)], s, hi_a)
+    e = s + 1
+    lo_b = e - 1
+    hi_b = np.minimum(e + 1, K - 1)
+    lo_b = np.where((e <= K - 2) & linear[np.minimum(e, K - 1)], e, lo_b)
+    for lo, hi, hb in ((lo_a, hi_a, h10), (lo_b, hi_b, h11)):
+        scale = hb * hh / (kt[hi] - kt[lo])
+        np.add.at(W, (r, hi), scale)
+        np.add.at(W, (r, lo), -scale)
     return W
 
 
@@ -163,12 +195,20 @@ class Keyframes:
     Args:
         mesh: the control mesh the poses belong to (for shapes and default tags).
         keys: :class:`Keyframe` objects (or dicts with ``time``, ``points``, and optional
-            ``tension`` / ``normal``), with strictly increasing times.
-        method: ``"cubic"`` (default, Catmull-Rom tangents) or ``"linear"``.
+            ``tension`` / ``normal`` / ``method``), with strictly increasing times.
+        method: ``"cubic"`` (default, Catmull-Rom tangents) or ``"linear"``: the method of
+            every key that names none.
+        methods: optional, one method per key (``"linear"`` or ``"cubic"``): key ``i``'s is
+            the interpolation from key ``i`` to key ``i + 1`` (the last key's is unused); it
+            overrides the keys' own ``method``.
+
+    Attributes:
+        methods: the method of each key, resolved (``methods``, else the key's own, else
+            ``method``).
 
     Raises:
-        KeyframeError: out-of-order or duplicate times, or a pose that does not match the mesh;
-            the message names the key.
+        KeyframeError: out-of-order or duplicate times, a pose that does not match the mesh, an
+            unknown method, or ``methods`` of the wrong length; the message names the key.
 
     Examples:
         >>> import numpy as np
@@ -183,23 +223,45 @@ class Keyframes:
         [[ 7.5  7.5]
          [ 9.5  7.5]
          [11.5  7.5]]
+
+        Linear from the first key to the second, cubic from the second to the third:
+
+        >>> keys.append(Keyframe(2.0, points))
+        >>> Keyframes(mesh, keys, methods=["linear", "cubic", "cubic"]).methods
+        ('linear', 'cubic', 'cubic')
     """
 
     def __init__(
-        self, mesh: ControlMesh, keys: Sequence[Keyframe | dict], *, method: str = "cubic"
+        self,
+        mesh: ControlMesh,
+        keys: Sequence[Keyframe | dict],
+        *,
+        method: str = "cubic",
+        methods: Sequence[str] | None = None,
     ):
-        if method not in _METHODS:
-            raise KeyframeError(f"`method` must be one of {_METHODS}; got {method!r}.")
+        if not isinstance(method, str) or method not in _METHODS:
+            raise KeyframeError(f"`method` must be one of {_METHODS}; got {method!r:.80}.")
         if len(keys) == 0:
             raise KeyframeError("`keys` is empty; give at least one keyframe.")
-        times, poses = [], []
+        if methods is not None:
+            if isinstance(methods, str) or not isinstance(methods, Sequence):
+                raise KeyframeError(
+                    f"`methods` must be a list of methods ({_METHODS}), one per key; got "
+                    f"{methods!r:.80} (for one method for every key, use `method=`)."
+                )
+            if len(methods) != len(keys):
+                raise KeyframeError(
+                    f"`methods` has {len(methods)} entries but there are {len(keys)} keys; give "
+                    "one per key (key i's is the interpolation from key i to key i + 1)."
+                )
+        times, poses, resolved = [], [], []
         for i, key in enumerate(keys):
             if isinstance(key, dict):
-                unknown = set(key) - {"time", "points", "tension", "normal"}
+                unknown = set(key) - {"time", "points", "tension", "normal", "method"}
                 if unknown or "time" not in key or "points" not in key:
                     raise KeyframeError(
                         f"key {i}: a keyframe needs `time` and `points` (optional `tension`, "
-                        f"`normal`); got fields {sorted(key)}."
+                        f"`normal`, `method`); got fields {sorted(key)}."
                     )
                 key = Keyframe(**key)
             try:
@@ -216,16 +278,32 @@ class Keyframes:
                     f"key {i} at time {t:g} {what} key {i - 1} at time {times[-1]:g}; key times "
                     "must be strictly increasing."
                 )
+            own = getattr(key, "method", None)
+            if own is not None and (not isinstance(own, str) or own not in _METHODS):
+                raise KeyframeError(
+                    f"key {i}: `method` must be one of {_METHODS} or None; got {own!r:.80}."
+                )
+            m = own if own is not None else method
+            if methods is not None:
+                given = methods[i]
+                if not isinstance(given, str) or given not in _METHODS:
+                    raise KeyframeError(
+                        f"key {i}: methods[{i}] must be one of {_METHODS}; got {given!r:.80}."
+                    )
+                m = given
             times.append(t)
+            resolved.append(m)
             poses.append(_check_pose(mesh, key.points, key.tension, key.normal, f"key {i}"))
         self.mesh = mesh
+        #: The method of keys that name none (the ``method`` argument).
         self.method = method
+        self.methods: tuple[str, ...] = tuple(resolved)
         self.times = np.asarray(times)
-        #: The checked keys (float64 arrays, tension and normal filled in), e.g. to write them
-        #: to a scene file that replays exactly these keyframes.
+        #: The checked keys (float64 arrays, tension, normal and method filled in), e.g. to
+        #: write them to a scene file that replays exactly these keyframes.
         self.keys = tuple(
-            Keyframe(t, p.points, tension=p.tension, normal=p.normal)
-            for t, p in zip(times, poses, strict=True)
+            Keyframe(t, p.points, tension=p.tension, normal=p.normal, method=m)
+            for t, p, m in zip(times, poses, resolved, strict=True)
         )
         self._points = np.stack([p.points for p in poses])
         self._log_tension = np.log(np.stack([p.tension for p in poses]))
@@ -241,7 +319,7 @@ class Keyframes:
     def sample(self, times: float | int | Real[AnyArray, " T"] | ArrayInput) -> PoseBatch:
         """Interpolated poses at ``times`` ``(T,)`` (held constant outside the key range)."""
         t = np.atleast_1d(np.asarray(times, dtype=np.float64))
-        W = hermite_weights(self.times, t, self.method)
+        W = hermite_weights(self.times, t, self.methods)
         return PoseBatch(
             times=t,
             points=np.einsum("tk,knd->tnd", W, self._points),

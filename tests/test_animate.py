@@ -551,3 +551,46 @@ def test_write_scene_animation_follows_the_playback_and_its_overrides(tmp_path):
     )
     assert res.n_frames == 3  # floor(1 s * 2 fps) + 1
     assert np.all(read_image(tmp_path / "g" / "frame_00000.png")[0, 0] == 0.0)
+
+
+def test_keyframes_from_scene_take_each_poses_method(tmp_path):
+    rng = np.random.default_rng(5)
+    poses = [
+        dict(time=t, points=PTS + rng.normal(scale=2, size=PTS.shape), method=m)
+        for t, m in ((0.0, "linear"), (0.5, None), (1.0, "cubic"), (2.0, None))
+    ]
+    path, scene = _scene(tmp_path, poses)
+    assert keyframes_from_scene(scene).methods == ("linear", "cubic", "cubic", "cubic")
+    by_default = keyframes_from_scene(scene, method="linear")  # for the poses without one
+    assert by_default.methods == ("linear", "linear", "cubic", "linear")
+    from diffffd import load_scene
+
+    assert keyframes_from_scene(load_scene(path), method="linear").methods == by_default.methods
+
+
+def test_cli_animate_plays_each_poses_method(tmp_path):
+    from diffffd import read_image
+    from diffffd._io.animation import write_animation
+
+    rng = np.random.default_rng(6)
+    poses = [
+        dict(time=t, points=PTS + rng.normal(scale=3, size=PTS.shape), method=m)
+        for t, m in ((0.0, "linear"), (0.5, "cubic"), (1.0, "cubic"))
+    ]
+    path, scene = _scene(tmp_path, poses)
+    assert cli_main(["animate", str(path), "-o", str(tmp_path / "f/"), "--fps", "4",
+                     "--no-progress"]) == 0  # fmt: skip
+    keys = Keyframes(scene.mesh, [Keyframe(p["time"], p["points"]) for p in poses],
+                     methods=["linear", "cubic", "cubic"])  # fmt: skip
+    times = frame_times(1.0, 4)
+    image = read_image(scene.image)
+    write_animation(
+        tmp_path / "g/", Surface(scene.mesh, levels=2), image, keys.sample(times), fps=4,
+        progress=False,
+    )  # fmt: skip
+    for i in range(len(times)):
+        a = read_image(tmp_path / "f" / f"frame_{i:05d}.png")
+        b = read_image(tmp_path / "g" / f"frame_{i:05d}.png")
+        np.testing.assert_array_equal(a, b)
+    cubic = Keyframes(scene.mesh, keys.keys, methods=["cubic"] * 3)
+    assert np.abs(cubic(0.25).points - keys(0.25).points).max() > 0.1  # the methods matter

@@ -372,7 +372,8 @@ def test_the_examples_in_the_format_doc_load(tmp_path):
     assert mesh.n_points == 4 and mesh.interpolating == (0, 3) and mesh.reoriented == ()
     scene = load_scene(write(tmp_path, blocks[1], "scene.json"))
     assert scene.image == (tmp_path / "images" / "face.png").resolve()
-    assert scene.poses[2].extra == {"interpolation": "cubic"}
+    assert scene.poses[2].extra == {"note": "eyes shut"}
+    assert [p.method for p in scene.poses] == ["linear", None, None]
 
 
 # --------------------------------------------------------------------------------------------
@@ -399,14 +400,14 @@ def test_scene_from_plain_dicts_and_pose_objects():
     np.testing.assert_array_equal(s.poses[2].tension, np.full(k, 2.0))
 
 
-def test_playback_round_trips_and_is_written_as_version_1_1(tmp_path):
+def test_playback_round_trips_and_is_written_as_the_newest_version(tmp_path):
     from diffffd import Playback
 
     pb = Playback(fps=12, frames=48, background=(0.2, 0.4, 0.6), antialias=3, method="linear")
     s = Scene(small_mesh(), poses=[{"time": 0.0}], playback=pb)
     p = save_scene(tmp_path / "s.json", s)
     doc = json.loads(p.read_text())
-    assert doc["version"] == "1.1"
+    assert doc["version"] == "1.2"
     assert doc["playback"] == {
         "fps": 12.0,
         "frames": 48,
@@ -434,3 +435,59 @@ def test_version_1_0_scenes_still_load_without_playback(tmp_path):
     doc["lights"] = []
     p.write_text(json.dumps(doc))
     assert load_scene(p).playback.fps == 10.0
+
+
+# --------------------------------------------------------------------------------------------
+# version 1.2: the interpolation of each pose (the segment to the next one)
+# --------------------------------------------------------------------------------------------
+
+
+def test_pose_methods_round_trip_and_are_written_only_when_given(tmp_path):
+    from diffffd import Keyframe
+
+    mesh = small_mesh()
+    poses = [
+        ScenePose(time=0.0, method="linear"),
+        {"time": 1.0, "method": "cubic", "note": "x"},
+        Keyframe(2.0, mesh.points + 1.0, method="linear"),
+        ScenePose(time=3.0),
+    ]
+    s = Scene(mesh, poses=poses)
+    assert [p.method for p in s.poses] == ["linear", "cubic", "linear", None]
+    assert s.poses[1].extra == {"note": "x"}
+    p = save_scene(tmp_path / "s.json", s)
+    doc = json.loads(p.read_text())
+    assert doc["version"] == "1.2"
+    assert [q.get("method") for q in doc["poses"]] == ["linear", "cubic", "linear", None]
+    assert "method" not in doc["poses"][3]
+    back = load_scene(p)
+    assert [q.method for q in back.poses] == ["linear", "cubic", "linear", None]
+    assert back.poses[1].extra == {"note": "x"}
+    assert save_scene(tmp_path / "t.json", back).read_text() == p.read_text()
+
+
+def test_version_1_0_and_1_1_scenes_load_with_no_pose_methods(tmp_path):
+    mesh = small_mesh()
+    p = save_scene(tmp_path / "s.json", Scene(mesh, poses=[{"time": 0.0}, {"time": 1.0}]))
+    doc = json.loads(p.read_text())
+    for version in ("1.0", "1.1"):
+        doc["version"] = version
+        p.write_text(json.dumps(doc))
+        s = load_scene(p)
+        assert [q.method for q in s.poses] == [None, None]
+        assert all(q.extra == {} for q in s.poses)
+
+
+@pytest.mark.parametrize("value", ["quadratic", "Linear", 3, True, ["cubic"], {}])
+def test_bad_pose_method_is_refused_with_its_path(tmp_path, value):
+    mesh = small_mesh()
+    p = save_scene(tmp_path / "s.json", Scene(mesh, poses=[{"time": 0.0}, {"time": 1.0}]))
+    doc = json.loads(p.read_text())
+    doc["poses"][1]["method"] = value
+    p.write_text(json.dumps(doc))
+    with pytest.raises(
+        FileFormatError, match=r"s\.json: \$\.poses\[1\]\.method: expected \"cubic\""
+    ):
+        load_scene(p)
+    with pytest.raises(KeyframeError, match=r"poses\[1\]\.method must be one of cubic, linear"):
+        Scene(mesh, poses=[{"time": 0.0}, {"time": 1.0, "method": value}])

@@ -40,12 +40,14 @@ class EditorError(DiffffdError):
 
 @dataclass(frozen=True, eq=False)
 class Key:
-    """A keyframe: a pose held at ``time`` seconds."""
+    """A keyframe: a pose held at ``time`` seconds, and the interpolation (``"cubic"`` or
+    ``"linear"``) from it to the next key."""
 
     time: float
     points: np.ndarray
     tension: np.ndarray
     normal: np.ndarray
+    method: str = "cubic"
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,7 +60,7 @@ class State:
     normal: np.ndarray | None = None  # pose (k,)
     keys: tuple[Key, ...] = ()
     pins: tuple[int, ...] = ()
-    method: str = "cubic"
+    method: str = "cubic"  # the interpolation of new keys
 
 
 def _frozen(a, dtype=np.float64) -> np.ndarray:
@@ -151,9 +153,8 @@ def carry_state(state: State, new: ControlMesh, *, keep_tags_of_pose: bool = Tru
     keys = []
     for k in state.keys:
         kt, kn = _carry_tags(old, new, k.tension, k.normal, same)
-        keys.append(
-            Key(k.time, _frozen(_carry_points(old, new, k.points, same)), _frozen(kt), _frozen(kn))
-        )
+        pts_k = _frozen(_carry_points(old, new, k.points, same))
+        keys.append(Key(k.time, pts_k, _frozen(kt), _frozen(kn), k.method))
     inverse = {int(o): i for i, o in enumerate(same) if o >= 0}
     pins = tuple(sorted({inverse[p] for p in state.pins if p in inverse}))
     return replace(
@@ -189,7 +190,8 @@ def state_json(state: State, *, levels: int, image: str | None) -> dict:
     doc["mesh"] = mesh_to_json(state.mesh, header=False)
     doc["pose"] = _pose_json(state.points, state.tension, state.normal)
     doc["keys"] = [
-        {"time": k.time, **_pose_json(k.points, k.tension, k.normal)} for k in state.keys
+        {"time": k.time, "method": k.method, **_pose_json(k.points, k.tension, k.normal)}
+        for k in state.keys
     ]
     doc["pins"] = list(state.pins)
     return doc
@@ -487,10 +489,12 @@ class Document:
 
     # -- keys -------------------------------------------------------------------------------
     def set_key(self, time: float) -> State:
-        """Key the current pose at ``time`` (replacing a key at the same time)."""
+        """Key the current pose at ``time``: a new key gets the state's method; a key at the
+        same time is replaced, keeping its method."""
         self._require_mesh()
         s = self.state
-        key = Key(float(time), s.points, s.tension, s.normal)
+        method = next((k.method for k in s.keys if k.time == float(time)), s.method)
+        key = Key(float(time), s.points, s.tension, s.normal, method)
         keys = [k for k in s.keys if k.time != key.time] + [key]
         keys.sort(key=lambda k: k.time)
         return self.commit(replace(s, keys=tuple(keys)))
@@ -502,7 +506,20 @@ class Document:
         return self.commit(replace(self.state, keys=keys))
 
     def set_method(self, method: str) -> State:
-        return self.commit(replace(self.state, method=method))
+        """Interpolate every key, and the keys set from now on, with ``method`` (undoable)."""
+        _check_method(method)
+        s = self.state
+        keys = tuple(replace(k, method=method) for k in s.keys)
+        return self.commit(replace(s, keys=keys, method=method))
+
+    def set_key_method(self, time: float, method: str) -> State:
+        """Interpolate from the key at ``time`` to the next one with ``method`` (undoable)."""
+        _check_method(method)
+        s = self.state
+        if not any(k.time == float(time) for k in s.keys):
+            raise EditorError(f"there is no key at time {time:g}; set one there first (K).")
+        keys = tuple(replace(k, method=method) if k.time == float(time) else k for k in s.keys)
+        return self.commit(replace(s, keys=keys))
 
     def keyframes(self, state: State | None = None):
         s = self.state if state is None else state
@@ -543,7 +560,13 @@ class Document:
             raise EditorError("there is no mesh to save yet; make one first.")
         if s.keys:
             poses = tuple(
-                ScenePose(time=k.time, points=k.points, tension=k.tension, normal=k.normal)
+                ScenePose(
+                    time=k.time,
+                    points=k.points,
+                    tension=k.tension,
+                    normal=k.normal,
+                    method=k.method,
+                )
                 for k in s.keys
             )
         else:
@@ -570,13 +593,20 @@ class Document:
 
 
 def state_from_scene(scene) -> State:
-    """The state a scene file describes (inverse of :meth:`Document.scene`)."""
+    """The state a scene file describes (inverse of :meth:`Document.scene`).
+
+    A key takes its pose's ``method``; a pose without one (a scene of format 1.0 or 1.1) the
+    scene's playback method, else the editor's method of an older editor's scene, else cubic
+    -- what ``diffffd animate`` plays, except for an older editor's scene, which plays as
+    that editor showed it.
+    """
     mesh = scene.mesh
     base = rest_state(mesh)
     meta = dict(scene.metadata or {}).get("editor", {})
     method = meta.get("method", "cubic") if isinstance(meta, dict) else "cubic"
     if method not in METHODS:
         method = "cubic"
+    fallback = scene.playback.method if getattr(scene, "playback", None) else method
     keys = []
     for p in scene.poses:
         if p.time is None:
@@ -587,6 +617,7 @@ def state_from_scene(scene) -> State:
                 _frozen(mesh.points if p.points is None else p.points),
                 _frozen(mesh.tension if p.tension is None else p.tension),
                 _frozen(mesh.normal if p.normal is None else p.normal),
+                getattr(p, "method", None) or fallback,
             )
         )
     keys.sort(key=lambda k: k.time)
@@ -613,6 +644,11 @@ def state_from_scene(scene) -> State:
     if isinstance(pins, list) and all(isinstance(v, int) and 0 <= v < n for v in pins):
         state = replace(state, pins=tuple(sorted(set(pins))))
     return state
+
+
+def _check_method(method: str) -> None:
+    if method not in METHODS:
+        raise EditorError(f"the interpolation must be one of {', '.join(METHODS)}; got {method!r}.")
 
 
 def _check_vertex(v: int, n: int) -> None:

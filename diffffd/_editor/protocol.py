@@ -6,8 +6,14 @@ exact field set, types, ranges, list lengths, finite numbers) and raises
 :class:`ProtocolError` otherwise; the server answers ``{"type": "error", ...}`` and touches
 nothing.
 
-Server -> page: JSON text messages (``doc``, ``error``, ``progress``, ``notice``, ``ack``) and
-binary frames, little-endian, a header of 8 ``uint32`` then the payload:
+Server -> page: JSON text messages (``doc``, ``error``, ``progress``, ``notice``, ``ack``,
+``done``, ``cancelled``) and binary frames, little-endian, a header of 8 ``uint32`` then the
+payload. A background job (``export``, ``fit``) answers ``ack``, then ``progress``
+``{"job", "done", "total", "message"}`` messages with ``done`` never decreasing (an export
+counts frames; an image fit counts pyramid levels, one message as each level starts and one
+as it ends, with the level's solver report), then ``done`` (the result; a fit's pose is
+published first), ``error``, or ``cancelled`` after a ``cancel`` message (a fit stops when its
+current pyramid level ends, an export after the frame it is writing). Binary frames:
 
 - ``FRAME_POSE`` ``[1, seq, topology, N, n, g, k, 0]`` then float32: finest positions
   ``(N, 2)``, control points ``(n, 2)``, ghosts ``(g, 2)``, handle bases ``(k, 2)``.
@@ -93,6 +99,7 @@ OPS: dict[str, dict[str, tuple]] = {
     "set_key": {"time": ("num", 0.0, 1e5)},
     "delete_key": {"time": ("num", 0.0, 1e5)},
     "set_method": {"method": ("enum", ("cubic", "linear"))},
+    "set_key_method": {"time": ("num", 0.0, 1e5), "method": ("enum", ("cubic", "linear"))},
     "scrub": {"time": ("num", -1e5, 1e5)},
     "go_to": {"time": ("num", -1e5, 1e5)},
     "save": {"path": ("str", MAX_PATH)},
@@ -104,6 +111,7 @@ OPS: dict[str, dict[str, tuple]] = {
         "landmarks": ("xy4", 1000),
         "max_steps": ("int", 1, 500),
     },
+    "cancel": {"job": ("enum", ("fit", "export"))},
 }
 
 # Fields that may be left out (with their default).

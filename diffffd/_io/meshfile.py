@@ -18,30 +18,32 @@ poses::
 
     {
       "format": "diffffd-scene",
-      "version": "1.1",
+      "version": "1.2",
       "mesh": { points, triangles, interpolating, layers },   # as above, format/version optional
       "image": "horse.png",                    # optional; relative to the scene file's folder
       "levels": 3,                             # optional, default 3
       "poses": [                               # optional, default []
-        {"time": 0.0, "points": [[x, y], ...], "tension": [...], "normal": [...]}, ...
+        {"time": 0.0, "points": [[x, y], ...], "tension": [...], "normal": [...],
+         "method": "linear"}, ...              # method optional (version 1.2), see below
       ],
       "metadata": {...},                       # optional, free-form, kept verbatim
       "playback": {"fps": 12, "frames": 48,    # optional (version 1.1): how the poses play
                    "background": "source", "antialias": 3, "method": "cubic"}
     }
 
-Scenes are written as version 1.1 (which added ``playback``), meshes as 1.0; both versions
-are read.
+Scenes are written as version 1.2 (1.1 added ``playback``, 1.2 a pose's ``method``), meshes as
+1.0; every 1.x version is read.
 
 Every field of a pose is optional (a missing ``points``/``tension``/``normal`` means the
-mesh's own); pose objects may carry further keys (e.g. keyframe options), which are kept
-verbatim in :attr:`ScenePose.extra`.
+mesh's own; a missing ``method``, ``"cubic"`` or ``"linear"``, the interpolation from this pose
+to the next, means the playback's); pose objects may carry further keys (e.g. an editor's
+notes), which are kept verbatim in :attr:`ScenePose.extra`.
 
 Reading validates everything and raises :class:`~diffffd._errors.FileFormatError` whose
 message starts with the file name and the JSON path of the offending value
 (``mesh.json: $.triangles[12]: expected 3 integer vertex indices, got [1, 2]``). Files of an
 unknown *major* version are refused; a newer *minor* version is read, its unknown fields
-ignored (in files of versions 1.0 and 1.1 an unknown field is an error, which catches typos). Writing
+ignored (in files up to version 1.2 an unknown field is an error, which catches typos). Writing
 is atomic: the text goes to a temporary file in the target's folder, which then replaces the
 target (``os.replace``); on failure nothing is left behind.
 """
@@ -84,10 +86,11 @@ __all__ = [
 MESH_FORMAT = "diffffd-mesh"
 SCENE_FORMAT = "diffffd-scene"
 #: The newest version this module writes (scene files); it reads every ``1.x``. Mesh files
-#: are still written as ``1.0``: version 1.1 only adds the scene's optional ``playback``.
-FORMAT_VERSION = "1.1"
+#: are still written as ``1.0``: version 1.1 only adds the scene's optional ``playback``, 1.2
+#: the optional ``method`` of a pose.
+FORMAT_VERSION = "1.2"
 MESH_VERSION = "1.0"
-_MAJOR, _MINOR = 1, 1
+_MAJOR, _MINOR = 1, 2
 _MAX_LEVELS = 8
 
 _MESH_KEYS = ("points", "triangles", "interpolating", "layers")
@@ -95,7 +98,7 @@ _SCENE_KEYS = ("mesh", "image", "levels", "poses", "metadata")
 _SCENE_KEYS_1_1 = ("playback",)
 _PLAYBACK_KEYS = ("fps", "frames", "duration", "background", "antialias", "method")
 _METHODS = ("cubic", "linear")
-_POSE_KEYS = ("time", "points", "tension", "normal")
+_POSE_KEYS = ("time", "points", "tension", "normal", "method")
 
 
 # =============================================================================================
@@ -113,7 +116,9 @@ class ScenePose:
         tension: ``(k,)`` per interpolating vertex (order of ``mesh.interpolating``), or
             ``None``.
         normal: ``(k,)`` angles in radians, or ``None``.
-        extra: further JSON fields of the pose object, kept verbatim (e.g. keyframe options).
+        extra: further JSON fields of the pose object, kept verbatim (e.g. an editor's notes).
+        method: ``"cubic"`` or ``"linear"``, the interpolation from this pose to the next when
+            the poses play as keyframes (format 1.2), or ``None`` (the playback's method).
     """
 
     time: float | int | np.number | None = None
@@ -121,6 +126,9 @@ class ScenePose:
     tension: Real[AnyArray, " k"] | ArrayInput | None = None
     normal: Real[AnyArray, " k"] | ArrayInput | None = None
     extra: Mapping[str, Any] = field(default_factory=dict)
+    # ``str | None``, annotated loosely so that :class:`Scene` says what is wrong with a bad
+    # value (with the pose's index) rather than a bare type error.
+    method: Any = None
 
 
 def _is_number(v: Any) -> bool:
@@ -144,7 +152,8 @@ class Playback:
             alpha), a number in [0, 1] for every channel, a tuple of channel values in [0, 1],
             or ``"source"`` (the scene's own image as backdrop).
         antialias: samples per pixel and axis, ``1`` (off) to ``16``.
-        method: pose interpolation, ``"cubic"`` or ``"linear"``.
+        method: pose interpolation, ``"cubic"`` or ``"linear"``, after every pose that names
+            no ``method`` of its own.
 
     Raises:
         KeyframeError: a value outside its range (the message names the field).
@@ -225,13 +234,17 @@ def _as_scene_pose(p: Any, i: int) -> ScenePose:
         extra.update(d)  # other keys are extension fields, as in a file
         return ScenePose(**fields, extra=extra)
     if all(hasattr(p, name) for name in ("points", "tension", "normal")):
-        # diffffd.Pose, Keyframe (with a time), or anything shaped like them.
+        # diffffd.Pose, Keyframe (with a time and a method), or anything shaped like them.
         return ScenePose(
-            time=getattr(p, "time", None), points=p.points, tension=p.tension, normal=p.normal
+            time=getattr(p, "time", None),
+            points=p.points,
+            tension=p.tension,
+            normal=p.normal,
+            method=getattr(p, "method", None),
         )
     raise KeyframeError(
         f"poses[{i}] must be a ScenePose, a Pose or Keyframe, or a dict with any of time, "
-        f"points, tension, normal; got {type(p).__name__}."
+        f"points, tension, normal, method; got {type(p).__name__}."
     )
 
 
@@ -255,7 +268,8 @@ class Scene:
     Raises:
         MeshError: ``mesh`` is not a ControlMesh or ``levels`` is invalid.
         KeyframeError: a pose's arrays do not match the mesh, or are not finite, or a tension
-            is outside [1e-3, 1e3]; ``playback`` is not a Playback (or a dict of its fields).
+            is outside [1e-3, 1e3], or its ``method`` is not ``"cubic"``, ``"linear"`` or
+            ``None``; ``playback`` is not a Playback (or a dict of its fields).
     """
 
     mesh: ControlMesh
@@ -308,6 +322,11 @@ class Scene:
                 )
             if p.time is not None and not (_is_number(p.time) and math.isfinite(p.time)):
                 raise KeyframeError(f"poses[{i}].time must be a finite number; got {p.time!r}.")
+            if p.method is not None and (not isinstance(p.method, str) or p.method not in _METHODS):
+                raise KeyframeError(
+                    f"poses[{i}].method must be one of {', '.join(_METHODS)} (the interpolation "
+                    f"from this pose to the next) or None; got {p.method!r:.80}."
+                )
         object.__setattr__(self, "poses", poses)
         object.__setattr__(self, "metadata", dict(self.metadata))
         pb = self.playback
@@ -554,8 +573,15 @@ def _read_pose(r: _Reader, doc, path: str, mesh: ControlMesh) -> ScenePose:
         else r.values(doc["tension"], f"{path}.tension", k, tension=True)
     )
     nor = None if doc.get("normal") is None else r.values(doc["normal"], f"{path}.normal", k)
+    method = doc.get("method")
+    if method is not None and (not isinstance(method, str) or method not in _METHODS):
+        r.fail(
+            f"{path}.method",
+            'expected "cubic" or "linear" (the interpolation from this pose to the next) or '
+            f"null, got {_describe(method)}",
+        )
     extra = {key: val for key, val in doc.items() if key not in _POSE_KEYS}
-    return ScenePose(time=t, points=pts, tension=ten, normal=nor, extra=extra)
+    return ScenePose(time=t, points=pts, tension=ten, normal=nor, extra=extra, method=method)
 
 
 class _DuplicateKey(Exception):
@@ -843,6 +869,8 @@ def save_scene(path: str | os.PathLike, scene: Scene) -> Path:
             arr = getattr(p, name)
             if arr is not None:
                 d[name] = np.asarray(arr, dtype=np.float64).tolist()
+        if p.method is not None:
+            d["method"] = p.method
         for key, val in p.extra.items():
             if key in _POSE_KEYS:
                 raise FileFormatError(f"poses[{i}].extra must not use the reserved key {key!r}.")

@@ -1,5 +1,7 @@
 // Keys on a timeline: set a key from the current pose, scrub (a preview from the server),
-// jump to a key, play, choose the interpolation, export a GIF/MP4 with a progress bar.
+// jump to a key, play, choose the interpolation (of every key, or of the selected key: the
+// segment from it to the next key), export a GIF/MP4; progress bars (and Cancel) for the
+// export and the fit.
 
 import { S, hasMesh, onChange } from './doc.js';
 
@@ -12,18 +14,38 @@ export class Timeline {
     this.playing = false;
     this.scrubInflight = null;
     this.scrubPending = null;
+    this.selectedKey = null;  // time of the selected key (its method is shown in #key-method)
     $('set-key').addEventListener('click', () => this.setKey());
     // the time field only says when the next key goes; it does not move the pose
     $('time').addEventListener('change', () => { const t = Number($('time').value); if (t >= 0) S.time = t; });
     $('scrub').addEventListener('input', () => this.setTime(Number($('scrub').value), false));
     $('scrub').addEventListener('change', () => this.setTime(Number($('scrub').value), true));
     $('method').addEventListener('change', () => this.net.send('set_method', { method: $('method').value }));
+    $('key-method').addEventListener('change', () => {
+      if (this.selectedKey === null) { this.ui.status('select a key first (click it)', true); return; }
+      this.net.send('set_key_method', { time: this.selectedKey, method: $('key-method').value });
+    });
     $('play').addEventListener('click', () => this.togglePlay());
     $('export').addEventListener('click', () => this.export());
+    for (const job of ['export', 'fit']) {
+      $(`${job}-cancel`).addEventListener('click', () => this.net.send('cancel', { job }));
+    }
     net.on('progress', (m) => {
       const bar = m.job === 'export' ? $('export-progress') : $('fit-progress');
       bar.max = Math.max(1, m.total);
       bar.value = m.done;
+      bar.title = m.message || '';
+      $(`${m.job === 'export' ? 'export' : 'fit'}-cancel`).hidden = false;
+      if (m.message) this.ui.status(`${m.job}: ${m.message}`);
+    });
+    const ended = (m) => { if (m.job === 'export' || m.job === 'fit') $(`${m.job}-cancel`).hidden = true; };
+    net.on('done', ended);
+    net.on('error', ended);
+    net.on('cancelled', (m) => {
+      ended(m);
+      const bar = m.job === 'export' ? $('export-progress') : $('fit-progress');
+      bar.value = 0;
+      this.ui.status(m.message);
     });
     onChange((what) => { if (what === 'doc') this.render(); });
   }
@@ -35,20 +57,34 @@ export class Timeline {
     return k.length ? k[k.length - 1].time : 0;
   }
 
+  selectKey(time) {
+    this.selectedKey = time;
+    this.render();
+  }
+
   render() {
     const box = $('keys');
     box.replaceChildren();
-    for (const k of this.keys()) {
+    const keys = this.keys();
+    if (!keys.some((k) => k.time === this.selectedKey)) this.selectedKey = null;
+    keys.forEach((k, i) => {
       const b = document.createElement('button');
-      b.textContent = `${+k.time.toFixed(3)}`;
-      b.title = 'go to this key (shift-click: delete it)';
-      b.className = 'key';
+      const last = i === keys.length - 1;
+      b.textContent = `${+k.time.toFixed(3)}${last ? '' : (k.method === 'linear' ? ' /' : ' ~')}`;
+      b.title = `go to this key and select it (shift-click: delete it); ${last ? 'the last key' : `${k.method} to the next key`}`;
+      b.className = `key ${k.method}`;
+      b.dataset.time = String(k.time);
+      b.classList.toggle('active', k.time === this.selectedKey);
       b.addEventListener('click', (e) => {
-        if (e.shiftKey) this.net.send('delete_key', { time: k.time });
-        else this.setTime(k.time, true);
+        if (e.shiftKey) { this.net.send('delete_key', { time: k.time }); return; }
+        this.selectKey(k.time);
+        this.setTime(k.time, true);
       });
       box.appendChild(b);
-    }
+    });
+    const sel = keys.find((k) => k.time === this.selectedKey);
+    $('key-method').disabled = !sel;
+    if (sel) $('key-method').value = sel.method;
     $('scrub').max = String(Math.max(1, this.duration() + 1));
     if (S.doc) $('method').value = S.doc.method;
     if (!$('export-path').value && S.output) $('export-path').value = S.output.replace(/\.json$/i, '') + '.gif';
@@ -80,6 +116,7 @@ export class Timeline {
     if (!hasMesh()) { this.ui.status('make a net first', true); return; }
     const t = Number($('time').value);
     if (!Number.isFinite(t) || t < 0) { this.ui.status('the key time must be a number >= 0', true); return; }
+    this.selectedKey = t;  // shown once the document with the key arrives
     this.net.send('set_key', { time: t });
   }
 
@@ -110,6 +147,7 @@ export class Timeline {
     if (!path) { this.ui.status('give the export path (.gif, .mp4 or a folder)', true); return; }
     if (!(fps > 0)) { this.ui.status('fps must be positive', true); return; }
     $('export-progress').value = 0;
+    $('export-cancel').hidden = false;
     this.net.send('export', { path, fps });
   }
 }
