@@ -6,9 +6,10 @@ import zoo
 from hypothesis import given
 from hypothesis import strategies as st
 
-from diffffd import ControlMesh, MeshError, Surface, cut, mesh_from_image
-from diffffd._authoring._shared import _boundary_loops_of
-from diffffd._authoring.editing import _insert_polyline
+from diffffd import ControlMesh, MeshError, Surface, cut, mesh_from_image, mesh_from_points
+from diffffd._authoring._shared import _SHORT_TIP, _boundary_loops_of
+from diffffd._authoring.editing import _cut_once, _insert_polyline
+from diffffd._surface import untagged_rest_folds
 
 
 def _distance_to_line(p, a, b):
@@ -41,7 +42,14 @@ def test_a_straight_cut_gives_a_straight_slit(seed, slope, across):
     assert _distance_to_line(on_path, a, end).max() < 1e-9
     out = cut(mesh, [a, b])
     new = _slit_vertices(mesh, out)
-    assert _distance_to_line(out.points[new], a, end).max() < 1e-9
+    drawn = _cut_once(mesh, np.array([a, b]), _SHORT_TIP)  # the cut as drawn, unrepaired
+    if across or not untagged_rest_folds(drawn, 3):
+        assert _distance_to_line(out.points[new], a, end).max() < 1e-9
+    else:  # the drawn tip folds: the repaired slit runs straight to a tip near the drawn end
+        far = out.points[new][np.argmax(np.linalg.norm(out.points[new] - a, axis=1))]
+        assert _distance_to_line(out.points[new], a, far).max() < 1e-9
+        assert np.linalg.norm(far - b) <= 1.5 * 10.0 * 1.5
+    assert untagged_rest_folds(out, 3) == []
     # the old vertices did not move; the slit is open: one border loop, or two parts across
     np.testing.assert_array_equal(out.points[: mesh.n_points], mesh.points)
     assert len(_boundary_loops_of(out.triangles, out.n_points)) == (2 if across else 1)
@@ -79,3 +87,18 @@ def test_bad_straight_cuts_are_refused(polyline, match):
     mesh = ControlMesh(pts, tri)
     with pytest.raises(MeshError, match=match):
         cut(mesh, polyline)
+
+
+@given(st.integers(0, 10**6), st.floats(0, 2 * np.pi), st.floats(-20, 20))
+def test_a_cut_ending_inside_a_random_net_does_not_fold(seed, angle, stop):
+    """A slit tip inside the mesh retracts under the border rule; where the drawn tip would
+    fold the rest surface, ``cut`` moves it (at most 1.5 median edges) to an end that does
+    not (measured before the repair: 6 of 30 such cuts folded)."""
+    rng = np.random.default_rng(seed)
+    mesh = mesh_from_points(rng.uniform(0, 200, (80, 2)))
+    c = mesh.points.mean(0)
+    d = np.array([np.cos(angle), np.sin(angle)])
+    out = cut(mesh, np.array([c + 150 * d, c + stop * d]))
+    assert untagged_rest_folds(out, 3) == []
+    assert Surface(out, levels=3).rest_folds == ()
+    np.testing.assert_array_equal(out.points[: mesh.n_points], mesh.points)

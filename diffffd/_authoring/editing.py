@@ -31,6 +31,7 @@ from diffffd._authoring._shared import (
 )
 from diffffd._errors import MeshError
 from diffffd._mesh import ControlMesh, signed_areas
+from diffffd._surface import untagged_rest_folds
 from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = [
@@ -410,9 +411,13 @@ def cut(mesh: ControlMesh, polyline: Real[AnyArray, "p 2"] | ArrayInput) -> Cont
     copies used by the faces to the **right**, in path order. Copies inherit tags (appended to
     ``interpolating``); split faces keep their layer.
 
-    A slit tip inside the mesh retracts under Loop's border rule; where the triangles behind
-    it are thin the rest surface can fold there: ``Surface(result).rest_folds`` lists it (and
-    rendering refuses it), so end such a cut a little further on, or on the border.
+    A slit tip inside the mesh retracts under Loop's border rule; where the triangles around
+    it are thin the rest surface can fold there. Such a cut is repaired by the real test (does
+    the rest surface fold?): the tip is merged into the cut's last crossing or moved to a
+    nearby interior vertex (at most 1.5 median edge lengths from the drawn end), nearest
+    first. Where none of those avoids the fold, the result keeps the drawn end and
+    ``Surface(result).rest_folds`` lists the fold (rendering refuses it): end such a cut a
+    little further on, or on the border.
 
     Raises:
         MeshError: a bad polyline, one that misses the mesh, leaves it and comes back, passes
@@ -421,7 +426,48 @@ def cut(mesh: ControlMesh, polyline: Real[AnyArray, "p 2"] | ArrayInput) -> Cont
     """
     mesh = _require_mesh(mesh)
     pl = _as_xy(polyline, "polyline", min_rows=2)
-    return _cut_once(mesh, pl, _SHORT_TIP)
+    out = _cut_once(mesh, pl, _SHORT_TIP)
+    before = len(untagged_rest_folds(mesh, _TIP_LEVELS))
+    if len(untagged_rest_folds(out, _TIP_LEVELS)) <= before:
+        return out
+    # The slit's tip folds the rest surface: repair by the real test, as the builders do.
+    # End the cut instead at a nearby interior vertex (its whole fan around the tip) or
+    # merge the tip into its last crossing, and keep the nearest end that does not fold.
+    for alt, tip in _tip_alternatives(mesh, pl):
+        try:
+            cand = _cut_once(mesh, alt, tip)
+        except MeshError:
+            continue
+        if len(untagged_rest_folds(cand, _TIP_LEVELS)) <= before:
+            return cand
+    return out
+
+
+_TIP_LEVELS = 3  # the levels the tip repair checks (Surface's default)
+_TIP_REACH = 1.5  # median edge lengths: how far a repaired tip may move from the drawn end
+
+
+def _tip_alternatives(mesh: ControlMesh, pl: np.ndarray):
+    """Other ends for a cut whose tip folds: ``(polyline, short_tip)`` pairs, nearest first
+    (the drawn end merged into its last crossing, then the interior vertices within
+    ``_TIP_REACH`` median edge lengths of each end inside the mesh)."""
+    P = mesh.points
+    tri = mesh.triangles
+    med = float(np.median(np.linalg.norm(P[tri] - P[np.roll(tri, 1, axis=1)], axis=2)))
+    yield pl, 1.0
+    options = []
+    for end in (-1, 0):
+        q = pl[end]
+        if _locate_face(mesh, q) < 0 or _on_border(mesh, q):
+            continue
+        d = np.linalg.norm(P - q, axis=1)
+        for v in np.argsort(d)[:12].tolist():
+            if d[v] <= _TIP_REACH * med and not _on_border(mesh, P[v]):
+                alt = pl.copy()
+                alt[end] = P[v]
+                options.append((float(d[v]), alt))
+    for _, alt in sorted(options, key=lambda o: o[0]):
+        yield alt, _SHORT_TIP
 
 
 def _cut_once(mesh: ControlMesh, pl: np.ndarray, short_tip: float) -> ControlMesh:
