@@ -347,13 +347,18 @@ class Surface:
 
         # The finest level's two halves run side by side (NumPy releases the GIL): its
         # triangles and the level-L fold test in a thread, its vertex rings, limit masks and
-        # rest limit positions here.
+        # rest limit positions here; then the limit fold test, half in each.
         with ThreadPoolExecutor(max_workers=1) as pool:
             job = pool.submit(finest_triangles)
             finest = topo.refined_vertex_rings(rings) if levels else topo.vertex_rings(rings)
             self.limit_factor: Factor = limit_factor(finest)
             rest = self.limit_factor.apply(x)
-            triangles, self._level_folds = job.result()
+            triangles, level_folds = job.result()
+            # and the limit fold test in two halves, one in the thread
+            half = len(triangles) // 2
+            job = pool.submit(self._fold_mask, rest, triangles[:half])
+            tail = self._fold_mask(rest, triangles[half:])
+            self._rest_folds_mask = level_folds | np.concatenate([job.result(), tail])
         self.level_factors: tuple[Factor, ...] = tuple(factors)
         self._n_vertices = finest.n_vertices
         self._level_stencil = None
@@ -404,8 +409,7 @@ class Surface:
         return area <= 1e-14 * scale * scale
 
     def _folded_controls(self) -> list[int]:
-        bad = self._level_folds | self._fold_mask(self.rest, self.triangles)
-        return np.unique(self.face_parent[bad]).tolist()
+        return np.unique(self.face_parent[self._rest_folds_mask]).tolist()
 
     def _shrink_ghosts(self, own: set[int]) -> None:
         """Halve the rest spread of the tags next to folds the ghosts made, until none is left.
