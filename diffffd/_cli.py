@@ -378,7 +378,8 @@ def _add_animate(sub):
         "--method",
         choices=("cubic", "linear"),
         default=None,
-        help="interpolation (default: the scene's, else cubic)",
+        help="interpolation after every pose that names none (a pose's own method wins; "
+        "default: the scene's playback, else cubic)",
     )
     _add_background(p, default=None)
     _add_antialias(p, default=None)

@@ -7,8 +7,16 @@ frame it draws, the time from the pointer event (``event.timeStamp``) to the end
 draw (``drawn``) and to the next animation frame after it (``presented``). Moves that arrive
 while a frame is in flight are coalesced (the newest wins), as in the editor.
 
+Where the time goes (``stages_ms``, printed): the event waiting for the page to take and send
+it, the round trip to the server and back, the page's stages (parse, apply the delta, upload,
+WebGL draw calls, overlay), and in a second, synced run of the same drag (each frame waits
+for a one-pixel read back) the GPU process's work on the frame. Page-only peers: a full
+redraw of the same frame every animation frame (WebGL alone and with the overlay), and one
+full WebGL draw waited for; a drag redraws only the pixels it can change (see ``gl.js``).
+
 Peers in the same run: the server's host evaluation (the limit stencil as a sparse product)
-against the jitted ``Surface.evaluate`` on the same pose. Writes config.json and metrics.json
+against the jitted ``Surface.evaluate`` on the same pose, and what a move of the drag costs
+the server's pose stream (only the rows the point reaches). Writes config.json and metrics.json
 under experiments/results/bench_editor/; ``--screenshot PATH`` also saves the editor page of
 the demo scene (the README's picture).
 """
@@ -138,16 +146,50 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
         page.wait_for_timeout(300)
 
     drag(20)  # warm-up (first frames, JIT of nothing: the host evaluation does not compile)
-    page.evaluate("window.__diffffd.tools.latencies.length = 0")
+    page.evaluate("window.__diffffd.tools.latencies.length = 0; window.__diffffd.stages.length = 0")
     drag(moves)
     lat = page.evaluate("window.__diffffd.tools.latencies")
-    # the page alone: upload the positions and draw (WebGL + overlay) every animation frame
-    local_frame_ms = page.evaluate(
-        """() => new Promise((done) => { const h = window.__diffffd; let n = 0;
-           const t0 = performance.now(); const f = () => { n += 1; h.redrawForBench(true);
-           if (performance.now() - t0 < 2000) requestAnimationFrame(f);
-           else done((performance.now() - t0) / n); }; requestAnimationFrame(f); })"""
+    stages = page.evaluate("window.__diffffd.stages")
+    # the same drag again, each frame waiting for the GPU after its draw calls (a one-pixel
+    # read back): what the GPU process spends on a frame, which the timed run does not wait for
+    page.evaluate("window.__diffffd.syncDraw = true; window.__diffffd.stages.length = 0")
+    drag(moves // 2)
+    synced = page.evaluate("window.__diffffd.stages")
+    page.evaluate("window.__diffffd.syncDraw = false")
+    # the page alone: redraw every pixel of the same frame (WebGL, with and without the
+    # overlay) every animation frame; and one full WebGL draw waited for
+    local_frame_ms, local_gl_frame_ms = (
+        page.evaluate(
+            """(o) => new Promise((done) => { const h = window.__diffffd; let n = 0;
+               const t0 = performance.now(); const f = () => { n += 1; h.redrawForBench(o);
+               if (performance.now() - t0 < 2000) requestAnimationFrame(f);
+               else done((performance.now() - t0) / n); }; requestAnimationFrame(f); })""",
+            o,
+        )
+        for o in (True, False)
     )
+    full_draw_gpu_ms = page.evaluate(
+        """() => { const h = window.__diffffd, t = [];
+           for (let i = 0; i < 15; i++) { const t0 = performance.now();
+             h.redrawForBench(false); h.drawer.sync(); t.push(performance.now() - t0); }
+           t.sort((a, b) => a - b); return t[t.length >> 1]; }"""
+    )
+
+    def pct(values):
+        v = np.asarray(values, dtype=np.float64)
+        return {"p50": float(np.percentile(v, 50)), "p95": float(np.percentile(v, 95))}
+
+    # where a frame's time goes: the pointer event waiting for the page to take it and send
+    # it (behind the frame in flight and the page's own frames), the round trip to the server
+    # and back, then the page's stages (the GPU's work only in the synced run)
+    breakdown = {
+        "event_to_sent": pct([x["sent"] for x in lat]),
+        "sent_to_arrived": pct([x["arrived"] - x["sent"] for x in lat]),
+        **{k: pct([x[k] for x in stages]) for k in ("parse", "apply", "upload", "gl", "overlay")},
+        "gpu_wait_synced_run": pct([x["sync"] for x in synced]),
+        "triangles_drawn": pct([x["triangles"] for x in stages]),
+        "partial_redraw_share": float(np.mean([x["partial"] for x in stages])),
+    }
     drawn = np.array([x["drawn"] for x in lat])
     presented = np.array([x["presented"] for x in lat])
     arrived = np.array([x["arrived"] for x in lat])
@@ -159,6 +201,22 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
     jitted = _timeit(
         lambda: np.asarray(surface.evaluate(s.points, tension=s.tension, normal=s.normal)), 50
     )
+    # what the server computes per move of the drag: the pose stream recomputes only the
+    # finest rows the moved point reaches (bitwise the full product)
+    from diffffd._editor.server import PoseStream
+
+    stream = PoseStream()
+    doc.drag("start", v, *p, mode="pose")
+    stream(doc, doc.state)
+    per_move = []
+    for i in range(1, 51):
+        a = 2 * np.pi * i / 50
+        doc.drag("move", v, p[0] + radius * np.sin(a), p[1] + radius * (1 - np.cos(a)), mode="pose")
+        t0 = time.perf_counter()
+        stream(doc, doc.state)
+        per_move.append(time.perf_counter() - t0)
+    doc.cancel_drag()
+    stream_move = float(np.median(per_move[1:]))  # the first builds the column index
     # a mesh edit (insert a point: new topology, new Surface), to its first positions
     tri = doc.state.mesh.triangles
     q = doc.state.mesh.points[tri[len(tri) // 2]].mean(axis=0)
@@ -216,6 +274,7 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
         },
         "server_host_positions_ms": 1e3 * host,
         "server_ghosts_ms": 1e3 * ghosts,
+        "server_drag_move_positions_ms": 1e3 * stream_move,
         "peer_jitted_surface_evaluate_ms": 1e3 * jitted,
         "ratio_jitted_over_host": jitted / host,
         "surface_build_s": build_s,
@@ -224,6 +283,9 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
         "load_average_1min_after": os.getloadavg()[0],
         "idle_animation_frame_interval_ms": idle_frame_ms,
         "page_only_redraw_frame_interval_ms": local_frame_ms,
+        "page_only_webgl_redraw_frame_interval_ms": local_gl_frame_ms,
+        "full_webgl_draw_waited_ms": full_draw_gpu_ms,
+        "stages_ms": breakdown,
     }
 
 
@@ -270,14 +332,31 @@ def main(argv=None) -> int:
     write_json(out / "metrics.json", metrics)
     print(
         f"{'scene':10s} {'points':>7s} {'finest tri':>10s} {'frames':>6s} {'drawn p50/p95 ms':>17s} "
-        f"{'presented p50/p95 ms':>21s} {'host eval ms':>12s} {'jit eval ms':>11s}"
+        f"{'presented p50/p95 ms':>21s} {'host eval ms':>12s} {'jit eval ms':>11s} "
+        f"{'per move ms':>11s}"
     )
     for name, m in metrics.items():
         d, pr = m["event_to_drawn_ms"], m["event_to_presented_ms"]
         print(
             f"{name:10s} {m['control_points']:7d} {m['finest_triangles']:10d} {m['frames_drawn']:6d} "
             f"{d['p50']:8.1f}/{d['p95']:<8.1f} {pr['p50']:10.1f}/{pr['p95']:<10.1f} "
-            f"{m['server_host_positions_ms']:12.2f} {m['peer_jitted_surface_evaluate_ms']:11.2f}"
+            f"{m['server_host_positions_ms']:12.2f} {m['peer_jitted_surface_evaluate_ms']:11.2f} "
+            f"{m['server_drag_move_positions_ms']:11.2f}"
+        )
+    print("per-frame stages, p50/p95 ms (the GPU wait from a second, synced run):")
+    for name, m in metrics.items():
+        b = m["stages_ms"]
+        cells = " ".join(
+            f"{k}={v['p50']:.1f}/{v['p95']:.1f}"
+            for k, v in b.items()
+            if isinstance(v, dict) and k != "triangles_drawn"
+        )
+        print(
+            f"  {name}: {cells} triangles={b['triangles_drawn']['p50']:.0f} "
+            f"partial={100 * b['partial_redraw_share']:.0f}%; full redraw: WebGL "
+            f"{m['full_webgl_draw_waited_ms']:.1f} ms waited, every frame "
+            f"{m['page_only_webgl_redraw_frame_interval_ms']:.1f} ms "
+            f"(+overlay {m['page_only_redraw_frame_interval_ms']:.1f} ms)"
         )
     print(f"wrote {out / 'metrics.json'}")
     return 0

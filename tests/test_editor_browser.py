@@ -412,14 +412,37 @@ def test_keys_export_equals_diffffd_animate(editor, folder):
     before = editor.version()
     page.keyboard.press("k")
     editor.wait_version(before)
-    assert [k["time"] for k in editor.doc()["keys"]] == [0.0, 1.0]
-    page.select_option("#method", "linear")
-    editor.wait_version(before + 1)
+    p = editor.doc()["pose"]["points"][v]
+    before = editor.version()
+    editor.drag(p, (p[0] + 6, p[1] - 6))
+    editor.wait_version(before)
+    page.fill("#time", "2")
+    page.locator("#overlay").focus()
+    before = editor.version()
+    page.keyboard.press("k")
+    editor.wait_version(before)
+    assert [k["time"] for k in editor.doc()["keys"]] == [0.0, 1.0, 2.0]
+    # the key just set is selected; make the first key's segment linear, the others cubic
+    assert "active" in page.get_attribute("#keys button >> nth=2", "class")
+    assert page.is_enabled("#key-method")
+    before = editor.version()
+    page.click("#keys button >> nth=0")
+    editor.wait_version(before)
+    assert "active" in page.get_attribute("#keys button >> nth=0", "class")
+    assert page.input_value("#key-method") == "cubic"
+    before = editor.version()
+    page.select_option("#key-method", "linear")
+    editor.wait_version(before)
+    assert [k["method"] for k in editor.doc()["keys"]] == ["linear", "cubic", "cubic"]
+    assert page.text_content("#keys button >> nth=0").endswith("/")
+    mixed = editor.app.document.keyframes()
+    cubic = diffffd.Keyframes(mixed.mesh, mixed.keys, method="cubic", methods=["cubic"] * 3)
+    assert np.abs(mixed(0.5).points - cubic(0.5).points).max() > 0.1  # the choice matters
     # scrub, then export
     page.locator("#scrub").fill("0.5")
     gif = folder / "editor.gif"
     page.fill("#export-path", str(gif))
-    page.fill("#fps", "4")
+    page.fill("#fps", "2")
     n = len(page.evaluate("window.__diffffd.done"))
     page.click("#export")
     page.wait_for_function(f"window.__diffffd.done.length > {n}", timeout=120_000)
@@ -428,23 +451,8 @@ def test_keys_export_equals_diffffd_animate(editor, folder):
     page.fill("#file-path", str(scene))
     page.click("#save")
     page.wait_for_function("window.__diffffd.notices.some(m => m.includes('keys.json'))")
-    other = folder / "animate.gif"
-    assert (
-        main(
-            [
-                "animate",
-                str(scene),
-                "-o",
-                str(other),
-                "--fps",
-                "4",
-                "--method",
-                "linear",
-                "--no-progress",
-            ]
-        )
-        == 0
-    )
+    other = folder / "animate.gif"  # the scene's own methods: no --method
+    assert main(["animate", str(scene), "-o", str(other), "--fps", "2", "--no-progress"]) == 0
     a = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(Image.open(gif))]
     b = [np.asarray(f.convert("RGB")) for f in ImageSequence.Iterator(Image.open(other))]
     assert len(a) == len(b) == 5
@@ -459,9 +467,26 @@ def test_keys_export_equals_diffffd_animate(editor, folder):
     page.keyboard.press(" ")
     editor.wait_version(before)
     t = page.evaluate("window.__diffffd.S.time")
-    assert 0 < t < 1
+    assert 0 < t < 2
     want = app_pose_at(editor.app, t)
     np.testing.assert_allclose(editor.doc()["pose"]["points"], want, atol=1e-9)
+    # a fit to a picture fills its progress bar level by level, then applies the pose
+    target = folder / "target.png"
+    diffffd.write_image(target, np.roll(disk_image(), (2, 3), axis=(0, 1)))
+    page.fill("#fit-target", str(target))
+    page.fill("#fit-steps", "6")
+    n = len(page.evaluate("window.__diffffd.done"))
+    before = editor.version()
+    page.click("#fit")
+    page.wait_for_function(f"window.__diffffd.done.length > {n}", timeout=120_000)
+    editor.wait_version(before)
+    bar = page.evaluate("[document.getElementById('fit-progress').value, "
+                        "document.getElementById('fit-progress').max]")  # fmt: skip
+    assert bar == [3, 3]
+    assert page.is_hidden("#fit-cancel")
+    before = editor.version()
+    page.click("#undo")
+    editor.wait_version(before)
     editor.no_console_errors()
 
 

@@ -564,3 +564,210 @@ def test_delta_frames_rebuild_the_exact_positions(live):
         ws.send(json.dumps({"op": "undo", "seq": 20}))
         _recv_json(ws, "doc")
     assert kinds[3] == 3  # the repeated move went as a delta
+
+
+# --- the interpolation of each key ------------------------------------------------------------
+
+
+def _three_keys(doc: Document) -> None:
+    """Keys at 0, 1 and 2 s, each a different pose (an interior vertex moved)."""
+    mesh = doc.state.mesh
+    v = next(v for v in range(mesh.n_points) if v not in mesh.interpolating)
+    for t, d in ((0.0, (0.0, 0.0)), (1.0, (4.0, -2.0)), (2.0, (1.0, 3.0))):
+        pts = np.array(mesh.points)
+        pts[v] += d
+        doc.set_pose(pts, doc.state.tension, doc.state.normal)
+        doc.set_key(t)
+
+
+def test_key_methods_are_per_key_undoable_and_saved_with_each_pose(image_file, tmp_path):
+    doc = make_document(image_file)
+    _three_keys(doc)
+    assert [k.method for k in doc.state.keys] == ["cubic"] * 3
+    before = doc.to_json()
+    doc.set_key_method(0.0, "linear")
+    assert [k["method"] for k in doc.to_json()["keys"]] == ["linear", "cubic", "cubic"]
+    doc.undo()
+    assert doc.to_json() == before
+    doc.redo()
+    # re-keying a time keeps that key's method; a new key takes the document's method
+    doc.set_key(0.0)
+    doc.set_key(3.0)
+    assert [k.method for k in doc.state.keys] == ["linear", "cubic", "cubic", "cubic"]
+    with pytest.raises(diffffd.DiffffdError, match=r"there is no key at time 0\.5"):
+        doc.set_key_method(0.5, "linear")
+    with pytest.raises(diffffd.DiffffdError, match="must be one of cubic, linear"):
+        doc.set_key_method(1.0, "spline")
+    kf = doc.keyframes()
+    assert kf.methods == ("linear", "cubic", "cubic", "cubic")
+    # what `diffffd animate` plays of the saved scene is what the editor plays
+    doc.save(tmp_path / "s.json")
+    scene = diffffd.load_scene(tmp_path / "s.json")
+    assert [p.method for p in scene.poses] == ["linear", "cubic", "cubic", "cubic"]
+    played = diffffd.keyframes_from_scene(scene)  # no method given: the poses' own
+    t = np.linspace(0.0, 3.0, 13)
+    np.testing.assert_array_equal(played.sample(t).points, kf.sample(t).points)
+    cubic = diffffd.keyframes_from_scene(scene, method="cubic")
+    assert np.abs(cubic.sample([0.5]).points - played.sample([0.5]).points).max() == 0.0
+    other = Document(image=doc.image, image_path=doc.image_path, levels=doc.levels)
+    other.load_scene(scene)
+    assert other.to_json() == doc.to_json()
+    # "all keys" sets every key and the method of new keys
+    doc.set_method("linear")
+    assert [k.method for k in doc.state.keys] == ["linear"] * 4
+    doc.set_key(4.0)
+    assert doc.state.keys[-1].method == "linear"
+
+
+def test_an_older_editors_scene_loads_with_its_one_method(image_file, tmp_path):
+    doc = make_document(image_file)
+    _three_keys(doc)
+    doc.set_method("linear")
+    doc.save(tmp_path / "s.json")
+    raw = json.loads((tmp_path / "s.json").read_text())
+    raw["version"] = "1.1"
+    for p in raw["poses"]:
+        del p["method"]  # what an editor with one method per scene wrote
+    (tmp_path / "old.json").write_text(json.dumps(raw))
+    scene = diffffd.load_scene(tmp_path / "old.json")
+    assert [p.method for p in scene.poses] == [None] * 3
+    state = state_from_scene(scene)
+    assert [k.method for k in state.keys] == ["linear"] * 3 and state.method == "linear"
+
+
+def test_set_key_method_through_the_protocol(live):
+    app, _ = live
+    doc = app.document
+    assert parse_message('{"op": "set_key_method", "time": 1, "method": "linear"}')[2] == {
+        "time": 1.0,
+        "method": "linear",
+    }
+    for bad in (
+        '{"op": "set_key_method", "time": 1, "method": "quadratic"}',
+        '{"op": "set_key_method", "time": -1, "method": "linear"}',
+        '{"op": "set_key_method", "method": "linear"}',
+    ):
+        with pytest.raises(ProtocolError, match="set_key_method"):
+            parse_message(bad)
+    n_undo = len(doc.undo_stack)
+    with wsc.connect(_ws_url(app), origin=_origin(app), max_size=None) as ws:
+        for i, t in enumerate((0.0, 1.0, 2.0)):
+            ws.send(json.dumps({"op": "set_key", "seq": 40 + i, "time": t}))
+            _recv_json(ws, "doc")
+        ws.send(json.dumps({"op": "set_key_method", "seq": 50, "time": 1.0, "method": "linear"}))
+        msg = _recv_json(ws, "doc")
+        keys = msg["doc"]["keys"]
+        assert [(k["time"], k["method"]) for k in keys] == [
+            (0.0, "cubic"),
+            (1.0, "linear"),
+            (2.0, "cubic"),
+        ]
+        assert doc.keyframes().methods == ("cubic", "linear", "cubic")
+        ws.send(json.dumps({"op": "set_key_method", "seq": 51, "time": 1.5, "method": "linear"}))
+        err = _recv_json(ws, "error")
+        assert err["seq"] == 51 and "no key at time 1.5" in err["message"]
+        for i in range(4):
+            ws.send(json.dumps({"op": "undo", "seq": 60 + i}))
+            _recv_json(ws, "doc")
+    assert len(doc.undo_stack) == n_undo and doc.state.keys == ()
+
+
+# --- fit progress -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def target_file(image_file):
+    path = image_file.with_name("target.png")
+    diffffd.write_image(path, np.roll(disk_image(), (2, 3), axis=(0, 1)))
+    return path
+
+
+def test_image_fit_streams_progress_per_pyramid_level(live, target_file):
+    app, _ = live
+    doc = app.document
+    version, pts = doc.version, np.array(doc.state.points)
+    msgs = []
+    with wsc.connect(_ws_url(app), origin=_origin(app), max_size=None) as ws:
+        ws.send(json.dumps({"op": "fit", "seq": 70, "target": str(target_file), "max_steps": 8}))
+        deadline = time.monotonic() + 300
+        while not msgs or msgs[-1]["type"] != "done":
+            m = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+            if isinstance(m, str):
+                obj = json.loads(m)
+                assert obj["type"] != "error", obj
+                if obj["type"] in ("ack", "progress", "doc", "done"):
+                    msgs.append(obj)
+    assert msgs[0] == {"type": "ack", "seq": 70, "job": "fit"}
+    progress = [m for m in msgs if m["type"] == "progress"]
+    assert all(m["job"] == "fit" and m["seq"] == 70 and m["total"] == 3 for m in progress)
+    done = [m["done"] for m in progress]
+    assert done == sorted(done) and done[0] == 0 and done[-1] == 3  # monotone, to the end
+    starts = [m["message"] for m in progress if m["message"].endswith(": solving")]
+    assert [s.split(" (")[0] for s in starts] == [f"level {i} of 3" for i in (1, 2, 3)]
+    assert "level 3 of 3" in progress[-1]["message"]  # the finest level's report
+    # the result: the pose is published, then `done`; nothing after the last progress
+    kinds = [m["type"] for m in msgs]
+    last = max(i for i, k in enumerate(kinds) if k == "progress")
+    assert kinds[last + 1 :] == ["doc", "done"]
+    assert doc.version > version
+    moved = np.abs(doc.state.points - pts).max()
+    assert moved > 0.5  # the fit moved the net towards the shifted target
+    doc.undo()
+
+
+def test_a_cancelled_fit_changes_nothing(live, target_file):
+    app, _ = live
+    doc = app.document
+    before = json.dumps(doc.to_json())
+    version = doc.version
+    with wsc.connect(_ws_url(app), origin=_origin(app), max_size=None) as ws:
+        ws.send(json.dumps({"op": "cancel", "seq": 79, "job": "fit"}))
+        assert "no fit running" in _recv_json(ws, "error")["message"]
+        ws.send(json.dumps({"op": "fit", "seq": 80, "target": str(target_file)}))
+        ws.send(json.dumps({"op": "cancel", "seq": 81, "job": "fit"}))
+        end = _recv_json(ws, "cancelled", timeout=300)
+        assert end == {"type": "cancelled", "job": "fit", "seq": 80, "message": "fit cancelled"}
+    assert doc.version == version and json.dumps(doc.to_json()) == before
+    assert app.jobs == {}
+
+
+def test_fit_image_progress_function_sees_every_level_and_can_stop_it(target_file, image_file):
+    source = diffffd.read_image(image_file)
+    target = diffffd.read_image(target_file)
+    surface = make_document(image_file).surface()
+    calls = []
+    r = diffffd.fit_image(surface, source, target, max_steps=4, progress=lambda *a: calls.append(a))
+    assert [c[:2] for c in calls] == [(0, 3), (1, 3), (1, 3), (2, 3), (2, 3), (3, 3)]
+    assert calls[-1][2] == r.message
+
+    class Stop(Exception):
+        pass
+
+    def stop(done, total, message):
+        calls.append(done)
+        if done == 1:
+            raise Stop
+
+    calls.clear()
+    with pytest.raises(Stop):
+        diffffd.fit_image(surface, source, target, max_steps=4, progress=stop)
+    assert calls == [0, 1]
+
+
+def test_a_cancelled_export_stops_and_says_so(live, tmp_path):
+    app, _ = live
+    doc = app.document
+    n_undo = len(doc.undo_stack)
+    doc.set_key(0.0)
+    doc.set_key(1.0)
+    out = tmp_path / "film/"
+    with wsc.connect(_ws_url(app), origin=_origin(app), max_size=None) as ws:
+        ws.send(json.dumps({"op": "export", "seq": 90, "path": str(out), "fps": 60}))
+        ws.send(json.dumps({"op": "cancel", "seq": 91, "job": "export"}))
+        end = _recv_json(ws, "cancelled", timeout=300)
+        assert end["job"] == "export" and end["seq"] == 90
+    assert len(list(out.glob("frame_*.png"))) < 61  # stopped before the end
+    assert app.jobs == {}
+    doc.undo()
+    doc.undo()
+    assert len(doc.undo_stack) == n_undo

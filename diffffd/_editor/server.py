@@ -73,6 +73,52 @@ def _static_table() -> dict[str, tuple[bytes, str]]:
     return table
 
 
+class PoseStream:
+    """Finest positions of successive poses, recomputing only what changed.
+
+    Called with the document and a state, it gives ``(finest, rows)``: the finest limit
+    positions ``(N, 2)`` (float64), bitwise what :meth:`Document.positions` gives, and the
+    rows that can differ from the previous call's (``None``: any). When the previous call had
+    the same surface, only the finest rows that the changed ghost-extended control points
+    reach (their columns of the limit stencil) are recomputed, each as the same row product
+    :meth:`Document.positions` makes; when many points changed, everything is.
+    """
+
+    def __init__(self):
+        self.surface = None
+        self.ext: np.ndarray | None = None
+        self.finest: np.ndarray | None = None
+        self.csr = None
+        self.csc = None
+
+    def __call__(self, document, state) -> tuple[np.ndarray, np.ndarray | None]:
+        surf = document.surface(state.mesh)
+        ext = surf.extended_points_numpy(state.points, tension=state.tension, normal=state.normal)
+        rows = None
+        if surf is self.surface and self.ext is not None and self.ext.shape == ext.shape:
+            cols = np.flatnonzero((ext != self.ext).any(axis=1))
+            if 8 * cols.size < len(ext):
+                if self.csc is None:  # the second pose of this surface: index its columns
+                    self.csr = surf.limit_stencil.to_csr()
+                    self.csc = self.csr.tocsc()
+                ptr, idx = self.csc.indptr, self.csc.indices
+                parts = [idx[ptr[c] : ptr[c + 1]] for c in cols]
+                rows = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.intp)
+                rows = rows.astype(np.intp)
+                if 3 * rows.size >= len(self.finest):
+                    rows = None
+        if rows is None:
+            finest = np.asarray(document.positions(state), dtype=np.float64)
+        else:
+            finest = self.finest  # only this object holds it: update in place
+            if rows.size:
+                finest[rows] = self.csr[rows] @ ext
+        if surf is not self.surface:
+            self.surface, self.csr, self.csc = surf, None, None
+        self.ext, self.finest = ext, finest
+        return finest, rows
+
+
 def _hostname(host_header: str) -> str | None:
     """The host name of a ``Host`` header value (``[::1]:8000`` -> ``::1``), or ``None``."""
     try:
@@ -154,9 +200,11 @@ class EditorApp:
         self.topology = 0
         self._sent_surface = None
         self._last_finest: np.ndarray | None = None
+        self._stream = PoseStream()
         self._recovery_version: int | None = None
         self._wrote_recovery = False
         self.jobs: dict[str, str] = {}  # running background jobs (export, fit)
+        self._cancel: dict[str, threading.Event] = {}  # their cancel flags
         self.loop: asyncio.AbstractEventLoop | None = None
         routes = [
             Route("/", self.page),
@@ -389,12 +437,16 @@ class EditorApp:
             out.append(topology_frame(seq, self.topology, surface))
         elif hello:
             out.append(topology_frame(seq, self.topology, surface))
-        finest = np.asarray(d.positions(s), dtype="<f4")
+        finest, rows = self._stream(d, s)  # rows: the only ones that can have changed
+        finest = np.asarray(finest, dtype="<f4")
         ghosts, bases = d.ghosts(s)
         prev = None if hello else self._last_finest
         frame = None
         if prev is not None and prev.shape == finest.shape:
-            moved = np.flatnonzero((prev != finest).any(axis=1))
+            if rows is None:
+                moved = np.flatnonzero((prev != finest).any(axis=1))
+            else:
+                moved = rows[(prev[rows] != finest[rows]).any(axis=1)]
             if 3 * moved.size < len(finest):
                 frame = delta_frame(
                     seq, self.topology, moved, finest[moved], s.points, ghosts, bases, len(finest)
@@ -431,6 +483,13 @@ class EditorApp:
             return
         if op in ("export", "fit"):
             await self._start_job(ws, op, seq, f)
+            return
+        if op == "cancel":
+            flag = self._cancel.get(f["job"])
+            if f["job"] not in self.jobs or flag is None:
+                raise EditorError(f"there is no {f['job']} running to cancel.")
+            flag.set()
+            await self._send_json(ws, {"type": "ack", "seq": seq, "job": f["job"]})
             return
         async with self.lock:
             if op == "drag":
@@ -509,6 +568,8 @@ class EditorApp:
             d.delete_key(f["time"])
         elif op == "set_method":
             d.set_method(f["method"])
+        elif op == "set_key_method":
+            d.set_key_method(f["time"], f["method"])
         elif op == "go_to":
             d.go_to(f["time"])
         else:  # pragma: no cover (OPS and this switch disagree)
@@ -537,8 +598,13 @@ class EditorApp:
             self.document.cancel_drag()
             state = self.document.state
         loop = asyncio.get_running_loop()
+        cancel = threading.Event()
 
         def progress(done: int, total: int, message: str = "") -> None:
+            # (from the job's thread) sent in order, before the job's result; a cancel
+            # request stops the job here
+            if cancel.is_set():
+                raise _Cancelled(op)
             msg = {
                 "type": "progress",
                 "job": op,
@@ -547,9 +613,11 @@ class EditorApp:
                 "total": total,
                 "message": message,
             }
-            loop.call_soon_threadsafe(asyncio.ensure_future, self._broadcast_json(msg))
+            with contextlib.suppress(Exception):  # a closing server: the job goes on
+                asyncio.run_coroutine_threadsafe(self._broadcast_json(msg), loop).result(10)
 
         self.jobs[op] = "running"
+        self._cancel[op] = cancel
 
         async def run():
             try:
@@ -570,12 +638,17 @@ class EditorApp:
                             "message": "fit applied as the pose",
                         }
                     )
+            except _Cancelled:
+                await self._broadcast_json(
+                    {"type": "cancelled", "job": op, "seq": seq, "message": f"{op} cancelled"}
+                )
             except Exception as exc:
                 await self._broadcast_json(
                     {"type": "error", "job": op, "seq": seq, "message": f"{op} failed: {exc}"}
                 )
             finally:
                 self.jobs.pop(op, None)
+                self._cancel.pop(op, None)
 
         asyncio.ensure_future(run())
         await self._send_json(ws, {"type": "ack", "seq": seq, "job": op})
@@ -609,11 +682,12 @@ class EditorApp:
         d = self.document
         surface = d.surface(state.mesh)
         lm = f["landmarks"]
-        progress(0, 1, "fitting")
         if not f["target"]:
             if len(lm) == 0:
                 raise EditorError("give a target picture, or landmark pairs, to fit.")
+            progress(0, 1, "fitting the landmarks")
             res = fit_landmarks(surface, lm[:, :2], lm[:, 2:])
+            progress(1, 1, res.message)
         else:
             target = read_image(f["target"])
             src, tgt = np.asarray(d.image), np.asarray(target)
@@ -625,10 +699,13 @@ class EditorApp:
                 tgt,
                 landmarks=(lm[:, :2], lm[:, 2:]) if len(lm) else None,
                 max_steps=f["max_steps"],
-                progress=False,
+                progress=progress,  # per pyramid level; raises when cancelled
             )
-        progress(1, 1, "done")
         return np.asarray(res.points), np.asarray(res.tension), np.asarray(res.normal)
+
+
+class _Cancelled(Exception):
+    """A background job stopped by a ``cancel`` message."""
 
 
 def _seq_of(data) -> int:

@@ -10,7 +10,7 @@ import { Timeline } from './timeline.js';
 
 const $ = (id) => document.getElementById(id);
 const token = new URLSearchParams(location.search).get('token') || '';
-const hooks = { ready: false, frames: 0, lastSeq: 0, errors: [], notices: [], version: -1, done: [] };
+const hooks = { ready: false, frames: 0, stages: [], syncDraw: false, lastSeq: 0, errors: [], notices: [], version: -1, done: [] };
 window.__diffffd = hooks;
 
 class UI {
@@ -66,12 +66,13 @@ async function start() {
   const timeline = new Timeline(net, ui);
   ui.timeline = timeline;
   hooks.tools = tools;
+  hooks.drawer = drawer;
+  hooks.overlay = overlay;
   hooks.S = S;
   hooks.handle = () => handleGeometry(shownPoints(), overlay.scale);
   hooks.folds = () => foldedTriangles().length;
-  hooks.redrawForBench = (withOverlay) => {  // upload the positions again and draw (benchmarks)
-    if (S.frame) drawer.setPositions(S.frame.finest);
-    drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture', S.overlays.backdrop);
+  hooks.redrawForBench = (withOverlay) => {  // redraw every pixel of the frame (benchmarks)
+    drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture', S.overlays.backdrop, true);
     if (withOverlay) overlay.draw();
   };
 
@@ -126,21 +127,36 @@ async function start() {
       return;
     }
     if (!S.topology || f.topology !== S.topology.topology) return;
-    if (f.kind === 3) {  // a delta against the last pose frame
+    if (f.kind === 3) {  // a delta against the last pose frame: applied in place
       const prev = S.frame && S.frame.finest;
       if (!prev || prev.length !== 2 * f.nFinest) { net.send('hello'); return; }
-      const P = new Float32Array(prev);
+      const P = prev;
       for (let i = 0; i < f.indices.length; i++) {
         P[2 * f.indices[i]] = f.values[2 * i];
         P[2 * f.indices[i] + 1] = f.values[2 * i + 1];
       }
       f.finest = P;
+      S.frame.base = null;  // one link only (no chain of old frames kept alive)
+      f.base = S.frame;  // what the delta applies to (the overlay updates its folds from it)
       if (f.indices.length) hooks.deltas = (hooks.deltas || 0) + 1;
     }
     S.frame = f;
-    if (!drawer.setPositions(f.finest)) return;
+    const applied = performance.now();
+    if (!drawer.setPositions(f.finest, f.kind === 3 ? f.indices : null)) return;
+    const uploaded = performance.now();
+    const partial = drawer.stats.partial;
     drawer.draw(S.mode === 'pose' ? 'mesh' : 'picture', S.overlays.backdrop);
+    const glDrawn = performance.now();
     overlay.draw();
+    const overlaid = performance.now();
+    if (hooks.syncDraw) drawer.sync();  // profiling: wait for the GPU (a pixel read back)
+    // per-stage times of this frame (ms): parse, apply the delta, upload, WebGL draw calls,
+    // overlay, GPU wait (only with hooks.syncDraw)
+    hooks.stages.push({ seq: f.seq, parse: f.parsed - f.recv,
+      apply: applied - arrived, upload: uploaded - applied, gl: glDrawn - uploaded,
+      overlay: overlaid - glDrawn, sync: performance.now() - overlaid,
+      partial: drawer.stats.partial > partial, triangles: drawer.stats.triangles });
+    if (hooks.stages.length > 5000) hooks.stages.shift();
     hooks.frames += 1;
     hooks.lastSeq = f.seq;
     tools.frameDrawn(f.seq, arrived);

@@ -75,8 +75,9 @@ export class Net {
           try { msg = JSON.parse(ev.data); } catch { return; }
           if (msg && typeof msg.type === 'string') this.emit(msg.type, msg);
         } else {
+          const recv = performance.now();
           const frame = parseFrame(ev.data);
-          if (frame) this.emit('frame', frame);
+          if (frame) { frame.recv = recv; frame.parsed = performance.now(); this.emit('frame', frame); }
         }
       };
       this.ws = ws;

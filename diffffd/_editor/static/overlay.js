@@ -3,6 +3,7 @@
 // triangles, and the clicks of a tool in progress.
 
 import { S, hasMesh, shownPoints, tagSlot } from './doc.js';
+import { vertexFaces } from './gl.js';
 
 export class Overlay {
   constructor(canvas) {
@@ -198,17 +199,41 @@ export class Overlay {
   }
 }
 
-// Finest triangles with non-positive signed area at the current pose (folds).
+// Finest triangles with non-positive signed area at the current pose (folds). Kept per
+// triangle from frame to frame: a delta frame re-tests only the triangles of its moved
+// vertices.
+let foldCache = null;  // {topology, frame, flags (per triangle), count, list}
+
 export function foldedTriangles() {
   const f = S.frame, t = S.topology;
-  if (!f || !t || f.finest.length !== t.rest.length) return [];
-  const P = f.finest, T = t.triangles, out = [];
-  for (let k = 0; k < T.length / 3; k++) {
+  if (!f || !t || !f.finest || f.finest.length !== t.rest.length) return [];
+  const c = foldCache;
+  if (c && c.topology === t && c.frame === f) return c.list;
+  const P = f.finest, T = t.triangles, M = T.length / 3;
+  const folded = (k) => {
     const a = 2 * T[3 * k], b = 2 * T[3 * k + 1], d = 2 * T[3 * k + 2];
-    const area = (P[b] - P[a]) * (P[d + 1] - P[a + 1]) - (P[b + 1] - P[a + 1]) * (P[d] - P[a]);
-    if (area <= 0) out.push(k);
+    return (P[b] - P[a]) * (P[d + 1] - P[a + 1]) - (P[b + 1] - P[a + 1]) * (P[d] - P[a]) <= 0;
+  };
+  let flags, count = 0;
+  if (c && c.topology === t && f.base === c.frame && f.indices) {
+    flags = c.flags;
+    count = c.count;
+    const { start, faces } = vertexFaces(T, t.rest.length / 2);
+    for (const v of f.indices) {
+      for (let q = start[v]; q < start[v + 1]; q++) {
+        const k = faces[q], now = folded(k) ? 1 : 0;
+        count += now - flags[k];
+        flags[k] = now;
+      }
+    }
+  } else {
+    flags = new Uint8Array(M);
+    for (let k = 0; k < M; k++) if (folded(k)) { flags[k] = 1; count += 1; }
   }
-  return out;
+  const list = [];
+  if (count) for (let k = 0; k < M; k++) if (flags[k]) list.push(k);
+  foldCache = { topology: t, frame: f, flags, count, list };
+  return list;
 }
 
 // The tension/normal handle of the selected tagged vertex in pose mode: a line through the

@@ -19,7 +19,10 @@ export class Tools {
     this.sentAt = new Map();
     this.latencies = [];   // [{event_to_drawn, event_to_presented}] in ms
     canvas.addEventListener('pointerdown', (e) => this.down(e));
-    canvas.addEventListener('pointermove', (e) => this.move(e));
+    // raw pointer updates as they come (not held for the next animation frame, as
+    // pointermove is), where the browser has them
+    const raw = 'onpointerrawupdate' in canvas;
+    canvas.addEventListener(raw ? 'pointerrawupdate' : 'pointermove', (e) => this.move(e));
     canvas.addEventListener('pointerup', (e) => this.up(e));
     canvas.addEventListener('pointercancel', (e) => this.up(e));
     canvas.addEventListener('dblclick', (e) => { e.preventDefault(); this.finish(); });

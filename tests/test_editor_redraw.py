@@ -1,0 +1,76 @@
+"""The editor page's partial redraws (only the pixels a drag can change) in a real browser:
+after many drags the canvas is exactly what a full redraw of the same pose gives, with and
+without the source picture behind, and matches ``diffffd.render``."""
+
+from __future__ import annotations
+
+import numpy as np
+import test_editor_browser as tb
+from test_editor_browser import interior_vertices, psnr, reference
+
+# the browser module's fixtures (one server, browser and page for this module)
+browser, editor, folder, server = tb.browser, tb.editor, tb.folder, tb.server
+
+
+def drag_some(editor, vertices, *, dx: float, dy: float):
+    for i, v in enumerate(vertices):
+        p = editor.doc()["pose"]["points"][v]
+        before = editor.version()
+        sign = 1 if i % 2 == 0 else -1
+        editor.drag(p, (p[0] + sign * dx, p[1] + dy), steps=8)
+        editor.wait_version(before)
+
+
+def full_redraw(page):
+    page.evaluate("window.__diffffd.redrawForBench(false)")
+
+
+# chunks of triangles whose kept bounding box does not hold their triangles (the partial
+# redraw tests a chunk's box first: a stale box would leave triangles out)
+STALE_CHUNKS = """() => { const d = window.__diffffd.drawer, P = d.P, T = d.T, B = d.chunkBox;
+  const n = 3 * d.chunkSize; let bad = 0;
+  for (let c = 0; 4 * c < B.length; c++)
+    for (let i = n * c; i < Math.min(T.length, n * (c + 1)); i++) {
+      const x = P[2 * T[i]], y = P[2 * T[i] + 1];
+      if (x < B[4 * c] || x > B[4 * c + 2] || y < B[4 * c + 1] || y > B[4 * c + 3]) { bad++; break; }
+    }
+  return bad; }"""
+
+
+def test_partial_redraws_equal_a_full_redraw(editor):
+    page = editor.page
+    v0 = editor.version()
+    page.fill("#n-points", "60")
+    page.click("#auto-mesh")
+    editor.wait_version(v0)
+    stats = page.evaluate("({...window.__diffffd.drawer.stats})")
+    vertices = interior_vertices(editor.doc())[:8]
+    drag_some(editor, vertices, dx=5, dy=3)
+    drag_some(editor, vertices[:2], dx=12, dy=-9)
+    shown = editor.shown()
+    assert page.evaluate(STALE_CHUNKS) == 0
+    after = page.evaluate("({...window.__diffffd.drawer.stats})")
+    assert after["partial"] >= stats["partial"] + 3 * len(vertices)  # the moves were partial
+    full_redraw(page)
+    np.testing.assert_array_equal(shown, editor.canvas())
+    want, inside = reference(editor.app)
+    assert psnr(shown, want, inside) >= 30
+    # with the source picture behind (drawn first in each redrawn box)
+    page.check("#ov-backdrop")
+    drag_some(editor, vertices[:4], dx=-4, dy=-2)
+    assert page.evaluate(STALE_CHUNKS) == 0
+    shown = editor.shown()
+    full_redraw(page)
+    np.testing.assert_array_equal(shown, editor.canvas())
+    page.uncheck("#ov-backdrop")
+    editor.wait_idle()
+    # undo the drags: the picture comes back exactly
+    page.focus("#overlay")  # the keys go to the page, not the checkbox
+    for _ in range(len(vertices) + 6):
+        before = editor.version()
+        page.keyboard.press("Control+z")
+        editor.wait_version(before)
+    shown = editor.shown()
+    full_redraw(page)
+    np.testing.assert_array_equal(shown, editor.canvas())
+    editor.no_console_errors()
