@@ -15,7 +15,11 @@ pays for making it) and fits. Runs, in one invocation, on the pair of
 - ``warm``: a second ``fit_image`` inside the ``repeat`` process (what each further frame or
   image of the same size costs);
 - ``landmarks_first`` / ``landmarks_repeat``: the first ``fit_landmarks`` call of a fresh
-  process with tension and normal free (nonlinear: compiled), empty and warm cache.
+  process with tension and normal free (nonlinear), empty and warm cache.
+
+The default fits (``"lm"``: host sparse normal equations) compile nothing; what a fresh process
+still compiles here is the scoring (``surface.evaluate``, the pull warp), whose programs the
+cache keeps. ``--no-pad`` only matters for the compiled solve (``linear_solver="cg"``).
 
 Goals (issue 12): first <= 3x itk, repeat <= itk with lower error, warm <= itk / 2,
 landmarks_first < 2 s. Writes ``config.json`` and ``metrics.json`` under

@@ -21,8 +21,9 @@ Both tools estimate ``phi`` on the source pixel grid:
 
 Metrics over the source pixels at least ``--margin`` px from the image border: mean and max
 displacement error (px), PSNR (dB) of the target resampled at the estimated ``phi`` against the
-source, wall time. diffffd's time is given cold (first fit in the process: includes JIT
-compilation of one solver per pyramid level) and warm (median of ``--repeats`` further fits
+source, wall time. diffffd's time is given cold (first fit in the process: first imports and
+per-surface host caches; the default host solver compiles nothing, ``--linear-solver cg``
+compiles the matrix-free solve) and warm (median of ``--repeats`` further fits
 with the same shapes, what a second frame or a batch of images costs). Writes ``config.json``
 and ``metrics.json`` under ``experiments/results/<name>/``.
 """
@@ -118,7 +119,7 @@ def run_diffffd(args, src, tgt, grid, phi, mask):
     pts, tri = control_grid(args.size, args.spacing)
     surface = Surface(ControlMesh(pts, tri), levels=args.subdiv)
     kw = dict(levels=args.levels, solver=args.solver, max_steps=args.max_steps, progress=False)
-    for name in ("atol", "rtol", "cg_steps", "smoothness", "rigidity", "foldover"):
+    for name in ("atol", "rtol", "cg_steps", "linear_solver", "smoothness", "rigidity", "foldover"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
     t0 = time.perf_counter()
@@ -211,6 +212,13 @@ def main(argv=None) -> dict:
     p.add_argument("--atol", type=float, default=None, help="fit_image atol (default: its own)")
     p.add_argument("--rtol", type=float, default=None)
     p.add_argument("--cg-steps", dest="cg_steps", type=int, default=None)
+    p.add_argument(
+        "--linear-solver",
+        dest="linear_solver",
+        default=None,
+        choices=["auto", "qr", "cg"],
+        help="cg: the compiled matrix-free solve (default: host sparse normal equations)",
+    )
     p.add_argument("--smoothness", type=float, default=None)
     p.add_argument("--rigidity", type=float, default=None)
     p.add_argument("--foldover", type=float, default=None)

@@ -17,7 +17,8 @@ Pairs (all ship with scikit-image, no download):
 Methods, all estimating the source -> target displacement on the source grid, timed in this
 process: diffffd ``fit_image`` (regular control grid of ``--spacing`` px, Loop level
 ``--subdiv``, 3-level pyramid; L2 and Charbonnier penalties; cold = first call, including
-compilation, unless the persistent cache already holds it; warm = second call), scikit-image
+first imports and per-surface host caches -- the default host solver compiles nothing; warm =
+second call), scikit-image
 ``optical_flow_tvl1`` and ``optical_flow_ilk`` (defaults; reference = source, moving = target),
 SimpleITK B-spline FFD (as in ``bench_fit_image.py``, same knot spacing). Metric: mean
 end-point error (EPE, px) and wall time. Writes ``config.json`` and ``metrics.json`` under

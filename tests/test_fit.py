@@ -15,6 +15,7 @@ from scipy.ndimage import gaussian_filter, map_coordinates
 import diffffd
 import diffffd._fit.observations as obsmod
 import diffffd._fit.problem as fitmod
+import diffffd._fit.sparse as sparsemod
 from diffffd import (
     ControlMesh,
     FitError,
@@ -405,6 +406,93 @@ def test_gradient_of_the_assembled_objective(tagged):
     check_grads(f, (y,), order=1, eps=1e-6)
 
 
+def test_host_system_gradient_matches_autodiff(tagged):
+    """The host solver's gradient (diffffd._fit.sparse: sparse J^T r, closed-form ghost
+    derivatives in tension and normal, fixed-rotation rigidity, active fold-over triangles)
+    equals JAX's gradient of the same objective; its H is J^T J (checked against jacfwd)."""
+    s = tagged
+    points, tension, normal = _random_pose(s, 13, scale=0.5)
+    setup = fitmod._Setup(s, Unknowns(tension=True, normal=[7, 14, 2]), points, tension, normal)
+    obs = obsmod._landmark_observations(
+        s, s.mesh.points[[7, 8, 20]], s.mesh.points[[7, 8, 20]] + 1.0, np.ones(3), "landmarks"
+    )
+    reg = Regularisation(smoothness=1e-2, rigidity=1e-2, foldover=1.0, foldover_fraction=0.9)
+    problem = obsmod._observation_problem(setup, [obs], [2.0], reg, jnp.float64)
+    scales = {k: float(v) for k, v in problem.scales.items()}
+    lvl = sparsemod._Level(setup, [], [(obs, "landmarks")], reg, scales)
+    y = setup.y0(dtype=jnp.float64)
+    y = jax.tree_util.tree_map(lambda v: v + 0.05, y)  # away from the start
+    flat = lvl.pack(y)
+    cost, norms, H, g = lvl.evaluate(flat, True)
+    assert cost == pytest.approx(float(fitmod._report(y, problem)[1]), rel=1e-12)
+    assert norms["foldover"] > 0  # the barrier is active
+    want = lvl.pack(jax.grad(fitmod._half_cost)(y, problem))
+    np.testing.assert_allclose(g, want, rtol=1e-9, atol=1e-12)
+    # Without rigidity (its rotation is held fixed in the host Jacobian) H is exactly J^T J.
+    reg2 = Regularisation(smoothness=1e-2, foldover=1.0, foldover_fraction=0.9)
+    problem2 = obsmod._observation_problem(setup, [obs], [2.0], reg2, jnp.float64)
+    lvl2 = sparsemod._Level(
+        setup, [], [(obs, "landmarks")], reg2, {k: float(v) for k, v in problem2.scales.items()}
+    )
+    _, _, H2, _ = lvl2.evaluate(flat, True)
+
+    def residuals(v):
+        r = fitmod._weighted_residuals(lvl2.as_dict(v), problem2)
+        return jnp.concatenate([jnp.ravel(x) for x in jax.tree_util.tree_leaves(r)])
+
+    J = np.asarray(jax.jacfwd(residuals)(jnp.asarray(flat)))
+    np.testing.assert_allclose(H2.toarray(), J.T @ J, rtol=1e-8, atol=1e-10)
+
+
+def test_host_image_gradient_matches_autodiff(image_pair, image_surface):
+    src, tgt = image_pair
+    s = image_surface
+    warp = PullWarp.from_surface(s, (H, W))
+    grad = np.stack(np.gradient(tgt, axis=(1, 0)), -1)[:, :, None, :]
+    pix = np.asarray(warp.pixels)
+    src_vals = src.reshape(-1, 1)[pix]
+    pw = np.linspace(0.5, 1.0, pix.size)
+    setup = fitmod._Setup(s, Unknowns())
+    for penalty in ("l2", "charbonnier", "huber"):
+        for gradient in (grad, None):
+            term = Photometric(
+                warp,
+                jnp.asarray(src_vals),
+                jnp.asarray(tgt[:, :, None]),
+                jnp.ones(2),
+                jnp.asarray(pw),
+                None if gradient is None else jnp.asarray(gradient),
+                None,
+                penalty,
+                jnp.asarray(0.02),
+            )
+            arrays = SurfaceArrays.from_surface(s, jnp.float64)
+            problem = fitmod._Problem(
+                setup.pose_map(jnp.float64),
+                arrays,
+                {"photometric": term},
+                {"photometric": jnp.asarray(0.3)},
+            )
+            host = sparsemod.HostImageTerm(
+                "photometric",
+                np.asarray(warp.vertices),
+                np.asarray(warp.weights),
+                src_vals,
+                tgt[:, :, None],
+                np.ones(2),
+                pw,
+                gradient,
+                penalty,
+                0.02,
+            )
+            lvl = sparsemod._Level(setup, [(host, 0.3)], [], Regularisation(smoothness=0), {})
+            y = {"displacement": jnp.asarray(np.random.default_rng(3).normal(0, 0.7, (36, 2)))}
+            cost, _, _, g = lvl.evaluate(lvl.pack(y), True)
+            assert cost == pytest.approx(float(fitmod._report(y, problem)[1]), rel=1e-10)
+            want = lvl.pack(jax.grad(fitmod._half_cost)(y, problem))
+            np.testing.assert_allclose(g, want, rtol=1e-7, atol=1e-12)
+
+
 # --- images ------------------------------------------------------------------------------------
 
 H = W = 48
@@ -477,11 +565,60 @@ def test_image_fit_compiles_once_per_level(image_pair, image_surface, lm_fit, mo
 
     src, tgt = (a[:40, :40] for a in image_pair)  # shapes no other test compiles
     monkeypatch.setattr(fitmod, "_weighted_residuals", counting)
-    fit_image(image_surface, src, tgt, levels=1, progress=False)
+    # The compiled matrix-free path (linear_solver="cg"): traced once per shapes.
+    fit_image(image_surface, src, tgt, levels=1, linear_solver="cg", progress=False)
     traced = len(calls)
     assert traced > 0
-    fit_image(image_surface, src * 0.9 + 0.05, tgt, levels=1, progress=False)
+    fit_image(image_surface, src * 0.9 + 0.05, tgt, levels=1, linear_solver="cg", progress=False)
     assert len(calls) == traced  # same shapes: no retrace
+    # The default host path (sparse normal equations) traces nothing at all.
+    before = sparsemod.TRACES["host"]
+    r = fit_image(image_surface, src * 0.8 + 0.1, tgt, levels=2, progress=False)
+    assert r.success and len(calls) == traced
+    assert sparsemod.TRACES["host"] - before == 2  # one host solve per level
+
+
+def test_image_fit_with_tension_and_normal_on_the_host(image_pair):
+    """Tension and normal unknowns in an image fit: the host solver differentiates the ghosts
+    in closed form; more unknowns give no higher cost than positions only."""
+    src, tgt = image_pair
+    pts, tri = zoo.grid(6, 6, h=11.0)
+    s = Surface(ControlMesh(pts - 4.0, tri, interpolating=[14, 15, 20, 21]), levels=1)
+    before = sparsemod.TRACES["host"]
+    kw = dict(levels=1, max_steps=50, progress=False)
+    base = fit_image(s, src, tgt, **kw)
+    r = fit_image(s, src, tgt, fit_tension=True, fit_normal=True, **kw)
+    assert sparsemod.TRACES["host"] - before == 2
+    assert base.success and r.success, r.message
+    assert r.cost <= base.cost * (1 + 1e-9)
+    assert not np.allclose(r.tension, 1.0) and not np.allclose(r.normal, 0.0)
+    assert _pixel_error(s, r, (H, W)) < 0.2
+
+
+def test_default_fits_compile_nothing(image_pair, image_surface, tagged, lm_fit):
+    """The host solvers ("lm"/"gn") trace and compile no JAX program: image fits of new
+    shapes, landmark fits with tension, normal, rigidity and fold-over free or on."""
+    import jax.monitoring
+
+    compiles = []
+
+    def listener(name, duration, **kwargs):
+        if name == "/jax/core/compile/backend_compile_duration":
+            compiles.append(name)
+
+    jax.monitoring.register_event_duration_secs_listener(listener)
+    try:
+        src, tgt = (a[:37, :43] for a in image_pair)  # shapes no other test uses
+        r = fit_image(image_surface, src, tgt, levels=2, progress=False)
+        src_lm = tagged.mesh.points[INTERIOR_TAGS]
+        r2 = fit_landmarks(
+            tagged, src_lm, src_lm + 0.7, fit_tension=True, fit_normal=True, rigidity=1e-2,
+            foldover=1.0,
+        )  # fmt: skip
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listener)
+    assert r.success and r2.success, (r.message, r2.message)
+    assert compiles == []
 
 
 def test_image_fit_failures(image_pair, image_surface):

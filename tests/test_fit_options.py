@@ -132,13 +132,16 @@ def test_steps_are_counted_per_level_and_failures_say_what_to_change(image_surfa
 
 def test_padded_levels_share_one_compiled_solve(image_surface):
     src, tgt = _image((32, 32), 2), _image((32, 32), 3)
+    kw = dict(levels=2, max_steps=3, linear_solver="cg", progress=False)  # the compiled path
     before = solvemod.TRACES["solve"]
-    fit_image(image_surface, src, tgt, levels=2, max_steps=3, pad=True, progress=False)
+    fit_image(image_surface, src, tgt, pad=True, **kw)
     assert solvemod.TRACES["solve"] - before == 1  # one program for both levels
-    fit_image(image_surface, tgt, src, levels=2, max_steps=3, pad=True, progress=False)
+    fit_image(image_surface, tgt, src, pad=True, **kw)
     assert solvemod.TRACES["solve"] - before == 1  # new images, same shapes: no retrace
-    fit_image(image_surface, src, tgt, levels=2, max_steps=3, pad=False, progress=False)
+    fit_image(image_surface, src, tgt, pad=False, **kw)
     assert solvemod.TRACES["solve"] - before == 3  # unpadded: one program per level
+    fit_image(image_surface, src, tgt, levels=2, max_steps=3, progress=False)
+    assert solvemod.TRACES["solve"] - before == 3  # the default host path compiles nothing
 
 
 def test_a_mesh_off_the_image_is_warned_about(image_surface):

@@ -9,6 +9,8 @@ Modules, in dependency order:
 - :mod:`~diffffd._fit.report`: :class:`FitResult` and plain-words messages;
 - :mod:`~diffffd._fit.problem`: parameters, pose map, weighted residuals, per-surface caches;
 - :mod:`~diffffd._fit.solve`: optimistix solvers and the compiled solve;
+- :mod:`~diffffd._fit.sparse`: the host Levenberg-Marquardt / Gauss-Newton on sparse normal
+  equations (the default nonlinear solver; nothing compiled);
 - :mod:`~diffffd._fit.linear`: the sparse linear least-squares fit;
 - :mod:`~diffffd._fit.observations`: landmark and pose fits;
 - :mod:`~diffffd._fit.image`: coarse-to-fine image fits;

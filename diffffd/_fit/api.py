@@ -10,8 +10,10 @@ How a fit is solved:
 
 - positions only, quadratic terms (landmarks/pose + smoothness): one sparse linear
   least-squares solve on the host (:mod:`diffffd._fit.linear`), no compilation;
-- otherwise a nonlinear optimistix solve (:mod:`diffffd._fit.solve`), for landmark and pose
-  fits started from the linear solution;
+- otherwise a nonlinear solve, for landmark and pose fits started from the linear solution:
+  with ``"lm"``/``"gn"`` on the host, float64, on sparse normal equations, nothing compiled
+  (:mod:`diffffd._fit.sparse`); with ``"bfgs"``, an optimistix solver or
+  ``linear_solver="cg"`` a compiled optimistix solve (:mod:`diffffd._fit.solve`);
 - with an image term, coarse to fine over a Gaussian pyramid (:mod:`diffffd._fit.image`).
 
 Every fit returns a :class:`FitResult`: ``success`` is False, with a message that names the
@@ -22,7 +24,7 @@ image fits (``progress=False`` hides it).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from jaxtyping import Real
 
@@ -58,7 +60,7 @@ def fit(
     points0: Real[AnyArray, "n 2"] | ArrayInput | None = None,
     tension0: Real[AnyArray, " k"] | ArrayInput | None = None,
     normal0: Real[AnyArray, " k"] | ArrayInput | None = None,
-    progress: bool = True,
+    progress: bool | Callable[[int, int, str], None] = True,
     **options,
 ) -> FitResult:
     """Fit the control mesh of ``surface`` to data terms: the general form.
@@ -73,7 +75,9 @@ def fit(
             :class:`SolverOptions`.
         pyramid: pyramid levels of an image fit (default :class:`Pyramid()`).
         points0, tension0, normal0: start pose (default: the mesh's own values).
-        progress: show a tqdm bar over pyramid levels (image fits).
+        progress: show a tqdm bar over pyramid levels (image fits); or a function
+            ``progress(done, levels, message)``, called as each level starts and ends (an
+            exception it raises stops the fit).
         **options: any field of the option objects by name (``smoothness``, ``free``,
             ``levels``, ``max_steps``, ...; see :func:`diffffd._fit.options.merge_shorthands`).
 
@@ -184,8 +188,9 @@ def fit_landmarks(
             minimum-norm displacement), ``rigidity``, ``foldover``, ``foldover_fraction``).
         solver: ``"lm"``, ``"gn"``, ``"bfgs"``, an optimistix solver or :class:`SolverOptions`
             (or the keywords ``max_steps`` (200), ``rtol``, ``atol`` (``1e-10`` in float64,
-            ``1e-6`` in float32), ``linear_solver`` (``"auto"``: dense QR for small Jacobians,
-            else truncated CG; ``"qr"``, ``"cg"``), ``cg_steps`` (50)).
+            ``1e-6`` in float32), ``linear_solver`` (``"auto"`` or ``"qr"``: ``"lm"`` and ``"gn"``
+            run on the host on sparse normal equations, float64, nothing compiled; ``"cg"``:
+            the compiled optimistix solve with matrix-free truncated CG), ``cg_steps`` (50)).
         points0, tension0, normal0: start pose (default: the mesh's own values).
 
     Positions-only fits with ``rigidity = foldover = 0`` are linear and solved in one sparse
@@ -296,7 +301,7 @@ def fit_image(
     points0: Real[AnyArray, "n 2"] | ArrayInput | None = None,
     tension0: Real[AnyArray, " k"] | ArrayInput | None = None,
     normal0: Real[AnyArray, " k"] | ArrayInput | None = None,
-    progress: bool = True,
+    progress: bool | Callable[[int, int, str], None] = True,
     **options,
 ) -> FitResult:
     """Register ``source`` onto ``target`` by deforming the control mesh (pull warp).
@@ -330,14 +335,20 @@ def fit_image(
         regularisation: :class:`Regularisation` (default ``smoothness=1e-4, foldover=1e-3``;
             or the keywords ``smoothness``, ``rigidity``, ``foldover``, ``foldover_fraction``).
         pyramid: :class:`Pyramid` (or ``levels`` (3), ``surface_levels``, ``pad``).
-        solver: ``"lm"`` (Levenberg-Marquardt), ``"gn"`` (Gauss-Newton) -- both with truncated
-            CG on the normal equations, matrix-free -- ``"bfgs"``, an optimistix solver, or
+        solver: ``"lm"`` (Levenberg-Marquardt, default), ``"gn"`` (Gauss-Newton) -- both on the
+            host, float64, on the sparse Gauss-Newton normal equations assembled from the
+            pixels (nothing compiled; ``linear_solver="cg"`` selects the compiled optimistix
+            solve with matrix-free truncated CG instead) -- ``"bfgs"``, an optimistix solver, or
             :class:`SolverOptions` (or the keywords ``max_steps`` -- steps *per level*, 30 --,
-            ``rtol`` (``1e-4``), ``atol`` (``1e-3`` px), ``cg_steps`` (10)). Reaching
+            ``rtol`` (``1e-4``), ``atol`` (``1e-3`` px at the finest level, doubled per coarser
+            level), ``linear_solver``, ``cg_steps`` (10, compiled path)). Reaching
             ``max_steps`` at the finest level gives ``success=False`` (coarse levels are warm
             starts; see ``history``).
         points0, tension0, normal0: start pose (default: the mesh's own values).
-        progress: show a tqdm bar over pyramid levels.
+        progress: show a tqdm bar over pyramid levels; or a function
+            ``progress(done, levels, message)``, called as each level starts (``"level 1 of 3
+            (24x24 px): solving"``) and ends (the level's report); an exception it raises
+            stops the fit.
 
     Returns:
         A :class:`FitResult` whose ``residuals`` are the finest level's (``"photometric"``:

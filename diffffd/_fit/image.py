@@ -4,7 +4,11 @@
 A Gaussian pyramid (``skimage.transform.pyramid_gaussian``); level ``l`` has pixel coordinates
 ``x_l = (x + 1/2) / s - 1/2`` (``s`` = full-resolution pixels per level pixel); the same
 parameters carry from level to level (and across subdivision levels with
-``Pyramid.surface_levels``). Each level's solve is one compiled program per shapes, reused by
+``Pyramid.surface_levels``). With ``"lm"``/``"gn"`` (default) each level is solved on the host
+(:mod:`diffffd._fit.sparse`: the Gauss-Newton normal equations assembled sparsely from the
+pixels; nothing is compiled, so a fresh process fits as fast as a warm one). Otherwise
+(``linear_solver="cg"``, ``"bfgs"``, optimistix solvers) each level's solve is one compiled
+program per shapes, reused by
 every later fit with the same shapes; with ``Pyramid.pad`` every level is padded to the finest
 level's sizes (padding pixels have weight 0, padded images repeat their border), so one
 program serves all levels. By default the Jacobian of the photometric term interpolates
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
+from collections.abc import Callable
 
 import jax.numpy as jnp
 import numpy as np
@@ -29,14 +34,16 @@ from diffffd._fit.problem import (
     _Setup,
     cached,
     default_dtype,
+    regulariser_scales,
     regulariser_terms,
 )
 from diffffd._fit.report import FitResult, FitWarning, tree_finite
 from diffffd._fit.residuals import PENALTIES, Photometric, PixelRows, SurfaceArrays
 from diffffd._fit.solve import finish, make_solver, solve
+from diffffd._fit.sparse import HostImageTerm, host_solve
 from diffffd._fit.terms import ImageTerm, LandmarkTerm
+from diffffd._locate import locate_pixels
 from diffffd._surface import Surface
-from diffffd._warp import PullWarp
 
 _GRADIENTS = ("central", "bilinear")
 
@@ -136,7 +143,26 @@ def _check_image_term(term: ImageTerm):
     return src, tgt, alphas, scale
 
 
-def _coverage_warning(surface: Surface, warp: PullWarp, shape) -> str | None:
+class _PixelRowsHost:
+    """:class:`diffffd._warp.PullWarp`'s rows as NumPy arrays (no device arrays: each new
+    shape of a ``jnp.asarray`` with a dtype is a small compilation in a fresh process)."""
+
+    def __init__(self, pixels, vertices, weights):
+        self.pixels, self.vertices, self.weights = pixels, vertices, weights
+
+    @classmethod
+    def build(cls, rest, triangles, shape):
+        loc = locate_pixels(shape, np.asarray(rest), np.asarray(triangles))
+        pix = np.flatnonzero(loc.inside)
+        tri = np.asarray(triangles, dtype=np.int64)
+        return cls(pix, tri[loc.triangle[pix]], np.asarray(loc.barycentric[pix], np.float64))
+
+    @property
+    def n_pixels(self) -> int:
+        return int(self.pixels.size)
+
+
+def _coverage_warning(surface: Surface, warp: _PixelRowsHost, shape) -> str | None:
     """A warning when less than half of the rest surface lies over the source image."""
     rest = np.asarray(surface.rest)
     x = rest[surface.triangles]
@@ -153,6 +179,81 @@ def _coverage_warning(surface: Surface, warp: PullWarp, shape) -> str | None:
     )
 
 
+def _host_possible(setup: _Setup, options: SolverOptions) -> bool:
+    """Whether the host sparse Gauss-Newton path (:mod:`diffffd._fit.sparse`) fits this fit:
+    ``"lm"`` or ``"gn"`` by name, any linear solver but ``"cg"``."""
+    return (
+        isinstance(options.method, str)
+        and options.method in ("lm", "gn")
+        and options.linear_solver != "cg"
+    )
+
+
+def _host_level(
+    setup, lv, warp, src_vals, T_l, scale_tgt, pix_w, central, term, penalty_scale, w_photo,
+    w_mask, sa_pyr, ta_pyr, landmarks, lm_weights, reg, options, y, max_steps, where,
+):  # fmt: skip
+    """One pyramid level on the host (:func:`diffffd._fit.sparse.host_image_solve`)."""
+    surf = setup.surface
+    pix = np.asarray(warp.pixels)
+    V, Wb = np.asarray(warp.vertices), np.asarray(warp.weights, np.float64)
+    images, scales = [], regulariser_scales(surf, reg)
+    if w_photo > 0:
+        images.append(
+            (
+                HostImageTerm(
+                    "photometric",
+                    V,
+                    Wb,
+                    src_vals,
+                    T_l,
+                    scale_tgt,
+                    pix_w,
+                    _central(T_l) if central else None,
+                    term.penalty,
+                    penalty_scale,
+                ),  # fmt: skip
+                float(np.sqrt(w_photo / (pix.size * T_l.shape[2]))),
+            )
+        )
+    if ta_pyr is not None and sa_pyr is not None and w_mask > 0:
+        ta = ta_pyr[lv]
+        images.append(
+            (
+                HostImageTerm(
+                    "mask",
+                    V,
+                    Wb,
+                    sa_pyr[lv].reshape(-1, 1)[pix],
+                    ta,
+                    scale_tgt,
+                    np.ones(pix.size),
+                    _central(ta) if central else None,
+                    "l2",
+                    0.05,
+                ),  # fmt: skip
+                float(np.sqrt(w_mask / pix.size)),
+            )
+        )
+    lms = []
+    for i, (lt, w) in enumerate(zip(landmarks, lm_weights, strict=True)):
+        if w > 0:
+            key = "landmarks" if i == 0 else f"landmarks_{i}"
+            obs = _landmark_observations(surf, lt.source_points, lt.target_points, lt.weights, key)
+            lms.append((obs, key))
+            scales[key] = float(np.sqrt(w / obs.count))
+    if not images and not lms:
+        raise FitError("every term has weight 0; nothing to fit.")
+    rtol = 1e-4 if options.rtol is None else options.rtol
+    atol = 1e-3 if options.atol is None else options.atol
+    solved = host_solve(
+        setup, images, lms, reg, scales, y0=y, method=options.method, max_steps=max_steps,
+        rtol=rtol, atol=atol * 2.0**lv,
+    )  # fmt: skip
+    out = finish(setup, solved, [], where=where, max_steps=max_steps, solver=options.name)
+    return out, solved[0]
+
+
 def fit_images(
     setup: _Setup,
     term: ImageTerm,
@@ -161,9 +262,14 @@ def fit_images(
     pyramid: Pyramid,
     options: SolverOptions,
     *,
-    progress: bool = True,
+    progress: bool | Callable[[int, int, str], None] = True,
 ) -> FitResult:
-    """Coarse-to-fine image fit of ``term`` (plus optional landmark terms)."""
+    """Coarse-to-fine image fit of ``term`` (plus optional landmark terms).
+
+    ``progress``: a tqdm bar over the levels (``True``), none (``False``), or a function
+    ``progress(done, levels, message)`` called as each level starts and as it ends (``done``
+    the levels finished); an exception it raises stops the fit.
+    """
     from tqdm.auto import tqdm
 
     surface = setup.surface
@@ -193,7 +299,7 @@ def fit_images(
         surf, S_l = surfaces[lv], src_pyr[lv]
         scale_src = np.array([src.shape[1] / S_l.shape[1], src.shape[0] / S_l.shape[0]])
         rest_l = (np.asarray(surf.rest) + 0.5) / scale_src - 0.5
-        warp = PullWarp.build(rest_l, surf.triangles, S_l.shape)
+        warp = _PixelRowsHost.build(rest_l, surf.triangles, S_l.shape)
         if warp.n_pixels == 0:
             raise FitError(
                 "the rest surface covers no pixel centre of the source image; the mesh must lie "
@@ -214,28 +320,77 @@ def fit_images(
     def padded_image(a):
         return a if not pad else _pad_image(a, tgt_shape)
 
-    y = setup.y0(dtype=dtype)
+    host = _host_possible(setup, options)
+    y = setup.y0_host() if host else setup.y0(dtype=dtype)
     history = []
     out = None
-    bar = tqdm(range(levels - 1, -1, -1), desc="fit_image", unit="level", disable=not progress)
+    report = progress if callable(progress) else None
+    bar = tqdm(
+        range(levels - 1, -1, -1),
+        desc="fit_image",
+        unit="level",
+        disable=report is not None or not progress,
+    )
     for lv in bar:
         surf, warp = surfaces[lv], warps[lv]
         S_l, T_l = src_pyr[lv], tgt_pyr[lv]
         shape = f"{S_l.shape[1]}x{S_l.shape[0]}"
         where = f"level {levels - lv} of {levels} ({shape} px)"
         bar.set_postfix_str(shape)
+        if report is not None:
+            if out is not None:  # the level before has ended
+                report(levels - 1 - lv, levels, out.message)
+            report(levels - 1 - lv, levels, f"{where}: solving")
         scale_tgt = np.array([tgt.shape[1] / T_l.shape[1], tgt.shape[0] / T_l.shape[0]])
-        extent = jnp.asarray([T_l.shape[1], T_l.shape[0]], dtype) if pad else None
         pix = np.asarray(warp.pixels)
-        rows = PixelRows(
-            jnp.asarray(padded_rows(np.asarray(warp.vertices)), jnp.int32),
-            jnp.asarray(padded_rows(np.asarray(warp.weights), 1.0 / 3.0), dtype),
-        )
         src_vals = S_l.reshape(-1, S_l.shape[2])[pix]
         pix_w = np.ones(pix.size) if sa_pyr is None else sa_pyr[lv].reshape(-1)[pix]
         if pw_pyr is not None:
             pix_w = pix_w * np.sqrt(np.maximum(pw_pyr[lv].reshape(-1)[pix], 0.0))
         lsetup = setup if surf is surface else setup.relevel(surf)
+        if host:
+            out, y = _host_level(
+                lsetup,
+                lv,
+                warp,
+                src_vals,
+                T_l,
+                scale_tgt,
+                pix_w,
+                central,
+                term,
+                penalty_scale,
+                w_photo,
+                w_mask,
+                sa_pyr,
+                ta_pyr,
+                landmarks,
+                lm_weights,
+                reg,
+                options,
+                y,
+                max_steps,
+                where,
+            )
+            history.append(
+                {
+                    "stage": f"level {lv}",
+                    "shape": S_l.shape[:2],
+                    "pixels": int(pix.size),
+                    "steps": int(out.steps),
+                    "cost": out.cost,
+                    "message": out.message,
+                    "success": out.success,
+                }
+            )
+            if not tree_finite(y):
+                break
+            continue
+        extent = jnp.asarray([T_l.shape[1], T_l.shape[0]], dtype) if pad else None
+        rows = PixelRows(
+            jnp.asarray(padded_rows(np.asarray(warp.vertices)), jnp.int32),
+            jnp.asarray(padded_rows(np.asarray(warp.weights), 1.0 / 3.0), dtype),
+        )
         terms, scales = regulariser_terms(surf, reg, dtype)
         if w_photo > 0:
             terms["photometric"] = Photometric(
@@ -300,6 +455,8 @@ def fit_images(
         if not tree_finite(y):
             break
     bar.close()
+    if report is not None:
+        report(len(history), levels, out.message)
     return dataclasses.replace(
         out,
         history=tuple(history),

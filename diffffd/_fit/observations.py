@@ -19,7 +19,6 @@ import scipy.sparse as sp
 
 from diffffd._errors import FitError
 from diffffd._fit.arap import arap_solve
-from diffffd._fit.dense import DENSE_LIMIT, dense_solve
 from diffffd._fit.linear import linear_solve
 from diffffd._fit.options import Regularisation, SolverOptions
 from diffffd._fit.problem import (
@@ -30,11 +29,13 @@ from diffffd._fit.problem import (
     _weighted_residuals,
     cached,
     default_dtype,
+    regulariser_scales,
     regulariser_terms,
 )
 from diffffd._fit.report import FitResult, tree_finite
 from diffffd._fit.residuals import Landmarks, SurfaceArrays
 from diffffd._fit.solve import finish, make_solver, result_of, solve
+from diffffd._fit.sparse import host_solve
 from diffffd._locate import locate_points
 from diffffd._surface import Surface
 
@@ -265,26 +266,39 @@ def fit_observations(
             )
         if reg.rigidity_model == "arap" and setup.linear_possible and reg.foldover == 0:
             return arap_solve(setup, obs_list, weights, reg, options, points, history)
-    dtype = default_dtype()
-    problem = _observation_problem(setup, obs_list, weights, reg, dtype)
-    y0 = setup.y0(points=points, dtype=dtype)
-    n_par = sum(int(np.size(v)) for v in y0.values())
-    n_res = sum(
-        int(np.prod(t.shape)) for t in jax.eval_shape(_weighted_residuals, y0, problem).values()
-    )
-    tol = 1e-10 if dtype == jnp.float64 else 1e-6
     if (
         isinstance(options.method, str)
         and options.method in ("lm", "gn")
         and options.linear_solver in ("auto", "qr")
-        and n_res * n_par <= DENSE_LIMIT
-    ):  # small: a host loop around one compiled Jacobian (fast to compile)
-        rtol = tol if options.rtol is None else options.rtol
-        atol = tol if options.atol is None else options.atol
-        solved = dense_solve(
-            y0, problem, method=options.method, max_steps=max_steps, rtol=rtol, atol=atol
+    ):  # host float64, sparse normal equations, nothing compiled (diffffd._fit.sparse)
+        scales = regulariser_scales(setup.surface, reg)
+        named = []
+        for obs, w in zip(obs_list, weights, strict=True):
+            if w > 0:
+                named.append((obs, obs.name))
+                scales[obs.name] = float(np.sqrt(w / obs.count))
+        tol = 1e-10
+        solved = host_solve(
+            setup,
+            [],
+            named,
+            reg,
+            scales,
+            y0=setup.y0_host(points=points),
+            method=options.method,
+            max_steps=max_steps,
+            rtol=tol if options.rtol is None else options.rtol,
+            atol=tol if options.atol is None else options.atol,
         )
     else:
+        dtype = default_dtype()
+        problem = _observation_problem(setup, obs_list, weights, reg, dtype)
+        y0 = setup.y0(points=points, dtype=dtype)
+        n_par = sum(int(np.size(v)) for v in y0.values())
+        n_res = sum(
+            int(np.prod(t.shape)) for t in jax.eval_shape(_weighted_residuals, y0, problem).values()
+        )
+        tol = 1e-10 if dtype == jnp.float64 else 1e-6
         opt = make_solver(options, n_res, n_par, rtol=tol, atol=tol, cg_steps=50, dtype=dtype)
         solved = solve(opt, y0, problem, max_steps)
     out = finish(setup, solved, history, where=name, max_steps=max_steps, solver=name)

@@ -116,7 +116,9 @@ class Pyramid:
     Attributes:
         levels: Gaussian pyramid levels (1: no pyramid); level ``l`` is downscaled by ``2^l``.
         surface_levels: optional subdivision level per pyramid level, coarse to fine.
-        pad: pad every level's pixel rows and images to the finest level's sizes, so that one
+        pad: for the compiled solve (``linear_solver="cg"``, ``"bfgs"`` or an optimistix
+            solver; the default host solve compiles nothing and ignores it): pad every level's
+            pixel rows and images to the finest level's sizes, so that one
             compiled solve serves every level (default; only where the levels share one
             surface). A fresh process then compiles one program instead of one per level (on
             a 2-core CPU, 256^2: a first run of 73 s instead of 193 s under load, see
@@ -155,9 +157,12 @@ class SolverOptions:
         max_steps: step limit of each solve (per pyramid level); ``None``: the fit's default
             (200 for landmarks and poses, 30 for images).
         rtol, atol: optimistix tolerances; ``None``: the fit's default.
-        linear_solver: ``"auto"``, ``"qr"`` or ``"cg"`` (landmark and pose fits; image fits use
-            truncated CG).
-        cg_steps: CG iterations per step; ``None``: 50 for landmarks and poses, 10 for images.
+        linear_solver: ``"auto"`` (default) or ``"qr"``: ``"lm"`` and ``"gn"`` run on the host
+            (float64, sparse normal equations, direct solves, nothing compiled;
+            :mod:`diffffd._fit.sparse`); ``"cg"``: the compiled optimistix solve with
+            matrix-free truncated CG on the normal equations (:mod:`diffffd._fit.solve`).
+        cg_steps: CG iterations per step of the compiled path; ``None``: 50 for landmarks and
+            poses, 10 for images.
     """
 
     method: Any = "lm"

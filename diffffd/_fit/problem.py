@@ -267,6 +267,19 @@ class _Setup:
             y["normal"] = jnp.asarray(a[self.normal_slots], dtype)
         return y
 
+    def y0_host(self, points=None) -> dict:
+        """:meth:`y0` as NumPy float64 (the host solvers'; no JAX arrays)."""
+        p = self.points0 if points is None else np.asarray(points, np.float64)
+        y = {}
+        if self.free.size:
+            y["displacement"] = p[self.free] - self.points0[self.free]
+        if self.tension_slots.size:
+            with np.errstate(invalid="ignore", divide="ignore"):
+                y["log_tension"] = np.log(self.tension0[self.tension_slots])
+        if self.normal_slots.size:
+            y["normal"] = self.normal0[self.normal_slots].copy()
+        return y
+
     def pose_map(self, dtype) -> _PoseMap:
         return _PoseMap(
             jnp.asarray(self.points0, dtype),
@@ -297,6 +310,22 @@ class _Setup:
         return new
 
 
+def regulariser_scales(surface: Surface, reg: Regularisation) -> dict:
+    """``sqrt(weight / count)`` of each regulariser with a positive weight (host floats)."""
+    mesh = surface.mesh
+    scales = {}
+    if reg.smoothness > 0:
+        scales["smoothness"] = float(np.sqrt(reg.smoothness / mesh.n_points))
+    if reg.rigidity > 0:
+        _, sqa = cached(surface, "rigidity", lambda: rigidity_arrays(mesh.points, mesh.triangles))
+        # Normalise by the mean area so the weight is per triangle, in px^2 of displacement.
+        mean_area = float(np.mean(sqa**2))
+        scales["rigidity"] = float(np.sqrt(reg.rigidity / (mesh.n_triangles * mean_area)))
+    if reg.foldover > 0:
+        scales["foldover"] = float(np.sqrt(reg.foldover / surface.triangles.shape[0]))
+    return scales
+
+
 def regulariser_terms(surface: Surface, reg: Regularisation, dtype):
     """Smoothness / rigidity / fold-over terms with their ``sqrt(weight / count)`` scales.
 
@@ -307,7 +336,7 @@ def regulariser_terms(surface: Surface, reg: Regularisation, dtype):
     mesh = surface.mesh
     smoothness, rigidity, foldover = reg.smoothness, reg.rigidity, reg.foldover
     fraction = reg.foldover_fraction
-    terms, scales = {}, {}
+    terms, scales = {}, regulariser_scales(surface, reg)
     if smoothness > 0:
         L = cached(
             surface,
@@ -321,17 +350,13 @@ def regulariser_terms(surface: Surface, reg: Regularisation, dtype):
             jnp.asarray(coo.data, dtype),
             jnp.asarray(mesh.points, dtype),
         )
-        scales["smoothness"] = np.sqrt(smoothness / mesh.n_points)
     if rigidity > 0:
         inv, sqa = cached(surface, "rigidity", lambda: rigidity_arrays(mesh.points, mesh.triangles))
-        # Normalise by the mean area so the weight is per triangle, in px^2 of displacement.
-        mean_area = float(np.mean(sqa**2))
         terms["rigidity"] = Rigidity(
             jnp.asarray(mesh.triangles, jnp.int32),
             jnp.asarray(inv, dtype),
             jnp.asarray(sqa, dtype),
         )
-        scales["rigidity"] = np.sqrt(rigidity / (mesh.n_triangles * mean_area))
     if foldover > 0:
         rest_area = cached(
             surface, "rest_area", lambda: signed_areas(surface.rest, surface.triangles)
@@ -341,5 +366,4 @@ def regulariser_terms(surface: Surface, reg: Regularisation, dtype):
             jnp.asarray(1.0 / rest_area, dtype),
             jnp.asarray(fraction, dtype),
         )
-        scales["foldover"] = np.sqrt(foldover / surface.triangles.shape[0])
     return terms, scales

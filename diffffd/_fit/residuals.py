@@ -405,7 +405,7 @@ def _rotation_blocks(normal: np.ndarray, scale: np.ndarray) -> np.ndarray:
     return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2) * scale[:, None, None]
 
 
-def extended_point_map(surface: Surface, tension, normal) -> sp.csr_matrix:
+def extended_point_map(surface: Surface, tension, normal, *, check: bool = True) -> sp.csr_matrix:
     """The linear map ``(2 (n + g), 2 n)`` from control points to control-plus-ghost points.
 
     For fixed ``tension (k,)`` and ``normal (k,)`` the ghosts are linear in the control points
@@ -458,6 +458,8 @@ def extended_point_map(surface: Surface, tension, normal) -> sp.csr_matrix:
         shape=(2 * (n + g), 2 * n),
     )
     E.sum_duplicates()
+    if not check:  # the host solvers rebuild it every step (checked once per surface)
+        return E
     rest = surface.mesh.points
     want = surface.extended_points_numpy(rest, tension=tension, normal=normal)
     got = (E @ rest.ravel()).reshape(-1, 2)

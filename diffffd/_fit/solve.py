@@ -1,11 +1,15 @@
-"""Solvers of the nonlinear fits (docs/method.md §Solvers).
+"""The compiled solvers of the nonlinear fits (docs/method.md §Solvers).
+
+Fits with ``"lm"`` or ``"gn"`` by name run on the host (:mod:`diffffd._fit.sparse`) unless
+``linear_solver="cg"``; this module solves the others: ``"bfgs"``, optimistix instances, and
+``linear_solver="cg"`` (matrix-free, for problems whose normal equations should not be formed).
 
 ``optx.LevenbergMarquardt`` (``"lm"``, default), ``optx.GaussNewton`` (``"gn"``) or ``optx.BFGS``
 (``"bfgs"``, on ``cost / 2``), or any optimistix solver instance passed in
 :class:`~diffffd._fit.options.SolverOptions`. Least-squares steps use a matrix-free linear solver
-for images -- CG on the normal equations (``lx.Normal(lx.CG)``), whose Jacobian products are
-JAX JVPs/VJPs, so the pixels x parameters Jacobian is never stored -- and, for landmark/pose
-problems, dense QR when the Jacobian is small. CG is truncated (an inexact Newton step:
+-- CG on the normal equations (``lx.Normal(lx.CG)``), whose Jacobian products are JAX
+JVPs/VJPs, so the residuals x parameters Jacobian is never stored (``make_solver`` can also
+give dense QR, ``linear="qr"``). CG is truncated (an inexact Newton step:
 reaching ``cg_steps`` is not a failure; the trust region of LM judges the step). LM and GN also
 stop on MINPACK's step test (the next proposed step is shorter than ``atol``). Before solving,
 the objective is multiplied by a constant that makes the mean diagonal of ``J^T J`` one
@@ -119,7 +123,7 @@ def make_solver(
     """The optimistix solver for ``options`` (an instance in ``options.method`` is used as is).
 
     ``rtol``, ``atol``, ``cg_steps`` are the resolved defaults of the calling fit; ``linear``
-    overrides ``options.linear_solver`` (image fits always use truncated CG).
+    overrides ``options.linear_solver`` (compiled image fits always use truncated CG).
     """
     if not isinstance(options.method, str):
         return options.method

@@ -1,0 +1,607 @@
+"""The nonlinear fits on the host: Levenberg-Marquardt / Gauss-Newton on sparse normal
+equations, float64, nothing traced or compiled (docs/method.md §Solvers).
+
+With the tension and normal fixed, every limit position is linear in the control points
+(docs/method.md §Ghost points): ``finest = M x`` with ``M = kron(S, I2) E`` (the limit stencil
+and the ghost map, both sparse). With tension and normal unknowns, ``G = d finest / d y`` adds
+closed-form columns: a ghost ``g`` of a tag at ``P`` is ``P + R(normal) v / tension`` with ``v``
+linear in the points, so ``d g / d log(tension) = -(g - P)`` and ``d g / d normal =
+R(pi/2) (g - P)``. A pixel's deformed position is a barycentric combination of three finest
+vertices, so the photometric Gauss-Newton matrix is
+
+    J^T J = G^T Hn G,    Hn[(a, b)] = sum_p w_pa w_pb D_p,    D_p = sum_c j_pc j_pc^T
+
+(``j_pc`` the gradient of channel ``c`` at the sample) with ``Hn`` a sparse ``(2N, 2N)``
+matrix on the *finest mesh edges*: the pixels are summed into the 3x3 vertex blocks of their
+triangle (``np.bincount`` over a pattern fixed per pyramid level), then two sparse products give
+the sparse system of the free parameters, factored by SuperLU. One step costs one pass over
+the pixels (sample the image and its gradient, accumulate), no compilation: a fresh process
+fits as fast as a warm one. Terms:
+
+- photometric / mask (:class:`diffffd._fit.residuals.Photometric`), with the robust penalties
+  as iteratively reweighted least squares (weight ``rho'(|r|^2)``; exact gradient);
+- landmarks, poses: ``rows @ finest - target`` through ``G``;
+- smoothness: linear in the points, assembled once;
+- rigidity: ``sqrt(area) (J_f - R_f)`` with the closest rotation ``R_f`` held fixed in the
+  Jacobian (its gradient is exact: ``R_f`` minimises the term, so its derivative drops out);
+- fold-over barrier: on the few active finest triangles each step.
+
+The objective is exactly that of the compiled path (:mod:`diffffd._fit.solve`): weighted means
+of the same residuals, so both have the same minimiser (``tests/test_fit.py`` checks the
+gradient against JAX's). Each step solves ``(H + lambda diag H) dy = -g`` (Marquardt's scaling,
+Nielsen's damping update; ``"gn"``: ``lambda ~ 0``) and halves the step up to four times until
+the cost decreases; when none does, LM retries with ten times the damping while the model still
+promises a decrease (twice at most), else the point is converged (for images the
+central-difference Jacobian is not the exact derivative, and the model's accuracy ends there). It also stops when
+no parameter moves more than ``atol`` (for images ``atol * 2^l`` px on the pyramid level
+downscaled ``2^l``: a warm start needs no finer answer than its pixels) or the cost decreases
+by less than ``rtol`` relatively.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import optimistix as optx
+import scipy.sparse as sp
+import scipy.sparse.linalg as spla
+
+from diffffd._fit.problem import cached
+from diffffd._fit.residuals import extended_point_map, laplacian_matrix, rigidity_arrays
+from diffffd._mesh import signed_areas
+
+__all__ = ["HostImageTerm", "host_solve", "point_map"]
+
+_BACKTRACKS = 4  # halvings of a step that does not decrease the cost
+
+TRACES = {"host": 0}  # host solves run (no tracing at all; counted for the tests)
+
+
+def point_map(surface, tension, normal) -> sp.csr_matrix:
+    """``M (2N, 2n)``: flattened control points to flattened finest limit positions."""
+    key = ("point_map", np.asarray(tension).tobytes(), np.asarray(normal).tobytes())
+
+    def build():
+        E = extended_point_map(surface, tension, normal)
+        S = surface.limit_stencil.to_csr()
+        return (sp.kron(S, sp.identity(2), format="csr") @ E).tocsr()
+
+    return cached(surface, key, build)
+
+
+# --- the photometric term ----------------------------------------------------------------------
+
+
+class HostImageTerm:
+    """One photometric (or mask) term of one pyramid level, host float64.
+
+    ``vertices (P, 3)``, ``weights (P, 3)``: the pull-warp rows; ``source (P, C)``;
+    ``target (H, W, C)``, ``gradient (H, W, C, 2)`` or None (exact bilinear derivative);
+    ``scale (2,)`` full-resolution pixels per target pixel; ``pixel_scale (P,)``;
+    ``penalty``/``penalty_scale`` as :func:`diffffd._fit.residuals.robust_residual`.
+    """
+
+    def __init__(
+        self, name, vertices, weights, source, target, scale, pixel_scale, gradient, penalty, s
+    ):
+        self.name = name
+        self.V = np.asarray(vertices, np.int64)
+        self.W = np.asarray(weights, np.float64)
+        self.source = np.asarray(source, np.float64)
+        self.scale = np.asarray(scale, np.float64)
+        self.pixel_sq = np.asarray(pixel_scale, np.float64) ** 2
+        self.penalty = penalty
+        self.s = float(s)
+        t = np.asarray(target, np.float64)
+        self.h, self.w, self.c = t.shape
+        self.central = gradient is not None
+        parts = [t.reshape(self.h * self.w, self.c)]
+        if self.central:
+            g = np.asarray(gradient, np.float64).reshape(self.h * self.w, self.c, 2)
+            parts += [g[:, :, 0], g[:, :, 1]]
+        self.stack = np.concatenate(parts, axis=1)  # (H W, C) or (H W, 3 C)
+        self._pattern = None
+        self._rows = None
+
+    # positions in the target level's grid, clipped as Photometric.positions
+    def _positions(self, finest):
+        if self._rows is None:  # (P, N) sparse barycentric rows: one C loop per product
+            p = self.V.shape[0]
+            self._rows = sp.csr_matrix(
+                (self.W.reshape(-1), self.V.reshape(-1), np.arange(0, 3 * p + 1, 3)),
+                shape=(p, finest.shape[0]),
+            )
+        q = self._rows @ finest
+        q = (q + 0.5) / self.scale - 0.5
+        hi = np.array([self.w - 0.5, self.h - 0.5])
+        inside = (q >= -0.5) & (q <= hi)  # derivative of the clip
+        return np.clip(q, -0.5, hi), inside
+
+    def _sample(self, q, derivative: bool):
+        h, w, c = self.h, self.w, self.c
+        x = np.clip(q[:, 0], 0.0, w - 1.0)
+        y = np.clip(q[:, 1], 0.0, h - 1.0)
+        x0 = np.clip(np.floor(x), 0.0, max(w - 2, 0))
+        y0 = np.clip(np.floor(y), 0.0, max(h - 2, 0))
+        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
+        ix0, iy0 = x0.astype(np.intp), y0.astype(np.intp)
+        ix1, iy1 = np.minimum(ix0 + 1, w - 1), np.minimum(iy0 + 1, h - 1)
+        cols = self.stack if (self.central and derivative) else self.stack[:, :c]
+        v00, v01 = cols[iy0 * w + ix0], cols[iy0 * w + ix1]
+        v10, v11 = cols[iy1 * w + ix0], cols[iy1 * w + ix1]
+        top = v00 + fx * (v01 - v00)
+        bottom = v10 + fx * (v11 - v10)
+        out = top + fy * (bottom - top)
+        if not derivative:
+            return out[:, :c], None
+        if self.central:
+            return out[:, :c], np.stack([out[:, c : 2 * c], out[:, 2 * c :]], axis=-1)
+        inx = ((q[:, 0] >= 0.0) & (q[:, 0] <= w - 1.0))[:, None]
+        iny = ((q[:, 1] >= 0.0) & (q[:, 1] <= h - 1.0))[:, None]
+        dx = ((1.0 - fy) * (v01 - v00) + fy * (v11 - v10)) * inx
+        dy = (bottom - top) * iny
+        return out, np.stack([dx, dy], axis=-1)
+
+    def _rho(self, t2):
+        """``(rho(t2), rho'(t2))`` of the penalty, ``t2 = |r|^2`` per pixel."""
+        s = self.s
+        if self.penalty == "l2":
+            return t2, np.ones_like(t2)
+        if self.penalty == "charbonnier":
+            root = np.sqrt(1.0 + t2 / (s * s))
+            return 2.0 * s * s * (root - 1.0), 1.0 / root
+        # huber
+        t = np.sqrt(t2)
+        big = t > s
+        rho = np.where(big, 2.0 * s * t - s * s, t2)
+        d = np.where(big, s / np.where(big, t, 1.0), 1.0)
+        return rho, d
+
+    def cost(self, finest) -> float:
+        """``sum_p pixel_scale_p^2 rho(|r_p|^2)`` (the squared norm of the raw term)."""
+        q, _ = self._positions(finest)
+        v, _ = self._sample(q, False)
+        r = v - self.source
+        rho, _ = self._rho(np.sum(r * r, axis=1))
+        return float(np.sum(self.pixel_sq * rho))
+
+    def _slots(self, n_vertices):
+        """Per pixel and vertex pair ``(k, l)`` the index of the pair ``(V_k, V_l)`` in the
+        level's sparse pattern, and the products ``w_k w_l`` (fixed per level)."""
+        if self._pattern is None:
+            key = (self.V[:, :, None] * n_vertices + self.V[:, None, :]).reshape(-1)
+            pairs, slot = np.unique(key, return_inverse=True)
+            ww = (self.W[:, :, None] * self.W[:, None, :]).reshape(-1)
+            a, b = pairs // n_vertices, pairs % n_vertices
+            self._pattern = (a, b, slot.reshape(-1), ww, _block_structure(a, b, n_vertices))
+        return self._pattern
+
+    def assemble(self, finest, n_vertices):
+        """``(cost, vertex gradient (N, 2), finest Gauss-Newton blocks)``, all unscaled.
+
+        The blocks are ``(a, b, xx, xy, yy)``: vertex pairs and the 2x2 block entries of
+        ``sum_p w_pa w_pb D_p`` (IRLS weights included).
+        """
+        q, inside = self._positions(finest)
+        v, g = self._sample(q, True)
+        r = v - self.source  # (P, C)
+        rho, drho = self._rho(np.sum(r * r, axis=1))
+        omega = self.pixel_sq * drho  # IRLS weight
+        j = g * (inside / self.scale)[:, None, :]  # (P, C, 2): d r / d q (full-res px)
+        b = omega[:, None] * np.einsum("pc,pcd->pd", r, j)  # (P, 2): half the gradient
+        dxx = omega * np.einsum("pc,pc->p", j[..., 0], j[..., 0])
+        dxy = omega * np.einsum("pc,pc->p", j[..., 0], j[..., 1])
+        dyy = omega * np.einsum("pc,pc->p", j[..., 1], j[..., 1])
+        flatV = self.V.reshape(-1)
+        grad = np.stack(
+            [
+                np.bincount(flatV, (self.W * b[:, None, 0]).reshape(-1), minlength=n_vertices),
+                np.bincount(flatV, (self.W * b[:, None, 1]).reshape(-1), minlength=n_vertices),
+            ],
+            axis=1,
+        )
+        a, _, slot, ww, structure = self._slots(n_vertices)
+        m = a.size
+        blocks = [np.bincount(slot, ww * np.repeat(d, 9), minlength=m) for d in (dxx, dxy, dyy)]
+        return float(np.sum(self.pixel_sq * rho)), grad, (structure, *blocks)
+
+
+def _sq(r: np.ndarray) -> float:
+    """``sum(r**2)`` without BLAS (whose threads cost more than the sum on a busy machine)."""
+    return float(np.sum(r * r))
+
+
+def _block_structure(a, b, n_vertices):
+    """CSR structure of the ``(2N, 2N)`` matrix with a 2x2 block at each vertex pair
+    ``(a, b)`` (sorted by ``a`` then ``b``): ``(indptr, indices, positions)``, ``positions``
+    ``(4, m)`` the data slots of each pair's ``xx, xy, yx, yy`` entries."""
+    count = np.bincount(a, minlength=n_vertices)
+    start = np.concatenate([[0], np.cumsum(count)[:-1]])
+    indptr = np.concatenate([[0], np.cumsum(np.repeat(2 * count, 2))])
+    j = np.arange(a.size) - start[a]
+    base, c = 4 * start[a] + 2 * j, 2 * count[a]
+    pos = np.stack([base, base + 1, base + c, base + c + 1])
+    indices = np.empty(4 * a.size, np.int64)
+    indices[pos[0]] = indices[pos[2]] = 2 * b
+    indices[pos[1]] = indices[pos[3]] = 2 * b + 1
+    return indptr, indices, pos
+
+
+def _block_matrix(structure, xx, xy, yy, n_vertices) -> sp.csr_matrix:
+    """The ``(2N, 2N)`` matrix with 2x2 blocks ``[[xx, xy], [xy, yy]]`` (see
+    :func:`_block_structure`)."""
+    indptr, indices, pos = structure
+    data = np.empty(indices.size)
+    data[pos[0]], data[pos[1]], data[pos[2]], data[pos[3]] = xx, xy, xy, yy
+    return sp.csr_matrix((data, indices, indptr), shape=(2 * n_vertices, 2 * n_vertices))
+
+
+# --- the problem --------------------------------------------------------------------------------
+
+_J90 = np.array([[0.0, -1.0], [1.0, 0.0]])
+
+
+class _Level:
+    """One host least-squares problem (a pyramid level, or a landmark / pose fit) in the
+    flattened parameters ``y = (displacement of the free points, log tension, normal)``.
+
+    ``images``: ``[(HostImageTerm, scale)]``; ``observations``: ``[(_Observations, name)]``
+    (landmarks, poses: fixed rows of finest vertices against targets); ``scales``:
+    ``sqrt(weight / count)`` per term name.
+    """
+
+    def __init__(self, setup, images, observations, reg, scales):
+        surface = setup.surface
+        mesh = surface.mesh
+        self.setup = setup
+        self.surface = surface
+        self.N = surface.n_vertices
+        self.n = mesh.n_points
+        self.cols = (2 * setup.free[:, None] + np.arange(2)).ravel()
+        self.nu = self.cols.size
+        self.kt, self.ka = setup.tension_slots.size, setup.normal_slots.size
+        self.size = self.nu + self.kt + self.ka
+        self.fixed_tags = self.kt == 0 and self.ka == 0
+        self.x0 = setup.points0.reshape(-1).copy()
+        self.S2 = cached(
+            surface,
+            "limit_csr2",
+            lambda: sp.kron(surface.limit_stencil.to_csr(), sp.identity(2), format="csr"),
+        )
+        if self.fixed_tags:
+            M = point_map(surface, setup.tension0, setup.normal0)
+            self.G0 = M[:, self.cols].tocsr()
+            self.G0T = self.G0.T.tocsr()
+            self.finest0 = M @ self.x0
+        else:
+            self.G0 = None
+            self.finest0 = None
+            self._ghosts()
+        self.images = images
+        self.scales = scales
+        # observation terms: r = rows2 @ finest - target (scaled per row); J = rows2 @ G
+        self.obs = []
+        for ob, name in observations:
+            sc = scales[name] * np.repeat(np.sqrt(ob.row_weights), 2)
+            R2 = (sp.diags(sc) @ sp.kron(ob.rows, sp.identity(2), format="csr")).tocsr()
+            J = None if self.G0 is None else (R2 @ self.G0).tocsr()
+            self.obs.append((name, scales[name], R2, sc * ob.target.reshape(-1), J))
+        # points-only terms with a constant Jacobian (in all parameters)
+        self.linear = []
+        H = sp.csr_matrix((self.size, self.size))
+        if reg.smoothness > 0:
+            L = cached(
+                surface,
+                "laplacian",
+                lambda: laplacian_matrix(mesh.triangles, mesh.n_points, mesh.points),
+            )
+            L2 = sp.kron(L, sp.identity(2), format="csr")
+            sc = scales["smoothness"]
+            B = self._pad(sc * L2[:, self.cols])
+            c = sc * (L2 @ (self.x0 - mesh.points.reshape(-1)))
+            self.linear.append(("smoothness", sc, B, c))
+            H = H + (B.T @ B).tocsr()
+        self.rigid = None
+        if reg.rigidity > 0:
+            inv, sqa = cached(
+                surface, "rigidity", lambda: rigidity_arrays(mesh.points, mesh.triangles)
+            )
+            tri = mesh.triangles
+            m = tri.shape[0]
+            # residual (f, i, j) = sqrt(a_f) (sum_c D_ic inv_cj - R_ij), D_i0 = x1 - x0,
+            # D_i1 = x2 - x0; linear in the points once R is held fixed
+            coef = np.stack([-(inv[:, 0, :] + inv[:, 1, :]), inv[:, 0, :], inv[:, 1, :]], 1)
+            rows, cols, vals = [], [], []
+            for i in range(2):
+                for jj in range(2):
+                    for v in range(3):
+                        rows.append(4 * np.arange(m) + 2 * i + jj)
+                        cols.append(2 * tri[:, v] + i)
+                        vals.append(sqa * coef[:, v, jj])
+            Jr = sp.csr_matrix(
+                (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                shape=(4 * m, 2 * self.n),
+            )
+            sc = scales["rigidity"]
+            Jf = self._pad(sc * Jr[:, self.cols])
+            H = H + (Jf.T @ Jf).tocsr()
+            self.rigid = (tri, inv, sqa, sc, Jf)
+        self.H_const = H
+        self.fold = None
+        if reg.foldover > 0:
+            rest_area = cached(
+                surface, "rest_area", lambda: signed_areas(surface.rest, surface.triangles)
+            )
+            self.fold = (surface.triangles, 1.0 / rest_area, reg.foldover_fraction)
+
+    def names(self) -> list[str]:
+        out = [t.name for t, _ in self.images] + [o[0] for o in self.obs]
+        out += [t[0] for t in self.linear]
+        return (
+            out + ["rigidity"] * (self.rigid is not None) + ["foldover"] * (self.fold is not None)
+        )
+
+    def _pad(self, B) -> sp.csr_matrix:
+        """``B`` over the point columns, zero columns for log tension and normal."""
+        if self.size == self.nu:
+            return sp.csr_matrix(B)
+        return sp.hstack([B, sp.csr_matrix((B.shape[0], self.size - self.nu))], format="csr")
+
+    def _ghosts(self):
+        """Each ghost's extended index, owner ``P`` and the parameter columns of its tag."""
+        lay = self.surface.layout
+        n, nb = self.n, lay.border_p.size
+        gi = [n + np.arange(2 * nb), n + 2 * nb + np.arange(lay.spoke_p.size)]
+        gp = [np.repeat(lay.border_p, 2), lay.spoke_p]
+        slot = [np.repeat(lay.border_slot, 2), lay.interior_slot[lay.spoke_islot]]
+        gi, gp, slot = (np.concatenate(a).astype(np.int64) for a in (gi, gp, slot))
+        k = len(self.surface.mesh.interpolating)
+        col_t = np.full(k, -1)
+        col_t[self.setup.tension_slots] = self.nu + np.arange(self.kt)
+        col_a = np.full(k, -1)
+        col_a[self.setup.normal_slots] = self.nu + self.kt + np.arange(self.ka)
+        self.ghost = (gi, gp, col_t[slot], col_a[slot])
+
+    def unpack(self, y):
+        x = self.x0.copy()
+        x[self.cols] += y[: self.nu]
+        t = self.setup.tension0.copy()
+        a = self.setup.normal0.copy()
+        t[self.setup.tension_slots] = np.exp(y[self.nu : self.nu + self.kt])
+        a[self.setup.normal_slots] = y[self.nu + self.kt :]
+        return x, t, a
+
+    def pack(self, y: dict) -> np.ndarray:
+        parts = [np.asarray(y.get("displacement", np.zeros((0, 2))), np.float64).reshape(-1)]
+        parts.append(np.asarray(y.get("log_tension", np.zeros(0)), np.float64))
+        parts.append(np.asarray(y.get("normal", np.zeros(0)), np.float64))
+        return np.concatenate(parts)
+
+    def as_dict(self, y) -> dict:
+        out = {}
+        if self.nu:
+            out["displacement"] = y[: self.nu].reshape(-1, 2)
+        if self.kt:
+            out["log_tension"] = y[self.nu : self.nu + self.kt]
+        if self.ka:
+            out["normal"] = y[self.nu + self.kt :]
+        return out
+
+    def pose(self, y, jacobian: bool):
+        """``(points (2n,), finest (N, 2), G (2N, size) or None)``: ``G = d finest / d y``."""
+        x, t, a = self.unpack(y)
+        if self.fixed_tags:
+            return x, (self.finest0 + self.G0 @ y).reshape(-1, 2), self.G0
+        ext = self.surface.extended_points_numpy(x.reshape(-1, 2), tension=t, normal=a)
+        finest = (self.S2 @ ext.reshape(-1)).reshape(-1, 2)
+        if not jacobian:
+            return x, finest, None
+        E = extended_point_map(self.surface, t, a, check=False)
+        gi, gp, ct, ca = self.ghost
+        arm = ext[gi] - ext[gp]  # ghost - P: R(normal) / tension times a linear part
+        rows, cols, vals = [], [], []
+        for col, d in ((ct, -arm), (ca, arm @ _J90.T)):  # d/dlog t, d/d normal
+            keep = col >= 0
+            for c in range(2):
+                rows.append(2 * gi[keep] + c)
+                cols.append(col[keep])
+                vals.append(d[keep, c])
+        D = sp.csr_matrix(
+            (np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+            shape=(E.shape[0], self.size),
+        )
+        Dext = sp.hstack([E[:, self.cols], D[:, self.nu :]], format="csr")
+        return x, finest, (self.S2 @ Dext).tocsr()
+
+    # nonlinear regularisers
+    def _rigidity(self, x):
+        tri, inv, sqa, _, _ = self.rigid
+        p = x.reshape(-1, 2)[tri]
+        D = np.stack([p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]], axis=-1)
+        J = D @ inv
+        a, b, c, d = J[:, 0, 0], J[:, 0, 1], J[:, 1, 0], J[:, 1, 1]
+        cx, sx = a + d, c - b
+        n2 = cx * cx + sx * sx
+        ok = n2 > np.finfo(np.float64).tiny * 1e6
+        inv_n = 1.0 / np.sqrt(np.where(ok, n2, 1.0))
+        cos, sin = np.where(ok, cx * inv_n, 1.0), np.where(ok, sx * inv_n, 0.0)
+        r = np.stack([a - cos, b + sin, c - sin, d - cos], axis=-1)
+        return (r * sqa[:, None]).reshape(-1)
+
+    def _foldover(self, fin, jacobian: bool):
+        tri, inv_area, tau = self.fold
+        x = fin[tri]
+        e1, e2 = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]
+        area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        gap = np.maximum(tau - area * inv_area, 0.0)
+        r = gap**2 / tau
+        if not jacobian:
+            return r, None
+        act = np.flatnonzero(gap > 0)
+        if act.size == 0:
+            return r, None
+        e1, e2, t = e1[act], e2[act], tri[act]
+        dA = np.stack(
+            [
+                0.5 * np.stack([e1[:, 1] - e2[:, 1], e2[:, 0] - e1[:, 0]], -1),
+                0.5 * np.stack([e2[:, 1], -e2[:, 0]], -1),
+                0.5 * np.stack([-e1[:, 1], e1[:, 0]], -1),
+            ],
+            axis=1,
+        )  # (K, 3, 2) d area / d vertex
+        coef = (-2.0 * gap[act] * inv_area[act] / tau)[:, None, None] * dA
+        rows = np.repeat(np.arange(act.size), 6)
+        cols = (2 * t[:, :, None] + np.arange(2)).reshape(-1)
+        J = sp.csr_matrix((coef.reshape(-1), (rows, cols)), shape=(act.size, 2 * self.N))
+        return r, (act, J)
+
+    def evaluate(self, y, with_system: bool):
+        """``(cost, norms)`` or ``(cost, norms, H, g)`` at ``y`` (``g`` half the gradient,
+        ``H`` the sparse Gauss-Newton matrix)."""
+        x, fin, G = self.pose(y, with_system)
+        g = np.zeros(self.size) if with_system else None
+        if not (np.all(np.isfinite(fin)) and np.all(np.isfinite(x))):
+            norms = dict.fromkeys(self.names(), np.nan)
+            if not with_system:
+                return np.nan, norms
+            return np.nan, norms, sp.csr_matrix(([np.nan], ([0], [0])), shape=(self.size,) * 2), g
+        norms, cost = {}, 0.0
+        H = self.H_const if with_system else None
+        if with_system:
+            GT = self.G0T if G is self.G0 else G.T.tocsr()
+            gv_total = np.zeros((self.N, 2))
+            blocks = []
+        for term, sc in self.images:
+            if with_system:
+                c, gv, blk = term.assemble(fin, self.N)
+                gv_total += sc * sc * gv
+                blocks.append((sc * sc, blk))
+            else:
+                c = term.cost(fin)
+            norms[term.name] = np.sqrt(c)
+            cost += sc * sc * c
+        if with_system and blocks:
+            Hn = sum(
+                _block_matrix(blk[0], w * blk[1], w * blk[2], w * blk[3], self.N)
+                for w, blk in blocks
+            )
+            H = H + GT @ (Hn @ G)
+            g += GT @ gv_total.reshape(-1)
+        for name, sc, R2, target, J in self.obs:
+            r = R2 @ fin.reshape(-1) - target
+            norms[name] = np.sqrt(_sq(r)) / sc
+            cost += _sq(r)
+            if with_system:
+                J = (R2 @ G).tocsr() if J is None else J
+                H = H + J.T @ J
+                g += J.T @ r
+        for name, sc, B, c in self.linear:
+            r = B @ y + c
+            norms[name] = np.sqrt(_sq(r)) / sc
+            cost += _sq(r)
+            if with_system:
+                g += B.T @ r
+        if self.rigid is not None:
+            sc, Jf = self.rigid[3], self.rigid[4]
+            r = self._rigidity(x)
+            norms["rigidity"] = np.sqrt(_sq(r))
+            cost += sc * sc * _sq(r)
+            if with_system:
+                g += Jf.T @ (sc * r)
+        if self.fold is not None:
+            r, jac = self._foldover(fin, with_system)
+            sc = self.scales["foldover"]
+            norms["foldover"] = np.sqrt(_sq(r))
+            cost += sc * sc * _sq(r)
+            if with_system and jac is not None:
+                act, J = jac
+                Ju = (sc * (J @ G)).tocsr()
+                H = H + Ju.T @ Ju
+                g += Ju.T @ (sc * r[act])
+        if not with_system:
+            return cost, norms
+        return cost, norms, sp.csr_matrix(H), g
+
+
+def _solve(H: sp.spmatrix, g: np.ndarray, lam: float) -> np.ndarray:
+    """``-(H + lam diag(H))^-1 g`` (Marquardt's scaling; a tiny ridge where ``diag(H)`` is 0).
+
+    ``H`` is sparse (control points couple with their neighbours only): SuperLU factors it in
+    about a millisecond and, unlike a dense LAPACK solve, never starts BLAS threads, which on a
+    loaded machine cost 50x more than the solve.
+    """
+    d = H.diagonal()
+    d = np.maximum(d, 1e-12 * max(float(d.max(initial=0.0)), 1e-300))
+    A = (H + sp.diags(lam * d)).tocsc()
+    try:
+        # symmetric positive definite: symmetric mode, minimum degree on A^T + A, no pivoting
+        lu = spla.splu(
+            A,
+            permc_spec="MMD_AT_PLUS_A",
+            diag_pivot_thresh=0.0,
+            options={"SymmetricMode": True},
+        )
+        return -lu.solve(g)
+    except RuntimeError:  # exactly singular
+        return -spla.lsqr(A, g, atol=1e-12, btol=1e-12)[0]
+
+
+def host_solve(setup, images, observations, reg, scales, *, y0, method, max_steps, rtol, atol):
+    """One host solve: ``(y dict, result, steps, norms, cost)`` like
+    :func:`diffffd._fit.solve.solve`; ``y0`` the start parameters (a dict as
+    :meth:`diffffd._fit.problem._Setup.y0` gives)."""
+    TRACES["host"] += 1
+    lvl = _Level(setup, images, observations, reg, scales)
+    y = lvl.pack(y0)
+    u, result, steps, norms, cost = _iterate(lvl, y, method, max_steps, rtol, atol)
+    return lvl.as_dict(u), result, steps, norms, cost
+
+
+def _iterate(lvl, u, method, max_steps, rtol, atol):
+    steps = 0
+    cost, norms, H, g = lvl.evaluate(u, True)
+    if not (np.isfinite(cost) and np.all(np.isfinite(H.data)) and np.all(np.isfinite(g))):
+        return u, optx.RESULTS.nonfinite, 0, norms, cost
+    result = optx.RESULTS.nonlinear_max_steps_reached
+    lam = 1e-3 if method == "lm" else 1e-12
+    retries = 0
+    while steps < max_steps:
+        steps += 1
+        du = _solve(H, g, lam)
+        # Backtracking: the step, then halves of it, until the cost decreases (trials cost
+        # a third of a step: positions and samples only).
+        t, c_new = 1.0, np.inf
+        for _ in range(_BACKTRACKS + 1):
+            c_new, _ = lvl.evaluate(u + t * du, False)
+            if np.isfinite(c_new) and c_new < cost:
+                break
+            t *= 0.5
+        else:
+            t = 0.0
+        if t == 0.0:
+            # No decrease along the step, even at 1/16 of it. Where the model still promises
+            # a real decrease, damp harder (LM: towards steepest descent) and try again; else
+            # the Gauss-Newton model (whose central-difference Jacobian is not the exact
+            # derivative for images) has reached the accuracy it can give: converged.
+            promised = -(2.0 * float(np.sum(g * du)) + float(np.sum(du * (H @ du))))
+            if method == "lm" and retries < 2 and promised > 100.0 * rtol * cost:
+                lam, retries = lam * 10.0, retries + 1
+                continue
+            result = optx.RESULTS.successful
+            break
+        retries = 0
+        du = t * du
+        predicted = -(2.0 * float(np.sum(g * du)) + float(np.sum(du * (H @ du))))
+        new = lvl.evaluate(u + du, True)
+        u = u + du
+        if not (np.all(np.isfinite(new[2].data)) and np.all(np.isfinite(new[3]))):
+            result = optx.RESULTS.nonfinite
+            break
+        decrease = cost - new[0]
+        cost, norms, H, g = new
+        if method == "lm":  # Nielsen's update from the gain ratio of the step taken
+            rho = decrease / predicted if predicted > 0 else 0.0
+            lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3) if t == 1.0 else 2.0 / t
+        if np.max(np.abs(du), initial=0.0) <= atol or decrease <= rtol * cost:
+            result = optx.RESULTS.successful
+            break
+    return u, result, steps, norms, cost
