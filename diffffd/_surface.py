@@ -27,6 +27,7 @@ of each level, see :mod:`diffffd._topology`); finest triangle ``F`` descends fro
 
 from __future__ import annotations
 
+import contextlib
 import functools
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
@@ -89,6 +90,29 @@ def _areas(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     )
 
 
+@contextlib.contextmanager
+def _no_hugepages():
+    """NumPy's transparent-huge-page advice off while a surface is built.
+
+    NumPy asks the kernel for huge pages for every array of 4 MiB or more; where the kernel
+    compacts memory to serve that advice (``transparent_hugepage/defrag = madvise``, a common
+    default), the first build of a large surface in a process spent more time in the kernel
+    than computing (10 000 points at level 4 on this machine: 4.0 s wall, 3.6 s of it system
+    time, against 2.0 s without the advice). The build's arrays are short-lived temporaries,
+    which gain nothing from huge pages.
+    """
+    core = getattr(np, "_core", None) or np.core
+    setter = getattr(core.multiarray, "_set_madvise_hugepage", None)
+    if setter is None:
+        yield
+        return
+    before = setter(False)
+    try:
+        yield
+    finally:
+        setter(before)
+
+
 def _untagged(mesh: ControlMesh) -> ControlMesh:
     return mesh.replace(interpolating=(), tension=None, normal=None)
 
@@ -118,6 +142,11 @@ def untagged_rest_folds(mesh: ControlMesh, levels: int = 3) -> list[int]:
     positions (what :attr:`Surface.rest_folds` reports for each of those levels), computed in
     one pass of sparse products (no stencil composition): the builders' real test.
     """
+    with _no_hugepages():
+        return _untagged_rest_folds(mesh, levels)
+
+
+def _untagged_rest_folds(mesh: ControlMesh, levels: int) -> list[int]:
     topo = Topology.from_triangles(mesh.triangles, mesh.n_points)
     rings = topo.edge_rings()
     pos = mesh.points
@@ -316,6 +345,10 @@ class Surface:
         self._device: dict = {}
 
     def _build(self, layout: GhostLayout) -> None:
+        with _no_hugepages():
+            self._build_arrays(layout)
+
+    def _build_arrays(self, layout: GhostLayout) -> None:
         """Subdivide the ghost-extended mesh ``layout`` and compute the rest positions.
 
         The map is kept factorized (one :class:`~diffffd._stencil.Factor` per level and the
