@@ -555,6 +555,16 @@ def test_other_solvers_register_too(solver, image_pair, image_surface):
     assert _pixel_error(image_surface, r, (H, W)) < 0.3
 
 
+@pytest.mark.parametrize("kwargs", [{}, {"linear_solver": "cg"}])
+def test_colour_pairs_register_on_both_paths(kwargs, image_pair, image_surface):
+    """RGB images on the host path and on the compiled path (whose gradient images have 2 C
+    channels, sampled one derivative at a time)."""
+    src, tgt = image_pair
+    rgb = [np.stack([a, 0.5 * a, 1.0 - a], -1) for a in (src, tgt)]
+    r = fit_image(image_surface, *rgb, levels=1, max_steps=200, progress=False, **kwargs)
+    assert _pixel_error(image_surface, r, (H, W)) < 0.3
+
+
 def test_image_fit_compiles_once_per_level(image_pair, image_surface, lm_fit, monkeypatch):
     calls = []
     inner = fitmod._weighted_residuals

@@ -268,9 +268,11 @@ def _sample_with_gradient_image_jvp(primals, tangents):
     image, gradient, xy = primals
     _, _, dxy = tangents
     value = sample_bilinear(image, xy)[0]
-    g, _ = sample_bilinear(gradient.reshape(*gradient.shape[:2], -1), xy)
-    g = g.reshape(xy.shape[0], image.shape[2], 2)
-    return value, jnp.einsum("pcd,pd->pc", g, dxy)
+    # the x and y derivative images one at a time: each has the image's C <= 4 channels
+    grad = gradient.reshape(*gradient.shape[:2], image.shape[2], 2)
+    gx, _ = sample_bilinear(grad[..., 0], xy)
+    gy, _ = sample_bilinear(grad[..., 1], xy)
+    return value, gx.reshape(value.shape) * dxy[:, :1] + gy.reshape(value.shape) * dxy[:, 1:]
 
 
 class Smoothness(eqx.Module):
