@@ -254,6 +254,19 @@ def _host_level(
     return out, solved[0]
 
 
+def _level_record(level: int, source, pixels, out) -> dict:
+    """One pyramid level's entry of ``FitResult.history``."""
+    return {
+        "stage": f"level {level}",
+        "shape": source.shape[:2],
+        "pixels": int(pixels.size),
+        "steps": int(out.steps),
+        "cost": out.cost,
+        "message": out.message,
+        "success": out.success,
+    }
+
+
 def fit_images(
     setup: _Setup,
     term: ImageTerm,
@@ -372,17 +385,7 @@ def fit_images(
                 max_steps,
                 where,
             )
-            history.append(
-                {
-                    "stage": f"level {lv}",
-                    "shape": S_l.shape[:2],
-                    "pixels": int(pix.size),
-                    "steps": int(out.steps),
-                    "cost": out.cost,
-                    "message": out.message,
-                    "success": out.success,
-                }
-            )
+            history.append(_level_record(lv, S_l, pix, out))
             if not tree_finite(y):
                 break
             continue
@@ -441,17 +444,7 @@ def fit_images(
         solved = solve(opt, y, problem, max_steps)
         y = solved[0]
         out = finish(lsetup, solved, [], where=where, max_steps=max_steps, solver=options.name)
-        history.append(
-            {
-                "stage": f"level {lv}",
-                "shape": S_l.shape[:2],
-                "pixels": int(pix.size),
-                "steps": int(out.steps),
-                "cost": out.cost,
-                "message": out.message,
-                "success": out.success,
-            }
-        )
+        history.append(_level_record(lv, S_l, pix, out))
         if not tree_finite(y):
             break
     bar.close()
