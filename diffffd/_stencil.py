@@ -1,8 +1,12 @@
-"""Stencils: static sparse linear maps stored as flat COO triples and applied in JAX.
+"""Stencils: static sparse linear maps, built on the host and applied in JAX.
 
-A stencil is data (OpenSubdiv's ``StencilTable``): ``rows``, ``cols``, ``weights`` with rows
-sorted, built once in float64 on the host and applied with :func:`jax.ops.segment_sum`, which
-differentiates in both operands and works under ``jit``, ``grad``, ``jacfwd`` and ``vmap``.
+A stencil is data (OpenSubdiv's ``StencilTable``), built once in float64 on the host. A
+:class:`Factor` is one level's map as blocks of fixed-width rows (what evaluation applies, one
+factor after the other, with :func:`factor_product`); a :class:`Stencil` is a composed map as a
+COO triple ``rows``, ``cols``, ``weights`` with rows sorted (what host-side sparse work and the
+compiled fits use, applied with :func:`jax.ops.segment_sum`). Both differentiate under
+``jit``, ``grad``, ``jacfwd`` and ``vmap``. Size buckets (:func:`shared_buckets`) let surfaces
+of similar size share one compiled evaluation.
 """
 
 from __future__ import annotations
@@ -23,16 +27,10 @@ __all__ = [
     "FactorArrays",
     "factor_arrays",
     "factor_product",
-    "RowBuckets",
     "compose",
-    "row_buckets",
-    "apply_row_buckets",
     "StencilArrays",
-    "coo_arrays",
-    "stencil_product",
     "size_bucket",
     "shared_buckets",
-    "padded_arrays",
 ]
 
 
@@ -177,9 +175,13 @@ def _ell_apply(cols, weights, x):
 
 @jax.custom_jvp
 def factor_product(arrays: FactorArrays, x):
-    """``y = S x`` for a :class:`Factor` given as :class:`FactorArrays` (see
-    :func:`stencil_product`: fast gathers for the value, one gather and one sorted segment
-    sum per block for the tangent map, so ``grad`` runs one scatter per block)."""
+    """``y = S x`` for a :class:`Factor` given as :class:`FactorArrays`.
+
+    The value is computed with contiguous gathers fused with multiply-adds; the tangent map
+    with one gather and one sorted segment sum per block over the same entries, so that its
+    transpose (what ``grad``/``vjp`` run) is one gather and one scatter per block instead of
+    one scatter per entry slot. Differentiable in ``x`` under every transformation; the
+    weights are constants."""
     parts = [_ell_apply(c, w, x) for c, w in zip(arrays.cols, arrays.weights, strict=True)]
     return jnp.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
 
@@ -203,77 +205,12 @@ def compose(matrices: list[sp.spmatrix]) -> sp.csr_matrix:
     return out
 
 
-class RowBuckets(NamedTuple):
-    """A stencil regrouped for evaluation: rows bucketed by their number of entries.
-
-    Bucket ``b`` holds ``R_b`` rows padded to ``K_b`` entries (padding has weight 0 and column
-    0), stored entry-major: ``cols[b]``, ``weights[b]`` of shape ``(K_b, R_b)``. The buckets'
-    rows, concatenated, are the output rows permuted; ``inverse[i]`` is where output row ``i``
-    sits, and ``rows[b]`` ``(R_b,)`` are bucket ``b``'s row indices. Applying it is ``K_b`` contiguous gathers and fused multiply-adds per bucket (no
-    scatter, no large temporaries), XLA's fast path on CPU and GPU alike; its derivatives are
-    those of gathers, so it differentiates in ``x`` (and in the weights).
-    """
-
-    cols: tuple
-    weights: tuple
-    rows: tuple
-    inverse: jax.Array
-
-
-def row_buckets(stencil: Stencil, *, multiple: int = 4, dtype=None) -> RowBuckets:
-    """Regroup ``stencil``'s rows into :class:`RowBuckets` (host work, once per stencil)."""
-    n_out = stencil.shape[0]
-    counts = np.bincount(stencil.rows, minlength=n_out)
-    width = np.maximum(multiple, -(-counts // multiple) * multiple)
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    order = np.argsort(width, kind="stable")
-    cols_b, w_b, rows_b = [], [], []
-    for k in np.unique(width):
-        rows_k = order[width[order] == k]
-        rows_b.append(jnp.asarray(rows_k.astype(np.int32)))
-        offs = np.arange(k)[:, None]
-        valid = offs < counts[rows_k][None, :]
-        idx = np.where(valid, start[rows_k][None, :] + offs, 0)
-        cols_b.append(jnp.asarray(np.where(valid, stencil.cols[idx], 0).astype(np.int32)))
-        w_b.append(jnp.asarray(np.where(valid, stencil.weights[idx], 0.0), dtype=dtype))
-    inverse = np.empty(n_out, dtype=np.int32)
-    inverse[order] = np.arange(n_out, dtype=np.int32)
-    return RowBuckets(tuple(cols_b), tuple(w_b), tuple(rows_b), jnp.asarray(inverse))
-
-
-def apply_row_buckets(buckets: RowBuckets, x):
-    """``y = S x`` for ``x (n_in, d)`` with ``S`` given as :class:`RowBuckets`; dtype of ``x``.
-
-    Each coordinate column and each entry slot is gathered on its own: 1-D gathers fused with
-    the multiply-adds, which XLA keeps in registers (measured 3.5x faster on CPU than one
-    ``(R, K)`` gather followed by a reduction, whose temporaries spill out of cache).
-    """
-    columns = [x[:, j] for j in range(x.shape[1])]
-    parts = []
-    for c, w in zip(buckets.cols, buckets.weights, strict=True):
-        w = w.astype(x.dtype)
-        acc = []
-        for xj in columns:
-            total = w[0] * xj[c[0]]
-            for k in range(1, c.shape[0]):
-                total = total + w[k] * xj[c[k]]
-            acc.append(total)
-        parts.append(jnp.stack(acc, axis=1))
-    return jnp.concatenate(parts, axis=0)[buckets.inverse]
-
-
 class StencilArrays(NamedTuple):
     """A stencil's COO triple as device arrays (``rows`` sorted), plus its output size."""
 
     rows: jax.Array
     cols: jax.Array
     weights: jax.Array
-
-
-def coo_arrays(stencil: Stencil, *, dtype=None) -> StencilArrays:
-    return StencilArrays(
-        jnp.asarray(stencil.rows), jnp.asarray(stencil.cols), jnp.asarray(stencil.weights, dtype)
-    )
 
 
 def _coo_product(coo: StencilArrays, x, n_out: int):
@@ -287,25 +224,6 @@ def _coo_product(coo: StencilArrays, x, n_out: int):
         ],
         axis=1,
     )
-
-
-@jax.custom_jvp
-def stencil_product(buckets: RowBuckets, coo: StencilArrays, x):
-    """``y = S x``, with ``S`` given both as :class:`RowBuckets` and as its COO triple.
-
-    The value is computed with the fast gather form (:func:`apply_row_buckets`); the tangent
-    map with one gather and one sorted segment sum over the COO entries, so that its transpose
-    (what ``grad``/``vjp`` run) is one gather and one scatter instead of one scatter per entry
-    slot. Differentiable in ``x`` under every transformation; the weights are constants.
-    """
-    return apply_row_buckets(buckets, x)
-
-
-@stencil_product.defjvp
-def _stencil_product_jvp(primals, tangents):
-    buckets, coo, x = primals
-    y = apply_row_buckets(buckets, x)
-    return y, _coo_product(coo, tangents[2], y.shape[0])
 
 
 # --- size buckets: one compiled evaluation for many topologies ---------------------------------
@@ -354,39 +272,3 @@ def shared_buckets(kind, sizes, *, minimum: int = 8, slack: float = 2.0) -> tupl
 def _repeated_rows(n_out: int, width: int) -> jax.Array:
     """``repeat(arange(n_out), width)`` on the device, shared by every stencil of that shape."""
     return jax.device_put(np.repeat(np.arange(n_out, dtype=np.int32), width))
-
-
-def padded_arrays(
-    stencil: Stencil, *, n_out: int, cols, width: int, dtype=None
-) -> tuple[RowBuckets, StencilArrays]:
-    """``stencil`` as one bucket of ``n_out`` rows of ``width`` entries, and the same entries
-    as a row-major COO triple (for the tangent map), columns renumbered by ``cols`` (old
-    column -> new), padding with weight 0 and column 0.
-
-    The shapes depend only on ``(n_out, width)``, so stencils of different topologies padded
-    to the same buckets share one compiled evaluation.
-    """
-    rows, w = stencil.rows, stencil.weights
-    c = np.asarray(cols, dtype=np.int32)[stencil.cols]
-    counts = np.bincount(rows, minlength=stencil.shape[0])
-    if counts.size and counts.max() > width:
-        raise ValueError(f"a stencil row has {counts.max()} entries; `width` is {width}")
-    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    slot = np.arange(rows.size) - start[rows]
-    ell_c = np.zeros((width, n_out), dtype=np.int32)
-    ell_w = np.zeros((width, n_out), dtype=np.float64)
-    ell_c[slot, rows] = c
-    ell_w[slot, rows] = w
-    buckets = RowBuckets(
-        (jax.device_put(ell_c),),
-        (jax.device_put(ell_w if dtype is None else ell_w.astype(dtype)),),
-        (jax.device_put(np.arange(n_out, dtype=np.int32)),),
-        jax.device_put(np.arange(n_out, dtype=np.int32)),
-    )
-    # The same entries, row-major, as the COO triple of the tangent map (rows sorted).
-    coo = StencilArrays(
-        _repeated_rows(n_out, width),
-        jax.device_put(np.ascontiguousarray(ell_c.T).ravel()),
-        jax.device_put(np.ascontiguousarray(ell_w.T).ravel().astype(dtype or np.float64)),
-    )
-    return buckets, coo

@@ -396,6 +396,7 @@ class Surface:
         self._n_vertices = finest.n_vertices
         self._level_stencil = None
         self._limit_stencil = None
+        self._topology = None
         self.rest_level, self.rest = x, rest
 
         self.triangles = triangles
@@ -408,7 +409,7 @@ class Surface:
     def topology(self) -> Topology:
         """The finest level's full :class:`~diffffd._topology.Topology` (built on first use;
         the surface itself never needs the finest edges)."""
-        if getattr(self, "_topology", None) is None:
+        if self._topology is None:
             topo = Topology.from_triangles(self.layout.triangles, self.layout.n_extended)
             for _ in range(self.levels):
                 topo = topo.refined()

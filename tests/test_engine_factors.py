@@ -95,7 +95,7 @@ def test_factors_are_the_level_matrices(name):
 def test_surface_never_builds_the_finest_edges_but_can():
     mesh = set_interpolating(ControlMesh(*zoo.with_hole()), [3])
     s = Surface(mesh, levels=3)
-    assert getattr(s, "_topology", None) is None
+    assert s._topology is None
     full = s.topology  # on demand
     assert full.n_vertices == s.n_vertices
     assert np.array_equal(full.triangles, s.triangles)
