@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
@@ -106,11 +107,21 @@ def _no_hugepages():
     if setter is None:
         yield
         return
-    before = setter(False)
+    with _HUGEPAGE_LOCK:  # builds in several threads: the first in turns it off, the last on
+        if _HUGEPAGE_DEPTH[0] == 0:
+            _HUGEPAGE_DEPTH[1] = setter(False)
+        _HUGEPAGE_DEPTH[0] += 1
     try:
         yield
     finally:
-        setter(before)
+        with _HUGEPAGE_LOCK:
+            _HUGEPAGE_DEPTH[0] -= 1
+            if _HUGEPAGE_DEPTH[0] == 0:
+                setter(_HUGEPAGE_DEPTH[1])
+
+
+_HUGEPAGE_LOCK = threading.Lock()
+_HUGEPAGE_DEPTH = [0, True]  # builds running, NumPy's setting before the first of them
 
 
 def _untagged(mesh: ControlMesh) -> ControlMesh:

@@ -145,3 +145,23 @@ def test_factor_evaluation_gradients():
     jac = jax.jacfwd(lambda p: plain_surface.evaluate(p))(pts)
     dense = plain_surface.limit_stencil.to_csr().toarray()
     np.testing.assert_allclose(np.asarray(jac)[:, 0, :, 0], dense, atol=1e-12)
+
+
+def test_builds_in_threads_restore_numpys_huge_page_setting():
+    """The build turns NumPy's huge-page advice off (docs: README §Editing speed) and the last
+    of several concurrent builds turns it back to what it was."""
+    import threading
+
+    setter = np._core.multiarray._set_madvise_hugepage
+    mesh = mesh_from_points(np.random.default_rng(0).uniform(0, 100, (60, 2)))
+    for before in (True, False):
+        setter(before)
+        threads = [
+            threading.Thread(target=lambda: [Surface(mesh, levels=2) for _ in range(4)])
+            for _ in range(3)
+        ]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        assert setter(True) is before
