@@ -152,7 +152,7 @@ def test_builds_in_threads_restore_numpys_huge_page_setting():
     of several concurrent builds turns it back to what it was."""
     import threading
 
-    setter = np._core.multiarray._set_madvise_hugepage
+    setter = (getattr(np, "_core", None) or np.core).multiarray._set_madvise_hugepage
     mesh = mesh_from_points(np.random.default_rng(0).uniform(0, 100, (60, 2)))
     for before in (True, False):
         setter(before)
