@@ -72,6 +72,11 @@ def _number_arg(low: float, high: float, *, low_open: bool = True):
     return parse
 
 
+def _scale_arg(text: str) -> float | str:
+    """``--penalty-scale``: a positive number, or ``auto``."""
+    return "auto" if text.strip().lower() == "auto" else _number_arg(0.0, float("inf"))(text)
+
+
 def _antialias_arg(text: str) -> int:
     """``--antialias K``: K x K samples per pixel, 1 to 16 (0 and 1 are off)."""
     try:
@@ -629,16 +634,18 @@ def _add_fit(sub):
     )
     p.add_argument(
         "--penalty",
-        choices=("l2", "charbonnier", "huber"),
+        choices=("l2", "charbonnier", "huber", "cauchy"),
         default="l2",
-        help="photometric penalty: l2, or robust charbonnier/huber for occlusions (l2)",
+        help="photometric penalty: l2, or robust charbonnier/huber (convex) or cauchy "
+        "(redescending: occluders pull least) for occlusions (l2)",
     )
     p.add_argument(
         "--penalty-scale",
-        type=_number_arg(0.0, float("inf")),
+        type=_scale_arg,
         default=0.05,
         metavar="S",
-        help="intensity where the robust penalty turns linear (0.05)",
+        help="intensity where the robust penalty turns linear, or 'auto': four robust "
+        "standard deviations of the residuals, per pyramid level (0.05)",
     )
     p.add_argument("--fit-tension", action="store_true", help="also fit tensions")
     p.add_argument("--fit-normal", action="store_true", help="also fit normals")

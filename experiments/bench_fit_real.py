@@ -16,7 +16,9 @@ Pairs (all ship with scikit-image, no download):
 
 Methods, all estimating the source -> target displacement on the source grid, timed in this
 process: diffffd ``fit_image`` (regular control grid of ``--spacing`` px, Loop level
-``--subdiv``, 3-level pyramid; L2 and Charbonnier penalties; cold = first call, including
+``--subdiv``, 3-level pyramid; L2 and Charbonnier penalties (scale ``--penalty-scale``), and
+the recommended setting for occlusions, the redescending Cauchy penalty with
+``penalty_scale="auto"`` (from the residuals' median, per level); cold = first call, including
 first imports and per-surface host caches -- the default host solver compiles nothing; warm =
 second call), scikit-image
 ``optical_flow_tvl1`` and ``optical_flow_ilk`` (defaults; reference = source, moving = target),
@@ -125,7 +127,7 @@ def epe(est, flow, valid, margin):
     return float(np.linalg.norm(est - flow, axis=-1)[m].mean())
 
 
-def run_diffffd(src, tgt, args, penalty):
+def run_diffffd(src, tgt, args, penalty, penalty_scale=None):
     import diffffd
 
     pts, tri = control_grid(*src.shape, args.spacing)
@@ -134,7 +136,7 @@ def run_diffffd(src, tgt, args, penalty):
         levels=3,
         max_steps=args.max_steps,
         penalty=penalty,
-        penalty_scale=args.penalty_scale,
+        penalty_scale=args.penalty_scale if penalty_scale is None else penalty_scale,
         smoothness=args.smoothness,
         pad=args.pad,
         progress=False,
@@ -231,6 +233,7 @@ def main(argv=None) -> dict:
         runs = [
             ("diffffd_l2", run_diffffd, (src, tgt, args, "l2")),
             ("diffffd_charbonnier", run_diffffd, (src, tgt, args, "charbonnier")),
+            ("diffffd_cauchy_auto", run_diffffd, (src, tgt, args, "cauchy", "auto")),
             ("tvl1", run_tvl1, (src, tgt)),
             ("ilk", run_ilk, (src, tgt)),
         ]

@@ -453,7 +453,7 @@ def test_host_image_gradient_matches_autodiff(image_pair, image_surface):
     src_vals = src.reshape(-1, 1)[pix]
     pw = np.linspace(0.5, 1.0, pix.size)
     setup = fitmod._Setup(s, Unknowns())
-    for penalty in ("l2", "charbonnier", "huber"):
+    for penalty in ("l2", "charbonnier", "huber", "cauchy"):
         for gradient in (grad, None):
             term = Photometric(
                 warp,
@@ -721,6 +721,14 @@ def test_cli_fit(tmp_path, image_pair, image_surface, capsys):
     assert not np.allclose(scene.poses[1].points, image_surface.mesh.points)
     assert read_image(tmp_path / "fitted.warped.png").shape[:2] == (H, W)
     assert read_image(tmp_path / "fitted.diff.png").shape[:2] == (H, W)
+    # The redescending penalty with its scale from the residuals.
+    robust = tmp_path / "robust.json"
+    args = ["--penalty", "cauchy", "--penalty-scale", "auto", "-o", str(robust)]
+    assert main([*base, *args]) == 0
+    assert load_scene(robust).metadata["fit"]["success"] is True
+    with pytest.raises(SystemExit) as bad_scale:  # argparse: usage error, exit 2
+        main([*base, "--penalty-scale", "sometimes", "-o", str(robust)])
+    assert bad_scale.value.code == 2
     # The solver not succeeding: exit code 1, files still written.
     assert main([*base, "--max-steps", "1", "-o", str(tmp_path / "short.json")]) == 1
     assert (tmp_path / "short.json").exists()

@@ -286,7 +286,7 @@ def fit_image(
     *,
     photometric: float | int = 1.0,
     penalty: str = "l2",
-    penalty_scale: float | int = 0.05,
+    penalty_scale: float | int | str = 0.05,
     pixel_weights: Real[AnyArray, "H W"] | ArrayInput | None = None,
     source_alpha: Real[AnyArray, "H W"] | ArrayInput | None = None,
     target_alpha: Real[AnyArray, "H2 W2"] | ArrayInput | None = None,
@@ -319,7 +319,9 @@ def fit_image(
         photometric: weight of the photometric term.
         penalty, penalty_scale: ``"l2"``, or a robust ``"charbonnier"`` / ``"huber"`` penalty
             that turns linear above ``penalty_scale`` (intensity): occluded or changed pixels
-            then pull with a bounded force (see :class:`ImageTerm`).
+            then pull with a bounded force; or ``"cauchy"``, redescending above it (occluded
+            pixels stop pulling; recommended for occlusions with ``penalty_scale="auto"``,
+            estimated per level from the median residual; see :class:`ImageTerm`).
         pixel_weights: optional ``(H, W)`` non-negative source-grid weights (0 ignores a pixel).
         source_alpha, target_alpha: optional ``(H, W)`` alpha/mask images in [0, 1]. With
             ``source_alpha``, pixels are weighted by it; with both, a silhouette term

@@ -122,9 +122,14 @@ def _check_image_term(term: ImageTerm):
         )
     if term.penalty not in PENALTIES:
         raise FitError(f"`penalty` must be one of {PENALTIES}; got {term.penalty!r}.")
-    scale = as_weight("penalty_scale", term.penalty_scale)
-    if scale <= 0:
-        raise FitError(f"`penalty_scale` must be positive; got {term.penalty_scale!r}.")
+    if isinstance(term.penalty_scale, str) and term.penalty_scale == "auto":
+        scale = "auto"
+    else:
+        scale = as_weight("penalty_scale", term.penalty_scale)
+        if scale <= 0:
+            raise FitError(
+                f"`penalty_scale` must be positive or 'auto'; got {term.penalty_scale!r}."
+            )
     alphas = []
     for name, a, ref in (
         ("source_alpha", term.source_alpha, src),
@@ -334,6 +339,11 @@ def fit_images(
         return a if not pad else _pad_image(a, tgt_shape)
 
     host = _host_possible(setup, options)
+    if penalty_scale == "auto" and not host:
+        raise FitError(
+            "`penalty_scale='auto'` is estimated by the host solver: use solver 'lm' or 'gn' "
+            "(without linear_solver='cg'), or give a number."
+        )
     y = setup.y0_host() if host else setup.y0(dtype=dtype)
     history = []
     out = None

@@ -148,7 +148,7 @@ class Landmarks(eqx.Module):
         return (pos - self.target) * self.row_scale[:, None]
 
 
-PENALTIES = ("l2", "charbonnier", "huber")
+PENALTIES = ("l2", "charbonnier", "huber", "cauchy")
 
 
 def robust_residual(r: Float[Array, "P C"], penalty: str, scale) -> Float[Array, "P C"]:
@@ -162,7 +162,10 @@ def robust_residual(r: Float[Array, "P C"], penalty: str, scale) -> Float[Array,
       and linear (``~ 2 s t``) above; ``r~ = r sqrt(2 / (1 + sqrt(1 + t^2 / s^2)))``, smooth
       everywhere;
     - ``"huber"``: ``rho(t) = t^2`` for ``t <= s``, ``2 s t - s^2`` above; ``r~ = r`` inside,
-      ``r sqrt(2 s / t - s^2 / t^2)`` outside (C1).
+      ``r sqrt(2 s / t - s^2 / t^2)`` outside (C1);
+    - ``"cauchy"`` (Lorentzian): ``rho(t) = s^2 log(1 + t^2 / s^2)``, quadratic below ``s`` and
+      redescending above (the force ``rho'`` falls as ``1 / t``): occluded pixels stop pulling;
+      ``r~ = r sqrt(log(1 + u) / u)``, ``u = t^2 / s^2``, smooth everywhere; not convex.
 
     A least-squares solver on ``r~`` minimises ``sum_p rho(||r_p||)``: the Gauss-Newton form of
     iteratively reweighted least squares. Outliers (occluded or changed pixels) then pull with
@@ -179,6 +182,12 @@ def robust_residual(r: Float[Array, "P C"], penalty: str, scale) -> Float[Array,
         big = t2 > s * s
         t = jnp.sqrt(jnp.where(big, t2, 1.0))
         factor = jnp.where(big, jnp.sqrt(jnp.maximum(2.0 * s / t - (s / t) ** 2, 0.0)), 1.0)
+        return r * factor
+    if penalty == "cauchy":
+        u = t2 / (s * s)
+        small = u < 1e-6
+        us = jnp.where(small, 1.0, u)
+        factor = jnp.where(small, 1.0 - 0.25 * u, jnp.sqrt(jnp.log1p(us) / us))
         return r * factor
     raise ValueError(f"unknown penalty {penalty!r}")
 

@@ -52,6 +52,7 @@ from diffffd._mesh import signed_areas
 __all__ = ["HostImageTerm", "host_solve", "point_map"]
 
 _BACKTRACKS = 4  # halvings of a step that does not decrease the cost
+AUTO_SCALE = 4.0  # penalty_scale="auto": this many robust standard deviations of the residuals
 
 TRACES = {"host": 0}  # host solves run (no tracing at all; counted for the tests)
 
@@ -90,7 +91,7 @@ class HostImageTerm:
         self.scale = np.asarray(scale, np.float64)
         self.pixel_sq = np.asarray(pixel_scale, np.float64) ** 2
         self.penalty = penalty
-        self.s = float(s)
+        self.s = None if s == "auto" else float(s)  # "auto": set by :meth:`estimate_scale`
         t = np.asarray(target, np.float64)
         self.h, self.w, self.c = t.shape
         self.central = gradient is not None
@@ -141,11 +142,26 @@ class HostImageTerm:
         dy = (bottom - top) * iny
         return out, np.stack([dx, dy], axis=-1)
 
+    def estimate_scale(self, finest) -> float:
+        """``penalty_scale="auto"``: ``AUTO_SCALE`` robust standard deviations of the residual
+        norms at ``finest`` (the level's start), ``1.4826 median_p ||r_p||`` (the MAD about 0),
+        at least ``1e-3``; fixed for the level's solve (the objective does not move)."""
+        q, _ = self._positions(finest)
+        v, _ = self._sample(q, False)
+        t = np.sqrt(np.sum((v - self.source) ** 2, axis=1))
+        keep = self.pixel_sq > 0
+        med = float(np.median(t[keep])) if np.any(keep) else 0.0
+        self.s = max(AUTO_SCALE * 1.4826 * med, 1e-3)
+        return self.s
+
     def _rho(self, t2):
         """``(rho(t2), rho'(t2))`` of the penalty, ``t2 = |r|^2`` per pixel."""
         s = self.s
         if self.penalty == "l2":
             return t2, np.ones_like(t2)
+        if self.penalty == "cauchy":
+            u = t2 / (s * s)
+            return s * s * np.log1p(u), 1.0 / (1.0 + u)
         if self.penalty == "charbonnier":
             root = np.sqrt(1.0 + t2 / (s * s))
             return 2.0 * s * s * (root - 1.0), 1.0 / root
@@ -552,6 +568,11 @@ def host_solve(setup, images, observations, reg, scales, *, y0, method, max_step
     TRACES["host"] += 1
     lvl = _Level(setup, images, observations, reg, scales)
     y = lvl.pack(y0)
+    if any(t.s is None for t, _ in images):
+        fin = lvl.pose(y, False)[1]
+        for t, _ in images:
+            if t.s is None:
+                t.estimate_scale(fin)
     u, result, steps, norms, cost = _iterate(lvl, y, method, max_steps, rtol, atol)
     return lvl.as_dict(u), result, steps, norms, cost
 

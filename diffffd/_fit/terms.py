@@ -58,9 +58,12 @@ class ImageTerm:
         weight: weight of the mean photometric penalty (intensity^2).
         penalty: ``"l2"`` (least squares), ``"charbonnier"`` or ``"huber"`` (robust: an
             outlier pixel -- occluded, changed -- pulls with a force bounded by
-            ``penalty_scale`` instead of its residual; see
-            :func:`diffffd._fit.residuals.robust_residual`).
-        penalty_scale: where the robust penalty turns from quadratic to linear (intensity).
+            ``penalty_scale`` instead of its residual), or ``"cauchy"`` (redescending: an
+            outlier's force falls as its residual grows; recommended for occlusions, with
+            ``penalty_scale="auto"``); see :func:`diffffd._fit.residuals.robust_residual`.
+        penalty_scale: where the robust penalty leaves its quadratic part (intensity), or
+            ``"auto"`` (host solvers): four robust standard deviations of the residuals at the
+            start of each pyramid level (``4 * 1.4826 * median``).
         pixel_weights: optional ``(H, W)`` non-negative weights on the source grid (0 ignores a
             pixel), multiplied with ``source_alpha``.
         source_alpha, target_alpha: optional ``(H, W)`` alpha images in [0, 1]. With
@@ -77,7 +80,7 @@ class ImageTerm:
     target: Any
     weight: float | int = 1.0
     penalty: str = "l2"
-    penalty_scale: float | int = 0.05
+    penalty_scale: float | int | str = 0.05
     pixel_weights: Any = None
     source_alpha: Any = None
     target_alpha: Any = None
