@@ -760,9 +760,12 @@ def serve(app: EditorApp, *, host: str = "127.0.0.1", port: int = 0, open_browse
 
         threading.Timer(0.3, webbrowser.open, (url,)).start()
     server = uvicorn.Server(_config(app))
-    # What is alive now (modules, JAX's caches, the document) stays alive: keep it out of the
-    # garbage collector's full passes, which otherwise stall an edit now and then (a gen-2
-    # collection took 66 ms in an edit of a 100-point mesh).
+    # The first interior tag would import SciPy's optimiser (95 ms): import it now. What is
+    # alive then (modules, JAX's caches, the document) stays alive: keep it out of the garbage
+    # collector's full passes, which otherwise stall an edit now and then (a gen-2 collection
+    # took 66 ms in an edit of a 100-point mesh).
+    import scipy.optimize  # noqa: F401
+
     gc.freeze()
     with contextlib.suppress(KeyboardInterrupt):
         server.run(sockets=[sock])
