@@ -58,7 +58,7 @@ from diffffd._stencil import (
     factor_product,
     shared_buckets,
 )
-from diffffd._topology import Topology, boundary_loops, refine_triangles
+from diffffd._topology import Topology, boundary_loops
 from diffffd._typing import ArrayInput
 
 __all__ = ["Surface", "SurfaceMap", "evaluate_map"]
@@ -124,6 +124,14 @@ _HUGEPAGE_LOCK = threading.Lock()
 _HUGEPAGE_DEPTH = [0, True]  # builds running, NumPy's setting before the first of them
 
 
+def _fold_mask(points: np.ndarray, positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Triangles inverted or flat at ``positions``: signed area at most ``1e-14 scale^2``,
+    ``scale`` the larger side of the control ``points``' bounding box (docs/method.md §Rest
+    spread and folds)."""
+    scale = float(np.ptp(points, axis=0).max())
+    return _areas(positions, triangles) <= 1e-14 * scale * scale
+
+
 def _untagged(mesh: ControlMesh) -> ControlMesh:
     return mesh.replace(interpolating=(), tension=None, normal=None)
 
@@ -161,19 +169,15 @@ def _untagged_rest_folds(mesh: ControlMesh, levels: int) -> list[int]:
     topo = Topology.from_triangles(mesh.triangles, mesh.n_points)
     rings = topo.edge_rings()
     pos = mesh.points
-    scale = float(np.ptp(pos, axis=0).max())
-    tiny = 1e-14 * scale * scale
     bad = np.zeros(mesh.n_triangles, dtype=bool)
     for level in range(1, levels + 1):
         pos = subdivision_factor(topo, topo.vertex_rings(rings)).apply(pos)
         finest = topo.refined_vertex_rings(rings)
-        tri = refine_triangles(topo.triangles, topo.face_edges, topo.n_vertices)
+        tri = topo.refined_triangles()
         if level < levels:
             rings, topo = topo.refined_edge_rings(rings), topo.refined()
-        parent = np.arange(tri.shape[0]) // 4**level
-        for p in (pos, limit_factor(finest).apply(pos)):
-            folded = _areas(p, tri) <= tiny
-            bad[parent[folded]] = True
+        for p in (pos, limit_factor(finest).apply(pos)):  # child-face order: parent = F // 4^l
+            bad[np.flatnonzero(_fold_mask(mesh.points, p, tri)) // 4**level] = True
     return np.flatnonzero(bad).tolist()
 
 
@@ -384,10 +388,8 @@ class Surface:
         last = topo
 
         def finest_triangles():  # and where the rest level-L mesh folds
-            tri = last.triangles
-            if levels:
-                tri = refine_triangles(last.triangles, last.face_edges, last.n_vertices)
-            return tri, self._fold_mask(x, tri)
+            tri = last.refined_triangles() if levels else last.triangles
+            return tri, _fold_mask(mesh.points, x, tri)
 
         # The finest level's two halves run side by side (NumPy releases the GIL): its
         # triangles and the level-L fold test in a thread, its vertex rings, limit masks and
@@ -400,8 +402,8 @@ class Surface:
             triangles, level_folds = job.result()
             # and the limit fold test in two halves, one in the thread
             half = len(triangles) // 2
-            job = pool.submit(self._fold_mask, rest, triangles[:half])
-            tail = self._fold_mask(rest, triangles[half:])
+            job = pool.submit(_fold_mask, mesh.points, rest, triangles[:half])
+            tail = _fold_mask(mesh.points, rest, triangles[half:])
             self._rest_folds_mask = level_folds | np.concatenate([job.result(), tail])
         self.level_factors: tuple[Factor, ...] = tuple(factors)
         self._n_vertices = finest.n_vertices
@@ -447,11 +449,6 @@ class Surface:
         return self._limit_stencil
 
     # -- rest folds -------------------------------------------------------------------------
-
-    def _fold_mask(self, positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-        area = _areas(positions, triangles)
-        scale = float(np.ptp(self.mesh.points, axis=0).max())
-        return area <= 1e-14 * scale * scale
 
     def _folded_controls(self) -> list[int]:
         return np.unique(self.face_parent[self._rest_folds_mask]).tolist()
@@ -626,15 +623,18 @@ class Surface:
         n, k = self.mesh.n_points, len(self.mesh.interpolating)
         nb, ni, ns = lay.border_p.size, lay.interior_p.size, lay.spoke_p.size
         factors = self._factors(limit)
-        shapes = [c.shape for f in factors for c in f.cols]  # (width, rows) of every block
-        sizes = (n, k, nb, ni, ns, self.n_vertices) + tuple(x for sh in shapes for x in sh)
-        padded = shared_buckets(("evaluate", bool(limit), self.levels), sizes)
+        # Every block's rows are padded; of the widths only each factor's first block's (the
+        # control level's vertices: the largest valence plus one), the others' are fixed by
+        # the rules (7 and 4, docs/method.md §Stencils).
+        rows = [c.shape[1] for f in factors for c in f.cols]
+        heads = [f.cols[0].shape[0] for f in factors]
+        padded = shared_buckets(
+            ("evaluate", bool(limit), self.levels),
+            (n, k, nb, ni, ns, self.n_vertices, *rows, *heads),
+        )
         n_b, k_b, nb_b, ni_b, ns_b, n_out = padded[:6]
-        # Blocks whose width is fixed by the rules (4, 7) stay as they are.
-        blocks = [
-            (w if w in (4, 7) else pw, pr)
-            for (w, _), pw, pr in zip(shapes, padded[6::2], padded[7::2], strict=True)
-        ]
+        padded_rows = iter(padded[6 : 6 + len(rows)])
+        padded_heads = iter(padded[6 + len(rows) :])
 
         def pad(a, size, fill=0):
             a = np.asarray(a)
@@ -659,17 +659,13 @@ class Surface:
         where = np.concatenate(
             [np.arange(n), n_b + np.arange(2 * nb), n_b + 2 * nb_b + np.arange(ns)]
         )
-        stages, i = [], 0
+        stages = []
         for f in factors:
-            size = blocks[i : i + len(f.cols)]
-            i += len(f.cols)
-            stages.append(
-                factor_arrays(
-                    f, rows=[r for _, r in size], widths=[w for w, _ in size], col_map=where
-                )
-            )
+            f_rows = [next(padded_rows) for _ in f.cols]
+            widths = [next(padded_heads)] + [c.shape[0] for c in f.cols[1:]]
+            stages.append(factor_arrays(f, rows=f_rows, widths=widths, col_map=where))
             # Where each output row of this stage sits in its padded output.
-            starts = np.cumsum([0] + [r for _, r in size[:-1]])
+            starts = np.cumsum([0] + f_rows[:-1])
             where = np.concatenate(
                 [s0 + np.arange(c.shape[1]) for s0, c in zip(starts, f.cols, strict=True)]
             )

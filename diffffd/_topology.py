@@ -181,7 +181,7 @@ class Topology:
         )
         child_fe[:, 3] = inner
         child_fe = child_fe.reshape(-1, 3)
-        new_tri = refine_triangles(tri, fe, n)
+        new_tri = self.refined_triangles()
         new_edges = np.empty((2 * n_e + 3 * m, 2), dtype=np.int64)
         new_edges[0 : 2 * n_e : 2, 0], new_edges[1 : 2 * n_e : 2, 0] = edges[:, 0], edges[:, 1]
         new_edges[: 2 * n_e, 1] = np.repeat(n + np.arange(n_e), 2)
@@ -230,6 +230,10 @@ class Topology:
             edge_faces=edge_faces,
             edge_sides=edge_sides,
         )
+
+    def refined_triangles(self) -> np.ndarray:
+        """The triangles of :meth:`refined` alone (what a level without edges needs)."""
+        return refine_triangles(self.triangles, self.face_edges, self.n_vertices)
 
     def _refined_border(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """``is_boundary_vertex``, ``boundary_prev`` and ``boundary_next`` of the refined level."""

@@ -23,7 +23,21 @@ from diffffd._errors import ImageError
 from diffffd._locate import locate_pixels
 from diffffd._typing import ArrayInput, RestMesh
 
-__all__ = ["PullWarp", "sample_bilinear"]
+__all__ = ["PullWarp", "pixel_rows", "sample_bilinear"]
+
+
+def pixel_rows(
+    rest: Real[ArrayLike, "N 2"] | ArrayInput,
+    triangles: Int[ArrayLike, "M 3"] | ArrayInput,
+    shape: tuple[int, ...],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pixel centres of an image of ``shape`` that lie in the rest mesh, host NumPy:
+    ``pixels (P,)`` flat indices, ``vertices (P, 3)`` the finest vertices of the triangle
+    each lies in (int64), ``weights (P, 3)`` its barycentric coordinates (float64)."""
+    loc = locate_pixels(shape, np.asarray(rest), np.asarray(triangles))
+    pix = np.flatnonzero(loc.inside)
+    tri = np.asarray(triangles, dtype=np.int64)
+    return pix, tri[loc.triangle[pix]], np.asarray(loc.barycentric[pix], np.float64)
 
 
 def _check_image(image: Array) -> None:
@@ -148,14 +162,15 @@ class PullWarp(eqx.Module):
             triangles: ``(M, 3)`` finest triangles (positive signed area).
             shape: ``(H, W)`` or ``(H, W, C)`` of the source image.
         """
-        loc = locate_pixels(shape, np.asarray(rest), np.asarray(triangles))
-        pix = np.flatnonzero(loc.inside)
-        tri = np.asarray(triangles, dtype=np.int64)
+        pix, vertices, weights = pixel_rows(rest, triangles, shape)
+        # converted on the host (``jnp.asarray`` with a new dtype compiles one small XLA
+        # conversion per shape: three per pyramid level in a fresh process)
+        float_dtype = jax.dtypes.canonicalize_dtype(np.float64)
         return cls(
             shape=(int(shape[0]), int(shape[1])),
-            pixels=jnp.asarray(pix, dtype=jnp.int32),
-            vertices=jnp.asarray(tri[loc.triangle[pix]], dtype=jnp.int32),
-            weights=jnp.asarray(loc.barycentric[pix]),
+            pixels=jax.device_put(pix.astype(np.int32)),
+            vertices=jax.device_put(vertices.astype(np.int32)),
+            weights=jax.device_put(weights.astype(float_dtype)),
         )
 
     @classmethod

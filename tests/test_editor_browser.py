@@ -102,6 +102,28 @@ class Editor:
             box["y"] + (y + 0.5) / SIZE * box["height"],
         )
 
+    def auto_mesh(self, n_points: int):
+        """Auto-mesh the picture with ``n_points`` points (the Net panel's button)."""
+        before = self.version()
+        self.page.fill("#n-points", str(n_points))
+        self.page.click("#auto-mesh")
+        self.wait_version(before)
+
+    def set_key(self, time: float):
+        """Key the current pose at ``time`` (the time field, then K)."""
+        self.page.fill("#time", f"{time:g}")
+        self.page.locator("#overlay").focus()
+        before = self.version()
+        self.page.keyboard.press("k")
+        self.wait_version(before)
+
+    def drag_vertex(self, v: int, dx: float, dy: float, steps: int = 6):
+        """Drag control vertex ``v`` of the current pose by ``(dx, dy)`` and wait for it."""
+        p = self.doc()["pose"]["points"][v]
+        before = self.version()
+        self.drag(p, (p[0] + dx, p[1] + dy), steps=steps)
+        self.wait_version(before)
+
     def click(self, x: float, y: float):
         self.page.mouse.click(*self.screen(x, y))
 
@@ -192,10 +214,7 @@ def interior_vertices(doc: dict) -> list[int]:
 
 def test_auto_mesh_then_drag_matches_render(editor):
     page = editor.page
-    v0 = editor.version()
-    page.fill("#n-points", "40")
-    page.click("#auto-mesh")
-    editor.wait_version(v0)
+    editor.auto_mesh(40)
     doc = editor.doc()
     assert doc["mesh"] is not None and len(doc["mesh"]["points"]) > 20
     # the rest pose reproduces the picture inside the object
@@ -396,31 +415,12 @@ def test_keys_export_equals_diffffd_animate(editor, folder):
 
     page = editor.page
     page.locator("#overlay").focus()
-    page.fill("#time", "0")
-    page.locator("#overlay").focus()
-    before = editor.version()
-    page.keyboard.press("k")
-    editor.wait_version(before)
-    doc = editor.doc()
-    v = interior_vertices(doc)[3]
-    p = doc["pose"]["points"][v]
-    before = editor.version()
-    editor.drag(p, (p[0] + 6, p[1] + 6))
-    editor.wait_version(before)
-    page.fill("#time", "1")
-    page.locator("#overlay").focus()
-    before = editor.version()
-    page.keyboard.press("k")
-    editor.wait_version(before)
-    p = editor.doc()["pose"]["points"][v]
-    before = editor.version()
-    editor.drag(p, (p[0] + 6, p[1] - 6))
-    editor.wait_version(before)
-    page.fill("#time", "2")
-    page.locator("#overlay").focus()
-    before = editor.version()
-    page.keyboard.press("k")
-    editor.wait_version(before)
+    editor.set_key(0)
+    v = interior_vertices(editor.doc())[3]
+    editor.drag_vertex(v, 6, 6)
+    editor.set_key(1)
+    editor.drag_vertex(v, 6, -6)
+    editor.set_key(2)
     assert [k["time"] for k in editor.doc()["keys"]] == [0.0, 1.0, 2.0]
     # the key just set is selected; make the first key's segment linear, the others cubic
     assert "active" in page.get_attribute("#keys button >> nth=2", "class")
@@ -607,12 +607,7 @@ def test_hostile_requests_are_refused_while_the_page_works(editor):
                     break
     assert json.dumps(editor.doc()) == before
     # the page still works: a drag is drawn and matches the renderer
-    doc = editor.doc()
-    v = interior_vertices(doc)[4]
-    p = doc["pose"]["points"][v]
-    v0 = editor.version()
-    editor.drag(p, (p[0] - 3, p[1] + 4))
-    editor.wait_version(v0)
+    editor.drag_vertex(interior_vertices(editor.doc())[4], -3, 4)
     shown = editor.shown()
     want, inside = reference(app)
     assert psnr(shown, want, inside) >= 30

@@ -14,11 +14,7 @@ browser, editor, folder, server = tb.browser, tb.editor, tb.folder, tb.server
 
 def drag_some(editor, vertices, *, dx: float, dy: float):
     for i, v in enumerate(vertices):
-        p = editor.doc()["pose"]["points"][v]
-        before = editor.version()
-        sign = 1 if i % 2 == 0 else -1
-        editor.drag(p, (p[0] + sign * dx, p[1] + dy), steps=8)
-        editor.wait_version(before)
+        editor.drag_vertex(v, dx if i % 2 == 0 else -dx, dy, steps=8)
 
 
 def full_redraw(page):
@@ -39,10 +35,7 @@ STALE_CHUNKS = """() => { const d = window.__diffffd.drawer, P = d.P, T = d.T, B
 
 def test_partial_redraws_equal_a_full_redraw(editor):
     page = editor.page
-    v0 = editor.version()
-    page.fill("#n-points", "60")
-    page.click("#auto-mesh")
-    editor.wait_version(v0)
+    editor.auto_mesh(60)
     stats = page.evaluate("({...window.__diffffd.drawer.stats})")
     vertices = interior_vertices(editor.doc())[:8]
     drag_some(editor, vertices, dx=5, dy=3)

@@ -273,8 +273,7 @@ def _snap_inner_ends(mesh: ControlMesh, pl: np.ndarray) -> np.ndarray:
     nearest vertex within ``_TIP_SNAP`` median edge lengths: a slit tip at a vertex, with its
     whole fan around it, folds the rest surface less often than one inside a triangle."""
     P = mesh.points
-    tri = mesh.triangles
-    med = float(np.median(np.linalg.norm(P[tri] - P[np.roll(tri, 1, axis=1)], axis=2)))
+    med = _median_edge(mesh)
     out = pl.copy()
     for end in (0, -1):
         q = pl[end]
@@ -287,6 +286,12 @@ def _snap_inner_ends(mesh: ControlMesh, pl: np.ndarray) -> np.ndarray:
     if np.array_equal(out[0], out[-1]) and not np.array_equal(pl[0], pl[-1]):
         return pl  # both ends on one vertex: keep the user's points (and their message)
     return out
+
+
+def _median_edge(mesh: ControlMesh) -> float:
+    """The median length of the mesh's triangle sides (each inner edge counted twice)."""
+    P, tri = mesh.points, mesh.triangles
+    return float(np.median(np.linalg.norm(P[tri] - P[np.roll(tri, 1, axis=1)], axis=2)))
 
 
 def _on_border(mesh: ControlMesh, q) -> bool:
@@ -341,9 +346,7 @@ def _insert_polyline(
         prev = v
     # A tip inserted inside the mesh just past the last edge the cut crossed would leave a
     # tiny end edge (a sliver tip that bulges under subdivision): end at the crossing instead.
-    edge_len = float(
-        np.median(np.linalg.norm(P[mesh.triangles] - P[np.roll(mesh.triangles, 1, 1)], axis=2))
-    )
+    edge_len = _median_edge(mesh)
     n0 = mesh.n_points
     for end, inner in ((-1, -2), (0, 1)):
         if len(path) < 3:
@@ -427,8 +430,9 @@ def cut(mesh: ControlMesh, polyline: Real[AnyArray, "p 2"] | ArrayInput) -> Cont
     mesh = _require_mesh(mesh)
     pl = _as_xy(polyline, "polyline", min_rows=2)
     out = _cut_once(mesh, pl, _SHORT_TIP)
-    before = len(untagged_rest_folds(mesh, _TIP_LEVELS))
-    if len(untagged_rest_folds(out, _TIP_LEVELS)) <= before:
+    after = len(untagged_rest_folds(out, _TIP_LEVELS))
+    before = len(untagged_rest_folds(mesh, _TIP_LEVELS)) if after else 0
+    if after <= before:
         return out
     # The slit's tip folds the rest surface: repair by the real test, as the builders do.
     # End the cut instead at a nearby interior vertex (its whole fan around the tip) or
@@ -452,8 +456,7 @@ def _tip_alternatives(mesh: ControlMesh, pl: np.ndarray):
     (the drawn end merged into its last crossing, then the interior vertices within
     ``_TIP_REACH`` median edge lengths of each end inside the mesh)."""
     P = mesh.points
-    tri = mesh.triangles
-    med = float(np.median(np.linalg.norm(P[tri] - P[np.roll(tri, 1, axis=1)], axis=2)))
+    med = _median_edge(mesh)
     yield pl, 1.0
     options = []
     for end in (-1, 0):

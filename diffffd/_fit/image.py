@@ -22,6 +22,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from collections.abc import Callable
+from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -42,8 +43,8 @@ from diffffd._fit.residuals import PENALTIES, Photometric, PixelRows, SurfaceArr
 from diffffd._fit.solve import finish, make_solver, solve
 from diffffd._fit.sparse import HostImageTerm, host_solve
 from diffffd._fit.terms import ImageTerm, LandmarkTerm
-from diffffd._locate import locate_pixels
 from diffffd._surface import Surface
+from diffffd._warp import pixel_rows
 
 _GRADIENTS = ("central", "bilinear")
 
@@ -148,19 +149,13 @@ def _check_image_term(term: ImageTerm):
     return src, tgt, alphas, scale
 
 
-class _PixelRowsHost:
-    """:class:`diffffd._warp.PullWarp`'s rows as NumPy arrays (no device arrays: each new
-    shape of a ``jnp.asarray`` with a dtype is a small compilation in a fresh process)."""
+class _PixelRowsHost(NamedTuple):
+    """:func:`diffffd._warp.pixel_rows` of one level, kept as NumPy arrays (the host solvers
+    use them directly; the compiled path pads them)."""
 
-    def __init__(self, pixels, vertices, weights):
-        self.pixels, self.vertices, self.weights = pixels, vertices, weights
-
-    @classmethod
-    def build(cls, rest, triangles, shape):
-        loc = locate_pixels(shape, np.asarray(rest), np.asarray(triangles))
-        pix = np.flatnonzero(loc.inside)
-        tri = np.asarray(triangles, dtype=np.int64)
-        return cls(pix, tri[loc.triangle[pix]], np.asarray(loc.barycentric[pix], np.float64))
+    pixels: np.ndarray
+    vertices: np.ndarray
+    weights: np.ndarray
 
     @property
     def n_pixels(self) -> int:
@@ -181,16 +176,6 @@ def _coverage_warning(surface: Surface, warp: _PixelRowsHost, shape) -> str | No
         f"{area:.0f} px^2 (x {lo[0]:.0f}..{hi[0]:.0f}, y {lo[1]:.0f}..{hi[1]:.0f}) against a "
         f"{shape[1]}x{shape[0]} source image: most of the mesh is off the image. The mesh must "
         "be in the source image's pixel coordinates ((0, 0) the centre of the top-left pixel)."
-    )
-
-
-def _host_possible(setup: _Setup, options: SolverOptions) -> bool:
-    """Whether the host sparse Gauss-Newton path (:mod:`diffffd._fit.sparse`) fits this fit:
-    ``"lm"`` or ``"gn"`` by name, any linear solver but ``"cg"``."""
-    return (
-        isinstance(options.method, str)
-        and options.method in ("lm", "gn")
-        and options.linear_solver != "cg"
     )
 
 
@@ -317,7 +302,7 @@ def fit_images(
         surf, S_l = surfaces[lv], src_pyr[lv]
         scale_src = np.array([src.shape[1] / S_l.shape[1], src.shape[0] / S_l.shape[0]])
         rest_l = (np.asarray(surf.rest) + 0.5) / scale_src - 0.5
-        warp = _PixelRowsHost.build(rest_l, surf.triangles, S_l.shape)
+        warp = _PixelRowsHost(*pixel_rows(rest_l, surf.triangles, S_l.shape))
         if warp.n_pixels == 0:
             raise FitError(
                 "the rest surface covers no pixel centre of the source image; the mesh must lie "
@@ -338,7 +323,7 @@ def fit_images(
     def padded_image(a):
         return a if not pad else _pad_image(a, tgt_shape)
 
-    host = _host_possible(setup, options)
+    host = options.on_host
     if penalty_scale == "auto" and not host:
         raise FitError(
             "`penalty_scale='auto'` is estimated by the host solver: use solver 'lm' or 'gn' "

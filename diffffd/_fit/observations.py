@@ -266,11 +266,7 @@ def fit_observations(
             )
         if reg.rigidity_model == "arap" and setup.linear_possible and reg.foldover == 0:
             return arap_solve(setup, obs_list, weights, reg, options, points, history)
-    if (
-        isinstance(options.method, str)
-        and options.method in ("lm", "gn")
-        and options.linear_solver in ("auto", "qr")
-    ):  # host float64, sparse normal equations, nothing compiled (diffffd._fit.sparse)
+    if options.on_host:  # host float64, sparse normal equations, nothing compiled
         scales = regulariser_scales(setup.surface, reg)
         named = []
         for obs, w in zip(obs_list, weights, strict=True):

@@ -206,6 +206,13 @@ class SolverOptions:
         """The method's name (``"lm"``, ``"gn"``, ``"bfgs"``, or the optimistix class name)."""
         return self.method if isinstance(self.method, str) else type(self.method).__name__
 
+    @property
+    def on_host(self) -> bool:
+        """Whether the fits run on the host (:mod:`diffffd._fit.sparse`): ``"lm"`` or ``"gn"``
+        by name with any linear solver but ``"cg"``; else the compiled optimistix solve."""
+        named = isinstance(self.method, str) and self.method in ("lm", "gn")
+        return named and self.linear_solver != "cg"
+
 
 # keyword -> (object, field)
 _SHORTHANDS = {

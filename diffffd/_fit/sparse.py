@@ -57,14 +57,21 @@ AUTO_SCALE = 4.0  # penalty_scale="auto": this many robust standard deviations o
 TRACES = {"host": 0}  # host solves run (no tracing at all; counted for the tests)
 
 
+def limit_map2(surface) -> sp.csr_matrix:
+    """``kron(S, I2)`` ``(2N, 2(n + g))``: the limit stencil on flattened coordinates."""
+    return cached(
+        surface,
+        "limit_csr2",
+        lambda: sp.kron(surface.limit_stencil.to_csr(), sp.identity(2), format="csr"),
+    )
+
+
 def point_map(surface, tension, normal) -> sp.csr_matrix:
     """``M (2N, 2n)``: flattened control points to flattened finest limit positions."""
     key = ("point_map", np.asarray(tension).tobytes(), np.asarray(normal).tobytes())
 
     def build():
-        E = extended_point_map(surface, tension, normal)
-        S = surface.limit_stencil.to_csr()
-        return (sp.kron(S, sp.identity(2), format="csr") @ E).tocsr()
+        return (limit_map2(surface) @ extended_point_map(surface, tension, normal)).tocsr()
 
     return cached(surface, key, build)
 
@@ -278,11 +285,7 @@ class _Level:
         self.size = self.nu + self.kt + self.ka
         self.fixed_tags = self.kt == 0 and self.ka == 0
         self.x0 = setup.points0.reshape(-1).copy()
-        self.S2 = cached(
-            surface,
-            "limit_csr2",
-            lambda: sp.kron(surface.limit_stencil.to_csr(), sp.identity(2), format="csr"),
-        )
+        self.S2 = limit_map2(surface)
         if self.fixed_tags:
             M = point_map(surface, setup.tension0, setup.normal0)
             self.G0 = M[:, self.cols].tocsr()
