@@ -22,7 +22,6 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from collections.abc import Callable
-from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
@@ -41,7 +40,7 @@ from diffffd._fit.problem import (
 from diffffd._fit.report import FitResult, FitWarning, tree_finite
 from diffffd._fit.residuals import PENALTIES, Photometric, PixelRows, SurfaceArrays
 from diffffd._fit.solve import finish, make_solver, solve
-from diffffd._fit.sparse import HostImageTerm, host_solve
+from diffffd._fit.sparse import HostImageTerm, PixelPattern, host_solve
 from diffffd._fit.terms import ImageTerm, LandmarkTerm
 from diffffd._surface import Surface
 from diffffd._warp import pixel_rows
@@ -149,17 +148,24 @@ def _check_image_term(term: ImageTerm):
     return src, tgt, alphas, scale
 
 
-class _PixelRowsHost(NamedTuple):
+class _PixelRowsHost:
     """:func:`diffffd._warp.pixel_rows` of one level, kept as NumPy arrays (the host solvers
-    use them directly; the compiled path pads them)."""
+    use them directly; the compiled path pads them), and their sparse pattern for the host
+    solver (:class:`diffffd._fit.sparse.PixelPattern`, built once: the rows are cached per
+    surface and image shape)."""
 
-    pixels: np.ndarray
-    vertices: np.ndarray
-    weights: np.ndarray
+    def __init__(self, pixels, vertices, weights):
+        self.pixels, self.vertices, self.weights = pixels, vertices, weights
+        self._pattern = None
 
     @property
     def n_pixels(self) -> int:
         return int(self.pixels.size)
+
+    def pattern(self, n_vertices: int) -> PixelPattern:
+        if self._pattern is None:
+            self._pattern = PixelPattern(self.vertices, self.weights, n_vertices)
+        return self._pattern
 
 
 def _coverage_warning(surface: Surface, warp: _PixelRowsHost, shape) -> str | None:
@@ -202,6 +208,7 @@ def _host_level(
                     _central(T_l) if central else None,
                     term.penalty,
                     penalty_scale,
+                    warp.pattern(surf.n_vertices),
                 ),  # fmt: skip
                 float(np.sqrt(w_photo / (pix.size * T_l.shape[2]))),
             )
@@ -221,6 +228,7 @@ def _host_level(
                     _central(ta) if central else None,
                     "l2",
                     0.05,
+                    warp.pattern(surf.n_vertices),
                 ),  # fmt: skip
                 float(np.sqrt(w_mask / pix.size)),
             )
@@ -302,7 +310,11 @@ def fit_images(
         surf, S_l = surfaces[lv], src_pyr[lv]
         scale_src = np.array([src.shape[1] / S_l.shape[1], src.shape[0] / S_l.shape[0]])
         rest_l = (np.asarray(surf.rest) + 0.5) / scale_src - 0.5
-        warp = _PixelRowsHost(*pixel_rows(rest_l, surf.triangles, S_l.shape))
+        warp = cached(
+            surf,
+            ("pixel_rows", src.shape[:2], S_l.shape[:2]),
+            lambda: _PixelRowsHost(*pixel_rows(rest_l, surf.triangles, S_l.shape)),  # noqa: B023
+        )
         if warp.n_pixels == 0:
             raise FitError(
                 "the rest surface covers no pixel centre of the source image; the mesh must lie "

@@ -49,9 +49,10 @@ from diffffd._fit.problem import cached
 from diffffd._fit.residuals import extended_point_map, laplacian_matrix, rigidity_arrays
 from diffffd._mesh import signed_areas
 
-__all__ = ["HostImageTerm", "host_solve", "point_map"]
+__all__ = ["HostImageTerm", "PixelPattern", "host_solve", "point_map"]
 
 _BACKTRACKS = 4  # halvings of a step that does not decrease the cost
+_REFRESH = 0.5  # a kept Gauss-Newton matrix is rebuilt after a step of lower gain ratio
 AUTO_SCALE = 4.0  # penalty_scale="auto": this many robust standard deviations of the residuals
 
 TRACES = {"host": 0}  # host solves run (no tracing at all; counted for the tests)
@@ -79,18 +80,54 @@ def point_map(surface, tension, normal) -> sp.csr_matrix:
 # --- the photometric term ----------------------------------------------------------------------
 
 
+class PixelPattern:
+    """The fixed sparse structure of one level's pull-warp rows (``vertices (P, 3)``,
+    ``weights (P, 3)`` over ``n_vertices`` finest vertices), shared by every fit of the same
+    surface and image shape (:func:`diffffd._fit.problem.cached`).
+
+    ``rows``: the ``(P, N)`` sparse barycentric rows (a pixel's position is ``rows @
+    finest``); :meth:`pairs`: per pixel and vertex pair ``(k, l)`` the index of the pair
+    ``(V_k, V_l)`` in the level's Gauss-Newton pattern, the products ``w_k w_l`` and the CSR
+    structure of the ``(2N, 2N)`` block matrix (built on first use).
+    """
+
+    def __init__(self, vertices, weights, n_vertices: int):
+        self.V = np.asarray(vertices, np.int64)
+        self.W = np.asarray(weights, np.float64)
+        self.n_vertices = int(n_vertices)
+        p = self.V.shape[0]
+        self.rows = sp.csr_matrix(
+            (self.W.reshape(-1), self.V.reshape(-1), np.arange(0, 3 * p + 1, 3)),
+            shape=(p, self.n_vertices),
+        )
+        self._pairs = None
+
+    def pairs(self):
+        """``(a, b, slot, ww, structure)``, see the class."""
+        if self._pairs is None:
+            n = self.n_vertices
+            key = (self.V[:, :, None] * n + self.V[:, None, :]).reshape(-1)
+            pairs, slot = np.unique(key, return_inverse=True)
+            ww = (self.W[:, :, None] * self.W[:, None, :]).reshape(-1)
+            a, b = pairs // n, pairs % n
+            self._pairs = (a, b, slot.reshape(-1), ww, _block_structure(a, b, n))
+        return self._pairs
+
+
 class HostImageTerm:
     """One photometric (or mask) term of one pyramid level, host float64.
 
     ``vertices (P, 3)``, ``weights (P, 3)``: the pull-warp rows; ``source (P, C)``;
     ``target (H, W, C)``, ``gradient (H, W, C, 2)`` or None (exact bilinear derivative);
     ``scale (2,)`` full-resolution pixels per target pixel; ``pixel_scale (P,)``;
-    ``penalty``/``penalty_scale`` as :func:`diffffd._fit.residuals.robust_residual`.
+    ``penalty``/``penalty_scale`` as :func:`diffffd._fit.residuals.robust_residual`;
+    ``pattern``: the rows' :class:`PixelPattern` (built on first use if not given).
     """
 
     def __init__(
-        self, name, vertices, weights, source, target, scale, pixel_scale, gradient, penalty, s
-    ):
+        self, name, vertices, weights, source, target, scale, pixel_scale, gradient, penalty, s,
+        pattern=None,
+    ):  # fmt: skip
         self.name = name
         self.V = np.asarray(vertices, np.int64)
         self.W = np.asarray(weights, np.float64)
@@ -107,18 +144,16 @@ class HostImageTerm:
             g = np.asarray(gradient, np.float64).reshape(self.h * self.w, self.c, 2)
             parts += [g[:, :, 0], g[:, :, 1]]
         self.stack = np.concatenate(parts, axis=1)  # (H W, C) or (H W, 3 C)
-        self._pattern = None
-        self._rows = None
+        self._pattern = pattern
+
+    def _rows_of(self, n_vertices) -> PixelPattern:
+        if self._pattern is None:
+            self._pattern = PixelPattern(self.V, self.W, n_vertices)
+        return self._pattern
 
     # positions in the target level's grid, clipped as Photometric.positions
     def _positions(self, finest):
-        if self._rows is None:  # (P, N) sparse barycentric rows: one C loop per product
-            p = self.V.shape[0]
-            self._rows = sp.csr_matrix(
-                (self.W.reshape(-1), self.V.reshape(-1), np.arange(0, 3 * p + 1, 3)),
-                shape=(p, finest.shape[0]),
-            )
-        q = self._rows @ finest
+        q = self._rows_of(finest.shape[0]).rows @ finest
         q = (q + 0.5) / self.scale - 0.5
         hi = np.array([self.w - 0.5, self.h - 0.5])
         inside = (q >= -0.5) & (q <= hi)  # derivative of the clip
@@ -187,22 +222,11 @@ class HostImageTerm:
         rho, _ = self._rho(np.sum(r * r, axis=1))
         return float(np.sum(self.pixel_sq * rho))
 
-    def _slots(self, n_vertices):
-        """Per pixel and vertex pair ``(k, l)`` the index of the pair ``(V_k, V_l)`` in the
-        level's sparse pattern, and the products ``w_k w_l`` (fixed per level)."""
-        if self._pattern is None:
-            key = (self.V[:, :, None] * n_vertices + self.V[:, None, :]).reshape(-1)
-            pairs, slot = np.unique(key, return_inverse=True)
-            ww = (self.W[:, :, None] * self.W[:, None, :]).reshape(-1)
-            a, b = pairs // n_vertices, pairs % n_vertices
-            self._pattern = (a, b, slot.reshape(-1), ww, _block_structure(a, b, n_vertices))
-        return self._pattern
-
-    def assemble(self, finest, n_vertices):
-        """``(cost, vertex gradient (N, 2), finest Gauss-Newton blocks)``, all unscaled.
-
-        The blocks are ``(a, b, xx, xy, yy)``: vertex pairs and the 2x2 block entries of
-        ``sum_p w_pa w_pb D_p`` (IRLS weights included).
+    def linearise(self, finest, n_vertices):
+        """``(cost, vertex gradient (N, 2), blocks)``, all unscaled, in one pass over the
+        pixels; ``blocks()`` gives the finest Gauss-Newton blocks ``(structure, xx, xy, yy)``:
+        the 2x2 block entries of ``sum_p w_pa w_pb D_p`` at each vertex pair of the level's
+        pattern (IRLS weights included), built only when called.
         """
         q, inside = self._positions(finest)
         v, g = self._sample(q, True)
@@ -211,9 +235,6 @@ class HostImageTerm:
         omega = self.pixel_sq * drho  # IRLS weight
         j = g * (inside / self.scale)[:, None, :]  # (P, C, 2): d r / d q (full-res px)
         b = omega[:, None] * np.einsum("pc,pcd->pd", r, j)  # (P, 2): half the gradient
-        dxx = omega * np.einsum("pc,pc->p", j[..., 0], j[..., 0])
-        dxy = omega * np.einsum("pc,pc->p", j[..., 0], j[..., 1])
-        dyy = omega * np.einsum("pc,pc->p", j[..., 1], j[..., 1])
         flatV = self.V.reshape(-1)
         grad = np.stack(
             [
@@ -222,10 +243,23 @@ class HostImageTerm:
             ],
             axis=1,
         )
-        a, _, slot, ww, structure = self._slots(n_vertices)
-        m = a.size
-        blocks = [np.bincount(slot, ww * np.repeat(d, 9), minlength=m) for d in (dxx, dxy, dyy)]
-        return float(np.sum(self.pixel_sq * rho)), grad, (structure, *blocks)
+
+        def blocks():
+            dxx = omega * np.einsum("pc,pc->p", j[..., 0], j[..., 0])
+            dxy = omega * np.einsum("pc,pc->p", j[..., 0], j[..., 1])
+            dyy = omega * np.einsum("pc,pc->p", j[..., 1], j[..., 1])
+            a, _, slot, ww, structure = self._rows_of(n_vertices).pairs()
+            m = a.size
+            out = [np.bincount(slot, ww * np.repeat(d, 9), minlength=m) for d in (dxx, dxy, dyy)]
+            return (structure, *out)
+
+        return float(np.sum(self.pixel_sq * rho)), grad, blocks
+
+    def assemble(self, finest, n_vertices):
+        """``(cost, vertex gradient (N, 2), finest Gauss-Newton blocks)``: :meth:`linearise`
+        with the blocks built."""
+        cost, grad, blocks = self.linearise(finest, n_vertices)
+        return cost, grad, blocks()
 
 
 def _sq(r: np.ndarray) -> float:
@@ -476,73 +510,105 @@ class _Level:
     def evaluate(self, y, with_system: bool):
         """``(cost, norms)`` or ``(cost, norms, H, g)`` at ``y`` (``g`` half the gradient,
         ``H`` the sparse Gauss-Newton matrix)."""
-        x, fin, G = self.pose(y, with_system)
-        g = np.zeros(self.size) if with_system else None
-        if not (np.all(np.isfinite(fin)) and np.all(np.isfinite(x))):
-            norms = dict.fromkeys(self.names(), np.nan)
-            if not with_system:
-                return np.nan, norms
-            return np.nan, norms, sp.csr_matrix(([np.nan], ([0], [0])), shape=(self.size,) * 2), g
-        norms, cost = {}, 0.0
-        H = self.H_const if with_system else None
         if with_system:
-            GT = self.G0T if G is self.G0 else G.T.tocsr()
-            gv_total = np.zeros((self.N, 2))
-            blocks = []
+            cost, norms, g, hessian = self.linearise(y)
+            return cost, norms, hessian(), g
+        x, fin, _ = self.pose(y, False)
+        if not (np.all(np.isfinite(fin)) and np.all(np.isfinite(x))):
+            return np.nan, dict.fromkeys(self.names(), np.nan)
+        norms, cost = {}, 0.0
         for term, sc in self.images:
-            if with_system:
-                c, gv, blk = term.assemble(fin, self.N)
-                gv_total += sc * sc * gv
-                blocks.append((sc * sc, blk))
-            else:
-                c = term.cost(fin)
+            c = term.cost(fin)
             norms[term.name] = np.sqrt(c)
             cost += sc * sc * c
-        if with_system and blocks:
-            Hn = sum(
-                _block_matrix(blk[0], w * blk[1], w * blk[2], w * blk[3], self.N)
-                for w, blk in blocks
-            )
-            H = H + GT @ (Hn @ G)
-            g += GT @ gv_total.reshape(-1)
-        for name, sc, R2, target, J in self.obs:
+        for name, sc, R2, target, _ in self.obs:
             r = R2 @ fin.reshape(-1) - target
             norms[name] = np.sqrt(_sq(r)) / sc
             cost += _sq(r)
-            if with_system:
-                J = (R2 @ G).tocsr() if J is None else J
-                H = H + J.T @ J
-                g += J.T @ r
         for name, sc, B, c in self.linear:
             r = B @ y + c
             norms[name] = np.sqrt(_sq(r)) / sc
             cost += _sq(r)
-            if with_system:
-                g += B.T @ r
+        if self.rigid is not None:
+            r = self._rigidity(x)
+            norms["rigidity"] = np.sqrt(_sq(r))
+            cost += self.rigid[3] ** 2 * _sq(r)
+        if self.fold is not None:
+            r, _ = self._foldover(fin, False)
+            norms["foldover"] = np.sqrt(_sq(r))
+            cost += self.scales["foldover"] ** 2 * _sq(r)
+        return cost, norms
+
+    def linearise(self, y):
+        """``(cost, norms, g, hessian)`` at ``y``: ``g`` half the gradient, ``hessian()`` the
+        sparse Gauss-Newton matrix, built only when called (its sparse products cost more
+        than the pass over the pixels that gives ``g``)."""
+        x, fin, G = self.pose(y, True)
+        g = np.zeros(self.size)
+        if not (np.all(np.isfinite(fin)) and np.all(np.isfinite(x))):
+            nan = sp.csr_matrix(([np.nan], ([0], [0])), shape=(self.size,) * 2)
+            return np.nan, dict.fromkeys(self.names(), np.nan), g, lambda: nan
+        norms, cost = {}, 0.0
+        GT = self.G0T if G is self.G0 else G.T.tocsr()
+        gv_total = np.zeros((self.N, 2))
+        pending = []  # (weight, blocks()) of the image terms
+        for term, sc in self.images:
+            c, gv, blocks = term.linearise(fin, self.N)
+            gv_total += sc * sc * gv
+            pending.append((sc * sc, blocks))
+            norms[term.name] = np.sqrt(c)
+            cost += sc * sc * c
+        if pending:
+            g += GT @ gv_total.reshape(-1)
+        jacobians = []  # (J, ) of the observation and fold-over terms, for H
+        for name, sc, R2, target, J in self.obs:
+            r = R2 @ fin.reshape(-1) - target
+            norms[name] = np.sqrt(_sq(r)) / sc
+            cost += _sq(r)
+            J = (R2 @ G).tocsr() if J is None else J
+            jacobians.append(J)
+            g += J.T @ r
+        for name, sc, B, c in self.linear:
+            r = B @ y + c
+            norms[name] = np.sqrt(_sq(r)) / sc
+            cost += _sq(r)
+            g += B.T @ r
         if self.rigid is not None:
             sc, Jf = self.rigid[3], self.rigid[4]
             r = self._rigidity(x)
             norms["rigidity"] = np.sqrt(_sq(r))
             cost += sc * sc * _sq(r)
-            if with_system:
-                g += Jf.T @ (sc * r)
+            g += Jf.T @ (sc * r)
         if self.fold is not None:
-            r, jac = self._foldover(fin, with_system)
+            r, jac = self._foldover(fin, True)
             sc = self.scales["foldover"]
             norms["foldover"] = np.sqrt(_sq(r))
             cost += sc * sc * _sq(r)
-            if with_system and jac is not None:
+            if jac is not None:
                 act, J = jac
                 Ju = (sc * (J @ G)).tocsr()
-                H = H + Ju.T @ Ju
+                jacobians.append(Ju)
                 g += Ju.T @ (sc * r[act])
-        if not with_system:
-            return cost, norms
-        return cost, norms, sp.csr_matrix(H), g
+
+        def hessian() -> sp.csr_matrix:
+            H = self.H_const
+            if pending:
+                built = [(w, blocks()) for w, blocks in pending]
+                Hn = sum(
+                    _block_matrix(blk[0], w * blk[1], w * blk[2], w * blk[3], self.N)
+                    for w, blk in built
+                )
+                H = H + GT @ (Hn @ G)
+            for J in jacobians:
+                H = H + J.T @ J
+            return sp.csr_matrix(H)
+
+        return cost, norms, g, hessian
 
 
-def _solve(H: sp.spmatrix, g: np.ndarray, lam: float) -> np.ndarray:
-    """``-(H + lam diag(H))^-1 g`` (Marquardt's scaling; a tiny ridge where ``diag(H)`` is 0).
+def _factor(H: sp.spmatrix, lam: float):
+    """The step of the damped system: ``g -> -(H + lam diag(H))^-1 g`` (Marquardt's scaling;
+    a tiny ridge where ``diag(H)`` is 0), factored once.
 
     ``H`` is sparse (control points couple with their neighbours only): SuperLU factors it in
     about a millisecond and, unlike a dense LAPACK solve, never starts BLAS threads, which on a
@@ -559,9 +625,14 @@ def _solve(H: sp.spmatrix, g: np.ndarray, lam: float) -> np.ndarray:
             diag_pivot_thresh=0.0,
             options={"SymmetricMode": True},
         )
-        return -lu.solve(g)
     except RuntimeError:  # exactly singular
-        return -spla.lsqr(A, g, atol=1e-12, btol=1e-12)[0]
+        return lambda g: -spla.lsqr(A, g, atol=1e-12, btol=1e-12)[0]
+    return lambda g: -lu.solve(g)
+
+
+def _solve(H: sp.spmatrix, g: np.ndarray, lam: float) -> np.ndarray:
+    """``-(H + lam diag(H))^-1 g`` (:func:`_factor`)."""
+    return _factor(H, lam)(g)
 
 
 def host_solve(setup, images, observations, reg, scales, *, y0, method, max_steps, rtol, atol):
@@ -580,52 +651,85 @@ def host_solve(setup, images, observations, reg, scales, *, y0, method, max_step
     return lvl.as_dict(u), result, steps, norms, cost
 
 
-def _iterate(lvl, u, method, max_steps, rtol, atol):
+def _iterate(lvl, u, method, max_steps, rtol, atol, reuse=None):
+    """Damped Gauss-Newton steps from ``u``; ``(u, result, steps, norms, cost)``.
+
+    ``reuse`` (default: when the level has image terms) keeps the factored Gauss-Newton
+    matrix across steps while it predicts the decrease well (gain ratio at least
+    ``_REFRESH``): a step then costs one pass over the pixels (cost and gradient at the trial
+    point, which is the next step's gradient when the step is taken), not the sparse products
+    and the factorisation of a new matrix. It is rebuilt after a poor or shortened step, when a
+    step with it does not decrease the cost, and before the decrease test may stop the solve.
+    The gradient is always exact, so the minimiser is the same.
+    """
+    if reuse is None:
+        reuse = bool(lvl.images)
     steps = 0
-    cost, norms, H, g = lvl.evaluate(u, True)
+    cost, norms, g, hessian = lvl.linearise(u)
+    H = hessian()
     if not (np.isfinite(cost) and np.all(np.isfinite(H.data)) and np.all(np.isfinite(g))):
         return u, optx.RESULTS.nonfinite, 0, norms, cost
     result = optx.RESULTS.nonlinear_max_steps_reached
     lam = 1e-3 if method == "lm" else 1e-12
     retries = 0
+    step, fresh = _factor(H, lam), True
     while steps < max_steps:
         steps += 1
-        du = _solve(H, g, lam)
-        # Backtracking: the step, then halves of it, until the cost decreases (trials cost
-        # a third of a step: positions and samples only).
-        t, c_new = 1.0, np.inf
-        for _ in range(_BACKTRACKS + 1):
-            c_new, _ = lvl.evaluate(u + t * du, False)
-            if np.isfinite(c_new) and c_new < cost:
-                break
-            t *= 0.5
-        else:
-            t = 0.0
-        if t == 0.0:
-            # No decrease along the step, even at 1/16 of it. Where the model still promises
-            # a real decrease, damp harder (LM: towards steepest descent) and try again; else
-            # the Gauss-Newton model (whose central-difference Jacobian is not the exact
-            # derivative for images) has reached the accuracy it can give: converged.
-            promised = -(2.0 * float(np.sum(g * du)) + float(np.sum(du * (H @ du))))
-            if method == "lm" and retries < 2 and promised > 100.0 * rtol * cost:
-                lam, retries = lam * 10.0, retries + 1
+        du = step(g)
+        new = lvl.linearise(u + du) if reuse else None
+        t = 1.0
+        if new is None or not (np.isfinite(new[0]) and new[0] < cost):
+            if not fresh:  # the kept matrix's step does not decrease the cost: rebuild it here
+                H = hessian()
+                step, fresh = _factor(H, lam), True
                 continue
-            result = optx.RESULTS.successful
-            break
+            # Backtracking: halves of the step until the cost decreases (trials cost a third
+            # of a step: positions and samples only).
+            t, c_new = (0.5 if reuse else 1.0), np.inf
+            for _ in range(_BACKTRACKS + (not reuse)):
+                c_new, _ = lvl.evaluate(u + t * du, False)
+                if np.isfinite(c_new) and c_new < cost:
+                    break
+                t *= 0.5
+            else:
+                t = 0.0
+            if t == 0.0:
+                # No decrease along the step, even at 1/16 of it. Where the model still
+                # promises a real decrease, damp harder (LM: towards steepest descent) and try
+                # again; else the Gauss-Newton model (whose central-difference Jacobian is not
+                # the exact derivative for images) has reached the accuracy it can give:
+                # converged.
+                promised = -(2.0 * float(np.sum(g * du)) + float(np.sum(du * (H @ du))))
+                if method == "lm" and retries < 2 and promised > 100.0 * rtol * cost:
+                    lam, retries = lam * 10.0, retries + 1
+                    step = _factor(H, lam)
+                    continue
+                result = optx.RESULTS.successful
+                break
+            new = lvl.linearise(u + t * du)
         retries = 0
         du = t * du
         predicted = -(2.0 * float(np.sum(g * du)) + float(np.sum(du * (H @ du))))
-        new = lvl.evaluate(u + du, True)
+        decrease = cost - new[0]
         u = u + du
-        if not (np.all(np.isfinite(new[2].data)) and np.all(np.isfinite(new[3]))):
+        cost, norms, g, hessian = new
+        if not (np.isfinite(cost) and np.all(np.isfinite(g))):
             result = optx.RESULTS.nonfinite
             break
-        decrease = cost - new[0]
-        cost, norms, H, g = new
-        if method == "lm":  # Nielsen's update from the gain ratio of the step taken
-            rho = decrease / predicted if predicted > 0 else 0.0
-            lam *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3) if t == 1.0 else 2.0 / t
-        if np.max(np.abs(du), initial=0.0) <= atol or decrease <= rtol * cost:
+        small_step = np.max(np.abs(du), initial=0.0) <= atol
+        small_decrease = decrease <= rtol * cost
+        if small_step or (small_decrease and fresh):
             result = optx.RESULTS.successful
             break
+        gain = decrease / predicted if predicted > 0 else 0.0
+        if not reuse or t < 1.0 or gain < _REFRESH or small_decrease:
+            H = hessian()
+            if not np.all(np.isfinite(H.data)):
+                result = optx.RESULTS.nonfinite
+                break
+            if method == "lm":  # Nielsen's update from the gain ratio of the step taken
+                lam *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3) if t == 1.0 else 2.0 / t
+            step, fresh = _factor(H, lam), True
+        else:
+            fresh = False
     return u, result, steps, norms, cost
