@@ -83,14 +83,27 @@ def _pyramid(image: np.ndarray, levels: int) -> list[np.ndarray]:
     ]
 
 
-def _level_surfaces(surface: Surface, pyramid: Pyramid) -> list[Surface]:
-    if pyramid.surface_levels is None:
+def _level_surfaces(surface: Surface, pyramid: Pyramid, host: bool) -> list[Surface]:
+    """The surface of every pyramid level, finest first (``Pyramid.surface_levels``; the
+    coarser surfaces are cached on ``surface``)."""
+    levels = pyramid.surface_levels
+    if levels == "auto":
+        if not host:
+            return [surface] * pyramid.levels
+        out = []
+        for lv in range(pyramid.levels):
+            s = _relevel(surface, max(surface.levels - lv, 0))
+            out.append(surface if s.rest_folds else s)
+        return out
+    if levels is None:
         return [surface] * pyramid.levels
-    out = [
-        surface if lv == surface.levels else Surface(surface.mesh, levels=int(lv))
-        for lv in pyramid.surface_levels
-    ]
-    return out[::-1]  # finest first, like the pyramid
+    return [_relevel(surface, int(lv)) for lv in levels][::-1]  # finest first, like the pyramid
+
+
+def _relevel(surface: Surface, levels: int) -> Surface:
+    if levels == surface.levels:
+        return surface
+    return cached(surface, ("surface_levels", levels), lambda: Surface(surface.mesh, levels=levels))
 
 
 def _pad_rows(a: np.ndarray, n: int, fill=0.0) -> np.ndarray:
@@ -292,7 +305,7 @@ def fit_images(
     w_photo = as_weight("photometric", term.weight)
     w_mask = as_weight("mask", term.mask)
     lm_weights = [as_weight("landmark_weight", t.weight) for t in landmarks]
-    surfaces = _level_surfaces(surface, pyramid)
+    surfaces = _level_surfaces(surface, pyramid, options.on_host)
     for s in surfaces:
         s.check_rest("fit_image")  # the pull warp textures from the rest pose
     pad = pyramid.pad and all(s is surface for s in surfaces)

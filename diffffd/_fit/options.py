@@ -115,7 +115,12 @@ class Pyramid:
 
     Attributes:
         levels: Gaussian pyramid levels (1: no pyramid); level ``l`` is downscaled by ``2^l``.
-        surface_levels: optional subdivision level per pyramid level, coarse to fine.
+        surface_levels: the subdivision level of each pyramid level, coarse to fine:
+            ``"auto"`` (default) keeps the finest triangles about as many pixels wide at every
+            level on the host solve (``max(L - l, 0)`` on level ``l``, downscaled ``2^l``, for a
+            surface of ``L`` levels; a coarse level whose rest surface folds uses the surface
+            itself) and the surface itself on every level of a compiled solve; ``None`` the
+            surface itself on every level; or a tuple of levels.
         pad: for the compiled solve (``linear_solver="cg"``, ``"bfgs"`` or an optimistix
             solver; the default host solve compiles nothing and ignores it): pad every level's
             pixel rows and images to the finest level's sizes, so that one
@@ -127,7 +132,7 @@ class Pyramid:
     """
 
     levels: int = 3
-    surface_levels: tuple[int, ...] | None = None
+    surface_levels: tuple[int, ...] | str | None = "auto"
     pad: bool = True
 
     def __post_init__(self):
@@ -135,7 +140,13 @@ class Pyramid:
         if isinstance(lv, bool) or not isinstance(lv, (int, np.integer)) or lv < 1:
             raise FitError(f"`levels` must be a positive integer; got {lv!r}.")
         object.__setattr__(self, "levels", int(lv))
-        if self.surface_levels is not None:
+        if isinstance(self.surface_levels, str):
+            if self.surface_levels != "auto":
+                raise FitError(
+                    "`surface_levels` must be 'auto', None or one subdivision level per pyramid "
+                    f"level; got {self.surface_levels!r}."
+                )
+        elif self.surface_levels is not None:
             sl = tuple(int(v) for v in self.surface_levels)
             if len(sl) != self.levels:
                 raise FitError(

@@ -52,7 +52,9 @@ from diffffd._mesh import signed_areas
 __all__ = ["HostImageTerm", "PixelPattern", "host_solve", "point_map"]
 
 _BACKTRACKS = 4  # halvings of a step that does not decrease the cost
-_REFRESH = 0.5  # a kept Gauss-Newton matrix is rebuilt after a step of lower gain ratio
+# A kept Gauss-Newton matrix is rebuilt after a step along which the cost curves more than
+# this many times the model (at a unit step: a gain ratio below 1/2).
+_REFRESH = 1.5
 AUTO_SCALE = 4.0  # penalty_scale="auto": this many robust standard deviations of the residuals
 
 TRACES = {"host": 0}  # host solves run (no tracing at all; counted for the tests)
@@ -139,11 +141,14 @@ class HostImageTerm:
         t = np.asarray(target, np.float64)
         self.h, self.w, self.c = t.shape
         self.central = gradient is not None
-        parts = [t.reshape(self.h * self.w, self.c)]
+        # Channel-major tables ``(k C, H W)``: values, then (central) x and y derivatives;
+        # ``np.take`` of whole columns is twice as fast as row gathers of a pixel-major table.
+        parts = [t.reshape(self.h * self.w, self.c).T]
         if self.central:
             g = np.asarray(gradient, np.float64).reshape(self.h * self.w, self.c, 2)
-            parts += [g[:, :, 0], g[:, :, 1]]
-        self.stack = np.concatenate(parts, axis=1)  # (H W, C) or (H W, 3 C)
+            parts += [g[:, :, 0].T, g[:, :, 1].T]
+        self.table = np.ascontiguousarray(np.concatenate(parts, axis=0))
+        self.source_t = np.ascontiguousarray(self.source.T)  # (C, P)
         self._pattern = pattern
 
     def _rows_of(self, n_vertices) -> PixelPattern:
@@ -151,46 +156,59 @@ class HostImageTerm:
             self._pattern = PixelPattern(self.V, self.W, n_vertices)
         return self._pattern
 
-    # positions in the target level's grid, clipped as Photometric.positions
     def _positions(self, finest):
-        q = self._rows_of(finest.shape[0]).rows @ finest
-        q = (q + 0.5) / self.scale - 0.5
-        hi = np.array([self.w - 0.5, self.h - 0.5])
-        inside = (q >= -0.5) & (q <= hi)  # derivative of the clip
-        return np.clip(q, -0.5, hi), inside
+        """``(qx, qy, inside_x, inside_y)``: the pixels' positions in the target level's grid,
+        clipped as ``Photometric.positions``, and where the clip is not active (its
+        derivative)."""
+        rows = self._rows_of(finest.shape[0]).rows
+        out = []
+        for k, (n, sc) in enumerate(((self.w, self.scale[0]), (self.h, self.scale[1]))):
+            v = (rows @ finest[:, k] + 0.5) / sc - 0.5
+            hi = n - 0.5
+            out.append(np.clip(v, -0.5, hi))
+            out.append((v >= -0.5) & (v <= hi))
+        return out[0], out[2], out[1], out[3]
 
-    def _sample(self, q, derivative: bool):
+    def _sample(self, qx, qy, derivative: bool):
+        """Bilinear samples at ``(qx, qy)``, border pixels extended: ``values (C, P)`` and,
+        with ``derivative``, ``(dx, dy)`` each ``(C, P)`` (the central-difference images
+        sampled, or the exact derivative of the interpolant, 0 where the border clamps)."""
         h, w, c = self.h, self.w, self.c
-        x = np.clip(q[:, 0], 0.0, w - 1.0)
-        y = np.clip(q[:, 1], 0.0, h - 1.0)
+        x = np.clip(qx, 0.0, w - 1.0)
+        y = np.clip(qy, 0.0, h - 1.0)
         x0 = np.clip(np.floor(x), 0.0, max(w - 2, 0))
         y0 = np.clip(np.floor(y), 0.0, max(h - 2, 0))
-        fx, fy = (x - x0)[:, None], (y - y0)[:, None]
-        ix0, iy0 = x0.astype(np.intp), y0.astype(np.intp)
-        ix1, iy1 = np.minimum(ix0 + 1, w - 1), np.minimum(iy0 + 1, h - 1)
-        cols = self.stack if (self.central and derivative) else self.stack[:, :c]
-        v00, v01 = cols[iy0 * w + ix0], cols[iy0 * w + ix1]
-        v10, v11 = cols[iy1 * w + ix0], cols[iy1 * w + ix1]
+        fx, fy = x - x0, y - y0
+        i00 = (y0 * w + x0).astype(np.intp)
+        dx1 = 1 if w > 1 else 0
+        dy1 = w if h > 1 else 0
+        table = self.table if (self.central and derivative) else self.table[:c]
+        v00 = np.take(table, i00, axis=1)
+        v01 = np.take(table, i00 + dx1, axis=1)
+        v10 = np.take(table, i00 + dy1, axis=1)
+        v11 = np.take(table, i00 + (dx1 + dy1), axis=1)
         top = v00 + fx * (v01 - v00)
         bottom = v10 + fx * (v11 - v10)
         out = top + fy * (bottom - top)
         if not derivative:
-            return out[:, :c], None
+            return out, None, None
         if self.central:
-            return out[:, :c], np.stack([out[:, c : 2 * c], out[:, 2 * c :]], axis=-1)
-        inx = ((q[:, 0] >= 0.0) & (q[:, 0] <= w - 1.0))[:, None]
-        iny = ((q[:, 1] >= 0.0) & (q[:, 1] <= h - 1.0))[:, None]
-        dx = ((1.0 - fy) * (v01 - v00) + fy * (v11 - v10)) * inx
-        dy = (bottom - top) * iny
-        return out, np.stack([dx, dy], axis=-1)
+            return out[:c], out[c : 2 * c], out[2 * c :]
+        dx = ((1.0 - fy) * (v01 - v00) + fy * (v11 - v10)) * ((qx >= 0.0) & (qx <= w - 1.0))
+        dy = (bottom - top) * ((qy >= 0.0) & (qy <= h - 1.0))
+        return out, dx, dy
+
+    def _residual_norms(self, finest):
+        qx, qy, _, _ = self._positions(finest)
+        v, _, _ = self._sample(qx, qy, False)
+        r = v - self.source_t
+        return np.einsum("cp,cp->p", r, r)
 
     def estimate_scale(self, finest) -> float:
         """``penalty_scale="auto"``: ``AUTO_SCALE`` robust standard deviations of the residual
         norms at ``finest`` (the level's start), ``1.4826 median_p ||r_p||`` (the MAD about 0),
         at least ``1e-3``; fixed for the level's solve (the objective does not move)."""
-        q, _ = self._positions(finest)
-        v, _ = self._sample(q, False)
-        t = np.sqrt(np.sum((v - self.source) ** 2, axis=1))
+        t = np.sqrt(self._residual_norms(finest))
         keep = self.pixel_sq > 0
         med = float(np.median(t[keep])) if np.any(keep) else 0.0
         self.s = max(AUTO_SCALE * 1.4826 * med, 1e-3)
@@ -216,11 +234,8 @@ class HostImageTerm:
 
     def cost(self, finest) -> float:
         """``sum_p pixel_scale_p^2 rho(|r_p|^2)`` (the squared norm of the raw term)."""
-        q, _ = self._positions(finest)
-        v, _ = self._sample(q, False)
-        r = v - self.source
-        rho, _ = self._rho(np.sum(r * r, axis=1))
-        return float(np.sum(self.pixel_sq * rho))
+        rho, _ = self._rho(self._residual_norms(finest))
+        return float(np.dot(self.pixel_sq, rho))
 
     def linearise(self, finest, n_vertices):
         """``(cost, vertex gradient (N, 2), blocks)``, all unscaled, in one pass over the
@@ -228,32 +243,34 @@ class HostImageTerm:
         the 2x2 block entries of ``sum_p w_pa w_pb D_p`` at each vertex pair of the level's
         pattern (IRLS weights included), built only when called.
         """
-        q, inside = self._positions(finest)
-        v, g = self._sample(q, True)
-        r = v - self.source  # (P, C)
-        rho, drho = self._rho(np.sum(r * r, axis=1))
+        qx, qy, inx, iny = self._positions(finest)
+        v, gx, gy = self._sample(qx, qy, True)
+        r = v - self.source_t  # (C, P)
+        rho, drho = self._rho(np.einsum("cp,cp->p", r, r))
         omega = self.pixel_sq * drho  # IRLS weight
-        j = g * (inside / self.scale)[:, None, :]  # (P, C, 2): d r / d q (full-res px)
-        b = omega[:, None] * np.einsum("pc,pcd->pd", r, j)  # (P, 2): half the gradient
+        jx = gx * (inx / self.scale[0])  # (C, P): d r / d q (full-res px)
+        jy = gy * (iny / self.scale[1])
+        bx = omega * np.einsum("cp,cp->p", r, jx)  # half the gradient
+        by = omega * np.einsum("cp,cp->p", r, jy)
         flatV = self.V.reshape(-1)
         grad = np.stack(
             [
-                np.bincount(flatV, (self.W * b[:, None, 0]).reshape(-1), minlength=n_vertices),
-                np.bincount(flatV, (self.W * b[:, None, 1]).reshape(-1), minlength=n_vertices),
+                np.bincount(flatV, (self.W * bx[:, None]).reshape(-1), minlength=n_vertices),
+                np.bincount(flatV, (self.W * by[:, None]).reshape(-1), minlength=n_vertices),
             ],
             axis=1,
         )
 
         def blocks():
-            dxx = omega * np.einsum("pc,pc->p", j[..., 0], j[..., 0])
-            dxy = omega * np.einsum("pc,pc->p", j[..., 0], j[..., 1])
-            dyy = omega * np.einsum("pc,pc->p", j[..., 1], j[..., 1])
+            dxx = omega * np.einsum("cp,cp->p", jx, jx)
+            dxy = omega * np.einsum("cp,cp->p", jx, jy)
+            dyy = omega * np.einsum("cp,cp->p", jy, jy)
             a, _, slot, ww, structure = self._rows_of(n_vertices).pairs()
             m = a.size
             out = [np.bincount(slot, ww * np.repeat(d, 9), minlength=m) for d in (dxx, dxy, dyy)]
             return (structure, *out)
 
-        return float(np.sum(self.pixel_sq * rho)), grad, blocks
+        return float(np.dot(self.pixel_sq, rho)), grad, blocks
 
     def assemble(self, finest, n_vertices):
         """``(cost, vertex gradient (N, 2), finest Gauss-Newton blocks)``: :meth:`linearise`
@@ -651,16 +668,23 @@ def host_solve(setup, images, observations, reg, scales, *, y0, method, max_step
     return lvl.as_dict(u), result, steps, norms, cost
 
 
+def _decreases(new, cost) -> bool:
+    return bool(np.isfinite(new[0]) and new[0] < cost)
+
+
 def _iterate(lvl, u, method, max_steps, rtol, atol, reuse=None):
     """Damped Gauss-Newton steps from ``u``; ``(u, result, steps, norms, cost)``.
 
     ``reuse`` (default: when the level has image terms) keeps the factored Gauss-Newton
-    matrix across steps while it predicts the decrease well (gain ratio at least
-    ``_REFRESH``): a step then costs one pass over the pixels (cost and gradient at the trial
-    point, which is the next step's gradient when the step is taken), not the sparse products
-    and the factorisation of a new matrix. It is rebuilt after a poor or shortened step, when a
-    step with it does not decrease the cost, and before the decrease test may stop the solve.
-    The gradient is always exact, so the minimiser is the same.
+    matrix across steps while its model of the cost along the step is not too flat (the
+    cost's curvature along the step at most ``_REFRESH`` times the model's): a step then costs
+    one pass over the pixels (cost and gradient at the trial point, which is the next step's
+    gradient when the step is taken), not the sparse products and the factorisation of a new
+    matrix. It is rebuilt after a poor or shortened step, when a step with it does not
+    decrease the cost, and before the decrease test may stop the solve. The gradient is always
+    exact, so the minimiser is the same. (Lengthening the steps where the model is stiffer
+    than the cost, as the IRLS model of a redescending penalty is, was tried: more steps on
+    the real-photograph benchmark, not fewer.)
     """
     if reuse is None:
         reuse = bool(lvl.images)
@@ -676,9 +700,9 @@ def _iterate(lvl, u, method, max_steps, rtol, atol, reuse=None):
     while steps < max_steps:
         steps += 1
         du = step(g)
-        new = lvl.linearise(u + du) if reuse else None
         t = 1.0
-        if new is None or not (np.isfinite(new[0]) and new[0] < cost):
+        new = lvl.linearise(u + du) if reuse else None
+        if new is None or not _decreases(new, cost):
             if not fresh:  # the kept matrix's step does not decrease the cost: rebuild it here
                 H = hessian()
                 step, fresh = _factor(H, lam), True
@@ -708,9 +732,11 @@ def _iterate(lvl, u, method, max_steps, rtol, atol, reuse=None):
                 break
             new = lvl.linearise(u + t * du)
         retries = 0
-        du = t * du
-        predicted = -(2.0 * float(np.sum(g * du)) + float(np.sum(du * (H @ du))))
+        # The model along the step: cost(u + s du) ~ cost + s slope + s^2 curvature.
+        slope = 2.0 * float(np.sum(g * du))
+        curvature = float(np.sum(du * (H @ du)))
         decrease = cost - new[0]
+        du = t * du
         u = u + du
         cost, norms, g, hessian = new
         if not (np.isfinite(cost) and np.all(np.isfinite(g))):
@@ -721,13 +747,16 @@ def _iterate(lvl, u, method, max_steps, rtol, atol, reuse=None):
         if small_step or (small_decrease and fresh):
             result = optx.RESULTS.successful
             break
-        gain = decrease / predicted if predicted > 0 else 0.0
-        if not reuse or t < 1.0 or gain < _REFRESH or small_decrease:
+        # the cost's curvature along the step taken, relative to the model's
+        kappa = (-decrease - t * slope) / (t * t * curvature) if curvature > 0 else 1.0
+        if not reuse or t < 1.0 or kappa > _REFRESH or small_decrease:
             H = hessian()
             if not np.all(np.isfinite(H.data)):
                 result = optx.RESULTS.nonfinite
                 break
             if method == "lm":  # Nielsen's update from the gain ratio of the step taken
+                predicted = -(slope + curvature)
+                gain = decrease / predicted if predicted > 0 else 0.0
                 lam *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3) if t == 1.0 else 2.0 / t
             step, fresh = _factor(H, lam), True
         else:
