@@ -20,10 +20,11 @@ process: diffffd ``fit_image`` (regular control grid of ``--spacing`` px, Loop l
 the recommended setting for occlusions, the redescending Cauchy penalty with
 ``penalty_scale="auto"`` (from the residuals' median, per level); cold = first call, including
 first imports and per-surface host caches -- the default host solver compiles nothing; warm =
-second call), scikit-image
+the later calls), scikit-image
 ``optical_flow_tvl1`` and ``optical_flow_ilk`` (defaults; reference = source, moving = target),
 SimpleITK B-spline FFD (as in ``bench_fit_image.py``, same knot spacing). Metric: mean
-end-point error (EPE, px) and wall time. Writes ``config.json`` and ``metrics.json`` under
+end-point error (EPE, px) and wall time, the median of ``--repeats`` (5) calls of every method
+(diffffd's after its cold call). Writes ``config.json`` and ``metrics.json`` under
 ``experiments/results/<name>/``.
 """
 
@@ -127,6 +128,16 @@ def epe(est, flow, valid, margin):
     return float(np.linalg.norm(est - flow, axis=-1)[m].mean())
 
 
+def _timed(fn, repeats: int):
+    """``(result, median wall seconds)`` of ``repeats`` calls of ``fn`` (the last result)."""
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return out, float(np.median(times))
+
+
 def run_diffffd(src, tgt, args, penalty, penalty_scale=None):
     import diffffd
 
@@ -144,55 +155,55 @@ def run_diffffd(src, tgt, args, penalty, penalty_scale=None):
     t0 = time.perf_counter()
     r = diffffd.fit_image(surface, src, tgt, **kw)
     cold = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    r = diffffd.fit_image(surface, src, tgt, **kw)
-    warm = time.perf_counter() - t0
+    r, warm = _timed(lambda: diffffd.fit_image(surface, src, tgt, **kw), args.repeats)
     field = r.field(src.shape)
-    return field.source_to_target, {"time_cold_s": cold, "time_s": warm, "message": r.message}
+    info = {"time_cold_s": cold, "time_s": warm, "message": r.message}
+    info["steps_per_level"] = list(r.steps_per_level)
+    return field.source_to_target, info
 
 
-def run_tvl1(src, tgt):
+def run_tvl1(src, tgt, args):
     from skimage.registration import optical_flow_tvl1
 
-    t0 = time.perf_counter()
-    v, u = optical_flow_tvl1(src, tgt)
-    return np.stack([u, v], -1), {"time_s": time.perf_counter() - t0}
+    (v, u), t = _timed(lambda: optical_flow_tvl1(src, tgt), args.repeats)
+    return np.stack([u, v], -1), {"time_s": t}
 
 
-def run_ilk(src, tgt):
+def run_ilk(src, tgt, args):
     from skimage.registration import optical_flow_ilk
 
-    t0 = time.perf_counter()
-    v, u = optical_flow_ilk(src, tgt)
-    return np.stack([u, v], -1), {"time_s": time.perf_counter() - t0}
+    (v, u), t = _timed(lambda: optical_flow_ilk(src, tgt), args.repeats)
+    return np.stack([u, v], -1), {"time_s": t}
 
 
 def run_itk(src, tgt, args):
     import SimpleITK as sitk
 
     h, w = src.shape
-    t0 = time.perf_counter()
-    fixed = sitk.GetImageFromArray(src.astype(np.float32))
-    moving = sitk.GetImageFromArray(tgt.astype(np.float32))
-    mesh = [max(1, round(w / args.spacing)), max(1, round(h / args.spacing))]
-    tx = sitk.BSplineTransformInitializer(fixed, mesh, 3)
-    reg = sitk.ImageRegistrationMethod()
-    reg.SetMetricAsMeanSquares()
-    reg.SetMetricSamplingStrategy(reg.NONE)
-    reg.SetInterpolator(sitk.sitkLinear)
-    reg.SetOptimizerAsLBFGSB(
-        gradientConvergenceTolerance=1e-5,
-        numberOfIterations=100,
-        maximumNumberOfCorrections=5,
-        maximumNumberOfFunctionEvaluations=1000,
-        costFunctionConvergenceFactor=1e7,
-    )
-    reg.SetShrinkFactorsPerLevel([4, 2, 1])
-    reg.SetSmoothingSigmasPerLevel([2, 1, 0])
-    reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
-    reg.SetInitialTransform(tx, inPlace=True)
-    out = reg.Execute(fixed, moving)
-    wall = time.perf_counter() - t0
+
+    def register():
+        fixed = sitk.GetImageFromArray(src.astype(np.float32))
+        moving = sitk.GetImageFromArray(tgt.astype(np.float32))
+        mesh = [max(1, round(w / args.spacing)), max(1, round(h / args.spacing))]
+        tx = sitk.BSplineTransformInitializer(fixed, mesh, 3)
+        reg = sitk.ImageRegistrationMethod()
+        reg.SetMetricAsMeanSquares()
+        reg.SetMetricSamplingStrategy(reg.NONE)
+        reg.SetInterpolator(sitk.sitkLinear)
+        reg.SetOptimizerAsLBFGSB(
+            gradientConvergenceTolerance=1e-5,
+            numberOfIterations=100,
+            maximumNumberOfCorrections=5,
+            maximumNumberOfFunctionEvaluations=1000,
+            costFunctionConvergenceFactor=1e7,
+        )
+        reg.SetShrinkFactorsPerLevel([4, 2, 1])
+        reg.SetSmoothingSigmasPerLevel([2, 1, 0])
+        reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
+        reg.SetInitialTransform(tx, inPlace=True)
+        return reg.Execute(fixed, moving)
+
+    out, wall = _timed(register, args.repeats)
     field = sitk.TransformToDisplacementField(
         out, sitk.sitkVectorFloat64, [w, h], [0.0, 0.0], [1.0, 1.0], [1, 0, 0, 1]
     )
@@ -215,6 +226,9 @@ def main(argv=None) -> dict:
     p.add_argument("--margin", type=int, default=6)
     p.add_argument("--no-pad", dest="pad", action="store_false")
     p.add_argument("--no-itk", action="store_true")
+    p.add_argument(
+        "--repeats", type=int, default=5, help="timed calls per method; the median is reported"
+    )
     p.add_argument("--name", default="bench_fit_real")
     args = p.parse_args(argv)
 
@@ -234,8 +248,8 @@ def main(argv=None) -> dict:
             ("diffffd_l2", run_diffffd, (src, tgt, args, "l2")),
             ("diffffd_charbonnier", run_diffffd, (src, tgt, args, "charbonnier")),
             ("diffffd_cauchy_auto", run_diffffd, (src, tgt, args, "cauchy", "auto")),
-            ("tvl1", run_tvl1, (src, tgt)),
-            ("ilk", run_ilk, (src, tgt)),
+            ("tvl1", run_tvl1, (src, tgt, args)),
+            ("ilk", run_ilk, (src, tgt, args)),
         ]
         if not args.no_itk:
             runs.append(("simpleitk", run_itk, (src, tgt, args)))

@@ -88,7 +88,7 @@ class PixelPattern:
     surface and image shape (:func:`diffffd._fit.problem.cached`).
 
     ``rows``: the ``(P, N)`` sparse barycentric rows (a pixel's position is ``rows @
-    finest``); :meth:`pairs`: per pixel and vertex pair ``(k, l)`` the index of the pair
+    finest``), ``rows_t`` their transpose; :meth:`pairs`: per pixel and vertex pair ``(k, l)`` the index of the pair
     ``(V_k, V_l)`` in the level's Gauss-Newton pattern, the products ``w_k w_l`` and the CSR
     structure of the ``(2N, 2N)`` block matrix (built on first use).
     """
@@ -102,6 +102,7 @@ class PixelPattern:
             (self.W.reshape(-1), self.V.reshape(-1), np.arange(0, 3 * p + 1, 3)),
             shape=(p, self.n_vertices),
         )
+        self.rows_t = self.rows.T.tocsr()  # (N, P): pixel values summed onto their vertices
         self._pairs = None
 
     def pairs(self):
@@ -235,7 +236,7 @@ class HostImageTerm:
     def cost(self, finest) -> float:
         """``sum_p pixel_scale_p^2 rho(|r_p|^2)`` (the squared norm of the raw term)."""
         rho, _ = self._rho(self._residual_norms(finest))
-        return float(np.dot(self.pixel_sq, rho))
+        return float(np.einsum("p,p->", self.pixel_sq, rho))
 
     def linearise(self, finest, n_vertices):
         """``(cost, vertex gradient (N, 2), blocks)``, all unscaled, in one pass over the
@@ -252,14 +253,8 @@ class HostImageTerm:
         jy = gy * (iny / self.scale[1])
         bx = omega * np.einsum("cp,cp->p", r, jx)  # half the gradient
         by = omega * np.einsum("cp,cp->p", r, jy)
-        flatV = self.V.reshape(-1)
-        grad = np.stack(
-            [
-                np.bincount(flatV, (self.W * bx[:, None]).reshape(-1), minlength=n_vertices),
-                np.bincount(flatV, (self.W * by[:, None]).reshape(-1), minlength=n_vertices),
-            ],
-            axis=1,
-        )
+        rows_t = self._rows_of(n_vertices).rows_t
+        grad = np.stack([rows_t @ bx, rows_t @ by], axis=1)
 
         def blocks():
             dxx = omega * np.einsum("cp,cp->p", jx, jx)
@@ -270,7 +265,7 @@ class HostImageTerm:
             out = [np.bincount(slot, ww * np.repeat(d, 9), minlength=m) for d in (dxx, dxy, dyy)]
             return (structure, *out)
 
-        return float(np.dot(self.pixel_sq, rho)), grad, blocks
+        return float(np.einsum("p,p->", self.pixel_sq, rho)), grad, blocks
 
     def assemble(self, finest, n_vertices):
         """``(cost, vertex gradient (N, 2), finest Gauss-Newton blocks)``: :meth:`linearise`
@@ -402,6 +397,7 @@ class _Level:
                 surface, "rest_area", lambda: signed_areas(surface.rest, surface.triangles)
             )
             self.fold = (surface.triangles, 1.0 / rest_area, reg.foldover_fraction)
+            self._corners = [np.ascontiguousarray(surface.triangles[:, k]) for k in range(3)]
 
     def names(self) -> list[str]:
         out = [t.name for t, _ in self.images] + [o[0] for o in self.obs]
@@ -499,9 +495,12 @@ class _Level:
 
     def _foldover(self, fin, jacobian: bool):
         tri, inv_area, tau = self.fold
-        x = fin[tri]
-        e1, e2 = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]
-        area = 0.5 * (e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        corners = self._corners  # gathers of contiguous columns: 6x faster than fin[tri]
+        px, py = np.ascontiguousarray(fin[:, 0]), np.ascontiguousarray(fin[:, 1])
+        x0, y0 = px.take(corners[0]), py.take(corners[0])
+        ax, ay = px.take(corners[1]) - x0, py.take(corners[1]) - y0
+        bx, by = px.take(corners[2]) - x0, py.take(corners[2]) - y0
+        area = 0.5 * (ax * by - ay * bx)
         gap = np.maximum(tau - area * inv_area, 0.0)
         r = gap**2 / tau
         if not jacobian:
@@ -509,7 +508,9 @@ class _Level:
         act = np.flatnonzero(gap > 0)
         if act.size == 0:
             return r, None
-        e1, e2, t = e1[act], e2[act], tri[act]
+        e1 = np.stack([ax[act], ay[act]], -1)
+        e2 = np.stack([bx[act], by[act]], -1)
+        t = tri[act]
         dA = np.stack(
             [
                 0.5 * np.stack([e1[:, 1] - e2[:, 1], e2[:, 0] - e1[:, 0]], -1),
@@ -628,8 +629,10 @@ def _factor(H: sp.spmatrix, lam: float):
     a tiny ridge where ``diag(H)`` is 0), factored once.
 
     ``H`` is sparse (control points couple with their neighbours only): SuperLU factors it in
-    about a millisecond and, unlike a dense LAPACK solve, never starts BLAS threads, which on a
-    loaded machine cost 50x more than the solve.
+    a millisecond or two and, unlike LAPACK (dense or banded Cholesky), never starts BLAS
+    threads: LAPACK's banded Cholesky of the image fits' reordered systems takes half
+    SuperLU's time, but one factorisation in a few takes 50 times longer when the BLAS
+    threads wait for a busy core (seen on this 2-core machine even when quiet).
     """
     d = H.diagonal()
     d = np.maximum(d, 1e-12 * max(float(d.max(initial=0.0)), 1e-300))
