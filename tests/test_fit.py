@@ -2,6 +2,9 @@
 paths, CLI.
 """
 
+import importlib
+from types import SimpleNamespace
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -19,6 +22,7 @@ import diffffd._fit.sparse as sparsemod
 from diffffd import (
     ControlMesh,
     FitError,
+    Pyramid,
     Regularisation,
     Surface,
     Unknowns,
@@ -586,6 +590,102 @@ def test_image_fit_compiles_once_per_level(image_pair, image_surface, lm_fit, mo
     r = fit_image(image_surface, src * 0.8 + 0.1, tgt, levels=2, progress=False)
     assert r.success and len(calls) == traced
     assert sparsemod.TRACES["host"] - before == 2  # one host solve per level
+
+
+def _host_image_level(image_pair, surface, penalty="cauchy", scale=0.02):
+    src, tgt = image_pair
+    warp = PullWarp.from_surface(surface, (H, W))
+    pix = np.asarray(warp.pixels)
+    # the exact bilinear derivative (gradient None): a consistent model, one minimiser
+    term = sparsemod.HostImageTerm(
+        "photometric", np.asarray(warp.vertices), np.asarray(warp.weights),
+        src.reshape(-1, 1)[pix], tgt[:, :, None], np.ones(2), np.ones(pix.size), None, penalty,
+        scale,
+    )  # fmt: skip
+    setup = fitmod._Setup(surface, Unknowns())
+    reg = Regularisation(smoothness=1e-4)
+    scales = {"photometric": float(np.sqrt(1.0 / pix.size)), "smoothness": 1e-2}
+    return sparsemod._Level(setup, [(term, scales["photometric"])], [], reg, scales)
+
+
+@pytest.mark.parametrize("penalty", ["l2", "cauchy"])
+def test_kept_gauss_newton_matrix_reaches_the_same_minimum(penalty, image_pair, image_surface,
+                                                           monkeypatch):  # fmt: skip
+    """Image levels keep the factored Gauss-Newton matrix across steps while it models the
+    cost well (docs/method.md §Solvers): fewer factorisations than steps, and the same
+    minimiser as a new matrix every step (the gradient is always exact)."""
+    factored = []
+    inner = sparsemod._factor
+    monkeypatch.setattr(sparsemod, "_factor", lambda H, lam: factored.append(1) or inner(H, lam))
+    out = {}
+    for reuse in (True, False):
+        lvl = _host_image_level(image_pair, image_surface, penalty)
+        factored.clear()
+        u0 = np.zeros(lvl.size)
+        c0 = lvl.evaluate(u0, False)[0]
+        u, result, steps, _, cost = sparsemod._iterate(lvl, u0, "lm", 200, 1e-10, 1e-7, reuse=reuse)
+        assert result == optx.RESULTS.successful and cost < 0.5 * c0
+        out[reuse] = (u, cost, steps, len(factored))
+    (u1, c1, steps1, f1), (u2, c2, _, f2) = out[True], out[False]
+    assert f1 < steps1 and f1 < f2  # the matrix was kept for some steps
+    assert c1 == pytest.approx(c2, rel=1e-6)
+    np.testing.assert_allclose(u1, u2, atol=1e-3)  # px
+
+
+def test_auto_surface_levels_coarsen_with_the_pyramid(image_pair, monkeypatch):
+    """``Pyramid.surface_levels="auto"`` (default): pyramid level l uses subdivision level
+    max(L - l, 0) on the host solve, the surface itself on the compiled one (one padded
+    program) and where a coarser rest surface folds; the coarser surfaces are built once."""
+    imagemod = importlib.import_module("diffffd._fit.image")
+    pts, tri = zoo.grid(6, 6, h=11.0)
+    s = Surface(ControlMesh(pts - 4.0, tri), levels=2)
+    got = imagemod._level_surfaces(s, Pyramid(levels=4), host=True)
+    assert [x.levels for x in got] == [2, 1, 0, 0] and got[0] is s
+    assert got[1] is imagemod._level_surfaces(s, Pyramid(levels=2), host=True)[1]  # cached
+    assert all(x is s for x in imagemod._level_surfaces(s, Pyramid(levels=3), host=False))
+    assert all(x is s for x in imagemod._level_surfaces(s, Pyramid(surface_levels=None), host=True))
+    tuple_levels = imagemod._level_surfaces(s, Pyramid(levels=2, surface_levels=(2, 1)), True)
+    assert [x.levels for x in tuple_levels] == [1, 2]
+    with pytest.raises(FitError, match="surface_levels"):
+        Pyramid(surface_levels="coarse")
+    real = imagemod._relevel
+    monkeypatch.setattr(  # a level-0 rest surface that folds
+        imagemod,
+        "_relevel",
+        lambda surf, lv: SimpleNamespace(levels=0, rest_folds=[3]) if lv == 0 else real(surf, lv),
+    )
+    assert [x.levels for x in imagemod._level_surfaces(s, Pyramid(levels=3), host=True)] == [
+        2,
+        1,
+        2,
+    ]
+    monkeypatch.undo()
+    # The fit on coarser surfaces is as accurate as on the surface itself.
+    src, tgt = image_pair
+    kw = dict(levels=2, max_steps=50, progress=False)
+    auto = fit_image(s, src, tgt, **kw)
+    same = fit_image(s, src, tgt, surface_levels=None, **kw)
+    assert auto.success and same.success
+    assert _pixel_error(s, auto, (H, W)) < 0.15 and _pixel_error(s, same, (H, W)) < 0.15
+
+
+def test_cached_pixel_rows_follow_the_image_shape(image_pair, image_surface):
+    """The pull-warp rows and their sparse pattern are cached per surface and image shape:
+    a fit of other shapes after a fit of these locates its own pixels."""
+    src, tgt = image_pair
+    kw = dict(levels=1, max_steps=60, progress=False)
+    full = fit_image(image_surface, src, tgt, **kw)
+    with pytest.warns(diffffd.FitWarning, match="off the image"):  # the crop is smaller
+        crop = fit_image(image_surface, src[:36, :40], tgt[:36, :40], **kw)
+    again = fit_image(image_surface, src, tgt, **kw)
+    assert full.success and crop.success
+    np.testing.assert_array_equal(again.points, full.points)
+    assert _pixel_error(image_surface, full, (H, W)) < 0.3
+    for r, shape in ((full, (H, W)), (crop, (36, 40))):
+        assert (
+            r.history[-1]["pixels"]
+            == np.asarray(PullWarp.from_surface(image_surface, shape).pixels).size
+        )
 
 
 def test_image_fit_with_tension_and_normal_on_the_host(image_pair):
