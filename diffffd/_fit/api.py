@@ -336,7 +336,8 @@ def fit_image(
         unknowns: :class:`Unknowns` (or ``free``, ``fit_tension``, ``fit_normal``).
         regularisation: :class:`Regularisation` (default ``smoothness=1e-4, foldover=1e-3``;
             or the keywords ``smoothness``, ``rigidity``, ``foldover``, ``foldover_fraction``).
-        pyramid: :class:`Pyramid` (or ``levels`` (3), ``surface_levels``, ``pad``).
+        pyramid: :class:`Pyramid` (or ``levels`` (3), ``surface_levels`` (``"auto"``: one
+            subdivision level fewer per coarser pyramid level on the host solve), ``pad``).
         solver: ``"lm"`` (Levenberg-Marquardt, default), ``"gn"`` (Gauss-Newton) -- both on the
             host, float64, on the sparse Gauss-Newton normal equations assembled from the
             pixels (nothing compiled; ``linear_solver="cg"`` selects the compiled optimistix

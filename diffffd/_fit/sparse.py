@@ -13,7 +13,8 @@ vertices, so the photometric Gauss-Newton matrix is
 
 (``j_pc`` the gradient of channel ``c`` at the sample) with ``Hn`` a sparse ``(2N, 2N)``
 matrix on the *finest mesh edges*: the pixels are summed into the 3x3 vertex blocks of their
-triangle (``np.bincount`` over a pattern fixed per pyramid level), then two sparse products give
+triangle (``np.bincount`` over a pattern fixed per surface and image shape,
+:class:`PixelPattern`), then two sparse products give
 the sparse system of the free parameters, factored by SuperLU. One step costs one pass over
 the pixels (sample the image and its gradient, accumulate), no compilation: a fresh process
 fits as fast as a warm one. Terms:
@@ -35,7 +36,8 @@ promises a decrease (twice at most), else the point is converged (for images the
 central-difference Jacobian is not the exact derivative, and the model's accuracy ends there). It also stops when
 no parameter moves more than ``atol`` (for images ``atol * 2^l`` px on the pyramid level
 downscaled ``2^l``: a warm start needs no finer answer than its pixels) or the cost decreases
-by less than ``rtol`` relatively.
+by less than ``rtol`` relatively. On image levels the factored matrix is kept across steps
+while it models the cost well (:func:`_iterate`; docs/method.md §Solvers).
 """
 
 from __future__ import annotations
