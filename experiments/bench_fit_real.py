@@ -24,7 +24,9 @@ the later calls), scikit-image
 ``optical_flow_tvl1`` and ``optical_flow_ilk`` (defaults; reference = source, moving = target),
 SimpleITK B-spline FFD (as in ``bench_fit_image.py``, same knot spacing). Metric: mean
 end-point error (EPE, px) and wall time, the median of ``--repeats`` (5) calls of every method
-(diffffd's after its cold call). Writes ``config.json`` and ``metrics.json`` under
+(diffffd's after its cold call). Goal (issue 12), per pair: ``diffffd_cauchy_auto`` has the
+lowest EPE of the methods run, in less time than TV-L1 (printed, and
+``goal_lowest_error_faster_than_tvl1`` in the metrics). Writes ``config.json`` and ``metrics.json`` under
 ``experiments/results/<name>/``.
 """
 
@@ -259,6 +261,14 @@ def main(argv=None) -> dict:
             row[method] = info
         metrics[name] = row
 
+    # The issue-12 goal, per pair: the recommended setting has the lowest EPE of every method
+    # run, in less time than TV-L1.
+    for row in metrics.values():
+        best = row["diffffd_cauchy_auto"]
+        others = [v["epe_px"] for k, v in row.items() if isinstance(v, dict) and "time_s" in v]
+        row["goal_lowest_error_faster_than_tvl1"] = bool(
+            best["epe_px"] <= min(others) and best["time_s"] < row["tvl1"]["time_s"]
+        )
     out = results_dir(args.name)
     write_json(out / "config.json", {**vars(args), "machine": machine()})
     write_json(out / "metrics.json", metrics)
@@ -276,6 +286,8 @@ def main(argv=None) -> dict:
                 f"  EPE/TV-L1 {info['epe_px'] / tv['epe_px']:5.2f}  time/TV-L1 "
                 f"{info['time_s'] / tv['time_s']:5.2f}"
             )
+        met = "met" if row["goal_lowest_error_faster_than_tvl1"] else "not met"
+        print(f"  goal (cauchy/auto: lowest EPE, less time than TV-L1): {met}")
     return metrics
 
 
