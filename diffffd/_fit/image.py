@@ -33,6 +33,7 @@ from diffffd._fit.problem import (
     _Problem,
     _Setup,
     cached,
+    cached_latest,
     default_dtype,
     regulariser_scales,
     regulariser_terms,
@@ -164,8 +165,8 @@ def _check_image_term(term: ImageTerm):
 class _PixelRowsHost:
     """:func:`diffffd._warp.pixel_rows` of one level, kept as NumPy arrays (the host solvers
     use them directly; the compiled path pads them), and their sparse pattern for the host
-    solver (:class:`diffffd._fit.sparse.PixelPattern`, built once: the rows are cached per
-    surface and image shape)."""
+    solver (:class:`diffffd._fit.sparse.PixelPattern`, built once: the rows of the latest image
+    shape are cached per surface and pyramid level)."""
 
     def __init__(self, pixels, vertices, weights):
         self.pixels, self.vertices, self.weights = pixels, vertices, weights
@@ -323,9 +324,10 @@ def fit_images(
         surf, S_l = surfaces[lv], src_pyr[lv]
         scale_src = np.array([src.shape[1] / S_l.shape[1], src.shape[0] / S_l.shape[0]])
         rest_l = (np.asarray(surf.rest) + 0.5) / scale_src - 0.5
-        warp = cached(
+        warp = cached_latest(
             surf,
-            ("pixel_rows", src.shape[:2], S_l.shape[:2]),
+            f"pixel_rows {lv}",
+            (src.shape[:2], S_l.shape[:2]),
             lambda: _PixelRowsHost(*pixel_rows(rest_l, surf.triangles, S_l.shape)),  # noqa: B023
         )
         if warp.n_pixels == 0:

@@ -57,6 +57,17 @@ def cached(surface: Surface, key, build):
     return per[key]
 
 
+def cached_latest(surface: Surface, slot: str, key, build):
+    """Like :func:`cached`, but ``slot`` keeps only the value of the latest ``key`` (for
+    per-image-shape arrays, whose size grows with the image: a process fitting many shapes
+    with one surface holds one set)."""
+    per = _CACHE.setdefault(surface, {})
+    hit = per.get(slot)
+    if hit is None or hit[0] != key:
+        per[slot] = hit = (key, build())
+    return hit[1]
+
+
 def default_dtype():
     return jnp.float64 if jax.config.read("jax_enable_x64") else jnp.float32
 

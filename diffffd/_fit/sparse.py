@@ -115,7 +115,8 @@ class PixelPattern:
             pairs, slot = np.unique(key, return_inverse=True)
             ww = (self.W[:, :, None] * self.W[:, None, :]).reshape(-1)
             a, b = pairs // n, pairs % n
-            self._pairs = (a, b, slot.reshape(-1), ww, _block_structure(a, b, n))
+            slot = slot.reshape(-1).astype(np.int32 if a.size < 2**31 else np.int64)
+            self._pairs = (a, b, slot, ww, _block_structure(a, b, n))
         return self._pairs
 
 
