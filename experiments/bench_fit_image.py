@@ -119,6 +119,9 @@ def run_diffffd(args, src, tgt, grid, phi, mask):
     pts, tri = control_grid(args.size, args.spacing)
     surface = Surface(ControlMesh(pts, tri), levels=args.subdiv)
     kw = dict(levels=args.levels, solver=args.solver, max_steps=args.max_steps, progress=False)
+    kw["penalty"] = args.penalty
+    if args.penalty_scale is not None:
+        kw["penalty_scale"] = "auto" if args.penalty_scale == "auto" else float(args.penalty_scale)
     for name in ("atol", "rtol", "cg_steps", "linear_solver", "smoothness", "rigidity", "foldover"):
         if getattr(args, name) is not None:
             kw[name] = getattr(args, name)
@@ -219,6 +222,8 @@ def main(argv=None) -> dict:
         choices=["auto", "qr", "cg"],
         help="cg: the compiled matrix-free solve (default: host sparse normal equations)",
     )
+    p.add_argument("--penalty", default="l2", choices=["l2", "charbonnier", "huber", "cauchy"])
+    p.add_argument("--penalty-scale", dest="penalty_scale", default=None, help="a number or auto")
     p.add_argument("--smoothness", type=float, default=None)
     p.add_argument("--rigidity", type=float, default=None)
     p.add_argument("--foldover", type=float, default=None)
