@@ -70,3 +70,33 @@ def timeit(fn, *, repeat: int = 7, number: int = 1) -> float:
             fn()
         times.append((time.perf_counter() - t0) / number)
     return float(np.median(times))
+
+
+def itk_bspline_registration(
+    source, target, mesh_size, *, iterations: int = 100, gradient_tolerance: float = 1e-5
+):
+    """SimpleITK B-spline FFD of ``target`` (moving) onto ``source`` (fixed), the peer of the
+    image benchmarks: cubic B-spline knots ``mesh_size = [nx, ny]``, mean squares over every
+    pixel, linear interpolation, L-BFGS-B, a 3-level pyramid (shrink 4, 2, 1; smoothing 2, 1,
+    0 px). Returns ``(transform, registration method)``."""
+    import SimpleITK as sitk
+
+    fixed = sitk.GetImageFromArray(np.asarray(source, np.float32))
+    moving = sitk.GetImageFromArray(np.asarray(target, np.float32))
+    tx = sitk.BSplineTransformInitializer(fixed, list(mesh_size), 3)
+    reg = sitk.ImageRegistrationMethod()
+    reg.SetMetricAsMeanSquares()
+    reg.SetMetricSamplingStrategy(reg.NONE)
+    reg.SetInterpolator(sitk.sitkLinear)
+    reg.SetOptimizerAsLBFGSB(
+        gradientConvergenceTolerance=gradient_tolerance,
+        numberOfIterations=iterations,
+        maximumNumberOfCorrections=5,
+        maximumNumberOfFunctionEvaluations=1000,
+        costFunctionConvergenceFactor=1e7,
+    )
+    reg.SetShrinkFactorsPerLevel([4, 2, 1])
+    reg.SetSmoothingSigmasPerLevel([2, 1, 0])
+    reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
+    reg.SetInitialTransform(tx, inPlace=True)
+    return reg.Execute(fixed, moving), reg

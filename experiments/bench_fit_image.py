@@ -38,7 +38,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(__file__))
-from _common import machine, results_dir, write_json  # noqa: E402
+from _common import itk_bspline_registration, machine, results_dir, write_json  # noqa: E402
 
 
 def test_image(name: str, size: int) -> np.ndarray:
@@ -160,30 +160,11 @@ def run_itk(args, src, tgt, grid, phi, mask):
 
     mesh_size = max(1, int(round(args.size / args.spacing)))
 
-    def register():
-        fixed = sitk.GetImageFromArray(src.astype(np.float32))
-        moving = sitk.GetImageFromArray(tgt.astype(np.float32))
-        tx = sitk.BSplineTransformInitializer(fixed, [mesh_size, mesh_size], 3)
-        reg = sitk.ImageRegistrationMethod()
-        reg.SetMetricAsMeanSquares()
-        reg.SetMetricSamplingStrategy(reg.NONE)
-        reg.SetInterpolator(sitk.sitkLinear)
-        reg.SetOptimizerAsLBFGSB(
-            gradientConvergenceTolerance=args.itk_gradient_tolerance,
-            numberOfIterations=args.itk_iterations,
-            maximumNumberOfCorrections=5,
-            maximumNumberOfFunctionEvaluations=1000,
-            costFunctionConvergenceFactor=1e7,
-        )
-        reg.SetShrinkFactorsPerLevel([4, 2, 1])
-        reg.SetSmoothingSigmasPerLevel([2, 1, 0])
-        reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
-        reg.SetInitialTransform(tx, inPlace=True)
-        out = reg.Execute(fixed, moving)
-        return out, reg
-
     t0 = time.perf_counter()
-    out, reg = register()
+    out, reg = itk_bspline_registration(
+        src, tgt, [mesh_size, mesh_size], iterations=args.itk_iterations,
+        gradient_tolerance=args.itk_gradient_tolerance,
+    )  # fmt: skip
     wall = time.perf_counter() - t0
     # Physical point of index (i, j) is (x, y) = (j, i): the pixel-centre convention of diffffd.
     field = sitk.TransformToDisplacementField(

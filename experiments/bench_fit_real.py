@@ -40,7 +40,7 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import machine, results_dir, write_json  # noqa: E402
+from _common import itk_bspline_registration, machine, results_dir, write_json  # noqa: E402
 
 
 def _gray(img):
@@ -182,30 +182,8 @@ def run_itk(src, tgt, args):
     import SimpleITK as sitk
 
     h, w = src.shape
-
-    def register():
-        fixed = sitk.GetImageFromArray(src.astype(np.float32))
-        moving = sitk.GetImageFromArray(tgt.astype(np.float32))
-        mesh = [max(1, round(w / args.spacing)), max(1, round(h / args.spacing))]
-        tx = sitk.BSplineTransformInitializer(fixed, mesh, 3)
-        reg = sitk.ImageRegistrationMethod()
-        reg.SetMetricAsMeanSquares()
-        reg.SetMetricSamplingStrategy(reg.NONE)
-        reg.SetInterpolator(sitk.sitkLinear)
-        reg.SetOptimizerAsLBFGSB(
-            gradientConvergenceTolerance=1e-5,
-            numberOfIterations=100,
-            maximumNumberOfCorrections=5,
-            maximumNumberOfFunctionEvaluations=1000,
-            costFunctionConvergenceFactor=1e7,
-        )
-        reg.SetShrinkFactorsPerLevel([4, 2, 1])
-        reg.SetSmoothingSigmasPerLevel([2, 1, 0])
-        reg.SmoothingSigmasAreSpecifiedInPhysicalUnitsOff()
-        reg.SetInitialTransform(tx, inPlace=True)
-        return reg.Execute(fixed, moving)
-
-    out, wall = _timed(register, args.repeats)
+    mesh = [max(1, round(w / args.spacing)), max(1, round(h / args.spacing))]
+    (out, _), wall = _timed(lambda: itk_bspline_registration(src, tgt, mesh), args.repeats)
     field = sitk.TransformToDisplacementField(
         out, sitk.sitkVectorFloat64, [w, h], [0.0, 0.0], [1.0, 1.0], [1, 0, 0, 1]
     )

@@ -86,13 +86,13 @@ def point_map(surface, tension, normal) -> sp.csr_matrix:
 
 class PixelPattern:
     """The fixed sparse structure of one level's pull-warp rows (``vertices (P, 3)``,
-    ``weights (P, 3)`` over ``n_vertices`` finest vertices), shared by every fit of the same
-    surface and image shape (:func:`diffffd._fit.problem.cached`).
+    ``weights (P, 3)`` over ``n_vertices`` finest vertices), shared by the fits of one surface
+    and image shape (cached with the rows, :func:`diffffd._fit.problem.cached_latest`).
 
     ``rows``: the ``(P, N)`` sparse barycentric rows (a pixel's position is ``rows @
-    finest``), ``rows_t`` their transpose; :meth:`pairs`: per pixel and vertex pair ``(k, l)`` the index of the pair
-    ``(V_k, V_l)`` in the level's Gauss-Newton pattern, the products ``w_k w_l`` and the CSR
-    structure of the ``(2N, 2N)`` block matrix (built on first use).
+    finest``), ``rows_t`` their transpose; :meth:`pairs`: per pixel and vertex pair ``(k, l)``
+    the index of the pair ``(V_k, V_l)`` in the level's Gauss-Newton pattern, the products
+    ``w_k w_l`` and the CSR structure of the ``(2N, 2N)`` block matrix (built on first use).
     """
 
     def __init__(self, vertices, weights, n_vertices: int):
@@ -269,12 +269,6 @@ class HostImageTerm:
             return (structure, *out)
 
         return float(np.einsum("p,p->", self.pixel_sq, rho)), grad, blocks
-
-    def assemble(self, finest, n_vertices):
-        """``(cost, vertex gradient (N, 2), finest Gauss-Newton blocks)``: :meth:`linearise`
-        with the blocks built."""
-        cost, grad, blocks = self.linearise(finest, n_vertices)
-        return cost, grad, blocks()
 
 
 def _sq(r: np.ndarray) -> float:
@@ -542,23 +536,46 @@ class _Level:
             c = term.cost(fin)
             norms[term.name] = np.sqrt(c)
             cost += sc * sc * c
-        for name, sc, R2, target, _ in self.obs:
+        return cost + self._other_terms(y, x, fin, None, norms, None, None), norms
+
+    def _other_terms(self, y, x, fin, G, norms, g, jacobians) -> float:
+        """The cost of every term but the images at ``y`` (``x`` the points, ``fin`` the
+        finest positions), their norms into ``norms``; with ``G`` (``d fin / d y``) also their
+        half gradient into ``g`` and the Jacobians whose ``J^T J`` is not constant into
+        ``jacobians``."""
+        cost = 0.0
+        for name, sc, R2, target, J in self.obs:
             r = R2 @ fin.reshape(-1) - target
             norms[name] = np.sqrt(_sq(r)) / sc
             cost += _sq(r)
+            if G is not None:
+                J = (R2 @ G).tocsr() if J is None else J
+                jacobians.append(J)
+                g += J.T @ r
         for name, sc, B, c in self.linear:
             r = B @ y + c
             norms[name] = np.sqrt(_sq(r)) / sc
             cost += _sq(r)
+            if G is not None:
+                g += B.T @ r
         if self.rigid is not None:
+            sc, Jf = self.rigid[3], self.rigid[4]
             r = self._rigidity(x)
             norms["rigidity"] = np.sqrt(_sq(r))
-            cost += self.rigid[3] ** 2 * _sq(r)
+            cost += sc * sc * _sq(r)
+            if G is not None:
+                g += Jf.T @ (sc * r)
         if self.fold is not None:
-            r, _ = self._foldover(fin, False)
+            r, jac = self._foldover(fin, G is not None)
+            sc = self.scales["foldover"]
             norms["foldover"] = np.sqrt(_sq(r))
-            cost += self.scales["foldover"] ** 2 * _sq(r)
-        return cost, norms
+            cost += sc * sc * _sq(r)
+            if jac is not None:
+                act, J = jac
+                Ju = (sc * (J @ G)).tocsr()
+                jacobians.append(Ju)
+                g += Ju.T @ (sc * r[act])
+        return cost
 
     def linearise(self, y):
         """``(cost, norms, g, hessian)`` at ``y``: ``g`` half the gradient, ``hessian()`` the
@@ -581,35 +598,8 @@ class _Level:
             cost += sc * sc * c
         if pending:
             g += GT @ gv_total.reshape(-1)
-        jacobians = []  # (J, ) of the observation and fold-over terms, for H
-        for name, sc, R2, target, J in self.obs:
-            r = R2 @ fin.reshape(-1) - target
-            norms[name] = np.sqrt(_sq(r)) / sc
-            cost += _sq(r)
-            J = (R2 @ G).tocsr() if J is None else J
-            jacobians.append(J)
-            g += J.T @ r
-        for name, sc, B, c in self.linear:
-            r = B @ y + c
-            norms[name] = np.sqrt(_sq(r)) / sc
-            cost += _sq(r)
-            g += B.T @ r
-        if self.rigid is not None:
-            sc, Jf = self.rigid[3], self.rigid[4]
-            r = self._rigidity(x)
-            norms["rigidity"] = np.sqrt(_sq(r))
-            cost += sc * sc * _sq(r)
-            g += Jf.T @ (sc * r)
-        if self.fold is not None:
-            r, jac = self._foldover(fin, True)
-            sc = self.scales["foldover"]
-            norms["foldover"] = np.sqrt(_sq(r))
-            cost += sc * sc * _sq(r)
-            if jac is not None:
-                act, J = jac
-                Ju = (sc * (J @ G)).tocsr()
-                jacobians.append(Ju)
-                g += Ju.T @ (sc * r[act])
+        jacobians = []  # of the observation and fold-over terms, for H
+        cost += self._other_terms(y, x, fin, G, norms, g, jacobians)
 
         def hessian() -> sp.csr_matrix:
             H = self.H_const
