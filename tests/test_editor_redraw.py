@@ -1,6 +1,7 @@
 """The editor page's partial redraws (only the pixels a drag can change) in a real browser:
 after many drags the canvas is exactly what a full redraw of the same pose gives, with and
-without the source picture behind, and matches ``diffffd.render``."""
+without the source picture behind, and matches ``diffffd.render``; a lost WebGL context
+(WEBGL_lose_context) is restored and the same pose drawn again in full."""
 
 from __future__ import annotations
 
@@ -64,6 +65,60 @@ def test_partial_redraws_equal_a_full_redraw(editor):
         page.keyboard.press("Control+z")
         editor.wait_version(before)
     shown = editor.shown()
+    full_redraw(page)
+    np.testing.assert_array_equal(shown, editor.canvas())
+    editor.no_console_errors()
+
+
+# the page's WebGL context and its WEBGL_lose_context extension (asked for while the context
+# lives: a lost context gives no extensions)
+LOSE = """(what) => { const gl = document.getElementById('gl').getContext('webgl2');
+  window.__lose = window.__lose || gl.getExtension('WEBGL_lose_context');
+  if (what === 'lose') window.__lose.loseContext(); else window.__lose.restoreContext(); }"""
+
+
+def lose_context(editor):
+    page = editor.page
+    page.evaluate(LOSE, "lose")
+    page.wait_for_function("window.__diffffd.drawer.lost", timeout=60_000)
+    assert "context lost" in page.text_content("#status")
+
+
+def restore_context(editor):
+    page = editor.page
+    restores = page.evaluate("window.__diffffd.drawer.restores")
+    page.evaluate(LOSE, "restore")
+    page.wait_for_function(f"window.__diffffd.drawer.restores > {restores}", timeout=60_000)
+    assert "context lost" not in page.text_content("#status")
+
+
+def test_a_lost_webgl_context_is_restored_and_drawn_again(editor):
+    page = editor.page
+    if editor.doc()["mesh"] is None:
+        editor.auto_mesh(60)
+    vertices = interior_vertices(editor.doc())[:4]
+    drag_some(editor, vertices[:2], dx=6, dy=-4)  # a posed mesh
+    before = editor.shown()
+    lose_context(editor)
+    full_redraw(page)  # draws while lost make no GL calls (and throw nothing)
+    restore_context(editor)
+    np.testing.assert_array_equal(before, editor.shown())  # the same picture, in full
+    # drawing works after the restore: a drag changes the canvas, as a full redraw would
+    drag_some(editor, vertices[2:3], dx=8, dy=5)
+    moved = editor.shown()
+    assert np.abs(moved - before).max() > 0.1
+    full_redraw(page)
+    np.testing.assert_array_equal(moved, editor.canvas())
+    # a drag while the context is lost: the pose it leaves is the one drawn on restore
+    lose_context(editor)
+    drag_some(editor, vertices[3:4], dx=-7, dy=6)
+    editor.wait_idle()
+    assert "context lost" in page.text_content("#status")  # the doc's update keeps it
+    restore_context(editor)
+    shown = editor.shown()
+    assert np.abs(shown - moved).max() > 0.1
+    want, inside = reference(editor.app)
+    assert psnr(shown, want, inside) >= 30
     full_redraw(page)
     np.testing.assert_array_equal(shown, editor.canvas())
     editor.no_console_errors()

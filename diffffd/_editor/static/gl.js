@@ -8,6 +8,11 @@
 // one a full draw gives (a pixel depends only on the triangles covering its centre and their
 // order), at a cost that follows the changed area instead of the whole mesh: software
 // WebGL (SwiftShader) spends 0.6-1 us per triangle here, 75-120 ms for 123k finest triangles.
+//
+// A lost context (GPU reset, driver update, the browser reclaiming resources): no GL call is
+// made until the browser restores it (the loss event is default-prevented so it may); the
+// picture, triangles and positions kept on the CPU side are uploaded again then by the same
+// code that creates the GL state at start-up (_create), and the next draw is a full one.
 
 const VS = `#version 300 es
 in vec2 pos;
@@ -31,7 +36,8 @@ function compile(gl, type, src) {
   const s = gl.createShader(type);
   gl.shaderSource(s, src);
   gl.compileShader(s);
-  if (!gl.getShaderParameter(s, gl.COMPILE_STATUS)) throw new Error(gl.getShaderInfoLog(s));
+  // (a context lost meanwhile answers null: nothing to report, the restore starts over)
+  if (!gl.getShaderParameter(s, gl.COMPILE_STATUS) && !gl.isContextLost()) throw new Error(gl.getShaderInfoLog(s));
   return s;
 }
 
@@ -68,25 +74,12 @@ export class Drawer {
     });
     if (!gl) throw new Error('WebGL2 is not available in this browser');
     this.gl = gl;
-    const prog = gl.createProgram();
-    gl.attachShader(prog, compile(gl, gl.VERTEX_SHADER, VS));
-    gl.attachShader(prog, compile(gl, gl.FRAGMENT_SHADER, FS));
-    gl.linkProgram(prog);
-    if (!gl.getProgramParameter(prog, gl.LINK_STATUS)) throw new Error(gl.getProgramInfoLog(prog));
-    this.prog = prog;
-    this.loc = {
-      pos: gl.getAttribLocation(prog, 'pos'), uvpx: gl.getAttribLocation(prog, 'uvpx'),
-      outSize: gl.getUniformLocation(prog, 'outSize'), texSize: gl.getUniformLocation(prog, 'texSize'),
-      img: gl.getUniformLocation(prog, 'img'),
-    };
-    this.mesh = this._vao();
-    this.quad = this._vao();
-    this.part = this._vao(this.mesh);  // the mesh's vertices, the triangles of a partial redraw
     this.count = 0;
     this.nVertices = 0;
-    this.tex = gl.createTexture();
+    this.img = null;       // the source picture (kept to upload again after a lost context)
     this.texSize = [1, 1];
     this.topo = 0;         // bumped by setTopology
+    this.rest = null;      // the texture coordinates (source pixels) of the finest vertices
     this.P = null;         // the positions in the vertex buffer (a copy)
     this.T = null;         // the triangles (3M vertex indices)
     this.sel = null;       // scratch: the triangles of a partial redraw
@@ -96,6 +89,56 @@ export class Drawer {
     this.shown = null;     // what the drawing buffer holds (a key), null: nothing valid
     this.dirty = null;     // [x0, y0, x1, y1] in output pixels that changed since the last draw
     this.stats = { full: 0, partial: 0, skipped: 0, triangles: 0, pixels: 0 };
+    this.lost = false;     // between a webglcontextlost event and its restore
+    this.restores = 0;     // contexts restored (and everything uploaded again)
+    this.onContextLost = () => {};      // the page's hooks: tell the user, redraw
+    this.onContextRestored = () => {};
+    canvas.addEventListener('webglcontextlost', (e) => {
+      e.preventDefault();  // without it the browser never restores the context
+      this.lost = true;
+      this.shown = null;
+      this.dirty = null;
+      this.onContextLost();
+    });
+    canvas.addEventListener('webglcontextrestored', () => {
+      this.lost = false;
+      if (!this._create()) return;  // lost again already: wait for the next restore
+      this.restores += 1;
+      this.onContextRestored();
+    });
+    this._create();
+  }
+
+  // GL calls may be made: the context is not lost (its event may not have come yet).
+  _live() { return !this.lost && !this.gl.isContextLost(); }
+
+  // Create all GL state from scratch (program, vertex arrays, buffers, texture) and upload
+  // what is kept on the CPU side (picture, triangles, positions): at start-up and after a
+  // lost context is restored. The drawing buffer holds nothing then: the next draw is full.
+  // False when the context is lost (again).
+  _create() {
+    const gl = this.gl;
+    this.shown = null;
+    this.dirty = null;
+    if (gl.isContextLost()) return false;
+    const prog = gl.createProgram();
+    gl.attachShader(prog, compile(gl, gl.VERTEX_SHADER, VS));
+    gl.attachShader(prog, compile(gl, gl.FRAGMENT_SHADER, FS));
+    gl.linkProgram(prog);
+    if (!gl.getProgramParameter(prog, gl.LINK_STATUS) && !gl.isContextLost()) throw new Error(gl.getProgramInfoLog(prog));
+    this.prog = prog;
+    this.loc = {
+      pos: gl.getAttribLocation(prog, 'pos'), uvpx: gl.getAttribLocation(prog, 'uvpx'),
+      outSize: gl.getUniformLocation(prog, 'outSize'), texSize: gl.getUniformLocation(prog, 'texSize'),
+      img: gl.getUniformLocation(prog, 'img'),
+    };
+    this.mesh = this._vao();
+    this.quad = this._vao();
+    this.part = this._vao(this.mesh);  // the mesh's vertices, the triangles of a partial redraw
+    this.tex = gl.createTexture();
+    if (this.img) this._uploadImage();
+    if (this.T) this._uploadTopology();
+    return !gl.isContextLost();
   }
 
   _vao(share = null) {
@@ -117,8 +160,15 @@ export class Drawer {
   }
 
   setImage(img) {
-    const gl = this.gl;
+    this.img = img;
     this.texSize = [img.naturalWidth, img.naturalHeight];
+    if (this._live()) this._uploadImage();
+    this.shown = null;
+  }
+
+  // The texture and the rest-mode quad from this.img.
+  _uploadImage() {
+    const gl = this.gl, img = this.img;
     gl.bindTexture(gl.TEXTURE_2D, this.tex);
     gl.pixelStorei(gl.UNPACK_FLIP_Y_WEBGL, false);
     gl.pixelStorei(gl.UNPACK_PREMULTIPLY_ALPHA_WEBGL, false);
@@ -139,7 +189,6 @@ export class Drawer {
     gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.quad.idx);
     gl.bufferData(gl.ELEMENT_ARRAY_BUFFER, new Uint32Array([0, 1, 2, 0, 2, 3]), gl.STATIC_DRAW);
     gl.bindVertexArray(null);
-    this.shown = null;
   }
 
   setSize(w, h) {
@@ -151,19 +200,12 @@ export class Drawer {
   }
 
   setTopology(triangles, rest) {
-    const gl = this.gl;
-    gl.bindVertexArray(this.mesh.vao);
-    gl.bindBuffer(gl.ARRAY_BUFFER, this.mesh.uv);
-    gl.bufferData(gl.ARRAY_BUFFER, rest, gl.STATIC_DRAW);
-    gl.bindBuffer(gl.ARRAY_BUFFER, this.mesh.pos);
-    gl.bufferData(gl.ARRAY_BUFFER, rest, gl.DYNAMIC_DRAW);
-    gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.mesh.idx);
-    gl.bufferData(gl.ELEMENT_ARRAY_BUFFER, triangles, gl.STATIC_DRAW);
-    gl.bindVertexArray(null);
     this.count = triangles.length;
     this.nVertices = rest.length / 2;
+    this.rest = rest;
     this.P = new Float32Array(rest);
     this.T = triangles;
+    if (this._live()) this._uploadTopology();
     this.sel = new Uint32Array(triangles.length);
     const nChunks = Math.ceil(triangles.length / (3 * CHUNK));
     this.chunkBox = new Float32Array(4 * nChunks);
@@ -172,6 +214,19 @@ export class Drawer {
     this.topo += 1;
     this.shown = null;
     this.dirty = null;
+  }
+
+  // The mesh's buffers from this.rest, this.P and this.T.
+  _uploadTopology() {
+    const gl = this.gl;
+    gl.bindVertexArray(this.mesh.vao);
+    gl.bindBuffer(gl.ARRAY_BUFFER, this.mesh.uv);
+    gl.bufferData(gl.ARRAY_BUFFER, this.rest, gl.STATIC_DRAW);
+    gl.bindBuffer(gl.ARRAY_BUFFER, this.mesh.pos);
+    gl.bufferData(gl.ARRAY_BUFFER, this.P, gl.DYNAMIC_DRAW);
+    gl.bindBuffer(gl.ELEMENT_ARRAY_BUFFER, this.mesh.idx);
+    gl.bufferData(gl.ELEMENT_ARRAY_BUFFER, this.T, gl.STATIC_DRAW);
+    gl.bindVertexArray(null);
   }
 
   // The bounding box of chunk c's triangles at the positions in P.
@@ -228,9 +283,11 @@ export class Drawer {
     if (hi < 0) return true;  // nothing moved: the buffer already holds these positions
     for (let j = 0; j < list.length; j++) { const v = list[j]; P[2 * v] = F[2 * v]; P[2 * v + 1] = F[2 * v + 1]; }
     for (const c of chunks) { mark[c] = 0; this._chunk(c); }
-    const gl = this.gl;
-    gl.bindBuffer(gl.ARRAY_BUFFER, this.mesh.pos);
-    gl.bufferSubData(gl.ARRAY_BUFFER, 8 * lo, P, 2 * lo, 2 * (hi - lo + 1));
+    if (this._live()) {  // (else P goes up whole when the context is restored)
+      const gl = this.gl;
+      gl.bindBuffer(gl.ARRAY_BUFFER, this.mesh.pos);
+      gl.bufferSubData(gl.ARRAY_BUFFER, 8 * lo, P, 2 * lo, 2 * (hi - lo + 1));
+    }
     const d = this.dirty;
     // NaN positions (never sent, but) make the box unusable: redraw all
     const ok = Number.isFinite(x0 + y0 + x1 + y1);
@@ -277,7 +334,9 @@ export class Drawer {
   // what: 'mesh' (the deformed picture) or 'picture' (the source itself, rest mode);
   // backdrop: draw the source picture behind the deformed one (as render(background=image)).
   // full: redraw every pixel even where nothing changed (benchmarks).
+  // Nothing while the context is lost (the restore draws in full).
   draw(what, backdrop = false, full = false) {
+    if (!this._live()) { this.shown = null; return; }
     const gl = this.gl;
     const W = this.canvas.width, H = this.canvas.height;
     const useMesh = what === 'mesh' && this.count > 0;
@@ -327,9 +386,10 @@ export class Drawer {
 
   // Wait until the GPU has drawn (profiling): a one-pixel read back.
   sync() {
+    if (!this._live()) return;
     const gl = this.gl;
     gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, this._px || (this._px = new Uint8Array(4)));
   }
 
-  finish() { this.gl.finish(); }
+  finish() { if (this._live()) this.gl.finish(); }
 }

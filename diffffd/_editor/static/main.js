@@ -13,10 +13,14 @@ const token = new URLSearchParams(location.search).get('token') || '';
 const hooks = { ready: false, frames: 0, stages: [], syncDraw: false, lastSeq: 0, errors: [], notices: [], version: -1, done: [] };
 window.__diffffd = hooks;
 
-class UI {
-  constructor(net) { this.net = net; }
+const GL_LOST = 'WebGL context lost; restoring ...';
 
+class UI {
+  constructor(net) { this.net = net; this.standing = ''; }
+
+  // text '' shows the standing message (a lost WebGL context) while there is one
   status(text, error = false) {
+    if (!text && this.standing) { text = this.standing; error = true; }
     const el = $('status');
     el.textContent = text;
     el.classList.toggle('error', !!error);
@@ -98,6 +102,12 @@ async function start() {
   const redraw = () => {
     drawer.draw(S.mode === 'pose' && hasMesh() ? 'mesh' : 'picture', S.overlays.backdrop);
     overlay.draw();
+  };
+  drawer.onContextLost = () => { ui.standing = GL_LOST; ui.status(GL_LOST, true); };
+  drawer.onContextRestored = () => {
+    ui.standing = '';
+    if ($('status').textContent === GL_LOST) ui.status('');
+    redraw();  // in full: the drawer holds nothing drawn
   };
   const schedule = () => {
     if (scheduled) return;
