@@ -623,7 +623,11 @@ def _add_fit(sub):
     )
     p.add_argument("--solver", choices=("lm", "gn", "bfgs"), default="lm", help="solver (lm)")
     p.add_argument(
-        "--max-steps", type=_positive_int, default=30, metavar="N", help="steps per level (30)"
+        "--max-steps",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="steps per level (100 for lm/gn, 30 for bfgs)",
     )
     weight = _number_arg(0.0, float("inf"), low_open=False)
     p.add_argument("--smoothness", type=weight, default=1e-4, help="smoothness weight (1e-4)")

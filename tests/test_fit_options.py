@@ -144,6 +144,28 @@ def test_padded_levels_share_one_compiled_solve(image_surface):
     assert solvemod.TRACES["solve"] - before == 3  # the default host path compiles nothing
 
 
+def test_image_step_limits_default_per_path(image_surface, monkeypatch):
+    """Image fits allow 100 steps per level on the host (most steps keep their factored
+    matrix and cost one pass over the pixels) and 30 on the compiled path."""
+    import diffffd._fit.image as imagemod
+
+    src, tgt = _image((32, 32), 5), _image((32, 32), 6)
+    seen = []
+    host = imagemod.host_solve
+    monkeypatch.setattr(
+        imagemod, "host_solve", lambda *a, **k: seen.append(k["max_steps"]) or host(*a, **k)
+    )
+    fit_image(image_surface, src, tgt, levels=2, progress=False)
+    fit_image(image_surface, src, tgt, levels=1, max_steps=7, progress=False)
+    assert seen == [100, 100, 7]
+    compiled = imagemod.solve
+    monkeypatch.setattr(
+        imagemod, "solve", lambda opt, y, p, steps: seen.append(steps) or compiled(opt, y, p, steps)
+    )
+    fit_image(image_surface, src, tgt, levels=1, linear_solver="cg", progress=False)
+    assert seen == [100, 100, 7, 30]
+
+
 def test_a_mesh_off_the_image_is_warned_about(image_surface):
     src = _image((32, 32), 4)
     off = image_surface.mesh.points + [25.0, 25.0]  # most of the rest surface is off the image

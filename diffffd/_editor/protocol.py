@@ -118,7 +118,7 @@ OPS: dict[str, dict[str, tuple]] = {
 OPTIONAL: dict[str, dict[str, Any]] = {
     "save": {"path": ""},
     "export": {"fps": 12.0},
-    "fit": {"landmarks": [], "max_steps": 20},
+    "fit": {"landmarks": [], "max_steps": 100},
 }
 
 

@@ -342,7 +342,7 @@ def fit_image(
             host, float64, on the sparse Gauss-Newton normal equations assembled from the
             pixels (nothing compiled; ``linear_solver="cg"`` selects the compiled optimistix
             solve with matrix-free truncated CG instead) -- ``"bfgs"``, an optimistix solver, or
-            :class:`SolverOptions` (or the keywords ``max_steps`` -- steps *per level*, 30 --,
+            :class:`SolverOptions` (or the keywords ``max_steps`` -- steps *per level*, 100 (30 compiled) --,
             ``rtol`` (``1e-4``), ``atol`` (``1e-3`` px at the finest level, doubled per coarser
             level), ``linear_solver``, ``cg_steps`` (10, compiled path)). Reaching
             ``max_steps`` at the finest level gives ``success=False`` (coarse levels are warm

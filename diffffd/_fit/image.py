@@ -299,7 +299,8 @@ def fit_images(
 
     surface = setup.surface
     levels = pyramid.levels
-    max_steps = 30 if options.max_steps is None else options.max_steps
+    # a host step that keeps its matrix costs one pass over the pixels: more, cheaper steps
+    max_steps = (100 if options.on_host else 30) if options.max_steps is None else options.max_steps
     src, tgt, (sa, ta, pw), penalty_scale = _check_image_term(term)
     if min(src.shape[0], src.shape[1], tgt.shape[0], tgt.shape[1]) < 2**levels:
         raise FitError(f"images are too small for {levels} pyramid levels.")

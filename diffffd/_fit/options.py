@@ -166,7 +166,7 @@ class SolverOptions:
             ``optx.AbstractMinimiser``, used as given: its own tolerances, norm and linear
             solver; ``rtol``, ``atol``, ``linear_solver`` and ``cg_steps`` are then ignored).
         max_steps: step limit of each solve (per pyramid level); ``None``: the fit's default
-            (200 for landmarks and poses, 30 for images).
+            (200 for landmarks and poses; for images 100 per level on the host, 30 compiled).
         rtol, atol: optimistix tolerances; ``None``: the fit's default.
         linear_solver: ``"auto"`` (default) or ``"qr"``: ``"lm"`` and ``"gn"`` run on the host
             (float64, sparse normal equations, direct solves, nothing compiled;

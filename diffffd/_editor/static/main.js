@@ -233,7 +233,7 @@ async function start() {
   $('recover').addEventListener('click', () => net.send('recover'));
   $('fit').addEventListener('click', () => {
     $('fit-progress').value = 0;
-    net.send('fit', { target: $('fit-target').value.trim(), landmarks: S.landmarks, max_steps: ui.int('fit-steps', 20) });
+    net.send('fit', { target: $('fit-target').value.trim(), landmarks: S.landmarks, max_steps: ui.int('fit-steps', 100) });
   });
   $('clear-landmarks').addEventListener('click', () => { S.landmarks = []; S.landmarkHalf = null; schedule(); });
   window.addEventListener('resize', layout);
