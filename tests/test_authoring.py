@@ -14,6 +14,7 @@ from skimage.transform import resize
 
 from diffffd import (
     ControlMesh,
+    GhostError,
     ImageError,
     MeshError,
     Surface,
@@ -173,9 +174,49 @@ def test_border_slivers_are_peeled():
     assert _min_angles(mesh.points, mesh.triangles).min() > 0.5
 
 
+def test_border_caps_are_peeled_so_the_vertex_can_be_tagged():
+    """A vertex just inside a straight border (a 157 degree angle facing it): no ghost spread
+    avoids a fold, so its tag is refused while the cap is kept; peeled (the default), the
+    vertex lies on the border and its tag fits."""
+    pts, _ = zoo.grid(4, 3)
+    pts = np.concatenate([pts, [[15.0, 1.0]]])  # 2 atan(5 / 1) = 157.4 degrees at (15, 1)
+    kept, rep0 = mesh_from_points(pts, max_cap_angle=180, return_report=True)
+    assert rep0.n_caps == 0
+    v = int(np.flatnonzero(rep0.source_index == 12)[0])
+    with pytest.raises(GhostError, match=f"vertex {v}"):
+        Surface(set_interpolating(kept, [v]), levels=3)
+    mesh, rep = mesh_from_points(pts, return_report=True)
+    assert rep.n_caps == 1 and "1 border cap triangles dropped" in str(rep)
+    assert len(mesh.triangles) == len(kept.triangles) - 1
+    v = int(np.flatnonzero(rep.source_index == 12)[0])
+    assert v in {int(x) for loop in Surface(mesh, levels=1).boundary_loops for x in loop}
+    s = Surface(set_interpolating(mesh, [v]), levels=3)
+    assert s.rest_folds == ()
+    np.testing.assert_allclose(np.asarray(s.evaluate(mesh.points))[v], mesh.points[v], atol=1e-4)
+
+
+@given(st.lists(st.floats(-50, 50), min_size=6, max_size=6))
+def test_corner_angles_sum_to_a_half_turn(xy):
+    from diffffd._authoring._shared import _corner_angles
+
+    p = np.asarray(xy).reshape(3, 2)
+    a, b, c = (np.linalg.norm(p[i] - p[j]) for i, j in ((1, 2), (2, 0), (0, 1)))
+    e1, e2 = p[1] - p[0], p[2] - p[0]
+    if min(a, b, c) < 1e-3 or abs(e1[0] * e2[1] - e1[1] * e2[0]) < 1e-3:
+        return  # degenerate
+    got = _corner_angles(p, np.array([[0, 1, 2]]))[0]
+    want = np.degrees(
+        np.arccos(np.clip([(b * b + c * c - a * a) / (2 * b * c), (a * a + c * c - b * b) / (2 * a * c),
+                           (a * a + b * b - c * c) / (2 * a * b)], -1, 1))
+    )  # law of cosines, the angle at corner j opposite side j  # fmt: skip
+    np.testing.assert_allclose(got, want, atol=1e-6)
+    assert got.sum() == pytest.approx(180.0)
+
+
 @pytest.mark.parametrize(
     "points, kw, match",
     [
+        ([[0, 0], [1, 0], [0, 1]], {"max_cap_angle": 90}, "max_cap_angle"),
         ([[0, 0], [1, 1], [2, 2], [3, 3]], {}, "collinear"),
         ([[0, 0], [1, np.nan], [2, 0]], {}, "row 1 is not finite"),
         ([[0, 0, 0], [1, 1, 1], [2, 0, 0]], {}, r"shape \(k, 2\)"),

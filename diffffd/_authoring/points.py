@@ -16,6 +16,7 @@ from diffffd._authoring._shared import (
     _as_indices,
     _as_xy,
     _boundary_side_mask,
+    _corner_angles,
     _fan_labels,
     _min_angles,
     _multi_fan_vertices,
@@ -46,6 +47,8 @@ class TriangulationReport:
         n_degenerate: triangles dropped because their area was (numerically) zero.
         n_outside: triangles dropped because their centroid is outside ``polygon``/``mask``.
         n_slivers: border triangles dropped (peeled) for a smallest angle below ``min_angle``.
+        n_caps: border caps dropped (peeled): border triangles whose angle opposite a border
+            side is at least ``max_cap_angle``.
         split_vertices: input indices of bowtie vertices that were split into one copy per fan.
         dropped_tags: input indices of ``interpolating`` vertices that were dropped.
         folded: border triangles (as input point indices) removed because the rest surface
@@ -57,6 +60,7 @@ class TriangulationReport:
     n_degenerate: int = 0
     n_outside: int = 0
     n_slivers: int = 0
+    n_caps: int = 0
     split_vertices: tuple[int, ...] = ()
     dropped_tags: tuple[int, ...] = ()
     folded: tuple[tuple[int, int, int], ...] = ()
@@ -69,6 +73,7 @@ class TriangulationReport:
             ("degenerate", self.n_degenerate),
             ("outside", self.n_outside),
             ("sliver", self.n_slivers),
+            ("border cap", self.n_caps),
         ):
             if k:
                 parts.append(f"{k} {what} triangles dropped")
@@ -129,6 +134,7 @@ def mesh_from_points(
     tension=None,
     normal=None,
     min_angle: float = 1.0,
+    max_cap_angle: float | int = 150.0,
     bowtie: str = "split",
     check_folds: bool = True,
     fold_levels: int = 3,
@@ -147,7 +153,10 @@ def mesh_from_points(
        union of the polygons, intersected with the mask).
     4. Border slivers: triangles on the border whose smallest angle is below ``min_angle``
        degrees are peeled off, repeatedly (interior thin triangles are kept: dropping them
-       would punch holes).
+       would punch holes); so are border *caps*, whose angle opposite a border side is at
+       least ``max_cap_angle`` degrees (a vertex just inside a nearly straight border: its
+       ghosts cannot be placed without folding the rest surface, so it could not be tagged;
+       peeling the cap puts it on the border, where it can).
     5. Bowtie vertices (one vertex joining separate fans of triangles, e.g. two limbs touching
        at a corner) are split into one copy per fan (``bowtie="split"``, the copies coincide
        in the rest pose: a slit) or reported as a :class:`MeshError` (``bowtie="raise"``).
@@ -167,6 +176,7 @@ def mesh_from_points(
             tagged too; dropped points lose their tag, listed in the report).
         tension, normal: one value or one per entry of ``interpolating`` (defaults 1 and 0).
         min_angle: border sliver threshold in degrees (0 disables peeling).
+        max_cap_angle: border cap threshold in degrees, in ``(90, 180]`` (180 disables).
         bowtie: ``"split"`` (default) or ``"raise"``.
         check_folds: peel border triangles where the rest surface folds (step 6; default).
         fold_levels: deepest subdivision level checked for folds (default 3).
@@ -201,6 +211,14 @@ def mesh_from_points(
         raise MeshError(f"`fold_levels` must be an integer in [1, 6]; got {fold_levels!r}.")
     if not (isinstance(min_angle, (int, float)) and 0 <= min_angle < 60):
         raise MeshError(f"`min_angle` must be a number of degrees in [0, 60); got {min_angle!r}.")
+    if not (
+        isinstance(max_cap_angle, (int, float))
+        and not isinstance(max_cap_angle, bool)
+        and 90 < max_cap_angle <= 180
+    ):
+        raise MeshError(
+            f"`max_cap_angle` must be a number of degrees in (90, 180]; got {max_cap_angle!r}."
+        )
     tags = _as_indices(interpolating, p, "interpolating", allow_empty=True)
     ten = _per_entry(tension, tags.size, "tension", 1.0)
     nor = _per_entry(normal, tags.size, "normal", 0.0)
@@ -234,15 +252,18 @@ def mesh_from_points(
         n_outside = int((~inside).sum())
         tri = tri[inside]
 
-    n_slivers = 0
-    if min_angle > 0:
+    n_slivers = n_caps = 0
+    if min_angle > 0 or max_cap_angle < 180:
         while tri.shape[0]:
-            border_face = _boundary_side_mask(tri, p).reshape(-1, 3).any(axis=1)
-            thin = border_face & (_min_angles(pts, tri) < min_angle)
-            if not thin.any():
+            side = _boundary_side_mask(tri, p).reshape(-1, 3)
+            thin = side.any(axis=1) & (_min_angles(pts, tri) < min_angle)
+            # the angle opposite side j (tri[j] -> tri[j + 1]) is at corner j + 2
+            cap = ~thin & (side & (_corner_angles(pts, tri)[:, [2, 0, 1]] >= max_cap_angle)).any(1)
+            if not (thin.any() or cap.any()):
                 break
             n_slivers += int(thin.sum())
-            tri = tri[~thin]
+            n_caps += int(cap.sum())
+            tri = tri[~(thin | cap)]
 
     if tri.shape[0] == 0:
         raise MeshError(
@@ -313,6 +334,7 @@ def mesh_from_points(
         n_degenerate=n_degenerate,
         n_outside=n_outside,
         n_slivers=n_slivers,
+        n_caps=n_caps,
         split_vertices=tuple(int(v) for v in multi),
         dropped_tags=tuple(dropped_tags),
         folded=tuple(folded),
