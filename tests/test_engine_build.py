@@ -45,9 +45,13 @@ def test_every_random_point_set_builds_without_rest_folds(kind, n, seed):
 
 def test_peeled_folds_are_counted_in_the_report():
     pts = np.random.default_rng(5).uniform(0, 100, (20, 2))
-    mesh, report = mesh_from_points(pts, return_report=True)
+    # border caps kept: here they are what folds (peeled as caps by default, n_caps == 2)
+    mesh, report = mesh_from_points(pts, max_cap_angle=180, return_report=True)
     assert report.folded and "folding border triangles peeled" in str(report)
-    raw, raw_report = mesh_from_points(pts, check_folds=False, return_report=True)
+    assert mesh_from_points(pts, return_report=True)[1].folded == ()
+    raw, raw_report = mesh_from_points(
+        pts, max_cap_angle=180, check_folds=False, return_report=True
+    )
     assert raw_report.folded == () and Surface(raw, levels=3).rest_folds != ()
     assert mesh.n_triangles == raw.n_triangles - len(report.folded)
     with pytest.raises(MeshError, match="fold_levels"):
