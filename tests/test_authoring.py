@@ -193,6 +193,11 @@ def test_border_caps_are_peeled_so_the_vertex_can_be_tagged():
     s = Surface(set_interpolating(mesh, [v]), levels=3)
     assert s.rest_folds == ()
     np.testing.assert_allclose(np.asarray(s.evaluate(mesh.points))[v], mesh.points[v], atol=1e-4)
+    # a net of caps only (nearly collinear points) is kept, not peeled away
+    flat, rep = mesh_from_points(
+        [[0, 0], [10, 0], [20, 0], [5, 0.5], [15, 0.5]], return_report=True
+    )
+    assert flat.n_triangles == 3 and rep.n_caps == 0
 
 
 @given(st.lists(st.floats(-50, 50), min_size=6, max_size=6))

@@ -259,6 +259,8 @@ def mesh_from_points(
             thin = side.any(axis=1) & (_min_angles(pts, tri) < min_angle)
             # the angle opposite side j (tri[j] -> tri[j + 1]) is at corner j + 2
             cap = ~thin & (side & (_corner_angles(pts, tri)[:, [2, 0, 1]] >= max_cap_angle)).any(1)
+            if cap.all():
+                cap[:] = False  # a net of caps only (nearly collinear points): keep it
             if not (thin.any() or cap.any()):
                 break
             n_slivers += int(thin.sum())
