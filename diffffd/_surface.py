@@ -154,6 +154,44 @@ def _tags_near_triangles(mesh: ControlMesh) -> list[list[int]]:
     return out
 
 
+def _widest_hint(mesh: ControlMesh, v: int) -> str:
+    """A refused tag's likely fix: the widest angle of ``v``'s triangles faces either a border
+    edge (remove that cap: ``v`` then lies on the border, where its tag fits; every such case
+    on random nets, 36 of 36) or an interior edge (flipping it let 8 of 14 such tags fit;
+    ``experiments/tag_refusals.py`` nets)."""
+    tri = mesh.triangles
+    faces = np.flatnonzero((tri == v).any(axis=1))
+    if faces.size == 0:
+        return ""
+    t = tri[faces]
+    k = np.argmax(t == v, axis=1)
+    rows = np.arange(t.shape[0])
+    a, c = t[rows, (k + 1) % 3], t[rows, (k + 2) % 3]
+    e1, e2 = mesh.points[a] - mesh.points[v], mesh.points[c] - mesh.points[v]
+    angle = np.degrees(
+        np.arctan2(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]), np.sum(e1 * e2, axis=1))
+    )
+
+    def faces_on(edge) -> int:
+        return int(np.sum(np.isin(tri, edge).sum(axis=1) == 2))
+
+    if any(faces_on((v, int(w))) == 1 for w in np.concatenate([a, c])):
+        return ""  # a border vertex: its ghosts follow other rules
+    j = int(np.argmax(angle))
+    f, edge = int(faces[j]), (int(a[j]), int(c[j]))
+    if faces_on(edge) == 1:
+        return (
+            f" Its widest angle, {angle[j]:.0f} degrees in control triangle {f}, faces the "
+            f"border edge {edge}: removing that triangle (diffffd.remove_triangles(mesh, [{f}])) "
+            "puts the vertex on the border, where it can be tagged."
+        )
+    return (
+        f" Its widest angle, {angle[j]:.0f} degrees in control triangle {f}, faces the edge "
+        f"{edge}: flipping that edge (diffffd.flip_edge(mesh, {edge}), or Flip in the editor) "
+        "may let it be tagged."
+    )
+
+
 def untagged_rest_folds(mesh: ControlMesh, levels: int = 3) -> list[int]:
     """Control triangles where the rest surface of ``mesh`` without tags folds at some level.
 
@@ -487,7 +525,7 @@ class Surface:
             "where the mesh without tags does not fold: the control triangles around it are too "
             "thin or uneven for its ghosts (or the border turns back on itself there, or "
             "`normal` turns the ghosts across an edge). Add or move control points near it to "
-            "make its triangles rounder, reduce |normal|, or do not tag it.",
+            f"make its triangles rounder, reduce |normal|, or do not tag it.{_widest_hint(mesh, culprit)}",
             vertex=culprit,
             triangle=f,
         )

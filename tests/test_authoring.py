@@ -200,6 +200,25 @@ def test_border_caps_are_peeled_so_the_vertex_can_be_tagged():
     assert flat.n_triangles == 3 and rep.n_caps == 0
 
 
+@pytest.mark.parametrize("seed, vertex", [(2, 11), (5, 39)])
+def test_a_refused_tag_says_which_edit_lets_it_fit(seed, vertex):
+    """A refused interior tag names its widest angle and the edit that lets it fit: remove
+    the border cap it faces, or flip the interior edge it faces (random nets where that
+    works: the message says "may")."""
+    mesh = mesh_from_points(np.random.default_rng(seed).uniform(0, 100, (40, 2)))
+    with pytest.raises(GhostError, match="widest angle") as info:
+        Surface(set_interpolating(mesh, [vertex]), levels=3)
+    msg = str(info.value)
+    if "remove_triangles" in msg:
+        f = int(msg.split("remove_triangles(mesh, [")[1].split("]")[0])
+        fixed = remove_triangles(mesh, [f])
+    else:
+        a, b = (int(x) for x in msg.split("flip_edge(mesh, (")[1].split(")")[0].split(","))
+        fixed = flip_edge(mesh, (a, b))
+    s = Surface(set_interpolating(fixed, [vertex]), levels=3)
+    assert s.rest_folds == ()
+
+
 @given(st.lists(st.floats(-50, 50), min_size=6, max_size=6))
 def test_corner_angles_sum_to_a_half_turn(xy):
     from diffffd._authoring._shared import _corner_angles
