@@ -60,16 +60,23 @@ def jittered_grid_mesh(n_points: int, *, size: float = 512.0, seed: int = 0):
     return pts, Delaunay(pts).simplices
 
 
-def timeit(fn, *, repeat: int = 7, number: int = 1) -> float:
-    """Median wall time of ``fn()`` in seconds (fn must block until its result is ready)."""
-    fn()
+def timed(fn, *, repeat: int = 7, number: int = 1):
+    """``(result, median wall seconds)``: ``fn()`` once untimed (its result is returned), then
+    the median over ``repeat`` timings of ``number`` calls (fn must block until its result is
+    ready)."""
+    out = fn()
     times = []
     for _ in range(repeat):
         t0 = time.perf_counter()
         for _ in range(number):
             fn()
         times.append((time.perf_counter() - t0) / number)
-    return float(np.median(times))
+    return out, float(np.median(times))
+
+
+def timeit(fn, *, repeat: int = 7, number: int = 1) -> float:
+    """Median wall time of ``fn()`` in seconds (:func:`timed` without the result)."""
+    return timed(fn, repeat=repeat, number=number)[1]
 
 
 def itk_bspline_registration(

@@ -24,7 +24,7 @@ the later calls), scikit-image
 ``optical_flow_tvl1`` and ``optical_flow_ilk`` (defaults; reference = source, moving = target),
 SimpleITK B-spline FFD (as in ``bench_fit_image.py``, same knot spacing). Metric: mean
 end-point error (EPE, px) and wall time, the median of ``--repeats`` (5) calls of every method
-(diffffd's after its cold call). Goal (issue 12), per pair: ``diffffd_cauchy_auto`` has the
+after one untimed call (diffffd's cold call is timed on its own). Goal (issue 12), per pair: ``diffffd_cauchy_auto`` has the
 lowest EPE of the methods run, in less time than TV-L1 (printed, and
 ``goal_lowest_error_faster_than_tvl1`` in the metrics). Writes ``config.json`` and ``metrics.json`` under
 ``experiments/results/<name>/``.
@@ -40,7 +40,13 @@ import time
 import numpy as np
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from _common import itk_bspline_registration, machine, results_dir, write_json  # noqa: E402
+from _common import (  # noqa: E402
+    itk_bspline_registration,
+    machine,
+    results_dir,
+    timed,
+    write_json,
+)
 
 
 def _gray(img):
@@ -130,16 +136,6 @@ def epe(est, flow, valid, margin):
     return float(np.linalg.norm(est - flow, axis=-1)[m].mean())
 
 
-def _timed(fn, repeats: int):
-    """``(result, median wall seconds)`` of ``repeats`` calls of ``fn`` (the last result)."""
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        out = fn()
-        times.append(time.perf_counter() - t0)
-    return out, float(np.median(times))
-
-
 def run_diffffd(src, tgt, args, penalty, penalty_scale=None):
     import diffffd
 
@@ -157,7 +153,7 @@ def run_diffffd(src, tgt, args, penalty, penalty_scale=None):
     t0 = time.perf_counter()
     r = diffffd.fit_image(surface, src, tgt, **kw)
     cold = time.perf_counter() - t0
-    r, warm = _timed(lambda: diffffd.fit_image(surface, src, tgt, **kw), args.repeats)
+    r, warm = timed(lambda: diffffd.fit_image(surface, src, tgt, **kw), repeat=args.repeats)
     field = r.field(src.shape)
     info = {"time_cold_s": cold, "time_s": warm, "message": r.message}
     info["steps_per_level"] = list(r.steps_per_level)
@@ -167,14 +163,14 @@ def run_diffffd(src, tgt, args, penalty, penalty_scale=None):
 def run_tvl1(src, tgt, args):
     from skimage.registration import optical_flow_tvl1
 
-    (v, u), t = _timed(lambda: optical_flow_tvl1(src, tgt), args.repeats)
+    (v, u), t = timed(lambda: optical_flow_tvl1(src, tgt), repeat=args.repeats)
     return np.stack([u, v], -1), {"time_s": t}
 
 
 def run_ilk(src, tgt, args):
     from skimage.registration import optical_flow_ilk
 
-    (v, u), t = _timed(lambda: optical_flow_ilk(src, tgt), args.repeats)
+    (v, u), t = timed(lambda: optical_flow_ilk(src, tgt), repeat=args.repeats)
     return np.stack([u, v], -1), {"time_s": t}
 
 
@@ -183,7 +179,7 @@ def run_itk(src, tgt, args):
 
     h, w = src.shape
     mesh = [max(1, round(w / args.spacing)), max(1, round(h / args.spacing))]
-    (out, _), wall = _timed(lambda: itk_bspline_registration(src, tgt, mesh), args.repeats)
+    (out, _), wall = timed(lambda: itk_bspline_registration(src, tgt, mesh), repeat=args.repeats)
     field = sitk.TransformToDisplacementField(
         out, sitk.sitkVectorFloat64, [w, h], [0.0, 0.0], [1.0, 1.0], [1, 0, 0, 1]
     )

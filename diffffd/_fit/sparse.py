@@ -643,11 +643,6 @@ def _factor(H: sp.spmatrix, lam: float):
     return lambda g: -lu.solve(g)
 
 
-def _solve(H: sp.spmatrix, g: np.ndarray, lam: float) -> np.ndarray:
-    """``-(H + lam diag(H))^-1 g`` (:func:`_factor`)."""
-    return _factor(H, lam)(g)
-
-
 def host_solve(setup, images, observations, reg, scales, *, y0, method, max_steps, rtol, atol):
     """One host solve: ``(y dict, result, steps, norms, cost)`` like
     :func:`diffffd._fit.solve.solve`; ``y0`` the start parameters (a dict as
