@@ -461,9 +461,7 @@ def fit_images(
             terms,
             {k: jnp.asarray(v, dtype) for k, v in scales.items()},
         )
-        opt = make_solver(
-            options, 0, 0, rtol=1e-4, atol=1e-3, cg_steps=10, dtype=dtype, linear="cg"
-        )
+        opt = make_solver(options, rtol=1e-4, atol=1e-3, cg_steps=10, dtype=dtype)
         solved = solve(opt, y, problem, max_steps)
         y = solved[0]
         out = finish(lsetup, solved, [], where=where, max_steps=max_steps, solver=options.name)

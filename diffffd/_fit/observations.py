@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import optimistix as optx
@@ -26,7 +25,6 @@ from diffffd._fit.problem import (
     _as_xy,
     _Problem,
     _Setup,
-    _weighted_residuals,
     cached,
     default_dtype,
     regulariser_scales,
@@ -290,12 +288,8 @@ def fit_observations(
         dtype = default_dtype()
         problem = _observation_problem(setup, obs_list, weights, reg, dtype)
         y0 = setup.y0(points=points, dtype=dtype)
-        n_par = sum(int(np.size(v)) for v in y0.values())
-        n_res = sum(
-            int(np.prod(t.shape)) for t in jax.eval_shape(_weighted_residuals, y0, problem).values()
-        )
         tol = 1e-10 if dtype == jnp.float64 else 1e-6
-        opt = make_solver(options, n_res, n_par, rtol=tol, atol=tol, cg_steps=50, dtype=dtype)
+        opt = make_solver(options, rtol=tol, atol=tol, cg_steps=50, dtype=dtype)
         solved = solve(opt, y0, problem, max_steps)
     out = finish(setup, solved, history, where=name, max_steps=max_steps, solver=name)
     history.append(

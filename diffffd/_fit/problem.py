@@ -264,22 +264,13 @@ class _Setup:
     def linear_possible(self) -> bool:
         return not (self.tension_slots.size or self.normal_slots.size)
 
-    def y0(self, points=None, tension=None, normal=None, dtype=None) -> dict:
-        p = self.points0 if points is None else points
-        t = self.tension0 if tension is None else tension
-        a = self.normal0 if normal is None else normal
-        y = {}
-        if self.free.size:
-            y["displacement"] = jnp.asarray(p[self.free] - self.points0[self.free], dtype)
-        if self.tension_slots.size:
-            with np.errstate(invalid="ignore", divide="ignore"):
-                y["log_tension"] = jnp.asarray(np.log(t[self.tension_slots]), dtype)
-        if self.normal_slots.size:
-            y["normal"] = jnp.asarray(a[self.normal_slots], dtype)
-        return y
+    def y0(self, points=None, dtype=None) -> dict:
+        """The start parameters (:meth:`y0_host`) as JAX arrays of ``dtype``."""
+        return {k: jnp.asarray(v, dtype) for k, v in self.y0_host(points).items()}
 
     def y0_host(self, points=None) -> dict:
-        """:meth:`y0` as NumPy float64 (the host solvers'; no JAX arrays)."""
+        """The start parameters at ``points`` (default the start points), NumPy float64 (the
+        host solvers' form): displacement of the free points, log tension, normal."""
         p = self.points0 if points is None else np.asarray(points, np.float64)
         y = {}
         if self.free.size:

@@ -8,8 +8,7 @@ Fits with ``"lm"`` or ``"gn"`` by name run on the host (:mod:`diffffd._fit.spars
 (``"bfgs"``, on ``cost / 2``), or any optimistix solver instance passed in
 :class:`~diffffd._fit.options.SolverOptions`. Least-squares steps use a matrix-free linear solver
 -- CG on the normal equations (``lx.Normal(lx.CG)``), whose Jacobian products are JAX
-JVPs/VJPs, so the residuals x parameters Jacobian is never stored (``make_solver`` can also
-give dense QR, ``linear="qr"``). CG is truncated (an inexact Newton step:
+JVPs/VJPs, so the residuals x parameters Jacobian is never stored. CG is truncated (an inexact Newton step:
 reaching ``cg_steps`` is not a failure; the trust region of LM judges the step). LM and GN also
 stop on MINPACK's step test (the next proposed step is shorter than ``atol``). Before solving,
 the objective is multiplied by a constant that makes the mean diagonal of ``J^T J`` one
@@ -39,8 +38,6 @@ from diffffd._fit.problem import (
     _weighted_residuals,
 )
 from diffffd._fit.report import FitResult, plain_message, tree_finite
-
-_DENSE_JACOBIAN_LIMIT = 4_000_000  # residuals x parameters for dense QR in "auto"
 
 
 class _TruncatedCG(lx.AbstractLinearSolver):
@@ -109,21 +106,12 @@ class _GaussNewton(optx.GaussNewton):
         return terminate | _step_small(self, y, state), result
 
 
-def make_solver(
-    options: SolverOptions,
-    n_res: int,
-    n_par: int,
-    *,
-    rtol,
-    atol,
-    cg_steps,
-    dtype,
-    linear: str | None = None,
-):
+def make_solver(options: SolverOptions, *, rtol, atol, cg_steps, dtype):
     """The optimistix solver for ``options`` (an instance in ``options.method`` is used as is).
 
-    ``rtol``, ``atol``, ``cg_steps`` are the resolved defaults of the calling fit; ``linear``
-    overrides ``options.linear_solver`` (compiled image fits always use truncated CG).
+    ``rtol``, ``atol``, ``cg_steps`` are the resolved defaults of the calling fit. ``"lm"`` and
+    ``"gn"`` come here only with ``linear_solver="cg"`` (otherwise they run on the host,
+    ``SolverOptions.on_host``), so their linear solver is the truncated CG.
     """
     if not isinstance(options.method, str):
         return options.method
@@ -133,10 +121,7 @@ def make_solver(
     cg_steps = cg_steps if options.cg_steps is None else options.cg_steps
     if name == "bfgs":
         return optx.BFGS(rtol=rtol, atol=atol)
-    linear = options.linear_solver if linear is None else linear
-    if linear == "auto":
-        linear = "qr" if n_res * n_par <= _DENSE_JACOBIAN_LIMIT else "cg"
-    ls = lx.QR() if linear == "qr" else _cg(cg_steps, dtype)
+    ls = _cg(cg_steps, dtype)
     if name == "lm":
         return _LevenbergMarquardt(rtol=rtol, atol=atol, linear_solver=ls)
     return _GaussNewton(rtol=rtol, atol=atol, linear_solver=ls)
