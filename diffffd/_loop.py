@@ -18,7 +18,6 @@ Every row of every matrix sums to 1.
 from __future__ import annotations
 
 import numpy as np
-import scipy.sparse as sp
 
 from diffffd._stencil import Factor
 from diffffd._topology import Topology, VertexRings
@@ -26,8 +25,6 @@ from diffffd._topology import Topology, VertexRings
 __all__ = [
     "loop_beta",
     "limit_chi",
-    "subdivision_matrix",
-    "limit_matrix",
     "subdivision_factor",
     "limit_factor",
     "tangent_masks",
@@ -129,13 +126,3 @@ def _factor(blocks, n_in: int) -> Factor:
     """A :class:`~diffffd._stencil.Factor` of the non-empty ``(cols, weights)`` blocks."""
     blocks = [(c, w) for c, w in blocks if c.shape[1]]
     return Factor(tuple(c for c, _ in blocks), tuple(w for _, w in blocks), n_in)
-
-
-def subdivision_matrix(topo: Topology) -> sp.csr_matrix:
-    """The ``(n + E, n)`` matrix of one Loop step (vertex points, then edge points)."""
-    return subdivision_factor(topo).to_csr()
-
-
-def limit_matrix(topo: Topology) -> sp.csr_matrix:
-    """The ``(n, n)`` limit-position masks of the vertices of ``topo``."""
-    return limit_factor(topo.vertex_rings(topo.edge_rings())).to_csr()

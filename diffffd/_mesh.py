@@ -100,10 +100,24 @@ def _as_triangles(triangles, n: int) -> np.ndarray:
 def signed_areas(
     points: Real[AnyArray, "N 2"], triangles: Int[AnyArray, "M 3"]
 ) -> Float[AnyArray, " M"]:
-    """Signed areas ``((b - a) x (c - a)) / 2`` of ``triangles`` (positive = diffffd's orientation)."""
-    a, b, c = points[triangles[:, 0]], points[triangles[:, 1]], points[triangles[:, 2]]
-    ab, ac = b - a, c - a
-    return 0.5 * (ab[:, 0] * ac[:, 1] - ab[:, 1] * ac[:, 0])
+    """Signed areas ``((b - a) x (c - a)) / 2`` of ``triangles`` (positive = diffffd's orientation;
+    host NumPy: one gather per coordinate, then columns)."""
+    points = np.asarray(points)
+    x = np.ascontiguousarray(points[:, 0])[triangles]
+    y = np.ascontiguousarray(points[:, 1])[triangles]
+    return 0.5 * (
+        (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (y[:, 1] - y[:, 0]) * (x[:, 2] - x[:, 0])
+    )
+
+
+def corner_angles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
+    """``(m, 3)`` interior angle (degrees) at each corner ``tri[:, j]`` of each triangle."""
+    p = points[tri]
+    a = np.roll(p, -1, axis=1) - p  # corner j to corner j + 1
+    b = np.roll(p, 1, axis=1) - p  # corner j to corner j - 1
+    cross = np.abs(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])
+    dot = np.sum(a * b, axis=-1)
+    return np.degrees(np.arctan2(cross, dot))
 
 
 def _face_components(triangles: np.ndarray, n: int) -> np.ndarray:

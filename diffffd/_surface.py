@@ -48,7 +48,7 @@ from diffffd._ghosts import (
     interior_frames,
 )
 from diffffd._loop import limit_factor, subdivision_factor
-from diffffd._mesh import ControlMesh
+from diffffd._mesh import ControlMesh, corner_angles, signed_areas
 from diffffd._stencil import (
     Factor,
     FactorArrays,
@@ -80,15 +80,6 @@ class _GhostArrays(NamedTuple):
     spoke_w: jax.Array
     spoke_se: jax.Array
     border_spread: jax.Array
-
-
-def _areas(positions: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Signed areas of ``(M, 3)`` triangles (host): one gather per coordinate, then columns."""
-    x = np.ascontiguousarray(positions[:, 0])[triangles]
-    y = np.ascontiguousarray(positions[:, 1])[triangles]
-    return 0.5 * (
-        (x[:, 1] - x[:, 0]) * (y[:, 2] - y[:, 0]) - (y[:, 1] - y[:, 0]) * (x[:, 2] - x[:, 0])
-    )
 
 
 @contextlib.contextmanager
@@ -129,7 +120,7 @@ def _fold_mask(points: np.ndarray, positions: np.ndarray, triangles: np.ndarray)
     ``scale`` the larger side of the control ``points``' bounding box (docs/method.md §Rest
     spread and folds)."""
     scale = float(np.ptp(points, axis=0).max())
-    return _areas(positions, triangles) <= 1e-14 * scale * scale
+    return signed_areas(positions, triangles) <= 1e-14 * scale * scale
 
 
 def _untagged(mesh: ControlMesh) -> ControlMesh:
@@ -167,10 +158,7 @@ def _widest_hint(mesh: ControlMesh, v: int) -> str:
     k = np.argmax(t == v, axis=1)
     rows = np.arange(t.shape[0])
     a, c = t[rows, (k + 1) % 3], t[rows, (k + 2) % 3]
-    e1, e2 = mesh.points[a] - mesh.points[v], mesh.points[c] - mesh.points[v]
-    angle = np.degrees(
-        np.arctan2(np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]), np.sum(e1 * e2, axis=1))
-    )
+    angle = corner_angles(mesh.points, t)[rows, k]
 
     def faces_on(edge) -> int:
         return int(np.sum(np.isin(tri, edge).sum(axis=1) == 2))
@@ -562,7 +550,7 @@ class Surface:
                 f"`positions` must have shape ({self.n_vertices}, 2), the finest vertices of this "
                 f"surface (surface.evaluate(points)); got {pos.shape}."
             )
-        bad = ~(_areas(pos, self.triangles) > 0)
+        bad = ~(signed_areas(pos, self.triangles) > 0)
         return np.flatnonzero(bad).astype(np.int64)
 
     def fold_message(self, positions: Float[ArrayLike, "N 2"]) -> str | None:

@@ -221,14 +221,14 @@ def test_a_refused_tag_says_which_edit_lets_it_fit(seed, vertex):
 
 @given(st.lists(st.floats(-50, 50), min_size=6, max_size=6))
 def test_corner_angles_sum_to_a_half_turn(xy):
-    from diffffd._authoring._shared import _corner_angles
+    from diffffd._mesh import corner_angles
 
     p = np.asarray(xy).reshape(3, 2)
     a, b, c = (np.linalg.norm(p[i] - p[j]) for i, j in ((1, 2), (2, 0), (0, 1)))
     e1, e2 = p[1] - p[0], p[2] - p[0]
     if min(a, b, c) < 1e-3 or abs(e1[0] * e2[1] - e1[1] * e2[0]) < 1e-3:
         return  # degenerate
-    got = _corner_angles(p, np.array([[0, 1, 2]]))[0]
+    got = corner_angles(p, np.array([[0, 1, 2]]))[0]
     want = np.degrees(
         np.arccos(np.clip([(b * b + c * c - a * a) / (2 * b * c), (a * a + c * c - b * b) / (2 * a * c),
                            (a * a + b * b - c * c) / (2 * a * b)], -1, 1))

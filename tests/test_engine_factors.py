@@ -8,6 +8,7 @@ factors (padded or not) must equal the composed stencil and differentiate correc
 import jax
 import jax.numpy as jnp
 import numpy as np
+import oracle
 import pytest
 import zoo
 from hypothesis import given
@@ -15,7 +16,7 @@ from hypothesis import strategies as st
 from jax.test_util import check_grads
 
 from diffffd import ControlMesh, Surface, evaluate_map, mesh_from_points, set_interpolating
-from diffffd._loop import limit_factor, limit_matrix, subdivision_factor, subdivision_matrix
+from diffffd._loop import limit_factor, subdivision_factor
 from diffffd._topology import Topology, boundary_loops
 
 
@@ -87,9 +88,11 @@ def test_factors_are_the_level_matrices(name):
     # The entry-major blocks, applied on the host, equal their CSR form.
     assert f.shape == (topo.n_vertices + topo.n_edges, topo.n_vertices)
     np.testing.assert_allclose(f.apply(x), f.to_csr() @ x, atol=1e-13)
-    np.testing.assert_allclose(subdivision_matrix(topo).toarray(), f.to_csr().toarray())
+    # ... and are Loop's rules: an independent plain-loop step and limit masks
+    assert oracle.same_point_sets(f.apply(x), oracle.plain_loop_step(x, mesh.triangles)[0])
     lim = limit_factor(topo.vertex_rings(topo.edge_rings()))
-    np.testing.assert_allclose(lim.apply(x), limit_matrix(topo) @ x, atol=1e-13)
+    want = oracle.plain_limit_positions(x, mesh.triangles)
+    np.testing.assert_allclose(lim.apply(x), want, atol=1e-12)
 
 
 def test_surface_never_builds_the_finest_edges_but_can():
@@ -152,7 +155,14 @@ def test_builds_in_threads_restore_numpys_huge_page_setting():
     of several concurrent builds turns it back to what it was."""
     import threading
 
-    setter = (getattr(np, "_core", None) or np.core).multiarray._set_madvise_hugepage
+    from diffffd._surface import _no_hugepages
+
+    multiarray = (getattr(np, "_core", None) or np.core).multiarray
+    setter = multiarray._set_madvise_hugepage
+    setter(True)
+    with _no_hugepages():  # what a build runs in: the advice is off
+        assert multiarray._get_madvise_hugepage() is False
+    assert multiarray._get_madvise_hugepage() is True
     mesh = mesh_from_points(np.random.default_rng(0).uniform(0, 100, (60, 2)))
     for before in (True, False):
         setter(before)

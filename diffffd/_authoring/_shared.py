@@ -188,16 +188,6 @@ def _first_bowtie(tri: np.ndarray, n: int) -> int | None:
     return int(multi[0]) if multi.size else None
 
 
-def _corner_angles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
-    """``(m, 3)`` interior angle (degrees) at each corner ``tri[:, j]`` of each triangle."""
-    p = points[tri]
-    a = np.roll(p, -1, axis=1) - p  # corner j to corner j + 1
-    b = np.roll(p, 1, axis=1) - p  # corner j to corner j - 1
-    cross = np.abs(a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0])
-    dot = np.sum(a * b, axis=-1)
-    return np.degrees(np.arctan2(cross, dot))
-
-
 def _min_angles(points: np.ndarray, tri: np.ndarray) -> np.ndarray:
     """Smallest interior angle (degrees) of each triangle."""
     p = points[tri]

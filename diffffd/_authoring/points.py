@@ -16,7 +16,6 @@ from diffffd._authoring._shared import (
     _as_indices,
     _as_xy,
     _boundary_side_mask,
-    _corner_angles,
     _fan_labels,
     _min_angles,
     _multi_fan_vertices,
@@ -24,7 +23,7 @@ from diffffd._authoring._shared import (
     _split_by_labels,
 )
 from diffffd._errors import MeshError
-from diffffd._mesh import ControlMesh, signed_areas
+from diffffd._mesh import ControlMesh, corner_angles, signed_areas
 from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = ["TriangulationReport", "mesh_from_points"]
@@ -258,7 +257,7 @@ def mesh_from_points(
             side = _boundary_side_mask(tri, p).reshape(-1, 3)
             thin = side.any(axis=1) & (_min_angles(pts, tri) < min_angle)
             # the angle opposite side j (tri[j] -> tri[j + 1]) is at corner j + 2
-            cap = ~thin & (side & (_corner_angles(pts, tri)[:, [2, 0, 1]] >= max_cap_angle)).any(1)
+            cap = ~thin & (side & (corner_angles(pts, tri)[:, [2, 0, 1]] >= max_cap_angle)).any(1)
             if cap.all():
                 cap[:] = False  # a net of caps only (nearly collinear points): keep it
             if not (thin.any() or cap.any()):
