@@ -255,6 +255,11 @@ class Document:
         """
         s = self.state if state is None else state
         surf = self.surface(s.mesh)
+        ext = surf.extended_points_numpy(s.points, tension=s.tension, normal=s.normal)
+        return self.limit_csr(surf) @ ext
+
+    def limit_csr(self, surf: Surface):
+        """``surf.limit_stencil`` as CSR, built once per surface (the last few kept)."""
         with self._lock:
             csr = self._csr.get(id(surf))
             if csr is None or csr[0] is not surf:
@@ -262,15 +267,21 @@ class Document:
                 self._csr[id(surf)] = csr
                 while len(self._csr) > 6:
                     self._csr.popitem(last=False)
-        ext = surf.extended_points_numpy(s.points, tension=s.tension, normal=s.normal)
-        return csr[1] @ ext
+        return csr[1]
 
-    def ghosts(self, state: State | None = None) -> tuple[np.ndarray, np.ndarray]:
-        """``(ghosts (g, 2), handle bases (k, 2))`` of a state's pose: the ghost points, and for
-        each tag the offset of its first ghost at tension 1 and normal 0 (the handle's base)."""
+    def ghosts(
+        self, state: State | None = None, ghosts: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(ghosts (g, 2), handle bases (k, 2))`` of a state's pose: the ghost points (given,
+        or computed), and for each tag the offset of its first ghost at tension 1 and normal 0
+        (the handle's base)."""
         s = self.state if state is None else state
         surf = self.surface(s.mesh)
-        g = surf.ghost_positions(s.points, tension=s.tension, normal=s.normal)
+        g = (
+            surf.ghost_positions(s.points, tension=s.tension, normal=s.normal)
+            if ghosts is None
+            else ghosts
+        )
         k = len(s.mesh.interpolating)
         if k == 0:
             return g, np.zeros((0, 2))
@@ -606,7 +617,7 @@ def state_from_scene(scene) -> State:
     method = meta.get("method", "cubic") if isinstance(meta, dict) else "cubic"
     if method not in METHODS:
         method = "cubic"
-    fallback = scene.playback.method if getattr(scene, "playback", None) else method
+    fallback = scene.playback.method if scene.playback else method
     keys = []
     for p in scene.poses:
         if p.time is None:
@@ -617,7 +628,7 @@ def state_from_scene(scene) -> State:
                 _frozen(mesh.points if p.points is None else p.points),
                 _frozen(mesh.tension if p.tension is None else p.tension),
                 _frozen(mesh.normal if p.normal is None else p.normal),
-                getattr(p, "method", None) or fallback,
+                p.method or fallback,
             )
         )
     keys.sort(key=lambda k: k.time)

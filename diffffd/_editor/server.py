@@ -89,7 +89,6 @@ class PoseStream:
         self.surface = None
         self.ext: np.ndarray | None = None
         self.finest: np.ndarray | None = None
-        self.csr = None
         self.csc = None
 
     def __call__(self, document, state) -> tuple[np.ndarray, np.ndarray | None]:
@@ -100,22 +99,22 @@ class PoseStream:
             cols = np.flatnonzero((ext != self.ext).any(axis=1))
             if 8 * cols.size < len(ext):
                 if self.csc is None:  # the second pose of this surface: index its columns
-                    self.csr = surf.limit_stencil.to_csr()
-                    self.csc = self.csr.tocsc()
+                    self.csc = document.limit_csr(surf).tocsc()
                 ptr, idx = self.csc.indptr, self.csc.indices
                 parts = [idx[ptr[c] : ptr[c + 1]] for c in cols]
                 rows = np.unique(np.concatenate(parts)) if parts else np.zeros(0, np.intp)
                 rows = rows.astype(np.intp)
                 if 3 * rows.size >= len(self.finest):
                     rows = None
+        csr = document.limit_csr(surf)  # the matrix Document.positions applies
         if rows is None:
-            finest = np.asarray(document.positions(state), dtype=np.float64)
+            finest = np.asarray(csr @ ext, dtype=np.float64)
         else:
             finest = self.finest  # only this object holds it: update in place
             if rows.size:
-                finest[rows] = self.csr[rows] @ ext
+                finest[rows] = csr[rows] @ ext
         if surf is not self.surface:
-            self.surface, self.csr, self.csc = surf, None, None
+            self.surface, self.csc = surf, None
         self.ext, self.finest = ext, finest
         return finest, rows
 
@@ -204,8 +203,7 @@ class EditorApp:
         self._stream = PoseStream()
         self._recovery_version: int | None = None
         self._wrote_recovery = False
-        self.jobs: dict[str, str] = {}  # running background jobs (export, fit)
-        self._cancel: dict[str, threading.Event] = {}  # their cancel flags
+        self.jobs: dict[str, threading.Event] = {}  # running background jobs: cancel flags
         self.loop: asyncio.AbstractEventLoop | None = None
         routes = [
             Route("/", self.page),
@@ -415,7 +413,7 @@ class EditorApp:
             "output": str(self.output),
             "recovery": str(self.recovery_found) if self.recovery_found else None,
             "size": [int(d.image.shape[1]), int(d.image.shape[0])],
-            "jobs": dict(self.jobs),
+            "jobs": dict.fromkeys(self.jobs, "running"),
             "doc": d.to_json(),
         }
 
@@ -440,7 +438,7 @@ class EditorApp:
             out.append(topology_frame(seq, self.topology, surface))
         finest, rows = self._stream(d, s)  # rows: the only ones that can have changed
         finest = np.asarray(finest, dtype="<f4")
-        ghosts, bases = d.ghosts(s)
+        ghosts, bases = d.ghosts(s, ghosts=self._stream.ext[len(s.points) :])  # computed above
         prev = None if hello else self._last_finest
         frame = None
         if prev is not None and prev.shape == finest.shape:
@@ -486,8 +484,8 @@ class EditorApp:
             await self._start_job(ws, op, seq, f)
             return
         if op == "cancel":
-            flag = self._cancel.get(f["job"])
-            if f["job"] not in self.jobs or flag is None:
+            flag = self.jobs.get(f["job"])
+            if flag is None:
                 raise EditorError(f"there is no {f['job']} running to cancel.")
             flag.set()
             await self._send_json(ws, {"type": "ack", "seq": seq, "job": f["job"]})
@@ -617,8 +615,7 @@ class EditorApp:
             with contextlib.suppress(Exception):  # a closing server: the job goes on
                 asyncio.run_coroutine_threadsafe(self._broadcast_json(msg), loop).result(10)
 
-        self.jobs[op] = "running"
-        self._cancel[op] = cancel
+        self.jobs[op] = cancel
 
         async def run():
             try:
@@ -649,14 +646,13 @@ class EditorApp:
                 )
             finally:
                 self.jobs.pop(op, None)
-                self._cancel.pop(op, None)
 
         asyncio.ensure_future(run())
         await self._send_json(ws, {"type": "ack", "seq": seq, "job": op})
 
     def _export(self, state, f: dict, progress) -> str:
-        """Write the keyed animation the way ``diffffd animate SCENE -o OUT --fps F --method M``
-        does (same keys, frame times, surface, image and renderer)."""
+        """Write the keyed animation the way ``diffffd animate SCENE -o OUT --fps F`` does (same
+        keys and their methods, frame times, surface, image and renderer)."""
         from diffffd import frame_times, write_animation
 
         d = self.document

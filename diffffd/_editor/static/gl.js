@@ -390,6 +390,4 @@ export class Drawer {
     const gl = this.gl;
     gl.readPixels(0, 0, 1, 1, gl.RGBA, gl.UNSIGNED_BYTE, this._px || (this._px = new Uint8Array(4)));
   }
-
-  finish() { if (this._live()) this.gl.finish(); }
 }

@@ -71,7 +71,6 @@ async function start() {
   ui.timeline = timeline;
   hooks.tools = tools;
   hooks.drawer = drawer;
-  hooks.overlay = overlay;
   hooks.S = S;
   hooks.handle = () => handleGeometry(shownPoints(), overlay.scale);
   hooks.folds = () => foldedTriangles().length;

@@ -31,11 +31,11 @@ export class Timeline {
       $(`${job}-cancel`).addEventListener('click', () => this.net.send('cancel', { job }));
     }
     net.on('progress', (m) => {
-      const bar = m.job === 'export' ? $('export-progress') : $('fit-progress');
+      const bar = $(`${m.job}-progress`);  // m.job: 'export' or 'fit' (the protocol's jobs)
       bar.max = Math.max(1, m.total);
       bar.value = m.done;
       bar.title = m.message || '';
-      $(`${m.job === 'export' ? 'export' : 'fit'}-cancel`).hidden = false;
+      $(`${m.job}-cancel`).hidden = false;
       if (m.message) this.ui.status(`${m.job}: ${m.message}`);
     });
     const ended = (m) => { if (m.job === 'export' || m.job === 'fit') $(`${m.job}-cancel`).hidden = true; };
@@ -43,8 +43,7 @@ export class Timeline {
     net.on('error', ended);
     net.on('cancelled', (m) => {
       ended(m);
-      const bar = m.job === 'export' ? $('export-progress') : $('fit-progress');
-      bar.value = 0;
+      $(`${m.job}-progress`).value = 0;
       this.ui.status(m.message);
     });
     onChange((what) => { if (what === 'doc') this.render(); });
