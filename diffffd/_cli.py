@@ -648,8 +648,8 @@ def _add_fit(sub):
         type=_scale_arg,
         default=0.05,
         metavar="S",
-        help="intensity where the robust penalty turns linear, or 'auto': four robust "
-        "standard deviations of the residuals, per pyramid level (0.05)",
+        help="the robust penalty's scale (an intensity: where it leaves the quadratic), or "
+        "'auto': four robust standard deviations of the residuals, per pyramid level (0.05)",
     )
     p.add_argument("--fit-tension", action="store_true", help="also fit tensions")
     p.add_argument("--fit-normal", action="store_true", help="also fit normals")

@@ -43,6 +43,15 @@ __all__ = ["Pose", "Keyframe", "Keyframes", "PoseBatch", "poses_at", "rest_pose"
 _METHODS = ("linear", "cubic")
 
 
+def _check_method(value, what: str, *, none: bool = False) -> None:
+    """Raise KeyframeError unless ``value`` is one of the methods (or None, with ``none``)."""
+    if none and value is None:
+        return
+    if not isinstance(value, str) or value not in _METHODS:
+        also = " or None" if none else ""
+        raise KeyframeError(f"{what} must be one of {_METHODS}{also}; got {value!r:.80}.")
+
+
 @dataclass(frozen=True, eq=False)
 class Pose:
     """One frame's geometry: ``points (n, 2)``, ``tension (k,)``, ``normal (k,)``.
@@ -181,7 +190,7 @@ def hermite_weights(
     e = s + 1
     lo_b = e - 1
     hi_b = np.minimum(e + 1, K - 1)
-    lo_b = np.where((e <= K - 2) & linear[np.minimum(e, K - 1)], e, lo_b)
+    lo_b = np.where((e <= K - 2) & linear[e], e, lo_b)
     for lo, hi, hb in ((lo_a, hi_a, h10), (lo_b, hi_b, h11)):
         scale = hb * hh / (kt[hi] - kt[lo])
         np.add.at(W, (r, hi), scale)
@@ -239,8 +248,7 @@ class Keyframes:
         method: str = "cubic",
         methods: Sequence[str] | None = None,
     ):
-        if not isinstance(method, str) or method not in _METHODS:
-            raise KeyframeError(f"`method` must be one of {_METHODS}; got {method!r:.80}.")
+        _check_method(method, "`method`")
         if len(keys) == 0:
             raise KeyframeError("`keys` is empty; give at least one keyframe.")
         if methods is not None:
@@ -279,18 +287,11 @@ class Keyframes:
                     "must be strictly increasing."
                 )
             own = getattr(key, "method", None)
-            if own is not None and (not isinstance(own, str) or own not in _METHODS):
-                raise KeyframeError(
-                    f"key {i}: `method` must be one of {_METHODS} or None; got {own!r:.80}."
-                )
+            _check_method(own, f"key {i}: `method`", none=True)
             m = own if own is not None else method
             if methods is not None:
-                given = methods[i]
-                if not isinstance(given, str) or given not in _METHODS:
-                    raise KeyframeError(
-                        f"key {i}: methods[{i}] must be one of {_METHODS}; got {given!r:.80}."
-                    )
-                m = given
+                m = methods[i]
+                _check_method(m, f"key {i}: methods[{i}]")
             times.append(t)
             resolved.append(m)
             poses.append(_check_pose(mesh, key.points, key.tension, key.normal, f"key {i}"))

@@ -476,6 +476,14 @@ def test_version_1_0_and_1_1_scenes_load_with_no_pose_methods(tmp_path):
         s = load_scene(p)
         assert [q.method for q in s.poses] == [None, None]
         assert all(q.extra == {} for q in s.poses)
+    # a pose's method is read in every 1.x version (docs/file-format.md), not as an extra key
+    doc["poses"][0]["method"] = "linear"
+    for version in ("1.0", "1.1"):
+        doc["version"] = version
+        p.write_text(json.dumps(doc))
+        s = load_scene(p)
+        assert [q.method for q in s.poses] == ["linear", None]
+        assert "method" not in s.poses[0].extra
 
 
 @pytest.mark.parametrize("value", ["quadratic", "Linear", 3, True, ["cubic"], {}])
