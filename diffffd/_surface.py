@@ -196,13 +196,16 @@ def _untagged_rest_folds(mesh: ControlMesh, levels: int) -> list[int]:
     rings = topo.edge_rings()
     pos = mesh.points
     bad = np.zeros(mesh.n_triangles, dtype=bool)
+    vr = topo.vertex_rings(rings)
     for level in range(1, levels + 1):
-        pos = subdivision_factor(topo, topo.vertex_rings(rings)).apply(pos)
-        finest = topo.refined_vertex_rings(rings)
-        tri = topo.refined_triangles()
+        pos = subdivision_factor(topo, vr).apply(pos)
+        vr = topo.refined_vertex_rings(rings)  # the refined level's, carried (no rebuild)
         if level < levels:
             rings, topo = topo.refined_edge_rings(rings), topo.refined()
-        for p in (pos, limit_factor(finest).apply(pos)):  # child-face order: parent = F // 4^l
+            tri = topo.triangles
+        else:
+            tri = topo.refined_triangles()
+        for p in (pos, limit_factor(vr).apply(pos)):  # child-face order: parent = F // 4^l
             bad[np.flatnonzero(_fold_mask(mesh.points, p, tri)) // 4**level] = True
     return np.flatnonzero(bad).tolist()
 
@@ -404,13 +407,11 @@ class Surface:
         self.layout = layout
         x = self.extended_points_numpy()
         factors = []
-        for _ in range(levels - 1):
+        for i in range(levels):
             factors.append(subdivision_factor(topo, topo.vertex_rings(rings)))
             x = factors[-1].apply(x)  # rest positions level by level
-            rings, topo = topo.refined_edge_rings(rings), topo.refined()
-        if levels:
-            factors.append(subdivision_factor(topo, topo.vertex_rings(rings)))
-            x = factors[-1].apply(x)
+            if i < levels - 1:  # the finest level's topology is never built (below)
+                rings, topo = topo.refined_edge_rings(rings), topo.refined()
         last = topo
 
         def finest_triangles():  # and where the rest level-L mesh folds
