@@ -149,7 +149,7 @@ def _fold_warnings(name: str):
 
 
 def _check_output(path: str, *, suffixes=None, what: str, option: str = "-o", folder=False):
-    from diffffd._io.atomic import check_output
+    from diffffd._atomic import check_output
 
     return check_output(path, suffixes=suffixes, what=what, option=option, folder=folder)
 
@@ -879,7 +879,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"diffffd {name}: error: {_one_line(exc)}", file=sys.stderr)
         return 2
     except OSError as exc:
-        from diffffd._io.atomic import os_error_message
+        from diffffd._atomic import os_error_message
 
         print(f"diffffd {name}: error: {os_error_message(exc)}", file=sys.stderr)
         return 2

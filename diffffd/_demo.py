@@ -320,7 +320,7 @@ def write_demo(
         KeyframeError, MeshError: bad settings (checked before any work);
         OutputError: ``outdir`` cannot be written.
     """
-    from diffffd._io.atomic import check_output
+    from diffffd._atomic import check_output
 
     check_demo_options(levels=levels, fps=fps, duration=duration, antialias=antialias)
     fps, duration = float(fps), float(duration)
@@ -353,7 +353,7 @@ def _names_for(animation: bool, mp4: bool) -> list[str]:
 def _write_demo_files(out: Path, names, levels, fps, duration, antialias, progress):
     from diffffd._animate import render_frames
     from diffffd._io.animation import write_animation
-    from diffffd._io.atomic import OutputSet
+    from diffffd._atomic import OutputSet
     from diffffd._io.figures import save_figure
     from diffffd._io.images import write_image
     from diffffd._io.meshfile import Playback, Scene, ScenePose, save_scene

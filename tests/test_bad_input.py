@@ -688,7 +688,7 @@ def test_api_bad_input(surface, tmp_path, name, call, kind, words):
 
 
 def test_check_output_cases(tmp_path):
-    from diffffd._io.atomic import check_output
+    from diffffd._atomic import check_output
 
     (tmp_path / "f").write_text("x")
     cases = [

@@ -109,7 +109,7 @@ class DisplacementField:
         """Write the field as ``.npz`` (atomically): the four arrays plus ``convention``."""
         import io
 
-        from diffffd._io.atomic import write_bytes_atomic
+        from diffffd._atomic import write_bytes_atomic
 
         buf = io.BytesIO()
         np.savez_compressed(

@@ -68,7 +68,7 @@ import numpy as np
 from jaxtyping import ArrayLike, Float
 
 from diffffd._errors import DiffffdError, FileFormatError, ImageError, KeyframeError, ResumeError
-from diffffd._io.atomic import atomic_path, check_output, write_bytes_atomic
+from diffffd._atomic import atomic_path, check_output, write_bytes_atomic
 from diffffd._keyframes import PoseBatch
 from diffffd._surface import Surface
 from diffffd._typing import ArrayInput

@@ -6,7 +6,7 @@ import os
 from pathlib import Path
 
 from diffffd._errors import ImageError
-from diffffd._io.atomic import atomic_path
+from diffffd._atomic import atomic_path
 
 __all__ = ["save_figure"]
 

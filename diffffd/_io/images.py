@@ -28,7 +28,7 @@ import numpy as np
 from jaxtyping import Float
 
 from diffffd._errors import ImageError
-from diffffd._io.atomic import atomic_path
+from diffffd._atomic import atomic_path
 from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = ["read_image", "write_image", "MAX_PIXELS"]

@@ -62,7 +62,7 @@ import numpy as np
 from jaxtyping import Real
 
 from diffffd._errors import FileFormatError, KeyframeError, MeshError
-from diffffd._io.atomic import write_bytes_atomic
+from diffffd._atomic import write_bytes_atomic
 from diffffd._mesh import TENSION_MAX, TENSION_MIN, TENSION_RULE, ControlMesh, tension_ok
 from diffffd._typing import AnyArray, ArrayInput
 
@@ -918,7 +918,7 @@ def write_mesh_from_image(
         ``(mesh, report)`` as :func:`diffffd.mesh_from_image`.
     """
     from diffffd._authoring import mesh_from_image
-    from diffffd._io.atomic import OutputSet
+    from diffffd._atomic import OutputSet
     from diffffd._io.images import read_image
 
     picture = read_image(image)
