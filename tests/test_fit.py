@@ -99,7 +99,13 @@ def test_affine_precise_laplacian_annihilates_affine_maps():
     pts, tri = zoo.random_delaunay(30, seed=3)
     L = laplacian_matrix(tri, len(pts), pts)
     A = np.array([[1.2, 0.3], [-0.4, 0.9]])
-    np.testing.assert_allclose(L @ (pts @ A.T + [5.0, -2.0]), 0.0, atol=1e-10)
+    X = pts @ A.T + [5.0, -2.0]
+    # Rounding: the weights come from a small least-squares solve per vertex, so L @ X is zero
+    # up to a few thousand eps of ||L|| ||X|| (measured up to ~2e3 over 40 random nets; the
+    # BLAS decides the digits). A real bug (weights not affine-precise) is O(1e-2) or more.
+    tol = 1e4 * np.finfo(np.float64).eps * abs(L).sum(axis=1).max() * np.abs(X).max()
+    np.testing.assert_allclose(L @ X, 0.0, atol=tol)
+    assert np.abs(L @ (X + 0.01 * np.sin(X))).max() > 1e3 * tol  # non-affine: far from 0
     U = laplacian_matrix(tri, len(pts))
     np.testing.assert_allclose(U @ np.ones(len(pts)), 0.0, atol=1e-12)
     assert not np.allclose(U @ pts, 0.0)  # the uniform umbrella is not affine-precise
