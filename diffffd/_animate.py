@@ -22,7 +22,7 @@ the poses are placed with a :class:`jax.sharding.NamedSharding` over a one-axis 
 and the topology are replicated); the batch size is rounded up to a multiple of the device
 count. While the caller handles the frames of one batch, the next batch is already computing.
 
-This module does no file I/O; :func:`diffffd._io.animation.write_animation` writes GIF, MP4 or
+This module does no file I/O; :func:`diffffd._io.film.write_animation` writes GIF, MP4 or
 PNG frames.
 
 Conventions: frames are NumPy arrays like the renderer's output -- ``(H, W)`` or
@@ -34,11 +34,8 @@ Conventions: frames are NumPy arrays like the renderer's output -- ``(H, W)`` or
 from __future__ import annotations
 
 import functools
-import math
-import re
 import warnings
 from collections.abc import Iterator, Sequence
-from typing import Any, Protocol, runtime_checkable
 
 import equinox as eqx
 import jax
@@ -50,9 +47,9 @@ from jaxtyping import Array, ArrayLike, Float
 
 from diffffd._checks import checked_unit_range
 from diffffd._errors import DiffffdError, FoldWarning, ImageError, KeyframeError
-from diffffd._keyframes import Keyframe, Keyframes, PoseBatch
-from diffffd._mesh import ControlMesh
+from diffffd._keyframes import MAX_FRAMES, PoseBatch, check_frame_count, frame_times
 from diffffd._render import Renderer
+from diffffd._scene import Scene, keyframes_from_scene, playback_times, scene_pose
 from diffffd._surface import Surface, SurfaceMap, evaluate_map
 from diffffd._typing import ArrayInput
 
@@ -71,17 +68,6 @@ __all__ = [
 ]
 
 _AXIS = "frames"
-
-
-@runtime_checkable
-class PosedScene(Protocol):
-    """What :func:`keyframes_from_scene` reads of a :class:`diffffd.Scene`: its ``mesh`` and
-    its ``poses``, each with ``time``, ``points``, ``tension`` and ``normal`` (any of them
-    ``None``), and optionally ``method`` (the interpolation from this pose to the next, or
-    ``None``). (The animation layer does not import the file layer that defines ``Scene``.)"""
-
-    mesh: ControlMesh
-    poses: Sequence
 
 
 class FrameProgram(eqx.Module):
@@ -360,168 +346,8 @@ def _frames(program, image, poses, todo, background, antialias, batch, vmap, pro
         bar.close()
 
 
-def frame_times(
-    duration: float | int, fps: float | int, *, start: float | int = 0.0
-) -> Float[np.ndarray, " T"]:
-    """Times ``start + i / fps`` of the frames of an animation lasting ``duration`` seconds.
-
-    Both ends are included: ``T = floor(duration * fps) + 1`` frames (one frame for a
-    duration of 0), so a keyframed animation shows its last key.
-    """
-    for name, value in (("duration", duration), ("fps", fps), ("start", start)):
-        if not isinstance(value, int | float | np.number) or not math.isfinite(value):
-            raise KeyframeError(f"`{name}` must be a finite number; got {value!r}.")
-    if fps <= 0:
-        raise KeyframeError(f"`fps` must be positive; got {fps}.")
-    if duration < 0:
-        raise KeyframeError(f"`duration` must be >= 0 seconds; got {duration}.")
-    n = math.floor(duration * fps + 1e-9) + 1
-    check_frame_count(n, f"{duration:g} s at {fps:g} fps")
-    return start + np.arange(n) / float(fps)
-
-
-#: At most this many frames in one animation (about 70 minutes at 24 fps); more is taken for a
-#: mistake in the key times (e.g. milliseconds given as seconds).
-MAX_FRAMES = 100_000
-
-
-def check_frame_count(n: int, how: str) -> None:
-    """Refuse an animation of more than :data:`MAX_FRAMES` frames before allocating anything.
-
-    Raises:
-        KeyframeError: naming the count and ``how`` it arose (``"1e+09 s at 24 fps"``).
-    """
-    if n > MAX_FRAMES:
-        raise KeyframeError(
-            f"the animation would have {n} frames ({how}); at most {MAX_FRAMES} are allowed. "
-            "Check the key times (seconds, not milliseconds or frames), or give a shorter "
-            "duration or a lower fps."
-        )
-
-
-def keyframes_from_scene(
-    scene: PosedScene, *, method: str = "cubic", spacing: float | int | None = None
-) -> Keyframes:
-    """:class:`~diffffd._keyframes.Keyframes` of the poses of a scene
-    (:class:`diffffd._io.meshfile.Scene`).
-
-    Every pose becomes a key at its ``time``; a pose without ``points`` (``tension``,
-    ``normal``) takes the mesh's own, one without ``method`` the ``method`` given here. Either
-    every pose has a time, or none has: then pose ``i`` is put at ``i * spacing`` seconds
-    (``spacing`` must be given, except for a single pose, which is put at 0).
-
-    Args:
-        scene: a scene with ``mesh`` and ``poses`` (each with ``time``, ``points``,
-            ``tension``, ``normal``, any of them ``None``).
-        method: ``"cubic"`` (Catmull-Rom) or ``"linear"``, see :class:`Keyframes`: the
-            interpolation after each pose that names none (a pose's own ``method`` wins).
-        spacing: seconds between poses that have no times.
-
-    Raises:
-        KeyframeError: no poses; some poses with and some without a time; no times and no
-            ``spacing``; times not strictly increasing; poses that do not match the mesh. The
-            message names the pose (``poses[i]``, its index in the scene file).
-    """
-    mesh = getattr(scene, "mesh", None)
-    poses = tuple(getattr(scene, "poses", ()) or ())
-    if mesh is None:
-        raise KeyframeError(f"`scene` must have a mesh and poses; got {type(scene).__name__}.")
-    if not poses:
-        raise KeyframeError(
-            "the scene has no poses to animate; add poses with a `time` (seconds) each."
-        )
-    timed = [p.time is not None for p in poses]
-    if any(timed) and not all(timed):
-        i = timed.index(False)
-        raise KeyframeError(
-            f"poses[{i}] has no time but other poses have one; give every pose a `time` "
-            "(seconds) or none."
-        )
-    if all(timed):
-        times = [float(p.time) for p in poses]
-    elif len(poses) == 1:
-        times = [0.0]
-    elif spacing is None:
-        raise KeyframeError(
-            "the scene's poses have no times; give every pose a `time` (seconds), or a "
-            "spacing between poses."
-        )
-    else:
-        if not isinstance(spacing, int | float | np.number) or not (
-            math.isfinite(spacing) and spacing > 0
-        ):
-            raise KeyframeError(f"`spacing` must be a positive number of seconds; got {spacing!r}.")
-        times = [i * float(spacing) for i in range(len(poses))]
-    keys = [
-        Keyframe(
-            t,
-            mesh.points if p.points is None else p.points,
-            tension=p.tension,
-            normal=p.normal,
-            method=getattr(p, "method", None),
-        )
-        for t, p in zip(times, poses, strict=True)
-    ]
-    try:
-        return Keyframes(mesh, keys, method=method)
-    except KeyframeError as exc:
-        # Keyframes names keys by position, which is the pose's index in the scene.
-        msg = re.sub(r"\bkey (\d+)", r"poses[\1]", str(exc))
-        raise KeyframeError(f"scene: {msg}") from None
-
-
-def playback_times(keys: Keyframes, playback: Any) -> Float[np.ndarray, " T"]:
-    """Frame times of ``keys`` played by ``playback`` (a :class:`diffffd.Playback`).
-
-    ``playback.frames`` frames from the first key, ``1 / fps`` apart; without ``frames``,
-    :func:`frame_times` over ``playback.duration`` (default: up to the last key).
-
-    Raises:
-        KeyframeError: more than :data:`MAX_FRAMES` frames (counted before allocating).
-    """
-    t0 = float(keys.times[0])
-    if playback.frames is not None:
-        check_frame_count(playback.frames, f"frames = {playback.frames}")
-        return t0 + np.arange(playback.frames) / playback.fps
-    duration = keys.duration if playback.duration is None else playback.duration
-    return frame_times(duration, playback.fps, start=t0)
-
-
-def scene_pose(scene: Any, index: int | None = None):
-    """The :class:`~diffffd._keyframes.Pose` of ``scene.poses[index]`` (default: the last
-    pose; the rest pose when the scene has none), missing fields taken from the mesh.
-
-    Raises:
-        KeyframeError: ``index`` out of range (the message says how many poses there are).
-    """
-    from diffffd._keyframes import Pose
-
-    mesh = scene.mesh
-    poses = tuple(scene.poses)
-    if not poses:
-        if index not in (None, 0, -1):
-            raise KeyframeError(f"pose {index}: the scene has no poses (only the rest pose).")
-        return Pose(np.array(mesh.points), np.array(mesh.tension), np.array(mesh.normal))
-    i = len(poses) - 1 if index is None else index
-    if (
-        isinstance(i, bool)
-        or not isinstance(i, int | np.integer)
-        or not -len(poses) <= i < len(poses)
-    ):
-        raise KeyframeError(
-            f"pose {index!r} is out of range: the scene has {len(poses)} poses "
-            f"(0..{len(poses) - 1}, or negative from the end)."
-        )
-    p = poses[i]
-    return Pose(
-        np.array(mesh.points if p.points is None else p.points, np.float64),
-        np.array(mesh.tension if p.tension is None else p.tension, np.float64),
-        np.array(mesh.normal if p.normal is None else p.normal, np.float64),
-    )
-
-
 def render_scene(
-    scene: Any,
+    scene: Scene,
     image: Float[ArrayLike, "Hs Ws *C"],
     *,
     pose: int | None = None,

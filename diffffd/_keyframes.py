@@ -28,17 +28,30 @@ A *scripted* animation is any Python function of time returning a :class:`Pose` 
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+import math
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from jaxtyping import Float, Real
 
+from diffffd._deprecate import warn_deprecated
 from diffffd._errors import KeyframeError
 from diffffd._mesh import TENSION_RULE, ControlMesh, tension_ok
 from diffffd._typing import AnyArray, ArrayInput
 
-__all__ = ["Pose", "Keyframe", "Keyframes", "PoseBatch", "poses_at", "rest_pose"]
+__all__ = [
+    "Pose",
+    "Keyframe",
+    "Keyframes",
+    "PoseBatch",
+    "poses_at",
+    "rest_pose",
+    "frame_times",
+    "check_frame_count",
+    "MAX_FRAMES",
+]
 
 _METHODS = ("linear", "cubic")
 
@@ -54,21 +67,76 @@ def _check_method(value, what: str, *, none: bool = False) -> None:
 
 @dataclass(frozen=True, eq=False)
 class Pose:
-    """One frame's geometry: ``points (n, 2)``, ``tension (k,)``, ``normal (k,)``.
+    """A pose, the one record of diffffd for "the geometry at a time": control points, the
+    tension and normal of each interpolating vertex (in the order of ``mesh.interpolating``),
+    and, where the pose is a key or a scene's pose, its time, the interpolation from it to the
+    next and any further fields a file gave it.
 
-    Float64 NumPy arrays where diffffd makes it (:meth:`PoseBatch.__getitem__`,
-    :func:`rest_pose`); a scripted animation may return one of anything array-like, which
-    :func:`poses_at` converts and checks against the mesh.
+    Every field is optional: a ``None`` ``points``/``tension``/``normal`` means the mesh's own
+    (:meth:`filled` puts them in), a ``None`` ``time`` an untimed pose, a ``None`` ``method``
+    the method of the :class:`Keyframes` or of the scene's playback. :class:`Keyframes` takes
+    poses with a time as its keys; :class:`~diffffd._scene.Scene` holds them as its poses;
+    :meth:`PoseBatch.__getitem__` gives them back (float64 NumPy arrays, no time).
+
+    Attributes:
+        points: ``(n, 2)`` control points in pixels, or ``None``.
+        tension: ``(k,)`` tension per interpolating vertex, or ``None``.
+        normal: ``(k,)`` normal angle per interpolating vertex (radians), or ``None``.
+        time: seconds, or ``None``.
+        method: ``"cubic"`` or ``"linear"``, the interpolation of the segment that starts at
+            this pose, or ``None``.
+        extra: further fields kept verbatim (a scene file's extension keys, an editor's notes).
+
+    Examples:
+        >>> import numpy as np
+        >>> from diffffd import ControlMesh, Pose
+        >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
+        >>> mesh = ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> key = Pose(points + [2.0, 0.0], time=1.0, method="linear")
+        >>> key.time, key.method, key.tension is None
+        (1.0, 'linear', True)
+        >>> full = key.filled(mesh)  # the mesh's own tension and normal put in
+        >>> full.points[4].tolist(), full.tension.shape
+        ([9.5, 7.5], (0,))
     """
 
-    points: Float[np.ndarray, "n 2"] | ArrayInput
-    tension: Float[np.ndarray, " k"] | ArrayInput | None
-    normal: Float[np.ndarray, " k"] | ArrayInput | None
+    points: Real[AnyArray, "n 2"] | ArrayInput | None = None
+    tension: Real[AnyArray, " k"] | ArrayInput | None = None
+    normal: Real[AnyArray, " k"] | ArrayInput | None = None
+    time: float | int | np.number | None = None
+    # ``str | None``, annotated loosely so that the checks of Keyframes and Scene say what is
+    # wrong with a bad value (naming the key or pose) rather than a bare type error.
+    method: Any = None
+    extra: Mapping[str, Any] = field(default_factory=dict)
+
+    def filled(self, mesh: ControlMesh, *, where: str = "pose") -> Pose:
+        """This pose checked against ``mesh``, with the mesh's own points, tension and normal
+        where it has none (float64 arrays); ``time``, ``method`` and ``extra`` kept.
+
+        Raises:
+            KeyframeError: shapes that do not match the mesh, non-finite values, or a tension
+                outside its range (the message starts with ``where``).
+        """
+        p = _check_pose(mesh, self.points, self.tension, self.normal, where)
+        return Pose(p.points, p.tension, p.normal, self.time, self.method, self.extra)
 
 
 @dataclass(frozen=True, eq=False)
 class PoseBatch:
-    """Poses at ``T`` times: ``points (T, n, 2)``, ``tension (T, k)``, ``normal (T, k)``."""
+    """Poses at ``T`` times: ``points (T, n, 2)``, ``tension (T, k)``, ``normal (T, k)``.
+
+    ``batch[i]`` is frame ``i``'s :class:`Pose` (with its time).
+
+    Examples:
+        >>> import numpy as np
+        >>> from diffffd import ControlMesh, Keyframes, Pose
+        >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
+        >>> mesh = ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> keys = Keyframes(mesh, [Pose(points, time=0.0), Pose(points + 2.0, time=1.0)])
+        >>> batch = keys.sample([0.0, 0.5])
+        >>> len(batch), batch.points.shape, batch[1].time, batch[1].points[0].tolist()
+        (2, (2, 5, 2), 0.5, [1.0, 1.0])
+    """
 
     times: Float[np.ndarray, " T"]
     points: Float[np.ndarray, "T n 2"]
@@ -79,22 +147,33 @@ class PoseBatch:
         return int(self.times.shape[0])
 
     def __getitem__(self, i: int) -> Pose:
-        return Pose(self.points[i], self.tension[i], self.normal[i])
+        return Pose(self.points[i], self.tension[i], self.normal[i], time=float(self.times[i]))
 
 
-@dataclass(frozen=True, eq=False)
-class Keyframe:
-    """A pose held at ``time`` (seconds). ``tension``/``normal`` default to the mesh's own.
+def Keyframe(  # noqa: N802  (the old class name, kept working)
+    time: float | int | np.number,
+    points: Real[AnyArray, "n 2"] | ArrayInput,
+    tension: Real[AnyArray, " k"] | ArrayInput | None = None,
+    normal: Real[AnyArray, " k"] | ArrayInput | None = None,
+    method: str | None = None,
+) -> Pose:
+    """Deprecated: a :class:`Pose` held at ``time``; write
+    ``Pose(points, tension, normal, time=time, method=method)``.
 
-    ``method`` (``"linear"`` or ``"cubic"``) is the interpolation of the segment that starts at
-    this key; ``None`` takes the ``method`` of :class:`Keyframes`.
+    Examples:
+        >>> import warnings
+        >>> from diffffd import Keyframe
+        >>> with warnings.catch_warnings():
+        ...     warnings.simplefilter("ignore", DeprecationWarning)
+        ...     key = Keyframe(0.5, [[0.0, 0.0]])
+        >>> type(key).__name__, key.time
+        ('Pose', 0.5)
     """
-
-    time: float | int | np.number
-    points: Real[AnyArray, "n 2"] | ArrayInput
-    tension: Real[AnyArray, " k"] | ArrayInput | None = None
-    normal: Real[AnyArray, " k"] | ArrayInput | None = None
-    method: str | None = None
+    warn_deprecated(
+        "diffffd.Keyframe(time, points, tension, normal, method) is deprecated; use "
+        "diffffd.Pose(points, tension, normal, time=time, method=method)."
+    )
+    return Pose(points, tension, normal, time=time, method=method)
 
 
 def rest_pose(mesh: ControlMesh) -> Pose:
@@ -105,7 +184,7 @@ def rest_pose(mesh: ControlMesh) -> Pose:
 def _check_pose(mesh: ControlMesh, points, tension, normal, where: str) -> Pose:
     n, k = mesh.n_points, len(mesh.interpolating)
     try:
-        p = np.array(points, dtype=np.float64)
+        p = np.array(mesh.points if points is None else points, dtype=np.float64)
     except (TypeError, ValueError):
         raise KeyframeError(f"{where}: `points` must be numeric with shape ({n}, 2).") from None
     if p.shape != (n, 2):
@@ -203,8 +282,9 @@ class Keyframes:
 
     Args:
         mesh: the control mesh the poses belong to (for shapes and default tags).
-        keys: :class:`Keyframe` objects (or dicts with ``time``, ``points``, and optional
-            ``tension`` / ``normal`` / ``method``), with strictly increasing times.
+        keys: :class:`Pose` objects with a ``time`` (or dicts with ``time``, ``points``, and
+            optional ``tension`` / ``normal`` / ``method``), with strictly increasing times; a
+            key without ``points`` (``tension``, ``normal``) takes the mesh's own.
         method: ``"cubic"`` (default, Catmull-Rom tangents) or ``"linear"``: the method of
             every key that names none.
         methods: optional, one method per key (``"linear"`` or ``"cubic"``): key ``i``'s is
@@ -221,10 +301,10 @@ class Keyframes:
 
     Examples:
         >>> import numpy as np
-        >>> from diffffd import ControlMesh, Keyframe, Keyframes
+        >>> from diffffd import ControlMesh, Keyframes, Pose
         >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
         >>> mesh = ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
-        >>> keys = [Keyframe(0.0, points), Keyframe(1.0, points + [4.0, 0.0])]
+        >>> keys = [Pose(points, time=0.0), Pose(points + [4.0, 0.0], time=1.0)]
         >>> poses = Keyframes(mesh, keys, method="linear").sample([0.0, 0.5, 1.0])
         >>> poses.points.shape  # (T, n, 2)
         (3, 5, 2)
@@ -235,7 +315,7 @@ class Keyframes:
 
         Linear from the first key to the second, cubic from the second to the third:
 
-        >>> keys.append(Keyframe(2.0, points))
+        >>> keys.append(Pose(points, time=2.0))
         >>> Keyframes(mesh, keys, methods=["linear", "cubic", "cubic"]).methods
         ('linear', 'cubic', 'cubic')
     """
@@ -243,7 +323,7 @@ class Keyframes:
     def __init__(
         self,
         mesh: ControlMesh,
-        keys: Sequence[Keyframe | dict],
+        keys: Sequence[Pose | dict],
         *,
         method: str = "cubic",
         methods: Sequence[str] | None = None,
@@ -262,7 +342,7 @@ class Keyframes:
                     f"`methods` has {len(methods)} entries but there are {len(keys)} keys; give "
                     "one per key (key i's is the interpolation from key i to key i + 1)."
                 )
-        times, poses, resolved = [], [], []
+        times, poses, resolved, keys_in = [], [], [], []
         for i, key in enumerate(keys):
             if isinstance(key, dict):
                 unknown = set(key) - {"time", "points", "tension", "normal", "method"}
@@ -271,7 +351,14 @@ class Keyframes:
                         f"key {i}: a keyframe needs `time` and `points` (optional `tension`, "
                         f"`normal`, `method`); got fields {sorted(key)}."
                     )
-                key = Keyframe(**key)
+                key = Pose(**key)
+            elif not isinstance(key, Pose):
+                raise KeyframeError(
+                    f"key {i} must be a diffffd.Pose with a time (or a dict with `time` and "
+                    f"`points`); got {type(key).__name__}."
+                )
+            if key.time is None:
+                raise KeyframeError(f"key {i} has no `time`; give every key a time (seconds).")
             try:
                 t = float(key.time)
             except (TypeError, ValueError):
@@ -294,6 +381,7 @@ class Keyframes:
                 _check_method(m, f"key {i}: methods[{i}]")
             times.append(t)
             resolved.append(m)
+            keys_in.append(key)
             poses.append(_check_pose(mesh, key.points, key.tension, key.normal, f"key {i}"))
         self.mesh = mesh
         #: The method of keys that name none (the ``method`` argument).
@@ -303,8 +391,8 @@ class Keyframes:
         #: The checked keys (float64 arrays, tension, normal and method filled in), e.g. to
         #: write them to a scene file that replays exactly these keyframes.
         self.keys = tuple(
-            Keyframe(t, p.points, tension=p.tension, normal=p.normal, method=m)
-            for t, p, m in zip(times, poses, resolved, strict=True)
+            Pose(p.points, p.tension, p.normal, time=t, method=m, extra=key.extra)
+            for t, p, m, key in zip(times, poses, resolved, keys_in, strict=True)
         )
         self._points = np.stack([p.points for p in poses])
         self._log_tension = np.log(np.stack([p.tension for p in poses]))
@@ -375,3 +463,49 @@ def poses_at(
         tension=np.stack([p.tension for p in poses]),
         normal=np.stack([p.normal for p in poses]),
     )
+
+
+def frame_times(
+    duration: float | int, fps: float | int, *, start: float | int = 0.0
+) -> Float[np.ndarray, " T"]:
+    """Times ``start + i / fps`` of the frames of an animation lasting ``duration`` seconds.
+
+    Both ends are included: ``T = floor(duration * fps) + 1`` frames (one frame for a
+    duration of 0), so a keyframed animation shows its last key.
+
+    Examples:
+        >>> from diffffd import frame_times
+        >>> print(frame_times(1.0, 4))
+        [0.   0.25 0.5  0.75 1.  ]
+        >>> print(frame_times(0.5, 2, start=3.0))
+        [3.  3.5]
+    """
+    for name, value in (("duration", duration), ("fps", fps), ("start", start)):
+        if not isinstance(value, int | float | np.number) or not math.isfinite(value):
+            raise KeyframeError(f"`{name}` must be a finite number; got {value!r}.")
+    if fps <= 0:
+        raise KeyframeError(f"`fps` must be positive; got {fps}.")
+    if duration < 0:
+        raise KeyframeError(f"`duration` must be >= 0 seconds; got {duration}.")
+    n = math.floor(duration * fps + 1e-9) + 1
+    check_frame_count(n, f"{duration:g} s at {fps:g} fps")
+    return start + np.arange(n) / float(fps)
+
+
+#: At most this many frames in one animation (about 70 minutes at 24 fps); more is taken for a
+#: mistake in the key times (e.g. milliseconds given as seconds).
+MAX_FRAMES = 100_000
+
+
+def check_frame_count(n: int, how: str) -> None:
+    """Refuse an animation of more than :data:`MAX_FRAMES` frames before allocating anything.
+
+    Raises:
+        KeyframeError: naming the count and ``how`` it arose (``"1e+09 s at 24 fps"``).
+    """
+    if n > MAX_FRAMES:
+        raise KeyframeError(
+            f"the animation would have {n} frames ({how}); at most {MAX_FRAMES} are allowed. "
+            "Check the key times (seconds, not milliseconds or frames), or give a shorter "
+            "duration or a lower fps."
+        )

@@ -2,7 +2,8 @@
 
 Everything draws on a given ``Axes`` or builds a :class:`matplotlib.figure.Figure` with the Agg
 canvas directly (no ``pyplot``, no GUI backend). Files are written by
-:func:`diffffd._io.figures.save_figure`.
+:func:`diffffd._io.figures.save_figure` (the command layer, :mod:`diffffd._commands`, draws and
+saves in one call).
 
 Coordinates are diffffd's: ``(x, y)`` pixels, y down, pixel centres at integers; an image of
 shape ``(H, W)`` spans ``[-0.5, W - 0.5] x [-0.5, H - 0.5]``.
@@ -18,7 +19,7 @@ from diffffd._mesh import ControlMesh
 from diffffd._surface import Surface
 from diffffd._typing import AnyArray, ArrayInput
 
-__all__ = ["draw_mesh_overlay", "mesh_overlay_figure", "write_overlay"]
+__all__ = ["draw_mesh_overlay", "mesh_overlay_figure"]
 
 
 def _edges(
@@ -208,82 +209,3 @@ def mesh_overlay_figure(
     if title:
         ax.set_title(title, fontsize=9)
     return fig
-
-
-def write_overlay(
-    source,
-    path,
-    *,
-    image=None,
-    pose: int | None = None,
-    levels: int | None = None,
-    width: float = 6.0,
-    dpi: float = 150.0,
-    show_indices: bool = False,
-    show_ghosts: bool = True,
-) -> str | None:
-    """Draw a mesh or scene file (what ``diffffd show`` does) and write the figure to ``path``.
-
-    Args:
-        source: a mesh or scene file path, or a :class:`diffffd.Scene`.
-        image: image path (or array) to draw under; default the scene's image.
-        pose: draw the scene's pose ``pose`` (its control points over the image rendered in
-            that pose); default the rest mesh over the image.
-        levels: subdivision levels for the limit border and ghosts (default the scene's).
-
-    Returns:
-        ``None``, or a warning when the limit surface cannot be built (then only the control
-        mesh is drawn, and the figure is still written).
-
-    Raises:
-        FileFormatError, ImageError, KeyframeError: bad file, image or pose index.
-    """
-    from diffffd._io.figures import save_figure
-    from diffffd._io.images import read_image
-    from diffffd._io.meshfile import Scene, load_scene_or_mesh
-    from diffffd._surface import Surface
-
-    scene = source if isinstance(source, Scene) else load_scene_or_mesh(source)
-    posed = None
-    if pose is not None:
-        from diffffd._animate import scene_pose
-
-        posed = scene_pose(scene, pose)  # checks the index before any work
-    image = scene.image if image is None else image
-    if image is not None and not hasattr(image, "shape"):
-        image = read_image(image)
-    levels = scene.levels if levels is None else levels
-    warning = None
-    try:
-        surface = Surface(scene.mesh, levels=levels)
-    except DiffffdError as exc:
-        warning = f"no limit surface ({exc}); drawing the control mesh only."
-        surface = None
-    extra = {}
-    if posed is not None:
-        extra = dict(points=posed.points, tension=posed.tension, normal=posed.normal)
-        if image is not None and surface is not None:
-            from diffffd._animate import render_scene
-
-            image = render_scene(scene, image, pose=pose, levels=levels, background="source")
-        elif surface is not None:
-            import warnings
-
-            from diffffd._errors import FoldWarning
-
-            limit = surface.evaluate(posed.points, tension=posed.tension, normal=posed.normal)
-            folded = surface.fold_message(limit)
-            if folded:
-                warnings.warn(folded, FoldWarning, stacklevel=2)
-    fig = mesh_overlay_figure(
-        scene.mesh,
-        image=image,
-        surface=surface,
-        width=width,
-        dpi=dpi,
-        show_indices=show_indices,
-        show_ghosts=show_ghosts,
-        **extra,
-    )
-    save_figure(fig, path)
-    return warning

@@ -39,7 +39,7 @@ from _common import jittered_grid_mesh, machine, results_dir, write_json  # noqa
 
 from diffffd import ControlMesh, PoseBatch, Surface  # noqa: E402
 from diffffd._animate import render_frames, use_vmap  # noqa: E402
-from diffffd._io.animation import write_animation  # noqa: E402
+from diffffd._io.film import write_animation  # noqa: E402
 
 
 def wave_poses(points: np.ndarray, n_frames: int, *, size: float, amplitude: float) -> PoseBatch:

@@ -1,5 +1,5 @@
 """Animation frames and output (docs/method.md §Keyframes and animation): diffffd._animate,
-diffffd._io.animation, `animate` CLI.
+diffffd._io.film, `animate` CLI.
 """
 
 import json
@@ -26,7 +26,7 @@ from diffffd._animate import (
 )
 from diffffd._cli import main as cli_main
 from diffffd._errors import DiffffdError
-from diffffd._io.animation import (
+from diffffd._io.film import (
     MANIFEST,
     ResumeError,
     gif_durations,
@@ -533,7 +533,7 @@ def test_write_scene_animation_follows_the_playback_and_its_overrides(tmp_path):
     import dataclasses
 
     from diffffd import Playback, read_image
-    from diffffd._io.animation import write_scene_animation
+    from diffffd._io.film import write_scene_animation
 
     rng = np.random.default_rng(3)
     poses = [dict(time=t, points=PTS + rng.normal(scale=2, size=PTS.shape)) for t in (0, 1)]
@@ -570,7 +570,7 @@ def test_keyframes_from_scene_take_each_poses_method(tmp_path):
 
 def test_cli_animate_plays_each_poses_method(tmp_path):
     from diffffd import read_image
-    from diffffd._io.animation import write_animation
+    from diffffd._io.film import write_animation
 
     rng = np.random.default_rng(6)
     poses = [

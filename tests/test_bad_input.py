@@ -746,6 +746,51 @@ def _env():
     return env
 
 
+def _own_stderr(err: str, package: str = str(REPO / "diffffd")) -> list[str]:
+    """The non-blank lines of a subprocess's stderr, less the reports of exceptions the
+    interpreter ignores ("Exception ignored in: ..." and the traceback under it) that come from
+    outside diffffd, such as JAX's garbage-collection callback at interpreter shutdown. A report
+    with a frame in ``package`` stays, and so does every other traceback."""
+    lines = err.splitlines()
+    kept: list[str] = []
+    i = 0
+    while i < len(lines):
+        if not lines[i].startswith("Exception ignored"):
+            if lines[i].strip():
+                kept.append(lines[i])
+            i += 1
+            continue
+        j = i + 1
+        if j < len(lines) and lines[j].startswith("Traceback (most recent call last):"):
+            j += 1
+            while j < len(lines) and lines[j].startswith(" "):  # frames and their source
+                j += 1
+        j += 1  # the exception's own line ends the report
+        report = lines[i:j]
+        if any(package + os.sep in ln for ln in report):
+            kept.extend(ln for ln in report if ln.strip())
+        i = j
+    return kept
+
+
+def test_own_stderr_drops_foreign_shutdown_noise_only():
+    noise = (
+        "Exception ignored in: <function _xla_gc_callback at 0x7f00>\n"
+        "Traceback (most recent call last):\n"
+        '  File "/site-packages/jax/_src/lib/__init__.py", line 133, in _xla_gc_callback\n'
+        "    _jax.collect_garbage()\n"
+        "TypeError: 'NoneType' object is not callable\n"
+    )
+    ours = f'  File "{REPO / "diffffd" / "_cli.py"}", line 1, in main\n'
+    message = "diffffd animate: interrupted; the finished frames are kept in x"
+    assert _own_stderr(f"{noise}{message}\n{noise}") == [message]
+    assert _own_stderr("Exception ignored in: <object>\nRuntimeError: x\n\n") == []
+    traceback = f"Traceback (most recent call last):\n{ours}KeyboardInterrupt\n"
+    assert "Traceback (most recent call last):" in _own_stderr(noise + traceback + message)
+    own_report = noise.replace(noise.splitlines()[2], ours.rstrip())
+    assert _own_stderr(own_report) == own_report.splitlines()
+
+
 def test_help_and_argument_errors_do_not_import_jax():
     code = (
         "import sys\n"
@@ -834,8 +879,10 @@ def test_signals_stop_animate_cleanly_and_say_how_to_resume(ws, sig, code, word)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == code, err
-    assert "Traceback" not in err
-    lines = [ln for ln in err.splitlines() if ln.strip()]
+    # diffffd's promise: one line of its own and no traceback; what the interpreter and JAX
+    # print at shutdown about exceptions they ignore is not diffffd's (_own_stderr).
+    lines = _own_stderr(err)
+    assert not any("Traceback" in ln for ln in lines), err
     assert len(lines) == 1, err
     assert lines[0].startswith(f"diffffd animate: {word}; the finished frames are kept in")
     assert "run the same command with --resume to continue" in lines[0]

@@ -74,7 +74,7 @@ def object_mask(mesh, positions, shape=(H, W)):
 # --- invariants identity-render, affine-render (docs/method.md) ---------------------------------
 
 
-def test_identity_reproduces_image_I8(mesh, renderer, image):
+def test_identity_reproduces_image(mesh, renderer, image):
     rest, _ = mesh
     out = renderer(jnp.asarray(rest), image)
     inside = object_mask(mesh, rest)
@@ -84,7 +84,7 @@ def test_identity_reproduces_image_I8(mesh, renderer, image):
     np.testing.assert_array_equal(np.asarray(out)[~inside], 0.0)  # black background
 
 
-def test_affine_matches_skimage_warp_I9(mesh, renderer, image):
+def test_affine_matches_skimage_warp(mesh, renderer, image):
     rest, _ = mesh
     a = np.array([[0.9, -0.25], [0.3, 1.05]])
     b = np.array([3.3, -4.1])

@@ -1,4 +1,4 @@
-"""Every net builds, every vertex can be tagged (docs/method.md I7, §Ghosts).
+"""Every net builds, every vertex can be tagged (invariant rest-pose, docs/method.md §Ghosts).
 
 Property tests: random point sets (uniform, clustered, a ring of landmarks) give nets whose rest
 surface does not fold; on jittered grids (up to 30 % jitter) every vertex, border and interior,

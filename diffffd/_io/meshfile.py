@@ -37,7 +37,7 @@ Scenes are written as version 1.2 (1.1 added ``playback``, 1.2 a pose's ``method
 Every field of a pose is optional (a missing ``points``/``tension``/``normal`` means the
 mesh's own; a missing ``method``, ``"cubic"`` or ``"linear"``, the interpolation from this pose
 to the next, means the playback's); pose objects may carry further keys (e.g. an editor's
-notes), which are kept verbatim in :attr:`ScenePose.extra`.
+notes), which are kept verbatim in :attr:`Pose.extra <diffffd._keyframes.Pose.extra>`.
 
 Reading validates everything and raises :class:`~diffffd._errors.FileFormatError` whose
 message starts with the file name and the JSON path of the offending value
@@ -53,18 +53,25 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from jaxtyping import Real
 
-from diffffd._errors import FileFormatError, KeyframeError, MeshError
 from diffffd._atomic import write_bytes_atomic
-from diffffd._mesh import TENSION_MAX, TENSION_MIN, TENSION_RULE, ControlMesh, tension_ok
-from diffffd._typing import AnyArray, ArrayInput
+from diffffd._errors import FileFormatError, KeyframeError, MeshError
+from diffffd._keyframes import Pose
+from diffffd._mesh import TENSION_MAX, TENSION_MIN, ControlMesh
+from diffffd._scene import (
+    MAX_LEVELS,
+    METHODS,
+    PLAYBACK_KEYS,
+    POSE_KEYS,
+    Playback,
+    Scene,
+    ScenePose,
+)
 
 __all__ = [
     "MESH_FORMAT",
@@ -80,7 +87,6 @@ __all__ = [
     "save_scene",
     "mesh_to_json",
     "mesh_from_json",
-    "write_mesh_from_image",
 ]
 
 MESH_FORMAT = "diffffd-mesh"
@@ -91,259 +97,10 @@ SCENE_FORMAT = "diffffd-scene"
 FORMAT_VERSION = "1.2"
 MESH_VERSION = "1.0"
 _MAJOR, _MINOR = 1, 2
-_MAX_LEVELS = 8
-
 _MESH_KEYS = ("points", "triangles", "interpolating", "layers")
 _SCENE_KEYS = ("mesh", "image", "levels", "poses", "metadata")
 _SCENE_KEYS_1_1 = ("playback",)
-_PLAYBACK_KEYS = ("fps", "frames", "duration", "background", "antialias", "method")
-_METHODS = ("cubic", "linear")
-_POSE_KEYS = ("time", "points", "tension", "normal", "method")
-
-
-# =============================================================================================
-# In-memory scene
-# =============================================================================================
-
-
-@dataclass(frozen=True, eq=False)
-class ScenePose:
-    """One pose of a scene; every field is optional.
-
-    Attributes:
-        time: seconds, or ``None``.
-        points: ``(n, 2)`` control points (pixels), or ``None`` for the mesh's own.
-        tension: ``(k,)`` per interpolating vertex (order of ``mesh.interpolating``), or
-            ``None``.
-        normal: ``(k,)`` angles in radians, or ``None``.
-        extra: further JSON fields of the pose object, kept verbatim (e.g. an editor's notes).
-        method: ``"cubic"`` or ``"linear"``, the interpolation from this pose to the next when
-            the poses play as keyframes (format 1.2), or ``None`` (the playback's method).
-    """
-
-    time: float | int | np.number | None = None
-    points: Real[AnyArray, "n 2"] | ArrayInput | None = None
-    tension: Real[AnyArray, " k"] | ArrayInput | None = None
-    normal: Real[AnyArray, " k"] | ArrayInput | None = None
-    extra: Mapping[str, Any] = field(default_factory=dict)
-    # ``str | None``, annotated loosely so that :class:`Scene` says what is wrong with a bad
-    # value (with the pose's index) rather than a bare type error.
-    method: Any = None
-
-
-def _is_number(v: Any) -> bool:
-    return not isinstance(v, bool) and isinstance(v, int | float | np.integer | np.floating)
-
-
-@dataclass(frozen=True)
-class Playback:
-    """How a scene's poses play back as an animation (format 1.1, ``"playback"``), so that
-    ``diffffd animate scene.json`` replays a film frame for frame.
-
-    Frame ``i`` is at ``t0 + i / fps`` (``t0``: the first pose's time), for ``frames`` frames;
-    without ``frames``, ``floor(duration * fps) + 1`` frames (both ends), and without
-    ``duration`` up to the last pose.
-
-    Attributes:
-        fps: frames per second, ``0 < fps <= 1000``.
-        frames: frame count ``>= 1``, or ``None``.
-        duration: seconds from the first pose, ``>= 0``, or ``None`` (to the last pose).
-        background: what shows outside the object: ``None`` (black, or transparent with
-            alpha), a number in [0, 1] for every channel, a tuple of channel values in [0, 1],
-            or ``"source"`` (the scene's own image as backdrop).
-        antialias: samples per pixel and axis, ``1`` (off) to ``16``.
-        method: pose interpolation, ``"cubic"`` or ``"linear"``, after every pose that names
-            no ``method`` of its own.
-
-    Raises:
-        KeyframeError: a value outside its range (the message names the field).
-    """
-
-    # (Annotations are loose on purpose: __post_init__ checks every value and says what is
-    # wrong, with the field's name, rather than a bare type error.)
-    fps: float | int = 24.0
-    frames: int | None = None
-    duration: float | int | None = None
-    background: Any = None
-    antialias: int | bool = 1
-    method: str = "cubic"
-
-    def __post_init__(self):
-        fps = self.fps
-        if not _is_number(fps) or not (math.isfinite(fps) and 0 < fps <= 1000):
-            raise KeyframeError(f"playback `fps` must be a number in (0, 1000]; got {fps!r}.")
-        object.__setattr__(self, "fps", float(fps))
-        f = self.frames
-        if f is not None:
-            if isinstance(f, bool) or not isinstance(f, int | np.integer) or f < 1:
-                raise KeyframeError(f"playback `frames` must be an integer >= 1; got {f!r}.")
-            object.__setattr__(self, "frames", int(f))
-        d = self.duration
-        if d is not None:
-            if not _is_number(d) or not (math.isfinite(d) and d >= 0):
-                raise KeyframeError(
-                    f"playback `duration` must be a finite number of seconds >= 0; got {d!r}."
-                )
-            object.__setattr__(self, "duration", float(d))
-        object.__setattr__(self, "background", _check_background(self.background))
-        a = self.antialias
-        if isinstance(a, bool):
-            a = 3 if a else 1
-        if not isinstance(a, int | np.integer) or not 1 <= a <= 16:
-            raise KeyframeError(
-                f"playback `antialias` must be a sample count per axis in [1, 16] (1: off); "
-                f"got {self.antialias!r}."
-            )
-        object.__setattr__(self, "antialias", int(a))
-        if self.method not in _METHODS:
-            raise KeyframeError(
-                f"playback `method` must be one of {', '.join(_METHODS)}; got {self.method!r}."
-            )
-
-
-def _check_background(bg: Any) -> float | tuple[float, ...] | str | None:
-    """A valid background value of :class:`Playback` (raises KeyframeError)."""
-    if bg is None or bg == "source":
-        return bg
-    fix = (
-        'use a number in [0, 1], a list of channel values in [0, 1] (1 to 4 of them), "source" '
-        "or null"
-    )
-    if isinstance(bg, str):
-        raise KeyframeError(f"playback `background` {bg!r} is not understood; {fix}.")
-    if _is_number(bg):
-        vals = [bg]
-    elif isinstance(bg, list | tuple | np.ndarray) and all(_is_number(v) for v in bg):
-        vals = list(bg)
-    else:
-        raise KeyframeError(f"playback `background` {bg!r} is not understood; {fix}.")
-    vals = [float(v) for v in vals]
-    if not 1 <= len(vals) <= 4 or not all(math.isfinite(v) and 0 <= v <= 1 for v in vals):
-        raise KeyframeError(f"playback `background` {bg!r} is out of range; {fix}.")
-    return vals[0] if _is_number(bg) else tuple(vals)
-
-
-def _as_scene_pose(p: Any, i: int) -> ScenePose:
-    """A :class:`ScenePose` from a ScenePose, a pose/keyframe object or a plain dict."""
-    if isinstance(p, ScenePose):
-        return p
-    if isinstance(p, Mapping):
-        d = dict(p)
-        extra = dict(d.pop("extra", {}) or {})
-        fields = {key: d.pop(key) for key in _POSE_KEYS if key in d}
-        extra.update(d)  # other keys are extension fields, as in a file
-        return ScenePose(**fields, extra=extra)
-    if all(hasattr(p, name) for name in ("points", "tension", "normal")):
-        # diffffd.Pose, Keyframe (with a time and a method), or anything shaped like them.
-        return ScenePose(
-            time=getattr(p, "time", None),
-            points=p.points,
-            tension=p.tension,
-            normal=p.normal,
-            method=getattr(p, "method", None),
-        )
-    raise KeyframeError(
-        f"poses[{i}] must be a ScenePose, a Pose or Keyframe, or a dict with any of time, "
-        f"points, tension, normal, method; got {type(p).__name__}."
-    )
-
-
-@dataclass(frozen=True, eq=False)
-class Scene:
-    """A mesh, the image it deforms, a subdivision level, a list of poses and how they play.
-
-    Attributes:
-        mesh: the control mesh.
-        image: path of the source image (absolute after :func:`load_scene`, resolved against
-            the scene file's folder), or ``None``.
-        levels: subdivision levels, ``0 <= levels <= 8``.
-        poses: the poses, in file order (no ordering is imposed here; keyframe code checks
-            times). Given as :class:`ScenePose`, :class:`~diffffd.Pose` /
-            :class:`~diffffd.Keyframe` objects or plain dicts (``{"time": 0.0, "points":
-            ...}``); stored as ScenePose.
-        metadata: free-form JSON-compatible mapping, kept verbatim.
-        playback: how the poses play as an animation (:class:`Playback`), or ``None`` (the
-            defaults of ``diffffd animate``).
-
-    Raises:
-        MeshError: ``mesh`` is not a ControlMesh or ``levels`` is invalid.
-        KeyframeError: a pose's arrays do not match the mesh, or are not finite, or a tension
-            is outside [1e-3, 1e3], or its ``method`` is not ``"cubic"``, ``"linear"`` or
-            ``None``; ``playback`` is not a Playback (or a dict of its fields).
-    """
-
-    mesh: ControlMesh
-    image: Path | str | os.PathLike | None = None
-    levels: int = 3
-    poses: Sequence[ScenePose | Mapping[str, Any] | object] = ()
-    metadata: Mapping[str, Any] = field(default_factory=dict)
-    playback: Playback | Mapping[str, Any] | None = None
-
-    def __post_init__(self):
-        if not isinstance(self.mesh, ControlMesh):
-            raise MeshError(
-                f"`mesh` must be a diffffd.ControlMesh; got {type(self.mesh).__name__}."
-            )
-        lv = self.levels
-        if isinstance(lv, bool) or not isinstance(lv, (int, np.integer)) or not 0 <= lv <= 8:
-            raise MeshError(f"`levels` must be an integer in [0, {_MAX_LEVELS}]; got {lv!r}.")
-        object.__setattr__(self, "levels", int(lv))
-        if self.image is not None:
-            object.__setattr__(self, "image", Path(self.image))
-        poses = tuple(_as_scene_pose(p, i) for i, p in enumerate(self.poses))
-        n, k = self.mesh.n_points, len(self.mesh.interpolating)
-        for i, p in enumerate(poses):
-            for name, arr, shape in (
-                ("points", p.points, (n, 2)),
-                ("tension", p.tension, (k,)),
-                ("normal", p.normal, (k,)),
-            ):
-                if arr is None:
-                    continue
-                try:
-                    a = np.asarray(arr, dtype=np.float64)
-                except (TypeError, ValueError):
-                    raise KeyframeError(
-                        f"poses[{i}].{name} must be numbers of shape {shape}."
-                    ) from None
-                if a.shape != shape:
-                    raise KeyframeError(
-                        f"poses[{i}].{name} has shape {a.shape}; the mesh needs {shape}."
-                    )
-                if not np.isfinite(a).all():
-                    raise KeyframeError(
-                        f"poses[{i}].{name} has non-finite values (NaN or infinity); give "
-                        "finite numbers."
-                    )
-            if p.tension is not None and not tension_ok(p.tension).all():
-                j = int(np.flatnonzero(~tension_ok(p.tension))[0])
-                raise KeyframeError(
-                    f"poses[{i}].tension[{j}] is {np.asarray(p.tension)[j]}; {TENSION_RULE}."
-                )
-            if p.time is not None and not (_is_number(p.time) and math.isfinite(p.time)):
-                raise KeyframeError(f"poses[{i}].time must be a finite number; got {p.time!r}.")
-            if p.method is not None and (not isinstance(p.method, str) or p.method not in _METHODS):
-                raise KeyframeError(
-                    f"poses[{i}].method must be one of {', '.join(_METHODS)} (the interpolation "
-                    f"from this pose to the next) or None; got {p.method!r:.80}."
-                )
-        object.__setattr__(self, "poses", poses)
-        object.__setattr__(self, "metadata", dict(self.metadata))
-        pb = self.playback
-        if isinstance(pb, Mapping):
-            unknown = set(pb) - set(_PLAYBACK_KEYS)
-            if unknown:
-                raise KeyframeError(
-                    f"`playback` has unknown fields {sorted(unknown)}; expected some of "
-                    f"{', '.join(_PLAYBACK_KEYS)}."
-                )
-            pb = Playback(**pb)
-        if pb is not None and not isinstance(pb, Playback):
-            raise KeyframeError(
-                f"`playback` must be a Playback, a dict of its fields or None; got "
-                f"{type(pb).__name__}."
-            )
-        object.__setattr__(self, "playback", pb)
+_MAX_LEVELS, _PLAYBACK_KEYS, _METHODS, _POSE_KEYS = MAX_LEVELS, PLAYBACK_KEYS, METHODS, POSE_KEYS
 
 
 # =============================================================================================
@@ -562,7 +319,7 @@ def _read_mesh(r: _Reader, doc: dict, path: str) -> ControlMesh:
         raise FileFormatError(f"{r.source}: {where}: invalid mesh: {exc}") from exc
 
 
-def _read_pose(r: _Reader, doc, path: str, mesh: ControlMesh) -> ScenePose:
+def _read_pose(r: _Reader, doc, path: str, mesh: ControlMesh) -> Pose:
     doc = r.obj(doc, path, "a pose")
     n, k = mesh.n_points, len(mesh.interpolating)
     t = None if doc.get("time") is None else r.number(doc["time"], f"{path}.time")
@@ -581,7 +338,7 @@ def _read_pose(r: _Reader, doc, path: str, mesh: ControlMesh) -> ScenePose:
             f"null, got {_describe(method)}",
         )
     extra = {key: val for key, val in doc.items() if key not in _POSE_KEYS}
-    return ScenePose(time=t, points=pts, tension=ten, normal=nor, extra=extra, method=method)
+    return Pose(pts, ten, nor, time=t, method=method, extra=extra)
 
 
 class _DuplicateKey(Exception):
@@ -892,44 +649,3 @@ def save_scene(path: str | os.PathLike, scene: Scene) -> Path:
         d["method"] = pb.method
         doc["playback"] = d
     return _write_text(path, _pretty(doc) + "\n")
-
-
-def write_mesh_from_image(
-    image: str | os.PathLike,
-    path: str | os.PathLike,
-    *,
-    overlay: str | os.PathLike | None = None,
-    levels: int = 3,
-    **options: Any,
-):
-    """Build a control mesh for the object in an image file and write it (what ``diffffd mesh``
-    does): the mesh file ``path`` and, optionally, a figure of the mesh over the image at
-    ``overlay`` -- both or neither (nothing is written if anything fails).
-
-    Args:
-        image: image file path.
-        path: mesh file (JSON) to write.
-        overlay: optional figure path (.png, .pdf, .svg, .jpg).
-        levels: subdivision levels (of the border check and the overlay).
-        options: passed to :func:`diffffd.mesh_from_image` (``n_points``, ``threshold``,
-            ``dark``, ``pin_border``, ``cuts``, ``smooth``, ``seed``).
-
-    Returns:
-        ``(mesh, report)`` as :func:`diffffd.mesh_from_image`.
-    """
-    from diffffd._authoring import mesh_from_image
-    from diffffd._atomic import OutputSet
-    from diffffd._io.images import read_image
-
-    picture = read_image(image)
-    mesh, report = mesh_from_image(picture, levels=levels, **options)
-    with OutputSet() as outputs:
-        save_mesh(outputs.stage(path), mesh)
-        if overlay is not None:
-            from diffffd._io.figures import save_figure
-            from diffffd._plot import mesh_overlay_figure
-            from diffffd._surface import Surface
-
-            fig = mesh_overlay_figure(mesh, image=picture, surface=Surface(mesh, levels=levels))
-            save_figure(fig, outputs.stage(overlay))
-    return mesh, report
