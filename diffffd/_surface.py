@@ -18,7 +18,7 @@ Every valid mesh subdivides: where the rest surface folds (a raw Delaunay net's 
 slivers), the surface still builds and lists the folded control triangles in ``rest_folds``;
 what textures from the rest pose refuses it (:meth:`Surface.check_rest`). Tagged vertices whose
 default ghosts would fold the rest surface get a smaller rest spread (docs/method.md §Ghosts,
-I7). ``Surface.folds(positions)`` lists the inverted finest triangles of a pose.
+invariant rest-pose). ``Surface.folds(positions)`` lists the inverted finest triangles of a pose.
 
 Finest vertex ``i`` is control vertex ``i`` for ``i < n`` (then the ghosts, then the edge points
 of each level, see :mod:`diffffd._topology`); finest triangle ``F`` descends from control triangle

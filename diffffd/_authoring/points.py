@@ -159,7 +159,7 @@ def mesh_from_points(
     5. Bowtie vertices (one vertex joining separate fans of triangles, e.g. two limbs touching
        at a corner) are split into one copy per fan (``bowtie="split"``, the copies coincide
        in the rest pose: a slit) or reported as a :class:`MeshError` (``bowtie="raise"``).
-    6. Rest folds (the real test, docs/method.md I7): the untagged rest surface is subdivided
+    6. Rest folds (the real test, invariant rest-pose): the untagged rest surface is subdivided
        (levels 1 to ``fold_levels``, level meshes and limit positions); a border triangle
        where it folds is peeled, and so are the border triangles at the corners of a folded
        inner triangle (the border moved across that corner). Steps 5-6 repeat until nothing
