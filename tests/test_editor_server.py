@@ -366,6 +366,28 @@ def test_cli_bad_input_exits_2(tmp_path, capsys):
     assert "--image" in capsys.readouterr().err
 
 
+def _own_stderr(err: str) -> list[str]:
+    """stderr's non-blank lines less the interpreter's reports of exceptions it ignores from
+    outside diffffd (JAX's garbage-collection callback at shutdown); as in test_bad_input.py."""
+    package = os.path.dirname(os.path.abspath(diffffd.__file__)) + os.sep
+    lines, kept, i = err.splitlines(), [], 0
+    while i < len(lines):
+        if not lines[i].startswith("Exception ignored"):
+            kept += [lines[i]] if lines[i].strip() else []
+            i += 1
+            continue
+        j = i + 1
+        if j < len(lines) and lines[j].startswith("Traceback (most recent call last):"):
+            j += 1
+            while j < len(lines) and lines[j].startswith(" "):  # frames and their source
+                j += 1
+        j += 1  # the exception's own line ends the report
+        if any(package in ln for ln in lines[i:j]):
+            kept += [ln for ln in lines[i:j] if ln.strip()]
+        i = j
+    return kept
+
+
 def test_cli_prints_url_first_and_stops_cleanly_on_ctrl_c(image_file, tmp_path):
     env = dict(os.environ, JAX_PLATFORMS="cpu")
     proc = subprocess.Popen(
@@ -412,7 +434,7 @@ def test_cli_prints_url_first_and_stops_cleanly_on_ctrl_c(image_file, tmp_path):
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
-    assert "Traceback" not in err
+    assert not any("Traceback" in ln for ln in _own_stderr(err)), err
     recovery = tmp_path / "o.recovery.json"
     assert diffffd.load_scene(recovery).mesh.n_points > 8
 
