@@ -85,3 +85,28 @@ class FoldWarning(UserWarning):
     Issued by ``diffffd render`` and ``show`` (one line on stderr) and by
     :func:`diffffd._animate.render_scene`; see :meth:`diffffd.Surface.folds`.
     """
+
+
+class FitWarning(UserWarning):
+    """A fit ran, but its input looks wrong (e.g. the mesh does not lie over the image).
+
+    Issued by :func:`diffffd.fit_image` (and :func:`diffffd.fit` with an image term); the same
+    plain-words line is in :attr:`diffffd.FitResult.warnings`.
+
+    Examples:
+        >>> import warnings
+        >>> import numpy as np
+        >>> import diffffd
+        >>> image = np.random.default_rng(0).random((16, 16))
+        >>> mesh = diffffd.ControlMesh(  # mostly right of and below the 16x16 image
+        ...     [[10.0, 10.0], [40.0, 10.0], [10.0, 40.0], [40.0, 40.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> with warnings.catch_warnings(record=True) as caught:
+        ...     warnings.simplefilter("always", diffffd.FitWarning)
+        ...     r = diffffd.fit_image(diffffd.Surface(mesh, levels=1), image, image, levels=1,
+        ...                           max_steps=1, progress=False)
+        >>> [w for w in caught if issubclass(w.category, diffffd.FitWarning)] != []
+        True
+        >>> "off the image" in r.warnings[0]
+        True
+    """

@@ -16,13 +16,10 @@ import numpy as np
 import optimistix as optx
 from jaxtyping import Float
 
+from diffffd._errors import FitError, FitWarning
 from diffffd._mesh import ControlMesh
 
 __all__ = ["FitResult", "FitWarning", "plain_message", "tree_finite"]
-
-
-class FitWarning(UserWarning):
-    """A fit ran, but its input looks wrong (e.g. the mesh does not lie over the image)."""
 
 
 def tree_finite(tree) -> bool:
@@ -121,10 +118,17 @@ class FitResult:
         from diffffd._fit.field import displacement_field
 
         if self.surface is None:
-            raise ValueError("this FitResult holds no surface; pass it to displacement_field().")
+            raise FitError(
+                "this FitResult holds no surface (it was built by hand, not returned by a fit); "
+                "call diffffd.displacement_field(surface, result.points, ...) with the surface "
+                "the fit was made on."
+            )
         shape = self.source_shape if shape is None else shape
         if shape is None:
-            raise ValueError("`shape` is required for a fit without images.")
+            raise FitError(
+                "`shape` is required for a fit without images (there is no source image to take "
+                "the grid from): pass field(shape=(H, W))."
+            )
         if target_shape is None:
             target_shape = self.target_shape if self.target_shape is not None else shape
         return displacement_field(

@@ -47,6 +47,7 @@ import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Array, Float, Int
 
+from diffffd._errors import FitError
 from diffffd._ghosts import ghost_positions
 from diffffd._surface import Surface, _GhostArrays
 from diffffd._warp import PullWarp, sample_bilinear
@@ -189,7 +190,10 @@ def robust_residual(r: Float[Array, "P C"], penalty: str, scale) -> Float[Array,
         us = jnp.where(small, 1.0, u)
         factor = jnp.where(small, 1.0 - 0.25 * u, jnp.sqrt(jnp.log1p(us) / us))
         return r * factor
-    raise ValueError(f"unknown penalty {penalty!r}")
+    raise FitError(
+        f"`penalty` must be one of {PENALTIES}; got {penalty!r}. Use 'l2' for least squares, "
+        "or a robust penalty ('cauchy' for occlusions; see diffffd.ImageTerm)."
+    )
 
 
 class PixelRows(eqx.Module):
