@@ -179,12 +179,6 @@ def _polyline_arg(text: str):
     return [(vals[i], vals[i + 1]) for i in range(0, len(vals), 2)]
 
 
-def _read_image_file(path: str):
-    from diffffd._io.images import read_image
-
-    return read_image(path)
-
-
 def _add_mesh(sub):
     p = sub.add_parser(
         "mesh",
@@ -244,7 +238,7 @@ def _run_mesh(args) -> int:
     _check_output(args.output, suffixes=(".json",), what="a mesh file (JSON)")
     if args.overlay:
         _check_output(args.overlay, suffixes=_FIGURE_SUFFIXES, what="a figure", option="--overlay")
-    from diffffd._io.meshfile import write_mesh_from_image
+    from diffffd._commands.mesh import write_mesh_from_image
 
     _, report = write_mesh_from_image(
         args.image,
@@ -297,8 +291,10 @@ def _add_show(sub):
 
 def _run_show(args) -> int:
     _check_output(args.output, suffixes=_FIGURE_SUFFIXES, what="a figure")
-    from diffffd._plot import write_overlay
+    from diffffd._commands.show import write_overlay
+    from diffffd._plot import OverlayStyle
 
+    style = OverlayStyle(show_indices=args.indices, show_ghosts=not args.no_ghosts)
     with _fold_warnings("show"):
         warning = write_overlay(
             args.mesh,
@@ -308,21 +304,18 @@ def _run_show(args) -> int:
             levels=args.levels,
             width=args.width,
             dpi=args.dpi,
-            show_indices=args.indices,
-            show_ghosts=not args.no_ghosts,
+            style=style,
         )
-    status = 0
     if warning:
         print(f"diffffd show: warning: {warning}", file=sys.stderr)
-        status = 1
     print(f"wrote {args.output}")
-    return status
+    return 1 if warning else 0
 
 
 _COMMANDS.append(("mesh", _add_mesh, _run_mesh))
 _COMMANDS.append(("show", _add_show, _run_show))
 
-# --- animate (diffffd._animate, diffffd._io.animation) -----------------------------------------
+# --- animate (diffffd._animate, diffffd._io.film) -----------------------------------------
 
 
 def _animation_output(path: str, frames_dir: str | None):
@@ -402,13 +395,14 @@ def _add_animate(sub):
 
 def _run_animate(args) -> int:
     kind, frames = _animation_output(args.output, args.frames_dir)
-    from diffffd._io.animation import write_scene_animation
+    from diffffd._animate import RenderSettings
+    from diffffd._commands.film import playback_with, write_scene_animation
+    from diffffd._io.film import FilmOptions
     from diffffd._io.meshfile import load_scene
 
     scene = load_scene(args.scene)
-    options = {}
-    if args.background is not None:
-        options["background"] = args.background
+    changes = {k: v for k in _PLAYBACK_OPTIONS if (v := getattr(args, k)) is not None}
+    playback = playback_with(scene, **changes)
     _set_interrupt_hint(
         args,
         f"the finished frames are kept in {frames}; run the same command with --resume to "
@@ -417,20 +411,15 @@ def _run_animate(args) -> int:
     result = write_scene_animation(
         args.output,
         scene,
-        fps=args.fps,
-        duration=args.duration,
-        antialias=args.antialias,
-        method=args.method,
-        batch_size=args.batch_size,
-        resume=args.resume,
-        frames_dir=args.frames_dir,
-        keep_frames=args.keep_frames,
+        playback=playback,
+        render=RenderSettings(batch_size=args.batch_size),
+        film=FilmOptions(
+            resume=args.resume, frames_dir=args.frames_dir, keep_frames=args.keep_frames
+        ),
         progress=not args.no_progress,
-        **options,
     )
-    fps = args.fps if args.fps is not None else (scene.playback.fps if scene.playback else 24.0)
     print(
-        f"wrote {result.path}: {result.n_frames} frames at {fps:g} fps "
+        f"wrote {result.path}: {result.n_frames} frames at {playback.fps:g} fps "
         f"({result.rendered} rendered, {result.reused} reused)"
     )
     if result.padded is not None:
@@ -439,6 +428,10 @@ def _run_animate(args) -> int:
             "sizes, so the odd frame size was padded with the background."
         )
     return 0
+
+
+# The `animate` options that override a field of the scene's playback (None: not given).
+_PLAYBACK_OPTIONS = ("fps", "duration", "method", "background", "antialias")
 
 
 _COMMANDS.append(("animate", _add_animate, _run_animate))
@@ -471,54 +464,26 @@ def _add_render(sub):
 
 
 def _run_render(args) -> int:
-    from pathlib import Path
-
     _check_output(args.output, suffixes=_IMAGE_SUFFIXES, what="an image")
-    if args.bits == 16 and Path(args.output).suffix.lower() != ".png":
-        from diffffd._errors import OutputError
-
-        raise OutputError(f"-o {args.output}: --bits 16 needs a .png output.")
-    from diffffd._animate import scene_pose
+    from diffffd._animate import RenderSettings
+    from diffffd._commands.render import write_scene_render
     from diffffd._io.meshfile import load_scene_or_mesh
 
     scene = load_scene_or_mesh(args.scene)
-    image_path = args.image or scene.image
-    if image_path is None:
-        raise DiffffdError(f"{args.scene} names no image; pass --image PATH.")
     try:
-        scene_pose(scene, args.pose)  # checks --pose before any work
+        scene.pose(args.pose)  # checks --pose before any work
     except DiffffdError as exc:
         raise type(exc)(f"--pose: {exc}") from None
-    image = _read_image_file(str(image_path))
-    channels = 1 if image.ndim == 2 else image.shape[2]
-    if isinstance(args.background, tuple) and len(args.background) != channels:
-        raise DiffffdError(
-            f"--background has {len(args.background)} values but {image_path} has {channels} "
-            f"channel(s); give 1 or {channels} values."
-        )
-    if channels in (2, 4) and Path(args.output).suffix.lower() in (".jpg", ".jpeg"):
-        from diffffd._errors import OutputError
-
-        raise OutputError(
-            f"-o {args.output}: JPEG cannot store the alpha channel of {image_path}; write a "
-            ".png instead."
-        )
-    background = args.background
-    if background is None and getattr(scene, "playback", None) is not None:
-        background = scene.playback.background  # the scene's, like `animate`
-    from diffffd._animate import render_scene
-    from diffffd._io.images import write_image
-
     with _fold_warnings("render"):
-        out = render_scene(
+        write_scene_render(
             scene,
-            image,
+            args.output,
+            image=args.image,
             pose=args.pose,
             levels=args.levels,
-            background=background,
-            antialias=args.antialias,
+            render=RenderSettings(background=args.background, antialias=args.antialias),
+            bits=args.bits,
         )
-    write_image(args.output, out, bits=args.bits)
     print(f"wrote {args.output}")
     return 0
 
@@ -668,151 +633,58 @@ def _add_fit(sub):
     return p
 
 
-def _read_landmark_pairs(path: str):
-    """``(source (P, 2), target (P, 2))`` from a CSV of ``sx,sy,tx,ty`` rows."""
-    from pathlib import Path
-
-    import numpy as np
-
-    from diffffd._errors import FitError
-
-    text = Path(path).read_text().splitlines()
-    rows = []
-    for i, line in enumerate(text, start=1):
-        line = line.strip()
-        if not line or line.startswith("#"):
-            continue
-        fields = [f.strip() for f in line.replace(";", ",").split(",")]
-        try:
-            vals = [float(f) for f in fields]
-        except ValueError:
-            if not rows and i == 1:
-                continue  # a header line
-            raise FitError(
-                f"{path}:{i}: expected four numbers sx,sy,tx,ty; got {line!r}."
-            ) from None
-        if len(vals) != 4 or not np.all(np.isfinite(vals)):
-            raise FitError(f"{path}:{i}: expected four finite numbers sx,sy,tx,ty; got {line!r}.")
-        rows.append(vals)
-    if not rows:
-        raise FitError(f"{path}: no landmark pairs found.")
-    a = np.asarray(rows, dtype=np.float64)
-    return a[:, :2], a[:, 2:]
-
-
-def _split_alpha(image):
-    """``(colour (H, W, c), alpha (H, W) or None)`` of a read image (gray+alpha, RGBA)."""
-    import numpy as np
-
-    a = np.asarray(image, dtype=np.float64)
-    if a.ndim == 2:
-        return a[:, :, None], None
-    if a.shape[2] in (2, 4):
-        return a[:, :, :-1], a[:, :, -1]
-    return a, None
-
-
 def _run_fit(args) -> int:
-    import os
-
     if args.no_compile_cache:
+        import os
+
         os.environ["DIFFFFD_NO_COMPILE_CACHE"] = "1"
         from diffffd._cache import configure
 
         configure()
     # Every output path is checked before any work (a bad path must not cost a fit).
-    out = _check_output(args.output, suffixes=(".json",), what="the fitted scene (JSON)")
-    stem = out.with_suffix("")
-    for extra in (f"{stem}.warped.png", f"{stem}.diff.png"):
-        _check_output(extra, suffixes=(".png",), what="an image", option="-o (derived)")
+    from diffffd._commands.fit import fit_output_paths
+
+    out, *pictures = fit_output_paths(args.output)
+    _check_output(args.output, suffixes=(".json",), what="the fitted scene (JSON)")
+    for extra in pictures:
+        _check_output(str(extra), suffixes=(".png",), what="an image", option="-o (derived)")
     if args.field:
         _check_output(
             args.field, suffixes=(".npz",), what="the displacement field", option="--field"
         )
-
+    import dataclasses
     import warnings
     from pathlib import Path
 
-    import numpy as np
-
-    from diffffd._fit import FitWarning, fit_image
-    from diffffd._io.images import read_image, write_image
-    from diffffd._io.meshfile import Scene, ScenePose, load_scene_or_mesh, save_scene
-    from diffffd._render import render
-    from diffffd._surface import Surface
+    from diffffd._commands.fit import FitSettings, fit_scene, read_landmark_pairs, write_fit
+    from diffffd._fit import FitWarning
+    from diffffd._io.meshfile import load_scene_or_mesh
 
     scene = load_scene_or_mesh(args.mesh)
-    source_image = read_image(args.source)
-    target_image = read_image(args.target)
-    src, src_alpha = _split_alpha(source_image)
-    tgt, tgt_alpha = _split_alpha(target_image)
-    if src.shape[2] != tgt.shape[2]:  # gray against colour: compare luminance
-        from skimage.color import rgb2gray
-
-        src, tgt = (rgb2gray(x) if x.shape[2] == 3 else x[:, :, 0] for x in (src, tgt))
-    landmarks = _read_landmark_pairs(args.landmarks) if args.landmarks else None
-    levels = scene.levels if args.subdiv is None else args.subdiv
-    surface = Surface(scene.mesh, levels=levels)
+    settings = FitSettings(
+        **{f.name: getattr(args, f.name) for f in dataclasses.fields(FitSettings)}
+    )
+    landmarks = read_landmark_pairs(args.landmarks) if args.landmarks else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FitWarning)  # printed below from result.warnings
-        result = fit_image(
-            surface,
-            src,
-            tgt,
-            levels=args.levels,
-            solver=args.solver,
-            max_steps=args.max_steps,
-            smoothness=args.smoothness,
-            rigidity=args.rigidity,
-            foldover=args.foldover,
-            penalty=args.penalty,
-            penalty_scale=args.penalty_scale,
-            source_alpha=src_alpha,
-            target_alpha=tgt_alpha,
+        result = fit_scene(
+            scene,
+            args.source,
+            args.target,
             landmarks=landmarks,
-            landmark_weight=args.landmark_weight,
-            fit_tension=args.fit_tension,
-            fit_normal=args.fit_normal,
+            settings=settings,
+            levels=args.subdiv,
             progress=not args.no_progress,
         )
-
     report = {
-        **result.report(),
         "source": str(Path(args.source).resolve()),
         "target": str(Path(args.target).resolve()),
-        "levels": args.levels,
-        "solver": args.solver,
-        "penalty": args.penalty,
     }
-    fitted = Scene(
-        mesh=scene.mesh,
-        image=Path(args.source).resolve(),
-        levels=levels,
-        poses=(
-            ScenePose(time=0.0),
-            ScenePose(time=1.0, points=result.points, tension=result.tension, normal=result.normal),
-        ),
-        metadata={**scene.metadata, "fit": report},
+    report.update(levels=args.levels, solver=args.solver, penalty=args.penalty)
+    written = write_fit(
+        out, scene, result, source=args.source, target=args.target, field=args.field, report=report
     )
-    save_scene(out, fitted)
-
-    finest = surface.evaluate(result.points, tension=result.tension, normal=result.normal)
-    h, w = target_image.shape[:2]
-    warped = np.asarray(render(surface, finest, source_image, shape=(h, w)))
-    warped = np.clip(np.nan_to_num(warped), 0.0, 1.0)
-    warped_path = write_image(f"{stem}.warped.png", warped)
-    wc, _ = _split_alpha(warped)
-    tc, _ = _split_alpha(target_image)
-    if wc.shape[2] != tc.shape[2]:
-        wc, tc = wc.mean(axis=2, keepdims=True), tc.mean(axis=2, keepdims=True)
-    diff = np.clip(np.abs(wc - tc), 0.0, 1.0)
-    diff_path = write_image(f"{stem}.diff.png", diff[:, :, 0] if diff.shape[2] == 1 else diff)
-    written = [str(out), str(warped_path), str(diff_path)]
-    if args.field:
-        result.field().save(args.field)
-        written.append(str(args.field))
-
-    print(f"wrote {', '.join(written)}")
+    print(f"wrote {', '.join(map(str, written))}")
     print(result.summary())
     if not result.success:
         print(f"diffffd fit: the solver did not succeed: {result.message}", file=sys.stderr)

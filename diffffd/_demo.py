@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from diffffd._authoring import cut, mesh_from_points
-from diffffd._keyframes import Keyframe, Keyframes
+from diffffd._keyframes import Keyframes, Pose
 from diffffd._mesh import ControlMesh
 
 __all__ = [
@@ -183,7 +183,7 @@ def _keys(mesh: ControlMesh, index: dict, duration: float) -> Keyframes:
     return Keyframes(
         mesh,
         [
-            Keyframe(float(t), p, tension=ten, normal=nor)
+            Pose(p, ten, nor, time=float(t))
             for t, (p, ten, nor) in zip(times, poses, strict=True)
         ],
         method="cubic",
@@ -226,7 +226,7 @@ def contact_sheet_figure(frames, times, surface, poses, *, mesh_on: int = 2, col
     matplotlib.use("Agg", force=False)
     from matplotlib.figure import Figure
 
-    from diffffd._plot import draw_mesh_overlay
+    from diffffd._plot import OverlayStyle, draw_mesh_overlay
 
     rows = -(-len(frames) // columns)
     fig = Figure(figsize=(3.0 * columns, 3.3 * rows), dpi=110)
@@ -244,9 +244,7 @@ def contact_sheet_figure(frames, times, surface, poses, *, mesh_on: int = 2, col
                 image=frames[i],
                 surface=surface,
                 points=poses.points[i],
-                show_ghosts=False,
-                linewidth=0.5,
-                markersize=6.0,
+                style=OverlayStyle(show_ghosts=False, linewidth=0.5, markersize=6.0),
             )
         else:
             ax.imshow(np.clip(frames[i], 0, 1), interpolation="nearest")
@@ -351,12 +349,14 @@ def _names_for(animation: bool, mp4: bool) -> list[str]:
 
 
 def _write_demo_files(out: Path, names, levels, fps, duration, antialias, progress):
-    from diffffd._animate import render_frames
-    from diffffd._io.animation import write_animation
+    from diffffd._animate import RenderSettings, render_frames
     from diffffd._atomic import OutputSet
+    from diffffd._commands.film import write_scene_animation
     from diffffd._io.figures import save_figure
+    from diffffd._io.film import FilmOptions
     from diffffd._io.images import write_image
-    from diffffd._io.meshfile import Playback, Scene, ScenePose, save_scene
+    from diffffd._io.meshfile import save_scene
+    from diffffd._scene import Playback, Scene
     from diffffd._surface import Surface
 
     animation = "animation.gif" in names
@@ -372,31 +372,19 @@ def _write_demo_files(out: Path, names, levels, fps, duration, antialias, progre
     with OutputSet() as outputs:
         staged = {name: outputs.stage(out / name) for name in names}
         write_image(staged["astronaut.png"], image)
-        poses = [
-            ScenePose(time=float(k.time), points=k.points, tension=k.tension, normal=k.normal)
-            for k in keys.keys
-        ]
+        poses = [Pose(k.points, k.tension, k.normal, time=k.time) for k in keys.keys]
         scene = Scene(
-            rig.mesh,
-            image=out / "astronaut.png",
-            levels=levels,
-            poses=tuple(poses),
-            playback=playback,
+            rig.mesh, image=out / "astronaut.png", levels=levels, poses=poses, playback=playback
         )
         save_scene(staged["scene.json"], scene)
 
         # Stills: the most expressive key, the control mesh at rest and posed, a contact sheet.
         sheet_times = np.linspace(0.0, duration, 8, endpoint=False)
         sheet = keys.sample(sheet_times)
-        frames = dict(
-            render_frames(
-                surface, image, sheet, background=image, antialias=antialias, progress=False
-            )
-        )
+        look = RenderSettings(background="source", antialias=antialias)
+        frames = dict(render_frames(surface, image, sheet, render=look, progress=False))
         key = keys.sample([keys.times[1]])
-        ((_, deformed),) = render_frames(
-            surface, image, key, background=image, antialias=antialias, progress=False
-        )
+        ((_, deformed),) = render_frames(surface, image, key, render=look, progress=False)
         write_image(staged["deformed.png"], deformed)
         save_figure(overlay_figure(surface, image, deformed, key[0]), staged["overlay.png"])
         save_figure(
@@ -405,19 +393,14 @@ def _write_demo_files(out: Path, names, levels, fps, duration, antialias, progre
             ),
             staged["contact_sheet.png"],
         )
-        if animation:
-            batch = keys.sample(np.arange(n_frames) / fps)
+        if animation:  # the film `diffffd animate scene.json` replays, by the same job
             scratch = outputs.scratch(out)
             for name in names[5:]:
-                write_animation(
+                write_scene_animation(
                     staged[name],
-                    surface,
-                    image,
-                    batch,
-                    fps=fps,
-                    background=image,
-                    antialias=antialias,
-                    frames_dir=scratch / name,
+                    scene,
+                    image=image,
+                    film=FilmOptions(frames_dir=scratch / name),
                     progress=progress,
                 )
     return [out / name for name in names], surface

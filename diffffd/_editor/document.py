@@ -26,7 +26,11 @@ from typing import Any
 import numpy as np
 
 import diffffd
-from diffffd import ControlMesh, DiffffdError, MeshError, Surface
+from diffffd._errors import DiffffdError, MeshError
+from diffffd._keyframes import Keyframes, Pose
+from diffffd._mesh import ControlMesh
+from diffffd._scene import Playback, Scene
+from diffffd._surface import Surface
 
 __all__ = ["Key", "State", "Document", "EditorError", "MAX_UNDO"]
 
@@ -38,16 +42,11 @@ class EditorError(DiffffdError):
     """An edit the document refuses (bad message content, no mesh yet, ...)."""
 
 
-@dataclass(frozen=True, eq=False)
-class Key:
-    """A keyframe: a pose held at ``time`` seconds, and the interpolation (``"cubic"`` or
-    ``"linear"``) from it to the next key."""
-
-    time: float
-    points: np.ndarray
-    tension: np.ndarray
-    normal: np.ndarray
-    method: str = "cubic"
+def Key(time: float, points, tension, normal, method: str = "cubic") -> Pose:  # noqa: N802
+    """A key of the document: the one pose record (:class:`diffffd.Pose`) with its ``time``
+    (seconds) and its ``method`` (``"cubic"`` or ``"linear"``, the interpolation from it to
+    the next key) always set."""
+    return Pose(points, tension, normal, time=float(time), method=method)
 
 
 @dataclass(frozen=True, eq=False)
@@ -58,7 +57,7 @@ class State:
     points: np.ndarray | None = None  # pose (n, 2)
     tension: np.ndarray | None = None  # pose (k,)
     normal: np.ndarray | None = None  # pose (k,)
-    keys: tuple[Key, ...] = ()
+    keys: tuple[Pose, ...] = ()  # each with its time and method (see Key)
     pins: tuple[int, ...] = ()
     method: str = "cubic"  # the interpolation of new keys
 
@@ -226,6 +225,10 @@ class Document:
         self._csr: OrderedDict = OrderedDict()
         self._lock = threading.Lock()
         self._drag_before: State | None = None
+        self._keyframes: tuple | None = None  # (keys, method, Keyframes) of the last scrub
+        #: How the document's keys play (a loaded scene's, else None: the defaults); saved
+        #: with the scene and used by the export.
+        self.playback: Playback | None = None
 
     # -- derived data (cached per mesh) ---------------------------------------------------
     def surface(self, mesh: ControlMesh | None = None) -> Surface:
@@ -536,7 +539,12 @@ class Document:
         s = self.state if state is None else state
         if not s.keys:
             raise EditorError("there are no keys yet; set a key first (K).")
-        return diffffd.keyframes_from_scene(self.scene(s), method=s.method)
+        cached = self._keyframes
+        if cached is not None and cached[0] is s.keys and cached[1] == s.method:
+            return cached[2]
+        keys = Keyframes(s.mesh, s.keys, method=s.method)  # straight from the state's keys
+        self._keyframes = (s.keys, s.method, keys)
+        return keys
 
     def pose_at(self, time: float) -> State:
         """The current state posed by the keys at ``time`` (not committed; a preview)."""
@@ -564,24 +572,13 @@ class Document:
     def scene(self, state: State | None = None):
         """The :class:`diffffd.Scene` of a state: its keys as timed poses (or, with no key, the
         current pose as the one untimed pose); the editor's own fields in ``metadata``."""
-        from diffffd._io.meshfile import Scene, ScenePose
-
         s = self.state if state is None else state
         if s.mesh is None:
             raise EditorError("there is no mesh to save yet; make one first.")
         if s.keys:
-            poses = tuple(
-                ScenePose(
-                    time=k.time,
-                    points=k.points,
-                    tension=k.tension,
-                    normal=k.normal,
-                    method=k.method,
-                )
-                for k in s.keys
-            )
+            poses = s.keys
         else:
-            poses = (ScenePose(points=s.points, tension=s.tension, normal=s.normal),)
+            poses = (Pose(s.points, s.tension, s.normal),)
         meta = {
             "editor": {
                 "pose": _pose_json(s.points, s.tension, s.normal),
@@ -589,7 +586,14 @@ class Document:
                 "method": s.method,
             }
         }
-        return Scene(s.mesh, image=self.image_path, levels=self.levels, poses=poses, metadata=meta)
+        return Scene(
+            s.mesh,
+            image=self.image_path,
+            levels=self.levels,
+            poses=poses,
+            metadata=meta,
+            playback=self.playback,
+        )
 
     def save(self, path: Path) -> Path:
         from diffffd._io.meshfile import save_scene
@@ -599,7 +603,9 @@ class Document:
         return out
 
     def load_scene(self, scene) -> State:
-        """Replace the document by a loaded :class:`diffffd.Scene` (undoable)."""
+        """Replace the document by a loaded :class:`diffffd.Scene` (undoable); its playback
+        becomes the document's."""
+        self.playback = scene.playback
         return self.commit(state_from_scene(scene))
 
 

@@ -651,53 +651,46 @@ class EditorApp:
         await self._send_json(ws, {"type": "ack", "seq": seq, "job": op})
 
     def _export(self, state, f: dict, progress) -> str:
-        """Write the keyed animation the way ``diffffd animate SCENE -o OUT --fps F`` does (same
-        keys and their methods, frame times, surface, image and renderer)."""
-        from diffffd import frame_times, write_animation
+        """Write the keyed film by the job ``diffffd animate`` runs (the command layer's
+        :func:`~diffffd._commands.film.write_scene_animation`): the document's scene, played by
+        its playback at the fps asked for."""
+        from diffffd._commands.film import playback_with, write_scene_animation
+        from diffffd._scene import playback_times
 
-        d = self.document
-        out = Path(f["path"])
-        keys = d.keyframes(state)
-        times = frame_times(keys.duration, f["fps"], start=float(keys.times[0]))
-        poses = keys.sample(times)
-        total = len(times)
+        scene = self.document.scene(state)
+        playback = playback_with(scene, fps=f["fps"])
+        keys = self.document.keyframes(state)  # refuses a scene without keys before any work
+        total = len(playback_times(keys, playback))
         progress(0, total, "rendering")
-        result = write_animation(
-            out,
-            d.surface(state.mesh),
-            d.image,
-            poses,
-            fps=f["fps"],
+        result = write_scene_animation(
+            Path(f["path"]),
+            scene,
+            image=self.document.image,
+            playback=playback,
             progress=False,
             on_frame=lambda i: progress(i + 1, total, "rendering"),
         )
-        return f"wrote {result.path}: {result.n_frames} frames at {f['fps']:g} fps"
+        return f"wrote {result.path}: {result.n_frames} frames at {playback.fps:g} fps"
 
     def _fit(self, state, f: dict, progress):
-        from diffffd import fit_image, fit_landmarks, read_image
+        """Fit by the job ``diffffd fit`` runs (:func:`~diffffd._commands.fit.fit_scene`,
+        the same settings and colour/alpha policy)."""
+        from diffffd._commands.fit import FitSettings, fit_scene
 
-        d = self.document
-        surface = d.surface(state.mesh)
         lm = f["landmarks"]
+        landmarks = (lm[:, :2], lm[:, 2:]) if len(lm) else None
         if not f["target"]:
-            if len(lm) == 0:
-                raise EditorError("give a target picture, or landmark pairs, to fit.")
             progress(0, 1, "fitting the landmarks")
-            res = fit_landmarks(surface, lm[:, :2], lm[:, 2:])
+        res = fit_scene(
+            self.document.scene(state),
+            self.document.image,
+            f["target"] or None,
+            landmarks=landmarks,
+            settings=FitSettings(max_steps=f["max_steps"]),
+            progress=progress,  # per pyramid level; raises when cancelled
+        )
+        if not f["target"]:
             progress(1, 1, res.message)
-        else:
-            target = read_image(f["target"])
-            src, tgt = np.asarray(d.image), np.asarray(target)
-            if src.ndim == 3 and tgt.ndim == 3 and src.shape[2] != tgt.shape[2]:
-                raise EditorError("the target picture must have the source's channels.")
-            res = fit_image(
-                surface,
-                src,
-                tgt,
-                landmarks=(lm[:, :2], lm[:, 2:]) if len(lm) else None,
-                max_steps=f["max_steps"],
-                progress=progress,  # per pyramid level; raises when cancelled
-            )
         return np.asarray(res.points), np.asarray(res.tension), np.asarray(res.normal)
 
 
