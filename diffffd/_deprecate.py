@@ -81,3 +81,34 @@ def renamed(old: str, new: Callable, *, where: str = "diffffd") -> Callable:
 
     wrapper.__name__ = old
     return wrapper
+
+
+class _AliasMeta(type):
+    """Metaclass of :func:`record_alias` classes: calling warns and builds the new record;
+    ``isinstance(x, Old)`` is ``isinstance(x, New)``."""
+
+    def __call__(cls, *args, **kwargs):
+        warn_deprecated(cls._message)
+        return cls._make(*args, **kwargs)
+
+    def __instancecheck__(cls, obj) -> bool:
+        return isinstance(obj, cls._target)
+
+    def __subclasscheck__(cls, sub) -> bool:
+        return issubclass(sub, cls._target)
+
+
+def record_alias(name: str, target: type, make: Callable, message: str, doc: str) -> type:
+    """An old record class ``name`` that now stands for ``target``: ``name(...)`` warns with
+    ``message`` and returns ``make(...)`` (a ``target``); isinstance checks see ``target``."""
+    return _AliasMeta(
+        name,
+        (),
+        {
+            "_target": target,
+            "_make": staticmethod(make),
+            "_message": message,
+            "__doc__": doc,
+            "__module__": target.__module__,
+        },
+    )

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from jaxtyping import Float, Real
 
-from diffffd._deprecate import warn_deprecated
+from diffffd._deprecate import record_alias
 from diffffd._errors import KeyframeError
 from diffffd._mesh import TENSION_RULE, ControlMesh, tension_ok
 from diffffd._typing import AnyArray, ArrayInput
@@ -150,15 +150,25 @@ class PoseBatch:
         return Pose(self.points[i], self.tension[i], self.normal[i], time=float(self.times[i]))
 
 
-def Keyframe(  # noqa: N802  (the old class name, kept working)
+def _keyframe(
     time: float | int | np.number,
     points: Real[AnyArray, "n 2"] | ArrayInput,
     tension: Real[AnyArray, " k"] | ArrayInput | None = None,
     normal: Real[AnyArray, " k"] | ArrayInput | None = None,
     method: str | None = None,
 ) -> Pose:
-    """Deprecated: a :class:`Pose` held at ``time``; write
-    ``Pose(points, tension, normal, time=time, method=method)``.
+    return Pose(points, tension, normal, time=time, method=method)
+
+
+Keyframe = record_alias(
+    "Keyframe",
+    Pose,
+    _keyframe,
+    "diffffd.Keyframe(time, points, tension, normal, method) is deprecated; use "
+    "diffffd.Pose(points, tension, normal, time=time, method=method).",
+    """Deprecated: a :class:`Pose` held at ``time``. ``Keyframe(time, points, tension, normal,
+    method)`` returns ``Pose(points, tension, normal, time=time, method=method)`` (with a
+    :class:`DeprecationWarning`); ``isinstance(x, Keyframe)`` is ``isinstance(x, Pose)``.
 
     Examples:
         >>> import warnings
@@ -166,14 +176,10 @@ def Keyframe(  # noqa: N802  (the old class name, kept working)
         >>> with warnings.catch_warnings():
         ...     warnings.simplefilter("ignore", DeprecationWarning)
         ...     key = Keyframe(0.5, [[0.0, 0.0]])
-        >>> type(key).__name__, key.time
-        ('Pose', 0.5)
-    """
-    warn_deprecated(
-        "diffffd.Keyframe(time, points, tension, normal, method) is deprecated; use "
-        "diffffd.Pose(points, tension, normal, time=time, method=method)."
-    )
-    return Pose(points, tension, normal, time=time, method=method)
+        >>> type(key).__name__, key.time, isinstance(key, Keyframe)
+        ('Pose', 0.5, True)
+    """,
+)
 
 
 def rest_pose(mesh: ControlMesh) -> Pose:

@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from jaxtyping import Float, Real
 
-from diffffd._deprecate import warn_deprecated
+from diffffd._deprecate import record_alias
 from diffffd._errors import KeyframeError, MeshError
 from diffffd._keyframes import Keyframes, Pose, check_frame_count, frame_times
 from diffffd._mesh import TENSION_RULE, ControlMesh, tension_ok
@@ -66,7 +66,7 @@ POSE_KEYS = _POSE_KEYS = ("time", "points", "tension", "normal", "method")
 
 
 
-def ScenePose(  # noqa: N802  (the old class name, kept working)
+def _scene_pose(
     time: float | int | np.number | None = None,
     points: Real[AnyArray, "n 2"] | ArrayInput | None = None,
     tension: Real[AnyArray, " k"] | ArrayInput | None = None,
@@ -74,8 +74,18 @@ def ScenePose(  # noqa: N802  (the old class name, kept working)
     extra: Mapping[str, Any] | None = None,
     method: str | None = None,
 ) -> Pose:
-    """Deprecated: one pose of a scene is a :class:`~diffffd._keyframes.Pose`; write
-    ``Pose(points, tension, normal, time=time, method=method, extra=extra)``.
+    return Pose(points, tension, normal, time=time, method=method, extra=dict(extra or {}))
+
+
+ScenePose = record_alias(
+    "ScenePose",
+    Pose,
+    _scene_pose,
+    "diffffd.ScenePose(time=..., points=..., ...) is deprecated; use "
+    "diffffd.Pose(points, tension, normal, time=..., method=..., extra=...).",
+    """Deprecated: one pose of a scene is a :class:`~diffffd._keyframes.Pose`.
+    ``ScenePose(time=..., points=..., ...)`` returns the :class:`Pose` with those fields (with a
+    :class:`DeprecationWarning`); ``isinstance(x, ScenePose)`` is ``isinstance(x, Pose)``.
 
     Examples:
         >>> import warnings
@@ -83,14 +93,10 @@ def ScenePose(  # noqa: N802  (the old class name, kept working)
         >>> with warnings.catch_warnings():
         ...     warnings.simplefilter("ignore", DeprecationWarning)
         ...     pose = ScenePose(time=1.0)
-        >>> type(pose).__name__, pose.time, pose.points
-        ('Pose', 1.0, None)
-    """
-    warn_deprecated(
-        "diffffd.ScenePose(time=..., points=..., ...) is deprecated; use "
-        "diffffd.Pose(points, tension, normal, time=..., method=..., extra=...)."
-    )
-    return Pose(points, tension, normal, time=time, method=method, extra=dict(extra or {}))
+        >>> type(pose).__name__, pose.time, pose.points, isinstance(pose, ScenePose)
+        ('Pose', 1.0, None, True)
+    """,
+)
 
 
 def _is_number(v: Any) -> bool:

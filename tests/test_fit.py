@@ -839,9 +839,9 @@ def test_cli_fit(tmp_path, image_pair, image_surface, capsys):
     assert main([*base, "--max-steps", "1", "-o", str(tmp_path / "short.json")]) == 1
     assert (tmp_path / "short.json").exists()
     # Landmark pairs are read (header allowed); bad input: exit code 2.
-    from diffffd._cli import _read_landmark_pairs
+    from diffffd._commands.fit import read_landmark_pairs
 
-    a, b = _read_landmark_pairs(str(tmp_path / "pairs.csv"))
+    a, b = read_landmark_pairs(str(tmp_path / "pairs.csv"))
     np.testing.assert_allclose(np.concatenate([a, b], 1), [[20, 20, 20.5, 20.2]])
     (tmp_path / "bad.csv").write_text("1,2,3\n")
     assert main([*base, "--landmarks", str(tmp_path / "bad.csv"), "-o", str(out)]) == 2

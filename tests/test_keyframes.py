@@ -10,7 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from diffffd import ControlMesh, KeyframeError, Surface
-from diffffd._keyframes import Keyframe, Keyframes, Pose, hermite_weights, poses_at
+from diffffd._keyframes import Keyframes, Pose, hermite_weights, poses_at
 
 PTS, TRI = zoo.jittered_grid(4, 4, seed=2)
 MESH = ControlMesh(PTS, TRI, interpolating=[5, 1])
@@ -19,9 +19,9 @@ MESH = ControlMesh(PTS, TRI, interpolating=[5, 1])
 def _keys(times, seed=0, scale=3.0):
     rng = np.random.default_rng(seed)
     return [
-        Keyframe(
-            t,
+        Pose(
             PTS + rng.normal(scale=scale, size=PTS.shape),
+            time=t,
             tension=rng.uniform(0.3, 3.0, 2),
             normal=rng.uniform(-1, 1, 2),
         )
@@ -60,7 +60,7 @@ def surface():
 def test_keyframe_then_subdivide_equals_subdivide_then_keyframe(surface, seed, method):
     rng = np.random.default_rng(seed)
     times = np.cumsum(rng.uniform(0.1, 1.0, 4))
-    keys = [Keyframe(t, PTS + rng.normal(scale=3, size=PTS.shape)) for t in times]
+    keys = [Pose(time=t, points=PTS + rng.normal(scale=3, size=PTS.shape)) for t in times]
     kf = Keyframes(MESH, keys, method=method)
     t = rng.uniform(times[0], times[-1], 3)
     S = surface.limit_stencil.to_csr()
@@ -72,8 +72,8 @@ def test_keyframe_then_subdivide_equals_subdivide_then_keyframe(surface, seed, m
 
 
 def test_tension_in_log_space_and_normal_as_angle():
-    k0 = Keyframe(0.0, PTS, tension=[1.0, 1.0], normal=[0.0, -1.0])
-    k1 = Keyframe(1.0, PTS, tension=[4.0, 0.25], normal=[2.0, 1.0])
+    k0 = Pose(time=0.0, points=PTS, tension=[1.0, 1.0], normal=[0.0, -1.0])
+    k1 = Pose(time=1.0, points=PTS, tension=[4.0, 0.25], normal=[2.0, 1.0])
     mid = Keyframes(MESH, [k0, k1], method="linear")(0.5)
     np.testing.assert_allclose(mid.tension, [2.0, 0.5])
     np.testing.assert_allclose(mid.normal, [1.0, 0.0])
@@ -156,14 +156,14 @@ def test_checked_keys_are_kept_and_rebuild_the_same_keyframes():
     for name in ("points", "tension", "normal"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))  # bit for bit
     # Defaults filled in: a key without tension/normal takes the mesh's own.
-    plain = Keyframes(MESH, [Keyframe(0.0, MESH.points)])
+    plain = Keyframes(MESH, [Pose(time=0.0, points=MESH.points)])
     np.testing.assert_array_equal(plain.keys[0].tension, MESH.tension)
 
 
 @pytest.mark.parametrize("tension", [1e-9, 0.0, -1.0, 2e3])
 def test_tension_outside_the_documented_range_is_refused(tension):
     with pytest.raises(KeyframeError, match=r"tension must be a finite number in \[0.001, 1000\]"):
-        Keyframes(MESH, [Keyframe(0.0, MESH.points, tension=[1.0, tension])])
+        Keyframes(MESH, [Pose(time=0.0, points=MESH.points, tension=[1.0, tension])])
 
 
 # --- the interpolation of each key (the segment from it to the next key) ---------------------
@@ -307,7 +307,7 @@ def test_one_method_for_every_key_is_the_old_interpolation(gaps, method, t):
     by_list = Keyframes(MESH, keys, methods=[method] * len(keys)).sample(t)
     by_scene = Keyframes(MESH, keys, method=method).sample(t)
     by_key = Keyframes(
-        MESH, [Keyframe(k.time, k.points, k.tension, k.normal, method) for k in keys]
+        MESH, [Pose(k.points, k.tension, k.normal, time=k.time, method=method) for k in keys]
     )
     for other in (by_list, by_key.sample(t)):
         np.testing.assert_array_equal(other.points, by_scene.points)
@@ -320,7 +320,7 @@ def test_one_method_for_every_key_is_the_old_interpolation(gaps, method, t):
 def test_a_keys_own_method_and_the_default():
     keys = _keys([0.0, 1.0, 2.0, 3.0], seed=1)
     own = [
-        Keyframe(k.time, k.points, k.tension, k.normal, m)
+        Pose(k.points, k.tension, k.normal, time=k.time, method=m)
         for k, m in zip(keys, ["linear", None, "linear", None], strict=True)
     ]
     assert Keyframes(MESH, own).methods == ("linear", "cubic", "linear", "cubic")
@@ -351,7 +351,7 @@ def test_bad_methods_name_the_key(kwargs, match):
     own = kwargs.pop("own", None)
     if own is not None:
         k = keys[2]
-        keys[2] = Keyframe(k.time, k.points, k.tension, k.normal, own)
+        keys[2] = Pose(k.points, k.tension, k.normal, time=k.time, method=own)
     with pytest.raises(KeyframeError, match=match):
         Keyframes(MESH, keys, **kwargs)
     with pytest.raises(KeyframeError, match=r"one per key \(3\)"):

@@ -25,7 +25,8 @@ from diffffd import (
     save_scene,
 )
 from diffffd._io import meshfile
-from diffffd._io.meshfile import ScenePose, load_scene_or_mesh, mesh_to_json
+from diffffd._io.meshfile import load_scene_or_mesh, mesh_to_json
+from diffffd._keyframes import Pose
 
 
 def small_mesh() -> ControlMesh:
@@ -100,9 +101,9 @@ def test_scene_round_trip_with_relative_image_and_generic_poses(tmp_path):
     (tmp_path / "img").mkdir()
     image = tmp_path / "img" / "face.png"
     poses = (
-        ScenePose(time=0.0),
-        ScenePose(time=1.5, points=mesh.points + 1.0, tension=[1.0, 3.0], normal=[0.0, 0.5]),
-        ScenePose(points=mesh.points * 2, extra={"interpolation": "cubic", "label": [1, 2]}),
+        Pose(time=0.0),
+        Pose(time=1.5, points=mesh.points + 1.0, tension=[1.0, 3.0], normal=[0.0, 0.5]),
+        Pose(points=mesh.points * 2, extra={"interpolation": "cubic", "label": [1, 2]}),
     )
     scene = Scene(mesh=mesh, image=image, levels=2, poses=poses, metadata={"author": "x"})
     p = save_scene(tmp_path / "scene.json", scene)
@@ -319,9 +320,9 @@ def test_valid_scene_doc_loads(tmp_path):
 def test_scene_constructor_checks_poses():
     mesh = small_mesh()
     with pytest.raises(KeyframeError, match=r"poses\[0\]\.points has shape"):
-        Scene(mesh=mesh, poses=(ScenePose(points=np.zeros((3, 2))),))
+        Scene(mesh=mesh, poses=(Pose(points=np.zeros((3, 2))),))
     with pytest.raises(KeyframeError, match=r"tension\[1\] is -1.0; tension must be a finite"):
-        Scene(mesh=mesh, poses=(ScenePose(tension=[1.0, -1.0]),))
+        Scene(mesh=mesh, poses=(Pose(tension=[1.0, -1.0]),))
 
 
 # --------------------------------------------------------------------------------------------
@@ -381,7 +382,7 @@ def test_the_examples_in_the_format_doc_load(tmp_path):
 
 
 def test_scene_from_plain_dicts_and_pose_objects():
-    from diffffd import Keyframe, Pose
+    from diffffd import Pose
 
     mesh = small_mesh()
     k = len(mesh.interpolating)
@@ -390,11 +391,11 @@ def test_scene_from_plain_dicts_and_pose_objects():
         poses=[
             {"time": 0.0},
             {"time": 1.0, "points": mesh.points + 1, "interpolation": "cubic"},
-            Keyframe(2.0, mesh.points * 1.0, tension=np.full(k, 2.0)),
+            Pose(time=2.0, points=mesh.points * 1.0, tension=np.full(k, 2.0)),
             Pose(mesh.points * 1.0, np.ones(k), np.zeros(k)),
         ],
     )
-    assert all(isinstance(p, ScenePose) for p in s.poses)
+    assert all(isinstance(p, Pose) for p in s.poses)
     assert s.poses[1].extra == {"interpolation": "cubic"}
     assert s.poses[2].time == 2.0 and s.poses[3].time is None
     np.testing.assert_array_equal(s.poses[2].tension, np.full(k, 2.0))
@@ -443,14 +444,14 @@ def test_version_1_0_scenes_still_load_without_playback(tmp_path):
 
 
 def test_pose_methods_round_trip_and_are_written_only_when_given(tmp_path):
-    from diffffd import Keyframe
+    from diffffd import Pose
 
     mesh = small_mesh()
     poses = [
-        ScenePose(time=0.0, method="linear"),
+        Pose(time=0.0, method="linear"),
         {"time": 1.0, "method": "cubic", "note": "x"},
-        Keyframe(2.0, mesh.points + 1.0, method="linear"),
-        ScenePose(time=3.0),
+        Pose(time=2.0, points=mesh.points + 1.0, method="linear"),
+        Pose(time=3.0),
     ]
     s = Scene(mesh, poses=poses)
     assert [p.method for p in s.poses] == ["linear", "cubic", "linear", None]

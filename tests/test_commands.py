@@ -1,0 +1,153 @@
+"""The command layer (diffffd/_commands): every job the CLI and the editor share -- mesh, render,
+animate / export, fit -- run both ways, through ``diffffd.main`` argv and through the editor's
+WebSocket, gives the same files."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+import websockets.sync.client as wsc
+from zoo import textured_disk
+
+import diffffd
+from diffffd._cli import main
+from diffffd._editor.cli import open_document
+from diffffd._editor.server import EditorApp, start_in_thread
+
+
+@pytest.fixture(scope="module")
+def folder(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("commands")
+    diffffd.write_image(out / "disk.png", textured_disk(48))
+    return out
+
+
+@pytest.fixture(scope="module")
+def scene_file(folder) -> Path:
+    """A scene with two keys (the second moves the centre), made by the CLI's mesh job."""
+    assert main(["mesh", str(folder / "disk.png"), "-o", str(folder / "mesh.json"), "--points", "24", "--levels", "2"]) == 0  # fmt: skip
+    mesh = diffffd.load_mesh(folder / "mesh.json")
+    centre = np.linalg.norm(mesh.points - mesh.points.mean(axis=0), axis=1).argmin()
+    moved = mesh.points.copy()
+    moved[centre] += [3.0, -2.0]
+    scene = diffffd.Scene(
+        mesh,
+        image=folder / "disk.png",
+        levels=2,
+        poses=[diffffd.Pose(time=0.0), diffffd.Pose(moved, time=1.0, method="linear")],
+        playback=diffffd.Playback(fps=4, background="source"),
+    )
+    return diffffd.save_scene(folder / "scene.json", scene)
+
+
+class _Editor:
+    """An editor session on a file, driven over its WebSocket like the page drives it."""
+
+    def __init__(self, path: Path, out: Path):
+        doc, _ = open_document(str(path))
+        self.app = EditorApp(doc, output=out, recovery=out.with_suffix(".recovery.json"))
+        self.url, self.stop = start_in_thread(self.app)
+        self.seq = 0
+
+    def run(self, op: str, kind: str = "doc", **fields) -> dict:
+        self.seq += 1
+        app = self.app
+        with wsc.connect(
+            f"ws://127.0.0.1:{app.port}/ws?token={app.token}",
+            origin=f"http://127.0.0.1:{app.port}",
+            max_size=None,
+        ) as ws:
+            ws.send(json.dumps({"op": op, "seq": self.seq, **fields}))
+            deadline = time.monotonic() + 300
+            while True:
+                msg = ws.recv(timeout=max(0.1, deadline - time.monotonic()))
+                if not isinstance(msg, str):
+                    continue
+                obj = json.loads(msg)
+                if obj.get("type") == "error" and obj.get("seq") == self.seq:
+                    raise AssertionError(obj["message"])
+                if obj.get("type") == kind and obj.get("seq", self.seq) == self.seq:
+                    return obj
+
+
+@pytest.fixture()
+def editor(request, tmp_path):
+    sessions = []
+
+    def start(path: Path) -> _Editor:
+        sessions.append(_Editor(path, tmp_path / "edited.json"))
+        return sessions[-1]
+
+    yield start
+    for s in sessions:
+        s.stop()
+
+
+def test_mesh_job_gives_the_same_mesh_both_ways(folder, editor, tmp_path):
+    ed = editor(folder / "disk.png")
+    ed.app.document.levels = 2
+    ed.run("auto_mesh", n_points=24, pin_border=True)
+    ed.run("save", kind="notice", path=str(tmp_path / "edited.json"))
+    by_cli = diffffd.load_mesh(folder / "mesh.json")
+    by_editor = diffffd.load_scene(tmp_path / "edited.json").mesh
+    np.testing.assert_array_equal(by_editor.points, by_cli.points)
+    np.testing.assert_array_equal(by_editor.triangles, by_cli.triangles)
+    np.testing.assert_array_equal(by_editor.interpolating, by_cli.interpolating)
+
+
+def _frames(path: Path) -> np.ndarray:
+    if path.is_dir():
+        return np.stack([iio.imread(p) for p in sorted(path.glob("frame_*.png"))])
+    return iio.imread(path, index=None)
+
+
+@pytest.mark.parametrize("suffix", ["gif", "png"])
+def test_animate_and_export_give_the_same_film(scene_file, editor, tmp_path, suffix):
+    out_cli = tmp_path / ("cli.gif" if suffix == "gif" else "cli/")
+    out_ed = tmp_path / ("editor.gif" if suffix == "gif" else "editor/")
+    args = ["animate", str(scene_file), "-o", str(out_cli), "--fps", "6", "--no-progress"]
+    assert main(args) == 0
+    ed = editor(scene_file)
+    ed.run("export", kind="done", path=str(out_ed), fps=6)
+    a, b = _frames(out_cli), _frames(out_ed)
+    assert a.shape == b.shape and a.shape[0] == 7  # 1 s at 6 fps, both ends
+    np.testing.assert_array_equal(a, b)
+    # The scene's playback is kept: the source picture is behind the object in both.
+    assert a[0].mean() > 0
+
+
+def test_render_job_matches_the_exported_key_frame(scene_file, editor, tmp_path):
+    assert main(["render", str(scene_file), "-o", str(tmp_path / "posed.png")]) == 0
+    ed = editor(scene_file)
+    ed.run("export", kind="done", path=str(tmp_path / "film/"), fps=4)
+    last = sorted((tmp_path / "film").glob("frame_*.png"))[-1]  # t = 1 s, the last key
+    rendered = iio.imread(tmp_path / "posed.png").astype(int)
+    exported = iio.imread(last).astype(int)
+    assert rendered.shape == exported.shape
+    assert np.abs(rendered - exported).max() <= 1  # one 8-bit level (float rounding)
+
+
+def test_fit_job_gives_the_same_pose_both_ways(scene_file, folder, editor, tmp_path):
+    # A grey target for a colour source: both front ends compare luminance (one policy).
+    from skimage.color import rgb2gray
+    from skimage.transform import AffineTransform, warp
+
+    grey = rgb2gray(diffffd.read_image(folder / "disk.png"))
+    target = warp(grey, AffineTransform(translation=(-1.5, 1.0)).inverse, order=1)
+    diffffd.write_image(tmp_path / "target.png", target)
+    out = tmp_path / "fitted.json"
+    args = ["fit", "--mesh", str(scene_file), "--source", str(folder / "disk.png")]
+    args += ["--target", str(tmp_path / "target.png"), "-o", str(out), "--max-steps", "5"]
+    assert main([*args, "--no-progress"]) in (0, 1)
+    by_cli = diffffd.load_scene(out).poses[1]
+    ed = editor(scene_file)
+    ed.run("fit", kind="done", target=str(tmp_path / "target.png"), landmarks=[], max_steps=5)
+    state = ed.app.document.state
+    np.testing.assert_allclose(state.points, by_cli.points, atol=1e-5)
+    np.testing.assert_allclose(state.tension, by_cli.tension, atol=1e-6)
+    assert np.abs(state.points - diffffd.load_scene(scene_file).mesh.points).max() > 0.3
