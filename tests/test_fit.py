@@ -485,15 +485,13 @@ def test_host_image_gradient_matches_autodiff(image_pair, image_surface):
             )
             host = sparsemod.HostImageTerm(
                 "photometric",
-                np.asarray(warp.vertices),
-                np.asarray(warp.weights),
+                sparsemod.PixelPattern(warp.vertices, warp.weights, s.n_vertices),
                 src_vals,
                 tgt[:, :, None],
                 np.ones(2),
                 pw,
                 gradient,
-                penalty,
-                0.02,
+                sparsemod.Penalty(penalty, 0.02),
             )
             lvl = sparsemod._Level(setup, [(host, 0.3)], [], Regularisation(smoothness=0), {})
             y = {"displacement": jnp.asarray(np.random.default_rng(3).normal(0, 0.7, (36, 2)))}
@@ -604,9 +602,9 @@ def _host_image_level(image_pair, surface, penalty="cauchy", scale=0.02):
     pix = np.asarray(warp.pixels)
     # the exact bilinear derivative (gradient None): a consistent model, one minimiser
     term = sparsemod.HostImageTerm(
-        "photometric", np.asarray(warp.vertices), np.asarray(warp.weights),
-        src.reshape(-1, 1)[pix], tgt[:, :, None], np.ones(2), np.ones(pix.size), None, penalty,
-        scale,
+        "photometric", sparsemod.PixelPattern(warp.vertices, warp.weights, surface.n_vertices),
+        src.reshape(-1, 1)[pix], tgt[:, :, None], np.ones(2), np.ones(pix.size), None,
+        sparsemod.Penalty(penalty, scale),
     )  # fmt: skip
     setup = fitmod._Setup(surface, Unknowns())
     reg = Regularisation(smoothness=1e-4)
@@ -624,12 +622,13 @@ def test_kept_gauss_newton_matrix_reaches_the_same_minimum(penalty, image_pair, 
     inner = sparsemod._factor
     monkeypatch.setattr(sparsemod, "_factor", lambda H, lam: factored.append(1) or inner(H, lam))
     out = {}
+    options = sparsemod.HostOptions("lm", max_steps=200, rtol=1e-10, atol=1e-7)
     for reuse in (True, False):
         lvl = _host_image_level(image_pair, image_surface, penalty)
         factored.clear()
         u0 = np.zeros(lvl.size)
         c0 = lvl.evaluate(u0, False)[0]
-        u, result, steps, _, cost = sparsemod._iterate(lvl, u0, "lm", 200, 1e-10, 1e-7, reuse=reuse)
+        u, result, steps, _, cost = sparsemod._iterate(lvl, u0, options, reuse=reuse)
         assert result == optx.RESULTS.successful and cost < 0.5 * c0
         out[reuse] = (u, cost, steps, len(factored))
     (u1, c1, steps1, f1), (u2, c2, _, f2) = out[True], out[False]

@@ -153,7 +153,7 @@ def test_image_step_limits_default_per_path(image_surface, monkeypatch):
     seen = []
     host = imagemod.host_solve
     monkeypatch.setattr(
-        imagemod, "host_solve", lambda *a, **k: seen.append(k["max_steps"]) or host(*a, **k)
+        imagemod, "host_solve", lambda *a, **k: seen.append(k["options"].max_steps) or host(*a, **k)
     )
     fit_image(image_surface, src, tgt, levels=2, progress=False)
     fit_image(image_surface, src, tgt, levels=1, max_steps=7, progress=False)

@@ -29,7 +29,7 @@ from collections.abc import Callable, Sequence
 from jaxtyping import Real
 
 from diffffd._errors import FitError
-from diffffd._fit.image import fit_images
+from diffffd._fit.image import fit_pyramid
 from diffffd._fit.observations import _landmark_observations, fit_observations, pose_observations
 from diffffd._fit.options import (
     Pyramid,
@@ -135,7 +135,7 @@ def fit(
         if any(isinstance(t, PoseTerm) for t in terms):
             raise FitError("a PoseTerm cannot be combined with an ImageTerm; use landmarks.")
         landmarks = [t for t in terms if isinstance(t, LandmarkTerm)]
-        return fit_images(
+        return fit_pyramid(
             setup, images[0], landmarks, regularisation, pyramid, options_, progress=progress
         )
     obs, weights = [], []

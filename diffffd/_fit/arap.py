@@ -22,6 +22,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from diffffd._fit.problem import _Setup, cached
+from diffffd._fit.report import Stage
 from diffffd._fit.residuals import extended_point_map, laplacian_matrix, observation_matrix
 from diffffd._fit.solve import result_of
 from diffffd._pins import _triangle_gradients
@@ -145,15 +146,11 @@ def arap_solve(setup: _Setup, obs_list, weights, reg, options, start: np.ndarray
         }
     )
     return result_of(
-        X.reshape(n, 2),
-        setup.tension0,
-        setup.normal0,
+        (X.reshape(n, 2), setup.tension0, setup.normal0),
         result,
         steps,
         norms,
         cost,
         history,
-        where="arap",
-        max_steps=max_steps,
-        solver="arap (local-global)",
+        Stage("arap", max_steps, "arap (local-global)"),
     )

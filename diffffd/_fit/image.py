@@ -38,10 +38,10 @@ from diffffd._fit.problem import (
     regulariser_scales,
     regulariser_terms,
 )
-from diffffd._fit.report import FitResult, FitWarning, tree_finite
+from diffffd._fit.report import FitResult, FitWarning, Stage, tree_finite
 from diffffd._fit.residuals import PENALTIES, Photometric, PixelRows, SurfaceArrays
 from diffffd._fit.solve import finish, make_solver, solve
-from diffffd._fit.sparse import HostImageTerm, PixelPattern, host_solve
+from diffffd._fit.sparse import HostImageTerm, HostOptions, Penalty, PixelPattern, host_solve
 from diffffd._fit.terms import ImageTerm, LandmarkTerm
 from diffffd._surface import Surface
 from diffffd._warp import pixel_rows
@@ -199,79 +199,324 @@ def _coverage_warning(surface: Surface, warp: _PixelRowsHost, shape) -> str | No
     )
 
 
-def _host_level(
-    setup, lv, warp, src_vals, T_l, scale_tgt, pix_w, central, term, penalty_scale, w_photo,
-    w_mask, sa_pyr, ta_pyr, landmarks, lm_weights, reg, options, y, max_steps, where,
-):  # fmt: skip
-    """One pyramid level on the host (:func:`diffffd._fit.sparse.host_image_solve`)."""
-    surf = setup.surface
-    pix = np.asarray(warp.pixels)
-    V, Wb = np.asarray(warp.vertices), np.asarray(warp.weights, np.float64)
-    images, scales = [], regulariser_scales(surf, reg)
-    if w_photo > 0:
-        images.append(
-            (
-                HostImageTerm(
-                    "photometric",
-                    V,
-                    Wb,
-                    src_vals,
-                    T_l,
-                    scale_tgt,
-                    pix_w,
-                    _central(T_l) if central else None,
-                    term.penalty,
-                    penalty_scale,
-                    warp.pattern(surf.n_vertices),
-                ),  # fmt: skip
-                float(np.sqrt(w_photo / (pix.size * T_l.shape[2]))),
-            )
+@dataclasses.dataclass(frozen=True, eq=False)
+class ImageSettings:
+    """What every pyramid level of one image fit shares, resolved once from the
+    :class:`~diffffd._fit.terms.ImageTerm`, the landmark terms and the options (:func:`_settings`).
+
+    Attributes:
+        penalty: the photometric penalty (:class:`~diffffd._fit.sparse.Penalty`; its scale
+            ``"auto"`` on the host only).
+        photometric: weight of the photometric term.
+        mask: weight of the silhouette term (used with both alpha images).
+        central: whether the Jacobian samples central-difference gradients
+            (``image_gradient="central"``).
+        landmarks: ``((LandmarkTerm, weight), ...)``.
+        reg: the regularisers.
+        options: the solver options.
+        max_steps: the step limit of each level.
+    """
+
+    penalty: Penalty
+    photometric: float
+    mask: float
+    central: bool
+    landmarks: tuple
+    reg: Regularisation
+    options: SolverOptions
+    max_steps: int | np.integer
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Images:
+    """The checked images of an image term as Gaussian pyramids (finest first; ``None`` where
+    the term has no such image) and the full-resolution ``(H, W)`` of source and target."""
+
+    source: list
+    target: list
+    source_alpha: list | None
+    target_alpha: list | None
+    pixel_weights: list | None
+    source_shape: tuple[int, int]
+    target_shape: tuple[int, int]
+
+    @property
+    def levels(self) -> int:
+        return len(self.source)
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LevelImage:
+    """One image comparison on a pyramid level: the object pixels' source values against a
+    target image level (the photometric term, or the silhouette term's alphas).
+
+    Attributes:
+        values: ``(P, C)`` source values at the object pixels.
+        target: ``(H_l, W_l, C)`` the target image on this level.
+        gradient: ``(H_l, W_l, C, 2)`` its central-difference gradient, or None (the exact
+            derivative of the bilinear samples).
+        weights: ``(P,)`` per-pixel scale of the residuals.
+    """
+
+    values: np.ndarray
+    target: np.ndarray
+    gradient: np.ndarray | None
+    weights: np.ndarray
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class LevelData:
+    """Everything one pyramid level of an image fit needs, built once per level
+    (:func:`_level_data`) and consumed by both the host path (:func:`_host_level`) and the
+    compiled path (:func:`_compiled_level`).
+
+    Attributes:
+        index: the pyramid level, 0 the finest.
+        where: the level as messages name it, e.g. ``"level 2 of 3 (24x24 px)"``.
+        setup: the fit's setup on this level's surface (``setup.surface``).
+        rows: the pull warp's rows of the object pixels (:class:`_PixelRowsHost`).
+        shape: ``(H_l, W_l)`` of the source level.
+        scale: ``(2,)`` full-resolution target pixels per target level pixel.
+        photometric: the photometric comparison.
+        mask: the silhouette comparison (source against target alpha), or None when the fit
+            has none (an alpha missing or ``mask=0``).
+    """
+
+    index: int
+    where: str
+    setup: _Setup
+    rows: _PixelRowsHost
+    shape: tuple[int, int]
+    scale: np.ndarray
+    photometric: LevelImage
+    mask: LevelImage | None
+
+    @property
+    def size(self) -> str:
+        """``"WxH"`` of the source level."""
+        return f"{self.shape[1]}x{self.shape[0]}"
+
+
+@dataclasses.dataclass(frozen=True)
+class _Padding:
+    """The compiled path's padded sizes: pixel rows and target images of every level padded
+    to the finest level's (``Pyramid.pad``), so one program serves all levels."""
+
+    rows: int
+    shape: tuple[int, int]
+
+
+def _padded_rows(a: np.ndarray, pad: _Padding | None, fill=0.0) -> np.ndarray:
+    return a if pad is None else _pad_rows(a, pad.rows, fill)
+
+
+def _padded_image(a: np.ndarray, pad: _Padding | None) -> np.ndarray:
+    return a if pad is None else _pad_image(a, pad.shape)
+
+
+def _settings(term: ImageTerm, landmarks, reg, options: SolverOptions, penalty_scale):
+    """The :class:`ImageSettings` of a fit (checks the weights)."""
+    if options.max_steps is not None:
+        max_steps = options.max_steps
+    else:  # a host step that keeps its matrix costs one pass over the pixels: more, cheaper
+        max_steps = 100 if options.on_host else 30
+    photometric = as_weight("photometric", term.weight)
+    mask = as_weight("mask", term.mask)
+    return ImageSettings(
+        penalty=Penalty(term.penalty, penalty_scale),
+        photometric=photometric,
+        mask=mask,
+        central=term.image_gradient == "central",
+        landmarks=tuple((t, as_weight("landmark_weight", t.weight)) for t in landmarks),
+        reg=reg,
+        options=options,
+        max_steps=max_steps,
+    )
+
+
+def _images(src, tgt, alphas, levels: int) -> _Images:
+    """The pyramids of the checked images (:func:`_check_image_term`)."""
+    if min(src.shape[0], src.shape[1], tgt.shape[0], tgt.shape[1]) < 2**levels:
+        raise FitError(f"images are too small for {levels} pyramid levels.")
+    sa, ta, pw = alphas
+    return _Images(
+        source=_pyramid(src, levels),
+        target=_pyramid(tgt, levels),
+        source_alpha=_pyramid(sa, levels) if sa is not None else None,
+        target_alpha=_pyramid(ta, levels) if ta is not None else None,
+        pixel_weights=_pyramid(pw, levels) if pw is not None else None,
+        source_shape=tuple(src.shape[:2]),
+        target_shape=tuple(tgt.shape[:2]),
+    )
+
+
+def _level_rows(surf: Surface, lv: int, images: _Images) -> _PixelRowsHost:
+    """The pull warp's rows of level ``lv`` (cached per surface and image shapes)."""
+    src_shape, S_l = images.source_shape, images.source[lv]
+    scale_src = np.array([src_shape[1] / S_l.shape[1], src_shape[0] / S_l.shape[0]])
+    rest_l = (np.asarray(surf.rest) + 0.5) / scale_src - 0.5
+    warp = cached_latest(
+        surf,
+        f"pixel_rows {lv}",
+        (src_shape, S_l.shape[:2]),
+        lambda: _PixelRowsHost(*pixel_rows(rest_l, surf.triangles, S_l.shape)),
+    )
+    if warp.n_pixels == 0:
+        raise FitError(
+            "the rest surface covers no pixel centre of the source image; the mesh must lie "
+            "on the image (pixel coordinates, (0, 0) the centre of the top-left pixel)."
         )
-    if ta_pyr is not None and sa_pyr is not None and w_mask > 0:
-        ta = ta_pyr[lv]
-        images.append(
-            (
-                HostImageTerm(
-                    "mask",
-                    V,
-                    Wb,
-                    sa_pyr[lv].reshape(-1, 1)[pix],
-                    ta,
-                    scale_tgt,
-                    np.ones(pix.size),
-                    _central(ta) if central else None,
-                    "l2",
-                    0.05,
-                    warp.pattern(surf.n_vertices),
-                ),  # fmt: skip
-                float(np.sqrt(w_mask / pix.size)),
-            )
+    return warp
+
+
+def _level_data(setup: _Setup, lv: int, rows: _PixelRowsHost, images: _Images, fit) -> LevelData:
+    """The :class:`LevelData` of pyramid level ``lv`` (``setup`` on the level's surface)."""
+    S_l, T_l = images.source[lv], images.target[lv]
+    tgt_shape = images.target_shape
+    pix = np.asarray(rows.pixels)
+    if images.source_alpha is None:
+        pix_w = np.ones(pix.size)
+    else:
+        pix_w = images.source_alpha[lv].reshape(-1)[pix]
+    if images.pixel_weights is not None:
+        pix_w = pix_w * np.sqrt(np.maximum(images.pixel_weights[lv].reshape(-1)[pix], 0.0))
+    photometric = LevelImage(
+        S_l.reshape(-1, S_l.shape[2])[pix], T_l, _central(T_l) if fit.central else None, pix_w
+    )
+    mask = None
+    if images.target_alpha is not None and images.source_alpha is not None and fit.mask > 0:
+        ta = images.target_alpha[lv]
+        mask = LevelImage(
+            images.source_alpha[lv].reshape(-1, 1)[pix],
+            ta,
+            _central(ta) if fit.central else None,
+            np.ones(pix.size),
         )
-    lms = []
-    for i, (lt, w) in enumerate(zip(landmarks, lm_weights, strict=True)):
+    levels = images.levels
+    return LevelData(
+        index=lv,
+        where=f"level {levels - lv} of {levels} ({S_l.shape[1]}x{S_l.shape[0]} px)",
+        setup=setup,
+        rows=rows,
+        shape=tuple(S_l.shape[:2]),
+        scale=np.array([tgt_shape[1] / T_l.shape[1], tgt_shape[0] / T_l.shape[0]]),
+        photometric=photometric,
+        mask=mask,
+    )
+
+
+def _landmark_terms(surface: Surface, fit: ImageSettings) -> list:
+    """``(name, observations, weight)`` of every landmark term with a positive weight."""
+    out = []
+    for i, (lt, w) in enumerate(fit.landmarks):
         if w > 0:
             key = "landmarks" if i == 0 else f"landmarks_{i}"
-            obs = _landmark_observations(surf, lt.source_points, lt.target_points, lt.weights, key)
-            lms.append((obs, key))
-            scales[key] = float(np.sqrt(w / obs.count))
+            obs = _landmark_observations(
+                surface, lt.source_points, lt.target_points, lt.weights, key
+            )
+            out.append((key, obs, w))
+    return out
+
+
+def _host_level(level: LevelData, fit: ImageSettings, y):
+    """One pyramid level on the host (:func:`diffffd._fit.sparse.host_solve`): ``(result, y)``."""
+    setup = level.setup
+    surf = setup.surface
+    n = level.rows.n_pixels
+    pattern = level.rows.pattern(surf.n_vertices)
+    images, scales = [], regulariser_scales(surf, fit.reg)
+    for name, image, weight, penalty, count in (
+        ("photometric", level.photometric, fit.photometric, fit.penalty,
+         n * level.photometric.target.shape[2]),
+        ("mask", level.mask, fit.mask, Penalty("l2", 0.05), n),
+    ):  # fmt: skip
+        if image is not None and weight > 0:
+            term = HostImageTerm(
+                name, pattern, image.values, image.target, level.scale, image.weights,
+                image.gradient, penalty,
+            )  # fmt: skip
+            images.append((term, float(np.sqrt(weight / count))))
+    lms = []
+    for key, obs, w in _landmark_terms(surf, fit):
+        lms.append((obs, key))
+        scales[key] = float(np.sqrt(w / obs.count))
     if not images and not lms:
         raise FitError("every term has weight 0; nothing to fit.")
+    options = fit.options
     rtol = 1e-4 if options.rtol is None else options.rtol
     atol = 1e-3 if options.atol is None else options.atol
-    solved = host_solve(
-        setup, images, lms, reg, scales, y0=y, method=options.method, max_steps=max_steps,
-        rtol=rtol, atol=atol * 2.0**lv,
-    )  # fmt: skip
-    out = finish(setup, solved, [], where=where, max_steps=max_steps, solver=options.name)
+    host = HostOptions(options.method, fit.max_steps, rtol, atol * 2.0**level.index)
+    solved = host_solve(setup, images, lms, fit.reg, scales, y0=y, options=host)
+    out = finish(setup, solved, [], Stage(level.where, fit.max_steps, options.name))
     return out, solved[0]
 
 
-def _level_record(level: int, source, pixels, out) -> dict:
+def _photometric_module(rows, image: LevelImage, level, pad, dtype, **penalty) -> Photometric:
+    """The compiled :class:`~diffffd._fit.residuals.Photometric` of one comparison of ``level``
+    (``rows``: its padded :class:`PixelRows`; ``penalty``: ``penalty`` and ``penalty_scale``
+    where not the defaults)."""
+    T_l = level.photometric.target
+    extent = jnp.asarray([T_l.shape[1], T_l.shape[0]], dtype) if pad is not None else None
+    gradient = image.gradient
+    return Photometric(
+        rows,
+        jnp.asarray(_padded_rows(image.values, pad), dtype),
+        jnp.asarray(_padded_image(image.target, pad), dtype),
+        jnp.asarray(level.scale, dtype),
+        jnp.asarray(_padded_rows(image.weights, pad), dtype),
+        jnp.asarray(_padded_image(gradient, pad), dtype) if gradient is not None else None,
+        extent,
+        **penalty,
+    )
+
+
+def _compiled_level(level: LevelData, fit: ImageSettings, y, pad: _Padding | None, dtype):
+    """One pyramid level as a compiled optimistix solve (:func:`diffffd._fit.solve.solve`):
+    ``(result, y)``."""
+    setup = level.setup
+    surf = setup.surface
+    n = level.rows.n_pixels
+    rows = PixelRows(
+        jnp.asarray(_padded_rows(np.asarray(level.rows.vertices), pad), jnp.int32),
+        jnp.asarray(_padded_rows(np.asarray(level.rows.weights), pad, 1.0 / 3.0), dtype),
+    )
+    terms, scales = regulariser_terms(surf, fit.reg, dtype)
+    if fit.photometric > 0:
+        penalty = {
+            "penalty": fit.penalty.name,
+            "penalty_scale": jnp.asarray(fit.penalty.scale, dtype),
+        }
+        terms["photometric"] = _photometric_module(
+            rows, level.photometric, level, pad, dtype, **penalty
+        )
+        scales["photometric"] = np.sqrt(fit.photometric / (n * level.photometric.values.shape[1]))
+    if level.mask is not None and fit.mask > 0:
+        terms["mask"] = _photometric_module(rows, level.mask, level, pad, dtype)
+        scales["mask"] = np.sqrt(fit.mask / n)
+    for key, obs, w in _landmark_terms(surf, fit):
+        terms[key] = obs.term(dtype)
+        scales[key] = np.sqrt(w / obs.count)
+    if not terms:
+        raise FitError("every term has weight 0; nothing to fit.")
+    arrays = cached(surf, ("arrays", dtype), lambda: SurfaceArrays.from_surface(surf, dtype))
+    problem = _Problem(
+        setup.pose_map(dtype),
+        arrays,
+        terms,
+        {k: jnp.asarray(v, dtype) for k, v in scales.items()},
+    )
+    opt = make_solver(fit.options, rtol=1e-4, atol=1e-3, cg_steps=10, dtype=dtype)
+    solved = solve(opt, y, problem, fit.max_steps)
+    out = finish(setup, solved, [], Stage(level.where, fit.max_steps, fit.options.name))
+    return out, solved[0]
+
+
+def _level_record(level: LevelData, out) -> dict:
     """One pyramid level's entry of ``FitResult.history``."""
     return {
-        "stage": f"level {level}",
-        "shape": source.shape[:2],
-        "pixels": int(pixels.size),
+        "stage": f"level {level.index}",
+        "shape": level.shape,
+        "pixels": level.rows.n_pixels,
         "steps": int(out.steps),
         "cost": out.cost,
         "message": out.message,
@@ -279,7 +524,24 @@ def _level_record(level: int, source, pixels, out) -> dict:
     }
 
 
-def fit_images(
+def _pyramid_levels(setup: _Setup, surfaces, images: _Images, fit: ImageSettings):
+    """``(levels, warnings)``: the :class:`LevelData` of every pyramid level (finest first)
+    and the warnings about the input (issued as :class:`FitWarning` here)."""
+    surface = setup.surface
+    out, warns = [], []
+    for lv, surf in enumerate(surfaces):
+        rows = _level_rows(surf, lv, images)
+        if lv == 0:
+            msg = _coverage_warning(surf, rows, images.source_shape)
+            if msg is not None:
+                warns.append(msg)
+                warnings.warn(msg, FitWarning, stacklevel=4)  # the frame that called fit()
+        lsetup = setup if surf is surface else setup.relevel(surf)
+        out.append(_level_data(lsetup, lv, rows, images, fit))
+    return out, warns
+
+
+def fit_pyramid(
     setup: _Setup,
     term: ImageTerm,
     landmarks: list[LandmarkTerm],
@@ -289,7 +551,8 @@ def fit_images(
     *,
     progress: bool | Callable[[int, int, str], None] = True,
 ) -> FitResult:
-    """Coarse-to-fine image fit of ``term`` (plus optional landmark terms).
+    """Coarse-to-fine image fit of ``term`` (plus optional landmark terms) over the Gaussian
+    pyramid of ``pyramid``, coarsest level first, each level warm-started from the last.
 
     ``progress``: a tqdm bar over the levels (``True``), none (``False``), or a function
     ``progress(done, levels, message)`` called as each level starts and as it ends (``done``
@@ -298,59 +561,19 @@ def fit_images(
     from tqdm.auto import tqdm
 
     surface = setup.surface
-    levels = pyramid.levels
-    # a host step that keeps its matrix costs one pass over the pixels: more, cheaper steps
-    max_steps = (100 if options.on_host else 30) if options.max_steps is None else options.max_steps
-    src, tgt, (sa, ta, pw), penalty_scale = _check_image_term(term)
-    if min(src.shape[0], src.shape[1], tgt.shape[0], tgt.shape[1]) < 2**levels:
-        raise FitError(f"images are too small for {levels} pyramid levels.")
-    w_photo = as_weight("photometric", term.weight)
-    w_mask = as_weight("mask", term.mask)
-    lm_weights = [as_weight("landmark_weight", t.weight) for t in landmarks]
+    src, tgt, alphas, penalty_scale = _check_image_term(term)
+    images = _images(src, tgt, alphas, pyramid.levels)
+    levels = images.levels
+    fit = _settings(term, landmarks, reg, options, penalty_scale)
     surfaces = _level_surfaces(surface, pyramid, options.on_host)
     for s in surfaces:
         s.check_rest("fit_image")  # the pull warp textures from the rest pose
-    pad = pyramid.pad and all(s is surface for s in surfaces)
-    src_pyr, tgt_pyr = _pyramid(src, levels), _pyramid(tgt, levels)
-    sa_pyr = _pyramid(sa, levels) if sa is not None else None
-    ta_pyr = _pyramid(ta, levels) if ta is not None else None
-    pw_pyr = _pyramid(pw, levels) if pw is not None else None
     dtype = default_dtype()
-    central = term.image_gradient == "central"
-
-    # Pixel rows of every level first (host), so padding knows the finest sizes.
-    warps = []
-    warns = []
-    for lv in range(levels):
-        surf, S_l = surfaces[lv], src_pyr[lv]
-        scale_src = np.array([src.shape[1] / S_l.shape[1], src.shape[0] / S_l.shape[0]])
-        rest_l = (np.asarray(surf.rest) + 0.5) / scale_src - 0.5
-        warp = cached_latest(
-            surf,
-            f"pixel_rows {lv}",
-            (src.shape[:2], S_l.shape[:2]),
-            lambda: _PixelRowsHost(*pixel_rows(rest_l, surf.triangles, S_l.shape)),  # noqa: B023
-        )
-        if warp.n_pixels == 0:
-            raise FitError(
-                "the rest surface covers no pixel centre of the source image; the mesh must lie "
-                "on the image (pixel coordinates, (0, 0) the centre of the top-left pixel)."
-            )
-        if lv == 0:
-            msg = _coverage_warning(surf, warp, src.shape)
-            if msg is not None:
-                warns.append(msg)
-                warnings.warn(msg, FitWarning, stacklevel=3)
-        warps.append(warp)
-    n_rows = warps[0].n_pixels if pad else None
-    tgt_shape = tgt.shape[:2]
-
-    def padded_rows(a, fill=0.0):
-        return a if n_rows is None else _pad_rows(a, n_rows, fill)
-
-    def padded_image(a):
-        return a if not pad else _pad_image(a, tgt_shape)
-
+    # Every level's data first (host), so padding knows the finest sizes.
+    data, warns = _pyramid_levels(setup, surfaces, images, fit)
+    pad = None
+    if pyramid.pad and all(s is surface for s in surfaces):
+        pad = _Padding(data[0].rows.n_pixels, images.target_shape)
     host = options.on_host
     if penalty_scale == "auto" and not host:
         raise FitError(
@@ -368,104 +591,17 @@ def fit_images(
         disable=report is not None or not progress,
     )
     for lv in bar:
-        surf, warp = surfaces[lv], warps[lv]
-        S_l, T_l = src_pyr[lv], tgt_pyr[lv]
-        shape = f"{S_l.shape[1]}x{S_l.shape[0]}"
-        where = f"level {levels - lv} of {levels} ({shape} px)"
-        bar.set_postfix_str(shape)
+        level = data[lv]
+        bar.set_postfix_str(level.size)
         if report is not None:
             if out is not None:  # the level before has ended
                 report(levels - 1 - lv, levels, out.message)
-            report(levels - 1 - lv, levels, f"{where}: solving")
-        scale_tgt = np.array([tgt.shape[1] / T_l.shape[1], tgt.shape[0] / T_l.shape[0]])
-        pix = np.asarray(warp.pixels)
-        src_vals = S_l.reshape(-1, S_l.shape[2])[pix]
-        pix_w = np.ones(pix.size) if sa_pyr is None else sa_pyr[lv].reshape(-1)[pix]
-        if pw_pyr is not None:
-            pix_w = pix_w * np.sqrt(np.maximum(pw_pyr[lv].reshape(-1)[pix], 0.0))
-        lsetup = setup if surf is surface else setup.relevel(surf)
+            report(levels - 1 - lv, levels, f"{level.where}: solving")
         if host:
-            out, y = _host_level(
-                lsetup,
-                lv,
-                warp,
-                src_vals,
-                T_l,
-                scale_tgt,
-                pix_w,
-                central,
-                term,
-                penalty_scale,
-                w_photo,
-                w_mask,
-                sa_pyr,
-                ta_pyr,
-                landmarks,
-                lm_weights,
-                reg,
-                options,
-                y,
-                max_steps,
-                where,
-            )
-            history.append(_level_record(lv, S_l, pix, out))
-            if not tree_finite(y):
-                break
-            continue
-        extent = jnp.asarray([T_l.shape[1], T_l.shape[0]], dtype) if pad else None
-        rows = PixelRows(
-            jnp.asarray(padded_rows(np.asarray(warp.vertices)), jnp.int32),
-            jnp.asarray(padded_rows(np.asarray(warp.weights), 1.0 / 3.0), dtype),
-        )
-        terms, scales = regulariser_terms(surf, reg, dtype)
-        if w_photo > 0:
-            terms["photometric"] = Photometric(
-                rows,
-                jnp.asarray(padded_rows(src_vals), dtype),
-                jnp.asarray(padded_image(T_l), dtype),
-                jnp.asarray(scale_tgt, dtype),
-                jnp.asarray(padded_rows(pix_w), dtype),
-                jnp.asarray(padded_image(_central(T_l)), dtype) if central else None,
-                extent,
-                term.penalty,
-                jnp.asarray(penalty_scale, dtype),
-            )
-            scales["photometric"] = np.sqrt(w_photo / (pix.size * S_l.shape[2]))
-        if ta_pyr is not None and sa_pyr is not None and w_mask > 0:
-            terms["mask"] = Photometric(
-                rows,
-                jnp.asarray(padded_rows(sa_pyr[lv].reshape(-1, 1)[pix]), dtype),
-                jnp.asarray(padded_image(ta_pyr[lv]), dtype),
-                jnp.asarray(scale_tgt, dtype),
-                jnp.asarray(padded_rows(np.ones(pix.size)), dtype),
-                jnp.asarray(padded_image(_central(ta_pyr[lv])), dtype) if central else None,
-                extent,
-            )
-            scales["mask"] = np.sqrt(w_mask / pix.size)
-        for i, (lt, w) in enumerate(zip(landmarks, lm_weights, strict=True)):
-            if w > 0:
-                key = "landmarks" if i == 0 else f"landmarks_{i}"
-                obs = _landmark_observations(
-                    surf, lt.source_points, lt.target_points, lt.weights, key
-                )
-                terms[key] = obs.term(dtype)
-                scales[key] = np.sqrt(w / obs.count)
-        if not terms:
-            raise FitError("every term has weight 0; nothing to fit.")
-        arrays = cached(
-            surf, ("arrays", dtype), lambda s=surf: SurfaceArrays.from_surface(s, dtype)
-        )
-        problem = _Problem(
-            lsetup.pose_map(dtype),
-            arrays,
-            terms,
-            {k: jnp.asarray(v, dtype) for k, v in scales.items()},
-        )
-        opt = make_solver(options, rtol=1e-4, atol=1e-3, cg_steps=10, dtype=dtype)
-        solved = solve(opt, y, problem, max_steps)
-        y = solved[0]
-        out = finish(lsetup, solved, [], where=where, max_steps=max_steps, solver=options.name)
-        history.append(_level_record(lv, S_l, pix, out))
+            out, y = _host_level(level, fit, y)
+        else:
+            out, y = _compiled_level(level, fit, y, pad, dtype)
+        history.append(_level_record(level, out))
         if not tree_finite(y):
             break
     bar.close()
@@ -476,6 +612,6 @@ def fit_images(
         history=tuple(history),
         warnings=tuple(warns),
         surface=surface,
-        source_shape=tuple(src.shape[:2]),
-        target_shape=tuple(tgt.shape[:2]),
+        source_shape=images.source_shape,
+        target_shape=images.target_shape,
     )

@@ -30,10 +30,10 @@ from diffffd._fit.problem import (
     regulariser_scales,
     regulariser_terms,
 )
-from diffffd._fit.report import FitResult, tree_finite
+from diffffd._fit.report import FitResult, Stage, tree_finite
 from diffffd._fit.residuals import Landmarks, SurfaceArrays
 from diffffd._fit.solve import finish, make_solver, result_of, solve
-from diffffd._fit.sparse import host_solve
+from diffffd._fit.sparse import HostOptions, host_solve
 from diffffd._locate import locate_points
 from diffffd._surface import Surface
 
@@ -249,19 +249,8 @@ def fit_observations(
             {"stage": "linear", "steps": 1, "cost": cost, "message": "linear solve", "success": ok}
         )
         if linear or not ok:
-            return result_of(
-                points,
-                setup.tension0,
-                setup.normal0,
-                res,
-                1,
-                norms,
-                cost,
-                history,
-                where="linear",
-                max_steps=1,
-                solver="linear",
-            )
+            pose = (points, setup.tension0, setup.normal0)
+            return result_of(pose, res, 1, norms, cost, history, Stage("linear", 1, "linear"))
         if reg.rigidity_model == "arap" and setup.linear_possible and reg.foldover == 0:
             return arap_solve(setup, obs_list, weights, reg, options, points, history)
     if options.on_host:  # host float64, sparse normal equations, nothing compiled
@@ -272,18 +261,14 @@ def fit_observations(
                 named.append((obs, obs.name))
                 scales[obs.name] = float(np.sqrt(w / obs.count))
         tol = 1e-10
-        solved = host_solve(
-            setup,
-            [],
-            named,
-            reg,
-            scales,
-            y0=setup.y0_host(points=points),
-            method=options.method,
-            max_steps=max_steps,
+        host = HostOptions(
+            options.method,
+            max_steps,
             rtol=tol if options.rtol is None else options.rtol,
             atol=tol if options.atol is None else options.atol,
         )
+        y0 = setup.y0_host(points=points)
+        solved = host_solve(setup, [], named, reg, scales, y0=y0, options=host)
     else:
         dtype = default_dtype()
         problem = _observation_problem(setup, obs_list, weights, reg, dtype)
@@ -291,7 +276,7 @@ def fit_observations(
         tol = 1e-10 if dtype == jnp.float64 else 1e-6
         opt = make_solver(options, rtol=tol, atol=tol, cg_steps=50, dtype=dtype)
         solved = solve(opt, y0, problem, max_steps)
-    out = finish(setup, solved, history, where=name, max_steps=max_steps, solver=name)
+    out = finish(setup, solved, history, Stage(name, max_steps, name))
     history.append(
         {
             "stage": name,

@@ -19,15 +19,31 @@ from jaxtyping import Float
 from diffffd._errors import FitError, FitWarning
 from diffffd._mesh import ControlMesh
 
-__all__ = ["FitResult", "FitWarning", "plain_message", "tree_finite"]
+__all__ = ["FitResult", "FitWarning", "Stage", "plain_message", "tree_finite"]
 
 
 def tree_finite(tree) -> bool:
     return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
 
 
-def plain_message(result, *, where: str, max_steps: int | None, solver: str) -> str:
+@dataclasses.dataclass(frozen=True)
+class Stage:
+    """One solve of a fit, as its messages name it.
+
+    Attributes:
+        where: the stage, e.g. ``"level 2 of 3 (48x48 px)"``, ``"linear"``, ``"lm"``.
+        max_steps: its step limit.
+        solver: the solver's name (``"lm"``, ``"arap (local-global)"``, an optimistix class).
+    """
+
+    where: str
+    max_steps: int | None
+    solver: str
+
+
+def plain_message(result, stage: Stage) -> str:
     """What a non-successful optimistix result means, and what to change, in plain words."""
+    where, max_steps, solver = stage.where, stage.max_steps, stage.solver
     if result == optx.RESULTS.nonlinear_max_steps_reached:
         return (
             f"{where}: stopped at the step limit (max_steps={max_steps}, the maximum number of "

@@ -37,7 +37,7 @@ from diffffd._fit.problem import (
     _report,
     _weighted_residuals,
 )
-from diffffd._fit.report import FitResult, plain_message, tree_finite
+from diffffd._fit.report import FitResult, Stage, plain_message, tree_finite
 
 
 class _TruncatedCG(lx.AbstractLinearSolver):
@@ -146,39 +146,26 @@ def solve(solver, y0, problem: _Problem, max_steps: int):
     return sol.value, sol.result, sol.stats["num_steps"], norms, cost
 
 
-def finish(setup, solved, history, *, where: str, max_steps, solver: str) -> FitResult:
+def finish(setup, solved, history, stage: Stage) -> FitResult:
     """:class:`FitResult` of one nonlinear solve (``solved`` as returned by :func:`solve`)."""
     y, result, steps, norms, cost = solved
-    p, t, a = setup.unpack(y)
     norms = {k: float(v) for k, v in norms.items()}
-    return result_of(
-        p,
-        t,
-        a,
-        result,
-        int(steps),
-        norms,
-        float(cost),
-        history,
-        where=where,
-        max_steps=max_steps,
-        solver=solver,
-    )
+    return result_of(setup.unpack(y), result, int(steps), norms, float(cost), history, stage)
 
 
-def result_of(
-    p, t, a, result, steps, norms, cost, history, *, where: str, max_steps, solver: str
-) -> FitResult:
-    """:class:`FitResult` with a plain-words message (``where``: the stage, e.g. a level)."""
+def result_of(pose, result, steps, norms, cost, history, stage: Stage) -> FitResult:
+    """:class:`FitResult` with a plain-words message (``pose``: ``(points, tension, normal)``;
+    ``stage``: where the solve ran, e.g. a pyramid level)."""
+    p, t, a = pose
     ok = bool(result == optx.RESULTS.successful)
     finite = tree_finite((p, t, a)) and all(np.isfinite(v) for v in norms.values())
     if ok and not finite:
         result = optx.RESULTS.nonfinite
         ok = False
     if ok:
-        message = f"{where}: converged in {steps} step{'s' if steps != 1 else ''}"
+        message = f"{stage.where}: converged in {steps} step{'s' if steps != 1 else ''}"
     else:
-        message = plain_message(result, where=where, max_steps=max_steps, solver=solver)
+        message = plain_message(result, stage)
     return FitResult(
         points=p,
         tension=t,

@@ -42,6 +42,8 @@ while it models the cost well (:func:`_iterate`; docs/method.md §Solvers).
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import optimistix as optx
 import scipy.sparse as sp
@@ -51,7 +53,7 @@ from diffffd._fit.problem import cached
 from diffffd._fit.residuals import extended_point_map, laplacian_matrix, rigidity_arrays
 from diffffd._mesh import signed_areas
 
-__all__ = ["HostImageTerm", "PixelPattern", "host_solve", "point_map"]
+__all__ = ["HostImageTerm", "HostOptions", "Penalty", "PixelPattern", "host_solve", "point_map"]
 
 _BACKTRACKS = 4  # halvings of a step that does not decrease the cost
 # A kept Gauss-Newton matrix is rebuilt after a step along which the cost curves more than
@@ -120,27 +122,46 @@ class PixelPattern:
         return self._pairs
 
 
+@dataclasses.dataclass(frozen=True)
+class Penalty:
+    """A photometric penalty and its scale, as :func:`diffffd._fit.residuals.robust_residual`
+    takes them (``ImageTerm.penalty`` and ``ImageTerm.penalty_scale``); ``scale="auto"``:
+    estimated at the start of each level (:meth:`HostImageTerm.estimate_scale`)."""
+
+    name: str = "l2"
+    scale: float | str = 0.05
+
+
+@dataclasses.dataclass(frozen=True)
+class HostOptions:
+    """The resolved settings of one host solve: ``method`` (``"lm"`` or ``"gn"``), its step
+    limit and its stopping tolerances (relative cost decrease, largest parameter move)."""
+
+    method: str
+    max_steps: int | np.integer
+    rtol: float
+    atol: float
+
+
 class HostImageTerm:
     """One photometric (or mask) term of one pyramid level, host float64.
 
-    ``vertices (P, 3)``, ``weights (P, 3)``: the pull-warp rows; ``source (P, C)``;
-    ``target (H, W, C)``, ``gradient (H, W, C, 2)`` or None (exact bilinear derivative);
-    ``scale (2,)`` full-resolution pixels per target pixel; ``pixel_scale (P,)``;
-    ``penalty``/``penalty_scale`` as :func:`diffffd._fit.residuals.robust_residual`;
-    ``pattern``: the rows' :class:`PixelPattern` (built on first use if not given).
+    ``pattern``: the level's pull-warp rows (:class:`PixelPattern`, ``P`` pixels);
+    ``source (P, C)``; ``target (H, W, C)``, ``gradient (H, W, C, 2)`` or None (exact bilinear
+    derivative); ``scale (2,)`` full-resolution pixels per target pixel; ``pixel_scale (P,)``;
+    ``penalty``: a :class:`Penalty`.
     """
 
     def __init__(
-        self, name, vertices, weights, source, target, scale, pixel_scale, gradient, penalty, s,
-        pattern=None,
+        self, name, pattern: PixelPattern, source, target, scale, pixel_scale, gradient,
+        penalty: Penalty,
     ):  # fmt: skip
         self.name = name
-        self.V = np.asarray(vertices, np.int64)
-        self.W = np.asarray(weights, np.float64)
         self.source = np.asarray(source, np.float64)
         self.scale = np.asarray(scale, np.float64)
         self.pixel_sq = np.asarray(pixel_scale, np.float64) ** 2
-        self.penalty = penalty
+        self.penalty = penalty.name
+        s = penalty.scale
         self.s = None if s == "auto" else float(s)  # "auto": set by :meth:`estimate_scale`
         t = np.asarray(target, np.float64)
         self.h, self.w, self.c = t.shape
@@ -153,18 +174,13 @@ class HostImageTerm:
             parts += [g[:, :, 0].T, g[:, :, 1].T]
         self.table = np.ascontiguousarray(np.concatenate(parts, axis=0))
         self.source_t = np.ascontiguousarray(self.source.T)  # (C, P)
-        self._pattern = pattern
-
-    def _rows_of(self, n_vertices) -> PixelPattern:
-        if self._pattern is None:
-            self._pattern = PixelPattern(self.V, self.W, n_vertices)
-        return self._pattern
+        self.pattern = pattern
 
     def _positions(self, finest):
         """``(qx, qy, inside_x, inside_y)``: the pixels' positions in the target level's grid,
         clipped as ``Photometric.positions``, and where the clip is not active (its
         derivative)."""
-        rows = self._rows_of(finest.shape[0]).rows
+        rows = self.pattern.rows
         out = []
         for k, (n, sc) in enumerate(((self.w, self.scale[0]), (self.h, self.scale[1]))):
             v = (rows @ finest[:, k] + 0.5) / sc - 0.5
@@ -256,14 +272,14 @@ class HostImageTerm:
         jy = gy * (iny / self.scale[1])
         bx = omega * np.einsum("cp,cp->p", r, jx)  # half the gradient
         by = omega * np.einsum("cp,cp->p", r, jy)
-        rows_t = self._rows_of(n_vertices).rows_t
+        rows_t = self.pattern.rows_t
         grad = np.stack([rows_t @ bx, rows_t @ by], axis=1)
 
         def blocks():
             dxx = omega * np.einsum("cp,cp->p", jx, jx)
             dxy = omega * np.einsum("cp,cp->p", jx, jy)
             dyy = omega * np.einsum("cp,cp->p", jy, jy)
-            a, _, slot, ww, structure = self._rows_of(n_vertices).pairs()
+            a, _, slot, ww, structure = self.pattern.pairs()
             m = a.size
             out = [np.bincount(slot, ww * np.repeat(d, 9), minlength=m) for d in (dxx, dxy, dyy)]
             return (structure, *out)
@@ -643,10 +659,11 @@ def _factor(H: sp.spmatrix, lam: float):
     return lambda g: -lu.solve(g)
 
 
-def host_solve(setup, images, observations, reg, scales, *, y0, method, max_steps, rtol, atol):
+def host_solve(setup, images, observations, reg, scales, *, y0, options: HostOptions):
     """One host solve: ``(y dict, result, steps, norms, cost)`` like
     :func:`diffffd._fit.solve.solve`; ``y0`` the start parameters (a dict as
-    :meth:`diffffd._fit.problem._Setup.y0` gives)."""
+    :meth:`diffffd._fit.problem._Setup.y0` gives); ``images``, ``observations``, ``scales``
+    as :class:`_Level` takes them."""
     TRACES["host"] += 1
     lvl = _Level(setup, images, observations, reg, scales)
     y = lvl.pack(y0)
@@ -655,7 +672,7 @@ def host_solve(setup, images, observations, reg, scales, *, y0, method, max_step
         for t, _ in images:
             if t.s is None:
                 t.estimate_scale(fin)
-    u, result, steps, norms, cost = _iterate(lvl, y, method, max_steps, rtol, atol)
+    u, result, steps, norms, cost = _iterate(lvl, y, options)
     return lvl.as_dict(u), result, steps, norms, cost
 
 
@@ -663,7 +680,7 @@ def _decreases(new, cost) -> bool:
     return bool(np.isfinite(new[0]) and new[0] < cost)
 
 
-def _iterate(lvl, u, method, max_steps, rtol, atol, reuse=None):
+def _iterate(lvl, u, options: HostOptions, reuse=None):
     """Damped Gauss-Newton steps from ``u``; ``(u, result, steps, norms, cost)``.
 
     ``reuse`` (default: when the level has image terms) keeps the factored Gauss-Newton
@@ -677,6 +694,7 @@ def _iterate(lvl, u, method, max_steps, rtol, atol, reuse=None):
     than the cost, as the IRLS model of a redescending penalty is, was tried: more steps on
     the real-photograph benchmark, not fewer.)
     """
+    method, max_steps, rtol, atol = options.method, options.max_steps, options.rtol, options.atol
     if reuse is None:
         reuse = bool(lvl.images)
     steps = 0
