@@ -633,57 +633,49 @@ def _add_fit(sub):
     return p
 
 
-def _run_fit(args) -> int:
-    if args.no_compile_cache:
-        import os
-
-        os.environ["DIFFFFD_NO_COMPILE_CACHE"] = "1"
-        from diffffd._cache import configure
-
-        configure()
-    # Every output path is checked before any work (a bad path must not cost a fit).
+def _check_fit_outputs(args) -> None:
+    """Every output path of ``fit``, checked before any work (a bad path must not cost a fit)."""
     from diffffd._commands.fit import fit_output_paths
 
-    out, *pictures = fit_output_paths(args.output)
+    _, *pictures = fit_output_paths(args.output)
     _check_output(args.output, suffixes=(".json",), what="the fitted scene (JSON)")
     for extra in pictures:
         _check_output(str(extra), suffixes=(".png",), what="an image", option="-o (derived)")
     if args.field:
-        _check_output(
-            args.field, suffixes=(".npz",), what="the displacement field", option="--field"
-        )
+        what = "the displacement field"
+        _check_output(args.field, suffixes=(".npz",), what=what, option="--field")
+
+
+def _run_fit(args) -> int:
+    if args.no_compile_cache:
+        import os
+
+        from diffffd._cache import configure
+
+        os.environ["DIFFFFD_NO_COMPILE_CACHE"] = "1"
+        configure()
+    _check_fit_outputs(args)
     import dataclasses
     import warnings
-    from pathlib import Path
 
     from diffffd._commands.fit import FitSettings, fit_scene, read_landmark_pairs, write_fit
-    from diffffd._fit import FitWarning
+    from diffffd._errors import FitWarning
     from diffffd._io.meshfile import load_scene_or_mesh
 
     scene = load_scene_or_mesh(args.mesh)
-    settings = FitSettings(
-        **{f.name: getattr(args, f.name) for f in dataclasses.fields(FitSettings)}
-    )
+    fields = dataclasses.fields(FitSettings)
+    settings = FitSettings(**{f.name: getattr(args, f.name) for f in fields})
     landmarks = read_landmark_pairs(args.landmarks) if args.landmarks else None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FitWarning)  # printed below from result.warnings
         result = fit_scene(
-            scene,
-            args.source,
-            args.target,
-            landmarks=landmarks,
-            settings=settings,
-            levels=args.subdiv,
-            progress=not args.no_progress,
-        )
-    report = {
-        "source": str(Path(args.source).resolve()),
-        "target": str(Path(args.target).resolve()),
-    }
-    report.update(levels=args.levels, solver=args.solver, penalty=args.penalty)
+            scene, args.source, args.target, landmarks=landmarks, settings=settings,
+            levels=args.subdiv, progress=not args.no_progress,
+        )  # fmt: skip
     written = write_fit(
-        out, scene, result, source=args.source, target=args.target, field=args.field, report=report
-    )
+        args.output, scene, result, source=args.source, target=args.target, field=args.field,
+        settings=settings,
+    )  # fmt: skip
     print(f"wrote {', '.join(map(str, written))}")
     print(result.summary())
     if not result.success:

@@ -223,7 +223,7 @@ def write_fit(
     source: str | os.PathLike,
     target,
     field: str | os.PathLike | None = None,
-    report: dict | None = None,
+    settings: FitSettings | None = None,
 ) -> list[Path]:
     """Write a fit's files, all or none: the fitted scene ``path`` (the rest mesh, ``source``
     as its image, the rest pose at time 0 and the fitted pose at time 1, the fit report in
@@ -237,7 +237,8 @@ def write_fit(
         source: the source picture's file (the fitted scene's image).
         target: the target picture (array or path), for the difference image.
         field: optional ``.npz`` path of the displacement field.
-        report: extra fields for ``metadata["fit"]`` (beside ``result.report()``).
+        settings: the :class:`FitSettings` of the fit (its pyramid levels, solver and penalty
+            go into ``metadata["fit"]`` beside ``result.report()`` and the two pictures' paths).
 
     Returns:
         The paths written.
@@ -246,12 +247,20 @@ def write_fit(
     surface = result.surface
     picture = _picture(source)
     tgt = _picture(target)
+    settings = FitSettings() if settings is None else settings
+    report = {
+        "source": str(Path(source).resolve()),
+        "target": str(Path(target).resolve()) if not hasattr(target, "shape") else None,
+        "levels": settings.levels,
+        "solver": settings.solver,
+        "penalty": settings.penalty,
+    }
     fitted = Scene(
         mesh=scene.mesh,
         image=Path(source).resolve(),
         levels=surface.levels,
         poses=(Pose(time=0.0), Pose(result.points, result.tension, result.normal, time=1.0)),
-        metadata={**scene.metadata, "fit": {**result.report(), **(report or {})}},
+        metadata={**scene.metadata, "fit": {**result.report(), **report}},
     )
     finest = surface.evaluate(result.points, tension=result.tension, normal=result.normal)
     warped = np.asarray(render(surface, finest, picture, shape=tgt.shape[:2]))
