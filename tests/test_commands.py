@@ -88,7 +88,7 @@ def editor(request, tmp_path):
         s.stop()
 
 
-def test_mesh_job_gives_the_same_mesh_both_ways(folder, editor, tmp_path):
+def test_mesh_job_gives_the_same_mesh_both_ways(folder, scene_file, editor, tmp_path):
     ed = editor(folder / "disk.png")
     ed.app.document.levels = 2
     ed.run("auto_mesh", n_points=24, pin_border=True)
