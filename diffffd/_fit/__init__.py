@@ -6,18 +6,23 @@ Modules, in dependency order:
   linear fits;
 - :mod:`~diffffd._fit.options`: settings objects (regularisation, unknowns, pyramid, solver);
 - :mod:`~diffffd._fit.terms`: the data terms of the general :func:`fit`;
-- :mod:`~diffffd._fit.report`: :class:`FitResult` and plain-words messages;
+- :mod:`~diffffd._fit.report`: :class:`FitResult` and plain-words messages (:class:`FitWarning`
+  itself lives in :mod:`diffffd._errors`, below this package);
 - :mod:`~diffffd._fit.problem`: parameters, pose map, weighted residuals, per-surface caches;
 - :mod:`~diffffd._fit.solve`: optimistix solvers and the compiled solve;
 - :mod:`~diffffd._fit.sparse`: the host Levenberg-Marquardt / Gauss-Newton on sparse normal
   equations (the default nonlinear solver; nothing compiled);
 - :mod:`~diffffd._fit.linear`: the sparse linear least-squares fit;
+- :mod:`~diffffd._fit.arap`: local-global (as-rigid-as-possible) iterations of positions-only
+  landmark and pose fits with rigidity;
 - :mod:`~diffffd._fit.observations`: landmark and pose fits;
-- :mod:`~diffffd._fit.image`: coarse-to-fine image fits;
+- :mod:`~diffffd._fit.image`: coarse-to-fine image fits (``fit_pyramid``: one record per
+  pyramid level, solved on the host or compiled);
 - :mod:`~diffffd._fit.field`: dense displacement fields for other tools;
 - :mod:`~diffffd._fit.api`: :func:`fit` and its wrappers.
 """
 
+from diffffd._errors import FitWarning as FitWarning
 from diffffd._fit.api import fit as fit
 from diffffd._fit.api import fit_image as fit_image
 from diffffd._fit.api import fit_landmarks as fit_landmarks
@@ -29,7 +34,6 @@ from diffffd._fit.options import Regularisation as Regularisation
 from diffffd._fit.options import SolverOptions as SolverOptions
 from diffffd._fit.options import Unknowns as Unknowns
 from diffffd._fit.report import FitResult as FitResult
-from diffffd._fit.report import FitWarning as FitWarning
 from diffffd._fit.terms import ImageTerm as ImageTerm
 from diffffd._fit.terms import LandmarkTerm as LandmarkTerm
 from diffffd._fit.terms import PoseTerm as PoseTerm

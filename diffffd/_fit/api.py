@@ -174,32 +174,23 @@ def fit_landmarks(
 ) -> FitResult:
     """Fit the control mesh so that deformed source landmarks hit target points.
 
+    ``fit(surface, [LandmarkTerm(source_points, target_points, 1.0, weights)], ...)``.
+
     Args:
-        surface: the rest surface; source landmarks are located in its rest limit surface
-            (texture coordinates) once, on the host.
-        source_points: ``(P, 2)`` landmarks on the object in the source (rest) image, pixels.
-        target_points: ``(P, 2)`` where each should go, pixels.
-        weights: ``(P,)`` non-negative per-landmark weights (default 1).
-        unknowns: what may change (:class:`Unknowns`; or the keywords ``free`` -- control
-            points to fit, ``None``: all, a bool mask ``(n,)`` or indices --, ``fit_tension``,
-            ``fit_normal`` -- all (``True``) or the listed interpolating vertices).
-        regularisation: :class:`Regularisation` (or the keywords ``smoothness`` (default
-            ``1e-4``, relative to the mean squared landmark error, both px^2; ``0`` gives the
-            minimum-norm displacement), ``rigidity``, ``foldover``, ``foldover_fraction``).
-        solver: ``"lm"``, ``"gn"``, ``"bfgs"``, an optimistix solver or :class:`SolverOptions`
-            (or the keywords ``max_steps`` (200), ``rtol``, ``atol`` (``1e-10`` in float64,
-            ``1e-6`` in float32), ``linear_solver`` (``"auto"`` or ``"qr"``: ``"lm"`` and ``"gn"``
-            run on the host on sparse normal equations, float64, nothing compiled; ``"cg"``:
-            the compiled optimistix solve with matrix-free truncated CG), ``cg_steps`` (50)).
+        surface: the rest surface.
+        source_points, target_points, weights: the :class:`LandmarkTerm`'s fields (documented
+            there).
+        unknowns, regularisation, solver: the settings, as in :func:`fit` (:class:`Unknowns`,
+            :class:`Regularisation`, :class:`SolverOptions` or a solver name; their fields
+            and defaults are documented there).
         points0, tension0, normal0: start pose (default: the mesh's own values).
+        **options: any field of the settings by name (``smoothness``, ``free``, ``max_steps``,
+            ...), as in :func:`fit`.
 
     Positions-only fits with ``rigidity = foldover = 0`` are linear and solved in one sparse
-    least-squares solve (float64, host); others run the nonlinear solver from that solution,
-    except positions-only fits with ``rigidity > 0`` and ``foldover = 0``: with the default
-    ``rigidity_model="arap"`` they minimise the same objective by :class:`diffffd.Pins`-style
-    local-global iterations (:mod:`diffffd._fit.arap`; milliseconds, no compilation;
-    ``max_steps`` caps the iterations, 500, and ``atol`` is the step test, ``1e-6`` px).
-    ``rigidity_model="triangles"`` runs the nonlinear solver instead.
+    least-squares solve (float64, host); the others start from that solution: positions-only
+    fits with ``rigidity > 0`` and ``foldover = 0`` by local-global iterations
+    (``Regularisation.rigidity_model="arap"``), the rest by the nonlinear solver.
 
     Returns:
         A :class:`FitResult`; ``residuals["landmarks"]`` is the 2-norm of the landmark errors
@@ -253,16 +244,30 @@ def fit_pose(
 ) -> FitResult:
     """Fit the control mesh so that finest limit positions match a target pose.
 
+    ``fit(surface, [PoseTerm(target_positions, vertices, 1.0, weights)], ...)``.
+
     Args:
         surface: the surface whose finest vertices are compared.
-        target_positions: ``(V, 2)`` target positions (pixels) of ``vertices``.
-        vertices: ``(V,)`` finest vertex indices (default: all ``N``, in order). Finest vertex
-            ``i < n`` is control vertex ``i``.
-        weights: ``(V,)`` per-vertex weights (default 1).
+        target_positions, vertices, weights: the :class:`PoseTerm`'s fields (documented
+            there).
 
     The other arguments are those of :func:`fit_landmarks` (``smoothness`` defaults to 0
-    here: a full pose usually determines every control point). Returns a :class:`FitResult`
-    with ``residuals["pose"]`` in pixels.
+    here: a full pose usually determines every control point).
+
+    Returns:
+        A :class:`FitResult` with ``residuals["pose"]`` in pixels.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [20.0, 20.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> target = np.asarray(surface.rest) + [1.0, 0.5]  # the whole limit surface moved
+        >>> r = diffffd.fit_pose(surface, target)
+        >>> r.success, np.round(r.points - mesh.points, 6).tolist()
+        (True, [[1.0, 0.5], [1.0, 0.5], [1.0, 0.5], [1.0, 0.5]])
     """
     if regularisation is None:
         regularisation = Regularisation(smoothness=0.0)
@@ -306,52 +311,29 @@ def fit_image(
 ) -> FitResult:
     """Register ``source`` onto ``target`` by deforming the control mesh (pull warp).
 
-    The surface's rest pose lives in the source image: the object is the set of source pixels
-    inside the rest limit surface. The fit minimises, coarse to fine,
-    ``photometric * mean_p rho(||target(q_p) - source_p||)`` (``q_p`` the deformed position
-    of object pixel ``p``, bilinear sampling, edge-replicated off the image; ``rho`` the
-    penalty) plus the regularisers, optional alpha and landmark terms.
+    ``fit(surface, [ImageTerm(source, target, ...), LandmarkTerm(...)], ...)``: the surface's
+    rest pose lives in the source image; the photometric term (:class:`ImageTerm`) and the
+    regularisers are minimised coarse to fine over a Gaussian pyramid (:class:`Pyramid`).
 
     Args:
         surface: rest surface in source pixel coordinates.
-        source, target: float images ``(H, W)`` or ``(H, W, C)`` in [0, 1] (they may differ in
-            size; both in their own pixel grids).
-        photometric: weight of the photometric term.
-        penalty, penalty_scale: ``"l2"``, or a robust ``"charbonnier"`` / ``"huber"`` penalty
-            that turns linear above ``penalty_scale`` (intensity): occluded or changed pixels
-            then pull with a bounded force; or ``"cauchy"``, redescending above it (occluded
-            pixels stop pulling; recommended for occlusions with ``penalty_scale="auto"``,
-            estimated per level from the median residual; see :class:`ImageTerm`).
-        pixel_weights: optional ``(H, W)`` non-negative source-grid weights (0 ignores a pixel).
-        source_alpha, target_alpha: optional ``(H, W)`` alpha/mask images in [0, 1]. With
-            ``source_alpha``, pixels are weighted by it; with both, a silhouette term
-            ``mask * mean_p (target_alpha(q_p) - source_alpha_p)^2`` pulls the object inside the
-            target silhouette (``target_alpha`` alone is not used).
-        landmarks: optional ``(source_points (P, 2), target_points (P, 2))`` to add a landmark
-            term with weight ``landmark_weight`` (mean squared px).
-        image_gradient: ``"central"`` (default): the Jacobian samples the central-difference
-            gradient of each target level bilinearly, which is continuous in position, so
-            LM/GN converge in a few steps (ITK's metrics do the same); ``"bilinear"``: the
-            exact derivative of the bilinear samples.
-        unknowns: :class:`Unknowns` (or ``free``, ``fit_tension``, ``fit_normal``).
-        regularisation: :class:`Regularisation` (default ``smoothness=1e-4, foldover=1e-3``;
-            or the keywords ``smoothness``, ``rigidity``, ``foldover``, ``foldover_fraction``).
-        pyramid: :class:`Pyramid` (or ``levels`` (3), ``surface_levels`` (``"auto"``: one
-            subdivision level fewer per coarser pyramid level on the host solve), ``pad``).
-        solver: ``"lm"`` (Levenberg-Marquardt, default), ``"gn"`` (Gauss-Newton) -- both on the
-            host, float64, on the sparse Gauss-Newton normal equations assembled from the
-            pixels (nothing compiled; ``linear_solver="cg"`` selects the compiled optimistix
-            solve with matrix-free truncated CG instead) -- ``"bfgs"``, an optimistix solver, or
-            :class:`SolverOptions` (or the keywords ``max_steps`` -- steps *per level*, 100 (30 compiled) --,
-            ``rtol`` (``1e-4``), ``atol`` (``1e-3`` px at the finest level, doubled per coarser
-            level), ``linear_solver``, ``cg_steps`` (10, compiled path)). Reaching
-            ``max_steps`` at the finest level gives ``success=False`` (coarse levels are warm
-            starts; see ``history``).
+        source, target: float images ``(H, W)`` or ``(H, W, C)`` in [0, 1] (each in its own
+            pixel grid).
+        photometric: the :class:`ImageTerm`'s ``weight``.
+        penalty, penalty_scale, pixel_weights: the :class:`ImageTerm`'s fields (documented
+            there).
+        source_alpha, target_alpha, mask, image_gradient: the :class:`ImageTerm`'s fields too.
+        landmarks: optional ``(source_points (P, 2), target_points (P, 2))``: adds a
+            :class:`LandmarkTerm` whose ``weight`` is ``landmark_weight``.
+        unknowns, regularisation, pyramid, solver: the settings, as in :func:`fit`
+            (:class:`Unknowns`, :class:`Regularisation` -- here by default
+            ``smoothness=1e-4, foldover=1e-3`` --, :class:`Pyramid`, :class:`SolverOptions` or
+            a solver name; their fields and this fit's defaults are documented there).
         points0, tension0, normal0: start pose (default: the mesh's own values).
-        progress: show a tqdm bar over pyramid levels; or a function
-            ``progress(done, levels, message)``, called as each level starts (``"level 1 of 3
-            (24x24 px): solving"``) and ends (the level's report); an exception it raises
-            stops the fit.
+        progress: as in :func:`fit`; the messages read ``"level 1 of 3 (24x24 px): solving"``
+            as a level starts, then the level's report.
+        **options: any field of the settings by name (``smoothness``, ``free``, ``levels``,
+            ``max_steps``, ...), as in :func:`fit`.
 
     Returns:
         A :class:`FitResult` whose ``residuals`` are the finest level's (``"photometric"``:

@@ -70,6 +70,21 @@ class DisplacementField:
         source_valid: ``(H, W)`` bool, source pixels inside the rest surface.
         target_to_source: ``(Ht, Wt, 2)`` ``phi^-1(q) - q``, 0 where invalid.
         target_valid: ``(Ht, Wt)`` bool, target pixels inside the deformed surface.
+
+    Made by :func:`diffffd.displacement_field` or :meth:`diffffd.FitResult.field`.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[-4.0, -4.0], [12.0, -4.0], [-4.0, 12.0], [12.0, 12.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> field = diffffd.displacement_field(surface, mesh.points + [1.0, 0.0], shape=(8, 8))
+        >>> bool(field.source_valid.all()), bool(field.target_valid[:, 1:].all())
+        (True, True)
+        >>> np.round(field.inverse_map([[5.0, 4.0]]), 3).tolist()  # target -> source points
+        [[4.0, 4.0]]
     """
 
     source_to_target: Float[np.ndarray, "H W 2"]
@@ -142,6 +157,19 @@ def displacement_field(
         points, tension, normal: the pose (e.g. a :class:`FitResult`'s).
         shape: ``(H, W)`` of the source grid.
         target_shape: ``(Ht, Wt)`` of the target grid (default ``shape``).
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[-4.0, -4.0], [12.0, -4.0], [-4.0, 12.0], [12.0, 12.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> field = diffffd.displacement_field(surface, mesh.points + [1.0, 0.0], shape=(8, 8))
+        >>> field.source_to_target.shape, field.target_to_source.shape
+        ((8, 8, 2), (8, 8, 2))
+        >>> np.round(field.source_to_target[3, 5], 3).tolist()  # (dx, dy) px
+        [1.0, 0.0]
     """
     shape = tuple(int(s) for s in tuple(shape)[:2])
     target_shape = shape if target_shape is None else tuple(int(s) for s in target_shape[:2])

@@ -52,9 +52,16 @@ def as_weight(name: str, value) -> float:
 class Regularisation:
     """Weights of the regularisers (docs/method.md §Fitting energies).
 
+    Every fit function takes each field as a keyword too (``smoothness=1e-3``, ...). Without
+    ``regularisation``, :func:`diffffd.fit` and :func:`diffffd.fit_landmarks` use
+    ``Regularisation()``, :func:`diffffd.fit_pose` ``smoothness=0`` (a full pose usually
+    determines every control point) and :func:`diffffd.fit_image` ``smoothness=1e-4,
+    foldover=1e-3``.
+
     Attributes:
         smoothness: weight of the affine-precise Laplacian of the control displacement (px^2
-            against the data term's mean squared error).
+            against the data term's mean squared error, e.g. the mean squared landmark error);
+            ``0`` in a landmark fit gives the minimum-norm displacement.
         rigidity: weight of as-rigid-as-possible on the control triangles (nonlinear).
         foldover: weight of the fold-over barrier on finest triangles (nonlinear), active where
             a triangle keeps less than ``foldover_fraction`` of its rest area.
@@ -66,6 +73,20 @@ class Regularisation:
             (:mod:`diffffd._fit.arap`; milliseconds, no compilation); every other fit as
             ``"triangles"``: the nonlinear solver. Further models plug in here and in
             :func:`diffffd._fit.problem.regulariser_terms`.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [20.0, 20.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> reg = diffffd.Regularisation(smoothness=1e-3, rigidity=1e-2)
+        >>> reg.linear  # rigidity is not a quadratic term
+        False
+        >>> r = diffffd.fit_landmarks(surface, [[10.0, 10.0]], [[11.0, 10.0]], regularisation=reg)
+        >>> r.success, r.message
+        (True, 'arap: converged in ... steps')
     """
 
     smoothness: float | int = 1e-4
@@ -96,12 +117,28 @@ class Regularisation:
 class Unknowns:
     """What the solver may change; everything else stays at its start value.
 
+    The fit functions also take the fields as the keywords ``free`` (``points``),
+    ``fit_tension`` (``tension``) and ``fit_normal`` (``normal``). Default: every control
+    point, no tension or normal.
+
     Attributes:
         points: control points to fit: ``None`` (all), a bool mask ``(n,)`` or indices.
         tension: also fit the tension (in log space) of all (``True``) or the listed
             interpolating vertices.
         normal: also fit the normal (radians) of all (``True``) or the listed interpolating
             vertices.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [20.0, 20.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> only_3 = diffffd.Unknowns(points=[3])
+        >>> r = diffffd.fit_landmarks(surface, [[15.0, 15.0]], [[16.0, 15.0]], unknowns=only_3)
+        >>> r.success, bool(np.all(r.points[:3] == mesh.points[:3]))  # the others stay
+        (True, True)
     """
 
     points: Any = None
@@ -112,6 +149,9 @@ class Unknowns:
 @dataclasses.dataclass(frozen=True)
 class Pyramid:
     """Coarse-to-fine levels of an image fit (docs/method.md §Pyramids).
+
+    The image fits also take the fields as keywords (``levels=2``, ``surface_levels``,
+    ``pad``).
 
     Attributes:
         levels: Gaussian pyramid levels (1: no pyramid); level ``l`` is downscaled by ``2^l``.
@@ -129,6 +169,21 @@ class Pyramid:
             a 2-core CPU, 256^2: a first run of 73 s instead of 193 s under load, see
             ``experiments/bench_fit_cold.py``), at the price of coarse steps as costly as fine
             ones (a warm fit 1.6x slower): set False for many fits of one size in one process.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> yy, xx = np.mgrid[0:24, 0:24]
+        >>> source = 0.5 + 0.4 * np.sin(xx / 3.0) * np.cos(yy / 4.0)
+        >>> target = 0.5 + 0.4 * np.sin((xx - 1.0) / 3.0) * np.cos(yy / 4.0)
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[-4.0, -4.0], [28.0, -4.0], [-4.0, 28.0], [28.0, 28.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> pyramid = diffffd.Pyramid(levels=2, surface_levels=None)
+        >>> r = diffffd.fit_image(diffffd.Surface(mesh, levels=1), source, target,
+        ...                       pyramid=pyramid, progress=False)
+        >>> r.success, [h["shape"] for h in r.history]  # coarse to fine
+        (True, [(12, 12), (24, 24)])
     """
 
     levels: int = 3
@@ -160,20 +215,48 @@ class Pyramid:
 class SolverOptions:
     """The nonlinear solver and its limits.
 
+    The fit functions take it as ``solver=`` (or just the ``method``: ``solver="gn"``), and its
+    other fields as keywords (``max_steps=50``, ``rtol``, ``atol``, ``linear_solver``,
+    ``cg_steps``).
+
     Attributes:
         method: ``"lm"`` (Levenberg-Marquardt, default), ``"gn"`` (Gauss-Newton), ``"bfgs"``,
             or an optimistix solver instance (an ``optx.AbstractLeastSquaresSolver`` or
             ``optx.AbstractMinimiser``, used as given: its own tolerances, norm and linear
             solver; ``rtol``, ``atol``, ``linear_solver`` and ``cg_steps`` are then ignored).
         max_steps: step limit of each solve (per pyramid level); ``None``: the fit's default
-            (200 for landmarks and poses; for images 100 per level on the host, 30 compiled).
-        rtol, atol: optimistix tolerances; ``None``: the fit's default.
+            (200 for landmarks and poses, 500 local-global iterations for
+            ``rigidity_model="arap"``; for images 100 per level on the host, 30 compiled).
+            Reaching it at the finest level gives ``success=False`` (coarse levels are warm
+            starts; see ``FitResult.history``).
+        rtol, atol: the stopping tolerances (relative cost decrease; largest parameter step,
+            px); ``None``: the fit's default: ``1e-10`` for landmarks and poses (``1e-6`` on
+            the compiled path in float32; ``atol`` ``1e-6`` px for the local-global
+            iterations); for images ``rtol=1e-4`` and ``atol=1e-3`` px at the finest level,
+            doubled per coarser level on the host.
         linear_solver: ``"auto"`` (default) or ``"qr"``: ``"lm"`` and ``"gn"`` run on the host
             (float64, sparse normal equations, direct solves, nothing compiled;
             :mod:`diffffd._fit.sparse`); ``"cg"``: the compiled optimistix solve with
             matrix-free truncated CG on the normal equations (:mod:`diffffd._fit.solve`).
         cg_steps: CG iterations per step of the compiled path; ``None``: 50 for landmarks and
             poses, 10 for images.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [20.0, 20.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> options = diffffd.SolverOptions("gn", max_steps=20)
+        >>> options.name, options.on_host
+        ('gn', True)
+        >>> diffffd.SolverOptions(linear_solver="cg").on_host  # the compiled optimistix solve
+        False
+        >>> r = diffffd.fit_landmarks(surface, [[10.0, 10.0]], [[11.0, 10.0]], solver=options,
+        ...                           foldover=1e-3)  # the barrier makes the fit nonlinear
+        >>> r.success, r.history[-1]["stage"], r.steps <= 20
+        (True, 'gn', True)
     """
 
     method: Any = "lm"

@@ -93,6 +93,23 @@ class FitResult:
         source_shape, target_shape: ``(H, W)`` of the images of an image fit, else None.
 
     ``surface.evaluate(r.points, tension=r.tension, normal=r.normal)`` is the fitted pose.
+
+    Examples:
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [20.0, 20.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> r = diffffd.fit_landmarks(diffffd.Surface(mesh, levels=1), [[10.0, 10.0]],
+        ...                           [[11.0, 10.0]])
+        >>> r.success, r.steps_per_level
+        (True, (1,))
+        >>> print(r.summary().splitlines()[0])
+        fit: linear: converged in 1 step
+        >>> sorted(r.report())
+        ['cost', 'history', 'message', 'residuals', 'steps', 'steps_per_level', 'success',
+         'warnings']
+        >>> r.mesh(mesh).points.shape  # the fitted control mesh
+        (4, 2)
     """
 
     points: Float[np.ndarray, "n 2"]

@@ -18,11 +18,28 @@ __all__ = ["LandmarkTerm", "PoseTerm", "ImageTerm"]
 class LandmarkTerm:
     """Deformed source landmarks should hit target points.
 
+    :func:`diffffd.fit_landmarks` builds one from its ``source_points``, ``target_points`` and
+    ``weights`` (``weight=1``); :func:`diffffd.fit_image` from ``landmarks=(source_points,
+    target_points)`` with ``weight=landmark_weight``.
+
     Attributes:
-        source_points: ``(P, 2)`` points on the object in the source (rest) image, pixels.
+        source_points: ``(P, 2)`` points on the object in the source (rest) image, pixels;
+            located in the rest limit surface (texture coordinates) once, on the host (a point
+            outside it is a :class:`~diffffd.FitError` naming the landmark).
         target_points: ``(P, 2)`` where each should go, pixels.
         weight: weight of the mean squared landmark error (px^2).
-        weights: optional ``(P,)`` non-negative per-landmark weights.
+        weights: optional ``(P,)`` non-negative per-landmark weights (default 1).
+
+    Examples:
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [20.0, 20.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> term = diffffd.LandmarkTerm([[5.0, 10.0], [15.0, 10.0]], [[6.0, 10.0], [16.0, 11.0]])
+        >>> r = diffffd.fit(surface, [term], smoothness=0.0)
+        >>> r.success, round(r.residuals["landmarks"], 6)
+        (True, 0.0)
     """
 
     source_points: Any
@@ -35,11 +52,27 @@ class LandmarkTerm:
 class PoseTerm:
     """Finest limit positions should match a target pose.
 
+    :func:`diffffd.fit_pose` builds one from its ``target_positions``, ``vertices`` and
+    ``weights`` (``weight=1``).
+
     Attributes:
         target_positions: ``(V, 2)`` target positions (pixels) of ``vertices``.
-        vertices: ``(V,)`` finest vertex indices (default: all, in order).
+        vertices: ``(V,)`` finest vertex indices (default: all ``N``, in order); finest vertex
+            ``i < n`` is control vertex ``i``.
         weight: weight of the mean squared position error (px^2).
-        weights: optional ``(V,)`` per-vertex weights.
+        weights: optional ``(V,)`` per-vertex weights (default 1).
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[0.0, 0.0], [20.0, 0.0], [0.0, 20.0], [20.0, 20.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> target = np.asarray(surface.rest) + [1.0, -2.0]  # every finest vertex moved
+        >>> r = diffffd.fit(surface, [diffffd.PoseTerm(target)])
+        >>> r.success, bool(np.allclose(r.points, mesh.points + [1.0, -2.0], atol=1e-6))
+        (True, True)
     """
 
     target_positions: Any
@@ -52,15 +85,22 @@ class PoseTerm:
 class ImageTerm:
     """The source image, pulled back through the deformation, should match the target.
 
+    The object is the set of source pixels inside the rest limit surface (the rest pose lives
+    in the source image); the term is ``weight * mean_p rho(||target(q_p) - source_p||)``,
+    ``q_p`` the deformed position of object pixel ``p`` (bilinear samples, the target's border
+    extended off the image), ``rho`` the penalty. :func:`diffffd.fit_image` builds one from its
+    keywords of the same names (``photometric`` is ``weight``).
+
     Attributes:
         source, target: float images ``(H, W)`` or ``(H, W, C)`` in [0, 1] (each in its own
             pixel grid; they may differ in size).
         weight: weight of the mean photometric penalty (intensity^2).
-        penalty: ``"l2"`` (least squares), ``"charbonnier"`` or ``"huber"`` (robust: an
-            outlier pixel -- occluded, changed -- pulls with a force bounded by
-            ``penalty_scale`` instead of its residual), or ``"cauchy"`` (redescending: an
-            outlier's force falls as its residual grows; recommended for occlusions, with
-            ``penalty_scale="auto"``); see :func:`diffffd._fit.residuals.robust_residual`.
+        penalty: ``"l2"`` (least squares), ``"charbonnier"`` or ``"huber"`` (robust: above
+            ``penalty_scale`` they turn linear, so an outlier pixel -- occluded, changed --
+            pulls with a bounded force instead of its residual), or ``"cauchy"`` (redescending
+            above it: an outlier's force falls as its residual grows, occluded pixels stop
+            pulling; recommended for occlusions, with ``penalty_scale="auto"``); see
+            :func:`diffffd._fit.residuals.robust_residual`.
         penalty_scale: where the robust penalty leaves its quadratic part (intensity), or
             ``"auto"`` (host solvers): four robust standard deviations of the residuals at the
             start of each pyramid level (``4 * 1.4826 * median``).
@@ -69,11 +109,26 @@ class ImageTerm:
         source_alpha, target_alpha: optional ``(H, W)`` alpha images in [0, 1]. With
             ``source_alpha``, pixels are weighted by it; with both, a silhouette term
             ``mask * mean_p (target_alpha(q_p) - source_alpha_p)^2`` pulls the object inside
-            the target silhouette.
+            the target silhouette (``target_alpha`` alone is not used).
         mask: weight of the silhouette term.
-        image_gradient: ``"central"`` (the Jacobian interpolates central-difference image
-            gradients, continuous in position) or ``"bilinear"`` (the exact derivative of the
-            bilinear samples).
+        image_gradient: ``"central"`` (default: the Jacobian samples the central-difference
+            gradient of each target level bilinearly, continuous in position, so LM/GN converge
+            in a few steps; ITK's metrics do the same) or ``"bilinear"`` (the exact derivative
+            of the bilinear samples).
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> yy, xx = np.mgrid[0:24, 0:24]
+        >>> source = 0.5 + 0.4 * np.sin(xx / 3.0) * np.cos(yy / 4.0)
+        >>> target = 0.5 + 0.4 * np.sin((xx - 1.0) / 3.0) * np.cos(yy / 4.0)  # moved right 1 px
+        >>> mesh = diffffd.ControlMesh(
+        ...     [[-4.0, -4.0], [28.0, -4.0], [-4.0, 28.0], [28.0, 28.0]], [[0, 1, 3], [0, 3, 2]]
+        ... )
+        >>> term = diffffd.ImageTerm(source, target, penalty="cauchy", penalty_scale="auto")
+        >>> r = diffffd.fit(diffffd.Surface(mesh, levels=1), [term], levels=1, progress=False)
+        >>> r.success, bool(np.allclose(r.points - mesh.points, [1.0, 0.0], atol=0.05))
+        (True, True)
     """
 
     source: Any
