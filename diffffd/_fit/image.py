@@ -15,6 +15,11 @@ program serves all levels. By default the Jacobian of the photometric term inter
 central-difference image gradients (``image_gradient="central"``, as ITK does), which is
 continuous across pixel cells; ``"bilinear"`` uses the exact derivative of the bilinear
 samples.
+
+:func:`fit_pyramid` builds one :class:`LevelData` per pyramid level (the pixel rows, the
+photometric and silhouette comparisons as :class:`LevelImage`, the level's setup) and one
+:class:`ImageSettings` for the whole fit; :func:`_host_level` and :func:`_compiled_level` solve
+a level from those two records.
 """
 
 from __future__ import annotations
