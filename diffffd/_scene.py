@@ -125,6 +125,15 @@ class Playback:
 
     Raises:
         KeyframeError: a value outside its range (the message names the field).
+
+    Examples:
+        >>> from diffffd import Playback
+        >>> Playback(fps=12, frames=48, background="source", antialias=True)
+        Playback(fps=12.0, frames=48, duration=None, background='source', antialias=3, method='cubic')
+        >>> Playback(fps=0)
+        Traceback (most recent call last):
+        ...
+        diffffd._errors.KeyframeError: playback `fps` must be a number in (0, 1000]; got 0.
     """
 
     # (Annotations are loose on purpose: __post_init__ checks every value and says what is
@@ -237,6 +246,17 @@ class Scene:
         KeyframeError: a pose's arrays do not match the mesh, or are not finite, or a tension
             is outside [1e-3, 1e3], or its ``method`` is not ``"cubic"``, ``"linear"`` or
             ``None``; ``playback`` is not a Playback (or a dict of its fields).
+
+    Examples:
+        >>> import numpy as np
+        >>> from diffffd import ControlMesh, Pose, Scene
+        >>> mesh = ControlMesh([[0, 0], [9, 0], [0, 9]], [[0, 1, 2]])
+        >>> scene = Scene(mesh, image="tri.png", levels=2,
+        ...               poses=[{"time": 0.0}, Pose(mesh.points + 1.0, time=0.5)])
+        >>> [type(p).__name__ for p in scene.poses], scene.poses[1].time
+        (['Pose', 'Pose'], 0.5)
+        >>> scene.pose(0).points.tolist()  # the mesh's own points where the pose has none
+        [[0.0, 0.0], [9.0, 0.0], [0.0, 9.0]]
     """
 
     mesh: ControlMesh
@@ -349,6 +369,14 @@ def keyframes_from_scene(
         KeyframeError: no poses; some poses with and some without a time; no times and no
             ``spacing``; times not strictly increasing; poses that do not match the mesh. The
             message names the pose (``poses[i]``, its index in the scene file).
+
+    Examples:
+        >>> from diffffd import ControlMesh, Scene, keyframes_from_scene
+        >>> mesh = ControlMesh([[0, 0], [9, 0], [0, 9]], [[0, 1, 2]])
+        >>> untimed = Scene(mesh, poses=[{}, {"points": mesh.points + 2.0}])
+        >>> keys = keyframes_from_scene(untimed, method="linear", spacing=0.5)
+        >>> keys.times.tolist(), keys(0.25).points[0].tolist()
+        ([0.0, 0.5], [1.0, 1.0])
     """
     if not isinstance(scene, Scene):
         raise KeyframeError(f"`scene` must be a diffffd.Scene; got {type(scene).__name__}.")

@@ -24,8 +24,8 @@ def write_overlay(
     image=None,
     pose: int | None = None,
     levels: int | None = None,
-    width: float = 6.0,
-    dpi: float = 150.0,
+    width: float | int = 6.0,
+    dpi: float | int = 150.0,
     style: OverlayStyle | None = None,
 ) -> str | None:
     """Draw a mesh or scene file (what ``diffffd show`` does) and write the figure to ``path``.
