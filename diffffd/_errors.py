@@ -22,7 +22,18 @@ __all__ = [
 
 
 class DiffffdError(ValueError):
-    """Base class of every diffffd input error."""
+    """Base class of every diffffd input error.
+
+    Examples:
+        >>> import diffffd
+        >>> issubclass(diffffd.DiffffdError, ValueError), issubclass(diffffd.MeshError, diffffd.DiffffdError)
+        (True, True)
+        >>> try:
+        ...     diffffd.ControlMesh([[0, 0], [1, 0], [0, 1]], [[0, 1, 3]])
+        ... except diffffd.DiffffdError as e:  # catches every diffffd input error
+        ...     print(type(e).__name__)
+        MeshError
+    """
 
 
 class MeshError(DiffffdError):
@@ -30,6 +41,17 @@ class MeshError(DiffffdError):
 
     ``vertex`` / ``triangle`` hold the offending control vertex or control triangle index when
     the error is about one (else ``None``), so callers need not parse the message.
+
+    Raised by :class:`diffffd.ControlMesh`, the authoring functions (:func:`diffffd.cut`,
+    :func:`diffffd.mesh_from_points`...) and :class:`diffffd.Surface`.
+
+    Examples:
+        >>> import diffffd
+        >>> try:  # vertex 3 does not exist
+        ...     diffffd.ControlMesh([[0, 0], [1, 0], [0, 1]], [[0, 1, 3]])
+        ... except diffffd.MeshError as e:
+        ...     print(e)
+        triangle 0 = (0, 1, 3) has vertex index 3 outside [0, 3); ...
     """
 
     def __init__(self, message: str, *, vertex: int | None = None, triangle: int | None = None):
@@ -39,33 +61,122 @@ class MeshError(DiffffdError):
 
 
 class GhostError(MeshError):
-    """Ghost points for an interpolating vertex cannot be built (names the vertex)."""
+    """Ghost points for an interpolating vertex cannot be built (names the vertex).
+
+    Raised by :class:`diffffd.Surface` (and what builds one); ``vertex`` and ``triangle`` name
+    the tagged vertex and the control triangle, and the message names an edit that helps.
+
+    Examples:
+        >>> import diffffd
+        >>> pts = [[0, 0], [10, 0], [10, 10], [0, 10], [5, 0.5]]  # 4 sits just above an edge
+        >>> tri = [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]
+        >>> mesh = diffffd.ControlMesh(pts, tri, interpolating=[4])
+        >>> try:
+        ...     diffffd.Surface(mesh, levels=1)
+        ... except diffffd.GhostError as e:
+        ...     print(e.vertex, e.triangle, isinstance(e, diffffd.MeshError))
+        4 0 True
+    """
 
 
 class ImageError(DiffffdError):
-    """An image that cannot be read, is corrupt, truncated, too large or of the wrong shape."""
+    """An image that cannot be read, is corrupt, truncated, too large or of the wrong shape.
+
+    Raised by :func:`diffffd.read_image`, :func:`diffffd.write_image`,
+    :func:`diffffd.mesh_from_image` and the renderers.
+
+    Examples:
+        >>> import os, tempfile
+        >>> import diffffd
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = os.path.join(folder, "notes.png")
+        ...     with open(path, "w") as f:
+        ...         _ = f.write("not a picture")
+        ...     try:
+        ...         diffffd.read_image(path)
+        ...     except diffffd.ImageError as e:
+        ...         print(str(e).split(": ", 1)[1])
+        not an image file Pillow can identify.
+    """
 
 
 class FileFormatError(DiffffdError):
-    """A malformed mesh or scene file; the message carries the JSON path (``$.triangles[12]``)."""
+    """A malformed mesh or scene file; the message carries the JSON path (``$.triangles[12]``).
+
+    Raised by :func:`diffffd.load_mesh`, :func:`diffffd.load_scene` and the writers.
+
+    Examples:
+        >>> import os, tempfile
+        >>> import diffffd
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = os.path.join(folder, "mesh.json")
+        ...     with open(path, "w") as f:
+        ...         _ = f.write("{}")
+        ...     try:
+        ...         diffffd.load_mesh(path)
+        ...     except diffffd.FileFormatError as e:
+        ...         print(str(e).split(": ", 1)[1])
+        $.format: missing...
+    """
 
 
 class KeyframeError(DiffffdError):
-    """Keyframes out of order, duplicated, or not matching the mesh."""
+    """Keyframes out of order, duplicated, or not matching the mesh.
+
+    Raised by the keyframe, scene and playback records and by the animation functions.
+
+    Examples:
+        >>> import diffffd
+        >>> try:
+        ...     diffffd.Playback(fps=0)
+        ... except diffffd.KeyframeError as e:
+        ...     print(e)
+        playback `fps` must be a number in (0, 1000]; got 0.
+    """
 
 
 class ResumeError(DiffffdError):
-    """A frames folder cannot be resumed: its manifest belongs to another scene or settings."""
+    """A frames folder cannot be resumed: its manifest belongs to another scene or settings.
+
+    Raised by :func:`diffffd.write_animation` (and ``diffffd animate --resume``) when resuming
+    into a folder of another render; delete the folder, pick another, or render without resume.
+
+    Examples:
+        >>> import diffffd
+        >>> issubclass(diffffd.ResumeError, diffffd.DiffffdError), issubclass(diffffd.ResumeError, ValueError)
+        (True, True)
+    """
 
 
 class FitError(DiffffdError):
-    """Bad input to a fit (landmarks outside the surface, mismatched shapes)."""
+    """Bad input to a fit (landmarks outside the surface, mismatched shapes).
+
+    Raised by the fits (:func:`diffffd.fit_landmarks`, :func:`diffffd.fit_image`...) and their
+    settings records.
+
+    Examples:
+        >>> import diffffd
+        >>> try:
+        ...     diffffd.Regularisation(smoothness=-1)
+        ... except diffffd.FitError as e:
+        ...     print(e)
+        `smoothness` must be a finite non-negative number; got -1.
+    """
 
 
 class PinError(DiffffdError):
     """Bad input to :class:`diffffd.Pins`: pin indices, stiffness, targets or an unpinned part.
 
     ``vertex`` holds the offending control vertex when the error is about one (else ``None``).
+
+    Examples:
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh([[0, 0], [10, 0], [0, 10]], [[0, 1, 2]])
+        >>> try:
+        ...     diffffd.Pins(mesh, [7])
+        ... except diffffd.PinError as e:
+        ...     print(e.vertex, "|", e)
+        7 | `pins` entry 0 is vertex 7, which does not exist; valid vertices are 0..2.
     """
 
     def __init__(self, message: str, *, vertex: int | None = None):
@@ -76,7 +187,16 @@ class PinError(DiffffdError):
 class OutputError(DiffffdError):
     """An output that cannot be written: a missing or read-only folder, a folder where a file
     is wanted, a suffix that does not match what is written, or an operating-system error while
-    writing (permission denied, read-only file system, disk full)."""
+    writing (permission denied, read-only file system, disk full).
+
+    Raised by the command line (``diffffd render -o ...``, ``diffffd demo``) before any work
+    is done, so that a long render does not fail at its end.
+
+    Examples:
+        >>> import diffffd
+        >>> issubclass(diffffd.OutputError, diffffd.DiffffdError), issubclass(diffffd.OutputError, ValueError)
+        (True, True)
+    """
 
 
 class FoldWarning(UserWarning):
@@ -84,6 +204,17 @@ class FoldWarning(UserWarning):
 
     Issued by ``diffffd render`` and ``show`` (one line on stderr) and by
     :func:`diffffd._animate.render_scene`; see :meth:`diffffd.Surface.folds`.
+
+    Examples:
+        >>> import warnings
+        >>> import diffffd
+        >>> issubclass(diffffd.FoldWarning, UserWarning)
+        True
+        >>> with warnings.catch_warnings(record=True) as seen:
+        ...     warnings.simplefilter("ignore", diffffd.FoldWarning)  # silence fold notices
+        ...     warnings.warn("pose 3 folds 2 triangles", diffffd.FoldWarning)
+        >>> seen
+        []
     """
 
 

@@ -300,7 +300,42 @@ def build_ghost_layout(
     tri = mesh.triangles
     topo = topology if topology is not None else Topology.from_triangles(tri, n)
     X = mesh.points
+    layout, ghost_on = _ghost_slots(mesh, topo, spread)
+    if layout.n_ghost == 0:
+        return _with_triangles(layout, tri.copy(), np.arange(tri.shape[0], dtype=np.int64))
 
+    rest = np.concatenate([X, ghost_positions(layout, X, mesh.tension, mesh.normal, xp=np)], axis=0)
+    scale = float(np.ptp(X, axis=0).max())
+    tiny = 1e-12 * scale * scale
+    _check_ghost_order(ghost_on, X, rest, tri)
+    border_set = {int(v) for v in layout.border_p}
+    interior_set = {int(v) for v in layout.interior_p}
+    tagged = set(mesh.interpolating)
+    out_tri, out_parent = [], []
+    for f in range(tri.shape[0]):
+        tris = _face_with_ghosts(f, tri, ghost_on, rest, tiny, border_set, interior_set, tagged)
+        out_tri += tris
+        out_parent += [f] * len(tris)
+    return _with_triangles(
+        layout, np.asarray(out_tri, dtype=np.int64).reshape(-1, 3), _ints(out_parent)
+    )
+
+
+def _ints(x) -> np.ndarray:
+    return np.asarray(x, dtype=np.int64)
+
+
+def _reals(x, shape) -> np.ndarray:
+    return np.asarray(x, dtype=np.float64).reshape(shape)
+
+
+def _ghost_slots(mesh: ControlMesh, topo: Topology, spread: np.ndarray):
+    """The ghosts of every interpolating vertex, their owners and rest data: a
+    :class:`GhostLayout` with no triangles yet, and ``ghost_on``: (owner, other end of the
+    edge) -> extended index of the ghost on that edge."""
+    n = mesh.n_points
+    tri = mesh.triangles
+    X = mesh.points
     border = [(j, v) for j, v in enumerate(mesh.interpolating) if topo.is_boundary_vertex[v]]
     interior = [(j, v) for j, v in enumerate(mesh.interpolating) if not topo.is_boundary_vertex[v]]
 
@@ -332,45 +367,35 @@ def build_ghost_layout(
             s_islot.append(local), s_p.append(v), s_q.append(q)
             s_w.append(M @ e), s_se.append(si * e), s_frac.append(si), s_e.append(e)
 
-    def ints(x):
-        return np.asarray(x, dtype=np.int64)
-
-    def reals(x, shape):
-        return np.asarray(x, dtype=np.float64).reshape(shape)
-
     layout = GhostLayout(
         n_control=n,
         n_ghost=g,
         n_slots=len(mesh.interpolating),
         triangles=np.zeros((0, 3), dtype=np.int64),
         face_parent=np.zeros(0, dtype=np.int64),
-        ghost_owner=ints(owner),
-        ghost_slot=ints(slot),
-        border_slot=ints(b_slot),
-        border_p=ints(b_p),
-        border_a=ints(b_a),
-        border_b=ints(b_b),
-        interior_slot=ints(i_slot),
-        interior_p=ints(i_p),
-        spoke_islot=ints(s_islot),
-        spoke_p=ints(s_p),
-        spoke_q=ints(s_q),
-        spoke_w=reals(s_w, (-1, 2)),
-        spoke_se=reals(s_se, (-1, 2)),
-        spoke_fraction=reals(s_frac, (-1,)),
-        spoke_e=reals(s_e, (-1, 2)),
-        border_spread=reals(b_spread, (-1,)),
+        ghost_owner=_ints(owner),
+        ghost_slot=_ints(slot),
+        border_slot=_ints(b_slot),
+        border_p=_ints(b_p),
+        border_a=_ints(b_a),
+        border_b=_ints(b_b),
+        interior_slot=_ints(i_slot),
+        interior_p=_ints(i_p),
+        spoke_islot=_ints(s_islot),
+        spoke_p=_ints(s_p),
+        spoke_q=_ints(s_q),
+        spoke_w=_reals(s_w, (-1, 2)),
+        spoke_se=_reals(s_se, (-1, 2)),
+        spoke_fraction=_reals(s_frac, (-1,)),
+        spoke_e=_reals(s_e, (-1, 2)),
+        border_spread=_reals(b_spread, (-1,)),
         spread=spread.copy(),
     )
-    if g == 0:
-        return _with_triangles(layout, tri.copy(), np.arange(tri.shape[0], dtype=np.int64))
+    return layout, ghost_on
 
-    rest = np.concatenate([X, ghost_positions(layout, X, mesh.tension, mesh.normal, xp=np)], axis=0)
-    scale = float(np.ptp(X, axis=0).max())
-    tiny = 1e-12 * scale * scale
-    interior_set = {v for _, v in interior}
-    border_set = {v for _, v in border}
-    # Two ghosts on one edge must keep their order along it (docs/method.md §Ghosts).
+
+def _check_ghost_order(ghost_on, X: np.ndarray, rest: np.ndarray, tri: np.ndarray) -> None:
+    """Two ghosts on one edge must keep their order along it (docs/method.md §Ghosts)."""
     for (u, w), gu in ghost_on.items():
         gw = ghost_on.get((w, u))
         if gw is None or u > w:
@@ -384,55 +409,55 @@ def build_ghost_layout(
                 vertex=u,
                 triangle=int(faces[0]),
             )
-    out_tri, out_parent = [], []
-    for f in range(tri.shape[0]):
-        corners = [int(x) for x in tri[f]]
-        verts, labels = [], []
-        for jj in range(3):
-            u, w, prev = corners[jj], corners[(jj + 1) % 3], corners[(jj + 2) % 3]
-            e, e_prev = frozenset((u, w)), frozenset((prev, u))
-            verts.append(u)
-            labels.append({e, e_prev})
-            for key in ((u, w), (w, u)):
-                if key in ghost_on:
-                    verts.append(ghost_on[key])
-                    # Interior ghosts lie on their spoke; border ghosts lie on the tangent line
-                    # (off the edge where the border turns), guarded by the rest-area test.
-                    labels.append(set() if key[0] in border_set else {e})
-        if len(verts) == 3:
-            out_tri.append(corners)
-            out_parent.append(f)
-            continue
-        # Cut off the corners at interior interpolating vertices.
-        for u in corners:
-            if u in interior_set:
-                i = verts.index(u)
-                L = len(verts)
-                cut = (verts[i - 1], u, verts[(i + 1) % L])
-                if signed_areas(rest, np.asarray([cut]))[0] <= tiny:
-                    raise GhostError(
-                        f"interpolating vertex {u}: its ghosts would invert the rest corner in "
-                        f"triangle {f}; lower its |normal| or untag it.",
-                        vertex=u,
-                        triangle=f,
-                    )
-                out_tri.append(list(cut))
-                out_parent.append(f)
-                del verts[i], labels[i]
-        tris = _triangulate_polygon(verts, labels, rest, tiny)
-        if tris is None:
-            culprits = [v for v in corners if v in mesh.interpolating] or corners
-            raise GhostError(
-                f"interpolating vertex {culprits[0]}: its ghost points cannot be connected "
-                f"inside triangle {f} = {tuple(corners)} without inverting a rest triangle "
-                "(the border turns too sharply there, or tension/normal push a ghost across an "
-                "edge). Add control points near it, raise its tension, or do not tag it.",
-                vertex=culprits[0],
-                triangle=f,
-            )
-        out_tri += [list(t) for t in tris]
-        out_parent += [f] * len(tris)
-    return _with_triangles(layout, ints(out_tri).reshape(-1, 3), ints(out_parent))
+
+
+def _face_with_ghosts(f, tri, ghost_on, rest, tiny, border_set, interior_set, tagged):
+    """The extended triangles of control triangle ``f``: its corners at interior
+    interpolating vertices cut off, the rest of its polygon (corners and the ghosts on its
+    edges) triangulated by :func:`_triangulate_polygon`."""
+    corners = [int(x) for x in tri[f]]
+    verts, labels = [], []
+    for jj in range(3):
+        u, w, prev = corners[jj], corners[(jj + 1) % 3], corners[(jj + 2) % 3]
+        e, e_prev = frozenset((u, w)), frozenset((prev, u))
+        verts.append(u)
+        labels.append({e, e_prev})
+        for key in ((u, w), (w, u)):
+            if key in ghost_on:
+                verts.append(ghost_on[key])
+                # Interior ghosts lie on their spoke; border ghosts lie on the tangent line
+                # (off the edge where the border turns), guarded by the rest-area test.
+                labels.append(set() if key[0] in border_set else {e})
+    if len(verts) == 3:
+        return [corners]
+    out = []
+    # Cut off the corners at interior interpolating vertices.
+    for u in corners:
+        if u in interior_set:
+            i = verts.index(u)
+            L = len(verts)
+            cut = (verts[i - 1], u, verts[(i + 1) % L])
+            if signed_areas(rest, np.asarray([cut]))[0] <= tiny:
+                raise GhostError(
+                    f"interpolating vertex {u}: its ghosts would invert the rest corner in "
+                    f"triangle {f}; lower its |normal| or untag it.",
+                    vertex=u,
+                    triangle=f,
+                )
+            out.append(list(cut))
+            del verts[i], labels[i]
+    tris = _triangulate_polygon(verts, labels, rest, tiny)
+    if tris is None:
+        culprits = [v for v in corners if v in tagged] or corners
+        raise GhostError(
+            f"interpolating vertex {culprits[0]}: its ghost points cannot be connected "
+            f"inside triangle {f} = {tuple(corners)} without inverting a rest triangle "
+            "(the border turns too sharply there, or tension/normal push a ghost across an "
+            "edge). Add control points near it, raise its tension, or do not tag it.",
+            vertex=culprits[0],
+            triangle=f,
+        )
+    return out + [list(t) for t in tris]
 
 
 def _with_triangles(layout: GhostLayout, triangles, parent) -> GhostLayout:

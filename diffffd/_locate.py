@@ -59,6 +59,17 @@ class Location:
             order of ``triangles[triangle]``), non-negative and summing to 1 inside;
             ``(0, 0, 0)`` where ``inside`` is False.
         inside: ``(P,)`` bool, True where the point lies in (the closure of) some triangle.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> rest = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]])
+        >>> triangles = np.array([[0, 1, 2]])
+        >>> loc = diffffd.locate_points([[1.0, 2.0]], rest, triangles)
+        >>> isinstance(loc, diffffd.Location), loc.triangle, loc.vertices(triangles)
+        (True, array([0]), array([[0, 1, 2]]))
+        >>> print(loc.barycentric @ rest)  # the weights give the point back
+        [[1. 2.]]
     """
 
     triangle: Int[np.ndarray, " P"]
@@ -326,6 +337,17 @@ def locate_pixels(
 
     Returns:
         A :class:`Location` with ``P = H * W`` entries.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> rest = np.array([[0.0, 0.0], [3.0, 0.0], [0.0, 3.0]])
+        >>> loc = diffffd.locate_pixels((4, 4), rest, np.array([[0, 1, 2]]))
+        >>> loc.inside.reshape(4, 4).astype(int)  # pixel centres x + y <= 3
+        array([[1, 1, 1, 1],
+               [1, 1, 1, 0],
+               [1, 1, 0, 0],
+               [1, 0, 0, 0]])
     """
     h, w = _check_shape(shape)
     rest, tri = _check_mesh(rest, triangles)

@@ -109,6 +109,16 @@ def arap_energy(
 
     ``sum_f stiffness_f * rest_area_f * min_R ||J_f - R||_F^2`` (px^2; zero exactly for rigid
     motions of the rest mesh). Differentiable in ``points``.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> mesh = diffffd.ControlMesh([[0, 0], [10, 0], [10, 10], [0, 10]], [[0, 1, 2], [0, 2, 3]])
+        >>> turn = np.array([[0.0, -1.0], [1.0, 0.0]])  # a quarter turn: rigid
+        >>> print(round(float(diffffd.arap_energy(mesh, mesh.points @ turn.T + 5)), 4))
+        0.0
+        >>> print(round(float(diffffd.arap_energy(mesh, mesh.points * [2.0, 1.0])), 2))  # stretched
+        100.0
     """
     H, area = _triangle_gradients(mesh.points, mesh.triangles)
     weight = area * _as_stiffness(stiffness, mesh.n_triangles)

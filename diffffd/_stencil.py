@@ -21,6 +21,8 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
+from diffffd._errors import DiffffdError
+
 __all__ = [
     "Stencil",
     "Factor",
@@ -143,7 +145,11 @@ def factor_arrays(
         rb = r if rows is None else int(rows[b])
         kb = k if widths is None else int(widths[b])
         if rb < r or kb < k:
-            raise ValueError(f"block {b} is ({r}, {k}); it cannot be padded to ({rb}, {kb})")
+            raise DiffffdError(
+                f"factor_arrays: block {b} has {r} rows of {k} entries; it cannot be padded to "
+                f"{rb} rows of {kb} entries. Pass `rows` and `widths` at least the block's own "
+                "sizes (e.g. from shared_buckets of those sizes)."
+            )
         cc = np.zeros((kb, rb), dtype=np.int32)
         ww = np.zeros((kb, rb), dtype=dtype or np.float64)
         cc[:k, :r] = c if col_map is None else np.asarray(col_map, dtype=np.int32)[c]

@@ -241,6 +241,15 @@ class SurfaceMap(NamedTuple):
     :meth:`Surface.surface_map`. ``stages`` are the factors of the map, applied in order
     (one per level, then the limit masks); ``order``, where not ``None``, gathers the finest
     vertices out of the last stage's padded rows.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
+        >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> smap = diffffd.Surface(mesh, levels=1).surface_map()
+        >>> isinstance(smap, diffffd.SurfaceMap), len(smap.stages)  # level 1, then the limit
+        (True, 2)
     """
 
     stages: tuple[FactorArrays, ...]
@@ -263,6 +272,17 @@ def evaluate_map(
     Unchecked, on purpose (it runs inside solver and animation loops): NaN or infinite
     points, tensions outside [1e-3, 1e3] or wrong shapes give garbage positions, not an
     error. :meth:`Surface.evaluate` is the checked entry point.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]], np.float32)
+        >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> no_tags = np.zeros(0, np.float32)  # tension and normal of no interpolating vertex
+        >>> x = diffffd.evaluate_map(surface.surface_map(), points, no_tags + 1, no_tags)
+        >>> x.shape == (surface.n_vertices, 2), bool(np.allclose(x, surface.rest, atol=1e-4))
+        (True, True)
     """
     x = _extended(surface_map.ghosts, points, tension, normal)
     for stage in surface_map.stages:
@@ -271,6 +291,7 @@ def evaluate_map(
 
 
 _evaluate = jax.jit(evaluate_map)
+_evaluate.__doc__ = "evaluate_map, compiled (its example runs once, under evaluate_map)."
 
 
 def _to_device(a, dtype=None):

@@ -141,6 +141,22 @@ class PullWarp(eqx.Module):
         pixels: ``(P,)`` int32 flat row-major indices ``i * W + j`` of the object's pixels.
         vertices: ``(P, 3)`` int32 finest vertex indices of each pixel's rest triangle.
         weights: ``(P, 3)`` barycentric weights (rows sum to 1).
+
+    Examples:
+        A square mesh over an 8 x 8 image; moving every vertex 1 px right moves every
+        object pixel 1 px right:
+
+        >>> import numpy as np
+        >>> import diffffd
+        >>> points = [[0, 0], [7, 0], [7, 7], [0, 7], [3.5, 3.5]]
+        >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> surface = diffffd.Surface(mesh, levels=1)
+        >>> warp = diffffd.PullWarp.from_surface(surface, (8, 8))
+        >>> warp.mask().shape, bool(warp.mask()[2:6, 2:6].all())  # the centre is covered
+        ((8, 8), True)
+        >>> moved = warp.positions(surface.rest + np.array([1.0, 0.0]))
+        >>> bool(np.allclose(moved - warp.rest_positions(), [1.0, 0.0], atol=1e-4))
+        True
     """
 
     shape: tuple[int, int] = eqx.field(static=True)

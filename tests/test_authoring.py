@@ -30,7 +30,7 @@ from diffffd import (
     set_layers,
     unset_interpolating,
 )
-from diffffd._authoring import object_mask
+from diffffd._authoring import Cleanup, OutlineOptions, object_mask
 from diffffd._authoring._shared import _boundary_loops_of
 from diffffd._authoring.editing import _insert_polyline
 
@@ -149,7 +149,7 @@ def test_bowtie_vertex_is_split_or_reported():
     assert copies.size == 2
     np.testing.assert_array_equal(mesh.points[copies[0]], mesh.points[copies[1]])
     with pytest.raises(MeshError, match="point 3 .*bowtie"):
-        mesh_from_points(pts, polygon=[sq1, sq2], bowtie="raise")
+        mesh_from_points(pts, polygon=[sq1, sq2], cleanup=Cleanup(bowtie="raise"))
 
 
 def test_tags_follow_the_points_and_dropped_tags_are_reported():
@@ -180,7 +180,7 @@ def test_border_caps_are_peeled_so_the_vertex_can_be_tagged():
     vertex lies on the border and its tag fits."""
     pts, _ = zoo.grid(4, 3)
     pts = np.concatenate([pts, [[15.0, 1.0]]])  # 2 atan(5 / 1) = 157.4 degrees at (15, 1)
-    kept, rep0 = mesh_from_points(pts, max_cap_angle=180, return_report=True)
+    kept, rep0 = mesh_from_points(pts, cleanup=Cleanup(max_cap_angle=180), return_report=True)
     assert rep0.n_caps == 0
     v = int(np.flatnonzero(rep0.source_index == 12)[0])
     with pytest.raises(GhostError, match=f"vertex {v}"):
@@ -240,18 +240,72 @@ def test_corner_angles_sum_to_a_half_turn(xy):
 @pytest.mark.parametrize(
     "points, kw, match",
     [
-        ([[0, 0], [1, 0], [0, 1]], {"max_cap_angle": 90}, "max_cap_angle"),
         ([[0, 0], [1, 1], [2, 2], [3, 3]], {}, "collinear"),
         ([[0, 0], [1, np.nan], [2, 0]], {}, "row 1 is not finite"),
         ([[0, 0, 0], [1, 1, 1], [2, 0, 0]], {}, r"shape \(k, 2\)"),
         ([[0, 0], [1, 0], [0, 1]], {"interpolating": [5]}, "vertex 5"),
         ([[0, 0], [1, 0], [0, 1]], {"polygon": [[50, 50], [60, 50], [60, 60]]}, "no triangle"),
-        ([[0, 0], [1, 0], [0, 1]], {"bowtie": "merge"}, "bowtie"),
     ],
 )
 def test_mesh_from_points_rejects_bad_input(points, kw, match):
     with pytest.raises(MeshError, match=match):
         mesh_from_points(points, **kw)
+
+
+# A value of the wrong type is a MeshError/ImageError naming the field; under the test suite's
+# runtime type checker (jaxtyping + beartype) the annotation catches it first, a TypeError
+# naming the same field.
+WRONG_TYPE = (MeshError, ImageError, TypeError)
+
+
+def test_settings_objects_of_the_wrong_type_are_refused():
+    pts = [[0, 0], [1, 0], [0, 1]]
+    with pytest.raises(WRONG_TYPE, match="cleanup"):
+        mesh_from_points(pts, cleanup={"bowtie": "split"})
+    with pytest.raises(WRONG_TYPE, match="outline"):
+        mesh_from_image(ring_mask(64, 30, 10), outline={"dark": True})
+
+
+@pytest.mark.parametrize(
+    "kw, error",
+    [
+        ({"min_angle": 60}, MeshError),
+        ({"min_angle": -1}, MeshError),
+        ({"max_cap_angle": 90}, MeshError),
+        ({"max_cap_angle": 180.5}, MeshError),
+        ({"bowtie": "merge"}, MeshError),
+        ({"fold_levels": 0}, MeshError),
+        ({"fold_levels": 7}, MeshError),
+        ({"max_cap_angle": True}, WRONG_TYPE),
+        ({"check_folds": "yes"}, WRONG_TYPE),
+        ({"fold_levels": 2.0}, WRONG_TYPE),
+    ],
+)
+def test_cleanup_rejects_values_out_of_range(kw, error):
+    with pytest.raises(error, match=next(iter(kw))):
+        Cleanup(**kw)
+
+
+def test_cleanup_keywords_still_work_with_a_deprecation_warning():
+    pts = np.random.default_rng(5).uniform(0, 100, (20, 2))
+    new, new_rep = mesh_from_points(
+        pts, cleanup=Cleanup(max_cap_angle=180, check_folds=False), return_report=True
+    )
+    with pytest.warns(DeprecationWarning, match=r"cleanup=Cleanup\(max_cap_angle=\.\.\."):
+        old, old_rep = mesh_from_points(
+            pts, max_cap_angle=180, check_folds=False, return_report=True
+        )
+    np.testing.assert_array_equal(old.triangles, new.triangles)
+    assert old_rep.n_caps == new_rep.n_caps == 0
+    # an old keyword goes on top of the object passed
+    with pytest.warns(DeprecationWarning):
+        both = mesh_from_points(pts, cleanup=Cleanup(max_cap_angle=180), check_folds=False)
+    np.testing.assert_array_equal(both.triangles, new.triangles)
+    with pytest.warns(DeprecationWarning), pytest.raises(MeshError, match="fold_levels"):
+        mesh_from_points(pts, fold_levels=0)
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        mesh_from_points(pts, min_angel=1.0)
+    assert Cleanup() == Cleanup(min_angle=1, max_cap_angle=150, fold_levels=3)
 
 
 @given(
@@ -337,7 +391,7 @@ def test_alpha_channel_and_dark_objects():
     rgba[..., 3] = mask
     m1, r1 = mesh_from_image(rgba, n_points=120)
     gray = np.where(mask, 0.1, 0.9)
-    m2, r2 = mesh_from_image(gray, n_points=120, dark=True)
+    m2, r2 = mesh_from_image(gray, n_points=120, outline=OutlineOptions(dark=True))
     for r in (r1, r2):
         assert (r.n_outlines, r.n_holes) == (1, 1)
     np.testing.assert_array_equal(object_mask(gray, dark=True), mask)
@@ -361,13 +415,41 @@ def test_image_cuts_make_slits():
         (np.ones((50, 50, 5)), {}, ImageError, "shape"),
         (np.full((50, 50), np.nan), {}, ImageError, "NaN"),
         (ring_mask(64, 30, 10), {"n_points": 3}, MeshError, "n_points"),
-        (ring_mask(64, 30, 10), {"smooth": -1.0}, MeshError, "smooth"),
-        (ring_mask(64, 30, 10), {"margin": float("nan")}, MeshError, "margin"),
     ],
 )
 def test_mesh_from_image_rejects_bad_input(image, kw, error, match):
     with pytest.raises(error, match=match):
         mesh_from_image(image, **kw)
+
+
+@pytest.mark.parametrize(
+    "kw, error",
+    [
+        ({"threshold": float("nan")}, ImageError),
+        ({"smooth": -1.0}, MeshError),
+        ({"margin": float("nan")}, MeshError),
+        ({"min_area": -2}, MeshError),
+        ({"threshold": "half"}, WRONG_TYPE),
+        ({"dark": 1}, WRONG_TYPE),
+    ],
+)
+def test_outline_options_reject_values_out_of_range(kw, error):
+    with pytest.raises(error, match=next(iter(kw))):
+        OutlineOptions(**kw)
+
+
+def test_outline_keywords_still_work_with_a_deprecation_warning():
+    gray = np.where(ring_mask(64, 30, 10), 0.1, 0.9)
+    new_mesh, new_rep = mesh_from_image(
+        gray, n_points=60, outline=OutlineOptions(dark=True, margin=2.0)
+    )
+    with pytest.warns(DeprecationWarning, match=r"outline=OutlineOptions\(dark=\.\.\., margin="):
+        old_mesh, old_rep = mesh_from_image(gray, n_points=60, dark=True, margin=2.0)
+    np.testing.assert_array_equal(old_mesh.points, new_mesh.points)
+    np.testing.assert_array_equal(old_mesh.triangles, new_mesh.triangles)
+    assert old_rep.summary() == new_rep.summary()
+    with pytest.warns(DeprecationWarning), pytest.raises(MeshError, match="smooth"):
+        mesh_from_image(gray, n_points=60, smooth=-1.0)
 
 
 # --------------------------------------------------------------------------------------------

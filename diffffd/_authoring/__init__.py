@@ -4,11 +4,12 @@ Building:
 
 - :func:`mesh_from_points` — Delaunay triangulation of user points, optionally restricted to a
   polygon set (outer borders and holes) or a boolean mask, cleaned up into a valid
-  :class:`~diffffd._mesh.ControlMesh` in a documented way (see its docstring).
+  :class:`~diffffd._mesh.ControlMesh` in a documented way (see its docstring; the settings of
+  the clean-up are a :class:`Cleanup`).
 - :func:`mesh_from_image` — outline(s) of an object in an image (alpha, mask or threshold),
   resampled to a control density, interior points on a jittered hexagonal lattice, triangulated
   with :func:`mesh_from_points`, border pinned (interpolating) so the limit border follows the
-  outline; returns the mesh and an :class:`ImageMeshReport` (border error in pixels, measured
+  outline (how the outline is found: :class:`OutlineOptions`); returns the mesh and an :class:`ImageMeshReport` (border error in pixels, measured
   on a :class:`~diffffd._surface.Surface`, which also checks the ghost points).
 
 Layout (one module per seam): :mod:`~diffffd._authoring.points` (building from points),
@@ -44,11 +45,13 @@ from diffffd._authoring.editing import (
     remove_triangles,
     set_layers,
 )
-from diffffd._authoring.image import ImageMeshReport, mesh_from_image, object_mask
-from diffffd._authoring.points import TriangulationReport, mesh_from_points
+from diffffd._authoring.image import ImageMeshReport, OutlineOptions, mesh_from_image, object_mask
+from diffffd._authoring.points import Cleanup, TriangulationReport, mesh_from_points
 from diffffd._authoring.tagging import set_interpolating, unset_interpolating
 
 __all__ = [
+    "Cleanup",
+    "OutlineOptions",
     "TriangulationReport",
     "ImageMeshReport",
     "mesh_from_points",

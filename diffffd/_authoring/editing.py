@@ -58,6 +58,13 @@ def remove_triangles(mesh: ControlMesh, faces: Sequence[int]) -> ControlMesh:
     Raises:
         MeshError: a face index out of range or repeated, removing every face, or a removal
             that leaves a bowtie vertex (named, in ``mesh``'s numbering).
+
+    Examples:
+        >>> import diffffd
+        >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
+        >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> diffffd.remove_triangles(mesh, [0])
+        ControlMesh(n_points=5, n_triangles=3, interpolating=[])
     """
     mesh = _require_mesh(mesh)
     idx = _as_indices(faces, mesh.n_triangles, "faces", what="triangle")
@@ -426,6 +433,21 @@ def cut(mesh: ControlMesh, polyline: Real[AnyArray, "p 2"] | ArrayInput) -> Cont
         MeshError: a bad polyline, one that misses the mesh, leaves it and comes back, passes
             a vertex twice, or opens nothing (a path of one edge with both ends inside);
             ``mesh`` is left unchanged.
+
+    Examples:
+        A 3 x 3 grid of points, 10 px apart; a cut from the left border to the centre opens
+        a slit (its border end is duplicated, its tip is not), a cut across splits the mesh:
+
+        >>> import diffffd
+        >>> grid = [[x, y] for y in (0, 10, 20) for x in (0, 10, 20)]
+        >>> cells = [(3 * r + c) for r in range(2) for c in range(2)]
+        >>> faces = [t for a in cells for t in ([a, a + 1, a + 4], [a, a + 4, a + 3])]
+        >>> mesh = diffffd.ControlMesh(grid, faces)
+        >>> slit = diffffd.cut(mesh, [(0, 10), (10, 10)])
+        >>> slit.n_points, slit.points[9].tolist()  # the copy of (0, 10)
+        (10, [0.0, 10.0])
+        >>> diffffd.cut(mesh, [(0, 10), (20, 10)]).n_points  # (0, 10), (10, 10), (20, 10) copied
+        12
     """
     mesh = _require_mesh(mesh)
     pl = _as_xy(polyline, "polyline", min_rows=2)
@@ -565,6 +587,14 @@ def add_points(
 
     Raises:
         MeshError: a point outside every triangle, or on an existing vertex.
+
+    Examples:
+        >>> import diffffd
+        >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
+        >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> more = diffffd.add_points(mesh, [[10, 5]])
+        >>> more, more.points[5].tolist()
+        (ControlMesh(n_points=6, n_triangles=6, interpolating=[]), [10.0, 5.0])
     """
     mesh = _require_mesh(mesh)
     new = _as_xy(points, "points", min_rows=1)
@@ -735,6 +765,18 @@ def remove_points(mesh: ControlMesh, vertices: Sequence[int], *, fill: bool = Tr
     Raises:
         MeshError: bad indices, an interior vertex whose hole cannot be re-triangulated, a
             removal that would leave a bowtie or no triangle.
+
+    Examples:
+        >>> import diffffd
+        >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
+        >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> diffffd.remove_points(mesh, [4])  # the centre's hole filled with two triangles
+        ControlMesh(n_points=4, n_triangles=2, interpolating=[])
+        >>> try:
+        ...     diffffd.remove_points(mesh, [4], fill=False)  # would leave no triangle
+        ... except diffffd.MeshError as e:
+        ...     print(type(e).__name__)
+        MeshError
     """
     mesh = _require_mesh(mesh)
     idx = _as_indices(vertices, mesh.n_points, "vertices")
@@ -788,6 +830,18 @@ def move_points(
     Raises:
         MeshError: bad indices or positions (shape, NaN), or a move that would invert or
             flatten a triangle (named, with the moved vertex).
+
+    Examples:
+        >>> import diffffd
+        >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
+        >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> diffffd.move_points(mesh, [4], [[6, 8]]).points[4].tolist()
+        [6.0, 8.0]
+        >>> try:
+        ...     diffffd.move_points(mesh, [4], [[20, 7.5]])  # past the right border
+        ... except diffffd.MeshError as e:
+        ...     print(e)
+        moving vertex 4 inverts or flattens triangle 1 = (1, 2, 4); ...
     """
     mesh = _require_mesh(mesh)
     idx = _as_indices(vertices, mesh.n_points, "vertices")
@@ -821,6 +875,12 @@ def flip_edge(mesh: ControlMesh, edge: tuple[int, int]) -> ControlMesh:
     Raises:
         MeshError: not an edge, a border edge, a non-convex quad (the flip would invert a
             triangle), the other diagonal already an edge, or the two faces on different layers.
+
+    Examples:
+        >>> import diffffd
+        >>> square = diffffd.ControlMesh([[0, 0], [10, 0], [10, 10], [0, 10]], [[0, 1, 2], [0, 2, 3]])
+        >>> diffffd.flip_edge(square, (0, 2)).triangles.tolist()  # now split along (1, 3)
+        [[2, 3, 1], [0, 1, 3]]
     """
     mesh = _require_mesh(mesh)
     try:
@@ -871,6 +931,13 @@ def set_layers(
 
     Raises:
         MeshError: bad face indices or a non-integer layer.
+
+    Examples:
+        >>> import diffffd
+        >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
+        >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> diffffd.set_layers(mesh, [0, 1], 2).layers  # drawn over triangles 2 and 3
+        array([2, 2, 0, 0])
     """
     mesh = _require_mesh(mesh)
     idx = _as_indices(faces, mesh.n_triangles, "faces", what="triangle")

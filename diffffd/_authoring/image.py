@@ -1,5 +1,5 @@
-"""Building a control mesh from an image's outline: :func:`mesh_from_image`, :func:`object_mask`
-and the :class:`ImageMeshReport`."""
+"""Building a control mesh from an image's outline: :func:`mesh_from_image`, its
+:class:`OutlineOptions`, :func:`object_mask` and the :class:`ImageMeshReport`."""
 
 from __future__ import annotations
 
@@ -29,15 +29,17 @@ from diffffd._authoring._shared import (
 )
 from diffffd._authoring.editing import _insert_polyline, cut
 from diffffd._authoring.points import (
+    Cleanup,
     TriangulationReport,
     _inside_mask,
     _inside_polygons,
     mesh_from_points,
 )
+from diffffd._deprecate import settings_keywords
 from diffffd._errors import GhostError, ImageError, MeshError
 from diffffd._mesh import ControlMesh, _face_components, signed_areas
 
-__all__ = ["ImageMeshReport", "mesh_from_image", "object_mask"]
+__all__ = ["ImageMeshReport", "OutlineOptions", "mesh_from_image", "object_mask"]
 
 
 # =============================================================================================
@@ -53,7 +55,7 @@ class ImageMeshReport:
         n_points, n_triangles: size of the control mesh.
         spacing: control point spacing in pixels (border samples and interior lattice).
         n_outlines, n_holes: outer borders and holes found (after dropping specks).
-        n_dropped_outlines: outlines dropped because they enclose less than ``min_area``.
+        n_dropped_outlines: outlines dropped because they enclose less than ``outline.min_area``.
         outlines: the object's outlines as closed ``(q, 2)`` polylines ``(x, y)`` (sub-pixel
             contours of the smoothed mask; first point not repeated).
         pinned: number of interpolating border vertices.
@@ -458,27 +460,107 @@ def _surface_with_repairs(mesh: ControlMesh, *, levels: int, unpinned, unfitted)
         if not border:
             raise MeshError(
                 f"the rest subdivided mesh folds inside control triangle {f}, which is not on "
-                "the border; raise n_points or smooth the mask more.",
+                "the border; raise n_points or smooth the mask more "
+                "(outline=OutlineOptions(smooth=...)).",
                 triangle=f,
             )
         mesh, flags = _peel_face(mesh, f, flags)
         n_peeled += 1
     raise MeshError(
         f"could not build a surface without inverted rest triangles after {_MAX_REPAIRS} "
-        "repairs; raise n_points, smooth the mask more, or use pin_border=False."
+        "repairs; raise n_points, smooth the mask more (outline=OutlineOptions(smooth=...)), "
+        "or use pin_border=False."
     )
 
 
+def _finite_at_least_zero(x) -> bool:
+    return (
+        isinstance(x, (int, float, np.integer, np.floating))
+        and not isinstance(x, bool)
+        and math.isfinite(x)
+        and x >= 0
+    )
+
+
+@dataclass(frozen=True, kw_only=True)
+class OutlineOptions:
+    """How :func:`mesh_from_image` finds the object's outline and keeps interior points off it.
+
+    Attributes:
+        threshold: threshold on alpha or gray level (see :func:`object_mask`); ``None``: 0.5
+            on alpha, Otsu's threshold on gray levels.
+        dark: the object is darker than the background (gray and colour images).
+        smooth: Gaussian smoothing of the mask (pixels, 0 for none) before contouring;
+            ``None``: ``max(1, spacing / 10)``.
+        min_area: smallest outline area kept (square pixels), smaller outlines (specks,
+            pinholes) are dropped; ``None``: ``spacing**2 / 2``.
+        margin: keep-away distance (pixels) of interior points from the outline; ``None``:
+            ``0.6 * spacing``.
+
+    Raises:
+        ImageError: a threshold that is not a finite number.
+        MeshError: another value outside its range (the message names the field).
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> yy, xx = np.mgrid[:40, :40]
+        >>> dark_disk = np.where((xx - 20) ** 2 + (yy - 20) ** 2 < 15**2, 0.1, 0.9)
+        >>> outline = diffffd.OutlineOptions(dark=True, smooth=1.0)
+        >>> mesh, report = diffffd.mesh_from_image(dark_disk, n_points=30, outline=outline)
+        >>> report.n_outlines, report.n_holes
+        (1, 0)
+        >>> try:
+        ...     diffffd.OutlineOptions(smooth=-1)
+        ... except diffffd.MeshError as e:
+        ...     print(e)
+        `smooth` must be a finite number of pixels >= 0 or None; got -1.
+    """
+
+    threshold: float | int | None = None
+    dark: bool = False
+    smooth: float | int | None = None
+    min_area: float | int | None = None
+    margin: float | int | None = None
+
+    def __post_init__(self):
+        t = self.threshold
+        if t is not None and not (
+            isinstance(t, (int, float, np.integer, np.floating))
+            and not isinstance(t, bool)
+            and math.isfinite(t)
+        ):
+            raise ImageError(f"`threshold` must be a finite number; got {t!r}.")
+        if not isinstance(self.dark, (bool, np.bool_)):
+            raise MeshError(
+                f"`dark` must be True (a dark object on a light background) or False; got "
+                f"{self.dark!r}."
+            )
+        if self.smooth is not None and not _finite_at_least_zero(self.smooth):
+            raise MeshError(
+                f"`smooth` must be a finite number of pixels >= 0 or None; got {self.smooth!r}."
+            )
+        if self.margin is not None and not _finite_at_least_zero(self.margin):
+            raise MeshError(
+                f"`margin` must be a finite number of pixels >= 0 or None; got {self.margin!r}."
+            )
+        if self.min_area is not None and not _finite_at_least_zero(self.min_area):
+            raise MeshError(
+                f"`min_area` must be a finite area in px^2 >= 0 or None; got {self.min_area!r}."
+            )
+        for name in ("threshold", "smooth", "min_area", "margin"):
+            if getattr(self, name) is not None:
+                object.__setattr__(self, name, float(getattr(self, name)))
+        object.__setattr__(self, "dark", bool(self.dark))
+
+
+@settings_keywords("outline", OutlineOptions)
 def mesh_from_image(
     image_or_mask,
     *,
     n_points: int = 500,
-    threshold: float | None = None,
-    dark: bool = False,
     pin_border: bool = True,
-    margin: float | None = None,
-    smooth: float | None = None,
-    min_area: float | None = None,
+    outline: OutlineOptions | None = None,
     cuts: Sequence = (),
     levels: int = 3,
     seed: int = 0,
@@ -487,17 +569,18 @@ def mesh_from_image(
 
     Steps:
 
-    1. The object mask (:func:`object_mask`: alpha, boolean mask, or threshold).
+    1. The object mask (:func:`object_mask`: alpha, boolean mask, or ``outline.threshold``
+       and ``outline.dark``).
     2. Its outlines, holes included: ``skimage.measure.find_contours`` at level 0.5 of the
-       mask smoothed by a Gaussian of ``smooth`` pixels (default ``max(1, h / 10)`` with the
+       mask smoothed by a Gaussian of ``outline.smooth`` pixels (default ``max(1, h / 10)`` with the
        spacing ``h`` of step 3, so details far below the spacing, e.g. 1-pixel gaps, do not
        become slots the mesh cannot follow; sub-pixel, closed; the image is padded
        so objects touching the image edge are closed along it). Outlines enclosing less than
-       ``min_area`` square pixels (specks, pinholes) are dropped.
+       ``outline.min_area`` square pixels (specks, pinholes) are dropped.
     3. A spacing ``h`` so that border samples plus interior points number about ``n_points``;
        each outline is resampled at arc-length spacing ``h``; interior points lie on a
-       jittered hexagonal lattice of spacing ``h`` inside the mask, at least ``margin`` pixels
-       from the outline (default ``0.6 h``).
+       jittered hexagonal lattice of spacing ``h`` inside the mask, at least
+       ``outline.margin`` pixels from the outline (default ``0.6 h``).
     4. :func:`mesh_from_points` constrained to the resampled outlines (triangles with centroid
        outside the object dropped; bowties split), then ``cuts`` are applied with :func:`cut`.
     5. ``pin_border=True``: every border vertex is tagged interpolating (so the limit border
@@ -513,13 +596,10 @@ def mesh_from_image(
         image_or_mask: ``(H, W)`` boolean mask, grayscale or ``(H, W, C)`` image (see
             :func:`object_mask`).
         n_points: approximate number of control points (>= 8).
-        threshold: threshold on alpha or gray level (see :func:`object_mask`).
-        dark: the object is darker than the background (gray images).
         pin_border: tag the border interpolating (default) or fit it (see step 5).
-        margin: keep-away distance (pixels) of interior points from the outline.
-        smooth: Gaussian smoothing of the mask (pixels, 0 for none) before contouring;
-            default ``max(1, spacing / 10)``.
-        min_area: smallest outline area kept (square pixels; default ``h**2 / 2``).
+        outline: the :class:`OutlineOptions` (``threshold``, ``dark``, ``smooth``,
+            ``min_area``, ``margin``) of steps 1-3; ``None``: ``OutlineOptions()``. Its fields
+            are also accepted as keywords (``threshold=``, ``dark=``...), deprecated.
         cuts: polylines ``(p, 2)`` to cut as slits (see :func:`cut`).
         levels: subdivision levels of the surface that checks the ghosts and measures the
             border.
@@ -542,38 +622,78 @@ def mesh_from_image(
         >>> report.border_error_max < 0.5, Surface(mesh).rest_folds
         (True, ())
     """
+    outline = OutlineOptions() if outline is None else outline
+    if not isinstance(outline, OutlineOptions):
+        raise MeshError(
+            f"`outline` must be a diffffd.OutlineOptions or None; got {type(outline).__name__}."
+        )
     if isinstance(n_points, bool) or not isinstance(n_points, (int, np.integer)) or n_points < 8:
         raise MeshError(f"`n_points` must be an integer >= 8; got {n_points!r}.")
-    if smooth is not None and not (
-        isinstance(smooth, (int, float)) and math.isfinite(smooth) and smooth >= 0
-    ):
-        raise MeshError(f"`smooth` must be a finite number of pixels >= 0 or None; got {smooth!r}.")
-    if margin is not None and not (
-        isinstance(margin, (int, float)) and math.isfinite(margin) and margin >= 0
-    ):
-        raise MeshError(f"`margin` must be a finite number of pixels >= 0 or None; got {margin!r}.")
-    if min_area is not None and not (
-        isinstance(min_area, (int, float)) and math.isfinite(min_area) and min_area >= 0
-    ):
-        raise MeshError(f"`min_area` must be a finite area in px^2 >= 0 or None; got {min_area!r}.")
-    mask = object_mask(image_or_mask, threshold=threshold, dark=dark)
+    mask = object_mask(image_or_mask, threshold=outline.threshold, dark=outline.dark)
+    kept, n_dropped, n_holes, h = _outlines_and_spacing(mask, int(n_points), outline)
+    border, interior, h = _control_points(kept, mask, h, int(n_points), outline.margin, seed)
+    all_pts = np.concatenate(border + [interior])
+    mesh, tri_report = mesh_from_points(
+        all_pts, polygon=border, cleanup=Cleanup(min_angle=1.0), return_report=True
+    )
+    mesh, cut_paths = _cut_slits(mesh, cuts, h)
+
+    fitted = False
+    unfitted = None
+    if pin_border:
+        mesh, unpinned = _pin_border(mesh)
+    else:
+        unpinned = []
+        unfitted = mesh
+        mesh, fitted = _fit_border(mesh)
+    surface, mesh, unpinned, n_peeled, fitted = _surface_with_repairs(
+        mesh, levels=int(levels), unpinned=unpinned, unfitted=unfitted if fitted else None
+    )
+    d, d_back = _border_errors(surface, kept, cut_paths)
+
+    return mesh, ImageMeshReport(
+        n_points=mesh.n_points,
+        n_triangles=mesh.n_triangles,
+        spacing=float(h),
+        n_outlines=len(kept) - n_holes,
+        n_holes=n_holes,
+        n_dropped_outlines=n_dropped,
+        outlines=tuple(kept),
+        pinned=len(mesh.interpolating),
+        unpinned=unpinned,
+        n_peeled=n_peeled,
+        border_fitted=fitted,
+        levels=int(levels),
+        border_error_max=float(d.max()) if d.size else 0.0,
+        border_error_mean=float(d.mean()) if d.size else 0.0,
+        outline_error_max=float(d_back.max()) if d_back.size else 0.0,
+        triangulation=tri_report,
+        n_components=int(np.unique(_face_components(mesh.triangles, mesh.n_points)).size),
+    )
+
+
+def _outlines_and_spacing(mask: np.ndarray, n_points: int, outline: OutlineOptions):
+    """Steps 2-3 of :func:`mesh_from_image`: the outlines kept, how many were dropped, how
+    many are holes, and the first estimate of the spacing."""
+    smooth = outline.smooth
     contours = _closed_contours(mask, 1.0 if smooth is None else float(smooth))
     if not contours:
-        raise ImageError("no outline found in the mask; is the object more than a pixel wide?")
-
+        raise ImageError(
+            "no outline found in the mask; is the object more than a pixel wide? (Lower "
+            "`smooth` for thin objects.)"
+        )
     area = float(mask.sum())
     perimeter = sum(_perimeter(c) for c in contours)
-    margin_factor = 0.6 if margin is None else 0.0
-    h = _spacing_for(int(n_points), area, perimeter, margin_factor)
+    margin_factor = 0.6 if outline.margin is None else 0.0
+    h = _spacing_for(n_points, area, perimeter, margin_factor)
     if smooth is None and h / 10.0 > 1.0:
         contours = _closed_contours(mask, h / 10.0) or contours
-    keep_area = h * h / 2.0 if min_area is None else float(min_area)
+    keep_area = h * h / 2.0 if outline.min_area is None else float(outline.min_area)
     kept = [c for c in contours if abs(_polygon_area(c)) >= keep_area]
-    n_dropped = len(contours) - len(kept)
     if not kept:
         raise MeshError(
             f"every outline encloses less than {keep_area:.1f} px^2 at spacing {h:.1f} px; "
-            "raise `n_points` or lower `min_area`."
+            "raise `n_points` or lower `outline=OutlineOptions(min_area=...)`."
         )
     depth = np.zeros(len(kept), dtype=np.int64)
     if len(kept) > 1:
@@ -582,7 +702,13 @@ def mesh_from_image(
                 bool(_inside_polygons(c[:1], [o])[0]) for j, o in enumerate(kept) if j != i
             )
     n_holes = int((depth % 2 == 1).sum())
+    return kept, len(contours) - len(kept), n_holes, h
 
+
+def _control_points(kept, mask: np.ndarray, h: float, n_points: int, margin, seed: int):
+    """Step 3: outline samples and interior lattice points at spacing ``h``, the spacing
+    corrected a few times so that they number about ``n_points``; returns
+    ``(border, interior, h)``."""
     dense = np.concatenate(kept)
     tree = cKDTree(dense)
     lo = dense.min(axis=0)
@@ -611,74 +737,58 @@ def mesh_from_image(
             break
         h *= math.sqrt(count / n_points)
         border, interior = sample(h)
-    all_pts = np.concatenate(border + [interior])
-    mesh, tri_report = mesh_from_points(all_pts, polygon=border, min_angle=1.0, return_report=True)
+    return border, interior, h
 
+
+def _cut_slits(mesh: ControlMesh, cuts: Sequence, h: float):
+    """Step 4: the ``cuts`` applied with :func:`cut`; returns the mesh and each slit's path,
+    densified to ``h / 4`` (border too, for the report)."""
     cut_paths = []
     for j, c in enumerate(cuts):
         pl = _as_xy(c, f"cuts[{j}]", min_rows=2)
         with_path, path = _insert_polyline(mesh, pl)  # the slit, exactly as cut makes it
         cut_paths.append(_densified(with_path.points[path], h / 4.0))
         mesh = cut(mesh, pl)
+    return mesh, cut_paths
 
-    unpinned: list[int] = []
-    fitted = False
-    unfitted = None
-    if pin_border:
-        is_b, prev, nxt = _boundary_neighbours(mesh.triangles, mesh.n_points)
-        scale = float(np.ptp(mesh.points, axis=0).max())
-        gap = np.linalg.norm(mesh.points[nxt] - mesh.points[prev], axis=1)
-        tips = is_b & (gap <= 1e-9 * scale)
-        corner = is_b & ~tips & (_border_turn(mesh.points, prev, nxt) > _MAX_PIN_TURN)
-        sharp = corner.copy()  # a sharp corner and its two border neighbours
-        sharp[prev[corner]] = True
-        sharp[nxt[corner]] = True
-        # ear tips: a border vertex in one triangle whose border turns: its two ghosts
-        # squeeze the thin ear and the rest subdivided mesh inverts there (tested)
-        faces_at = np.bincount(mesh.triangles.ravel(), minlength=mesh.n_points)
-        sharp |= (faces_at == 1) & (_border_turn(mesh.points, prev, nxt) > _MAX_EAR_TURN)
-        sharp &= is_b & ~tips
-        unpinned.extend(int(v) for v in np.flatnonzero(tips | sharp))
-        pin = _pinnable_border(mesh.points, mesh.triangles, is_b & ~tips & ~sharp, prev, nxt)
-        unpinned.extend(int(v) for v in np.flatnonzero(is_b & ~tips & ~sharp & ~pin))
-        mesh = mesh.replace(
-            interpolating=[int(v) for v in np.flatnonzero(pin)],
-            tension=None,
-            normal=None,
-        )
-    else:
-        unfitted = mesh
-        mesh, fitted = _fit_border(mesh)
 
-    surface, mesh, unpinned, n_peeled, fitted = _surface_with_repairs(
-        mesh, levels=int(levels), unpinned=unpinned, unfitted=unfitted if fitted else None
+def _pin_border(mesh: ControlMesh) -> tuple[ControlMesh, list[int]]:
+    """Step 5 (``pin_border=True``): every border vertex tagged interpolating except slit tips,
+    sharp corners and their two neighbours, ear tips, and vertices whose ghosts could not be
+    connected (:func:`_pinnable_border`); returns the mesh and the border vertices left
+    unpinned."""
+    is_b, prev, nxt = _boundary_neighbours(mesh.triangles, mesh.n_points)
+    scale = float(np.ptp(mesh.points, axis=0).max())
+    gap = np.linalg.norm(mesh.points[nxt] - mesh.points[prev], axis=1)
+    tips = is_b & (gap <= 1e-9 * scale)
+    corner = is_b & ~tips & (_border_turn(mesh.points, prev, nxt) > _MAX_PIN_TURN)
+    sharp = corner.copy()  # a sharp corner and its two border neighbours
+    sharp[prev[corner]] = True
+    sharp[nxt[corner]] = True
+    # ear tips: a border vertex in one triangle whose border turns: its two ghosts
+    # squeeze the thin ear and the rest subdivided mesh inverts there (tested)
+    faces_at = np.bincount(mesh.triangles.ravel(), minlength=mesh.n_points)
+    sharp |= (faces_at == 1) & (_border_turn(mesh.points, prev, nxt) > _MAX_EAR_TURN)
+    sharp &= is_b & ~tips
+    unpinned = [int(v) for v in np.flatnonzero(tips | sharp)]
+    pin = _pinnable_border(mesh.points, mesh.triangles, is_b & ~tips & ~sharp, prev, nxt)
+    unpinned.extend(int(v) for v in np.flatnonzero(is_b & ~tips & ~sharp & ~pin))
+    mesh = mesh.replace(
+        interpolating=[int(v) for v in np.flatnonzero(pin)],
+        tension=None,
+        normal=None,
     )
+    return mesh, unpinned
 
+
+def _border_errors(surface, kept, cut_paths) -> tuple[np.ndarray, np.ndarray]:
+    """Step 6: distances from the finest rest limit border to the outlines and cut paths, and
+    from the outline points to the limit border."""
     loops = [surface.rest[loop] for loop in surface.boundary_loops]
     limit_border = np.concatenate(loops) if loops else np.zeros((0, 2))
     oa, ob = _segments(kept, closed=True)
     ca, cb = _segments(cut_paths, closed=False)
     d = _distance_to_segments(limit_border, np.concatenate([oa, ca]), np.concatenate([ob, cb]))
     la, lb = _segments(loops, closed=True)
-    d_back = _distance_to_segments(dense, la, lb)
-
-    report = ImageMeshReport(
-        n_points=mesh.n_points,
-        n_triangles=mesh.n_triangles,
-        spacing=float(h),
-        n_outlines=len(kept) - n_holes,
-        n_holes=n_holes,
-        n_dropped_outlines=n_dropped,
-        outlines=tuple(kept),
-        pinned=len(mesh.interpolating),
-        unpinned=unpinned,
-        n_peeled=n_peeled,
-        border_fitted=fitted,
-        levels=int(levels),
-        border_error_max=float(d.max()) if d.size else 0.0,
-        border_error_mean=float(d.mean()) if d.size else 0.0,
-        outline_error_max=float(d_back.max()) if d_back.size else 0.0,
-        triangulation=tri_report,
-        n_components=int(np.unique(_face_components(mesh.triangles, mesh.n_points)).size),
-    )
-    return mesh, report
+    d_back = _distance_to_segments(np.concatenate(kept), la, lb)
+    return d, d_back

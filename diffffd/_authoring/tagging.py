@@ -32,6 +32,14 @@ def set_interpolating(
 
     Raises:
         MeshError: bad indices or values.
+
+    Examples:
+        >>> import diffffd
+        >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
+        >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> tagged = diffffd.set_interpolating(mesh, [4], tension=2.0)
+        >>> tagged.interpolating, tagged.tension
+        ((4,), array([2.]))
     """
     mesh = _require_mesh(mesh)
     idx = _as_indices(vertices, mesh.n_points, "vertices")
@@ -56,6 +64,14 @@ def unset_interpolating(mesh: ControlMesh, vertices: Sequence[int]) -> ControlMe
 
     Raises:
         MeshError: bad indices, or a listed vertex that is not interpolating.
+
+    Examples:
+        >>> import diffffd
+        >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
+        >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+        >>> tagged = diffffd.set_interpolating(mesh, [4, 0])
+        >>> diffffd.unset_interpolating(tagged, [4]).interpolating
+        (0,)
     """
     mesh = _require_mesh(mesh)
     idx = _as_indices(vertices, mesh.n_points, "vertices")

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 from jaxtyping import Float
 
-from diffffd._errors import ImageError
 from diffffd._atomic import atomic_path
+from diffffd._errors import ImageError
 from diffffd._typing import AnyArray, ArrayInput
 
 __all__ = ["read_image", "write_image", "MAX_PIXELS"]
@@ -70,6 +70,16 @@ def read_image(
     Raises:
         FileNotFoundError: no such file.
         ImageError: the file is not an image, is corrupt or truncated, or is too large.
+
+    Examples:
+        >>> import os, tempfile
+        >>> import numpy as np
+        >>> import diffffd
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = diffffd.write_image(os.path.join(folder, "ramp.png"), np.full((2, 3), 0.5))
+        ...     image = diffffd.read_image(path)
+        >>> image.shape, image.dtype, round(float(image[0, 0]), 3)  # 0.5 is stored as 128 / 255
+        ((2, 3), dtype('float32'), 0.502)
     """
     path = Path(path)
     if not path.exists():
@@ -328,6 +338,17 @@ def write_image(
     Raises:
         ImageError: bad shape, NaN or values outside [0, 1], unsupported bit depth for the
             format, alpha for JPEG, unknown suffix.
+
+    Examples:
+        >>> import os, tempfile
+        >>> import numpy as np
+        >>> import diffffd
+        >>> rgba = np.zeros((4, 4, 4))
+        >>> rgba[..., 0] = rgba[..., 3] = 1.0  # opaque red
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = diffffd.write_image(os.path.join(folder, "red.png"), rgba, bits=16)
+        ...     print(path.name, diffffd.read_image(path)[0, 0])
+        red.png [1. 0. 0. 1.]
     """
     path = Path(path)
     a = _check_for_writing(image)
