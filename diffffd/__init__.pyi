@@ -25,6 +25,8 @@ from ._surface import SurfaceMap as SurfaceMap
 from ._surface import evaluate_map as evaluate_map
 
 # authoring
+from ._authoring import Cleanup as Cleanup
+from ._authoring import OutlineOptions as OutlineOptions
 from ._authoring import add_points as add_points
 from ._authoring import cut as cut
 from ._authoring import flip_edge as flip_edge

@@ -238,19 +238,19 @@ def _run_mesh(args) -> int:
     _check_output(args.output, suffixes=(".json",), what="a mesh file (JSON)")
     if args.overlay:
         _check_output(args.overlay, suffixes=_FIGURE_SUFFIXES, what="a figure", option="--overlay")
+    from diffffd._authoring import OutlineOptions
     from diffffd._commands.mesh import write_mesh_from_image
 
+    outline = OutlineOptions(threshold=args.threshold, dark=args.dark, smooth=args.smooth)
     _, report = write_mesh_from_image(
         args.image,
         args.output,
         overlay=args.overlay,
         n_points=args.points,
-        threshold=args.threshold,
-        dark=args.dark,
+        outline=outline,
         pin_border=args.pin_border,
         cuts=args.cut,
         levels=args.levels,
-        smooth=args.smooth,
         seed=args.seed,
     )
     print(report.summary())

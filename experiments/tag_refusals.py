@@ -40,7 +40,7 @@ def run(nets: int, points: int, levels: int, max_cap_angle: float) -> dict:
     out = {"vertices": 0, "refused_interior": 0, "refused_border": 0, "area": 0.0}
     for seed in range(nets):
         pts = np.random.default_rng(seed).uniform(0, 100, (points, 2))
-        mesh = diffffd.mesh_from_points(pts, max_cap_angle=max_cap_angle)
+        mesh = diffffd.mesh_from_points(pts, cleanup=diffffd.Cleanup(max_cap_angle=max_cap_angle))
         border = _border_vertices(mesh.triangles)
         out["area"] += _area(mesh)
         for v in range(mesh.n_points):

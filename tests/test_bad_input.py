@@ -129,7 +129,7 @@ CLI_CASES = [
     (
         ["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--background", "0.5,0.5"],
         2,
-        "--background has 2 values but",
+        "background has 2 values but",
     ),
     (
         ["render", "{ws}/scene.json", "-o", "{ws}/o.png", "--antialias", "99"],
@@ -354,7 +354,7 @@ def test_mesh_with_overlay_writes_both_or_neither(ws, capsys, monkeypatch):
     def boom(fig, path, **kwargs):
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
-    monkeypatch.setattr("diffffd._io.figures.save_figure", boom)
+    monkeypatch.setattr("diffffd._commands.mesh.save_figure", boom)
     before = snapshot(ws)
     argv = ["mesh", str(ws / "disc.png"), "-o", str(ws / "m.json"), "--points", "30"]
     assert run_cli(argv + ["--overlay", str(ws / "ov.png")]) == 2

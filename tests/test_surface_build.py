@@ -12,7 +12,7 @@ import zoo
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from diffffd import ControlMesh, GhostError, MeshError, Surface, mesh_from_points
+from diffffd import Cleanup, ControlMesh, GhostError, MeshError, Surface, mesh_from_points
 from diffffd._ghosts import _balanced_fractions
 from diffffd._surface import untagged_rest_folds
 
@@ -46,16 +46,16 @@ def test_every_random_point_set_builds_without_rest_folds(kind, n, seed):
 def test_peeled_folds_are_counted_in_the_report():
     pts = np.random.default_rng(5).uniform(0, 100, (20, 2))
     # border caps kept: here they are what folds (peeled as caps by default, n_caps == 2)
-    mesh, report = mesh_from_points(pts, max_cap_angle=180, return_report=True)
+    mesh, report = mesh_from_points(pts, cleanup=Cleanup(max_cap_angle=180), return_report=True)
     assert report.folded and "folding border triangles peeled" in str(report)
     assert mesh_from_points(pts, return_report=True)[1].folded == ()
     raw, raw_report = mesh_from_points(
-        pts, max_cap_angle=180, check_folds=False, return_report=True
+        pts, cleanup=Cleanup(max_cap_angle=180, check_folds=False), return_report=True
     )
     assert raw_report.folded == () and Surface(raw, levels=3).rest_folds != ()
     assert mesh.n_triangles == raw.n_triangles - len(report.folded)
     with pytest.raises(MeshError, match="fold_levels"):
-        mesh_from_points(pts, fold_levels=0)
+        mesh_from_points(pts, cleanup=Cleanup(fold_levels=0))
 
 
 def _jittered(seed: int, amount: float):
