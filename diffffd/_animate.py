@@ -33,9 +33,11 @@ Conventions: frames are NumPy arrays like the renderer's output -- ``(H, W)`` or
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import warnings
 from collections.abc import Iterator, Sequence
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -45,7 +47,8 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from jaxtyping import Array, ArrayLike, Float
 
-from diffffd._checks import checked_unit_range
+from diffffd._checks import UNIT_TOLERANCE, checked_unit_range
+from diffffd._deprecate import settings_keywords
 from diffffd._errors import DiffffdError, FoldWarning, ImageError, KeyframeError
 from diffffd._keyframes import MAX_FRAMES, PoseBatch, check_frame_count, frame_times
 from diffffd._render import Renderer
@@ -55,6 +58,7 @@ from diffffd._typing import ArrayInput
 
 __all__ = [
     "FrameProgram",
+    "RenderSettings",
     "render_frames",
     "frame_times",
     "check_frame_count",
@@ -68,6 +72,138 @@ __all__ = [
 ]
 
 _AXIS = "frames"
+
+
+def _is_integer(v: object) -> bool:
+    return not isinstance(v, bool | np.bool_) and isinstance(v, int | np.integer)
+
+
+def _checked_shape(shape: object) -> tuple[int, ...] | None:
+    if shape is None:
+        return None
+    try:
+        dims = tuple(shape)  # type: ignore[arg-type]
+    except TypeError:
+        dims = ()
+    if len(dims) not in (2, 3) or not all(_is_integer(d) for d in dims):
+        raise ImageError(f"`shape` must be (H, W) or (H, W, C) integers; got {shape!r}.")
+    if dims[0] <= 0 or dims[1] <= 0:
+        raise ImageError(f"`shape` must have positive height and width; got {shape!r}.")
+    return tuple(int(d) for d in dims)
+
+
+def _checked_background(bg: object) -> Any:
+    """``None``, ``"source"``, a float, a tuple of channel values, or a read-only backdrop
+    array ``(H, W[, C])``; every value in [0, 1]."""
+    if bg is None or (isinstance(bg, str) and bg == "source"):
+        return bg
+    fix = "give a number, channel values or a backdrop image in [0, 1], 'source' or None"
+    if isinstance(bg, str):
+        raise DiffffdError(f"`background` {bg!r} is not understood; {fix}.")
+    try:
+        a = np.asarray(bg)
+    except (TypeError, ValueError):
+        a = np.asarray(None)
+    if a.dtype.kind not in "iuf" or a.ndim > 3 or (a.ndim == 1 and not 1 <= a.size <= 4):
+        raise DiffffdError(f"`background` {bg!r} is not understood; {fix}.")
+    lo, hi = -UNIT_TOLERANCE, 1.0 + UNIT_TOLERANCE
+    if a.size and not (np.all(np.isfinite(a)) and a.min() >= lo and a.max() <= hi):
+        raise DiffffdError(f"`background` has values outside [0, 1]; {fix}.")
+    if a.ndim == 0:
+        return float(a)
+    if a.ndim == 1:
+        return tuple(float(v) for v in a)
+    backdrop = np.array(a)  # a private copy, read-only: the settings are immutable
+    backdrop.flags.writeable = False
+    return backdrop
+
+
+def _checked_antialias(antialias: object) -> int:
+    if isinstance(antialias, bool | np.bool_):
+        return 3 if antialias else 1
+    if _is_integer(antialias) and 1 <= antialias <= 16:
+        return int(antialias)
+    raise DiffffdError(
+        f"`antialias` must be False, True or a sample count per axis in [1, 16]; got {antialias!r}."
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class RenderSettings:
+    """How :func:`render_frames` (and :func:`diffffd.write_animation`) render each frame.
+
+    Attributes:
+        shape: output ``(H, W)`` (or ``(H, W, C)``; C is ignored); ``None``: the image's.
+        background: what shows outside the object: ``None`` (0: black, or transparent for
+            images with alpha), a number in [0, 1] for every channel, channel values in [0, 1]
+            in the image's layout (straight alpha; kept as a tuple), ``"source"`` (the source
+            image itself as the backdrop, resolved by the call that has the image), or a
+            backdrop image ``(H, W[, C])`` of the output's shape (kept as a read-only copy).
+        antialias: samples per pixel and axis, ``1`` (off) to ``16``; ``False`` is 1 and
+            ``True`` is 3 (stored as the count).
+        batch_size: frames per compiled call, ``>= 1`` (rounded up to a multiple of the device
+            count, :func:`effective_batch_size`).
+        vmap: vectorize the frames of a batch with :func:`jax.vmap` (``True``) or render them
+            one after the other in the same call (``False``); ``None``: :func:`use_vmap`.
+
+    Raises:
+        ImageError: a bad ``shape``.
+        DiffffdError: another value out of range (the message names the field).
+
+    Examples:
+        >>> from diffffd._animate import RenderSettings
+        >>> RenderSettings(antialias=True, background=[1, 0.5, 0])
+        RenderSettings(shape=None, background=(1.0, 0.5, 0.0), antialias=3, batch_size=8, vmap=None)
+        >>> RenderSettings(batch_size=0)
+        Traceback (most recent call last):
+        ...
+        diffffd._errors.DiffffdError: `batch_size` must be at least 1; got 0.
+    """
+
+    # (`background` is loose on purpose: __post_init__ checks it and says what is wrong.)
+    shape: tuple[int, ...] | None = None
+    background: Any = None
+    antialias: bool | int = 1
+    batch_size: int = 8
+    vmap: bool | None = None
+
+    def __post_init__(self):
+        object.__setattr__(self, "shape", _checked_shape(self.shape))
+        object.__setattr__(self, "background", _checked_background(self.background))
+        object.__setattr__(self, "antialias", _checked_antialias(self.antialias))
+        object.__setattr__(self, "batch_size", _check_batch_size(self.batch_size))
+        if self.vmap is not None and not isinstance(self.vmap, bool | np.bool_):
+            raise DiffffdError(f"`vmap` must be True, False or None; got {self.vmap!r}.")
+        object.__setattr__(self, "vmap", None if self.vmap is None else bool(self.vmap))
+
+    def _key(self) -> tuple:
+        bg = self.background
+        if isinstance(bg, np.ndarray):
+            bg = ("backdrop", bg.dtype.str, bg.shape, bg.tobytes())
+        return (self.shape, bg, self.antialias, self.batch_size, self.vmap)
+
+    def __eq__(self, other: object):
+        if other.__class__ is not self.__class__:
+            return NotImplemented
+        return self._key() == other._key()  # type: ignore[attr-defined]
+
+    def __hash__(self) -> int:
+        return hash(self._key())
+
+
+def background_of(render: RenderSettings, image: ArrayInput) -> Any:
+    """``render.background`` with ``"source"`` replaced by ``image`` (as a NumPy array)."""
+    if isinstance(render.background, str):
+        return np.asarray(image)
+    return render.background
+
+
+class _Plan(NamedTuple):
+    """The static knobs of one compiled batch call (hashable: a static ``jit`` argument)."""
+
+    antialias: int  # samples per axis
+    vmap: bool
+    mesh: Mesh | None = None
 
 
 class FrameProgram(eqx.Module):
@@ -119,17 +255,8 @@ class FrameProgram(eqx.Module):
         With a device ``mesh`` (one axis named ``"frames"``) the batch is split across its
         devices; ``B`` must then be a multiple of the device count.
         """
-        return _render_batch(
-            self,
-            image,
-            points,
-            tension,
-            normal,
-            background,
-            antialias=antialias,
-            vmap=bool(vmap),
-            mesh=mesh,
-        )
+        plan = _Plan(_checked_antialias(antialias), bool(vmap), mesh)
+        return _render_batch(self, image, points, tension, normal, background, plan)
 
 
 def _frames_of(program, image, points, tension, normal, background, antialias, vmap):
@@ -142,14 +269,16 @@ def _frames_of(program, image, points, tension, normal, background, antialias, v
     return jax.lax.map(lambda pose: one(*pose), (points, tension, normal))
 
 
-@functools.partial(jax.jit, static_argnames=("antialias", "vmap", "mesh"))
-def _render_batch(program, image, points, tension, normal, background, *, antialias, vmap, mesh):
-    if mesh is None:
-        return _frames_of(program, image, points, tension, normal, background, antialias, vmap)
+@functools.partial(jax.jit, static_argnames=("plan",))
+def _render_batch(program, image, points, tension, normal, background, plan: _Plan):
+    if plan.mesh is None:
+        return _frames_of(
+            program, image, points, tension, normal, background, plan.antialias, plan.vmap
+        )
     split = P(_AXIS)
     return jax.shard_map(
-        functools.partial(_frames_of, antialias=antialias, vmap=vmap),
-        mesh=mesh,
+        functools.partial(_frames_of, antialias=plan.antialias, vmap=plan.vmap),
+        mesh=plan.mesh,
         in_specs=(P(), P(), split, split, split, P()),
         out_specs=split,
         # Frames are independent; the renderer's error checks (equinox `error_if`) would
@@ -216,17 +345,14 @@ def _check_batch_size(batch_size: object) -> int:
     return int(batch_size)
 
 
+@settings_keywords("render", RenderSettings)
 def render_frames(
     surface: Surface,
     image: Float[ArrayLike, "Hs Ws *C"] | ArrayInput,
     poses: PoseBatch | object,
     *,
-    shape: tuple[int, ...] | None = None,
-    background: float | int | Float[ArrayLike, " C"] | ArrayInput | None = None,
-    antialias: bool | int = False,
-    batch_size: int = 8,
+    render: RenderSettings | None = None,
     indices: Sequence[int] | None = None,
-    vmap: bool | None = None,
     progress: bool = True,
 ) -> Iterator[tuple[int, Float[np.ndarray, "H W *C"]]]:
     """Render the frames of an animation, in order, as ``(index, frame)`` pairs.
@@ -239,17 +365,13 @@ def render_frames(
         poses: ``T`` poses (:class:`~diffffd._keyframes.PoseBatch`, e.g.
             ``Keyframes.sample(times)`` or ``poses_at(mesh, fn, times)``): ``points (T, n, 2)``
             in output pixels, ``tension (T, k)``, ``normal (T, k)``.
-        shape: output ``(H, W)``; default the image's.
-        background: colour outside the object, scalar or ``(C,)`` (see
-            :meth:`Renderer.__call__ <diffffd._render.Renderer.__call__>`); default 0 (black,
-            or transparent for images with alpha).
-        antialias: ``False``, ``True`` (3 x 3 supersampling) or samples per axis.
-        batch_size: frames per compiled call (rounded up to a multiple of the device count).
+        render: a :class:`RenderSettings` (output shape, background, antialiasing, batch
+            size, vmap); default ``RenderSettings()``: the image's shape, background 0 (black,
+            or transparent for images with alpha), no antialiasing, 8 frames per compiled
+            call, vmap except on CPU. (The settings' fields given as keywords, as before,
+            still work but are deprecated.)
         indices: render only these frames (e.g. the unfinished ones of a resumed render), in
             the order given; default all ``range(T)``.
-        vmap: vectorize the frames of a batch with :func:`jax.vmap` (``True``) or render them
-            one after the other in the same call (``False``); default (``None``):
-            :func:`use_vmap`, i.e. vmap except on CPU.
         progress: show a tqdm progress bar (on stderr).
 
     Yields:
@@ -259,22 +381,26 @@ def render_frames(
 
     Raises:
         KeyframeError: ``poses`` does not match the surface's mesh.
-        DiffffdError, ImageError: bad image, shape, background, antialias, batch size or
-            indices (checked when called, before any frame is rendered; errors of the renderer
-            itself come with the first frame).
+        DiffffdError, ImageError: bad image, settings or indices (checked when called, before
+            any frame is rendered; errors of the renderer itself come with the first frame).
 
     Examples:
         >>> import numpy as np
         >>> from diffffd import ControlMesh, Surface, poses_at, render_frames
+        >>> from diffffd._animate import RenderSettings
         >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
         >>> mesh = ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
         >>> image = np.linspace(0, 1, 16 * 16, dtype=np.float32).reshape(16, 16)
         >>> poses = poses_at(mesh, lambda t: (points + [t, 0.0], None, None), [0.0, 1.0, 2.0])
-        >>> frames = dict(render_frames(Surface(mesh, levels=1), image, poses, progress=False))
+        >>> render = RenderSettings(background=1.0, batch_size=2)
+        >>> surface = Surface(mesh, levels=1)
+        >>> frames = dict(render_frames(surface, image, poses, render=render, progress=False))
         >>> sorted(frames), frames[2].shape
         ([0, 1, 2], (16, 16))
         >>> print(round(float(frames[2][8, 9]), 4), round(float(image[8, 7]), 4))  # 2 px right
         0.5294 0.5294
+        >>> print(float(frames[2][8, 0]))  # uncovered: the background
+        1.0
     """
     image = jnp.asarray(image)
     if image.ndim not in (2, 3):
@@ -285,14 +411,41 @@ def render_frames(
             "data by 1/255 first."
         )
     image = checked_unit_range(image, "image", ImageError)  # before any frame is rendered
-    shape = tuple(image.shape[:2]) if shape is None else tuple(shape)
+    render = _check_settings(render)
+    shape = tuple(image.shape[:2]) if render.shape is None else render.shape
     program = FrameProgram.build(surface, shape=shape)
     poses = _check_poses(poses, program)
     todo = _check_indices(indices, len(poses))
-    batch = _check_batch_size(batch_size)
-    bg = _default_background(image) if background is None else np.asarray(background)
-    vmap = use_vmap() if vmap is None else bool(vmap)
-    return _frames(program, image, poses, todo, bg, antialias, batch, vmap, progress)
+    bg = _background_for(render, image)
+    plan = _Plan(render.antialias, use_vmap() if render.vmap is None else render.vmap)
+    return _frames(program, image, poses, todo, bg, plan, render.batch_size, progress)
+
+
+def _background_for(render: RenderSettings, image: Array) -> np.ndarray:
+    """The background array the frames are composited over (checked against the image's
+    channels before any frame is rendered; one channel value stands for all channels)."""
+    bg = background_of(render, image)
+    if bg is None:
+        return _default_background(image)
+    c = 1 if image.ndim == 2 else image.shape[2]
+    if isinstance(bg, tuple):
+        if len(bg) not in (1, c):
+            raise DiffffdError(
+                f"the background has {len(bg)} values but the image has {c} channel(s); "
+                f"give 1 or {c} values."
+            )
+        bg = bg if len(bg) == c else bg[0]
+    return np.asarray(bg)
+
+
+def _check_settings(render: object) -> RenderSettings:
+    if render is None:
+        return RenderSettings()
+    if not isinstance(render, RenderSettings):
+        raise DiffffdError(
+            f"`render` must be a diffffd RenderSettings; got {type(render).__name__}."
+        )
+    return render
 
 
 def use_vmap() -> bool:
@@ -309,10 +462,11 @@ def effective_batch_size(batch_size: int) -> int:
     return -(-_check_batch_size(batch_size) // ndev) * ndev
 
 
-def _frames(program, image, poses, todo, background, antialias, batch, vmap, progress):
+def _frames(program, image, poses, todo, background, plan: _Plan, batch: int, progress: bool):
     from tqdm.auto import tqdm
 
     mesh = _device_mesh()
+    plan = plan._replace(mesh=mesh)
     batch = effective_batch_size(batch)
     if mesh is not None:
         split = NamedSharding(mesh, P(_AXIS))
@@ -326,9 +480,7 @@ def _frames(program, image, poses, todo, background, antialias, batch, vmap, pro
         args = [np.asarray(a, dtype)[sel] for a in (poses.points, poses.tension, poses.normal)]
         if mesh is not None:
             args = [jax.device_put(a, split) for a in args]
-        return program.render_batch(
-            image, *args, background=background, antialias=antialias, vmap=vmap, mesh=mesh
-        )
+        return _render_batch(program, image, *args, background, plan)
 
     chunks = [todo[s : s + batch] for s in range(0, len(todo), batch)]
     bar = tqdm(total=len(todo), disable=not progress, unit="frame", desc="render", leave=False)

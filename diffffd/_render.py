@@ -134,6 +134,22 @@ class Renderer(eqx.Module):
         tiles: side of the rasterizer's pixel blocks for 1, 2, 3, ... samples per axis (a
             speed knob with no effect on the output).
         triangles, rest, key, by_key, lo, hi, sign, closed: static topology as arrays.
+
+    Examples:
+        Build once for a surface, then render poses (here: one pixel up, on white):
+
+        >>> import numpy as np
+        >>> from diffffd import ControlMesh, Renderer, Surface
+        >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
+        >>> triangles = [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]
+        >>> surface = Surface(ControlMesh(points, triangles), levels=1)
+        >>> renderer = Renderer.from_surface(surface, shape=(16, 16))
+        >>> image = np.linspace(0, 1, 16 * 16, dtype=np.float32).reshape(16, 16)
+        >>> out = renderer(surface.evaluate(points - [0.0, 1.0]), image, background=1.0)
+        >>> renderer.shape, out.shape
+        ((16, 16), (16, 16))
+        >>> print(round(float(out[7, 8]), 4), round(float(image[8, 8]), 4), float(out[15, 8]))
+        0.5333 0.5333 1.0
     """
 
     shape: tuple[int, int] = eqx.field(static=True)
@@ -639,6 +655,20 @@ def render_mesh(
     Builds a :class:`Renderer` (host work) and calls it; for many frames of one mesh build the
     :class:`Renderer` once instead. ``shape`` is the output ``(H, W)``, default the image's.
     See :meth:`Renderer.__call__` for the other arguments.
+
+    Examples:
+        Two triangles carrying an 8 x 8 gradient, moved one pixel right over a gray backdrop:
+
+        >>> import numpy as np
+        >>> from diffffd import render_mesh
+        >>> rest = np.array([[0.0, 0.0], [7.0, 0.0], [7.0, 7.0], [0.0, 7.0]])
+        >>> image = np.linspace(0, 1, 8 * 8, dtype=np.float32).reshape(8, 8)
+        >>> out = render_mesh(rest + [1.0, 0.0], image, rest, [[0, 1, 2], [0, 2, 3]],
+        ...                   background=0.5)
+        >>> out.shape
+        (8, 8)
+        >>> print(float(out[4, 0]), round(float(out[4, 5]), 4), round(float(image[4, 4]), 4))
+        0.5 0.5714 0.5714
     """
     image = jnp.asarray(image)
     _check_image(image)

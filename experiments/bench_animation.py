@@ -38,8 +38,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import jittered_grid_mesh, machine, results_dir, write_json  # noqa: E402
 
 from diffffd import ControlMesh, PoseBatch, Surface  # noqa: E402
-from diffffd._animate import render_frames, use_vmap  # noqa: E402
-from diffffd._io.film import write_animation  # noqa: E402
+from diffffd._animate import RenderSettings, render_frames, use_vmap  # noqa: E402
+from diffffd._io.film import FilmOptions, write_animation  # noqa: E402
 
 
 def wave_poses(points: np.ndarray, n_frames: int, *, size: float, amplitude: float) -> PoseBatch:
@@ -89,7 +89,8 @@ def main(argv=None) -> dict:
     load_before = os.getloadavg()
 
     def run_render(batch: int, vmap: bool):
-        frames = render_frames(surface, image, poses, batch_size=batch, vmap=vmap, progress=False)
+        look = RenderSettings(batch_size=batch, vmap=vmap)
+        frames = render_frames(surface, image, poses, render=look, progress=False)
         for _ in frames:
             pass
 
@@ -119,7 +120,13 @@ def main(argv=None) -> dict:
 
             def write(out=out):
                 write_animation(
-                    out, surface, image, poses, fps=24, batch_size=best_b, progress=False
+                    out,
+                    surface,
+                    image,
+                    poses,
+                    render=RenderSettings(batch_size=best_b),
+                    film=FilmOptions(fps=24),
+                    progress=False,
                 )
 
             write()  # warm (and checks it works)

@@ -22,6 +22,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import results_dir, write_json  # noqa: E402
 
 from diffffd import Surface, render_frames  # noqa: E402
+from diffffd._animate import RenderSettings  # noqa: E402
 from diffffd._demo import astronaut_face_rig, astronaut_image, contact_sheet_figure  # noqa: E402
 from diffffd._io.figures import save_figure  # noqa: E402
 
@@ -37,7 +38,8 @@ def main(argv=None) -> int:
     image = astronaut_image()
     times = np.linspace(0.0, rig.keyframes.duration, args.frames, endpoint=False)
     poses = rig.keyframes.sample(times)
-    frames = [f for _, f in render_frames(surface, image, poses, background=image, progress=False)]
+    look = RenderSettings(background="source")
+    frames = [f for _, f in render_frames(surface, image, poses, render=look, progress=False)]
     save_figure(
         contact_sheet_figure(frames, times, surface, poses, mesh_on=2), out / "fig6_frames.png"
     )

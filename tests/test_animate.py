@@ -2,12 +2,14 @@
 diffffd._io.film, `animate` CLI.
 """
 
+import dataclasses
 import json
 import os
 import re
 import subprocess
 import sys
 import textwrap
+import warnings
 from pathlib import Path
 
 import jax
@@ -18,6 +20,7 @@ from PIL import Image
 
 from diffffd import ControlMesh, FileFormatError, KeyframeError, Surface
 from diffffd._animate import (
+    RenderSettings,
     _render_batch,
     frame_times,
     keyframes_from_scene,
@@ -28,12 +31,14 @@ from diffffd._cli import main as cli_main
 from diffffd._errors import DiffffdError
 from diffffd._io.film import (
     MANIFEST,
+    FilmOptions,
     ResumeError,
     gif_durations,
     output_kind,
+    scene_hash,
     write_animation,
 )
-from diffffd._keyframes import Keyframe, Keyframes, PoseBatch
+from diffffd._keyframes import Keyframes, Pose, PoseBatch
 from diffffd._render import render
 
 PTS, TRI = zoo.jittered_grid(4, 4, h=12.0, seed=1)
@@ -45,9 +50,9 @@ SHAPE = (44, 48)
 def _poses(n_frames=7, seed=0, scale=2.0):
     rng = np.random.default_rng(seed)
     keys = [
-        Keyframe(
-            t,
+        Pose(
             PTS + rng.normal(scale=scale, size=PTS.shape),
+            time=t,
             tension=rng.uniform(0.6, 1.6, 2),
             normal=rng.uniform(-0.4, 0.4, 2),
         )
@@ -99,12 +104,8 @@ needs_ffmpeg = pytest.mark.skipif(
 def test_frames_equal_individual_renders(surface, image, channels, antialias, background, vmap):
     img = {1: image[..., 0], 3: image, 4: np.concatenate([image, image[..., :1]], -1)}[channels]
     poses = _poses(5)
-    frames = dict(
-        render_frames(
-            surface, img, poses, batch_size=2, antialias=antialias, background=background,
-            vmap=vmap, progress=False,
-        )
-    )  # fmt: skip
+    look = RenderSettings(batch_size=2, antialias=antialias, background=background, vmap=vmap)
+    frames = dict(render_frames(surface, img, poses, render=look, progress=False))
     assert sorted(frames) == list(range(5))
     for i in range(5):
         positions = surface.evaluate(
@@ -119,17 +120,18 @@ def test_frames_equal_individual_renders(surface, image, channels, antialias, ba
 
 def test_output_shape_and_indices(surface, image):
     poses = _poses(6)
-    got = list(render_frames(surface, image, poses, shape=(30, 20), indices=[4, 1], progress=False))
+    kw = dict(render=RenderSettings(shape=(30, 20)), progress=False)
+    got = list(render_frames(surface, image, poses, indices=[4, 1], **kw))
     assert [i for i, _ in got] == [4, 1]
     assert got[0][1].shape == (30, 20, 3)
-    full = dict(render_frames(surface, image, poses, shape=(30, 20), progress=False))
+    full = dict(render_frames(surface, image, poses, **kw))
     np.testing.assert_array_equal(got[0][1], full[4])
     np.testing.assert_array_equal(got[1][1], full[1])
 
 
 @pytest.mark.parametrize("vmap", [False, True])
 def test_batches_compile_once(surface, image, vmap):
-    kw = dict(batch_size=3, vmap=vmap, progress=False)
+    kw = dict(render=RenderSettings(batch_size=3, vmap=vmap), progress=False)
     list(render_frames(surface, image, _poses(3), **kw))  # warm
     before = _render_batch._cache_size()
     # 3 batches (the last padded), new poses, a subset: no new compilation.
@@ -141,7 +143,7 @@ def test_batches_compile_once(surface, image, vmap):
 @pytest.mark.parametrize("vmap", [False, True])
 def test_frames_do_not_depend_on_position_in_batch(surface, image, vmap):
     poses = _poses(9, seed=5)
-    kw = dict(batch_size=4, vmap=vmap, progress=False)
+    kw = dict(render=RenderSettings(batch_size=4, vmap=vmap), progress=False)
     a = dict(render_frames(surface, image, poses, **kw))
     b = dict(render_frames(surface, image, poses, indices=[8, 3, 0, 5, 1], **kw))
     for i, f in b.items():
@@ -160,7 +162,9 @@ def test_bad_frame_inputs(surface, image):
     with pytest.raises(KeyframeError, match=r"poses.points.*expected \(3, 16, 2\)"):
         render_frames(surface, image, bad)
     with pytest.raises(DiffffdError, match="batch_size"):
-        render_frames(surface, image, poses, batch_size=0)
+        render_frames(surface, image, poses, render=RenderSettings(batch_size=0))
+    with pytest.raises(DiffffdError, match=r"background has 2 values but the image has 3"):
+        render_frames(surface, image, poses, render=RenderSettings(background=(0.5, 0.5)))
     with pytest.raises(DiffffdError, match="indices"):
         render_frames(surface, image, poses, indices=[3])
     with pytest.raises(DiffffdError, match="float"):
@@ -197,13 +201,13 @@ _SHARDED = textwrap.dedent(
     import numpy as np
     import test_animate as t
     from diffffd import Surface
-    from diffffd._animate import render_frames
+    from diffffd._animate import RenderSettings, render_frames
     surface = Surface(t.MESH, levels=2)
     y, x = np.mgrid[0 : t.SHAPE[0], 0 : t.SHAPE[1]] / 40.0
     image = np.stack([0.5 + 0.4 * np.sin(3 * x), 0.5 + 0.4 * np.cos(2 * y), 0.3 + 0.5 * x * y], -1)
     out = []
     for vmap in (False, True):
-        kw = dict(batch_size=3, vmap=vmap, progress=False)
+        kw = dict(render=RenderSettings(batch_size=3, vmap=vmap), progress=False)
         frames = dict(render_frames(surface, image, t._poses(7), **kw))
         out.append(np.stack([frames[i] for i in range(7)]))
     np.save(sys.argv[2], np.stack(out))
@@ -225,7 +229,7 @@ def test_sharded_frames_equal_single_device(surface, image, tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     sharded = np.load(out)
     for k, vmap in enumerate((False, True)):
-        kw = dict(batch_size=4, vmap=vmap, progress=False)
+        kw = dict(render=RenderSettings(batch_size=4, vmap=vmap), progress=False)
         single = dict(render_frames(surface, image, _poses(7), **kw))
         for i in range(7):
             np.testing.assert_allclose(sharded[k, i], single[i], atol=1e-9)
@@ -271,7 +275,8 @@ def _gif_blocks(data: bytes):
 def test_gif(surface, image, tmp_path):
     poses = _poses(6)
     out = tmp_path / "a.gif"
-    res = write_animation(out, surface, image, poses, fps=12.0, progress=False, keep_frames=True)
+    film = FilmOptions(fps=12.0, keep_frames=True)
+    res = write_animation(out, surface, image, poses, film=film, progress=False)
     assert res.kind == "gif" and res.n_frames == 6 and res.rendered == 6
     with Image.open(out) as im:
         assert im.n_frames == 6
@@ -296,7 +301,8 @@ def test_gif(surface, image, tmp_path):
 def test_gif_with_alpha_is_transparent_outside(surface, image, tmp_path):
     rgba = np.concatenate([image, np.ones_like(image[..., :1])], -1)
     out = tmp_path / "a.gif"
-    write_animation(out, surface, rgba, _poses(3), shape=(60, 60), progress=False)
+    look = RenderSettings(shape=(60, 60))
+    write_animation(out, surface, rgba, _poses(3), render=look, progress=False)
     with Image.open(out) as im:
         assert im.info.get("transparency") == 255
         a = np.asarray(im.convert("RGBA"))
@@ -310,8 +316,9 @@ def test_mp4(surface, image, tmp_path):
 
     out = tmp_path / "a.mp4"
     res = write_animation(
-        out, surface, image, _poses(5), shape=(33, 45), fps=10, background=1.0, progress=False
-    )
+        out, surface, image, _poses(5), render=RenderSettings(shape=(33, 45), background=1.0),
+        film=FilmOptions(fps=10), progress=False,
+    )  # fmt: skip
     assert res.frames_dir is None and not (tmp_path / "a.mp4.frames").exists()
     assert res.padded == (34, 46)  # said in the result (the CLI prints it)
     with imageio.get_reader(out, format="FFMPEG") as reader:
@@ -359,16 +366,17 @@ def _stop_after(k):
 @pytest.mark.parametrize("suffix", [".gif", pytest.param(".mp4", marks=needs_ffmpeg), "/"])
 def test_resume_gives_identical_bytes(surface, image, tmp_path, suffix):
     poses = _poses(11, seed=7)
-    kw = dict(fps=8.0, batch_size=4, progress=False, keep_frames=True)
+    film = FilmOptions(fps=8.0, keep_frames=True)
+    kw = dict(render=RenderSettings(batch_size=4), progress=False)
     ref = tmp_path / "ref"
     ref.mkdir()
-    write_animation(str(ref / "out") + suffix, surface, image, poses, **kw)
+    write_animation(str(ref / "out") + suffix, surface, image, poses, film=film, **kw)
 
     run = tmp_path / "run"
     run.mkdir()
     out = str(run / "out") + suffix
     with pytest.raises(_Stop):
-        write_animation(out, surface, image, poses, on_frame=_stop_after(5), **kw)
+        write_animation(out, surface, image, poses, film=film, on_frame=_stop_after(5), **kw)
     if suffix != "/":
         assert not Path(out).exists()  # nothing half-written
     frames_dir = Path(out + ".frames") if suffix != "/" else Path(out)
@@ -376,7 +384,8 @@ def test_resume_gives_identical_bytes(surface, image, tmp_path, suffix):
     assert len(man["frames"]) == 5
     assert not [p for p in run.rglob(".*")]  # no temporary files left
 
-    res = write_animation(out, surface, image, poses, resume=True, **kw)
+    resume = dataclasses.replace(film, resume=True)
+    res = write_animation(out, surface, image, poses, film=resume, **kw)
     assert (res.rendered, res.reused) == (6, 5)
     ref_frames = ref / ("out" + suffix + ".frames" if suffix != "/" else "out")
     for i in range(11):
@@ -393,14 +402,15 @@ def test_resume_rerenders_damaged_frames_and_refuses_other_scenes(surface, image
     good = (out / "frame_00002.png").read_bytes()
     (out / "frame_00002.png").write_bytes(b"garbage")
     (out / "frame_00003.png").unlink()
-    res = write_animation(out, surface, image, poses, resume=True, progress=False)
+    resume = dict(film=FilmOptions(resume=True), progress=False)
+    res = write_animation(out, surface, image, poses, **resume)
     assert (res.rendered, res.reused) == (2, 3)
     assert (out / "frame_00002.png").read_bytes() == good
 
     with pytest.raises(ResumeError, match="different scene"):
-        write_animation(out, surface, image * 0.5, poses, resume=True, progress=False)
+        write_animation(out, surface, image * 0.5, poses, **resume)
     with pytest.raises(ResumeError):
-        write_animation(out, surface, image, _poses(5, seed=9), resume=True, progress=False)
+        write_animation(out, surface, image, _poses(5, seed=9), **resume)
     # Without resume the folder is simply rewritten.
     res = write_animation(out, surface, image, _poses(3, seed=9), progress=False)
     assert res.rendered == 3
@@ -408,7 +418,7 @@ def test_resume_rerenders_damaged_frames_and_refuses_other_scenes(surface, image
 
     (out / MANIFEST).write_text("{not json")
     with pytest.raises(FileFormatError, match="manifest"):
-        write_animation(out, surface, image, poses, resume=True, progress=False)
+        write_animation(out, surface, image, poses, **resume)
 
 
 def test_failed_render_leaves_existing_output_untouched(surface, image, tmp_path):
@@ -426,10 +436,186 @@ def test_bad_output_arguments(surface, image, tmp_path):
     with pytest.raises(FileFormatError, match="does not exist"):
         write_animation(tmp_path / "no" / "a.gif", surface, image, poses, progress=False)
     with pytest.raises(DiffffdError, match="fps"):
-        write_animation(tmp_path / "a.gif", surface, image, poses, fps=0, progress=False)
+        write_animation(tmp_path / "a.gif", surface, image, poses, film=FilmOptions(fps=0))
     with pytest.raises(KeyframeError):
         write_animation(tmp_path / "a.gif", surface, image, poses.points, progress=False)
     assert list(tmp_path.iterdir()) == []
+
+
+# --- settings objects and their deprecated keywords ----------------------------------------------
+
+
+def test_render_settings_normalise_their_fields(surface, image):
+    assert RenderSettings(antialias=False).antialias == 1
+    assert RenderSettings(antialias=True).antialias == 3
+    assert RenderSettings(antialias=5).antialias == 5
+    assert RenderSettings(shape=(30, 20, 3)).shape == (30, 20, 3)
+    s = RenderSettings(background=0)
+    assert s.background == 0.0 and isinstance(s.background, float)
+    assert RenderSettings(background=[0.1, 0.2, 0.3]).background == (0.1, 0.2, 0.3)
+    assert RenderSettings(background="source").background == "source"
+    backdrop = RenderSettings(background=image).background
+    assert backdrop is not image and not backdrop.flags.writeable
+    np.testing.assert_array_equal(backdrop, image)
+    # Equal settings compare and hash equal, a backdrop image by value.
+    assert RenderSettings(background=image) == RenderSettings(background=image.copy())
+    assert hash(RenderSettings(background=image)) == hash(RenderSettings(background=image.copy()))
+    assert RenderSettings(background=image) != RenderSettings(background=image * 0.5)
+    assert RenderSettings(antialias=True) == RenderSettings(antialias=3) != RenderSettings()
+    # One channel value stands for every channel.
+    poses = _poses(1)
+    kw = dict(progress=False)
+    one = dict(render_frames(surface, image, poses, render=RenderSettings(background=(0.5,)), **kw))
+    every = dict(render_frames(surface, image, poses, render=RenderSettings(background=0.5), **kw))
+    np.testing.assert_array_equal(one[0], every[0])
+
+
+@pytest.mark.parametrize(
+    "field, value, error, message",
+    [
+        ("shape", (0, 5), "ImageError", "positive height and width"),
+        ("shape", (5,), "ImageError", r"`shape` must be \(H, W\)"),
+        ("background", "white", "DiffffdError", "`background` 'white' is not understood"),
+        ("background", 1.5, "DiffffdError", r"`background` has values outside \[0, 1\]"),
+        ("background", [0.0] * 5, "DiffffdError", "`background` .* is not understood"),
+        ("antialias", 0, "DiffffdError", r"`antialias` must be False, True or .* \[1, 16\]"),
+        ("antialias", 17, "DiffffdError", "`antialias`"),
+        ("batch_size", 0, "DiffffdError", "`batch_size` must be at least 1"),
+    ],
+)
+def test_render_settings_refuse_bad_values(field, value, error, message):
+    import diffffd._errors as errors
+
+    with pytest.raises(getattr(errors, error), match=message):
+        RenderSettings(**{field: value})
+
+
+def test_film_options_validate():
+    assert FilmOptions(fps=10).fps == 10.0 and isinstance(FilmOptions(fps=10).fps, float)
+    for kw, message in [
+        (dict(fps=0), "`fps` must be positive"),
+        (dict(fps=float("nan")), "`fps` must be positive and finite"),
+        (dict(crf=52), r"`crf` must be an integer in \[0, 51\]"),
+        (dict(png_compression=10), r"`png_compression` must be an integer in \[0, 9\]"),
+    ]:
+        with pytest.raises(DiffffdError, match=message):
+            FilmOptions(**kw)
+
+
+def test_source_background_is_the_image(surface, image):
+    poses = _poses(3)
+    kw = dict(progress=False)
+    source = dict(
+        render_frames(surface, image, poses, render=RenderSettings(background="source"), **kw)
+    )
+    given = dict(
+        render_frames(surface, image, poses, render=RenderSettings(background=image), **kw)
+    )
+    for i in range(3):
+        np.testing.assert_array_equal(source[i], given[i])
+    assert np.abs(source[0] - dict(render_frames(surface, image, poses, **kw))[0]).max() > 0.1
+    assert scene_hash(surface, image, poses, RenderSettings(background="source")) == scene_hash(
+        surface, image, poses, RenderSettings(background=image)
+    )
+
+
+def test_scene_hash_follows_every_render_field(surface, image):
+    poses = _poses(3)
+    base = scene_hash(surface, image, poses, RenderSettings())
+    assert scene_hash(surface, image, poses, RenderSettings(shape=SHAPE)) == base  # the image's
+    assert scene_hash(surface, image, poses, RenderSettings(vmap=use_vmap())) == base
+    assert scene_hash(surface, image, poses, RenderSettings(antialias=False)) == base
+    changed = [
+        RenderSettings(shape=(40, 48)),
+        RenderSettings(background=0.5),
+        RenderSettings(background=(0.5, 0.5, 0.4)),
+        RenderSettings(background="source"),
+        RenderSettings(antialias=2),
+        RenderSettings(batch_size=3),
+        RenderSettings(vmap=not use_vmap()),
+    ]
+    digests = {scene_hash(surface, image, poses, r) for r in changed}
+    digests.add(scene_hash(surface, image, poses, RenderSettings(), png_compression=2))
+    assert len(digests) == len(changed) + 1 and base not in digests
+
+
+def test_render_frames_old_keywords_warn_and_give_the_same_frames(surface, image):
+    poses = _poses(3)
+    look = RenderSettings(shape=(40, 40), background=0.25, antialias=2, batch_size=2)
+    new = dict(render_frames(surface, image, poses, render=look, progress=False))
+    with pytest.warns(DeprecationWarning, match=r"pass render=RenderSettings\(shape=\.\.\."):
+        frames = render_frames(
+            surface, image, poses, shape=(40, 40), background=0.25, antialias=2, batch_size=2,
+            progress=False,
+        )  # fmt: skip
+    old = dict(frames)
+    for i in range(3):
+        np.testing.assert_array_equal(old[i], new[i])
+
+
+def test_write_animation_and_scene_hash_old_keywords_warn_and_do_the_same(surface, image, tmp_path):
+    poses = _poses(3)
+    new = write_animation(
+        tmp_path / "new.gif", surface, image, poses,
+        render=RenderSettings(shape=(40, 40), background=1.0),
+        film=FilmOptions(fps=5, keep_frames=True), progress=False,
+    )  # fmt: skip
+    with pytest.warns(DeprecationWarning) as seen:
+        old = write_animation(
+            tmp_path / "old.gif", surface, image, poses, shape=(40, 40), background=1.0, fps=5,
+            keep_frames=True, progress=False,
+        )  # fmt: skip
+    messages = sorted(str(w.message) for w in seen if w.category is DeprecationWarning)
+    assert any("pass film=FilmOptions(fps=..., keep_frames=...)" in m for m in messages)
+    assert any("pass render=RenderSettings(shape=..., background=...)" in m for m in messages)
+    assert old.scene_hash == new.scene_hash and old.frames_dir is not None
+    assert old.path.read_bytes() == new.path.read_bytes()
+
+    with pytest.warns(DeprecationWarning, match=r"scene_hash\(shape=\.\.\., antialias=\.\.\.\)"):
+        digest = scene_hash(surface, image, poses, shape=SHAPE, antialias=2)
+    assert digest == scene_hash(surface, image, poses, RenderSettings(shape=SHAPE, antialias=2))
+
+
+def _pixels(fig) -> np.ndarray:
+    fig.canvas.draw()
+    return np.asarray(fig.canvas.buffer_rgba()).copy()
+
+
+def test_overlay_style_and_the_old_drawing_keywords(surface, image):
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    from diffffd._plot import OverlayStyle, draw_mesh_overlay, mesh_overlay_figure
+
+    style = OverlayStyle(show_ghosts=False, show_indices=True, mesh_color="k", linewidth=1.5)
+    pose = dict(points=_poses(1).points[0])
+    new = mesh_overlay_figure(MESH, image=image, surface=surface, dpi=40, style=style, **pose)
+    with pytest.warns(DeprecationWarning, match=r"pass style=OverlayStyle\(show_ghosts=\.\.\."):
+        old = mesh_overlay_figure(
+            MESH, image=image, surface=surface, dpi=40, show_ghosts=False, show_indices=True,
+            mesh_color="k", linewidth=1.5, **pose,
+        )  # fmt: skip
+    np.testing.assert_array_equal(_pixels(old), _pixels(new))
+    assert np.abs(_pixels(new).astype(int) - _pixels(mesh_overlay_figure(
+        MESH, image=image, surface=surface, dpi=40, **pose))).max() > 0  # fmt: skip
+
+    figs, drawn = [], []
+    for kw in (dict(style=style), dict(show_ghosts=False, show_indices=True, mesh_color="k",
+                                       linewidth=1.5)):  # fmt: skip
+        fig = Figure(figsize=(3, 3), dpi=40)
+        FigureCanvasAgg(fig)
+        with warnings.catch_warnings(record=True) as seen:
+            warnings.simplefilter("always")
+            drawn.append(draw_mesh_overlay(fig.add_subplot(), MESH, surface=surface, **kw))
+        assert [w.category for w in seen] == ([] if "style" in kw else [DeprecationWarning])
+        figs.append(_pixels(fig))
+    assert sorted(drawn[0]) == sorted(drawn[1]) and "ghosts" not in drawn[0]
+    np.testing.assert_array_equal(figs[0], figs[1])
+
+    with pytest.raises(DiffffdError, match="`linewidth` must be a positive number"):
+        OverlayStyle(linewidth=0)
+    with pytest.raises(DiffffdError, match="`ghost_color` must be a matplotlib colour"):
+        OverlayStyle(ghost_color="not a colour")
 
 
 # --- scenes and the CLI ------------------------------------------------------------------------
@@ -437,7 +623,8 @@ def test_bad_output_arguments(surface, image, tmp_path):
 
 def _scene(tmp_path, poses, *, image=True):
     from diffffd._io.images import write_image
-    from diffffd._io.meshfile import Scene, ScenePose, save_scene
+    from diffffd._io.meshfile import Scene, save_scene
+    from diffffd._keyframes import Pose
 
     y, x = np.mgrid[0 : SHAPE[0], 0 : SHAPE[1]] / 40.0
     write_image(
@@ -447,7 +634,7 @@ def _scene(tmp_path, poses, *, image=True):
         mesh=MESH,
         image=tmp_path / "img.png" if image else None,
         levels=2,
-        poses=tuple(ScenePose(**p) for p in poses),
+        poses=tuple(Pose(**p) for p in poses),
     )
     save_scene(tmp_path / "scene.json", scene)
     return tmp_path / "scene.json", scene
@@ -533,7 +720,7 @@ def test_write_scene_animation_follows_the_playback_and_its_overrides(tmp_path):
     import dataclasses
 
     from diffffd import Playback, read_image
-    from diffffd._io.film import write_scene_animation
+    from diffffd._commands.film import playback_with, write_scene_animation
 
     rng = np.random.default_rng(3)
     poses = [dict(time=t, points=PTS + rng.normal(scale=2, size=PTS.shape)) for t in (0, 1)]
@@ -546,9 +733,8 @@ def test_write_scene_animation_follows_the_playback_and_its_overrides(tmp_path):
     first = read_image(tmp_path / "f" / "frame_00000.png")
     assert np.all(first[0, 0] == 1.0)  # the playback's white background
     # An override replaces one field; a duration replaces the recorded frame count.
-    res = write_scene_animation(
-        tmp_path / "g/", scene, duration=1.0, fps=2.0, background=None, progress=False
-    )
+    playback = playback_with(scene, duration=1.0, fps=2.0, background=None)
+    res = write_scene_animation(tmp_path / "g/", scene, playback=playback, progress=False)
     assert res.n_frames == 3  # floor(1 s * 2 fps) + 1
     assert np.all(read_image(tmp_path / "g" / "frame_00000.png")[0, 0] == 0.0)
 
@@ -580,13 +766,13 @@ def test_cli_animate_plays_each_poses_method(tmp_path):
     path, scene = _scene(tmp_path, poses)
     assert cli_main(["animate", str(path), "-o", str(tmp_path / "f/"), "--fps", "4",
                      "--no-progress"]) == 0  # fmt: skip
-    keys = Keyframes(scene.mesh, [Keyframe(p["time"], p["points"]) for p in poses],
+    keys = Keyframes(scene.mesh, [Pose(time=p["time"], points=p["points"]) for p in poses],
                      methods=["linear", "cubic", "cubic"])  # fmt: skip
     times = frame_times(1.0, 4)
     image = read_image(scene.image)
     write_animation(
-        tmp_path / "g/", Surface(scene.mesh, levels=2), image, keys.sample(times), fps=4,
-        progress=False,
+        tmp_path / "g/", Surface(scene.mesh, levels=2), image, keys.sample(times),
+        film=FilmOptions(fps=4), progress=False,
     )  # fmt: skip
     for i in range(len(times)):
         a = read_image(tmp_path / "f" / f"frame_{i:05d}.png")

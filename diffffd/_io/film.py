@@ -51,6 +51,7 @@ power cut has the wrong hash and is rendered again on resume.)
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -67,14 +68,17 @@ from typing import Any
 import numpy as np
 from jaxtyping import ArrayLike, Float
 
-from diffffd._errors import DiffffdError, FileFormatError, ImageError, KeyframeError, ResumeError
+from diffffd._animate import RenderSettings, background_of
 from diffffd._atomic import atomic_path, check_output, write_bytes_atomic
+from diffffd._deprecate import settings_keywords
+from diffffd._errors import DiffffdError, FileFormatError, ImageError, KeyframeError, ResumeError
 from diffffd._keyframes import PoseBatch
 from diffffd._surface import Surface
 from diffffd._typing import ArrayInput
 
 __all__ = [
     "AnimationResult",
+    "FilmOptions",
     "ResumeError",
     "gif_durations",
     "output_kind",
@@ -108,6 +112,16 @@ class AnimationResult:
         scene_hash: the hash recorded in the manifest.
         padded: ``(H, W)`` of an MP4 whose odd frame size was padded to even with the
             background (one row at the bottom / one column at the right), else ``None``.
+
+    Examples:
+        >>> from pathlib import Path
+        >>> from diffffd._io.film import AnimationResult
+        >>> result = AnimationResult(
+        ...     Path("walk.mp4"), "mp4", n_frames=12, rendered=7, reused=5, frames_dir=None,
+        ...     scene_hash="9f2c...", padded=(34, 46),
+        ... )
+        >>> result.rendered + result.reused == result.n_frames, result.padded
+        (True, (34, 46))
     """
 
     path: Path
@@ -118,6 +132,76 @@ class AnimationResult:
     frames_dir: Path | None
     scene_hash: str
     padded: tuple[int, int] | None = None
+
+
+def _check_fps(fps: object) -> float:
+    if isinstance(fps, bool) or not isinstance(fps, int | float | np.number):
+        raise DiffffdError(f"`fps` must be a positive number; got {fps!r}.")
+    if not math.isfinite(fps) or fps <= 0:
+        raise DiffffdError(f"`fps` must be positive and finite; got {fps}.")
+    return float(fps)
+
+
+def _check_level(value: object, name: str, top: int) -> int:
+    if isinstance(value, bool | np.bool_) or not isinstance(value, int | np.integer):
+        raise DiffffdError(f"`{name}` must be an integer in [0, {top}]; got {value!r}.")
+    if not 0 <= value <= top:
+        raise DiffffdError(f"`{name}` must be an integer in [0, {top}]; got {value!r}.")
+    return int(value)
+
+
+@dataclass(frozen=True)
+class FilmOptions:
+    """How :func:`write_animation` writes the film (the frames come from a
+    :class:`~diffffd._animate.RenderSettings`).
+
+    Attributes:
+        fps: frames per second (GIF durations, MP4 rate), positive and finite.
+        resume: reuse the finished frames of an interrupted run of the same scene.
+        frames_dir: where the PNG frames and manifest go for GIF/MP4 output; ``None``:
+            ``<path>.frames`` next to the output.
+        keep_frames: keep the frames folder after a successful GIF/MP4.
+        dither: Floyd-Steinberg dithering against the GIF palette.
+        crf: x264 constant rate factor for MP4, ``0`` (lossless) to ``51``; 18 is visually
+            lossless.
+        png_compression: zlib level ``0``-``9`` of the PNG frames (1: fast, 9: small).
+
+    Raises:
+        DiffffdError: a value out of range (the message names the field).
+
+    Examples:
+        >>> from diffffd._io.film import FilmOptions
+        >>> FilmOptions(fps=12, crf=23)  # doctest: +NORMALIZE_WHITESPACE
+        FilmOptions(fps=12.0, resume=False, frames_dir=None, keep_frames=False, dither=False,
+                    crf=23, png_compression=1)
+        >>> FilmOptions(fps=0)
+        Traceback (most recent call last):
+        ...
+        diffffd._errors.DiffffdError: `fps` must be positive and finite; got 0.
+    """
+
+    fps: float | int = 24.0
+    resume: bool = False
+    frames_dir: str | os.PathLike | None = None
+    keep_frames: bool = False
+    dither: bool = False
+    crf: int = 18
+    png_compression: int = 1
+
+    def __post_init__(self):
+        object.__setattr__(self, "fps", _check_fps(self.fps))
+        for name in ("resume", "keep_frames", "dither"):
+            value = getattr(self, name)
+            if not isinstance(value, bool | np.bool_):
+                raise DiffffdError(f"`{name}` must be True or False; got {value!r}.")
+            object.__setattr__(self, name, bool(value))
+        d = self.frames_dir
+        if d is not None and not isinstance(d, str | os.PathLike):
+            raise DiffffdError(f"`frames_dir` must be a folder path or None; got {d!r}.")
+        object.__setattr__(self, "crf", _check_level(self.crf, "crf", 51))
+        object.__setattr__(
+            self, "png_compression", _check_level(self.png_compression, "png_compression", 9)
+        )
 
 
 def output_kind(path: str | os.PathLike) -> str:
@@ -156,24 +240,30 @@ def _feed(h, name: str, value: ArrayInput | None) -> None:
     h.update(a.tobytes())
 
 
+@settings_keywords("render", RenderSettings)
 def scene_hash(
     surface: Surface,
     image: Float[ArrayLike, "Hs Ws *C"] | ArrayInput,
     poses: PoseBatch,
+    render: RenderSettings,
     *,
-    shape: tuple[int, ...],
-    background: ArrayInput | None = None,
-    antialias: bool | int = False,
-    batch_size: int = 8,
-    vmap: bool | None = None,
     png_compression: int = 1,
 ) -> str:
-    """SHA-256 (hex) of everything the frames of an animation depend on (module docstring)."""
+    """SHA-256 (hex) of everything the frames of an animation depend on (module docstring).
+
+    ``render`` is what :func:`write_animation` renders with: every field of it enters the hash
+    (``shape=None`` as the image's shape, ``"source"`` as the image, ``vmap=None`` and the
+    batch size as they resolve on this machine).
+    """
     import jax
     import jax.numpy as jnp
 
     from diffffd._animate import effective_batch_size, use_vmap
 
+    render = _check_render(render)
+    image = np.asarray(image)
+    shape = tuple(image.shape[:2]) if render.shape is None else render.shape
+    background = background_of(render, image)
     h = hashlib.sha256()
     h.update(f"{_FRAMES_FORMAT}/{_FRAMES_VERSION}\0".encode())
     mesh = surface.mesh
@@ -181,19 +271,14 @@ def scene_hash(
         _feed(h, f"mesh.{name}", getattr(mesh, name))
     _feed(h, "mesh.interpolating", np.asarray(mesh.interpolating, np.int64))
     _feed(h, "levels", np.int64(surface.levels))
-    _feed(h, "image", np.asarray(image))
+    _feed(h, "image", image)
     for name in ("times", "points", "tension", "normal"):
         _feed(h, f"poses.{name}", np.asarray(getattr(poses, name), np.float64))
     _feed(h, "shape", np.asarray(tuple(shape)[:2], np.int64))
     _feed(h, "background", None if background is None else np.asarray(background, np.float64))
-    samples = (3 if antialias else 1) if isinstance(antialias, bool | np.bool_) else antialias
-    _feed(
-        h,
-        "antialias",
-        np.asarray(repr(int(samples) if isinstance(samples, int | np.integer) else samples)),
-    )
-    vmapped = use_vmap() if vmap is None else bool(vmap)
-    batching = [effective_batch_size(batch_size), len(jax.devices()), int(vmapped)]
+    _feed(h, "antialias", np.asarray(repr(render.antialias)))
+    vmapped = use_vmap() if render.vmap is None else render.vmap
+    batching = [effective_batch_size(render.batch_size), len(jax.devices()), int(vmapped)]
     _feed(h, "batch", np.asarray(batching))
     _feed(h, "png_compression", np.int64(png_compression))
     _feed(h, "jax", np.asarray(f"{jax.__version__} {jnp.dtype(jnp.result_type(float))}"))
@@ -544,32 +629,32 @@ def _write_mp4(
 # --- the writer ---------------------------------------------------------------------------------
 
 
-def _check_fps(fps: object) -> float:
-    if isinstance(fps, bool) or not isinstance(fps, int | float | np.number):
-        raise DiffffdError(f"`fps` must be a positive number; got {fps!r}.")
-    if not math.isfinite(fps) or fps <= 0:
-        raise DiffffdError(f"`fps` must be positive and finite; got {fps}.")
-    return float(fps)
+def _check_render(render: object) -> RenderSettings:
+    if not isinstance(render, RenderSettings):
+        raise DiffffdError(
+            f"`render` must be a diffffd RenderSettings; got {type(render).__name__}."
+        )
+    return render
 
 
+def _check_film(film: object) -> FilmOptions:
+    if film is None:
+        return FilmOptions()
+    if not isinstance(film, FilmOptions):
+        raise DiffffdError(f"`film` must be a diffffd FilmOptions; got {type(film).__name__}.")
+    return film
+
+
+@settings_keywords("render", RenderSettings)
+@settings_keywords("film", FilmOptions)
 def write_animation(
     path: str | os.PathLike,
     surface: Surface,
     image: Float[ArrayLike, "Hs Ws *C"] | ArrayInput,
     poses: PoseBatch | object,
     *,
-    fps: float | int = 24.0,
-    shape: tuple[int, ...] | None = None,
-    background: float | int | Float[ArrayLike, " C"] | ArrayInput | None = None,
-    antialias: bool | int = False,
-    batch_size: int = 8,
-    vmap: bool | None = None,
-    resume: bool = False,
-    frames_dir: str | os.PathLike | None = None,
-    keep_frames: bool = False,
-    dither: bool = False,
-    crf: int = 18,
-    png_compression: int = 1,
+    render: RenderSettings | None = None,
+    film: FilmOptions | None = None,
     progress: bool = True,
     on_frame: Callable[[int], None] | None = None,
 ) -> AnimationResult:
@@ -580,27 +665,25 @@ def write_animation(
         surface: the :class:`~diffffd._surface.Surface` to deform.
         image: source ``(Hs, Ws)`` or ``(Hs, Ws, C)`` float image in [0, 1].
         poses: the ``T`` frames' poses (:class:`~diffffd._keyframes.PoseBatch`).
-        fps: frames per second (GIF durations, MP4 rate).
-        shape, background, antialias, batch_size, vmap: as
-            :func:`diffffd._animate.render_frames`.
-        resume: reuse the finished frames of an interrupted run of the same scene.
-        frames_dir: where the PNG frames and manifest go for GIF/MP4 output; default
-            ``<path>.frames`` next to ``path``.
-        keep_frames: keep the frames folder after a successful GIF/MP4.
-        dither: Floyd-Steinberg dithering against the GIF palette.
-        crf: x264 constant rate factor for MP4 (0 lossless ... 51; 18 is visually lossless).
-        png_compression: zlib level 0-9 of the PNG frames (1: fast, 9: small).
+        render: how the frames are rendered (output shape, background, antialiasing, batch
+            size, vmap): a :class:`~diffffd._animate.RenderSettings`, as
+            :func:`diffffd._animate.render_frames`; default ``RenderSettings()``.
+        film: how the film is written (frame rate, resume, frames folder, GIF dithering, MP4
+            quality, PNG compression): a :class:`FilmOptions`; default ``FilmOptions()``.
         progress: show tqdm progress bars (on stderr).
         on_frame: called with the frame index after each frame is on disk (and in the
             manifest); an exception raised there stops the render, resumably.
+
+    The fields of ``render`` and ``film`` given as keywords (``fps=``, ``shape=``, ...), as
+    before, still work but are deprecated.
 
     Returns:
         An :class:`AnimationResult`.
 
     Raises:
         FileFormatError: unknown output suffix, missing parent folder, broken manifest.
-        ResumeError: ``resume=True`` and the frames folder holds another scene's frames.
-        KeyframeError, ImageError, DiffffdError: bad poses, image or options.
+        ResumeError: ``film.resume`` and the frames folder holds another scene's frames.
+        KeyframeError, ImageError, DiffffdError: bad poses, image or settings.
 
     Examples:
         A three-frame GIF of a 16 x 16 gradient sliding right:
@@ -609,33 +692,25 @@ def write_animation(
         >>> from pathlib import Path
         >>> import numpy as np
         >>> from diffffd import ControlMesh, Surface, poses_at, write_animation
+        >>> from diffffd._animate import RenderSettings
+        >>> from diffffd._io.film import FilmOptions
         >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
         >>> mesh = ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
         >>> image = np.linspace(0, 1, 16 * 16, dtype=np.float32).reshape(16, 16)
         >>> poses = poses_at(mesh, lambda t: (points + [t, 0.0], None, None), [0.0, 1.0, 2.0])
         >>> with tempfile.TemporaryDirectory() as folder:
         ...     result = write_animation(
-        ...         Path(folder) / "slide.gif", Surface(mesh, levels=1), image, poses, fps=2,
+        ...         Path(folder) / "slide.gif", Surface(mesh, levels=1), image, poses,
+        ...         render=RenderSettings(background=1.0), film=FilmOptions(fps=2),
         ...         progress=False,
         ...     )
         ...     print(result.kind, result.n_frames, result.path.name, result.path.is_file())
         gif 3 slide.gif True
     """
-    from diffffd._animate import render_frames
-
     path = Path(path)
     kind = output_kind(path)
-    fps = _check_fps(fps)
-    if isinstance(crf, bool) or not isinstance(crf, int | np.integer) or not 0 <= crf <= 51:
-        raise DiffffdError(f"`crf` must be an integer in [0, 51]; got {crf!r}.")
-    if (
-        isinstance(png_compression, bool)
-        or not isinstance(png_compression, int | np.integer)
-        or not 0 <= png_compression <= 9
-    ):
-        raise DiffffdError(
-            f"`png_compression` must be an integer in [0, 9]; got {png_compression!r}."
-        )
+    render = _check_render(RenderSettings() if render is None else render)
+    film = _check_film(film)
     if not isinstance(poses, PoseBatch):
         raise KeyframeError(
             "`poses` must be a diffffd.PoseBatch (from Keyframes.sample or poses_at); got "
@@ -645,8 +720,39 @@ def write_animation(
     if n == 0:
         raise DiffffdError("`poses` holds no frames; sample at least one time.")
     image_np = np.asarray(image)
-    out_shape = tuple(image_np.shape[:2]) if shape is None else tuple(shape)
+    folder = _frames_folder(path, kind, film.frames_dir)
+    digest = scene_hash(surface, image_np, poses, render, png_compression=film.png_compression)
+    manifest = _Manifest(folder, digest, n)
+    if film.resume and (folder / MANIFEST).is_file():
+        manifest.load_finished()
+    rendered = _render_frames_into(
+        manifest, (surface, image, poses), render, film, progress=progress, on_frame=on_frame
+    )
+    result = AnimationResult(path, kind, n, rendered, n - rendered, folder, digest)
+    if kind == "png":
+        return result
+    files = [folder / _frame_name(i, n) for i in range(n)]
+    if kind == "gif":
+        _write_gif(path, files, film.fps, dither=film.dither, progress=progress)
+    else:
+        channels = 1 if image_np.ndim == 2 else image_np.shape[2]
+        pad = _pad_colour(background_of(render, image_np), channels)
+        _write_mp4(path, files, film.fps, crf=film.crf, progress=progress, pad=pad)
+        h, w = tuple(image_np.shape[:2]) if render.shape is None else render.shape[:2]
+        if h % 2 or w % 2:
+            result = dataclasses.replace(result, padded=(h + h % 2, w + w % 2))
+    if film.keep_frames:
+        return result
+    _clear_frames(folder)
+    try:
+        folder.rmdir()
+    except OSError:  # the folder holds other files too: leave them
+        pass
+    return dataclasses.replace(result, frames_dir=None)
 
+
+def _frames_folder(path: Path, kind: str, frames_dir: str | os.PathLike | None) -> Path:
+    """The folder of the PNG frames (checked: its parent exists, it is not a file)."""
     if kind == "png":
         folder = path
     else:
@@ -655,70 +761,40 @@ def write_animation(
             Path(frames_dir) if frames_dir is not None else path.with_name(path.name + ".frames")
         )
     check_output(folder, folder=True, what="the PNG frames folder", error=FileFormatError)
+    return folder
 
-    digest = scene_hash(
-        surface,
-        image_np,
-        poses,
-        shape=out_shape,
-        background=background,
-        antialias=antialias,
-        batch_size=batch_size,
-        vmap=vmap,
-        png_compression=int(png_compression),
-    )
-    manifest = _Manifest(folder, digest, n)
-    if resume and (folder / MANIFEST).is_file():
-        manifest.load_finished()
+
+def _render_frames_into(
+    manifest: _Manifest,
+    scene: tuple[Surface, Any, PoseBatch],
+    render: RenderSettings,
+    film: FilmOptions,
+    *,
+    progress: bool,
+    on_frame: Callable[[int], None] | None,
+) -> int:
+    """Render the frames missing from ``manifest`` into its folder, each one saved (and the
+    manifest with it) before the next; returns how many were rendered."""
+    from diffffd._animate import render_frames
+
+    surface, image, poses = scene
+    folder, n = manifest.path.parent, manifest.n_frames
     # Start the frames iterator (validates poses, image and options) before touching files.
     names = [_frame_name(i, n) for i in range(n)]
     todo = [i for i in range(n) if names[i] not in manifest.frames]
-    reused = n - len(todo)
-    frames = render_frames(
-        surface,
-        image,
-        poses,
-        shape=out_shape,
-        background=background,
-        antialias=antialias,
-        batch_size=batch_size,
-        vmap=vmap,
-        indices=todo,
-        progress=progress,
-    )
+    frames = render_frames(surface, image, poses, render=render, indices=todo, progress=progress)
     folder.mkdir(exist_ok=True)
     if not manifest.frames:
         _clear_frames(folder)
     manifest.save()
     for i, frame in frames:
-        data = _png_bytes(_to_uint8(frame), png_compression)
+        data = _png_bytes(_to_uint8(frame), film.png_compression)
         _write_bytes(folder / names[i], data)
         manifest.frames[names[i]] = _sha256(data)
         manifest.save()
         if on_frame is not None:
             on_frame(i)
-
-    files = [folder / name for name in names]
-    padded = None
-    if kind == "png":
-        return AnimationResult(path, kind, n, len(todo), reused, folder, digest)
-    if kind == "gif":
-        _write_gif(path, files, fps, dither=dither, progress=progress)
-    else:
-        channels = 1 if image_np.ndim == 2 else image_np.shape[2]
-        pad = _pad_colour(background, channels)
-        _write_mp4(path, files, fps, crf=int(crf), progress=progress, pad=pad)
-        h, w = out_shape[:2]
-        if h % 2 or w % 2:
-            padded = (h + h % 2, w + w % 2)
-    if keep_frames:
-        return AnimationResult(path, kind, n, len(todo), reused, folder, digest, padded)
-    _clear_frames(folder)
-    try:
-        folder.rmdir()
-    except OSError:  # the folder holds other files too: leave them
-        pass
-    return AnimationResult(path, kind, n, len(todo), reused, None, digest, padded)
+    return len(todo)
 
 
 _UNSET: Any = object()
@@ -809,15 +885,8 @@ def write_scene_animation(
         surface,
         image_np,
         poses,
-        fps=pb.fps,
-        background=image_np
-        if bg == "source"
-        else (np.asarray(bg, np.float64) if isinstance(bg, tuple) else bg),
-        antialias=pb.antialias,
-        batch_size=batch_size,
-        resume=resume,
-        frames_dir=frames_dir,
-        keep_frames=keep_frames,
+        render=RenderSettings(background=bg, antialias=pb.antialias, batch_size=batch_size),
+        film=FilmOptions(fps=pb.fps, resume=resume, frames_dir=frames_dir, keep_frames=keep_frames),
         progress=progress,
         on_frame=on_frame,
     )
