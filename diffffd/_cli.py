@@ -465,6 +465,10 @@ def _add_render(sub):
 
 def _run_render(args) -> int:
     _check_output(args.output, suffixes=_IMAGE_SUFFIXES, what="an image")
+    if args.bits == 16 and not args.output.lower().endswith(".png"):
+        from diffffd._errors import OutputError
+
+        raise OutputError(f"-o {args.output}: --bits 16 needs a .png output.")
     from diffffd._animate import RenderSettings
     from diffffd._commands.render import write_scene_render
     from diffffd._io.meshfile import load_scene_or_mesh

@@ -94,7 +94,7 @@ def write_scene_render(
     name = "the image" if image is not None else scene.image
     if image is None:
         if scene.image is None:
-            raise DiffffdError("the scene names no image; give one (--image PATH).")
+            raise DiffffdError("the scene names no image; pass --image PATH (image= in Python).")
         image = scene.image
     if not hasattr(image, "shape"):
         name, image = image, read_image(image)
