@@ -84,7 +84,6 @@ __all__ = [
     "output_kind",
     "scene_hash",
     "write_animation",
-    "write_scene_animation",
     "MANIFEST",
 ]
 
@@ -795,98 +794,3 @@ def _render_frames_into(
         if on_frame is not None:
             on_frame(i)
     return len(todo)
-
-
-_UNSET: Any = object()
-
-
-def write_scene_animation(
-    path: str | os.PathLike,
-    scene: Any,
-    *,
-    image: Float[ArrayLike, "Hs Ws *C"] | None = None,
-    fps: float | None = None,
-    frames: int | None = None,
-    duration: float | None = None,
-    background: Any = _UNSET,
-    antialias: bool | int | None = None,
-    method: str | None = None,
-    batch_size: int = 8,
-    resume: bool = False,
-    frames_dir: str | os.PathLike | None = None,
-    keep_frames: bool = False,
-    progress: bool = True,
-    on_frame: Callable[[int], None] | None = None,
-) -> AnimationResult:
-    """Play a scene's poses as keyframes and write the film (what ``diffffd animate`` does).
-
-    The scene's :class:`~diffffd._io.meshfile.Playback` (or the defaults: 24 fps up to the last
-    pose, black background, no antialiasing, cubic) decides frame times, background,
-    antialiasing and interpolation; every keyword given here overrides one field of it.
-
-    Args:
-        path: ``*.gif``, ``*.mp4`` or a folder (see :func:`write_animation`).
-        scene: a :class:`diffffd.Scene` with poses (and an image unless ``image`` is given).
-        image: the source image (default: read from ``scene.image``).
-        fps, frames, duration, background, antialias, method: override the playback fields.
-        batch_size, resume, frames_dir, keep_frames, progress, on_frame: as
-            :func:`write_animation`.
-
-    Raises:
-        FileFormatError: the scene names no image and none is given.
-        KeyframeError: no poses, bad times, a playback value out of range, too many frames.
-        ImageError, DiffffdError: as :func:`write_animation`.
-    """
-    import dataclasses
-
-    from diffffd._animate import keyframes_from_scene, playback_times
-    from diffffd._io.images import read_image
-    from diffffd._io.meshfile import Playback
-    from diffffd._surface import Surface
-
-    pb = scene.playback if scene.playback is not None else Playback()
-    changes = {
-        k: v
-        for k, v in (
-            ("fps", fps),
-            ("frames", frames),
-            ("duration", duration),
-            ("antialias", antialias),
-            ("method", method),
-        )
-        if v is not None
-    }
-    if background is not _UNSET:
-        changes["background"] = background
-    if "duration" in changes and "frames" not in changes:
-        changes["frames"] = None  # a new duration decides the count
-    pb = dataclasses.replace(pb, **changes)
-    if image is None:
-        if scene.image is None:
-            raise FileFormatError("the scene names no image to animate; give it an image path.")
-        image = read_image(scene.image)
-    image_np = np.asarray(image)
-    channels = 1 if image_np.ndim == 2 else image_np.shape[2]
-    bg = pb.background
-    if isinstance(bg, tuple) and len(bg) not in (1, channels):
-        raise DiffffdError(
-            f"the background has {len(bg)} values but the image has {channels} channel(s); "
-            f"give 1 or {channels} values."
-        )
-    n_poses = len(scene.poses)
-    spacing = 1.0
-    if pb.duration is not None and n_poses > 1 and pb.duration > 0:
-        spacing = pb.duration / (n_poses - 1)
-    keys = keyframes_from_scene(scene, method=pb.method, spacing=spacing)
-    poses = keys.sample(playback_times(keys, pb))
-    surface = Surface(scene.mesh, levels=scene.levels)
-    return write_animation(
-        path,
-        surface,
-        image_np,
-        poses,
-        render=RenderSettings(background=bg, antialias=pb.antialias, batch_size=batch_size),
-        film=FilmOptions(fps=pb.fps, resume=resume, frames_dir=frames_dir, keep_frames=keep_frames),
-        progress=progress,
-        on_frame=on_frame,
-    )
