@@ -1,3 +1,4 @@
+# ruff: noqa: I001  (listed layer by layer on purpose)
 # The one list of diffffd's public names, layer by layer (each layer imports only those below
 # it; README "What is in the box"). ``diffffd/__init__.py`` reads this stub with
 # ``lazy_loader.attach_stub``: ``import diffffd`` imports none of the modules below (no JAX),

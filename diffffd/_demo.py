@@ -182,10 +182,7 @@ def _keys(mesh: ControlMesh, index: dict, duration: float) -> Keyframes:
     poses = [rest, smile, tilt, wink_open, rest]
     return Keyframes(
         mesh,
-        [
-            Pose(p, ten, nor, time=float(t))
-            for t, (p, ten, nor) in zip(times, poses, strict=True)
-        ],
+        [Pose(p, ten, nor, time=float(t)) for t, (p, ten, nor) in zip(times, poses, strict=True)],
         method="cubic",
     )
 

@@ -65,7 +65,6 @@ METHODS = _METHODS = ("cubic", "linear")
 POSE_KEYS = _POSE_KEYS = ("time", "points", "tension", "normal", "method")
 
 
-
 def _scene_pose(
     time: float | int | np.number | None = None,
     points: Real[AnyArray, "n 2"] | ArrayInput | None = None,

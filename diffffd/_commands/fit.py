@@ -35,7 +35,7 @@ __all__ = [
 ]
 
 
-@dataclass_frozen := dataclasses.dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class FitSettings:
     """The settings of a scene fit, as ``diffffd fit`` takes them (the same defaults in the
     editor); each field is the :func:`diffffd.fit_image` keyword of the same name
@@ -61,9 +61,6 @@ class FitSettings:
     def image_keywords(self) -> dict:
         """The keywords of :func:`diffffd.fit_image` these settings stand for."""
         return dataclasses.asdict(self)
-
-
-del dataclass_frozen
 
 
 def split_alpha(image) -> tuple[np.ndarray, np.ndarray | None]:

@@ -5,8 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from diffffd._errors import ImageError
 from diffffd._atomic import atomic_path
+from diffffd._errors import ImageError
 
 __all__ = ["save_figure"]
 
