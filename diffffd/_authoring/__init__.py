@@ -9,8 +9,8 @@ Building:
 - :func:`mesh_from_image` — outline(s) of an object in an image (alpha, mask or threshold),
   resampled to a control density, interior points on a jittered hexagonal lattice, triangulated
   with :func:`mesh_from_points`, border pinned (interpolating) so the limit border follows the
-  outline (how the outline is found: :class:`OutlineOptions`); returns the mesh and an :class:`ImageMeshReport` (border error in pixels, measured
-  on a :class:`~diffffd._surface.Surface`, which also checks the ghost points).
+  outline (how the outline is found: :class:`OutlineOptions`); returns the mesh and an
+  :class:`ImageMeshReport` (border error in pixels, measured on a :class:`~diffffd._surface.Surface`, which also checks the ghost points).
 
 Layout (one module per seam): :mod:`~diffffd._authoring.points` (building from points),
 :mod:`~diffffd._authoring.image` (building from an image's outline),
@@ -36,18 +36,22 @@ orientation of :mod:`diffffd._mesh`); "right of a path" below means right-hand s
 (y down) when walking along the path, which is the side where ``(q - p) x (r - p) > 0``.
 """
 
-from diffffd._authoring.editing import (
-    add_points,
-    cut,
-    flip_edge,
-    move_points,
-    remove_points,
-    remove_triangles,
-    set_layers,
-)
-from diffffd._authoring.image import ImageMeshReport, OutlineOptions, mesh_from_image, object_mask
-from diffffd._authoring.points import Cleanup, TriangulationReport, mesh_from_points
-from diffffd._authoring.tagging import set_interpolating, unset_interpolating
+from diffffd._authoring.editing import add_points as add_points
+from diffffd._authoring.editing import cut as cut
+from diffffd._authoring.editing import flip_edge as flip_edge
+from diffffd._authoring.editing import move_points as move_points
+from diffffd._authoring.editing import remove_points as remove_points
+from diffffd._authoring.editing import remove_triangles as remove_triangles
+from diffffd._authoring.editing import set_layers as set_layers
+from diffffd._authoring.image import ImageMeshReport as ImageMeshReport
+from diffffd._authoring.image import OutlineOptions as OutlineOptions
+from diffffd._authoring.image import mesh_from_image as mesh_from_image
+from diffffd._authoring.image import object_mask as object_mask
+from diffffd._authoring.points import Cleanup as Cleanup
+from diffffd._authoring.points import TriangulationReport as TriangulationReport
+from diffffd._authoring.points import mesh_from_points as mesh_from_points
+from diffffd._authoring.tagging import set_interpolating as set_interpolating
+from diffffd._authoring.tagging import unset_interpolating as unset_interpolating
 
 __all__ = [
     "Cleanup",
