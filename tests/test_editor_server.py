@@ -85,7 +85,7 @@ def test_parse_message_refuses_oversized_and_binary():
 
 def test_parse_message_accepts_and_fills_defaults():
     op, seq, f = parse_message('{"op": "save", "seq": 7}')
-    assert (op, seq, f) == ("save", 7, {"path": ""})
+    assert (op, seq, f) == ("save", 7, {"path": "", "overwrite": False})
     op, _, f = parse_message('{"op": "cut", "polyline": [[0, 1], [2.5, 3]]}')
     np.testing.assert_array_equal(f["polyline"], [[0, 1], [2.5, 3]])
 
@@ -189,7 +189,9 @@ def test_save_then_load_gives_the_same_document(image_file, tmp_path):
 def live(image_file, tmp_path_factory):
     out = tmp_path_factory.mktemp("editor-out") / "out.json"
     doc = make_document(image_file)
-    app = EditorApp(doc, output=out, recovery=out.with_suffix(".recovery.json"))
+    # the root: every test's own folder lies under the session's base folder
+    root = tmp_path_factory.getbasetemp()
+    app = EditorApp(doc, output=out, recovery=out.with_suffix(".recovery.json"), root=root)
     url, stop = start_in_thread(app)
     yield app, url
     stop()
@@ -462,7 +464,7 @@ def test_recovery_file_keeps_unsaved_work(image_file, tmp_path):
     # the next session offers it; restoring gives the unsaved document back
     fresh = Document(image=doc.image, image_path=doc.image_path, levels=doc.levels)
     nxt = EditorApp(fresh, output=out, recovery=app.recovery, recovery_found=app.recovery)
-    assert nxt._doc_message()["recovery"] == str(app.recovery)
+    assert nxt._doc_message()["recovery"] == app.recovery.name  # as the page shows it
     nxt._open(app.recovery)
     assert fresh.to_json() == doc.to_json()
     doc.save(out)
@@ -719,7 +721,11 @@ def test_image_fit_streams_progress_per_pyramid_level(live, target_file):
                 assert obj["type"] != "error", obj
                 if obj["type"] in ("ack", "progress", "doc", "done"):
                     msgs.append(obj)
-    assert msgs[0] == {"type": "ack", "seq": 70, "job": "fit"}
+    assert {k: msgs[0][k] for k in ("type", "seq", "job")} == {
+        "type": "ack",
+        "seq": 70,
+        "job": "fit",
+    }
     progress = [m for m in msgs if m["type"] == "progress"]
     assert all(m["job"] == "fit" and m["seq"] == 70 and m["total"] == 3 for m in progress)
     done = [m["done"] for m in progress]

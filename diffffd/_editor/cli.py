@@ -6,7 +6,24 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-__all__ = ["add_edit_parser", "run_edit", "open_document"]
+__all__ = ["add_edit_parser", "run_edit", "open_document", "build_app"]
+
+#: Pixels above which the editor warns that the picture is large (each pose renders it).
+LARGE_PICTURE_PIXELS = 4096 * 4096
+
+
+def _port(text: str) -> int:
+    import argparse
+
+    try:
+        port = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number; got {text!r}") from None
+    if not 0 <= port <= 65535:
+        raise argparse.ArgumentTypeError(
+            f"must be in [0, 65535] (0: a free one); got {port}"
+        ) from None
+    return port
 
 
 def add_edit_parser(sub):
@@ -17,7 +34,8 @@ def add_edit_parser(sub):
             "Open the interactive editor on IMAGE (start with Auto-mesh), on MESH.json (with "
             "--image) or on SCENE.json. Serves a page on 127.0.0.1 only and prints its URL, "
             "with a per-run secret token, as the first line of standard output. Ctrl-C stops "
-            "it; unsaved work is kept in OUT.recovery.json and offered at the next start."
+            "it (a second Ctrl-C at once); unsaved work is kept in OUT.recovery.json and "
+            "offered at the next start. Paths typed in the page stay inside the root folder."
         ),
     )
     p.add_argument("input", metavar="IMAGE|MESH.json|SCENE.json", help="what to edit")
@@ -30,7 +48,13 @@ def add_edit_parser(sub):
         help="scene file that Save writes (default: SCENE.json itself, else INPUT.scene.json)",
     )
     p.add_argument("--levels", type=int, default=None, metavar="L", help="subdivision levels (3)")
-    p.add_argument("--port", type=int, default=0, metavar="N", help="port (0: a free one)")
+    p.add_argument("--port", type=_port, default=0, metavar="N", help="port (0: a free one)")
+    p.add_argument(
+        "--root",
+        default=None,
+        metavar="DIR",
+        help="the folder the page may read and write in (default: the output scene's folder)",
+    )
     p.add_argument(
         "--host",
         default="127.0.0.1",
@@ -64,6 +88,13 @@ def open_document(input_path: str, *, image: str | None = None, levels: int | No
         lv = 3 if levels is None else levels
         output = src.with_suffix(".scene.json")
     img = read_image(image_path)
+    if img.shape[0] * img.shape[1] > LARGE_PICTURE_PIXELS:
+        print(
+            f"diffffd edit: warning: {Path(image_path).name} is {img.shape[1]}x{img.shape[0]} "
+            f"pixels (over {LARGE_PICTURE_PIXELS // 10**6} megapixels): every pose and export "
+            "renders all of them, so edits and films are slow; a smaller copy edits faster.",
+            file=sys.stderr,
+        )
     if state is None:
         state = State()
     if not 0 <= lv <= 8:
@@ -76,17 +107,24 @@ def open_document(input_path: str, *, image: str | None = None, levels: int | No
     return doc, output
 
 
-def run_edit(args) -> int:
-    from diffffd._editor.server import LOOPBACK_HOSTS, EditorApp, serve
+def build_app(args):
+    """The :class:`~diffffd._editor.server.EditorApp` of parsed ``diffffd edit`` arguments:
+    the document, the root folder, this run's recovery file (an earlier run's file moved
+    aside and offered, see :func:`diffffd._editor.paths.recovery_files`) and the hosts."""
+    from diffffd import DiffffdError
+    from diffffd._editor.paths import recovery_files
+    from diffffd._editor.server import LOOPBACK_HOSTS, EditorApp
 
     doc, output = open_document(args.input, image=args.image, levels=args.levels)
     output = Path(args.output) if args.output else output
-    recovery = output.with_suffix(".recovery.json")
-    found = recovery if recovery.exists() else None
-    if found:
+    root = Path(args.root) if getattr(args, "root", None) else output.parent
+    if not root.is_dir():
+        raise DiffffdError(f"--root {root}: no such folder.")
+    recovery, found = recovery_files(output)
+    for p in found:
         print(
-            f"diffffd edit: unsaved work from an earlier session is in {found}; the page offers "
-            "to restore it.",
+            f"diffffd edit: unsaved work from an earlier session is in {p}; the page offers "
+            "to restore it (or discard it).",
             file=sys.stderr,
         )
     allowed = set(LOOPBACK_HOSTS)
@@ -107,8 +145,19 @@ def run_edit(args) -> int:
                 except OSError:
                     pass
             allowed.update(n.lower() for n in names if n)
-    app = EditorApp(
-        doc, output=output, recovery=recovery, recovery_found=found, allowed_hosts=allowed
+    return EditorApp(
+        doc,
+        output=output,
+        recovery=recovery,
+        recovery_found=found,
+        allowed_hosts=allowed,
+        root=root,
     )
+
+
+def run_edit(args) -> int:
+    from diffffd._editor.server import serve
+
+    app = build_app(args)
     serve(app, host=args.host, port=args.port, open_browser=not args.no_browser)
     return 0

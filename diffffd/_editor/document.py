@@ -35,6 +35,8 @@ from diffffd._surface import Surface
 __all__ = ["Key", "State", "Document", "EditorError", "MAX_UNDO"]
 
 MAX_UNDO = 200  # at least 100 steps are promised
+#: Keys a document holds at most (every edit carries each key; more: split the film).
+MAX_KEYS = 250
 METHODS = ("cubic", "linear")
 
 
@@ -225,6 +227,7 @@ class Document:
         self._csr: OrderedDict = OrderedDict()
         self._lock = threading.Lock()
         self._drag_before: State | None = None
+        self.drag_owner: Any = None  # who drags now (a connection); others are refused
         self._keyframes: tuple | None = None  # (keys, method, Keyframes) of the last scrub
         #: How the document's keys play (a loaded scene's, else None: the defaults); saved
         #: with the scene and used by the export.
@@ -343,21 +346,35 @@ class Document:
         return self.state.mesh
 
     # -- drags (one undo step per drag) ------------------------------------------------------
-    def drag(self, phase: str, vertex: int, x: float, y: float, *, mode: str) -> State:
-        """Move control point ``vertex`` to ``(x, y)``: in ``"pose"`` mode the pose (with the
-        pins, as-rigid-as-possible when :class:`diffffd.Pins` exists); in ``"rest"`` mode the
-        rest mesh (the texture coordinates), applied when the drag ends."""
-        mesh = self._require_mesh()
-        _check_vertex(vertex, mesh.n_points)
+    def _begin_drag(self, phase: str, owner) -> State:
+        """The state a drag started from; one owner drags at a time (another one's drag is
+        refused until the first ends, is cancelled, or its owner leaves)."""
+        if self._drag_before is not None and self.drag_owner is not owner:
+            raise EditorError("another window is dragging a point; wait until it lets go.")
         if phase == "start" or self._drag_before is None:
             self._drag_before = self.state
+            self.drag_owner = owner
+        return self._drag_before
+
+    def settled(self) -> State:
+        """The state without a drag in progress (what saves, exports and fits start from)."""
         before = self._drag_before
+        return self.state if before is None else before
+
+    def drag(self, phase: str, vertex: int, x: float, y: float, *, mode: str, owner=None) -> State:
+        """Move control point ``vertex`` to ``(x, y)``: in ``"pose"`` mode the pose (with the
+        pins, as-rigid-as-possible when :class:`diffffd.Pins` exists); in ``"rest"`` mode the
+        rest mesh (the texture coordinates), applied when the drag ends. ``owner`` (e.g. a
+        connection) holds the drag until it ends."""
+        mesh = self._require_mesh()
+        _check_vertex(vertex, mesh.n_points)
+        before = self._begin_drag(phase, owner)
         if mode == "pose":
             pts = self._posed_points(before, vertex, np.array([x, y], dtype=np.float64))
             cur = replace(self.state, points=_frozen(pts))
             self.state = cur
             if phase == "end":
-                self._drag_before = None
+                self._drag_before = self.drag_owner = None
                 self.state = before
                 if not np.array_equal(before.points, cur.points):
                     self.commit(cur)
@@ -368,7 +385,7 @@ class Document:
         # that vertex by the same amount, so an unposed vertex stays unposed).
         if phase != "end":
             return self.state
-        self._drag_before = None
+        self._drag_before = self.drag_owner = None
         delta = np.array([x, y]) - mesh.points[vertex]
         if not np.any(delta):
             return self.state
@@ -399,21 +416,21 @@ class Document:
             self._pins_cache.popitem(last=False)
         return solver
 
-    def tag_drag(self, phase: str, vertex: int, tension: float, normal: float) -> State:
+    def tag_drag(
+        self, phase: str, vertex: int, tension: float, normal: float, *, owner=None
+    ) -> State:
         """Set the pose tension and normal of tagged ``vertex`` (one undo step per drag)."""
         mesh = self._require_mesh()
         j = _slot(mesh, vertex)
         _check_tension(tension)
-        if phase == "start" or self._drag_before is None:
-            self._drag_before = self.state
-        before = self._drag_before
+        before = self._begin_drag(phase, owner)
         ten = np.array(self.state.tension)
         nor = np.array(self.state.normal)
         ten[j], nor[j] = tension, normal
         cur = replace(self.state, tension=_frozen(ten), normal=_frozen(nor))
         self.state = cur
         if phase == "end":
-            self._drag_before = None
+            self._drag_before = self.drag_owner = None
             self.state = before
             changed = not (
                 np.array_equal(before.tension, cur.tension)
@@ -428,7 +445,7 @@ class Document:
     def cancel_drag(self) -> None:
         if self._drag_before is not None:
             self.state = self._drag_before
-            self._drag_before = None
+            self._drag_before = self.drag_owner = None
             self.version += 1
 
     # -- tags -------------------------------------------------------------------------------
@@ -508,6 +525,11 @@ class Document:
         self._require_mesh()
         s = self.state
         method = next((k.method for k in s.keys if k.time == float(time)), s.method)
+        if len(s.keys) >= MAX_KEYS and all(k.time != float(time) for k in s.keys):
+            raise EditorError(
+                f"the editor holds at most {MAX_KEYS} keys (every edit carries each key); "
+                "delete some keys, or split the film into scenes."
+            )
         key = Key(float(time), s.points, s.tension, s.normal, method)
         keys = [k for k in s.keys if k.time != key.time] + [key]
         keys.sort(key=lambda k: k.time)

@@ -7,13 +7,19 @@ exact field set, types, ranges, list lengths, finite numbers) and raises
 nothing.
 
 Server -> page: JSON text messages (``doc``, ``error``, ``progress``, ``notice``, ``ack``,
-``done``, ``cancelled``) and binary frames, little-endian, a header of 8 ``uint32`` then the
+``done``, ``cancelled``, ``confirm``) and binary frames, little-endian, a header of 8 ``uint32`` then the
 payload. A background job (``export``, ``fit``) answers ``ack``, then ``progress``
 ``{"job", "done", "total", "message"}`` messages with ``done`` never decreasing (an export
 counts frames; an image fit counts pyramid levels, one message as each level starts and one
 as it ends, with the level's solver report), then ``done`` (the result; a fit's pose is
 published first), ``error``, or ``cancelled`` after a ``cancel`` message (a fit stops when its
-current pyramid level ends, an export after the frame it is writing). Binary frames:
+current pyramid level ends, an export after the frame it is writing; an auto-mesh or open
+drops its result). ``ack`` and ``progress`` carry the job's ``id``; a ``cancel`` from another
+page than the one that started the job must name that id. ``auto_mesh`` and ``open`` are jobs
+too: they run outside the edit lock and apply their result as one undoable edit. ``confirm``
+``{"op", "fields", "message"}`` asks before a ``save``/``export`` replaces a file this editor
+did not write: the page sends ``op`` again with ``fields`` (which hold ``overwrite: true``).
+Binary frames:
 
 - ``FRAME_POSE`` ``[1, seq, topology, N, n, g, k, 0]`` then float32: finest positions
   ``(N, 2)``, control points ``(n, 2)``, ghosts ``(g, 2)``, handle bases ``(k, 2)``.
@@ -102,22 +108,24 @@ OPS: dict[str, dict[str, tuple]] = {
     "set_key_method": {"time": ("num", 0.0, 1e5), "method": ("enum", ("cubic", "linear"))},
     "scrub": {"time": ("num", -1e5, 1e5)},
     "go_to": {"time": ("num", -1e5, 1e5)},
-    "save": {"path": ("str", MAX_PATH)},
+    "save": {"path": ("str", MAX_PATH), "overwrite": ("bool",)},
     "open": {"path": ("str", MAX_PATH)},
     "recover": {},
-    "export": {"path": ("str", MAX_PATH), "fps": ("num", 0.1, 240.0)},
+    "export": {"path": ("str", MAX_PATH), "fps": ("num", 0.1, 240.0), "overwrite": ("bool",)},
     "fit": {
         "target": ("str", MAX_PATH),
         "landmarks": ("xy4", 1000),
         "max_steps": ("int", 1, 500),
     },
-    "cancel": {"job": ("enum", ("fit", "export"))},
+    "cancel": {"job": ("enum", ("fit", "export", "auto_mesh", "open")), "id": ("int", 0, 2**31)},
+    "discard_recovery": {},
 }
 
 # Fields that may be left out (with their default).
 OPTIONAL: dict[str, dict[str, Any]] = {
-    "save": {"path": ""},
-    "export": {"fps": 12.0},
+    "save": {"path": "", "overwrite": False},
+    "export": {"fps": 12.0, "overwrite": False},
+    "cancel": {"id": 0},
     "fit": {"landmarks": [], "max_steps": 100},
 }
 

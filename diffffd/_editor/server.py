@@ -21,9 +21,14 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
+import errno
 import gc
 import io
+import itertools
 import json
+import os
+import re
 import secrets
 import socket
 import sys
@@ -31,7 +36,6 @@ import threading
 import time
 from collections import deque
 from pathlib import Path
-from urllib.parse import urlsplit
 
 import numpy as np
 from starlette.applications import Starlette
@@ -41,7 +45,8 @@ from starlette.routing import Route, WebSocketRoute
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from diffffd import DiffffdError
-from diffffd._editor.document import Document, EditorError
+from diffffd._editor.document import Document, EditorError, rest_state
+from diffffd._editor.paths import Root, check_regular
 from diffffd._editor.protocol import (
     MAX_MESSAGE_BYTES,
     ProtocolError,
@@ -51,7 +56,7 @@ from diffffd._editor.protocol import (
     topology_frame,
 )
 
-__all__ = ["EditorApp", "LOOPBACK_HOSTS", "serve", "start_in_thread"]
+__all__ = ["EditorApp", "LOOPBACK_HOSTS", "serve", "start_in_thread", "host_port"]
 
 STATIC = Path(__file__).parent / "static"
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
@@ -119,15 +124,6 @@ class PoseStream:
         return finest, rows
 
 
-def _hostname(host_header: str) -> str | None:
-    """The host name of a ``Host`` header value (``[::1]:8000`` -> ``::1``), or ``None``."""
-    try:
-        parts = urlsplit("//" + host_header)
-        return parts.hostname
-    except ValueError:
-        return None
-
-
 def png_bytes(image: np.ndarray) -> bytes:
     """8-bit PNG of a float image in [0, 1] (the page's texture)."""
     from PIL import Image
@@ -143,18 +139,33 @@ def png_bytes(image: np.ndarray) -> bytes:
     return buf.getvalue()
 
 
-class _Guard:
-    """ASGI middleware: refuse any request whose ``Host`` is not an allowed name."""
+_HOST = re.compile(
+    r"(?:\[(?P<v6>[0-9A-Fa-f:.]+)\]|(?P<name>[A-Za-z0-9](?:[A-Za-z0-9.\-]*[A-Za-z0-9])?))"
+    r"(?::(?P<port>[0-9]{1,5}))?"
+)
 
-    def __init__(self, app, allowed: frozenset[str]):
+
+def host_port(text: str) -> tuple[str, int | None] | None:
+    """``(host name, port or None)`` of a ``Host`` value (``[::1]:8000`` -> ``("::1", 8000)``),
+    or ``None`` unless it is exactly a host name or address with an optional port."""
+    m = _HOST.fullmatch(text)
+    if m is None:
+        return None
+    port = m.group("port")
+    return (m.group("v6") or m.group("name")).lower(), None if port is None else int(port)
+
+
+class _Guard:
+    """ASGI middleware: refuse any request whose ``Host`` is not exactly this editor's."""
+
+    def __init__(self, app, editor: EditorApp):
         self.app = app
-        self.allowed = allowed
+        self.editor = editor
 
     async def __call__(self, scope, receive, send):
         if scope["type"] in ("http", "websocket"):
             headers = dict(scope.get("headers") or [])
-            name = _hostname(headers.get(b"host", b"").decode("latin-1"))
-            if name is None or name.lower() not in self.allowed:
+            if not self.editor.host_ok(headers.get(b"host", b"").decode("latin-1")):
                 if scope["type"] == "http":
                     resp = PlainTextResponse("forbidden: Host is not this editor's", 403)
                     await resp(scope, receive, send)
@@ -164,6 +175,53 @@ class _Guard:
         await self.app(scope, receive, send)
 
 
+#: Bytes of received messages one connection may have waiting; past this the server reads
+#: nothing more from it until they are handled (the socket's own flow control then holds
+#: the sender back).
+INBOX_BYTES = 4 * MAX_MESSAGE_BYTES
+#: Bytes queued for one page; a page that lets more pile up is disconnected.
+OUTBOX_BYTES = 64 << 20
+#: Seconds one message may wait for a page to read it; a page that does not is disconnected.
+SEND_DEADLINE_S = 15.0
+#: Jobs that run outside the edit lock, on a snapshot (progress, cancel, one undo step).
+JOBS = ("export", "fit", "auto_mesh", "open")
+
+
+class _Client:
+    """One page's connection: its bounded send queue (an unsent pose frame or document is
+    replaced by a newer one), its inbox and the sender task that drains the queue."""
+
+    def __init__(self, ws: WebSocket):
+        self.ws = ws
+        self.out: deque = deque()  # [kind, data]: kind "doc", "pose" or "other"
+        self.out_bytes = 0
+        self.wake = asyncio.Event()
+        self.inbox: deque = deque()
+        self.inbox_bytes = 0
+        self.arrived = asyncio.Event()
+        self.drained = asyncio.Event()
+        self.closed = False
+
+    def take(self):
+        """The next message of the inbox (the receiving loop may read again)."""
+        data = self.inbox.popleft()
+        self.inbox_bytes -= len(data)
+        self.drained.set()
+        return data
+
+
+@dataclasses.dataclass(eq=False)
+class _Job:
+    """A running background job: its name, id (in ``ack``/``progress``; ``cancel`` may name
+    it), the page that started it and its cancel flag."""
+
+    name: str
+    id: int
+    owner: _Client
+    seq: int
+    cancel: threading.Event = dataclasses.field(default_factory=threading.Event)
+
+
 class EditorApp:
     """The ASGI application of one editor session.
 
@@ -171,9 +229,12 @@ class EditorApp:
         document: the document edited.
         token: the secret (default: a fresh ``secrets.token_urlsafe(24)``).
         output: where ``save`` writes by default (a scene file).
-        recovery: the recovery file (unsaved work is written there every few seconds).
-        recovery_found: a recovery file from an earlier session, offered to the page.
+        recovery: this run's recovery file (unsaved work is written there every few seconds).
+        recovery_found: earlier runs' recovery files (a path or a list, newest first), offered
+            to the page until restored or discarded.
         allowed_hosts: host names accepted in ``Host``/``Origin`` (loopback names by default).
+        root: the folder the page's paths are confined to (default: the output's folder;
+            see :mod:`diffffd._editor.paths`).
     """
 
     def __init__(
@@ -183,19 +244,24 @@ class EditorApp:
         token: str | None = None,
         output: Path,
         recovery: Path | None = None,
-        recovery_found: Path | None = None,
+        recovery_found=None,
         allowed_hosts=LOOPBACK_HOSTS,
+        root: Path | None = None,
     ):
         self.document = document
         self.token = token or secrets.token_urlsafe(24)
-        self.output = Path(output)
+        self.root = Root(Path(output).parent if root is None else root, own=[output])
+        self.output = Path(os.path.realpath(output))
         self.recovery = recovery
-        self.recovery_found = recovery_found
+        if isinstance(recovery_found, (str, os.PathLike)):
+            recovery_found = [recovery_found]
+        self.recovery_found: list[Path] = [Path(p) for p in recovery_found or ()]
         self.allowed = frozenset(h.lower() for h in allowed_hosts)
         self.port: int | None = None
+        self.server_state = None  # uvicorn's (set by serve): to drop a stalled connection
         self.static = _static_table()
         self.image_png = png_bytes(document.image)
-        self.clients: set[WebSocket] = set()
+        self.clients: set[_Client] = set()
         self.lock = asyncio.Lock()
         self.topology = 0
         self._sent_surface = None
@@ -203,7 +269,10 @@ class EditorApp:
         self._stream = PoseStream()
         self._recovery_version: int | None = None
         self._wrote_recovery = False
-        self.jobs: dict[str, threading.Event] = {}  # running background jobs: cancel flags
+        self.jobs: dict[str, _Job] = {}  # running background jobs by name
+        self._job_ids = itertools.count(1)
+        self.send_deadline = SEND_DEADLINE_S
+        self.inbox_limit = INBOX_BYTES
         self.loop: asyncio.AbstractEventLoop | None = None
         routes = [
             Route("/", self.page),
@@ -213,10 +282,15 @@ class EditorApp:
             WebSocketRoute("/ws", self.websocket),
         ]
         self.starlette = Starlette(routes=routes, lifespan=self.lifespan)
-        self.app = _Guard(self.starlette, self.allowed)
+        self.app = _Guard(self.starlette, self)
 
     async def __call__(self, scope, receive, send):
         await self.app(scope, receive, send)
+
+    @property
+    def cookie(self) -> str:
+        """The token cookie's name: one per port, so editors on one host keep their own."""
+        return f"{COOKIE}_{self.port or 0}"
 
     # -- lifecycle --------------------------------------------------------------------------
     @contextlib.asynccontextmanager
@@ -226,10 +300,24 @@ class EditorApp:
         try:
             yield
         finally:
+            self.cancel_jobs()
             task.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await task
             self.write_recovery()
+
+    def cancel_jobs(self) -> None:
+        """Ask every running job to stop (thread-safe; a job stops at its next progress)."""
+        for job in list(self.jobs.values()):
+            job.cancel.set()
+
+    def request_shutdown(self) -> None:
+        """The first Ctrl-C: stop the jobs and keep the unsaved work now."""
+        self.cancel_jobs()
+        try:
+            self.write_recovery()
+        except Exception as exc:  # the shutdown goes on; say why
+            print(f"diffffd edit: warning: recovery file not written: {exc}", file=sys.stderr)
 
     async def _recovery_loop(self):
         while True:
@@ -240,33 +328,46 @@ class EditorApp:
                 print(f"diffffd edit: warning: recovery file not written: {exc}", file=sys.stderr)
 
     def write_recovery(self) -> None:
-        """Keep unsaved work in the recovery file; remove the file this session wrote once
-        everything is saved (an earlier session's file stays until it is restored or
-        overwritten)."""
+        """Keep unsaved work in this run's recovery file; remove it once everything is saved.
+        (Earlier runs' files are never written here: they wait until restored or discarded.)
+        The version is read before the state it names is written, so an edit made during the
+        write is written the next time."""
         doc = self.document
         if self.recovery is None:
             return
-        if not doc.dirty:
+        version = doc.version
+        state = doc.settled()
+        if version == doc.saved_version:
             if self._wrote_recovery:
                 self.recovery.unlink(missing_ok=True)
                 self._wrote_recovery = False
-            self._recovery_version = doc.version
+            self._recovery_version = version
             return
-        if doc.version == self._recovery_version or doc.state.mesh is None:
+        if version == self._recovery_version or state.mesh is None:
             return
         from diffffd._io.meshfile import save_scene
 
-        save_scene(self.recovery, doc.scene())
-        self._recovery_version = doc.version
+        save_scene(self.recovery, doc.scene(state))
+        self._recovery_version = version
         self._wrote_recovery = True
 
     # -- HTTP -------------------------------------------------------------------------------
+    def host_ok(self, text: str) -> bool:
+        """Is ``text`` (a ``Host`` value, or an origin's host) exactly an allowed name with this
+        server's port (or no port where the port is 80)?"""
+        hp = host_port(text)
+        if hp is None or hp[0] not in self.allowed:
+            return False
+        if self.port is None:
+            return True
+        return hp[1] == self.port or (hp[1] is None and self.port == 80)
+
     def _authorized(self, request) -> bool:
-        given = request.query_params.get("token") or request.cookies.get(COOKIE) or ""
+        given = request.query_params.get("token") or request.cookies.get(self.cookie) or ""
         return secrets.compare_digest(given.encode(), self.token.encode())
 
     def _headers(self, request) -> dict[str, str]:
-        host = request.headers.get("host", "")
+        host = request.headers.get("host", "")  # exactly a host and port (see _Guard)
         return {
             "Content-Security-Policy": (
                 f"default-src 'self'; img-src 'self' data: blob:; connect-src 'self' ws://{host}; "
@@ -284,7 +385,7 @@ class EditorApp:
             return PlainTextResponse("forbidden: open the URL with its token", 403)
         body, media = self.static["index.html"]
         resp = Response(body, media_type=media, headers=self._headers(request))
-        resp.set_cookie(COOKIE, self.token, httponly=True, samesite="strict", path="/")
+        resp.set_cookie(self.cookie, self.token, httponly=True, samesite="strict", path="/")
         return resp
 
     async def static_file(self, request: Request):
@@ -309,21 +410,11 @@ class EditorApp:
 
     # -- WebSocket --------------------------------------------------------------------------
     def _origin_ok(self, origin: str | None) -> bool:
-        if not origin:
-            return False
-        try:
-            parts = urlsplit(origin)
-            port = parts.port
-        except ValueError:
-            return False
-        return (
-            parts.scheme == "http"
-            and (parts.hostname or "").lower() in self.allowed
-            and port == self.port
-        )
+        m = re.fullmatch(r"http://([^/?#@\s]+)", origin or "")
+        return m is not None and self.host_ok(m.group(1))
 
     async def websocket(self, ws: WebSocket):
-        given = ws.query_params.get("token") or ws.cookies.get(COOKIE) or ""
+        given = ws.query_params.get("token") or ws.cookies.get(self.cookie) or ""
         if not secrets.compare_digest(given.encode(), self.token.encode()):
             await ws.close(code=1008)
             return
@@ -331,76 +422,145 @@ class EditorApp:
             await ws.close(code=1008)
             return
         await ws.accept()
-        self.clients.add(ws)
-        inbox: deque = deque()
-        wake = asyncio.Event()
-        worker = asyncio.create_task(self._work(ws, inbox, wake))
+        c = _Client(ws)
+        self.clients.add(c)
+        sender = asyncio.create_task(self._sender(c))
+        worker = asyncio.create_task(self._work(c))
         try:
-            while True:
+            while not c.closed:
+                while c.inbox_bytes > self.inbox_limit:  # backpressure: read when handled
+                    c.drained.clear()
+                    await c.drained.wait()
                 msg = await ws.receive()
                 if msg["type"] == "websocket.disconnect":
                     break
                 data = msg.get("text")
                 if data is None:
                     data = msg.get("bytes") or b""
-                inbox.append(data)
-                wake.set()
+                c.inbox.append(data)
+                c.inbox_bytes += len(data)
+                c.arrived.set()
         except WebSocketDisconnect:
             pass
         finally:
-            self.clients.discard(ws)
-            worker.cancel()
-            with contextlib.suppress(asyncio.CancelledError, Exception):
-                await worker
+            c.closed = True
+            self.clients.discard(c)
+            for task in (worker, sender):
+                task.cancel()
+                with contextlib.suppress(asyncio.CancelledError, Exception):
+                    await task
+            if self.document.drag_owner is c:  # its drag ends with it
+                async with self.lock:
+                    self.document.cancel_drag()
+                    self._publish_soon(0)
 
-    async def _work(self, ws: WebSocket, inbox: deque, wake: asyncio.Event):
+    async def _work(self, c: _Client):
         """Handle one client's messages in order; runs of drag moves collapse to the last."""
         while True:
-            await wake.wait()
-            wake.clear()
-            while inbox:
-                data = inbox.popleft()
+            await c.arrived.wait()
+            c.arrived.clear()
+            while c.inbox:
+                data = c.take()
                 try:
                     op, seq, fields = parse_message(data)
                     while (
-                        inbox
+                        c.inbox
                         and op in ("drag", "tag_drag", "scrub")
                         and (op == "scrub" or fields["phase"] == "move")
                     ):
                         try:
-                            op2, seq2, fields2 = parse_message(inbox[0])
+                            op2, seq2, fields2 = parse_message(c.inbox[0])
                         except ProtocolError:
                             break
                         same = op2 == op and (op == "scrub" or fields2["phase"] == "move")
                         if not same:
                             break
-                        inbox.popleft()
+                        c.take()
                         seq, fields = seq2, fields2
-                    await self.handle(ws, op, seq, fields)
+                    await self.handle(c, op, seq, fields)
                 except (DiffffdError, OSError) as exc:
                     seq = _seq_of(data)
-                    await self._send_json(ws, {"type": "error", "seq": seq, "message": str(exc)})
+                    await self._send_json(c, {"type": "error", "seq": seq, "message": str(exc)})
                 except Exception as exc:  # a bug must not take the server down
                     seq = _seq_of(data)
                     msg = (
                         f"internal error ({type(exc).__name__}: {exc}); the document is unchanged."
                     )
-                    await self._send_json(ws, {"type": "error", "seq": seq, "message": msg})
+                    await self._send_json(c, {"type": "error", "seq": seq, "message": msg})
 
-    async def _send_json(self, ws: WebSocket, obj) -> None:
-        with contextlib.suppress(Exception):
-            await ws.send_text(json.dumps(obj, allow_nan=False))
+    # -- sending: queues, never an await on the network under the lock -------------------------
+    def _enqueue(self, c: _Client, kind: str, data, full=None) -> None:
+        """Queue ``data`` for ``c``. A queued document or pose frame not yet sent is replaced
+        by a newer one (a delta that would replace one goes in full: ``full()``)."""
+        if c.closed:
+            return
+        if kind in ("doc", "pose"):
+            old = [e for e in c.out if e[0] == kind]
+            for e in old:
+                c.out.remove(e)
+                c.out_bytes -= len(e[1])
+            if old and full is not None:
+                data = full()
+        c.out.append([kind, data])
+        c.out_bytes += len(data)
+        if c.out_bytes > OUTBOX_BYTES:
+            self._drop(c, f"it left more than {OUTBOX_BYTES >> 20} MiB unread")
+            return
+        c.wake.set()
+
+    async def _sender(self, c: _Client) -> None:
+        """Send ``c``'s queue in order; a page that reads nothing for ``send_deadline``
+        seconds is disconnected (the others never wait for it)."""
+        while not c.closed:
+            if not c.out:
+                c.wake.clear()
+                await c.wake.wait()
+                continue
+            kind, data = c.out.popleft()
+            c.out_bytes -= len(data)
+            send = c.ws.send_text(data) if isinstance(data, str) else c.ws.send_bytes(data)
+            try:
+                await asyncio.wait_for(send, self.send_deadline)
+            except TimeoutError:
+                self._drop(c, f"it read nothing for {self.send_deadline:g} s")
+                return
+            except Exception:  # the connection is gone
+                c.closed = True
+                return
+
+    def _drop(self, c: _Client, why: str) -> None:
+        """Disconnect a page that does not read (its socket is aborted, not closed politely:
+        a polite close would wait for it too)."""
+        c.closed = True
+        c.out.clear()
+        c.out_bytes = 0
+        self.clients.discard(c)
+        print(f"diffffd edit: closed a page's connection: {why}.", file=sys.stderr)
+        for conn in list(getattr(self.server_state, "connections", ()) or ()):
+            scope = getattr(conn, "scope", None)
+            if scope is c.ws.scope or (
+                isinstance(scope, dict) and scope.get("client") == c.ws.scope.get("client")
+            ):
+                transport = getattr(conn, "transport", None)
+                if transport is not None:
+                    transport.abort()
+                return
+
+    async def _send_json(self, c: _Client, obj) -> None:
+        self._enqueue(c, "doc" if obj.get("type") == "doc" else "other", _dumps(obj))
+
+    def _broadcast_now(self, obj) -> None:
+        text = _dumps(obj)
+        kind = "doc" if obj.get("type") == "doc" else "other"
+        for c in list(self.clients):
+            self._enqueue(c, kind, text)
 
     async def _broadcast_json(self, obj) -> None:
-        text = json.dumps(obj, allow_nan=False)
-        for c in list(self.clients):
-            with contextlib.suppress(Exception):
-                await c.send_text(text)
+        self._broadcast_now(obj)
 
     async def _broadcast_bytes(self, data: bytes) -> None:
         for c in list(self.clients):
-            with contextlib.suppress(Exception):
-                await c.send_bytes(data)
+            self._enqueue(c, "other", data)
 
     def _doc_message(self) -> dict:
         d = self.document
@@ -410,19 +570,23 @@ class EditorApp:
             "undo": len(d.undo_stack),
             "redo": len(d.redo_stack),
             "dirty": d.dirty,
-            "output": str(self.output),
-            "recovery": str(self.recovery_found) if self.recovery_found else None,
+            "output": self.root.show(self.output),
+            "root": str(self.root.folder),
+            "recovery": self.root.show(self.recovery_found[0]) if self.recovery_found else None,
             "size": [int(d.image.shape[1]), int(d.image.shape[0])],
             "jobs": dict.fromkeys(self.jobs, "running"),
+            "job_ids": {name: job.id for name, job in self.jobs.items()},
             "doc": d.to_json(),
         }
 
     def _frames(self, seq: int, state=None, *, hello: bool = False) -> tuple[list[bytes], bool]:
         """``(frames, for everybody)`` of a state: the topology when its surface changed (for
         every client), or for a new client (``hello``); then the pose, as a delta against
-        the last pose every client has when few finest vertices moved, else in full."""
+        the last pose every client has when few finest vertices moved, else in full (a delta
+        leaves in ``self._pose_full`` how to make it in full, for a page that missed one)."""
         d = self.document
         s = d.state if state is None else state
+        self._pose_full = None
         if s.mesh is None:
             return [], False
         surface = d.surface(s.mesh)
@@ -450,6 +614,8 @@ class EditorApp:
                 frame = delta_frame(
                     seq, self.topology, moved, finest[moved], s.points, ghosts, bases, len(finest)
                 )
+                topology, points = self.topology, s.points
+                self._pose_full = lambda: pose_frame(seq, topology, finest, points, ghosts, bases)
         if frame is None:
             frame = pose_frame(seq, self.topology, finest, s.points, ghosts, bases)
         out.append(frame)
@@ -457,48 +623,56 @@ class EditorApp:
         self._last_finest = None if (hello and not everybody) else finest
         return out, everybody
 
-    async def _publish(self, seq: int, *, doc: bool = True, state=None, ws=None):
-        """Send the document (``doc``) and the frames of a state to every client, or to the
-        new client ``ws`` only (a topology change still goes to everybody)."""
+    def _publish_now(self, seq: int, *, doc: bool = True, state=None, ws=None) -> None:
+        """Queue the document (``doc``) and the frames of a state for every client, or for
+        the new client ``ws`` only (a topology change still goes to everybody). Nothing here
+        waits for the network: each client's sender drains its own queue."""
         frames, everybody = self._frames(seq, state, hello=ws is not None)
+        full = self._pose_full
+        targets = list(self.clients) if ws is None else [ws]
         if doc:
-            msg = self._doc_message()
-            if ws is None:
-                await self._broadcast_json(msg)
-            else:
-                await self._send_json(ws, msg)
-        for f in frames:
-            if ws is None or everybody:
-                await self._broadcast_bytes(f)
-            else:
-                with contextlib.suppress(Exception):
-                    await ws.send_bytes(f)
+            text = _dumps(self._doc_message())
+            for c in targets:
+                self._enqueue(c, "doc", text)
+        for i, f in enumerate(frames):
+            pose = i == len(frames) - 1
+            for c in list(self.clients) if everybody else targets:
+                self._enqueue(c, "pose" if pose else "other", f, full if pose else None)
 
-    async def handle(self, ws: WebSocket, op: str, seq: int, f: dict) -> None:
+    async def _publish(self, seq: int, *, doc: bool = True, state=None, ws=None):
+        self._publish_now(seq, doc=doc, state=state, ws=ws)
+
+    def _publish_soon(self, seq: int) -> None:
+        with contextlib.suppress(DiffffdError):
+            self._publish_now(seq)
+
+    async def handle(self, ws: _Client, op: str, seq: int, f: dict) -> None:
         d = self.document
         if op == "hello":
             async with self.lock:
                 await self._publish(seq, ws=ws)
             return
-        if op in ("export", "fit"):
+        if op in JOBS:
             await self._start_job(ws, op, seq, f)
             return
         if op == "cancel":
-            flag = self.jobs.get(f["job"])
-            if flag is None:
-                raise EditorError(f"there is no {f['job']} running to cancel.")
-            flag.set()
-            await self._send_json(ws, {"type": "ack", "seq": seq, "job": f["job"]})
+            await self._cancel(ws, seq, f)
+            return
+        if op == "save":
+            await self._save(ws, seq, f)
+            return
+        if op in ("recover", "discard_recovery"):
+            await self._recovery_choice(ws, op, seq)
             return
         async with self.lock:
             if op == "drag":
-                d.drag(f["phase"], f["vertex"], f["x"], f["y"], mode=f["mode"])
+                d.drag(f["phase"], f["vertex"], f["x"], f["y"], mode=f["mode"], owner=ws)
                 if f["mode"] == "rest" and f["phase"] != "end":
                     return
                 await self._publish(seq, doc=f["phase"] == "end")
                 return
             if op == "tag_drag":
-                d.tag_drag(f["phase"], f["vertex"], f["tension"], f["normal"])
+                d.tag_drag(f["phase"], f["vertex"], f["tension"], f["normal"], owner=ws)
                 await self._publish(seq, doc=f["phase"] == "end")
                 return
             if op == "scrub":
@@ -510,38 +684,13 @@ class EditorApp:
                 d.undo()
             elif op == "redo":
                 d.redo()
-            elif op == "save":
-                path = Path(f["path"]) if f["path"] else self.output
-                if path.suffix.lower() != ".json":
-                    raise EditorError(f"save to a .json scene file; got {str(path)!r}.")
-                if path.name.lower().endswith(".mesh.json"):  # the rest mesh alone
-                    from diffffd._io.meshfile import save_mesh
-
-                    if d.state.mesh is None:
-                        raise EditorError("there is no mesh to save yet; make one first.")
-                    written = await asyncio.to_thread(save_mesh, path, d.state.mesh)
-                else:
-                    written = await asyncio.to_thread(d.save, path)
-                    self.output = path
-                await self._send_json(
-                    ws, {"type": "notice", "seq": seq, "message": f"saved {written}"}
-                )
-            elif op == "open":
-                await asyncio.to_thread(self._open, Path(f["path"]))
-            elif op == "recover":
-                if self.recovery_found is None:
-                    raise EditorError("there is no recovery file to restore.")
-                await asyncio.to_thread(self._open, self.recovery_found)
-                self.recovery_found = None
             else:
                 await asyncio.to_thread(self._edit, op, f)
             await self._publish(seq)
 
     def _edit(self, op: str, f: dict) -> None:
         d = self.document
-        if op == "auto_mesh":
-            d.auto_mesh(n_points=f["n_points"], pin_border=f["pin_border"])
-        elif op == "triangulate":
+        if op == "triangulate":
             d.triangulate(f["points"])
         elif op == "add_point":
             d.add_point(f["x"], f["y"])
@@ -574,105 +723,285 @@ class EditorApp:
         else:  # pragma: no cover (OPS and this switch disagree)
             raise EditorError(f"op {op!r} is not handled.")
 
-    def _open(self, path: Path) -> None:
+    # -- files (read and written outside the lock) ----------------------------------------------
+    def _load(self, path: Path):
+        """The scene (or mesh) of ``path``, checked against the document's picture (no lock
+        held: the document is not touched)."""
         from diffffd._io.meshfile import load_scene_or_mesh
 
         if path.suffix.lower() != ".json":
-            raise EditorError(f"open a .json mesh or scene file; got {str(path)!r}.")
-        scene = load_scene_or_mesh(path)
+            raise EditorError(f"open a .json mesh or scene file; got {self.root.show(path)!r}.")
+        scene = load_scene_or_mesh(check_regular(path))
         if (
             scene.image is not None
             and Path(scene.image).resolve() != self.document.image_path.resolve()
         ):
             raise EditorError(
-                f"{path} deforms another image ({scene.image}); start `diffffd edit {path}` for it."
+                f"{self.root.show(path)} deforms another picture ({Path(scene.image).name}); "
+                f"start `diffffd edit {path}` for it."
             )
-        self.document.load_scene(scene)
+        return scene
 
-    # -- background jobs (export, fit) --------------------------------------------------------
-    async def _start_job(self, ws: WebSocket, op: str, seq: int, f: dict) -> None:
-        if op in self.jobs:
-            raise EditorError(f"an {op} is already running.")
+    def _open(self, path: Path) -> None:
+        """Load ``path`` into the document (one undo step; no path confinement: the
+        server's own files, e.g. a recovery file)."""
+        self.document.load_scene(self._load(Path(path)))
+
+    async def _confirm(self, c: _Client, seq: int, op: str, f: dict, message: str) -> None:
+        """Ask the page to confirm (it sends the same message with ``overwrite: true``)."""
+        fields = {k: v for k, v in f.items() if isinstance(v, (str, int, float, bool))}
+        fields["overwrite"] = True
+        await self._send_json(
+            c, {"type": "confirm", "seq": seq, "op": op, "fields": fields, "message": message}
+        )
+
+    async def _save(self, c: _Client, seq: int, f: dict) -> None:
+        d = self.document
+        text = f["path"] or str(self.output)
+        if Path(text).suffix.lower() != ".json":
+            raise EditorError(f"save to a .json scene file; got {text!r}.")
+        path, ask = await asyncio.to_thread(
+            self.root.for_writing, text, what="scene", overwrite=f["overwrite"]
+        )
+        shown = self.root.show(path)
+        if ask:
+            msg = f"{shown} exists and was not written by this editor; overwrite it?"
+            await self._confirm(c, seq, "save", f, msg)
+            return
+        mesh_only = path.name.lower().endswith(".mesh.json")  # the rest mesh alone
+        async with self.lock:  # a snapshot; the file is written after the lock is let go
+            if d.state.mesh is None:
+                raise EditorError("there is no mesh to save yet; make one first.")
+            version = d.version
+            what = d.settled().mesh if mesh_only else d.scene(d.settled())
+        await asyncio.to_thread(self._write, path, what, mesh_only)
+        self.root.written.add(path)
         async with self.lock:
-            self.document.cancel_drag()
-            state = self.document.state
+            if not mesh_only:
+                d.saved_version = max(d.saved_version, version)
+                self.output = path
+            await self._send_json(c, {"type": "notice", "seq": seq, "message": f"saved {shown}"})
+            await self._publish(seq)
+
+    def _write(self, path: Path, what, mesh_only: bool) -> None:
+        from diffffd._io.meshfile import save_mesh, save_scene
+
+        if not mesh_only and not os.path.isfile(self.document.image_path):
+            raise EditorError(
+                f"the picture {self.document.image_path} was moved or deleted, and the scene "
+                "names it: put it back before saving (the unsaved work stays in the recovery "
+                "file meanwhile)."
+            )
+        try:
+            (save_mesh if mesh_only else save_scene)(path, what)
+        except PermissionError:
+            raise EditorError(
+                f"cannot save {self.root.show(path)}: the folder {self.root.show(path.parent)} "
+                "is read-only for this editor; save into another folder under "
+                f"{self.root.folder}."
+            ) from None
+        except OSError as exc:
+            raise EditorError(f"cannot save {self.root.show(path)}: {exc.strerror}.") from None
+
+    async def _recovery_choice(self, c: _Client, op: str, seq: int) -> None:
+        """``recover``: load the earlier run's file offered (one undo step), write this run's
+        recovery, then remove the old file; ``discard_recovery``: remove it unread."""
+        if not self.recovery_found:
+            raise EditorError("there is no recovery file to restore or discard.")
+        path = self.recovery_found[0]
+        if op == "recover":
+            scene = await asyncio.to_thread(self._load, path)
+            async with self.lock:
+                self.document.cancel_drag()
+                self.document.load_scene(scene)
+            await asyncio.to_thread(self.write_recovery)  # kept here before the old one goes
+        await asyncio.to_thread(path.unlink, missing_ok=True)
+        self.recovery_found.remove(path)
+        word = "restored" if op == "recover" else "discarded"
+        async with self.lock:
+            await self._send_json(
+                c, {"type": "notice", "seq": seq, "message": f"{word} {self.root.show(path)}"}
+            )
+            await self._publish(seq)
+
+    # -- background jobs (export, fit, auto-mesh, open) -------------------------------------
+    async def _cancel(self, c: _Client, seq: int, f: dict) -> None:
+        job = self.jobs.get(f["job"])
+        if job is None:
+            raise EditorError(f"there is no {f['job']} running to cancel.")
+        if f["id"] and f["id"] != job.id:
+            raise EditorError(
+                f"job {f['id']} is not running; the {job.name} running is job {job.id}."
+            )
+        if not f["id"] and job.owner is not c:
+            raise EditorError(
+                f"the {job.name} running was started in another window; cancel it there "
+                f"(or name it: job {job.id})."
+            )
+        job.cancel.set()
+        await self._send_json(c, {"type": "ack", "seq": seq, "job": job.name, "id": job.id})
+
+    async def _start_job(self, ws: _Client, op: str, seq: int, f: dict) -> None:
+        running = self.jobs.get(op)
+        if running is not None:
+            raise EditorError(f"an {op} is already running (job {running.id}).")
+        job = _Job(op, next(self._job_ids), ws, seq)
+        self.jobs[op] = job  # checked and registered with no await between
+        try:
+            plan = await asyncio.to_thread(self._plan_job, op, f)
+            if isinstance(plan, str):  # an overwrite to confirm
+                await self._confirm(ws, seq, op, f, plan)
+                self.jobs.pop(op, None)
+                return
+        except BaseException:
+            self.jobs.pop(op, None)
+            raise
+        state = self.document.settled()  # the snapshot the job works on
         loop = asyncio.get_running_loop()
-        cancel = threading.Event()
 
         def progress(done: int, total: int, message: str = "") -> None:
-            # (from the job's thread) sent in order, before the job's result; a cancel
+            # (from the job's thread) queued in order, before the job's result; a cancel
             # request stops the job here
-            if cancel.is_set():
+            if job.cancel.is_set():
                 raise _Cancelled(op)
             msg = {
                 "type": "progress",
                 "job": op,
+                "id": job.id,
                 "seq": seq,
                 "done": done,
                 "total": total,
                 "message": message,
             }
-            with contextlib.suppress(Exception):  # a closing server: the job goes on
-                asyncio.run_coroutine_threadsafe(self._broadcast_json(msg), loop).result(10)
+            with contextlib.suppress(RuntimeError):  # a closed loop: the job goes on
+                loop.call_soon_threadsafe(self._broadcast_now, msg)
 
-        self.jobs[op] = cancel
+        await self._send_json(ws, {"type": "ack", "seq": seq, "job": op, "id": job.id})
+        asyncio.ensure_future(self._run_job(job, state, f, plan, progress))
 
-        async def run():
-            try:
-                if op == "export":
-                    result = await asyncio.to_thread(self._export, state, f, progress)
-                    msg = {"type": "done", "job": op, "seq": seq, "message": result}
-                    await self._broadcast_json(msg)
-                else:
-                    result = await asyncio.to_thread(self._fit, state, f, progress)
-                    async with self.lock:
-                        self.document.set_pose(*result)
-                        await self._publish(seq)
-                    await self._broadcast_json(
-                        {
-                            "type": "done",
-                            "job": op,
-                            "seq": seq,
-                            "message": "fit applied as the pose",
-                        }
-                    )
-            except _Cancelled:
-                await self._broadcast_json(
-                    {"type": "cancelled", "job": op, "seq": seq, "message": f"{op} cancelled"}
+    async def _run_job(self, job: _Job, state, f: dict, plan, progress) -> None:
+        op, seq = job.name, job.seq
+        try:
+            work = {
+                "export": self._export,
+                "fit": self._fit,
+                "auto_mesh": self._auto_mesh,
+                "open": self._open_job,
+            }[op]
+            result = await asyncio.to_thread(work, state, f, plan, progress)
+            if job.cancel.is_set():
+                raise _Cancelled(op)
+            if op == "export":
+                message = result
+            else:
+                async with self.lock:
+                    message = self._apply(op, state, result)
+                    await self._publish(seq)
+            await self._broadcast_json({"type": "done", "job": op, "seq": seq, "message": message})
+        except _Cancelled:
+            await self._broadcast_json(
+                {"type": "cancelled", "job": op, "seq": seq, "message": f"{op} cancelled"}
+            )
+        except Exception as exc:
+            await self._broadcast_json(
+                {"type": "error", "job": op, "seq": seq, "message": f"{op} failed: {exc}"}
+            )
+        finally:
+            if self.jobs.get(op) is job:
+                del self.jobs[op]
+
+    def _plan_job(self, op: str, f: dict):
+        """Check a job's paths and limits before it starts (a thread: stat may block): the
+        paths it uses, or a question (str) to confirm."""
+        if op == "auto_mesh" and f["n_points"] > MAX_AUTO_MESH_POINTS:
+            raise EditorError(
+                f"auto-mesh makes at most {MAX_AUTO_MESH_POINTS} control points in the editor "
+                f"(asked for {f['n_points']}): a denser net makes every drag slow. Mesh with "
+                "`diffffd mesh IMAGE -o MESH.json --points N` and open that file instead."
+            )
+        if op == "open":
+            return self.root.for_reading(f["path"], what="mesh or scene")
+        if op == "fit":
+            return self.root.for_reading(f["target"], what="picture") if f["target"] else None
+        if op == "export":
+            from diffffd._io.film import output_kind
+
+            kind = output_kind(f["path"])
+            out, frames, new, ask = self.root.check_export(
+                f["path"], kind=kind, overwrite=f["overwrite"]
+            )
+            if ask:
+                return (
+                    f"{self.root.show(out)} exists and was not written by this editor; replace it?"
                 )
-            except Exception as exc:
-                await self._broadcast_json(
-                    {"type": "error", "job": op, "seq": seq, "message": f"{op} failed: {exc}"}
-                )
-            finally:
-                self.jobs.pop(op, None)
+            return out, frames, new
+        return None
 
-        asyncio.ensure_future(run())
-        await self._send_json(ws, {"type": "ack", "seq": seq, "job": op})
+    def _apply(self, op: str, state, result) -> str:
+        """Apply a finished job's result to the document as one undoable edit (the lock held)."""
+        d = self.document
+        d.cancel_drag()
+        if op == "fit":
+            if d.state.mesh is not state.mesh:
+                raise EditorError("the mesh changed while the fit ran; its result was dropped.")
+            d.set_pose(*result)
+            return "fit applied as the pose"
+        if op == "auto_mesh":
+            d.commit(rest_state(result, method=d.state.method))
+            return f"auto-mesh made {result.n_points} control points"
+        d.load_scene(result)  # open
+        return "opened"
 
-    def _export(self, state, f: dict, progress) -> str:
+    def _auto_mesh(self, state, f: dict, plan, progress):
+        import diffffd
+
+        d = self.document
+        progress(0, 1, f"meshing about {f['n_points']} points")
+        mesh, _ = diffffd.mesh_from_image(
+            d.image, n_points=f["n_points"], pin_border=f["pin_border"], levels=d.levels
+        )
+        d.surface(mesh)  # built here, outside the lock
+        progress(1, 1, "meshed")
+        return mesh
+
+    def _open_job(self, state, f: dict, plan, progress):
+        progress(0, 1, f"reading {self.root.show(plan)}")
+        scene = self._load(plan)
+        self.document.surface(scene.mesh)
+        return scene
+
+    def _export(self, state, f: dict, plan, progress) -> str:
         """Write the keyed film by the job ``diffffd animate`` runs (the command layer's
         :func:`~diffffd._commands.film.write_scene_animation`): the document's scene, played by
-        its playback at the fps asked for."""
+        its playback at the fps asked for. A cancelled or failed export removes the frames it
+        wrote (and the frames folder it made)."""
         from diffffd._commands.film import playback_with, write_scene_animation
         from diffffd._scene import playback_times
 
+        out, frames, new = plan
         scene = self.document.scene(state)
         playback = playback_with(scene, fps=f["fps"])
         keys = self.document.keyframes(state)  # refuses a scene without keys before any work
         total = len(playback_times(keys, playback))
         progress(0, total, "rendering")
-        result = write_scene_animation(
-            Path(f["path"]),
-            scene,
-            image=self.document.image,
-            playback=playback,
-            progress=False,
-            on_frame=lambda i: progress(i + 1, total, "rendering"),
+        try:
+            result = write_scene_animation(
+                out,
+                scene,
+                image=self.document.image,
+                playback=playback,
+                progress=False,
+                on_frame=lambda i: progress(i + 1, total, "rendering"),
+            )
+        except BaseException:
+            _remove_frames(frames, remove_folder=new)
+            raise
+        self.root.written.add(out)
+        return (
+            f"wrote {self.root.show(result.path)}: {result.n_frames} frames at {playback.fps:g} fps"
         )
-        return f"wrote {result.path}: {result.n_frames} frames at {playback.fps:g} fps"
 
-    def _fit(self, state, f: dict, progress):
+    def _fit(self, state, f: dict, plan, progress):
         """Fit by the job ``diffffd fit`` runs (:func:`~diffffd._commands.fit.fit_scene`,
         the same settings and colour/alpha policy)."""
         from diffffd._commands.fit import FitSettings, fit_scene
@@ -684,7 +1013,7 @@ class EditorApp:
         res = fit_scene(
             self.document.scene(state),
             self.document.image,
-            f["target"] or None,
+            str(plan) if plan is not None else None,
             landmarks=landmarks,
             settings=FitSettings(max_steps=f["max_steps"]),
             progress=progress,  # per pyramid level; raises when cancelled
@@ -692,6 +1021,27 @@ class EditorApp:
         if not f["target"]:
             progress(1, 1, res.message)
         return np.asarray(res.points), np.asarray(res.tension), np.asarray(res.normal)
+
+
+#: Control points auto-mesh makes at most in the editor (more: ``diffffd mesh``).
+MAX_AUTO_MESH_POINTS = 5000
+
+
+def _dumps(obj) -> str:
+    return json.dumps(obj, allow_nan=False)
+
+
+def _remove_frames(folder: Path, *, remove_folder: bool) -> None:
+    """Remove an export's frame PNGs and manifest from ``folder`` (and the folder, if the
+    export made it and nothing else is left)."""
+    if not folder.is_dir():
+        return
+    for p in folder.iterdir():
+        if p.is_file() and (re.fullmatch(r"frame_\d+\.png", p.name) or p.name == "manifest.json"):
+            p.unlink(missing_ok=True)
+    if remove_folder:
+        with contextlib.suppress(OSError):
+            folder.rmdir()
 
 
 class _Cancelled(Exception):
@@ -710,7 +1060,20 @@ def _bind(host: str, port: int) -> socket.socket:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.bind((host, port))
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        if exc.errno == errno.EADDRINUSE:
+            raise DiffffdError(
+                f"port {port} on {host} is already in use (another program, or another "
+                "diffffd edit); choose another with --port N, or --port 0 for a free one."
+            ) from None
+        if exc.errno == errno.EACCES:
+            raise DiffffdError(
+                f"port {port} needs administrator rights; choose one above 1023 with --port N."
+            ) from None
+        raise DiffffdError(f"cannot serve on {host}:{port}: {exc.strerror}.") from None
     sock.listen(64)
     sock.setblocking(False)
     return sock
@@ -735,9 +1098,27 @@ def _config(app):
     )
 
 
+def _server(app: EditorApp):
+    """A uvicorn server whose signals follow the editor: the first Ctrl-C (or SIGTERM) stops
+    the jobs, keeps the unsaved work in the recovery file and shuts down; the second exits at
+    once."""
+    import uvicorn
+
+    class Server(uvicorn.Server):
+        def handle_exit(self, sig, frame):
+            if self.should_exit:
+                print("diffffd edit: stopped at once (second interrupt).", file=sys.stderr)
+                os._exit(130)
+            super().handle_exit(sig, frame)
+            app.request_shutdown()
+
+    server = Server(_config(app))
+    app.server_state = server.server_state
+    return server
+
+
 def serve(app: EditorApp, *, host: str = "127.0.0.1", port: int = 0, open_browser: bool = True):
     """Serve ``app`` until Ctrl-C; prints the URL (with the token) as the first stdout line."""
-    import uvicorn
 
     sock = _bind(host, port)
     app.port = sock.getsockname()[1]
@@ -748,7 +1129,7 @@ def serve(app: EditorApp, *, host: str = "127.0.0.1", port: int = 0, open_browse
         import webbrowser
 
         threading.Timer(0.3, webbrowser.open, (url,)).start()
-    server = uvicorn.Server(_config(app))
+    server = _server(app)
     # The first interior tag would import SciPy's optimiser (95 ms): import it now. What is
     # alive then (modules, JAX's caches, the document) stays alive: keep it out of the garbage
     # collector's full passes, which otherwise stall an edit now and then (a gen-2 collection
@@ -763,11 +1144,10 @@ def serve(app: EditorApp, *, host: str = "127.0.0.1", port: int = 0, open_browse
 
 def start_in_thread(app: EditorApp, *, host: str = "127.0.0.1", port: int = 0):
     """Serve ``app`` from a background thread (tests, benchmarks): returns ``(url, stop)``."""
-    import uvicorn
 
     sock = _bind(host, port)
     app.port = sock.getsockname()[1]
-    server = uvicorn.Server(_config(app))
+    server = _server(app)
     thread = threading.Thread(target=server.run, kwargs={"sockets": [sock]}, daemon=True)
     thread.start()
     deadline = time.monotonic() + 30

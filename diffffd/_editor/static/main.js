@@ -121,6 +121,7 @@ async function start() {
     $('redo').disabled = !m.redo;
     $('history').textContent = `${m.undo} / ${m.redo}${m.dirty ? ' (unsaved)' : ''}`;
     $('recover').hidden = !m.recovery;
+    $('discard-recover').hidden = !m.recovery;
     if (!$('file-path').value) $('file-path').value = m.output;
     showSelection();
     if (!$('status').classList.contains('error') || m.version !== prev) ui.status('');
@@ -183,6 +184,12 @@ async function start() {
   });
   net.on('notice', (m) => { hooks.notices.push(m.message); ui.status(m.message); });
   net.on('ack', () => {});
+  // the server asks before a save/export replaces a file this editor did not write
+  net.on('confirm', (m) => {
+    if ((m.op !== 'save' && m.op !== 'export') || !m.fields || typeof m.fields !== 'object') return;
+    if (window.confirm(String(m.message))) net.send(m.op, m.fields);
+    else ui.status('not overwritten');
+  });
   net.on('done', (m) => { hooks.done.push(m); ui.status(m.message); });
   net.on('closed', () => ui.status('disconnected from the editor server; restart `diffffd edit`', true));
 
@@ -230,6 +237,7 @@ async function start() {
   $('save').addEventListener('click', () => ui.save());
   $('open').addEventListener('click', () => net.send('open', { path: $('file-path').value.trim() }));
   $('recover').addEventListener('click', () => net.send('recover'));
+  $('discard-recover').addEventListener('click', () => net.send('discard_recovery'));
   $('fit').addEventListener('click', () => {
     $('fit-progress').value = 0;
     net.send('fit', { target: $('fit-target').value.trim(), landmarks: S.landmarks, max_steps: ui.int('fit-steps', 100) });

@@ -31,7 +31,8 @@ export class Timeline {
       $(`${job}-cancel`).addEventListener('click', () => this.net.send('cancel', { job }));
     }
     net.on('progress', (m) => {
-      const bar = $(`${m.job}-progress`);  // m.job: 'export' or 'fit' (the protocol's jobs)
+      const bar = $(`${m.job}-progress`);  // export and fit have a bar; auto-mesh, open: status
+      if (!bar) { if (m.message) this.ui.status(`${m.job}: ${m.message}`); return; }
       bar.max = Math.max(1, m.total);
       bar.value = m.done;
       bar.title = m.message || '';
@@ -43,7 +44,7 @@ export class Timeline {
     net.on('error', ended);
     net.on('cancelled', (m) => {
       ended(m);
-      $(`${m.job}-progress`).value = 0;
+      if ($(`${m.job}-progress`)) $(`${m.job}-progress`).value = 0;
       this.ui.status(m.message);
     });
     onChange((what) => { if (what === 'doc') this.render(); });
