@@ -191,8 +191,8 @@ class _Client:
     """One page's connection: its bounded send queue (an unsent pose frame or document is
     replaced by a newer one), its inbox and the sender task that drains the queue."""
 
-    def __init__(self, ws: WebSocket):
-        self.ws = ws
+    def __init__(self, ws: WebSocket | None):
+        self.ws = ws  # None: a queue alone (tests)
         self.out: deque = deque()  # [kind, data]: kind "doc", "pose" or "other"
         self.out_bytes = 0
         self.wake = asyncio.Event()
@@ -631,7 +631,7 @@ class EditorApp:
         full = self._pose_full
         targets = list(self.clients) if ws is None else [ws]
         if doc:
-            text = _dumps(self._doc_message())
+            text = _dumps({**self._doc_message(), "seq": seq})  # seq: the edit it follows
             for c in targets:
                 self._enqueue(c, "doc", text)
         for i, f in enumerate(frames):
