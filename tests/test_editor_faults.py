@@ -312,13 +312,17 @@ def _spawn(picture: Path, out: Path, *extra: str):
     assert line.startswith("http://127.0.0.1:"), proc.stderr.read() if proc.poll() else line
     port = int(line.split(":")[2].split("/")[0])
     token = line.split("token=")[1]
-    ws = wsc.connect(
+    return proc, wsc.connect(
         f"ws://127.0.0.1:{port}/ws?token={token}",
         origin=f"http://127.0.0.1:{port}",
         max_size=None,
         open_timeout=60,
+        legacy=True,  # closed by the test itself
     )
-    return proc, ws
+
+
+def _poses(path: Path) -> list:
+    return [(p.time, np.asarray(p.points).tolist()) for p in diffffd.load_scene(path).poses]
 
 
 def _edit_args(picture: Path, out: Path):
@@ -352,24 +356,24 @@ def test_kill_9_then_restart_keeps_the_crashed_work_until_restored(picture, tmp_
     finally:
         proc.kill()  # kill -9: no shutdown of any kind
         proc.communicate(timeout=60)
-    crashed = diffffd.load_scene(recovery)
+    crashed = _poses(recovery)
     # the next run (the CLI's own set-up): the crashed work is moved aside and offered
     app = build_app(_edit_args(picture, out))
     assert not app.recovery.exists() and len(app.recovery_found) == 1
     aside = app.recovery_found[0]
-    assert aside.name.startswith("o.recovery-") and diffffd.load_scene(aside).poses == crashed.poses
+    assert aside.name.startswith("o.recovery-") and _poses(aside) == crashed
     url, stop = start_in_thread(app)
     try:
         with connect(app) as ws:
             send(ws, "auto_mesh", 1, n_points=12, pin_border=True)  # the new run's own work
             _recv_json(ws, "done", timeout=120)
             app.write_recovery()
-            assert app.recovery.exists() and diffffd.load_scene(aside).poses == crashed.poses
+            assert app.recovery.exists() and _poses(aside) == crashed
             send(ws, "recover", 2)
             assert "restored" in reply(ws, 2)["message"]
         assert [k.time for k in app.document.state.keys] == [0.0, 1.0]
         assert not aside.exists()  # restored: kept in this run's file now
-        assert len(diffffd.load_scene(app.recovery).poses) == 2
+        assert _poses(app.recovery) == crashed
     finally:
         stop()
 
