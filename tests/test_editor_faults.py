@@ -176,10 +176,12 @@ def test_superseded_pose_frames_are_dropped_and_a_delta_goes_in_full(picture, tm
     app._enqueue(c, "pose", b"full-1")
     app._enqueue(c, "other", b"topology")
     app._enqueue(c, "pose", b"delta-2", lambda: b"full-2")
-    app._enqueue(c, "doc", "doc-1")
-    app._enqueue(c, "doc", "doc-2")
-    assert [e[1] for e in c.out] == [b"topology", b"full-2", "doc-2"]
-    assert c.out_bytes == len(b"topology") + len(b"full-2") + len("doc-2")
+    doc1, doc2 = (json.dumps({"type": "doc", "partial": False, "doc": {"v": i}}) for i in (1, 2))
+    app._enqueue(c, "doc", doc1)
+    app._enqueue(c, "pose", b"full-3")  # only a document after it: replaced in its place
+    app._enqueue(c, "doc", doc2)
+    assert [e[1] for e in c.out] == [b"topology", b"full-3", doc2]
+    assert c.out_bytes == len(b"topology") + len(b"full-3") + len(doc2)
 
 
 # --- 3. a bounded inbox; slow operations outside the lock -------------------------------------
@@ -782,3 +784,40 @@ def test_limits_say_what_to_do(served, monkeypatch, picture, capsys):
     monkeypatch.setattr(cli, "LARGE_PICTURE_PIXELS", 100)
     cli.open_document(str(picture))
     assert "warning" in capsys.readouterr().err
+
+
+def test_documents_go_as_deltas_and_merge_back_to_the_document(served):
+    app, _ = served()
+    doc = app.document
+    mesh = doc.state.mesh
+    v = next(v for v in range(mesh.n_points) if v not in mesh.interpolating)
+    x, y = (float(c) for c in doc.state.points[v])
+    for t in (0.0, 1.0, 2.0):
+        doc.set_key(t)
+    with connect(app) as ws:
+        send(ws, "hello", 1)
+        held = reply(ws, 1)
+        assert not held["partial"] and held["doc"] == doc.to_json()
+        held = held["doc"]
+        _drag(ws, 2, "start", v, x, y)
+        _drag(ws, 3, "end", v, x + 1.5, y)
+        m = reply(ws, 3)
+        assert m["partial"] and set(m["doc"]) == {"pose"}  # the mesh and keys are held
+        held = {**held, **m["doc"]}
+        assert held == doc.to_json()
+        send(ws, "set_key", 4, time=3.0)
+        m = reply(ws, 4)
+        assert set(m["doc"]) == {"keys"}
+        assert {**held, **m["doc"]} == doc.to_json()
+
+
+def test_an_unsent_partial_document_merges_into_the_next(picture, tmp_path):
+    from diffffd._editor.server import _Client
+
+    app = EditorApp(make_document(picture), output=tmp_path / "o.json")
+    c = _Client(None)
+    app._enqueue(c, "doc", json.dumps({"type": "doc", "partial": True, "doc": {"a": 1, "b": 1}}))
+    app._enqueue(c, "doc", json.dumps({"type": "doc", "partial": True, "doc": {"b": 2}}))
+    assert [json.loads(e[1]) for e in c.out] == [
+        {"type": "doc", "partial": True, "doc": {"a": 1, "b": 2}}
+    ]

@@ -59,6 +59,8 @@ class Root:
         p = Path(text).expanduser()
         p = p if p.is_absolute() else self.folder / p
         full = Path(os.path.realpath(p))  # symbolic links followed, `..` folded
+        if full in self.written:  # e.g. the -o scene named on the command line
+            return full
         try:
             rel = full.relative_to(self.folder)
         except ValueError:

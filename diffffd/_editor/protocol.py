@@ -7,9 +7,9 @@ exact field set, types, ranges, list lengths, finite numbers) and raises
 nothing.
 
 Server -> page: JSON text messages (``doc``, ``error``, ``progress``, ``notice``, ``ack``,
-``done``, ``cancelled``, ``confirm``) and binary frames, little-endian, a header of 8 ``uint32`` then the
-payload. A background job (``export``, ``fit``) answers ``ack``, then ``progress``
-``{"job", "done", "total", "message"}`` messages with ``done`` never decreasing (an export
+``done``, ``cancelled``, ``confirm``) and binary frames, little-endian, a header of 8
+``uint32`` then the payload. A background job (``export``, ``fit``) answers ``ack``, then
+``progress`` ``{"job", "done", "total", "message"}`` messages with ``done`` never decreasing (an export
 counts frames; an image fit counts pyramid levels, one message as each level starts and one
 as it ends, with the level's solver report), then ``done`` (the result; a fit's pose is
 published first), ``error``, or ``cancelled`` after a ``cancel`` message (a fit stops when its

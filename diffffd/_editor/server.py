@@ -201,6 +201,7 @@ class _Client:
         self.arrived = asyncio.Event()
         self.drained = asyncio.Event()
         self.closed = False
+        self.doc_held: dict = {}  # document field -> the source object this page was sent
 
     def take(self):
         """The next message of the inbox (the receiving loop may read again)."""
@@ -267,6 +268,7 @@ class EditorApp:
         self._sent_surface = None
         self._last_finest: np.ndarray | None = None
         self._stream = PoseStream()
+        self._part_cache: dict = {}
         self._recovery_version: int | None = None
         self._wrote_recovery = False
         self.jobs: dict[str, _Job] = {}  # running background jobs by name
@@ -491,22 +493,75 @@ class EditorApp:
     # -- sending: queues, never an await on the network under the lock -------------------------
     def _enqueue(self, c: _Client, kind: str, data, full=None) -> None:
         """Queue ``data`` for ``c``. A queued document or pose frame not yet sent is replaced
-        by a newer one (a delta that would replace one goes in full: ``full()``)."""
+        by a newer one: a pose delta then goes in full (``full()``), a partial document takes
+        the parts of the one it replaces."""
         if c.closed:
             return
         if kind in ("doc", "pose"):
             old = [e for e in c.out if e[0] == kind]
+            if old and kind == "pose" and full is not None:
+                data = full()
+            at = c.out.index(old[-1]) if old else -1
+            if kind == "pose" and at >= 0 and all(e[0] == "doc" for e in list(c.out)[at + 1 :]):
+                # in its place (before the documents queued after it): nothing it needs follows
+                c.out_bytes += len(data) - len(old[-1][1])
+                old[-1][1] = data
+                c.wake.set()
+                return
             for e in old:
                 c.out.remove(e)
                 c.out_bytes -= len(e[1])
-            if old and full is not None:
-                data = full()
+            if old and kind == "doc":
+                new = json.loads(data)
+                if new.get("partial"):
+                    prev = json.loads(old[-1][1])
+                    new["doc"] = {**prev["doc"], **new["doc"]}
+                    new["partial"] = bool(prev.get("partial"))
+                    data = _dumps(new)
         c.out.append([kind, data])
         c.out_bytes += len(data)
         if c.out_bytes > OUTBOX_BYTES:
             self._drop(c, f"it left more than {OUTBOX_BYTES >> 20} MiB unread")
             return
         c.wake.set()
+
+    def _doc_parts(self) -> dict:
+        """``{field: (source, JSON)}`` of the document JSON's top-level fields; a field's
+        source is the state's own object (mesh, keys tuple, pose arrays), so an unchanged
+        field is recognised by identity and its JSON is made once."""
+        d = self.document
+        s = d.state
+        sources = {
+            "image": str(d.image_path),
+            "levels": d.levels,
+            "method": s.method,
+            "mesh": s.mesh,
+            "pose": (s.points, s.tension, s.normal),
+            "keys": s.keys,
+            "pins": s.pins,
+        }
+        stale = [
+            name
+            for name, src in sources.items()
+            if name not in self._part_cache or not _same(self._part_cache[name][0], src)
+        ]
+        if stale:  # the keys (the bulk of a long film) are written only when they changed
+            doc = d.to_json(s if "keys" in stale else dataclasses.replace(s, keys=()))
+            for name in stale:
+                self._part_cache[name] = (sources[name], doc[name])
+        return {name: self._part_cache[name] for name in sources}
+
+    def _doc_for(self, c: _Client, parts: dict, seq: int) -> str:
+        """The ``doc`` message for ``c``: the fields it does not hold yet (``partial``), or
+        all of them."""
+        held = c.doc_held
+        changed = {
+            k: v for k, (src, v) in parts.items() if k not in held or not _same(held[k], src)
+        }
+        c.doc_held = {k: src for k, (src, _) in parts.items()}
+        partial = len(changed) < len(parts)
+        msg = {**self._doc_message(doc=False), "seq": seq, "doc": changed, "partial": partial}
+        return _dumps(msg)
 
     async def _sender(self, c: _Client) -> None:
         """Send ``c``'s queue in order; a page that reads nothing for ``send_deadline``
@@ -562,9 +617,10 @@ class EditorApp:
         for c in list(self.clients):
             self._enqueue(c, "other", data)
 
-    def _doc_message(self) -> dict:
+    def _doc_message(self, *, doc: bool = True) -> dict:
+        """The ``doc`` message in full (``doc=False``: without its ``doc`` field)."""
         d = self.document
-        return {
+        msg = {
             "type": "doc",
             "version": d.version,
             "undo": len(d.undo_stack),
@@ -576,8 +632,10 @@ class EditorApp:
             "size": [int(d.image.shape[1]), int(d.image.shape[0])],
             "jobs": dict.fromkeys(self.jobs, "running"),
             "job_ids": {name: job.id for name, job in self.jobs.items()},
-            "doc": d.to_json(),
         }
+        if doc:
+            msg["doc"] = d.to_json()
+        return msg
 
     def _frames(self, seq: int, state=None, *, hello: bool = False) -> tuple[list[bytes], bool]:
         """``(frames, for everybody)`` of a state: the topology when its surface changed (for
@@ -630,10 +688,10 @@ class EditorApp:
         frames, everybody = self._frames(seq, state, hello=ws is not None)
         full = self._pose_full
         targets = list(self.clients) if ws is None else [ws]
-        if doc:
-            text = _dumps({**self._doc_message(), "seq": seq})  # seq: the edit it follows
+        if doc:  # seq: the edit it follows; only the fields a page does not hold yet
+            parts = self._doc_parts()
             for c in targets:
-                self._enqueue(c, "doc", text)
+                self._enqueue(c, "doc", self._doc_for(c, parts, seq))
         for i, f in enumerate(frames):
             pose = i == len(frames) - 1
             for c in list(self.clients) if everybody else targets:
@@ -1025,6 +1083,18 @@ class EditorApp:
 
 #: Control points auto-mesh makes at most in the editor (more: ``diffffd mesh``).
 MAX_AUTO_MESH_POINTS = 5000
+
+
+def _same(a, b) -> bool:
+    """Same source of a document field: the same objects (arrays, meshes, key tuples), or
+    equal plain values."""
+    if isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b):
+        return all(x is y or (_plain(x) and x == y) for x, y in zip(a, b, strict=True))
+    return a is b or (_plain(a) and _plain(b) and a == b)
+
+
+def _plain(v) -> bool:
+    return isinstance(v, (str, int, float, type(None)))
 
 
 def _dumps(obj) -> str:

@@ -115,6 +115,10 @@ async function start() {
   };
 
   net.on('doc', (m) => {
+    if (m.partial) {  // only the fields that changed: the others are the ones held
+      if (!S.doc || !m.doc || typeof m.doc !== 'object') { net.send('hello'); return; }
+      m.doc = { ...S.doc, ...m.doc };
+    }
     const prev = hooks.version;
     setDoc(m);
     $('undo').disabled = !m.undo;
