@@ -821,3 +821,27 @@ def test_an_unsent_partial_document_merges_into_the_next(picture, tmp_path):
     assert [json.loads(e[1]) for e in c.out] == [
         {"type": "doc", "partial": True, "doc": {"a": 1, "b": 2}}
     ]
+
+
+def test_a_large_picture_goes_to_the_page_as_a_smaller_copy(picture, tmp_path, monkeypatch):
+    import io
+
+    from PIL import Image
+
+    from diffffd._editor import server
+
+    monkeypatch.setattr(server, "WORKING_PIXELS", 40 * 40)
+    doc = make_document(picture)
+    full = np.array(doc.image)
+    app = EditorApp(doc, output=tmp_path / "o.json")
+    url, stop = start_in_thread(app)
+    try:
+        r = httpx.get(url.replace("/?", "/api/image?"))
+        shown = Image.open(io.BytesIO(r.content))
+        assert shown.size[0] * shown.size[1] <= 40 * 40 and shown.size[0] >= 39
+        assert r.headers["x-diffffd-size"] == f"{full.shape[1]} {full.shape[0]}"
+        np.testing.assert_array_equal(doc.image, full)  # export and fit: the full picture
+        mean = np.asarray(shown, dtype=np.float64).mean() / 255
+        assert abs(mean - full.mean()) < 0.02  # an area average of the same picture
+    finally:
+        stop()

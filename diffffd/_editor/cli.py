@@ -145,7 +145,7 @@ def build_app(args):
                 except OSError:
                     pass
             allowed.update(n.lower() for n in names if n)
-    return EditorApp(
+    app = EditorApp(
         doc,
         output=output,
         recovery=recovery,
@@ -153,6 +153,14 @@ def build_app(args):
         allowed_hosts=allowed,
         root=root,
     )
+    h, w = doc.image.shape[:2]
+    if app.working_size != (w, h):
+        print(
+            f"diffffd edit: the page shows a {app.working_size[0]}x{app.working_size[1]} copy "
+            f"of the {w}x{h} picture (export and fit use the full picture).",
+            file=sys.stderr,
+        )
+    return app
 
 
 def run_edit(args) -> int:

@@ -155,6 +155,26 @@ def host_port(text: str) -> tuple[str, int | None] | None:
     return (m.group("v6") or m.group("name")).lower(), None if port is None else int(port)
 
 
+#: Pixels of the picture the page shows at most: a larger picture is sent as a smaller copy
+#: (the texture only; the document, the export and the fit use the full picture).
+WORKING_PIXELS = 2048 * 2048
+
+
+def working_picture(image: np.ndarray) -> np.ndarray:
+    """``image``, or a copy scaled down (area average) to at most :data:`WORKING_PIXELS`."""
+    h, w = image.shape[:2]
+    if h * w <= WORKING_PIXELS:
+        return image
+    from PIL import Image
+
+    f = (WORKING_PIXELS / (h * w)) ** 0.5
+    size = (max(1, int(w * f)), max(1, int(h * f)))
+    a = np.asarray(image, dtype=np.float32)
+    chans = [a] if a.ndim == 2 else [a[:, :, i] for i in range(a.shape[2])]
+    small = [np.asarray(Image.fromarray(c, mode="F").resize(size, Image.BOX)) for c in chans]
+    return small[0] if a.ndim == 2 else np.stack(small, axis=2)
+
+
 class _Guard:
     """ASGI middleware: refuse any request whose ``Host`` is not exactly this editor's."""
 
@@ -261,7 +281,9 @@ class EditorApp:
         self.port: int | None = None
         self.server_state = None  # uvicorn's (set by serve): to drop a stalled connection
         self.static = _static_table()
-        self.image_png = png_bytes(document.image)
+        working = working_picture(document.image)
+        self.working_size = (int(working.shape[1]), int(working.shape[0]))
+        self.image_png = png_bytes(working)
         self.clients: set[_Client] = set()
         self.lock = asyncio.Lock()
         self.topology = 0
@@ -408,7 +430,10 @@ class EditorApp:
     async def api_image(self, request: Request):
         if not self._authorized(request):
             return PlainTextResponse("forbidden", 403)
-        return Response(self.image_png, media_type="image/png", headers=self._headers(request))
+        headers = self._headers(request)
+        h, w = self.document.image.shape[:2]
+        headers["X-Diffffd-Size"] = f"{w} {h}"  # the picture's own size (the PNG may be smaller)
+        return Response(self.image_png, media_type="image/png", headers=headers)
 
     # -- WebSocket --------------------------------------------------------------------------
     def _origin_ok(self, origin: str | None) -> bool:
@@ -1089,7 +1114,7 @@ def _same(a, b) -> bool:
     """Same source of a document field: the same objects (arrays, meshes, key tuples), or
     equal plain values."""
     if isinstance(a, tuple) and isinstance(b, tuple) and len(a) == len(b):
-        return all(x is y or (_plain(x) and x == y) for x, y in zip(a, b, strict=True))
+        return all(_same(x, y) for x, y in zip(a, b, strict=True))
     return a is b or (_plain(a) and _plain(b) and a == b)
 
 

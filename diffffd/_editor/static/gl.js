@@ -159,9 +159,9 @@ export class Drawer {
     return { vao, pos, uv, idx };
   }
 
-  setImage(img) {
+  setImage(img, size = null) {  // size: the picture's own (img may be a smaller copy)
     this.img = img;
-    this.texSize = [img.naturalWidth, img.naturalHeight];
+    this.texSize = size || [img.naturalWidth, img.naturalHeight];
     if (this._live()) this._uploadImage();
     this.shown = null;
   }

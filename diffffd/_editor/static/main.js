@@ -80,9 +80,14 @@ async function start() {
   };
 
 
-  const img = await loadImage(`/api/image?token=${encodeURIComponent(token)}`);
-  drawer.setImage(img);
-  S.size = [img.naturalWidth, img.naturalHeight];
+  // a large picture comes as a smaller copy; its own size (pixel coordinates) in a header
+  const res = await fetch(`/api/image?token=${encodeURIComponent(token)}`);
+  if (!res.ok) throw new Error('the source picture could not be loaded');
+  const own = (res.headers.get('X-Diffffd-Size') || '').split(' ').map(Number);
+  const img = await loadImage(URL.createObjectURL(await res.blob()));
+  const ok = own.length === 2 && own.every((v) => Number.isInteger(v) && v > 0);
+  S.size = ok ? own : [img.naturalWidth, img.naturalHeight];
+  drawer.setImage(img, S.size);
   drawer.setSize(S.size[0], S.size[1]);
 
   const layout = () => {
