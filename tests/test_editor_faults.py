@@ -845,3 +845,11 @@ def test_a_large_picture_goes_to_the_page_as_a_smaller_copy(picture, tmp_path, m
         assert abs(mean - full.mean()) < 0.02  # an area average of the same picture
     finally:
         stop()
+
+
+def test_a_picture_over_the_pixel_cap_names_the_cli_option(picture, capsys):
+    from diffffd._cli import main
+
+    assert main(["edit", str(picture), "--no-browser", "--max-pixels", "100"]) == 2
+    err = capsys.readouterr().err
+    assert "pass --max-pixels N" in err and "max_pixels=" in err

@@ -12,6 +12,18 @@ __all__ = ["add_edit_parser", "run_edit", "open_document", "build_app"]
 LARGE_PICTURE_PIXELS = 4096 * 4096
 
 
+def _positive(text: str) -> int:
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be a whole number; got {text!r}") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"must be at least 1; got {n}")
+    return n
+
+
 def _port(text: str) -> int:
     import argparse
 
@@ -60,12 +72,27 @@ def add_edit_parser(sub):
         default="127.0.0.1",
         help="interface to serve on (default 127.0.0.1; anything else is reachable by others)",
     )
+    p.add_argument(
+        "--max-pixels",
+        type=_positive,
+        default=None,
+        metavar="N",
+        help="accept pictures of up to N pixels (default 89 478 485; larger files are refused "
+        "as possible decompression bombs)",
+    )
     p.add_argument("--no-browser", action="store_true", help="do not open a browser")
     return p
 
 
-def open_document(input_path: str, *, image: str | None = None, levels: int | None = None):
-    """``(Document, default output path)`` for an image, mesh or scene file."""
+def open_document(
+    input_path: str,
+    *,
+    image: str | None = None,
+    levels: int | None = None,
+    max_pixels: int | None = None,
+):
+    """``(Document, default output path)`` for an image, mesh or scene file (``max_pixels``:
+    the largest picture read, default :data:`diffffd._io.images.MAX_PIXELS`)."""
     from diffffd import DiffffdError, read_image
     from diffffd._editor.document import Document, State, state_from_scene
     from diffffd._io.meshfile import load_scene_or_mesh
@@ -87,7 +114,17 @@ def open_document(input_path: str, *, image: str | None = None, levels: int | No
         state = None
         lv = 3 if levels is None else levels
         output = src.with_suffix(".scene.json")
-    img = read_image(image_path)
+    from diffffd._errors import ImageError
+    from diffffd._io.images import MAX_PIXELS
+
+    try:
+        img = read_image(image_path, max_pixels=max_pixels or MAX_PIXELS)
+    except ImageError as exc:
+        if "max_pixels" not in str(exc):
+            raise
+        raise ImageError(
+            str(exc).replace("pass a larger max_pixels", "pass --max-pixels N")
+        ) from None
     if img.shape[0] * img.shape[1] > LARGE_PICTURE_PIXELS:
         print(
             f"diffffd edit: warning: {Path(image_path).name} is {img.shape[1]}x{img.shape[0]} "
@@ -115,7 +152,12 @@ def build_app(args):
     from diffffd._editor.paths import recovery_files
     from diffffd._editor.server import LOOPBACK_HOSTS, EditorApp
 
-    doc, output = open_document(args.input, image=args.image, levels=args.levels)
+    doc, output = open_document(
+        args.input,
+        image=args.image,
+        levels=args.levels,
+        max_pixels=getattr(args, "max_pixels", None),
+    )
     output = Path(args.output) if args.output else output
     root = Path(args.root) if getattr(args, "root", None) else output.parent
     if not root.is_dir():
