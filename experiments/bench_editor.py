@@ -84,6 +84,8 @@ def run_scene(name, mesh, image, image_path, *, levels, moves, hz, browser, scre
     doc.save(scene)
     recovery = out / f"{name}.edited.recovery.json"
     recovery.unlink(missing_ok=True)  # the bench's drags are unsaved work: no stale offers
+    for aside in out.glob(f"{name}.edited.recovery-*.json"):  # nor earlier runs' moved aside
+        aside.unlink()
     proc = subprocess.Popen(
         [
             sys.executable,
