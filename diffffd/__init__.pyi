@@ -83,6 +83,8 @@ from ._scene import ScenePose as ScenePose
 from ._scene import keyframes_from_scene as keyframes_from_scene
 from ._animate import RenderSettings as RenderSettings
 from ._animate import render_frames as render_frames
+from ._track import TrackResult as TrackResult
+from ._track import TrackSettings as TrackSettings
 
 # files
 from ._io.images import read_image as read_image
@@ -94,3 +96,8 @@ from ._io.meshfile import save_scene as save_scene
 from ._io.film import AnimationResult as AnimationResult
 from ._io.film import FilmOptions as FilmOptions
 from ._io.film import write_animation as write_animation
+from ._io.frames import Film as Film
+from ._io.frames import read_film as read_film
+
+# commands
+from ._commands.track import track as track

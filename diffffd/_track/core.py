@@ -1,0 +1,655 @@
+"""Tracking a film: one pose of the control mesh per frame, every frame registered to the
+reference frame's texture (docs/method.md §Tracking).
+
+The mesh's rest pose lies on the reference frame, whose pixels are the texture. Frames are
+tracked outwards from the reference: ``reference + 1, ..., F - 1``, then
+``reference - 1, ..., 0``. For each frame:
+
+1. **Prediction.** Constant velocity from the last two successfully tracked frames on the way
+   out from the reference (``p_a + (p_a - p_b) (t - a) / (a - b)``; the last pose alone after
+   one; the rest pose for the first).
+2. **Brightness.** A gain and offset per channel map the frame onto the reference's
+   intensities (``settings.gain``): matched on the quantiles of the object pixels at the
+   predicted pose, then re-estimated by robust regression at the fitted pose; a change of more
+   than ``gain_refit`` re-runs the finest level with the new gain.
+3. **Registration** to the reference texture (never only to the previous frame, so errors do
+   not accumulate): :func:`diffffd.fit_image` from the prediction, with a robust photometric
+   penalty (``"cauchy"``, scale ``"auto"``: an occluder or a highlight pulls least) and a
+   **temporal term**: landmarks on a subset of finest rest vertices pulled towards their
+   predicted positions with weight ``temporal`` -- with the earlier frames fixed this is the
+   second difference ``x_t - 2 x_{t-1} + x_{t-2}`` of the trajectory, a temporal smoothness
+   term that holds parts the picture cannot (an occluded region) on their course.
+4. **Confidence**: the fraction of object pixels whose brightness-corrected residual is below
+   ``inlier``. A frame whose fit fails, is not finite or has a confidence below
+   ``min_confidence`` is tried once more from the last good pose with one more pyramid level
+   and no temporal term; if that fails too it is reported (``frame_success``, ``messages``),
+   kept as its better attempt, and not used to predict later frames, so the track recovers.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import numpy as np
+from jaxtyping import Bool, Float
+
+from diffffd._errors import FitError, ImageError
+from diffffd._fit import fit_image
+from diffffd._fit.sparse import point_map
+from diffffd._keyframes import Pose
+from diffffd._scene import METHODS, Playback, Scene
+from diffffd._surface import Surface
+from diffffd._track.keys import key_errors, select_keys
+from diffffd._warp import pixel_rows
+
+__all__ = ["TrackSettings", "TrackResult", "track_frames", "check_frames", "frame_order"]
+
+_KEYS = ("auto", "all")
+
+
+def _positive(name: str, value, *, zero: bool = False) -> float:
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = float("nan")
+    if not math.isfinite(v) or v < 0 or (v == 0 and not zero):
+        raise FitError(f"`{name}` must be a {'non-negative' if zero else 'positive'} number; "
+                       f"got {value!r}.")  # fmt: skip
+    return v
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackSettings:
+    """How a film is tracked (see the module docstring for what each step does).
+
+    Attributes:
+        levels: pyramid levels of each frame's fit (the prediction is close, so few).
+        max_steps: solver steps per pyramid level (``None``: :func:`diffffd.fit_image`'s).
+        smoothness, foldover: the spatial regularisers of each fit
+            (:class:`diffffd.Regularisation`).
+        penalty, penalty_scale: the photometric penalty (:class:`diffffd.ImageTerm`).
+        temporal: weight of the temporal term (px^2 of deviation from the predicted
+            trajectory against the photometric mean squared error); 0 turns it off.
+        prior_points: how many finest rest vertices carry the temporal term.
+        gain: compensate a change of brightness and contrast per frame and channel.
+        gain_refit: re-run the finest level when the gain moves more than this.
+        inlier: a pixel whose corrected residual is below this (intensity) counts as seen.
+        min_confidence: a frame with a smaller fraction of inliers has failed.
+        fit_tension, fit_normal: also track tensions and normals.
+
+    Examples:
+        >>> settings = TrackSettings(levels=3, temporal=0.0)
+        >>> settings.penalty, settings.levels
+        ('cauchy', 3)
+    """
+
+    levels: int = 2
+    max_steps: int | None = 30
+    smoothness: float = 1e-4
+    foldover: float = 1e-3
+    penalty: str = "cauchy"
+    penalty_scale: float | str = "auto"
+    temporal: float = 1e-5
+    prior_points: int = 256
+    gain: bool = True
+    gain_refit: float = 0.02
+    inlier: float = 0.1
+    min_confidence: float = 0.4
+    fit_tension: bool = False
+    fit_normal: bool = False
+
+    def __post_init__(self):
+        lv = self.levels
+        if isinstance(lv, bool) or not isinstance(lv, int | np.integer) or lv < 1:
+            raise FitError(f"`levels` must be a positive integer; got {lv!r}.")
+        for name in ("temporal", "gain_refit"):
+            _positive(name, getattr(self, name), zero=True)
+        _positive("inlier", self.inlier)
+        mc = self.min_confidence
+        if not isinstance(mc, int | float) or not 0 <= mc <= 1:
+            raise FitError(f"`min_confidence` must be in [0, 1]; got {mc!r}.")
+        pp = self.prior_points
+        if isinstance(pp, bool) or not isinstance(pp, int | np.integer) or pp < 1:
+            raise FitError(f"`prior_points` must be a positive integer; got {pp!r}.")
+
+    def fit_keywords(self) -> dict:
+        """The :func:`diffffd.fit_image` keywords of one frame's fit."""
+        return {
+            "levels": self.levels,
+            "max_steps": self.max_steps,
+            "smoothness": self.smoothness,
+            "foldover": self.foldover,
+            "penalty": self.penalty,
+            "penalty_scale": self.penalty_scale,
+            "fit_tension": self.fit_tension,
+            "fit_normal": self.fit_normal,
+        }
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class TrackResult:
+    """The poses of a tracked film, one per frame, and how well each frame was tracked.
+
+    Attributes:
+        surface: the surface tracked (its mesh's rest pose lies on the reference frame).
+        points: ``(F, n, 2)`` control points per frame (pixels).
+        tension, normal: ``(F, k)`` per frame (the mesh's own unless fitted).
+        residual: ``(F,)`` RMS brightness-corrected intensity difference of the reference's
+            object pixels against each frame at its pose.
+        confidence: ``(F,)`` fraction of those pixels below ``settings.inlier`` (1 at the
+            reference).
+        frame_success: ``(F,)`` whether each frame was tracked (False also for frames not
+            done, see ``done``).
+        done: ``(F,)`` frames tracked so far (all after a full run; fewer when interrupted).
+        gain: ``(F, C, 2)`` the (gain, offset) per channel that maps each frame onto the
+            reference.
+        messages: one line per frame (``"ok"``, or what went wrong).
+        reference: the reference frame.
+        fps: the film's frame rate, or ``None``.
+        settings: the :class:`TrackSettings`.
+
+    Examples:
+        See :func:`diffffd.track`.
+    """
+
+    surface: Surface
+    points: Float[np.ndarray, "F n 2"]
+    tension: Float[np.ndarray, "F k"]
+    normal: Float[np.ndarray, "F k"]
+    residual: Float[np.ndarray, " F"]
+    confidence: Float[np.ndarray, " F"]
+    frame_success: Bool[np.ndarray, " F"]
+    done: Bool[np.ndarray, " F"]
+    gain: Float[np.ndarray, "F C 2"]
+    messages: tuple[str, ...]
+    reference: int
+    fps: float | None
+    settings: TrackSettings
+
+    @property
+    def n_frames(self) -> int:
+        return int(self.points.shape[0])
+
+    @property
+    def success(self) -> bool:
+        """Every frame tracked."""
+        return bool(self.done.all() and self.frame_success.all())
+
+    @property
+    def failed(self) -> tuple[int, ...]:
+        """The frames tracked that failed."""
+        return tuple(int(i) for i in np.flatnonzero(self.done & ~self.frame_success))
+
+    @property
+    def message(self) -> str:
+        """One line: how many frames were tracked and which failed."""
+        done = int(self.done.sum())
+        head = f"tracked {done} of {self.n_frames} frames"
+        if not self.failed:
+            return head + (" (interrupted)" if done < self.n_frames else "")
+        listed = ", ".join(str(i) for i in self.failed[:10])
+        more = "" if len(self.failed) <= 10 else f" and {len(self.failed) - 10} more"
+        first = self.messages[self.failed[0]]
+        return f"{head}; {len(self.failed)} failed (frames {listed}{more}; frame " \
+               f"{self.failed[0]}: {first})"  # fmt: skip
+
+    def times(self, fps: float | int | None = None) -> np.ndarray:
+        """``(F,)`` frame times in seconds (``i / fps``; default the film's, else 24)."""
+        return np.arange(self.n_frames) / float(fps or self.fps or 24.0)
+
+    def limit(self, points, tension, normal) -> np.ndarray:
+        """Finest limit positions ``(N, 2)`` of a pose, on the host (float64)."""
+        return _limit(self.surface, points, tension, normal)
+
+    def keys(
+        self, *, keys: str = "auto", tolerance: float | int = 0.25, method: str = "cubic"
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(frames, errors)``: the frames kept as keys and each frame's playback error (px).
+
+        ``keys="auto"``: the fewest keys (:func:`~diffffd._track.keys.select_keys`) whose
+        playback with ``method`` keeps every finest vertex within ``tolerance`` pixels of the
+        track; ``"all"``: every frame.
+        """
+        if keys not in _KEYS:
+            raise FitError(f"`keys` must be one of {_KEYS}; got {keys!r}.")
+        if method not in METHODS:
+            raise FitError(f"`method` must be one of {METHODS}; got {method!r}.")
+        tolerance = _positive("tolerance", tolerance)
+        self._check_complete()
+        track = (self.points, self.tension, self.normal)
+        if keys == "all":
+            frames = np.arange(self.n_frames)
+            return frames, np.zeros(self.n_frames)
+        return select_keys(
+            self.surface.mesh, self.limit, track, self.times(), tolerance=tolerance, method=method
+        )
+
+    def _check_complete(self) -> None:
+        if not self.done.all():
+            missing = int((~self.done).sum())
+            raise FitError(f"the track is incomplete ({missing} frames not tracked); resume it.")
+
+    def scene(
+        self,
+        *,
+        image: str | Path | None = None,
+        keys: str = "auto",
+        tolerance: float | int = 0.25,
+        method: str = "cubic",
+        fps: float | int | None = None,
+    ) -> Scene:
+        """A :class:`~diffffd.Scene` of the track: the mesh, ``image`` (the texture: the
+        reference frame's file, or another picture on the same mesh), the keys of
+        :meth:`keys` at times ``frame / fps``, and a playback of every frame at the film's
+        fps (else ``fps``, else 24) with ``method``; ``metadata["track"]`` records the
+        per-frame residual, confidence, success and the key errors.
+        """
+        frames, errors = self.keys(keys=keys, tolerance=tolerance, method=method)
+        rate = float(fps or self.fps or 24.0)
+        times = np.arange(self.n_frames) / rate
+        poses = [
+            Pose(self.points[i], self.tension[i], self.normal[i], time=float(times[i]))
+            for i in frames
+        ]
+        meta = {
+            "reference": self.reference,
+            "frames": self.n_frames,
+            "keys": [int(i) for i in frames],
+            "keys_mode": keys,
+            "tolerance": float(tolerance),
+            "max_key_error": float(errors.max()),
+            "residual": [round(float(v), 6) for v in self.residual],
+            "confidence": [round(float(v), 4) for v in self.confidence],
+            "failed": list(self.failed),
+            "message": self.message,
+        }
+        return Scene(
+            self.surface.mesh,
+            image=image,
+            levels=self.surface.levels,
+            poses=poses,
+            metadata={"track": meta},
+            playback=Playback(fps=rate, frames=self.n_frames, method=method),
+        )
+
+
+def _limit(surface: Surface, points, tension, normal) -> np.ndarray:
+    """Finest limit positions ``(N, 2)``: the host's sparse map (cached) at the mesh's own
+    tension and normal, else a jitted :meth:`Surface.evaluate`."""
+    mesh = surface.mesh
+    tension, normal = np.asarray(tension, np.float64), np.asarray(normal, np.float64)
+    if np.array_equal(tension, mesh.tension) and np.array_equal(normal, mesh.normal):
+        M = point_map(surface, tension, normal)
+        return (M @ np.asarray(points, np.float64).reshape(-1)).reshape(-1, 2)
+    fin = surface.evaluate(np.asarray(points, np.float64), tension=tension, normal=normal)
+    return np.asarray(fin, np.float64)
+
+
+def check_frames(frames) -> np.ndarray:
+    """``frames`` as ``(F, H, W, C)`` float32 (an array ``(F, H, W[, C])`` or a list of
+    images ``(H, W[, C])``), checked: at least two frames, one size, finite values in [0, 1].
+
+    Raises:
+        ImageError: naming the offending frame.
+    """
+    if isinstance(frames, np.ndarray) or hasattr(frames, "__array__"):
+        a = np.asarray(frames)
+        if a.ndim not in (3, 4):
+            raise ImageError(
+                f"`frames` must have shape (F, H, W) or (F, H, W, C); got {a.shape}."
+            )
+        items = list(a)
+    elif isinstance(frames, Sequence) and not isinstance(frames, str | bytes):
+        items = [np.asarray(f) for f in frames]
+    else:
+        raise ImageError(
+            "`frames` must be an array (F, H, W[, C]), a list of images or a film path; got "
+            f"{type(frames).__name__}."
+        )
+    if len(items) < 2:
+        raise ImageError(
+            f"a film needs at least 2 frames to track; got {len(items)}. Give more frames."
+        )
+    out = []
+    for i, f in enumerate(items):
+        if not np.issubdtype(f.dtype, np.floating):
+            raise ImageError(
+                f"frame {i} has dtype {f.dtype}; frames must be float images in [0, 1] (divide "
+                "8-bit data by 255, or read the film with diffffd.read_film)."
+            )
+        if f.ndim == 2:
+            f = f[:, :, None]
+        if f.ndim != 3 or not 1 <= f.shape[2] <= 4 or min(f.shape[:2]) < 4:
+            raise ImageError(f"frame {i} must be an image (H, W[, C]), H, W >= 4; got {f.shape}.")
+        if out and f.shape != out[0].shape:
+            raise ImageError(
+                f"frame {i} has shape {f.shape} but frame 0 has {out[0].shape}; every frame "
+                "of a film must have the same size and channels."
+            )
+        if not np.all(np.isfinite(f)) or f.min() < 0 or f.max() > 1:
+            raise ImageError(f"frame {i} has values outside [0, 1] or NaN; give frames in [0, 1].")
+        out.append(np.asarray(f, np.float32))
+    return np.stack(out)
+
+
+def frame_order(n_frames: int, reference: int) -> list[tuple[int, int]]:
+    """``(frame, direction)`` in tracking order after the reference: forwards, then backwards.
+
+    Examples:
+        >>> frame_order(5, 2)
+        [(3, 1), (4, 1), (1, -1), (0, -1)]
+    """
+    fwd = [(t, 1) for t in range(reference + 1, n_frames)]
+    return fwd + [(t, -1) for t in range(reference - 1, -1, -1)]
+
+
+@dataclasses.dataclass
+class _State:
+    """The arrays of a track in progress (what :class:`TrackResult` holds)."""
+
+    points: np.ndarray
+    tension: np.ndarray
+    normal: np.ndarray
+    residual: np.ndarray
+    confidence: np.ndarray
+    success: np.ndarray
+    done: np.ndarray
+    gain: np.ndarray
+    messages: list
+
+    def result(self, surface, reference, fps, settings) -> TrackResult:
+        return TrackResult(
+            surface,
+            self.points.copy(),
+            self.tension.copy(),
+            self.normal.copy(),
+            self.residual.copy(),
+            self.confidence.copy(),
+            self.success.copy(),
+            self.done.copy(),
+            self.gain.copy(),
+            tuple(self.messages),
+            reference,
+            fps,
+            settings,
+        )
+
+
+class _Warp:
+    """The reference's object pixels and their pull-warp rows (built once per track)."""
+
+    def __init__(self, surface: Surface, reference: np.ndarray, settings: TrackSettings):
+        h, w, c = reference.shape
+        self.pixels, self.vertices, self.weights = pixel_rows(
+            np.asarray(surface.rest), surface.triangles, (h, w)
+        )
+        if self.pixels.size == 0:
+            raise FitError(
+                "the mesh covers no pixel of the reference frame; its rest pose must lie on the "
+                "reference frame (pixel coordinates)."
+            )
+        self.values = reference.reshape(-1, c)[self.pixels].astype(np.float64)
+        self.shape = (h, w)
+        rest = np.asarray(surface.rest, np.float64)
+        step = max(1, rest.shape[0] // settings.prior_points)
+        self.prior = np.arange(0, rest.shape[0], step)
+        self.prior_rest = rest[self.prior]
+
+    def sample(self, frame: np.ndarray, finest: np.ndarray):
+        """``(values (P, C), valid (P,))``: ``frame`` at the warped object pixels."""
+        from scipy.ndimage import map_coordinates
+
+        q = np.einsum("pk,pkd->pd", self.weights, finest[self.vertices])
+        h, w = self.shape
+        valid = (q[:, 0] >= 0) & (q[:, 0] <= w - 1) & (q[:, 1] >= 0) & (q[:, 1] <= h - 1)
+        coords = [q[:, 1], q[:, 0]]
+        vals = np.stack(
+            [
+                map_coordinates(frame[:, :, ch], coords, order=1, mode="nearest")
+                for ch in range(frame.shape[2])
+            ],
+            axis=1,
+        )
+        return vals, valid
+
+
+def _quantile_gain(ref: np.ndarray, vals: np.ndarray) -> np.ndarray:
+    """``(C, 2)`` gain and offset matching quantiles 10..90 % of ``vals`` to ``ref``."""
+    qs = np.linspace(0.1, 0.9, 9)
+    out = np.zeros((ref.shape[1], 2))
+    for ch in range(ref.shape[1]):
+        a, b = np.quantile(vals[:, ch], qs), np.quantile(ref[:, ch], qs)
+        var = np.var(a)
+        g = float(np.cov(a, b, bias=True)[0, 1] / var) if var > 1e-12 else 1.0
+        g = min(max(g, 0.2), 5.0)
+        out[ch] = g, float(np.mean(b) - g * np.mean(a))
+    return out
+
+
+def _robust_gain(ref: np.ndarray, vals: np.ndarray, start: np.ndarray) -> np.ndarray:
+    """``(C, 2)`` gain and offset by iteratively reweighted least squares (Cauchy weights)."""
+    out = start.copy()
+    for ch in range(ref.shape[1]):
+        x, y = vals[:, ch], ref[:, ch]
+        g, o = out[ch]
+        for _ in range(5):
+            r = y - (g * x + o)
+            s = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3)
+            wt = 1.0 / (1.0 + (r / (2.385 * s)) ** 2)
+            A = np.stack([x, np.ones_like(x)], axis=1) * np.sqrt(wt)[:, None]
+            sol, *_ = np.linalg.lstsq(A, y * np.sqrt(wt), rcond=None)
+            g, o = float(sol[0]), float(sol[1])
+        out[ch] = g, o
+    return out
+
+
+def _corrected(frame: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    return frame * gain[:, 0] + gain[:, 1]
+
+
+def _score(warp: _Warp, frame, finest, gain, settings) -> tuple[float, float]:
+    """``(residual, confidence)`` of ``frame`` at finest positions ``finest``."""
+    vals, valid = warp.sample(frame, finest)
+    if not valid.any():
+        return float("inf"), 0.0
+    r = np.linalg.norm(warp.values - _corrected(vals, gain), axis=1) / np.sqrt(vals.shape[1])
+    conf = float(np.mean(valid & (r < settings.inlier)))
+    return float(np.sqrt(np.mean(r[valid] ** 2))), conf
+
+
+def _predict(state: _State, t: int, direction: int, reference: int):
+    """Constant-velocity prediction of frame ``t`` from the last two good frames behind it."""
+    good = []
+    s = t - direction
+    while len(good) < 2 and 0 <= s < state.done.size:
+        if state.done[s] and state.success[s]:
+            good.append(s)
+        if s == reference:
+            break
+        s -= direction
+    if not good:
+        good = [reference]
+    a = good[0]
+    pts, ten, nor = state.points[a], state.tension[a], state.normal[a]
+    if len(good) == 2:
+        b = good[1]
+        f = (t - a) / (a - b)
+        pts = pts + (pts - state.points[b]) * f
+        ten = ten * (ten / state.tension[b]) ** f
+        nor = nor + (nor - state.normal[b]) * f
+    return (pts, ten, nor), (state.points[a], state.tension[a], state.normal[a])
+
+
+def _fit_frame(surface, warp, reference, frame, start, gain, settings, *, prior, levels):
+    """One registration of ``frame`` to the reference from pose ``start``: ``(fit, ok)``."""
+    kw = settings.fit_keywords()
+    kw["levels"] = levels
+    if prior and settings.temporal > 0:
+        target = _limit(surface, *start)[warp.prior]
+        kw["landmarks"] = (warp.prior_rest, target)
+        kw["landmark_weight"] = settings.temporal
+    return fit_image(
+        surface,
+        reference,
+        _corrected(frame, gain),
+        points0=start[0],
+        tension0=start[1],
+        normal0=start[2],
+        progress=False,
+        **kw,
+    )
+
+
+def _attempt(surface, warp, reference, frame, start, settings, *, prior, levels):
+    """Fit, re-estimate the gain at the fit, refit the finest level if it moved; the pose,
+    its gain, residual, confidence, success and message."""
+    vals, valid = warp.sample(frame, _limit(surface, *start))
+    gain = np.tile([1.0, 0.0], (frame.shape[2], 1))
+    if settings.gain and valid.sum() > 16:
+        gain = _quantile_gain(warp.values[valid], vals[valid])
+    fit = _fit_frame(surface, warp, reference, frame, start, gain, settings, prior=prior,
+                     levels=levels)  # fmt: skip
+    pose = (fit.points, fit.tension, fit.normal)
+    ok = fit.success and np.all(np.isfinite(fit.points))
+    if settings.gain and ok:
+        vals, valid = warp.sample(frame, _limit(surface, *pose))
+        if valid.sum() > 16:
+            new = _robust_gain(warp.values[valid], vals[valid], gain)
+            if np.abs(new - gain).max() > settings.gain_refit:
+                gain = new
+                fit = _fit_frame(surface, warp, reference, frame, pose, gain, settings,
+                                 prior=prior, levels=1)  # fmt: skip
+                pose = (fit.points, fit.tension, fit.normal)
+                ok = fit.success and np.all(np.isfinite(fit.points))
+    if not np.all(np.isfinite(pose[0])):
+        return start, gain, float("inf"), 0.0, False, f"not finite: {fit.message}"
+    residual, conf = _score(warp, frame, _limit(surface, *pose), gain, settings)
+    good = bool(ok and conf >= settings.min_confidence)
+    if good:
+        msg = "ok"
+    elif not ok:
+        msg = f"the fit failed: {fit.message}"
+    else:
+        msg = (f"confidence {conf:.2f} < {settings.min_confidence:g} (only that fraction of "
+               "the object matches the reference)")  # fmt: skip
+    return pose, gain, residual, conf, good, msg
+
+
+def _new_state(surface: Surface, n_frames: int, channels: int, reference: int) -> _State:
+    mesh = surface.mesh
+    k = len(mesh.interpolating)
+    state = _State(
+        points=np.repeat(np.asarray(mesh.points, np.float64)[None], n_frames, axis=0),
+        tension=np.repeat(np.asarray(mesh.tension, np.float64).reshape(1, k), n_frames, 0),
+        normal=np.repeat(np.asarray(mesh.normal, np.float64).reshape(1, k), n_frames, 0),
+        residual=np.full(n_frames, np.nan),
+        confidence=np.zeros(n_frames),
+        success=np.zeros(n_frames, bool),
+        done=np.zeros(n_frames, bool),
+        gain=np.tile([1.0, 0.0], (n_frames, channels, 1)),
+        messages=["not tracked"] * n_frames,
+    )
+    state.residual[reference], state.confidence[reference] = 0.0, 1.0
+    state.success[reference] = state.done[reference] = True
+    state.messages[reference] = "reference"
+    return state
+
+
+def _resumed(surface, start: TrackResult, n_frames: int, channels: int, reference: int):
+    if (
+        start.n_frames != n_frames
+        or start.reference != reference
+        or start.points.shape[1:] != (surface.mesh.n_points, 2)
+        or start.gain.shape[1] != channels
+    ):
+        raise FitError(
+            "`start` is the track of another film, reference or mesh; start afresh without it."
+        )
+    return _State(
+        start.points.copy(), start.tension.copy(), start.normal.copy(), start.residual.copy(),
+        start.confidence.copy(), start.frame_success.copy(), start.done.copy(),
+        start.gain.copy(), list(start.messages),
+    )  # fmt: skip
+
+
+def track_frames(
+    surface: Surface,
+    frames,
+    *,
+    reference: int = 0,
+    settings: TrackSettings | None = None,
+    fps: float | int | None = None,
+    start: TrackResult | None = None,
+    on_frame: Callable[[int, TrackResult], None] | None = None,
+) -> TrackResult:
+    """Track a film given as arrays (see the module docstring; :func:`diffffd.track` also
+    reads film files).
+
+    Args:
+        surface: the mesh's surface; its rest pose lies on frame ``reference``.
+        frames: ``(F, H, W[, C])`` float array in [0, 1] or a list of such images.
+        reference: the frame whose pixels are the texture.
+        settings: :class:`TrackSettings`.
+        fps: the film's frame rate (recorded in the result), or ``None``.
+        start: a partial :class:`TrackResult` of the same film to continue (its frames done
+            are kept and the others tracked, exactly as an uninterrupted run would).
+        on_frame: called as ``on_frame(frame, result_so_far)`` after each frame (a progress
+            bar, a checkpoint); an exception it raises stops the track.
+
+    Returns:
+        A :class:`TrackResult`.
+
+    Raises:
+        ImageError: bad frames (fewer than two, different sizes, values outside [0, 1]).
+        FitError: a bad reference or settings, a mesh off the reference frame.
+    """
+    from diffffd._fit.problem import check_surface
+
+    surface = check_surface(surface)
+    settings = TrackSettings() if settings is None else settings
+    if not isinstance(settings, TrackSettings):
+        raise FitError(f"`settings` must be a TrackSettings; got {type(settings).__name__}.")
+    films = check_frames(frames)
+    F, c = films.shape[0], films.shape[3]
+    if isinstance(reference, bool) or not isinstance(reference, int | np.integer) or not (
+        0 <= reference < F
+    ):
+        raise FitError(f"`reference` must be a frame index in 0..{F - 1}; got {reference!r}.")
+    reference = int(reference)
+    if fps is not None:
+        fps = _positive("fps", fps)
+    ref = films[reference].astype(np.float64)
+    warp = _Warp(surface, ref, settings)
+    state = (
+        _new_state(surface, F, c, reference)
+        if start is None
+        else _resumed(surface, start, F, c, reference)
+    )
+    for t, direction in frame_order(F, reference):
+        if state.done[t]:
+            continue
+        frame = films[t].astype(np.float64)
+        predicted, last = _predict(state, t, direction, reference)
+        out = _attempt(surface, warp, ref, frame, predicted, settings, prior=True,
+                       levels=settings.levels)  # fmt: skip
+        if not out[4]:  # once more, from the last good pose, one level coarser, no prior
+            again = _attempt(surface, warp, ref, frame, last, settings, prior=False,
+                             levels=settings.levels + 1)  # fmt: skip
+            if again[4] or again[3] > out[3]:
+                out = again
+        pose, gain, residual, conf, good, msg = out
+        state.points[t], state.tension[t], state.normal[t] = pose
+        state.gain[t], state.residual[t], state.confidence[t] = gain, residual, conf
+        state.success[t], state.done[t], state.messages[t] = good, True, msg
+        if on_frame is not None:
+            on_frame(t, state.result(surface, reference, fps, settings))
+    return state.result(surface, reference, fps, settings)
+
+
+def playback_error(result: TrackResult, frames, method: str = "cubic") -> np.ndarray:
+    """Per-frame playback error (px) of keeping only ``frames`` as keys (for checks)."""
+    track = (result.points, result.tension, result.normal)
+    return key_errors(result.surface.mesh, result.limit, frames, track, result.times(), method)
