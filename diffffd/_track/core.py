@@ -68,6 +68,8 @@ class TrackSettings:
     Attributes:
         levels: pyramid levels of each frame's fit (the prediction is close, so few).
         max_steps: solver steps per pyramid level (``None``: :func:`diffffd.fit_image`'s).
+        atol, rtol: the solver's tolerances at the finest level (largest step, px; relative
+            cost decrease), looser than a single fit's: a frame's error is far above them.
         smoothness, foldover: the spatial regularisers of each fit
             (:class:`diffffd.Regularisation`).
         penalty, penalty_scale: the photometric penalty (:class:`diffffd.ImageTerm`).
@@ -88,6 +90,8 @@ class TrackSettings:
 
     levels: int = 2
     max_steps: int | None = 30
+    atol: float = 0.01
+    rtol: float = 1e-3
     smoothness: float = 1e-4
     foldover: float = 1e-3
     penalty: str = "cauchy"
@@ -105,6 +109,8 @@ class TrackSettings:
         lv = self.levels
         if isinstance(lv, bool) or not isinstance(lv, int | np.integer) or lv < 1:
             raise FitError(f"`levels` must be a positive integer; got {lv!r}.")
+        for name in ("atol", "rtol"):
+            _positive(name, getattr(self, name))
         for name in ("temporal", "gain_refit"):
             _positive(name, getattr(self, name), zero=True)
         _positive("inlier", self.inlier)
@@ -120,6 +126,8 @@ class TrackSettings:
         return {
             "levels": self.levels,
             "max_steps": self.max_steps,
+            "atol": self.atol,
+            "rtol": self.rtol,
             "smoothness": self.smoothness,
             "foldover": self.foldover,
             "penalty": self.penalty,
@@ -393,10 +401,8 @@ class _Warp:
             )
         self.values = reference.reshape(-1, c)[self.pixels].astype(np.float64)
         self.shape = (h, w)
-        rest = np.asarray(surface.rest, np.float64)
-        step = max(1, rest.shape[0] // settings.prior_points)
-        self.prior = np.arange(0, rest.shape[0], step)
-        self.prior_rest = rest[self.prior]
+        self.prior = _inner_vertices(surface, settings.prior_points)
+        self.prior_rest = np.asarray(surface.rest, np.float64)[self.prior]
 
     def sample(self, frame: np.ndarray, finest: np.ndarray):
         """``(values (P, C), valid (P,))``: ``frame`` at the warped object pixels."""
@@ -414,6 +420,26 @@ class _Warp:
             axis=1,
         )
         return vals, valid
+
+
+def _inner_vertices(surface: Surface, count: int, margin: float = 4.0) -> np.ndarray:
+    """About ``count`` finest vertices, evenly spread, at least ``margin`` px inside the limit
+    border (so they lie on the coarser surfaces of a pyramid fit too)."""
+    from scipy.spatial import cKDTree
+
+    rest = np.asarray(surface.rest, np.float64)
+    tri = np.asarray(surface.triangles)
+    edges = np.sort(np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]]), axis=1)
+    uniq, counts = np.unique(edges, axis=0, return_counts=True)
+    border = np.unique(uniq[counts == 1])
+    used = np.unique(tri)
+    if border.size:
+        dist, _ = cKDTree(rest[border]).query(rest[used])
+        used = used[dist > margin]
+    if used.size == 0:
+        return np.zeros(0, np.int64)
+    step = max(1, used.size // count)
+    return used[::step]
 
 
 def _quantile_gain(ref: np.ndarray, vals: np.ndarray) -> np.ndarray:
@@ -461,7 +487,8 @@ def _score(warp: _Warp, frame, finest, gain, settings) -> tuple[float, float]:
 
 
 def _predict(state: _State, t: int, direction: int, reference: int):
-    """Constant-velocity prediction of frame ``t`` from the last two good frames behind it."""
+    """``(prediction, last pose, last gain)``: constant velocity from the last two good frames
+    behind frame ``t``, the last good pose, its gain (``None`` at the reference)."""
     good = []
     s = t - direction
     while len(good) < 2 and 0 <= s < state.done.size:
@@ -480,14 +507,17 @@ def _predict(state: _State, t: int, direction: int, reference: int):
         pts = pts + (pts - state.points[b]) * f
         ten = ten * (ten / state.tension[b]) ** f
         nor = nor + (nor - state.normal[b]) * f
-    return (pts, ten, nor), (state.points[a], state.tension[a], state.normal[a])
+    gain = state.gain[a] if a != reference else None
+    if len(good) == 2 and good[1] != reference:
+        gain = state.gain[a] + (state.gain[a] - state.gain[good[1]]) * (t - a) / (a - good[1])
+    return (pts, ten, nor), (state.points[a], state.tension[a], state.normal[a]), gain
 
 
 def _fit_frame(surface, warp, reference, frame, start, gain, settings, *, prior, levels):
     """One registration of ``frame`` to the reference from pose ``start``: ``(fit, ok)``."""
     kw = settings.fit_keywords()
     kw["levels"] = levels
-    if prior and settings.temporal > 0:
+    if prior and settings.temporal > 0 and warp.prior.size:
         target = _limit(surface, *start)[warp.prior]
         kw["landmarks"] = (warp.prior_rest, target)
         kw["landmark_weight"] = settings.temporal
@@ -503,13 +533,17 @@ def _fit_frame(surface, warp, reference, frame, start, gain, settings, *, prior,
     )
 
 
-def _attempt(surface, warp, reference, frame, start, settings, *, prior, levels):
+def _attempt(surface, warp, reference, frame, start, settings, *, prior, levels, gain=None):
     """Fit, re-estimate the gain at the fit, refit the finest level if it moved; the pose,
-    its gain, residual, confidence, success and message."""
-    vals, valid = warp.sample(frame, _limit(surface, *start))
-    gain = np.tile([1.0, 0.0], (frame.shape[2], 1))
-    if settings.gain and valid.sum() > 16:
-        gain = _quantile_gain(warp.values[valid], vals[valid])
+    its gain, residual, confidence, success and message. ``gain``: the start gain (the last
+    good frame's), else matched on quantiles at the start pose."""
+    if not settings.gain:
+        gain = np.tile([1.0, 0.0], (frame.shape[2], 1))
+    elif gain is None:
+        gain = np.tile([1.0, 0.0], (frame.shape[2], 1))
+        vals, valid = warp.sample(frame, _limit(surface, *start))
+        if valid.sum() > 16:
+            gain = _quantile_gain(warp.values[valid], vals[valid])
     fit = _fit_frame(surface, warp, reference, frame, start, gain, settings, prior=prior,
                      levels=levels)  # fmt: skip
     pose = (fit.points, fit.tension, fit.normal)
@@ -632,9 +666,9 @@ def track_frames(
         if state.done[t]:
             continue
         frame = films[t].astype(np.float64)
-        predicted, last = _predict(state, t, direction, reference)
+        predicted, last, gain = _predict(state, t, direction, reference)
         out = _attempt(surface, warp, ref, frame, predicted, settings, prior=True,
-                       levels=settings.levels)  # fmt: skip
+                       levels=settings.levels, gain=gain)  # fmt: skip
         if not out[4]:  # once more, from the last good pose, one level coarser, no prior
             again = _attempt(surface, warp, ref, frame, last, settings, prior=False,
                              levels=settings.levels + 1)  # fmt: skip
