@@ -24,6 +24,10 @@ tracked outwards from the reference: ``reference + 1, ..., F - 1``, then
    ``min_confidence`` is tried once more from the last good pose with one more pyramid level
    and no temporal term; if that fails too it is reported (``frame_success``, ``messages``),
    kept as its better attempt, and not used to predict later frames, so the track recovers.
+
+Once every frame is tracked, the control point trajectories are smoothed robustly across all
+frames (``smoothing``; :mod:`diffffd._track.smooth`): per-frame noise and the jumps of points
+the picture does not hold go, and the residual and confidence are measured again.
 """
 
 from __future__ import annotations
@@ -43,6 +47,7 @@ from diffffd._keyframes import Pose
 from diffffd._scene import METHODS, Playback, Scene
 from diffffd._surface import Surface
 from diffffd._track.keys import key_errors, select_keys
+from diffffd._track.smooth import smooth_trajectories
 from diffffd._warp import pixel_rows
 
 __all__ = ["TrackSettings", "TrackResult", "track_frames", "check_frames", "frame_order"]
@@ -76,6 +81,13 @@ class TrackSettings:
         temporal: weight of the temporal term (px^2 of deviation from the predicted
             trajectory against the photometric mean squared error); 0 turns it off.
         prior_points: how many finest rest vertices carry the temporal term.
+        prior_margin: those vertices keep this far (px) inside the limit border (so they lie
+            on a pyramid's coarser surfaces too).
+        smoothing: strength (in frames) of the final robust temporal smoothing of the
+            control point trajectories (:mod:`diffffd._track.smooth`); 0 turns it off.
+        outlier: the distance (px) at which that smoothing starts to treat a frame's
+            control point as a jump.
+        surface_levels: the fits' ``Pyramid.surface_levels``.
         gain: compensate a change of brightness and contrast per frame and channel.
         gain_refit: re-run the finest level when the gain moves more than this.
         inlier: a pixel whose corrected residual is below this (intensity) counts as seen.
@@ -98,6 +110,10 @@ class TrackSettings:
     penalty_scale: float | str = "auto"
     temporal: float = 1e-5
     prior_points: int = 256
+    prior_margin: float = 4.0
+    smoothing: float = 12.0
+    outlier: float = 0.5
+    surface_levels: object = "auto"
     gain: bool = True
     gain_refit: float = 0.02
     inlier: float = 0.1
@@ -111,7 +127,8 @@ class TrackSettings:
             raise FitError(f"`levels` must be a positive integer; got {lv!r}.")
         for name in ("atol", "rtol"):
             _positive(name, getattr(self, name))
-        for name in ("temporal", "gain_refit"):
+        _positive("outlier", self.outlier)
+        for name in ("temporal", "gain_refit", "smoothing", "prior_margin"):
             _positive(name, getattr(self, name), zero=True)
         _positive("inlier", self.inlier)
         mc = self.min_confidence
@@ -134,6 +151,7 @@ class TrackSettings:
             "penalty_scale": self.penalty_scale,
             "fit_tension": self.fit_tension,
             "fit_normal": self.fit_normal,
+            "surface_levels": self.surface_levels,
         }
 
 
@@ -158,6 +176,8 @@ class TrackResult:
         reference: the reference frame.
         fps: the film's frame rate, or ``None``.
         settings: the :class:`TrackSettings`.
+        smoothed: whether the trajectories were smoothed (a finished track; the partial
+            results given to ``on_frame`` are not).
 
     Examples:
         See :func:`diffffd.track`.
@@ -176,6 +196,7 @@ class TrackResult:
     reference: int
     fps: float | None
     settings: TrackSettings
+    smoothed: bool = False
 
     @property
     def n_frames(self) -> int:
@@ -401,7 +422,7 @@ class _Warp:
             )
         self.values = reference.reshape(-1, c)[self.pixels].astype(np.float64)
         self.shape = (h, w)
-        self.prior = _inner_vertices(surface, settings.prior_points)
+        self.prior = _inner_vertices(surface, settings.prior_points, settings.prior_margin)
         self.prior_rest = np.asarray(surface.rest, np.float64)[self.prior]
 
     def sample(self, frame: np.ndarray, finest: np.ndarray):
@@ -433,7 +454,7 @@ def _inner_vertices(surface: Surface, count: int, margin: float = 4.0) -> np.nda
     uniq, counts = np.unique(edges, axis=0, return_counts=True)
     border = np.unique(uniq[counts == 1])
     used = np.unique(tri)
-    if border.size:
+    if border.size and margin > 0:
         dist, _ = cKDTree(rest[border]).query(rest[used])
         used = used[dist > margin]
     if used.size == 0:
@@ -593,6 +614,11 @@ def _new_state(surface: Surface, n_frames: int, channels: int, reference: int) -
 
 
 def _resumed(surface, start: TrackResult, n_frames: int, channels: int, reference: int):
+    if start.smoothed:
+        raise FitError(
+            "`start` is a finished track; continue from a partial result (the one `on_frame` "
+            "was given) or start afresh."
+        )
     if (
         start.n_frames != n_frames
         or start.reference != reference
@@ -680,7 +706,27 @@ def track_frames(
         state.success[t], state.done[t], state.messages[t] = good, True, msg
         if on_frame is not None:
             on_frame(t, state.result(surface, reference, fps, settings))
+    if settings.smoothing > 0:
+        _smooth(surface, warp, films, state, settings, reference)
+        return dataclasses.replace(state.result(surface, reference, fps, settings), smoothed=True)
     return state.result(surface, reference, fps, settings)
+
+
+def _smooth(surface, warp, films, state: _State, settings: TrackSettings, reference: int):
+    """Smooth the trajectories (:mod:`diffffd._track.smooth`) and score the frames again."""
+    conf = np.where(state.success, state.confidence, 1e-3)
+    state.points = smooth_trajectories(
+        state.points, conf, reference=reference, strength=settings.smoothing,
+        outlier=settings.outlier,
+    )  # fmt: skip
+    for t in range(state.points.shape[0]):
+        if t == reference:
+            continue
+        pose = (state.points[t], state.tension[t], state.normal[t])
+        frame = films[t].astype(np.float64)
+        state.residual[t], state.confidence[t] = _score(
+            warp, frame, _limit(surface, *pose), state.gain[t], settings
+        )
 
 
 def playback_error(result: TrackResult, frames, method: str = "cubic") -> np.ndarray:

@@ -1,0 +1,78 @@
+"""Temporal smoothing of a tracked film's control points (docs/method.md §Tracking).
+
+Each frame's registration carries a little noise of its own (image noise, the solver's
+tolerance) and, where the picture says nothing (an occluder over the mesh's border), a
+control point can jump. After every frame is tracked, each control point's trajectory
+``p_t`` is smoothed on its own by robust penalised least squares:
+
+    minimise  sum_t c_t w_t ||q_t - p_t||^2  +  lam * sum_t ||q_{t+1} - 2 q_t + q_{t-1}||^2
+
+with ``c_t`` the frame's confidence (a failed frame counts ``1e-3``), ``w_t`` Cauchy weights
+``1 / (1 + (r_t / s)^2)`` of the distance ``r_t`` to the current solution (``s`` =
+``outlier`` px; a few reweighting rounds, so a jump is replaced by its neighbours' course
+instead of being spread over them), and the reference frame held at the rest pose. ``lam`` in
+frames: the second difference of a true trajectory sampled at the film's rate is small, so a
+moderate ``lam`` removes per-frame noise without bending the motion. Each trajectory is a
+banded ``F x F`` system (SciPy's ``solveh_banded``): microseconds per control point.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from jaxtyping import Float
+
+__all__ = ["smooth_trajectories"]
+
+
+def _second_difference_bands(n: int) -> np.ndarray:
+    """Upper banded form (3 super-diagonals incl. main) of ``D2^T D2``, ``D2`` ``(n-2, n)``."""
+    D = np.zeros((n - 2, n))
+    for i in range(n - 2):
+        D[i, i : i + 3] = (1.0, -2.0, 1.0)
+    H = D.T @ D
+    ab = np.zeros((3, n))
+    for k in range(3):
+        ab[2 - k, k:] = np.diagonal(H, k)
+    return ab
+
+
+def smooth_trajectories(
+    points: Float[np.ndarray, "F n 2"],
+    confidence: Float[np.ndarray, " F"],
+    *,
+    reference: int,
+    strength: float,
+    outlier: float = 0.5,
+    rounds: int = 4,
+) -> Float[np.ndarray, "F n 2"]:
+    """Robustly smoothed control point trajectories (see the module docstring).
+
+    Examples:
+        >>> import numpy as np
+        >>> t = np.arange(12.0)
+        >>> line = np.stack([t, 2 * t], axis=1)[:, None, :]  # one point moving straight
+        >>> noisy = line.copy(); noisy[6, 0] += 5.0  # one frame jumps
+        >>> out = smooth_trajectories(noisy, np.ones(12), reference=0, strength=4.0)
+        >>> bool(np.abs(out - line).max() < 0.05)  # a straight course is kept, the jump gone
+        True
+    """
+    from scipy.linalg import solveh_banded
+
+    F = points.shape[0]
+    if F < 3 or strength <= 0:
+        return points.copy()
+    bands = strength * _second_difference_bands(F)
+    base = np.asarray(confidence, np.float64).clip(1e-3, 1.0)
+    pin = np.zeros(F)
+    pin[reference] = 1e8  # the reference frame is the rest pose
+    flat = points.reshape(F, -1)  # (F, 2n): coordinates side by side
+    out = flat.copy()
+    for _ in range(rounds):
+        r = np.linalg.norm((out - flat).reshape(F, -1, 2), axis=2)  # (F, n)
+        w = base[:, None] / (1.0 + (r / outlier) ** 2) + pin[:, None]
+        for j in range(flat.shape[1]):
+            wj = w[:, j // 2]
+            ab = bands.copy()
+            ab[2] += wj
+            out[:, j] = solveh_banded(ab, wj * flat[:, j])
+    return out.reshape(points.shape)
