@@ -383,6 +383,9 @@ def _add_animate(sub):
     _add_antialias(p, default=None)
     p.add_argument("--resume", action="store_true", help="reuse frames of an interrupted render")
     p.add_argument(
+        "--image", default=None, metavar="IMAGE", help="render this picture on the mesh instead"
+    )
+    p.add_argument(
         "--batch-size", type=_positive_int, default=8, metavar="N", help="frames per batch (8)"
     )
     p.add_argument(
@@ -411,6 +414,7 @@ def _run_animate(args) -> int:
     result = write_scene_animation(
         args.output,
         scene,
+        image=args.image,
         playback=playback,
         render=RenderSettings(batch_size=args.batch_size),
         film=FilmOptions(
@@ -689,6 +693,102 @@ def _run_fit(args) -> int:
 
 
 _COMMANDS.append(("fit", _add_fit, _run_fit))
+
+
+# --- track (diffffd._commands.track) ------------------------------------------------------------
+
+
+def _add_track(sub):
+    p = sub.add_parser(
+        "track",
+        help="track a film into an editable, animatable scene",
+        description=(
+            "Track the control mesh through FILM (a video, an animated GIF or a folder of "
+            "numbered pictures): every frame is registered to the reference frame's texture "
+            "from a prediction of the frames before, robustly (occluders, brightness changes). "
+            "Writes a scene whose keys replay the track within --tolerance pixels at the film's "
+            "frame rate (diffffd edit / animate open it) and, as its picture, the reference "
+            "frame (OUT_STEM.reference.png). A checkpoint after every frame lets an "
+            "interrupted run continue with --resume."
+        ),
+    )
+    p.add_argument("film", metavar="FILM", help="video file, animated .gif or folder of frames")
+    p.add_argument("-o", "--output", required=True, metavar="SCENE.json", help="scene to write")
+    p.add_argument(
+        "--mesh",
+        default=None,
+        metavar="MESH.json",
+        help="mesh on the reference frame (default: one made there, as `diffffd mesh` does)",
+    )
+    p.add_argument("--reference", type=int, default=0, metavar="I", help="reference frame (0)")
+    p.add_argument("--keys", choices=("auto", "all"), default="auto", help="keys to keep (auto)")
+    p.add_argument(
+        "--tolerance",
+        type=_number_arg(0.0, 1e4),
+        default=0.25,
+        metavar="PX",
+        help="largest playback error of --keys auto, pixels (0.25)",
+    )
+    p.add_argument(
+        "--method", choices=("cubic", "linear"), default="cubic", help="key interpolation"
+    )
+    p.add_argument("--fps", type=_number_arg(0.0, 1000.0), default=None, help="frame rate")
+    p.add_argument(
+        "--levels", type=_levels_arg, default=2, metavar="L", help="subdivision levels (2)"
+    )
+    p.add_argument(
+        "--points", type=_positive_int, default=200, metavar="N", help="points of a mesh made"
+    )
+    p.add_argument(
+        "--image", default=None, metavar="IMAGE", help="the scene's picture (default: the reference)"
+    )
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _run_track(args) -> int:
+    from pathlib import Path
+
+    from diffffd._commands.track import TrackJob, track_output_paths, write_track
+
+    out, texture, checkpoint = track_output_paths(args.output)
+    _check_output(args.output, suffixes=(".json",), what="a scene file (JSON)")
+    if args.image is None:
+        _check_output(str(texture), suffixes=(".png",), what="the reference frame")
+    elif not Path(args.image).is_file():
+        raise FileNotFoundError(2, "no such file", args.image)
+    _check_output(str(checkpoint), what="the checkpoint")
+    if args.mesh is not None and not Path(args.mesh).is_file():
+        raise FileNotFoundError(2, "no such file", args.mesh)
+    _set_interrupt_hint(
+        args,
+        f"the frames done are kept in {checkpoint}; run the same command with --resume to "
+        "continue.",
+    )
+    job = TrackJob(
+        mesh=args.mesh,
+        reference=args.reference,
+        keys=args.keys,
+        tolerance=args.tolerance,
+        method=args.method,
+        levels=args.levels,
+        points=args.points,
+        fps=args.fps,
+        resume=args.resume,
+    )
+    result, scene, path = write_track(
+        args.film, args.output, job, image=args.image, progress=not args.no_progress
+    )
+    print(f"{result.message}; {len(scene.poses)} keys of {result.n_frames} frames")
+    print(f"wrote {path}" + ("" if args.image else f" and {texture}"))
+    if not result.success:
+        print(f"diffffd track: some frames failed: {result.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+_COMMANDS.append(("track", _add_track, _run_track))
 
 
 # --- edit (diffffd._editor; parsing lives there, the server is imported when it runs) -----------

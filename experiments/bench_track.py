@@ -119,7 +119,8 @@ def run_film(spec: FilmSpec, args) -> dict:
     ]  # fmt: skip
     err, occ = _errors(spec, positions, xy, occ_ref)
     t0 = time.perf_counter()
-    keys, key_err = result.keys(keys="auto", tolerance=args.tolerance)
+    chosen = result.keys(keys="auto", tolerance=args.tolerance)
+    keys, key_err = chosen.frames, chosen.errors
     key_secs = time.perf_counter() - t0
     out["diffffd"] = {
         "per_frame": err.tolist(),

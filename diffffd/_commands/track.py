@@ -27,13 +27,14 @@ from diffffd._io.frames import Film, read_film
 from diffffd._io.images import write_image
 from diffffd._io.meshfile import load_mesh, mesh_to_json, save_scene
 from diffffd._mesh import ControlMesh
+from diffffd._scene import Scene
 from diffffd._surface import Surface
 from diffffd._track.core import TrackResult, TrackSettings, check_frames, track_frames
 
 __all__ = ["track", "write_track", "track_output_paths", "TrackJob"]
 
 
-def _film(frames) -> tuple[np.ndarray, float | None]:
+def _film(frames):
     if isinstance(frames, str | os.PathLike):
         film = read_film(frames)
         return film.frames, film.fps
@@ -236,7 +237,7 @@ def write_track(
     *,
     image: str | os.PathLike | None = None,
     progress: bool = True,
-) -> tuple[TrackResult, Path]:
+) -> tuple[TrackResult, Scene, Path]:
     """Track a film file and write its scene (what ``diffffd track`` does).
 
     Writes ``path`` (the scene: keys per :class:`TrackJob`, playback at the film's fps) and,
@@ -245,7 +246,7 @@ def write_track(
     frame, removed at the end.
 
     Returns:
-        ``(result, scene_path)``.
+        ``(result, scene, scene_path)``.
 
     Raises:
         ImageError: an unreadable film, one frame, frames of different sizes.
@@ -286,4 +287,4 @@ def write_track(
             ref = reference[:, :, 0] if reference.shape[2] == 1 else reference
             write_image(outputs.stage(texture), ref)
     checkpoint.unlink(missing_ok=True)
-    return result, out
+    return result, scene, out

@@ -14,7 +14,8 @@ and the frame rate where the file records one.
 
 A file that cannot be decoded, pictures of different sizes, a folder without pictures or with
 a picture whose name has no number raise :class:`~diffffd._errors.ImageError` naming the file.
-Grey and colour pictures mixed in one folder are all read as colour.
+Grey and colour pictures mixed in one folder are all read as colour; a film whose every frame
+is grey (a grey GIF, a video of a grey film, which ffmpeg decodes as RGB) as one channel.
 """
 
 from __future__ import annotations
@@ -140,7 +141,10 @@ def _stack(frames: list[np.ndarray], names: list[str]) -> np.ndarray:
             )
     if any(f.shape[2] == 3 for f in frames):
         frames = [np.repeat(f, 3, axis=2) if f.shape[2] == 1 else f for f in frames]
-    return np.stack(frames)
+    out = np.stack(frames)
+    if out.shape[3] == 3 and (out[..., :1] == out[..., 1:]).all():
+        out = np.ascontiguousarray(out[..., :1])  # grey in every frame: one channel
+    return out
 
 
 def _frame_number(name: str) -> int | None:

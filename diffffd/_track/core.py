@@ -46,7 +46,7 @@ from diffffd._fit.sparse import point_map
 from diffffd._keyframes import Pose
 from diffffd._scene import METHODS, Playback, Scene
 from diffffd._surface import Surface
-from diffffd._track.keys import key_errors, select_keys
+from diffffd._track.keys import Keys, fit_keys, select_keys
 from diffffd._track.smooth import smooth_trajectories
 from diffffd._warp import pixel_rows
 
@@ -102,22 +102,22 @@ class TrackSettings:
 
     levels: int = 2
     max_steps: int | None = 30
-    atol: float = 0.01
-    rtol: float = 1e-3
-    smoothness: float = 1e-4
-    foldover: float = 1e-3
+    atol: float | int = 0.01
+    rtol: float | int = 1e-3
+    smoothness: float | int = 1e-4
+    foldover: float | int = 1e-3
     penalty: str = "cauchy"
     penalty_scale: float | str = "auto"
-    temporal: float = 1e-5
+    temporal: float | int = 1e-5
     prior_points: int = 256
-    prior_margin: float = 4.0
-    smoothing: float = 12.0
-    outlier: float = 0.5
+    prior_margin: float | int = 4.0
+    smoothing: float | int = 0.25
+    outlier: float | int = 0.5
     surface_levels: object = "auto"
     gain: bool = True
-    gain_refit: float = 0.02
-    inlier: float = 0.1
-    min_confidence: float = 0.4
+    gain_refit: float | int = 0.02
+    inlier: float | int = 0.1
+    min_confidence: float | int = 0.4
     fit_tension: bool = False
     fit_normal: bool = False
 
@@ -132,7 +132,7 @@ class TrackSettings:
             _positive(name, getattr(self, name), zero=True)
         _positive("inlier", self.inlier)
         mc = self.min_confidence
-        if not isinstance(mc, int | float) or not 0 <= mc <= 1:
+        if isinstance(mc, bool) or not isinstance(mc, int | float) or not 0 <= mc <= 1:
             raise FitError(f"`min_confidence` must be in [0, 1]; got {mc!r}.")
         pp = self.prior_points
         if isinstance(pp, bool) or not isinstance(pp, int | np.integer) or pp < 1:
@@ -235,12 +235,14 @@ class TrackResult:
 
     def keys(
         self, *, keys: str = "auto", tolerance: float | int = 0.25, method: str = "cubic"
-    ) -> tuple[np.ndarray, np.ndarray]:
-        """``(frames, errors)``: the frames kept as keys and each frame's playback error (px).
+    ) -> Keys:
+        """The keys of a scene of this track (:class:`~diffffd._track.keys.Keys`: key frames,
+        key poses, each frame's playback error in px).
 
-        ``keys="auto"``: the fewest keys (:func:`~diffffd._track.keys.select_keys`) whose
-        playback with ``method`` keeps every finest vertex within ``tolerance`` pixels of the
-        track; ``"all"``: every frame.
+        ``keys="auto"``: the fewest key times found whose playback with ``method`` keeps every
+        finest vertex within ``tolerance`` pixels of the track, the key poses fitted to the
+        whole track by least squares (:func:`~diffffd._track.keys.select_keys`); ``"all"``:
+        every frame a key, its tracked pose.
         """
         if keys not in _KEYS:
             raise FitError(f"`keys` must be one of {_KEYS}; got {keys!r}.")
@@ -250,11 +252,9 @@ class TrackResult:
         self._check_complete()
         track = (self.points, self.tension, self.normal)
         if keys == "all":
-            frames = np.arange(self.n_frames)
-            return frames, np.zeros(self.n_frames)
-        return select_keys(
-            self.surface.mesh, self.limit, track, self.times(), tolerance=tolerance, method=method
-        )
+            F = self.n_frames
+            return Keys(np.arange(F), self.points, self.tension, self.normal, np.zeros(F))
+        return select_keys(self.limit, track, self.times(), tolerance=tolerance, method=method)
 
     def _check_complete(self) -> None:
         if not self.done.all():
@@ -276,12 +276,13 @@ class TrackResult:
         fps (else ``fps``, else 24) with ``method``; ``metadata["track"]`` records the
         per-frame residual, confidence, success and the key errors.
         """
-        frames, errors = self.keys(keys=keys, tolerance=tolerance, method=method)
+        chosen = self.keys(keys=keys, tolerance=tolerance, method=method)
+        frames, errors = chosen.frames, chosen.errors
         rate = float(fps or self.fps or 24.0)
         times = np.arange(self.n_frames) / rate
         poses = [
-            Pose(self.points[i], self.tension[i], self.normal[i], time=float(times[i]))
-            for i in frames
+            Pose(chosen.points[j], chosen.tension[j], chosen.normal[j], time=float(times[i]))
+            for j, i in enumerate(frames)
         ]
         meta = {
             "reference": self.reference,
@@ -471,7 +472,7 @@ def _quantile_gain(ref: np.ndarray, vals: np.ndarray) -> np.ndarray:
         a, b = np.quantile(vals[:, ch], qs), np.quantile(ref[:, ch], qs)
         var = np.var(a)
         g = float(np.cov(a, b, bias=True)[0, 1] / var) if var > 1e-12 else 1.0
-        g = min(max(g, 0.2), 5.0)
+        g = min(max(g, 0.5), 2.0)
         out[ch] = g, float(np.mean(b) - g * np.mean(a))
     return out
 
@@ -489,7 +490,7 @@ def _robust_gain(ref: np.ndarray, vals: np.ndarray, start: np.ndarray) -> np.nda
             A = np.stack([x, np.ones_like(x)], axis=1) * np.sqrt(wt)[:, None]
             sol, *_ = np.linalg.lstsq(A, y * np.sqrt(wt), rcond=None)
             g, o = float(sol[0]), float(sol[1])
-        out[ch] = g, o
+        out[ch] = min(max(g, 0.5), 2.0), o
     return out
 
 
@@ -715,10 +716,12 @@ def track_frames(
 def _smooth(surface, warp, films, state: _State, settings: TrackSettings, reference: int):
     """Smooth the trajectories (:mod:`diffffd._track.smooth`) and score the frames again."""
     conf = np.where(state.success, state.confidence, 1e-3)
+    rest = state.points[reference].copy()
     state.points = smooth_trajectories(
         state.points, conf, reference=reference, strength=settings.smoothing,
         outlier=settings.outlier,
     )  # fmt: skip
+    state.points[reference] = rest  # exactly the rest pose
     for t in range(state.points.shape[0]):
         if t == reference:
             continue
@@ -730,6 +733,7 @@ def _smooth(surface, warp, films, state: _State, settings: TrackSettings, refere
 
 
 def playback_error(result: TrackResult, frames, method: str = "cubic") -> np.ndarray:
-    """Per-frame playback error (px) of keeping only ``frames`` as keys (for checks)."""
+    """Per-frame playback error (px) of keys at ``frames`` fitted to the track (for checks)."""
     track = (result.points, result.tension, result.normal)
-    return key_errors(result.surface.mesh, result.limit, frames, track, result.times(), method)
+    tracked = np.stack([result.limit(*pose) for pose in zip(*track, strict=True)])
+    return fit_keys(frames, track, result.times(), method, result.limit, tracked).errors

@@ -1,109 +1,125 @@
 """Keyframes from a tracked film: the fewest keys whose playback stays near every tracked pose.
 
-A tracked film has one pose per frame. :func:`select_keys` keeps a subset of frames as keys such
-that the scene's own playback of those keys -- :class:`~diffffd._keyframes.Keyframes` with the
-scene's method, cubic (Catmull-Rom Hermite) or linear, at the film's frame times -- puts every
-finest limit vertex of every frame within ``tolerance`` pixels of its tracked position.
+A tracked film has one pose per frame. :func:`select_keys` keeps a subset of frames as key
+times such that the scene's own playback of those keys -- the Hermite interpolation of
+:class:`~diffffd._keyframes.Keyframes` with the scene's method, cubic (Catmull-Rom tangents) or
+linear, sampled at the film's frame times -- puts every finest limit vertex of every frame
+within ``tolerance`` pixels of its tracked position.
 
-How: the first and last frames are keys; then, greedily, the frame with the largest error
-becomes a key until every frame is within the tolerance; then a pruning pass drops each key
-(the smallest-error neighbourhoods first) whose removal keeps every frame within it. Both
-passes measure the very interpolation the scene plays, so the tolerance holds by construction
-(:func:`key_errors` recomputes it). The result is small but not proven minimal (a cubic
-segment depends on four keys, so the exact minimum is a combinatorial search).
+The playback is linear in the key values (``W @ K``, :func:`diffffd._keyframes.hermite_weights`;
+log tension and normal angles alike), so the key poses are not copied from their frames but
+**fitted**: the least-squares ``K`` for the whole track. A key then averages the track's
+per-frame noise instead of inheriting its frame's, and fewer keys hold the tolerance.
+
+How the times are chosen: the first and last frames are keys; then, greedily, the frame with
+the largest error becomes a key until every frame is within the tolerance; then a pruning pass
+drops each key whose removal keeps every frame within it. Every step measures the very
+playback the scene will play, so the tolerance holds by construction (the tests check it
+independently through the scene). Small, but not proven minimal.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 
 import numpy as np
 from jaxtyping import Float, Int
 
-from diffffd._keyframes import Keyframes, Pose
-from diffffd._mesh import ControlMesh
+from diffffd._keyframes import hermite_weights
 
-__all__ = ["select_keys", "key_errors", "LimitPositions"]
+__all__ = ["Keys", "select_keys", "fit_keys", "LimitPositions"]
 
 #: ``limit(points (n, 2), tension (k,), normal (k,)) -> (N, 2)`` finest limit positions.
 LimitPositions = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
-def _interpolated(mesh: ControlMesh, keys, times, points, tension, normal, method):
-    poses = [
-        Pose(points[i], tension[i], normal[i], time=float(times[i]), method=method) for i in keys
-    ]
-    return Keyframes(mesh, poses, method=method).sample(times)
+@dataclasses.dataclass(frozen=True, eq=False)
+class Keys:
+    """Keys fitted to a track.
+
+    Attributes:
+        frames: ``(K,)`` the frames whose times are key times (sorted).
+        points: ``(K, n, 2)``, tension, normal ``(K, k)``: the key poses.
+        errors: ``(F,)`` the largest distance (px) of a finest limit vertex of the playback
+            from the track, per frame.
+    """
+
+    frames: Int[np.ndarray, " K"]
+    points: Float[np.ndarray, "K n 2"]
+    tension: Float[np.ndarray, "K k"]
+    normal: Float[np.ndarray, "K k"]
+    errors: Float[np.ndarray, " F"]
 
 
-def key_errors(
-    mesh: ControlMesh,
-    limit: LimitPositions,
-    keys,
-    track: tuple[np.ndarray, np.ndarray, np.ndarray],
-    times: Float[np.ndarray, " F"],
-    method: str = "cubic",
-    tracked: np.ndarray | None = None,
-) -> Float[np.ndarray, " F"]:
-    """The largest distance (px) of a finest limit vertex from its tracked position, per frame,
-    when only the frames ``keys`` are kept and played back with ``method``.
+def fit_keys(keys, track, times, method: str, limit: LimitPositions, tracked) -> Keys:
+    """The least-squares key poses at the frames ``keys`` and their per-frame errors.
 
-    ``track`` is ``(points (F, n, 2), tension (F, k), normal (F, k))``; ``tracked`` the tracked
-    finest positions ``(F, N, 2)`` if already known.
+    ``track`` is ``(points (F, n, 2), tension (F, k), normal (F, k))``, ``tracked`` its
+    finest limit positions ``(F, N, 2)``.
     """
     points, tension, normal = track
-    if tracked is None:
-        tracked = np.stack([limit(points[i], tension[i], normal[i]) for i in range(len(times))])
-    batch = _interpolated(mesh, sorted(keys), times, points, tension, normal, method)
-    out = np.zeros(len(times))
-    for i in range(len(times)):
-        fin = limit(batch.points[i], batch.tension[i], batch.normal[i])
-        out[i] = float(np.sqrt(np.max(np.sum((fin - tracked[i]) ** 2, axis=1))))
-    return out
+    keys = np.asarray(sorted(keys), dtype=np.int64)
+    F = len(times)
+    W = hermite_weights(times[keys], times, method)  # (F, K)
+
+    def lsq(values):  # (F, ...) -> (K, ...)
+        flat = values.reshape(F, -1)
+        if flat.shape[1] == 0:
+            return np.zeros((keys.size, *values.shape[1:]))
+        sol, *_ = np.linalg.lstsq(W, flat, rcond=None)
+        return sol.reshape(keys.size, *values.shape[1:])
+
+    kp, kt, kn = lsq(points), np.exp(lsq(np.log(tension))), lsq(normal)
+    played_p = np.einsum("fk,knd->fnd", W, kp)
+    played_t = np.exp(W @ np.log(kt)) if kt.shape[1] else tension[:, :0]
+    played_n = W @ kn if kn.shape[1] else normal[:, :0]
+    errors = np.zeros(F)
+    for i in range(F):
+        fin = limit(played_p[i], played_t[i], played_n[i])
+        errors[i] = float(np.sqrt(np.max(np.sum((fin - tracked[i]) ** 2, axis=1))))
+    return Keys(keys, kp, kt, kn, errors)
 
 
 def select_keys(
-    mesh: ControlMesh,
     limit: LimitPositions,
     track: tuple[np.ndarray, np.ndarray, np.ndarray],
     times: Float[np.ndarray, " F"],
     *,
     tolerance: float = 0.25,
     method: str = "cubic",
-) -> tuple[Int[np.ndarray, " K"], Float[np.ndarray, " F"]]:
-    """``(keys, errors)``: the frames kept as keys (sorted, first and last included) and the
-    per-frame error of their playback (px, :func:`key_errors`), every one ``<= tolerance``.
+) -> Keys:
+    """The fewest keys found (see the module docstring) whose playback with ``method`` keeps
+    every frame within ``tolerance`` px of the track.
 
     Examples:
         >>> import numpy as np
-        >>> from diffffd import ControlMesh
-        >>> mesh = ControlMesh([[0, 0], [9, 0], [0, 9]], [[0, 1, 2]])
         >>> t = np.arange(9) / 8.0
-        >>> points = mesh.points[None] + 4.0 * t[:, None, None]  # a straight line in time
+        >>> points = np.array([[0.0, 0.0], [9.0, 0.0]]) + 4.0 * t[:, None, None]  # a line
+        >>> noisy = points + 0.01 * np.random.default_rng(0).normal(size=points.shape)
         >>> zeros = np.zeros((9, 0))
-        >>> keys, err = select_keys(mesh, lambda p, a, b: p, (points, zeros, zeros), t,
-        ...                         method="linear")
-        >>> keys.tolist(), bool(err.max() < 1e-9)
+        >>> keys = select_keys(lambda p, a, b: p, (noisy, zeros, zeros), t, tolerance=0.05,
+        ...                    method="linear")
+        >>> keys.frames.tolist(), bool(keys.errors.max() <= 0.05)
         ([0, 8], True)
     """
     points, tension, normal = track
     F = len(times)
     tracked = np.stack([limit(points[i], tension[i], normal[i]) for i in range(F)])
 
-    def errors(keys):
-        return key_errors(mesh, limit, keys, track, times, method, tracked)
+    def fitted(frames):
+        return fit_keys(frames, track, times, method, limit, tracked)
 
-    keys = sorted({0, F - 1})
-    err = errors(keys)
-    while err.max() > tolerance and len(keys) < F:
-        worst = int(np.argmax(np.where(np.isin(np.arange(F), keys), -1.0, err)))
-        keys = sorted({*keys, worst})
-        err = errors(keys)
-    # Pruning: try to drop each inner key, where the playback is closest first.
-    order = sorted(keys[1:-1], key=lambda k: err[max(k - 1, 0) : k + 2].max())
-    for k in order:
-        trial = [j for j in keys if j != k]
-        e = errors(trial)
-        if e.max() <= tolerance:
-            keys, err = trial, e
-    return np.asarray(keys, dtype=np.int64), err
+    frames = sorted({0, F - 1})
+    best = fitted(frames)
+    while best.errors.max() > tolerance and len(frames) < F:
+        err = np.where(np.isin(np.arange(F), frames), -1.0, best.errors)
+        frames = sorted({*frames, int(np.argmax(err))})
+        best = fitted(frames)
+    for k in sorted(frames[1:-1], key=lambda k: best.errors[max(k - 1, 0) : k + 2].max()):
+        trial = fitted([j for j in frames if j != k])
+        if trial.errors.max() <= tolerance:
+            frames, best = [j for j in frames if j != k], trial
+    if best.errors.max() > tolerance:  # every frame a key: the track itself, exactly
+        best = Keys(np.arange(F), points.copy(), tension.copy(), normal.copy(), np.zeros(F))
+    return best

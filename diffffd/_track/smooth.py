@@ -9,8 +9,9 @@ control point can jump. After every frame is tracked, each control point's traje
 
 with ``c_t`` the frame's confidence (a failed frame counts ``1e-3``), ``w_t`` Cauchy weights
 ``1 / (1 + (r_t / s)^2)`` of the distance ``r_t`` to the current solution (``s`` =
-``outlier`` px; a few reweighting rounds, so a jump is replaced by its neighbours' course
-instead of being spread over them), and the reference frame held at the rest pose. ``lam`` in
+``outlier`` px; a few reweighting rounds started from a running median over five frames, so
+a jump is replaced by its neighbours' course instead of being spread over them), and the
+reference frame held at the rest pose. ``lam`` in
 frames: the second difference of a true trajectory sampled at the film's rate is small, so a
 moderate ``lam`` removes per-frame noise without bending the motion. Each trajectory is a
 banded ``F x F`` system (SciPy's ``solveh_banded``): microseconds per control point.
@@ -66,7 +67,11 @@ def smooth_trajectories(
     pin = np.zeros(F)
     pin[reference] = 1e8  # the reference frame is the rest pose
     flat = points.reshape(F, -1)  # (F, 2n): coordinates side by side
-    out = flat.copy()
+    # Start from a running median over 5 frames: a jump stands out against it from the first
+    # round (a plain least-squares start would spread it over its neighbours).
+    from scipy.ndimage import median_filter
+
+    out = median_filter(flat, size=(min(5, F), 1), mode="nearest")
     for _ in range(rounds):
         r = np.linalg.norm((out - flat).reshape(F, -1, 2), axis=2)  # (F, n)
         w = base[:, None] / (1.0 + (r / outlier) ** 2) + pin[:, None]

@@ -1,0 +1,323 @@
+"""diffffd.track, its keys, film reading and ``diffffd track`` (small films, host solves only)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import diffffd
+from diffffd._cli import main
+from diffffd._commands import track as track_cmd
+from diffffd._errors import FitError, ImageError
+from diffffd._io.frames import read_film
+from diffffd._track.core import TrackSettings, frame_order
+
+N = 48
+CENTRE = np.array([23.5, 23.5])
+FAST = TrackSettings(levels=1)
+
+
+def _texture(x, y):
+    return 0.5 + 0.22 * np.sin(x / 3.1) * np.cos(y / 4.3) + 0.15 * np.sin((x + y) / 5.7)
+
+
+def _motion(t: int, frames: int):
+    """``(A, d)``: reference point x is at ``CENTRE + A (x - CENTRE) + d`` in frame t."""
+    u = t / (frames - 1)
+    a = 0.04 * np.sin(np.pi * u)
+    A = np.array([[1.0 + a, 0.3 * a], [-0.3 * a, 1.0 - 0.5 * a]])
+    d = np.array([2.5 * np.sin(np.pi * u), 1.5 * u])
+    return A, d
+
+
+def truth(t: int, frames: int, xy: np.ndarray) -> np.ndarray:
+    A, d = _motion(t, frames)
+    return CENTRE + (xy - CENTRE) @ A.T + d
+
+
+def make_film(frames: int = 7, occluder: bool = False) -> np.ndarray:
+    yy, xx = np.mgrid[0:N, 0:N].astype(np.float64)
+    out = []
+    for t in range(frames):
+        A, d = _motion(t, frames)
+        q = np.stack([xx.ravel(), yy.ravel()], 1) - CENTRE - d
+        src = q @ np.linalg.inv(A).T + CENTRE
+        f = _texture(src[:, 0], src[:, 1]).reshape(N, N)
+        if occluder and 0 < t < frames - 1:  # a flat disc crossing the picture, in front
+            cx = 8 + (N - 16) * t / (frames - 1)
+            f = np.where((xx - cx) ** 2 + (yy - 22) ** 2 < 6.5**2, 0.95, f)
+        out.append(f)
+    return np.clip(np.stack(out), 0, 1)
+
+
+@pytest.fixture(scope="module")
+def surface():
+    g = np.linspace(3.0, 44.0, 4)
+    xs, ys = np.meshgrid(g, g)
+    pts = np.stack([xs.ravel(), ys.ravel()], 1)
+    from scipy.spatial import Delaunay
+
+    mesh = diffffd.ControlMesh(pts, Delaunay(pts).simplices)
+    return diffffd.Surface(mesh, levels=1)
+
+
+def _inner_pixels(surface):
+    from diffffd._warp import pixel_rows
+
+    pix, verts, w = pixel_rows(np.asarray(surface.rest), surface.triangles, (N, N))
+    xy = np.stack([pix % N, pix // N], 1).astype(np.float64)
+    keep = np.all((xy > 10) & (xy < N - 11), axis=1)  # away from the border, whose fit is loose
+    return xy[keep], verts[keep], w[keep]
+
+
+def _errors(result, surface, frames):
+    xy, verts, w = _inner_pixels(surface)
+    out = []
+    for t in range(frames):
+        fin = result.limit(result.points[t], result.tension[t], result.normal[t])
+        q = np.einsum("pk,pkd->pd", w, fin[verts])
+        out.append(np.linalg.norm(q - truth(t, frames, xy), axis=1).mean())
+    return np.array(out)
+
+
+@pytest.fixture(scope="module")
+def tracked(surface):
+    film = make_film()
+    return diffffd.track(surface, film, settings=FAST, fps=12, progress=False), film
+
+
+def test_tracked_poses_match_the_known_motion(tracked, surface):
+    result, film = tracked
+    assert result.success, result.message
+    assert result.points.shape == (7, surface.mesh.n_points, 2)
+    assert result.tension.shape == result.normal.shape == (7, 0)
+    err = _errors(result, surface, 7)
+    assert err[0] < 1e-9  # the reference is the rest pose
+    np.testing.assert_array_equal(result.points[0], surface.mesh.points)
+    assert err.max() < 0.1, err
+    assert result.confidence.min() > 0.9 and np.all(np.isfinite(result.residual))
+
+
+def test_reference_in_the_middle_tracks_both_ways(surface):
+    film = make_film()
+    assert frame_order(7, 3) == [(4, 1), (5, 1), (6, 1), (2, -1), (1, -1), (0, -1)]
+    # The mesh's rest pose must lie on the reference frame: move it there first.
+    A, d = _motion(3, 7)
+    rest = CENTRE + (np.asarray(surface.mesh.points) - CENTRE) @ A.T + d
+    mesh = diffffd.ControlMesh(rest, surface.mesh.triangles)
+    s3 = diffffd.Surface(mesh, levels=1)
+    result = diffffd.track(s3, film, reference=3, settings=FAST, progress=False)
+    assert result.success
+    xy = np.asarray(s3.rest)
+    inner = np.all((xy > 12) & (xy < N - 13), axis=1)
+    for t in (0, 6):  # back to the reference's coordinates, then on to frame t
+        fin = result.limit(result.points[t], result.tension[t], result.normal[t])[inner]
+        x0 = CENTRE + np.linalg.solve(A, (xy[inner] - CENTRE - d).T).T
+        assert np.abs(fin - truth(t, 7, x0)).max() < 0.25
+
+
+def test_an_occluder_crossing_does_not_break_the_track(surface):
+    film = make_film(occluder=True)
+    result = diffffd.track(surface, film, settings=FAST, progress=False)
+    err = _errors(result, surface, 7)
+    assert err.max() < 0.3, err  # occluded parts held on their course
+    assert result.done.all()
+    assert result.frame_success[-1]  # clear again at the end: tracked
+
+
+def test_a_frame_that_fails_is_reported_and_the_track_recovers(surface):
+    film = make_film()
+    film[3] = np.random.default_rng(0).random((N, N))  # one frame of pure noise
+    result = diffffd.track(surface, film, settings=FAST, progress=False)
+    assert not result.success and result.failed == (3,)
+    assert "confidence" in result.messages[3] and "failed" in result.message
+    err = _errors(result, surface, 7)
+    assert err[[1, 2, 4, 5, 6]].max() < 0.15, err  # the frames after it are tracked again
+
+
+def test_key_reduction_holds_its_tolerance_against_the_full_track(tracked, surface):
+    result, _ = tracked
+    for method in ("cubic", "linear"):
+        scene = result.scene(keys="auto", tolerance=0.05, method=method)
+        assert 2 <= len(scene.poses) < result.n_frames
+        assert scene.playback.fps == 12 and scene.playback.frames == 7
+        # Independently: play the scene as `diffffd animate` does, evaluate with JAX.
+        from diffffd._scene import playback_times
+
+        keys = scene.keyframes()
+        poses = keys.sample(playback_times(keys, scene.playback))
+        assert len(poses) == result.n_frames
+        worst = 0.0
+        for t in range(result.n_frames):
+            played = np.asarray(surface.evaluate(poses.points[t]))
+            tracked_t = np.asarray(surface.evaluate(result.points[t]))
+            worst = max(worst, float(np.linalg.norm(played - tracked_t, axis=1).max()))
+        assert worst <= 0.05 + 1e-9
+        assert scene.metadata["track"]["max_key_error"] <= 0.05
+    every = result.scene(keys="all")
+    assert len(every.poses) == result.n_frames
+    loose = result.scene(keys="auto", tolerance=100.0)
+    assert len(loose.poses) == 2  # first and last
+
+
+def _write_film_files(tmp_path, film8: np.ndarray):
+    """The same 8-bit grey frames as a folder of PNGs, an animated GIF and a lossless video."""
+    import imageio_ffmpeg
+    from PIL import Image
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, f in enumerate(film8):  # numbered out of lexical order on purpose
+        Image.fromarray(f).save(folder / f"f{i * 5}.png")
+    gif = tmp_path / "film.gif"
+    ims = [Image.fromarray(f) for f in film8]
+    ims[0].save(gif, save_all=True, append_images=ims[1:], duration=100, loop=0)
+    video = tmp_path / "film.mkv"
+    w = imageio_ffmpeg.write_frames(
+        str(video), (N, N), fps=10, codec="ffv1", pix_fmt_in="rgb24", pix_fmt_out="bgr0",
+        macro_block_size=1,
+    )  # fmt: skip
+    w.send(None)
+    for f in film8:
+        w.send(np.ascontiguousarray(np.repeat(f[:, :, None], 3, axis=2)))
+    w.close()
+    return folder, gif, video
+
+
+def test_video_gif_and_folder_give_the_same_frames(tmp_path):
+    film8 = (make_film(5) * 255).round().astype(np.uint8)
+    folder, gif, video = _write_film_files(tmp_path, film8)
+    want = film8.astype(np.float32)[..., None] / 255
+    a, b, c = read_film(folder), read_film(gif), read_film(video)
+    assert a.frames.shape == b.frames.shape == (5, N, N, 1) == c.frames.shape
+    np.testing.assert_array_equal(a.frames, want)
+    np.testing.assert_array_equal(b.frames, want)
+    np.testing.assert_array_equal(c.frames, want)
+    assert a.fps is None and b.fps == pytest.approx(10.0) and c.fps == pytest.approx(10.0)
+    assert a.names[:3] == ("f0.png", "f5.png", "f10.png")
+
+
+def test_bad_frames_raise_clear_errors(surface, tmp_path):
+    film = make_film(3)
+    with pytest.raises(ImageError, match="at least 2 frames"):
+        diffffd.track(surface, film[:1], progress=False)
+    with pytest.raises(ImageError, match="frame 1 has shape"):
+        diffffd.track(surface, [film[0], film[1][:40]], progress=False)
+    with pytest.raises(ImageError, match="dtype uint8"):
+        diffffd.track(surface, (film * 255).astype(np.uint8), progress=False)
+    with pytest.raises(FitError, match="reference"):
+        diffffd.track(surface, film, reference=3, progress=False)
+    with pytest.raises(FitError, match="min_confidence"):
+        TrackSettings(min_confidence=2)
+    bad = tmp_path / "broken.mp4"
+    bad.write_bytes(b"not a video at all")
+    with pytest.raises(ImageError, match="broken.mp4"):
+        read_film(bad)
+    folder = tmp_path / "sizes"
+    folder.mkdir()
+    diffffd.write_image(folder / "a1.png", film[0])
+    diffffd.write_image(folder / "a2.png", film[1][:40])
+    with pytest.raises(ImageError, match="a2.png is 48x40"):
+        read_film(folder)
+
+
+@pytest.mark.parametrize(
+    "case, message",
+    [("one", "at least 2 frames"), ("sizes", "same size"), ("garbage", "cannot decode")],
+)
+def test_cli_refuses_bad_films_and_writes_nothing(tmp_path, capsys, case, message):
+    film = make_film(3)
+    if case == "one":
+        path = tmp_path / "one"
+        path.mkdir()
+        diffffd.write_image(path / "f1.png", film[0])
+    elif case == "sizes":
+        path = tmp_path / "sizes"
+        path.mkdir()
+        diffffd.write_image(path / "f1.png", film[0])
+        diffffd.write_image(path / "f2.png", film[1][:, :40])
+    else:
+        path = tmp_path / "garbage.mp4"
+        path.write_bytes(b"\x00" * 64)
+    out = tmp_path / "out" / "scene.json"
+    out.parent.mkdir()
+    assert main(["track", str(path), "-o", str(out), "--no-progress"]) == 2
+    assert message in capsys.readouterr().err
+    assert list(out.parent.iterdir()) == []
+
+
+def _film_folder(tmp_path, film):
+    folder = tmp_path / "film"
+    folder.mkdir()
+    for i, f in enumerate(film):
+        diffffd.write_image(folder / f"frame_{i:03d}.png", f)
+    return folder
+
+
+def test_resume_gives_the_same_scene_as_a_straight_run(tmp_path, surface, monkeypatch, capsys):
+    folder = _film_folder(tmp_path, make_film())
+    mesh = tmp_path / "mesh.json"
+    diffffd.save_mesh(mesh, surface.mesh)
+    args = ["track", str(folder), "--mesh", str(mesh), "--levels", "1", "--no-progress"]
+    straight = tmp_path / "straight.json"
+    assert main([*args, "-o", str(straight)]) == 0
+    resumed = tmp_path / "resumed.json"
+    save = track_cmd._save_checkpoint
+    calls = []
+
+    def interrupt_after_three(path, partial, digest):
+        save(path, partial, digest)
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+
+    monkeypatch.setattr(track_cmd, "_save_checkpoint", interrupt_after_three)
+    assert main([*args, "-o", str(resumed)]) == 130
+    err = capsys.readouterr().err
+    assert "--resume" in err and "resumed.json.track.npz" in err
+    assert not resumed.exists() and (tmp_path / "resumed.json.track.npz").exists()
+    monkeypatch.setattr(track_cmd, "_save_checkpoint", save)
+    frames_done = []
+    real_track = track_cmd.track_frames
+
+    def counting(*a, **k):
+        inner = k["on_frame"]
+        k["on_frame"] = lambda t, p: (frames_done.append(t), inner(t, p))
+        return real_track(*a, **k)
+
+    monkeypatch.setattr(track_cmd, "track_frames", counting)
+    assert main([*args, "-o", str(resumed), "--resume"]) == 0
+    assert len(frames_done) == 3  # 6 frames after the reference: 3 done before, 3 now
+    a, b = json.loads(straight.read_text()), json.loads(resumed.read_text())
+    b["image"] = a["image"] = None  # each names its own reference picture
+    assert a == b
+    assert not (tmp_path / "resumed.json.track.npz").exists()
+
+
+def test_track_cli_makes_a_mesh_and_the_scene_animates(tmp_path, capsys):
+    # A textured disc on black: `diffffd mesh`'s outline finds it on the reference frame.
+    film = make_film(6)
+    yy, xx = np.mgrid[0:N, 0:N]
+    film = film * (((xx - 23.5) ** 2 + (yy - 23.5) ** 2) < 21**2)
+    folder = _film_folder(tmp_path, film)
+    out = tmp_path / "scene.json"
+    code = main(["track", str(folder), "-o", str(out), "--points", "30", "--levels", "1",
+                 "--fps", "8", "--no-progress"])  # fmt: skip
+    printed = capsys.readouterr()
+    assert code in (0, 1), printed.err  # (1: a frame failed; the scene is still written)
+    assert (tmp_path / "scene.reference.png").exists()
+    scene = diffffd.load_scene(out)
+    assert scene.playback.fps == 8 and scene.playback.frames == 6
+    assert scene.image == (tmp_path / "scene.reference.png").resolve()
+    # Plays in `diffffd animate` at the film's fps, and renders another picture on the mesh.
+    other = tmp_path / "other.png"
+    diffffd.write_image(other, np.full((N, N, 3), 0.5))
+    gif = tmp_path / "replay.gif"
+    assert main(["animate", str(out), "-o", str(gif), "--image", str(other),
+                 "--no-progress"]) == 0  # fmt: skip
+    film_back = read_film(gif)
+    assert len(film_back) == 6 and film_back.fps == pytest.approx(8, rel=0.1)
+    inside = film_back.frames[:, 20:28, 20:28]
+    assert np.allclose(inside, 0.5, atol=0.02)  # the grey picture, not the reference
