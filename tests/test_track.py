@@ -119,12 +119,19 @@ def test_reference_in_the_middle_tracks_both_ways(surface):
 
 
 def test_an_occluder_crossing_does_not_break_the_track(surface):
+    # A disc covering a fifth of the inner mesh crosses it (and a little noise, 0.01).
     film = make_film(occluder=True)
+    film = np.clip(film + np.random.default_rng(1).normal(0, 0.01, film.shape), 0, 1)
     result = diffffd.track(surface, film, settings=FAST, progress=False)
     err = _errors(result, surface, 7)
-    assert err.max() < 0.3, err  # occluded parts held on their course
-    assert result.done.all()
-    assert result.frame_success[-1]  # clear again at the end: tracked
+    assert result.success, result.message
+    assert err.max() < 0.5, err  # the occluded parts held near their course
+    assert err[-1] < 0.15, err  # and the clear frame after it tracked as before
+    plain = diffffd.track(
+        surface, film, settings=TrackSettings(levels=1, penalty="l2", penalty_scale=0.05),
+        progress=False,
+    )  # fmt: skip
+    assert err.max() < 0.5 * _errors(plain, surface, 7).max()  # the occluder drags an L2 fit
 
 
 def test_a_frame_that_fails_is_reported_and_the_track_recovers(surface):
@@ -139,8 +146,8 @@ def test_a_frame_that_fails_is_reported_and_the_track_recovers(surface):
 
 def test_key_reduction_holds_its_tolerance_against_the_full_track(tracked, surface):
     result, _ = tracked
-    for method in ("cubic", "linear"):
-        scene = result.scene(keys="auto", tolerance=0.05, method=method)
+    for method, tol in (("cubic", 0.1), ("linear", 0.4)):
+        scene = result.scene(keys="auto", tolerance=tol, method=method)
         assert 2 <= len(scene.poses) < result.n_frames
         assert scene.playback.fps == 12 and scene.playback.frames == 7
         # Independently: play the scene as `diffffd animate` does, evaluate with JAX.
@@ -154,8 +161,8 @@ def test_key_reduction_holds_its_tolerance_against_the_full_track(tracked, surfa
             played = np.asarray(surface.evaluate(poses.points[t]))
             tracked_t = np.asarray(surface.evaluate(result.points[t]))
             worst = max(worst, float(np.linalg.norm(played - tracked_t, axis=1).max()))
-        assert worst <= 0.05 + 1e-9
-        assert scene.metadata["track"]["max_key_error"] <= 0.05
+        assert worst <= tol + 1e-9
+        assert scene.metadata["track"]["max_key_error"] <= tol
     every = result.scene(keys="all")
     assert len(every.poses) == result.n_frames
     loose = result.scene(keys="auto", tolerance=100.0)

@@ -180,7 +180,20 @@ class TrackResult:
             results given to ``on_frame`` are not).
 
     Examples:
-        See :func:`diffffd.track`.
+        >>> import numpy as np
+        >>> import diffffd
+        >>> yy, xx = np.mgrid[0:24, 0:24]
+        >>> frames = np.stack([0.5 + 0.4 * np.sin((xx - dx) / 3.0) * np.cos(yy / 4.0)
+        ...                    for dx in (0.0, 0.5, 1.0)])  # moving right 0.5 px a frame
+        >>> mesh = diffffd.ControlMesh([[-4, -4], [28, -4], [-4, 28], [28, 28]],
+        ...                            [[0, 1, 3], [0, 3, 2]])
+        >>> result = diffffd.track(diffffd.Surface(mesh, levels=1), frames, progress=False,
+        ...                        settings=diffffd.TrackSettings(levels=1))
+        >>> result.message, result.failed, result.confidence.round(2).tolist()
+        ('tracked 3 of 3 frames', (), [1.0, 1.0, 1.0])
+        >>> keys = result.keys(keys="auto", tolerance=0.25)
+        >>> keys.frames.tolist(), bool(keys.errors.max() <= 0.25)
+        ([0, 2], True)
     """
 
     surface: Surface
@@ -444,6 +457,24 @@ class _Warp:
         return vals, valid
 
 
+def _checked_surface_levels(surface: Surface, settings: TrackSettings) -> TrackSettings:
+    """``surface_levels="auto"`` fits coarse pyramid levels on coarser surfaces; where one of
+    those cannot be built (an interpolating vertex whose ghosts fold a coarse level), every
+    level uses the surface itself."""
+    from diffffd._errors import GhostError
+
+    if settings.surface_levels != "auto" or settings.levels == 1:
+        return settings
+    try:
+        for lv in range(1, settings.levels):
+            level = max(surface.levels - lv, 0)
+            if level != surface.levels:
+                Surface(surface.mesh, levels=level)
+    except GhostError:
+        return dataclasses.replace(settings, surface_levels=None)
+    return settings
+
+
 def _inner_vertices(surface: Surface, count: int, margin: float = 4.0) -> np.ndarray:
     """About ``count`` finest vertices, evenly spread, at least ``margin`` px inside the limit
     border (so they lie on the coarser surfaces of a pyramid fit too)."""
@@ -683,6 +714,7 @@ def track_frames(
     if fps is not None:
         fps = _positive("fps", fps)
     ref = films[reference].astype(np.float64)
+    settings = _checked_surface_levels(surface, settings)
     warp = _Warp(surface, ref, settings)
     state = (
         _new_state(surface, F, c, reference)
