@@ -740,7 +740,10 @@ def _add_track(sub):
         "--points", type=_positive_int, default=200, metavar="N", help="points of a mesh made"
     )
     p.add_argument(
-        "--image", default=None, metavar="IMAGE", help="the scene's picture (default: the reference)"
+        "--image",
+        default=None,
+        metavar="IMAGE",
+        help="the scene's picture (default: the reference)",
     )
     p.add_argument("--resume", action="store_true", help="continue an interrupted run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -341,9 +341,7 @@ def check_frames(frames) -> np.ndarray:
     if isinstance(frames, np.ndarray) or hasattr(frames, "__array__"):
         a = np.asarray(frames)
         if a.ndim not in (3, 4):
-            raise ImageError(
-                f"`frames` must have shape (F, H, W) or (F, H, W, C); got {a.shape}."
-            )
+            raise ImageError(f"`frames` must have shape (F, H, W) or (F, H, W, C); got {a.shape}.")
         items = list(a)
     elif isinstance(frames, Sequence) and not isinstance(frames, str | bytes):
         items = [np.asarray(f) for f in frames]
@@ -566,8 +564,19 @@ def _predict(state: _State, t: int, direction: int, reference: int):
     return (pts, ten, nor), (state.points[a], state.tension[a], state.normal[a]), gain
 
 
-def _fit_frame(surface, warp, reference, frame, start, gain, settings, *, prior, levels):
-    """One registration of ``frame`` to the reference from pose ``start``: ``(fit, ok)``."""
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Context:
+    """What every frame's fit of one track shares."""
+
+    surface: Surface
+    warp: _Warp
+    reference: np.ndarray
+    settings: TrackSettings
+
+
+def _fit_frame(ctx: _Context, frame, start, gain, *, prior: bool, levels: int):
+    """One registration of ``frame`` to the reference from pose ``start``."""
+    surface, warp, reference, settings = ctx.surface, ctx.warp, ctx.reference, ctx.settings
     kw = settings.fit_keywords()
     kw["levels"] = levels
     if prior and settings.temporal > 0 and warp.prior.size:
@@ -586,10 +595,11 @@ def _fit_frame(surface, warp, reference, frame, start, gain, settings, *, prior,
     )
 
 
-def _attempt(surface, warp, reference, frame, start, settings, *, prior, levels, gain=None):
+def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None):
     """Fit, re-estimate the gain at the fit, refit the finest level if it moved; the pose,
     its gain, residual, confidence, success and message. ``gain``: the start gain (the last
     good frame's), else matched on quantiles at the start pose."""
+    surface, warp, settings = ctx.surface, ctx.warp, ctx.settings
     if not settings.gain:
         gain = np.tile([1.0, 0.0], (frame.shape[2], 1))
     elif gain is None:
@@ -597,8 +607,7 @@ def _attempt(surface, warp, reference, frame, start, settings, *, prior, levels,
         vals, valid = warp.sample(frame, _limit(surface, *start))
         if valid.sum() > 16:
             gain = _quantile_gain(warp.values[valid], vals[valid])
-    fit = _fit_frame(surface, warp, reference, frame, start, gain, settings, prior=prior,
-                     levels=levels)  # fmt: skip
+    fit = _fit_frame(ctx, frame, start, gain, prior=prior, levels=levels)
     pose = (fit.points, fit.tension, fit.normal)
     ok = fit.success and np.all(np.isfinite(fit.points))
     if settings.gain and ok:
@@ -607,8 +616,7 @@ def _attempt(surface, warp, reference, frame, start, settings, *, prior, levels,
             new = _robust_gain(warp.values[valid], vals[valid], gain)
             if np.abs(new - gain).max() > settings.gain_refit:
                 gain = new
-                fit = _fit_frame(surface, warp, reference, frame, pose, gain, settings,
-                                 prior=prior, levels=1)  # fmt: skip
+                fit = _fit_frame(ctx, frame, pose, gain, prior=prior, levels=1)
                 pose = (fit.points, fit.tension, fit.normal)
                 ok = fit.success and np.all(np.isfinite(fit.points))
     if not np.all(np.isfinite(pose[0])):
@@ -706,8 +714,10 @@ def track_frames(
         raise FitError(f"`settings` must be a TrackSettings; got {type(settings).__name__}.")
     films = check_frames(frames)
     F, c = films.shape[0], films.shape[3]
-    if isinstance(reference, bool) or not isinstance(reference, int | np.integer) or not (
-        0 <= reference < F
+    if (
+        isinstance(reference, bool)
+        or not isinstance(reference, int | np.integer)
+        or not (0 <= reference < F)
     ):
         raise FitError(f"`reference` must be a frame index in 0..{F - 1}; got {reference!r}.")
     reference = int(reference)
@@ -716,6 +726,7 @@ def track_frames(
     ref = films[reference].astype(np.float64)
     settings = _checked_surface_levels(surface, settings)
     warp = _Warp(surface, ref, settings)
+    ctx = _Context(surface, warp, ref, settings)
     state = (
         _new_state(surface, F, c, reference)
         if start is None
@@ -726,11 +737,9 @@ def track_frames(
             continue
         frame = films[t].astype(np.float64)
         predicted, last, gain = _predict(state, t, direction, reference)
-        out = _attempt(surface, warp, ref, frame, predicted, settings, prior=True,
-                       levels=settings.levels, gain=gain)  # fmt: skip
+        out = _attempt(ctx, frame, predicted, prior=True, levels=settings.levels, gain=gain)
         if not out[4]:  # once more, from the last good pose, one level coarser, no prior
-            again = _attempt(surface, warp, ref, frame, last, settings, prior=False,
-                             levels=settings.levels + 1)  # fmt: skip
+            again = _attempt(ctx, frame, last, prior=False, levels=settings.levels + 1)
             if again[4] or again[3] > out[3]:
                 out = again
         pose, gain, residual, conf, good, msg = out
