@@ -16,7 +16,8 @@ from diffffd._track.core import TrackSettings, frame_order
 
 N = 48
 CENTRE = np.array([23.5, 23.5])
-FAST = TrackSettings(levels=1)
+# The test films swing 2.5 px within 7 frames, faster than the default smoothing assumes.
+FAST = TrackSettings(levels=1, smoothing=0.25)
 
 
 def _texture(x, y):
