@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -129,7 +130,7 @@ def test_an_occluder_crossing_does_not_break_the_track(surface):
     assert err.max() < 0.5, err  # the occluded parts held near their course
     assert err[-1] < 0.15, err  # and the clear frame after it tracked as before
     plain = diffffd.track(
-        surface, film, settings=TrackSettings(levels=1, penalty="l2", penalty_scale=0.05),
+        surface, film, settings=dataclasses.replace(FAST, penalty="l2", penalty_scale=0.05),
         progress=False,
     )  # fmt: skip
     assert err.max() < 0.5 * _errors(plain, surface, 7).max()  # the occluder drags an L2 fit
