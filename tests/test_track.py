@@ -320,6 +320,11 @@ def test_track_cli_makes_a_mesh_and_the_scene_animates(tmp_path, capsys):
     scene = diffffd.load_scene(out)
     assert scene.playback.fps == 8 and scene.playback.frames == 6
     assert scene.image == (tmp_path / "scene.reference.png").resolve()
+    # Opens in `diffffd edit`: the keys on its timeline, the film's playback kept.
+    from diffffd._editor.cli import open_document
+
+    doc, _ = open_document(str(out))
+    assert len(doc.state.keys) == len(scene.poses) and doc.playback.fps == 8
     # Plays in `diffffd animate` at the film's fps, and renders another picture on the mesh.
     other = tmp_path / "other.png"
     diffffd.write_image(other, np.full((N, N, 3), 0.5))

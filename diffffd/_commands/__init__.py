@@ -15,6 +15,8 @@ render a scene's pose  :func:`~diffffd._commands.render.write_scene_render`  ``d
 a scene's film         :func:`~diffffd._commands.film.write_scene_animation`  ``animate``, editor
 fit a scene            :func:`~diffffd._commands.fit.fit_scene`,
                        :func:`~diffffd._commands.fit.write_fit`        ``diffffd fit``, editor
+track a film           :func:`~diffffd._commands.track.write_track`,
+                       :func:`~diffffd._commands.track.track`          ``diffffd track``
 the demo               :func:`diffffd._demo.write_demo`                ``diffffd demo``
 =====================  ==============================================  ======================
 """
