@@ -46,7 +46,7 @@ from diffffd._fit.sparse import point_map
 from diffffd._keyframes import Pose
 from diffffd._scene import METHODS, Playback, Scene
 from diffffd._surface import Surface
-from diffffd._track.keys import Keys, fit_keys, select_keys
+from diffffd._track.keys import Keys, select_keys
 from diffffd._track.smooth import smooth_trajectories
 from diffffd._warp import pixel_rows
 
@@ -774,10 +774,3 @@ def _smooth(surface, warp, films, state: _State, settings: TrackSettings, refere
         state.residual[t], state.confidence[t] = _score(
             warp, frame, _limit(surface, *pose), state.gain[t], settings
         )
-
-
-def playback_error(result: TrackResult, frames, method: str = "cubic") -> np.ndarray:
-    """Per-frame playback error (px) of keys at ``frames`` fitted to the track (for checks)."""
-    track = (result.points, result.tension, result.normal)
-    tracked = np.stack([result.limit(*pose) for pose in zip(*track, strict=True)])
-    return fit_keys(frames, track, result.times(), method, result.limit, tracked).errors
