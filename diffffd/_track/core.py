@@ -25,6 +25,11 @@ tracked outwards from the reference: ``reference + 1, ..., F - 1``, then
    and no temporal term; if that fails too it is reported (``frame_success``, ``messages``),
    kept as its better attempt, and not used to predict later frames, so the track recovers.
 
+Limits (experiments/bench_track.py): where the reference has no texture (a flat sky) the
+picture holds the mesh nowhere; an occluder of little contrast crossing such a region drags it,
+and the drift is not seen by the confidence (a drifting flat region matches as well as a still
+one).
+
 Once every frame is tracked, the control point trajectories are smoothed robustly across all
 frames (``smoothing``; :mod:`diffffd._track.smooth`): per-frame noise and the jumps of points
 the picture does not hold go, and the residual and confidence are measured again.
