@@ -36,7 +36,12 @@ the surface passes through its pin; for a plain Loop vertex the surface only fol
 
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import dataclasses
+import functools
+import itertools
+import weakref
 
 import equinox as eqx
 import jax
@@ -49,6 +54,8 @@ from scipy.sparse.csgraph import connected_components
 
 from diffffd._errors import PinError
 from diffffd._mesh import ControlMesh
+from diffffd._stencil import shared_buckets, size_bucket
+from diffffd._surface import _pad_rows, _take_rows
 from diffffd._typing import ArrayInput
 
 __all__ = ["Pins", "arap_energy"]
@@ -216,13 +223,53 @@ def _bisect(points: np.ndarray, parts: int) -> np.ndarray:
     return label
 
 
+@functools.cache
+def _openblas_thread_setters() -> tuple:
+    """``openblas_set_num_threads_local`` of every OpenBLAS loaded in this process (Linux;
+    NumPy and SciPy each bring one), or nothing where there is none or it is older."""
+    try:
+        with open("/proc/self/maps") as maps:
+            paths = sorted({ln.split()[-1] for ln in maps if "openblas" in ln.lower()})
+    except OSError:
+        return ()
+    setters = []
+    for path in paths:
+        try:
+            fn = ctypes.CDLL(path).openblas_set_num_threads_local
+        except (OSError, AttributeError):
+            continue
+        fn.argtypes, fn.restype = [ctypes.c_int], ctypes.c_int
+        setters.append(fn)
+    return tuple(setters)
+
+
+@contextlib.contextmanager
+def _one_blas_thread():
+    """OpenBLAS on one thread (in this thread) while the solve is prefactored: its small dense
+    products and SuperLU's triangular solves gain nothing from threads, and on a loaded
+    2-core machine the threads waiting for each other made a 1 000-point setup 15x slower
+    (0.8 s against 45 ms)."""
+    setters = _openblas_thread_setters()
+    previous = [fn(1) for fn in setters]
+    try:
+        yield
+    finally:
+        for fn, n in zip(setters, previous, strict=True):
+            fn(n)
+
+
+_HOST_LUS: weakref.WeakValueDictionary = weakref.WeakValueDictionary()  # key -> live host LU
+_HOST_KEYS = itertools.count(1)
+
+
 class _HostLU:
     """``L_ff^-1`` by a sparse LU on the host (scipy SuperLU), callable on ``(..., n, r)``.
 
     Also factors the dense blocks of :class:`_FreeSolve`: on a busy 2-core machine SuperLU is
     5-20x faster there than a threaded LAPACK Cholesky.
 
-    Hashed by identity: a :class:`Pins` holding one compiles its solve once for itself.
+    Registered under an integer ``key`` (while alive) that a compiled solve receives as an
+    array: the callback finds the LU by it, so one compiled program serves every :class:`Pins`.
     """
 
     def __init__(self, L_ff: sp.csr_matrix):
@@ -233,6 +280,8 @@ class _HostLU:
             diag_pivot_thresh=0.0,
             options={"SymmetricMode": True},
         )
+        self.key = next(_HOST_KEYS)
+        _HOST_LUS[self.key] = self
 
     def __call__(self, b):
         b = np.asarray(b)
@@ -240,9 +289,41 @@ class _HostLU:
             return np.zeros_like(b)
         batch, r = int(np.prod(b.shape[:-2])), b.shape[-1]
         cols = np.moveaxis(b.reshape(batch, self.n, r), 0, 1).reshape(self.n, batch * r)
-        x = self.lu.solve(np.ascontiguousarray(cols, np.float64))
+        with _one_blas_thread():
+            x = self.lu.solve(np.ascontiguousarray(cols, np.float64))
         x = np.moveaxis(x.reshape(self.n, batch, r), 1, 0).reshape(b.shape)
         return x.astype(b.dtype)
+
+
+def _host_callback(key, rhs):
+    """``L_ff^-1`` of the first ``n`` rows of ``rhs (..., size, r)`` (zeros below) by the host
+    LU registered under ``key`` (one integer, broadcast under ``vmap``)."""
+    lu = _HOST_LUS[int(np.asarray(key).ravel()[0])]
+    rhs = np.asarray(rhs)
+    out = np.zeros_like(rhs)
+    out[..., : lu.n, :] = lu(rhs[..., : lu.n, :])
+    return out
+
+
+def _separator(label: np.ndarray, row: np.ndarray, col: np.ndarray, nf: int) -> np.ndarray:
+    """A vertex cover of the edges ``(row, col)`` that join different parts (vectorized).
+
+    Of each cut edge the endpoint in the lower-numbered part (``low``); then a vertex is
+    dropped again if it is redundant (its every cut edge's other endpoint is in the cover) and
+    none of those other endpoints is redundant itself (so it stays): no edge is left uncovered.
+    """
+    cut = label[row] != label[col]
+    u, v = row[cut], col[cut]
+    first = label[u] < label[v]
+    low, high = np.where(first, u, v), np.where(first, v, u)
+    sep = np.zeros(nf, dtype=bool)
+    sep[low] = True
+    needed = np.zeros(nf, dtype=bool)
+    needed[low[~sep[high]]] = True
+    redundant = sep & ~needed
+    blocked = np.zeros(nf, dtype=bool)
+    blocked[low[redundant[high]]] = True
+    return sep & ~(redundant & ~blocked)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -296,11 +377,7 @@ class _FreeSolve:
             if parts > 1 and nf < 128 * parts:
                 break
             label = _bisect(points[free], parts)
-            cut = label[coo.row] != label[coo.col]
-            sep = np.zeros(nf, dtype=bool)
-            for u, v in zip(coo.row[cut].tolist(), coo.col[cut].tolist(), strict=True):
-                if not (sep[u] or sep[v]):
-                    sep[min(u, v, key=lambda w: (label[w], w))] = True
+            sep = _separator(label, coo.row, coo.col, nf)
             counts = np.bincount(label[~sep], minlength=parts)
             s_, c_ = int(counts.max(initial=0)), int(sep.sum())
             cost = parts * s_ * s_ + 2 * parts * s_ * c_ + c_ * c_
@@ -322,20 +399,19 @@ class _FreeSolve:
         position[sep_idx] = parts * s_ + np.arange(c_)
         size = parts * s_ + c_
 
-        L_cc = L_ff[sep_idx][:, sep_idx].toarray()
+        L_fc = L_ff[:, sep_idx].tocsr()
+        schur = L_fc[sep_idx].toarray()
         blocks = np.zeros((parts, s_, s_))
         W = np.zeros((parts, s_, c_))
-        schur = L_cc.copy()
         for k, idx in enumerate(members):
-            inv = np.eye(s_)
             if idx.size:
-                lu = _HostLU(L_ff[idx][:, idx])
-                L_kc = L_ff[idx][:, sep_idx].toarray()
-                inv[: idx.size, : idx.size] = lu(np.eye(idx.size))
-                inv = 0.5 * (inv + inv.T)
-                W[k, : idx.size] = lu(L_kc)
+                L_kc = L_fc[idx].toarray()
+                # One solve per block: its inverse and W_k together.
+                both = _HostLU(L_ff[idx][:, idx])(np.hstack([np.eye(idx.size), L_kc]))
+                inv = both[:, : idx.size]
+                blocks[k, : idx.size, : idx.size] = 0.5 * (inv + inv.T)
+                W[k, : idx.size] = both[:, idx.size :]
                 schur -= L_kc.T @ W[k, : idx.size]
-            blocks[k] = inv
         if c_:
             schur_inverse = _HostLU(sp.csr_matrix(schur))(np.eye(c_))
             schur_inverse = 0.5 * (schur_inverse + schur_inverse.T)
@@ -354,6 +430,47 @@ class _FreeSolve:
         xc = self.schur_inverse @ (b[parts * s_ :] - np.einsum("ksc,ksr->cr", W, bi))
         xi = np.einsum("kij,kjr->kir", self.block_inverse, bi) - W @ xc
         return np.concatenate([xi.reshape(parts * s_, -1), xc])
+
+    def padded(self, kind: tuple, sizes: tuple[int, ...]) -> tuple[_FreeSolve, tuple]:
+        """This solve with its blocks padded to the sizes :func:`shared_buckets` gives for
+        ``kind`` and ``sizes + (s, c)`` (dense) or ``sizes + (size, nnz)`` (sparse), and the
+        padded sizes. Padding holds zeros: padded slots receive nothing and give nothing."""
+        k = self.pin_coupling.shape[1]
+        if self.host is not None:
+            rows, cols, values = self.sparse
+            out = _buckets(kind, sizes + (self.size, values.size))
+            size_b, z_b = out[-2:]
+            pin = np.zeros((size_b, out[2]))
+            pin[: self.size, :k] = self.pin_coupling
+            triple = tuple(np.pad(a, (0, z_b - a.size)) for a in (rows, cols, values))
+            return dataclasses.replace(self, size=size_b, pin_coupling=pin, sparse=triple), out
+        parts, s_, c_ = self.separator_coupling.shape
+        out = _buckets(kind, sizes + (s_, c_))
+        s_b, c_b = out[-2:]
+        slots = np.arange(self.size)
+        in_block = slots < parts * s_
+        remap = np.where(
+            in_block,
+            (slots // max(s_, 1)) * s_b + slots % max(s_, 1),
+            parts * s_b + slots - parts * s_,
+        )
+        size_b = parts * s_b + c_b
+        blocks = np.zeros((parts, s_b, s_b))
+        blocks[:, :s_, :s_] = self.block_inverse
+        W = np.zeros((parts, s_b, c_b))
+        W[:, :s_, :c_] = self.separator_coupling
+        schur = np.zeros((c_b, c_b))
+        schur[:c_, :c_] = self.schur_inverse
+        pin = np.zeros((size_b, out[2]))
+        pin[remap, :k] = self.pin_coupling
+        solve = _FreeSolve(remap[self.position], size_b, blocks, W, schur, pin)
+        return solve, out
+
+
+def _buckets(kind, sizes):
+    """Padded sizes for the solve: a fine grid without headroom (the dense blocks cost the
+    square of their size), reusing an earlier tuple at most 1.5 times as large."""
+    return shared_buckets(kind, sizes, slack=1.5, steps=8, headroom=1.0)
 
 
 def _apply_free_solve(pins: Pins, b):
@@ -375,9 +492,63 @@ def _sparse_free_solve(pins: Pins, b):
 
     def solve(_, rhs):
         shape = jax.ShapeDtypeStruct(rhs.shape, rhs.dtype)
-        return jax.pure_callback(pins.host_solve, shape, rhs, vmap_method="broadcast_all")
+        return jax.pure_callback(
+            _host_callback, shape, pins.host_key, rhs, vmap_method="broadcast_all"
+        )
 
     return jax.lax.custom_linear_solve(matvec, b, solve, symmetric=True)
+
+
+class _Host:
+    """What a :class:`Pins` knows on the host and its compiled solve does not depend on: the
+    pins, the point count and the sparse LU (kept alive here; the solve finds it by its key).
+
+    Every ``_Host`` equals every other, so that Pins of the same padded sizes share one
+    compiled solve (a static field is part of the compilation key).
+    """
+
+    def __init__(self, pins: tuple[int, ...], n_points: int, lu: _HostLU | None):
+        self.pins, self.n_points, self.lu = pins, n_points, lu
+
+    def __eq__(self, other) -> bool:
+        return isinstance(other, _Host)
+
+    def __hash__(self) -> int:
+        return hash(_Host)
+
+
+def _components_check(mesh: ControlMesh, pinned: np.ndarray) -> None:
+    n, tri = mesh.n_points, mesh.triangles
+    graph = sp.coo_matrix(
+        (np.ones(tri.size), (tri.ravel(), tri[:, [1, 2, 0]].ravel())), shape=(n, n)
+    )
+    n_comp, label = connected_components(graph, directed=False)
+    if n_comp > 1:
+        pinned_comp = np.zeros(n_comp, dtype=bool)
+        pinned_comp[label[pinned]] = True
+        if not pinned_comp.all():
+            c = int(np.flatnonzero(~pinned_comp)[0])
+            v = int(np.flatnonzero(label == c)[0])
+            raise PinError(
+                f"the mesh component containing vertex {v} has no pin, so it could drift "
+                "anywhere; pin one of its vertices.",
+                vertex=v,
+            )
+
+
+def _check_options(mesh, iterations, solver, dtype):
+    if not isinstance(mesh, ControlMesh):
+        raise PinError(f"`mesh` must be a ControlMesh; got {type(mesh).__name__}.")
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)):
+        raise PinError(f"`iterations` must be a non-negative int; got {iterations!r}.")
+    if iterations < 0:
+        raise PinError(f"`iterations` must be a non-negative int; got {iterations}.")
+    if solver not in ("auto", "dense", "sparse"):
+        raise PinError(f'`solver` must be "auto", "dense" or "sparse"; got {solver!r}.')
+    dt = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
+    if not jnp.issubdtype(dt, jnp.floating):
+        raise PinError(f"`dtype` must be a floating dtype; got {dt}.")
+    return jnp.dtype(jax.dtypes.canonicalize_dtype(dt))
 
 
 class Pins(eqx.Module):
@@ -423,22 +594,24 @@ class Pins(eqx.Module):
     """
 
     iterations: int = eqx.field(static=True)
-    host_solve: _HostLU | None = eqx.field(static=True)
-    pinned: Int[Array, " k"]
-    rest: Float[Array, "n 2"]
-    triangles: Int[Array, "m 3"]
-    gradients: Float[Array, "m 3 2"]
-    weight: Float[Array, " m"]
-    corner_slot: Int[Array, "m 3"]
+    sparse: bool = eqx.field(static=True)
+    host: _Host = eqx.field(static=True)
+    pinned: Int[Array, " kb"]
+    rest: Float[Array, "nb 2"]
+    triangles: Int[Array, "mb 3"]
+    gradients: Float[Array, "mb 3 2"]
+    weight: Float[Array, " mb"]
+    corner_slot: Int[Array, "mb 3"]
     block_inverse: Float[Array, "b s s"]
     separator_coupling: Float[Array, "b s c"]
     separator_coupling_t: Float[Array, "c bs"]
     schur_inverse: Float[Array, "c c"]
-    pin_coupling: Float[Array, "l k"]
-    assemble: Int[Array, " n"]
+    pin_coupling: Float[Array, "l kb"]
+    assemble: Int[Array, " nb"]
     sparse_rows: Int[Array, " z"]
     sparse_cols: Int[Array, " z"]
     sparse_values: Float[Array, " z"]
+    host_key: Int[Array, ""]
 
     def __init__(
         self,
@@ -450,41 +623,16 @@ class Pins(eqx.Module):
         solver: str = "auto",
         dtype=None,
     ):
-        if not isinstance(mesh, ControlMesh):
-            raise PinError(f"`mesh` must be a ControlMesh; got {type(mesh).__name__}.")
-        if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)):
-            raise PinError(f"`iterations` must be a non-negative int; got {iterations!r}.")
-        if iterations < 0:
-            raise PinError(f"`iterations` must be a non-negative int; got {iterations}.")
-        if solver not in ("auto", "dense", "sparse"):
-            raise PinError(f'`solver` must be "auto", "dense" or "sparse"; got {solver!r}.')
-        dt = jnp.dtype(jnp.result_type(float) if dtype is None else dtype)
-        if not jnp.issubdtype(dt, jnp.floating):
-            raise PinError(f"`dtype` must be a floating dtype; got {dt}.")
+        dt = _check_options(mesh, iterations, solver, dtype)
         n, m = mesh.n_points, mesh.n_triangles
         pinned = _as_pins(pins, mesh)
         weight = _as_stiffness(stiffness, m)
         tri = mesh.triangles
         H, area = _triangle_gradients(mesh.points, tri)
         weight = weight * area
-
+        _components_check(mesh, pinned)
         is_pin = np.zeros(n, dtype=bool)
         is_pin[pinned] = True
-        graph = sp.coo_matrix(
-            (np.ones(3 * m), (tri.ravel(), tri[:, [1, 2, 0]].ravel())), shape=(n, n)
-        )
-        n_comp, label = connected_components(graph, directed=False)
-        if n_comp > 1:
-            pinned_comp = np.zeros(n_comp, dtype=bool)
-            pinned_comp[label[pinned]] = True
-            if not pinned_comp.all():
-                c = int(np.flatnonzero(~pinned_comp)[0])
-                v = int(np.flatnonzero(label == c)[0])
-                raise PinError(
-                    f"the mesh component containing vertex {v} has no pin, so it could drift "
-                    "anywhere; pin one of its vertices.",
-                    vertex=v,
-                )
         free = np.flatnonzero(~is_pin)
 
         # Stiffness-weighted cotangent Laplacian L = sum_f w_f H_f H_f^T (x and y share it).
@@ -492,44 +640,67 @@ class Pins(eqx.Module):
         rows = np.repeat(tri, 3, axis=1).ravel()
         cols = np.tile(tri, (1, 3)).ravel()
         L = sp.csr_matrix((block.ravel(), (rows, cols)), shape=(n, n))
-        solver = _FreeSolve.build(L, free, pinned, mesh.points, solver)
+        with _one_blas_thread():  # the dense products of the build too
+            unpadded = _FreeSolve.build(L, free, pinned, mesh.points, solver)
+        # Every array padded to size buckets shared by the process (as the surface's): a new
+        # pin set of a similar mesh, with another pin count, reuses the compiled solve. One
+        # padded vertex at least: padded pins write there. Padded triangles have weight 0.
+        mode = "sparse" if unpadded.host is not None else "dense"
+        kind = ("pins", mode, unpadded.block_inverse.shape[0], int(iterations), dt.name)
+        sizes = (n + 1, m, size_bucket(pinned.size, 16))  # pin counts in coarse steps
+        solve, (n_b, m_b, k_b, *_) = unpadded.padded(kind, sizes)
+        size = solve.size
 
-        slot = np.full(n, solver.size, dtype=np.int64)  # pinned corners go to a dropped slot
-        slot[free] = solver.position
-        assemble = np.empty(n, dtype=np.int64)  # full = concat(layout values, targets)[assemble]
-        assemble[free] = solver.position
-        assemble[pinned] = solver.size + np.arange(pinned.size)
+        slot = np.full(n_b, size, dtype=np.int64)  # pinned corners go to a dropped slot
+        slot[free] = solve.position
+        corner_slot = np.full((m_b, 3), size, dtype=np.int64)
+        corner_slot[:m] = slot[tri]
+        assemble = np.zeros(n_b, dtype=np.int64)  # full = concat(layout, targets)[assemble]
+        assemble[free] = solve.position
+        assemble[pinned] = size + np.arange(pinned.size)
+        W = solve.separator_coupling
 
-        self.pinned = jnp.asarray(pinned, jnp.int32)
+        def dev(a, rows=None, dtype=dt, fill=0):
+            a = np.asarray(a)
+            if rows is not None and rows > a.shape[0]:
+                extra = np.full((rows - a.shape[0],) + a.shape[1:], fill, dtype=a.dtype)
+                a = np.concatenate([a, extra])
+            return jax.device_put(np.ascontiguousarray(a, dtype=dtype))
+
+        i32 = np.int32
         self.iterations = int(iterations)
-        self.rest = jnp.asarray(mesh.points, dt)
-        self.triangles = jnp.asarray(tri, jnp.int32)
-        self.gradients = jnp.asarray(H, dt)
-        self.weight = jnp.asarray(weight, dt)
-        self.corner_slot = jnp.asarray(slot[tri], jnp.int32)
-        self.block_inverse = jnp.asarray(solver.block_inverse, dt)
-        self.separator_coupling = jnp.asarray(solver.separator_coupling, dt)
-        W = solver.separator_coupling
-        self.separator_coupling_t = jnp.asarray(
-            np.ascontiguousarray(W.reshape(W.shape[0] * W.shape[1], W.shape[2]).T), dt
-        )
-        self.schur_inverse = jnp.asarray(solver.schur_inverse, dt)
-        self.pin_coupling = jnp.asarray(solver.pin_coupling, dt)
-        self.assemble = jnp.asarray(assemble, jnp.int32)
-        self.host_solve = solver.host
-        rows, cols, values = solver.sparse or (np.zeros(0), np.zeros(0), np.zeros(0))
-        self.sparse_rows = jnp.asarray(rows, jnp.int32)
-        self.sparse_cols = jnp.asarray(cols, jnp.int32)
-        self.sparse_values = jnp.asarray(values, dt)
+        self.sparse = mode == "sparse"
+        self.host = _Host(tuple(int(v) for v in pinned), n, solve.host)
+        self.pinned = dev(pinned, k_b, i32, fill=n)  # padded pins write to padded vertex n
+        self.rest = dev(mesh.points, n_b)
+        self.triangles = dev(tri, m_b, i32)
+        self.gradients = dev(H, m_b)
+        self.weight = dev(weight, m_b)
+        self.corner_slot = dev(corner_slot, None, i32)
+        self.block_inverse = dev(solve.block_inverse)
+        self.separator_coupling = dev(W)
+        self.separator_coupling_t = dev(W.reshape(W.shape[0] * W.shape[1], W.shape[2]).T)
+        self.schur_inverse = dev(solve.schur_inverse)
+        self.pin_coupling = dev(solve.pin_coupling)
+        self.assemble = dev(assemble, None, i32)
+        r, c, v = solve.sparse or (np.zeros(0), np.zeros(0), np.zeros(0))
+        self.sparse_rows, self.sparse_cols = dev(r, None, i32), dev(c, None, i32)
+        self.sparse_values = dev(v)
+        self.host_key = dev(0 if solve.host is None else solve.host.key, None, i32)
 
     @property
     def pins(self) -> tuple[int, ...]:
         """The pinned vertices, in the order of the rows of ``targets``."""
-        return tuple(int(v) for v in np.asarray(self.pinned))
+        return self.host.pins
 
     @property
     def n_points(self) -> int:
-        return int(self.rest.shape[0])
+        return self.host.n_points
+
+    @property
+    def host_solve(self) -> _HostLU | None:
+        """The host sparse LU of the global step (``solver="sparse"``), else ``None``."""
+        return self.host.lu
 
     def __call__(
         self,
@@ -537,13 +708,17 @@ class Pins(eqx.Module):
         *,
         initial: Real[ArrayLike, "n 2"] | ArrayInput | None = None,
     ) -> Float[Array, "n 2"]:
-        targets = self._checked("targets", targets, (self.pinned.shape[0], 2))
-        initial = self.rest if initial is None else self._checked("initial", initial, None)
-        return _solve(self, targets, initial)
+        targets = self._checked("targets", targets, (len(self.pins), 2))
+        if initial is None:
+            initial = self.rest
+        else:
+            initial = _pad_rows(self._checked("initial", initial, None), self.rest.shape[0], 0.0)
+        targets = _pad_rows(targets, self.pinned.shape[0], 0.0)
+        return _take_rows(_solve(self, targets, initial), self.n_points)
 
     def energy(self, points: Real[ArrayLike, "n 2"] | ArrayInput) -> Float[Array, ""]:
         """The (stiffness-weighted) ARAP energy of control points ``points (n, 2)``, px^2."""
-        pts = self._checked("points", points, None)
+        pts = _pad_rows(self._checked("points", points, None), self.rest.shape[0], 0.0)
         return _energy(pts, self.triangles, self.gradients, self.weight)
 
     def _checked(self, name: str, value, shape) -> Float[ArrayLike, "*dims"]:
@@ -590,10 +765,10 @@ def _solve(pins: Pins, targets, initial):
         b = jax.ops.segment_sum(
             rhs.reshape(-1, 2), pins.corner_slot.reshape(-1), num_segments=size + 1
         )[:size]
-        if pins.host_solve is None:
-            free_points = _apply_free_solve(pins, b) + offset
-        else:
+        if pins.sparse:
             free_points = _sparse_free_solve(pins, b) + offset
+        else:
+            free_points = _apply_free_solve(pins, b) + offset
         return jnp.concatenate([free_points, targets])[pins.assemble]
 
     if pins.iterations == 0:

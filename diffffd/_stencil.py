@@ -235,15 +235,20 @@ def _coo_product(coo: StencilArrays, x, n_out: int):
 # --- size buckets: one compiled evaluation for many topologies ---------------------------------
 
 
-def size_bucket(n: int, minimum: int = 8) -> int:
+def size_bucket(n: int, minimum: int = 8, *, steps: int = 2) -> int:
     """The smallest size of the form ``2**e`` or ``3 * 2**(e - 1)`` that is at least ``n``.
 
     Arrays padded to these sizes (ratio at most 1.5 between neighbours) give a new topology of
     similar size the shapes of the last one, so jitted evaluation and rendering are reused
-    instead of recompiled.
+    instead of recompiled. With ``steps`` (a power of two) the sizes are ``j * 2**e`` for
+    ``steps <= j < 2 steps``: a finer grid (ratio at most ``1 + 1 / steps``) for arrays whose
+    cost grows faster than their size.
     """
     n = max(int(n), int(minimum))
     p = 1 << (n - 1).bit_length()  # power of two >= n
+    if steps != 2:
+        unit = max(p // (2 * steps), 1)
+        return -(-n // unit) * unit
     q = 3 * p // 4
     return q if q >= n else p
 
@@ -252,7 +257,15 @@ _HEADROOM = 1.15
 _SEEN_BUCKETS: dict = {}  # kind -> padded size tuples already used (compiled) in this process
 
 
-def shared_buckets(kind, sizes, *, minimum: int = 8, slack: float = 2.0) -> tuple[int, ...]:
+def shared_buckets(
+    kind,
+    sizes,
+    *,
+    minimum: int = 8,
+    slack: float = 2.0,
+    steps: int = 2,
+    headroom: float = _HEADROOM,
+) -> tuple[int, ...]:
     """Padded sizes for arrays of ``sizes``: a tuple already used for ``kind`` if one fits
     (every entry at least the size and at most ``slack`` times it), else the
     :func:`size_bucket` of each size, remembered for the next call.
@@ -260,7 +273,9 @@ def shared_buckets(kind, sizes, *, minimum: int = 8, slack: float = 2.0) -> tupl
     The module-level registry is what keeps an editing session compiled: a mesh that grows
     past a bucket boundary and shrinks back, or a tag that adds a few hundred finest vertices,
     lands on shapes that were compiled before instead of on a fresh neighbouring bucket.
-    ``kind`` names the jitted program (and its static settings) the shapes are for.
+    ``kind`` names the jitted program (and its static settings) the shapes are for;
+    ``steps`` and ``headroom`` choose the grid of new sizes (:func:`size_bucket`) and the room
+    kept above the sizes.
     """
     need = tuple(max(int(n), int(minimum)) for n in sizes)
     seen = _SEEN_BUCKETS.setdefault(kind, [])
@@ -269,7 +284,7 @@ def shared_buckets(kind, sizes, *, minimum: int = 8, slack: float = 2.0) -> tupl
         return min(fits, key=lambda c: sum(c))
     # New shapes keep some room above the sizes, so the next small growth (a tag adds a few
     # hundred finest vertices) still fits them.
-    out = tuple(size_bucket(math.ceil(n * _HEADROOM), minimum) for n in need)
+    out = tuple(size_bucket(math.ceil(n * headroom), minimum, steps=steps) for n in need)
     seen.append(out)
     return out
 

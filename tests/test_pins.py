@@ -376,3 +376,42 @@ def test_translation_equivariance_and_descent(moves, shift):
     # One more iteration from the result never raises the energy.
     again = p(targets, initial=out)
     assert float(p.energy(again)) <= float(p.energy(out)) * (1 + 1e-12) + 1e-12
+
+
+def test_new_pin_set_of_a_similar_mesh_does_not_retrace():
+    # Sizes are bucketed: another pin count on another mesh of about the same size reuses the
+    # compiled solve (dense blocks, and the sparse host solve, found by its key).
+    for solver in ("dense", "sparse"):
+        mesh = ControlMesh(*jittered_grid(20, 16, seed=2))
+        Pins(mesh, [0, 19, 300, 319, 150], solver=solver)(mesh.points[[0, 19, 300, 319, 150]])
+        before = _TRACES["solve"]
+        other = ControlMesh(*jittered_grid(20, 16, seed=9))
+        pins = [0, 19, 300, 319, 150, 77, 200]
+        p = Pins(other, pins, solver=solver, iterations=10)
+        targets = _drag(other, pins, angle=0.2, shift=(9.0, 4.0))
+        out = np.asarray(p(targets))
+        assert _TRACES["solve"] == before, solver
+        assert out.shape == (other.n_points, 2)
+        ref = reference_arap(other.points, other.triangles, pins, targets, 10)
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-8)
+        np.testing.assert_allclose(
+            float(p.energy(out)), reference_energy(other.points, other.triangles, out), rtol=1e-9
+        )
+
+
+def test_separator_covers_every_cut_edge():
+    from diffffd._pins import _separator
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        nf = 60
+        row, col = rng.integers(0, nf, (2, 300))
+        keep = row < col
+        row, col = row[keep], col[keep]
+        label = rng.integers(0, 4, nf)
+        sep = _separator(label, row, col, nf)
+        cut = label[row] != label[col]
+        assert np.all(sep[row[cut]] | sep[col[cut]])
+        # never larger than taking the lower-part endpoint of every cut edge
+        low = np.where(label[row] < label[col], row, col)[cut]
+        assert sep.sum() <= np.unique(low).size
