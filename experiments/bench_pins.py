@@ -16,7 +16,9 @@ until its result is ready (host input to host-readable output); the solvers take
 call, so a busy shared machine slows them alike. The ARAP energy of every
 result is evaluated by one common NumPy function (``sum_f area_f min_R ||J_f - R||_F^2`` with
 ``R`` from an SVD); also reported: the energy after 500 iterations (near the minimum) for the
-last target set. Then, float64 only, the same on larger meshes (``--scale-sizes``, where
+last target set. Then ``--pin-sets`` new pin sets of varying counts on the same mesh (``Pins(...)`` and its first
+update against libigl's ``arap_precomputation`` and its first solve; no compile after the
+first set: sizes are bucketed). Then, float64 only, the same on larger meshes (``--scale-sizes``, where
 ``solver="auto"`` switches to the sparse host LU). Then ``fit_pose`` with ``rigidity=1`` on a ``--fit-points`` mesh (level 2, 20
 observed finest vertices): the local-global path (``rigidity_model="arap"``, the default)
 versus Levenberg-Marquardt (``"triangles"``; ``--no-lm`` skips it), cold and warm call times,
@@ -131,6 +133,53 @@ def scaling(n_points: int, args, diffffd, igl) -> dict:
     return out
 
 
+def new_pin_sets(mesh, args, diffffd, igl) -> dict:
+    """A new pin set on the same mesh, as the editor makes one: ``Pins(mesh, pins)`` and its
+    first update (float32), against libigl's ``arap_precomputation`` and its first
+    ``arap_solve``, taking turns, for ``--pin-sets`` sets of ``--pins`` to ``--pins + 7`` pins
+    (different counts). One untimed set first (diffffd compiles its solve once per process)."""
+    rng = np.random.default_rng(args.seed + 2)
+    V = np.ascontiguousarray(mesh.points, np.float64)
+    F = mesh.triangles.astype(np.int64)
+    t0 = time.perf_counter()
+    warm = diffffd.Pins(mesh, choose_pins(V, args.pins), iterations=args.iterations)
+    warm(V[choose_pins(V, args.pins)]).block_until_ready()
+    out = {"first_pin_set_with_compile_s": time.perf_counter() - t0, "pin_sets": args.pin_sets}
+    times: dict = {"diffffd_setup": [], "diffffd_total": [], "libigl_setup": [], "libigl_total": []}
+    for j in range(args.pin_sets):
+        k = args.pins + int(rng.integers(0, 8))
+        pins = np.sort(rng.choice(mesh.n_points, k, replace=False))
+        targets = V[pins] + rng.normal(0, 5.0, (k, 2))
+        order = ("diffffd", "libigl") if j % 2 == 0 else ("libigl", "diffffd")
+        for name in order:
+            if name == "diffffd":
+                t0 = time.perf_counter()
+                p = diffffd.Pins(mesh, pins, iterations=args.iterations)
+                t1 = time.perf_counter()
+                np.asarray(p(targets))
+            elif igl is not None:
+                t0 = time.perf_counter()
+                data = igl.ARAPData()
+                data.max_iter = args.iterations
+                igl.arap_precomputation(V, F, 2, pins.astype(np.int32), data)
+                t1 = time.perf_counter()
+                igl.arap_solve(np.ascontiguousarray(targets), data, V)
+            else:
+                continue
+            t2 = time.perf_counter()
+            times[f"{name}_setup"].append(t1 - t0)
+            times[f"{name}_total"].append(t2 - t0)
+    for key, v in times.items():
+        if v:
+            out[f"{key}_ms"] = 1e3 * float(np.median(v))
+    if igl is not None:
+        out["setup_ratio_vs_libigl"] = out["diffffd_setup_ms"] / out["libigl_setup_ms"]
+        out["setup_and_first_update_ratio_vs_libigl"] = (
+            out["diffffd_total_ms"] / out["libigl_total_ms"]
+        )
+    return out
+
+
 def fit_comparison(args, diffffd) -> dict:
     """``fit_pose`` with rigidity: local-global (``rigidity_model="arap"``) versus the nonlinear
     solver (``"triangles"``, Levenberg-Marquardt) on the same surface, pose and weights."""
@@ -178,6 +227,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--updates", type=int, default=40)
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--pin-sets", type=int, default=20, help="new pin sets timed (0: skip)")
     ap.add_argument(
         "--fit-points", type=int, default=100, help="fit_pose comparison mesh size (0: skip)"
     )
@@ -275,6 +325,8 @@ def main(argv=None) -> dict:
             m["energy_ratio_vs_libigl_max"] = float(ratio.max())
     for name in results:
         del metrics[name]["_energies"]
+    if args.pin_sets:
+        metrics["new_pin_set"] = new_pin_sets(mesh, args, diffffd, igl)
     metrics["scaling"] = [scaling(n, args, diffffd, igl) for n in args.scale_sizes]
     if args.fit_points:
         metrics["fit_pose_rigidity"] = fit_comparison(args, diffffd)
@@ -296,6 +348,20 @@ def main(argv=None) -> dict:
         print(
             f"{row['n_points']} points ({row['solver']} solve, prefactor "
             f"{row['prefactor_s']:.2f} s): {row['update_ms']:.1f} ms/update{peer}"
+        )
+    if args.pin_sets:
+        ps = metrics["new_pin_set"]
+        peer = (
+            f"; libigl arap_precomputation {ps['libigl_setup_ms']:.1f} ms, with its first solve "
+            f"{ps['libigl_total_ms']:.1f} ms (ratios {ps['setup_ratio_vs_libigl']:.1f}x, "
+            f"{ps['setup_and_first_update_ratio_vs_libigl']:.1f}x)"
+            if "libigl_setup_ms" in ps
+            else ""
+        )
+        print(
+            f"new pin set ({args.pins}-{args.pins + 7} pins, median of {args.pin_sets}): Pins() "
+            f"{ps['diffffd_setup_ms']:.1f} ms, with its first update {ps['diffffd_total_ms']:.1f} "
+            f"ms{peer}; the first set in the process (compile) {ps['first_pin_set_with_compile_s']:.2f} s"
         )
     if args.fit_points:
         f = metrics["fit_pose_rigidity"]
