@@ -172,11 +172,19 @@ def _ell_apply(cols, weights, x):
     acc = []
     for j in range(x.shape[1]):
         xj = x[:, j]
-        total = w[0] * xj[cols[0]]
+        total = w[0] * _take(xj, cols[0])
         for k in range(1, cols.shape[0]):
-            total = total + w[k] * xj[cols[k]]
+            total = total + w[k] * _take(xj, cols[k])
         acc.append(total)
     return jnp.stack(acc, axis=1)
+
+
+def _take(x, index):
+    """``x[index]`` for indices known to be valid (stencil columns, built on the host): no
+    clamping in the gather (XLA's CPU gathers with runtime indices clamp each one, which made
+    an evaluation with the map passed as an argument twice as slow as with the map baked in
+    as a constant)."""
+    return x.at[index].get(mode="promise_in_bounds")
 
 
 @jax.custom_jvp
@@ -224,7 +232,7 @@ def _coo_product(coo: StencilArrays, x, n_out: int):
     return jnp.stack(
         [
             jax.ops.segment_sum(
-                w * x[coo.cols, j], coo.rows, num_segments=n_out, indices_are_sorted=True
+                w * _take(x[:, j], coo.cols), coo.rows, num_segments=n_out, indices_are_sorted=True
             )
             for j in range(x.shape[1])
         ],

@@ -291,6 +291,27 @@ def evaluate_map(
 
 
 _evaluate = jax.jit(evaluate_map)
+
+# Surfaces of at most this many finest vertices evaluate concrete poses on the host, with the
+# composed stencil (bench_surface.py: composing it costs at most ~30 ms there, and the CSR
+# product takes microseconds where a jitted call pays 0.1-1 ms of dispatch and padding).
+_HOST_VERTICES = 16384
+# Up to this many (1 024 control points at level 4) the composed stencil is built in the
+# background for later concrete calls (1.3 s and 23 MB there); larger surfaces stay on the
+# jitted path.
+_HOST_VERTICES_MAX = 300_000
+
+
+def _host_eligible(*arrays) -> bool:
+    """Concrete arrays on a CPU device (not traced, not on an accelerator)."""
+    for v in arrays:
+        if isinstance(v, jax.core.Tracer):
+            return False
+        if isinstance(v, jax.Array) and any(d.platform != "cpu" for d in v.devices()):
+            return False
+    return True
+
+
 _evaluate.__doc__ = "evaluate_map, compiled (its example runs once, under evaluate_map)."
 
 
@@ -797,11 +818,49 @@ class Surface:
             [7.5 7.5]
         """
         x, t, a = self._check_pose(points, tension, normal)
+        if _host_eligible(x, t, a) and self._host_ready(limit):
+            return self._evaluate_host(x, t, a, limit)
         padded, n_b, k_b = self._padded_map(limit)
         out = _evaluate(
             padded, _pad_rows(x, n_b, 0.0), _pad_rows(t, k_b, 1.0), _pad_rows(a, k_b, 0.0)
         )
         return _take_rows(out, self.n_vertices)
+
+    def _host_ready(self, limit: bool) -> bool:
+        """Whether concrete poses evaluate on the host (:meth:`_evaluate_host`): small surfaces
+        compose their stencil at once; up to :data:`_HOST_VERTICES_MAX` finest vertices it is
+        composed in a background thread on the first call (the jitted path serves meanwhile)."""
+        key = ("host", bool(limit))
+        if key in self._device:
+            return True
+        if self.n_vertices <= _HOST_VERTICES:
+            self._device[key] = self._composed_csr(limit)
+            return True
+        if self.n_vertices <= _HOST_VERTICES_MAX and ("composing", key) not in self._device:
+            self._device["composing", key] = True
+
+            def compose_later():
+                self._device[key] = self._composed_csr(limit)
+
+            threading.Thread(target=compose_later, daemon=True).start()
+        return False
+
+    def _composed_csr(self, limit: bool) -> sp.csr_matrix:
+        with _no_hugepages():
+            return (self.limit_stencil if limit else self.level_stencil).to_csr()
+
+    def _evaluate_host(self, x, t, a, limit: bool) -> Array:
+        """Concrete CPU poses: ghosts in NumPy and one ``scipy.sparse`` CSR product of the
+        composed stencil (in the pose's dtype), no XLA dispatch and no padding; the same values
+        as the jitted path up to float rounding. On this 2-core CPU the composed product beats
+        XLA's gathers of the factors at every size measured (``bench_surface.py``)."""
+        dtype = np.dtype(x.dtype)
+        key = ("host", bool(limit), dtype.str)
+        if key not in self._device:
+            self._device[key] = self._device["host", bool(limit)].astype(dtype)
+        p, tt, aa = (np.asarray(v) for v in (x, t, a))
+        ext = np.concatenate([p, ghost_positions(self.layout, p, tt, aa, xp=np).astype(dtype)])
+        return jax.device_put(self._device[key] @ ext)
 
     def extended_points(
         self,

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from jax.test_util import check_grads
 
+import diffffd._surface as surfmod
 from diffffd import Surface, add_points, mesh_from_points, render, set_interpolating
 from diffffd._render import _render_jit
 from diffffd._stencil import size_bucket
@@ -47,7 +48,9 @@ def test_size_buckets():
         assert b >= max(n, 8) and b <= 1.5 * max(n, 8)
 
 
-def test_a_new_topology_of_similar_size_is_not_recompiled(net):
+def test_a_new_topology_of_similar_size_is_not_recompiled(net, monkeypatch):
+    monkeypatch.setattr(surfmod, "_HOST_VERTICES", 0)  # the jitted path (not the host one)
+    monkeypatch.setattr(surfmod, "_HOST_VERTICES_MAX", 0)
     image = np.random.default_rng(1).uniform(0, 1, (128, 128, 3))
     _edit_once(net, image)
     evals, renders = _evaluate._cache_size(), _render_jit._cache_size()

@@ -13,6 +13,7 @@ from hypothesis import assume, given
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
+import diffffd._surface as surfmod
 from diffffd import ControlMesh, GhostError, MeshError, Surface
 from diffffd._loop import tangent_masks
 from diffffd._surface import _evaluate
@@ -207,7 +208,9 @@ def test_float32_by_default_follows_input_dtype(small_surface):
     np.testing.assert_allclose(np.asarray(out), small_surface.rest, atol=1e-3)
 
 
-def test_new_poses_do_not_retrace(small_surface):
+def test_new_poses_do_not_retrace(small_surface, monkeypatch):
+    monkeypatch.setattr(surfmod, "_HOST_VERTICES", 0)  # the jitted path (not the host one)
+    monkeypatch.setattr(surfmod, "_HOST_VERTICES_MAX", 0)
     s = small_surface
     x = jnp.asarray(GRID[0])
     s.evaluate(x)
@@ -256,3 +259,26 @@ def test_ghost_errors_carry_the_vertex_and_triangle():
         Surface(ControlMesh(pts, tri, interpolating=[5], normal=[2.8]), levels=1)
     assert info.value.vertex == 5
     assert info.value.triangle is not None and 5 in tri[info.value.triangle]
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_host_path_matches_the_jitted_path(dtype, monkeypatch):
+    # Concrete CPU poses take the host path (composed CSR); under jit the factorized JAX path.
+    mesh = ControlMesh(*zoo.jittered_grid(6, 5, seed=4), interpolating=[0, 8, 14])
+    s = Surface(mesh, levels=2)
+    rng = np.random.default_rng(0)
+    x = (mesh.points + rng.normal(0, 0.5, mesh.points.shape)).astype(dtype)
+    t, a = np.array([1.5, 0.7, 2.0], dtype), np.array([0.2, -0.1, 0.0], dtype)
+    tol = 1e-9 if dtype == np.float64 else 2e-3
+    calls = []
+    monkeypatch.setattr(s, "_evaluate_host", lambda *args: calls.append(1) or orig(*args))
+    orig = Surface._evaluate_host.__get__(s)
+    for limit in (True, False):
+        host = s.evaluate(x, tension=t, normal=a, limit=limit)
+        jitted = jax.jit(
+            lambda p, tt, aa, lim=limit: s.evaluate(p, tension=tt, normal=aa, limit=lim)
+        )
+        ref = jitted(jnp.asarray(x), jnp.asarray(t), jnp.asarray(a))
+        assert host.dtype == ref.dtype == jnp.dtype(dtype)
+        np.testing.assert_allclose(np.asarray(host), np.asarray(ref), rtol=0, atol=tol)
+    assert len(calls) == 2
