@@ -2,8 +2,10 @@
 
     python experiments/bench_surface.py [--sizes 100 1000 10000] [--levels 1 2 3 4]
 
-For each control mesh size and level: host build time of ``Surface``; JAX evaluation of the
-limit positions (jitted, float32) and its VJP with respect to the control points; and, in the
+For each control mesh size and level: host build time of ``Surface``; ``surface.evaluate`` of
+a concrete pose (float32: the host path with the composed stencil where the surface has one,
+after its background composition), the same inside ``jax.jit`` (the factorized JAX path) and
+its VJP with respect to the control points (jitted); and, in the
 same process on the same data, the stencil as a ``scipy.sparse`` CSR matrix applied to the
 extended control points (forward) and its transpose to the cotangent (VJP). Writes
 ``config.json`` and ``metrics.json`` to ``experiments/results/bench_surface/``.
@@ -48,6 +50,8 @@ def run_case(n_points: int, levels: int, *, n_tags: int = 8, seed: int = 0) -> d
 
     pose = jnp.asarray(pts + rng.normal(scale=2.0, size=pts.shape), dtype=jnp.float32)
     fwd = lambda: surface.evaluate(pose).block_until_ready()  # noqa: E731
+    jitted = jax.jit(surface.evaluate)  # traced: the factorized JAX path
+    jit_fwd = lambda: jitted(pose).block_until_ready()  # noqa: E731
 
     @jax.jit
     def vjp(x, ct):
@@ -58,7 +62,11 @@ def run_case(n_points: int, levels: int, *, n_tags: int = 8, seed: int = 0) -> d
     t_c = time.perf_counter()
     fwd()
     compile_fwd_s = time.perf_counter() - t_c
+    jit_fwd()
+    # Large surfaces compose their stencil in the background on the first concrete call.
+    host_ready = _wait_for_host(surface)
     t_fwd = timeit(fwd)
+    t_jit = timeit(jit_fwd)
     t_bwd = timeit(bwd)
 
     S = surface.limit_stencil.to_csr().astype(np.float32)
@@ -76,14 +84,30 @@ def run_case(n_points: int, levels: int, *, n_tags: int = 8, seed: int = 0) -> d
         "stencil_nnz": int(surface.limit_stencil.nnz),
         "build_s": build_s,
         "compile_forward_s": compile_fwd_s,
+        "forward_path": "host CSR" if host_ready else "jitted",
         "jax_forward_s": t_fwd,
+        "jitted_forward_s": t_jit,
+        "jitted_ratio_vs_scipy": t_jit / t_sp_fwd,
         "jax_vjp_s": t_bwd,
         "scipy_forward_s": t_sp_fwd,
         "scipy_vjp_s": t_sp_bwd,
         "forward_ratio_jax_over_scipy": t_fwd / t_sp_fwd,
         "vjp_over_forward": t_bwd / t_fwd,
+        "vjp_over_jitted_forward": t_bwd / t_jit,
         "max_abs_diff_vs_scipy": err,
     }
+
+
+def _wait_for_host(surface, timeout: float = 60.0) -> bool:
+    """Wait (at most ``timeout`` s) until the surface evaluates concrete poses on the host."""
+    t0 = time.perf_counter()
+    while time.perf_counter() - t0 < timeout:
+        if ("host", True) in surface._device:
+            return True
+        if ("composing", ("host", True)) not in surface._device:
+            return False  # too large: it stays on the jitted path
+        time.sleep(0.05)
+    return False
 
 
 def main(argv=None) -> int:
@@ -96,8 +120,8 @@ def main(argv=None) -> int:
     rows = []
     header = (
         f"{'points':>7} {'L':>2} {'fine verts':>10} {'nnz':>10} {'build s':>8} "
-        f"{'jax fwd ms':>10} {'scipy ms':>9} {'jax/scipy':>9} {'jax vjp ms':>10} "
-        f"{'scipy vjp':>9} {'vjp/fwd':>7}"
+        f"{'fwd ms':>8} {'scipy ms':>9} {'fwd/scipy':>9} {'jit ms':>8} {'jit/scipy':>9} "
+        f"{'vjp ms':>8} {'scipy vjp':>9} {'vjp/jit':>7}"
     )
     print(header)
     for n in args.sizes:
@@ -106,10 +130,11 @@ def main(argv=None) -> int:
             rows.append(r)
             print(
                 f"{r['control_points']:>7} {L:>2} {r['finest_vertices']:>10} {r['stencil_nnz']:>10} "
-                f"{r['build_s']:>8.3f} {1e3 * r['jax_forward_s']:>10.3f} "
+                f"{r['build_s']:>8.3f} {1e3 * r['jax_forward_s']:>8.3f} "
                 f"{1e3 * r['scipy_forward_s']:>9.3f} {r['forward_ratio_jax_over_scipy']:>9.2f} "
-                f"{1e3 * r['jax_vjp_s']:>10.3f} {1e3 * r['scipy_vjp_s']:>9.3f} "
-                f"{r['vjp_over_forward']:>7.2f}",
+                f"{1e3 * r['jitted_forward_s']:>8.3f} {r['jitted_ratio_vs_scipy']:>9.2f} "
+                f"{1e3 * r['jax_vjp_s']:>8.3f} {1e3 * r['scipy_vjp_s']:>9.3f} "
+                f"{r['vjp_over_jitted_forward']:>7.2f}",
                 flush=True,
             )
             write_json(out / "metrics.json", rows)
