@@ -538,7 +538,11 @@ def _render(r: Renderer, positions: Array, image: Array, background: Array, k: i
     pos_k = positions * k + (k - 1) / 2.0 if k > 1 else positions
     tile = r.tiles[min(k, len(r.tiles)) - 1]
     zbuf = _zbuffer(hs, ws, tile, False)(r, jax.lax.stop_gradient(pos_k))
-    maps = _texture_maps(r, pos_k, dtype)
+    # One row of the eight texture-map values per z-buffer key (row 0: no triangle; any
+    # finite row, masked below), so a pixel gathers one contiguous row instead of a triangle
+    # index and then eight scattered values.
+    table = jnp.stack(_texture_maps(r, pos_k, dtype), axis=1)[r.by_key]
+    table = jnp.concatenate([table[:1], table], axis=0)
     pre_src = _premultiplied(src) if has_alpha else src
     bg_pre = _premultiplied(bg) if has_alpha else bg
 
@@ -559,8 +563,8 @@ def _render(r: Renderer, positions: Array, image: Array, background: Array, k: i
             )
         else:
             bg_, bg_pre_ = bg, bg_pre
-        t = r.by_key[jnp.maximum(z - 1, 0)]
-        ax_, ay_, u0, v0, j00, j01, j10, j11 = (m[t] for m in maps)
+        row = table.at[z].get(mode="promise_in_bounds")  # keys are 0..M by construction
+        ax_, ay_, u0, v0, j00, j01, j10, j11 = (row[:, i] for i in range(8))
         pix = jnp.arange(z.shape[0], dtype=jnp.int32)
         dx = (pix % ws).astype(dtype) - ax_
         dy = (row0 + pix // ws).astype(dtype) - ay_
