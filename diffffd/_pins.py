@@ -27,10 +27,16 @@ Each iteration of the local-global solve:
   (SuperLU), called back once per iteration through ``jax.pure_callback`` inside
   ``lax.custom_linear_solve`` (so it still differentiates and batches).
 
-The iterations run in one jitted ``lax.fori_loop``, compiled once per mesh size, pin count,
-dtype and iteration count, and reused for every new target (with the dense solve, also by
-every other :class:`Pins` of the same sizes; a sparse one compiles once per :class:`Pins`). The result is differentiable in the targets (and the initial
-guess) by unrolling the fixed iterations. Pins are control points: for an interpolating vertex
+The iterations run in one jitted ``lax.fori_loop``, reused for every new target. Its arrays
+(points, triangles, pins, the dense blocks or the sparse triple) are padded to size buckets
+shared by the process (:func:`diffffd._stencil.shared_buckets`; a fine grid for the blocks,
+whose cost is quadratic; pin counts in steps of 1.5x from 16), so a new pin set of a similar
+mesh, with another pin count, reuses the compiled solve: the host LU is found by an integer
+key, and what is host-only lives in a field equal for every :class:`Pins` (``_Host``). The
+compiled program depends on the bucketed sizes, the dtype, the iteration count and the
+number of dense blocks. Prefactoring runs OpenBLAS on one thread (on a loaded 2-core machine
+its threads made a 1 000-point setup 15x slower). The result is differentiable in the
+targets (and the initial guess) by unrolling the fixed iterations. Pins are control points: for an interpolating vertex
 the surface passes through its pin; for a plain Loop vertex the surface only follows it.
 """
 

@@ -10,7 +10,11 @@ limit masks (:mod:`diffffd._loop`) into two static stencils (:mod:`diffffd._sten
 never retrace it. Its arrays (control points, tags, ghosts, the stencil as one fixed-width
 bucket of rows) are padded to size buckets shared by the whole process
 (:func:`diffffd._stencil.shared_buckets`), so a new topology of similar size -- the next edit
-in an editor -- reuses the compiled evaluation instead of recompiling. It works under
+in an editor -- reuses the compiled evaluation instead of recompiling. A concrete pose
+on the CPU (not traced: no ``jit``, ``grad`` or ``vmap`` around the call) is evaluated on the
+host instead, by one ``scipy.sparse`` product of the composed stencil, where the surface has
+it (up to 16 384 finest vertices composed at once, up to 300 000 in a background thread after
+the first call): no XLA dispatch, and faster than XLA's gathers on this CPU. It works under
 ``jax.grad``, ``jax.jacfwd`` and ``jax.vmap`` and is differentiable in ``points``,
 ``tension`` and ``normal``.
 
