@@ -13,8 +13,8 @@ bucket of rows) are padded to size buckets shared by the whole process
 in an editor -- reuses the compiled evaluation instead of recompiling. A concrete pose
 on the CPU (not traced: no ``jit``, ``grad`` or ``vmap`` around the call) is evaluated on the
 host instead, by one ``scipy.sparse`` product of the composed stencil, where the surface has
-it (up to 16 384 finest vertices composed at once, up to 300 000 in a background thread after
-the first call): no XLA dispatch, and faster than XLA's gathers on this CPU. It works under
+it (up to 16 384 finest vertices composed at once, up to 300 000 in a background thread from
+the third call): no XLA dispatch, and faster than XLA's gathers on this CPU. It works under
 ``jax.grad``, ``jax.jacfwd`` and ``jax.vmap`` and is differentiable in ``points``,
 ``tension`` and ``normal``.
 
@@ -304,6 +304,7 @@ _HOST_VERTICES = 16384
 # background for later concrete calls (1.3 s and 23 MB there); larger surfaces stay on the
 # jitted path.
 _HOST_VERTICES_MAX = 300_000
+_HOST_AFTER_CALLS = 3
 
 
 def _host_eligible(*arrays) -> bool:
@@ -833,14 +834,22 @@ class Surface:
     def _host_ready(self, limit: bool) -> bool:
         """Whether concrete poses evaluate on the host (:meth:`_evaluate_host`): small surfaces
         compose their stencil at once; up to :data:`_HOST_VERTICES_MAX` finest vertices it is
-        composed in a background thread on the first call (the jitted path serves meanwhile)."""
+        composed in a background thread from the :data:`_HOST_AFTER_CALLS`-th concrete call (a
+        surface evaluated once or twice, an editor's passing topology, does not pay for it; the
+        jitted path serves meanwhile)."""
         key = ("host", bool(limit))
         if key in self._device:
             return True
         if self.n_vertices <= _HOST_VERTICES:
             self._device[key] = self._composed_csr(limit)
             return True
-        if self.n_vertices <= _HOST_VERTICES_MAX and ("composing", key) not in self._device:
+        calls = self._device.get(("eager calls", key), 0) + 1
+        self._device["eager calls", key] = calls
+        if (
+            self.n_vertices <= _HOST_VERTICES_MAX
+            and calls >= _HOST_AFTER_CALLS
+            and ("composing", key) not in self._device
+        ):
             self._device["composing", key] = True
 
             def compose_later():

@@ -63,7 +63,9 @@ def run_case(n_points: int, levels: int, *, n_tags: int = 8, seed: int = 0) -> d
     fwd()
     compile_fwd_s = time.perf_counter() - t_c
     jit_fwd()
-    # Large surfaces compose their stencil in the background on the first concrete call.
+    # Large surfaces compose their stencil in the background from the third concrete call.
+    fwd()
+    fwd()
     host_ready = _wait_for_host(surface)
     t_fwd = timeit(fwd)
     t_jit = timeit(jit_fwd)

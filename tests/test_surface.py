@@ -282,3 +282,22 @@ def test_host_path_matches_the_jitted_path(dtype, monkeypatch):
         assert host.dtype == ref.dtype == jnp.dtype(dtype)
         np.testing.assert_allclose(np.asarray(host), np.asarray(ref), rtol=0, atol=tol)
     assert len(calls) == 2
+
+
+def test_large_surfaces_compose_for_the_host_in_the_background(monkeypatch):
+    import time
+
+    monkeypatch.setattr(surfmod, "_HOST_VERTICES", 0)  # every surface counts as large here
+    mesh = ControlMesh(*zoo.jittered_grid(5, 5, seed=1), interpolating=[6])
+    s = Surface(mesh, levels=1)
+    x = mesh.points + 0.25
+    ref = np.asarray(jax.jit(s.evaluate)(jnp.asarray(x)))
+    for _ in range(surfmod._HOST_AFTER_CALLS - 1):  # the first calls: jitted, nothing composed
+        np.testing.assert_allclose(np.asarray(s.evaluate(x)), ref, atol=1e-9)
+        assert ("composing", ("host", True)) not in s._device
+    s.evaluate(x)
+    t0 = time.perf_counter()
+    while ("host", True) not in s._device and time.perf_counter() - t0 < 60:
+        time.sleep(0.01)
+    assert s._host_ready(True)
+    np.testing.assert_allclose(np.asarray(s.evaluate(x)), ref, atol=1e-9)
