@@ -132,9 +132,17 @@ class FitResult:
         """Steps of each stage (pyramid levels coarse to fine), each within its limit."""
         return tuple(int(h["steps"]) for h in self.history) or (self.steps,)
 
-    def mesh(self, mesh: ControlMesh) -> ControlMesh:
-        """``mesh`` with the fitted points, tensions and normals (validated; may raise
-        :class:`~diffffd._errors.MeshError` if the fit folded a control triangle)."""
+    def mesh(self, mesh: ControlMesh | None = None) -> ControlMesh:
+        """``mesh`` (default: the fitted surface's own mesh) with the fitted points, tensions
+        and normals (validated; may raise :class:`~diffffd._errors.MeshError` if the fit folded
+        a control triangle)."""
+        if mesh is None:
+            if self.surface is None:
+                raise FitError(
+                    "this FitResult holds no surface; pass the mesh that was fitted: "
+                    "result.mesh(mesh)."
+                )
+            mesh = self.surface.mesh
         return mesh.replace(points=self.points, tension=self.tension, normal=self.normal)
 
     def field(self, shape: tuple[int, int] | None = None, *, target_shape=None):

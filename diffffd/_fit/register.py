@@ -1,0 +1,455 @@
+"""One-call image registration: :func:`register` (docs/method.md §Registration).
+
+``register(source, target)`` makes a control mesh covering the source (a regular triangle grid
+one spacing beyond every image edge), estimates the motion quickly (:mod:`diffffd._fit.flow`:
+OpenCV DIS when installed, else a coarse-to-fine search of this package's own), cuts slits
+along the motion boundaries that estimate shows, fits the mesh to the estimate (one sparse
+linear least-squares solve: the flow at every other pixel as landmarks, weighted by its
+forward-backward consistency), refines photometrically (the redescending Cauchy penalty with
+its scale estimated from the residuals, and the consistent part of the estimate as weak
+landmarks), then inserts control points where the warped residual stays high and refits from
+the current pose, within a budget. The result is an ordinary :class:`FitResult` that carries
+its own (refined, possibly slit) surface: ``result.field()``, ``result.report()`` and
+``result.mesh()`` need nothing else.
+
+Grid surfaces are cached per image shape and spacing (a second call on the same shapes skips
+building them); the pixel rows of each surface are cached by the image fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import time
+
+import numpy as np
+import scipy.sparse as sp
+
+from diffffd._errors import FitError
+from diffffd._fit.flow import Flow, initial_flow
+from diffffd._fit.options import as_weight
+from diffffd._fit.report import FitResult
+from diffffd._mesh import ControlMesh
+from diffffd._surface import Surface
+
+__all__ = ["RegisterSettings", "register", "grid_mesh"]
+
+INITIAL = ("auto", "dis", "search", "none")
+
+
+@dataclasses.dataclass(frozen=True)
+class RegisterSettings:
+    """The settings of :func:`register`; the defaults serve photographs and smooth pairs alike.
+
+    Attributes:
+        spacing: control point spacing (px) of the grid made when no mesh is given;
+            ``"auto"``: ``clip(min(H, W) / 24, 6, 16)``.
+        subdivision: Loop subdivision levels of the surface.
+        initial: the fast initial estimate: ``"auto"`` (OpenCV DIS when installed, else the
+            search), ``"dis"``, ``"search"`` or ``"none"`` (start at rest).
+        levels: pyramid levels of the photometric refinement (``"auto"``: 1 after an initial
+            estimate, else 3 with L2 on the coarse levels: graduated robustness).
+        smoothness: weight of the control Laplacian in the photometric refinement.
+        flow_smoothness: its weight in the fit to the initial flow.
+        flow_weight: weight of the consistent initial flow as landmarks in the refinement
+            (0: photometric only).
+        foldover: weight of the fold-over barrier.
+        max_steps: host solver steps per pyramid level and per refinement round.
+        refine_rounds: rounds of residual-driven refinement (0: none).
+        refine_fraction: at most this share of the control triangles is split per round.
+        slits: cut slits along motion boundaries of the initial estimate (made meshes only).
+        slit_jump: the flow difference (px) between neighbouring control triangles that
+            counts as a motion boundary.
+
+    Examples:
+        >>> RegisterSettings(refine_rounds=0).refine_rounds
+        0
+    """
+
+    spacing: float | str = "auto"
+    subdivision: int = 2
+    initial: str = "auto"
+    levels: int | str = "auto"
+    smoothness: float = 1e-4
+    flow_smoothness: float = 1e-3
+    flow_weight: float = 1e-3
+    foldover: float = 1e-3
+    max_steps: int = 30
+    refine_rounds: int = 1
+    refine_fraction: float = 0.1
+    slits: bool = True
+    slit_jump: float = 3.0
+
+    def __post_init__(self):
+        if self.initial not in INITIAL:
+            raise FitError(f"`initial` must be one of {INITIAL}; got {self.initial!r}.")
+        if not (self.spacing == "auto" or as_weight("spacing", self.spacing) >= 2):
+            raise FitError(f"`spacing` must be 'auto' or at least 2 px; got {self.spacing!r}.")
+        for name in ("smoothness", "flow_smoothness", "flow_weight", "foldover", "slit_jump"):
+            as_weight(name, getattr(self, name))
+        for name, lo in (("subdivision", 0), ("max_steps", 1), ("refine_rounds", 0)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                raise FitError(f"`{name}` must be an integer >= {lo}; got {v!r}.")
+        lv = self.levels
+        if lv != "auto" and (isinstance(lv, bool) or not isinstance(lv, (int, np.integer))
+                             or lv < 1):  # fmt: skip
+            raise FitError(f"`levels` must be 'auto' or a positive integer; got {lv!r}.")
+        if not 0 < float(self.refine_fraction) <= 1:
+            raise FitError(f"`refine_fraction` must be in (0, 1]; got {self.refine_fraction!r}.")
+
+
+# --- the mesh ---------------------------------------------------------------------------------
+
+
+def _auto_spacing(shape) -> float:
+    return float(np.clip(min(shape) / 24.0, 6.0, 16.0))
+
+
+def grid_mesh(shape: tuple[int, int], spacing: float) -> ControlMesh:
+    """A regular triangle grid covering an ``(H, W)`` image and one ``spacing`` beyond each edge
+    (alternating diagonals).
+
+    Examples:
+        >>> grid_mesh((20, 30), 10.0).n_points
+        30
+    """
+    h, w = int(shape[0]), int(shape[1])
+    nx = int(np.ceil((w - 1 + 2 * spacing) / spacing)) + 1
+    ny = int(np.ceil((h - 1 + 2 * spacing) / spacing)) + 1
+    xs = -spacing + np.arange(nx) * spacing
+    ys = -spacing + np.arange(ny) * spacing
+    gx, gy = np.meshgrid(xs, ys)
+    points = np.stack([gx.ravel(), gy.ravel()], 1)
+    j, i = np.mgrid[0 : ny - 1, 0 : nx - 1]
+    a = (j * nx + i).ravel()
+    b, c, e = a + 1, a + nx, a + nx + 1
+    even = ((i + j) % 2 == 0).ravel()
+    t1 = np.where(even[:, None], np.stack([a, b, e], 1), np.stack([a, b, c], 1))
+    t2 = np.where(even[:, None], np.stack([a, e, c], 1), np.stack([b, e, c], 1))
+    tri = np.stack([t1, t2], 1).reshape(-1, 3)
+    return ControlMesh(points, tri)
+
+
+@functools.lru_cache(maxsize=8)
+def _grid_surface(shape: tuple[int, int], spacing: float, levels: int) -> Surface:
+    """The grid surface of a shape (cached: a second call on the same shapes reuses it)."""
+    return Surface(grid_mesh(shape, spacing), levels=levels)
+
+
+def _edge_faces(triangles: np.ndarray):
+    """``(edges (E, 2) sorted, faces (E, 2))`` of the interior edges (two faces each)."""
+    e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
+    f = np.tile(np.arange(triangles.shape[0]), 3)
+    key = np.sort(e, axis=1)
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    key, f = key[order], f[order]
+    same = np.all(key[1:] == key[:-1], axis=1)
+    idx = np.flatnonzero(same)
+    return key[idx], np.stack([f[idx], f[idx + 1]], 1)
+
+
+def slit_mesh(mesh: ControlMesh, cut_edges: np.ndarray) -> tuple[ControlMesh, np.ndarray]:
+    """``mesh`` cut open along interior edges ``(K, 2)``: every vertex whose faces fall into
+    several fans (joined across edges that are not cut) gets one copy per further fan (a slit;
+    the copies coincide). Returns ``(mesh, origin)``, ``origin[v]`` the input vertex of ``v``.
+
+    Examples:
+        >>> m = grid_mesh((10, 10), 5.0)
+        >>> edges, _ = _edge_faces(m.triangles)
+        >>> row = edges[np.all(np.isclose(m.points[edges][:, :, 1], 4.0), axis=1)]
+        >>> cut, origin = slit_mesh(m, row)
+        >>> cut.n_points > m.n_points, origin.shape == (cut.n_points,)
+        (True, True)
+    """
+    tri = np.asarray(mesh.triangles)
+    edges, faces = _edge_faces(tri)
+    cut = {tuple(e) for e in np.sort(np.asarray(cut_edges, np.int64).reshape(-1, 2), axis=1)}
+    keep = np.array([tuple(e) not in cut for e in edges], bool)
+    # faces joined at a vertex when they share an uncut edge through it: label fans per vertex
+    m = tri.shape[0]
+    corners = tri.reshape(-1)
+    face_of = np.repeat(np.arange(m), 3)
+    # union-find over (vertex, face) corners, joined across kept edges
+    node = {(int(v), int(f)): k for k, (v, f) in enumerate(zip(corners, face_of))}
+    parent = np.arange(corners.size)
+
+    def find(k):
+        while parent[k] != k:
+            parent[k] = parent[parent[k]]
+            k = parent[k]
+        return k
+
+    for (u, v), (f, g) in zip(edges[keep], faces[keep]):
+        for x in (int(u), int(v)):
+            a, b = find(node[(x, int(f))]), find(node[(x, int(g))])
+            if a != b:
+                parent[a] = b
+    roots = np.array([find(k) for k in range(corners.size)])
+    points = [p for p in np.asarray(mesh.points)]
+    origin = list(range(mesh.n_points))
+    first: dict[int, int] = {}
+    new_corner = corners.copy()
+    for k in range(corners.size):
+        v, r = int(corners[k]), int(roots[k])
+        if v not in first:
+            first[v] = r
+            continue
+        if first[v] == r:
+            continue
+        key = (v, r)
+        if key not in node:  # a new copy for this fan
+            node[key] = len(points)
+            points.append(points[v])
+            origin.append(v)
+        new_corner[k] = node[key]
+    out = ControlMesh(np.asarray(points), new_corner.reshape(-1, 3), layers=mesh.layers)
+    return out, np.asarray(origin)
+
+
+def _motion_cuts(mesh: ControlMesh, flow: Flow, jump: float) -> np.ndarray:
+    """Interior edges of ``mesh`` across which the initial flow jumps by more than ``jump`` px
+    (the median flow of the pixels near each face's centroid on both sides), kept only in
+    chains of at least two edges (single edges are noise)."""
+    from scipy.ndimage import median_filter
+
+    tri = np.asarray(mesh.triangles)
+    pts = np.asarray(mesh.points)
+    f = np.stack([median_filter(flow.flow[..., k], 5, mode="nearest") for k in range(2)], -1)
+    h, w = f.shape[:2]
+    c = pts[tri].mean(axis=1)
+    ix = np.clip(np.rint(c[:, 0]).astype(int), 0, w - 1)
+    iy = np.clip(np.rint(c[:, 1]).astype(int), 0, h - 1)
+    fc = f[iy, ix]
+    conf = flow.confidence[iy, ix]
+    edges, faces = _edge_faces(tri)
+    d = np.linalg.norm(fc[faces[:, 0]] - fc[faces[:, 1]], axis=1)
+    trusted = np.minimum(conf[faces[:, 0]], conf[faces[:, 1]]) > 0.1
+    sel = edges[(d > jump) & trusted]
+    if sel.size == 0:
+        return sel.reshape(0, 2)
+    n = mesh.n_points
+    adj = sp.coo_matrix((np.ones(len(sel)), (sel[:, 0], sel[:, 1])), shape=(n, n))
+    from scipy.sparse.csgraph import connected_components
+
+    _, label = connected_components(adj, directed=False)
+    size = np.bincount(label[sel[:, 0]], minlength=label.max() + 1)
+    return sel[size[label[sel[:, 0]]] >= 2]
+
+
+# --- the stages ---------------------------------------------------------------------------------
+
+
+def _grey(image: np.ndarray) -> np.ndarray:
+    return image[..., :3].mean(axis=2) if image.ndim == 3 else image
+
+
+def _flow_landmarks(surface: Surface, flow: Flow, step: int = 2, min_confidence: float = 0.0):
+    """``(source (P, 2), target (P, 2), weights (P,))``: the flow every ``step`` px, where
+    the rest surface covers the pixel (not in a slit's gap)."""
+    from diffffd._locate import locate_points
+
+    h, w = flow.flow.shape[:2]
+    yy, xx = np.mgrid[step // 2 : h : step, step // 2 : w : step]
+    yy, xx = yy.ravel(), xx.ravel()
+    src = np.stack([xx, yy], 1).astype(np.float64)
+    wts = flow.confidence[yy, xx]
+    inside = locate_points(src, np.asarray(surface.rest), np.asarray(surface.triangles)).inside
+    keep = (wts > min_confidence) & inside
+    return src[keep], (src + flow.flow[yy, xx])[keep], wts[keep]
+
+
+def _fit_to_flow(surface: Surface, flow: Flow, settings: RegisterSettings) -> FitResult:
+    from diffffd._fit.api import fit_landmarks
+
+    src, tgt, wts = _flow_landmarks(surface, flow)
+    return fit_landmarks(
+        surface, src, tgt, weights=wts, smoothness=settings.flow_smoothness, max_steps=1
+    )
+
+
+def _photometric(surface, source, target, points0, settings, flow, levels, penalty):
+    from diffffd._fit.api import fit_image
+
+    landmarks = None
+    if flow is not None and settings.flow_weight > 0:
+        src, tgt, _ = _flow_landmarks(surface, flow, step=4, min_confidence=0.5)
+        landmarks = (src, tgt) if len(src) else None
+    return fit_image(
+        surface,
+        source,
+        target,
+        penalty=penalty,
+        penalty_scale="auto" if penalty != "l2" else 0.05,
+        landmarks=landmarks,
+        landmark_weight=settings.flow_weight or 1e-3,
+        points0=points0,
+        smoothness=settings.smoothness,
+        foldover=settings.foldover,
+        levels=levels,
+        max_steps=settings.max_steps,
+        progress=False,
+    )
+
+
+def _face_residuals(result: FitResult, source, target) -> np.ndarray:
+    """Mean absolute warped residual over the source pixels of each control triangle."""
+    from diffffd._fit.flow import _sample
+
+    surface = result.surface
+    field = result.field()
+    h, w = source.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    d = field.source_to_target
+    g_src, g_tgt = _grey(source), _grey(target)
+    warped = _sample(g_tgt, xx + d[..., 0], yy + d[..., 1])
+    r = np.abs(warped - g_src)
+    mesh = surface.mesh
+    from diffffd._locate import locate_points
+
+    loc = locate_points(np.stack([xx.ravel(), yy.ravel()], 1), mesh.points, mesh.triangles)
+    inside = loc.inside & field.source_valid.ravel()
+    sums = np.bincount(loc.triangle[inside], r.ravel()[inside], minlength=mesh.n_triangles)
+    count = np.bincount(loc.triangle[inside], minlength=mesh.n_triangles)
+    return np.where(count > 0, sums / np.maximum(count, 1), 0.0)
+
+
+def _refined(result: FitResult, residual: np.ndarray, settings: RegisterSettings):
+    """``(mesh, points0)`` with a control point inserted at the centroid of every triangle
+    whose residual is above ``2 x`` the median and in the top ``refine_fraction`` (the
+    triangle split 1-to-3); the new
+    points start at the barycentric mean of their triangle's fitted displacement. ``None``
+    when no triangle qualifies."""
+    mesh = result.surface.mesh
+    med = float(np.median(residual[residual > 0])) if np.any(residual > 0) else 0.0
+    k = max(1, int(settings.refine_fraction * mesh.n_triangles))
+    order = np.argsort(residual)[::-1][:k]
+    pick = order[residual[order] > 2.0 * med]
+    if pick.size == 0 or med == 0:
+        return None
+    tri = np.asarray(mesh.triangles)[pick]
+    centres = mesh.points[tri].mean(axis=1)
+    disp = (result.points - mesh.points)[tri].mean(axis=1)
+    tris = np.asarray(mesh.triangles)
+    v = mesh.n_points + np.arange(pick.size)
+    a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
+    split = np.concatenate([np.stack([a, b, v], 1), np.stack([b, c, v], 1), np.stack([c, a, v], 1)])
+    rest = np.delete(tris, pick, axis=0)
+    layers = None if mesh.layers is None else np.concatenate(
+        [np.delete(mesh.layers, pick), np.tile(np.asarray(mesh.layers)[pick], 3)]
+    )
+    new = ControlMesh(
+        np.concatenate([mesh.points, centres]), np.concatenate([rest, split]), layers=layers
+    )
+    points0 = np.concatenate([result.points, centres + disp])
+    return new, points0
+
+
+def _combined(result: FitResult, stages: list, notes: list, started: float) -> FitResult:
+    history = []
+    for name, r in stages:
+        for h in r.history or ({"stage": "linear", "steps": r.steps, "cost": r.cost,
+                                "message": r.message, "success": r.success},):  # fmt: skip
+            history.append({**h, "stage": f"{name}: {h['stage']}"})
+    history.append({"stage": "register", "steps": 0, "cost": result.cost, "success": True,
+                    "message": "; ".join(notes), "seconds": time.perf_counter() - started})  # fmt: skip
+    return dataclasses.replace(result, history=tuple(history))
+
+
+def _check(name: str, image) -> np.ndarray:
+    from diffffd._fit.image import _as_image
+
+    a = _as_image(name, image)
+    return a[:, :, 0] if a.shape[2] == 1 else a
+
+
+def register(
+    source,
+    target,
+    *,
+    mesh: ControlMesh | None = None,
+    settings: RegisterSettings | None = None,
+) -> FitResult:
+    """Register ``source`` onto ``target`` in one call: mesh, fast estimate, fit, refinement.
+
+    Args:
+        source, target: float images ``(H, W)`` or ``(H, W, C)`` in [0, 1] of one size.
+        mesh: the control mesh (rest pose in source pixels); ``None``: a grid covering the
+            source (``settings.spacing``), cut along motion boundaries (``settings.slits``)
+            and refined where the residual stays high.
+        settings: :class:`RegisterSettings` (default ``RegisterSettings()``).
+
+    Returns:
+        A :class:`FitResult` whose ``surface`` is the fitted (refined, possibly slit) surface:
+        ``result.field()`` is the dense displacement, ``result.mesh()`` the fitted mesh;
+        ``history`` lists every stage, the last entry names the initial estimate used.
+
+    Raises:
+        FitError: bad images or settings; ``initial="dis"`` without OpenCV.
+
+    Examples:
+        >>> import numpy as np
+        >>> import diffffd
+        >>> yy, xx = np.mgrid[0:48, 0:48]
+        >>> source = 0.5 + 0.4 * np.sin(xx / 3.0) * np.cos(yy / 4.0)
+        >>> target = 0.5 + 0.4 * np.sin((xx - 1.5) / 3.0) * np.cos(yy / 4.0)  # 1.5 px right
+        >>> r = diffffd.register(source, target)
+        >>> r.success, round(float(np.median(r.field().source_to_target[..., 0])), 1)
+        (True, 1.5)
+    """
+    started = time.perf_counter()
+    settings = RegisterSettings() if settings is None else settings
+    if not isinstance(settings, RegisterSettings):
+        raise FitError(f"`settings` must be a diffffd.RegisterSettings; got {type(settings)}.")
+    src, tgt = _check("source", source), _check("target", target)
+    if src.shape[:2] != tgt.shape[:2] and settings.initial != "none":
+        raise FitError(
+            f"register needs source and target of one size for its initial estimate; got "
+            f"{src.shape[:2]} and {tgt.shape[:2]}: resize one, or pass "
+            "settings=RegisterSettings(initial='none')."
+        )
+    notes, stages = [], []
+    flow = None
+    if settings.initial != "none":
+        flow = initial_flow(_grey(src), _grey(tgt), settings.initial)
+        notes.append(flow.note)
+    spacing = _auto_spacing(src.shape[:2]) if settings.spacing == "auto" else float(settings.spacing)
+    made = mesh is None
+    if made:
+        surface = _grid_surface(tuple(src.shape[:2]), spacing, int(settings.subdivision))
+        if flow is not None and settings.slits:
+            cuts = _motion_cuts(surface.mesh, flow, settings.slit_jump)
+            if len(cuts):
+                slit, _ = slit_mesh(surface.mesh, cuts)
+                surface = Surface(slit, levels=settings.subdivision)
+                notes.append(f"{len(cuts)} slit edges along motion boundaries")
+    else:
+        if not isinstance(mesh, ControlMesh):
+            raise FitError(f"`mesh` must be a diffffd.ControlMesh or None; got {type(mesh)}.")
+        surface = Surface(mesh, levels=settings.subdivision)
+    points0 = None
+    if flow is not None:
+        r0 = _fit_to_flow(surface, flow, settings)
+        stages.append(("initial fit", r0))
+        points0 = r0.points
+    levels = settings.levels
+    if levels == "auto":
+        levels = 1 if flow is not None else 3
+    if flow is None and levels > 1:  # graduated robustness: L2 coarse, robust at the finest
+        coarse = _photometric(surface, src, tgt, None, settings, None, levels, "l2")
+        stages.append(("coarse l2", coarse))
+        points0, levels = coarse.points, 1
+    result = _photometric(surface, src, tgt, points0, settings, flow, levels, "cauchy")
+    stages.append(("photometric", result))
+    for rnd in range(settings.refine_rounds if made else 0):
+        out = _refined(result, _face_residuals(result, src, tgt), settings)
+        if out is None:
+            break
+        new_mesh, p0 = out
+        added = new_mesh.n_points - result.points.shape[0]
+        surface = Surface(new_mesh, levels=settings.subdivision)
+        result = _photometric(surface, src, tgt, p0, settings, flow, 1, "cauchy")
+        stages.append((f"refine {rnd + 1}", result))
+        notes.append(f"refine {rnd + 1}: +{added} control points")
+    return _combined(result, stages, notes, started)
+
