@@ -69,6 +69,8 @@ from ._fit import fit as fit
 from ._fit import fit_image as fit_image
 from ._fit import fit_landmarks as fit_landmarks
 from ._fit import fit_pose as fit_pose
+from ._fit import RegisterSettings as RegisterSettings
+from ._fit import register as register
 
 # animation: poses, keyframes, scenes, frames
 from ._keyframes import Keyframe as Keyframe

@@ -571,7 +571,21 @@ def _add_fit(sub):
             "files are still written), 2 on bad input."
         ),
     )
-    p.add_argument("--mesh", required=True, metavar="MESH", help="mesh or scene file (JSON)")
+    p.add_argument(
+        "--mesh",
+        metavar="MESH",
+        help="mesh or scene file (JSON); without it, diffffd.register makes the mesh (a grid "
+        "over SOURCE, slit along motion boundaries, refined where the residual stays high)",
+    )
+    p.add_argument(
+        "--spacing", type=_number_arg(2.0, 1e6), default=None, metavar="PX",
+        help="without --mesh: control point spacing in px (default: from the image size)",
+    )  # fmt: skip
+    p.add_argument(
+        "--initial", choices=("auto", "dis", "search", "none"), default="auto",
+        help="without --mesh: the fast initial estimate (auto: OpenCV DIS if installed, else "
+        "diffffd's own coarse-to-fine search)",
+    )  # fmt: skip
     p.add_argument("--source", required=True, metavar="A.png", help="source image (rest pose)")
     p.add_argument("--target", required=True, metavar="B.png", help="target image")
     p.add_argument(
@@ -666,6 +680,8 @@ def _run_fit(args) -> int:
     from diffffd._errors import FitWarning
     from diffffd._io.meshfile import load_scene_or_mesh
 
+    if args.mesh is None:
+        return _run_register(args)
     scene = load_scene_or_mesh(args.mesh)
     fields = dataclasses.fields(FitSettings)
     settings = FitSettings(**{f.name: getattr(args, f.name) for f in fields})
@@ -680,6 +696,39 @@ def _run_fit(args) -> int:
         args.output, scene, result, source=args.source, target=args.target, field=args.field,
         settings=settings,
     )  # fmt: skip
+    print(f"wrote {', '.join(map(str, written))}")
+    print(result.summary())
+    if not result.success:
+        print(f"diffffd fit: the solver did not succeed: {result.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _run_register(args) -> int:
+    """``diffffd fit`` without ``--mesh``: :func:`diffffd.register` makes the mesh."""
+    import warnings
+
+    from diffffd._commands.fit import register_pictures, write_fit
+    from diffffd._errors import FitError, FitWarning
+    from diffffd._fit import RegisterSettings
+
+    if args.landmarks:
+        raise FitError("--landmarks needs --mesh (register fits images only); add --mesh MESH.")
+    keywords = {"initial": args.initial}
+    if args.spacing is not None:
+        keywords["spacing"] = args.spacing
+    if args.subdiv is not None:
+        keywords["subdivision"] = args.subdiv
+    if args.max_steps is not None:
+        keywords["max_steps"] = args.max_steps
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)  # printed below from result.warnings
+        result = register_pictures(
+            args.source, args.target, settings=RegisterSettings(**keywords)
+        )
+    written = write_fit(
+        args.output, None, result, source=args.source, target=args.target, field=args.field
+    )
     print(f"wrote {', '.join(map(str, written))}")
     print(result.summary())
     if not result.success:

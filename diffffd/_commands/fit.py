@@ -17,7 +17,7 @@ import numpy as np
 
 from diffffd._atomic import OutputSet
 from diffffd._errors import FitError
-from diffffd._fit import FitResult, fit_image, fit_landmarks
+from diffffd._fit import FitResult, RegisterSettings, fit_image, fit_landmarks, register
 from diffffd._io.images import read_image, write_image
 from diffffd._io.meshfile import save_scene
 from diffffd._keyframes import Pose
@@ -28,6 +28,7 @@ from diffffd._surface import Surface
 __all__ = [
     "FitSettings",
     "fit_scene",
+    "register_pictures",
     "write_fit",
     "fit_output_paths",
     "read_landmark_pairs",
@@ -190,6 +191,26 @@ def fit_scene(
     )
 
 
+def register_pictures(source, target, *, settings: RegisterSettings | None = None) -> FitResult:
+    """``diffffd fit`` without ``--mesh``: :func:`diffffd.register` of two pictures (arrays in
+    [0, 1] or paths; an alpha channel is dropped, a grey picture against a colour one is
+    compared in luminance). The result carries its own mesh (``result.surface.mesh``).
+
+    Examples:
+        >>> import numpy as np
+        >>> yy, xx = np.mgrid[0:32, 0:32]
+        >>> a = 0.5 + 0.4 * np.sin(xx / 3.0) * np.cos(yy / 4.0)
+        >>> b = 0.5 + 0.4 * np.sin((xx - 1.0) / 3.0) * np.cos(yy / 4.0)
+        >>> register_pictures(a, b).success
+        True
+    """
+    src, _ = split_alpha(_picture(source))
+    tgt, _ = split_alpha(_picture(target))
+    if src.shape[2] != tgt.shape[2]:
+        src, tgt = _luminance(src)[:, :, None], _luminance(tgt)[:, :, None]
+    return register(src, tgt, settings=settings)
+
+
 def fit_output_paths(path: str | os.PathLike) -> tuple[Path, Path, Path]:
     """``(scene, warped, diff)``: the fitted scene and the pictures written beside it
     (``OUT_STEM.warped.png``, ``OUT_STEM.diff.png``).
@@ -214,7 +235,7 @@ def _difference(warped: np.ndarray, target: np.ndarray) -> np.ndarray:
 
 def write_fit(
     path: str | os.PathLike,
-    scene: Scene,
+    scene: Scene | None,
     result: FitResult,
     *,
     source: str | os.PathLike,
@@ -229,7 +250,9 @@ def write_fit(
 
     Args:
         path: the fitted scene (``.json``).
-        scene: the scene that was fitted (its mesh, levels and metadata are kept).
+        scene: the scene that was fitted (its metadata is kept), or None (a registration
+            without a mesh); the fitted scene's rest mesh is ``result.surface.mesh`` (the
+            scene's mesh, or the mesh :func:`diffffd.register` made).
         result: the :class:`~diffffd.FitResult` of :func:`fit_scene`.
         source: the source picture's file (the fitted scene's image).
         target: the target picture (array or path), for the difference image.
@@ -252,12 +275,13 @@ def write_fit(
         "solver": settings.solver,
         "penalty": settings.penalty,
     }
+    metadata = {} if scene is None else scene.metadata
     fitted = Scene(
-        mesh=scene.mesh,
+        mesh=surface.mesh,
         image=Path(source).resolve(),
         levels=surface.levels,
         poses=(Pose(time=0.0), Pose(result.points, result.tension, result.normal, time=1.0)),
-        metadata={**scene.metadata, "fit": {**result.report(), **report}},
+        metadata={**metadata, "fit": {**result.report(), **report}},
     )
     finest = surface.evaluate(result.points, tension=result.tension, normal=result.normal)
     warped = np.asarray(render(surface, finest, picture, shape=tgt.shape[:2]))

@@ -19,7 +19,11 @@ Modules, in dependency order:
 - :mod:`~diffffd._fit.image`: coarse-to-fine image fits (``fit_pyramid``: one record per
   pyramid level, solved on the host or compiled);
 - :mod:`~diffffd._fit.field`: dense displacement fields for other tools;
-- :mod:`~diffffd._fit.api`: :func:`fit` and its wrappers.
+- :mod:`~diffffd._fit.api`: :func:`fit` and its wrappers;
+- :mod:`~diffffd._fit.flow`: fast initial motion estimates (OpenCV DIS, or a coarse-to-fine
+  search of our own);
+- :mod:`~diffffd._fit.register`: :func:`register`, one-call registration (mesh, estimate,
+  fit, slits, refinement).
 """
 
 from diffffd._errors import FitWarning as FitWarning
@@ -33,6 +37,8 @@ from diffffd._fit.options import Pyramid as Pyramid
 from diffffd._fit.options import Regularisation as Regularisation
 from diffffd._fit.options import SolverOptions as SolverOptions
 from diffffd._fit.options import Unknowns as Unknowns
+from diffffd._fit.register import RegisterSettings as RegisterSettings
+from diffffd._fit.register import register as register
 from diffffd._fit.report import FitResult as FitResult
 from diffffd._fit.terms import ImageTerm as ImageTerm
 from diffffd._fit.terms import LandmarkTerm as LandmarkTerm
@@ -50,6 +56,8 @@ __all__ = [
     "SolverOptions",
     "Unknowns",
     "FitResult",
+    "RegisterSettings",
+    "register",
     "FitWarning",
     "ImageTerm",
     "LandmarkTerm",
