@@ -129,7 +129,7 @@ def _refine(src: np.ndarray, tgt: np.ndarray, flow: np.ndarray, radius: int, win
     costs = np.empty((shifts.size, shifts.size, *src.shape))
     for i, dy in enumerate(shifts):
         for j, dx in enumerate(shifts):
-            costs[i, j] = _box_ssd(src, _shifted(tgt, flow, dx, dy), window)
+            costs[i, j] = _box_ssd(src, _shifted(tgt, flow, float(dx), float(dy)), window)
     k = shifts.size
     flat = costs.reshape(k * k, *src.shape)
     best = np.argmin(flat, axis=0)

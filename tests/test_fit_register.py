@@ -1,0 +1,202 @@
+"""diffffd.register (diffffd/_fit/register.py) and its initial estimates (diffffd/_fit/flow.py).
+
+Small synthetic pairs with known motion (the oracle is the warp itself): the default fits a
+smooth and an occluded pair; refinement adds control points where the warp is; slits keep two
+independently moving halves apart; the optional OpenCV initializer's absence falls back to
+the search (and ``initial="dis"`` says what to install); ``diffffd fit`` without ``--mesh``.
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+import pytest
+
+import diffffd
+from diffffd._errors import FitError
+from diffffd._fit import flow as flow_module
+from diffffd._fit.register import RegisterSettings, _edge_faces, grid_mesh, register, slit_mesh
+
+
+def _texture(h, w, seed=0):
+    from scipy.ndimage import gaussian_filter
+
+    rng = np.random.default_rng(seed)
+    t = gaussian_filter(rng.random((h, w)), 1.5)
+    return (t - t.min()) / (t.max() - t.min())
+
+
+def _warped(image, disp):
+    """``target(p + disp(p)) = image(p)`` for a smooth ``disp``: the target is sampled at the
+    inverse map (fixed-point iterations), so the true source -> target flow is ``disp``."""
+    from scipy.ndimage import map_coordinates
+
+    h, w = image.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    px, py = xx.copy(), yy.copy()
+    for _ in range(50):
+        d = disp(px, py)
+        px, py = xx - d[0], yy - d[1]
+    return map_coordinates(image, [py, px], order=3, mode="nearest")
+
+
+def _epe(result, truth, mask):
+    d = result.field().source_to_target
+    return float(np.linalg.norm(d - truth, axis=-1)[mask].mean())
+
+
+@pytest.fixture(scope="module")
+def smooth_pair():
+    h = w = 64
+    src = _texture(h, w)
+
+    def disp(x, y):
+        return np.stack([2.0 + 1.0 * np.sin(y / 20.0), 1.0 * np.cos(x / 25.0)])
+
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    return src, _warped(src, disp), np.moveaxis(disp(xx, yy), 0, -1)
+
+
+def _inner(h, w, m=6):
+    mask = np.zeros((h, w), bool)
+    mask[m:-m, m:-m] = True
+    return mask
+
+
+def test_register_fits_a_smooth_pair_and_carries_its_mesh(smooth_pair, tmp_path):
+    src, tgt, truth = smooth_pair
+    r = register(src, tgt)
+    assert r.success, r.message
+    assert _epe(r, truth, _inner(*src.shape)) < 0.15
+    fitted = r.mesh()  # no mesh kept by the caller
+    assert fitted.n_points == r.surface.mesh.n_points
+    diffffd.save_mesh(tmp_path / "m.json", fitted)
+    assert diffffd.load_mesh(tmp_path / "m.json").n_points == fitted.n_points
+    assert r.report()["success"] and "initial flow" in r.history[-1]["message"]
+
+
+def test_register_fits_an_occluded_pair(smooth_pair):
+    src, tgt, truth = smooth_pair
+    tgt = tgt.copy()
+    tgt[20:34, 30:44] = 1.0 - _texture(14, 14, seed=3)  # an occluder pasted into the target
+    h, w = src.shape
+    yy, xx = np.mgrid[0:h, 0:w]
+    qx, qy = xx + truth[..., 0], yy + truth[..., 1]
+    seen = ~((qx > 18) & (qx < 46) & (qy > 18) & (qy < 36)) & _inner(h, w)
+    r = register(src, tgt)
+    assert _epe(r, truth, seen) < 0.25
+
+
+def test_refinement_adds_points_where_the_warp_is():
+    h, w = 48, 96
+    src = _texture(h, w, seed=1)
+
+    def disp(x, y):  # a ripple finer than the grid on the left half only
+        amp = 1.5 * np.exp(-(((x - 24.0) / 12.0) ** 2))
+        return np.stack([amp * np.sin(y / 3.0), 0.0 * y])
+
+    tgt = _warped(src, disp)
+    settings = RegisterSettings(spacing=12.0, refine_rounds=1, slits=False)
+    r = register(src, tgt, settings=settings)
+    base = grid_mesh((h, w), 12.0).n_points
+    new = r.surface.mesh.points[base:]
+    assert len(new) > 0
+    assert np.all(new[:, 0] < 48.0), new[new[:, 0] >= 48.0]
+
+
+def test_slits_keep_two_independently_moving_halves_apart():
+    h, w = 64, 64
+    src = _texture(h, w, seed=2)
+
+    def disp(x, y):
+        return np.stack([np.where(y < 32, 4.0, -4.0), 0.0 * y])
+
+    yy, xx = np.mgrid[0:h, 0:w].astype(float)
+    tgt = np.where(yy < 32, _warped(src, lambda x, y: np.stack([4.0 + 0 * x, 0 * y])),
+                   _warped(src, lambda x, y: np.stack([-4.0 + 0 * x, 0 * y])))  # fmt: skip
+    truth = np.moveaxis(disp(xx, yy), 0, -1)
+    r = register(src, tgt)
+    assert r.surface.mesh.n_points > grid_mesh((h, w), 6.0).n_points  # slit (copies)
+    band = np.abs(yy - 31.5) > 6  # away from the boundary band
+    ok = _inner(h, w, 10) & band
+    assert _epe(r, truth, ok) < 0.3
+    smooth = register(src, tgt, settings=RegisterSettings(slits=False, refine_rounds=0))
+    assert _epe(r, truth, ok) < _epe(smooth, truth, ok)
+
+
+def test_slit_mesh_splits_vertices_along_a_cut_row():
+    m = grid_mesh((10, 10), 5.0)
+    edges, _ = _edge_faces(m.triangles)
+    on = np.all(np.isclose(m.points[edges][:, :, 1], 5.0), axis=1)
+    cut, origin = slit_mesh(m, edges[on])
+    row = np.isclose(m.points[:, 1], 5.0)
+    # the cut runs border to border: every vertex of the row gets exactly one copy
+    assert cut.n_points == m.n_points + int(row.sum())
+    assert np.allclose(cut.points, m.points[origin])
+    assert np.all(row[origin[m.n_points :]])
+
+
+def test_search_flow_finds_a_known_shift():
+    src = _texture(64, 64, seed=4)
+    tgt = _warped(src, lambda x, y: np.stack([5.0 + 0 * x, -3.0 + 0 * y]))
+    f = flow_module.search_flow(src, tgt)
+    inner = _inner(64, 64, 10)
+    assert np.allclose(np.median(f.flow[inner], axis=0), [5.0, -3.0], atol=0.25)
+    assert f.confidence[inner].mean() > 0.5
+
+
+def test_without_opencv_register_falls_back_to_the_search(smooth_pair, monkeypatch):
+    src, tgt, truth = smooth_pair
+    monkeypatch.setitem(sys.modules, "cv2", None)  # import cv2 raises ImportError
+    assert not flow_module.has_opencv()
+    r = register(src, tgt, settings=RegisterSettings(refine_rounds=0))
+    assert "search" in r.history[-1]["message"] and "pip install" in r.history[-1]["message"]
+    assert _epe(r, truth, _inner(*src.shape)) < 0.2
+    with pytest.raises(FitError, match="pip install"):
+        register(src, tgt, settings=RegisterSettings(initial="dis"))
+
+
+def test_with_opencv_register_uses_dis(smooth_pair):
+    pytest.importorskip("cv2")
+    src, tgt, _ = smooth_pair
+    r = register(src, tgt, settings=RegisterSettings(refine_rounds=0, slits=False))
+    assert "DIS" in r.history[-1]["message"]
+
+
+@pytest.mark.parametrize(
+    "settings, match",
+    [
+        (dict(initial="raft"), "initial"),
+        (dict(spacing=1.0), "spacing"),
+        (dict(refine_fraction=0.0), "refine_fraction"),
+        (dict(levels=0), "levels"),
+    ],
+)
+def test_bad_settings_name_the_field(settings, match):
+    with pytest.raises(FitError, match=match):
+        RegisterSettings(**settings)
+
+
+def test_register_rejects_images_of_two_sizes():
+    with pytest.raises(FitError, match="one size"):
+        register(np.zeros((20, 20)), np.zeros((20, 24)))
+
+
+def test_cli_fit_without_mesh(smooth_pair, tmp_path):
+    from skimage import io
+
+    from diffffd._cli import main
+
+    src, tgt, truth = smooth_pair
+    io.imsave(tmp_path / "a.png", (src * 255).astype(np.uint8), check_contrast=False)
+    io.imsave(tmp_path / "b.png", (tgt * 255).astype(np.uint8), check_contrast=False)
+    out, field = tmp_path / "fitted.json", tmp_path / "field.npz"
+    args = ["fit", "--source", str(tmp_path / "a.png"), "--target", str(tmp_path / "b.png")]
+    assert main([*args, "-o", str(out), "--field", str(field), "--no-progress"]) == 0
+    scene = diffffd.load_scene(out)
+    d = np.load(field)["source_to_target"]
+    assert np.linalg.norm(d - truth, axis=-1)[_inner(*src.shape)].mean() < 0.2
+    assert scene.mesh.n_points > 4 and len(scene.poses) == 2
+    bad = [*args, "-o", str(tmp_path / "x.json"), "--landmarks", str(tmp_path / "p.csv")]
+    assert main(bad) == 2 and not (tmp_path / "x.json").exists()
