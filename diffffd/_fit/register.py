@@ -237,6 +237,28 @@ def _motion_cuts(mesh: ControlMesh, flow: Flow, jump: float) -> np.ndarray:
     return sel[size[label[sel[:, 0]]] >= 2]
 
 
+def slit_without_islands(mesh: ControlMesh, cuts: np.ndarray, min_faces: int = 12):
+    """:func:`slit_mesh` along ``cuts``, less the cut edges that would cut off a piece of fewer
+    than ``min_faces`` control triangles (such a piece has too few pixels to be determined).
+    Returns ``(mesh, cuts kept)``."""
+    from diffffd._mesh import _face_components
+
+    cuts = np.asarray(cuts, np.int64).reshape(-1, 2)
+    for _ in range(4):
+        if len(cuts) == 0:
+            return mesh, cuts
+        slit, origin = slit_mesh(mesh, cuts)
+        labels = _face_components(np.asarray(slit.triangles), slit.n_points)
+        size = np.bincount(labels)
+        small = size[labels] < min_faces
+        if not small.any():
+            return slit, cuts
+        island = np.zeros(mesh.n_points, bool)
+        island[origin[np.asarray(slit.triangles)[small]].ravel()] = True
+        cuts = cuts[~(island[cuts[:, 0]] & island[cuts[:, 1]])]
+    return mesh, cuts[:0]
+
+
 # --- the stages ---------------------------------------------------------------------------------
 
 
@@ -419,8 +441,8 @@ def register(
         surface = _grid_surface(tuple(src.shape[:2]), spacing, int(settings.subdivision))
         if flow is not None and settings.slits:
             cuts = _motion_cuts(surface.mesh, flow, settings.slit_jump)
+            slit, cuts = slit_without_islands(surface.mesh, cuts)
             if len(cuts):
-                slit, _ = slit_mesh(surface.mesh, cuts)
                 surface = Surface(slit, levels=settings.subdivision)
                 notes.append(f"{len(cuts)} slit edges along motion boundaries")
     else:
