@@ -16,7 +16,8 @@ edges left out):
   of up to 15 px.
 
 Methods (each: one untimed call, then the median of ``--repeats``): ``register`` (diffffd's
-defaults; the field is ``result.field().source_to_target``), OpenCV DIS MEDIUM and FAST
+defaults; the field is ``result.field().source_to_target``; ``register_fast``: no refinement
+round, 10 steps), OpenCV DIS MEDIUM and FAST
 (finest scale 0), DeepFlow, scikit-image TV-L1 and ILK, SimpleITK B-spline (16 px knots, as in
 ``bench_fit_real.py``) and elastix's default B-spline parameter map (``itk-elastix``). Metrics:
 mean EPE, share of pixels off by more than 1 px and 3 px, time. ``--fresh``: the wall time of a
@@ -127,6 +128,14 @@ def run_register(src, tgt, args):
     return r.field().source_to_target, info
 
 
+def run_register_fast(src, tgt, args):
+    import diffffd
+
+    fast = diffffd.RegisterSettings(refine_rounds=0, max_steps=10)
+    r, t = timed(lambda: diffffd.register(src, tgt, settings=fast), repeat=args.repeats)
+    return r.field().source_to_target, {"time_s": t, "points": int(r.points.shape[0])}
+
+
 def run_dis(preset):
     def run(src, tgt, args):
         import cv2
@@ -201,6 +210,7 @@ def run_elastix(src, tgt, args):
 
 METHODS = [
     ("register", run_register),
+    ("register_fast", run_register_fast),
     ("dis_medium", run_dis("medium")),
     ("dis_fast", run_dis("fast")),
     ("deepflow", run_deepflow),
@@ -311,7 +321,7 @@ def main(argv=None) -> dict:
         timed_rows = {k: v for k, v in row.items() if isinstance(v, dict) and "time_s" in v}
         if "register" in timed_rows:
             reg = timed_rows["register"]
-            others = [v["epe_px"] for k, v in timed_rows.items() if k != "register"]
+            others = [v["epe_px"] for k, v in timed_rows.items() if not k.startswith("register")]
             row["goal"] = {
                 "lowest_epe": bool(reg["epe_px"] <= min(others, default=np.inf)),
                 "epe_over_best_other": reg["epe_px"] / min(others, default=np.inf),

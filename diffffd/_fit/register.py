@@ -70,9 +70,9 @@ class RegisterSettings:
     subdivision: int = 2
     initial: str = "auto"
     levels: int | str = "auto"
-    smoothness: float = 1e-4
+    smoothness: float = 1e-3
     flow_smoothness: float = 1e-3
-    flow_weight: float = 1e-3
+    flow_weight: float = 1e-2
     foldover: float = 1e-3
     max_steps: int = 30
     refine_rounds: int = 1
@@ -345,14 +345,19 @@ def _refined(result: FitResult, residual: np.ndarray, settings: RegisterSettings
     mesh = result.surface.mesh
     med = float(np.median(residual[residual > 0])) if np.any(residual > 0) else 0.0
     k = max(1, int(settings.refine_fraction * mesh.n_triangles))
-    order = np.argsort(residual)[::-1][:k]
-    pick = order[residual[order] > 2.0 * med]
+    tris = np.asarray(mesh.triangles)
+    x = mesh.points[tris]
+    e1, e2 = x[:, 1] - x[:, 0], x[:, 2] - x[:, 0]
+    area = 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    edges2 = (np.sum((x[:, [1, 2, 0]] - x) ** 2, axis=-1)).sum(axis=1)
+    quality = 4.0 * np.sqrt(3.0) * area / edges2  # 1 equilateral; splits of slivers fold
+    order = np.argsort(np.where(quality > 0.5, residual, -1.0))[::-1][:k]
+    pick = order[(residual[order] > 2.0 * med) & (quality[order] > 0.5)]
     if pick.size == 0 or med == 0:
         return None
-    tri = np.asarray(mesh.triangles)[pick]
+    tri = tris[pick]
     centres = mesh.points[tri].mean(axis=1)
     disp = (result.points - mesh.points)[tri].mean(axis=1)
-    tris = np.asarray(mesh.triangles)
     v = mesh.n_points + np.arange(pick.size)
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     split = np.concatenate([np.stack([a, b, v], 1), np.stack([b, c, v], 1), np.stack([c, a, v], 1)])
@@ -470,6 +475,9 @@ def register(
         new_mesh, p0 = out
         added = new_mesh.n_points - result.points.shape[0]
         surface = Surface(new_mesh, levels=settings.subdivision)
+        if surface.rest_folds:
+            notes.append(f"refine {rnd + 1}: stopped (the refined rest surface folds)")
+            break
         result = _photometric(surface, src, tgt, p0, settings, flow, 1, "cauchy")
         stages.append((f"refine {rnd + 1}", result))
         notes.append(f"refine {rnd + 1}: +{added} control points")
