@@ -723,9 +723,7 @@ def _run_register(args) -> int:
         keywords["max_steps"] = args.max_steps
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FitWarning)  # printed below from result.warnings
-        result = register_pictures(
-            args.source, args.target, settings=RegisterSettings(**keywords)
-        )
+        result = register_pictures(args.source, args.target, settings=RegisterSettings(**keywords))
     written = write_fit(
         args.output, None, result, source=args.source, target=args.target, field=args.field
     )

@@ -252,10 +252,24 @@ def fresh_processes(src, tgt, out):
     io.imsave(b, _u8(tgt), check_contrast=False)
     env = {**os.environ, "PYTHONPATH": os.path.dirname(os.path.dirname(os.path.abspath(__file__)))}
     cmds = {
-        "diffffd_fit": [sys.executable, "-m", "diffffd", "fit", "--source", str(a), "--target",
-                        str(b), "-o", str(out / "fresh.json"), "--no-progress"],  # fmt: skip
-        "simpleitk": [sys.executable, "-c", _FRESH_SITK.format(
-            here=os.path.dirname(os.path.abspath(__file__)), a=str(a), b=str(b))],  # fmt: skip
+        "diffffd_fit": [
+            sys.executable,
+            "-m",
+            "diffffd",
+            "fit",
+            "--source",
+            str(a),
+            "--target",
+            str(b),
+            "-o",
+            str(out / "fresh.json"),
+            "--no-progress",
+        ],  # fmt: skip
+        "simpleitk": [
+            sys.executable,
+            "-c",
+            _FRESH_SITK.format(here=os.path.dirname(os.path.abspath(__file__)), a=str(a), b=str(b)),
+        ],  # fmt: skip
     }
     res = {}
     for name, cmd in cmds.items():

@@ -138,13 +138,9 @@ def _refine(src: np.ndarray, tgt: np.ndarray, flow: np.ndarray, radius: int, win
     for axis, b in enumerate((bj, bi)):  # x from the column index, y from the row index
         lo = np.clip(b - 1, 0, k - 1)
         hi = np.clip(b + 1, 0, k - 1)
-        c0 = np.take_along_axis(
-            flat, ((bi * k + lo) if axis == 0 else (lo * k + bj))[None], 0
-        )[0]
+        c0 = np.take_along_axis(flat, ((bi * k + lo) if axis == 0 else (lo * k + bj))[None], 0)[0]
         c1 = np.take_along_axis(flat, best[None], 0)[0]
-        c2 = np.take_along_axis(
-            flat, ((bi * k + hi) if axis == 0 else (hi * k + bj))[None], 0
-        )[0]
+        c2 = np.take_along_axis(flat, ((bi * k + hi) if axis == 0 else (hi * k + bj))[None], 0)[0]
         den = c0 - 2.0 * c1 + c2
         inner = (b > 0) & (b < k - 1) & (den > 1e-12)
         frac = np.where(inner, 0.5 * (c0 - c2) / np.where(inner, den, 1.0), 0.0)
@@ -174,7 +170,9 @@ def _search_one_way(src: np.ndarray, tgt: np.ndarray, radius: int, window: int) 
     return flow
 
 
-def search_flow(source: np.ndarray, target: np.ndarray, *, radius: int = 4, window: int = 7) -> Flow:
+def search_flow(
+    source: np.ndarray, target: np.ndarray, *, radius: int = 4, window: int = 7
+) -> Flow:
     """The coarse-to-fine block-matching search (see the module), forwards and backwards."""
     if source.shape != target.shape:
         raise FitError(

@@ -137,6 +137,23 @@ def _grid_surface(shape: tuple[int, int], spacing: float, levels: int) -> Surfac
     return Surface(grid_mesh(shape, spacing), levels=levels)
 
 
+_SURFACES: dict = {}  # (points, triangles, levels) bytes -> Surface, the latest 8
+
+
+def _surface_of(mesh: ControlMesh, levels: int) -> Surface:
+    """``Surface(mesh, levels=levels)``, reused when the same slit or refined mesh comes again
+    (a second registration of the same shapes and motion; the image fit's pixel rows are
+    cached on the surface)."""
+    key = (mesh.points.tobytes(), np.asarray(mesh.triangles).tobytes(), int(levels))
+    hit = _SURFACES.pop(key, None)
+    if hit is None:
+        hit = Surface(mesh, levels=levels)
+    _SURFACES[key] = hit
+    while len(_SURFACES) > 8:
+        _SURFACES.pop(next(iter(_SURFACES)))
+    return hit
+
+
 def _edge_faces(triangles: np.ndarray):
     """``(edges (E, 2) sorted, faces (E, 2))`` of the interior edges (two faces each)."""
     e = np.concatenate([triangles[:, [0, 1]], triangles[:, [1, 2]], triangles[:, [2, 0]]])
@@ -171,7 +188,7 @@ def slit_mesh(mesh: ControlMesh, cut_edges: np.ndarray) -> tuple[ControlMesh, np
     corners = tri.reshape(-1)
     face_of = np.repeat(np.arange(m), 3)
     # union-find over (vertex, face) corners, joined across kept edges
-    node = {(int(v), int(f)): k for k, (v, f) in enumerate(zip(corners, face_of))}
+    node = {(int(v), int(f)): k for k, (v, f) in enumerate(zip(corners, face_of, strict=True))}
     parent = np.arange(corners.size)
 
     def find(k):
@@ -180,7 +197,7 @@ def slit_mesh(mesh: ControlMesh, cut_edges: np.ndarray) -> tuple[ControlMesh, np
             k = parent[k]
         return k
 
-    for (u, v), (f, g) in zip(edges[keep], faces[keep]):
+    for (u, v), (f, g) in zip(edges[keep], faces[keep], strict=True):
         for x in (int(u), int(v)):
             a, b = find(node[(x, int(f))]), find(node[(x, int(g))])
             if a != b:
@@ -362,8 +379,12 @@ def _refined(result: FitResult, residual: np.ndarray, settings: RegisterSettings
     a, b, c = tri[:, 0], tri[:, 1], tri[:, 2]
     split = np.concatenate([np.stack([a, b, v], 1), np.stack([b, c, v], 1), np.stack([c, a, v], 1)])
     rest = np.delete(tris, pick, axis=0)
-    layers = None if mesh.layers is None else np.concatenate(
-        [np.delete(mesh.layers, pick), np.tile(np.asarray(mesh.layers)[pick], 3)]
+    layers = (
+        None
+        if mesh.layers is None
+        else np.concatenate(
+            [np.delete(mesh.layers, pick), np.tile(np.asarray(mesh.layers)[pick], 3)]
+        )
     )
     new = ControlMesh(
         np.concatenate([mesh.points, centres]), np.concatenate([rest, split]), layers=layers
@@ -440,7 +461,9 @@ def register(
     if settings.initial != "none":
         flow = initial_flow(_grey(src), _grey(tgt), settings.initial)
         notes.append(flow.note)
-    spacing = _auto_spacing(src.shape[:2]) if settings.spacing == "auto" else float(settings.spacing)
+    spacing = (
+        _auto_spacing(src.shape[:2]) if settings.spacing == "auto" else float(settings.spacing)
+    )
     made = mesh is None
     if made:
         surface = _grid_surface(tuple(src.shape[:2]), spacing, int(settings.subdivision))
@@ -448,7 +471,7 @@ def register(
             cuts = _motion_cuts(surface.mesh, flow, settings.slit_jump)
             slit, cuts = slit_without_islands(surface.mesh, cuts)
             if len(cuts):
-                surface = Surface(slit, levels=settings.subdivision)
+                surface = _surface_of(slit, settings.subdivision)
                 notes.append(f"{len(cuts)} slit edges along motion boundaries")
     else:
         if not isinstance(mesh, ControlMesh):
@@ -474,7 +497,7 @@ def register(
             break
         new_mesh, p0 = out
         added = new_mesh.n_points - result.points.shape[0]
-        surface = Surface(new_mesh, levels=settings.subdivision)
+        surface = _surface_of(new_mesh, settings.subdivision)
         if surface.rest_folds:
             notes.append(f"refine {rnd + 1}: stopped (the refined rest surface folds)")
             break
@@ -482,4 +505,3 @@ def register(
         stages.append((f"refine {rnd + 1}", result))
         notes.append(f"refine {rnd + 1}: +{added} control points")
     return _combined(result, stages, notes, started)
-
