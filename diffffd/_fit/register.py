@@ -43,7 +43,7 @@ class RegisterSettings:
 
     Attributes:
         spacing: control point spacing (px) of the grid made when no mesh is given;
-            ``"auto"``: ``clip(min(H, W) / 24, 6, 16)``.
+            ``"auto"``: ``clip(min(H, W) / 32, 6, 12)``.
         subdivision: Loop subdivision levels of the surface.
         initial: the fast initial estimate: ``"auto"`` (OpenCV DIS when installed, else the
             search), ``"dis"``, ``"search"`` or ``"none"`` (start at rest).
@@ -67,7 +67,7 @@ class RegisterSettings:
     """
 
     spacing: float | str = "auto"
-    subdivision: int = 2
+    subdivision: int = 1
     initial: str = "auto"
     levels: int | str = "auto"
     smoothness: float = 1e-3
@@ -103,7 +103,7 @@ class RegisterSettings:
 
 
 def _auto_spacing(shape) -> float:
-    return float(np.clip(min(shape) / 24.0, 6.0, 16.0))
+    return float(np.clip(min(shape) / 32.0, 6.0, 12.0))
 
 
 def grid_mesh(shape: tuple[int, int], spacing: float) -> ControlMesh:
