@@ -118,11 +118,12 @@ def test_slits_keep_two_independently_moving_halves_apart():
     truth = np.moveaxis(disp(xx, yy), 0, -1)
     r = register(src, tgt)
     assert r.surface.mesh.n_points > grid_mesh((h, w), 6.0).n_points  # slit (copies)
-    band = np.abs(yy - 31.5) > 6  # away from the boundary band
-    ok = _inner(h, w, 10) & band
-    assert _epe(r, truth, ok) < 0.3
-    smooth = register(src, tgt, settings=RegisterSettings(slits=False, refine_rounds=0))
-    assert _epe(r, truth, ok) < _epe(smooth, truth, ok)
+    far = _inner(h, w, 10) & (np.abs(yy - 31.5) > 6)  # away from the boundary
+    near = _inner(h, w, 10) & (np.abs(yy - 31.5) > 2) & (np.abs(yy - 31.5) <= 6)
+    assert _epe(r, truth, far) < 0.3
+    smooth = register(src, tgt, settings=RegisterSettings(slits=False))
+    # beside the boundary the slit mesh keeps each half's own motion; the smooth one blends
+    assert _epe(r, truth, near) < 0.75 * _epe(smooth, truth, near)
 
 
 def test_slit_mesh_splits_vertices_along_a_cut_row():

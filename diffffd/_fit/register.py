@@ -51,8 +51,11 @@ class RegisterSettings:
             estimate, else 3 with L2 on the coarse levels: graduated robustness).
         smoothness: weight of the control Laplacian in the photometric refinement.
         flow_smoothness: its weight in the fit to the initial flow.
-        flow_weight: weight of the consistent initial flow as landmarks in the refinement
-            (0: photometric only).
+        flow_weight: the largest weight of the consistent initial flow as landmarks in the
+            refinement, used in full where the warped images still disagree (median
+            absolute residual after the estimate >= 0.008: real stereo, non-Lambertian
+            scenes) and not at all where they agree (<= 0.004: the photometric term is the
+            better judge), linearly between (0: photometric only).
         foldover: weight of the fold-over barrier.
         max_steps: host solver steps per pyramid level and per refinement round.
         refine_rounds: rounds of residual-driven refinement (0: none).
@@ -241,7 +244,7 @@ def _motion_cuts(mesh: ControlMesh, flow: Flow, jump: float) -> np.ndarray:
     conf = flow.confidence[iy, ix]
     edges, faces = _edge_faces(tri)
     d = np.linalg.norm(fc[faces[:, 0]] - fc[faces[:, 1]], axis=1)
-    trusted = np.minimum(conf[faces[:, 0]], conf[faces[:, 1]]) > 0.1
+    trusted = np.maximum(conf[faces[:, 0]], conf[faces[:, 1]]) > 0.1
     sel = edges[(d > jump) & trusted]
     if sel.size == 0:
         return sel.reshape(0, 2)
@@ -305,6 +308,18 @@ def _fit_to_flow(surface: Surface, flow: Flow, settings: RegisterSettings) -> Fi
     return fit_landmarks(
         surface, src, tgt, weights=wts, smoothness=settings.flow_smoothness, max_steps=1
     )
+
+
+def prior_weight(source, target, flow: Flow, largest: float) -> float:
+    """The weight of the initial flow as landmarks: ``largest * clip((m - 0.004) / 0.004, 0,
+    1)`` with ``m`` the median absolute residual ``|target(p + f(p)) - source(p)|`` (grey)."""
+    from diffffd._fit.flow import _sample
+
+    h, w = flow.flow.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    warped = _sample(_grey(target), xx + flow.flow[..., 0], yy + flow.flow[..., 1])
+    m = float(np.median(np.abs(warped - _grey(source))))
+    return largest * float(np.clip((m - 0.004) / 0.004, 0.0, 1.0))
 
 
 def _photometric(surface, source, target, points0, settings, flow, levels, penalty):
@@ -404,6 +419,30 @@ def _combined(result: FitResult, stages: list, notes: list, started: float) -> F
     return dataclasses.replace(result, history=tuple(history))
 
 
+def brightness_matched(source, target, flow: Flow):
+    """``(target', gain, bias)``: ``target' = gain * target + bias`` with ``gain, bias`` the
+    least-squares fit of ``source(p) ~ gain * target(p + f(p)) + bias`` over the trusted
+    (``c > 0.5``) pixels of the initial flow ``f``, per channel pooled (a global brightness
+    and contrast change, which the photometric term would otherwise read as motion)."""
+    from diffffd._fit.flow import _sample
+
+    h, w = flow.flow.shape[:2]
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    keep = flow.confidence > 0.5
+    if keep.sum() < 100:
+        return target, 1.0, 0.0
+    qx, qy = (xx + flow.flow[..., 0])[keep], (yy + flow.flow[..., 1])[keep]
+    t = target if target.ndim == 3 else target[..., None]
+    s_ = source if source.ndim == 3 else source[..., None]
+    a = np.concatenate([_sample(t[..., c], qx, qy) for c in range(t.shape[2])])
+    b = np.concatenate([s_[..., c][keep] for c in range(t.shape[2])])
+    A = np.stack([a, np.ones_like(a)], 1)
+    (gain, bias), *_ = np.linalg.lstsq(A, b, rcond=None)
+    if not (np.isfinite(gain) and 0.2 < gain < 5.0):
+        return target, 1.0, 0.0
+    return gain * target + bias, float(gain), float(bias)
+
+
 def _check(name: str, image) -> np.ndarray:
     from diffffd._fit.image import _as_image
 
@@ -461,6 +500,13 @@ def register(
     if settings.initial != "none":
         flow = initial_flow(_grey(src), _grey(tgt), settings.initial)
         notes.append(flow.note)
+        tgt, gain, bias = brightness_matched(src, tgt, flow)
+        if abs(gain - 1.0) > 0.02 or abs(bias) > 0.01:
+            notes.append(f"target brightness matched: {gain:.3f} t + {bias:.3f}")
+        if settings.flow_weight > 0:
+            weight = prior_weight(src, tgt, flow, settings.flow_weight)
+            settings = dataclasses.replace(settings, flow_weight=weight)
+            notes.append(f"flow prior weight {weight:.3g}")
     spacing = (
         _auto_spacing(src.shape[:2]) if settings.spacing == "auto" else float(settings.spacing)
     )
