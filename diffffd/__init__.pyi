@@ -6,6 +6,7 @@
 # Add a public name here, and only here.
 
 # errors and warnings
+from ._errors import BatchError as BatchError
 from ._errors import DiffffdError as DiffffdError
 from ._errors import FileFormatError as FileFormatError
 from ._errors import FitError as FitError

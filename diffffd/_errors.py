@@ -199,6 +199,22 @@ class OutputError(DiffffdError):
     """
 
 
+class BatchError(DiffffdError):
+    """A batch that cannot run: a batch CSV that cannot be read (no header, a missing or
+    unknown column, two rows writing the same output, no rows), Dask missing (``pip install
+    'diffffd[batch]'``), or a scheduler that cannot be reached. A single bad row is not an
+    error: it is reported in the batch's results and the other rows still run.
+
+    Raised by :func:`diffffd.batch_fit`, :func:`diffffd.batch_animate` and ``diffffd fit
+    --batch`` / ``diffffd animate --batch`` (exit 2) before any item runs.
+
+    Examples:
+        >>> import diffffd
+        >>> issubclass(diffffd.BatchError, diffffd.DiffffdError), issubclass(diffffd.BatchError, ValueError)
+        (True, True)
+    """
+
+
 class FoldWarning(UserWarning):
     """A pose folds the surface over itself (inverted finest triangles); it still renders.
 
