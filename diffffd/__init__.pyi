@@ -95,3 +95,14 @@ from ._io.meshfile import save_scene as save_scene
 from ._io.film import AnimationResult as AnimationResult
 from ._io.film import FilmOptions as FilmOptions
 from ._io.film import write_animation as write_animation
+
+# commands: batches of fits and films (Dask)
+from ._commands.fit import FitSettings as FitSettings
+from ._commands.batch import AnimateSettings as AnimateSettings
+from ._commands.batch import BatchItem as BatchItem
+from ._commands.batch import BatchReport as BatchReport
+from ._commands.batch import BatchSettings as BatchSettings
+from ._commands.batch import FilmRow as FilmRow
+from ._commands.batch import FitRow as FitRow
+from ._commands.batch import batch_animate as batch_animate
+from ._commands.batch import batch_fit as batch_fit

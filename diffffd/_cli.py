@@ -354,10 +354,10 @@ def _add_animate(sub):
             "interrupted render continues with --resume."
         ),
     )
-    p.add_argument("scene", metavar="SCENE", help="scene file (JSON) with an image and poses")
     p.add_argument(
-        "-o", "--output", required=True, metavar="OUT", help="out.gif, out.mp4 or outdir/"
+        "scene", metavar="SCENE", nargs="?", help="scene file (JSON) with an image and poses"
     )
+    p.add_argument("-o", "--output", metavar="OUT", help="out.gif, out.mp4 or outdir/ (required)")
     p.add_argument(
         "--fps",
         type=_number_arg(0.0, 1000.0),
@@ -390,10 +390,14 @@ def _add_animate(sub):
     )
     p.add_argument("--keep-frames", action="store_true", help="keep the PNG frames of a GIF/MP4")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_batch_options(p, "SCENES.csv", "scene,output[,image]")
     return p
 
 
 def _run_animate(args) -> int:
+    if args.batch:
+        return _run_animate_batch(args)
+    _require_single(args, (("SCENE", "scene"), ("-o", "output")))
     kind, frames = _animation_output(args.output, args.frames_dir)
     from diffffd._animate import RenderSettings
     from diffffd._commands.film import playback_with, write_scene_animation
@@ -571,9 +575,9 @@ def _add_fit(sub):
             "files are still written), 2 on bad input."
         ),
     )
-    p.add_argument("--mesh", required=True, metavar="MESH", help="mesh or scene file (JSON)")
-    p.add_argument("--source", required=True, metavar="A.png", help="source image (rest pose)")
-    p.add_argument("--target", required=True, metavar="B.png", help="target image")
+    p.add_argument("--mesh", metavar="MESH", help="mesh or scene file (JSON) (required)")
+    p.add_argument("--source", metavar="A.png", help="source image (rest pose) (required)")
+    p.add_argument("--target", metavar="B.png", help="target image (required)")
     p.add_argument(
         "--landmarks",
         metavar="PAIRS.csv",
@@ -633,7 +637,8 @@ def _add_fit(sub):
         metavar="FIELD.npz",
         help="also write the dense displacement field (both directions) as .npz",
     )
-    p.add_argument("-o", "--output", required=True, metavar="OUT", help="fitted scene (.json)")
+    p.add_argument("-o", "--output", metavar="OUT", help="fitted scene (.json) (required)")
+    _add_batch_options(p, "PAIRS.csv", "source,target,output[,mesh][,landmarks]")
     return p
 
 
@@ -658,6 +663,10 @@ def _run_fit(args) -> int:
 
         os.environ["DIFFFFD_NO_COMPILE_CACHE"] = "1"
         configure()
+    if args.batch:
+        return _run_fit_batch(args)
+    single = (("--mesh", "mesh"), ("--source", "source"), ("--target", "target"), ("-o", "output"))
+    _require_single(args, single)
     _check_fit_outputs(args)
     import dataclasses
     import warnings
@@ -689,6 +698,124 @@ def _run_fit(args) -> int:
 
 
 _COMMANDS.append(("fit", _add_fit, _run_fit))
+
+
+# --- batches: fit --batch, animate --batch (diffffd._commands.batch, on Dask) -------------------
+
+
+def _add_batch_options(p, metavar: str, columns: str) -> None:
+    p.set_defaults(_parser=p)
+    g = p.add_argument_group(
+        "batch",
+        f"run one job per row of a CSV (header {columns}; relative paths from the CSV's "
+        "folder) on Dask workers (pip install 'diffffd[batch]'); the other options apply to "
+        "every row. Rows done before (recorded in the results CSV, outputs present, same "
+        "inputs and settings) are skipped; a failing row is reported and the others still "
+        "run; exit 1 unless every row succeeded",
+    )
+    g.add_argument("--batch", metavar=metavar, default=None, help="the batch CSV")
+    g.add_argument(
+        "--workers",
+        type=int,
+        default=1,
+        metavar="N",
+        help="local Dask worker processes (1); 0: a plain loop in this process, no Dask",
+    )
+    g.add_argument(
+        "--scheduler",
+        metavar="ADDRESS",
+        default=None,
+        help="a running Dask scheduler (tcp://host:8786) instead of a local cluster; its "
+        "workers need diffffd and the files at the same paths",
+    )
+    g.add_argument(
+        "--results",
+        metavar="RESULTS.csv",
+        default=None,
+        help="results per row: status, success, seconds, message (STEM.results.csv beside "
+        "the batch CSV)",
+    )
+    g.add_argument("--redo", action="store_true", help="run every row again, even those done")
+
+
+def _require_single(args, needed) -> None:
+    """Without --batch, a single job's options are required (argparse's usage error)."""
+    missing = [flag for flag, name in needed if getattr(args, name) is None]
+    if missing:
+        args._parser.error(
+            f"the following arguments are required: {', '.join(missing)} (or --batch CSV)"
+        )
+
+
+def _batch_settings(args, per_row):
+    """BatchSettings of the options; a single job's options are refused with --batch."""
+    from diffffd._commands.batch import BatchSettings
+    from diffffd._errors import BatchError
+
+    given = [flag for flag, name in per_row if getattr(args, name) not in (None, False)]
+    if given:
+        raise BatchError(
+            f"--batch {args.batch}: {', '.join(given)} name a single job; with --batch every "
+            "row of the CSV names its own (see --help)."
+        )
+    if args.workers < 0:
+        raise BatchError(f"--workers {args.workers}: expected 0 (a loop) or more workers.")
+    return BatchSettings(
+        workers=args.workers,
+        scheduler=args.scheduler,
+        resume=not args.redo,
+        results=args.results,
+        progress=not args.no_progress,
+    )
+
+
+def _report_batch(name: str, report) -> int:
+    for item in report.failures:
+        print(f"diffffd {name}: line {item.line} ({item.output}): {item.message}", file=sys.stderr)
+    print(report.summary())
+    if report.results is not None:
+        print(f"wrote {report.results}")
+    return 0 if report.ok else 1
+
+
+def _batch_hint(args, results) -> None:
+    _set_interrupt_hint(
+        args,
+        f"finished rows are recorded in {results}; run the same command again to continue "
+        "(rows done are skipped).",
+    )
+
+
+def _run_fit_batch(args) -> int:
+    import dataclasses
+
+    from diffffd._commands.batch import batch_fit, results_path
+    from diffffd._commands.fit import FitSettings
+
+    per_row = (("--mesh", "mesh"), ("--source", "source"), ("--target", "target"))
+    per_row += (("-o", "output"), ("--landmarks", "landmarks"), ("--field", "field"))
+    batch = _batch_settings(args, per_row)
+    fields = dataclasses.fields(FitSettings)
+    settings = FitSettings(**{f.name: getattr(args, f.name) for f in fields})
+    _batch_hint(args, args.results or results_path(args.batch))
+    report = batch_fit(args.batch, settings=settings, batch=batch, subdiv=args.subdiv)
+    return _report_batch("fit", report)
+
+
+def _run_animate_batch(args) -> int:
+    from diffffd._commands.batch import AnimateSettings, batch_animate, results_path
+
+    per_row = (("SCENE", "scene"), ("-o", "output"), ("--frames-dir", "frames_dir"))
+    batch = _batch_settings(args, per_row)
+    settings = AnimateSettings(
+        **{k: getattr(args, k) for k in _PLAYBACK_OPTIONS},
+        batch_size=args.batch_size,
+        keep_frames=args.keep_frames,
+        resume_frames=args.resume,
+    )
+    _batch_hint(args, args.results or results_path(args.batch))
+    report = batch_animate(args.batch, settings=settings, batch=batch)
+    return _report_batch("animate", report)
 
 
 # --- edit (diffffd._editor; parsing lives there, the server is imported when it runs) -----------

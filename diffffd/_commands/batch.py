@@ -579,7 +579,14 @@ def _client(batch: BatchSettings):
         with client:
             yield client
         return
+    import dask
+
+    # Dask's worker processes start with one BLAS/OpenMP thread and glibc trimming freed
+    # memory back to the system after every 64 KiB (``distributed.nanny.pre-spawn-environ``):
+    # tuned for many small NumPy tasks, it made each fit here 1.5-2x slower (measured in
+    # experiments/bench_batch.py's first runs). A fit is one long task: keep the environment.
     with (
+        dask.config.set({"distributed.nanny.pre-spawn-environ": {}}),
         LocalCluster(
             n_workers=batch.workers,
             threads_per_worker=1,
@@ -594,6 +601,8 @@ def _client(batch: BatchSettings):
 
 def _outcomes(job: _Job, todo, batch: BatchSettings) -> Iterator[tuple]:
     """``(row, key, outcome dict)`` as items finish: a plain loop (``workers=0``) or Dask."""
+    if not todo:
+        return
     if batch.workers == 0 and not batch.scheduler:
         for row, key in todo:
             yield row, key, job.function(row, *job.arguments)

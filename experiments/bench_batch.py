@@ -1,0 +1,256 @@
+"""Benchmark: batch throughput (items per second) of a plain loop versus 1 and 2 Dask workers.
+
+    python experiments/bench_batch.py [--pairs 16] [--size 128] [--scenes 8] [--workers 1 2]
+        [--repeats 1] [--jobs fit animate] [--name bench_batch]
+
+Two jobs, each on the same items in every configuration:
+
+- **fit**: ``--pairs`` registrations of ``--size``² pictures (scikit-image's ``camera`` and
+  ``coins`` photos, shifted, under different smooth synthetic warps of up to 3 px), one shared
+  control mesh (:func:`diffffd._commands.batch.mesh_for_source`, about 200 points), the
+  defaults of ``diffffd fit`` (LM, 3 pyramid levels); each item writes the fitted scene, the
+  warped picture and the difference, as ``diffffd fit`` does.
+- **animate**: ``--scenes`` films (GIF, 12 frames at 12 fps) of scenes on that mesh with three
+  keyed poses each.
+
+Configurations, each in a **fresh Python process** (spawned by this script and timed by it from
+spawn to exit, and by the child from before its first item to after its last):
+
+- ``loop``: a plain Python loop in one process over the items, calling the same per-item
+  function the workers run (:func:`~diffffd._commands.batch.fit_row` /
+  :func:`~diffffd._commands.batch.animate_row`: read, fit or render, write);
+- ``dask-N``: :func:`diffffd.batch_fit` / :func:`diffffd.batch_animate` with
+  ``BatchSettings(workers=N)``: a fresh ``LocalCluster`` of N worker processes, started inside
+  the timed span (its start is part of the cost a user pays).
+
+Before the timed runs one warm-up process fills a compilation cache of its own (a folder in the
+results, not the user's), so every configuration starts with the same warm persistent cache.
+Configurations are interleaved (loop, dask-1, dask-2, loop, ...) ``--repeats`` times and the
+median is kept. The load average is recorded before and after each run: the machine is shared,
+and other processes on its cores depress the ratios (what a second worker can win depends on a
+free core). Goal (issue 24): 2 workers >= 1.7x the loop's items per second (fit).
+
+Writes ``config.json`` and ``metrics.json`` under ``experiments/results/<name>/`` and prints a
+table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+sys.path.insert(0, str(HERE))
+from _common import machine, results_dir, write_json  # noqa: E402
+
+# --- the data (made once by the parent) --------------------------------------------------------
+
+
+def _photo(name: str, size: int) -> np.ndarray:
+    from skimage import data, transform
+
+    img = getattr(data, name)().astype(np.float64)
+    img = img / img.max()
+    return transform.resize(img, (size, size), anti_aliasing=True)
+
+
+def _warped(img: np.ndarray, rng) -> np.ndarray:
+    from scipy.ndimage import map_coordinates
+
+    n = img.shape[0]
+    yy, xx = np.mgrid[:n, :n].astype(np.float64)
+    a = rng.uniform(-3.0, 3.0, 2)
+    p = rng.uniform(0, 2 * np.pi, 2)
+    dx = a[0] * np.sin(2 * np.pi * yy / n + p[0])
+    dy = a[1] * np.cos(2 * np.pi * xx / n + p[1])
+    return map_coordinates(img, [yy - dy, xx - dx], order=1, mode="nearest")
+
+
+def make_data(folder: Path, *, pairs: int, size: int, scenes: int) -> dict:
+    """Pictures, a mesh, scenes and the two batch CSVs under ``folder``."""
+    import diffffd
+    from diffffd._commands.batch import mesh_for_source
+
+    folder.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(24)
+    photos = [_photo("camera", size), _photo("coins", size)]
+    mesh = mesh_for_source(photos[0], levels=3)
+    diffffd.save_mesh(folder / "mesh.json", mesh)
+    fit_lines = ["source,target,mesh,output"]
+    for i in range(pairs):
+        src = photos[i % 2]
+        diffffd.write_image(folder / f"src{i:03d}.png", src)
+        diffffd.write_image(folder / f"tgt{i:03d}.png", _warped(src, rng))
+        fit_lines.append(f"src{i:03d}.png,tgt{i:03d}.png,mesh.json,out/fit{i:03d}.json")
+    (folder / "pairs.csv").write_text("\n".join(fit_lines) + "\n")
+    film_lines = ["scene,output"]
+    for i in range(scenes):
+        d = rng.normal(0, 2.0, (3, mesh.n_points, 2))
+        poses = [diffffd.Pose(mesh.points + d[k] * (k > 0), time=0.5 * k) for k in range(3)]
+        scene = diffffd.Scene(
+            mesh,
+            image=folder / f"src{i % pairs:03d}.png",
+            levels=3,
+            poses=poses,
+            playback=diffffd.Playback(fps=12, frames=12),
+        )
+        diffffd.save_scene(folder / f"scene{i:03d}.json", scene)
+        film_lines.append(f"scene{i:03d}.json,out/film{i:03d}.gif")
+    (folder / "scenes.csv").write_text("\n".join(film_lines) + "\n")
+    (folder / "out").mkdir(exist_ok=True)
+    return {"mesh_points": int(mesh.n_points), "pairs": pairs, "scenes": scenes, "size": size}
+
+
+# --- a child process: one configuration ---------------------------------------------------------
+
+
+def child(args) -> dict:
+    from diffffd._commands.batch import (
+        AnimateSettings,
+        BatchSettings,
+        animate_row,
+        batch_animate,
+        batch_fit,
+        fit_row,
+        read_film_rows,
+        read_fit_rows,
+    )
+    from diffffd._commands.fit import FitSettings
+
+    csv = Path(args.data) / ("pairs.csv" if args.job == "fit" else "scenes.csv")
+    t0 = time.perf_counter()
+    if args.workers == 0:  # the plain loop
+        if args.job == "fit":
+            outs = [fit_row(row, FitSettings()) for row in read_fit_rows(csv)]
+        else:
+            outs = [animate_row(row, AnimateSettings()) for row in read_film_rows(csv)]
+        seconds = [o["seconds"] for o in outs]
+        failed = [o["message"] for o in outs if o["status"] == "failed"]
+        workers = sorted({o["worker"] for o in outs})
+    else:
+        batch = BatchSettings(workers=args.workers, resume=False, progress=False, results=None)
+        run = batch_fit if args.job == "fit" else batch_animate
+        report = run(csv, batch=batch)
+        seconds = [i.seconds for i in report.items]
+        failed = [i.message for i in report.items if i.status == "failed"]
+        workers = sorted({i.worker for i in report.items})
+    wall = time.perf_counter() - t0
+    return {"work_s": wall, "item_s": seconds, "failed": failed, "workers": workers}
+
+
+def _load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def run_config(args, job: str, workers: int, env: dict) -> dict:
+    cmd = [sys.executable, __file__, "--child", job, "--child-workers", str(workers)]
+    cmd += ["--data", str(args.data)]
+    before = _load()
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    process_s = time.perf_counter() - t0
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
+    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    out.update(process_s=process_s, load_before=before, load_after=_load())
+    return out
+
+
+def main(argv=None) -> dict:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--pairs", type=int, default=16)
+    p.add_argument("--size", type=int, default=128)
+    p.add_argument("--scenes", type=int, default=8)
+    p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
+    p.add_argument("--repeats", type=int, default=1)
+    p.add_argument("--jobs", nargs="+", choices=("fit", "animate"), default=["fit", "animate"])
+    p.add_argument("--name", default="bench_batch")
+    p.add_argument("--child", choices=("fit", "animate"), default=None, help=argparse.SUPPRESS)
+    p.add_argument("--child-workers", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--data", default=None, help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.child:
+        args.job, args.workers = args.child, args.child_workers
+        print(json.dumps(child(args)))
+        return {}
+
+    out = results_dir(args.name)
+    args.data = out / "data"
+    data = make_data(args.data, pairs=args.pairs, size=args.size, scenes=args.scenes)
+    env = {**os.environ, "DIFFFFD_CACHE_DIR": str(out / "cache")}
+    env.pop("JAX_COMPILATION_CACHE_DIR", None)
+    env.pop("DIFFFFD_NO_COMPILE_CACHE", None)
+    config = {**vars(args), "data": str(args.data), **data, "machine": machine()}
+    write_json(out / "config.json", config)
+    configs = [0, *args.workers]
+    runs: dict = {}
+    for job in args.jobs:
+        run_config(args, job, 0, env)  # warm-up: fills the compilation cache
+        for _ in range(args.repeats):
+            for w in configs:
+                runs.setdefault(job, {}).setdefault(str(w), []).append(
+                    run_config(args, job, w, env)
+                )
+    metrics = summarise(runs, args)
+    write_json(out / "metrics.json", metrics)
+    print_table(metrics)
+    return metrics
+
+
+def summarise(runs: dict, args) -> dict:
+    metrics: dict = {"jobs": {}}
+    for job, by_workers in runs.items():
+        n = args.pairs if job == "fit" else args.scenes
+        rows = {}
+        for w, rs in by_workers.items():
+            work = float(np.median([r["work_s"] for r in rs]))
+            process = float(np.median([r["process_s"] for r in rs]))
+            items = [s for r in rs for s in r["item_s"]]
+            rows["loop" if w == "0" else f"dask-{w}"] = {
+                "items": n,
+                "work_s": work,
+                "process_s": process,
+                "items_per_s": n / work,
+                "items_per_s_process": n / process,
+                "median_item_s": float(np.median(items)),
+                "failed": sum(len(r["failed"]) for r in rs),
+                "load_before": [r["load_before"] for r in rs],
+                "load_after": [r["load_after"] for r in rs],
+                "runs": rs,
+            }
+        loop = rows["loop"]
+        for row in rows.values():
+            row["ratio_vs_loop"] = row["items_per_s"] / loop["items_per_s"]
+            row["ratio_vs_loop_process"] = row["items_per_s_process"] / loop["items_per_s_process"]
+        metrics["jobs"][job] = rows
+    fit = metrics["jobs"].get("fit", {})
+    if "dask-2" in fit:
+        metrics["goal_2_workers_1.7x_loop"] = bool(fit["dask-2"]["ratio_vs_loop"] >= 1.7)
+    return metrics
+
+
+def print_table(metrics: dict) -> None:
+    print(
+        f"{'job':8} {'config':8} {'items/s':>8} {'ratio':>6} {'items/s (process)':>18} "
+        f"{'ratio':>6} {'median item s':>13}  load before -> after"
+    )
+    for job, rows in metrics["jobs"].items():
+        for name, r in rows.items():
+            print(
+                f"{job:8} {name:8} {r['items_per_s']:8.3f} {r['ratio_vs_loop']:6.2f} "
+                f"{r['items_per_s_process']:18.3f} {r['ratio_vs_loop_process']:6.2f} "
+                f"{r['median_item_s']:13.2f}  {r['load_before']} -> {r['load_after']}"
+            )
+    if "goal_2_workers_1.7x_loop" in metrics:
+        print(f"goal (fit, 2 workers >= 1.7x loop): {metrics['goal_2_workers_1.7x_loop']}")
+
+
+if __name__ == "__main__":
+    main()
