@@ -296,9 +296,10 @@ def _read_rows(path, required, optional, row_type):
     folder = path.resolve().parent
     rows, seen = [], {}
     for line, rec in _csv_records(path, required, optional):
-        values = {k: _resolved(folder, rec.get(k, "")) for k in (*required, *optional)}
+        values = {k: _resolved(folder, rec.get(k, "")) for k in optional}
+        values.update({k: _resolved(folder, rec[k]) or "" for k in required})
         out = values["output"]
-        if out is not None and out in seen:
+        if out and out in seen:
             raise BatchError(
                 f"{path}:{line}: the output {rec['output']} is also the output of line "
                 f"{seen[out]}; give every row its own output."
@@ -310,7 +311,8 @@ def _read_rows(path, required, optional, row_type):
 
 def read_fit_rows(path: str | os.PathLike) -> list[FitRow]:
     """The rows of a fit batch CSV (``source,target,output[,mesh][,landmarks]``; relative
-    paths made absolute from the CSV's folder; an empty field is ``None``).
+    paths made absolute from the CSV's folder; an empty optional field is ``None``, an empty
+    required one ``""``: that row fails alone).
 
     Raises:
         BatchError: no header, a missing or unknown column, a row with the wrong number of

@@ -1,0 +1,190 @@
+"""Batches (diffffd/_commands/batch.py): ``diffffd fit --batch`` / ``animate --batch`` on Dask
+write what single ``diffffd fit`` / ``animate`` calls write, report a bad row without stopping,
+skip the rows done on a second run, and say how to install Dask when it is missing.
+
+The Dask runs go to a one-worker in-process cluster (``processes=False``) through
+``--scheduler``, so the CLI's scheduler path is the one tested and no worker process is
+spawned; the doctests of :func:`diffffd.batch_fit` run a ``LocalCluster`` of their own."""
+
+from __future__ import annotations
+
+import csv
+import sys
+from pathlib import Path
+
+import imageio.v3 as iio
+import numpy as np
+import pytest
+from zoo import textured_disk
+
+import diffffd
+from diffffd._cli import main
+from diffffd._commands.batch import mesh_for_source
+
+FIT_OPTIONS = ["--levels", "1", "--max-steps", "3", "--subdiv", "1", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def cluster():
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(
+        n_workers=1, threads_per_worker=1, processes=False, dashboard_address=None
+    ) as c:
+        yield c.scheduler_address
+
+
+@pytest.fixture(scope="module")
+def pairs(tmp_path_factory) -> Path:
+    """Three small pairs (shifted copies of a textured disk, three shifts), one mesh file."""
+    from scipy.ndimage import shift
+
+    f = tmp_path_factory.mktemp("batch")
+    src = textured_disk(32)
+    diffffd.write_image(f / "src.png", src)
+    for i, d in enumerate([(0.8, 0.0), (0.0, -0.7), (0.5, 0.5)]):
+        diffffd.write_image(f / f"tgt{i}.png", shift(src, (*d, 0), order=1))
+    diffffd.save_mesh(f / "mesh.json", mesh_for_source(f / "src.png", levels=1, n_points=24))
+    (f / "out").mkdir()
+    return f
+
+
+def _fit_csv(f: Path) -> Path:
+    rows = [
+        "source,target,mesh,output",
+        "src.png,tgt0.png,mesh.json,out/a.json",
+        "src.png,missing.png,mesh.json,out/bad.json",  # a bad row: no such target
+        "# a comment line",
+        "src.png,tgt1.png,mesh.json,out/b.json",
+        ",tgt1.png,mesh.json,out/empty.json",  # a bad row: no source
+        "src.png,tgt2.png,,out/c.json",  # no mesh: mesh_for_source makes one
+    ]
+    (f / "pairs.csv").write_text("\n".join(rows) + "\n")
+    return f / "pairs.csv"
+
+
+def _results(path: Path) -> dict[str, dict]:
+    with open(path, newline="") as fh:
+        return {Path(r["output"]).name: r for r in csv.DictReader(fh)}
+
+
+def _single_fit(f: Path, target: str, mesh: Path, out: Path) -> Path:
+    args = ["fit", "--mesh", str(mesh), "--source", str(f / "src.png"), "--target", str(f / target)]
+    assert main([*args, "-o", str(out), *FIT_OPTIONS]) in (0, 1)
+    return out
+
+
+def test_fit_batch_matches_single_fits_reports_bad_rows_and_resumes(pairs, cluster, capsys):
+    f = pairs
+    table = _fit_csv(f)
+    argv = ["fit", "--batch", str(table), "--scheduler", cluster, *FIT_OPTIONS]
+    assert main(argv) == 1  # two bad rows: not every row succeeded
+    err = capsys.readouterr().err
+    assert "missing.png" in err and "empty source" in err
+    results = _results(f / "pairs.results.csv")
+    assert {k: r["status"] for k, r in results.items()} == {
+        "a.json": "done", "bad.json": "failed", "b.json": "done", "empty.json": "failed",
+        "c.json": "done",
+    }  # fmt: skip
+    assert "missing.png" in results["bad.json"]["message"]
+    assert not (f / "out" / "bad.json").exists() and not (f / "out" / "empty.json").exists()
+
+    # The same files as single `diffffd fit` calls (the row without a mesh: the made mesh).
+    diffffd.save_mesh(f / "made.json", mesh_for_source(f / "src.png", levels=1))
+    singles = f / "singles"
+    singles.mkdir()
+    for name, target, mesh in [("a", "tgt0.png", "mesh.json"), ("c", "tgt2.png", "made.json")]:
+        one = _single_fit(f, target, f / mesh, singles / f"{name}.json")
+        batch_pose = diffffd.load_scene(f / "out" / f"{name}.json").poses[1]
+        np.testing.assert_array_equal(batch_pose.points, diffffd.load_scene(one).poses[1].points)
+        warped = iio.imread(f / "out" / f"{name}.warped.png")
+        np.testing.assert_array_equal(warped, iio.imread(singles / f"{name}.warped.png"))
+    moved = diffffd.load_scene(f / "out" / "b.json").poses[1].points
+    assert np.abs(moved - diffffd.load_mesh(f / "mesh.json").points).max() > 0.05
+
+    # Resume: the rows done are skipped (their files untouched), the bad rows run again.
+    stamps = {p.name: p.stat().st_mtime_ns for p in (f / "out").iterdir()}
+    assert main(argv) == 1
+    results = _results(f / "pairs.results.csv")
+    assert [results[k]["status"] for k in ("a.json", "b.json", "c.json")] == ["skipped"] * 3
+    assert results["bad.json"]["status"] == "failed"
+    assert {p.name: p.stat().st_mtime_ns for p in (f / "out").iterdir()} == stamps
+    # A changed input runs its row again; --redo runs every row.
+    diffffd.write_image(f / "tgt1.png", diffffd.read_image(f / "tgt0.png"))
+    assert main(argv) == 1
+    results = _results(f / "pairs.results.csv")
+    assert [results[k]["status"] for k in ("a.json", "b.json", "c.json")] == [
+        "skipped", "done", "skipped",
+    ]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def scenes(pairs) -> Path:
+    mesh = diffffd.load_mesh(pairs / "mesh.json")
+    for i in range(2):
+        poses = [diffffd.Pose(time=0.0), diffffd.Pose(mesh.points + [1.0 + i, -1.0], time=1.0)]
+        scene = diffffd.Scene(mesh, image=pairs / "src.png", levels=1, poses=poses)
+        diffffd.save_scene(pairs / f"scene{i}.json", scene)
+    rows = ["scene,output", "scene0.json,film0.gif", "nothere.json,film1.gif", "scene1.json,f1/"]
+    (pairs / "scenes.csv").write_text("\n".join(rows) + "\n")
+    return pairs / "scenes.csv"
+
+
+def test_animate_batch_matches_single_animate(scenes, cluster, capsys):
+    f = scenes.parent
+    argv = ["animate", "--batch", str(scenes), "--scheduler", cluster, "--fps", "4"]
+    assert main([*argv, "--no-progress"]) == 1
+    assert "nothere.json" in capsys.readouterr().err
+    for scene, out in [("scene0.json", "film0.gif"), ("scene1.json", "f1/")]:
+        single = f / f"single_{out}"
+        assert main(["animate", str(f / scene), "-o", str(single), "--fps", "4", "--no-progress"]) == 0  # fmt: skip
+        if out.endswith("/"):
+            names = sorted(p.name for p in single.glob("frame_*.png"))
+            assert len(names) == 5 and names == sorted(p.name for p in (f / out).glob("frame_*"))
+            for n in names:
+                np.testing.assert_array_equal(iio.imread(f / out / n), iio.imread(single / n))
+        else:
+            np.testing.assert_array_equal(iio.imread(f / out, index=None), iio.imread(single, index=None))  # fmt: skip
+    assert main([*argv, "--no-progress"]) == 1
+    statuses = [r["status"] for r in _results(f / "scenes.results.csv").values()]
+    assert sorted(statuses) == ["failed", "skipped", "skipped"]
+
+
+def test_missing_dask_is_a_clear_error(pairs, monkeypatch, capsys, tmp_path):
+    table = tmp_path / "pairs.csv"
+    table.write_text(f"source,target,output\n{pairs / 'src.png'},{pairs / 'tgt0.png'},o.json\n")
+    monkeypatch.setitem(sys.modules, "dask.distributed", None)
+    monkeypatch.setitem(sys.modules, "distributed", None)
+    assert main(["fit", "--batch", str(table), "--workers", "2", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert "pip install 'diffffd[batch]'" in err and "--workers 0" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pairs.csv"]  # nothing written
+
+
+@pytest.mark.parametrize(
+    ("text", "words"),
+    [
+        ("source,target\na.png,b.png\n", "header must name the columns source,target,output"),
+        ("source,target,output,ouput\na,b,c.json,d\n", "unknown: ouput"),
+        ("source,target,output\na,b,o.json\nc,d,o.json\n", "also the output of line 2"),
+        ("source,target,output\n", "a header but no rows"),
+        ("source,target,output\na,b\n", "expected 3 fields"),
+        ("# only a comment\n", "no header line"),
+    ],
+)
+def test_a_csv_that_is_not_a_batch_is_refused_before_any_work(tmp_path, capsys, text, words):
+    table = tmp_path / "pairs.csv"
+    table.write_text(text)
+    assert main(["fit", "--batch", str(table), "--workers", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err
+    assert words in err and "pairs.csv" in err
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["pairs.csv"]
+
+
+def test_single_and_batch_options_do_not_mix(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:  # argparse's usage error, as before
+        main(["fit", "--source", "a.png", "--target", "b.png", "-o", "o.json"])
+    assert info.value.code == 2
+    assert "required: --mesh" in capsys.readouterr().err
+    (tmp_path / "p.csv").write_text("source,target,output\na.png,b.png,o.json\n")
+    assert main(["fit", "--batch", str(tmp_path / "p.csv"), "--source", "a.png"]) == 2
+    assert "--source name a single job" in capsys.readouterr().err
