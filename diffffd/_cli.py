@@ -357,7 +357,12 @@ def _add_animate(sub):
     p.add_argument(
         "scene", metavar="SCENE", nargs="?", help="scene file (JSON) with an image and poses"
     )
-    p.add_argument("-o", "--output", metavar="OUT", help="out.gif, out.mp4 or outdir/ (required)")
+    p.add_argument(
+        "-o",
+        "--output",
+        metavar="OUT",
+        help="out.gif, out.mp4 or outdir/ (required without --batch)",
+    )
     p.add_argument(
         "--fps",
         type=_number_arg(0.0, 1000.0),
@@ -575,9 +580,13 @@ def _add_fit(sub):
             "files are still written), 2 on bad input."
         ),
     )
-    p.add_argument("--mesh", metavar="MESH", help="mesh or scene file (JSON) (required)")
-    p.add_argument("--source", metavar="A.png", help="source image (rest pose) (required)")
-    p.add_argument("--target", metavar="B.png", help="target image (required)")
+    p.add_argument(
+        "--mesh", metavar="MESH", help="mesh or scene file (JSON) (required without --batch)"
+    )
+    p.add_argument(
+        "--source", metavar="A.png", help="source image (rest pose) (required without --batch)"
+    )
+    p.add_argument("--target", metavar="B.png", help="target image (required without --batch)")
     p.add_argument(
         "--landmarks",
         metavar="PAIRS.csv",
@@ -637,7 +646,9 @@ def _add_fit(sub):
         metavar="FIELD.npz",
         help="also write the dense displacement field (both directions) as .npz",
     )
-    p.add_argument("-o", "--output", metavar="OUT", help="fitted scene (.json) (required)")
+    p.add_argument(
+        "-o", "--output", metavar="OUT", help="fitted scene (.json) (required without --batch)"
+    )
     _add_batch_options(p, "PAIRS.csv", "source,target,output[,mesh][,landmarks]")
     return p
 

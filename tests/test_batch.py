@@ -188,3 +188,26 @@ def test_single_and_batch_options_do_not_mix(tmp_path, capsys):
     (tmp_path / "p.csv").write_text("source,target,output\na.png,b.png,o.json\n")
     assert main(["fit", "--batch", str(tmp_path / "p.csv"), "--source", "a.png"]) == 2
     assert "--source name a single job" in capsys.readouterr().err
+
+
+def test_a_second_item_in_a_worker_process_compiles_nothing(pairs, tmp_path, caplog):
+    """What a worker runs per row (fit_row): the second row of the same sizes reuses every
+    compiled program of the first (one warm-up per worker process, not per item)."""
+    import logging
+
+    import jax
+
+    from diffffd._commands.batch import FitRow, fit_row
+    from diffffd._commands.fit import FitSettings
+
+    settings = FitSettings(levels=1, max_steps=3)
+    rows = [
+        FitRow(str(pairs / "src.png"), str(pairs / f"tgt{i}.png"), str(tmp_path / f"{i}.json"),
+               mesh=str(pairs / "mesh.json"))
+        for i in range(2)
+    ]  # fmt: skip
+    assert fit_row(rows[0], settings, 1)["status"] == "done"
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        caplog.clear()
+        assert fit_row(rows[1], settings, 1)["status"] == "done"
+    assert not [r.message for r in caplog.records if "Compiling" in r.message]

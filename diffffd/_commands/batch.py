@@ -27,7 +27,9 @@ whether the row's result is good (a fit whose solver did not succeed is ``done``
 row, its input files (size and modification time) and the settings. A batch run again with
 ``resume`` skips every row whose previous result is ``done``/``skipped`` with the same key and
 whose output files all exist (each output is written all or none, so an existing output is
-complete); changed inputs or settings run again.
+complete); changed inputs or settings run again. (The inputs are the files the row names: a
+picture that a scene file names is not looked at; rerun with ``resume=False``, ``--redo``,
+after changing only that.)
 
 **The CSV formats** (a header line naming the columns, in any order; ``#`` comment lines and
 blank lines are skipped; relative paths are relative to the CSV's folder):
@@ -566,6 +568,25 @@ def _dask():
     return Client, LocalCluster, as_completed
 
 
+def _worker_environ(workers: int) -> dict:
+    """The environment of local worker processes: the cores shared out, one share each.
+
+    Dask's default (``distributed.nanny.pre-spawn-environ``) is one BLAS thread and glibc
+    trimming freed memory back to the system after every 64 KiB: tuned for many small NumPy
+    tasks, the trimming made each fit here slower. A fit is one long task: no trimming, and
+    ``cores // workers`` BLAS/OpenMP threads per worker (XLA's CPU thread pool too, when that is
+    one), so that N workers do not run N times the threads of the cores (a thread a user set
+    in the environment is kept).
+    """
+    per = max(1, (os.cpu_count() or 1) // max(1, workers))
+    names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+    env = {name: str(per) for name in names if name not in os.environ}
+    if per == 1 and "intra_op_parallelism_threads" not in os.environ.get("XLA_FLAGS", ""):
+        flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+        env["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
+    return env
+
+
 @contextlib.contextmanager
 def _client(batch: BatchSettings):
     """A Dask client: of the scheduler named, or of a new local cluster (closed after)."""
@@ -583,12 +604,13 @@ def _client(batch: BatchSettings):
         return
     import dask
 
-    # Dask's worker processes start with one BLAS/OpenMP thread and glibc trimming freed
-    # memory back to the system after every 64 KiB (``distributed.nanny.pre-spawn-environ``):
-    # tuned for many small NumPy tasks, it made each fit here 1.5-2x slower (measured in
-    # experiments/bench_batch.py's first runs). A fit is one long task: keep the environment.
     with (
-        dask.config.set({"distributed.nanny.pre-spawn-environ": {}}),
+        dask.config.set(
+            {
+                "distributed.nanny.pre-spawn-environ": _worker_environ(batch.workers),
+                "distributed.worker.profile.enabled": False,
+            }
+        ),
         LocalCluster(
             n_workers=batch.workers,
             threads_per_worker=1,
