@@ -573,7 +573,8 @@ def _worker_environ(workers: int) -> dict:
 
     Dask's default (``distributed.nanny.pre-spawn-environ``) is one BLAS thread and glibc
     trimming freed memory back to the system after every 64 KiB: tuned for many small NumPy
-    tasks, the trimming made each fit here slower. A fit is one long task: no trimming, and
+    tasks (one probe on the loaded 2-core machine, one worker, 128² fits: 2.8 s an item
+    without it, 4-5 s with either setting). A fit is one long task: no trimming, and
     ``cores // workers`` BLAS/OpenMP threads per worker (XLA's CPU thread pool too, when that is
     one), so that N workers do not run N times the threads of the cores (a thread a user set
     in the environment is kept).
@@ -623,29 +624,36 @@ def _client(batch: BatchSettings):
         yield client
 
 
-def _outcomes(job: _Job, todo, batch: BatchSettings) -> Iterator[tuple]:
-    """``(row, key, outcome dict)`` as items finish: a plain loop (``workers=0``) or Dask."""
-    if not todo:
+@contextlib.contextmanager
+def _pool(batch: BatchSettings, todo):
+    """A Dask client for the rows to run, or ``None`` (a plain loop, or nothing to run)."""
+    if not todo or (batch.workers == 0 and not batch.scheduler):
+        yield None
         return
-    if batch.workers == 0 and not batch.scheduler:
+    with _client(batch) as client:
+        yield client
+
+
+def _outcomes(job: _Job, todo, client) -> Iterator[tuple]:
+    """``(row, key, outcome dict)`` as items finish: on the Dask ``client``, else in a loop."""
+    if client is None:
         for row, key in todo:
             yield row, key, job.function(row, *job.arguments)
         return
     *_, as_completed = _dask()
-    with _client(batch) as client:
-        futures = {
-            client.submit(
-                job.function, row, *job.arguments, key=f"diffffd-{job.kind}-{row.line}-{key[:16]}"
-            ): (row, key)
-            for row, key in todo
-        }
-        for future in as_completed(futures):
-            row, key = futures[future]
-            try:
-                outcome = future.result()
-            except Exception as exc:  # a worker lost, or what the item could not catch
-                outcome = dict(status="failed", success=False, message=_failure(exc), seconds=0.0)
-            yield row, key, outcome
+    futures = {
+        client.submit(
+            job.function, row, *job.arguments, key=f"diffffd-{job.kind}-{row.line}-{key[:16]}"
+        ): (row, key)
+        for row, key in todo
+    }
+    for future in as_completed(futures):
+        row, key = futures[future]
+        try:
+            outcome = future.result()
+        except Exception as exc:  # a worker lost, or what the item could not catch
+            outcome = dict(status="failed", success=False, message=_failure(exc), seconds=0.0)
+        yield row, key, outcome
 
 
 def _run(job: _Job, rows, batch: BatchSettings, results: Path | None) -> BatchReport:
@@ -657,23 +665,24 @@ def _run(job: _Job, rows, batch: BatchSettings, results: Path | None) -> BatchRe
     if batch.workers or batch.scheduler:
         _dask()  # Dask missing: say so before anything runs
     todo, items = _plan(job, rows, _read_results(results), batch.resume)
-    _write_results(results, items)
-    bar = tqdm(
-        total=len(rows), initial=len(items), desc=f"{job.kind} batch", unit="item",
-        disable=not batch.progress, dynamic_ncols=True,
-    )  # fmt: skip
-    try:
-        for row, key, out in _outcomes(job, todo, batch):
-            items[row.line] = BatchItem(
-                row.line, row.output, out["status"], bool(out["success"]),
-                float(out.get("seconds", 0.0)), out.get("message", ""), out.get("worker", ""),
-                key,
-            )  # fmt: skip
-            _write_results(results, items)
-            bar.update(1)
-            bar.set_postfix(failed=sum(not it.ok for it in items.values()), refresh=False)
-    finally:
-        bar.close()
+    with _pool(batch, todo) as client:  # a scheduler not reached: nothing written
+        _write_results(results, items)
+        bar = tqdm(
+            total=len(rows), initial=len(items), desc=f"{job.kind} batch", unit="item",
+            disable=not batch.progress, dynamic_ncols=True,
+        )  # fmt: skip
+        try:
+            for row, key, out in _outcomes(job, todo, client):
+                items[row.line] = BatchItem(
+                    row.line, row.output, out["status"], bool(out["success"]),
+                    float(out.get("seconds", 0.0)), out.get("message", ""),
+                    out.get("worker", ""), key,
+                )  # fmt: skip
+                _write_results(results, items)
+                bar.update(1)
+                bar.set_postfix(failed=sum(not it.ok for it in items.values()), refresh=False)
+        finally:
+            bar.close()
     ordered = tuple(items[row.line] for row in rows)
     return BatchReport(ordered, results, time.perf_counter() - t0)
 
