@@ -19,13 +19,16 @@ spawn to exit, and by the child from before its first item to after its last):
 - ``loop``: a plain Python loop in one process over the items, calling the same per-item
   function the workers run (:func:`~diffffd._commands.batch.fit_row` /
   :func:`~diffffd._commands.batch.animate_row`: read, fit or render, write);
+- ``loop-x2`` (the control): two plain-loop processes at once, each on every other item: what
+  this machine gives two processes without Dask (on a machine whose cores are busy with other
+  work, two processes do not get twice the CPU);
 - ``dask-N``: :func:`diffffd.batch_fit` / :func:`diffffd.batch_animate` with
   ``BatchSettings(workers=N)``: a fresh ``LocalCluster`` of N worker processes, started inside
   the timed span (its start is part of the cost a user pays).
 
 Before the timed runs one warm-up process fills a compilation cache of its own (a folder in the
 results, not the user's), so every configuration starts with the same warm persistent cache.
-Configurations are interleaved (loop, dask-1, dask-2, loop, ...) ``--repeats`` times and the
+Configurations are interleaved (loop, loop-x2, dask-1, dask-2, loop, ...) ``--repeats`` times and the
 median is kept. The load average is recorded before and after each run: the machine is shared,
 and other processes on its cores depress the ratios (what a second worker can win depends on a
 free core). Goal (issue 24): 2 workers >= 1.7x the loop's items per second (fit).
@@ -126,11 +129,12 @@ def child(args) -> dict:
 
     csv = Path(args.data) / ("pairs.csv" if args.job == "fit" else "scenes.csv")
     t0 = time.perf_counter()
-    if args.workers == 0:  # the plain loop
+    if args.workers == 0:  # the plain loop (over every --child-parts-th row from --child-part)
+        k, parts = args.child_part, args.child_parts
         if args.job == "fit":
-            outs = [fit_row(row, FitSettings()) for row in read_fit_rows(csv)]
+            outs = [fit_row(row, FitSettings()) for row in read_fit_rows(csv)[k::parts]]
         else:
-            outs = [animate_row(row, AnimateSettings()) for row in read_film_rows(csv)]
+            outs = [animate_row(row, AnimateSettings()) for row in read_film_rows(csv)[k::parts]]
         seconds = [o["seconds"] for o in outs]
         failed = [o["message"] for o in outs if o["status"] == "failed"]
         workers = sorted({o["worker"] for o in outs})
@@ -149,16 +153,30 @@ def _load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def run_config(args, job: str, workers: int, env: dict) -> dict:
-    cmd = [sys.executable, __file__, "--child", job, "--child-workers", str(workers)]
-    cmd += ["--data", str(args.data)]
+def run_config(args, job: str, workers: int, env: dict, *, parts: int = 1) -> dict:
+    """One configuration in fresh processes: ``workers`` Dask workers, or (``workers=0``)
+    ``parts`` plain-loop processes at once, each on every ``parts``-th item (the control: what
+    this machine gives two processes without Dask)."""
+    cmds = []
+    for k in range(parts):
+        cmd = [sys.executable, __file__, "--child", job, "--child-workers", str(workers)]
+        cmds.append(cmd + ["--data", str(args.data), "--child-part", str(k), "--child-parts", str(parts)])  # fmt: skip
     before = _load()
     t0 = time.perf_counter()
-    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, check=False)
+    procs = [subprocess.Popen(c, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for c in cmds]  # fmt: skip
+    outs = [p.communicate() for p in procs]
     process_s = time.perf_counter() - t0
-    if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd)} failed:\n{proc.stderr[-3000:]}")
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
+    results = []
+    for cmd, p, (stdout, stderr) in zip(cmds, procs, outs, strict=True):
+        if p.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed:\n{stderr[-3000:]}")
+        results.append(json.loads(stdout.strip().splitlines()[-1]))
+    out = {
+        "work_s": max(r["work_s"] for r in results),
+        "item_s": [s for r in results for s in r["item_s"]],
+        "failed": [m for r in results for m in r["failed"]],
+        "workers": sorted({w for r in results for w in r["workers"]}),
+    }
     out.update(process_s=process_s, load_before=before, load_after=_load())
     return out
 
@@ -175,6 +193,8 @@ def main(argv=None) -> dict:
     p.add_argument("--child", choices=("fit", "animate"), default=None, help=argparse.SUPPRESS)
     p.add_argument("--child-workers", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--data", default=None, help=argparse.SUPPRESS)
+    p.add_argument("--child-part", type=int, default=0, help=argparse.SUPPRESS)
+    p.add_argument("--child-parts", type=int, default=1, help=argparse.SUPPRESS)
     args = p.parse_args(argv)
     if args.child:
         args.job, args.workers = args.child, args.child_workers
@@ -189,14 +209,14 @@ def main(argv=None) -> dict:
     env.pop("DIFFFFD_NO_COMPILE_CACHE", None)
     config = {**vars(args), "data": str(args.data), **data, "machine": machine()}
     write_json(out / "config.json", config)
-    configs = [0, *args.workers]
+    configs = [("loop", 0, 1), ("loop-x2", 0, 2), *((f"dask-{w}", w, 1) for w in args.workers)]
     runs: dict = {}
     for job in args.jobs:
         run_config(args, job, 0, env)  # warm-up: fills the compilation cache
         for _ in range(args.repeats):
-            for w in configs:
-                runs.setdefault(job, {}).setdefault(str(w), []).append(
-                    run_config(args, job, w, env)
+            for name, w, parts in configs:
+                runs.setdefault(job, {}).setdefault(name, []).append(
+                    run_config(args, job, w, env, parts=parts)
                 )
     metrics = summarise(runs, args)
     write_json(out / "metrics.json", metrics)
@@ -213,7 +233,7 @@ def summarise(runs: dict, args) -> dict:
             work = float(np.median([r["work_s"] for r in rs]))
             process = float(np.median([r["process_s"] for r in rs]))
             items = [s for r in rs for s in r["item_s"]]
-            rows["loop" if w == "0" else f"dask-{w}"] = {
+            rows[w] = {
                 "items": n,
                 "work_s": work,
                 "process_s": process,
