@@ -6,6 +6,7 @@
 # Add a public name here, and only here.
 
 # errors and warnings
+from ._errors import BatchError as BatchError
 from ._errors import DiffffdError as DiffffdError
 from ._errors import FileFormatError as FileFormatError
 from ._errors import FitError as FitError
@@ -103,3 +104,14 @@ from ._io.frames import read_film as read_film
 
 # commands
 from ._commands.track import track as track
+
+# commands: batches of fits and films (Dask)
+from ._commands.fit import FitSettings as FitSettings
+from ._commands.batch import AnimateSettings as AnimateSettings
+from ._commands.batch import BatchItem as BatchItem
+from ._commands.batch import BatchReport as BatchReport
+from ._commands.batch import BatchSettings as BatchSettings
+from ._commands.batch import FilmRow as FilmRow
+from ._commands.batch import FitRow as FitRow
+from ._commands.batch import batch_animate as batch_animate
+from ._commands.batch import batch_fit as batch_fit
