@@ -182,9 +182,9 @@ def test_a_csv_that_is_not_a_batch_is_refused_before_any_work(tmp_path, capsys, 
 
 def test_single_and_batch_options_do_not_mix(tmp_path, capsys):
     with pytest.raises(SystemExit) as info:  # argparse's usage error, as before
-        main(["fit", "--source", "a.png", "--target", "b.png", "-o", "o.json"])
+        main(["fit", "--mesh", "m.json", "--target", "b.png", "-o", "o.json"])
     assert info.value.code == 2
-    assert "required: --mesh" in capsys.readouterr().err
+    assert "required: --source" in capsys.readouterr().err
     (tmp_path / "p.csv").write_text("source,target,output\na.png,b.png,o.json\n")
     assert main(["fit", "--batch", str(tmp_path / "p.csv"), "--source", "a.png"]) == 2
     assert "--source name a single job" in capsys.readouterr().err
