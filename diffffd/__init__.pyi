@@ -14,6 +14,7 @@ from ._errors import FoldWarning as FoldWarning
 from ._errors import GhostError as GhostError
 from ._errors import ImageError as ImageError
 from ._errors import KeyframeError as KeyframeError
+from ._errors import LayerWarning as LayerWarning
 from ._errors import MeshError as MeshError
 from ._errors import OutputError as OutputError
 from ._errors import PinError as PinError
@@ -83,6 +84,8 @@ from ._scene import ScenePose as ScenePose
 from ._scene import keyframes_from_scene as keyframes_from_scene
 from ._animate import RenderSettings as RenderSettings
 from ._animate import render_frames as render_frames
+from ._puppet import Layer as Layer
+from ._puppet import LayeredImage as LayeredImage
 
 # files
 from ._io.images import read_image as read_image
@@ -94,3 +97,5 @@ from ._io.meshfile import save_scene as save_scene
 from ._io.film import AnimationResult as AnimationResult
 from ._io.film import FilmOptions as FilmOptions
 from ._io.film import write_animation as write_animation
+from ._io.layers import read_layers as read_layers
+from ._io.layers import write_ora as write_ora

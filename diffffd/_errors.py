@@ -18,6 +18,7 @@ __all__ = [
     "FitError",
     "ResumeError",
     "PinError",
+    "LayerWarning",
 ]
 
 
@@ -239,5 +240,20 @@ class FitWarning(UserWarning):
         >>> [w for w in caught if issubclass(w.category, diffffd.FitWarning)] != []
         True
         >>> "off the image" in r.warnings[0]
+        True
+    """
+
+
+class LayerWarning(UserWarning):
+    """A layered picture holds something diffffd does not reproduce: a blend mode other than
+    normal (the layer is composited as normal), an empty layer (no part is made of it), or a
+    PNG in a layer folder that its order file does not list.
+
+    Issued by :func:`diffffd.read_layers` and :func:`diffffd.puppet_from_layers`; the message
+    names the layer and what is done with it.
+
+    Examples:
+        >>> import diffffd
+        >>> issubclass(diffffd.LayerWarning, UserWarning)
         True
     """
