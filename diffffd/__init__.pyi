@@ -86,6 +86,14 @@ from ._animate import RenderSettings as RenderSettings
 from ._animate import render_frames as render_frames
 from ._puppet import Layer as Layer
 from ._puppet import LayeredImage as LayeredImage
+from ._puppet import OrderKey as OrderKey
+from ._puppet import Part as Part
+from ._puppet import Puppet as Puppet
+from ._puppet import puppet_from_layers as puppet_from_layers
+from ._rig import Binding as Binding
+from ._rig import PuppetProgram as PuppetProgram
+from ._rig import bind_points as bind_points
+from ._rig import render_puppet as render_puppet
 
 # files
 from ._io.images import read_image as read_image
