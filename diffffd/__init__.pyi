@@ -107,3 +107,5 @@ from ._io.film import FilmOptions as FilmOptions
 from ._io.film import write_animation as write_animation
 from ._io.layers import read_layers as read_layers
 from ._io.layers import write_ora as write_ora
+from ._io.puppetfile import load_puppet as load_puppet
+from ._io.puppetfile import save_puppet as save_puppet

@@ -84,6 +84,8 @@ __all__ = [
     "output_kind",
     "scene_hash",
     "write_animation",
+    "write_frames",
+    "FrameJob",
     "MANIFEST",
 ]
 
@@ -719,14 +721,73 @@ def write_animation(
     if n == 0:
         raise DiffffdError("`poses` holds no frames; sample at least one time.")
     image_np = np.asarray(image)
-    folder = _frames_folder(path, kind, film.frames_dir)
     digest = scene_hash(surface, image_np, poses, render, png_compression=film.png_compression)
+    from diffffd._animate import render_frames
+
+    def frames(todo):
+        return render_frames(surface, image, poses, render=render, indices=todo, progress=progress)
+
+    channels = 1 if image_np.ndim == 2 else image_np.shape[2]
+    shape = tuple(image_np.shape[:2]) if render.shape is None else render.shape[:2]
+    pad = _pad_colour(background_of(render, image_np), channels) if kind == "mp4" else None
+    return write_frames(
+        path,
+        frames,
+        FrameJob(n, digest, shape, pad),
+        film=film,
+        progress=progress,
+        on_frame=on_frame,
+    )
+
+
+@dataclasses.dataclass(frozen=True)
+class FrameJob:
+    """What :func:`write_frames` needs to know of a film besides its frames: the frame count,
+    the hash of everything the frames depend on, the frame ``shape`` ``(H, W)`` and the MP4
+    padding colour (uint8 RGB, or ``None`` to repeat the edge)."""
+
+    n_frames: int
+    digest: str
+    shape: tuple[int, ...]
+    pad: Any = None
+
+
+def write_frames(
+    path: str | os.PathLike,
+    frames: Callable[[list[int]], Any],
+    job: FrameJob,
+    *,
+    film: FilmOptions | None = None,
+    progress: bool = True,
+    on_frame: Callable[[int], None] | None = None,
+) -> AnimationResult:
+    """Write a film of ``job.n_frames`` frames as GIF, MP4 or PNG frames, resumably (the
+    module docstring): ``frames(indices)`` yields ``(index, frame)`` for the frames still to
+    render (frames as :func:`~diffffd._animate.render_frames` gives them).
+
+    Used by :func:`write_animation` (one picture) and the puppet films.
+
+    Examples:
+        >>> import tempfile
+        >>> from pathlib import Path
+        >>> import numpy as np
+        >>> def frames(todo):
+        ...     return ((i, np.full((4, 4), i / 2.0)) for i in todo)
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     result = write_frames(Path(folder) / "f", frames, FrameJob(3, "x", (4, 4)),
+        ...                           progress=False)
+        ...     sorted(p.name for p in result.path.iterdir())[:2]
+        ['frame_00000.png', 'frame_00001.png']
+    """
+    path = Path(path)
+    kind = output_kind(path)
+    film = _check_film(film)
+    n, digest = job.n_frames, job.digest
+    folder = _frames_folder(path, kind, film.frames_dir)
     manifest = _Manifest(folder, digest, n)
     if film.resume and (folder / MANIFEST).is_file():
         manifest.load_finished()
-    rendered = _render_frames_into(
-        manifest, (surface, image, poses), render, film, progress=progress, on_frame=on_frame
-    )
+    rendered = _render_frames_into(manifest, frames, film, on_frame=on_frame)
     result = AnimationResult(path, kind, n, rendered, n - rendered, folder, digest)
     if kind == "png":
         return result
@@ -734,10 +795,8 @@ def write_animation(
     if kind == "gif":
         _write_gif(path, files, film.fps, dither=film.dither, progress=progress)
     else:
-        channels = 1 if image_np.ndim == 2 else image_np.shape[2]
-        pad = _pad_colour(background_of(render, image_np), channels)
-        _write_mp4(path, files, film.fps, crf=film.crf, progress=progress, pad=pad)
-        h, w = tuple(image_np.shape[:2]) if render.shape is None else render.shape[:2]
+        _write_mp4(path, files, film.fps, crf=film.crf, progress=progress, pad=job.pad)
+        h, w = job.shape[:2]
         if h % 2 or w % 2:
             result = dataclasses.replace(result, padded=(h + h % 2, w + w % 2))
     if film.keep_frames:
@@ -765,23 +824,18 @@ def _frames_folder(path: Path, kind: str, frames_dir: str | os.PathLike | None) 
 
 def _render_frames_into(
     manifest: _Manifest,
-    scene: tuple[Surface, Any, PoseBatch],
-    render: RenderSettings,
+    render_todo: Callable[[list[int]], Any],
     film: FilmOptions,
     *,
-    progress: bool,
     on_frame: Callable[[int], None] | None,
 ) -> int:
     """Render the frames missing from ``manifest`` into its folder, each one saved (and the
     manifest with it) before the next; returns how many were rendered."""
-    from diffffd._animate import render_frames
-
-    surface, image, poses = scene
     folder, n = manifest.path.parent, manifest.n_frames
     # Start the frames iterator (validates poses, image and options) before touching files.
     names = [_frame_name(i, n) for i in range(n)]
     todo = [i for i in range(n) if names[i] not in manifest.frames]
-    frames = render_frames(surface, image, poses, render=render, indices=todo, progress=progress)
+    frames = render_todo(todo)
     folder.mkdir(exist_ok=True)
     if not manifest.frames:
         _clear_frames(folder)

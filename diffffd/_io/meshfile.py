@@ -226,6 +226,12 @@ def _check_header(r: _Reader, doc, expected: str) -> None:
             hint = "; this is a mesh file: use load_mesh"
         r.fail("$.format", f'expected "{expected}", got {_describe(fmt)}{hint}')
     version = r.required(doc, "version", "$", f'"{FORMAT_VERSION}"')
+    if expected == SCENE_FORMAT and isinstance(version, str) and version.startswith("2."):
+        r.fail(
+            "$.version",
+            f"version {version} is a puppet scene (parts); read it with diffffd.load_puppet(path)"
+            " (diffffd render and animate take it as it is)",
+        )
     r.strict = _check_version(r, version, "$.version")
     r.minor = int(version.split(".")[1])
 
