@@ -399,8 +399,9 @@ def _run_animate(args) -> int:
     from diffffd._commands.film import playback_with, write_scene_animation
     from diffffd._io.film import FilmOptions
     from diffffd._io.meshfile import load_scene
+    from diffffd._io.puppetfile import is_puppet_file, load_puppet
 
-    scene = load_scene(args.scene)
+    scene = load_puppet(args.scene) if is_puppet_file(args.scene) else load_scene(args.scene)
     changes = {k: v for k in _PLAYBACK_OPTIONS if (v := getattr(args, k)) is not None}
     playback = playback_with(scene, **changes)
     _set_interrupt_hint(
@@ -408,6 +409,8 @@ def _run_animate(args) -> int:
         f"the finished frames are kept in {frames}; run the same command with --resume to "
         "continue.",
     )
+    if not hasattr(scene, "mesh"):  # a puppet (scene format 2.0)
+        from diffffd._commands.puppet import write_puppet_animation as write_scene_animation
     result = write_scene_animation(
         args.output,
         scene,
@@ -460,6 +463,13 @@ def _add_render(sub):
     _add_antialias(p, default=1)
     _add_background(p, default=None)
     p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bits per channel (8)")
+    p.add_argument(
+        "--time",
+        type=float,
+        default=None,
+        metavar="S",
+        help="a puppet scene (format 2.0): the time to render (default: its first frame)",
+    )
     return p
 
 
@@ -472,7 +482,22 @@ def _run_render(args) -> int:
     from diffffd._animate import RenderSettings
     from diffffd._commands.render import write_scene_render
     from diffffd._io.meshfile import load_scene_or_mesh
+    from diffffd._io.puppetfile import is_puppet_file, load_puppet
 
+    if is_puppet_file(args.scene):  # a puppet (scene format 2.0): rendered at --time
+        from diffffd._commands.puppet import write_puppet_render
+
+        settings = RenderSettings(background=args.background, antialias=args.antialias)
+        with _fold_warnings("render"):
+            write_puppet_render(
+                load_puppet(args.scene),
+                args.output,
+                time=args.time,
+                render=settings,
+                bits=args.bits,
+            )
+        print(f"wrote {args.output}")
+        return 0
     scene = load_scene_or_mesh(args.scene)
     try:
         scene.pose(args.pose)  # checks --pose before any work

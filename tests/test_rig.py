@@ -188,7 +188,10 @@ def test_bad_puppets_are_refused():
     with pytest.raises(ValueError, match="parent 'x' names no part"):
         Puppet([Part("b", mesh, picture(0), parent="x")], (S, S))
     with pytest.raises(ValueError, match="loops"):
-        Puppet([Part("a", mesh, picture(0), parent="b"), Part("b", mesh, picture(0), parent="a")], (S, S))
+        Puppet(
+            [Part("a", mesh, picture(0), parent="b"), Part("b", mesh, picture(0), parent="a")],
+            (S, S),
+        )
     with pytest.raises(ValueError, match="every part once"):
         Puppet([a], (S, S), order_keys=[OrderKey(0.0, ["a", "a"])])
     with pytest.raises(ValueError, match="poses\\[0\\] must be a diffffd.Pose with a time"):
@@ -207,12 +210,22 @@ def test_moving_the_arm_reveals_the_torso_of_a_three_layer_ora(tmp_path):
     yy, xx = np.mgrid[:h, :w]
     back = np.concatenate([rng.random((h, w, 3)) * 0.3, np.ones((h, w, 1))], -1)
     torso = np.zeros((40, 24, 4))
-    torso[4:36, 2:22] = np.concatenate([np.stack([np.sin(xx[4:36, 2:22] / 3) * 0.4 + 0.5] * 3, -1) * [1, 0.8, 0.6], np.ones((32, 20, 1))], -1)
+    torso[4:36, 2:22] = np.concatenate(
+        [
+            np.stack([np.sin(xx[4:36, 2:22] / 3) * 0.4 + 0.5] * 3, -1) * [1, 0.8, 0.6],
+            np.ones((32, 20, 1)),
+        ],
+        -1,
+    )
     arm = np.zeros((10, 30, 4))
     arm[2:8, 1:29] = [0.9, 0.1, 0.1, 1.0]
     pic = LayeredImage(
         (h, w),
-        [Layer("background", back), Layer("torso", torso, offset=(20, 12)), Layer("arm", arm, offset=(24, 24))],
+        [
+            Layer("background", back),
+            Layer("torso", torso, offset=(20, 12)),
+            Layer("arm", arm, offset=(24, 24)),
+        ],
     )
     pic = read_layers(write_ora(tmp_path / "character.ora", pic))
     puppet = puppet_from_layers(pic, n_points=40, levels=2, parents={"arm": "torso"})
@@ -231,7 +244,10 @@ def test_moving_the_arm_reveals_the_torso_of_a_three_layer_ora(tmp_path):
     solid = binary_erosion(solid, iterations=2)
     pts = puppet.parts[2].poses[1].points
     moved_arm = np.zeros((h, w), bool)
-    moved_arm[int(pts[:, 1].min()) - 1 : int(pts[:, 1].max()) + 2, int(pts[:, 0].min()) - 1 : int(pts[:, 0].max()) + 2] = True
+    moved_arm[
+        int(pts[:, 1].min()) - 1 : int(pts[:, 1].max()) + 2,
+        int(pts[:, 0].min()) - 1 : int(pts[:, 0].max()) + 2,
+    ] = True
     revealed = (arm_alpha > 0.99) & solid & ~moved_arm
     assert revealed.sum() > 60
     arm_colour = pic.layers[2].image[4, 4, :3]

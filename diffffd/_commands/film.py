@@ -13,6 +13,7 @@ from diffffd._animate import RenderSettings
 from diffffd._errors import FileFormatError, KeyframeError
 from diffffd._io.film import AnimationResult, FilmOptions, write_animation
 from diffffd._io.images import read_image
+from diffffd._puppet import Puppet
 from diffffd._scene import Playback, Scene, playback_times
 from diffffd._surface import Surface
 
@@ -21,8 +22,8 @@ __all__ = ["write_scene_animation", "playback_with"]
 _PLAYBACK_FIELDS = tuple(f.name for f in dataclasses.fields(Playback))
 
 
-def playback_with(scene: Scene, **changes) -> Playback:
-    """The scene's playback (or the defaults) with some fields changed; a new ``duration``
+def playback_with(scene: Scene | Puppet, **changes) -> Playback:
+    """The scene's (or puppet's) playback (or the defaults) with some fields changed; a new ``duration``
     without ``frames`` also drops the playback's frame count (the duration decides it).
 
     Examples:
