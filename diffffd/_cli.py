@@ -549,6 +549,11 @@ def _add_demo(sub):
     p.add_argument("--no-animation", action="store_true", help="only the still pictures")
     _add_antialias(p, default=1)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--puppet",
+        action="store_true",
+        help="the layered demo instead: character.ora, puppet.json (scene 2.0), puppet.gif",
+    )
     return p
 
 
@@ -559,6 +564,18 @@ def _run_demo(args) -> int:
         levels=args.levels, fps=args.fps, duration=args.duration, antialias=args.antialias
     )
     _check_output(args.outdir, folder=True, what="the demo's files")
+    if args.puppet:
+        from diffffd._commands.puppet_demo import write_puppet_demo
+
+        for path in write_puppet_demo(
+            args.outdir,
+            levels=args.levels,
+            fps=args.fps,
+            duration=args.duration,
+            progress=not args.no_progress,
+        ):
+            print(f"wrote {path}")
+        return 0
     written, surface = write_demo(
         args.outdir,
         levels=args.levels,
