@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import numpy as np
 from PIL import Image
 
 from diffffd._cli import main
@@ -29,4 +30,4 @@ def test_demo_puppet_writes_a_layered_character_that_replays(tmp_path, capsys):
     for i in range(5):
         gif.seek(i)
         replay.seek(i)
-        assert list(gif.convert("RGB").getdata()) == list(replay.convert("RGB").getdata())
+        assert (np.asarray(gif.convert("RGB")) == np.asarray(replay.convert("RGB"))).all()

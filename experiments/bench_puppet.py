@@ -1,0 +1,163 @@
+"""Benchmark: frames per second of a 10-part puppet against the one-part figure.
+
+    python experiments/bench_puppet.py [--parts 10] [--points 2000] [--levels 3] [--size 512]
+        [--frames 16] [--repeat 3] [--batch-size 8]
+
+A puppet of ``--parts`` parts on a ``--size``² canvas, about ``--points`` control points in
+all (a jittered grid over each part's square, Delaunay-triangulated, split evenly), level
+``--levels``: part 0 is a backdrop over the whole canvas, the others are squares of the
+astronaut portrait (RGBA) spread over it, each bound to the one before (a chain), every part
+keyed with a wave. Measured in one process, on the same frame times:
+
+- **puppet**: :func:`diffffd.render_puppet` (bindings, every part's surface and render,
+  premultiplied compositing in the frame's draw order), frames delivered as NumPy arrays;
+- **one part, same points**: a one-part puppet of about ``--points`` control points over the
+  whole canvas (the same call);
+- **one-picture scene**: :func:`diffffd.render_frames` of that one part's mesh and RGB image
+  (the path of 1.x scenes).
+
+Median of ``--repeat`` runs after a warm-up run (compilation reported separately). Writes
+``config.json`` and ``metrics.json`` to ``experiments/results/bench_puppet/`` and prints a
+table with the load average before and after (other processes make the numbers noisy).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+from _common import jittered_grid_mesh, machine, results_dir, write_json  # noqa: E402
+
+from diffffd import ControlMesh, Pose, Surface  # noqa: E402
+from diffffd._animate import RenderSettings, render_frames  # noqa: E402
+from diffffd._keyframes import Keyframes  # noqa: E402
+from diffffd._puppet import Part, Puppet  # noqa: E402
+from diffffd._rig import PuppetProgram, render_puppet  # noqa: E402
+
+
+def _square_mesh(n: int, x0: float, y0: float, side: float, seed: int) -> ControlMesh:
+    pts, tri = jittered_grid_mesh(n, size=side, seed=seed)
+    return ControlMesh(pts + [x0, y0], tri)
+
+
+def _wave(mesh: ControlMesh, phase: float, amplitude: float) -> list[Pose]:
+    keys = []
+    for k, t in enumerate(np.linspace(0.0, 1.0, 5)):
+        a = amplitude * np.sin(2 * np.pi * t + phase + mesh.points[:, :1] / 90.0)
+        keys.append(Pose(mesh.points + np.hstack([a, 0.6 * a]), time=float(t)))
+    return keys
+
+
+def build(parts: int, points: int, size: int, levels: int) -> tuple[Puppet, Puppet]:
+    from skimage import data
+
+    photo = data.astronaut().astype(np.float32) / 255.0
+    photo = np.dstack([photo, np.ones(photo.shape[:2], np.float32)])[:size, :size]
+    per = max(16, points // parts)
+    rng = np.random.default_rng(0)
+    out = [
+        Part(
+            "part0",
+            _square_mesh(per, 0, 0, size - 1, 0),
+            photo,
+            poses=_wave(_square_mesh(per, 0, 0, size - 1, 0), 0.0, 3.0),
+        )
+    ]
+    side = size / 3.0
+    for i in range(1, parts):
+        x0, y0 = rng.uniform(0, size - side - 1, 2)
+        mesh = _square_mesh(per, x0, y0, side, i)
+        crop = photo[int(y0) : int(y0 + side) + 2, int(x0) : int(x0 + side) + 2]
+        out.append(
+            Part(
+                f"part{i}",
+                mesh,
+                crop,
+                offset=(int(x0), int(y0)),
+                parent=f"part{i - 1}",
+                poses=_wave(mesh, i, 4.0),
+            )
+        )
+    puppet = Puppet(out, (size, size), levels=levels)
+    whole = _square_mesh(points, 0, 0, size - 1, 99)
+    one = Puppet(
+        [Part("one", whole, photo, poses=_wave(whole, 0.0, 3.0))], (size, size), levels=levels
+    )
+    return puppet, one
+
+
+def _time(fn, repeat: int) -> tuple[float, float]:
+    t0 = time.perf_counter()
+    fn()
+    first = time.perf_counter() - t0
+    runs = []
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        fn()
+        runs.append(time.perf_counter() - t0)
+    return first, float(np.median(runs))
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--parts", type=int, default=10)
+    ap.add_argument("--points", type=int, default=2000)
+    ap.add_argument("--levels", type=int, default=3)
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--frames", type=int, default=16)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--batch-size", type=int, default=8)
+    args = ap.parse_args(argv)
+    out = results_dir("bench_puppet")
+    config = vars(args) | {"machine": machine(), "load_before": os.getloadavg()}
+    write_json(out / "config.json", config)
+    puppet, one = build(args.parts, args.points, args.size, args.levels)
+    times = np.linspace(0.0, 1.0, args.frames)
+    render = RenderSettings(batch_size=args.batch_size)
+    metrics: dict = {
+        "control_points": int(sum(p.mesh.n_points for p in puppet.parts)),
+        "one_part_points": int(one.parts[0].mesh.n_points),
+    }
+    rows = []
+    for name, pup in (("puppet", puppet), ("one part", one)):
+        program = PuppetProgram.build(pup)
+
+        def run(pup=pup, program=program):
+            for _ in render_puppet(pup, times, render=render, program=program):
+                pass
+
+        first, med = _time(run, args.repeat)
+        rows.append((name, first, med))
+    part = one.parts[0]
+    surface = Surface(part.mesh, levels=args.levels)
+    poses = Keyframes(part.mesh, part.poses).sample(times)
+    rgb = np.asarray(part.image[..., :3])
+
+    def run_scene():
+        for _ in render_frames(surface, rgb, poses, render=render, progress=False):
+            pass
+
+    first, med = _time(run_scene, args.repeat)
+    rows.append(("one-picture scene", first, med))
+    for name, first, med in rows:
+        metrics[name] = {"first_s": first, "median_s": med, "fps": args.frames / med}
+    metrics["puppet_vs_one_part"] = metrics["puppet"]["fps"] / metrics["one part"]["fps"]
+    metrics["load_after"] = os.getloadavg()
+    write_json(out / "metrics.json", metrics)
+    print(
+        f"{metrics['control_points']} control points in {args.parts} parts, level {args.levels}, {args.size}²"
+    )
+    print(f"{'what':<20} {'first run s':>12} {'median s':>10} {'frames/s':>9}")
+    for name, first, med in rows:
+        print(f"{name:<20} {first:>12.2f} {med:>10.3f} {args.frames / med:>9.1f}")
+    print(f"load average before {config['load_before']}, after {metrics['load_after']}")
+    return metrics
+
+
+if __name__ == "__main__":
+    main()
