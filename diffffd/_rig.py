@@ -86,7 +86,16 @@ def _border_edges(triangles: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def bind_points(points: Any, rest: Any, triangles: Any) -> Binding:
     """Bind ``points`` ``(P, 2)`` to the rest finest mesh ``rest`` ``(N, 2)``, ``triangles``
-    ``(M, 3)`` of a parent (see the module docstring). Host work, not differentiable."""
+    ``(M, 3)`` of a parent (see the module docstring). Host work, not differentiable.
+
+    Examples:
+        >>> import numpy as np
+        >>> from diffffd import bind_points
+        >>> rest = np.array([[0.0, 0.0], [4.0, 0.0], [0.0, 4.0]])
+        >>> b = bind_points([[1.0, 2.0]], rest, [[0, 1, 2]])
+        >>> print(b.weights @ rest)  # the point on the parent
+        [[1. 2.]]
+    """
     pts = np.asarray(points, np.float64).reshape(-1, 2)
     rest = np.asarray(rest, np.float64)
     tri = np.asarray(triangles, np.int64)

@@ -47,7 +47,7 @@ def _square_mesh(n: int, x0: float, y0: float, side: float, seed: int) -> Contro
 
 def _wave(mesh: ControlMesh, phase: float, amplitude: float) -> list[Pose]:
     keys = []
-    for k, t in enumerate(np.linspace(0.0, 1.0, 5)):
+    for t in np.linspace(0.0, 1.0, 5):
         a = amplitude * np.sin(2 * np.pi * t + phase + mesh.points[:, :1] / 90.0)
         keys.append(Pose(mesh.points + np.hstack([a, 0.6 * a]), time=float(t)))
     return keys

@@ -28,8 +28,8 @@ import io
 import os
 import shlex
 import warnings
-import zipfile
 import xml.etree.ElementTree as ET
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -194,6 +194,17 @@ def write_ora(path: str | os.PathLike, picture: LayeredImage) -> Path:
     A layer's ``visible`` and ``opacity`` are written on the layer itself (they are the
     effective values), so groups are written visible and opaque. The file also holds the
     flattened picture (``mergedimage.png``) and a thumbnail, as the format asks.
+
+    Examples:
+        >>> import tempfile, zipfile
+        >>> from pathlib import Path
+        >>> import numpy as np
+        >>> from diffffd import Layer, LayeredImage, write_ora
+        >>> pic = LayeredImage((4, 4), [Layer("a", np.ones((4, 4)))])
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     path = write_ora(Path(folder) / "a.ora", pic)
+        ...     zipfile.ZipFile(path).namelist()[:2]
+        ['mimetype', 'stack.xml']
     """
     from PIL import Image
 

@@ -280,6 +280,18 @@ def save_puppet(path: str | os.PathLike, puppet: Puppet) -> Path:
     """Write ``puppet`` as a 2.0 scene file (atomically); picture paths relative to its
     folder. A part without a ``source`` has its picture written first as
     ``<scene stem>.parts/<part name>.png`` (8 bits per channel). Returns the path.
+
+    Examples:
+        >>> import json, tempfile
+        >>> from pathlib import Path
+        >>> import numpy as np
+        >>> from diffffd import ControlMesh, Part, Puppet, save_puppet
+        >>> mesh = ControlMesh([[1, 1], [8, 1], [1, 8]], [[0, 1, 2]])
+        >>> puppet = Puppet([Part("a", mesh, np.ones((10, 10)))], (10, 10), levels=1)
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     doc = json.loads(save_puppet(Path(folder) / "p.json", puppet).read_text())
+        >>> doc["version"], doc["parts"][0]["picture"]
+        ('2.0', {'image': 'p.parts/a.png'})
     """
     if not isinstance(puppet, Puppet):
         raise FileFormatError(f"`puppet` must be a diffffd.Puppet; got {type(puppet).__name__}.")
