@@ -22,7 +22,9 @@ part's rendered alpha (its picture's alpha as deformed, whatever that part's own
 visibility); hidden parts are not drawn. The parts are then composited bottom first with the
 premultiplied "over" rule ``out = src + (1 - src_alpha) out`` over the background, in the
 order of the frame's time (:meth:`~diffffd._puppet.Puppet.order_at`; the order is data, so
-order changes do not recompile), and converted back to straight alpha.
+order changes do not recompile), and converted back to straight alpha. Each part's renderer
+draws into a box of the canvas (:func:`puppet_windows`: for a film, the box its poses reach;
+by default the whole canvas), so a small part shades only its own pixels.
 """
 
 from __future__ import annotations
@@ -43,7 +45,15 @@ from diffffd._render import Renderer, _samples
 from diffffd._scene import Playback
 from diffffd._surface import Surface, SurfaceMap, evaluate_map
 
-__all__ = ["Binding", "bind_points", "bound_points", "PuppetProgram", "render_puppet"]
+__all__ = [
+    "Binding",
+    "bind_points",
+    "bound_points",
+    "PuppetProgram",
+    "render_puppet",
+    "puppet_windows",
+    "puppet_program_for",
+]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -201,10 +211,23 @@ class PuppetProgram(eqx.Module):
     visible: tuple[bool, ...] = eqx.field(static=True)
     opacity: tuple[float, ...] = eqx.field(static=True)
     shape: tuple[int, int] = eqx.field(static=True)
+    windows: tuple[tuple[int, int, int, int], ...] = eqx.field(static=True)
 
     @classmethod
-    def build(cls, puppet: Puppet, *, surfaces: Sequence[Surface] | None = None) -> PuppetProgram:
-        """Set up ``puppet`` (host work: surfaces, renderers, bindings)."""
+    def build(
+        cls,
+        puppet: Puppet,
+        *,
+        surfaces: Sequence[Surface] | None = None,
+        windows: Sequence[tuple[int, int, int, int]] | None = None,
+    ) -> PuppetProgram:
+        """Set up ``puppet`` (host work: surfaces, renderers, bindings).
+
+        ``windows``: per part, the canvas box ``(x0, y0, x1, y1)`` its renderer draws into
+        (default the whole canvas); pixels of a part outside its box are not drawn, so a box
+        must hold every pose it will render (:func:`puppet_windows` finds the boxes of a
+        film). Smaller boxes shade fewer pixels.
+        """
         if not isinstance(puppet, Puppet):
             raise DiffffdError(f"`puppet` must be a diffffd.Puppet; got {type(puppet).__name__}.")
         parts = puppet.parts
@@ -213,13 +236,16 @@ class PuppetProgram(eqx.Module):
         parents = tuple(-1 if p.parent is None else puppet.index(p.parent) for p in parts)
         clips = tuple(-1 if p.clip is None else puppet.index(p.clip) for p in parts)
         real = jnp.result_type(float)
+        h, w = puppet.shape
+        windows = tuple((0, 0, w, h) for _ in parts) if windows is None else tuple(windows)
         maps, renderers, bindings = [], [], []
         for i, (part, surface) in enumerate(zip(parts, surfaces, strict=True)):
             surface.check_rest(f"rendering part {part.name!r}")
             maps.append(surface.surface_map())
             uv = np.asarray(surface.rest) - np.asarray(part.offset, np.float64)
+            x0, y0, x1, y1 = windows[i]
             renderers.append(
-                Renderer.build(uv, surface.triangles, surface.layers, shape=puppet.shape)
+                Renderer.build(uv, surface.triangles, surface.layers, shape=(y1 - y0, x1 - x0))
             )
             if parents[i] < 0:
                 bindings.append(None)
@@ -247,6 +273,7 @@ class PuppetProgram(eqx.Module):
             visible=tuple(p.visible for p in parts),
             opacity=tuple(p.opacity for p in parts),
             shape=puppet.shape,
+            windows=tuple(tuple(int(v) for v in box) for box in windows),
         )
 
     def rest_pose(self) -> tuple[tuple[jax.Array, ...], ...]:
@@ -282,7 +309,10 @@ class PuppetProgram(eqx.Module):
         need |= {self.clips[i] for i in need if self.clips[i] >= 0}
         straight: dict[int, jax.Array] = {}
         for i in sorted(need):
-            straight[i] = self.renderers[i](positions[i], self.images[i], antialias=antialias)
+            x0, y0, x1, y1 = self.windows[i]
+            shift = jnp.asarray([x0, y0], positions[i].dtype)
+            s = self.renderers[i](positions[i] - shift, self.images[i], antialias=antialias)
+            straight[i] = jnp.pad(s, ((y0, h - y1), (x0, w - x1), (0, 0)))
         dtype = jnp.result_type(*(v.dtype for v in straight.values()))
         out = []
         for i in range(len(self.maps)):
@@ -348,6 +378,49 @@ def _batch(program, points, tension, normal, orders, background, k):
 _batch_jit = jax.jit(_batch, static_argnames=("k",))
 
 
+def _fine_batch(program, points, tension, normal):
+    def one(args):
+        return program.control_points(*args)[1]
+
+    return jax.lax.map(one, (points, tension, normal))
+
+
+_fine_batch_jit = jax.jit(_fine_batch)
+
+
+def puppet_windows(program: PuppetProgram, poses: Sequence[Any]) -> tuple[tuple[int, ...], ...]:
+    """Per part, the canvas box ``(x0, y0, x1, y1)`` that holds its finest mesh in every
+    pose of ``poses`` (one :class:`~diffffd.PoseBatch` per part, bound parts placed on their
+    parents), one pixel of margin, cut to the canvas (for :meth:`PuppetProgram.build`)."""
+    dtype = jnp.result_type(float)
+    args = [
+        tuple(jnp.asarray(getattr(pb, f), dtype) for pb in poses)
+        for f in ("points", "tension", "normal")
+    ]
+    fine = _fine_batch_jit(program, *args)
+    h, w = program.shape
+    boxes = []
+    for x in fine:
+        x = np.asarray(x).reshape(-1, 2)
+        x = x[np.isfinite(x).all(1)]
+        if len(x) == 0:
+            boxes.append((0, 0, 1, 1))
+            continue
+        lo, hi = np.floor(x.min(0)) - 1, np.ceil(x.max(0)) + 2
+        x0, y0 = int(np.clip(lo[0], 0, w - 1)), int(np.clip(lo[1], 0, h - 1))
+        x1, y1 = int(np.clip(hi[0], x0 + 1, w)), int(np.clip(hi[1], y0 + 1, h))
+        boxes.append((x0, y0, x1, y1))
+    return tuple(boxes)
+
+
+def puppet_program_for(puppet: Puppet, poses: Sequence[Any]) -> PuppetProgram:
+    """A :class:`PuppetProgram` of ``puppet`` whose parts are drawn only in the boxes their
+    ``poses`` (one :class:`~diffffd.PoseBatch` per part) reach (:func:`puppet_windows`)."""
+    surfaces = [Surface(p.mesh, levels=puppet.levels) for p in puppet.parts]
+    whole = PuppetProgram.build(puppet, surfaces=surfaces)
+    return PuppetProgram.build(puppet, surfaces=surfaces, windows=puppet_windows(whole, poses))
+
+
 def _background_rgba(background: Any) -> tuple[np.ndarray, bool]:
     """Straight RGBA of a background setting, and whether it is opaque."""
     if background is None:
@@ -405,8 +478,8 @@ def render_puppet(
         raise ImageError(
             f"a puppet renders at its canvas shape {puppet.shape}; got {render.shape}."
         )
-    program = PuppetProgram.build(puppet) if program is None else program
     poses = [part_poses(p, t, method) for p in puppet.parts]
+    program = puppet_program_for(puppet, poses) if program is None else program
     orders = np.array([puppet.order_at(float(x)) for x in t], np.int32)
     return _frames(program, poses, orders, bg, opaque, render)
 

@@ -36,8 +36,8 @@ from _common import jittered_grid_mesh, machine, results_dir, write_json  # noqa
 from diffffd import ControlMesh, Pose, Surface  # noqa: E402
 from diffffd._animate import RenderSettings, render_frames  # noqa: E402
 from diffffd._keyframes import Keyframes  # noqa: E402
-from diffffd._puppet import Part, Puppet  # noqa: E402
-from diffffd._rig import PuppetProgram, render_puppet  # noqa: E402
+from diffffd._puppet import Part, Puppet, part_poses  # noqa: E402
+from diffffd._rig import puppet_program_for, render_puppet  # noqa: E402
 
 
 def _square_mesh(n: int, x0: float, y0: float, side: float, seed: int) -> ControlMesh:
@@ -125,7 +125,10 @@ def main(argv=None) -> dict:
     }
     rows = []
     for name, pup in (("puppet", puppet), ("one part", one)):
-        program = PuppetProgram.build(pup)
+        program = puppet_program_for(pup, [part_poses(p, times) for p in pup.parts])
+        metrics[f"{name} shaded pixels"] = int(
+            sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in program.windows)
+        )
 
         def run(pup=pup, program=program):
             for _ in render_puppet(pup, times, render=render, program=program):

@@ -21,6 +21,18 @@ from diffffd._surface import Surface
 
 S = 32  # canvas side
 
+# Jitted once per program (eager evaluation would compile every primitive on its own).
+_control = jax.jit(lambda program, p, t, a: program.control_points(p, t, a))
+_layers = jax.jit(lambda program, fine: program.layers(fine))
+
+
+def control_points(program, points, tension, normal):
+    return _control(program, tuple(points), tuple(tension), tuple(normal))
+
+
+def layers_of(program, fine):
+    return _layers(program, tuple(fine))
+
 
 def grid_mesh(x0, y0, x1, y1, nx=3, ny=3):
     xs, ys = np.linspace(x0, x1, nx), np.linspace(y0, y1, ny)
@@ -61,10 +73,10 @@ def over(stack):
 
 def test_rest_frame_is_the_parts_rendered_and_composited(chain):
     puppet, program = chain
-    _, fine = program.control_points(*program.rest_pose())
+    _, fine = control_points(program, *program.rest_pose())
     # (the same positions as the peer's: a pixel centre exactly on the border flips with the
     # last bit of a position, and the jitted frame fuses the evaluation differently)
-    frame = np.asarray(composite(program.layers(fine), jnp.arange(3), jnp.zeros(4)))
+    frame = np.asarray(composite(layers_of(program, fine), jnp.arange(3), jnp.zeros(4)))
     jitted = np.asarray(program.frame(*program.rest_pose(), order=[0, 1, 2]))
     assert np.mean(np.any(np.abs(jitted - frame) > 1e-9, -1)) < 0.01
     stack = []
@@ -98,7 +110,7 @@ def test_bound_points_lie_on_the_deformed_parent(chain, moves, angle, own):
     pose = (body.mesh.points - 14) @ np.array([[c, s], [-s, c]]) + 14 + np.reshape(moves, (9, 2))
     arm_pose = arm.mesh.points + np.asarray(own)  # the arm's own offset
     points = (jnp.asarray(pose), jnp.asarray(arm_pose), program.rest_points[2])
-    ctrl, fine = program.control_points(points, program.rest_tension, program.rest_normal)
+    ctrl, fine = control_points(program, points, program.rest_tension, program.rest_normal)
     parent = Surface(body.mesh, levels=1)
     deformed = np.asarray(parent.evaluate(pose))
     np.testing.assert_allclose(np.asarray(fine[0]), deformed, atol=1e-9)
@@ -118,7 +130,8 @@ def test_outside_points_move_rigidly_with_a_rigid_parent(chain):
     c, s = np.cos(0.3), np.sin(0.3)
     rot = np.array([[c, s], [-s, c]])  # row vectors: x @ rot turns by +0.3
     pts = tuple((np.asarray(p) - 14) @ rot + 14 + [1.5, -2.0] for p in program.rest_points)
-    ctrl, _ = program.control_points(
+    ctrl, _ = control_points(
+        program,
         (pts[0], program.rest_points[1], program.rest_points[2]),
         program.rest_tension,
         program.rest_normal,
@@ -140,8 +153,8 @@ def test_gradients_through_a_two_level_chain(chain):
     rest = program.rest_points
 
     def hand_positions(body_points):
-        _, fine = program.control_points(
-            (body_points, rest[1], rest[2]), program.rest_tension, program.rest_normal
+        _, fine = control_points(
+            program, (body_points, rest[1], rest[2]), program.rest_tension, program.rest_normal
         )
         return fine[2][::3]
 
@@ -157,10 +170,14 @@ def test_order_key_switches_at_its_time_and_changes_only_the_overlap():
     puppet = Puppet([a, b], (S, S), levels=1, order_keys=[OrderKey(1.0, ["b", "a"])])
     frames = dict(render_puppet(puppet, [0.0, 1.0 - 1e-6, 1.0]))
     assert np.array_equal(frames[0], frames[1])
+    # drawn in boxes (render_puppet) or on the whole canvas: the same frames
+    whole = dict(render_puppet(puppet, [0.0, 1.0 - 1e-6, 1.0], program=PuppetProgram.build(puppet)))
+    for i in range(3):
+        assert np.mean(np.any(np.abs(whole[i] - frames[i]) > 1e-9, -1)) < 0.01
     before, after = frames[1], frames[2]
     program = PuppetProgram.build(puppet)
-    _, fine = program.control_points(*program.rest_pose())
-    alpha = np.asarray(program.layers(fine))[..., 3]
+    _, fine = control_points(program, *program.rest_pose())
+    alpha = np.asarray(layers_of(program, fine))[..., 3]
     overlap = (alpha[0] > 0) & (alpha[1] > 0)
     changed = np.any(before != after, axis=-1)
     assert changed.any() and not (changed & ~overlap).any()
@@ -171,8 +188,8 @@ def test_a_clipped_part_has_no_alpha_where_its_clip_has_none():
     pupil = Part("pupil", grid_mesh(14, 10, 28, 24), picture(7), clip="white")
     puppet = Puppet([eye_white, pupil], (S, S), levels=1)
     program = PuppetProgram.build(puppet)
-    _, fine = program.control_points(*program.rest_pose())
-    layers = np.asarray(program.layers(fine))
+    _, fine = control_points(program, *program.rest_pose())
+    layers = np.asarray(layers_of(program, fine))
     white = np.asarray(program.renderers[0](fine[0], program.images[0]))[..., 3]
     assert (layers[1][..., 3][white == 0] == 0).all()
     assert (layers[1][..., 3] > 0).any() and (layers[0] == 0).all()  # the hidden clip not drawn
@@ -228,14 +245,14 @@ def test_moving_the_arm_reveals_the_torso_of_a_three_layer_ora(tmp_path):
         ],
     )
     pic = read_layers(write_ora(tmp_path / "character.ora", pic))
-    puppet = puppet_from_layers(pic, n_points=40, levels=2, parents={"arm": "torso"})
+    puppet = puppet_from_layers(pic, n_points=40, levels=1, parents={"arm": "torso"})
     arm_part = puppet.parts[2]
     lifted = arm_part.mesh.points + [0.0, 30.0]  # the arm swings down, off the torso
     puppet = puppet.replace_part("arm", poses=[Pose(time=0.0), Pose(lifted, time=1.0)])
     rest, moved = (f for _, f in render_puppet(puppet, [0.0, 1.0]))
     program = PuppetProgram.build(puppet)
-    _, fine = program.control_points(*program.rest_pose())
-    arm_alpha = np.asarray(program.layers(fine))[2][..., 3]
+    _, fine = control_points(program, *program.rest_pose())
+    arm_alpha = np.asarray(layers_of(program, fine))[2][..., 3]
     torso_canvas = np.zeros((h, w, 4))
     torso_canvas[12:52, 20:44] = pic.layers[1].image
     solid = torso_canvas[..., 3] == 1

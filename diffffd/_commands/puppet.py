@@ -15,8 +15,8 @@ from diffffd._animate import RenderSettings
 from diffffd._errors import OutputError
 from diffffd._io.film import AnimationResult, FilmOptions, FrameJob, write_frames
 from diffffd._io.images import write_image
-from diffffd._puppet import Puppet, puppet_times
-from diffffd._rig import PuppetProgram, render_puppet
+from diffffd._puppet import Puppet, part_poses, puppet_times
+from diffffd._rig import puppet_program_for, render_puppet
 from diffffd._scene import Playback
 
 __all__ = ["write_puppet_render", "write_puppet_animation", "puppet_render_settings"]
@@ -131,7 +131,7 @@ def write_puppet_animation(
     )
     film = dataclasses.replace(film if film is not None else FilmOptions(), fps=pb.fps)
     times = puppet_times(puppet, pb)
-    program = PuppetProgram.build(puppet)
+    program = puppet_program_for(puppet, [part_poses(p, times, pb.method) for p in puppet.parts])
     bg = render.background
     opaque = bg is not None and (
         np.size(bg) in (1, 3) or (np.size(bg) == 4 and np.asarray(bg)[3] >= 1)
