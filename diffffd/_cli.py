@@ -487,10 +487,20 @@ def _run_render(args) -> int:
     if is_puppet_file(args.scene):  # a puppet (scene format 2.0): rendered at --time
         from diffffd._commands.puppet import write_puppet_render
 
+        if args.pose is not None or args.image is not None:
+            raise DiffffdError(
+                f"{args.scene} is a puppet scene (format 2.0): its parts name their own "
+                "pictures and it has no pose indices; give --time S instead of --pose/--image."
+            )
         settings = RenderSettings(background=args.background, antialias=args.antialias)
+        puppet = load_puppet(args.scene)
+        if args.levels is not None:
+            import dataclasses
+
+            puppet = dataclasses.replace(puppet, levels=args.levels)
         with _fold_warnings("render"):
             write_puppet_render(
-                load_puppet(args.scene),
+                puppet,
                 args.output,
                 time=args.time,
                 render=settings,
@@ -498,6 +508,10 @@ def _run_render(args) -> int:
             )
         print(f"wrote {args.output}")
         return 0
+    if args.time is not None:
+        raise DiffffdError(
+            "--time is for puppet scenes (format 2.0); choose a pose of this scene with --pose I."
+        )
     scene = load_scene_or_mesh(args.scene)
     try:
         scene.pose(args.pose)  # checks --pose before any work

@@ -167,6 +167,8 @@ def test_the_cli_renders_and_animates_a_puppet(tmp_path, layered):
     np.testing.assert_array_equal(still, last)
     assert still.shape == (40, 40, 3)  # over the playback's white
     assert Image.open(tmp_path / "film.gif").n_frames == 5
+    assert main(["render", str(scene), "-o", str(tmp_path / "t2.png"), "--pose", "1"]) == 2
+    assert not (tmp_path / "t2.png").exists()
 
 
 def test_bad_puppet_files_name_the_json_path(tmp_path, layered):
