@@ -111,6 +111,13 @@ def _puppet_from_json(doc: dict, path: Path) -> Puppet:
     if not strict and doc["version"].split(".")[1].isdigit() is False:
         r.fail("$.version", f'expected "MAJOR.MINOR", got {_describe(doc["version"])}')
     r.strict = strict
+    if "mesh" in doc and "parts" not in doc:
+        r.fail(
+            "$.version",
+            f'version {doc["version"]} is not supported for a one-mesh scene (it has "mesh", '
+            'no "parts"): one-mesh scenes are version 1.x, a 2.0 scene holds "parts"; set '
+            '"version": "1.2"',
+        )
     r.keys(doc, "$", _TOP_KEYS)
     canvas = r.array(
         r.required(doc, "canvas", "$", "[height, width]"), "$.canvas", "[height, width]"
