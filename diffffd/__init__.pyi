@@ -15,6 +15,7 @@ from ._errors import FoldWarning as FoldWarning
 from ._errors import GhostError as GhostError
 from ._errors import ImageError as ImageError
 from ._errors import KeyframeError as KeyframeError
+from ._errors import LayerWarning as LayerWarning
 from ._errors import MeshError as MeshError
 from ._errors import OutputError as OutputError
 from ._errors import PinError as PinError
@@ -88,6 +89,16 @@ from ._animate import RenderSettings as RenderSettings
 from ._animate import render_frames as render_frames
 from ._track import TrackResult as TrackResult
 from ._track import TrackSettings as TrackSettings
+from ._puppet import Layer as Layer
+from ._puppet import LayeredImage as LayeredImage
+from ._puppet import OrderKey as OrderKey
+from ._puppet import Part as Part
+from ._puppet import Puppet as Puppet
+from ._puppet import puppet_from_layers as puppet_from_layers
+from ._rig import Binding as Binding
+from ._rig import PuppetProgram as PuppetProgram
+from ._rig import bind_points as bind_points
+from ._rig import render_puppet as render_puppet
 
 # files
 from ._io.images import read_image as read_image
@@ -101,6 +112,10 @@ from ._io.film import FilmOptions as FilmOptions
 from ._io.film import write_animation as write_animation
 from ._io.frames import Film as Film
 from ._io.frames import read_film as read_film
+from ._io.layers import read_layers as read_layers
+from ._io.layers import write_ora as write_ora
+from ._io.puppetfile import load_puppet as load_puppet
+from ._io.puppetfile import save_puppet as save_puppet
 
 # commands
 from ._commands.track import track as track

@@ -411,8 +411,9 @@ def _run_animate(args) -> int:
     from diffffd._commands.film import playback_with, write_scene_animation
     from diffffd._io.film import FilmOptions
     from diffffd._io.meshfile import load_scene
+    from diffffd._io.puppetfile import is_puppet_file, load_puppet
 
-    scene = load_scene(args.scene)
+    scene = load_puppet(args.scene) if is_puppet_file(args.scene) else load_scene(args.scene)
     changes = {k: v for k in _PLAYBACK_OPTIONS if (v := getattr(args, k)) is not None}
     playback = playback_with(scene, **changes)
     _set_interrupt_hint(
@@ -420,6 +421,8 @@ def _run_animate(args) -> int:
         f"the finished frames are kept in {frames}; run the same command with --resume to "
         "continue.",
     )
+    if not hasattr(scene, "mesh"):  # a puppet (scene format 2.0)
+        from diffffd._commands.puppet import write_puppet_animation as write_scene_animation
     result = write_scene_animation(
         args.output,
         scene,
@@ -473,6 +476,13 @@ def _add_render(sub):
     _add_antialias(p, default=1)
     _add_background(p, default=None)
     p.add_argument("--bits", type=int, choices=(8, 16), default=8, help="bits per channel (8)")
+    p.add_argument(
+        "--time",
+        type=float,
+        default=None,
+        metavar="S",
+        help="a puppet scene (format 2.0): the time to render (default: its first frame)",
+    )
     return p
 
 
@@ -485,7 +495,36 @@ def _run_render(args) -> int:
     from diffffd._animate import RenderSettings
     from diffffd._commands.render import write_scene_render
     from diffffd._io.meshfile import load_scene_or_mesh
+    from diffffd._io.puppetfile import is_puppet_file, load_puppet
 
+    if is_puppet_file(args.scene):  # a puppet (scene format 2.0): rendered at --time
+        from diffffd._commands.puppet import write_puppet_render
+
+        if args.pose is not None or args.image is not None:
+            raise DiffffdError(
+                f"{args.scene} is a puppet scene (format 2.0): its parts name their own "
+                "pictures and it has no pose indices; give --time S instead of --pose/--image."
+            )
+        settings = RenderSettings(background=args.background, antialias=args.antialias)
+        puppet = load_puppet(args.scene)
+        if args.levels is not None:
+            import dataclasses
+
+            puppet = dataclasses.replace(puppet, levels=args.levels)
+        with _fold_warnings("render"):
+            write_puppet_render(
+                puppet,
+                args.output,
+                time=args.time,
+                render=settings,
+                bits=args.bits,
+            )
+        print(f"wrote {args.output}")
+        return 0
+    if args.time is not None:
+        raise DiffffdError(
+            "--time is for puppet scenes (format 2.0); choose a pose of this scene with --pose I."
+        )
     scene = load_scene_or_mesh(args.scene)
     try:
         scene.pose(args.pose)  # checks --pose before any work
@@ -537,6 +576,11 @@ def _add_demo(sub):
     p.add_argument("--no-animation", action="store_true", help="only the still pictures")
     _add_antialias(p, default=1)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--puppet",
+        action="store_true",
+        help="the layered demo instead: character.ora, puppet.json (scene 2.0), puppet.gif",
+    )
     return p
 
 
@@ -547,6 +591,18 @@ def _run_demo(args) -> int:
         levels=args.levels, fps=args.fps, duration=args.duration, antialias=args.antialias
     )
     _check_output(args.outdir, folder=True, what="the demo's files")
+    if args.puppet:
+        from diffffd._commands.puppet_demo import write_puppet_demo
+
+        for path in write_puppet_demo(
+            args.outdir,
+            levels=args.levels,
+            fps=args.fps,
+            duration=args.duration,
+            progress=not args.no_progress,
+        ):
+            print(f"wrote {path}")
+        return 0
     written, surface = write_demo(
         args.outdir,
         levels=args.levels,
