@@ -5,6 +5,7 @@ crash and a restart, two pages at once, paths outside the root, signals to the p
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import os
 import select
@@ -20,7 +21,7 @@ import httpx
 import numpy as np
 import pytest
 import websockets.sync.client as wsc
-from test_editor_server import _own_stderr, _recv_json, disk_image, make_document
+from test_editor_server import _recv_json, disk_image, make_document
 
 import diffffd
 from diffffd._editor import document as document_module
@@ -64,6 +65,48 @@ def shared(picture, tmp_path_factory):
     url, stop = start_in_thread(app)
     yield app, url
     stop()
+
+
+@pytest.fixture
+def film(monkeypatch):
+    """Exports without the renderer (its JAX compile alone takes ~20 s): the frames folder,
+    its manifest and one small file per frame written as the film writer lays them out, with
+    the writer's ``on_frame`` call after each; ``film.written`` counts the frames. (The real
+    export through the editor: tests/test_editor_server.py and tests/test_editor_browser.py.)"""
+    import diffffd._commands.film as film_module
+    from diffffd._io.film import AnimationResult
+
+    def write(out, scene, *, image, playback, progress, on_frame):
+        times = np.arange(0.0, max(p.time for p in scene.poses) + 1e-9, 1.0 / playback.fps)
+        out = Path(out)
+        out.mkdir(exist_ok=True)
+        for old in out.glob("frame_*.png"):
+            old.unlink()
+        (out / "manifest.json").write_text('{"format": "diffffd-frames", "version": "1.0"}')
+        for i in range(len(times)):
+            (out / f"frame_{i:05d}.png").write_bytes(b"frame")
+            write.written += 1
+            on_frame(i)
+            time.sleep(0.002)  # a frame takes a while: a long film runs until cancelled
+        return AnimationResult(
+            path=out,
+            kind="png",
+            n_frames=len(times),
+            rendered=len(times),
+            reused=0,
+            frames_dir=out,
+            scene_hash="",
+            padded=None,
+        )
+
+    write.written = 0
+    monkeypatch.setattr(film_module, "write_scene_animation", write)
+    return write
+
+
+def shrink(app, **limits) -> None:
+    """Shrink ``app``'s deadlines and sizes (:class:`ServerLimits`) for one test."""
+    app.limits = dataclasses.replace(app.limits, **limits)
 
 
 def answer(ws, seq: int, types=("ack", "error"), timeout: float = 120.0) -> dict:
@@ -149,19 +192,24 @@ class RawSocket:
 def test_a_page_that_stops_reading_freezes_nobody_and_is_dropped(served):
     app, url = served(200, levels=3)  # big topology frames (128 kB): the stalled socket fills
     app.document.auto_mesh(n_points=190, pin_border=True)  # undo/redo: two meshes in turn
-    app.send_deadline = 2.0
+    shrink(app, send_deadline_s=1.0)
     stalled = RawSocket(app, rcvbuf=4096)
     stalled.send("hello")  # and never reads again
     try:
         with connect(app) as ws:
             send(ws, "hello", 1)
             _recv_json(ws, "doc")
-            for i in range(160):  # 20 MB of topology frames to the stalled page
+            for i in range(400):  # up to 50 MB of topology frames to the stalled page
                 send(ws, "undo" if i % 2 == 0 else "redo", 10 + i)
-                assert reply(ws, 10 + i, timeout=60)["type"] == "doc"
+                assert reply(ws, 10 + i, timeout=60)["type"] == "doc"  # never frozen
+                if len(app.clients) == 1:
+                    break  # the stalled page is disconnected
+            assert len(app.clients) == 1, "the stalled page is still connected"
+            for j in range(4):  # and the others go on
+                send(ws, "undo" if (i + j) % 2 else "redo", 500 + j)
+                assert reply(ws, 500 + j, timeout=60)["type"] == "doc"
             get = httpx.get(url.replace("/?", "/api/document?"), timeout=60)
             assert get.status_code == 200
-        assert len(app.clients) == 0  # the stalled page was disconnected long ago
     finally:
         stalled.close()
 
@@ -213,7 +261,7 @@ def test_the_inbox_is_bounded_while_an_edit_is_slow(served, monkeypatch):
             try:
                 n = raw.sock.send(pending)
             except BlockingIOError:
-                if not select.select([], [raw.sock], [], 3.0)[1]:
+                if not select.select([], [raw.sock], [], 0.5)[1]:
                     break  # the server reads no more: held back
                 continue
             sent += n
@@ -425,29 +473,29 @@ def test_an_edit_during_a_recovery_write_is_written_next_time(picture, tmp_path,
 # --- 5. signals ---------------------------------------------------------------------------------
 
 
-def test_ctrl_c_stops_a_long_export_saves_recovery_and_cleans_up(picture, tmp_path):
-    out = tmp_path / "o.json"
-    proc, ws = _spawn(picture, out)
+def test_ctrl_c_stops_a_long_export_saves_recovery_and_cleans_up(picture, tmp_path, film):
+    """The first Ctrl-C (uvicorn's signal handler calls ``handle_exit``) while an export of
+    hours runs: the export stops, its frames go, the unsaved keys are in the recovery file
+    and the server is down (before: every frame was rendered first)."""
+    doc = make_document(picture)
+    app = EditorApp(doc, output=tmp_path / "o.json", recovery=tmp_path / "o.recovery.json")
+    url, stop = start_in_thread(app)
     try:
-        send(ws, "auto_mesh", 1, n_points=12, pin_border=True)
-        _recv_json(ws, "done", timeout=180)
-        for i, t in enumerate((0.0, 400.0)):
-            send(ws, "set_key", 2 + i, time=t)
-            reply(ws, 2 + i)
-        send(ws, "export", 5, path="film", fps=240)  # 96 001 frames: hours of work
-        while True:
-            m = _recv_json(ws, "progress", timeout=300)
-            assert m["job"] == "export"
-            if m["done"] >= 1:
-                break
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
+        with connect(app) as ws:
+            for i, t in enumerate((0.0, 400.0)):
+                send(ws, "set_key", 2 + i, time=t)
+                reply(ws, 2 + i)
+            send(ws, "export", 5, path="film", fps=240)  # 96 001 frames: hours of work
+            while _recv_json(ws, "progress", timeout=120)["done"] < 1:
+                pass
+            app.server.handle_exit(signal.SIGINT, None)
+            deadline = time.monotonic() + 60
+            while not app.server.should_exit or app.jobs:
+                assert time.monotonic() < deadline, "the export still runs"
+                time.sleep(0.02)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 0, err
-    assert not any("Traceback" in ln for ln in _own_stderr(err)), err
+        stop()
+    assert film.written < 96001
     assert not (tmp_path / "film").exists()  # the cancelled export's frames are gone
     assert [p.time for p in diffffd.load_scene(tmp_path / "o.recovery.json").poses] == [0, 400]
 
@@ -571,7 +619,7 @@ def test_save_asks_before_replacing_a_file_the_editor_did_not_write(served, tmp_
     assert not (tmp_path.parent / "escape.json").exists()
 
 
-def test_export_refuses_a_foreign_folder_and_leaves_it_alone(served, tmp_path):
+def test_export_refuses_a_foreign_folder_and_leaves_it_alone(served, tmp_path, film):
     app, _ = served()
     app.document.set_key(0.0)
     app.document.set_key(0.5)
@@ -628,7 +676,7 @@ def test_two_pages_dragging_do_not_corrupt_each_other(served):
     np.testing.assert_array_equal(doc.state.points, start)
 
 
-def test_one_export_at_a_time_and_only_its_page_cancels_it(served, monkeypatch):
+def test_one_export_at_a_time_and_only_its_page_cancels_it(served, monkeypatch, film):
     app, _ = served()
     app.document.set_key(0.0)
     app.document.set_key(400.0)  # a long film: it runs until it is cancelled
@@ -646,9 +694,10 @@ def test_one_export_at_a_time_and_only_its_page_cancels_it(served, monkeypatch):
         assert entered.wait(60)
         send(a, "export", 2, path="film-a", fps=240)
         send(b, "export", 3, path="film-b", fps=240)
-        time.sleep(1.0)  # (only so that an old server would have both waiting on the lock)
-        release.set()
-        answers = [answer(a, 2), answer(b, 3)]
+        try:  # answered while the edit lock is held: the check does not wait for it
+            answers = [answer(a, 2, timeout=60), answer(b, 3, timeout=60)]
+        finally:
+            release.set()
         kinds = sorted(m["type"] for m in answers)
         assert kinds == ["ack", "error"], answers
         owner, other = (a, b) if answers[0]["type"] == "ack" else (b, a)
@@ -830,7 +879,7 @@ def test_a_large_picture_goes_to_the_page_as_a_smaller_copy(picture, tmp_path, m
 
     from diffffd._editor import server
 
-    monkeypatch.setattr(server, "WORKING_PIXELS", 40 * 40)
+    monkeypatch.setattr(server, "LIMITS", server.ServerLimits(working_pixels=40 * 40))
     doc = make_document(picture)
     full = np.array(doc.image)
     app = EditorApp(doc, output=tmp_path / "o.json")

@@ -56,7 +56,15 @@ from diffffd._editor.protocol import (
     topology_frame,
 )
 
-__all__ = ["EditorApp", "LOOPBACK_HOSTS", "serve", "start_in_thread", "host_port"]
+__all__ = [
+    "EditorApp",
+    "LIMITS",
+    "LOOPBACK_HOSTS",
+    "ServerLimits",
+    "serve",
+    "start_in_thread",
+    "host_port",
+]
 
 STATIC = Path(__file__).parent / "static"
 LOOPBACK_HOSTS = frozenset({"127.0.0.1", "localhost", "::1"})
@@ -155,19 +163,16 @@ def host_port(text: str) -> tuple[str, int | None] | None:
     return (m.group("v6") or m.group("name")).lower(), None if port is None else int(port)
 
 
-#: Pixels of the picture the page shows at most: a larger picture is sent as a smaller copy
-#: (the texture only; the document, the export and the fit use the full picture).
-WORKING_PIXELS = 2048 * 2048
-
-
-def working_picture(image: np.ndarray) -> np.ndarray:
-    """``image``, or a copy scaled down (area average) to at most :data:`WORKING_PIXELS`."""
+def working_picture(image: np.ndarray, max_pixels: int | None = None) -> np.ndarray:
+    """``image``, or a copy scaled down (area average) to at most ``max_pixels`` (default:
+    :attr:`ServerLimits.working_pixels` of :data:`LIMITS`)."""
+    cap = LIMITS.working_pixels if max_pixels is None else int(max_pixels)
     h, w = image.shape[:2]
-    if h * w <= WORKING_PIXELS:
+    if h * w <= cap:
         return image
     from PIL import Image
 
-    f = (WORKING_PIXELS / (h * w)) ** 0.5
+    f = (cap / (h * w)) ** 0.5
     size = (max(1, int(w * f)), max(1, int(h * f)))
     a = np.asarray(image, dtype=np.float32)
     chans = [a] if a.ndim == 2 else [a[:, :, i] for i in range(a.shape[2])]
@@ -195,14 +200,37 @@ class _Guard:
         await self.app(scope, receive, send)
 
 
-#: Bytes of received messages one connection may have waiting; past this the server reads
-#: nothing more from it until they are handled (the socket's own flow control then holds
-#: the sender back).
-INBOX_BYTES = 4 * MAX_MESSAGE_BYTES
-#: Bytes queued for one page; a page that lets more pile up is disconnected.
-OUTBOX_BYTES = 64 << 20
-#: Seconds one message may wait for a page to read it; a page that does not is disconnected.
-SEND_DEADLINE_S = 15.0
+@dataclasses.dataclass(frozen=True)
+class ServerLimits:
+    """The editor server's sizes and deadlines (an :class:`EditorApp` reads :data:`LIMITS`
+    when it is made; its ``limits`` attribute may be replaced, e.g. by tests that shrink the
+    deadlines).
+
+    Attributes:
+        send_deadline_s: seconds one message may wait for a page to read it; a page that
+            does not is disconnected.
+        inbox_bytes: bytes of received messages one connection may have waiting; past this
+            the server reads nothing more from it until they are handled (the socket's own
+            flow control then holds the sender back).
+        outbox_bytes: bytes queued for one page; a page that lets more pile up is
+            disconnected.
+        recovery_interval_s: seconds between two writes of the recovery file.
+        working_pixels: pixels of the picture the page shows at most: a larger picture is
+            sent as a smaller copy (the texture only; the document, the export and the fit
+            use the full picture).
+        job_poll_s: how often a job run in a worker process looks at its cancel flag.
+    """
+
+    send_deadline_s: float = 15.0
+    inbox_bytes: int = 4 * MAX_MESSAGE_BYTES
+    outbox_bytes: int = 64 << 20
+    recovery_interval_s: float = 2.0
+    working_pixels: int = 2048 * 2048
+    job_poll_s: float = 0.05
+
+
+#: The limits a new :class:`EditorApp` takes.
+LIMITS = ServerLimits()
 #: Jobs that run outside the edit lock, on a snapshot (progress, cancel, one undo step).
 JOBS = ("export", "fit", "auto_mesh", "open")
 
@@ -280,8 +308,10 @@ class EditorApp:
         self.allowed = frozenset(h.lower() for h in allowed_hosts)
         self.port: int | None = None
         self.server_state = None  # uvicorn's (set by serve): to drop a stalled connection
+        self.server = None  # the uvicorn server (set by serve)
         self.static = _static_table()
-        working = working_picture(document.image)
+        self.limits = LIMITS
+        working = working_picture(document.image, self.limits.working_pixels)
         self.working_size = (int(working.shape[1]), int(working.shape[0]))
         self.image_png = png_bytes(working)
         self.clients: set[_Client] = set()
@@ -295,8 +325,6 @@ class EditorApp:
         self._wrote_recovery = False
         self.jobs: dict[str, _Job] = {}  # running background jobs by name
         self._job_ids = itertools.count(1)
-        self.send_deadline = SEND_DEADLINE_S
-        self.inbox_limit = INBOX_BYTES
         self.loop: asyncio.AbstractEventLoop | None = None
         routes = [
             Route("/", self.page),
@@ -345,7 +373,7 @@ class EditorApp:
 
     async def _recovery_loop(self):
         while True:
-            await asyncio.sleep(2.0)
+            await asyncio.sleep(self.limits.recovery_interval_s)
             try:
                 await asyncio.to_thread(self.write_recovery)
             except Exception as exc:  # keep serving; say why once per failure
@@ -455,7 +483,7 @@ class EditorApp:
         worker = asyncio.create_task(self._work(c))
         try:
             while not c.closed:
-                while c.inbox_bytes > self.inbox_limit:  # backpressure: read when handled
+                while c.inbox_bytes > self.limits.inbox_bytes:  # backpressure: read when handled
                     c.drained.clear()
                     await c.drained.wait()
                 msg = await ws.receive()
@@ -545,8 +573,8 @@ class EditorApp:
                     data = _dumps(new)
         c.out.append([kind, data])
         c.out_bytes += len(data)
-        if c.out_bytes > OUTBOX_BYTES:
-            self._drop(c, f"it left more than {OUTBOX_BYTES >> 20} MiB unread")
+        if c.out_bytes > self.limits.outbox_bytes:
+            self._drop(c, f"it left more than {self.limits.outbox_bytes >> 20} MiB unread")
             return
         c.wake.set()
 
@@ -589,8 +617,8 @@ class EditorApp:
         return _dumps(msg)
 
     async def _sender(self, c: _Client) -> None:
-        """Send ``c``'s queue in order; a page that reads nothing for ``send_deadline``
-        seconds is disconnected (the others never wait for it)."""
+        """Send ``c``'s queue in order; a page that reads nothing for the limits'
+        ``send_deadline_s`` seconds is disconnected (the others never wait for it)."""
         while not c.closed:
             if not c.out:
                 c.wake.clear()
@@ -599,10 +627,11 @@ class EditorApp:
             kind, data = c.out.popleft()
             c.out_bytes -= len(data)
             send = c.ws.send_text(data) if isinstance(data, str) else c.ws.send_bytes(data)
+            deadline = self.limits.send_deadline_s
             try:
-                await asyncio.wait_for(send, self.send_deadline)
+                await asyncio.wait_for(send, deadline)
             except TimeoutError:
-                self._drop(c, f"it read nothing for {self.send_deadline:g} s")
+                self._drop(c, f"it read nothing for {deadline:g} s")
                 return
             except Exception:  # the connection is gone
                 c.closed = True
@@ -1209,6 +1238,7 @@ def _server(app: EditorApp):
 
     server = Server(_config(app))
     app.server_state = server.server_state
+    app.server = server
     return server
 
 
