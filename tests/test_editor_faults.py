@@ -320,6 +320,33 @@ def test_a_cancelled_auto_mesh_changes_nothing(served, monkeypatch):
     assert json.dumps(doc.to_json()) == before and app.jobs == {}
 
 
+def test_a_cancel_stops_a_large_auto_mesh_midway(served):
+    """A large auto-mesh runs in a worker process; a cancel stops that process (before, it
+    ran to its end in a thread and only its result was dropped)."""
+    app, _ = served()
+    shrink(app, worker_mesh_points=20)  # (by default: 1000 points and more)
+    doc = app.document
+    before = json.dumps(doc.to_json())
+    document_module.last_worker.clear()
+    with connect(app) as ws:
+        send(ws, "auto_mesh", 5, n_points=5000, pin_border=True)  # ~3 s of work, or more
+        deadline = time.monotonic() + 120
+        while not (document_module.last_worker and document_module.last_worker[0].is_alive()):
+            assert time.monotonic() < deadline, "no worker process meshes"
+            time.sleep(0.01)
+        proc = document_module.last_worker[0]
+        send(ws, "cancel", 6, job="auto_mesh")
+        assert _recv_json(ws, "cancelled", timeout=120)["job"] == "auto_mesh"
+        proc.join(30)
+        assert proc.exitcode == -signal.SIGTERM  # stopped midway, not finished (0)
+        send(ws, "auto_mesh", 7, n_points=24, pin_border=True)  # a worker's mesh applies
+        assert "auto-mesh made" in _recv_json(ws, "done", timeout=120)["message"]
+        assert document_module.last_worker[0] is not proc
+    assert app.jobs == {}
+    doc.undo()
+    assert json.dumps(doc.to_json()) == before
+
+
 # --- 4. no blocking reads: FIFOs and other non-regular files are refused -----------------------
 
 
@@ -674,6 +701,34 @@ def test_two_pages_dragging_do_not_corrupt_each_other(served):
     assert tuple(doc.state.points[v2]) == p2 and tuple(doc.state.points[v1]) == (p1[0] + 2, p1[1])
     doc.undo()
     np.testing.assert_array_equal(doc.state.points, start)
+
+
+def test_a_page_whose_drag_another_page_ends_is_told(served):
+    app, _ = served()
+    doc = app.document
+    mesh = doc.state.mesh
+    v = next(v for v in range(mesh.n_points) if v not in mesh.interpolating)
+    p = tuple(float(c) for c in doc.state.points[v])
+    with connect(app) as a, connect(app) as b:
+        _drag(a, 1, "start", v, *p)
+        _drag(a, 2, "move", v, p[0] + 2, p[1])
+        send(a, "hello", 3)  # a round trip: a's drag is under way
+        reply(a, 3)
+        send(b, "set_key", 4, time=0.0)  # b's edit ends a's drag
+        assert reply(b, 4)["type"] == "doc"
+        told = reply(a, 0)
+        assert told["type"] == "notice" and told["drag"] == "ended"
+        assert "your drag was stopped" in told["message"] and "another window" in told["message"]
+        assert tuple(doc.state.points[v]) == p  # put back
+        _drag(a, 5, "move", v, p[0] + 4, p[1])  # a's moves still on the way: dropped
+        _drag(a, 6, "end", v, p[0] + 4, p[1])
+        send(a, "hello", 7)
+        reply(a, 7)
+        assert not doc.dragging and tuple(doc.state.points[v]) == p
+        _drag(b, 8, "start", v, *p)  # nobody holds a drag: b may drag now
+        _drag(b, 9, "end", v, p[0], p[1] + 1)
+        assert reply(b, 9)["type"] == "doc"
+    assert tuple(doc.state.points[v]) == (p[0], p[1] + 1)
 
 
 def test_one_export_at_a_time_and_only_its_page_cancels_it(served, monkeypatch, film):

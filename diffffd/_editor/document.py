@@ -356,6 +356,11 @@ class Document:
             self.drag_owner = owner
         return self._drag_before
 
+    @property
+    def dragging(self) -> bool:
+        """Is a drag in progress (its "before" state held)?"""
+        return self._drag_before is not None
+
     def settled(self) -> State:
         """The state without a drag in progress (what saves, exports and fits start from)."""
         before = self._drag_before
@@ -477,6 +482,19 @@ class Document:
             self.image, n_points=n_points, pin_border=pin_border, levels=self.levels
         )
         return self.commit(rest_state(mesh, method=self.state.method))
+
+    def auto_mesh_stoppable(
+        self, *, n_points: int, pin_border: bool, cancel: threading.Event, poll_s: float = 0.05
+    ) -> ControlMesh | None:
+        """The mesh :meth:`auto_mesh` makes, made in a worker process that is stopped (and
+        ``None`` returned) as soon as ``cancel`` is set (a mesh of thousands of points takes
+        tens of seconds; a thread cannot be stopped midway). The document is not touched."""
+        from diffffd._authoring.image import object_mask
+
+        mask = object_mask(self.image)  # 1 byte a pixel to the worker
+        return mesh_in_worker(
+            mask, MeshJob(n_points, pin_border, self.levels), cancel=cancel, poll_s=poll_s
+        )
 
     def triangulate(self, points: np.ndarray) -> State:
         if len(points) < 3:
@@ -725,3 +743,98 @@ def _component(mesh: ControlMesh, face: int) -> list[int]:
                     seen.add(g)
                     todo.append(g)
     return sorted(seen)
+
+
+# -- auto-mesh in a worker process ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MeshJob:
+    """What :func:`mesh_in_worker` asks :func:`diffffd.mesh_from_image` for."""
+
+    n_points: int
+    pin_border: bool
+    levels: int
+
+
+def _mesh_child(conn, mask: np.ndarray, job: MeshJob) -> None:
+    """(In the worker process) mesh ``mask`` and send ``(True, mesh)`` or ``(False, error)``."""
+    try:
+        mesh, _ = diffffd.mesh_from_image(
+            mask, n_points=job.n_points, pin_border=job.pin_border, levels=job.levels
+        )
+        conn.send((True, mesh))
+    except BaseException as exc:  # the parent raises it (by its message if it won't pickle)
+        try:
+            conn.send((False, exc))
+        except Exception:
+            conn.send((False, MeshError(f"{type(exc).__name__}: {exc}")))
+    finally:
+        conn.close()
+
+
+def _worker_context():
+    """``forkserver`` (a clean process with diffffd imported once; each job a cheap fork of
+    it) where the platform has it, else ``spawn``."""
+    import multiprocessing
+
+    if "forkserver" in multiprocessing.get_all_start_methods():
+        ctx = multiprocessing.get_context("forkserver")
+        ctx.set_forkserver_preload([__name__, *_WORKER_PRELOAD])
+        return ctx
+    return multiprocessing.get_context("spawn")
+
+
+#: Modules :func:`diffffd.mesh_from_image` imports as it runs: imported once by the fork
+#: server, so that a job's process starts with them.
+_WORKER_PRELOAD = (
+    "diffffd._authoring.image",
+    "diffffd._surface",
+    "skimage.measure",
+    "skimage.filters",
+    "scipy.ndimage",
+    "scipy.linalg",
+    "matplotlib.path",
+)
+
+#: The process of the auto-mesh running now (tests look at how it ended).
+last_worker: list = []
+
+
+def mesh_in_worker(
+    mask: np.ndarray, job: MeshJob, *, cancel: threading.Event, poll_s: float = 0.05
+) -> ControlMesh | None:
+    """:func:`diffffd.mesh_from_image` of ``mask`` in a worker process; ``None`` when
+    ``cancel`` was set (the process is then terminated, not waited for)."""
+    ctx = _worker_context()
+    recv, send = ctx.Pipe(duplex=False)
+    proc = ctx.Process(target=_mesh_child, args=(send, mask, job), daemon=True)
+    last_worker[:] = [proc]
+    proc.start()
+    send.close()
+    try:
+        while not recv.poll(poll_s):
+            if cancel.is_set():
+                return None
+            if not proc.is_alive() and not recv.poll(0):
+                raise EditorError(
+                    f"auto-mesh stopped unexpectedly (its worker exited with {proc.exitcode}); "
+                    "try fewer points."
+                )
+        try:
+            ok, value = recv.recv()
+        except EOFError:
+            raise EditorError("auto-mesh stopped unexpectedly; try fewer points.") from None
+    finally:
+        recv.close()
+        if proc.is_alive():
+            proc.terminate()
+        proc.join(5)
+        if proc.is_alive():
+            proc.kill()
+            proc.join(5)
+    if cancel.is_set():
+        return None
+    if not ok:
+        raise value
+    return value

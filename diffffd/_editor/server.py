@@ -219,6 +219,9 @@ class ServerLimits:
             sent as a smaller copy (the texture only; the document, the export and the fit
             use the full picture).
         job_poll_s: how often a job run in a worker process looks at its cancel flag.
+        worker_mesh_points: auto-meshes of at least this many points run in a worker
+            process, which a cancel stops midway (a smaller one runs in a thread, in well
+            under a second: a cancel drops its result).
     """
 
     send_deadline_s: float = 15.0
@@ -227,6 +230,7 @@ class ServerLimits:
     recovery_interval_s: float = 2.0
     working_pixels: int = 2048 * 2048
     job_poll_s: float = 0.05
+    worker_mesh_points: int = 1000
 
 
 #: The limits a new :class:`EditorApp` takes.
@@ -250,6 +254,7 @@ class _Client:
         self.drained = asyncio.Event()
         self.closed = False
         self.doc_held: dict = {}  # document field -> the source object this page was sent
+        self.drag_ended = False  # its drag was ended by another page: wait for a new start
 
     def take(self):
         """The next message of the inbox (the receiving loop may read again)."""
@@ -508,6 +513,23 @@ class EditorApp:
                 async with self.lock:
                     self.document.cancel_drag()
                     self._publish_soon(0)
+
+    def _end_drag(self, by: _Client | None, why: str) -> None:
+        """End the drag in progress (its point goes back) before an edit by ``by`` (``None``:
+        a job's result); the page that was dragging, if another one, is told ``why``."""
+        owner = self.document.drag_owner
+        if not self.document.dragging:
+            return
+        self.document.cancel_drag()
+        if isinstance(owner, _Client) and owner is not by:
+            owner.drag_ended = True  # its moves still on the way are dropped
+            msg = {
+                "type": "notice",
+                "seq": 0,
+                "drag": "ended",
+                "message": f"your drag was stopped and the point put back: {why}; drag again.",
+            }
+            self._enqueue(owner, "other", _dumps(msg))
 
     async def _work(self, c: _Client):
         """Handle one client's messages in order; runs of drag moves collapse to the last."""
@@ -776,6 +798,10 @@ class EditorApp:
         if op in ("recover", "discard_recovery"):
             await self._recovery_choice(ws, op, seq)
             return
+        if op in ("drag", "tag_drag") and ws.drag_ended:
+            if f["phase"] != "start":
+                return  # the rest of a drag another page's edit ended (the page was told)
+            ws.drag_ended = False
         async with self.lock:
             if op == "drag":
                 d.drag(f["phase"], f["vertex"], f["x"], f["y"], mode=f["mode"], owner=ws)
@@ -791,7 +817,7 @@ class EditorApp:
                 state = await asyncio.to_thread(d.pose_at, f["time"])
                 await self._publish(seq, doc=False, state=state)
                 return
-            d.cancel_drag()
+            self._end_drag(ws, "another window changed the document")
             if op == "undo":
                 d.undo()
             elif op == "redo":
@@ -924,7 +950,7 @@ class EditorApp:
         if op == "recover":
             scene = await asyncio.to_thread(self._load, path)
             async with self.lock:
-                self.document.cancel_drag()
+                self._end_drag(c, "another window restored the unsaved work")
                 self.document.load_scene(scene)
             await asyncio.to_thread(self.write_recovery)  # kept here before the old one goes
         await asyncio.to_thread(path.unlink, missing_ok=True)
@@ -1000,7 +1026,10 @@ class EditorApp:
                 "auto_mesh": self._auto_mesh,
                 "open": self._open_job,
             }[op]
-            result = await asyncio.to_thread(work, state, f, plan, progress)
+            if op == "auto_mesh":  # in a worker process: a cancel stops it midway
+                result = await asyncio.to_thread(work, state, f, plan, progress, job.cancel)
+            else:
+                result = await asyncio.to_thread(work, state, f, plan, progress)
             if job.cancel.is_set():
                 raise _Cancelled(op)
             if op == "export":
@@ -1052,7 +1081,7 @@ class EditorApp:
     def _apply(self, op: str, state, result) -> str:
         """Apply a finished job's result to the document as one undoable edit (the lock held)."""
         d = self.document
-        d.cancel_drag()
+        self._end_drag(None, f"the {op.replace('_', '-')} finished and changed the document")
         if op == "fit":
             if d.state.mesh is not state.mesh:
                 raise EditorError("the mesh changed while the fit ran; its result was dropped.")
@@ -1064,14 +1093,26 @@ class EditorApp:
         d.load_scene(result)  # open
         return "opened"
 
-    def _auto_mesh(self, state, f: dict, plan, progress):
+    def _auto_mesh(self, state, f: dict, plan, progress, cancel: threading.Event):
+        """Mesh in a thread, or (a large mesh) in a worker process, stopped as soon as the
+        job is cancelled."""
         import diffffd
 
         d = self.document
         progress(0, 1, f"meshing about {f['n_points']} points")
-        mesh, _ = diffffd.mesh_from_image(
-            d.image, n_points=f["n_points"], pin_border=f["pin_border"], levels=d.levels
-        )
+        if f["n_points"] < self.limits.worker_mesh_points:
+            mesh, _ = diffffd.mesh_from_image(
+                d.image, n_points=f["n_points"], pin_border=f["pin_border"], levels=d.levels
+            )
+        else:
+            mesh = d.auto_mesh_stoppable(
+                n_points=f["n_points"],
+                pin_border=f["pin_border"],
+                cancel=cancel,
+                poll_s=self.limits.job_poll_s,
+            )
+            if mesh is None:
+                raise _Cancelled("auto_mesh")
         d.surface(mesh)  # built here, outside the lock
         progress(1, 1, "meshed")
         return mesh

@@ -191,7 +191,16 @@ async function start() {
     timeline.scrubInflight = null;
     schedule();
   });
-  net.on('notice', (m) => { hooks.notices.push(m.message); ui.status(m.message); });
+  net.on('notice', (m) => {
+    hooks.notices.push(m.message);
+    ui.status(m.message, m.drag === 'ended');
+    if (m.drag === 'ended') {  // another window's edit ended this page's drag
+      S.drag = null;
+      S.handle = null;
+      tools.inflight = null;
+      schedule();
+    }
+  });
   net.on('ack', () => {});
   // the server asks before a save/export replaces a file this editor did not write
   net.on('confirm', (m) => {
