@@ -612,3 +612,51 @@ def test_hostile_requests_are_refused_while_the_page_works(editor):
     want, inside = reference(app)
     assert psnr(shown, want, inside) >= 30
     editor.no_console_errors()
+
+
+def test_a_large_picture_is_drawn_from_its_smaller_working_copy(browser, folder):
+    """A picture above the working size goes to the page as a smaller copy (here 64 x 64 of
+    128 x 128: a cap of 64^2 pixels instead of 4 MP, so the test stays small); the page still
+    works in the picture's own pixels and draws that copy where the renderer puts the
+    picture (the renderer given the copy scaled back up, pixel centres to pixel centres)."""
+    from scipy.ndimage import zoom
+
+    from diffffd._editor import server as server_module
+
+    path = folder / "large.png"
+    diffffd.write_image(path, disk_image())
+    doc = Document(image=diffffd.read_image(path), image_path=path.resolve(), levels=2)
+    doc.auto_mesh(n_points=40, pin_border=True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(server_module, "LIMITS", server_module.ServerLimits(working_pixels=64 * 64))
+        app = EditorApp(doc, output=folder / "large.scene.json")
+    assert app.working_size == (64, 64)
+    url, stop = start_in_thread(app)
+    ctx = browser.new_context(viewport={"width": 1100, "height": 800}, bypass_csp=True)
+    try:
+        ed = Editor(ctx.new_page(), app)
+        ed.page.goto(url)
+        ed.page.wait_for_function(
+            "window.__diffffd && window.__diffffd.version >= 0", timeout=60_000
+        )
+        small = server_module.working_picture(doc.image, 64 * 64)
+        shown = ed.shown()
+        assert shown.shape[:2] == (SIZE, SIZE)  # the picture's own size, not the copy's
+        s = doc.state
+        surface = doc.surface()
+        pos = surface.evaluate(s.points, tension=s.tension, normal=s.normal)
+        up = zoom(np.asarray(small, np.float64), (2, 2, 1), order=1, grid_mode=True, mode="nearest")
+        want = np.asarray(diffffd.render(surface, pos, up, background=-1.0))
+        inside = ndimage.binary_erosion((want >= 0).all(axis=-1), iterations=2)
+        assert inside.sum() > 2000
+        assert psnr(shown, want, inside) >= 30
+        ed.drag_vertex(interior_vertices(ed.doc())[0], 6, -4)  # moves in the picture's pixels
+        shown = ed.shown()
+        pos = surface.evaluate(doc.state.points, tension=s.tension, normal=s.normal)
+        want = np.asarray(diffffd.render(surface, pos, up, background=-1.0))
+        inside = ndimage.binary_erosion((want >= 0).all(axis=-1), iterations=2)
+        assert psnr(shown, want, inside) >= 30
+        ed.no_console_errors()
+    finally:
+        ctx.close()
+        stop()
