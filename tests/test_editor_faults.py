@@ -125,6 +125,7 @@ def connect(app):
         f"ws://127.0.0.1:{app.port}/ws?token={app.token}",
         origin=f"http://127.0.0.1:{app.port}",
         max_size=None,
+        max_queue=None,  # a page that does not read every message still closes at once
         open_timeout=30,
     )
 
