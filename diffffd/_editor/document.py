@@ -758,13 +758,18 @@ class MeshJob:
 
 
 def _mesh_child(conn, mask: np.ndarray, job: MeshJob) -> None:
-    """(In the worker process) mesh ``mask`` and send ``(True, mesh)`` or ``(False, error)``."""
+    """(In the worker process) mesh ``mask`` and send ``(True, mesh)`` or ``(False, error)``.
+    A Ctrl-C at the terminal reaches the whole process group: the worker ignores it (the
+    editor cancels its jobs and stops the worker itself)."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         mesh, _ = diffffd.mesh_from_image(
             mask, n_points=job.n_points, pin_border=job.pin_border, levels=job.levels
         )
         conn.send((True, mesh))
-    except BaseException as exc:  # the parent raises it (by its message if it won't pickle)
+    except Exception as exc:  # the parent raises it (by its message if it won't pickle)
         try:
             conn.send((False, exc))
         except Exception:
@@ -836,5 +841,5 @@ def mesh_in_worker(
     if cancel.is_set():
         return None
     if not ok:
-        raise value
+        raise value if isinstance(value, Exception) else EditorError(str(value))
     return value
