@@ -646,6 +646,7 @@ def test_a_large_picture_is_drawn_from_its_smaller_working_copy(browser, folder)
         surface = doc.surface()
         pos = surface.evaluate(s.points, tension=s.tension, normal=s.normal)
         up = zoom(np.asarray(small, np.float64), (2, 2, 1), order=1, grid_mode=True, mode="nearest")
+        up = up.astype(doc.image.dtype)  # (the renderer compiled for the picture's dtype)
         want = np.asarray(diffffd.render(surface, pos, up, background=-1.0))
         inside = ndimage.binary_erosion((want >= 0).all(axis=-1), iterations=2)
         assert inside.sum() > 2000
