@@ -10,6 +10,7 @@ import io
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -612,6 +613,43 @@ def test_hostile_requests_are_refused_while_the_page_works(editor):
     want, inside = reference(app)
     assert psnr(shown, want, inside) >= 30
     editor.no_console_errors()
+
+
+def test_a_drag_another_window_ends_is_told_on_the_page(editor):
+    """The page drags (mouse down, moves); another window edits: the page says so in the
+    editor's words, forgets its drag (the mouse-up moves nothing) and the point is back."""
+    import websockets.sync.client as wsc
+
+    app, page = editor.app, editor.page
+    doc = editor.doc()
+    v = interior_vertices(doc)[3]
+    p = doc["pose"]["points"][v]
+    n_undo = len(app.document.undo_stack)
+    m = page.mouse
+    m.move(*editor.screen(*p))
+    m.down()
+    for s in range(1, 5):
+        m.move(*editor.screen(p[0] + s, p[1]))
+    page.wait_for_function("window.__diffffd.S.drag && window.__diffffd.S.drag.moved")
+    deadline = time.monotonic() + 60
+    while not (app.document.dragging and app.document.state.points[v][0] != p[0]):
+        assert time.monotonic() < deadline, "the page's drag did not reach the server"
+        time.sleep(0.02)
+    base = f"http://127.0.0.1:{app.port}"
+    with wsc.connect(f"ws://127.0.0.1:{app.port}/ws?token={app.token}", origin=base) as ws:
+        ws.send(json.dumps({"op": "toggle_pin", "seq": 1, "vertex": v}))
+        page.wait_for_function(
+            "window.__diffffd.notices.some((t) => t.includes('your drag was stopped'))"
+        )
+    assert "another window" in page.locator("#status").text_content()
+    assert page.evaluate("window.__diffffd.S.drag") is None
+    m.move(*editor.screen(p[0] + 8, p[1]))
+    m.up()
+    editor.wait_idle()
+    page.wait_for_timeout(200)
+    assert editor.doc()["pose"]["points"][v] == p  # put back, and the late moves dropped
+    assert not app.document.dragging and len(app.document.undo_stack) == n_undo + 1  # the pin
+    app.document.undo()  # (the pin: the module's page goes on as it was)
 
 
 def test_a_large_picture_is_drawn_from_its_smaller_working_copy(browser, folder):

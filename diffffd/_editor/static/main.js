@@ -16,7 +16,7 @@ window.__diffffd = hooks;
 const GL_LOST = 'WebGL context lost; restoring ...';
 
 class UI {
-  constructor(net) { this.net = net; this.standing = ''; }
+  constructor(net) { this.net = net; this.standing = ''; this.sticky = ''; }
 
   // text '' shows the standing message (a lost WebGL context) while there is one
   status(text, error = false) {
@@ -133,7 +133,8 @@ async function start() {
     $('discard-recover').hidden = !m.recovery;
     if (!$('file-path').value) $('file-path').value = m.output;
     showSelection();
-    if (!$('status').classList.contains('error') || m.version !== prev) ui.status('');
+    // (a drag another window ended stays said until this page's next click)
+    if (!ui.sticky && (!$('status').classList.contains('error') || m.version !== prev)) ui.status('');
     hooks.version = m.version;
     if (!hasMesh()) redraw();
     else schedule();
@@ -195,6 +196,7 @@ async function start() {
     hooks.notices.push(m.message);
     ui.status(m.message, m.drag === 'ended');
     if (m.drag === 'ended') {  // another window's edit ended this page's drag
+      ui.sticky = m.message;
       S.drag = null;
       S.handle = null;
       tools.inflight = null;
@@ -254,6 +256,7 @@ async function start() {
   }
   $('save').addEventListener('click', () => ui.save());
   $('open').addEventListener('click', () => net.send('open', { path: $('file-path').value.trim() }));
+  $('overlay').addEventListener('pointerdown', () => { ui.sticky = ''; }, true);
   $('recover').addEventListener('click', () => net.send('recover'));
   $('discard-recover').addEventListener('click', () => net.send('discard_recovery'));
   $('fit').addEventListener('click', () => {
