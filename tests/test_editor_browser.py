@@ -10,6 +10,7 @@ import io
 import json
 import os
 import shutil
+import time
 from pathlib import Path
 
 import numpy as np
@@ -612,3 +613,89 @@ def test_hostile_requests_are_refused_while_the_page_works(editor):
     want, inside = reference(app)
     assert psnr(shown, want, inside) >= 30
     editor.no_console_errors()
+
+
+def test_a_drag_another_window_ends_is_told_on_the_page(editor):
+    """The page drags (mouse down, moves); another window edits: the page says so in the
+    editor's words, forgets its drag (the mouse-up moves nothing) and the point is back."""
+    import websockets.sync.client as wsc
+
+    app, page = editor.app, editor.page
+    doc = editor.doc()
+    v = interior_vertices(doc)[3]
+    p = doc["pose"]["points"][v]
+    n_undo = len(app.document.undo_stack)
+    m = page.mouse
+    m.move(*editor.screen(*p))
+    m.down()
+    for s in range(1, 5):
+        m.move(*editor.screen(p[0] + s, p[1]))
+    page.wait_for_function("window.__diffffd.S.drag && window.__diffffd.S.drag.moved")
+    deadline = time.monotonic() + 60
+    while not (app.document.dragging and app.document.state.points[v][0] != p[0]):
+        assert time.monotonic() < deadline, "the page's drag did not reach the server"
+        time.sleep(0.02)
+    base = f"http://127.0.0.1:{app.port}"
+    with wsc.connect(f"ws://127.0.0.1:{app.port}/ws?token={app.token}", origin=base) as ws:
+        ws.send(json.dumps({"op": "toggle_pin", "seq": 1, "vertex": v}))
+        page.wait_for_function(
+            "window.__diffffd.notices.some((t) => t.includes('your drag was stopped'))"
+        )
+    assert "another window" in page.locator("#status").text_content()
+    assert page.evaluate("window.__diffffd.S.drag") is None
+    m.move(*editor.screen(p[0] + 8, p[1]))
+    m.up()
+    editor.wait_idle()
+    page.wait_for_timeout(200)
+    assert editor.doc()["pose"]["points"][v] == p  # put back, and the late moves dropped
+    assert not app.document.dragging and len(app.document.undo_stack) == n_undo + 1  # the pin
+    app.document.undo()  # (the pin: the module's page goes on as it was)
+
+
+def test_a_large_picture_is_drawn_from_its_smaller_working_copy(browser, folder):
+    """A picture above the working size goes to the page as a smaller copy (here 64 x 64 of
+    128 x 128: a cap of 64^2 pixels instead of 4 MP, so the test stays small); the page still
+    works in the picture's own pixels and draws that copy where the renderer puts the
+    picture (the renderer given the copy scaled back up, pixel centres to pixel centres)."""
+    from scipy.ndimage import zoom
+
+    from diffffd._editor import server as server_module
+
+    path = folder / "large.png"
+    diffffd.write_image(path, disk_image())
+    doc = Document(image=diffffd.read_image(path), image_path=path.resolve(), levels=2)
+    doc.auto_mesh(n_points=40, pin_border=True)
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(server_module, "LIMITS", server_module.ServerLimits(working_pixels=64 * 64))
+        app = EditorApp(doc, output=folder / "large.scene.json")
+    assert app.working_size == (64, 64)
+    url, stop = start_in_thread(app)
+    ctx = browser.new_context(viewport={"width": 1100, "height": 800}, bypass_csp=True)
+    try:
+        ed = Editor(ctx.new_page(), app)
+        ed.page.goto(url)
+        ed.page.wait_for_function(
+            "window.__diffffd && window.__diffffd.version >= 0", timeout=60_000
+        )
+        small = server_module.working_picture(doc.image, 64 * 64)
+        shown = ed.shown()
+        assert shown.shape[:2] == (SIZE, SIZE)  # the picture's own size, not the copy's
+        s = doc.state
+        surface = doc.surface()
+        pos = surface.evaluate(s.points, tension=s.tension, normal=s.normal)
+        up = zoom(np.asarray(small, np.float64), (2, 2, 1), order=1, grid_mode=True, mode="nearest")
+        up = up.astype(doc.image.dtype)  # (the renderer compiled for the picture's dtype)
+        want = np.asarray(diffffd.render(surface, pos, up, background=-1.0))
+        inside = ndimage.binary_erosion((want >= 0).all(axis=-1), iterations=2)
+        assert inside.sum() > 2000
+        assert psnr(shown, want, inside) >= 30
+        ed.drag_vertex(interior_vertices(ed.doc())[0], 6, -4)  # moves in the picture's pixels
+        shown = ed.shown()
+        pos = surface.evaluate(doc.state.points, tension=s.tension, normal=s.normal)
+        want = np.asarray(diffffd.render(surface, pos, up, background=-1.0))
+        inside = ndimage.binary_erosion((want >= 0).all(axis=-1), iterations=2)
+        assert psnr(shown, want, inside) >= 30
+        ed.no_console_errors()
+    finally:
+        ctx.close()
+        stop()

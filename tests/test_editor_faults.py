@@ -5,6 +5,7 @@ crash and a restart, two pages at once, paths outside the root, signals to the p
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import os
 import select
@@ -20,7 +21,7 @@ import httpx
 import numpy as np
 import pytest
 import websockets.sync.client as wsc
-from test_editor_server import _own_stderr, _recv_json, disk_image, make_document
+from test_editor_server import _recv_json, disk_image, make_document
 
 import diffffd
 from diffffd._editor import document as document_module
@@ -66,6 +67,48 @@ def shared(picture, tmp_path_factory):
     stop()
 
 
+@pytest.fixture
+def film(monkeypatch):
+    """Exports without the renderer (its JAX compile alone takes ~20 s): the frames folder,
+    its manifest and one small file per frame written as the film writer lays them out, with
+    the writer's ``on_frame`` call after each; ``film.written`` counts the frames. (The real
+    export through the editor: tests/test_editor_server.py and tests/test_editor_browser.py.)"""
+    import diffffd._commands.film as film_module
+    from diffffd._io.film import AnimationResult
+
+    def write(out, scene, *, image, playback, progress, on_frame):
+        times = np.arange(0.0, max(p.time for p in scene.poses) + 1e-9, 1.0 / playback.fps)
+        out = Path(out)
+        out.mkdir(exist_ok=True)
+        for old in out.glob("frame_*.png"):
+            old.unlink()
+        (out / "manifest.json").write_text('{"format": "diffffd-frames", "version": "1.0"}')
+        for i in range(len(times)):
+            (out / f"frame_{i:05d}.png").write_bytes(b"frame")
+            write.written += 1
+            on_frame(i)
+            time.sleep(0.002)  # a frame takes a while: a long film runs until cancelled
+        return AnimationResult(
+            path=out,
+            kind="png",
+            n_frames=len(times),
+            rendered=len(times),
+            reused=0,
+            frames_dir=out,
+            scene_hash="",
+            padded=None,
+        )
+
+    write.written = 0
+    monkeypatch.setattr(film_module, "write_scene_animation", write)
+    return write
+
+
+def shrink(app, **limits) -> None:
+    """Shrink ``app``'s deadlines and sizes (:class:`ServerLimits`) for one test."""
+    app.limits = dataclasses.replace(app.limits, **limits)
+
+
 def answer(ws, seq: int, types=("ack", "error"), timeout: float = 120.0) -> dict:
     """The first message of one of ``types`` answering ``seq``."""
     deadline = time.monotonic() + timeout
@@ -82,6 +125,7 @@ def connect(app):
         f"ws://127.0.0.1:{app.port}/ws?token={app.token}",
         origin=f"http://127.0.0.1:{app.port}",
         max_size=None,
+        max_queue=None,  # a page that does not read every message still closes at once
         open_timeout=30,
     )
 
@@ -149,19 +193,24 @@ class RawSocket:
 def test_a_page_that_stops_reading_freezes_nobody_and_is_dropped(served):
     app, url = served(200, levels=3)  # big topology frames (128 kB): the stalled socket fills
     app.document.auto_mesh(n_points=190, pin_border=True)  # undo/redo: two meshes in turn
-    app.send_deadline = 2.0
+    shrink(app, send_deadline_s=1.0)
     stalled = RawSocket(app, rcvbuf=4096)
     stalled.send("hello")  # and never reads again
     try:
         with connect(app) as ws:
             send(ws, "hello", 1)
             _recv_json(ws, "doc")
-            for i in range(160):  # 20 MB of topology frames to the stalled page
+            for i in range(400):  # up to 50 MB of topology frames to the stalled page
                 send(ws, "undo" if i % 2 == 0 else "redo", 10 + i)
-                assert reply(ws, 10 + i, timeout=60)["type"] == "doc"
+                assert reply(ws, 10 + i, timeout=60)["type"] == "doc"  # never frozen
+                if len(app.clients) == 1:
+                    break  # the stalled page is disconnected
+            assert len(app.clients) == 1, "the stalled page is still connected"
+            for j in range(4):  # and the others go on
+                send(ws, "undo" if (i + j) % 2 else "redo", 500 + j)
+                assert reply(ws, 500 + j, timeout=60)["type"] == "doc"
             get = httpx.get(url.replace("/?", "/api/document?"), timeout=60)
             assert get.status_code == 200
-        assert len(app.clients) == 0  # the stalled page was disconnected long ago
     finally:
         stalled.close()
 
@@ -213,7 +262,7 @@ def test_the_inbox_is_bounded_while_an_edit_is_slow(served, monkeypatch):
             try:
                 n = raw.sock.send(pending)
             except BlockingIOError:
-                if not select.select([], [raw.sock], [], 3.0)[1]:
+                if not select.select([], [raw.sock], [], 0.5)[1]:
                     break  # the server reads no more: held back
                 continue
             sent += n
@@ -270,6 +319,33 @@ def test_a_cancelled_auto_mesh_changes_nothing(served, monkeypatch):
         release.set()
         assert _recv_json(ws, "cancelled", timeout=120)["job"] == "auto_mesh"
     assert json.dumps(doc.to_json()) == before and app.jobs == {}
+
+
+def test_a_cancel_stops_a_large_auto_mesh_midway(served):
+    """A large auto-mesh runs in a worker process; a cancel stops that process (before, it
+    ran to its end in a thread and only its result was dropped)."""
+    app, _ = served()
+    shrink(app, worker_mesh_points=20)  # (by default: 1000 points and more)
+    doc = app.document
+    before = json.dumps(doc.to_json())
+    document_module.last_worker.clear()
+    with connect(app) as ws:
+        send(ws, "auto_mesh", 5, n_points=5000, pin_border=True)  # ~3 s of work, or more
+        deadline = time.monotonic() + 120
+        while not (document_module.last_worker and document_module.last_worker[0].is_alive()):
+            assert time.monotonic() < deadline, "no worker process meshes"
+            time.sleep(0.01)
+        proc = document_module.last_worker[0]
+        send(ws, "cancel", 6, job="auto_mesh")
+        assert _recv_json(ws, "cancelled", timeout=120)["job"] == "auto_mesh"
+        proc.join(30)
+        assert proc.exitcode == -signal.SIGTERM  # stopped midway, not finished (0)
+        send(ws, "auto_mesh", 7, n_points=24, pin_border=True)  # a worker's mesh applies
+        assert "auto-mesh made" in _recv_json(ws, "done", timeout=120)["message"]
+        assert document_module.last_worker[0] is not proc
+    assert app.jobs == {}
+    doc.undo()
+    assert json.dumps(doc.to_json()) == before
 
 
 # --- 4. no blocking reads: FIFOs and other non-regular files are refused -----------------------
@@ -425,29 +501,29 @@ def test_an_edit_during_a_recovery_write_is_written_next_time(picture, tmp_path,
 # --- 5. signals ---------------------------------------------------------------------------------
 
 
-def test_ctrl_c_stops_a_long_export_saves_recovery_and_cleans_up(picture, tmp_path):
-    out = tmp_path / "o.json"
-    proc, ws = _spawn(picture, out)
+def test_ctrl_c_stops_a_long_export_saves_recovery_and_cleans_up(picture, tmp_path, film):
+    """The first Ctrl-C (uvicorn's signal handler calls ``handle_exit``) while an export of
+    hours runs: the export stops, its frames go, the unsaved keys are in the recovery file
+    and the server is down (before: every frame was rendered first)."""
+    doc = make_document(picture)
+    app = EditorApp(doc, output=tmp_path / "o.json", recovery=tmp_path / "o.recovery.json")
+    url, stop = start_in_thread(app)
     try:
-        send(ws, "auto_mesh", 1, n_points=12, pin_border=True)
-        _recv_json(ws, "done", timeout=180)
-        for i, t in enumerate((0.0, 400.0)):
-            send(ws, "set_key", 2 + i, time=t)
-            reply(ws, 2 + i)
-        send(ws, "export", 5, path="film", fps=240)  # 96 001 frames: hours of work
-        while True:
-            m = _recv_json(ws, "progress", timeout=300)
-            assert m["job"] == "export"
-            if m["done"] >= 1:
-                break
-        proc.send_signal(signal.SIGINT)
-        _, err = proc.communicate(timeout=120)
+        with connect(app) as ws:
+            for i, t in enumerate((0.0, 400.0)):
+                send(ws, "set_key", 2 + i, time=t)
+                reply(ws, 2 + i)
+            send(ws, "export", 5, path="film", fps=240)  # 96 001 frames: hours of work
+            while _recv_json(ws, "progress", timeout=120)["done"] < 1:
+                pass
+            app.server.handle_exit(signal.SIGINT, None)
+            deadline = time.monotonic() + 60
+            while not app.server.should_exit or app.jobs:
+                assert time.monotonic() < deadline, "the export still runs"
+                time.sleep(0.02)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
-    assert proc.returncode == 0, err
-    assert not any("Traceback" in ln for ln in _own_stderr(err)), err
+        stop()
+    assert film.written < 96001
     assert not (tmp_path / "film").exists()  # the cancelled export's frames are gone
     assert [p.time for p in diffffd.load_scene(tmp_path / "o.recovery.json").poses] == [0, 400]
 
@@ -571,7 +647,7 @@ def test_save_asks_before_replacing_a_file_the_editor_did_not_write(served, tmp_
     assert not (tmp_path.parent / "escape.json").exists()
 
 
-def test_export_refuses_a_foreign_folder_and_leaves_it_alone(served, tmp_path):
+def test_export_refuses_a_foreign_folder_and_leaves_it_alone(served, tmp_path, film):
     app, _ = served()
     app.document.set_key(0.0)
     app.document.set_key(0.5)
@@ -628,7 +704,35 @@ def test_two_pages_dragging_do_not_corrupt_each_other(served):
     np.testing.assert_array_equal(doc.state.points, start)
 
 
-def test_one_export_at_a_time_and_only_its_page_cancels_it(served, monkeypatch):
+def test_a_page_whose_drag_another_page_ends_is_told(served):
+    app, _ = served()
+    doc = app.document
+    mesh = doc.state.mesh
+    v = next(v for v in range(mesh.n_points) if v not in mesh.interpolating)
+    p = tuple(float(c) for c in doc.state.points[v])
+    with connect(app) as a, connect(app) as b:
+        _drag(a, 1, "start", v, *p)
+        _drag(a, 2, "move", v, p[0] + 2, p[1])
+        send(a, "hello", 3)  # a round trip: a's drag is under way
+        reply(a, 3)
+        send(b, "set_key", 4, time=0.0)  # b's edit ends a's drag
+        assert reply(b, 4)["type"] == "doc"
+        told = reply(a, 0)
+        assert told["type"] == "notice" and told["drag"] == "ended"
+        assert "your drag was stopped" in told["message"] and "another window" in told["message"]
+        assert tuple(doc.state.points[v]) == p  # put back
+        _drag(a, 5, "move", v, p[0] + 4, p[1])  # a's moves still on the way: dropped
+        _drag(a, 6, "end", v, p[0] + 4, p[1])
+        send(a, "hello", 7)
+        reply(a, 7)
+        assert not doc.dragging and tuple(doc.state.points[v]) == p
+        _drag(b, 8, "start", v, *p)  # nobody holds a drag: b may drag now
+        _drag(b, 9, "end", v, p[0], p[1] + 1)
+        assert reply(b, 9)["type"] == "doc"
+    assert tuple(doc.state.points[v]) == (p[0], p[1] + 1)
+
+
+def test_one_export_at_a_time_and_only_its_page_cancels_it(served, monkeypatch, film):
     app, _ = served()
     app.document.set_key(0.0)
     app.document.set_key(400.0)  # a long film: it runs until it is cancelled
@@ -646,9 +750,10 @@ def test_one_export_at_a_time_and_only_its_page_cancels_it(served, monkeypatch):
         assert entered.wait(60)
         send(a, "export", 2, path="film-a", fps=240)
         send(b, "export", 3, path="film-b", fps=240)
-        time.sleep(1.0)  # (only so that an old server would have both waiting on the lock)
-        release.set()
-        answers = [answer(a, 2), answer(b, 3)]
+        try:  # answered while the edit lock is held: the check does not wait for it
+            answers = [answer(a, 2, timeout=60), answer(b, 3, timeout=60)]
+        finally:
+            release.set()
         kinds = sorted(m["type"] for m in answers)
         assert kinds == ["ack", "error"], answers
         owner, other = (a, b) if answers[0]["type"] == "ack" else (b, a)
@@ -830,7 +935,7 @@ def test_a_large_picture_goes_to_the_page_as_a_smaller_copy(picture, tmp_path, m
 
     from diffffd._editor import server
 
-    monkeypatch.setattr(server, "WORKING_PIXELS", 40 * 40)
+    monkeypatch.setattr(server, "LIMITS", server.ServerLimits(working_pixels=40 * 40))
     doc = make_document(picture)
     full = np.array(doc.image)
     app = EditorApp(doc, output=tmp_path / "o.json")
