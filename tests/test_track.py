@@ -136,6 +136,49 @@ def test_an_occluder_crossing_does_not_break_the_track(surface):
     assert err.max() < 0.5 * _errors(plain, surface, 7).max()  # the occluder drags an L2 fit
 
 
+TRUSTED_PX = 2.0  # the worst pixel of a frame reported fine (3.1 px before the drift check)
+
+
+def _flat_film(frames: int = 9) -> np.ndarray:
+    """The test motion on a picture whose right part is nearly flat (a faint ramp, like a
+    sky), a disc of little contrast crossing that part."""
+    yy, xx = np.mgrid[0:N, 0:N].astype(np.float64)
+    out = []
+    for t in range(frames):
+        A, d = _motion(t, frames)
+        q = np.stack([xx.ravel(), yy.ravel()], 1) - CENTRE - d
+        src = q @ np.linalg.inv(A).T + CENTRE
+        f = np.where(src[:, 0] < 22, _texture(src[:, 0], src[:, 1]), 0.6 + 0.002 * src[:, 1])
+        f = f.reshape(N, N)
+        if 0 < t < frames - 1:
+            cx = 26 + 14 * t / (frames - 1)
+            f = np.where((xx - cx) ** 2 + (yy - 24) ** 2 < 6**2, 0.66, f)
+        out.append(f)
+    return np.clip(np.stack(out), 0, 1)
+
+
+def test_a_flat_region_dragged_by_an_occluder_is_reported():
+    # Nothing in a flat region holds the mesh: a faint disc crossing it drags it (3 px before
+    # the drift check, every frame "ok" at confidence > 0.9). Such frames must be reported.
+    g = np.linspace(3.0, 44.0, 5)
+    pts = np.stack([a.ravel() for a in np.meshgrid(g, g)], 1)
+    from scipy.spatial import Delaunay
+
+    s = diffffd.Surface(diffffd.ControlMesh(pts, Delaunay(pts).simplices), levels=1)
+    result = diffffd.track(s, _flat_film(), settings=FAST, progress=False)
+    xy, verts, w = _inner_pixels(s)
+    worst = []
+    for t in range(9):
+        fin = result.limit(result.points[t], result.tension[t], result.normal[t])
+        q = np.einsum("pk,pkd->pd", w, fin[verts])
+        worst.append(np.linalg.norm(q - truth(t, 9, xy), axis=1).max())
+    worst = np.array(worst)
+    assert not result.success and result.failed
+    assert "untextured" in result.messages[result.failed[0]]
+    trusted = result.frame_success
+    assert worst[trusted].max() < TRUSTED_PX, (worst, trusted)
+
+
 def test_a_frame_that_fails_is_reported_and_the_track_recovers(surface):
     film = make_film()
     film[3] = np.random.default_rng(0).random((N, N))  # one frame of pure noise
