@@ -158,7 +158,7 @@ def _flat_film(frames: int = 9) -> np.ndarray:
 
 
 def test_a_flat_region_dragged_by_an_occluder_is_reported():
-    # Nothing in a flat region holds the mesh: a faint disc crossing it drags it (3 px before
+    # Nothing in a flat region holds the mesh: a faint disc crossing it drags it (3.1 px before
     # the drift check, every frame "ok" at confidence > 0.9). Such frames must be reported.
     g = np.linspace(3.0, 44.0, 5)
     pts = np.stack([a.ravel() for a in np.meshgrid(g, g)], 1)

@@ -107,10 +107,11 @@ class TrackSettings:
         gain_refit: re-run the finest level when the gain moves more than this.
         inlier: a pixel whose corrected residual is below this (intensity) counts as seen.
         min_confidence: a frame with a smaller fraction of inliers has failed.
-        max_drift: a frame has failed (reported, not used to predict) when a control point
-            the picture does not hold (its pixels' texture, :func:`texture_weights`, is
-            mostly flat) moves more than this (px) away from the motion its textured
-            neighbours imply: it followed something the reference does not show.
+        max_drift: a frame is reported failed when its control points that the picture does
+            not hold (their pixels' texture, :func:`texture_weights`, is mostly flat) move
+            the object's pixels more than this on average (px) away from the motion their
+            textured neighbours imply: they followed something the reference does not show.
+            Such a frame is still used to predict and smooth (a report, not a correction).
         fit_tension, fit_normal: also track tensions and normals.
 
     Examples:
@@ -133,7 +134,7 @@ class TrackSettings:
     smoothing: float | int = 12.0
     outlier: float | int = 0.5
     surface_levels: object = "auto"
-    max_drift: float | int = 3.0
+    max_drift: float | int = 0.5
     gain: bool = True
     gain_refit: float | int = 0.02
     inlier: float | int = 0.1
@@ -537,18 +538,19 @@ def _point_support(surface: Surface, warp: _Warp, reference: np.ndarray):
     return support, den >= 0.25 * typical
 
 
-def _unheld_drift(points, rest, support, moved, triangles) -> np.ndarray:
-    """``(n,)`` px: how far each control point the picture does not hold (``support < 0.5``)
-    moved from the motion its held neighbours imply (their displacements from ``rest``
-    interpolated harmonically over the control mesh); 0 for the held ones and for those
-    that move few pixels (``moved`` false)."""
+def _unheld_follow(points, rest, support, moved, triangles) -> np.ndarray:
+    """``(n, 2)``: ``points`` with each control point the picture does not hold
+    (``support < 0.5``, or moving few pixels: ``moved`` false) moved to the motion its held
+    neighbours imply (their displacements from ``rest`` interpolated harmonically over the
+    control mesh)."""
     import scipy.sparse as sp
     from scipy.sparse.linalg import spsolve
 
     n = rest.shape[0]
     held = (support >= 0.5) & moved
+    points = np.asarray(points, np.float64)
     if held.all() or not held.any():
-        return np.zeros(n)
+        return points
     tri = np.asarray(triangles)
     e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
     e = np.unique(np.sort(e, axis=1), axis=0)
@@ -556,24 +558,30 @@ def _unheld_drift(points, rest, support, moved, triangles) -> np.ndarray:
     A = A + A.T
     L = sp.diags(np.asarray(A.sum(1)).ravel()) - A
     a = np.where(held, 1e6, 0.0) + 1e-9
-    D = np.asarray(points, np.float64) - rest
+    D = points - rest
     d = np.asarray(spsolve((L + sp.diags(a)).tocsc(), a[:, None] * D)).reshape(n, 2)
-    return np.where(held | ~moved, 0.0, np.linalg.norm(D - d, axis=1))
+    return rest + np.where(held[:, None], D, d)
 
 
-def _held(surface: Surface, warp: _Warp, points, max_drift: float) -> tuple[bool, str]:
+DRIFT = "drift: "
+
+
+def _held(surface: Surface, warp: _Warp, pose, max_drift: float) -> tuple[bool, str]:
     """A fit that moved untextured parts (a flat sky) away from the motion of the textured
     ones has followed something the picture does not show (an occluder, noise): not
-    trusted."""
+    trusted when the object's pixels move on average more than ``max_drift`` px between the
+    pose and the pose whose unheld control points follow the held ones."""
     mesh = surface.mesh
     rest = np.asarray(mesh.points, np.float64)
-    drift = _unheld_drift(points, rest, warp.support, warp.moved, mesh.triangles)
-    worst = float(drift.max()) if drift.size else 0.0
-    if worst <= max_drift:
+    follow = _unheld_follow(pose[0], rest, warp.support, warp.moved, mesh.triangles)
+    q = [np.einsum("pk,pkd->pd", warp.weights, _limit(surface, p, *pose[1:])[warp.vertices])
+         for p in (pose[0], follow)]  # fmt: skip
+    gap = np.linalg.norm(q[0] - q[1], axis=1)
+    if gap.mean() <= max_drift:
         return True, "ok"
     return False, (
-        f"{int((drift > max_drift).sum())} control points in untextured parts moved up to "
-        f"{worst:.1f} px away from the motion of the textured parts (> max_drift "
+        f"{DRIFT}the untextured parts moved {gap.mean():.2f} px on average (up to "
+        f"{gap.max():.1f}) away from the motion of the textured parts (> max_drift "
         f"{max_drift:g}): the picture does not hold them"
     )
 
@@ -666,7 +674,7 @@ def _predict(state: _State, t: int, direction: int, reference: int):
     good = []
     s = t - direction
     while len(good) < 2 and 0 <= s < state.done.size:
-        if state.done[s] and state.success[s]:
+        if state.done[s] and (state.success[s] or state.messages[s].startswith(DRIFT)):
             good.append(s)
         if s == reference:
             break
@@ -867,7 +875,7 @@ def track_frames(
                 out = again
         pose, gain, residual, conf, good, msg = out
         if good:  # reported (and not used to predict), not refitted: a refit drifts alike
-            good, msg = _held(surface, warp, pose[0], settings.max_drift)
+            good, msg = _held(surface, warp, pose, settings.max_drift)
         state.points[t], state.tension[t], state.normal[t] = pose
         state.gain[t], state.residual[t], state.confidence[t] = gain, residual, conf
         state.success[t], state.done[t], state.messages[t] = good, True, msg
@@ -881,7 +889,8 @@ def track_frames(
 
 def _smooth(surface, warp, films, state: _State, settings: TrackSettings, reference: int):
     """Smooth the trajectories (:mod:`diffffd._track.smooth`) and score the frames again."""
-    conf = np.where(state.success, state.confidence, 1e-3)
+    usable = state.success | np.array([m.startswith(DRIFT) for m in state.messages])
+    conf = np.where(usable, state.confidence, 1e-3)
     rest = state.points[reference].copy()
     state.points = smooth_trajectories(
         state.points, conf, reference=reference, strength=settings.smoothing,
