@@ -524,15 +524,14 @@ def _point_support(surface: Surface, warp: _Warp, reference: np.ndarray):
     moves a quarter of a typical control point's pixels (those that move few are left out
     of the drift check: where they go changes little)."""
     tex = texture_weights(reference, 20.0).reshape(-1)[warp.pixels]
-    n_fine = int(warp.vertices.max()) + 1
+    mesh = surface.mesh
+    # |M| on x: how much each control point moves each finest vertex.
+    M = abs(point_map(surface, mesh.tension, mesh.normal))[0::2, 0::2].tocsc()
+    n_fine = M.shape[0]
     mass = np.bincount(warp.vertices.ravel(), warp.weights.ravel(), minlength=n_fine)
     held = np.bincount(warp.vertices.ravel(), (warp.weights * tex[:, None]).ravel(),
                        minlength=n_fine)  # fmt: skip
-    mesh = surface.mesh
-    M = abs(point_map(surface, mesh.tension, mesh.normal))[0::2, 0::2].tocsc()
-    M = M[: mass.size] if M.shape[0] >= mass.size else M
-    num = M.T @ held[: M.shape[0]]
-    den = M.T @ mass[: M.shape[0]]
+    num, den = M.T @ held, M.T @ mass
     support = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0).clip(0.0, 1.0)
     typical = float(np.median(den[den > 1e-9])) if np.any(den > 1e-9) else 0.0
     return support, den >= 0.25 * typical
