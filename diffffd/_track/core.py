@@ -25,17 +25,10 @@ tracked outwards from the reference: ``reference + 1, ..., F - 1``, then
    and no temporal term; if that fails too it is reported (``frame_success``, ``messages``),
    kept as its better attempt, and not used to predict later frames, so the track recovers.
 
-5. **Drift check**: a drifting flat region matches as well as a still one, so the confidence
-   cannot see it. Each control point's *support* is the mean texture weight
-   (:func:`texture_weights`: the structure tensor's smaller eigenvalue against noise) of the
-   reference pixels it moves; a frame where an unsupported control point moved more than
-   ``max_drift`` px away from the harmonic interpolation (over the control mesh) of the
-   supported points' displacements has failed: it is reported and not used to predict.
-
 Limits (experiments/bench_track.py): where the reference has no texture (a flat sky) the
-picture holds the mesh nowhere; an occluder of little contrast crossing such a region drags it.
-The drift check reports such frames (and keeps them out of the prediction, which stops the
-drift from compounding) but does not correct them.
+picture holds the mesh nowhere; an occluder of little contrast crossing such a region drags it,
+and the drift is not seen by the confidence (a drifting flat region matches as well as a still
+one).
 
 Once every frame is tracked, the control point trajectories are smoothed robustly across all
 frames (``smoothing``; :mod:`diffffd._track.smooth`): per-frame noise and the jumps of points
@@ -107,11 +100,6 @@ class TrackSettings:
         gain_refit: re-run the finest level when the gain moves more than this.
         inlier: a pixel whose corrected residual is below this (intensity) counts as seen.
         min_confidence: a frame with a smaller fraction of inliers has failed.
-        max_drift: a frame is reported failed when its control points that the picture does
-            not hold (their pixels' texture, :func:`texture_weights`, is mostly flat) move
-            the object's pixels more than this on average (px) away from the motion their
-            textured neighbours imply: they followed something the reference does not show.
-            Such a frame is still used to predict and smooth (a report, not a correction).
         fit_tension, fit_normal: also track tensions and normals.
 
     Examples:
@@ -134,7 +122,6 @@ class TrackSettings:
     smoothing: float | int = 12.0
     outlier: float | int = 0.5
     surface_levels: object = "auto"
-    max_drift: float | int = 0.5
     gain: bool = True
     gain_refit: float | int = 0.02
     inlier: float | int = 0.1
@@ -149,7 +136,6 @@ class TrackSettings:
         for name in ("atol", "rtol"):
             _positive(name, getattr(self, name))
         _positive("outlier", self.outlier)
-        _positive("max_drift", self.max_drift)
         for name in ("temporal", "gain_refit", "smoothing", "prior_margin"):
             _positive(name, getattr(self, name), zero=True)
         _positive("inlier", self.inlier)
@@ -457,7 +443,6 @@ class _Warp:
         self.values = reference.reshape(-1, c)[self.pixels].astype(np.float64)
         self.shape = (h, w)
         self.prior = _inner_vertices(surface, settings.prior_points, settings.prior_margin)
-        self.support, self.moved = _point_support(surface, self, reference)
         self.prior_rest = np.asarray(surface.rest, np.float64)[self.prior]
 
     def sample(self, frame: np.ndarray, finest: np.ndarray):
@@ -476,113 +461,6 @@ class _Warp:
             axis=1,
         )
         return vals, valid
-
-
-def noise_level(image: np.ndarray) -> float:
-    """Robust standard deviation of an image's noise (Immerkaer's Laplacian estimate, median
-    absolute deviation over all channels)."""
-    from scipy.ndimage import convolve
-
-    kernel = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]])
-    lap = np.stack([convolve(image[:, :, ch], kernel, mode="reflect")
-                    for ch in range(image.shape[2])])  # fmt: skip
-    mad = float(np.median(np.abs(lap - np.median(lap))))
-    return 1.4826 * mad / 6.0  # the kernel's norm: sqrt(36)
-
-
-def texture_weights(reference: np.ndarray, strength: float) -> np.ndarray | None:
-    """``(H, W)`` weights in (0, 1] of the reference's pixels by how much motion their
-    neighbourhood's texture can show: ``s / (s + e)``, ``s`` the smaller eigenvalue of the
-    structure tensor (gradient outer products, Gaussian window of 2 px) summed over channels,
-    ``e`` ``strength`` times what noise alone gives. A flat pixel (a clear sky) then pulls
-    the mesh little: an occluder or shadow crossing it cannot drag the mesh, which there
-    follows its textured neighbours and the temporal prior. ``None`` when ``strength`` is 0.
-    """
-    from scipy.ndimage import gaussian_filter, sobel
-
-    if strength <= 0:
-        return None
-    jxx = jxy = jyy = 0.0
-    for ch in range(reference.shape[2]):
-        im = reference[:, :, ch]
-        gx, gy = sobel(im, axis=1) / 8.0, sobel(im, axis=0) / 8.0
-        jxx = jxx + gaussian_filter(gx * gx, 2.0)
-        jxy = jxy + gaussian_filter(gx * gy, 2.0)
-        jyy = jyy + gaussian_filter(gy * gy, 2.0)
-    half = 0.5 * (jxx + jyy)
-    small = half - np.sqrt(np.maximum(0.25 * (jxx - jyy) ** 2 + jxy**2, 0.0))
-    sigma = max(noise_level(reference), 1e-3)
-    # Sobel/8 of white noise of sd sigma: each component has variance 3 sigma^2 / 32.
-    floor = strength * reference.shape[2] * 3.0 / 32.0 * sigma**2
-    return small / (small + floor) + 1e-3
-
-
-def _point_support(surface: Surface, warp: _Warp, reference: np.ndarray):
-    """``(support (n,) in [0, 1], moved (n,) bool)``: for each control point, the mean
-    texture weight (:func:`texture_weights`, strength 20) of the reference pixels it moves,
-    weighted by how much it moves them -- how much the picture can hold it; and whether it
-    moves a quarter of a typical control point's pixels (those that move few are left out
-    of the drift check: where they go changes little)."""
-    tex = texture_weights(reference, 20.0).reshape(-1)[warp.pixels]
-    mesh = surface.mesh
-    # |M| on x: how much each control point moves each finest vertex.
-    M = abs(point_map(surface, mesh.tension, mesh.normal))[0::2, 0::2].tocsc()
-    n_fine = M.shape[0]
-    mass = np.bincount(warp.vertices.ravel(), warp.weights.ravel(), minlength=n_fine)
-    held = np.bincount(warp.vertices.ravel(), (warp.weights * tex[:, None]).ravel(),
-                       minlength=n_fine)  # fmt: skip
-    num, den = M.T @ held, M.T @ mass
-    support = np.where(den > 1e-9, num / np.maximum(den, 1e-9), 0.0).clip(0.0, 1.0)
-    typical = float(np.median(den[den > 1e-9])) if np.any(den > 1e-9) else 0.0
-    return support, den >= 0.25 * typical
-
-
-def _unheld_follow(points, rest, support, moved, triangles) -> np.ndarray:
-    """``(n, 2)``: ``points`` with each control point the picture does not hold
-    (``support < 0.5``, or moving few pixels: ``moved`` false) moved to the motion its held
-    neighbours imply (their displacements from ``rest`` interpolated harmonically over the
-    control mesh)."""
-    import scipy.sparse as sp
-    from scipy.sparse.linalg import spsolve
-
-    n = rest.shape[0]
-    held = (support >= 0.5) & moved
-    points = np.asarray(points, np.float64)
-    if held.all() or not held.any():
-        return points
-    tri = np.asarray(triangles)
-    e = np.concatenate([tri[:, [0, 1]], tri[:, [1, 2]], tri[:, [2, 0]]])
-    e = np.unique(np.sort(e, axis=1), axis=0)
-    A = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    A = A + A.T
-    L = sp.diags(np.asarray(A.sum(1)).ravel()) - A
-    a = np.where(held, 1e6, 0.0) + 1e-9
-    D = points - rest
-    d = np.asarray(spsolve((L + sp.diags(a)).tocsc(), a[:, None] * D)).reshape(n, 2)
-    return rest + np.where(held[:, None], D, d)
-
-
-DRIFT = "drift: "
-
-
-def _held(surface: Surface, warp: _Warp, pose, max_drift: float) -> tuple[bool, str]:
-    """A fit that moved untextured parts (a flat sky) away from the motion of the textured
-    ones has followed something the picture does not show (an occluder, noise): not
-    trusted when the object's pixels move on average more than ``max_drift`` px between the
-    pose and the pose whose unheld control points follow the held ones."""
-    mesh = surface.mesh
-    rest = np.asarray(mesh.points, np.float64)
-    follow = _unheld_follow(pose[0], rest, warp.support, warp.moved, mesh.triangles)
-    q = [np.einsum("pk,pkd->pd", warp.weights, _limit(surface, p, *pose[1:])[warp.vertices])
-         for p in (pose[0], follow)]  # fmt: skip
-    gap = np.linalg.norm(q[0] - q[1], axis=1)
-    if gap.mean() <= max_drift:
-        return True, "ok"
-    return False, (
-        f"{DRIFT}the untextured parts moved {gap.mean():.2f} px on average (up to "
-        f"{gap.max():.1f}) away from the motion of the textured parts (> max_drift "
-        f"{max_drift:g}): the picture does not hold them"
-    )
 
 
 def _checked_surface_levels(surface: Surface, settings: TrackSettings) -> TrackSettings:
@@ -673,7 +551,7 @@ def _predict(state: _State, t: int, direction: int, reference: int):
     good = []
     s = t - direction
     while len(good) < 2 and 0 <= s < state.done.size:
-        if state.done[s] and (state.success[s] or state.messages[s].startswith(DRIFT)):
+        if state.done[s] and state.success[s]:
             good.append(s)
         if s == reference:
             break
@@ -873,8 +751,6 @@ def track_frames(
             if again[4] or again[3] > out[3]:
                 out = again
         pose, gain, residual, conf, good, msg = out
-        if good:  # reported (and not used to predict), not refitted: a refit drifts alike
-            good, msg = _held(surface, warp, pose, settings.max_drift)
         state.points[t], state.tension[t], state.normal[t] = pose
         state.gain[t], state.residual[t], state.confidence[t] = gain, residual, conf
         state.success[t], state.done[t], state.messages[t] = good, True, msg
@@ -888,8 +764,7 @@ def track_frames(
 
 def _smooth(surface, warp, films, state: _State, settings: TrackSettings, reference: int):
     """Smooth the trajectories (:mod:`diffffd._track.smooth`) and score the frames again."""
-    usable = state.success | np.array([m.startswith(DRIFT) for m in state.messages])
-    conf = np.where(usable, state.confidence, 1e-3)
+    conf = np.where(state.success, state.confidence, 1e-3)
     rest = state.points[reference].copy()
     state.points = smooth_trajectories(
         state.points, conf, reference=reference, strength=settings.smoothing,
