@@ -362,7 +362,15 @@ def _add_animate(sub):
         "--fps",
         type=_number_arg(0.0, 1000.0),
         default=None,
-        help="frames per second (default: the scene's, else 24)",
+        help="frames per second (default: the scene's, else 24); the film keeps its length "
+        "(a recorded frame count is rescaled)",
+    )
+    p.add_argument(
+        "--frames",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="number of frames, 1/fps apart from the first key (default: the scene's)",
     )
     p.add_argument(
         "--duration",
@@ -396,13 +404,19 @@ def _add_animate(sub):
 def _run_animate(args) -> int:
     kind, frames = _animation_output(args.output, args.frames_dir)
     from diffffd._animate import RenderSettings
-    from diffffd._commands.film import playback_with, write_scene_animation
+    from diffffd._commands.film import (
+        film_keyframes,
+        keys_past_film,
+        playback_with,
+        write_scene_animation,
+    )
     from diffffd._io.film import FilmOptions
     from diffffd._io.meshfile import load_scene
 
     scene = load_scene(args.scene)
     changes = {k: v for k in _PLAYBACK_OPTIONS if (v := getattr(args, k)) is not None}
     playback = playback_with(scene, **changes)
+    note = keys_past_film(film_keyframes(scene, playback), playback) if scene.poses else None
     _set_interrupt_hint(
         args,
         f"the finished frames are kept in {frames}; run the same command with --resume to "
@@ -427,11 +441,13 @@ def _run_animate(args) -> int:
             f"note: the MP4 is {result.padded[1]} x {result.padded[0]} pixels: H.264 needs even "
             "sizes, so the odd frame size was padded with the background."
         )
+    if note:
+        print(f"note: {note}")
     return 0
 
 
 # The `animate` options that override a field of the scene's playback (None: not given).
-_PLAYBACK_OPTIONS = ("fps", "duration", "method", "background", "antialias")
+_PLAYBACK_OPTIONS = ("fps", "frames", "duration", "method", "background", "antialias")
 
 
 _COMMANDS.append(("animate", _add_animate, _run_animate))
@@ -683,7 +699,7 @@ def _run_fit(args) -> int:
     print(f"wrote {', '.join(map(str, written))}")
     print(result.summary())
     if not result.success:
-        print(f"diffffd fit: the solver did not succeed: {result.message}", file=sys.stderr)
+        print(f"diffffd fit: the fit did not succeed: {result.message}", file=sys.stderr)
         return 1
     return 0
 

@@ -151,3 +151,82 @@ def test_fit_job_gives_the_same_pose_both_ways(scene_file, folder, editor, tmp_p
     np.testing.assert_allclose(state.points, by_cli.points, atol=1e-5)
     np.testing.assert_allclose(state.tension, by_cli.tension, atol=1e-6)
     assert np.abs(state.points - diffffd.load_scene(scene_file).mesh.points).max() > 0.3
+
+
+def test_an_editor_scene_its_export_and_animate_give_the_same_film(folder, editor, tmp_path):
+    """The film is the document's: set in the editor, saved with the scene, exported, and
+    replayed by ``diffffd animate`` frame for frame -- and kept when the scene is reopened
+    and saved again."""
+    ed = editor(folder / "disk.png")
+    ed.app.document.levels = 2
+    ed.run("auto_mesh", n_points=24, pin_border=True)
+    ed.run("set_key", time=0.0)
+    mesh = ed.app.document.state.mesh
+    v = int(np.linalg.norm(mesh.points - mesh.points.mean(axis=0), axis=1).argmin())
+    x, y = mesh.points[v] + [4.0, -3.0]
+    ed.run("drag", phase="end", vertex=v, x=float(x), y=float(y), mode="pose")
+    ed.run("set_key", time=1.0)
+    doc = ed.run("set_playback", fps=6.0, background="source", antialias=2)
+    assert doc["doc"]["playback"]["n_frames"] == 7 and doc["doc"]["playback"]["note"] is None
+    film_ed = tmp_path / "editor/"
+    done = ed.run("export", kind="done", path=str(film_ed))
+    assert "7 frames at 6 fps" in done["message"]
+    saved = tmp_path / "film.json"
+    ed.run("save", kind="notice", path=str(saved))
+    pb = diffffd.load_scene(saved).playback
+    assert (pb.fps, pb.frames, pb.background, pb.antialias) == (6.0, None, "source", 2)
+    film_cli = tmp_path / "cli/"
+    assert main(["animate", str(saved), "-o", str(film_cli), "--no-progress"]) == 0
+    a, b = _frames(film_ed), _frames(film_cli)
+    assert a.shape[0] == 7
+    np.testing.assert_array_equal(a, b)
+    # the last frame is the last key rendered over the picture with 2 x 2 samples
+    state = ed.app.document.state
+    surface = diffffd.Surface(state.mesh, levels=2)
+    key = state.keys[-1]
+    image = diffffd.read_image(folder / "disk.png")
+    want = diffffd.render(
+        surface,
+        surface.evaluate(key.points, tension=key.tension, normal=key.normal),
+        image,
+        background=image,  # the picture behind
+        antialias=2,
+    )
+    got = a[-1][..., :3].astype(float) / 255
+    assert np.abs(got - np.asarray(want)).max() <= 1.5 / 255
+    # reopened and saved again, the scene keeps its film; undo takes a film change back
+    again = editor(saved)
+    assert again.app.document.playback == pb
+    again.run("set_playback", fps=12.0)
+    assert again.app.document.playback.fps == 12.0
+    again.run("undo")
+    again.run("save", kind="notice", path=str(tmp_path / "again.json"))
+    assert diffffd.load_scene(tmp_path / "again.json").playback == pb
+
+
+def test_animate_fps_keeps_the_films_length_and_frames_sets_the_count(scene_file, tmp_path, capsys):
+    scene = diffffd.load_scene(scene_file)
+    four = diffffd.Scene(
+        scene.mesh,
+        image=scene.image,
+        levels=scene.levels,
+        poses=scene.poses,
+        playback=diffffd.Playback(fps=4, frames=4),  # 1 s of film, ending before the last key
+    )
+    path = diffffd.save_scene(tmp_path / "four.json", four)
+    assert main(["animate", str(path), "-o", str(tmp_path / "a/"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert len(list((tmp_path / "a").glob("frame_*.png"))) == 4
+    notes = [line for line in out.splitlines() if line.startswith("note:")]
+    assert len(notes) == 1 and "the keys run to 1 s but the film ends at 0.75 s" in notes[0]
+    assert "--frames 5" in notes[0]
+    # --fps 8: the same 1 s of film, twice the frames (not 0.5 s of it)
+    assert main(["animate", str(path), "-o", str(tmp_path / "b/"), "--fps", "8", "--no-progress"]) == 0  # fmt: skip
+    assert len(list((tmp_path / "b").glob("frame_*.png"))) == 8
+    assert "the film ends at 0.875 s (8 frames at 8 fps)" in capsys.readouterr().out
+    # --frames sets the count; with the last key played there is no note
+    assert main(["animate", str(path), "-o", str(tmp_path / "c/"), "--frames", "5", "--no-progress"]) == 0  # fmt: skip
+    assert len(list((tmp_path / "c").glob("frame_*.png"))) == 5
+    assert "note:" not in capsys.readouterr().out
+    a, c = _frames(tmp_path / "a"), _frames(tmp_path / "c")
+    np.testing.assert_array_equal(a, c[:4])  # the same frame times, one more at the end

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 
 import numpy as np
@@ -24,6 +24,7 @@ from diffffd._keyframes import Pose
 from diffffd._render import render
 from diffffd._scene import Scene
 from diffffd._surface import Surface
+from diffffd._typing import ArrayInput
 
 __all__ = [
     "FitSettings",
@@ -139,6 +140,7 @@ def fit_scene(
     settings: FitSettings | None = None,
     levels: int | None = None,
     progress: bool | Callable[[int, int, str], None] = True,
+    pinned: Mapping[int, ArrayInput] | None = None,
 ) -> FitResult:
     """Fit the mesh of ``scene`` so that ``source`` deformed matches ``target`` (what ``diffffd
     fit`` and the editor's Fit do).
@@ -151,12 +153,15 @@ def fit_scene(
         settings: :class:`FitSettings` (default: ``diffffd fit``'s defaults).
         levels: subdivision levels (default: the scene's).
         progress: a bar (``True``), none, or a callback ``(done, total, message)``.
+        pinned: control points held fixed, ``{vertex: (x, y)}`` (the editor's pins, at their
+            posed positions): constraints, not data; every other point starts at rest.
 
     Returns:
         The :class:`~diffffd.FitResult`; its ``surface`` is the surface fitted.
 
     Raises:
-        FitError: no target and no landmarks; others as :func:`diffffd.fit_image`.
+        FitError: no target and no landmarks; a pinned vertex that does not exist, or every
+            point pinned; others as :func:`diffffd.fit_image`.
 
     Examples:
         >>> import numpy as np
@@ -170,10 +175,11 @@ def fit_scene(
     """
     settings = FitSettings() if settings is None else settings
     surface = Surface(scene.mesh, levels=scene.levels if levels is None else levels)
+    held = _held(scene.mesh, pinned)
     if target is None:
         if landmarks is None or len(landmarks[0]) == 0:
             raise FitError("give a target picture, or landmark pairs, to fit.")
-        return fit_landmarks(surface, landmarks[0], landmarks[1])
+        return fit_landmarks(surface, landmarks[0], landmarks[1], **held)
     src, src_alpha = split_alpha(_picture(source))
     tgt, tgt_alpha = split_alpha(_picture(target))
     if src.shape[2] != tgt.shape[2]:  # grey against colour: compare luminance
@@ -186,8 +192,29 @@ def fit_scene(
         target_alpha=tgt_alpha,
         landmarks=landmarks if landmarks is not None and len(landmarks[0]) else None,
         progress=progress,
+        **held,
         **settings.image_keywords(),
     )
+
+
+def _held(mesh, pinned) -> dict:
+    """The ``free``/``points0`` keywords of a fit that holds ``pinned`` points fixed."""
+    if not pinned:
+        return {}
+    n = mesh.n_points
+    points0 = np.array(mesh.points, dtype=np.float64)
+    for v, xy in pinned.items():
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or not 0 <= v < n:
+            raise FitError(f"pinned vertex {v!r} does not exist; the mesh has {n} points.")
+        xy = np.asarray(xy, dtype=np.float64)
+        if xy.shape != (2,) or not np.isfinite(xy).all():
+            raise FitError(f"pinned vertex {v}: its position must be two finite numbers (x, y).")
+        points0[int(v)] = xy
+    free = np.ones(n, dtype=bool)
+    free[[int(v) for v in pinned]] = False
+    if not free.any():
+        raise FitError("every control point is pinned: unpin some points to fit them.")
+    return {"free": free, "points0": points0}
 
 
 def fit_output_paths(path: str | os.PathLike) -> tuple[Path, Path, Path]:

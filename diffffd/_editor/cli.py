@@ -69,8 +69,6 @@ def open_document(input_path: str, *, image: str | None = None, levels: int | No
     if not 0 <= lv <= 8:
         raise DiffffdError(f"--levels must be in [0, 8]; got {lv}.")
     doc = Document(image=img, image_path=Path(image_path).resolve(), levels=lv, state=state)
-    if src.suffix.lower() == ".json":
-        doc.playback = scene.playback  # the scene's film is kept (saved and exported)
     if state.mesh is not None:
         doc.surface()  # a mesh without a valid surface is refused here (exit 2)
     return doc, output

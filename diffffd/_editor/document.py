@@ -32,10 +32,22 @@ from diffffd._mesh import ControlMesh
 from diffffd._scene import Playback, Scene
 from diffffd._surface import Surface
 
-__all__ = ["Key", "State", "Document", "EditorError", "MAX_UNDO"]
+__all__ = [
+    "Key",
+    "State",
+    "Document",
+    "EditorError",
+    "MAX_UNDO",
+    "EDITOR_PLAYBACK",
+    "playback_changes",
+    "fit_done",
+]
 
 MAX_UNDO = 200  # at least 100 steps are promised
 METHODS = ("cubic", "linear")
+#: The film of a document that has none yet (a picture opened to be meshed): 12 fps, up to
+#: the last key, black behind the object.
+EDITOR_PLAYBACK = Playback(fps=12.0)
 
 
 class EditorError(DiffffdError):
@@ -60,6 +72,9 @@ class State:
     keys: tuple[Pose, ...] = ()  # each with its time and method (see Key)
     pins: tuple[int, ...] = ()
     method: str = "cubic"  # the interpolation of new keys
+    #: How the keys play as a film (saved with the scene, used by the export); None: the
+    #: editor's default, :data:`EDITOR_PLAYBACK`.
+    playback: Playback | None = None
 
 
 def _frozen(a, dtype=np.float64) -> np.ndarray:
@@ -68,7 +83,9 @@ def _frozen(a, dtype=np.float64) -> np.ndarray:
     return out
 
 
-def rest_state(mesh: ControlMesh, *, method: str = "cubic") -> State:
+def rest_state(
+    mesh: ControlMesh, *, method: str = "cubic", playback: Playback | None = None
+) -> State:
     """The state of ``mesh`` posed at rest, with no keys and no pins."""
     return State(
         mesh=mesh,
@@ -76,6 +93,7 @@ def rest_state(mesh: ControlMesh, *, method: str = "cubic") -> State:
         tension=_frozen(mesh.tension),
         normal=_frozen(mesh.normal),
         method=method,
+        playback=playback,
     )
 
 
@@ -142,7 +160,7 @@ def carry_state(state: State, new: ControlMesh, *, keep_tags_of_pose: bool = Tru
     """``state`` with its pose, keys and pins carried onto the new mesh ``new``."""
     old = state.mesh
     if old is None:
-        return rest_state(new, method=state.method)
+        return rest_state(new, method=state.method, playback=state.playback)
     same = _vertex_map(old, new)
     pts = _carry_points(old, new, state.points, same)
     if keep_tags_of_pose:
@@ -183,6 +201,7 @@ def state_json(state: State, *, levels: int, image: str | None) -> dict:
     from diffffd._io.meshfile import mesh_to_json
 
     doc: dict[str, Any] = {"image": image, "levels": levels, "method": state.method}
+    doc["playback"] = playback_json(state)
     if state.mesh is None:
         doc.update(mesh=None, pose=None, keys=[], pins=[])
         return doc
@@ -194,6 +213,33 @@ def state_json(state: State, *, levels: int, image: str | None) -> dict:
     ]
     doc["pins"] = list(state.pins)
     return doc
+
+
+def playback_json(state: State) -> dict:
+    """The film of a state as the page shows it: the playback's fields, and ``n_frames``,
+    the frame count it gives with the state's keys (``None`` without keys)."""
+    from diffffd._commands.film import keys_past_film
+    from diffffd._scene import playback_times
+
+    pb = state.playback or EDITOR_PLAYBACK
+    bg = pb.background
+    out: dict[str, Any] = {
+        "fps": pb.fps,
+        "frames": pb.frames,
+        "duration": pb.duration,
+        "background": list(bg) if isinstance(bg, tuple) else bg,
+        "antialias": pb.antialias,
+        "n_frames": None,
+        "note": None,
+    }
+    if state.mesh is not None and state.keys:
+        keys = Keyframes(state.mesh, state.keys, method=state.method)
+        try:
+            out["n_frames"] = len(playback_times(keys, pb))
+            out["note"] = keys_past_film(keys, pb)
+        except DiffffdError as exc:  # too many frames: say so instead of a count
+            out["note"] = str(exc)
+    return out
 
 
 # --- the document -----------------------------------------------------------------------------
@@ -226,9 +272,18 @@ class Document:
         self._lock = threading.Lock()
         self._drag_before: State | None = None
         self._keyframes: tuple | None = None  # (keys, method, Keyframes) of the last scrub
-        #: How the document's keys play (a loaded scene's, else None: the defaults); saved
-        #: with the scene and used by the export.
-        self.playback: Playback | None = None
+
+    @property
+    def playback(self) -> Playback:
+        """How the document's keys play (a loaded scene's, else :data:`EDITOR_PLAYBACK`);
+        saved with the scene and used by the export. Part of the state (undoable through
+        :meth:`set_playback`); setting it replaces the current state's without an undo step."""
+        return self.state.playback or EDITOR_PLAYBACK
+
+    @playback.setter
+    def playback(self, value: Playback | None) -> None:
+        self.state = replace(self.state, playback=value)
+        self.version += 1
 
     # -- derived data (cached per mesh) ---------------------------------------------------
     def surface(self, mesh: ControlMesh | None = None) -> Surface:
@@ -459,13 +514,13 @@ class Document:
         mesh, _ = diffffd.mesh_from_image(
             self.image, n_points=n_points, pin_border=pin_border, levels=self.levels
         )
-        return self.commit(rest_state(mesh, method=self.state.method))
+        return self.commit(rest_state(mesh, method=self.state.method, playback=self.state.playback))
 
     def triangulate(self, points: np.ndarray) -> State:
         if len(points) < 3:
             raise EditorError(f"click at least 3 points to triangulate; got {len(points)}.")
         mesh = diffffd.mesh_from_points(points)
-        return self.commit(rest_state(mesh, method=self.state.method))
+        return self.commit(rest_state(mesh, method=self.state.method, playback=self.state.playback))
 
     def add_point(self, x: float, y: float) -> State:
         mesh = self._require_mesh()
@@ -535,6 +590,17 @@ class Document:
         keys = tuple(replace(k, method=method) if k.time == float(time) else k for k in s.keys)
         return self.commit(replace(s, keys=keys))
 
+    def set_playback(self, **changes) -> State:
+        """Change how the keys play (``fps``, ``frames``, ``duration``, ``background``,
+        ``antialias``; undoable), as ``diffffd animate``'s options change a scene's: a new fps
+        keeps the film's length (see :func:`~diffffd._commands.film.changed_playback`)."""
+        from diffffd._commands.film import changed_playback
+
+        pb = changed_playback(self.playback, **changes)
+        if pb == self.playback:
+            return self.state
+        return self.commit(replace(self.state, playback=pb))
+
     def keyframes(self, state: State | None = None):
         s = self.state if state is None else state
         if not s.keys:
@@ -592,7 +658,7 @@ class Document:
             levels=self.levels,
             poses=poses,
             metadata=meta,
-            playback=self.playback,
+            playback=s.playback or EDITOR_PLAYBACK,
         )
 
     def save(self, path: Path) -> Path:
@@ -605,7 +671,6 @@ class Document:
     def load_scene(self, scene) -> State:
         """Replace the document by a loaded :class:`diffffd.Scene` (undoable); its playback
         becomes the document's."""
-        self.playback = scene.playback
         return self.commit(state_from_scene(scene))
 
 
@@ -638,7 +703,9 @@ def state_from_scene(scene) -> State:
             )
         )
     keys.sort(key=lambda k: k.time)
-    state = replace(base, keys=tuple(keys), method=method)
+    # a scene without a playback plays with diffffd animate's defaults: keep them
+    playback = scene.playback if scene.playback is not None else Playback()
+    state = replace(base, keys=tuple(keys), method=method, playback=playback)
     pose = meta.get("pose") if isinstance(meta, dict) else None
     n, k = mesh.n_points, len(mesh.interpolating)
     try:
@@ -661,6 +728,34 @@ def state_from_scene(scene) -> State:
     if isinstance(pins, list) and all(isinstance(v, int) and 0 <= v < n for v in pins):
         state = replace(state, pins=tuple(sorted(set(pins))))
     return state
+
+
+def playback_changes(fields: dict) -> dict:
+    """The :meth:`Document.set_playback` changes of a ``set_playback`` message's fields
+    (``None``: not given; ``frames`` 0: none; ``background`` ``"none"``: black)."""
+    out = {k: v for k, v in fields.items() if v is not None}
+    if out.get("frames") == 0:
+        out["frames"] = None
+    if out.get("background") == "none":
+        out["background"] = None
+    return out
+
+
+def fit_done(result, seq: int) -> dict:
+    """The ``done`` message of a fit applied as the pose: its outcome in plain words, its
+    ``success`` and its ``warnings`` (:class:`diffffd.FitWarning` messages), which the page
+    shows as an error."""
+    said = "fit applied as the pose (undo takes it back)"
+    if not result.success:
+        said = f"fit applied as the pose, but it did not succeed: {result.message}"
+    return {
+        "type": "done",
+        "job": "fit",
+        "seq": seq,
+        "message": said,
+        "success": bool(result.success),
+        "warnings": list(result.warnings),
+    }
 
 
 def _check_method(method: str) -> None:

@@ -106,6 +106,14 @@ OPS: dict[str, dict[str, tuple]] = {
     "open": {"path": ("str", MAX_PATH)},
     "recover": {},
     "export": {"path": ("str", MAX_PATH), "fps": ("num", 0.1, 240.0)},
+    # how the keys play (saved, exported); a field left out stays as it is; frames 0: up to
+    # the last key; background "none": black (transparent with alpha)
+    "set_playback": {
+        "fps": ("num", 0.1, 1000.0),
+        "frames": ("int", 0, 100_000),
+        "background": ("enum", ("source", "none")),
+        "antialias": ("int", 1, 16),
+    },
     "fit": {
         "target": ("str", MAX_PATH),
         "landmarks": ("xy4", 1000),
@@ -117,7 +125,8 @@ OPS: dict[str, dict[str, tuple]] = {
 # Fields that may be left out (with their default).
 OPTIONAL: dict[str, dict[str, Any]] = {
     "save": {"path": ""},
-    "export": {"fps": 12.0},
+    "export": {"fps": None},  # None: the document's playback
+    "set_playback": {"fps": None, "frames": None, "background": None, "antialias": None},
     "fit": {"landmarks": [], "max_steps": 100},
 }
 

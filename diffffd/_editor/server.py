@@ -41,7 +41,7 @@ from starlette.routing import Route, WebSocketRoute
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from diffffd import DiffffdError
-from diffffd._editor.document import Document, EditorError
+from diffffd._editor.document import Document, EditorError, fit_done, playback_changes
 from diffffd._editor.protocol import (
     MAX_MESSAGE_BYTES,
     ProtocolError,
@@ -571,6 +571,8 @@ class EditorApp:
             d.set_key_method(f["time"], f["method"])
         elif op == "go_to":
             d.go_to(f["time"])
+        elif op == "set_playback":
+            d.set_playback(**playback_changes(f))
         else:  # pragma: no cover (OPS and this switch disagree)
             raise EditorError(f"op {op!r} is not handled.")
 
@@ -626,16 +628,9 @@ class EditorApp:
                 else:
                     result = await asyncio.to_thread(self._fit, state, f, progress)
                     async with self.lock:
-                        self.document.set_pose(*result)
+                        self.document.set_pose(result.points, result.tension, result.normal)
                         await self._publish(seq)
-                    await self._broadcast_json(
-                        {
-                            "type": "done",
-                            "job": op,
-                            "seq": seq,
-                            "message": "fit applied as the pose",
-                        }
-                    )
+                    await self._broadcast_json(fit_done(result, seq))
             except _Cancelled:
                 await self._broadcast_json(
                     {"type": "cancelled", "job": op, "seq": seq, "message": f"{op} cancelled"}
@@ -653,12 +648,12 @@ class EditorApp:
     def _export(self, state, f: dict, progress) -> str:
         """Write the keyed film by the job ``diffffd animate`` runs (the command layer's
         :func:`~diffffd._commands.film.write_scene_animation`): the document's scene, played by
-        its playback at the fps asked for."""
-        from diffffd._commands.film import playback_with, write_scene_animation
+        its playback (at the fps asked for, if any: the film keeps its length)."""
+        from diffffd._commands.film import keys_past_film, playback_with, write_scene_animation
         from diffffd._scene import playback_times
 
-        scene = self.document.scene(state)
-        playback = playback_with(scene, fps=f["fps"])
+        scene = self.document.scene(state)  # with the document's playback
+        playback = playback_with(scene, **({} if f["fps"] is None else {"fps": f["fps"]}))
         keys = self.document.keyframes(state)  # refuses a scene without keys before any work
         total = len(playback_times(keys, playback))
         progress(0, total, "rendering")
@@ -670,7 +665,9 @@ class EditorApp:
             progress=False,
             on_frame=lambda i: progress(i + 1, total, "rendering"),
         )
-        return f"wrote {result.path}: {result.n_frames} frames at {playback.fps:g} fps"
+        note = keys_past_film(keys, playback)
+        said = f"wrote {result.path}: {result.n_frames} frames at {playback.fps:g} fps"
+        return said + (f"; note: {note}" if note else "")
 
     def _fit(self, state, f: dict, progress):
         """Fit by the job ``diffffd fit`` runs (:func:`~diffffd._commands.fit.fit_scene`,
@@ -688,10 +685,11 @@ class EditorApp:
             landmarks=landmarks,
             settings=FitSettings(max_steps=f["max_steps"]),
             progress=progress,  # per pyramid level; raises when cancelled
+            pinned={p: state.points[p] for p in state.pins},  # pins hold (constraints)
         )
         if not f["target"]:
             progress(1, 1, res.message)
-        return np.asarray(res.points), np.asarray(res.tension), np.asarray(res.normal)
+        return res
 
 
 class _Cancelled(Exception):

@@ -610,13 +610,34 @@ def fit_pyramid(
         if not tree_finite(y):
             break
     bar.close()
+    out = _checked(out, data[0], setup, images, warns)
     if report is not None:
         report(len(history), levels, out.message)
     return dataclasses.replace(
         out,
         history=tuple(history),
-        warnings=tuple(warns),
         surface=surface,
         source_shape=images.source_shape,
         target_shape=images.target_shape,
     )
+
+
+def _checked(out: FitResult, finest: LevelData, setup: _Setup, images: _Images, warns):
+    """``out`` with the checks of :func:`~diffffd._fit.checks.fit_checks` (each issued as a
+    :class:`FitWarning`, beside the input ``warns`` issued before): a fit that any of them
+    (or an input warning) finds wanting reports ``success=False`` and says why."""
+    from diffffd._fit.checks import fit_checks
+
+    found = []
+    if tree_finite((out.points, out.tension, out.normal)):
+        start = (setup.points0, setup.tension0, setup.normal0)
+        end = (out.points, out.tension, out.normal)
+        shapes = {"source_shape": images.source_shape, "target_shape": images.target_shape}
+        found = [m for m in fit_checks(finest, start, end, **shapes) if m not in warns]
+    for msg in found:
+        warnings.warn(msg, FitWarning, stacklevel=4)  # the frame that called fit()
+    every = tuple(warns) + tuple(found)
+    if not every or not out.success:
+        return dataclasses.replace(out, warnings=every)
+    message = f"{out.message}, but the fit is not to be trusted: {every[0]}"
+    return dataclasses.replace(out, warnings=every, success=False, message=message)

@@ -122,6 +122,12 @@ async function start() {
     $('history').textContent = `${m.undo} / ${m.redo}${m.dirty ? ' (unsaved)' : ''}`;
     $('recover').hidden = !m.recovery;
     if (!$('file-path').value) $('file-path').value = m.output;
+    const backdrop = !!(m.doc.playback && m.doc.playback.background === 'source');
+    if (backdrop !== S.overlays.backdrop) {
+      S.overlays.backdrop = backdrop;
+      $('ov-backdrop').checked = backdrop;
+      redraw();
+    }
     showSelection();
     if (!$('status').classList.contains('error') || m.version !== prev) ui.status('');
     hooks.version = m.version;
@@ -183,7 +189,13 @@ async function start() {
   });
   net.on('notice', (m) => { hooks.notices.push(m.message); ui.status(m.message); });
   net.on('ack', () => {});
-  net.on('done', (m) => { hooks.done.push(m); ui.status(m.message); });
+  net.on('done', (m) => {
+    hooks.done.push(m);
+    // a fit that did not succeed, or whose inputs look wrong, says so as an error
+    const warned = m.success === false || (m.warnings && m.warnings.length > 0);
+    const extra = m.warnings && m.warnings.length && m.success !== false ? ` (warning: ${m.warnings.join(' ')})` : '';
+    ui.status(m.message + extra, warned);
+  });
   net.on('closed', () => ui.status('disconnected from the editor server; restart `diffffd edit`', true));
 
   onChange((what) => {
@@ -224,7 +236,13 @@ async function start() {
     if (!(tension > 0) || !Number.isFinite(normal)) { ui.status('tension must be > 0 and normal a number', true); return; }
     net.send('set_tag', { vertex: v, tension, normal, target: S.mode });
   });
-  for (const name of ['mesh', 'ghosts', 'border', 'folds', 'backdrop']) {
+  // the backdrop is the film's background (saved, exported): the document decides it
+  $('ov-backdrop').addEventListener('change', () => {
+    S.overlays.backdrop = $('ov-backdrop').checked;
+    timeline.sendPlayback({ background: S.overlays.backdrop ? 'source' : 'none' });
+    redraw();
+  });
+  for (const name of ['mesh', 'ghosts', 'border', 'folds']) {
     $(`ov-${name}`).addEventListener('change', () => { S.overlays[name] = $(`ov-${name}`).checked; redraw(); });
   }
   $('save').addEventListener('click', () => ui.save());

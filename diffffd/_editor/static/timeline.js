@@ -1,7 +1,8 @@
 // Keys on a timeline: set a key from the current pose, scrub (a preview from the server),
 // jump to a key, play, choose the interpolation (of every key, or of the selected key: the
-// segment from it to the next key), export a GIF/MP4; progress bars (and Cancel) for the
-// export and the fit.
+// segment from it to the next key), the film (fps, frames, antialiasing: the document's
+// playback, saved and exported), export a GIF/MP4; progress bars (and Cancel) for the export
+// and the fit.
 
 import { S, hasMesh, onChange } from './doc.js';
 
@@ -26,6 +27,11 @@ export class Timeline {
       this.net.send('set_key_method', { time: this.selectedKey, method: $('key-method').value });
     });
     $('play').addEventListener('click', () => this.togglePlay());
+    // the film (saved with the scene): fps, frame count, antialiasing; the backdrop checkbox
+    // is its background (main.js)
+    for (const id of ['fps', 'frames', 'antialias']) {
+      $(id).addEventListener('change', () => this.sendPlayback());
+    }
     $('export').addEventListener('click', () => this.export());
     for (const job of ['export', 'fit']) {
       $(`${job}-cancel`).addEventListener('click', () => this.net.send('cancel', { job }));
@@ -86,7 +92,43 @@ export class Timeline {
     if (sel) $('key-method').value = sel.method;
     $('scrub').max = String(Math.max(1, this.duration() + 1));
     if (S.doc) $('method').value = S.doc.method;
+    this.showPlayback();
     if (!$('export-path').value && S.output) $('export-path').value = S.output.replace(/\.json$/i, '') + '.gif';
+  }
+
+  playback() { return (S.doc && S.doc.playback) || null; }
+
+  showPlayback() {
+    const pb = this.playback();
+    if (!pb) return;
+    const show = (id, v) => { if (document.activeElement !== $(id)) $(id).value = v; };
+    show('fps', String(pb.fps));
+    show('frames', pb.frames === null ? '' : String(pb.frames));
+    $('frames').placeholder = pb.n_frames === null ? 'to last key' : `${pb.n_frames} (to last key)`;
+    show('antialias', String(pb.antialias));
+    $('film-note').textContent = pb.note ? '!' : '';
+    $('film-note').title = pb.note || '';
+    $('film-note').classList.toggle('error', !!pb.note);
+  }
+
+  // the film fields that differ from the document's playback, as a set_playback message
+  playbackChanges() {
+    const pb = this.playback();
+    if (!pb) return {};
+    const out = {};
+    const fps = Number($('fps').value);
+    if (Number.isFinite(fps) && fps > 0 && fps !== pb.fps) out.fps = fps;
+    const text = $('frames').value.trim();
+    const frames = text === '' ? 0 : Math.round(Number(text));
+    if (Number.isFinite(frames) && frames >= 0 && frames !== (pb.frames || 0)) out.frames = frames;
+    const aa = Math.round(Number($('antialias').value));
+    if (Number.isFinite(aa) && aa >= 1 && aa !== pb.antialias) out.antialias = aa;
+    return out;
+  }
+
+  sendPlayback(extra = {}) {
+    const changes = { ...this.playbackChanges(), ...extra };
+    if (Object.keys(changes).length) this.net.send('set_playback', changes);
   }
 
   setTime(t, commit) {
@@ -142,11 +184,11 @@ export class Timeline {
 
   export() {
     const path = $('export-path').value.trim();
-    const fps = Number($('fps').value);
     if (!path) { this.ui.status('give the export path (.gif, .mp4 or a folder)', true); return; }
-    if (!(fps > 0)) { this.ui.status('fps must be positive', true); return; }
+    if (!(Number($('fps').value) > 0)) { this.ui.status('fps must be positive', true); return; }
     $('export-progress').value = 0;
     $('export-cancel').hidden = false;
-    this.net.send('export', { path, fps });
+    this.sendPlayback();  // fields typed but not yet sent (the socket keeps the order)
+    this.net.send('export', { path });  // the document's playback: what Save writes
   }
 }
