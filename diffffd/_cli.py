@@ -453,6 +453,59 @@ _PLAYBACK_OPTIONS = ("fps", "frames", "duration", "method", "background", "antia
 _COMMANDS.append(("animate", _add_animate, _run_animate))
 
 
+# --- export (diffffd._commands.export, diffffd._io.gltf) ---------------------------------------
+
+
+def _add_export(sub):
+    p = sub.add_parser(
+        "export",
+        help="bake a scene's film into a glTF 2.0 file (.glb) that engines play",
+        description=(
+            "Play the poses of SCENE as `diffffd animate` does (the scene's playback, or the "
+            "options below) and write the textured finest mesh with every frame as a morph "
+            "target and a weights animation, as a glTF 2.0 binary file (.glb): three.js, "
+            "Blender and game engines play it."
+        ),
+    )
+    p.add_argument("scene", metavar="SCENE", help="scene file (JSON) with an image and poses")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.glb", help="the .glb file")
+    p.add_argument(
+        "--fps", type=_number_arg(0.0, 1000.0), default=None, help="frames per second (scene's)"
+    )
+    p.add_argument("--frames", type=_positive_int, default=None, metavar="N", help="frame count")
+    p.add_argument(
+        "--duration",
+        type=_number_arg(0.0, 1e7, low_open=False),
+        default=None,
+        metavar="S",
+        help="seconds from the first key (default: the scene's, else to the last key)",
+    )
+    return p
+
+
+def _run_export(args) -> int:
+    _check_output(args.output, suffixes=(".glb",), what="a glTF binary file")
+    from diffffd._commands.export import write_scene_gltf
+    from diffffd._commands.film import film_keyframes, keys_past_film, playback_with
+    from diffffd._io.meshfile import load_scene
+
+    scene = load_scene(args.scene)
+    changes = {k: v for k in ("fps", "frames", "duration") if (v := getattr(args, k)) is not None}
+    playback = playback_with(scene, **changes)
+    note = keys_past_film(film_keyframes(scene, playback), playback) if scene.poses else None
+    result = write_scene_gltf(args.output, scene, playback=playback)
+    print(
+        f"wrote {result.path}: {result.n_frames} frames at {playback.fps:g} fps as morph "
+        f"targets of {result.n_vertices} vertices"
+    )
+    if note:
+        print(f"note: {note}")
+    return 0
+
+
+_COMMANDS.append(("export", _add_export, _run_export))
+
+
 # --- render (diffffd._render) -----------------------------------------------------------------
 
 

@@ -230,3 +230,33 @@ def test_animate_fps_keeps_the_films_length_and_frames_sets_the_count(scene_file
     assert "note:" not in capsys.readouterr().out
     a, c = _frames(tmp_path / "a"), _frames(tmp_path / "c")
     np.testing.assert_array_equal(a, c[:4])  # the same frame times, one more at the end
+
+
+def test_the_editors_fit_holds_its_pins_and_says_when_it_fails(scene_file, folder, editor, tmp_path):  # fmt: skip
+    ed = editor(scene_file)
+    mesh = ed.app.document.state.mesh
+    centre = mesh.points.mean(axis=0)
+    far = np.argsort(-np.linalg.norm(mesh.points - centre, axis=1))[:6]  # six border points
+    for v in far:
+        ed.run("toggle_pin", vertex=int(v))
+    assert ed.app.document.state.pins == tuple(sorted(int(v) for v in far))
+    # two landmark pairs that pull everything 4 px right: only the unpinned points follow
+    src = mesh.points[np.argsort(np.linalg.norm(mesh.points - centre, axis=1))[:2]]
+    pairs = np.concatenate([src, src + [4.0, 0.0]], axis=1).tolist()
+    done = ed.run("fit", kind="done", target="", landmarks=pairs, max_steps=20)
+    assert done["success"] is True and done["warnings"] == []
+    state = ed.app.document.state
+    np.testing.assert_array_equal(state.points[far], mesh.points[far])  # held exactly
+    free = np.setdiff1d(np.arange(mesh.n_points), far)
+    assert np.abs(state.points[free] - mesh.points[free]).max() > 1.0
+    # an unrelated picture of the same size: the fit is applied, and says it failed
+    from skimage import color, data, transform
+
+    cup = transform.resize(color.rgb2gray(data.coffee()), (48, 48), anti_aliasing=True)
+    diffffd.write_image(tmp_path / "cup.png", cup)
+    ed.run("undo")
+    for v in far:
+        ed.run("toggle_pin", vertex=int(v))
+    done = ed.run("fit", kind="done", target=str(tmp_path / "cup.png"), landmarks=[], max_steps=30)  # fmt: skip
+    assert done["success"] is False and done["warnings"]
+    assert "did not succeed" in done["message"]

@@ -657,6 +657,17 @@ class EditorApp:
         keys = self.document.keyframes(state)  # refuses a scene without keys before any work
         total = len(playback_times(keys, playback))
         progress(0, total, "rendering")
+        if Path(f["path"]).suffix.lower() == ".glb":  # a glTF film (diffffd export)
+            from diffffd._commands.export import write_scene_gltf
+
+            done = write_scene_gltf(
+                Path(f["path"]),
+                scene,
+                image=self.document.image,
+                playback=playback,
+                on_frame=lambda i: progress(i + 1, total, "baking"),
+            )
+            return f"wrote {done.path}: {done.n_frames} frames at {playback.fps:g} fps (glTF)"
         result = write_scene_animation(
             Path(f["path"]),
             scene,

@@ -26,9 +26,11 @@ IMPROVEMENT = 0.1
 #: ... unless its error at the start was below this (mean absolute intensity): already
 #: aligned pictures have nothing to improve.
 NOISE = 0.02
-#: Rest control points this many pixels beyond the source image: a mesh made for another
-#: picture size.
-OFF_IMAGE = 1.0
+#: Rest control points beyond the source image by more than this fraction of its larger
+#: side: a mesh made for another picture (a margin around the picture is not). A mesh whose
+#: frame is exactly a whole picture of another size (``diffffd mesh`` of another picture:
+#: corners at ``(-0.5, -0.5)`` and ``(W' - 0.5, H' - 0.5)``) is one too.
+OFF_IMAGE = 0.5
 
 
 def _finest(surface, points, tension, normal) -> np.ndarray:
@@ -76,11 +78,19 @@ def _input_warnings(surface, source_shape, target_shape) -> list[str]:
     lo, hi = points.min(axis=0), points.max(axis=0)
     h, w = source_shape
     beyond = max(-0.5 - lo[0], -0.5 - lo[1], hi[0] - (w - 0.5), hi[1] - (h - 0.5))
-    if beyond > OFF_IMAGE:
+    size = (round(hi[0] + 0.5), round(hi[1] + 0.5))
+    frame = np.allclose(lo, -0.5, atol=1e-6) and np.allclose(hi + 0.5, size, atol=1e-6)
+    other_frame = frame and size != (w, h)
+    if other_frame or beyond > OFF_IMAGE * max(h, w):
+        how = (
+            f"the frame of a whole {size[0]}x{size[1]} px picture"
+            if other_frame
+            else f"{beyond:.1f} px beyond the source"
+        )
         out.append(
-            f"the mesh spans x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f}, "
-            f"{beyond:.1f} px beyond the {w}x{h} px source: it was made for another picture "
-            "(or size); mesh this source (diffffd mesh SOURCE) or resize it to the mesh's."
+            f"the mesh spans x {lo[0]:.1f}..{hi[0]:.1f}, y {lo[1]:.1f}..{hi[1]:.1f} ({how}) on "
+            f"a {w}x{h} px source: it was made for another picture (or size); mesh this source "
+            "(diffffd mesh SOURCE) or resize it to the mesh's."
         )
     return out
 

@@ -184,7 +184,7 @@ export class Timeline {
 
   export() {
     const path = $('export-path').value.trim();
-    if (!path) { this.ui.status('give the export path (.gif, .mp4 or a folder)', true); return; }
+    if (!path) { this.ui.status('give the export path (.gif, .mp4, .glb or a folder)', true); return; }
     if (!(Number($('fps').value) > 0)) { this.ui.status('fps must be positive', true); return; }
     $('export-progress').value = 0;
     $('export-cancel').hidden = false;
