@@ -683,7 +683,8 @@ def test_cached_pixel_rows_follow_the_image_shape(image_pair, image_surface):
     with pytest.warns(diffffd.FitWarning, match="off the image"):  # the crop is smaller
         crop = fit_image(image_surface, src[:36, :40], tgt[:36, :40], **kw)
     again = fit_image(image_surface, src, tgt, **kw)
-    assert full.success and crop.success
+    assert full.success and not crop.success  # most of the mesh off the crop: not trusted
+    assert "not to be trusted" in crop.message
     np.testing.assert_array_equal(again.points, full.points)
     assert _pixel_error(image_surface, full, (H, W)) < 0.3
     for r, shape in ((full, (H, W)), (crop, (36, 40))):

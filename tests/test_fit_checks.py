@@ -100,9 +100,15 @@ def test_photometric_error_at_rest_is_the_plain_mean_difference(surface, picture
     fit = image_fit._settings(diffffd.ImageTerm(cat, cup), [], diffffd.Regularisation(), diffffd.SolverOptions(), 0.05)  # fmt: skip
     level = image_fit._level_data(setup, 0, rows, images, fit)
     m = surface.mesh
-    got = photometric_error(level, m.points, m.tension, m.normal)
-    assert rows.n_pixels == cat.size
+    got, on_target = photometric_error(level, m.points, m.tension, m.normal)
+    assert rows.n_pixels == cat.size and on_target == 1.0
     assert got == pytest.approx(np.abs(cat - cup).mean(), rel=1e-9)
+    # shifted 10 px right, the pixels off the target leave the mean
+    shifted = m.points + [10.0, 0.0]
+    got, on_target = photometric_error(level, shifted, m.tension, m.normal)
+    kept = cat[:, : SHAPE[1] - 10]
+    assert on_target == pytest.approx(kept.size / cat.size, abs=1.5 / SHAPE[1])
+    assert got == pytest.approx(np.abs(kept - cup[:, 10:]).mean(), abs=0.02)
 
 
 def test_the_cli_prints_the_warnings_and_exits_1(tmp_path, pictures, capsys):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-__all__ = ["add_edit_parser", "run_edit", "open_document"]
+__all__ = ["add_edit_parser", "run_edit", "open_document", "check_edit_paths"]
 
 
 def add_edit_parser(sub):
@@ -74,7 +74,22 @@ def open_document(input_path: str, *, image: str | None = None, levels: int | No
     return doc, output
 
 
+def check_edit_paths(args) -> None:
+    """Refuse a missing input (or ``--image``) and an ``-o`` that is not a ``.json`` scene,
+    before anything heavy is imported (JAX takes seconds to load)."""
+    from diffffd._errors import DiffffdError, OutputError
+
+    for option, path in (("input", args.input), ("--image", args.image)):
+        if path is not None and not Path(path).exists():
+            raise DiffffdError(f"{option} {path}: there is no such file; check the path.")
+    if args.output is not None and Path(args.output).suffix.lower() != ".json":
+        raise OutputError(
+            f"-o {args.output}: the editor saves a scene, a .json file; give -o OUT.json."
+        )
+
+
 def run_edit(args) -> int:
+    check_edit_paths(args)
     from diffffd._editor.server import LOOPBACK_HOSTS, EditorApp, serve
 
     doc, output = open_document(args.input, image=args.image, levels=args.levels)
@@ -109,4 +124,8 @@ def run_edit(args) -> int:
         doc, output=output, recovery=recovery, recovery_found=found, allowed_hosts=allowed
     )
     serve(app, host=args.host, port=args.port, open_browser=not args.no_browser)
+    if doc.dirty and doc.state.mesh is not None:
+        print(f"diffffd edit: stopped; unsaved work is kept in {recovery}.", file=sys.stderr)
+    else:
+        print("diffffd edit: stopped.", file=sys.stderr)
     return 0

@@ -41,6 +41,7 @@ __all__ = [
     "EDITOR_PLAYBACK",
     "playback_changes",
     "fit_done",
+    "readable",
 ]
 
 MAX_UNDO = 200  # at least 100 steps are promised
@@ -75,6 +76,7 @@ class State:
     #: How the keys play as a film (saved with the scene, used by the export); None: the
     #: editor's default, :data:`EDITOR_PLAYBACK`.
     playback: Playback | None = None
+    time: float = 0.0  # the time shown (the last key set or key gone to); saved
 
 
 def _frozen(a, dtype=np.float64) -> np.ndarray:
@@ -201,6 +203,7 @@ def state_json(state: State, *, levels: int, image: str | None) -> dict:
     from diffffd._io.meshfile import mesh_to_json
 
     doc: dict[str, Any] = {"image": image, "levels": levels, "method": state.method}
+    doc["time"] = state.time
     doc["playback"] = playback_json(state)
     if state.mesh is None:
         doc.update(mesh=None, pose=None, keys=[], pins=[])
@@ -408,7 +411,15 @@ class Document:
             self._drag_before = self.state
         before = self._drag_before
         if mode == "pose":
-            pts = self._posed_points(before, vertex, np.array([x, y], dtype=np.float64))
+            target = np.array([x, y], dtype=np.float64)
+            if phase == "end" and np.array_equal(target, before.points[vertex]):
+                # a click (a selection) or a drag back to the start: not an edit
+                self._drag_before = None
+                if self.state is not before:
+                    self.state = before
+                    self.version += 1
+                return self.state
+            pts = self._posed_points(before, vertex, target)
             cur = replace(self.state, points=_frozen(pts))
             self.state = cur
             if phase == "end":
@@ -566,7 +577,7 @@ class Document:
         key = Key(float(time), s.points, s.tension, s.normal, method)
         keys = [k for k in s.keys if k.time != key.time] + [key]
         keys.sort(key=lambda k: k.time)
-        return self.commit(replace(s, keys=tuple(keys)))
+        return self.commit(replace(s, keys=tuple(keys), time=key.time))
 
     def delete_key(self, time: float) -> State:
         keys = tuple(k for k in self.state.keys if k.time != float(time))
@@ -624,8 +635,25 @@ class Document:
         )
 
     def go_to(self, time: float) -> State:
-        """Pose the document at ``time`` of the keys (undoable)."""
-        return self.commit(self.pose_at(time))
+        """Pose the document at ``time`` of the keys and show that time. Not an edit: no undo
+        step (what is shown changes, not what is keyed), but the document is unsaved."""
+        self.state = replace(self.pose_at(time), time=float(time))
+        self.version += 1
+        return self.state
+
+    def rest_pose(self) -> State:
+        """Put the pose back to the rest pose (points, tensions, normals of the mesh;
+        undoable); the keys stay."""
+        mesh = self._require_mesh()
+        s = self.state
+        return self.commit(
+            replace(
+                s,
+                points=_frozen(mesh.points),
+                tension=_frozen(mesh.tension),
+                normal=_frozen(mesh.normal),
+            )
+        )
 
     def set_pose(self, points, tension, normal) -> State:
         """Replace the pose (e.g. with a fit result); undoable."""
@@ -650,6 +678,7 @@ class Document:
                 "pose": _pose_json(s.points, s.tension, s.normal),
                 "pins": list(s.pins),
                 "method": s.method,
+                "time": s.time,
             }
         }
         return Scene(
@@ -658,7 +687,8 @@ class Document:
             levels=self.levels,
             poses=poses,
             metadata=meta,
-            playback=s.playback or EDITOR_PLAYBACK,
+            # (its method: the document's, for poses without one of their own)
+            playback=replace(s.playback or EDITOR_PLAYBACK, method=s.method),
         )
 
     def save(self, path: Path) -> Path:
@@ -722,6 +752,16 @@ def state_from_scene(scene) -> State:
         ten = mesh.tension if p.tension is None else np.asarray(p.tension)
         nor = mesh.normal if p.normal is None else np.asarray(p.normal)
         ok = True
+    time = meta.get("time") if isinstance(meta, dict) else None
+    timed = isinstance(time, int | float) and not isinstance(time, bool) and math.isfinite(time)
+    if ok and keys and not timed:
+        # an older editor's scene: no time shown was saved; show the first key, posed
+        pose = Keyframes(mesh, keys, method=method)(keys[0].time)
+        pts, ten, nor = pose.points, pose.tension, pose.normal
+        time = keys[0].time
+    elif not timed:
+        time = 0.0
+    state = replace(state, time=float(time))
     if ok:
         state = replace(state, points=_frozen(pts), tension=_frozen(ten), normal=_frozen(nor))
     pins = meta.get("pins", []) if isinstance(meta, dict) else []
@@ -739,6 +779,23 @@ def playback_changes(fields: dict) -> dict:
     if out.get("background") == "none":
         out["background"] = None
     return out
+
+
+def readable(exc: BaseException) -> str:
+    """One line for the page about a refused request: a :class:`~diffffd.DiffffdError` says
+    itself; an operating-system error names the file and what is wrong in words (``nope.json:
+    no such file``), not ``[Errno 2] ...``."""
+    if isinstance(exc, OSError) and not isinstance(exc, DiffffdError):
+        where = exc.filename if exc.filename is not None else "the file"
+        if isinstance(exc, FileNotFoundError):
+            return f"{where}: there is no such file or folder; check the path."
+        if isinstance(exc, PermissionError):
+            return f"{where}: permission denied; choose a file you may read and write."
+        if isinstance(exc, IsADirectoryError):
+            return f"{where}: it is a folder; give a file's path."
+        why = (exc.strerror or "the operating system refused it").lower()
+        return f"{where}: {why}."
+    return str(exc)
 
 
 def fit_done(result, seq: int) -> dict:

@@ -102,6 +102,7 @@ OPS: dict[str, dict[str, tuple]] = {
     "set_key_method": {"time": ("num", 0.0, 1e5), "method": ("enum", ("cubic", "linear"))},
     "scrub": {"time": ("num", -1e5, 1e5)},
     "go_to": {"time": ("num", -1e5, 1e5)},
+    "rest_pose": {},
     "save": {"path": ("str", MAX_PATH)},
     "open": {"path": ("str", MAX_PATH)},
     "recover": {},

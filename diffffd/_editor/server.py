@@ -41,7 +41,13 @@ from starlette.routing import Route, WebSocketRoute
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from diffffd import DiffffdError
-from diffffd._editor.document import Document, EditorError, fit_done, playback_changes
+from diffffd._editor.document import (
+    Document,
+    EditorError,
+    fit_done,
+    playback_changes,
+    readable,
+)
 from diffffd._editor.protocol import (
     MAX_MESSAGE_BYTES,
     ProtocolError,
@@ -379,7 +385,8 @@ class EditorApp:
                     await self.handle(ws, op, seq, fields)
                 except (DiffffdError, OSError) as exc:
                     seq = _seq_of(data)
-                    await self._send_json(ws, {"type": "error", "seq": seq, "message": str(exc)})
+                    msg = {"type": "error", "seq": seq, "message": readable(exc)}
+                    await self._send_json(ws, msg)
                 except Exception as exc:  # a bug must not take the server down
                     seq = _seq_of(data)
                     msg = (
@@ -573,6 +580,8 @@ class EditorApp:
             d.go_to(f["time"])
         elif op == "set_playback":
             d.set_playback(**playback_changes(f))
+        elif op == "rest_pose":
+            d.rest_pose()
         else:  # pragma: no cover (OPS and this switch disagree)
             raise EditorError(f"op {op!r} is not handled.")
 
@@ -637,7 +646,12 @@ class EditorApp:
                 )
             except Exception as exc:
                 await self._broadcast_json(
-                    {"type": "error", "job": op, "seq": seq, "message": f"{op} failed: {exc}"}
+                    {
+                        "type": "error",
+                        "job": op,
+                        "seq": seq,
+                        "message": f"{op} failed: {readable(exc)}",
+                    }  # fmt: skip
                 )
             finally:
                 self.jobs.pop(op, None)

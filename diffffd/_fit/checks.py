@@ -38,11 +38,12 @@ def _finest(surface, points, tension, normal) -> np.ndarray:
     return np.asarray(surface.limit_stencil.to_csr() @ ext, dtype=np.float64)
 
 
-def photometric_error(level, points, tension, normal) -> float:
-    """Mean absolute difference between the object's source pixels and the target where the
+def photometric_error(level, points, tension, normal) -> tuple[float, float]:
+    """``(error, on target)``: the mean absolute difference between the object's source
+    pixels and the target where the
     pose ``(points, tension, normal)`` puts them, on one pyramid level (a
-    :class:`~diffffd._fit.image.LevelData`); a pixel put outside the target counts as the
-    largest difference, 1."""
+    :class:`~diffffd._fit.image.LevelData`), over the pixels it puts on the target (1 when
+    it puts none there), and the (weighted) fraction of the pixels it puts there."""
     surface = level.setup.surface
     finest = _finest(surface, points, tension, normal)
     rows = level.rows
@@ -60,10 +61,11 @@ def photometric_error(level, points, tension, normal) -> float:
     )
     diff = np.abs(sampled - np.asarray(level.photometric.values)).mean(axis=1)
     inside = (q[:, 0] >= -0.5) & (q[:, 0] <= w - 0.5) & (q[:, 1] >= -0.5) & (q[:, 1] <= h - 0.5)
-    diff = np.where(inside, diff, 1.0)
     weights = np.abs(np.asarray(level.photometric.weights, dtype=np.float64))
-    total = float(weights.sum())
-    return float((weights * diff).sum() / total) if total > 0 else float(diff.mean())
+    on = weights * inside
+    total = float(on.sum())
+    error = float((on * diff).sum() / total) if total > 0 else 1.0
+    return error, total / max(float(weights.sum()), 1e-300)
 
 
 def _input_warnings(surface, source_shape, target_shape) -> list[str]:
@@ -120,8 +122,14 @@ def fit_checks(finest_level, start, end, *, source_shape, target_shape) -> list[
             f"{' ...' if parents.size > 8 else ''}): the pictures may not show the same object; "
             "raise `foldover` or `smoothness`, or add landmarks."
         )
-    e0 = photometric_error(finest_level, *start)
-    e1 = photometric_error(finest_level, *end)
+    e0, _ = photometric_error(finest_level, *start)
+    e1, on = photometric_error(finest_level, *end)
+    if on < 0.5:
+        out.append(
+            f"the fitted pose puts {100 * (1 - on):.0f} % of the object's pixels off the "
+            "target picture: the pictures may not show the same object, or the start is too "
+            "far off (add landmarks)."
+        )
     if e0 > NOISE and e1 > (1.0 - IMPROVEMENT) * e0:
         change = (
             f"{100 * (1 - e1 / e0):.0f} % less" if e1 < e0 else f"{100 * (e1 / e0 - 1):.0f} % more"

@@ -119,7 +119,15 @@ async function start() {
     setDoc(m);
     $('undo').disabled = !m.undo;
     $('redo').disabled = !m.redo;
-    $('history').textContent = `${m.undo} / ${m.redo}${m.dirty ? ' (unsaved)' : ''}`;
+    $('undo').textContent = `Undo (${m.undo})`;
+    $('redo').textContent = `Redo (${m.redo})`;
+    $('undo').title = `Ctrl+Z: ${m.undo} edit${m.undo === 1 ? '' : 's'} to undo`;
+    $('redo').title = `Ctrl+Shift+Z: ${m.redo} edit${m.redo === 1 ? '' : 's'} to redo`;
+    $('history').textContent = m.dirty ? 'unsaved' : 'saved';
+    if (m.doc && m.doc.time !== hooks.docTime) {  // a time the document shows (opened, gone to)
+      hooks.docTime = m.doc.time;
+      if (typeof m.doc.time === 'number') timeline.showTime(m.doc.time);
+    }
     $('recover').hidden = !m.recovery;
     if (!$('file-path').value) $('file-path').value = m.output;
     const backdrop = !!(m.doc.playback && m.doc.playback.background === 'source');
@@ -223,6 +231,7 @@ async function start() {
   $('mode-pose').addEventListener('click', () => ui.setMode('pose'));
   $('undo').addEventListener('click', () => net.send('undo'));
   $('redo').addEventListener('click', () => net.send('redo'));
+  $('rest-pose').addEventListener('click', () => net.send('rest_pose'));
   $('auto-mesh').addEventListener('click', () => {
     const n = ui.int('n-points', 60);
     ui.status('meshing ...');

@@ -18,7 +18,11 @@ export class Timeline {
     this.selectedKey = null;  // time of the selected key (its method is shown in #key-method)
     $('set-key').addEventListener('click', () => this.setKey());
     // the time field only says when the next key goes; it does not move the pose
-    $('time').addEventListener('change', () => { const t = Number($('time').value); if (t >= 0) S.time = t; });
+    // (the slider follows it)
+    $('time').addEventListener('change', () => {
+      const t = Number($('time').value);
+      if (t >= 0) { S.time = t; $('scrub').value = String(t); }
+    });
     $('scrub').addEventListener('input', () => this.setTime(Number($('scrub').value), false));
     $('scrub').addEventListener('change', () => this.setTime(Number($('scrub').value), true));
     $('method').addEventListener('change', () => this.net.send('set_method', { method: $('method').value }));
@@ -129,6 +133,14 @@ export class Timeline {
   sendPlayback(extra = {}) {
     const changes = { ...this.playbackChanges(), ...extra };
     if (Object.keys(changes).length) this.net.send('set_playback', changes);
+  }
+
+  // show the time the document says (no message to the server)
+  showTime(t) {
+    if (!Number.isFinite(t)) return;
+    S.time = t;
+    if (document.activeElement !== $('time')) $('time').value = String(+t.toFixed(4));
+    $('scrub').value = String(t);
   }
 
   setTime(t, commit) {

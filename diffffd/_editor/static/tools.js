@@ -224,10 +224,14 @@ export class Tools {
     const t = e.target;
     const k = e.key.toLowerCase();
     const mod = e.ctrlKey || e.metaKey;
-    if (t && (t.tagName === 'INPUT' || t.tagName === 'SELECT' || t.tagName === 'TEXTAREA')) {
+    if (isTextField(t)) {  // typing: only Ctrl+S, and Escape leaves the field
       if (mod && k === 's') { e.preventDefault(); this.ui.save(); }
+      if (k === 'escape') { t.blur(); this.canvas.focus({ preventScroll: true }); }
       return;
     }
+    // any other control (a button, the slider, a checkbox) keeps the shortcuts; Space and
+    // Enter are the editor's, not a press of the focused button
+    if (t && t !== this.canvas && (k === ' ' || k === 'enter') && !mod) e.preventDefault();
     if (mod && k === 'z') { e.preventDefault(); this.net.send(e.shiftKey ? 'redo' : 'undo'); return; }
     if (mod && k === 'y') { e.preventDefault(); this.net.send('redo'); return; }
     if (mod && k === 's') { e.preventDefault(); this.ui.save(); return; }
@@ -244,6 +248,14 @@ export class Tools {
       this.net.send('remove_point', { vertex: S.selected });
     }
   }
+}
+
+// fields that take typed text: while one has focus, letters are text, not shortcuts
+const TEXT_TYPES = new Set(['text', 'number', 'search', 'email', 'url', 'password', 'tel']);
+function isTextField(t) {
+  if (!t || !t.tagName) return false;
+  if (t.isContentEditable || t.tagName === 'TEXTAREA') return true;
+  return t.tagName === 'INPUT' && TEXT_TYPES.has((t.type || 'text').toLowerCase());
 }
 
 function segDist(x, y, p, q) {
