@@ -65,9 +65,9 @@ def test_shortcuts_work_after_touching_controls_but_not_in_text_fields(editor):
     editor.wait_version(before)
     assert _keys(editor) == [0.0]
     # letters typed into a text field stay there ...
-    page.click("#export-path")
+    page.fill("#export-path", "")  # (focuses it)
     page.keyboard.type("film.gifk")
-    assert page.input_value("#export-path").endswith("film.gifk")
+    assert page.input_value("#export-path") == "film.gifk"
     assert _keys(editor) == [0.0]
     # ... until Escape leaves it: then K is a shortcut again
     page.click("#time")

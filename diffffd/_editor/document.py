@@ -274,6 +274,7 @@ class Document:
         self._csr: OrderedDict = OrderedDict()
         self._lock = threading.Lock()
         self._drag_before: State | None = None
+        self._drag_from: np.ndarray | None = None
         self._keyframes: tuple | None = None  # (keys, method, Keyframes) of the last scrub
 
     @property
@@ -407,12 +408,14 @@ class Document:
         rest mesh (the texture coordinates), applied when the drag ends."""
         mesh = self._require_mesh()
         _check_vertex(vertex, mesh.n_points)
+        target = np.array([x, y], dtype=np.float64)
         if phase == "start" or self._drag_before is None:
             self._drag_before = self.state
+            # where the drag starts (the page sends the point as it shows it, in float32)
+            self._drag_from = target if phase == "start" else before_point(self.state, vertex)
         before = self._drag_before
         if mode == "pose":
-            target = np.array([x, y], dtype=np.float64)
-            if phase == "end" and np.array_equal(target, before.points[vertex]):
+            if phase == "end" and np.array_equal(target, self._drag_from):
                 # a click (a selection) or a drag back to the start: not an edit
                 self._drag_before = None
                 if self.state is not before:
@@ -779,6 +782,11 @@ def playback_changes(fields: dict) -> dict:
     if out.get("background") == "none":
         out["background"] = None
     return out
+
+
+def before_point(state: State, vertex: int) -> np.ndarray:
+    """The posed position of ``vertex`` in ``state`` (where a drag of it starts)."""
+    return np.array(state.points[vertex], dtype=np.float64)
 
 
 def readable(exc: BaseException) -> str:

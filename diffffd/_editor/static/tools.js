@@ -114,7 +114,7 @@ export class Tools {
     // drag
     S.selected = v;
     const p = shownPoints()[v];
-    S.drag = { vertex: v, dx: p[0] - x, dy: p[1] - y, x: p[0], y: p[1], moved: false };
+    S.drag = { vertex: v, dx: p[0] - x, dy: p[1] - y, x: p[0], y: p[1], moved: false, cx: e.clientX, cy: e.clientY };
     this.canvas.setPointerCapture(e.pointerId);
     this.send('drag', { phase: 'start', vertex: v, x: p[0], y: p[1], mode: S.mode }, e.timeStamp, true);
     changed('selection');
@@ -132,6 +132,7 @@ export class Tools {
       return;
     }
     const d = S.drag;
+    if (!d.moved && last.clientX === d.cx && last.clientY === d.cy) return;  // not moved yet
     d.x = x + d.dx; d.y = y + d.dy; d.moved = true;
     if (S.mode === 'rest') { changed('drag'); return; }
     this.send('drag', { phase: 'move', vertex: d.vertex, x: d.x, y: d.y, mode: 'pose' }, e.timeStamp);
@@ -151,10 +152,10 @@ export class Tools {
     }
     const d = S.drag;
     if (!d) return;
-    if (e.type === 'pointerup') {
+    if (e.type === 'pointerup' && (d.moved || e.clientX !== d.cx || e.clientY !== d.cy)) {
       const [x, y] = this.toImage(e);
       d.x = x + d.dx; d.y = y + d.dy;
-    }
+    }  // (a click without a move ends where it started: a selection, not an edit)
     this.flushThen('drag', { phase: 'end', vertex: d.vertex, x: d.x, y: d.y, mode: S.mode });
     S.drag = null;
   }
