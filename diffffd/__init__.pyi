@@ -32,6 +32,7 @@ from ._authoring import add_points as add_points
 from ._authoring import cut as cut
 from ._authoring import flip_edge as flip_edge
 from ._authoring import mesh_from_image as mesh_from_image
+from ._authoring import mesh_from_picture as mesh_from_picture
 from ._authoring import mesh_from_points as mesh_from_points
 from ._authoring import move_points as move_points
 from ._authoring import remove_points as remove_points

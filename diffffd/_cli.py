@@ -209,6 +209,24 @@ def _add_mesh(sub):
         help="threshold in [0, 1] on alpha (default 0.5) or gray level (default: Otsu)",
     )
     p.add_argument("--dark", action="store_true", help="the object is darker than the background")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument(
+        "--whole",
+        dest="whole",
+        action="store_const",
+        const=True,
+        default=None,
+        help="mesh the whole picture, its frame pinned (default for photographs: pictures "
+        "without alpha whose background is not plain)",
+    )
+    what.add_argument(
+        "--object",
+        dest="whole",
+        action="store_const",
+        const=False,
+        help="mesh the object's cut-out (default for pictures with alpha or a plain "
+        "background, and with --threshold or --dark)",
+    )
     p.add_argument(
         "--cut",
         type=_polyline_arg,
@@ -252,6 +270,7 @@ def _run_mesh(args) -> int:
         cuts=args.cut,
         levels=args.levels,
         seed=args.seed,
+        whole=args.whole,
     )
     print(report.summary())
     print(f"wrote {args.output}")

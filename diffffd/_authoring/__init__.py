@@ -47,6 +47,7 @@ from diffffd._authoring.image import ImageMeshReport as ImageMeshReport
 from diffffd._authoring.image import OutlineOptions as OutlineOptions
 from diffffd._authoring.image import mesh_from_image as mesh_from_image
 from diffffd._authoring.image import object_mask as object_mask
+from diffffd._authoring.picture import mesh_from_picture as mesh_from_picture
 from diffffd._authoring.points import Cleanup as Cleanup
 from diffffd._authoring.points import TriangulationReport as TriangulationReport
 from diffffd._authoring.points import mesh_from_points as mesh_from_points
@@ -54,6 +55,7 @@ from diffffd._authoring.tagging import set_interpolating as set_interpolating
 from diffffd._authoring.tagging import unset_interpolating as unset_interpolating
 
 __all__ = [
+    "mesh_from_picture",
     "Cleanup",
     "OutlineOptions",
     "TriangulationReport",

@@ -6,15 +6,66 @@ from __future__ import annotations
 import os
 from typing import Any
 
+import numpy as np
+
 from diffffd._atomic import OutputSet
-from diffffd._authoring import mesh_from_image
+from diffffd._authoring import mesh_from_image, mesh_from_picture
+from diffffd._authoring.picture import plain_background
 from diffffd._io.figures import save_figure
 from diffffd._io.images import read_image
 from diffffd._io.meshfile import save_mesh
 from diffffd._plot import mesh_overlay_figure
 from diffffd._surface import Surface
 
-__all__ = ["write_mesh_from_image"]
+__all__ = ["write_mesh_from_image", "auto_mesh", "PictureMeshReport"]
+
+
+class PictureMeshReport:
+    """What :func:`auto_mesh` built when it meshed the whole picture (a photograph)."""
+
+    def __init__(self, mesh):
+        self.n_points, self.n_triangles = mesh.n_points, mesh.n_triangles
+        self.pinned = len(mesh.interpolating)
+
+    def summary(self) -> str:
+        return (
+            f"{self.n_points} control points, {self.n_triangles} triangles over the whole "
+            f"picture; its frame pinned ({self.pinned} border vertices, the corners included). "
+            "For the object alone: --object (with --threshold / --dark)."
+        )
+
+
+def auto_mesh(picture, *, whole: bool | None = None, levels: int = 3, **options: Any):
+    """``(mesh, report)`` for a picture, as ``diffffd mesh`` and the editor's Auto-mesh make
+    it: the whole picture with a pinned frame (:func:`diffffd.mesh_from_picture`) for a
+    photograph, the object's cut-out (:func:`diffffd.mesh_from_image`) for a picture with
+    alpha or a plain background (:func:`~diffffd._authoring.picture.plain_background`), or
+    as ``whole`` says (``False``: the cut-out, e.g. with a threshold or ``dark`` object).
+
+    Examples:
+        >>> import numpy as np
+        >>> photo = np.random.default_rng(0).random((32, 40))
+        >>> mesh, report = auto_mesh(photo, n_points=40)
+        >>> type(report).__name__, float(mesh.points.max(axis=0)[0])
+        ('PictureMeshReport', 39.5)
+    """
+    outline = options.get("outline")
+    if whole is None:
+        asked = outline is not None and (outline.threshold is not None or outline.dark)
+        asked = asked or options.get("pin_border") is False  # (a fitted, unpinned border)
+        kw = {"threshold": outline.threshold, "dark": outline.dark} if outline else {}
+        whole = not asked and not plain_background(picture, **kw)
+    if whole:
+        mesh = mesh_from_picture(
+            np.shape(picture), n_points=options.get("n_points", 500), seed=options.get("seed", 0)
+        )
+        if options.get("cuts"):
+            from diffffd._authoring import cut
+
+            for polyline in options["cuts"]:
+                mesh = cut(mesh, polyline)
+        return mesh, PictureMeshReport(mesh)
+    return mesh_from_image(picture, levels=levels, **options)
 
 
 def write_mesh_from_image(
@@ -34,7 +85,7 @@ def write_mesh_from_image(
         path: mesh file (JSON) to write.
         overlay: optional figure path (.png, .pdf, .svg, .jpg).
         levels: subdivision levels (of the border check and the overlay).
-        options: passed to :func:`diffffd.mesh_from_image`.
+        options: passed to :func:`auto_mesh` (``whole``) and :func:`diffffd.mesh_from_image`.
 
     Returns:
         ``(mesh, report)`` as :func:`diffffd.mesh_from_image`.
@@ -55,7 +106,7 @@ def write_mesh_from_image(
         True
     """
     picture = read_image(image)
-    mesh, report = mesh_from_image(picture, levels=levels, **options)
+    mesh, report = auto_mesh(picture, levels=levels, **options)
     with OutputSet() as outputs:
         save_mesh(outputs.stage(path), mesh)
         if overlay is not None:

@@ -524,9 +524,30 @@ class Document:
         return self.commit(carry_state(self.state, new))
 
     # -- topology ---------------------------------------------------------------------------
-    def auto_mesh(self, *, n_points: int, pin_border: bool) -> State:
-        mesh, _ = diffffd.mesh_from_image(
-            self.image, n_points=n_points, pin_border=pin_border, levels=self.levels
+    def auto_mesh(
+        self,
+        *,
+        n_points: int,
+        pin_border: bool,
+        whole: bool | None = None,
+        threshold: float | None = None,
+        dark: bool = False,
+    ) -> State:
+        """Mesh the picture as ``diffffd mesh`` does (:func:`~diffffd._commands.mesh.auto_mesh`):
+        a photograph whole with a pinned frame, an object on alpha or a plain background (or
+        with a ``threshold`` / ``dark`` object asked for) as its cut-out; ``whole`` decides."""
+        from diffffd._commands.mesh import auto_mesh
+
+        outline = None
+        if threshold is not None or dark:
+            outline = diffffd.OutlineOptions(threshold=threshold, dark=dark)
+        mesh, _ = auto_mesh(
+            self.image,
+            whole=whole,
+            n_points=n_points,
+            pin_border=pin_border,
+            outline=outline,
+            levels=self.levels,
         )
         return self.commit(rest_state(mesh, method=self.state.method, playback=self.state.playback))
 

@@ -89,7 +89,13 @@ OPS: dict[str, dict[str, tuple]] = {
     },
     "toggle_tag": {"vertex": _VERTEX},
     "toggle_pin": {"vertex": _VERTEX},
-    "auto_mesh": {"n_points": ("int", 8, 20000), "pin_border": ("bool",)},
+    "auto_mesh": {
+        "n_points": ("int", 8, 20000),
+        "pin_border": ("bool",),
+        "whole": ("enum", ("auto", "whole", "object")),
+        "threshold": ("num", 0.0, 1.0),
+        "dark": ("bool",),
+    },
     "triangulate": {"points": ("xy", MAX_CLICK_POINTS)},
     "add_point": {"x": _COORD, "y": _COORD},
     "remove_point": {"vertex": _VERTEX},
@@ -126,6 +132,7 @@ OPS: dict[str, dict[str, tuple]] = {
 # Fields that may be left out (with their default).
 OPTIONAL: dict[str, dict[str, Any]] = {
     "save": {"path": ""},
+    "auto_mesh": {"whole": "auto", "threshold": None, "dark": False},
     "export": {"fps": None},  # None: the document's playback
     "set_playback": {"fps": None, "frames": None, "background": None, "antialias": None},
     "fit": {"landmarks": [], "max_steps": 100},

@@ -547,7 +547,14 @@ class EditorApp:
     def _edit(self, op: str, f: dict) -> None:
         d = self.document
         if op == "auto_mesh":
-            d.auto_mesh(n_points=f["n_points"], pin_border=f["pin_border"])
+            whole = {"auto": None, "whole": True, "object": False}[f["whole"]]
+            d.auto_mesh(
+                n_points=f["n_points"],
+                pin_border=f["pin_border"],
+                whole=whole,
+                threshold=f["threshold"],
+                dark=f["dark"],
+            )
         elif op == "triangulate":
             d.triangulate(f["points"])
         elif op == "add_point":

@@ -235,7 +235,10 @@ async function start() {
   $('auto-mesh').addEventListener('click', () => {
     const n = ui.int('n-points', 60);
     ui.status('meshing ...');
-    net.send('auto_mesh', { n_points: n, pin_border: ui.checked('pin-border') });
+    const msg = { n_points: n, pin_border: ui.checked('pin-border'), whole: $('mesh-what').value, dark: ui.checked('dark') };
+    const th = $('threshold').value.trim();
+    if (th !== '') msg.threshold = Number(th);
+    net.send('auto_mesh', msg);
   });
   $('triangulate').addEventListener('click', () => tools.finish());
   $('apply-tag').addEventListener('click', () => {
