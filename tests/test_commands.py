@@ -260,3 +260,24 @@ def test_the_editors_fit_holds_its_pins_and_says_when_it_fails(scene_file, folde
     done = ed.run("fit", kind="done", target=str(tmp_path / "cup.png"), landmarks=[], max_steps=30)  # fmt: skip
     assert done["success"] is False and done["warnings"]
     assert "did not succeed" in done["message"]
+
+
+def test_a_photo_meshes_whole_the_same_both_ways(editor, tmp_path):
+    """The meshing policy is one: a photograph (no alpha, no plain background) is meshed whole
+    with a pinned frame by ``diffffd mesh`` and by the editor's Auto-mesh alike; asked for the
+    object, both cut it out."""
+    photo = np.random.default_rng(4).random((40, 56, 3))
+    diffffd.write_image(tmp_path / "photo.png", photo)
+    assert main(["mesh", str(tmp_path / "photo.png"), "-o", str(tmp_path / "m.json"), "--points", "40", "--levels", "2"]) == 0  # fmt: skip
+    by_cli = diffffd.load_mesh(tmp_path / "m.json")
+    ed = editor(tmp_path / "photo.png")
+    ed.app.document.levels = 2
+    ed.run("auto_mesh", n_points=40, pin_border=True)  # "auto"
+    by_editor = ed.app.document.state.mesh
+    np.testing.assert_array_equal(by_editor.points, by_cli.points)
+    np.testing.assert_array_equal(by_editor.interpolating, by_cli.interpolating)
+    assert by_cli.points.max(axis=0).tolist() == [55.5, 39.5]
+    ed.run("auto_mesh", n_points=40, pin_border=True, whole="object", threshold=0.5)
+    assert ed.app.document.state.mesh.n_points != by_cli.n_points or not np.array_equal(
+        ed.app.document.state.mesh.points, by_cli.points
+    )
