@@ -410,6 +410,9 @@ def _add_animate(sub):
     _add_antialias(p, default=None)
     p.add_argument("--resume", action="store_true", help="reuse frames of an interrupted render")
     p.add_argument(
+        "--image", default=None, metavar="IMAGE", help="render this picture on the mesh instead"
+    )
+    p.add_argument(
         "--batch-size", type=_positive_int, default=8, metavar="N", help="frames per batch (8)"
     )
     p.add_argument(
@@ -444,6 +447,7 @@ def _run_animate(args) -> int:
     result = write_scene_animation(
         args.output,
         scene,
+        image=args.image,
         playback=playback,
         render=RenderSettings(batch_size=args.batch_size),
         film=FilmOptions(
@@ -659,7 +663,21 @@ def _add_fit(sub):
             "files are still written), 2 on bad input."
         ),
     )
-    p.add_argument("--mesh", required=True, metavar="MESH", help="mesh or scene file (JSON)")
+    p.add_argument(
+        "--mesh",
+        metavar="MESH",
+        help="mesh or scene file (JSON); without it, diffffd.register makes the mesh (a grid "
+        "over SOURCE, slit along motion boundaries, refined where the residual stays high)",
+    )
+    p.add_argument(
+        "--spacing", type=_number_arg(2.0, 1e6), default=None, metavar="PX",
+        help="without --mesh: control point spacing in px (default: from the image size)",
+    )  # fmt: skip
+    p.add_argument(
+        "--initial", choices=("auto", "dis", "search", "none"), default="auto",
+        help="without --mesh: the fast initial estimate (auto: OpenCV DIS if installed, else "
+        "diffffd's own coarse-to-fine search)",
+    )  # fmt: skip
     p.add_argument("--source", required=True, metavar="A.png", help="source image (rest pose)")
     p.add_argument("--target", required=True, metavar="B.png", help="target image")
     p.add_argument(
@@ -754,6 +772,8 @@ def _run_fit(args) -> int:
     from diffffd._errors import FitWarning
     from diffffd._io.meshfile import load_scene_or_mesh
 
+    if args.mesh is None:
+        return _run_register(args)
     scene = load_scene_or_mesh(args.mesh)
     fields = dataclasses.fields(FitSettings)
     settings = FitSettings(**{f.name: getattr(args, f.name) for f in fields})
@@ -776,7 +796,137 @@ def _run_fit(args) -> int:
     return 0
 
 
+def _run_register(args) -> int:
+    """``diffffd fit`` without ``--mesh``: :func:`diffffd.register` makes the mesh."""
+    import warnings
+
+    from diffffd._commands.fit import register_pictures, write_fit
+    from diffffd._errors import FitError, FitWarning
+    from diffffd._fit import RegisterSettings
+
+    if args.landmarks:
+        raise FitError("--landmarks needs --mesh (register fits images only); add --mesh MESH.")
+    keywords = {"initial": args.initial}
+    if args.spacing is not None:
+        keywords["spacing"] = args.spacing
+    if args.subdiv is not None:
+        keywords["subdivision"] = args.subdiv
+    if args.max_steps is not None:
+        keywords["max_steps"] = args.max_steps
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)  # printed below from result.warnings
+        result = register_pictures(args.source, args.target, settings=RegisterSettings(**keywords))
+    written = write_fit(
+        args.output, None, result, source=args.source, target=args.target, field=args.field
+    )
+    print(f"wrote {', '.join(map(str, written))}")
+    print(result.summary())
+    if not result.success:
+        print(f"diffffd fit: the solver did not succeed: {result.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
 _COMMANDS.append(("fit", _add_fit, _run_fit))
+
+
+# --- track (diffffd._commands.track) ------------------------------------------------------------
+
+
+def _add_track(sub):
+    p = sub.add_parser(
+        "track",
+        help="track a film into an editable, animatable scene",
+        description=(
+            "Track the control mesh through FILM (a video, an animated GIF or a folder of "
+            "numbered pictures): every frame is registered to the reference frame's texture "
+            "from a prediction of the frames before, robustly (occluders, brightness changes). "
+            "Writes a scene whose keys replay the track within --tolerance pixels at the film's "
+            "frame rate (diffffd edit / animate open it) and, as its picture, the reference "
+            "frame (OUT_STEM.reference.png). A checkpoint after every frame lets an "
+            "interrupted run continue with --resume."
+        ),
+    )
+    p.add_argument("film", metavar="FILM", help="video file, animated .gif or folder of frames")
+    p.add_argument("-o", "--output", required=True, metavar="SCENE.json", help="scene to write")
+    p.add_argument(
+        "--mesh",
+        default=None,
+        metavar="MESH.json",
+        help="mesh on the reference frame (default: one made there, as `diffffd mesh` does)",
+    )
+    p.add_argument("--reference", type=int, default=0, metavar="I", help="reference frame (0)")
+    p.add_argument("--keys", choices=("auto", "all"), default="auto", help="keys to keep (auto)")
+    p.add_argument(
+        "--tolerance",
+        type=_number_arg(0.0, 1e4),
+        default=0.25,
+        metavar="PX",
+        help="largest playback error of --keys auto, pixels (0.25)",
+    )
+    p.add_argument(
+        "--method", choices=("cubic", "linear"), default="cubic", help="key interpolation"
+    )
+    p.add_argument("--fps", type=_number_arg(0.0, 1000.0), default=None, help="frame rate")
+    p.add_argument(
+        "--levels", type=_levels_arg, default=2, metavar="L", help="subdivision levels (2)"
+    )
+    p.add_argument(
+        "--points", type=_positive_int, default=200, metavar="N", help="points of a mesh made"
+    )
+    p.add_argument(
+        "--image",
+        default=None,
+        metavar="IMAGE",
+        help="the scene's picture (default: the reference)",
+    )
+    p.add_argument("--resume", action="store_true", help="continue an interrupted run")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    return p
+
+
+def _run_track(args) -> int:
+    from pathlib import Path
+
+    from diffffd._commands.track import TrackJob, track_output_paths, write_track
+
+    out, texture, checkpoint = track_output_paths(args.output)
+    _check_output(args.output, suffixes=(".json",), what="a scene file (JSON)")
+    if args.image is None:
+        _check_output(str(texture), suffixes=(".png",), what="the reference frame")
+    elif not Path(args.image).is_file():
+        raise FileNotFoundError(2, "no such file", args.image)
+    _check_output(str(checkpoint), what="the checkpoint")
+    if args.mesh is not None and not Path(args.mesh).is_file():
+        raise FileNotFoundError(2, "no such file", args.mesh)
+    _set_interrupt_hint(
+        args,
+        f"the frames done are kept in {checkpoint}; run the same command with --resume to "
+        "continue.",
+    )
+    job = TrackJob(
+        mesh=args.mesh,
+        reference=args.reference,
+        keys=args.keys,
+        tolerance=args.tolerance,
+        method=args.method,
+        levels=args.levels,
+        points=args.points,
+        fps=args.fps,
+        resume=args.resume,
+    )
+    result, scene, path = write_track(
+        args.film, args.output, job, image=args.image, progress=not args.no_progress
+    )
+    print(f"{result.message}; {len(scene.poses)} keys of {result.n_frames} frames")
+    print(f"wrote {path}" + ("" if args.image else f" and {texture}"))
+    if not result.success:
+        print(f"diffffd track: some frames failed: {result.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+_COMMANDS.append(("track", _add_track, _run_track))
 
 
 # --- edit (diffffd._editor; parsing lives there, the server is imported when it runs) -----------

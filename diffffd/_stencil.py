@@ -172,11 +172,19 @@ def _ell_apply(cols, weights, x):
     acc = []
     for j in range(x.shape[1]):
         xj = x[:, j]
-        total = w[0] * xj[cols[0]]
+        total = w[0] * _take(xj, cols[0])
         for k in range(1, cols.shape[0]):
-            total = total + w[k] * xj[cols[k]]
+            total = total + w[k] * _take(xj, cols[k])
         acc.append(total)
     return jnp.stack(acc, axis=1)
+
+
+def _take(x, index):
+    """``x[index]`` for indices known to be valid (stencil columns, built on the host): no
+    clamping in the gather (XLA's CPU gathers with runtime indices clamp each one, which made
+    an evaluation with the map passed as an argument twice as slow as with the map baked in
+    as a constant)."""
+    return x.at[index].get(mode="promise_in_bounds")
 
 
 @jax.custom_jvp
@@ -224,7 +232,7 @@ def _coo_product(coo: StencilArrays, x, n_out: int):
     return jnp.stack(
         [
             jax.ops.segment_sum(
-                w * x[coo.cols, j], coo.rows, num_segments=n_out, indices_are_sorted=True
+                w * _take(x[:, j], coo.cols), coo.rows, num_segments=n_out, indices_are_sorted=True
             )
             for j in range(x.shape[1])
         ],
@@ -235,15 +243,20 @@ def _coo_product(coo: StencilArrays, x, n_out: int):
 # --- size buckets: one compiled evaluation for many topologies ---------------------------------
 
 
-def size_bucket(n: int, minimum: int = 8) -> int:
+def size_bucket(n: int, minimum: int = 8, *, steps: int = 2) -> int:
     """The smallest size of the form ``2**e`` or ``3 * 2**(e - 1)`` that is at least ``n``.
 
     Arrays padded to these sizes (ratio at most 1.5 between neighbours) give a new topology of
     similar size the shapes of the last one, so jitted evaluation and rendering are reused
-    instead of recompiled.
+    instead of recompiled. With ``steps`` (a power of two) the sizes are ``j * 2**e`` for
+    ``steps <= j < 2 steps``: a finer grid (ratio at most ``1 + 1 / steps``) for arrays whose
+    cost grows faster than their size.
     """
     n = max(int(n), int(minimum))
     p = 1 << (n - 1).bit_length()  # power of two >= n
+    if steps != 2:
+        unit = max(p // (2 * steps), 1)
+        return -(-n // unit) * unit
     q = 3 * p // 4
     return q if q >= n else p
 
@@ -252,7 +265,15 @@ _HEADROOM = 1.15
 _SEEN_BUCKETS: dict = {}  # kind -> padded size tuples already used (compiled) in this process
 
 
-def shared_buckets(kind, sizes, *, minimum: int = 8, slack: float = 2.0) -> tuple[int, ...]:
+def shared_buckets(
+    kind,
+    sizes,
+    *,
+    minimum: int = 8,
+    slack: float = 2.0,
+    steps: int = 2,
+    headroom: float = _HEADROOM,
+) -> tuple[int, ...]:
     """Padded sizes for arrays of ``sizes``: a tuple already used for ``kind`` if one fits
     (every entry at least the size and at most ``slack`` times it), else the
     :func:`size_bucket` of each size, remembered for the next call.
@@ -260,7 +281,9 @@ def shared_buckets(kind, sizes, *, minimum: int = 8, slack: float = 2.0) -> tupl
     The module-level registry is what keeps an editing session compiled: a mesh that grows
     past a bucket boundary and shrinks back, or a tag that adds a few hundred finest vertices,
     lands on shapes that were compiled before instead of on a fresh neighbouring bucket.
-    ``kind`` names the jitted program (and its static settings) the shapes are for.
+    ``kind`` names the jitted program (and its static settings) the shapes are for;
+    ``steps`` and ``headroom`` choose the grid of new sizes (:func:`size_bucket`) and the room
+    kept above the sizes.
     """
     need = tuple(max(int(n), int(minimum)) for n in sizes)
     seen = _SEEN_BUCKETS.setdefault(kind, [])
@@ -269,7 +292,7 @@ def shared_buckets(kind, sizes, *, minimum: int = 8, slack: float = 2.0) -> tupl
         return min(fits, key=lambda c: sum(c))
     # New shapes keep some room above the sizes, so the next small growth (a tag adds a few
     # hundred finest vertices) still fits them.
-    out = tuple(size_bucket(math.ceil(n * _HEADROOM), minimum) for n in need)
+    out = tuple(size_bucket(math.ceil(n * headroom), minimum, steps=steps) for n in need)
     seen.append(out)
     return out
 

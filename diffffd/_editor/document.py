@@ -45,6 +45,8 @@ __all__ = [
 ]
 
 MAX_UNDO = 200  # at least 100 steps are promised
+#: Keys a document holds at most (every edit carries each key; more: split the film).
+MAX_KEYS = 250
 METHODS = ("cubic", "linear")
 #: The film of a document that has none yet (a picture opened to be meshed): 12 fps, up to
 #: the last key, black behind the object.
@@ -275,6 +277,7 @@ class Document:
         self._lock = threading.Lock()
         self._drag_before: State | None = None
         self._drag_from: np.ndarray | None = None
+        self.drag_owner: Any = None  # who drags now (a connection); others are refused
         self._keyframes: tuple | None = None  # (keys, method, Keyframes) of the last scrub
 
     @property
@@ -402,22 +405,36 @@ class Document:
         return self.state.mesh
 
     # -- drags (one undo step per drag) ------------------------------------------------------
-    def drag(self, phase: str, vertex: int, x: float, y: float, *, mode: str) -> State:
+    def _begin_drag(self, phase: str, owner, target: np.ndarray, vertex: int) -> State:
+        """The state a drag started from; one owner drags at a time (another one's drag is
+        refused until the first ends, is cancelled, or its owner leaves)."""
+        if self._drag_before is not None and self.drag_owner is not owner:
+            raise EditorError("another window is dragging a point; wait until it lets go.")
+        if phase == "start" or self._drag_before is None:
+            self._drag_before = self.state
+            self.drag_owner = owner
+            # where the drag starts (the page sends the point as it shows it, in float32)
+            self._drag_from = target if phase == "start" else before_point(self.state, vertex)
+        return self._drag_before
+
+    def settled(self) -> State:
+        """The state without a drag in progress (what saves, exports and fits start from)."""
+        before = self._drag_before
+        return self.state if before is None else before
+
+    def drag(self, phase: str, vertex: int, x: float, y: float, *, mode: str, owner=None) -> State:
         """Move control point ``vertex`` to ``(x, y)``: in ``"pose"`` mode the pose (with the
         pins, as-rigid-as-possible when :class:`diffffd.Pins` exists); in ``"rest"`` mode the
-        rest mesh (the texture coordinates), applied when the drag ends."""
+        rest mesh (the texture coordinates), applied when the drag ends. ``owner`` (e.g. a
+        connection) holds the drag until it ends."""
         mesh = self._require_mesh()
         _check_vertex(vertex, mesh.n_points)
         target = np.array([x, y], dtype=np.float64)
-        if phase == "start" or self._drag_before is None:
-            self._drag_before = self.state
-            # where the drag starts (the page sends the point as it shows it, in float32)
-            self._drag_from = target if phase == "start" else before_point(self.state, vertex)
-        before = self._drag_before
+        before = self._begin_drag(phase, owner, target, vertex)
         if mode == "pose":
             if phase == "end" and np.array_equal(target, self._drag_from):
                 # a click (a selection) or a drag back to the start: not an edit
-                self._drag_before = None
+                self._drag_before = self.drag_owner = None
                 if self.state is not before:
                     self.state = before
                     self.version += 1
@@ -426,7 +443,7 @@ class Document:
             cur = replace(self.state, points=_frozen(pts))
             self.state = cur
             if phase == "end":
-                self._drag_before = None
+                self._drag_before = self.drag_owner = None
                 self.state = before
                 if not np.array_equal(before.points, cur.points):
                     self.commit(cur)
@@ -437,7 +454,7 @@ class Document:
         # that vertex by the same amount, so an unposed vertex stays unposed).
         if phase != "end":
             return self.state
-        self._drag_before = None
+        self._drag_before = self.drag_owner = None
         delta = np.array([x, y]) - mesh.points[vertex]
         if not np.any(delta):
             return self.state
@@ -468,21 +485,21 @@ class Document:
             self._pins_cache.popitem(last=False)
         return solver
 
-    def tag_drag(self, phase: str, vertex: int, tension: float, normal: float) -> State:
+    def tag_drag(
+        self, phase: str, vertex: int, tension: float, normal: float, *, owner=None
+    ) -> State:
         """Set the pose tension and normal of tagged ``vertex`` (one undo step per drag)."""
         mesh = self._require_mesh()
         j = _slot(mesh, vertex)
         _check_tension(tension)
-        if phase == "start" or self._drag_before is None:
-            self._drag_before = self.state
-        before = self._drag_before
+        before = self._begin_drag(phase, owner)
         ten = np.array(self.state.tension)
         nor = np.array(self.state.normal)
         ten[j], nor[j] = tension, normal
         cur = replace(self.state, tension=_frozen(ten), normal=_frozen(nor))
         self.state = cur
         if phase == "end":
-            self._drag_before = None
+            self._drag_before = self.drag_owner = None
             self.state = before
             changed = not (
                 np.array_equal(before.tension, cur.tension)
@@ -497,7 +514,7 @@ class Document:
     def cancel_drag(self) -> None:
         if self._drag_before is not None:
             self.state = self._drag_before
-            self._drag_before = None
+            self._drag_before = self.drag_owner = None
             self.version += 1
 
     # -- tags -------------------------------------------------------------------------------
@@ -533,9 +550,25 @@ class Document:
         threshold: float | None = None,
         dark: bool = False,
     ) -> State:
-        """Mesh the picture as ``diffffd mesh`` does (:func:`~diffffd._commands.mesh.auto_mesh`):
+        """Mesh the picture (:meth:`meshed`) and make it the rest mesh (one undo step)."""
+        mesh = self.meshed(
+            n_points=n_points, pin_border=pin_border, whole=whole, threshold=threshold, dark=dark
+        )
+        return self.commit(rest_state(mesh, method=self.state.method, playback=self.state.playback))
+
+    def meshed(
+        self,
+        *,
+        n_points: int,
+        pin_border: bool,
+        whole: bool | None = None,
+        threshold: float | None = None,
+        dark: bool = False,
+    ) -> ControlMesh:
+        """The picture meshed as ``diffffd mesh`` does (:func:`~diffffd._commands.mesh.auto_mesh`):
         a photograph whole with a pinned frame, an object on alpha or a plain background (or
-        with a ``threshold`` / ``dark`` object asked for) as its cut-out; ``whole`` decides."""
+        with a ``threshold`` / ``dark`` object asked for) as its cut-out; ``whole`` decides.
+        The document is not changed (the editor's auto-mesh job runs this outside its lock)."""
         from diffffd._commands.mesh import auto_mesh
 
         outline = None
@@ -549,7 +582,7 @@ class Document:
             outline=outline,
             levels=self.levels,
         )
-        return self.commit(rest_state(mesh, method=self.state.method, playback=self.state.playback))
+        return mesh
 
     def triangulate(self, points: np.ndarray) -> State:
         if len(points) < 3:
@@ -598,6 +631,11 @@ class Document:
         self._require_mesh()
         s = self.state
         method = next((k.method for k in s.keys if k.time == float(time)), s.method)
+        if len(s.keys) >= MAX_KEYS and all(k.time != float(time) for k in s.keys):
+            raise EditorError(
+                f"the editor holds at most {MAX_KEYS} keys (every edit carries each key); "
+                "delete some keys, or split the film into scenes."
+            )
         key = Key(float(time), s.points, s.tension, s.normal, method)
         keys = [k for k in s.keys if k.time != key.time] + [key]
         keys.sort(key=lambda k: k.time)
@@ -810,12 +848,13 @@ def before_point(state: State, vertex: int) -> np.ndarray:
     return np.array(state.points[vertex], dtype=np.float64)
 
 
-def readable(exc: BaseException) -> str:
+def readable(exc: BaseException, *, show=str) -> str:
     """One line for the page about a refused request: a :class:`~diffffd.DiffffdError` says
-    itself; an operating-system error names the file and what is wrong in words (``nope.json:
-    no such file``), not ``[Errno 2] ...``."""
+    itself; an operating-system error names the file (as ``show`` writes it: the editor shows
+    paths relative to its root) and what is wrong in words (``nope.json: no such file``), not
+    ``[Errno 2] ...``."""
     if isinstance(exc, OSError) and not isinstance(exc, DiffffdError):
-        where = exc.filename if exc.filename is not None else "the file"
+        where = show(exc.filename) if exc.filename is not None else "the file"
         if isinstance(exc, FileNotFoundError):
             return f"{where}: there is no such file or folder; check the path."
         if isinstance(exc, PermissionError):

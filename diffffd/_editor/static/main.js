@@ -80,9 +80,14 @@ async function start() {
   };
 
 
-  const img = await loadImage(`/api/image?token=${encodeURIComponent(token)}`);
-  drawer.setImage(img);
-  S.size = [img.naturalWidth, img.naturalHeight];
+  // a large picture comes as a smaller copy; its own size (pixel coordinates) in a header
+  const res = await fetch(`/api/image?token=${encodeURIComponent(token)}`);
+  if (!res.ok) throw new Error('the source picture could not be loaded');
+  const own = (res.headers.get('X-Diffffd-Size') || '').split(' ').map(Number);
+  const img = await loadImage(URL.createObjectURL(await res.blob()));
+  const ok = own.length === 2 && own.every((v) => Number.isInteger(v) && v > 0);
+  S.size = ok ? own : [img.naturalWidth, img.naturalHeight];
+  drawer.setImage(img, S.size);
   drawer.setSize(S.size[0], S.size[1]);
 
   const layout = () => {
@@ -115,6 +120,10 @@ async function start() {
   };
 
   net.on('doc', (m) => {
+    if (m.partial) {  // only the fields that changed: the others are the ones held
+      if (!S.doc || !m.doc || typeof m.doc !== 'object') { net.send('hello'); return; }
+      m.doc = { ...S.doc, ...m.doc };
+    }
     const prev = hooks.version;
     setDoc(m);
     $('undo').disabled = !m.undo;
@@ -129,6 +138,7 @@ async function start() {
       if (typeof m.doc.time === 'number') timeline.showTime(m.doc.time);
     }
     $('recover').hidden = !m.recovery;
+    $('discard-recover').hidden = !m.recovery;
     if (!$('file-path').value) $('file-path').value = m.output;
     const backdrop = !!(m.doc.playback && m.doc.playback.background === 'source');
     if (backdrop !== S.overlays.backdrop) {
@@ -197,6 +207,12 @@ async function start() {
   });
   net.on('notice', (m) => { hooks.notices.push(m.message); ui.status(m.message); });
   net.on('ack', () => {});
+  // the server asks before a save/export replaces a file this editor did not write
+  net.on('confirm', (m) => {
+    if ((m.op !== 'save' && m.op !== 'export') || !m.fields || typeof m.fields !== 'object') return;
+    if (window.confirm(String(m.message))) net.send(m.op, m.fields);
+    else ui.status('not overwritten');
+  });
   net.on('done', (m) => {
     hooks.done.push(m);
     // a fit that did not succeed, or whose inputs look wrong, says so as an error
@@ -260,6 +276,7 @@ async function start() {
   $('save').addEventListener('click', () => ui.save());
   $('open').addEventListener('click', () => net.send('open', { path: $('file-path').value.trim() }));
   $('recover').addEventListener('click', () => net.send('recover'));
+  $('discard-recover').addEventListener('click', () => net.send('discard_recovery'));
   $('fit').addEventListener('click', () => {
     $('fit-progress').value = 0;
     net.send('fit', { target: $('fit-target').value.trim(), landmarks: S.landmarks, max_steps: ui.int('fit-steps', 100) });
