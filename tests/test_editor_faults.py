@@ -23,6 +23,7 @@ import websockets.sync.client as wsc
 from test_editor_server import _own_stderr, _recv_json, disk_image, make_document
 
 import diffffd
+from diffffd._commands import mesh as mesh_commands
 from diffffd._editor import document as document_module
 from diffffd._editor.document import Document, EditorError
 from diffffd._editor.paths import Root, recovery_files
@@ -228,14 +229,14 @@ def test_auto_mesh_runs_outside_the_lock_and_is_one_undo_step(served, monkeypatc
     app, _ = served()
     doc = app.document
     entered, release = threading.Event(), threading.Event()
-    real = diffffd.mesh_from_image
+    real = mesh_commands.auto_mesh  # the policy diffffd mesh and the editor share
 
     def slow_mesh(*a, **kw):
         entered.set()
         release.wait(120)
         return real(*a, **kw)
 
-    monkeypatch.setattr(diffffd, "mesh_from_image", slow_mesh)
+    monkeypatch.setattr(mesh_commands, "auto_mesh", slow_mesh)
     n_undo = len(doc.undo_stack)
     with connect(app) as a, connect(app) as b:
         send(a, "auto_mesh", 5, n_points=24, pin_border=False)
@@ -255,14 +256,14 @@ def test_a_cancelled_auto_mesh_changes_nothing(served, monkeypatch):
     doc = app.document
     before = json.dumps(doc.to_json())
     entered, release = threading.Event(), threading.Event()
-    real = diffffd.mesh_from_image
+    real = mesh_commands.auto_mesh  # the policy diffffd mesh and the editor share
 
     def slow_mesh(*a, **kw):
         entered.set()
         release.wait(120)
         return real(*a, **kw)
 
-    monkeypatch.setattr(diffffd, "mesh_from_image", slow_mesh)
+    monkeypatch.setattr(mesh_commands, "auto_mesh", slow_mesh)
     with connect(app) as ws:
         send(ws, "auto_mesh", 5, n_points=24, pin_border=False)
         assert entered.wait(60)
@@ -807,7 +808,8 @@ def test_documents_go_as_deltas_and_merge_back_to_the_document(served):
         assert held == doc.to_json()
         send(ws, "set_key", 4, time=3.0)
         m = reply(ws, 4)
-        assert set(m["doc"]) == {"keys"}
+        # the keys, and what follows them: the film's frame count, the time keyed
+        assert set(m["doc"]) == {"keys", "playback", "time"}
         assert {**held, **m["doc"]} == doc.to_json()
 
 

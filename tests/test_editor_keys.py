@@ -192,7 +192,7 @@ def test_errors_in_the_page_are_readable(editor):
     page.click("#open")
     page.wait_for_function(f"window.__diffffd.errors.length > {n}")
     said = page.text_content("#status")
-    assert "nope.json: there is no such file" in said and "Errno" not in said
+    assert "nope.json: no such file" in said and "Errno" not in said  # the root's words
     editor.console.clear()  # (the refused request is not a page error)
 
 

@@ -405,16 +405,19 @@ class Document:
         return self.state.mesh
 
     # -- drags (one undo step per drag) ------------------------------------------------------
-    def _begin_drag(self, phase: str, owner, target: np.ndarray, vertex: int) -> State:
+    def _begin_drag(self, phase: str, owner, target=None, vertex: int = 0) -> State:
         """The state a drag started from; one owner drags at a time (another one's drag is
-        refused until the first ends, is cancelled, or its owner leaves)."""
+        refused until the first ends, is cancelled, or its owner leaves). A point's drag
+        (``target``: where it is now) also notes where the point started."""
         if self._drag_before is not None and self.drag_owner is not owner:
             raise EditorError("another window is dragging a point; wait until it lets go.")
         if phase == "start" or self._drag_before is None:
             self._drag_before = self.state
             self.drag_owner = owner
             # where the drag starts (the page sends the point as it shows it, in float32)
-            self._drag_from = target if phase == "start" else before_point(self.state, vertex)
+            if target is not None:
+                start = target if phase == "start" else before_point(self.state, vertex)
+                self._drag_from = start
         return self._drag_before
 
     def settled(self) -> State:
