@@ -19,13 +19,23 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["fit_checks", "photometric_error", "IMPROVEMENT", "NOISE", "OFF_IMAGE"]
+__all__ = [
+    "fit_checks",
+    "photometric_error",
+    "IMPROVEMENT",
+    "NOISE",
+    "OFF_IMAGE",
+    "BARELY_IMPROVED",
+]
 
 #: A fit whose photometric error fell by less than this fraction has "barely improved".
 IMPROVEMENT = 0.1
 #: ... unless its error at the start was below this (mean absolute intensity): already
 #: aligned pictures have nothing to improve.
 NOISE = 0.02
+#: How the "barely improved" warning begins (a caller that judges the outcome by its own
+#: measure, e.g. ``diffffd track`` from a predicted start, may set this one warning aside).
+BARELY_IMPROVED = "the photometric error barely improved"
 #: Rest control points beyond the source image by more than this fraction of its larger
 #: side: a mesh made for another picture (a margin around the picture is not). A mesh whose
 #: frame is exactly a whole picture of another size (``diffffd mesh`` of another picture:
@@ -135,7 +145,7 @@ def fit_checks(finest_level, start, end, *, source_shape, target_shape) -> list[
             f"{100 * (1 - e1 / e0):.0f} % less" if e1 < e0 else f"{100 * (e1 / e0 - 1):.0f} % more"
         )
         out.append(
-            f"the photometric error barely improved (mean absolute difference {e0:.3f} at the "
+            f"{BARELY_IMPROVED} (mean absolute difference {e0:.3f} at the "
             f"start, {e1:.3f} fitted, {change}): the pictures may not show the same object, or "
             "the start is too far off (add landmarks, more pyramid levels)."
         )

@@ -47,6 +47,7 @@ from jaxtyping import Bool, Float
 
 from diffffd._errors import FitError, ImageError
 from diffffd._fit import fit_image
+from diffffd._fit.checks import BARELY_IMPROVED
 from diffffd._fit.sparse import point_map
 from diffffd._keyframes import Pose
 from diffffd._scene import METHODS, Playback, Scene
@@ -617,7 +618,7 @@ def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None
             gain = _quantile_gain(warp.values[valid], vals[valid])
     fit = _fit_frame(ctx, frame, start, gain, prior=prior, levels=levels)
     pose = (fit.points, fit.tension, fit.normal)
-    ok = fit.success and np.all(np.isfinite(fit.points))
+    ok = _solved(fit)
     if settings.gain and ok:
         vals, valid = warp.sample(frame, _limit(surface, *pose))
         if valid.sum() > 16:
@@ -626,7 +627,7 @@ def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None
                 gain = new
                 fit = _fit_frame(ctx, frame, pose, gain, prior=prior, levels=1)
                 pose = (fit.points, fit.tension, fit.normal)
-                ok = fit.success and np.all(np.isfinite(fit.points))
+                ok = _solved(fit)
     if not np.all(np.isfinite(pose[0])):
         return start, gain, float("inf"), 0.0, False, f"not finite: {fit.message}"
     residual, conf = _score(warp, frame, _limit(surface, *pose), gain, settings)
@@ -639,6 +640,19 @@ def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None
         msg = (f"confidence {conf:.2f} < {settings.min_confidence:g} (only that fraction of "
                "the object matches the reference)")  # fmt: skip
     return pose, gain, residual, conf, good, msg
+
+
+def _solved(fit) -> bool:
+    """Did the frame's fit succeed, finite? Its "barely improved" warning is set aside: a
+    frame's fit starts from the predicted pose, often already close, and the track judges the
+    outcome by its own confidence (the share of the object that matches the reference)."""
+    if not np.all(np.isfinite(fit.points)):
+        return False
+    if fit.success:
+        return True
+    solves = bool(fit.history) and all(h.get("success", False) for h in fit.history)
+    others = [w for w in fit.warnings if not w.startswith(BARELY_IMPROVED)]
+    return solves and len(fit.warnings) > 0 and not others
 
 
 def _new_state(surface: Surface, n_frames: int, channels: int, reference: int) -> _State:
