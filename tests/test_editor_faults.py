@@ -855,3 +855,42 @@ def test_a_picture_over_the_pixel_cap_names_the_cli_option(picture, capsys):
     assert main(["edit", str(picture), "--no-browser", "--max-pixels", "100"]) == 2
     err = capsys.readouterr().err
     assert "pass --max-pixels N" in err and "max_pixels=" in err
+
+
+def test_a_gltf_export_runs_as_a_job_inside_the_root_with_the_films_playback(served, tmp_path):
+    """i22's ``.glb`` export and playback go through the export job and the root's checks."""
+    import pygltflib
+
+    app, _ = served(12)
+    app.document.set_key(0.0)
+    app.document.set_key(0.5)
+    (tmp_path / "theirs.glb").write_bytes(b"glTF not ours")
+    with connect(app) as ws:
+        send(ws, "set_playback", 1, fps=6.0)  # an ordinary, undoable edit
+        assert reply(ws, 1)["doc"]["playback"]["fps"] == 6.0
+        send(ws, "export", 2, path="film.glb")
+        done = _recv_json(ws, "done", timeout=300)
+        assert done["job"] == "export" and "wrote film.glb: 4 frames at 6 fps" in done["message"]
+        assert str(tmp_path) not in done["message"]
+        send(ws, "export", 3, path="film.glb")  # the editor's own file: no question
+        assert _recv_json(ws, "done", timeout=300)["job"] == "export"
+        send(ws, "export", 4, path="theirs.glb")
+        ask = reply(ws, 4)
+        assert ask["type"] == "confirm" and ask["op"] == "export"
+        send(ws, "export", 5, path="../away.glb")
+        assert "outside the editor's folder" in reply(ws, 5)["message"]
+        send(ws, "undo", 6)
+        assert reply(ws, 6)["doc"]["playback"]["fps"] == 12.0
+    gltf = pygltflib.GLTF2().load(str(tmp_path / "film.glb"))
+    assert len(gltf.animations) == 1
+    assert (tmp_path / "theirs.glb").read_bytes() == b"glTF not ours"
+    assert not (tmp_path.parent / "away.glb").exists()
+
+
+def test_os_errors_read_in_words_and_name_no_folder_outside_the_root(picture, tmp_path):
+    app = EditorApp(make_document(picture), output=tmp_path / "o.json", root=tmp_path)
+    outside = FileNotFoundError(2, "No such file or directory", "/elsewhere/secret/a.json")
+    said = app._readable(outside)
+    assert said.startswith("a.json: there is no such file") and "secret" not in said
+    inside = PermissionError(13, "Permission denied", str(tmp_path / "sub" / "b.json"))
+    assert app._readable(inside).startswith("sub/b.json: permission denied")
