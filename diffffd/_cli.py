@@ -209,6 +209,24 @@ def _add_mesh(sub):
         help="threshold in [0, 1] on alpha (default 0.5) or gray level (default: Otsu)",
     )
     p.add_argument("--dark", action="store_true", help="the object is darker than the background")
+    what = p.add_mutually_exclusive_group()
+    what.add_argument(
+        "--whole",
+        dest="whole",
+        action="store_const",
+        const=True,
+        default=None,
+        help="mesh the whole picture, its frame pinned (default for photographs: pictures "
+        "without alpha whose background is not plain)",
+    )
+    what.add_argument(
+        "--object",
+        dest="whole",
+        action="store_const",
+        const=False,
+        help="mesh the object's cut-out (default for pictures with alpha or a plain "
+        "background, and with --threshold or --dark)",
+    )
     p.add_argument(
         "--cut",
         type=_polyline_arg,
@@ -252,6 +270,7 @@ def _run_mesh(args) -> int:
         cuts=args.cut,
         levels=args.levels,
         seed=args.seed,
+        whole=args.whole,
     )
     print(report.summary())
     print(f"wrote {args.output}")
@@ -367,7 +386,15 @@ def _add_animate(sub):
         "--fps",
         type=_number_arg(0.0, 1000.0),
         default=None,
-        help="frames per second (default: the scene's, else 24)",
+        help="frames per second (default: the scene's, else 24); the film keeps its length "
+        "(a recorded frame count is rescaled)",
+    )
+    p.add_argument(
+        "--frames",
+        type=_positive_int,
+        default=None,
+        metavar="N",
+        help="number of frames, 1/fps apart from the first key (default: the scene's)",
     )
     p.add_argument(
         "--duration",
@@ -408,7 +435,12 @@ def _run_animate(args) -> int:
     _require_single(args, (("SCENE", "scene"), ("-o", "output")))
     kind, frames = _animation_output(args.output, args.frames_dir)
     from diffffd._animate import RenderSettings
-    from diffffd._commands.film import playback_with, write_scene_animation
+    from diffffd._commands.film import (
+        film_keyframes,
+        keys_past_film,
+        playback_with,
+        write_scene_animation,
+    )
     from diffffd._io.film import FilmOptions
     from diffffd._io.meshfile import load_scene
     from diffffd._io.puppetfile import is_puppet_file, load_puppet
@@ -416,6 +448,7 @@ def _run_animate(args) -> int:
     scene = load_puppet(args.scene) if is_puppet_file(args.scene) else load_scene(args.scene)
     changes = {k: v for k in _PLAYBACK_OPTIONS if (v := getattr(args, k)) is not None}
     playback = playback_with(scene, **changes)
+    note = keys_past_film(film_keyframes(scene, playback), playback) if scene.poses else None
     _set_interrupt_hint(
         args,
         f"the finished frames are kept in {frames}; run the same command with --resume to "
@@ -443,14 +476,69 @@ def _run_animate(args) -> int:
             f"note: the MP4 is {result.padded[1]} x {result.padded[0]} pixels: H.264 needs even "
             "sizes, so the odd frame size was padded with the background."
         )
+    if note:
+        print(f"note: {note}")
     return 0
 
 
 # The `animate` options that override a field of the scene's playback (None: not given).
-_PLAYBACK_OPTIONS = ("fps", "duration", "method", "background", "antialias")
+_PLAYBACK_OPTIONS = ("fps", "frames", "duration", "method", "background", "antialias")
 
 
 _COMMANDS.append(("animate", _add_animate, _run_animate))
+
+
+# --- export (diffffd._commands.export, diffffd._io.gltf) ---------------------------------------
+
+
+def _add_export(sub):
+    p = sub.add_parser(
+        "export",
+        help="bake a scene's film into a glTF 2.0 file (.glb) that engines play",
+        description=(
+            "Play the poses of SCENE as `diffffd animate` does (the scene's playback, or the "
+            "options below) and write the textured finest mesh with every frame as a morph "
+            "target and a weights animation, as a glTF 2.0 binary file (.glb): three.js, "
+            "Blender and game engines play it."
+        ),
+    )
+    p.add_argument("scene", metavar="SCENE", help="scene file (JSON) with an image and poses")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.glb", help="the .glb file")
+    p.add_argument(
+        "--fps", type=_number_arg(0.0, 1000.0), default=None, help="frames per second (scene's)"
+    )
+    p.add_argument("--frames", type=_positive_int, default=None, metavar="N", help="frame count")
+    p.add_argument(
+        "--duration",
+        type=_number_arg(0.0, 1e7, low_open=False),
+        default=None,
+        metavar="S",
+        help="seconds from the first key (default: the scene's, else to the last key)",
+    )
+    return p
+
+
+def _run_export(args) -> int:
+    _check_output(args.output, suffixes=(".glb",), what="a glTF binary file")
+    from diffffd._commands.export import write_scene_gltf
+    from diffffd._commands.film import film_keyframes, keys_past_film, playback_with
+    from diffffd._io.meshfile import load_scene
+
+    scene = load_scene(args.scene)
+    changes = {k: v for k in ("fps", "frames", "duration") if (v := getattr(args, k)) is not None}
+    playback = playback_with(scene, **changes)
+    note = keys_past_film(film_keyframes(scene, playback), playback) if scene.poses else None
+    result = write_scene_gltf(args.output, scene, playback=playback)
+    print(
+        f"wrote {result.path}: {result.n_frames} frames at {playback.fps:g} fps as morph "
+        f"targets of {result.n_vertices} vertices"
+    )
+    if note:
+        print(f"note: {note}")
+    return 0
+
+
+_COMMANDS.append(("export", _add_export, _run_export))
 
 
 # --- render (diffffd._render) -----------------------------------------------------------------
@@ -777,7 +865,7 @@ def _run_fit(args) -> int:
     print(f"wrote {', '.join(map(str, written))}")
     print(result.summary())
     if not result.success:
-        print(f"diffffd fit: the solver did not succeed: {result.message}", file=sys.stderr)
+        print(f"diffffd fit: the fit did not succeed: {result.message}", file=sys.stderr)
         return 1
     return 0
 

@@ -24,6 +24,7 @@ import websockets.sync.client as wsc
 from test_editor_server import _recv_json, disk_image, make_document
 
 import diffffd
+from diffffd._commands import mesh as mesh_commands
 from diffffd._editor import document as document_module
 from diffffd._editor.document import Document, EditorError
 from diffffd._editor.paths import Root, recovery_files
@@ -277,14 +278,14 @@ def test_auto_mesh_runs_outside_the_lock_and_is_one_undo_step(served, monkeypatc
     app, _ = served()
     doc = app.document
     entered, release = threading.Event(), threading.Event()
-    real = diffffd.mesh_from_image
+    real = mesh_commands.auto_mesh  # the policy diffffd mesh and the editor share
 
     def slow_mesh(*a, **kw):
         entered.set()
         release.wait(120)
         return real(*a, **kw)
 
-    monkeypatch.setattr(diffffd, "mesh_from_image", slow_mesh)
+    monkeypatch.setattr(mesh_commands, "auto_mesh", slow_mesh)
     n_undo = len(doc.undo_stack)
     with connect(app) as a, connect(app) as b:
         send(a, "auto_mesh", 5, n_points=24, pin_border=False)
@@ -304,14 +305,14 @@ def test_a_cancelled_auto_mesh_changes_nothing(served, monkeypatch):
     doc = app.document
     before = json.dumps(doc.to_json())
     entered, release = threading.Event(), threading.Event()
-    real = diffffd.mesh_from_image
+    real = mesh_commands.auto_mesh  # the policy diffffd mesh and the editor share
 
     def slow_mesh(*a, **kw):
         entered.set()
         release.wait(120)
         return real(*a, **kw)
 
-    monkeypatch.setattr(diffffd, "mesh_from_image", slow_mesh)
+    monkeypatch.setattr(mesh_commands, "auto_mesh", slow_mesh)
     with connect(app) as ws:
         send(ws, "auto_mesh", 5, n_points=24, pin_border=False)
         assert entered.wait(60)
@@ -912,7 +913,8 @@ def test_documents_go_as_deltas_and_merge_back_to_the_document(served):
         assert held == doc.to_json()
         send(ws, "set_key", 4, time=3.0)
         m = reply(ws, 4)
-        assert set(m["doc"]) == {"keys"}
+        # the keys, and what follows them: the film's frame count, the time keyed
+        assert set(m["doc"]) == {"keys", "playback", "time"}
         assert {**held, **m["doc"]} == doc.to_json()
 
 
@@ -958,3 +960,42 @@ def test_a_picture_over_the_pixel_cap_names_the_cli_option(picture, capsys):
     assert main(["edit", str(picture), "--no-browser", "--max-pixels", "100"]) == 2
     err = capsys.readouterr().err
     assert "pass --max-pixels N" in err and "max_pixels=" in err
+
+
+def test_a_gltf_export_runs_as_a_job_inside_the_root_with_the_films_playback(served, tmp_path):
+    """i22's ``.glb`` export and playback go through the export job and the root's checks."""
+    import pygltflib
+
+    app, _ = served(12)
+    app.document.set_key(0.0)
+    app.document.set_key(0.5)
+    (tmp_path / "theirs.glb").write_bytes(b"glTF not ours")
+    with connect(app) as ws:
+        send(ws, "set_playback", 1, fps=6.0)  # an ordinary, undoable edit
+        assert reply(ws, 1)["doc"]["playback"]["fps"] == 6.0
+        send(ws, "export", 2, path="film.glb")
+        done = _recv_json(ws, "done", timeout=300)
+        assert done["job"] == "export" and "wrote film.glb: 4 frames at 6 fps" in done["message"]
+        assert str(tmp_path) not in done["message"]
+        send(ws, "export", 3, path="film.glb")  # the editor's own file: no question
+        assert _recv_json(ws, "done", timeout=300)["job"] == "export"
+        send(ws, "export", 4, path="theirs.glb")
+        ask = reply(ws, 4)
+        assert ask["type"] == "confirm" and ask["op"] == "export"
+        send(ws, "export", 5, path="../away.glb")
+        assert "outside the editor's folder" in reply(ws, 5)["message"]
+        send(ws, "undo", 6)
+        assert reply(ws, 6)["doc"]["playback"]["fps"] == 12.0
+    gltf = pygltflib.GLTF2().load(str(tmp_path / "film.glb"))
+    assert len(gltf.animations) == 1
+    assert (tmp_path / "theirs.glb").read_bytes() == b"glTF not ours"
+    assert not (tmp_path.parent / "away.glb").exists()
+
+
+def test_os_errors_read_in_words_and_name_no_folder_outside_the_root(picture, tmp_path):
+    app = EditorApp(make_document(picture), output=tmp_path / "o.json", root=tmp_path)
+    outside = FileNotFoundError(2, "No such file or directory", "/elsewhere/secret/a.json")
+    said = app._readable(outside)
+    assert said.startswith("a.json: there is no such file") and "secret" not in said
+    inside = PermissionError(13, "Permission denied", str(tmp_path / "sub" / "b.json"))
+    assert app._readable(inside).startswith("sub/b.json: permission denied")

@@ -6,7 +6,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-__all__ = ["add_edit_parser", "run_edit", "open_document", "build_app"]
+__all__ = ["add_edit_parser", "run_edit", "open_document", "build_app", "check_edit_paths"]
 
 #: Pixels above which the editor warns that the picture is large (each pose renders it).
 LARGE_PICTURE_PIXELS = 4096 * 4096
@@ -137,11 +137,23 @@ def open_document(
     if not 0 <= lv <= 8:
         raise DiffffdError(f"--levels must be in [0, 8]; got {lv}.")
     doc = Document(image=img, image_path=Path(image_path).resolve(), levels=lv, state=state)
-    if src.suffix.lower() == ".json":
-        doc.playback = scene.playback  # the scene's film is kept (saved and exported)
     if state.mesh is not None:
         doc.surface()  # a mesh without a valid surface is refused here (exit 2)
     return doc, output
+
+
+def check_edit_paths(args) -> None:
+    """Refuse a missing input (or ``--image``) and an ``-o`` that is not a ``.json`` scene,
+    before anything heavy is imported (JAX takes seconds to load)."""
+    from diffffd._errors import DiffffdError, OutputError
+
+    for option, path in (("input", args.input), ("--image", args.image)):
+        if path is not None and not Path(path).exists():
+            raise DiffffdError(f"{option} {path}: there is no such file; check the path.")
+    if args.output is not None and Path(args.output).suffix.lower() != ".json":
+        raise OutputError(
+            f"-o {args.output}: the editor saves a scene, a .json file; give -o OUT.json."
+        )
 
 
 def build_app(args):
@@ -206,8 +218,14 @@ def build_app(args):
 
 
 def run_edit(args) -> int:
+    check_edit_paths(args)  # before the server (and JAX) is imported
     from diffffd._editor.server import serve
 
     app = build_app(args)
     serve(app, host=args.host, port=args.port, open_browser=not args.no_browser)
+    doc = app.document
+    if doc.dirty and doc.state.mesh is not None:
+        print(f"diffffd edit: stopped; unsaved work is kept in {app.recovery}.", file=sys.stderr)
+    else:
+        print("diffffd edit: stopped.", file=sys.stderr)
     return 0

@@ -32,12 +32,25 @@ from diffffd._mesh import ControlMesh
 from diffffd._scene import Playback, Scene
 from diffffd._surface import Surface
 
-__all__ = ["Key", "State", "Document", "EditorError", "MAX_UNDO"]
+__all__ = [
+    "Key",
+    "State",
+    "Document",
+    "EditorError",
+    "MAX_UNDO",
+    "EDITOR_PLAYBACK",
+    "playback_changes",
+    "fit_done",
+    "readable",
+]
 
 MAX_UNDO = 200  # at least 100 steps are promised
 #: Keys a document holds at most (every edit carries each key; more: split the film).
 MAX_KEYS = 250
 METHODS = ("cubic", "linear")
+#: The film of a document that has none yet (a picture opened to be meshed): 12 fps, up to
+#: the last key, black behind the object.
+EDITOR_PLAYBACK = Playback(fps=12.0)
 
 
 class EditorError(DiffffdError):
@@ -62,6 +75,10 @@ class State:
     keys: tuple[Pose, ...] = ()  # each with its time and method (see Key)
     pins: tuple[int, ...] = ()
     method: str = "cubic"  # the interpolation of new keys
+    #: How the keys play as a film (saved with the scene, used by the export); None: the
+    #: editor's default, :data:`EDITOR_PLAYBACK`.
+    playback: Playback | None = None
+    time: float = 0.0  # the time shown (the last key set or key gone to); saved
 
 
 def _frozen(a, dtype=np.float64) -> np.ndarray:
@@ -70,7 +87,9 @@ def _frozen(a, dtype=np.float64) -> np.ndarray:
     return out
 
 
-def rest_state(mesh: ControlMesh, *, method: str = "cubic") -> State:
+def rest_state(
+    mesh: ControlMesh, *, method: str = "cubic", playback: Playback | None = None
+) -> State:
     """The state of ``mesh`` posed at rest, with no keys and no pins."""
     return State(
         mesh=mesh,
@@ -78,6 +97,7 @@ def rest_state(mesh: ControlMesh, *, method: str = "cubic") -> State:
         tension=_frozen(mesh.tension),
         normal=_frozen(mesh.normal),
         method=method,
+        playback=playback,
     )
 
 
@@ -144,7 +164,7 @@ def carry_state(state: State, new: ControlMesh, *, keep_tags_of_pose: bool = Tru
     """``state`` with its pose, keys and pins carried onto the new mesh ``new``."""
     old = state.mesh
     if old is None:
-        return rest_state(new, method=state.method)
+        return rest_state(new, method=state.method, playback=state.playback)
     same = _vertex_map(old, new)
     pts = _carry_points(old, new, state.points, same)
     if keep_tags_of_pose:
@@ -185,6 +205,8 @@ def state_json(state: State, *, levels: int, image: str | None) -> dict:
     from diffffd._io.meshfile import mesh_to_json
 
     doc: dict[str, Any] = {"image": image, "levels": levels, "method": state.method}
+    doc["time"] = state.time
+    doc["playback"] = playback_json(state)
     if state.mesh is None:
         doc.update(mesh=None, pose=None, keys=[], pins=[])
         return doc
@@ -196,6 +218,33 @@ def state_json(state: State, *, levels: int, image: str | None) -> dict:
     ]
     doc["pins"] = list(state.pins)
     return doc
+
+
+def playback_json(state: State) -> dict:
+    """The film of a state as the page shows it: the playback's fields, and ``n_frames``,
+    the frame count it gives with the state's keys (``None`` without keys)."""
+    from diffffd._commands.film import keys_past_film
+    from diffffd._scene import playback_times
+
+    pb = state.playback or EDITOR_PLAYBACK
+    bg = pb.background
+    out: dict[str, Any] = {
+        "fps": pb.fps,
+        "frames": pb.frames,
+        "duration": pb.duration,
+        "background": list(bg) if isinstance(bg, tuple) else bg,
+        "antialias": pb.antialias,
+        "n_frames": None,
+        "note": None,
+    }
+    if state.mesh is not None and state.keys:
+        keys = Keyframes(state.mesh, state.keys, method=state.method)
+        try:
+            out["n_frames"] = len(playback_times(keys, pb))
+            out["note"] = keys_past_film(keys, pb)
+        except DiffffdError as exc:  # too many frames: say so instead of a count
+            out["note"] = str(exc)
+    return out
 
 
 # --- the document -----------------------------------------------------------------------------
@@ -227,11 +276,21 @@ class Document:
         self._csr: OrderedDict = OrderedDict()
         self._lock = threading.Lock()
         self._drag_before: State | None = None
+        self._drag_from: np.ndarray | None = None
         self.drag_owner: Any = None  # who drags now (a connection); others are refused
         self._keyframes: tuple | None = None  # (keys, method, Keyframes) of the last scrub
-        #: How the document's keys play (a loaded scene's, else None: the defaults); saved
-        #: with the scene and used by the export.
-        self.playback: Playback | None = None
+
+    @property
+    def playback(self) -> Playback:
+        """How the document's keys play (a loaded scene's, else :data:`EDITOR_PLAYBACK`);
+        saved with the scene and used by the export. Part of the state (undoable through
+        :meth:`set_playback`); setting it replaces the current state's without an undo step."""
+        return self.state.playback or EDITOR_PLAYBACK
+
+    @playback.setter
+    def playback(self, value: Playback | None) -> None:
+        self.state = replace(self.state, playback=value)
+        self.version += 1
 
     # -- derived data (cached per mesh) ---------------------------------------------------
     def surface(self, mesh: ControlMesh | None = None) -> Surface:
@@ -346,14 +405,19 @@ class Document:
         return self.state.mesh
 
     # -- drags (one undo step per drag) ------------------------------------------------------
-    def _begin_drag(self, phase: str, owner) -> State:
+    def _begin_drag(self, phase: str, owner, target=None, vertex: int = 0) -> State:
         """The state a drag started from; one owner drags at a time (another one's drag is
-        refused until the first ends, is cancelled, or its owner leaves)."""
+        refused until the first ends, is cancelled, or its owner leaves). A point's drag
+        (``target``: where it is now) also notes where the point started."""
         if self._drag_before is not None and self.drag_owner is not owner:
             raise EditorError("another window is dragging a point; wait until it lets go.")
         if phase == "start" or self._drag_before is None:
             self._drag_before = self.state
             self.drag_owner = owner
+            # where the drag starts (the page sends the point as it shows it, in float32)
+            if target is not None:
+                start = target if phase == "start" else before_point(self.state, vertex)
+                self._drag_from = start
         return self._drag_before
 
     @property
@@ -373,9 +437,17 @@ class Document:
         connection) holds the drag until it ends."""
         mesh = self._require_mesh()
         _check_vertex(vertex, mesh.n_points)
-        before = self._begin_drag(phase, owner)
+        target = np.array([x, y], dtype=np.float64)
+        before = self._begin_drag(phase, owner, target, vertex)
         if mode == "pose":
-            pts = self._posed_points(before, vertex, np.array([x, y], dtype=np.float64))
+            if phase == "end" and np.array_equal(target, self._drag_from):
+                # a click (a selection) or a drag back to the start: not an edit
+                self._drag_before = self.drag_owner = None
+                if self.state is not before:
+                    self.state = before
+                    self.version += 1
+                return self.state
+            pts = self._posed_points(before, vertex, target)
             cur = replace(self.state, points=_frozen(pts))
             self.state = cur
             if phase == "end":
@@ -477,11 +549,48 @@ class Document:
         return self.commit(carry_state(self.state, new))
 
     # -- topology ---------------------------------------------------------------------------
-    def auto_mesh(self, *, n_points: int, pin_border: bool) -> State:
-        mesh, _ = diffffd.mesh_from_image(
-            self.image, n_points=n_points, pin_border=pin_border, levels=self.levels
+    def auto_mesh(
+        self,
+        *,
+        n_points: int,
+        pin_border: bool,
+        whole: bool | None = None,
+        threshold: float | None = None,
+        dark: bool = False,
+    ) -> State:
+        """Mesh the picture (:meth:`meshed`) and make it the rest mesh (one undo step)."""
+        mesh = self.meshed(
+            n_points=n_points, pin_border=pin_border, whole=whole, threshold=threshold, dark=dark
         )
-        return self.commit(rest_state(mesh, method=self.state.method))
+        return self.commit(rest_state(mesh, method=self.state.method, playback=self.state.playback))
+
+    def meshed(
+        self,
+        *,
+        n_points: int,
+        pin_border: bool,
+        whole: bool | None = None,
+        threshold: float | None = None,
+        dark: bool = False,
+    ) -> ControlMesh:
+        """The picture meshed as ``diffffd mesh`` does (:func:`~diffffd._commands.mesh.auto_mesh`):
+        a photograph whole with a pinned frame, an object on alpha or a plain background (or
+        with a ``threshold`` / ``dark`` object asked for) as its cut-out; ``whole`` decides.
+        The document is not changed (the editor's auto-mesh job runs this outside its lock)."""
+        from diffffd._commands.mesh import auto_mesh
+
+        outline = None
+        if threshold is not None or dark:
+            outline = diffffd.OutlineOptions(threshold=threshold, dark=dark)
+        mesh, _ = auto_mesh(
+            self.image,
+            whole=whole,
+            n_points=n_points,
+            pin_border=pin_border,
+            outline=outline,
+            levels=self.levels,
+        )
+        return mesh
 
     def auto_mesh_stoppable(
         self, *, n_points: int, pin_border: bool, cancel: threading.Event, poll_s: float = 0.05
@@ -500,7 +609,7 @@ class Document:
         if len(points) < 3:
             raise EditorError(f"click at least 3 points to triangulate; got {len(points)}.")
         mesh = diffffd.mesh_from_points(points)
-        return self.commit(rest_state(mesh, method=self.state.method))
+        return self.commit(rest_state(mesh, method=self.state.method, playback=self.state.playback))
 
     def add_point(self, x: float, y: float) -> State:
         mesh = self._require_mesh()
@@ -551,7 +660,7 @@ class Document:
         key = Key(float(time), s.points, s.tension, s.normal, method)
         keys = [k for k in s.keys if k.time != key.time] + [key]
         keys.sort(key=lambda k: k.time)
-        return self.commit(replace(s, keys=tuple(keys)))
+        return self.commit(replace(s, keys=tuple(keys), time=key.time))
 
     def delete_key(self, time: float) -> State:
         keys = tuple(k for k in self.state.keys if k.time != float(time))
@@ -574,6 +683,17 @@ class Document:
             raise EditorError(f"there is no key at time {time:g}; set one there first (K).")
         keys = tuple(replace(k, method=method) if k.time == float(time) else k for k in s.keys)
         return self.commit(replace(s, keys=keys))
+
+    def set_playback(self, **changes) -> State:
+        """Change how the keys play (``fps``, ``frames``, ``duration``, ``background``,
+        ``antialias``; undoable), as ``diffffd animate``'s options change a scene's: a new fps
+        keeps the film's length (see :func:`~diffffd._commands.film.changed_playback`)."""
+        from diffffd._commands.film import changed_playback
+
+        pb = changed_playback(self.playback, **changes)
+        if pb == self.playback:
+            return self.state
+        return self.commit(replace(self.state, playback=pb))
 
     def keyframes(self, state: State | None = None):
         s = self.state if state is None else state
@@ -598,8 +718,25 @@ class Document:
         )
 
     def go_to(self, time: float) -> State:
-        """Pose the document at ``time`` of the keys (undoable)."""
-        return self.commit(self.pose_at(time))
+        """Pose the document at ``time`` of the keys and show that time. Not an edit: no undo
+        step (what is shown changes, not what is keyed), but the document is unsaved."""
+        self.state = replace(self.pose_at(time), time=float(time))
+        self.version += 1
+        return self.state
+
+    def rest_pose(self) -> State:
+        """Put the pose back to the rest pose (points, tensions, normals of the mesh;
+        undoable); the keys stay."""
+        mesh = self._require_mesh()
+        s = self.state
+        return self.commit(
+            replace(
+                s,
+                points=_frozen(mesh.points),
+                tension=_frozen(mesh.tension),
+                normal=_frozen(mesh.normal),
+            )
+        )
 
     def set_pose(self, points, tension, normal) -> State:
         """Replace the pose (e.g. with a fit result); undoable."""
@@ -624,6 +761,7 @@ class Document:
                 "pose": _pose_json(s.points, s.tension, s.normal),
                 "pins": list(s.pins),
                 "method": s.method,
+                "time": s.time,
             }
         }
         return Scene(
@@ -632,7 +770,8 @@ class Document:
             levels=self.levels,
             poses=poses,
             metadata=meta,
-            playback=self.playback,
+            # (its method: the document's, for poses without one of their own)
+            playback=replace(s.playback or EDITOR_PLAYBACK, method=s.method),
         )
 
     def save(self, path: Path) -> Path:
@@ -645,7 +784,6 @@ class Document:
     def load_scene(self, scene) -> State:
         """Replace the document by a loaded :class:`diffffd.Scene` (undoable); its playback
         becomes the document's."""
-        self.playback = scene.playback
         return self.commit(state_from_scene(scene))
 
 
@@ -678,7 +816,9 @@ def state_from_scene(scene) -> State:
             )
         )
     keys.sort(key=lambda k: k.time)
-    state = replace(base, keys=tuple(keys), method=method)
+    # a scene without a playback plays with diffffd animate's defaults: keep them
+    playback = scene.playback if scene.playback is not None else Playback()
+    state = replace(base, keys=tuple(keys), method=method, playback=playback)
     pose = meta.get("pose") if isinstance(meta, dict) else None
     n, k = mesh.n_points, len(mesh.interpolating)
     try:
@@ -695,12 +835,73 @@ def state_from_scene(scene) -> State:
         ten = mesh.tension if p.tension is None else np.asarray(p.tension)
         nor = mesh.normal if p.normal is None else np.asarray(p.normal)
         ok = True
+    time = meta.get("time") if isinstance(meta, dict) else None
+    timed = isinstance(time, int | float) and not isinstance(time, bool) and math.isfinite(time)
+    if ok and keys and not timed:
+        # an older editor's scene: no time shown was saved; show the first key, posed
+        pose = Keyframes(mesh, keys, method=method)(keys[0].time)
+        pts, ten, nor = pose.points, pose.tension, pose.normal
+        time = keys[0].time
+    elif not timed:
+        time = 0.0
+    state = replace(state, time=float(time))
     if ok:
         state = replace(state, points=_frozen(pts), tension=_frozen(ten), normal=_frozen(nor))
     pins = meta.get("pins", []) if isinstance(meta, dict) else []
     if isinstance(pins, list) and all(isinstance(v, int) and 0 <= v < n for v in pins):
         state = replace(state, pins=tuple(sorted(set(pins))))
     return state
+
+
+def playback_changes(fields: dict) -> dict:
+    """The :meth:`Document.set_playback` changes of a ``set_playback`` message's fields
+    (``None``: not given; ``frames`` 0: none; ``background`` ``"none"``: black)."""
+    out = {k: v for k, v in fields.items() if v is not None}
+    if out.get("frames") == 0:
+        out["frames"] = None
+    if out.get("background") == "none":
+        out["background"] = None
+    return out
+
+
+def before_point(state: State, vertex: int) -> np.ndarray:
+    """The posed position of ``vertex`` in ``state`` (where a drag of it starts)."""
+    return np.array(state.points[vertex], dtype=np.float64)
+
+
+def readable(exc: BaseException, *, show=str) -> str:
+    """One line for the page about a refused request: a :class:`~diffffd.DiffffdError` says
+    itself; an operating-system error names the file (as ``show`` writes it: the editor shows
+    paths relative to its root) and what is wrong in words (``nope.json: no such file``), not
+    ``[Errno 2] ...``."""
+    if isinstance(exc, OSError) and not isinstance(exc, DiffffdError):
+        where = show(exc.filename) if exc.filename is not None else "the file"
+        if isinstance(exc, FileNotFoundError):
+            return f"{where}: there is no such file or folder; check the path."
+        if isinstance(exc, PermissionError):
+            return f"{where}: permission denied; choose a file you may read and write."
+        if isinstance(exc, IsADirectoryError):
+            return f"{where}: it is a folder; give a file's path."
+        why = (exc.strerror or "the operating system refused it").lower()
+        return f"{where}: {why}."
+    return str(exc)
+
+
+def fit_done(result, seq: int) -> dict:
+    """The ``done`` message of a fit applied as the pose: its outcome in plain words, its
+    ``success`` and its ``warnings`` (:class:`diffffd.FitWarning` messages), which the page
+    shows as an error."""
+    said = "fit applied as the pose (undo takes it back)"
+    if not result.success:
+        said = f"fit applied as the pose, but it did not succeed: {result.message}"
+    return {
+        "type": "done",
+        "job": "fit",
+        "seq": seq,
+        "message": said,
+        "success": bool(result.success),
+        "warnings": list(result.warnings),
+    }
 
 
 def _check_method(method: str) -> None:

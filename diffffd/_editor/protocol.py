@@ -95,7 +95,13 @@ OPS: dict[str, dict[str, tuple]] = {
     },
     "toggle_tag": {"vertex": _VERTEX},
     "toggle_pin": {"vertex": _VERTEX},
-    "auto_mesh": {"n_points": ("int", 8, 20000), "pin_border": ("bool",)},
+    "auto_mesh": {
+        "n_points": ("int", 8, 20000),
+        "pin_border": ("bool",),
+        "whole": ("enum", ("auto", "whole", "object")),
+        "threshold": ("num", 0.0, 1.0),
+        "dark": ("bool",),
+    },
     "triangulate": {"points": ("xy", MAX_CLICK_POINTS)},
     "add_point": {"x": _COORD, "y": _COORD},
     "remove_point": {"vertex": _VERTEX},
@@ -108,10 +114,19 @@ OPS: dict[str, dict[str, tuple]] = {
     "set_key_method": {"time": ("num", 0.0, 1e5), "method": ("enum", ("cubic", "linear"))},
     "scrub": {"time": ("num", -1e5, 1e5)},
     "go_to": {"time": ("num", -1e5, 1e5)},
+    "rest_pose": {},
     "save": {"path": ("str", MAX_PATH), "overwrite": ("bool",)},
     "open": {"path": ("str", MAX_PATH)},
     "recover": {},
     "export": {"path": ("str", MAX_PATH), "fps": ("num", 0.1, 240.0), "overwrite": ("bool",)},
+    # how the keys play (saved, exported); a field left out stays as it is; frames 0: up to
+    # the last key; background "none": black (transparent with alpha)
+    "set_playback": {
+        "fps": ("num", 0.1, 1000.0),
+        "frames": ("int", 0, 100_000),
+        "background": ("enum", ("source", "none")),
+        "antialias": ("int", 1, 16),
+    },
     "fit": {
         "target": ("str", MAX_PATH),
         "landmarks": ("xy4", 1000),
@@ -124,7 +139,9 @@ OPS: dict[str, dict[str, tuple]] = {
 # Fields that may be left out (with their default).
 OPTIONAL: dict[str, dict[str, Any]] = {
     "save": {"path": "", "overwrite": False},
-    "export": {"fps": 12.0, "overwrite": False},
+    "auto_mesh": {"whole": "auto", "threshold": None, "dark": False},
+    "export": {"fps": None, "overwrite": False},  # fps None: the document's playback
+    "set_playback": {"fps": None, "frames": None, "background": None, "antialias": None},
     "cancel": {"id": 0},
     "fit": {"landmarks": [], "max_steps": 100},
 }

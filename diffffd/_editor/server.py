@@ -45,7 +45,14 @@ from starlette.routing import Route, WebSocketRoute
 from starlette.websockets import WebSocket, WebSocketDisconnect
 
 from diffffd import DiffffdError
-from diffffd._editor.document import Document, EditorError, rest_state
+from diffffd._editor.document import (
+    Document,
+    EditorError,
+    fit_done,
+    playback_changes,
+    readable,
+    rest_state,
+)
 from diffffd._editor.paths import Root, check_regular
 from diffffd._editor.protocol import (
     MAX_MESSAGE_BYTES,
@@ -557,7 +564,8 @@ class EditorApp:
                     await self.handle(c, op, seq, fields)
                 except (DiffffdError, OSError) as exc:
                     seq = _seq_of(data)
-                    await self._send_json(c, {"type": "error", "seq": seq, "message": str(exc)})
+                    msg = {"type": "error", "seq": seq, "message": self._readable(exc)}
+                    await self._send_json(c, msg)
                 except Exception as exc:  # a bug must not take the server down
                     seq = _seq_of(data)
                     msg = (
@@ -610,6 +618,8 @@ class EditorApp:
             "image": str(d.image_path),
             "levels": d.levels,
             "method": s.method,
+            "time": s.time,
+            "playback": (s.playback, s.keys),  # its frame count follows the keys
             "mesh": s.mesh,
             "pose": (s.points, s.tension, s.normal),
             "keys": s.keys,
@@ -621,7 +631,8 @@ class EditorApp:
             if name not in self._part_cache or not _same(self._part_cache[name][0], src)
         ]
         if stale:  # the keys (the bulk of a long film) are written only when they changed
-            doc = d.to_json(s if "keys" in stale else dataclasses.replace(s, keys=()))
+            whole = "keys" in stale or "playback" in stale
+            doc = d.to_json(s if whole else dataclasses.replace(s, keys=()))
             for name in stale:
                 self._part_cache[name] = (sources[name], doc[name])
         return {name: self._part_cache[name] for name in sources}
@@ -858,6 +869,10 @@ class EditorApp:
             d.set_key_method(f["time"], f["method"])
         elif op == "go_to":
             d.go_to(f["time"])
+        elif op == "set_playback":
+            d.set_playback(**playback_changes(f))
+        elif op == "rest_pose":
+            d.rest_pose()
         else:  # pragma: no cover (OPS and this switch disagree)
             raise EditorError(f"op {op!r} is not handled.")
 
@@ -1038,18 +1053,40 @@ class EditorApp:
                 async with self.lock:
                     message = self._apply(op, state, result)
                     await self._publish(seq)
-            await self._broadcast_json({"type": "done", "job": op, "seq": seq, "message": message})
+            done = {"type": "done", "job": op, "seq": seq, "message": message}
+            if op == "fit":  # its success and FitWarnings, in plain words
+                done = fit_done(result, seq)
+            await self._broadcast_json(done)
         except _Cancelled:
             await self._broadcast_json(
                 {"type": "cancelled", "job": op, "seq": seq, "message": f"{op} cancelled"}
             )
         except Exception as exc:
             await self._broadcast_json(
-                {"type": "error", "job": op, "seq": seq, "message": f"{op} failed: {exc}"}
+                {
+                    "type": "error",
+                    "job": op,
+                    "seq": seq,
+                    "message": f"{op} failed: {self._readable(exc)}",
+                }  # fmt: skip
             )
         finally:
             if self.jobs.get(op) is job:
                 del self.jobs[op]
+
+    def _readable(self, exc: BaseException) -> str:
+        """:func:`~diffffd._editor.document.readable` with a file named as the page shows it
+        (relative to the root; only its name when it lies outside the root)."""
+        return readable(exc, show=self._show_name)
+
+    def _show_name(self, name) -> str:
+        p = Path(os.fsdecode(name))
+        if not p.is_absolute():
+            return p.as_posix()
+        try:
+            return p.relative_to(self.root.folder).as_posix()
+        except ValueError:
+            return p.name
 
     def _plan_job(self, op: str, f: dict):
         """Check a job's paths and limits before it starts (a thread: stat may block): the
@@ -1065,12 +1102,16 @@ class EditorApp:
         if op == "fit":
             return self.root.for_reading(f["target"], what="picture") if f["target"] else None
         if op == "export":
-            from diffffd._io.film import output_kind
+            if Path(str(f["path"]).strip()).suffix.lower() == ".glb":  # glTF: one file
+                out, ask = self.root.for_writing(f["path"], what="export", overwrite=f["overwrite"])
+                frames, new = None, False
+            else:
+                from diffffd._io.film import output_kind
 
-            kind = output_kind(f["path"])
-            out, frames, new, ask = self.root.check_export(
-                f["path"], kind=kind, overwrite=f["overwrite"]
-            )
+                kind = output_kind(f["path"])
+                out, frames, new, ask = self.root.check_export(
+                    f["path"], kind=kind, overwrite=f["overwrite"]
+                )
             if ask:
                 return (
                     f"{self.root.show(out)} exists and was not written by this editor; replace it?"
@@ -1085,26 +1126,25 @@ class EditorApp:
         if op == "fit":
             if d.state.mesh is not state.mesh:
                 raise EditorError("the mesh changed while the fit ran; its result was dropped.")
-            d.set_pose(*result)
+            d.set_pose(result.points, result.tension, result.normal)
             return "fit applied as the pose"
         if op == "auto_mesh":
-            d.commit(rest_state(result, method=d.state.method))
+            d.commit(rest_state(result, method=d.state.method, playback=d.state.playback))
             return f"auto-mesh made {result.n_points} control points"
         d.load_scene(result)  # open
         return "opened"
 
     def _auto_mesh(self, state, f: dict, plan, progress, cancel: threading.Event):
-        """Mesh in a thread, or (a large mesh) in a worker process, stopped as soon as the
-        job is cancelled."""
-        import diffffd
+        """Mesh as ``diffffd mesh`` does, in a thread, or (a large cut-out with the default
+        outline) in a worker process, stopped as soon as the job is cancelled."""
+        from diffffd._commands.mesh import meshes_whole
 
         d = self.document
         progress(0, 1, f"meshing about {f['n_points']} points")
-        if f["n_points"] < self.limits.worker_mesh_points:
-            mesh, _ = diffffd.mesh_from_image(
-                d.image, n_points=f["n_points"], pin_border=f["pin_border"], levels=d.levels
-            )
-        else:
+        whole = {"auto": None, "whole": True, "object": False}[f["whole"]]
+        default_outline = f["threshold"] is None and not f["dark"]
+        large = f["n_points"] >= self.limits.worker_mesh_points
+        if large and default_outline and not meshes_whole(d.image, whole, f["pin_border"]):
             mesh = d.auto_mesh_stoppable(
                 n_points=f["n_points"],
                 pin_border=f["pin_border"],
@@ -1113,6 +1153,14 @@ class EditorApp:
             )
             if mesh is None:
                 raise _Cancelled("auto_mesh")
+        else:
+            mesh = d.meshed(
+                n_points=f["n_points"],
+                pin_border=f["pin_border"],
+                whole=whole,
+                threshold=f["threshold"],
+                dark=f["dark"],
+            )
         d.surface(mesh)  # built here, outside the lock
         progress(1, 1, "meshed")
         return mesh
@@ -1126,17 +1174,31 @@ class EditorApp:
     def _export(self, state, f: dict, plan, progress) -> str:
         """Write the keyed film by the job ``diffffd animate`` runs (the command layer's
         :func:`~diffffd._commands.film.write_scene_animation`): the document's scene, played by
-        its playback at the fps asked for. A cancelled or failed export removes the frames it
-        wrote (and the frames folder it made)."""
-        from diffffd._commands.film import playback_with, write_scene_animation
+        its playback (at the fps asked for, if any: the film keeps its length); a ``.glb``
+        path bakes the glTF film (``diffffd export``). A cancelled or failed export removes the
+        frames it wrote (and the frames folder it made)."""
+        from diffffd._commands.film import keys_past_film, playback_with, write_scene_animation
         from diffffd._scene import playback_times
 
         out, frames, new = plan
-        scene = self.document.scene(state)
-        playback = playback_with(scene, fps=f["fps"])
+        scene = self.document.scene(state)  # with the document's playback
+        playback = playback_with(scene, **({} if f["fps"] is None else {"fps": f["fps"]}))
         keys = self.document.keyframes(state)  # refuses a scene without keys before any work
         total = len(playback_times(keys, playback))
         progress(0, total, "rendering")
+        if frames is None:  # a glTF film (diffffd export), written atomically
+            from diffffd._commands.export import write_scene_gltf
+
+            done = write_scene_gltf(
+                out,
+                scene,
+                image=self.document.image,
+                playback=playback,
+                on_frame=lambda i: progress(i + 1, total, "baking"),
+            )
+            self.root.written.add(out)
+            shown = self.root.show(done.path)
+            return f"wrote {shown}: {done.n_frames} frames at {playback.fps:g} fps (glTF)"
         try:
             result = write_scene_animation(
                 out,
@@ -1150,9 +1212,11 @@ class EditorApp:
             _remove_frames(frames, remove_folder=new)
             raise
         self.root.written.add(out)
-        return (
+        note = keys_past_film(keys, playback)
+        said = (
             f"wrote {self.root.show(result.path)}: {result.n_frames} frames at {playback.fps:g} fps"
         )
+        return said + (f"; note: {note}" if note else "")
 
     def _fit(self, state, f: dict, plan, progress):
         """Fit by the job ``diffffd fit`` runs (:func:`~diffffd._commands.fit.fit_scene`,
@@ -1170,10 +1234,11 @@ class EditorApp:
             landmarks=landmarks,
             settings=FitSettings(max_steps=f["max_steps"]),
             progress=progress,  # per pyramid level; raises when cancelled
+            pinned={p: state.points[p] for p in state.pins},  # pins hold (constraints)
         )
         if not f["target"]:
             progress(1, 1, res.message)
-        return np.asarray(res.points), np.asarray(res.tension), np.asarray(res.normal)
+        return res
 
 
 #: Control points auto-mesh makes at most in the editor (more: ``diffffd mesh``).

@@ -128,10 +128,24 @@ async function start() {
     setDoc(m);
     $('undo').disabled = !m.undo;
     $('redo').disabled = !m.redo;
-    $('history').textContent = `${m.undo} / ${m.redo}${m.dirty ? ' (unsaved)' : ''}`;
+    $('undo').textContent = `Undo (${m.undo})`;
+    $('redo').textContent = `Redo (${m.redo})`;
+    $('undo').title = `Ctrl+Z: ${m.undo} edit${m.undo === 1 ? '' : 's'} to undo`;
+    $('redo').title = `Ctrl+Shift+Z: ${m.redo} edit${m.redo === 1 ? '' : 's'} to redo`;
+    $('history').textContent = m.dirty ? 'unsaved' : 'saved';
+    if (m.doc && m.doc.time !== hooks.docTime) {  // a time the document shows (opened, gone to)
+      hooks.docTime = m.doc.time;
+      if (typeof m.doc.time === 'number') timeline.showTime(m.doc.time);
+    }
     $('recover').hidden = !m.recovery;
     $('discard-recover').hidden = !m.recovery;
     if (!$('file-path').value) $('file-path').value = m.output;
+    const backdrop = !!(m.doc.playback && m.doc.playback.background === 'source');
+    if (backdrop !== S.overlays.backdrop) {
+      S.overlays.backdrop = backdrop;
+      $('ov-backdrop').checked = backdrop;
+      redraw();
+    }
     showSelection();
     // (a drag another window ended stays said until this page's next click)
     if (!ui.sticky && (!$('status').classList.contains('error') || m.version !== prev)) ui.status('');
@@ -210,7 +224,13 @@ async function start() {
     if (window.confirm(String(m.message))) net.send(m.op, m.fields);
     else ui.status('not overwritten');
   });
-  net.on('done', (m) => { hooks.done.push(m); ui.status(m.message); });
+  net.on('done', (m) => {
+    hooks.done.push(m);
+    // a fit that did not succeed, or whose inputs look wrong, says so as an error
+    const warned = m.success === false || (m.warnings && m.warnings.length > 0);
+    const extra = m.warnings && m.warnings.length && m.success !== false ? ` (warning: ${m.warnings.join(' ')})` : '';
+    ui.status(m.message + extra, warned);
+  });
   net.on('closed', () => ui.status('disconnected from the editor server; restart `diffffd edit`', true));
 
   onChange((what) => {
@@ -238,10 +258,14 @@ async function start() {
   $('mode-pose').addEventListener('click', () => ui.setMode('pose'));
   $('undo').addEventListener('click', () => net.send('undo'));
   $('redo').addEventListener('click', () => net.send('redo'));
+  $('rest-pose').addEventListener('click', () => net.send('rest_pose'));
   $('auto-mesh').addEventListener('click', () => {
     const n = ui.int('n-points', 60);
     ui.status('meshing ...');
-    net.send('auto_mesh', { n_points: n, pin_border: ui.checked('pin-border') });
+    const msg = { n_points: n, pin_border: ui.checked('pin-border'), whole: $('mesh-what').value, dark: ui.checked('dark') };
+    const th = $('threshold').value.trim();
+    if (th !== '') msg.threshold = Number(th);
+    net.send('auto_mesh', msg);
   });
   $('triangulate').addEventListener('click', () => tools.finish());
   $('apply-tag').addEventListener('click', () => {
@@ -251,7 +275,13 @@ async function start() {
     if (!(tension > 0) || !Number.isFinite(normal)) { ui.status('tension must be > 0 and normal a number', true); return; }
     net.send('set_tag', { vertex: v, tension, normal, target: S.mode });
   });
-  for (const name of ['mesh', 'ghosts', 'border', 'folds', 'backdrop']) {
+  // the backdrop is the film's background (saved, exported): the document decides it
+  $('ov-backdrop').addEventListener('change', () => {
+    S.overlays.backdrop = $('ov-backdrop').checked;
+    timeline.sendPlayback({ background: S.overlays.backdrop ? 'source' : 'none' });
+    redraw();
+  });
+  for (const name of ['mesh', 'ghosts', 'border', 'folds']) {
     $(`ov-${name}`).addEventListener('change', () => { S.overlays[name] = $(`ov-${name}`).checked; redraw(); });
   }
   $('save').addEventListener('click', () => ui.save());

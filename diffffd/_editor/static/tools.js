@@ -114,7 +114,7 @@ export class Tools {
     // drag
     S.selected = v;
     const p = shownPoints()[v];
-    S.drag = { vertex: v, dx: p[0] - x, dy: p[1] - y, x: p[0], y: p[1], moved: false };
+    S.drag = { vertex: v, dx: p[0] - x, dy: p[1] - y, x: p[0], y: p[1], moved: false, cx: e.clientX, cy: e.clientY };
     this.canvas.setPointerCapture(e.pointerId);
     this.send('drag', { phase: 'start', vertex: v, x: p[0], y: p[1], mode: S.mode }, e.timeStamp, true);
     changed('selection');
@@ -132,6 +132,7 @@ export class Tools {
       return;
     }
     const d = S.drag;
+    if (!d.moved && last.clientX === d.cx && last.clientY === d.cy) return;  // not moved yet
     d.x = x + d.dx; d.y = y + d.dy; d.moved = true;
     if (S.mode === 'rest') { changed('drag'); return; }
     this.send('drag', { phase: 'move', vertex: d.vertex, x: d.x, y: d.y, mode: 'pose' }, e.timeStamp);
@@ -151,10 +152,10 @@ export class Tools {
     }
     const d = S.drag;
     if (!d) return;
-    if (e.type === 'pointerup') {
+    if (e.type === 'pointerup' && (d.moved || e.clientX !== d.cx || e.clientY !== d.cy)) {
       const [x, y] = this.toImage(e);
       d.x = x + d.dx; d.y = y + d.dy;
-    }
+    }  // (a click without a move ends where it started: a selection, not an edit)
     this.flushThen('drag', { phase: 'end', vertex: d.vertex, x: d.x, y: d.y, mode: S.mode });
     S.drag = null;
   }
@@ -224,10 +225,14 @@ export class Tools {
     const t = e.target;
     const k = e.key.toLowerCase();
     const mod = e.ctrlKey || e.metaKey;
-    if (t && (t.tagName === 'INPUT' || t.tagName === 'SELECT' || t.tagName === 'TEXTAREA')) {
+    if (isTextField(t)) {  // typing: only Ctrl+S, and Escape leaves the field
       if (mod && k === 's') { e.preventDefault(); this.ui.save(); }
+      if (k === 'escape') { t.blur(); this.canvas.focus({ preventScroll: true }); }
       return;
     }
+    // any other control (a button, the slider, a checkbox) keeps the shortcuts; Space and
+    // Enter are the editor's, not a press of the focused button
+    if (t && t !== this.canvas && (k === ' ' || k === 'enter') && !mod) e.preventDefault();
     if (mod && k === 'z') { e.preventDefault(); this.net.send(e.shiftKey ? 'redo' : 'undo'); return; }
     if (mod && k === 'y') { e.preventDefault(); this.net.send('redo'); return; }
     if (mod && k === 's') { e.preventDefault(); this.ui.save(); return; }
@@ -244,6 +249,14 @@ export class Tools {
       this.net.send('remove_point', { vertex: S.selected });
     }
   }
+}
+
+// fields that take typed text: while one has focus, letters are text, not shortcuts
+const TEXT_TYPES = new Set(['text', 'number', 'search', 'email', 'url', 'password', 'tel']);
+function isTextField(t) {
+  if (!t || !t.tagName) return false;
+  if (t.isContentEditable || t.tagName === 'TEXTAREA') return true;
+  return t.tagName === 'INPUT' && TEXT_TYPES.has((t.type || 'text').toLowerCase());
 }
 
 function segDist(x, y, p, q) {
