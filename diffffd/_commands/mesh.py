@@ -44,7 +44,9 @@ def meshes_whole(picture, whole: bool | None, pin_border: bool | None = None, *,
         >>> import numpy as np
         >>> meshes_whole(np.random.default_rng(0).random((32, 40)), None)
         True
-        >>> meshes_whole(np.zeros((32, 40)), None), meshes_whole(np.zeros((32, 40)), True)
+        >>> drawing = np.ones((32, 40))  # a dark box on a plain white background
+        >>> drawing[8:24, 10:30] = 0.2
+        >>> meshes_whole(drawing, None), meshes_whole(drawing, True)
         (False, True)
     """
     if whole is not None:
