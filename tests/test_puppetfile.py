@@ -36,7 +36,9 @@ def layered():
         (40, 40),
         [
             Layer("torso", _blob(30, 20, 0), offset=(10, 5)),
-            Layer("arm", _blob(10, 22, 1), offset=(15, 14), opacity=0.75, group=("limbs",)),
+            # 0.6 is 153/255: the same after a PSD's 8 bits, so the ORA and PSD puppets are
+            # the same program (compiled once)
+            Layer("arm", _blob(10, 22, 1), offset=(15, 14), opacity=0.6, group=("limbs",)),
             Layer("eye", _blob(8, 8, 2), offset=(14, 8), visible=False),
         ],
     )
@@ -140,7 +142,7 @@ def test_a_1x_scene_loads_as_a_one_part_puppet_and_plays_alike(tmp_path):
     scene = Scene(
         mesh,
         image=tmp_path / "pic.png",
-        levels=2,
+        levels=1,
         poses=[Pose(time=0.0), Pose(moved, time=1.0)],
         playback=Playback(fps=2, background=0.0),
     )

@@ -11,12 +11,27 @@ from hypothesis import given
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
+from diffffd._animate import RenderSettings
 from diffffd._io.layers import read_layers, write_ora
 from diffffd._keyframes import Pose
 from diffffd._mesh import ControlMesh
-from diffffd._puppet import Layer, LayeredImage, OrderKey, Part, Puppet, puppet_from_layers
+from diffffd._puppet import (
+    Layer,
+    LayeredImage,
+    OrderKey,
+    Part,
+    Puppet,
+    part_poses,
+    puppet_from_layers,
+)
 from diffffd._render import render_mesh
-from diffffd._rig import PuppetProgram, bind_points, composite, render_puppet
+from diffffd._rig import (
+    PuppetProgram,
+    bind_points,
+    composite,
+    puppet_program_for,
+    render_puppet,
+)
 from diffffd._surface import Surface
 
 S = 32  # canvas side
@@ -26,12 +41,27 @@ _control = jax.jit(lambda program, p, t, a: program.control_points(p, t, a))
 _layers = jax.jit(lambda program, fine: program.layers(fine))
 
 
+# The rest layers in one compiled call (one compile per program, not two).
+def _rest_fine_and_layers(program):
+    fine = program.control_points(*program.rest_pose())[1]
+    return fine, program.layers(fine)
+
+
+_rest_layers = jax.jit(_rest_fine_and_layers)
+
+
 def control_points(program, points, tension, normal):
     return _control(program, tuple(points), tuple(tension), tuple(normal))
 
 
 def layers_of(program, fine):
     return _layers(program, tuple(fine))
+
+
+def rest_layers(program):
+    """The fine rest positions of the parts and their layers, in one compiled call."""
+    fine, layers = _rest_layers(program)
+    return fine, np.asarray(layers)
 
 
 def grid_mesh(x0, y0, x1, y1, nx=3, ny=3):
@@ -160,24 +190,24 @@ def test_gradients_through_a_two_level_chain(chain):
 
     pose = np.asarray(rest[0]) + np.random.default_rng(3).normal(0, 1, (9, 2))
     check_grads(hand_positions, (jnp.asarray(pose),), order=1, modes=("rev", "fwd"))
-    g = jax.jacrev(lambda p: hand_positions(p).sum())(jnp.asarray(pose))
-    assert float(jnp.abs(g).sum()) > 0  # the hand depends on the body
+    moved = np.asarray(hand_positions(jnp.asarray(pose + [1.0, 0.0])))
+    assert np.abs(moved - np.asarray(hand_positions(jnp.asarray(pose)))).max() > 0.1  # it follows
 
 
 def test_order_key_switches_at_its_time_and_changes_only_the_overlap():
     a = Part("a", grid_mesh(2, 2, 20, 20), picture(4))
     b = Part("b", grid_mesh(12, 12, 30, 30), picture(5))
     puppet = Puppet([a, b], (S, S), levels=1, order_keys=[OrderKey(1.0, ["b", "a"])])
-    frames = dict(render_puppet(puppet, [0.0, 1.0 - 1e-6, 1.0]))
+    render = RenderSettings(batch_size=3)
+    frames = dict(render_puppet(puppet, [0.0, 1.0 - 1e-6, 1.0], render=render))
     assert np.array_equal(frames[0], frames[1])
     # drawn in boxes (render_puppet) or on the whole canvas: the same frames
-    whole = dict(render_puppet(puppet, [0.0, 1.0 - 1e-6, 1.0], program=PuppetProgram.build(puppet)))
+    program = PuppetProgram.build(puppet)
+    whole = dict(render_puppet(puppet, [0.0, 1.0 - 1e-6, 1.0], render=render, program=program))
     for i in range(3):
         assert np.mean(np.any(np.abs(whole[i] - frames[i]) > 1e-9, -1)) < 0.01
     before, after = frames[1], frames[2]
-    program = PuppetProgram.build(puppet)
-    _, fine = control_points(program, *program.rest_pose())
-    alpha = np.asarray(layers_of(program, fine))[..., 3]
+    alpha = rest_layers(program)[1][..., 3]
     overlap = (alpha[0] > 0) & (alpha[1] > 0)
     changed = np.any(before != after, axis=-1)
     assert changed.any() and not (changed & ~overlap).any()
@@ -188,8 +218,7 @@ def test_a_clipped_part_has_no_alpha_where_its_clip_has_none():
     pupil = Part("pupil", grid_mesh(14, 10, 28, 24), picture(7), clip="white")
     puppet = Puppet([eye_white, pupil], (S, S), levels=1)
     program = PuppetProgram.build(puppet)
-    _, fine = control_points(program, *program.rest_pose())
-    layers = np.asarray(layers_of(program, fine))
+    fine, layers = rest_layers(program)
     white = np.asarray(program.renderers[0](fine[0], program.images[0]))[..., 3]
     assert (layers[1][..., 3][white == 0] == 0).all()
     assert (layers[1][..., 3] > 0).any() and (layers[0] == 0).all()  # the hidden clip not drawn
@@ -249,10 +278,13 @@ def test_moving_the_arm_reveals_the_torso_of_a_three_layer_ora(tmp_path):
     arm_part = puppet.parts[2]
     lifted = arm_part.mesh.points + [0.0, 30.0]  # the arm swings down, off the torso
     puppet = puppet.replace_part("arm", poses=[Pose(time=0.0), Pose(lifted, time=1.0)])
-    rest, moved = (f for _, f in render_puppet(puppet, [0.0, 1.0]))
-    program = PuppetProgram.build(puppet)
-    _, fine = control_points(program, *program.rest_pose())
-    arm_alpha = np.asarray(layers_of(program, fine))[2][..., 3]
+    # the program render_puppet builds (parts drawn in their boxes), kept for the layers
+    program = puppet_program_for(
+        puppet, [part_poses(p, np.array([0.0, 1.0])) for p in puppet.parts]
+    )
+    frames = render_puppet(puppet, [0.0, 1.0], render=RenderSettings(batch_size=2), program=program)
+    rest, moved = (f for _, f in frames)
+    arm_alpha = rest_layers(program)[1][2][..., 3]
     torso_canvas = np.zeros((h, w, 4))
     torso_canvas[12:52, 20:44] = pic.layers[1].image
     solid = torso_canvas[..., 3] == 1
