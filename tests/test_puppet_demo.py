@@ -2,27 +2,20 @@
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 from PIL import Image
 
 from diffffd._cli import main
-from diffffd._commands import puppet_demo
 from diffffd._io.layers import read_layers
 from diffffd._io.puppetfile import load_puppet
 
 
-def test_demo_puppet_writes_a_layered_character_that_replays(tmp_path, capsys, monkeypatch):
-    # the same demo on a smaller canvas (the CLI's path, a quarter of the pixels)
-    small = functools.partial(puppet_demo.write_puppet_demo, size=128)
-    monkeypatch.setattr(puppet_demo, "write_puppet_demo", small)
+def test_demo_puppet_writes_a_layered_character_that_replays(tmp_path, capsys):
     out = tmp_path / "demo"
     args = ["demo", "--puppet", "-o", str(out), "--levels", "1", "--fps", "2", "--duration", "2"]
     assert main([*args, "--no-progress"]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["character.ora", "puppet.gif", "puppet.json"]
     pic = read_layers(out / "character.ora")
-    assert pic.shape == (128, 128)
     puppet = load_puppet(out / "puppet.json")
     assert [la.name for la in pic.layers] == list(puppet.names)
     assert puppet.parts[puppet.index("arm")].parent == "torso"

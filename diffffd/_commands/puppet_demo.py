@@ -45,46 +45,39 @@ def _soft(mask_distance: np.ndarray) -> np.ndarray:
     return np.clip(0.5 - mask_distance, 0.0, 1.0)
 
 
-def character_layers(size: int = _S) -> LayeredImage:
-    """The demo character's layers on a ``size`` x ``size`` canvas (default 256; the drawing
-    is laid out on 256 and scaled; see the module docstring)."""
+def character_layers() -> LayeredImage:
+    """The demo character's layers on a 256 x 256 canvas (see the module docstring)."""
     from diffffd._demo import astronaut_image
 
-    n = int(size)
-    k = n / _S  # canvas pixels per layout unit
     photo = astronaut_image()
-    yy, xx = np.mgrid[:n, :n].astype(np.float64) / k  # in layout units
-
-    def soft(d: np.ndarray) -> np.ndarray:  # one canvas pixel of soft edge
-        return _soft(d * k)
-
-    back = _resized(photo, (n, n)) * 0.35 + 0.1
-    suit = _resized(photo[300:512, 60:380], (n, n))
+    yy, xx = np.mgrid[:_S, :_S].astype(np.float64)
+    back = _resized(photo, (_S, _S)) * 0.35 + 0.1
+    suit = _resized(photo[300:512, 60:380], (_S, _S))
     # torso: an ellipse, all of it painted (also under the arm)
     d = (np.hypot((xx - 128) / 52, (yy - 175) / 72) - 1) * 52
-    torso = np.dstack([suit, soft(d)])
+    torso = np.dstack([suit, _soft(d)])
     # head: a disc of the face
-    face = _resized(photo[30:190, 150:310], (n, n))
+    face = _resized(photo[30:190, 150:310], (_S, _S))
     d = np.hypot(xx - 128, yy - 68) - 44
-    head = np.dstack([np.roll(face, (round(-60 * k), 0), (0, 1)), soft(d)])
+    head = np.dstack([np.roll(face, (-60, 0), (0, 1)), _soft(d)])
     # arm: a capsule from the shoulder to the right, tinted orange
     t = np.clip((xx - 150) / 70, 0, 1)
     d = np.hypot(xx - (150 + 70 * t), yy - 132) - 13
-    arm_colour = np.roll(suit, (round(40 * k), round(-30 * k)), (0, 1)) * [1.0, 0.6, 0.3]
-    arm = np.dstack([np.clip(arm_colour + [0.25, 0.1, 0.0], 0, 1), soft(d)])
+    arm_colour = np.roll(suit, (40, -30), (0, 1)) * [1.0, 0.6, 0.3] + [0.25, 0.1, 0.0]
+    arm = np.dstack([np.clip(arm_colour, 0, 1), _soft(d)])
     # shine: a soft vertical stripe over the face
     d = np.abs(xx - 100) - 6
-    shine = np.dstack([np.ones((n, n, 3)), 0.6 * soft(d) * (np.abs(yy - 68) < 50)])
+    shine = np.dstack([np.ones((_S, _S, 3)), 0.6 * _soft(d) * (np.abs(yy - 68) < 50)])
 
     def crop(image: np.ndarray, name: str) -> Layer:
         """The image cut to its alpha's bounding box (with a margin), at that offset."""
         rows, cols = np.flatnonzero(image[..., 3].any(1)), np.flatnonzero(image[..., 3].any(0))
-        y0, y1 = max(rows[0] - 2, 0), min(rows[-1] + 3, n)
-        x0, x1 = max(cols[0] - 2, 0), min(cols[-1] + 3, n)
+        y0, y1 = max(rows[0] - 2, 0), min(rows[-1] + 3, _S)
+        x0, x1 = max(cols[0] - 2, 0), min(cols[-1] + 3, _S)
         return Layer(name, image[y0:y1, x0:x1].astype(np.float32), offset=(int(x0), int(y0)))
 
     return LayeredImage(
-        (n, n),
+        (_S, _S),
         [
             Layer("background", back.astype(np.float32)),
             crop(torso, "torso"),
@@ -112,7 +105,6 @@ def character_puppet(
         parents={"head": "torso", "arm": "torso", "shine": "head"},
         clips={"shine": "head"},
     )
-    k = picture.shape[0] / _S  # the canvas's pixels per layout unit
     d = float(duration)
     times = [0.0, d * 0.3, d * 0.6, d]
     torso = puppet.parts[puppet.index("torso")].mesh.points
@@ -120,14 +112,10 @@ def character_puppet(
     arm = puppet.parts[puppet.index("arm")].mesh.points
     swing = [0.0, 1.1, 0.4, 1.2]  # radians, clockwise on screen: the arm swings down
     shine = puppet.parts[puppet.index("shine")].mesh.points
-    slide = [0.0, 28.0 * k, 56.0 * k, 0.0]
+    slide = [0.0, 28.0, 56.0, 0.0]
     keys = {
-        "torso": [
-            Pose(_turned(torso, a, HIPS * k), time=t) for a, t in zip(sway, times, strict=True)
-        ],
-        "arm": [
-            Pose(_turned(arm, a, SHOULDER * k), time=t) for a, t in zip(swing, times, strict=True)
-        ],
+        "torso": [Pose(_turned(torso, a, HIPS), time=t) for a, t in zip(sway, times, strict=True)],
+        "arm": [Pose(_turned(arm, a, SHOULDER), time=t) for a, t in zip(swing, times, strict=True)],
         "shine": [Pose(shine + [x, 0.0], time=t) for x, t in zip(slide, times, strict=True)],
     }
     for name, poses in keys.items():
@@ -148,11 +136,9 @@ def write_puppet_demo(
     fps: float = 12.0,
     duration: float = 4.0,
     progress: bool = True,
-    size: int = _S,
 ) -> list[Path]:
     """Write ``character.ora``, ``puppet.json`` and ``puppet.gif`` into ``outdir`` (created if
-    missing; see the module docstring), on a ``size`` x ``size`` canvas. Returns the paths
-    written.
+    missing; see the module docstring). Returns the paths written.
 
     Examples:
         >>> sorted(PUPPET_DEMO_FILES)
@@ -165,7 +151,7 @@ def write_puppet_demo(
 
     out = check_output(outdir, folder=True, what="the demo's files")
     out.mkdir(exist_ok=True)
-    ora = write_ora(out / "character.ora", character_layers(size))
+    ora = write_ora(out / "character.ora", character_layers())
     puppet = character_puppet(read_layers(ora), levels=levels, fps=fps, duration=duration)
     scene = save_puppet(out / "puppet.json", puppet)
     film = write_puppet_animation(out / "puppet.gif", puppet, progress=progress)
