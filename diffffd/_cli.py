@@ -454,12 +454,20 @@ def _run_animate(args) -> int:
         f"the finished frames are kept in {frames}; run the same command with --resume to "
         "continue.",
     )
-    if not hasattr(scene, "mesh"):  # a puppet (scene format 2.0)
+    picture = {"image": args.image}
+    if not hasattr(scene, "mesh"):  # a puppet (scene format 2.0): its parts hold their pictures
         from diffffd._commands.puppet import write_puppet_animation as write_scene_animation
+
+        if args.image is not None:
+            raise DiffffdError(
+                f"{args.scene} is a puppet scene (format 2.0): its parts name their own "
+                "pictures; drop --image."
+            )
+        picture = {}
     result = write_scene_animation(
         args.output,
         scene,
-        image=args.image,
+        **picture,
         playback=playback,
         render=RenderSettings(batch_size=args.batch_size),
         film=FilmOptions(

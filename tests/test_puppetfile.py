@@ -171,6 +171,9 @@ def test_the_cli_renders_and_animates_a_puppet(tmp_path, layered):
     assert Image.open(tmp_path / "film.gif").n_frames == 5
     assert main(["render", str(scene), "-o", str(tmp_path / "t2.png"), "--pose", "1"]) == 2
     assert not (tmp_path / "t2.png").exists()
+    other = ["animate", str(scene), "-o", str(tmp_path / "f2.gif"), "--image", str(scene)]
+    assert main([*other, "--no-progress"]) == 2  # a puppet's parts hold their own pictures
+    assert not (tmp_path / "f2.gif").exists()
 
 
 def test_bad_puppet_files_name_the_json_path(tmp_path, layered):
