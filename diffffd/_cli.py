@@ -448,7 +448,8 @@ def _run_animate(args) -> int:
     scene = load_puppet(args.scene) if is_puppet_file(args.scene) else load_scene(args.scene)
     changes = {k: v for k in _PLAYBACK_OPTIONS if (v := getattr(args, k)) is not None}
     playback = playback_with(scene, **changes)
-    note = keys_past_film(film_keyframes(scene, playback), playback) if scene.poses else None
+    poses = getattr(scene, "poses", None)  # (a puppet keys its parts)
+    note = keys_past_film(film_keyframes(scene, playback), playback) if poses else None
     _set_interrupt_hint(
         args,
         f"the finished frames are kept in {frames}; run the same command with --resume to "
@@ -535,7 +536,8 @@ def _run_export(args) -> int:
     scene = load_scene(args.scene)
     changes = {k: v for k in ("fps", "frames", "duration") if (v := getattr(args, k)) is not None}
     playback = playback_with(scene, **changes)
-    note = keys_past_film(film_keyframes(scene, playback), playback) if scene.poses else None
+    poses = getattr(scene, "poses", None)  # (a puppet keys its parts)
+    note = keys_past_film(film_keyframes(scene, playback), playback) if poses else None
     result = write_scene_gltf(args.output, scene, playback=playback)
     print(
         f"wrote {result.path}: {result.n_frames} frames at {playback.fps:g} fps as morph "

@@ -136,6 +136,7 @@ class AnimateSettings:
     """
 
     fps: float | None = None
+    frames: int | None = None
     duration: float | None = None
     method: str | None = None
     background: object = None
@@ -146,7 +147,7 @@ class AnimateSettings:
 
     def playback_changes(self) -> dict:
         """The playback fields given (not ``None``)."""
-        names = ("fps", "duration", "method", "background", "antialias")
+        names = ("fps", "frames", "duration", "method", "background", "antialias")
         return {k: v for k in names if (v := getattr(self, k)) is not None}
 
 

@@ -225,7 +225,7 @@ def register_pictures(source, target, *, settings: RegisterSettings | None = Non
 
     Examples:
         >>> import numpy as np
-        >>> yy, xx = np.mgrid[0:32, 0:32]
+        >>> yy, xx = np.mgrid[0:64, 0:64]
         >>> a = 0.5 + 0.4 * np.sin(xx / 3.0) * np.cos(yy / 4.0)
         >>> b = 0.5 + 0.4 * np.sin((xx - 1.0) / 3.0) * np.cos(yy / 4.0)
         >>> register_pictures(a, b).success
