@@ -204,8 +204,15 @@ def run_elastix(src, tgt, args):
         return tp
 
     tp, t = timed(once, repeat=args.repeats)
-    field = itk.transformix_deformation_field(moving, tp)
-    return np.asarray(field, np.float64), {"time_s": t}
+    import contextlib
+    import os
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp, contextlib.chdir(tmp):
+        # (transformix writes deformationField.nii into the working directory)
+        field = np.asarray(itk.transformix_deformation_field(moving, tp), np.float64)
+    assert not os.path.exists("deformationField.nii")
+    return field, {"time_s": t}
 
 
 METHODS = [
