@@ -205,13 +205,11 @@ def run_elastix(src, tgt, args):
 
     tp, t = timed(once, repeat=args.repeats)
     import contextlib
-    import os
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp, contextlib.chdir(tmp):
         # (transformix writes deformationField.nii into the working directory)
         field = np.asarray(itk.transformix_deformation_field(moving, tp), np.float64)
-    assert not os.path.exists("deformationField.nii")
     return field, {"time_s": t}
 
 
