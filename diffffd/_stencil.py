@@ -150,9 +150,15 @@ def factor_arrays(
                 f"{rb} rows of {kb} entries. Pass `rows` and `widths` at least the block's own "
                 "sizes (e.g. from shared_buckets of those sizes)."
             )
+        mapped = c if col_map is None else np.asarray(col_map, dtype=np.int32)[c]
         cc = np.zeros((kb, rb), dtype=np.int32)
+        if k and r:
+            # Padding entries (weight 0) repeat the block's own columns (padded slots the row's
+            # last entry, padded rows the first rows' entries) rather than all naming column 0:
+            # the transpose (a VJP) scatters every entry, and tens of thousands of them onto one
+            # element serialize (a padded 1 000-point level-3 VJP took 4x the unpadded one).
+            cc[:] = mapped[np.ix_(np.minimum(np.arange(kb), k - 1), np.arange(rb) % r)]
         ww = np.zeros((kb, rb), dtype=dtype or np.float64)
-        cc[:k, :r] = c if col_map is None else np.asarray(col_map, dtype=np.int32)[c]
         ww[:k, :r] = w
         cols_b.append(jax.device_put(cc))
         w_b.append(jax.device_put(ww))

@@ -243,8 +243,11 @@ class SurfaceMap(NamedTuple):
     A pytree of arrays (no Python objects), so it can be passed into ``jit``, ``vmap``,
     ``shard_map`` or an ``eqx.Module`` and evaluated with :func:`evaluate_map`; get one from
     :meth:`Surface.surface_map`. ``stages`` are the factors of the map, applied in order
-    (one per level, then the limit masks); ``order``, where not ``None``, gathers the finest
-    vertices out of the last stage's padded rows.
+    (one per level, then the limit masks); ``block_starts``, where not ``None``, says where
+    each of the last stage's (padded) blocks of rows starts in the finest vertices: block ``b``
+    is written from row ``block_starts[b]`` on, over the padding of the block before it (a
+    chain of ``dynamic_update_slice``, whose transpose is slicing, where a gather's would be a
+    scatter: the VJP of a padded map costs about what its value does).
 
     Examples:
         >>> import numpy as np
@@ -258,7 +261,7 @@ class SurfaceMap(NamedTuple):
 
     stages: tuple[FactorArrays, ...]
     ghosts: _GhostArrays
-    order: jax.Array | None = None
+    block_starts: jax.Array | None = None
 
 
 def evaluate_map(
@@ -289,9 +292,27 @@ def evaluate_map(
         (True, True)
     """
     x = _extended(surface_map.ghosts, points, tension, normal)
-    for stage in surface_map.stages:
+    if not surface_map.stages:  # level 0 without the limit: the control points themselves
+        return x
+    *inner, last = surface_map.stages
+    for stage in inner:
         x = factor_product(stage, x)
-    return x if surface_map.order is None else x[surface_map.order]
+    if surface_map.block_starts is None:
+        return factor_product(last, x)
+    return _assemble(last, x, surface_map.block_starts)
+
+
+def _assemble(stage, x, starts):
+    """The last stage's blocks, each written from row ``starts[b]`` on (see
+    :class:`SurfaceMap`); rows after the last block's real ones hold padding."""
+    blocks = [
+        factor_product(FactorArrays((c,), (w,), (coo,)), x)
+        for c, w, coo in zip(stage.cols, stage.weights, stage.coo, strict=True)
+    ]
+    out = jnp.zeros((sum(b.shape[0] for b in blocks), x.shape[1]), dtype=x.dtype)
+    for b, block in enumerate(blocks):
+        out = jax.lax.dynamic_update_slice(out, block, (starts[b], jnp.zeros((), starts.dtype)))
+    return out
 
 
 _evaluate = jax.jit(evaluate_map)
@@ -706,7 +727,7 @@ class Surface:
             ("evaluate", bool(limit), self.levels),
             (n, k, nb, ni, ns, self.n_vertices, *rows, *heads),
         )
-        n_b, k_b, nb_b, ni_b, ns_b, n_out = padded[:6]
+        n_b, k_b, nb_b, ni_b, ns_b = padded[:5]
         padded_rows = iter(padded[6 : 6 + len(rows)])
         padded_heads = iter(padded[6 + len(rows) :])
 
@@ -743,9 +764,12 @@ class Surface:
             where = np.concatenate(
                 [s0 + np.arange(c.shape[1]) for s0, c in zip(starts, f.cols, strict=True)]
             )
-        order = np.zeros(n_out, dtype=np.int32)
-        order[: where.size] = where
-        sm = SurfaceMap(tuple(stages), gh, jax.device_put(order))
+        # The last stage's blocks, written one after the other over the padding before them.
+        real = None
+        if factors:
+            real = np.cumsum([0] + [c.shape[1] for c in factors[-1].cols[:-1]]).astype(np.int32)
+            real = jax.device_put(real)
+        sm = SurfaceMap(tuple(stages), gh, real)
         self._device[key] = (sm, n_b, k_b)
         return self._device[key]
 
