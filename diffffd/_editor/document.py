@@ -279,6 +279,7 @@ class Document:
         self._drag_from: np.ndarray | None = None
         self.drag_owner: Any = None  # who drags now (a connection); others are refused
         self._keyframes: tuple | None = None  # (keys, method, Keyframes) of the last scrub
+        self._reference: tuple | None = None  # (pose, mesh, pose as a mesh) of a pinned drag
 
     @property
     def playback(self) -> Playback:
@@ -473,14 +474,41 @@ class Document:
         return self.commit(new)
 
     def _posed_points(self, before: State, vertex: int, target: np.ndarray) -> np.ndarray:
-        pins = [p for p in before.pins if p != vertex]
+        return self.pinned_points(before, [vertex], np.asarray(target)[None, :])
+
+    def pinned_points(self, before: State, vertices, targets) -> np.ndarray:
+        """Control points with ``vertices`` at ``targets (k, 2)`` and every other pin where
+        ``before`` holds it; the free points follow as rigidly as possible from ``before``'s
+        pose (the solve's reference shape: earlier edits are kept), or from the rest shape
+        where that pose is no valid mesh (a fold). No pins: only ``vertices`` move."""
+        idx = [int(v) for v in np.asarray(vertices).reshape(-1)]
+        pins = [p for p in before.pins if p not in set(idx)]
         pts = np.array(before.points, dtype=np.float64)
+        tgt = np.asarray(targets, dtype=np.float64).reshape(-1, 2)
         if pins and hasattr(diffffd, "Pins"):
-            solver = self._pins_solver(before.mesh, tuple(pins) + (vertex,))
-            targets = np.concatenate([pts[pins], target[None, :]], axis=0)
-            return np.array(solver(targets, initial=pts), dtype=np.float64)
-        pts[vertex] = target
+            held = tuple(pins) + tuple(idx)
+            try:
+                solver = self._pins_solver(self._reference_mesh(before), held)
+            except (DiffffdError, np.linalg.LinAlgError):  # a degenerate pose: from rest
+                solver = self._pins_solver(before.mesh, held)
+            want = np.concatenate([pts[pins], tgt], axis=0)
+            return np.array(solver(want, initial=pts), dtype=np.float64)
+        pts[idx] = tgt
         return pts
+
+    def _reference_mesh(self, before: State) -> ControlMesh:
+        """``before``'s mesh with its pose as the points (held for the drag it serves)."""
+        held = self._reference
+        if held is not None and held[0] is before.points and held[1] is before.mesh:
+            return held[2]
+        ref = before.mesh
+        if not np.array_equal(before.points, ref.points):
+            try:
+                ref = ref.replace(points=np.array(before.points))
+            except (DiffffdError, np.linalg.LinAlgError):
+                ref = before.mesh
+        self._reference = (before.points, before.mesh, ref)
+        return ref
 
     def _pins_solver(self, mesh: ControlMesh, pins: tuple[int, ...]):
         key = (id(mesh), pins)
@@ -605,10 +633,17 @@ class Document:
             mask, MeshJob(n_points, pin_border, self.levels), cancel=cancel, poll_s=poll_s
         )
 
-    def triangulate(self, points: np.ndarray) -> State:
+    def triangulate(self, points: np.ndarray, *, pin_border: bool = False) -> State:
+        """The Delaunay mesh of clicked ``points`` as the rest mesh (one undo step);
+        ``pin_border``: its border pinned as auto-mesh's is (every border vertex
+        interpolating but sharp corners and those whose ghosts cannot be placed)."""
         if len(points) < 3:
             raise EditorError(f"click at least 3 points to triangulate; got {len(points)}.")
         mesh = diffffd.mesh_from_points(points)
+        if pin_border:
+            from diffffd._authoring.image import _pin_border
+
+            mesh = _pin_border(mesh)[0]
         return self.commit(rest_state(mesh, method=self.state.method, playback=self.state.playback))
 
     def add_point(self, x: float, y: float) -> State:

@@ -65,7 +65,8 @@ class ProtocolError(DiffffdError):
 
 
 # Field kinds: ("int", lo, hi), ("num", lo, hi), ("bool",), ("str", max_len),
-# ("enum", values), ("xy", max_rows) (list of [x, y] finite numbers).
+# ("enum", values), ("xy", max_rows) (list of [x, y] finite numbers), ("ints", max_len)
+# (list of vertex indices).
 _VERTEX = ("int", 0, 10_000_000)
 _COORD = ("num", -1e7, 1e7)
 _PHASE = ("enum", ("start", "move", "end"))
@@ -102,7 +103,15 @@ OPS: dict[str, dict[str, tuple]] = {
         "threshold": ("num", 0.0, 1.0),
         "dark": ("bool",),
     },
-    "triangulate": {"points": ("xy", MAX_CLICK_POINTS)},
+    "triangulate": {"points": ("xy", MAX_CLICK_POINTS), "pin_border": ("bool",)},
+    # a selection moved, rotated or scaled (soft selection included): each vertex's target
+    "move_points": {
+        "phase": _PHASE,
+        "vertices": ("ints", MAX_CLICK_POINTS),
+        "points": ("xy", MAX_CLICK_POINTS),
+        "mode": ("enum", ("pose", "rest")),
+    },
+    "rest_ghosts": {},
     "add_point": {"x": _COORD, "y": _COORD},
     "remove_point": {"vertex": _VERTEX},
     "flip_edge": {"a": _VERTEX, "b": _VERTEX},
@@ -144,6 +153,7 @@ OPTIONAL: dict[str, dict[str, Any]] = {
     "set_playback": {"fps": None, "frames": None, "background": None, "antialias": None},
     "cancel": {"id": 0},
     "fit": {"landmarks": [], "max_steps": 100},
+    "triangulate": {"pin_border": False},
 }
 
 
@@ -180,6 +190,13 @@ def _check_field(op: str, name: str, v, kind: tuple):
         if v not in kind[1]:
             _fail(op, f"`{name}` must be one of {list(kind[1])}; got {v!r:.60}.")
         return v
+    if t == "ints":
+        ok = isinstance(v, list) and len(v) <= kind[1]
+        if not ok or not all(isinstance(i, int) and not isinstance(i, bool) for i in v):
+            _fail(op, f"`{name}` must be a list of at most {kind[1]} integers.")
+        if not all(0 <= i <= _VERTEX[2] for i in v):
+            _fail(op, f"`{name}` must hold vertex indices in [0, {_VERTEX[2]}].")
+        return np.array(v, dtype=np.int64)
     if t in ("xy", "xy4"):
         width = 2 if t == "xy" else 4
         if not isinstance(v, list) or len(v) > kind[1]:

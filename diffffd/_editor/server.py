@@ -62,6 +62,7 @@ from diffffd._editor.protocol import (
     pose_frame,
     topology_frame,
 )
+from diffffd._editor.selection import move_selection, rest_ghosts
 
 __all__ = [
     "EditorApp",
@@ -549,7 +550,7 @@ class EditorApp:
                     op, seq, fields = parse_message(data)
                     while (
                         c.inbox
-                        and op in ("drag", "tag_drag", "scrub")
+                        and op in ("drag", "tag_drag", "scrub", "move_points")
                         and (op == "scrub" or fields["phase"] == "move")
                     ):
                         try:
@@ -809,7 +810,11 @@ class EditorApp:
         if op in ("recover", "discard_recovery"):
             await self._recovery_choice(ws, op, seq)
             return
-        if op in ("drag", "tag_drag") and ws.drag_ended:
+        if op == "rest_ghosts":
+            async with self.lock:
+                await self._send_json(ws, rest_ghosts(d))
+            return
+        if op in ("drag", "tag_drag", "move_points") and ws.drag_ended:
             if f["phase"] != "start":
                 return  # the rest of a drag another page's edit ended (the page was told)
             ws.drag_ended = False
@@ -819,6 +824,13 @@ class EditorApp:
                 if f["mode"] == "rest" and f["phase"] != "end":
                     return
                 await self._publish(seq, doc=f["phase"] == "end")
+                return
+            if op == "move_points":
+                fp = f["phase"]
+                move_selection(d, fp, f["vertices"], f["points"], mode=f["mode"], owner=ws)
+                if f["mode"] == "rest" and fp != "end":
+                    return
+                await self._publish(seq, doc=fp == "end")
                 return
             if op == "tag_drag":
                 d.tag_drag(f["phase"], f["vertex"], f["tension"], f["normal"], owner=ws)
@@ -840,7 +852,7 @@ class EditorApp:
     def _edit(self, op: str, f: dict) -> None:
         d = self.document
         if op == "triangulate":
-            d.triangulate(f["points"])
+            d.triangulate(f["points"], pin_border=f["pin_border"])
         elif op == "add_point":
             d.add_point(f["x"], f["y"])
         elif op == "remove_point":

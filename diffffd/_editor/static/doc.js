@@ -53,7 +53,7 @@ export function tagSlot(v) {
 export function shownPoints() {
   if (!hasMesh()) return [];
   if (S.mode === 'rest') return S.doc.mesh.points.map((p, i) =>
-    (S.drag && S.drag.vertex === i) ? [S.drag.x, S.drag.y] : p);
+    (S.drag && S.drag.vertex === i) ? [S.drag.x, S.drag.y] : (S.preview && S.preview.get(i)) || p);
   const c = S.frame && S.frame.control;
   if (c && c.length === 2 * nPoints()) {
     const out = new Array(nPoints());

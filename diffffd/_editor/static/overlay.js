@@ -33,13 +33,15 @@ export class Overlay {
     if (!hasMesh()) { this.drawClicks(); return; }
     const pts = shownPoints();
     const pose = S.mode === 'pose';
+    if (this.under) this.under(c, this);  // (select.js: the onion skin)
     if (pose && S.overlays.folds) this.drawFolds();
     if (pose && S.overlays.border) this.drawBorder();
     if (S.overlays.mesh) this.drawMesh(pts);
     if (pose && S.overlays.ghosts) this.drawGhosts(pts);
     this.drawPoints(pts);
-    if (pose) this.drawHandle(pts);
+    this.drawHandle(pts);  // (rest mode: the rest tension/normal)
     this.drawClicks();
+    if (this.extra) this.extra(c, this);  // (select.js: selection, pivot, soft radius, box)
   }
 
   drawMesh(pts) {
@@ -242,18 +244,19 @@ export function foldedTriangles() {
 export function handleGeometry(pts, scale) {
   const v = S.selected;
   const j = tagSlot(v);
-  const f = S.frame;
+  const f = S.mode === 'rest' ? S.restGhosts : S.frame;  // rest: the rest mesh's ghosts
   if (j < 0 || !f || f.bases.length <= 2 * j || v >= pts.length) return null;
   const b = [f.bases[2 * j], f.bases[2 * j + 1]];
   const blen = Math.hypot(b[0], b[1]);
   if (!(blen > 0)) return null;
-  const owner = S.topology ? S.topology.ghostOwner : [];
+  const owner = S.mode === 'rest' ? f.owner : S.topology ? S.topology.ghostOwner : [];
   const g = owner.indexOf(v);
   if (g < 0 || f.ghosts.length <= 2 * g + 1) return null;
   const p = pts[v];
   const off = [f.ghosts[2 * g] - p[0], f.ghosts[2 * g + 1] - p[1]];
   const hs = (S.handle && S.handle.hs) || Math.max(1, 30 / (blen * (scale / (window.devicePixelRatio || 1))));
-  return { p, b, hs, knob: [p[0] + hs * off[0], p[1] + hs * off[1]] };
+  const knob = (S.handle && S.handle.at) || [p[0] + hs * off[0], p[1] + hs * off[1]];
+  return { p, b, hs, knob };
 }
 
 // Tension and normal that put the knob at image point (x, y).

@@ -4,6 +4,7 @@
 
 import { S, changed, hasMesh, shownPoints, tagSlot } from './doc.js';
 import { handleGeometry, handleValues } from './overlay.js';
+import { Selection } from './select.js';
 
 const PICK_PX = 10;       // pick radius in CSS pixels
 const NET_TOOLS = new Set(['add', 'remove', 'flip', 'cut', 'layer', 'points']);
@@ -28,6 +29,7 @@ export class Tools {
     canvas.addEventListener('dblclick', (e) => { e.preventDefault(); this.finish(); });
     canvas.addEventListener('contextmenu', (e) => e.preventDefault());
     window.addEventListener('keydown', (e) => this.key(e));
+    this.select = new Selection(this);  // box/lasso, move/rotate/scale, soft selection
   }
 
   // CSS px per image px
@@ -72,6 +74,7 @@ export class Tools {
   }
 
   down(e) {
+    if (this.select.modal(e)) return;  // a transform in progress: a click ends it
     if (e.button !== 0) return;
     this.canvas.focus({ preventScroll: true });
     const [x, y] = this.toImage(e);
@@ -96,16 +99,17 @@ export class Tools {
       if (edge) this.net.send('flip_edge', { a: edge[0], b: edge[1] });
       return;
     }
-    if (tool === 'drag' && S.mode === 'pose') {
+    if (tool === 'drag') {  // (rest mode: the rest tension/normal, set when it ends)
       const h = handleGeometry(shownPoints(), this.overlay.scale);
       if (h && Math.hypot(h.knob[0] - x, h.knob[1] - y) * this.zoom() < PICK_PX) {
-        S.handle = { hs: h.hs, vertex: S.selected };
+        S.handle = { hs: h.hs, vertex: S.selected, rest: S.mode === 'rest' };
         this.canvas.setPointerCapture(e.pointerId);
         const v = handleValues(h, x, y);
-        if (v) this.send('tag_drag', { phase: 'start', vertex: S.selected, ...v }, e.timeStamp, true);
+        if (v && !S.handle.rest) this.send('tag_drag', { phase: 'start', vertex: S.selected, ...v }, e.timeStamp, true);
         return;
       }
     }
+    if (this.select.down(e, x, y)) return;  // box/lasso, pivot, a selection's drag
     const v = this.nearestVertex(x, y);
     if (v < 0) { S.selected = -1; changed('selection'); return; }
     if (tool === 'remove') { this.net.send('remove_point', { vertex: v }); return; }
@@ -121,6 +125,7 @@ export class Tools {
   }
 
   move(e) {
+    if (this.select.move(e)) return;
     if (!S.drag && !S.handle) return;
     const events = e.getCoalescedEvents ? e.getCoalescedEvents() : [];
     const last = events.length ? events[events.length - 1] : e;
@@ -128,6 +133,7 @@ export class Tools {
     if (S.handle) {
       const h = handleGeometry(shownPoints(), this.overlay.scale);
       const v = h && handleValues(h, x, y);
+      if (v && S.handle.rest) { S.handle.at = [x, y]; changed('drag'); return; }
       if (v) this.send('tag_drag', { phase: 'move', vertex: S.handle.vertex, ...v }, e.timeStamp);
       return;
     }
@@ -139,11 +145,18 @@ export class Tools {
   }
 
   up(e) {
+    if (this.select.up(e)) return;
     if (S.handle) {
       const [x, y] = this.toImage(e);
       const h = handleGeometry(shownPoints(), this.overlay.scale);
       const v = (h && handleValues(h, x, y)) || {};
       const j = tagSlot(S.handle.vertex);
+      if (S.handle.rest) {
+        if (S.handle.at && v.tension !== undefined) this.net.send('set_tag', { vertex: S.handle.vertex, tension: v.tension, normal: v.normal, target: 'rest' });
+        S.handle = null;
+        changed('drag');
+        return;
+      }
       const fields = { phase: 'end', vertex: S.handle.vertex,
         tension: v.tension ?? S.doc.pose.tension[j], normal: v.normal ?? S.doc.pose.normal[j] };
       this.flushThen('tag_drag', fields);
@@ -210,7 +223,7 @@ export class Tools {
       S.polyline = [];
       changed('clicks');
     } else if (S.tool === 'points' && S.clicks.length >= 3) {
-      this.net.send('triangulate', { points: S.clicks });
+      this.net.send('triangulate', { points: S.clicks, pin_border: this.ui.checked('pin-border') });
       S.clicks = [];
       changed('clicks');
     }
@@ -230,6 +243,7 @@ export class Tools {
       if (k === 'escape') { t.blur(); this.canvas.focus({ preventScroll: true }); }
       return;
     }
+    if (this.select.key(e, k, mod)) return;  // G/E/S transforms, O soft, Q lasso
     // any other control (a button, the slider, a checkbox) keeps the shortcuts; Space and
     // Enter are the editor's, not a press of the focused button
     if (t && t !== this.canvas && (k === ' ' || k === 'enter') && !mod) e.preventDefault();
