@@ -323,6 +323,15 @@ def test_onion_skin_draws_only_where_the_neighbouring_keys_are(editor):
     page.click("#ov-onion")
     page.locator("#overlay").focus()
     np.testing.assert_array_equal(_overlay(editor), off)
+    # Alt+G: back to the rest pose (one step; the keys stay), Ctrl+Z: the pose again
+    posed, n = np.array(doc.state.points), len(doc.undo_stack)
+    before = editor.version()
+    page.keyboard.press("Alt+g")
+    editor.wait_version(before)
+    np.testing.assert_array_equal(doc.state.points, mesh.points)
+    assert len(doc.undo_stack) == n + 1 and len(doc.state.keys) == 3
+    _undo(editor)
+    np.testing.assert_array_equal(doc.state.points, posed)
 
 
 def test_rest_mode_handle_sets_the_rest_tension_and_normal(editor):
@@ -364,6 +373,23 @@ def test_rest_mode_handle_sets_the_rest_tension_and_normal(editor):
     assert len(doc.undo_stack) == n + 1
     np.testing.assert_array_equal(doc.state.tension, pose_t)  # the pose's stays
     _undo(editor)
+    # a box and G in rest mode move the net (texture coordinates) and the pose alike
+    rest, posed = doc.state.mesh.points.copy(), np.array(doc.state.points)
+    _box(editor, (1.0, 1.0), (60.0, 60.0))
+    idx = sorted(_in_box(rest, (1.0, 1.0), (60.0, 60.0)))
+    assert idx and _selected(editor) == set(idx)
+    _transform(editor, "g", (70, 70), (72, 73))
+    d = doc.state.mesh.points[idx[0]] - rest[idx[0]]
+    np.testing.assert_allclose(d, [2, 3], atol=0.5)
+    want = rest.copy()
+    want[idx] += d
+    np.testing.assert_allclose(doc.state.mesh.points, want, atol=1e-9)
+    want = posed.copy()
+    want[idx] += d
+    np.testing.assert_allclose(doc.state.points, want, atol=1e-9)
+    assert len(doc.undo_stack) == n + 1
+    _undo(editor)
+    page.keyboard.press("Escape")
     page.keyboard.press("p")
 
 

@@ -7,7 +7,8 @@ exact field set, types, ranges, list lengths, finite numbers) and raises
 nothing.
 
 Server -> page: JSON text messages (``doc``, ``error``, ``progress``, ``notice``, ``ack``,
-``done``, ``cancelled``, ``confirm``) and binary frames, little-endian, a header of 8
+``done``, ``cancelled``, ``confirm``, ``rest_ghosts``: the answer to a ``rest_ghosts`` message,
+the rest mesh's ghosts for the rest-mode handle) and binary frames, little-endian, a header of 8
 ``uint32`` then the payload. A background job (``export``, ``fit``) answers ``ack``, then
 ``progress`` ``{"job", "done", "total", "message"}`` messages with ``done`` never decreasing (an export
 counts frames; an image fit counts pyramid levels, one message as each level starts and one

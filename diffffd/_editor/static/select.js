@@ -244,6 +244,7 @@ export class Selection {
       else if (/^[0-9.\-]$/.test(k) && x.kind !== 'move') { x.typed += k; this.update(this.pointer, e.timeStamp); }
       return true;
     }
+    if (e.altKey && !mod && k === 'g') { e.preventDefault(); this.net.send('rest_pose'); return true; }
     if (mod || e.altKey) return false;
     if (k === 'q') { this.ui.setTool('lasso'); return true; }
     if (k === 'o') {
