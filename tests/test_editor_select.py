@@ -53,6 +53,29 @@ def test_a_pinned_drag_keeps_earlier_free_drags():
     np.testing.assert_allclose(got, np.asarray(want), atol=1e-9)
 
 
+def test_a_selection_moved_with_pins_is_one_as_rigid_as_possible_step():
+    doc = _grid_document()
+    mesh = doc.state.mesh
+    doc.toggle_pin(0)
+    doc.toggle_pin(35)
+    n = len(doc.undo_stack)
+    idx = [14, 15, 20]
+    start = mesh.points[idx]
+    move_selection(doc, "start", idx, start, mode="pose")
+    move_selection(doc, "move", idx, start + [1.0, 1.0], mode="pose")
+    move_selection(doc, "end", idx, start + [2.0, 3.0], mode="pose")
+    got = doc.state.points
+    want = diffffd.Pins(mesh, [0, 35, *idx])(np.concatenate([mesh.points[[0, 35]], start + [2, 3]]))
+    np.testing.assert_allclose(got, np.asarray(want), atol=1e-9)
+    assert len(doc.undo_stack) == n + 1
+    assert np.abs(got[7] - mesh.points[7]).max() > 0.1  # the free points followed
+    # ending where it started is no edit
+    move_selection(doc, "start", idx, got[idx], mode="pose")
+    move_selection(doc, "end", idx, got[idx], mode="pose")
+    assert len(doc.undo_stack) == n + 1
+    np.testing.assert_array_equal(doc.state.points, got)
+
+
 def test_points_enter_pins_the_border_when_asked():
     t = np.linspace(0, 2 * np.pi, 13)[:-1]
     ring = np.c_[64 + 40 * np.cos(t), 64 + 40 * np.sin(t)]
@@ -224,6 +247,16 @@ def test_box_select_move_rotate_scale_each_one_undo_step(editor):
     want[idx] = c + k * (p2[idx] - c)
     np.testing.assert_allclose(p3, want, atol=1e-9)
     assert len(doc.undo_stack) == n + 3
+    # the pivot cross dragged elsewhere, then E 180: a half turn about the new pivot
+    c2 = p3[idx].mean(axis=0)
+    editor.drag(c2, c2 + [6.0, -4.0], steps=3)
+    q = np.array(page.evaluate("window.__diffffd.S.pivot"))
+    np.testing.assert_allclose(q, c2 + [6.0, -4.0], atol=0.5)
+    _transform(editor, "e", (80, 90), typed="180")
+    want = p3.copy()
+    want[idx] = 2 * q - p3[idx]
+    np.testing.assert_allclose(doc.state.points, want, atol=1e-9)
+    _undo(editor)
     # Esc cancels a transform: nothing changes, no step
     page.mouse.move(*editor.screen(80, 90))
     page.keyboard.press("g")
