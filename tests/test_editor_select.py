@@ -301,6 +301,18 @@ def test_lasso_then_soft_selection_weights(editor):
     page.mouse.wheel(0, 100)
     r = page.evaluate("window.__diffffd.S.softRadius")
     assert r == pytest.approx(30.0)
+    # the radius on screen: a (dashed) circle about the pivot, here v
+    on = _overlay(editor)
+    page.keyboard.press("o")
+    off = _overlay(editor)
+    page.keyboard.press("o")
+    drawn = (np.abs(on - off) > 0).any(axis=-1)
+    scale = drawn.shape[1] / SIZE
+    yy, xx = np.nonzero(drawn)
+    dist = np.hypot(xx - (p0[v, 0] + 0.5) * scale, yy - (p0[v, 1] + 0.5) * scale)
+    ring = np.abs(dist - r * scale) < 3
+    assert ring.sum() > np.pi * r * scale * 0.5  # (half of it dashed away)
+    assert (ring | (dist < 10)).all()  # else only the selection's mark and pivot cross
     n = len(doc.undo_stack)
     _transform(editor, "g", p0[v] + [2, 2], p0[v] + [7, 5])
     p1 = np.array(doc.state.points)

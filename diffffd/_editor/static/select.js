@@ -381,7 +381,7 @@ export class Selection {
     const pts = shownPoints();
     const sel = this.selection();
     const dpr = ov.dpr || 1;
-    if (sel.length > 1 || S.xform) {
+    if (sel.length > 1 || S.xform || (S.soft && sel.length)) {
       c.fillStyle = '#ff8c1a';
       c.beginPath();
       for (const v of sel) {
