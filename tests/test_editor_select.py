@@ -53,6 +53,23 @@ def test_a_pinned_drag_keeps_earlier_free_drags():
     np.testing.assert_allclose(got, np.asarray(want), atol=1e-9)
 
 
+def test_a_pinned_drag_from_a_folded_pose_solves_from_rest():
+    """A folded pose is no mesh to keep rigid: the solve falls back to the rest shape."""
+    doc = _grid_document()
+    mesh = doc.state.mesh
+    doc.drag("start", 14, *mesh.points[14], mode="pose")
+    doc.drag("end", 14, *(mesh.points[14] + [30.0, 0.0]), mode="pose")  # folds the net
+    doc.toggle_pin(0)
+    doc.toggle_pin(35)
+    folded = np.array(doc.state.points)
+    target = folded[21] + [1.0, 0.0]
+    doc.drag("start", 21, *folded[21], mode="pose")
+    doc.drag("end", 21, *target, mode="pose")
+    pins = diffffd.Pins(mesh, [0, 35, 21])
+    want = pins(np.stack([folded[0], folded[35], target]), initial=folded)
+    np.testing.assert_allclose(doc.state.points, np.asarray(want), atol=1e-6)
+
+
 def test_a_selection_moved_with_pins_is_one_as_rigid_as_possible_step():
     doc = _grid_document()
     mesh = doc.state.mesh
