@@ -31,6 +31,10 @@ from ._surface import evaluate_map as evaluate_map
 from ._authoring import Cleanup as Cleanup
 from ._authoring import OutlineOptions as OutlineOptions
 from ._authoring import add_points as add_points
+from ._authoring import connect_vertices as connect_vertices
+from ._authoring import constraint_path as constraint_path
+from ._authoring import delaunay_flips as delaunay_flips
+from ._authoring import mesh_from_outline as mesh_from_outline
 from ._authoring import cut as cut
 from ._authoring import flip_edge as flip_edge
 from ._authoring import mesh_from_image as mesh_from_image

@@ -23,7 +23,9 @@ Editing (each returns a **new** validated mesh and leaves its input unchanged; a
 raises :class:`~diffffd._errors.MeshError` naming the offending index, in the *input* mesh's
 numbering): :func:`remove_triangles`, :func:`cut`, :func:`add_points`, :func:`remove_points`,
 :func:`move_points`, :func:`flip_edge`, :func:`set_interpolating`, :func:`unset_interpolating`,
-:func:`set_layers`.
+:func:`set_layers`; with constrained edges (:mod:`~diffffd._authoring.constrained`):
+:func:`connect_vertices`, :func:`delaunay_flips`, :func:`mesh_from_outline` (Shewchuk's
+Triangle) and :func:`constraint_path`.
 
 Index bookkeeping. Tags (``interpolating`` with ``tension`` and ``normal``) and per-face
 ``layers`` are carried through every index change: a vertex that survives keeps its tag, a
@@ -36,6 +38,10 @@ orientation of :mod:`diffffd._mesh`); "right of a path" below means right-hand s
 (y down) when walking along the path, which is the side where ``(q - p) x (r - p) > 0``.
 """
 
+from diffffd._authoring.constrained import connect_vertices as connect_vertices
+from diffffd._authoring.constrained import constraint_path as constraint_path
+from diffffd._authoring.constrained import delaunay_flips as delaunay_flips
+from diffffd._authoring.constrained import mesh_from_outline as mesh_from_outline
 from diffffd._authoring.editing import add_points as add_points
 from diffffd._authoring.editing import cut as cut
 from diffffd._authoring.editing import flip_edge as flip_edge
@@ -72,4 +78,8 @@ __all__ = [
     "set_interpolating",
     "unset_interpolating",
     "set_layers",
+    "connect_vertices",
+    "constraint_path",
+    "delaunay_flips",
+    "mesh_from_outline",
 ]

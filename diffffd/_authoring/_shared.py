@@ -98,6 +98,35 @@ def _per_entry(values, k: int, name: str, default: float) -> np.ndarray:
     return arr
 
 
+def _key(a: int, b: int) -> tuple[int, int]:
+    return (a, b) if a < b else (b, a)
+
+
+def _edge_set(constraints, n: int, name: str = "constraints") -> set[tuple[int, int]]:
+    """Validated undirected edges ``{(min, max)}`` of vertex indices in ``0..n-1``."""
+    try:
+        arr = np.asarray(constraints, dtype=np.float64).reshape(-1, 2)
+    except (TypeError, ValueError):
+        raise MeshError(
+            f"`{name}` must be a sequence of vertex index pairs (a, b); got {constraints!r:.80}."
+        ) from None
+    out = set()
+    for j, (a, b) in enumerate(arr.tolist()):
+        if not (float(a).is_integer() and float(b).is_integer()):
+            raise MeshError(f"`{name}` entry {j} = ({a}, {b}) must be two integer vertex indices.")
+        a, b = int(a), int(b)
+        for v in (a, b):
+            if not 0 <= v < n:
+                raise MeshError(
+                    f"`{name}` entry {j} = ({a}, {b}): vertex {v} does not exist (valid "
+                    f"indices are 0..{n - 1})."
+                )
+        if a == b:
+            raise MeshError(f"`{name}` entry {j} = ({a}, {b}) joins a vertex to itself.")
+        out.add(_key(a, b))
+    return out
+
+
 def _require_mesh(mesh) -> ControlMesh:
     if not isinstance(mesh, ControlMesh):
         raise MeshError(f"`mesh` must be a diffffd.ControlMesh; got {type(mesh).__name__}.")
@@ -279,7 +308,11 @@ class _Faces:
     def remove(self, f: int) -> None:
         t = self.tri[f]
         for j in range(3):
-            del self.side[(t[j], t[(j + 1) % 3])]
+            key = (t[j], t[(j + 1) % 3])
+            # (a side another face took over while faces are replaced one at a time, as a
+            # flip does, is that face's now: it stays)
+            if self.side.get(key) == f:
+                del self.side[key]
             self.at[t[j]].discard(f)
         self.tri[f] = None
 

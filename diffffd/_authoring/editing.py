@@ -19,6 +19,7 @@ from diffffd._authoring._shared import (
     _as_indices,
     _as_xy,
     _boundary_side_mask,
+    _edge_set,
     _Faces,
     _fan_labels,
     _first_bowtie,
@@ -75,9 +76,12 @@ def remove_triangles(mesh: ControlMesh, faces: Sequence[int]) -> ControlMesh:
     tri = mesh.triangles[keep]
     v = _first_bowtie(tri, mesh.n_points)
     if v is not None:
+        at_v = [int(f) for f in idx.tolist() if v in mesh.triangles[f]]
         raise MeshError(
             f"removing triangles {idx.tolist()} leaves vertex {v} joining separate fans of "
-            "triangles (a bowtie); remove more triangles around it, or cut there first."
+            f"triangles (a bowtie): removing triangle {at_v[0]} (of those at vertex {v}: "
+            f"{at_v}) splits its fan; remove more triangles around it, keep that one, or cut "
+            "there first."
         )
     return _rebuild(
         mesh,
@@ -552,12 +556,17 @@ def _incircle(p, a, b, c, d) -> float:
     return float(np.linalg.det(m))
 
 
-def _legalize(faces: _Faces, pts: np.ndarray, stack: list[tuple[int, int]], eps: float) -> None:
-    """Lawson flips: flip edges ``(a, b)`` on the stack that are not locally Delaunay."""
+def _legalize(
+    faces: _Faces, pts: np.ndarray, stack: list[tuple[int, int]], eps: float, *, fixed=()
+) -> None:
+    """Lawson flips: flip edges ``(a, b)`` on the stack that are not locally Delaunay (never
+    the edges ``(min, max)`` in ``fixed``)."""
     guard = 0
     while stack and guard < 100000:
         guard += 1
         a, b = stack.pop()
+        if (min(a, b), max(a, b)) in fixed:
+            continue
         f1 = faces.side.get((a, b))
         f2 = faces.side.get((b, a))
         if f1 is None or f2 is None or faces.layer[f1] != faces.layer[f2]:
@@ -575,15 +584,21 @@ def _legalize(faces: _Faces, pts: np.ndarray, stack: list[tuple[int, int]], eps:
 
 
 def add_points(
-    mesh: ControlMesh, points: Real[AnyArray, "p 2"] | ArrayInput, *, delaunay: bool = True
+    mesh: ControlMesh,
+    points: Real[AnyArray, "p 2"] | ArrayInput,
+    *,
+    delaunay: bool = True,
+    constraints: Sequence[tuple[int, int]] | Int[AnyArray, "k 2"] = (),
 ) -> ControlMesh:
     """``mesh`` with new vertices inserted into its triangles (appended, untagged).
 
     Each point is inserted into the triangle that contains it (split 1-to-3; a point on an edge
     splits the edge's triangles 1-to-2). With ``delaunay=True`` the edges around it are then
     flipped (Lawson) until they are locally Delaunay; flips never cross a border, a slit or a
-    change of layer, so holes, slits and layers are kept. New faces inherit the layer of the
-    face they split. Existing vertices keep their indices; faces may be renumbered.
+    change of layer, so holes, slits and layers are kept, nor one of ``constraints`` (vertex
+    pairs ``(a, b)``: edges connected or flipped by hand; a point inserted on one makes both
+    halves constraints). New faces inherit the layer of the face they split. Existing
+    vertices keep their indices; faces may be renumbered.
 
     Raises:
         MeshError: a point outside every triangle, or on an existing vertex.
@@ -603,6 +618,7 @@ def add_points(
     eps = _DEGENERATE_REL_AREA * scale * scale
     faces = _Faces(mesh.triangles, mesh.layers)
     n0 = mesh.n_points
+    fixed = _edge_set(constraints, n0)
     for j in range(new.shape[0]):
         v = n0 + j
         tri, _ = faces.arrays()
@@ -636,6 +652,9 @@ def add_points(
             # the edge opposite corner i: (t[i+1], t[i+2])
             i = int(on_edge[0])
             a, b = t[(i + 1) % 3], t[(i + 2) % 3]
+            if (min(a, b), max(a, b)) in fixed:
+                fixed.discard((min(a, b), max(a, b)))
+                fixed.update({(min(a, v), max(a, v)), (min(v, b), max(v, b))})
             for g, (x, y) in ((faces.side.get((a, b)), (a, b)), (faces.side.get((b, a)), (b, a))):
                 if g is None:
                     continue
@@ -653,7 +672,7 @@ def add_points(
             faces.add((c, a, v), layer)
             stack.extend([(a, b), (b, c), (c, a)])
         if delaunay:
-            _legalize(faces, pts, stack, eps)
+            _legalize(faces, pts, stack, eps, fixed=fixed)
     tri, layers = faces.arrays()
     source = np.concatenate([np.arange(n0), np.full(new.shape[0], -1)])
     return _rebuild(mesh, pts, tri, layers, source, context="add_points")
