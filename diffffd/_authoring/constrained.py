@@ -353,8 +353,6 @@ def mesh_from_outline(
         >>> mesh.n_points, mesh.n_triangles, float(signed_areas(mesh.points, mesh.triangles).sum())
         (7, 6, 300.0)
     """
-    import triangle as shewchuk
-
     cleanup = Cleanup() if cleanup is None else cleanup
     if not isinstance(cleanup, Cleanup):
         raise MeshError(
@@ -369,14 +367,15 @@ def mesh_from_outline(
         q = loop.shape[0]
         segs += [(start + j, start + (j + 1) % q) for j in range(q)]
         start += q
-    res = shewchuk.triangulate({"vertices": pts, "segments": np.array(segs, dtype=np.int32)}, "pQ")
-    if res["vertices"].shape[0] > pts.shape[0]:
-        x = tuple(float(c) for c in np.round(res["vertices"][pts.shape[0]], 3))
-        raise MeshError(
-            f"the outline's sides or the `edges` cross each other at {x}; draw loops that do "
-            "not cross themselves or each other, and edges that cross no side."
-        )
-    tri = np.asarray(res["triangles"], dtype=np.int64).reshape(-1, 3)
+    usable = np.ones(pts.shape[0], dtype=bool)
+    usable[: inner.shape[0]] = _clear_of_outline(inner, loops, 1e-7 * _scale(pts))
+    for j, (a, b) in enumerate(segs[: len(segs) - sum(len(lp) for lp in loops)]):
+        if not (usable[a] and usable[b]):
+            raise MeshError(
+                f"`edges` entry {j} = ({a}, {b}) ends at point {a if not usable[a] else b}, "
+                "which lies on the outline or on another point; move it or leave it out."
+            )
+    tri = _triangle_cdt(pts, segs, usable)
     area = signed_areas(pts, tri)
     flat = np.abs(area) <= _DEGENERATE_REL_AREA * _scale(pts) ** 2
     tri, area = tri[~flat], area[~flat]
@@ -405,3 +404,48 @@ def mesh_from_outline(
         split_vertices=tuple(int(v) for v in multi),
         folded=tuple(folded),
     )
+
+
+def _clear_of_outline(inner: np.ndarray, loops, tol: float) -> np.ndarray:
+    """``(p,)`` True for the inner points that lie on no outline side or corner and on no
+    earlier inner point (closer than ``tol``); the others are left out of the triangulation
+    (Triangle is not safe with such input) and reported as dropped."""
+    from scipy.spatial import cKDTree
+
+    keep = np.ones(inner.shape[0], dtype=bool)
+    if inner.shape[0] == 0:
+        return keep
+    for i, j in sorted(cKDTree(inner).query_pairs(tol)):
+        keep[max(i, j)] = False
+    for loop in loops:
+        for p, q in zip(loop, np.roll(loop, -1, axis=0), strict=True):
+            d = q - p
+            t = np.clip((inner - p) @ d / max(float(d @ d), 1e-300), 0.0, 1.0)
+            keep &= np.hypot(*(inner - (p + t[:, None] * d)).T) > tol
+    return keep
+
+
+def _triangle_cdt(pts: np.ndarray, segs: list, usable: np.ndarray) -> np.ndarray:
+    """Triangles (indices into ``pts``) of the constrained Delaunay triangulation of the
+    ``usable`` points with the segments ``segs`` (Shewchuk's Triangle, switch ``p``)."""
+    import triangle as shewchuk
+
+    index = np.flatnonzero(usable)
+    new_of = np.full(len(pts), -1, dtype=np.int64)
+    new_of[index] = np.arange(index.size)
+    seg = new_of[np.array(segs, dtype=np.int64).reshape(-1, 2)]
+    verts = pts[index]
+    _, first, counts = np.unique(verts, axis=0, return_index=True, return_counts=True)
+    if (counts > 1).any():
+        x = tuple(float(c) for c in np.round(verts[first[np.argmax(counts > 1)]], 3))
+        raise MeshError(
+            f"two outline corners lie at {x}; loops must not touch each other or themselves."
+        )
+    res = shewchuk.triangulate({"vertices": verts, "segments": seg.astype(np.int32)}, "pQ")
+    if res["vertices"].shape[0] > verts.shape[0]:
+        x = tuple(float(c) for c in np.round(res["vertices"][verts.shape[0]], 3))
+        raise MeshError(
+            f"the outline's sides or the `edges` cross each other at {x}; draw loops that do "
+            "not cross themselves or each other, and edges that cross no side."
+        )
+    return index[np.asarray(res["triangles"], dtype=np.int64).reshape(-1, 3)]

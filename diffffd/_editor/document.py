@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 import diffffd
+from diffffd._editor.constraints import carried_constraints, flipped_constraints, valid_constraints
 from diffffd._errors import DiffffdError, MeshError
 from diffffd._keyframes import Keyframes, Pose
 from diffffd._mesh import ControlMesh
@@ -79,6 +80,9 @@ class State:
     #: editor's default, :data:`EDITOR_PLAYBACK`.
     playback: Playback | None = None
     time: float = 0.0  # the time shown (the last key set or key gone to); saved
+    #: Edges ``(a, b)``, ``a < b``, connected or flipped by hand: Add and Triangulate keep
+    #: them (:mod:`diffffd._editor.constraints`); saved
+    constraints: tuple[tuple[int, int], ...] = ()
 
 
 def _frozen(a, dtype=np.float64) -> np.ndarray:
@@ -186,6 +190,7 @@ def carry_state(state: State, new: ControlMesh, *, keep_tags_of_pose: bool = Tru
         normal=_frozen(nor),
         keys=tuple(keys),
         pins=pins,
+        constraints=carried_constraints(new, state.constraints, same),
     )
 
 
@@ -207,6 +212,7 @@ def state_json(state: State, *, levels: int, image: str | None) -> dict:
     doc: dict[str, Any] = {"image": image, "levels": levels, "method": state.method}
     doc["time"] = state.time
     doc["playback"] = playback_json(state)
+    doc["constraints"] = [list(e) for e in state.constraints]
     if state.mesh is None:
         doc.update(mesh=None, pose=None, keys=[], pins=[])
         return doc
@@ -613,7 +619,9 @@ class Document:
 
     def add_point(self, x: float, y: float) -> State:
         mesh = self._require_mesh()
-        new = diffffd.add_points(mesh, np.array([[x, y]], dtype=np.float64))
+        new = diffffd.add_points(
+            mesh, np.array([[x, y]], dtype=np.float64), constraints=self.state.constraints
+        )
         return self.commit(carry_state(self.state, new))
 
     def remove_point(self, vertex: int) -> State:
@@ -626,7 +634,10 @@ class Document:
         mesh = self._require_mesh()
         _check_vertex(a, mesh.n_points)
         _check_vertex(b, mesh.n_points)
-        return self.commit(carry_state(self.state, diffffd.flip_edge(mesh, (a, b))))
+        new = diffffd.flip_edge(mesh, (a, b))
+        s = carry_state(self.state, new)
+        s = replace(s, constraints=flipped_constraints(s.constraints, mesh, new))
+        return self.commit(s)
 
     def cut(self, polyline: np.ndarray) -> State:
         mesh = self._require_mesh()
@@ -764,6 +775,8 @@ class Document:
                 "time": s.time,
             }
         }
+        if s.constraints:  # edges connected or flipped by hand
+            meta["editor"]["constraints"] = [list(e) for e in s.constraints]
         return Scene(
             s.mesh,
             image=self.image_path,
@@ -850,6 +863,8 @@ def state_from_scene(scene) -> State:
     pins = meta.get("pins", []) if isinstance(meta, dict) else []
     if isinstance(pins, list) and all(isinstance(v, int) and 0 <= v < n for v in pins):
         state = replace(state, pins=tuple(sorted(set(pins))))
+    if isinstance(meta, dict) and meta.get("constraints"):
+        state = replace(state, constraints=valid_constraints(mesh, meta["constraints"]))
     return state
 
 

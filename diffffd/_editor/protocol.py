@@ -65,7 +65,8 @@ class ProtocolError(DiffffdError):
 
 
 # Field kinds: ("int", lo, hi), ("num", lo, hi), ("bool",), ("str", max_len),
-# ("enum", values), ("xy", max_rows) (list of [x, y] finite numbers).
+# ("enum", values), ("xy", max_rows) (list of [x, y] finite numbers), ("ints", max_len, lo,
+# hi) (list of integers), ("loops", max_loops, max_rows) (list of "xy" lists).
 _VERTEX = ("int", 0, 10_000_000)
 _COORD = ("num", -1e7, 1e7)
 _PHASE = ("enum", ("start", "move", "end"))
@@ -134,6 +135,15 @@ OPS: dict[str, dict[str, tuple]] = {
     },
     "cancel": {"job": ("enum", ("fit", "export", "auto_mesh", "open")), "id": ("int", 0, 2**31)},
     "discard_recovery": {},
+    # net tools (diffffd._editor.netedit): triangles removed by index; a straight edge between
+    # two vertices; re-Delaunay keeping the constrained edges; points inside a drawn outline
+    "remove_triangles": {"faces": ("ints", MAX_CLICK_POINTS, 0, 10_000_000)},
+    "connect": {"a": _VERTEX, "b": _VERTEX},
+    "retriangulate": {},
+    "triangulate_outline": {
+        "points": ("xy", MAX_CLICK_POINTS),
+        "outline": ("loops", 100, MAX_POLYLINE),
+    },
 }
 
 # Fields that may be left out (with their default).
@@ -189,6 +199,17 @@ def _check_field(op: str, name: str, v, kind: tuple):
             if not ok or not all(abs(c) <= 1e7 for c in row):
                 _fail(op, f"`{name}[{i}]` must be {width} finite numbers (pixels).")
         return np.array(v, dtype=np.float64).reshape(-1, width)
+    if t == "ints":  # ("ints", max_len, lo, hi): a list of integers
+        if not isinstance(v, list) or len(v) > kind[1]:
+            _fail(op, f"`{name}` must be a list of at most {kind[1]} integers.")
+        for i, x in enumerate(v):
+            if not isinstance(x, int) or isinstance(x, bool) or not kind[2] <= x <= kind[3]:
+                _fail(op, f"`{name}[{i}]` must be an integer in [{kind[2]}, {kind[3]}].")
+        return [int(x) for x in v]
+    if t == "loops":  # ("loops", max_loops, max_rows): a list of "xy" lists
+        if not isinstance(v, list) or len(v) > kind[1]:
+            _fail(op, f"`{name}` must be a list of at most {kind[1]} loops of [x, y] points.")
+        return [_check_field(op, f"{name}[{j}]", lp, ("xy", kind[2])) for j, lp in enumerate(v)]
     raise AssertionError(t)  # pragma: no cover (a bug in OPS)
 
 

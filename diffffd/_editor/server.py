@@ -53,6 +53,7 @@ from diffffd._editor.document import (
     readable,
     rest_state,
 )
+from diffffd._editor.netedit import NET_EDITS
 from diffffd._editor.paths import Root, check_regular
 from diffffd._editor.protocol import (
     MAX_MESSAGE_BYTES,
@@ -624,6 +625,7 @@ class EditorApp:
             "pose": (s.points, s.tension, s.normal),
             "keys": s.keys,
             "pins": s.pins,
+            "constraints": s.constraints,
         }
         stale = [
             name
@@ -873,6 +875,8 @@ class EditorApp:
             d.set_playback(**playback_changes(f))
         elif op == "rest_pose":
             d.rest_pose()
+        elif op in NET_EDITS:  # remove_triangles, connect, retriangulate, triangulate_outline
+            d.commit(NET_EDITS[op](d.state, f))
         else:  # pragma: no cover (OPS and this switch disagree)
             raise EditorError(f"op {op!r} is not handled.")
 

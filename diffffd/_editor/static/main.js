@@ -7,6 +7,7 @@ import { Drawer } from './gl.js';
 import { Overlay, foldedTriangles, handleGeometry } from './overlay.js';
 import { Tools } from './tools.js';
 import { Timeline } from './timeline.js';
+import { NetEdit } from './netedit.js';
 
 const $ = (id) => document.getElementById(id);
 const token = new URLSearchParams(location.search).get('token') || '';
@@ -67,6 +68,8 @@ async function start() {
   const drawer = new Drawer($('gl'));
   const overlay = new Overlay($('overlay'));
   const tools = new Tools($('overlay'), net, overlay, ui);
+  tools.netEdit = new NetEdit(tools, net, ui, overlay);  // erase, connect, outline
+  hooks.netEdit = tools.netEdit;
   const timeline = new Timeline(net, ui);
   ui.timeline = timeline;
   hooks.tools = tools;

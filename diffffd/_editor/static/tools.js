@@ -4,9 +4,11 @@
 
 import { S, changed, hasMesh, shownPoints, tagSlot } from './doc.js';
 import { handleGeometry, handleValues } from './overlay.js';
+import { NET_EDIT_KEYS, NET_EDIT_TOOLS } from './netedit.js';
 
 const PICK_PX = 10;       // pick radius in CSS pixels
 const NET_TOOLS = new Set(['add', 'remove', 'flip', 'cut', 'layer', 'points']);
+for (const t of NET_EDIT_TOOLS) NET_TOOLS.add(t);  // erase, connect, outline (netedit.js)
 
 export class Tools {
   constructor(canvas, net, overlay, ui) {
@@ -82,6 +84,7 @@ export class Tools {
     }
     if (tool === 'points') { S.clicks.push([x, y]); changed('clicks'); return; }
     if (tool === 'cut') { S.polyline.push([x, y]); changed('clicks'); return; }
+    if (this.netEdit && this.netEdit.down(e, x, y)) return;
     if (tool === 'landmark') { this.landmark(x, y); return; }
     if (!hasMesh()) { this.ui.status('make a net first: Auto-mesh, or Points then Triangulate', true); return; }
     if (tool === 'add') { this.net.send('add_point', { x, y }); return; }
@@ -121,6 +124,7 @@ export class Tools {
   }
 
   move(e) {
+    if (this.netEdit && this.netEdit.move(e)) return;
     if (!S.drag && !S.handle) return;
     const events = e.getCoalescedEvents ? e.getCoalescedEvents() : [];
     const last = events.length ? events[events.length - 1] : e;
@@ -139,6 +143,7 @@ export class Tools {
   }
 
   up(e) {
+    if (this.netEdit && this.netEdit.up(e)) return;
     if (S.handle) {
       const [x, y] = this.toImage(e);
       const h = handleGeometry(shownPoints(), this.overlay.scale);
@@ -205,6 +210,7 @@ export class Tools {
   }
 
   finish() {
+    if (this.netEdit && this.netEdit.finish()) return;
     if (S.tool === 'cut' && S.polyline.length >= 2) {
       this.net.send('cut', { polyline: S.polyline });
       S.polyline = [];
@@ -218,6 +224,7 @@ export class Tools {
 
   cancel() {
     S.polyline = []; S.clicks = []; S.landmarkHalf = null;
+    if (this.netEdit) this.netEdit.cancel();
     changed('clicks');
   }
 
@@ -239,6 +246,7 @@ export class Tools {
     if (mod || e.altKey) return;
     const tools = { v: 'drag', t: 'tag', n: 'pin', a: 'add', x: 'remove', f: 'flip', c: 'cut', l: 'layer', d: 'points', m: 'landmark' };
     if (k in tools) { this.ui.setTool(tools[k]); return; }
+    if (k in NET_EDIT_KEYS) { this.ui.setTool(NET_EDIT_KEYS[k]); return; }
     if (k === 'r') { this.ui.setMode('rest'); return; }
     if (k === 'p') { this.ui.setMode('pose'); return; }
     if (k === 'k') { this.ui.setKey(); return; }
