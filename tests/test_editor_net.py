@@ -151,9 +151,10 @@ def test_connect_keeps_the_edge_through_add_and_retriangulate_then_undo(editor):
 def test_outline_with_a_hole_triangulates_inside_then_undo(editor):
     page = editor.page
     start = editor.doc()
-    outer = [at(0, 0), at(4, 0), at(4, 4), at(2, 4), at(2, 2), at(0, 2)]  # an L
+    outer = [at(0, 0), at(2, 0), at(4, 0), at(4, 2), at(4, 4), at(3, 4)]  # an L ...
+    outer += [at(2, 4), at(2, 3), at(2, 2), at(1, 2), at(0, 2), at(0, 1)]  # (concave)
     hole = [at(2.6, 0.6), at(3.4, 0.6), at(3.4, 1.4), at(2.6, 1.4)]
-    inner = [at(1, 1), at(3, 3), at(1, 3)]  # the last is in the L's notch: dropped
+    inner = [at(1, 1), at(3, 3), at(3, 2), at(1, 3)]  # the last is in the L's notch: dropped
     page.keyboard.press("d")
     for q in inner:
         editor.click(*q)
@@ -175,5 +176,5 @@ def test_outline_with_a_hole_triangulates_inside_then_undo(editor):
     )
     assert (area > 0).all()
     np.testing.assert_allclose(area.sum(), shoelace(outer) - shoelace(hole), rtol=1e-3)
-    assert mesh.n_points == len(outer) + len(hole) + 2  # the notch's point is dropped
+    assert mesh.n_points == len(outer) + len(hole) + 3  # the notch's point is dropped
     assert undo(editor)["mesh"] == start["mesh"]
