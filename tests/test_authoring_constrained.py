@@ -330,3 +330,20 @@ def test_mesh_from_outline_default_cleanup_and_refusals():
         mesh_from_outline([], bow)
     with pytest.raises(MeshError, match="edges"):
         mesh_from_outline([[40, 10], [50, 50]], OUTER, edges=[(0, 7)])
+
+
+def test_connect_vertices_through_a_vertex_makes_a_path_of_constraints():
+    pts, tri = zoo.grid(5, 3)  # diagonals (a, a + 6)
+    mesh = ControlMesh(pts, tri)
+    out, cons = connect_vertices(mesh, 0, 14, return_constraints=True)  # (0,0)-(40,20) via (20,10)
+    assert out.n_points == mesh.n_points
+    assert cons.tolist() == [[0, 7], [7, 14]]
+    assert constraint_path(out, 0, 14).tolist() == [[0, 7], [7, 14]]
+    assert_valid(out, 40 * 20)
+    # a constraint on the way is split where the new edge crosses it (a new vertex)
+    split, cons2 = connect_vertices(out, 5, 3, constraints=cons, return_constraints=True)
+    assert split.n_points == mesh.n_points + 1
+    x = split.points[-1]
+    assert segment_present(split, pts[0], pts[14]) and segment_present(split, pts[5], pts[3])
+    np.testing.assert_allclose(x, [12, 6])  # where (0, 0)-(40, 20) meets (0, 10)-(30, 0)
+    assert {tuple(e) for e in cons2.tolist()} <= edges_of(split.triangles)

@@ -7,6 +7,7 @@ segment, areas by the shoelace formula)."""
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import numpy as np
@@ -178,3 +179,23 @@ def test_outline_with_a_hole_triangulates_inside_then_undo(editor):
     np.testing.assert_allclose(area.sum(), shoelace(outer) - shoelace(hole), rtol=1e-3)
     assert mesh.n_points == len(outer) + len(hole) + 3  # the notch's point is dropped
     assert undo(editor)["mesh"] == start["mesh"]
+
+
+def test_constraints_are_saved_carried_and_checked_on_load(tmp_path):
+    from diffffd._editor.document import state_from_scene
+    from diffffd._editor.netedit import NET_EDITS
+
+    pts, tri = zoo.grid(NX, NX, H)
+    doc = Document(image=disk_image(), image_path=tmp_path / "disk.png", levels=1)
+    doc.commit(rest_state(diffffd.ControlMesh(pts + O, tri)))
+    a, b = vertex(0, 2), vertex(3, 1)
+    doc.commit(NET_EDITS["connect"](doc.state, {"a": a, "b": b}))
+    doc.remove_point(vertex(4, 4))  # a corner: indices before it stay, the edge stays
+    assert doc.state.constraints == ((min(a, b), max(a, b)),)
+    scene = doc.scene()
+    assert state_from_scene(scene).constraints == doc.state.constraints
+    meta = {"editor": {**scene.metadata["editor"], "constraints": [[0, 24], [a, b], "x"]}}
+    bad = dataclasses.replace(scene, metadata=meta)
+    assert state_from_scene(bad).constraints == ((min(a, b), max(a, b)),)  # not edges: dropped
+    doc.remove_point(a)  # an end gone: the constraint goes
+    assert doc.state.constraints == ()
