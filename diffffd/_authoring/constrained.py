@@ -361,7 +361,9 @@ def mesh_from_outline(
     inner = np.zeros((0, 2)) if len(points) == 0 else _as_xy(points, "points")
     loops = _polygon_list(outline)
     pts = np.concatenate([inner, *loops])
-    segs = [tuple(e) for e in sorted(_edge_set(edges, inner.shape[0], name="edges"))]
+    _edge_set(edges, inner.shape[0], name="edges")  # (checked; kept in the given order)
+    segs = [(int(a), int(b)) for a, b in np.asarray(edges, dtype=np.float64).reshape(-1, 2)]
+    segs = [e for j, e in enumerate(segs) if _key(*e) not in {_key(*f) for f in segs[:j]}]
     start = inner.shape[0]
     for loop in loops:
         q = loop.shape[0]
