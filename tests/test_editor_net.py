@@ -164,7 +164,10 @@ def test_outline_with_a_hole_triangulates_inside_then_undo(editor):
         for q in loop:
             editor.click(*q)
         page.keyboard.press("Enter")  # closes the loop
+    n_notes = len(page.evaluate("window.__diffffd.notices"))
     doc = edit(editor, lambda: page.keyboard.press("Enter"))
+    page.wait_for_function(f"window.__diffffd.notices.length > {n_notes}", timeout=60_000)
+    assert "1 clicked points outside it" in page.evaluate("window.__diffffd.notices.at(-1)")
     mesh = mesh_of(doc)
     p = mesh.points
     cent = p[mesh.triangles].mean(axis=1)
@@ -189,7 +192,7 @@ def test_constraints_are_saved_carried_and_checked_on_load(tmp_path):
     doc = Document(image=disk_image(), image_path=tmp_path / "disk.png", levels=1)
     doc.commit(rest_state(diffffd.ControlMesh(pts + O, tri)))
     a, b = vertex(0, 2), vertex(3, 1)
-    doc.commit(NET_EDITS["connect"](doc.state, {"a": a, "b": b}))
+    doc.commit(NET_EDITS["connect"](doc.state, {"a": a, "b": b})[0])
     doc.remove_point(vertex(4, 4))  # a corner: indices before it stay, the edge stays
     assert doc.state.constraints == ((min(a, b), max(a, b)),)
     scene = doc.scene()

@@ -63,21 +63,35 @@ def retriangulated(state: State) -> State:
     return carry_state(state, diffffd.delaunay_flips(mesh, constraints=state.constraints))
 
 
-def outline_triangulated(state: State, points: np.ndarray, loops: list[np.ndarray]) -> State:
-    """A new rest state: ``points`` triangulated inside the outline ``loops`` (concave, holes)."""
+def outline_triangulated(state: State, points: np.ndarray, loops: list[np.ndarray]):
+    """A new rest state: ``points`` triangulated inside the outline ``loops`` (concave, holes),
+    and a note of what was left out (points outside, peeled border triangles) or None."""
     if not loops:
         raise EditorError("draw an outline first (Outline tool: click its corners, Enter).")
     for j, loop in enumerate(loops):
         if len(loop) < 3:
             raise EditorError(f"outline loop {j} has {len(loop)} corners; it needs at least 3.")
-    mesh = diffffd.mesh_from_outline(np.asarray(points).reshape(-1, 2), loops)
-    return rest_state(mesh, method=state.method, playback=state.playback)
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    mesh, rep = diffffd.mesh_from_outline(pts, loops, return_report=True)
+    out = [f"{mesh.n_points} points meshed inside the outline"]
+    outside = [i for i in rep.dropped_points if i < len(pts)]
+    if outside:
+        out.append(f"{len(outside)} clicked points outside it (or on it) left out")
+    peeled = rep.n_slivers + rep.n_caps + len(rep.folded)
+    if peeled:
+        out.append(
+            f"{peeled} border triangles peeled (thin, or the rest surface folds there: click "
+            "points near sharp corners)"
+        )
+    note = "; ".join(out) if len(out) > 1 else None
+    return rest_state(mesh, method=state.method, playback=state.playback), note
 
 
-#: The page's net ops (:data:`~diffffd._editor.protocol.OPS`) -> ``(state, fields) -> State``.
+#: The page's net ops (:data:`~diffffd._editor.protocol.OPS`) -> ``(state, fields) ->
+#: (State, note or None)``; the server commits the state and shows the note.
 NET_EDITS = {
-    "remove_triangles": lambda s, f: triangles_removed(s, f["faces"]),
-    "connect": lambda s, f: connected(s, f["a"], f["b"]),
-    "retriangulate": lambda s, f: retriangulated(s),
+    "remove_triangles": lambda s, f: (triangles_removed(s, f["faces"]), None),
+    "connect": lambda s, f: (connected(s, f["a"], f["b"]), None),
+    "retriangulate": lambda s, f: (retriangulated(s), None),
     "triangulate_outline": lambda s, f: outline_triangulated(s, f["points"], f["outline"]),
 }

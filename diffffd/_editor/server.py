@@ -838,6 +838,9 @@ class EditorApp:
             else:
                 await asyncio.to_thread(self._edit, op, f)
             await self._publish(seq)
+            note, self.net_note = getattr(self, "net_note", None), None
+            if note:  # what a net edit left out (an outline's points outside it, ...)
+                await self._send_json(ws, {"type": "notice", "seq": seq, "message": note})
 
     def _edit(self, op: str, f: dict) -> None:
         d = self.document
@@ -876,7 +879,9 @@ class EditorApp:
         elif op == "rest_pose":
             d.rest_pose()
         elif op in NET_EDITS:  # remove_triangles, connect, retriangulate, triangulate_outline
-            d.commit(NET_EDITS[op](d.state, f))
+            state, note = NET_EDITS[op](d.state, f)
+            d.commit(state)
+            self.net_note = note
         else:  # pragma: no cover (OPS and this switch disagree)
             raise EditorError(f"op {op!r} is not handled.")
 
