@@ -106,6 +106,10 @@ export class NetEdit {
 
   draw() {
     const o = this.overlay, c = o.ctx, d = o.dpr || 1;
+    if (S.tool !== 'connect') this.first = -1;  // a half connection ends with its tool
+    if (S.tool !== 'outline' && S.tool !== 'points' && (this.open.length || this.loops.length)) {
+      this.open = []; this.loops = [];  // so does an outline (Points may mesh inside it)
+    }
     const line = (pts, close) => {
       c.beginPath();
       pts.forEach(([x, y], i) => (i ? c.lineTo(o.X(x), o.Y(y)) : c.moveTo(o.X(x), o.Y(y))));
