@@ -202,3 +202,27 @@ def test_constraints_are_saved_carried_and_checked_on_load(tmp_path):
     assert state_from_scene(bad).constraints == ((min(a, b), max(a, b)),)  # not edges: dropped
     doc.remove_point(a)  # an end gone: the constraint goes
     assert doc.state.constraints == ()
+
+
+@pytest.mark.parametrize(
+    "text, words",
+    [
+        ('{"op": "remove_triangles", "faces": [1, "2"]}', "`faces[1]` must be an integer"),
+        ('{"op": "remove_triangles", "faces": 3}', "list of at most"),
+        ('{"op": "connect", "a": 1}', "missing field `b`"),
+        (
+            '{"op": "triangulate_outline", "points": [], "outline": [[[0, 0], [1]]]}',
+            "outline[0][1]",
+        ),
+    ],
+)
+def test_net_messages_are_checked(text, words):
+    from diffffd._editor.protocol import ProtocolError, parse_message
+
+    with pytest.raises(ProtocolError) as exc:
+        parse_message(text)
+    assert words in str(exc.value)
+    op, _, f = parse_message(
+        '{"op": "triangulate_outline", "points": [], "outline": [[[0, 0], [4, 0], [0, 4]]]}'
+    )
+    assert op == "triangulate_outline" and f["outline"][0].shape == (3, 2)
