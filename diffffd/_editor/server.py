@@ -53,6 +53,7 @@ from diffffd._editor.document import (
     readable,
     rest_state,
 )
+from diffffd._editor.netedit import NET_EDITS
 from diffffd._editor.paths import Root, check_regular
 from diffffd._editor.protocol import (
     MAX_MESSAGE_BYTES,
@@ -625,6 +626,7 @@ class EditorApp:
             "pose": (s.points, s.tension, s.normal),
             "keys": s.keys,
             "pins": s.pins,
+            "constraints": s.constraints,
         }
         stale = [
             name
@@ -848,6 +850,9 @@ class EditorApp:
             else:
                 await asyncio.to_thread(self._edit, op, f)
             await self._publish(seq)
+            note, self.net_note = getattr(self, "net_note", None), None
+            if note:  # what a net edit left out (an outline's points outside it, ...)
+                await self._send_json(ws, {"type": "notice", "seq": seq, "message": note})
 
     def _edit(self, op: str, f: dict) -> None:
         d = self.document
@@ -885,6 +890,10 @@ class EditorApp:
             d.set_playback(**playback_changes(f))
         elif op == "rest_pose":
             d.rest_pose()
+        elif op in NET_EDITS:  # remove_triangles, connect, retriangulate, triangulate_outline
+            state, note = NET_EDITS[op](d.state, f)
+            d.commit(state)
+            self.net_note = note
         else:  # pragma: no cover (OPS and this switch disagree)
             raise EditorError(f"op {op!r} is not handled.")
 
