@@ -359,6 +359,24 @@ def test_coins_threshold_gives_one_outline_per_coin():
     _check_image_mesh(mask, mesh, rep, tol_max=2.0, tol_mean=0.3, cover=0.93)
 
 
+def test_coins_smaller_than_the_spacing_keep_their_shape():
+    # 24 coins (thresholded, pinholes filled, specks dropped), each smaller than the spacing
+    # (21 px at 300 points): each gets an interior point, so its outline samples are not
+    # triangulated into ears whose tips cannot be pinned (before: 109 of 350 border vertices
+    # unpinned, IoU 0.970 against the mask).
+    from scipy import ndimage
+
+    img = resize(data.coins(), (152, 192), anti_aliasing=True)
+    parts, _ = ndimage.label(ndimage.binary_fill_holes(object_mask(img)))
+    size = np.bincount(parts.ravel())
+    mask = ((size >= 20) & (np.arange(size.size) > 0))[parts]
+    mesh, rep = mesh_from_image(mask, n_points=300)
+    assert (rep.n_outlines, rep.n_holes) == (24, 0)
+    assert len(rep.unpinned) <= 0.05 * rep.pinned, rep.summary()
+    inside = covered(Surface(mesh, levels=3), mask.shape)
+    assert (inside & mask).sum() / (inside | mask).sum() >= 0.975
+
+
 def test_ring_mask_keeps_its_hole():
     mask = ring_mask()
     mesh, rep = mesh_from_image(mask, n_points=250)

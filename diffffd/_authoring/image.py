@@ -728,7 +728,7 @@ def _control_points(kept, mask: np.ndarray, h: float, n_points: int, margin, see
         if lattice.shape[0]:
             d, _ = tree.query(lattice, k=1, distance_upper_bound=m_keep)
             lattice = lattice[~np.isfinite(d)]
-        return border, lattice
+        return border, _with_part_centres(lattice, mask, h)
 
     border, interior = sample(h)
     for _ in range(4):  # corner samples do not scale with h: correct the spacing a few times
@@ -738,6 +738,32 @@ def _control_points(kept, mask: np.ndarray, h: float, n_points: int, margin, see
         h *= math.sqrt(count / n_points)
         border, interior = sample(h)
     return border, interior, h
+
+
+def _with_part_centres(lattice: np.ndarray, mask: np.ndarray, h: float) -> np.ndarray:
+    """``lattice`` plus, for each part of the mask (8-connected) that holds no lattice point,
+    the pixel deepest inside it (largest distance to the background) where that is at least
+    ``h / 4`` inside: a part smaller than the spacing (a coin among many) otherwise gets no
+    interior point, its outline samples are triangulated among themselves into ears whose tips
+    cannot be pinned, and its limit border shrinks inside the outline."""
+    from scipy.ndimage import distance_transform_edt, label, maximum_position
+
+    parts, n = label(mask, structure=np.ones((3, 3), dtype=bool))
+    if n == 0:
+        return lattice
+    held = np.zeros(n + 1, dtype=bool)
+    if lattice.shape[0]:
+        c = np.clip(np.rint(lattice).astype(np.int64), 0, [mask.shape[1] - 1, mask.shape[0] - 1])
+        held[parts[c[:, 1], c[:, 0]]] = True
+    empty = [k for k in range(1, n + 1) if not held[k]]
+    if not empty:
+        return lattice
+    depth = distance_transform_edt(np.pad(mask, 1))[1:-1, 1:-1]
+    where = maximum_position(depth, parts, empty)
+    extra = [(float(x), float(y)) for y, x in where if depth[y, x] >= h / 4.0]
+    if not extra:
+        return lattice
+    return np.concatenate([lattice.reshape(-1, 2), np.asarray(extra)])
 
 
 def _cut_slits(mesh: ControlMesh, cuts: Sequence, h: float):
