@@ -32,6 +32,7 @@ from ._authoring import Cleanup as Cleanup
 from ._authoring import OutlineOptions as OutlineOptions
 from ._authoring import add_points as add_points
 from ._authoring import cut as cut
+from ._authoring import fix_tag as fix_tag
 from ._authoring import flip_edge as flip_edge
 from ._authoring import mesh_from_image as mesh_from_image
 from ._authoring import mesh_from_picture as mesh_from_picture

@@ -176,11 +176,13 @@ def _widest_hint(mesh: ControlMesh, v: int) -> str:
             f" Its widest angle, {angle[j]:.0f} degrees in control triangle {f}, faces the "
             f"border edge {edge}: removing that triangle (diffffd.remove_triangles(mesh, [{f}])) "
             "puts the vertex on the border, where it can be tagged."
+            f" diffffd.fix_tag(mesh, {v}) applies it (or the next local edit that works)."
         )
     return (
         f" Its widest angle, {angle[j]:.0f} degrees in control triangle {f}, faces the edge "
         f"{edge}: flipping that edge (diffffd.flip_edge(mesh, {edge}), or Flip in the editor) "
         "may let it be tagged."
+        f" diffffd.fix_tag(mesh, {v}) applies it (or the next local edit that works)."
     )
 
 

@@ -23,7 +23,7 @@ Editing (each returns a **new** validated mesh and leaves its input unchanged; a
 raises :class:`~diffffd._errors.MeshError` naming the offending index, in the *input* mesh's
 numbering): :func:`remove_triangles`, :func:`cut`, :func:`add_points`, :func:`remove_points`,
 :func:`move_points`, :func:`flip_edge`, :func:`set_interpolating`, :func:`unset_interpolating`,
-:func:`set_layers`.
+:func:`set_layers`, and :func:`fix_tag` (a refused tag with the local edit its refusal names).
 
 Index bookkeeping. Tags (``interpolating`` with ``tension`` and ``normal``) and per-face
 ``layers`` are carried through every index change: a vertex that survives keeps its tag, a
@@ -51,6 +51,7 @@ from diffffd._authoring.picture import mesh_from_picture as mesh_from_picture
 from diffffd._authoring.points import Cleanup as Cleanup
 from diffffd._authoring.points import TriangulationReport as TriangulationReport
 from diffffd._authoring.points import mesh_from_points as mesh_from_points
+from diffffd._authoring.tagfix import fix_tag as fix_tag
 from diffffd._authoring.tagging import set_interpolating as set_interpolating
 from diffffd._authoring.tagging import unset_interpolating as unset_interpolating
 
@@ -70,6 +71,7 @@ __all__ = [
     "move_points",
     "flip_edge",
     "set_interpolating",
+    "fix_tag",
     "unset_interpolating",
     "set_layers",
 ]
