@@ -548,6 +548,14 @@ class Document:
             new = diffffd.set_interpolating(mesh, [vertex])
         return self.commit(carry_state(self.state, new))
 
+    def fix_tag(self, vertex: int) -> State:
+        """Tag ``vertex`` after the local edit its refusal names (:func:`diffffd.fix_tag`),
+        as one undo step."""
+        mesh = self._require_mesh()
+        _check_vertex(vertex, mesh.n_points)
+        new = diffffd.fix_tag(mesh, vertex, levels=self.levels)
+        return self.commit(carry_state(self.state, new))
+
     # -- topology ---------------------------------------------------------------------------
     def auto_mesh(
         self,

@@ -102,6 +102,14 @@ OPS: dict[str, dict[str, tuple]] = {
         "threshold": ("num", 0.0, 1.0),
         "dark": ("bool",),
     },
+    "mesh_preview": {  # auto_mesh's fields: the net and outlines sent back, nothing changed
+        "n_points": ("int", 8, 20000),
+        "pin_border": ("bool",),
+        "whole": ("enum", ("auto", "whole", "object")),
+        "threshold": ("num", 0.0, 1.0),
+        "dark": ("bool",),
+    },
+    "fix_tag": {"vertex": _VERTEX},
     "triangulate": {"points": ("xy", MAX_CLICK_POINTS)},
     "add_point": {"x": _COORD, "y": _COORD},
     "remove_point": {"vertex": _VERTEX},
@@ -132,7 +140,10 @@ OPS: dict[str, dict[str, tuple]] = {
         "landmarks": ("xy4", 1000),
         "max_steps": ("int", 1, 500),
     },
-    "cancel": {"job": ("enum", ("fit", "export", "auto_mesh", "open")), "id": ("int", 0, 2**31)},
+    "cancel": {
+        "job": ("enum", ("fit", "export", "auto_mesh", "open", "mesh_preview")),
+        "id": ("int", 0, 2**31),
+    },
     "discard_recovery": {},
 }
 
@@ -140,6 +151,7 @@ OPS: dict[str, dict[str, tuple]] = {
 OPTIONAL: dict[str, dict[str, Any]] = {
     "save": {"path": "", "overwrite": False},
     "auto_mesh": {"whole": "auto", "threshold": None, "dark": False},
+    "mesh_preview": {"whole": "auto", "threshold": None, "dark": False},
     "export": {"fps": None, "overwrite": False},  # fps None: the document's playback
     "set_playback": {"fps": None, "frames": None, "background": None, "antialias": None},
     "cancel": {"id": 0},

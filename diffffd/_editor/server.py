@@ -54,6 +54,7 @@ from diffffd._editor.document import (
     rest_state,
 )
 from diffffd._editor.paths import Root, check_regular
+from diffffd._editor.preview import mesh_preview, preview_message
 from diffffd._editor.protocol import (
     MAX_MESSAGE_BYTES,
     ProtocolError,
@@ -243,7 +244,7 @@ class ServerLimits:
 #: The limits a new :class:`EditorApp` takes.
 LIMITS = ServerLimits()
 #: Jobs that run outside the edit lock, on a snapshot (progress, cancel, one undo step).
-JOBS = ("export", "fit", "auto_mesh", "open")
+JOBS = ("export", "fit", "auto_mesh", "open", "mesh_preview")
 
 
 class _Client:
@@ -873,6 +874,8 @@ class EditorApp:
             d.set_playback(**playback_changes(f))
         elif op == "rest_pose":
             d.rest_pose()
+        elif op == "fix_tag":
+            d.fix_tag(f["vertex"])
         else:  # pragma: no cover (OPS and this switch disagree)
             raise EditorError(f"op {op!r} is not handled.")
 
@@ -980,6 +983,8 @@ class EditorApp:
     # -- background jobs (export, fit, auto-mesh, open) -------------------------------------
     async def _cancel(self, c: _Client, seq: int, f: dict) -> None:
         job = self.jobs.get(f["job"])
+        if job is None and f["job"] == "mesh_preview":
+            return  # the preview ended before its cancel came: nothing to stop
         if job is None:
             raise EditorError(f"there is no {f['job']} running to cancel.")
         if f["id"] and f["id"] != job.id:
@@ -1040,6 +1045,7 @@ class EditorApp:
                 "fit": self._fit,
                 "auto_mesh": self._auto_mesh,
                 "open": self._open_job,
+                "mesh_preview": lambda state, f, plan, progress: mesh_preview(self.document, f),
             }[op]
             if op == "auto_mesh":  # in a worker process: a cancel stops it midway
                 result = await asyncio.to_thread(work, state, f, plan, progress, job.cancel)
@@ -1047,6 +1053,9 @@ class EditorApp:
                 result = await asyncio.to_thread(work, state, f, plan, progress)
             if job.cancel.is_set():
                 raise _Cancelled(op)
+            if op == "mesh_preview":  # to the page that asked; the document is not changed
+                await self._send_json(job.owner, preview_message(result, seq))
+                return
             if op == "export":
                 message = result
             else:
@@ -1091,7 +1100,7 @@ class EditorApp:
     def _plan_job(self, op: str, f: dict):
         """Check a job's paths and limits before it starts (a thread: stat may block): the
         paths it uses, or a question (str) to confirm."""
-        if op == "auto_mesh" and f["n_points"] > MAX_AUTO_MESH_POINTS:
+        if op in ("auto_mesh", "mesh_preview") and f["n_points"] > MAX_AUTO_MESH_POINTS:
             raise EditorError(
                 f"auto-mesh makes at most {MAX_AUTO_MESH_POINTS} control points in the editor "
                 f"(asked for {f['n_points']}): a denser net makes every drag slow. Mesh with "

@@ -7,6 +7,7 @@ import { Drawer } from './gl.js';
 import { Overlay, foldedTriangles, handleGeometry } from './overlay.js';
 import { Tools } from './tools.js';
 import { Timeline } from './timeline.js';
+import { Preview } from './preview.js';
 
 const $ = (id) => document.getElementById(id);
 const token = new URLSearchParams(location.search).get('token') || '';
@@ -69,6 +70,7 @@ async function start() {
   const tools = new Tools($('overlay'), net, overlay, ui);
   const timeline = new Timeline(net, ui);
   ui.timeline = timeline;
+  hooks.preview = new Preview(net, ui, hooks);
   hooks.tools = tools;
   hooks.drawer = drawer;
   hooks.S = S;
