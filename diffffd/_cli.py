@@ -734,7 +734,7 @@ def _add_fit(sub):
             "SOURCE as its image, and two poses: the rest pose at time 0 and the fitted pose at "
             "time 1, with the fit report in metadata), the warped source OUT_STEM.warped.png "
             "(push render of the fitted pose, on the target's grid) and the absolute difference "
-            "to the target OUT_STEM.diff.png. Exit code 1 if the solver did not succeed (the "
+            "to the target OUT_STEM.diff.png (amplified x4, clipped at 1). Exit code 1 if the solver did not succeed (the "
             "files are still written), 2 on bad input."
         ),
     )

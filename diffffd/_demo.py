@@ -200,7 +200,9 @@ def overlay_figure(surface, image, deformed, pose):
 
     from diffffd._plot import draw_mesh_overlay
 
-    fig = Figure(figsize=(10, 5.6), dpi=120)
+    # constrained layout keeps room for the titles above the equal-aspect panels (tight_layout
+    # clipped them: it lays out before the aspect shrinks the panels)
+    fig = Figure(figsize=(10, 5.9), dpi=120, layout="constrained")
     axes = fig.subplots(1, 2)
     draw_mesh_overlay(axes[0], surface.mesh, image=image, surface=surface)
     draw_mesh_overlay(axes[1], surface.mesh, image=deformed, surface=surface, points=pose.points)
@@ -212,7 +214,6 @@ def overlay_figure(surface, image, deformed, pose):
         ax.set_title(title, fontsize=10)
         ax.set_xticks([])
         ax.set_yticks([])
-    fig.tight_layout()
     return fig
 
 

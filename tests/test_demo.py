@@ -105,3 +105,22 @@ def test_demo_rejects_bad_options(tmp_path, capsys):
     assert info.value.code == 2
     assert "argument --fps: expected a number in (0, 1000]" in capsys.readouterr().err
     assert not (tmp_path / "x").exists()
+
+
+def test_overlay_titles_lie_inside_the_figure():
+    from types import SimpleNamespace
+
+    from diffffd._demo import overlay_figure
+
+    rig = astronaut_face_rig()
+    surface = Surface(rig.mesh, levels=1)
+    image = np.zeros((512, 512, 3))
+    fig = overlay_figure(surface, image, image, SimpleNamespace(points=rig.mesh.points))
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    renderer = FigureCanvasAgg(fig).get_renderer()
+    fig.draw(renderer)  # the layout as saved
+    page = fig.bbox
+    for ax in fig.axes:
+        box = ax.title.get_window_extent(renderer)
+        assert box.y1 <= page.y1 and box.y0 >= page.y0 and box.x0 >= 0 and box.x1 <= page.x1

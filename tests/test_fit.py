@@ -826,7 +826,12 @@ def test_cli_fit(tmp_path, image_pair, image_surface, capsys):
     assert len(scene.poses) == 2 and scene.metadata["fit"]["success"] is True
     assert not np.allclose(scene.poses[1].points, image_surface.mesh.points)
     assert read_image(tmp_path / "fitted.warped.png").shape[:2] == (H, W)
-    assert read_image(tmp_path / "fitted.diff.png").shape[:2] == (H, W)
+    diff = read_image(tmp_path / "fitted.diff.png")  # grey pictures: (H, W)
+    warped, target = read_image(tmp_path / "fitted.warped.png"), read_image(tmp_path / "b.png")
+    assert diff.shape == target.shape == (H, W) and warped.shape[:2] == (H, W)
+    grey = warped if warped.ndim == 2 else warped[..., 0]
+    want = np.clip(4 * np.abs(grey - target), 0, 1)  # amplified x4, clipped (documented gain)
+    np.testing.assert_allclose(diff, want, atol=4.5 / 255)
     # The redescending penalty with its scale from the residuals.
     robust = tmp_path / "robust.json"
     args = ["--penalty", "cauchy", "--penalty-scale", "auto", "-o", str(robust)]

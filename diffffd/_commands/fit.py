@@ -251,12 +251,17 @@ def fit_output_paths(path: str | os.PathLike) -> tuple[Path, Path, Path]:
     return out, Path(f"{stem}.warped.png"), Path(f"{stem}.diff.png")
 
 
+DIFF_GAIN = 4.0  # OUT_STEM.diff.png is |warped - target| times this, clipped at 1 (readable)
+
+
 def _difference(warped: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """``|warped - target|`` times :data:`DIFF_GAIN`, clipped to ``[0, 1]`` (grey where the
+    channel counts differ)."""
     wc, _ = split_alpha(warped)
     tc, _ = split_alpha(target)
     if wc.shape[2] != tc.shape[2]:
         wc, tc = wc.mean(axis=2, keepdims=True), tc.mean(axis=2, keepdims=True)
-    diff = np.clip(np.abs(wc - tc), 0.0, 1.0)
+    diff = np.clip(DIFF_GAIN * np.abs(wc - tc), 0.0, 1.0)
     return diff[:, :, 0] if diff.shape[2] == 1 else diff
 
 
