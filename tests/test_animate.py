@@ -275,7 +275,7 @@ def _gif_blocks(data: bytes):
 def test_gif(surface, image, tmp_path):
     poses = _poses(6)
     out = tmp_path / "a.gif"
-    film = FilmOptions(fps=12.0, keep_frames=True)
+    film = FilmOptions(fps=12.0, keep_frames=True, dither=False)
     res = write_animation(out, surface, image, poses, film=film, progress=False)
     assert res.kind == "gif" and res.n_frames == 6 and res.rendered == 6
     with Image.open(out) as im:
@@ -780,3 +780,42 @@ def test_cli_animate_plays_each_poses_method(tmp_path):
         np.testing.assert_array_equal(a, b)
     cubic = Keyframes(scene.mesh, keys.keys, methods=["cubic"] * 3)
     assert np.abs(cubic(0.25).points - keys(0.25).points).max() > 0.1  # the methods matter
+
+
+def test_gif_ordered_dither_bands_less_and_keeps_still_frames_still(tmp_path):
+    from scipy.ndimage import gaussian_filter
+
+    from diffffd._io.film import _write_gif
+
+    yy, xx = np.mgrid[:128, :128] / 127.0  # smooth gradients: what 256 colours band
+    still = np.stack([0.2 + 0.5 * yy, 0.4 + 0.3 * xx, 0.9 - 0.4 * yy], -1)
+    files = []
+    for i in range(3):
+        frame = still.copy()
+        frame[:8, 8 * i : 8 * i + 8] = [1.0, 0.0, 0.0]  # a small moving part
+        files.append(tmp_path / f"f{i}.png")
+        Image.fromarray(np.rint(frame * 255).astype(np.uint8)).save(files[-1])
+    rgb = [np.asarray(Image.open(f), np.float64) for f in files]
+
+    def gif(dither):
+        out = tmp_path / f"{dither}.gif"
+        _write_gif(out, files, 12.0, dither=dither, progress=False)
+        with Image.open(out) as im:
+            got = []
+            for i in range(3):
+                im.seek(i)
+                got.append(np.asarray(im.convert("RGB"), np.float64))
+        return got
+
+    def banding(frames):  # what the eye sees: the error of the blurred frames
+        blur = (1.5, 1.5, 0)
+        return np.mean([np.abs(gaussian_filter(a, blur) - gaussian_filter(b, blur)).mean()
+                        for a, b in zip(frames, rgb, strict=True)])  # fmt: skip
+
+    ordered, nearest = gif("ordered"), gif(False)
+    assert banding(ordered) < 0.85 * banding(nearest), (banding(ordered), banding(nearest))
+    for a, b in zip(ordered[:-1], ordered[1:], strict=True):  # the still part stays still
+        np.testing.assert_array_equal(a[16:], b[16:])
+    assert FilmOptions().dither == "ordered" and FilmOptions(dither=True).dither is True
+    with pytest.raises(DiffffdError, match="`dither` must be 'ordered', True or False"):
+        FilmOptions(dither="fs")

@@ -5,10 +5,13 @@
 
 - ``*.gif``: an animated GIF (Pillow) that loops forever (``loop=0``), with one **global
   palette** of 256 colours (255 plus a transparent index for images with alpha; alpha below
-  1/2 is transparent), computed by median cut from up to 16 frames spread over the animation.
-  Every pixel is mapped to its exact nearest palette colour (squared RGB distance) without
-  dithering, so nothing shimmers between frames; ``dither=True`` uses Pillow's Floyd-Steinberg
-  instead. GIF times are in hundredths of a second, so frame ``i`` lasts
+  1/2 is transparent), computed by median cut refined by k-means from up to 16 frames spread
+  over the animation.
+  Every pixel is mapped to its exact nearest palette colour (squared RGB distance) after an
+  **ordered dither** (an 8 x 8 Bayer pattern as large as the palette's median colour spacing,
+  fixed to the pixel grid), so gradients do not band and still regions do not shimmer between
+  frames (``dither=False``: the nearest colour alone; ``dither=True``: Pillow's
+  Floyd-Steinberg). GIF times are in hundredths of a second, so frame ``i`` lasts
   ``10 * (round(100 (i + 1) / fps) - round(100 i / fps))`` ms: per-frame durations that add up
   to the right total (:func:`gif_durations`). Pillow merges a frame identical to the previous
   one into it, adding their durations; browsers slow down frames shorter than 2/100 s
@@ -151,6 +154,11 @@ def _check_level(value: object, name: str, top: int) -> int:
     return int(value)
 
 
+def _check_bool_dither(value) -> None:
+    if not isinstance(value, bool | np.bool_):
+        raise DiffffdError(f"`dither` must be 'ordered', True or False; got {value!r}.")
+
+
 @dataclass(frozen=True)
 class FilmOptions:
     """How :func:`write_animation` writes the film (the frames come from a
@@ -162,7 +170,12 @@ class FilmOptions:
         frames_dir: where the PNG frames and manifest go for GIF/MP4 output; ``None``:
             ``<path>.frames`` next to the output.
         keep_frames: keep the frames folder after a successful GIF/MP4.
-        dither: Floyd-Steinberg dithering against the GIF palette.
+        dither: how GIF pixels get their palette colours: ``"ordered"`` (default) adds an
+            8 x 8 Bayer threshold pattern of the palette's colour spacing before the exact
+            nearest colour (smooth gradients do not band, and a still region stays the same
+            from frame to frame: the pattern is fixed to the pixel grid); ``False``: the
+            nearest colour alone (bands on gradients); ``True``: Pillow's Floyd-Steinberg
+            (least banding, but still regions shimmer between frames).
         crf: x264 constant rate factor for MP4, ``0`` (lossless) to ``51``; 18 is visually
             lossless.
         png_compression: zlib level ``0``-``9`` of the PNG frames (1: fast, 9: small).
@@ -173,8 +186,8 @@ class FilmOptions:
     Examples:
         >>> from diffffd._io.film import FilmOptions
         >>> FilmOptions(fps=12, crf=23)  # doctest: +NORMALIZE_WHITESPACE
-        FilmOptions(fps=12.0, resume=False, frames_dir=None, keep_frames=False, dither=False,
-                    crf=23, png_compression=1)
+        FilmOptions(fps=12.0, resume=False, frames_dir=None, keep_frames=False,
+                    dither='ordered', crf=23, png_compression=1)
         >>> FilmOptions(fps=0)
         Traceback (most recent call last):
         ...
@@ -185,13 +198,16 @@ class FilmOptions:
     resume: bool = False
     frames_dir: str | os.PathLike | None = None
     keep_frames: bool = False
-    dither: bool = False
+    dither: bool | str = "ordered"
     crf: int = 18
     png_compression: int = 1
 
     def __post_init__(self):
         object.__setattr__(self, "fps", _check_fps(self.fps))
-        for name in ("resume", "keep_frames", "dither"):
+        if not (isinstance(self.dither, str) and self.dither == "ordered"):
+            _check_bool_dither(self.dither)
+            object.__setattr__(self, "dither", bool(self.dither))
+        for name in ("resume", "keep_frames"):
             value = getattr(self, name)
             if not isinstance(value, bool | np.bool_):
                 raise DiffffdError(f"`{name}` must be True or False; got {value!r}.")
@@ -424,8 +440,8 @@ def _rgb_alpha(a: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
 
 
 def _global_palette(files: list[Path], has_alpha: bool) -> np.ndarray:
-    """A median-cut palette ``(P, 3)`` uint8 of distinct colours, ``P <= 256`` (255 with
-    alpha), from up to 16 frames spread over the animation (opaque pixels only), at most
+    """A median-cut palette refined by 8 k-means passes: ``(P, 3)`` uint8 of distinct
+    colours, ``P <= 256`` (255 with alpha), from up to 16 frames spread over the animation (opaque pixels only), at most
     ``2**18`` pixels sampled with a fixed stride."""
     from PIL import Image
 
@@ -443,12 +459,44 @@ def _global_palette(files: list[Path], has_alpha: bool) -> np.ndarray:
     step = max(1, -(-px.shape[0] // _PALETTE_PIXELS))
     px = np.ascontiguousarray(px[::step])
     q = Image.fromarray(px[:, None, :], mode="RGB").quantize(
-        colors=255 if has_alpha else 256, method=Image.Quantize.MEDIANCUT, dither=Image.Dither.NONE
+        colors=255 if has_alpha else 256,
+        method=Image.Quantize.MEDIANCUT,
+        kmeans=8,  # k-means passes refine the median cut (less banding: experiments/README)
+        dither=Image.Dither.NONE,
     )
     used = int(np.asarray(q).max()) + 1
     pal = np.asarray(q.getpalette()[: 3 * used], np.uint8).reshape(-1, 3)
     _, first = np.unique(pal, axis=0, return_index=True)
     return pal[np.sort(first)]
+
+
+def _bayer(n: int = 8) -> np.ndarray:
+    """The ``n x n`` Bayer threshold matrix, values ``(k + 1/2) / n**2 - 1/2`` in (-1/2, 1/2)."""
+    m = np.zeros((1, 1))
+    while m.shape[0] < n:
+        m = np.block([[4 * m, 4 * m + 2], [4 * m + 3, 4 * m + 1]])
+    return (m + 0.5) / m.size - 0.5
+
+
+def _colour_spacing(colours: np.ndarray) -> float:
+    """The median distance (RGB levels) from a palette colour to its nearest other one."""
+    from scipy.spatial import cKDTree
+
+    if colours.shape[0] < 2:
+        return 0.0
+    d, _ = cKDTree(colours.astype(np.float64)).query(colours.astype(np.float64), k=2)
+    return float(np.median(d[:, 1]))
+
+
+def _ordered_dither(colour: np.ndarray, amplitude: float) -> np.ndarray:
+    """``colour`` ``(H, W, 3)`` uint8 plus the 8 x 8 Bayer pattern times ``amplitude``
+    (RGB levels, the same offset on the three channels), rounded and clipped to uint8."""
+    h, w = colour.shape[:2]
+    b = _bayer(8)
+    t = np.stack([b, b.T, b[::-1, ::-1]], axis=-1)  # decorrelated channels
+    t = np.tile(t, (-(-h // 8), -(-w // 8), 1))[:h, :w]
+    out = colour.astype(np.float64) + amplitude * t
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
 
 
 class _NearestColour:
@@ -494,7 +542,7 @@ def _write_gif(
     files: list[Path],
     fps: float,
     *,
-    dither: bool,
+    dither: bool | str,
     progress: bool,
 ) -> None:
     from PIL import Image
@@ -505,7 +553,8 @@ def _write_gif(
     colours = _global_palette(files, has_alpha)
     used = colours.shape[0]
     stored = _stored_palette(colours)
-    if dither:
+    amplitude = _colour_spacing(colours) if dither == "ordered" else 0.0
+    if dither is True:
         # Pillow's Floyd-Steinberg against the palette (entries past `used` copy entry 0).
         pal_img = Image.new("P", (1, 1))
         pal_img.putpalette(
@@ -517,13 +566,13 @@ def _write_gif(
     def indexed():
         for f in tqdm(files, disable=not progress, unit="frame", desc="gif", leave=False):
             colour, alpha = _rgb_alpha(_read_frame(f))
-            if dither:
+            if dither is True:
                 rgb = Image.fromarray(colour, mode="RGB")
                 q = rgb.quantize(palette=pal_img, dither=Image.Dither.FLOYDSTEINBERG)
                 idx = np.array(q)
                 idx[idx >= used] = 0
             else:
-                idx = nearest(colour)
+                idx = nearest(_ordered_dither(colour, amplitude) if amplitude else colour)
             if has_alpha:
                 idx[alpha < 128] = 255
             im = Image.fromarray(idx, mode="P")
