@@ -7,7 +7,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from PIL import Image, ImageSequence
-from test_editor_faults import _recv_json, connect, picture, reply, send, served  # noqa: F401
+from test_editor_faults import _recv_json, connect, picture, reply, send, served  # noqa: F401, F811 (fixtures)
 from test_gltf import _accessor
 
 import diffffd
@@ -21,7 +21,7 @@ def _gif(path) -> list[np.ndarray]:
         return [np.asarray(f.convert("RGB"), np.float64) / 255 for f in ImageSequence.Iterator(im)]
 
 
-def test_saved_scene_editor_export_animate_and_gltf_give_the_same_frames(served, tmp_path):
+def test_saved_scene_editor_export_animate_and_gltf_give_the_same_frames(served, tmp_path):  # noqa: F811
     app, _ = served(20)
     d = app.document
     d.set_key(0.0)
