@@ -580,7 +580,8 @@ def mesh_from_image(
     3. A spacing ``h`` so that border samples plus interior points number about ``n_points``;
        each outline is resampled at arc-length spacing ``h``; interior points lie on a
        jittered hexagonal lattice of spacing ``h`` inside the mask, at least
-       ``outline.margin`` pixels from the outline (default ``0.6 h``).
+       ``outline.margin`` pixels from the outline (default ``0.6 h``); a part of the mask that
+       holds no lattice point (smaller than the spacing) gets its deepest pixel instead.
     4. :func:`mesh_from_points` constrained to the resampled outlines (triangles with centroid
        outside the object dropped; bowties split), then ``cuts`` are applied with :func:`cut`.
     5. ``pin_border=True``: every border vertex is tagged interpolating (so the limit border
