@@ -5,7 +5,9 @@
 document's picture, outside the edit lock, and sends only the page that asked a ``preview``
 message ``{"points", "triangles", "outlines", "n_points"}``: the control net and the object's
 outlines (for the whole picture: the net's border loops), drawn over the picture until the
-mesh is applied. The document is not changed; a newer preview cancels the one running.
+mesh is applied. The document is not changed; a newer preview cancels the one running (its
+thread runs to its end, its result is dropped, then the newer one starts: the page waits for
+the ``cancelled`` message).
 
 ``fix_tag`` ``{"vertex"}`` applies :func:`diffffd.fix_tag` (the local edit a refused tag's
 message names, then the tag) as one undo step.
