@@ -36,6 +36,7 @@ from ._authoring import constraint_path as constraint_path
 from ._authoring import delaunay_flips as delaunay_flips
 from ._authoring import mesh_from_outline as mesh_from_outline
 from ._authoring import cut as cut
+from ._authoring import fix_tag as fix_tag
 from ._authoring import flip_edge as flip_edge
 from ._authoring import mesh_from_image as mesh_from_image
 from ._authoring import mesh_from_picture as mesh_from_picture

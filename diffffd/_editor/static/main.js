@@ -8,6 +8,7 @@ import { Overlay, foldedTriangles, handleGeometry } from './overlay.js';
 import { Tools } from './tools.js';
 import { Timeline } from './timeline.js';
 import { NetEdit } from './netedit.js';
+import { Preview } from './preview.js';
 
 const $ = (id) => document.getElementById(id);
 const token = new URLSearchParams(location.search).get('token') || '';
@@ -72,6 +73,7 @@ async function start() {
   hooks.netEdit = tools.netEdit;
   const timeline = new Timeline(net, ui);
   ui.timeline = timeline;
+  hooks.preview = new Preview(net, ui, hooks);
   hooks.tools = tools;
   hooks.drawer = drawer;
   hooks.S = S;
