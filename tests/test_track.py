@@ -136,7 +136,7 @@ def test_an_occluder_crossing_does_not_break_the_track(surface):
     assert err.max() < 0.5 * _errors(plain, surface, 7).max()  # the occluder drags an L2 fit
 
 
-TRUSTED_PX = 2.0  # the worst pixel of a frame reported fine (it is 3.1 px)
+TRUSTED_PX = 1.0  # the worst pixel of a frame reported fine (3.1 px without the hold)
 
 
 def _flat_film(frames: int = 9) -> np.ndarray:
@@ -157,30 +157,33 @@ def _flat_film(frames: int = 9) -> np.ndarray:
     return np.clip(np.stack(out), 0, 1)
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="known miss (issue 20): a flat region dragged by a faint occluder is neither held "
-    "nor reported (every frame 'ok' at confidence > 0.9, worst pixel 3.1 px)",
-)
-def test_a_flat_region_dragged_by_an_occluder_is_reported():
-    # Nothing in a flat region holds the mesh: a faint disc crossing it drags it. Such frames
-    # must be reported (or held).
+def test_a_flat_region_dragged_by_an_occluder_is_held_or_reported():
+    # Nothing in a flat region holds the mesh: a faint disc crossing it drags it (3.1 px at
+    # worst, every frame "ok", before the hold). Its control points must follow the textured
+    # ones (TrackSettings.hold), or the frames must be reported.
     g = np.linspace(3.0, 44.0, 5)
     pts = np.stack([a.ravel() for a in np.meshgrid(g, g)], 1)
     from scipy.spatial import Delaunay
 
     s = diffffd.Surface(diffffd.ControlMesh(pts, Delaunay(pts).simplices), levels=1)
-    result = diffffd.track(s, _flat_film(), settings=FAST, progress=False)
+    film = _flat_film()
     xy, verts, w = _inner_pixels(s)
-    worst = []
-    for t in range(9):
-        fin = result.limit(result.points[t], result.tension[t], result.normal[t])
-        q = np.einsum("pk,pkd->pd", w, fin[verts])
-        worst.append(np.linalg.norm(q - truth(t, 9, xy), axis=1).max())
-    worst = np.array(worst)
-    assert not result.success and result.failed
-    trusted = result.frame_success
-    assert worst[trusted].max() < TRUSTED_PX, (worst, trusted)
+
+    def worst(result):
+        out = []
+        for t in range(9):
+            fin = result.limit(result.points[t], result.tension[t], result.normal[t])
+            q = np.einsum("pk,pkd->pd", w, fin[verts])
+            out.append(np.linalg.norm(q - truth(t, 9, xy), axis=1).max())
+        return np.array(out)
+
+    result = diffffd.track(s, film, settings=FAST, progress=False)
+    err, trusted = worst(result), result.frame_success
+    assert trusted[[0, 8]].all()  # the frames without the disc are tracked
+    assert err[trusted].max() < TRUSTED_PX, (err, trusted)
+    assert any("untextured" in m for m in result.messages)  # the drag is said
+    loose = diffffd.track(s, film, settings=dataclasses.replace(FAST, hold=False), progress=False)
+    assert worst(loose).max() > 2 * err.max()  # without the hold it drifts (the old miss)
 
 
 def test_a_frame_that_fails_is_reported_and_the_track_recovers(surface):

@@ -43,6 +43,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
+import scipy.sparse as sp
 from jaxtyping import Bool, Float
 
 from diffffd._errors import FitError, ImageError
@@ -52,6 +53,7 @@ from diffffd._fit.sparse import point_map
 from diffffd._keyframes import Pose
 from diffffd._scene import METHODS, Playback, Scene
 from diffffd._surface import Surface
+from diffffd._track.hold import Filler, texture_confidence
 from diffffd._track.keys import Keys, select_keys
 from diffffd._track.smooth import smooth_trajectories
 from diffffd._warp import pixel_rows
@@ -59,6 +61,7 @@ from diffffd._warp import pixel_rows
 __all__ = ["TrackSettings", "TrackResult", "track_frames", "check_frames", "frame_order"]
 
 _KEYS = ("auto", "all")
+_DRAGGED = 1.0  # px: a frame's message says how far its fit dragged the untextured part
 
 
 def _positive(name: str, value, *, zero: bool = False) -> float:
@@ -102,6 +105,14 @@ class TrackSettings:
         inlier: a pixel whose corrected residual is below this (intensity) counts as seen.
         min_confidence: a frame with a smaller fraction of inliers has failed.
         fit_tension, fit_normal: also track tensions and normals.
+        hold: the control points the reference's texture does not hold (a flat sky) follow
+            those it does, in the prediction and after each frame's fit (the harmonic
+            continuation of the held points' displacement, :mod:`diffffd._track.hold`), so
+            an occluder crossing them does not drag them and no drift feeds on itself; the
+            distance the fit had dragged them is in the frame's message.
+        texture: a control point whose texture pins it less than this fraction of the mesh's
+            median (or than the noise alone) is not held
+            (:func:`~diffffd._track.hold.texture_confidence`).
 
     Examples:
         >>> settings = TrackSettings(levels=3, temporal=0.0)
@@ -129,6 +140,8 @@ class TrackSettings:
     min_confidence: float | int = 0.4
     fit_tension: bool = False
     fit_normal: bool = False
+    hold: bool = True
+    texture: float | int = 0.08
 
     def __post_init__(self):
         lv = self.levels
@@ -137,7 +150,7 @@ class TrackSettings:
         for name in ("atol", "rtol"):
             _positive(name, getattr(self, name))
         _positive("outlier", self.outlier)
-        for name in ("temporal", "gain_refit", "smoothing", "prior_margin"):
+        for name in ("temporal", "gain_refit", "smoothing", "prior_margin", "texture"):
             _positive(name, getattr(self, name), zero=True)
         _positive("inlier", self.inlier)
         mc = self.min_confidence
@@ -445,6 +458,24 @@ class _Warp:
         self.shape = (h, w)
         self.prior = _inner_vertices(surface, settings.prior_points, settings.prior_margin)
         self.prior_rest = np.asarray(surface.rest, np.float64)[self.prior]
+        self.fill = None
+        if settings.hold:
+            self._hold(surface, reference, settings)
+
+    def _hold(self, surface: Surface, reference: np.ndarray, settings: TrackSettings) -> None:
+        """The texture confidence of the control points and the filler (hold.py)."""
+        mesh = surface.mesh
+        S = point_map(surface, np.asarray(mesh.tension, np.float64),
+                      np.asarray(mesh.normal, np.float64))[0::2, 0::2]  # fmt: skip
+        P = self.pixels.size
+        rows = sp.csr_matrix(
+            (self.weights.ravel(), (np.repeat(np.arange(P), 3), self.vertices.ravel())),
+            shape=(P, S.shape[0]),
+        )
+        conf = texture_confidence(reference, self.pixels, rows @ S, relative=settings.texture)
+        self.control_confidence = conf
+        fill = Filler(np.asarray(mesh.points, np.float64), np.asarray(mesh.triangles), conf)
+        self.fill = fill if fill.active else None
 
     def sample(self, frame: np.ndarray, finest: np.ndarray):
         """``(values (P, C), valid (P,))``: ``frame`` at the warped object pixels."""
@@ -630,10 +661,18 @@ def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None
                 ok = _solved(fit)
     if not np.all(np.isfinite(pose[0])):
         return start, gain, float("inf"), 0.0, False, f"not finite: {fit.message}"
+    dragged = 0.0
+    if warp.fill is not None:  # the untextured parts go where the textured ones take them
+        held = warp.fill(pose[0])
+        dragged = float(np.linalg.norm(held - pose[0], axis=1).max())
+        pose = (held, *pose[1:])
     residual, conf = _score(warp, frame, _limit(surface, *pose), gain, settings)
     good = bool(ok and conf >= settings.min_confidence)
     if good:
         msg = "ok"
+        if dragged > _DRAGGED:
+            msg = (f"ok (the fit dragged the untextured part {dragged:.1f} px; held where the "
+                   "textured parts take it)")  # fmt: skip
     elif not ok:
         msg = f"the fit failed: {fit.message}"
     else:
@@ -759,6 +798,9 @@ def track_frames(
             continue
         frame = films[t].astype(np.float64)
         predicted, last, gain = _predict(state, t, direction, reference)
+        if warp.fill is not None:  # the untextured parts follow the textured ones
+            predicted = (warp.fill(predicted[0]), *predicted[1:])
+            last = (warp.fill(last[0]), *last[1:])
         out = _attempt(ctx, frame, predicted, prior=True, levels=settings.levels, gain=gain)
         if not out[4]:  # once more, from the last good pose, one level coarser, no prior
             again = _attempt(ctx, frame, last, prior=False, levels=settings.levels + 1)
