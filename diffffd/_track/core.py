@@ -24,11 +24,18 @@ tracked outwards from the reference: ``reference + 1, ..., F - 1``, then
    ``min_confidence`` is tried once more from the last good pose with one more pyramid level
    and no temporal term; if that fails too it is reported (``frame_success``, ``messages``),
    kept as its better attempt, and not used to predict later frames, so the track recovers.
-
-Limits (experiments/bench_track.py): where the reference has no texture (a flat sky) the
-picture holds the mesh nowhere; an occluder of little contrast crossing such a region drags it,
-and the drift is not seen by the confidence (a drifting flat region matches as well as a still
-one).
+5. **Hold** (``settings.hold``, :mod:`diffffd._track.hold`): where the reference has no
+   texture (a flat sky) the picture holds the mesh nowhere, and an occluder crossing such a
+   region drags it (a drifting flat region matches as well as a still one, so the
+   confidence does not see it). After each fit, the pixels whose residual stands out of the
+   frame's noise (median + 4 robust deviations, at least ``_OUTLIER``) are taken as hidden; a
+   control point with more than ``_HIDDEN`` of its influence on them is *covered*, and a
+   covered point that the pixels still seen do not pin (a confidence map per control point:
+   the smaller eigenvalue of its Gauss-Newton block against the noise floor and the mesh's
+   median) is moved onto the harmonic continuation of the held points' displacement. How far
+   the fit had dragged them is said in the frame's message when above 1 px. Points no
+   occluder covers keep what their data say, however weak. Limit: the motion of a hidden
+   region without texture is a guess (the continuation of its surroundings').
 
 Once every frame is tracked, the control point trajectories are smoothed robustly across all
 frames (``smoothing``; :mod:`diffffd._track.smooth`): per-frame noise and the jumps of points
@@ -53,7 +60,7 @@ from diffffd._fit.sparse import point_map
 from diffffd._keyframes import Pose
 from diffffd._scene import METHODS, Playback, Scene
 from diffffd._surface import Surface
-from diffffd._track.hold import Filler, texture_confidence
+from diffffd._track.hold import Filler, Texture
 from diffffd._track.keys import Keys, select_keys
 from diffffd._track.smooth import smooth_trajectories
 from diffffd._warp import pixel_rows
@@ -62,6 +69,8 @@ __all__ = ["TrackSettings", "TrackResult", "track_frames", "check_frames", "fram
 
 _KEYS = ("auto", "all")
 _DRAGGED = 1.0  # px: a frame's message says how far its fit dragged the untextured part
+_HIDDEN = 0.1  # a control point with more of its influence on outlier pixels is covered
+_OUTLIER = 0.02  # the smallest residual (intensity) that counts as an outlier (occluder)
 
 
 def _positive(name: str, value, *, zero: bool = False) -> float:
@@ -105,14 +114,14 @@ class TrackSettings:
         inlier: a pixel whose corrected residual is below this (intensity) counts as seen.
         min_confidence: a frame with a smaller fraction of inliers has failed.
         fit_tension, fit_normal: also track tensions and normals.
-        hold: the control points the reference's texture does not hold (a flat sky) follow
-            those it does, in the prediction and after each frame's fit (the harmonic
-            continuation of the held points' displacement, :mod:`diffffd._track.hold`), so
-            an occluder crossing them does not drag them and no drift feeds on itself; the
-            distance the fit had dragged them is in the frame's message.
-        texture: a control point whose texture pins it less than this fraction of the mesh's
-            median (or than the noise alone) is not held
-            (:func:`~diffffd._track.hold.texture_confidence`).
+        hold: after each frame's fit, the control points an occluder covers and whose
+            pixels still seen do not pin them (a flat sky, or a textured part mostly hidden)
+            follow the others (the harmonic continuation of the held points' displacement,
+            :mod:`diffffd._track.hold`), so the occluder does not drag them and no drift
+            feeds on itself; how far the fit had dragged them is in the frame's message.
+        texture: a control point whose seen texture pins it less than this fraction of the
+            mesh's median (or than the noise alone) is not held
+            (:class:`~diffffd._track.hold.Texture`).
 
     Examples:
         >>> settings = TrackSettings(levels=3, temporal=0.0)
@@ -458,7 +467,7 @@ class _Warp:
         self.shape = (h, w)
         self.prior = _inner_vertices(surface, settings.prior_points, settings.prior_margin)
         self.prior_rest = np.asarray(surface.rest, np.float64)[self.prior]
-        self.fill = None
+        self.texture = None
         if settings.hold:
             self._hold(surface, reference, settings)
 
@@ -472,10 +481,25 @@ class _Warp:
             (self.weights.ravel(), (np.repeat(np.arange(P), 3), self.vertices.ravel())),
             shape=(P, S.shape[0]),
         )
-        conf = texture_confidence(reference, self.pixels, rows @ S, relative=settings.texture)
-        self.control_confidence = conf
-        fill = Filler(np.asarray(mesh.points, np.float64), np.asarray(mesh.triangles), conf)
-        self.fill = fill if fill.active else None
+        self.texture = Texture(reference, self.pixels, rows @ S, relative=settings.texture)
+        self.control_confidence = self.texture.confidence()
+        self.mesh_arrays = (np.asarray(mesh.points, np.float64), np.asarray(mesh.triangles))
+
+    def seen_fill(self, frame: np.ndarray, finest: np.ndarray, gain: np.ndarray):
+        """The filler of a frame, or ``None``: the control points that an occluder covers
+        (more than ``_HIDDEN`` of their influence on pixels whose residual at the fitted
+        positions ``finest`` stands out of the frame's noise) and that the pixels still seen
+        do not hold follow the others."""
+        r, valid = _pixel_residuals(self, frame, finest, gain)
+        med = float(np.median(r[valid])) if valid.any() else 0.0
+        spread = 1.4826 * float(np.median(np.abs(r[valid] - med))) if valid.any() else 0.0
+        seen = valid & (r < max(med + 4.0 * spread, _OUTLIER))
+        conf = self.texture.confidence(seen)
+        conf[self.texture.unseen(seen) <= _HIDDEN] = 1.0  # not covered: its data stands
+        if not (conf < 0.5).any():
+            return None
+        fill = Filler(*self.mesh_arrays, conf)
+        return fill if fill.active else None
 
     def sample(self, frame: np.ndarray, finest: np.ndarray):
         """``(values (P, C), valid (P,))``: ``frame`` at the warped object pixels."""
@@ -567,12 +591,18 @@ def _corrected(frame: np.ndarray, gain: np.ndarray) -> np.ndarray:
     return frame * gain[:, 0] + gain[:, 1]
 
 
+def _pixel_residuals(warp: _Warp, frame, finest, gain) -> tuple[np.ndarray, np.ndarray]:
+    """``(r (P,), valid (P,))``: each object pixel's brightness-corrected residual."""
+    vals, valid = warp.sample(frame, finest)
+    r = np.linalg.norm(warp.values - _corrected(vals, gain), axis=1) / np.sqrt(vals.shape[1])
+    return r, valid
+
+
 def _score(warp: _Warp, frame, finest, gain, settings) -> tuple[float, float]:
     """``(residual, confidence)`` of ``frame`` at finest positions ``finest``."""
-    vals, valid = warp.sample(frame, finest)
+    r, valid = _pixel_residuals(warp, frame, finest, gain)
     if not valid.any():
         return float("inf"), 0.0
-    r = np.linalg.norm(warp.values - _corrected(vals, gain), axis=1) / np.sqrt(vals.shape[1])
     conf = float(np.mean(valid & (r < settings.inlier)))
     return float(np.sqrt(np.mean(r[valid] ** 2))), conf
 
@@ -662,8 +692,11 @@ def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None
     if not np.all(np.isfinite(pose[0])):
         return start, gain, float("inf"), 0.0, False, f"not finite: {fit.message}"
     dragged = 0.0
-    if warp.fill is not None:  # the untextured parts go where the textured ones take them
-        held = warp.fill(pose[0])
+    fill = None  # the parts an occluder covers and nothing seen holds follow the others
+    if warp.texture is not None:
+        fill = warp.seen_fill(frame, _limit(surface, *pose), gain)
+    if fill is not None:
+        held = fill(pose[0])
         dragged = float(np.linalg.norm(held - pose[0], axis=1).max())
         pose = (held, *pose[1:])
     residual, conf = _score(warp, frame, _limit(surface, *pose), gain, settings)
@@ -798,9 +831,6 @@ def track_frames(
             continue
         frame = films[t].astype(np.float64)
         predicted, last, gain = _predict(state, t, direction, reference)
-        if warp.fill is not None:  # the untextured parts follow the textured ones
-            predicted = (warp.fill(predicted[0]), *predicted[1:])
-            last = (warp.fill(last[0]), *last[1:])
         out = _attempt(ctx, frame, predicted, prior=True, levels=settings.levels, gain=gain)
         if not out[4]:  # once more, from the last good pose, one level coarser, no prior
             again = _attempt(ctx, frame, last, prior=False, levels=settings.levels + 1)

@@ -24,7 +24,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 from jaxtyping import Float, Int
 
-__all__ = ["Filler", "noise_level", "texture_confidence"]
+__all__ = ["Filler", "Texture", "noise_level", "texture_confidence"]
 
 _BLUR = 1.0  # px: the reference is blurred this much before its gradient is taken
 _FLOOR = 1e-12  # intensity^2 / px^2: the smallest texture scale
@@ -62,12 +62,57 @@ def _gradient_tensors(image: np.ndarray) -> np.ndarray:
     return out
 
 
+class Texture:
+    """How firmly the reference's texture pins each control point (see
+    :func:`texture_confidence`), built once per track; :meth:`confidence` also for a frame in
+    which only some object pixels are seen (an occluder hides the others)."""
+
+    def __init__(self, reference, pixels, influence, *, noise: float = 1.0, relative=0.08):
+        from scipy.ndimage import gaussian_filter
+
+        self.T = _gradient_tensors(reference).reshape(-1, 3)[np.asarray(pixels)]
+        self.A2 = sp.csr_matrix(influence).power(2)
+        self.mass = np.asarray(self.A2.sum(axis=0)).ravel()
+        unit = np.random.default_rng(0).normal(0.0, 1.0, (64, 64))
+        k = float(np.var(np.gradient(gaussian_filter(unit, _BLUR))[0][8:-8, 8:-8]))
+        self.floor = reference.shape[2] * noise_level(reference) ** 2 * k
+        s = self._signal(None)
+        held = s[self.mass > 0]
+        median = float(np.median(held)) if held.size else 0.0
+        self.s0 = max(noise * self.floor, relative * median, _FLOOR)
+
+    def _signal(self, seen) -> np.ndarray:
+        if seen is None:
+            H, m = self.A2.T @ self.T, self.mass
+        else:
+            w = np.asarray(seen, np.float64)
+            H, m = self.A2.T @ (self.T * w[:, None]), self.A2.T @ w
+        H = np.asarray(H)
+        half = (H[:, 0] + H[:, 1]) / 2
+        lam = half - np.sqrt(np.maximum(half * half - (H[:, 0] * H[:, 1] - H[:, 2] ** 2), 0.0))
+        lam = lam - self.floor * np.asarray(m).ravel()
+        return np.maximum(np.divide(lam, self.mass, out=np.zeros_like(lam),
+                                    where=self.mass > 0), 0.0)  # fmt: skip
+
+    def unseen(self, seen: Float[np.ndarray, " P"]) -> Float[np.ndarray, " n"]:
+        """``(n,)`` the share of each point's influence on pixels not ``seen`` (weights in
+        [0, 1] per object pixel)."""
+        hidden = self.A2.T @ (1.0 - np.asarray(seen, np.float64))
+        return np.divide(hidden, self.mass, out=np.zeros_like(self.mass), where=self.mass > 0)
+
+    def confidence(self, seen: Float[np.ndarray, " P"] | None = None) -> Float[np.ndarray, " n"]:
+        """``(n,)`` in [0, 1]; ``seen``: optional ``(P,)`` weights of the object pixels seen in
+        a frame (a point whose pixels are hidden loses their share)."""
+        s = self._signal(seen)
+        return np.where(self.mass > 0, s / (s + self.s0), 0.0)
+
+
 def texture_confidence(
     reference: Float[np.ndarray, "H W C"],
     pixels: Int[np.ndarray, " P"],
     influence: sp.spmatrix,
     *,
-    noise: float = float(__import__("os").environ.get("G_NOISE", "4")),
+    noise: float = 1.0,
     relative: float = 0.08,
 ) -> Float[np.ndarray, " n"]:
     """How firmly the reference's texture pins each control point, in [0, 1].
@@ -75,11 +120,12 @@ def texture_confidence(
     ``influence (P, n)``: how far object pixel ``pixels[p]`` (flat index) moves per pixel of
     control point ``i`` (the pull-warp rows times the limit map). The Gauss-Newton block of
     point ``i`` is ``H_i = sum_p A_pi^2 g_p g_p^T`` (``g`` the gradient of the reference
-    blurred by 1 px); ``s_i`` its smaller eigenvalue per unit ``sum_p A_pi^2`` less what the
-    reference's noise alone gives (:func:`noise_level` squared times the gradient variance of
-    unit noise under the same blur); ``c = s / (s + s0)``, ``s0`` the larger of ``noise``
-    times that noise floor and ``relative`` times the median ``s`` of the mesh's points (a
-    point pinned far less firmly than most is pushed by what pushes the rest, an occluder).
+    blurred by 1 px); ``s_i`` its smaller eigenvalue less what the reference's noise alone
+    gives (:func:`noise_level` squared times the gradient variance of unit noise under the
+    same blur, times ``sum_p A_pi^2``), per unit ``sum_p A_pi^2``; ``c = s / (s + s0)``,
+    ``s0`` the larger of ``noise`` times that noise floor and ``relative`` times the median
+    ``s`` of the mesh's points (a point pinned far less firmly than most is pushed by what
+    pushes the rest, an occluder).
 
     Examples:
         >>> import numpy as np, scipy.sparse as sp
@@ -91,23 +137,7 @@ def texture_confidence(
         >>> bool(c[0] > 0.7), bool(c[1] < 0.05)
         (True, True)
     """
-    from scipy.ndimage import gaussian_filter
-
-    c = reference.shape[2]
-    T = _gradient_tensors(reference).reshape(-1, 3)[np.asarray(pixels)]
-    A2 = sp.csr_matrix(influence).power(2)
-    H = np.asarray(A2.T @ T)  # (n, 3)
-    mass = np.asarray(A2.sum(axis=0)).ravel()
-    half = (H[:, 0] + H[:, 1]) / 2
-    lam = half - np.sqrt(np.maximum(half * half - (H[:, 0] * H[:, 1] - H[:, 2] ** 2), 0.0))
-    lam = np.divide(lam, mass, out=np.zeros_like(lam), where=mass > 0)
-    unit = np.random.default_rng(0).normal(0.0, 1.0, (64, 64))
-    k = float(np.var(np.gradient(gaussian_filter(unit, _BLUR))[0][8:-8, 8:-8]))
-    floor = c * noise_level(reference) ** 2 * k
-    s = np.maximum(lam - floor, 0.0)
-    held = s[mass > 0]
-    s0 = max(noise * floor, relative * float(np.median(held)) if held.size else 0.0, _FLOOR)
-    return np.where(mass > 0, s / (s + s0), 0.0)
+    return Texture(reference, pixels, influence, noise=noise, relative=relative).confidence()
 
 
 def _dirichlet_matrix(triangles: np.ndarray, n: int) -> sp.csr_matrix:
