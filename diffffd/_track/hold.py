@@ -94,13 +94,13 @@ class Texture:
         return np.maximum(np.divide(lam, self.mass, out=np.zeros_like(lam),
                                     where=self.mass > 0), 0.0)  # fmt: skip
 
-    def unseen(self, seen: Float[np.ndarray, " P"]) -> Float[np.ndarray, " n"]:
+    def unseen(self, seen: np.ndarray) -> Float[np.ndarray, " n"]:
         """``(n,)`` the share of each point's influence on pixels not ``seen`` (weights in
         [0, 1] per object pixel)."""
         hidden = self.A2.T @ (1.0 - np.asarray(seen, np.float64))
         return np.divide(hidden, self.mass, out=np.zeros_like(self.mass), where=self.mass > 0)
 
-    def confidence(self, seen: Float[np.ndarray, " P"] | None = None) -> Float[np.ndarray, " n"]:
+    def confidence(self, seen: np.ndarray | None = None) -> Float[np.ndarray, " n"]:
         """``(n,)`` in [0, 1]; ``seen``: optional ``(P,)`` weights of the object pixels seen in
         a frame (a point whose pixels are hidden loses their share)."""
         s = self._signal(seen)
