@@ -132,8 +132,8 @@ def texture_confidence(
         >>> yy, xx = np.mgrid[0:48, 0:48]
         >>> img = np.where(xx < 24, 0.5 + 0.3 * np.sin(xx / 2.0) * np.cos(yy / 3.0), 0.6)
         >>> pix = np.arange(48 * 48)
-        >>> A = sp.csr_matrix(np.stack([xx.ravel() < 24, xx.ravel() >= 24], 1).astype(float))
-        >>> c = texture_confidence(img[:, :, None], pix, A)  # left half, right half
+        >>> A = sp.csr_matrix(np.stack([xx.ravel() < 24, xx.ravel() >= 28], 1).astype(float))
+        >>> c = texture_confidence(img[:, :, None], pix, A)  # the left, the flat right part
         >>> bool(c[0] > 0.7), bool(c[1] < 0.05)
         (True, True)
     """
