@@ -9,6 +9,10 @@ film: the worst frame, the mean over frames, the time per frame; for diffffd als
 keys ``--keys auto`` keeps at the 0.25 px tolerance and the largest playback error.
 
     python experiments/bench_track.py --frames 40 --pictures astronaut camera coffee
+    python experiments/bench_track.py --frames 40 --no-chained --without-hold  # hold vs none
+
+Films are seeded by their place in ``--pictures`` (camera alone is another film than camera
+second).
 """
 
 from __future__ import annotations
@@ -37,6 +41,14 @@ def _pixels(surface, shape):
 def _pose_positions(result_limit, pose, verts, w):
     fin = result_limit(*pose)
     return np.einsum("pk,pkd->pd", w, fin[verts])
+
+
+def _track_positions(result, verts, w):
+    return [
+        _pose_positions(result.limit, (result.points[t], result.tension[t], result.normal[t]),
+                        verts, w)
+        for t in range(result.n_frames)
+    ]  # fmt: skip
 
 
 def _errors(spec, positions, xy, occluded_ref):
@@ -112,12 +124,17 @@ def run_film(spec: FilmSpec, args) -> dict:
     t0 = time.perf_counter()
     result = diffffd.track(surface, frames, settings=settings, progress=False)
     total = time.perf_counter() - t0
-    positions = [
-        _pose_positions(result.limit, (result.points[t], result.tension[t], result.normal[t]),
-                        verts, w)
-        for t in range(spec.frames)
-    ]  # fmt: skip
-    err, occ = _errors(spec, positions, xy, occ_ref)
+    err, occ = _errors(spec, _track_positions(result, verts, w), xy, occ_ref)
+    if args.without_hold:  # the track as it was before the hold, same run (warm caches)
+        loose = diffffd.TrackSettings(hold=False)
+        t0 = time.perf_counter()
+        other = diffffd.track(surface, frames, settings=loose, progress=False)
+        secs = (time.perf_counter() - t0) / (spec.frames - 1)
+        e2, o2 = _errors(spec, _track_positions(other, verts, w), xy, occ_ref)
+        out["diffffd_without_hold"] = {
+            "per_frame": e2.tolist(), "occluded": o2.tolist(), "worst": float(e2.max()),
+            "mean": float(e2.mean()), "seconds_per_frame": secs, "failed": list(other.failed),
+        }  # fmt: skip
     t0 = time.perf_counter()
     chosen = result.keys(keys="auto", tolerance=args.tolerance)
     keys, key_err = chosen.frames, chosen.errors
@@ -164,7 +181,8 @@ def _figure(films: dict, path: Path) -> None:
 
     fig, axes = plt.subplots(1, len(films), figsize=(4.2 * len(films), 3.2), squeeze=False)
     for ax, (name, film) in zip(axes[0], films.items(), strict=True):
-        for method, style in (("diffffd", "-"), ("deepflow", "--"), ("dis", ":"),
+        for method, style in (("diffffd", "-"), ("diffffd_without_hold", "-"),
+                              ("deepflow", "--"), ("dis", ":"),
                               ("chained_fit_image", "-.")):  # fmt: skip
             if method in film:
                 ax.plot(film[method]["per_frame"], style, label=method)
@@ -188,6 +206,8 @@ def main(argv=None) -> dict:
     p.add_argument("--margin", type=int, default=16, help="mesh margin inside the frame (px)")
     p.add_argument("--tolerance", type=float, default=0.25, help="key tolerance (px)")
     p.add_argument("--no-chained", action="store_true", help="skip chained fit_image")
+    p.add_argument("--without-hold", action="store_true",
+                   help="also track with TrackSettings(hold=False)")  # fmt: skip
     args = p.parse_args(argv)
     out_dir = results_dir("bench_track")
     write_json(out_dir / "config.json", {**vars(args), "machine": machine()})
@@ -200,7 +220,7 @@ def main(argv=None) -> dict:
             "|---|---|---|---|---|---|"]  # fmt: skip
     for name, film in films.items():
         base = film["deepflow"]["seconds_per_frame"]
-        for method in ("diffffd", "deepflow", "dis", "chained_fit_image"):
+        for method in ("diffffd", "diffffd_without_hold", "deepflow", "dis", "chained_fit_image"):
             if method in film:
                 m = film[method]
                 rows.append(
