@@ -168,6 +168,8 @@ class TrackSettings:
         pp = self.prior_points
         if isinstance(pp, bool) or not isinstance(pp, int | np.integer) or pp < 1:
             raise FitError(f"`prior_points` must be a positive integer; got {pp!r}.")
+        if not isinstance(self.hold, bool | np.bool_):
+            raise FitError(f"`hold` must be True or False; got {self.hold!r}.")
 
     def fit_keywords(self) -> dict:
         """The :func:`diffffd.fit_image` keywords of one frame's fit."""
