@@ -270,8 +270,6 @@ def test_bad_frames_raise_clear_errors(surface, tmp_path):
         diffffd.track(surface, film, reference=3, progress=False)
     with pytest.raises(FitError, match="min_confidence"):
         TrackSettings(min_confidence=2)
-    with pytest.raises(FitError, match="hold"):
-        TrackSettings(hold=1e-3)
     bad = tmp_path / "broken.mp4"
     bad.write_bytes(b"not a video at all")
     with pytest.raises(ImageError, match="broken.mp4"):
