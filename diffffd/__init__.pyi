@@ -129,5 +129,7 @@ from ._commands.batch import BatchReport as BatchReport
 from ._commands.batch import BatchSettings as BatchSettings
 from ._commands.batch import FilmRow as FilmRow
 from ._commands.batch import FitRow as FitRow
+from ._commands.batch import TrackRow as TrackRow
 from ._commands.batch import batch_animate as batch_animate
 from ._commands.batch import batch_fit as batch_fit
+from ._commands.batch import batch_track as batch_track

@@ -931,8 +931,12 @@ def _add_track(sub):
             "interrupted run continue with --resume."
         ),
     )
-    p.add_argument("film", metavar="FILM", help="video file, animated .gif or folder of frames")
-    p.add_argument("-o", "--output", required=True, metavar="SCENE.json", help="scene to write")
+    p.add_argument(
+        "film", metavar="FILM", nargs="?", help="video file, animated .gif or folder of frames"
+    )
+    p.add_argument(
+        "-o", "--output", metavar="SCENE.json", help="scene to write (required without --batch)"
+    )
     p.add_argument(
         "--mesh",
         default=None,
@@ -966,13 +970,34 @@ def _add_track(sub):
     )
     p.add_argument("--resume", action="store_true", help="continue an interrupted run")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    _add_batch_options(p, "FILMS.csv", "film,output[,mesh][,image]")
     return p
+
+
+def _track_job(args, mesh):
+    from diffffd._commands.track import TrackJob
+
+    return TrackJob(
+        mesh=mesh,
+        reference=args.reference,
+        keys=args.keys,
+        tolerance=args.tolerance,
+        method=args.method,
+        levels=args.levels,
+        points=args.points,
+        fps=args.fps,
+        resume=args.resume,
+    )
 
 
 def _run_track(args) -> int:
     from pathlib import Path
 
-    from diffffd._commands.track import TrackJob, track_output_paths, write_track
+    from diffffd._commands.track import track_output_paths, write_track
+
+    if args.batch:
+        return _run_track_batch(args)
+    _require_single(args, (("FILM", "film"), ("-o", "output")))
 
     out, texture, checkpoint = track_output_paths(args.output)
     _check_output(args.output, suffixes=(".json",), what="a scene file (JSON)")
@@ -988,17 +1013,7 @@ def _run_track(args) -> int:
         f"the frames done are kept in {checkpoint}; run the same command with --resume to "
         "continue.",
     )
-    job = TrackJob(
-        mesh=args.mesh,
-        reference=args.reference,
-        keys=args.keys,
-        tolerance=args.tolerance,
-        method=args.method,
-        levels=args.levels,
-        points=args.points,
-        fps=args.fps,
-        resume=args.resume,
-    )
+    job = _track_job(args, args.mesh)
     result, scene, path = write_track(
         args.film, args.output, job, image=args.image, progress=not args.no_progress
     )
@@ -1129,6 +1144,16 @@ def _run_animate_batch(args) -> int:
     _batch_hint(args, args.results or results_path(args.batch))
     report = batch_animate(args.batch, settings=settings, batch=batch)
     return _report_batch("animate", report)
+
+
+def _run_track_batch(args) -> int:
+    from diffffd._commands.batch import batch_track, results_path
+
+    per_row = (("FILM", "film"), ("-o", "output"), ("--mesh", "mesh"), ("--image", "image"))
+    batch = _batch_settings(args, per_row)
+    _batch_hint(args, args.results or results_path(args.batch))
+    report = batch_track(args.batch, job=_track_job(args, None), batch=batch)
+    return _report_batch("track", report)
 
 
 # --- edit (diffffd._editor; parsing lives there, the server is imported when it runs) -----------

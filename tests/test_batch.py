@@ -50,13 +50,13 @@ def pairs(tmp_path_factory) -> Path:
 
 def _fit_csv(f: Path) -> Path:
     rows = [
-        "source,target,mesh,output",
-        "src.png,tgt0.png,mesh.json,out/a.json",
-        "src.png,missing.png,mesh.json,out/bad.json",  # a bad row: no such target
+        "source,target,mesh,output,field",
+        "src.png,tgt0.png,mesh.json,out/a.json,out/a.field.npz",  # and its displacement field
+        "src.png,missing.png,mesh.json,out/bad.json,out/bad.npz",  # a bad row: no such target
         "# a comment line",
-        "src.png,tgt1.png,mesh.json,out/b.json",
-        ",tgt1.png,mesh.json,out/empty.json",  # a bad row: no source
-        "src.png,tgt2.png,,out/c.json",  # no mesh: register makes one
+        "src.png,tgt1.png,mesh.json,out/b.json,",
+        ",tgt1.png,mesh.json,out/empty.json,",  # a bad row: no source
+        "src.png,tgt2.png,,out/c.json,out/c.npz",  # no mesh: register makes one
     ]
     (f / "pairs.csv").write_text("\n".join(rows) + "\n")
     return f / "pairs.csv"
@@ -70,6 +70,7 @@ def _results(path: Path) -> dict[str, dict]:
 def _single_fit(f: Path, target: str, mesh: Path | None, out: Path) -> Path:
     args = ["fit", "--source", str(f / "src.png"), "--target", str(f / target)]
     args += [] if mesh is None else ["--mesh", str(mesh)]
+    args += ["--field", str(out.with_suffix(".npz"))]
     assert main([*args, "-o", str(out), *FIT_OPTIONS]) in (0, 1)
     return out
 
@@ -88,6 +89,7 @@ def test_fit_batch_matches_single_fits_reports_bad_rows_and_resumes(pairs, clust
     }  # fmt: skip
     assert "missing.png" in results["bad.json"]["message"]
     assert not (f / "out" / "bad.json").exists() and not (f / "out" / "empty.json").exists()
+    assert not (f / "out" / "bad.npz").exists()
 
     # The same files as single `diffffd fit` calls (the row without a mesh: register's mesh).
     singles = f / "singles"
@@ -98,6 +100,11 @@ def test_fit_batch_matches_single_fits_reports_bad_rows_and_resumes(pairs, clust
         np.testing.assert_array_equal(batch_pose.points, diffffd.load_scene(one).poses[1].points)
         warped = iio.imread(f / "out" / f"{name}.warped.png")
         np.testing.assert_array_equal(warped, iio.imread(singles / f"{name}.warped.png"))
+        field = f / "out" / ("a.field.npz" if name == "a" else "c.npz")  # the field column
+        with np.load(field) as batch_field, np.load(one.with_suffix(".npz")) as single_field:
+            assert sorted(batch_field.files) == sorted(single_field.files)
+            for k in single_field.files:
+                np.testing.assert_array_equal(batch_field[k], single_field[k])
     moved = diffffd.load_scene(f / "out" / "b.json").poses[1].points
     assert np.abs(moved - diffffd.load_mesh(f / "mesh.json").points).max() > 0.05
 
@@ -108,6 +115,10 @@ def test_fit_batch_matches_single_fits_reports_bad_rows_and_resumes(pairs, clust
     assert [results[k]["status"] for k in ("a.json", "b.json", "c.json")] == ["skipped"] * 3
     assert results["bad.json"]["status"] == "failed"
     assert {p.name: p.stat().st_mtime_ns for p in (f / "out").iterdir()} == stamps
+    (f / "out" / "c.npz").unlink()  # an output gone: its row runs again
+    assert main(argv) == 1
+    assert _results(f / "pairs.results.csv")["c.json"]["status"] == "done"
+    assert (f / "out" / "c.npz").exists()
     # A changed input runs its row again; --redo runs every row.
     diffffd.write_image(f / "tgt1.png", diffffd.read_image(f / "tgt0.png"))
     assert main(argv) == 1
@@ -211,3 +222,50 @@ def test_a_second_item_in_a_worker_process_compiles_nothing(pairs, tmp_path, cap
         caplog.clear()
         assert fit_row(rows[1], settings, 1)["status"] == "done"
     assert not [r.message for r in caplog.records if "Compiling" in r.message]
+
+
+def test_track_batch_matches_single_tracks_reports_bad_rows_and_resumes(tmp_path, cluster, capsys):
+    """``diffffd track --batch``: a row per film through the same batch layer; the scene of a
+    row is the scene of a single ``diffffd track``; a missing film fails alone; rows done are
+    skipped on a second run."""
+    f = tmp_path
+    yy, xx = np.mgrid[0:32, 0:32]
+    (f / "film").mkdir()
+    for i in range(4):  # a smooth texture moving right 0.3 px a frame
+        frame = 0.5 + 0.4 * np.sin((xx - 0.3 * i) / 3.0) * np.cos(yy / 4.0)
+        diffffd.write_image(f / "film" / f"frame_{i:03d}.png", frame)
+    mesh = diffffd.ControlMesh([[-4, -4], [36, -4], [-4, 36], [36, 36]], [[0, 1, 3], [0, 3, 2]])
+    diffffd.save_mesh(f / "mesh.json", mesh)
+    diffffd.write_image(f / "picture.png", np.full((32, 32), 0.5))
+    rows = ["film,mesh,image,output", "film/,mesh.json,,a.json", "nothere.gif,mesh.json,,bad.json"]
+    rows.append("film/,mesh.json,picture.png,b.json")  # its own picture: no reference written
+    (f / "films.csv").write_text("\n".join(rows) + "\n")
+    options = ["--levels", "1", "--fps", "10", "--no-progress"]
+    argv = ["track", "--batch", str(f / "films.csv"), "--scheduler", cluster, *options]
+    assert main(argv) == 1  # one bad row
+    assert "nothere.gif" in capsys.readouterr().err
+    results = _results(f / "films.results.csv")
+    assert {k: (r["status"], r["success"]) for k, r in results.items()} == {
+        "a.json": ("done", "true"), "bad.json": ("failed", "false"), "b.json": ("done", "true"),
+    }  # fmt: skip
+    assert sorted(p.name for p in f.glob("*.json")) == ["a.json", "b.json", "mesh.json"]
+    assert (f / "a.reference.png").exists() and not (f / "b.reference.png").exists()
+    single = f / "single.json"
+    assert main(["track", str(f / "film"), "-o", str(single), "--mesh", str(f / "mesh.json"), *options]) == 0  # fmt: skip
+    for name in ("a.json", "b.json"):
+        batch_scene, one = diffffd.load_scene(f / name), diffffd.load_scene(single)
+        assert [p.time for p in batch_scene.poses] == [p.time for p in one.poses]
+        for got, want in zip(batch_scene.poses, one.poses, strict=True):
+            np.testing.assert_array_equal(got.points, want.points)
+    assert diffffd.load_scene(f / "b.json").image.name == "picture.png"
+    np.testing.assert_array_equal(
+        iio.imread(f / "a.reference.png"), iio.imread(f / "single.reference.png")
+    )
+    stamps = {p.name: p.stat().st_mtime_ns for p in f.glob("*.json")}
+    assert main(argv) == 1
+    statuses = {k: r["status"] for k, r in _results(f / "films.results.csv").items()}
+    assert statuses == {"a.json": "skipped", "bad.json": "failed", "b.json": "skipped"}
+    assert {p.name: p.stat().st_mtime_ns for p in f.glob("*.json")} == stamps
+    # A single job's options are refused with --batch (exit 2, nothing run).
+    assert main([*argv, "--mesh", str(f / "mesh.json")]) == 2
+    assert "--mesh name a single job" in capsys.readouterr().err

@@ -1,5 +1,6 @@
-"""Batches: many fits (``diffffd fit --batch``) or many films (``diffffd animate --batch``),
-one result per row of a CSV, run on Dask (:mod:`dask.distributed`).
+"""Batches: many fits (``diffffd fit --batch``), many films (``diffffd animate --batch``) or
+many tracked films (``diffffd track --batch``), one result per row of a CSV, run on Dask
+(:mod:`dask.distributed`).
 
 **Where it runs.** ``BatchSettings(workers=N)`` starts a ``LocalCluster`` of ``N`` worker
 processes on this machine (one thread each: a fit or a film already uses the cores through
@@ -37,10 +38,16 @@ blank lines are skipped; relative paths are relative to the CSV's folder):
 - fits: ``source,target,output`` and optionally ``mesh`` (a mesh or scene file whose rest
   pose lives in ``source``; empty or absent: :func:`diffffd.register` makes one, as ``diffffd fit`` without
   ``--mesh`` does) and
-  ``landmarks`` (a ``sx,sy,tx,ty`` CSV). ``output`` is the fitted scene (``.json``; the warped
-  picture and the difference are written beside it, as ``diffffd fit`` does).
+  ``landmarks`` (a ``sx,sy,tx,ty`` CSV) and ``field`` (an ``.npz`` path: the dense
+  displacement field of the fit, both directions, as ``diffffd fit --field``). ``output`` is
+  the fitted scene (``.json``; the warped picture and the difference are written beside it, as
+  ``diffffd fit`` does).
 - films: ``scene,output`` and optionally ``image`` (instead of the scene's). ``output`` is a
   ``.gif``, a ``.mp4`` or a folder (``frames/``) as ``diffffd animate -o``.
+- tracks: ``film,output`` and optionally ``mesh`` (a mesh on the reference frame; empty or
+  absent: one is made there, as ``diffffd track`` without ``--mesh``) and ``image`` (the
+  scene's picture instead of the reference frame). ``output`` is the tracked scene
+  (``.json``; the reference frame is written beside it unless ``image`` is given).
 
 A CSV that cannot be read as a batch (no header, an unknown or missing column, two rows with
 one output, no rows) raises :class:`~diffffd._errors.BatchError` before anything runs; a row
@@ -71,14 +78,18 @@ __all__ = [
     "AnimateSettings",
     "FitRow",
     "FilmRow",
+    "TrackRow",
     "BatchItem",
     "BatchReport",
     "read_fit_rows",
     "read_film_rows",
+    "read_track_rows",
     "fit_row",
     "animate_row",
+    "track_row",
     "batch_fit",
     "batch_animate",
+    "batch_track",
     "results_path",
 ]
 
@@ -166,6 +177,7 @@ class FitRow:
     mesh: str | None = None
     landmarks: str | None = None
     line: int = 0
+    field: str | None = None
 
 
 @dataclasses.dataclass(frozen=True)
@@ -179,6 +191,23 @@ class FilmRow:
 
     scene: str
     output: str
+    image: str | None = None
+    line: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class TrackRow:
+    """One film to track: the film, the scene to write, and optionally a mesh on the
+    reference frame and the scene's picture.
+
+    Examples:
+        >>> TrackRow("walk.mp4", "walk.json").mesh is None
+        True
+    """
+
+    film: str
+    output: str
+    mesh: str | None = None
     image: str | None = None
     line: int = 0
 
@@ -330,7 +359,8 @@ def read_fit_rows(path: str | os.PathLike) -> list[FitRow]:
         >>> [(r.line, Path(r.output).name, r.mesh) for r in rows]
         [(3, 'a.json', None)]
     """
-    return _read_rows(path, ("source", "target", "output"), ("mesh", "landmarks"), FitRow)
+    optional = ("mesh", "landmarks", "field")
+    return _read_rows(path, ("source", "target", "output"), optional, FitRow)
 
 
 def read_film_rows(path: str | os.PathLike) -> list[FilmRow]:
@@ -344,6 +374,20 @@ def read_film_rows(path: str | os.PathLike) -> list[FilmRow]:
         ['a.json']
     """
     return _read_rows(path, ("scene", "output"), ("image",), FilmRow)
+
+
+def read_track_rows(path: str | os.PathLike) -> list[TrackRow]:
+    """The rows of a track batch CSV (``film,output[,mesh][,image]``), as
+    :func:`read_fit_rows`.
+
+    Examples:
+        >>> import tempfile
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     _ = (Path(folder) / "films.csv").write_text("film,output\\nwalk.gif,walk.json\\n")
+        ...     [Path(r.output).name for r in read_track_rows(Path(folder) / "films.csv")]
+        ['walk.json']
+    """
+    return _read_rows(path, ("film", "output"), ("mesh", "image"), TrackRow)
 
 
 def results_path(csv_path: str | os.PathLike) -> Path:
@@ -410,8 +454,9 @@ def fit_row(row: FitRow, settings: FitSettings, subdiv: int | None = None) -> di
                     row.source, row.target, settings=RegisterSettings(**keywords)
                 )
         write_fit(
-            row.output, scene, result, source=row.source, target=row.target, settings=settings
-        )
+            row.output, scene, result, source=row.source, target=row.target,
+            field=row.field, settings=settings,
+        )  # fmt: skip
         status, success = "done", bool(result.success)
         message = "" if success else f"the solver did not succeed: {result.message}"
     except Exception as exc:  # one row's failure is reported, not fatal
@@ -447,6 +492,34 @@ def animate_row(row: FilmRow, settings: AnimateSettings) -> dict:
             progress=False,
         )
         status, success, message = "done", True, f"{result.n_frames} frames"
+    except Exception as exc:  # one row's failure is reported, not fatal
+        status, success, message = "failed", False, _failure(exc)
+    seconds = time.perf_counter() - t0
+    return dict(
+        status=status, success=success, message=message, seconds=seconds, worker=_worker_name()
+    )
+
+
+def track_row(row: TrackRow, job) -> dict:
+    """Track one row's film and write its scene (what a worker runs), as :func:`fit_row`;
+    ``job`` is the :class:`~diffffd._commands.track.TrackJob` every row shares (the row's
+    ``mesh``, when given, replaces the job's). A track with failed frames is ``done`` with
+    ``success`` false (``diffffd track`` exits 1 but writes its scene).
+
+    Examples:
+        >>> from diffffd._commands.track import TrackJob
+        >>> track_row(TrackRow("/no/walk.gif", "/no/walk.json"), TrackJob())["status"]
+        'failed'
+    """
+    t0 = time.perf_counter()
+    try:
+        from diffffd._commands.track import write_track
+
+        if row.mesh:
+            job = dataclasses.replace(job, mesh=row.mesh)
+        result, scene, _ = write_track(row.film, row.output, job, image=row.image, progress=False)
+        status, success = "done", bool(result.success)
+        message = f"{result.message}; {len(scene.poses)} keys of {result.n_frames} frames"
     except Exception as exc:  # one row's failure is reported, not fatal
         status, success, message = "failed", False, _failure(exc)
     seconds = time.perf_counter() - t0
@@ -698,6 +771,9 @@ def _check_fit_row(row: FitRow) -> None:
     check_output(out, suffixes=(".json",), what="the fitted scene (JSON)", error=BatchError)
     for p in pictures:
         check_output(p, suffixes=(".png",), what="an image", error=BatchError)
+    if row.field:
+        what = "the displacement field (.npz)"
+        check_output(row.field, suffixes=(".npz",), what=what, error=BatchError)
 
 
 def batch_fit(
@@ -756,7 +832,7 @@ def batch_fit(
         kind="fit",
         function=fit_row,
         arguments=(settings, subdiv),
-        outputs=lambda r: fit_output_paths(r.output),
+        outputs=lambda r: [*fit_output_paths(r.output), *([r.field] if r.field else [])],
         check=_check_fit_row,
         inputs=lambda r: (r.source, r.target, r.mesh, r.landmarks),
         settings={**dataclasses.asdict(settings), "subdiv": subdiv},
@@ -824,3 +900,77 @@ def batch_animate(
         settings=dataclasses.asdict(settings),
     )
     return _run(job, rows, batch, results)
+
+
+def _track_outputs(row: TrackRow) -> list[Path]:
+    from diffffd._commands.track import track_output_paths
+
+    out, texture, _ = track_output_paths(row.output)
+    return [out] if row.image else [out, texture]
+
+
+def _check_track_row(row: TrackRow) -> None:
+    from diffffd._commands.track import track_output_paths
+
+    empty = [k for k in ("film", "output") if not getattr(row, k)]
+    if empty:
+        raise BatchError(f"line {row.line}: empty {', '.join(empty)}; fill in every column.")
+    out, texture, checkpoint = track_output_paths(row.output)
+    check_output(out, suffixes=(".json",), what="a scene file (JSON)", error=BatchError)
+    if not row.image:
+        check_output(texture, suffixes=(".png",), what="the reference frame", error=BatchError)
+    check_output(checkpoint, what="the checkpoint", error=BatchError)
+
+
+def batch_track(
+    rows: str | os.PathLike | Sequence[TrackRow],
+    *,
+    job=None,
+    batch: BatchSettings | None = None,
+) -> BatchReport:
+    """Track many films, one scene per row (what ``diffffd track --batch FILMS.csv`` does), as
+    :func:`batch_fit`; each row is a ``diffffd track FILM -o OUTPUT [--mesh M] [--image I]``
+    with the options of ``job`` (a :class:`~diffffd._commands.track.TrackJob`: reference
+    frame, keys, tolerance, levels, points of a mesh made, the :class:`~diffffd.TrackSettings`;
+    ``job.resume`` continues each row's checkpoint of an interrupted track).
+
+    Examples:
+        >>> import tempfile
+        >>> import numpy as np
+        >>> import diffffd
+        >>> from diffffd._commands.track import TrackJob
+        >>> yy, xx = np.mgrid[0:32, 0:32]
+        >>> frames = [0.5 + 0.4 * np.sin((xx - 0.3 * i) / 3.0) * np.cos(yy / 4.0) for i in range(4)]
+        >>> mesh = diffffd.ControlMesh([[-4, -4], [36, -4], [-4, 36], [36, 36]],
+        ...                            [[0, 1, 3], [0, 3, 2]])
+        >>> job = TrackJob(levels=1, fps=10, settings=diffffd.TrackSettings(levels=1))
+        >>> with tempfile.TemporaryDirectory() as folder:
+        ...     f = Path(folder)
+        ...     (f / "film").mkdir()
+        ...     for i, frame in enumerate(frames):
+        ...         _ = diffffd.write_image(f / "film" / f"frame_{i:03d}.png", frame)
+        ...     _ = diffffd.save_mesh(f / "mesh.json", mesh)
+        ...     _ = (f / "films.csv").write_text("film,mesh,output\\nfilm/,mesh.json,walk.json\\n"
+        ...                                      "nothere.gif,,gone.json\\n")
+        ...     report = batch_track(f / "films.csv", job=job,
+        ...                          batch=BatchSettings(workers=0, progress=False))
+        ...     (f / "walk.reference.png").exists()
+        True
+        >>> [(item.line, item.status, item.success) for item in report.items]
+        [(2, 'done', True), (3, 'failed', False)]
+    """
+    from diffffd._commands.track import TrackJob
+
+    job = TrackJob() if job is None else job
+    batch = BatchSettings() if batch is None else batch
+    rows, results = _rows(rows, read_track_rows, TrackRow, batch)
+    spec = _Job(
+        kind="track",
+        function=track_row,
+        arguments=(job,),
+        outputs=_track_outputs,
+        check=_check_track_row,
+        inputs=lambda r: (r.film, r.mesh, r.image),
+        settings=dataclasses.asdict(job),
+    )
+    return _run(spec, rows, batch, results)
