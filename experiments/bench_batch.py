@@ -26,8 +26,11 @@ spawn to exit, and by the child from before its first item to after its last):
   ``BatchSettings(workers=N)``: a fresh ``LocalCluster`` of N worker processes, started inside
   the timed span (its start is part of the cost a user pays).
 
-Before the timed runs one warm-up process fills a compilation cache of its own (a folder in the
-results, not the user's), so every configuration starts with the same warm persistent cache.
+Before the timed runs, untimed warm-up runs fill a compilation cache of its own (a folder in the
+results, not the user's): one run of every configuration (``--warmup each``, the default; JAX
+keys its persistent cache by the process's XLA flags too, so a configuration whose processes
+differ gets entries of its own) or one plain loop (``--warmup loop``). The warm-up runs are
+kept in ``metrics.json`` as ``JOB-warmup`` (a cold first run: what a first batch pays).
 Configurations are interleaved (loop, loop-x2, dask-1, dask-2, loop, ...) ``--repeats`` times and the
 median is kept. The load average is recorded before and after each run: the machine is shared,
 and other processes on its cores depress the ratios (what a second worker can win depends on a
@@ -189,6 +192,18 @@ def main(argv=None) -> dict:
     p.add_argument("--repeats", type=int, default=1)
     p.add_argument("--jobs", nargs="+", choices=("fit", "animate"), default=["fit", "animate"])
     p.add_argument("--name", default="bench_batch")
+    p.add_argument(
+        "--warmup",
+        choices=("each", "loop"),
+        default="each",
+        help="untimed warm-up runs before the timed ones: one of every configuration (each: "
+        "the persistent cache then holds what every configuration compiles) or one plain loop",
+    )
+    p.add_argument(
+        "--xla-flags",
+        default=None,
+        help="XLA_FLAGS of every configuration (e.g. --xla_cpu_multi_thread_eigen=false)",
+    )
     p.add_argument("--child", choices=("fit", "animate"), default=None, help=argparse.SUPPRESS)
     p.add_argument("--child-workers", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--data", default=None, help=argparse.SUPPRESS)
@@ -206,12 +221,16 @@ def main(argv=None) -> dict:
     env = {**os.environ, "DIFFFFD_CACHE_DIR": str(out / "cache")}
     env.pop("JAX_COMPILATION_CACHE_DIR", None)
     env.pop("DIFFFFD_NO_COMPILE_CACHE", None)
+    if args.xla_flags is not None:
+        env["XLA_FLAGS"] = args.xla_flags
     config = {**vars(args), "data": str(args.data), **data, "machine": machine()}
     write_json(out / "config.json", config)
     configs = [("loop", 0, 1), ("loop-x2", 0, 2), *((f"dask-{w}", w, 1) for w in args.workers)]
     runs: dict = {}
     for job in args.jobs:
-        run_config(args, job, 0, env)  # warm-up: fills the compilation cache
+        for name, w, parts in configs if args.warmup == "each" else configs[:1]:
+            warm = run_config(args, job, w, env, parts=parts)  # fills the compilation cache
+            runs.setdefault(f"{job}-warmup", {})[name] = [warm]
         for _ in range(args.repeats):
             for name, w, parts in configs:
                 runs.setdefault(job, {}).setdefault(name, []).append(
@@ -226,7 +245,7 @@ def main(argv=None) -> dict:
 def summarise(runs: dict, args) -> dict:
     metrics: dict = {"jobs": {}}
     for job, by_workers in runs.items():
-        n = args.pairs if job == "fit" else args.scenes
+        n = args.pairs if job.startswith("fit") else args.scenes
         rows = {}
         for w, rs in by_workers.items():
             work = float(np.median([r["work_s"] for r in rs]))

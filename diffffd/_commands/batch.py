@@ -635,17 +635,18 @@ def _worker_environ(workers: int) -> dict:
     trimming freed memory back to the system after every 64 KiB: tuned for many small NumPy
     tasks (one probe on the loaded 2-core machine, one worker, 128² fits: 2.8 s an item
     without it, 4-5 s with either setting). A fit is one long task: no trimming, and
-    ``cores // workers`` BLAS/OpenMP threads per worker (XLA's CPU thread pool too, when that is
-    one), so that N workers do not run N times the threads of the cores (a thread a user set
-    in the environment is kept).
+    ``cores // workers`` BLAS/OpenMP threads per worker, so that N workers do not run N times
+    the threads of the cores (a thread count a user set in the environment is kept).
+
+    ``XLA_FLAGS`` is left as it is (the user's, if any): JAX's persistent cache keys every
+    program by the XLA flags of its process, so workers with flags of their own (such as
+    ``--xla_cpu_multi_thread_eigen=false``) could load nothing that a plain ``diffffd fit``
+    or a batch of another worker count compiled: every worker of a first batch compiled every
+    program again.
     """
     per = max(1, (os.cpu_count() or 1) // max(1, workers))
     names = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
-    env = {name: str(per) for name in names if name not in os.environ}
-    if per == 1 and "intra_op_parallelism_threads" not in os.environ.get("XLA_FLAGS", ""):
-        flags = "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
-        env["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {flags}".strip()
-    return env
+    return {name: str(per) for name in names if name not in os.environ}
 
 
 @contextlib.contextmanager
