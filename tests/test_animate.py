@@ -131,11 +131,12 @@ def test_output_shape_and_indices(surface, image):
 
 @pytest.mark.parametrize("vmap", [False, True])
 def test_batches_compile_once(surface, image, vmap):
-    kw = dict(render=RenderSettings(batch_size=3, vmap=vmap), progress=False)
+    # batch_size 2: the programs of test_frames_equal_individual_renders (one compile less).
+    kw = dict(render=RenderSettings(batch_size=2, vmap=vmap), progress=False)
     list(render_frames(surface, image, _poses(3), **kw))  # warm
     before = _render_batch._cache_size()
-    # 3 batches (the last padded), new poses, a subset: no new compilation.
-    list(render_frames(surface, image, _poses(8, seed=3), **kw))
+    # 4 batches (the last padded), new poses, a subset: no new compilation.
+    list(render_frames(surface, image, _poses(7, seed=3), **kw))
     list(render_frames(surface, image, _poses(5, seed=4), indices=[4, 0], **kw))
     assert _render_batch._cache_size() == before
 
@@ -143,9 +144,12 @@ def test_batches_compile_once(surface, image, vmap):
 @pytest.mark.parametrize("vmap", [False, True])
 def test_frames_do_not_depend_on_position_in_batch(surface, image, vmap):
     poses = _poses(9, seed=5)
-    kw = dict(render=RenderSettings(batch_size=4, vmap=vmap), progress=False)
+    # Batches of 2 (the programs of test_frames_equal_individual_renders): in order, frames
+    # 3, 8, 5, 0, 1 sit at positions 1, 0, 1, 0, 1 of their batches; below at 0, 1, 0, 1, 0,
+    # every one beside another frame (1 beside the padding).
+    kw = dict(render=RenderSettings(batch_size=2, vmap=vmap), progress=False)
     a = dict(render_frames(surface, image, poses, **kw))
-    b = dict(render_frames(surface, image, poses, indices=[8, 3, 0, 5, 1], **kw))
+    b = dict(render_frames(surface, image, poses, indices=[3, 8, 5, 0, 1], **kw))
     for i, f in b.items():
         np.testing.assert_array_equal(f, a[i])
 
