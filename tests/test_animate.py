@@ -232,8 +232,8 @@ def test_sharded_frames_equal_single_device(surface, image, tmp_path):
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
     sharded = np.load(out)
-    for k, vmap in enumerate((False, True)):
-        kw = dict(render=RenderSettings(batch_size=4, vmap=vmap), progress=False)
+    for k, vmap in enumerate((False, True)):  # batches of 2: programs compiled above
+        kw = dict(render=RenderSettings(batch_size=2, vmap=vmap), progress=False)
         single = dict(render_frames(surface, image, _poses(7), **kw))
         for i in range(7):
             np.testing.assert_allclose(sharded[k, i], single[i], atol=1e-9)
