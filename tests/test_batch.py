@@ -1,5 +1,6 @@
-"""Batches (diffffd/_commands/batch.py): ``diffffd fit --batch`` / ``animate --batch`` on Dask
-write what single ``diffffd fit`` / ``animate`` calls write, report a bad row without stopping,
+"""Batches (diffffd/_commands/batch.py): ``diffffd fit --batch`` / ``animate --batch`` /
+``track --batch`` on Dask write what single ``diffffd fit`` (with ``--field``: the ``field``
+column) / ``animate`` / ``track`` calls write, report a bad row without stopping,
 skip the rows done on a second run, and say how to install Dask when it is missing.
 
 The Dask runs go to a one-worker in-process cluster (``processes=False``) through
