@@ -739,22 +739,11 @@ def test_evaluate_map_stays_unchecked(surface):
 # subprocesses: startup without JAX, signals
 
 
-def _env(cache: Path | None = None):
-    """A child's environment: this checkout first; no compilation cache, or ``cache`` (a
-    folder of this module's children: the second child loads what the first compiled)."""
+def _env():
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     env["DIFFFFD_NO_COMPILE_CACHE"] = "1"
-    if cache is not None:
-        del env["DIFFFFD_NO_COMPILE_CACHE"]
-        env.pop("JAX_COMPILATION_CACHE_DIR", None)
-        env["DIFFFFD_CACHE_DIR"] = str(cache)
     return env
-
-
-@pytest.fixture(scope="module")
-def child_cache(tmp_path_factory) -> Path:
-    return tmp_path_factory.mktemp("child-compile-cache")
 
 
 def _own_stderr(err: str, package: str = str(REPO / "diffffd")) -> list[str]:
@@ -862,7 +851,7 @@ def _long_scene(ws: Path) -> Path:
 @pytest.mark.parametrize(
     "sig, code, word", [(signal.SIGINT, 130, "interrupted"), (signal.SIGTERM, 143, "terminated")]
 )
-def test_signals_stop_animate_cleanly_and_say_how_to_resume(ws, child_cache, sig, code, word):
+def test_signals_stop_animate_cleanly_and_say_how_to_resume(ws, sig, code, word):
     scene = _long_scene(ws)
     out = ws / "film.gif"
     frames = ws / "film.gif.frames"
@@ -878,9 +867,8 @@ def test_signals_stop_animate_cleanly_and_say_how_to_resume(ws, child_cache, sig
         "--batch-size",
         "1",
     ]
-    env = _env(child_cache)
     proc = subprocess.Popen(
-        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ws
+        cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ws
     )
     deadline = time.time() + 240
     while time.time() < deadline and proc.poll() is None:
