@@ -399,6 +399,23 @@ def test_resume_gives_identical_bytes(surface, image, tmp_path, suffix):
         assert Path(out).read_bytes() == (ref / ("out" + suffix)).read_bytes()
 
 
+def test_the_manifest_is_not_rewritten_after_every_frame(surface, image, tmp_path, monkeypatch):
+    # Rewriting it after each frame made long films quadratic; it is written when the render
+    # starts, at most every _MANIFEST_EVERY_S, and when the render ends.
+    import diffffd._io.film as film_module
+
+    saves = []
+    original = film_module._Manifest.save
+    monkeypatch.setattr(film_module, "_MANIFEST_EVERY_S", 3600.0)
+    monkeypatch.setattr(
+        film_module._Manifest, "save", lambda m: (saves.append(len(m.frames)), original(m))
+    )
+    out = tmp_path / "frames"
+    write_animation(str(out) + "/", surface, image, _poses(7), progress=False)
+    assert saves == [0, 7]
+    assert len(json.loads((out / MANIFEST).read_text())["frames"]) == 7
+
+
 def test_resume_rerenders_damaged_frames_and_refuses_other_scenes(surface, image, tmp_path):
     poses = _poses(5)
     out = tmp_path / "frames"

@@ -61,6 +61,7 @@ import math
 import os
 import re
 import struct
+import time
 import warnings
 import zlib
 from collections.abc import Callable
@@ -878,8 +879,13 @@ def _render_frames_into(
     *,
     on_frame: Callable[[int], None] | None,
 ) -> int:
-    """Render the frames missing from ``manifest`` into its folder, each one saved (and the
-    manifest with it) before the next; returns how many were rendered."""
+    """Render the frames missing from ``manifest`` into its folder, each one saved before
+    the next; returns how many were rendered.
+
+    The manifest is rewritten at most every :data:`_MANIFEST_EVERY_S` seconds, and at the end
+    or when the render stops (an exception, Ctrl-C): rewriting it after every frame made a
+    long film quadratic (4 000 frames: 174 s of 314 in manifest writes). A frame written but
+    not yet listed is rendered again on resume, never trusted unlisted."""
     folder, n = manifest.path.parent, manifest.n_frames
     # Start the frames iterator (validates poses, image and options) before touching files.
     names = [_frame_name(i, n) for i in range(n)]
@@ -889,11 +895,23 @@ def _render_frames_into(
     if not manifest.frames:
         _clear_frames(folder)
     manifest.save()
-    for i, frame in frames:
-        data = _png_bytes(_to_uint8(frame), film.png_compression)
-        _write_bytes(folder / names[i], data)
-        manifest.frames[names[i]] = _sha256(data)
-        manifest.save()
-        if on_frame is not None:
-            on_frame(i)
+    saved_at, unsaved = time.monotonic(), False
+    try:
+        for i, frame in frames:
+            data = _png_bytes(_to_uint8(frame), film.png_compression)
+            _write_bytes(folder / names[i], data)
+            manifest.frames[names[i]] = _sha256(data)
+            unsaved = True
+            if time.monotonic() - saved_at >= _MANIFEST_EVERY_S:
+                manifest.save()
+                saved_at, unsaved = time.monotonic(), False
+            if on_frame is not None:
+                on_frame(i)
+    finally:
+        if unsaved:
+            manifest.save()
     return len(todo)
+
+
+#: At most this often (seconds) the frames manifest is rewritten during a render.
+_MANIFEST_EVERY_S = 1.0
