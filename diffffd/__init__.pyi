@@ -100,6 +100,9 @@ from ._rig import Binding as Binding
 from ._rig import PuppetProgram as PuppetProgram
 from ._rig import bind_points as bind_points
 from ._rig import render_puppet as render_puppet
+from ._puppet_fit import PuppetFitResult as PuppetFitResult
+from ._puppet_fit import PuppetFitSettings as PuppetFitSettings
+from ._puppet_fit import fit_puppet as fit_puppet
 
 # files
 from ._io.images import read_image as read_image

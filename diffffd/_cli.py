@@ -805,6 +805,16 @@ def _add_fit(sub):
     )
     p.add_argument("--fit-tension", action="store_true", help="also fit tensions")
     p.add_argument("--fit-normal", action="store_true", help="also fit normals")
+    p.add_argument(
+        "--part", action="append", metavar="NAME",
+        help="a puppet scene (format 2.0) as MESH: fit this part's pose (repeat for more; "
+        "default: every part); a puppet needs no --source (its parts hold their pictures)",
+    )  # fmt: skip
+    p.add_argument(
+        "--time", type=float, default=None, metavar="S",
+        help="a puppet scene as MESH: the time whose pose is fitted and keyed (default: its "
+        "first frame)",
+    )  # fmt: skip
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument(
         "--no-compile-cache",
@@ -846,6 +856,8 @@ def _run_fit(args) -> int:
         configure()
     if args.batch:
         return _run_fit_batch(args)
+    if _fit_puppet_wanted(args):
+        return _run_fit_puppet(args)
     single = (("--source", "source"), ("--target", "target"), ("-o", "output"))
     _require_single(args, single)
     _check_fit_outputs(args)
@@ -874,6 +886,50 @@ def _run_fit(args) -> int:
     )  # fmt: skip
     print(f"wrote {', '.join(map(str, written))}")
     print(result.summary())
+    if not result.success:
+        print(f"diffffd fit: the fit did not succeed: {result.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _fit_puppet_wanted(args) -> bool:
+    """Whether ``fit``'s MESH is a puppet scene (format 2.0); --part/--time need one."""
+    from diffffd._errors import FitError
+    from diffffd._io.puppetfile import is_puppet_file
+
+    if args.mesh is not None and is_puppet_file(args.mesh):
+        return True
+    if args.part or args.time is not None:
+        raise FitError("--part and --time are for a puppet scene (format 2.0) given as --mesh.")
+    return False
+
+
+def _run_fit_puppet(args) -> int:
+    """``diffffd fit --mesh PUPPET.json --target B.png -o OUT.json [--part NAME] [--time S]``."""
+    from diffffd._commands.puppet import write_puppet_fit
+    from diffffd._errors import FitError
+    from diffffd._io.puppetfile import load_puppet
+    from diffffd._puppet_fit import PuppetFitSettings
+
+    _require_single(args, (("--target", "target"), ("-o", "output")))
+    for flag, name in (("--source", "source"), ("--landmarks", "landmarks"), ("--field", "field")):
+        if getattr(args, name) is not None:
+            raise FitError(
+                f"{flag} is not for a puppet scene: its parts hold their pictures; fit against "
+                "--target alone."
+            )
+    _check_fit_outputs(args)
+    puppet = load_puppet(args.mesh)
+    if args.subdiv is not None:
+        import dataclasses
+
+        puppet = dataclasses.replace(puppet, levels=args.subdiv)
+    settings = PuppetFitSettings(max_steps=args.max_steps or 40, smoothness=args.smoothness)
+    result, written = write_puppet_fit(
+        args.output, puppet, args.target, parts=args.part, time=args.time, settings=settings
+    )
+    print(f"wrote {', '.join(map(str, written))}")
+    print(f"fit of {', '.join(args.part or puppet.names)} at {result.time:g} s: {result.message}")
     if not result.success:
         print(f"diffffd fit: the fit did not succeed: {result.message}", file=sys.stderr)
         return 1

@@ -7,6 +7,7 @@ import dataclasses
 import hashlib
 import os
 from collections.abc import Callable
+from typing import Any
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,12 @@ from diffffd._puppet import Puppet, part_poses, puppet_times
 from diffffd._rig import puppet_program_for, render_puppet
 from diffffd._scene import Playback
 
-__all__ = ["write_puppet_render", "write_puppet_animation", "puppet_render_settings"]
+__all__ = [
+    "write_puppet_render",
+    "write_puppet_animation",
+    "puppet_render_settings",
+    "write_puppet_fit",
+]
 
 
 def puppet_render_settings(puppet: Puppet, render: RenderSettings | None) -> RenderSettings:
@@ -149,3 +155,57 @@ def write_puppet_animation(
 
     job = FrameJob(len(times), digest, puppet.shape, pad)
     return write_frames(path, frames, job, film=film, progress=progress, on_frame=on_frame)
+
+
+def write_puppet_fit(
+    path: str | os.PathLike,
+    puppet: Puppet,
+    target: str | os.PathLike,
+    *,
+    parts: list[str] | None = None,
+    time: float | None = None,
+    settings: Any = None,
+) -> tuple[Any, list[Path]]:
+    """Fit ``puppet``'s pose of ``parts`` (default all) at ``time`` to the picture file
+    ``target`` (:func:`diffffd.fit_puppet`) and write, all or none, the fitted 2.0 scene
+    ``path`` (each fitted part keyed at that time; the fit's report in
+    ``metadata["fit"]``), the fitted frame ``OUT_STEM.warped.png`` and its difference to the
+    target ``OUT_STEM.diff.png`` (what ``diffffd fit --mesh PUPPET.json`` does). Returns the
+    :class:`~diffffd.PuppetFitResult` and the paths written.
+    """
+    import warnings
+
+    from diffffd._atomic import OutputSet
+    from diffffd._commands.fit import _difference, fit_output_paths
+    from diffffd._errors import FitWarning
+    from diffffd._io.images import read_image
+    from diffffd._io.puppetfile import save_puppet
+    from diffffd._puppet_fit import fit_puppet
+
+    picture = read_image(target)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FitWarning)  # the caller reports result.message
+        result = fit_puppet(puppet, picture, parts=parts, time=time, settings=settings)
+    report = {
+        "target": str(Path(target).resolve()),
+        "parts": [p.name for p in puppet.parts] if parts is None else list(parts),
+        "time": result.time,
+        "success": result.success,
+        "steps": result.steps,
+        "cost_start": result.cost_start,
+        "cost": result.cost,
+        "message": result.message,
+    }
+    fitted = dataclasses.replace(result.puppet, metadata={**puppet.metadata, "fit": report})
+    background = None if picture.ndim == 3 and picture.shape[2] in (2, 4) else 0.0
+    if settings is not None and getattr(settings, "background", None) is not None:
+        background = settings.background
+    render = puppet_render_settings(fitted, RenderSettings(background=background))
+    frame = next(iter(render_puppet(fitted, [result.time], render=render)))[1]
+    out, warped_path, diff_path = fit_output_paths(path)
+    frame = np.clip(frame, 0.0, 1.0)
+    with OutputSet() as outputs:  # the scene last (atomic itself: its pictures keep its stem)
+        write_image(outputs.stage(warped_path), frame)
+        write_image(outputs.stage(diff_path), _difference(frame, picture))
+        save_puppet(out, fitted)
+    return result, [out, warped_path, diff_path]
