@@ -7,8 +7,8 @@ import dataclasses
 import hashlib
 import os
 from collections.abc import Callable
-from typing import Any
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
