@@ -74,7 +74,13 @@ def test_the_cli_fits_a_part_of_a_puppet_scene(tmp_path, rig):
     write_image(tmp_path / "target.png", next(iter(render_puppet(moved, [0.0])))[1], bits=16)
     save_puppet(tmp_path / "puppet.json", puppet)
     out = tmp_path / "fitted.json"
-    argv = ["fit", "--mesh", str(tmp_path / "puppet.json"), "--target", str(tmp_path / "target.png")]
+    argv = [
+        "fit",
+        "--mesh",
+        str(tmp_path / "puppet.json"),
+        "--target",
+        str(tmp_path / "target.png"),
+    ]
     assert main([*argv, "-o", str(out), "--smoothness", "1e-3", "--part", "body"]) == 0
     fitted = load_puppet(out)
     d = fitted.parts[0].poses[0].points - body.mesh.points
