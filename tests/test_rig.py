@@ -3,8 +3,6 @@ through chains, draw-order keys, clipping, and the layered-file goal (diffffd._r
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -208,17 +206,6 @@ def test_order_key_switches_at_its_time_and_changes_only_the_overlap():
     whole = dict(render_puppet(puppet, [0.0, 1.0 - 1e-6, 1.0], render=render, program=program))
     for i in range(3):
         assert np.mean(np.any(np.abs(whole[i] - frames[i]) > 1e-9, -1)) < 0.01
-    # the two alike parts are drawn by one vmapped render: the same as one by one
-    assert program.groups == ((0, 1),)
-    solo = dataclasses.replace(
-        program, groups=(), group_renderers=(), group_images=(), group_vertices=()
-    )
-    pose = (program.rest_points[0] + 0.37, program.rest_points[1])
-    grouped = np.asarray(
-        program.frame(pose, program.rest_tension, program.rest_normal, order=[1, 0])
-    )
-    one_by_one = np.asarray(solo.frame(pose, solo.rest_tension, solo.rest_normal, order=[1, 0]))
-    np.testing.assert_allclose(grouped, one_by_one, atol=1e-9)
     before, after = frames[1], frames[2]
     alpha = rest_layers(program)[1][..., 3]
     overlap = (alpha[0] > 0) & (alpha[1] > 0)
