@@ -212,11 +212,6 @@ class PuppetProgram(eqx.Module):
     opacity: tuple[float, ...] = eqx.field(static=True)
     shape: tuple[int, int] = eqx.field(static=True)
     windows: tuple[tuple[int, int, int, int], ...] = eqx.field(static=True)
-    #: Parts rendered together (one vmapped render per group, :func:`_render_groups`).
-    groups: tuple[tuple[int, ...], ...] = eqx.field(static=True, default=())
-    group_renderers: tuple[Renderer, ...] = ()
-    group_images: tuple[jax.Array, ...] = ()
-    group_vertices: tuple[int, ...] = eqx.field(static=True, default=())
 
     @classmethod
     def build(
@@ -243,7 +238,6 @@ class PuppetProgram(eqx.Module):
         real = jnp.result_type(float)
         h, w = puppet.shape
         windows = tuple((0, 0, w, h) for _ in parts) if windows is None else tuple(windows)
-        windows = tuple(_bucketed(box, (h, w)) for box in windows)
         maps, renderers, bindings = [], [], []
         for i, (part, surface) in enumerate(zip(parts, surfaces, strict=True)):
             surface.check_rest(f"rendering part {part.name!r}")
@@ -266,18 +260,10 @@ class PuppetProgram(eqx.Module):
                     jnp.asarray(b.rest_inverse, real),
                 )
             )
-        groups, windows, renderers, stacks = _groups(
-            parts, surfaces, renderers, windows, puppet.shape
-        )
-        group_renderers, group_images, group_vertices = stacks
         return cls(
             maps=tuple(maps),
             renderers=tuple(renderers),
             images=tuple(jnp.asarray(p.image) for p in parts),
-            groups=groups,
-            group_renderers=group_renderers,
-            group_images=group_images,
-            group_vertices=group_vertices,
             bindings=tuple(bindings),
             rest_points=tuple(jnp.asarray(p.mesh.points, real) for p in parts),
             rest_tension=tuple(jnp.asarray(p.mesh.tension, real) for p in parts),
@@ -322,8 +308,10 @@ class PuppetProgram(eqx.Module):
         need = {i for i, v in enumerate(self.visible) if v}
         need |= {self.clips[i] for i in need if self.clips[i] >= 0}
         straight: dict[int, jax.Array] = {}
-        for i, s in _render_groups(self, positions, need, antialias).items():
+        for i in sorted(need):
             x0, y0, x1, y1 = self.windows[i]
+            shift = jnp.asarray([x0, y0], positions[i].dtype)
+            s = self.renderers[i](positions[i] - shift, self.images[i], antialias=antialias)
             straight[i] = jnp.pad(s, ((y0, h - y1), (x0, w - x1), (0, 0)))
         dtype = jnp.result_type(*(v.dtype for v in straight.values()))
         out = []
@@ -352,131 +340,6 @@ class PuppetProgram(eqx.Module):
             bg,
             _samples(antialias),
         )
-
-
-_WINDOW_STEP = 32  # window sides are rounded up to this (parts of alike sizes share a render)
-
-
-def _bucketed(box, shape: tuple[int, int]) -> tuple[int, int, int, int]:
-    """``box`` ``(x0, y0, x1, y1)`` grown to sides that are multiples of :data:`_WINDOW_STEP`
-    (at most the canvas), moved back inside the canvas where it would stick out."""
-    h, w = shape
-    x0, y0, x1, y1 = (int(v) for v in box)
-    bw = min(w, -(-(x1 - x0) // _WINDOW_STEP) * _WINDOW_STEP)
-    bh = min(h, -(-(y1 - y0) // _WINDOW_STEP) * _WINDOW_STEP)
-    x0, y0 = min(x0, w - bw), min(y0, h - bh)
-    return x0, y0, x0 + bw, y0 + bh
-
-
-#: Parts join a group whose largest window they fill at least this much (so a small part
-#: is not shaded over a big window).
-_GROUP_FILL = 0.7
-
-
-def _texture_inside(part, renderer) -> bool:
-    """Whether the part's rest texture coordinates lie on its picture's pixel centres (its
-    samples then never reach the picture's border, so a padded picture samples alike)."""
-    uv = np.asarray(renderer.rest)
-    ih, iw = part.image.shape[:2]
-    return bool((uv >= 0).all() and (uv[:, 0] <= iw - 1).all() and (uv[:, 1] <= ih - 1).all())
-
-
-def _plan_groups(parts, renderers, windows, shape):
-    """Groups of parts with the same block sizes whose (bucketed) windows fill the group's
-    largest at least :data:`_GROUP_FILL`, largest first; and every window grown to its
-    group's shape (moved back inside the canvas)."""
-    h, w = shape
-    area = [(x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in windows]
-    todo = [i for i in sorted(range(len(parts)), key=lambda i: -area[i])]
-    todo = [i for i in todo if _texture_inside(parts[i], renderers[i])]
-    groups, windows = [], list(windows)
-    while todo:
-        head, rest = todo[0], todo[1:]
-        members = [head] + [
-            i
-            for i in rest
-            if renderers[i].tiles == renderers[head].tiles and area[i] >= _GROUP_FILL * area[head]
-        ]
-        todo = [i for i in rest if i not in members]
-        if len(members) < 2:
-            continue
-        gw = max(windows[i][2] - windows[i][0] for i in members)
-        gh = max(windows[i][3] - windows[i][1] for i in members)
-        for i in members:
-            x0, y0 = min(windows[i][0], w - gw), min(windows[i][1], h - gh)
-            windows[i] = (x0, y0, x0 + gw, y0 + gh)
-        groups.append(tuple(members))
-    return tuple(groups), tuple(windows)
-
-
-def _groups(parts, surfaces, renderers, windows, shape):
-    """The parts rendered by one vmapped render (:func:`_plan_groups`), their windows, and
-    per group the stacked renderers -- padded to the group's largest part with degenerate
-    triangles on vertex 0, which are never drawn, and keeping the parts' block sizes (which
-    triangles go to the small and large passes decides the float rounding of a centre on an
-    edge) -- pictures (padded with transparent pixels) and vertex counts. Grouped parts'
-    own renderers are rebuilt for their grown windows."""
-    groups, windows = _plan_groups(parts, renderers, windows, shape)
-    renderers = list(renderers)
-    stacked, images, vertices = [], [], []
-    for members in groups:
-        n = max(int(renderers[i].rest.shape[0]) for i in members)
-        m = max(int(renderers[i].triangles.shape[0]) for i in members)
-        ih = max(parts[i].image.shape[0] for i in members)
-        iw = max(parts[i].image.shape[1] for i in members)
-        padded, pictures = [], []
-        for i in members:
-            s, tiles = surfaces[i], renderers[i].tiles
-            x0, y0, x1, y1 = windows[i]
-            rest = np.asarray(renderers[i].rest, np.float64)
-            tri, layers = np.asarray(s.triangles), np.asarray(s.layers)
-            renderers[i] = dataclasses.replace(
-                Renderer.build(rest, tri, layers, shape=(y1 - y0, x1 - x0)), tiles=tiles
-            )
-            pad = m - len(tri)
-            tri = np.concatenate([tri, np.zeros((pad, 3), tri.dtype)])
-            layers = np.concatenate([layers, np.full(pad, layers.max() + 1, layers.dtype)])
-            rest = np.concatenate([rest, np.repeat(rest[:1], n - len(rest), axis=0)])
-            r = Renderer.build(rest, tri, layers, shape=(y1 - y0, x1 - x0))
-            padded.append(dataclasses.replace(r, tiles=tiles))
-            img = parts[i].image
-            pictures.append(np.pad(img, ((0, ih - img.shape[0]), (0, iw - img.shape[1]), (0, 0))))
-        stacked.append(jax.tree.map(lambda *a: jnp.stack(a), *padded))
-        images.append(jnp.asarray(np.stack(pictures)))
-        vertices.append(n)
-    return groups, windows, tuple(renderers), (tuple(stacked), tuple(images), tuple(vertices))
-
-
-def _render_groups(program: PuppetProgram, positions, need: set[int], antialias: int):
-    """Straight RGBA of the parts in ``need``, each in its window: a group's parts in one
-    vmapped render, the others one by one."""
-    out: dict[int, jax.Array] = {}
-    grouped = set()
-    for members, r, images, n in zip(
-        program.groups,
-        program.group_renderers,
-        program.group_images,
-        program.group_vertices,
-        strict=True,
-    ):
-        if not need & set(members):
-            continue
-        stack = []
-        for i in members:
-            x = positions[i] - jnp.asarray(program.windows[i][:2], positions[i].dtype)
-            stack.append(jnp.concatenate([x, jnp.broadcast_to(x[:1], (n - x.shape[0], 2))]))
-        drawn = jax.vmap(lambda r, x, im: r(x, im, antialias=antialias))(
-            r, jnp.stack(stack), images
-        )
-        for j, i in enumerate(members):
-            if i in need:
-                out[i] = drawn[j]
-                grouped.add(i)
-    for i in sorted(need - grouped):
-        x0, y0, _, _ = program.windows[i]
-        shift = jnp.asarray([x0, y0], positions[i].dtype)
-        out[i] = program.renderers[i](positions[i] - shift, program.images[i], antialias=antialias)
-    return out
 
 
 def composite(layers: jax.Array, order: jax.Array, background: jax.Array) -> jax.Array:

@@ -11,8 +11,6 @@ keyed with a wave. Measured in one process, on the same frame times:
 
 - **puppet**: :func:`diffffd.render_puppet` (bindings, every part's surface and render,
   premultiplied compositing in the frame's draw order), frames delivered as NumPy arrays;
-- **parts one by one**: the same puppet with every part rendered on its own (no vmapped
-  groups of alike parts: the peer of the grouped render);
 - **one part, same points**: a one-part puppet of about ``--points`` control points over the
   whole canvas (the same call);
 - **one-picture scene**: :func:`diffffd.render_frames` of that one part's mesh and RGB image
@@ -26,7 +24,6 @@ table with the load average before and after (other processes make the numbers n
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import os
 import sys
 import time
@@ -127,13 +124,8 @@ def main(argv=None) -> dict:
         "one_part_points": int(one.parts[0].mesh.n_points),
     }
     rows = []
-    for name, pup in (("puppet", puppet), ("parts one by one", puppet), ("one part", one)):
+    for name, pup in (("puppet", puppet), ("one part", one)):
         program = puppet_program_for(pup, [part_poses(p, times) for p in pup.parts])
-        if name == "parts one by one":  # the peer: no vmapped groups (each part its own render)
-            program = dataclasses.replace(
-                program, groups=(), group_renderers=(), group_images=(), group_vertices=()
-            )
-        metrics[f"{name} groups"] = [list(g) for g in program.groups]
         metrics[f"{name} shaded pixels"] = int(
             sum((x1 - x0) * (y1 - y0) for x0, y0, x1, y1 in program.windows)
         )
@@ -158,7 +150,6 @@ def main(argv=None) -> dict:
     for name, first, med in rows:
         metrics[name] = {"first_s": first, "median_s": med, "fps": args.frames / med}
     metrics["puppet_vs_one_part"] = metrics["puppet"]["fps"] / metrics["one part"]["fps"]
-    metrics["grouped_vs_one_by_one"] = metrics["puppet"]["fps"] / metrics["parts one by one"]["fps"]
     metrics["load_after"] = os.getloadavg()
     write_json(out / "metrics.json", metrics)
     print(
