@@ -16,6 +16,10 @@ keyed with a wave. Measured in one process, on the same frame times:
 - **one-picture scene**: :func:`diffffd.render_frames` of that one part's mesh and RGB image
   (the path of 1.x scenes).
 
+With ``--breakdown``, also where a puppet frame's time goes, in the same batches: the
+bindings and surfaces alone (every part's control points and finest positions), then those
+plus every part's push render (no compositing); the rest of a frame is the compositing.
+
 Median of ``--repeat`` runs after a warm-up run (compilation reported separately). Writes
 ``config.json`` and ``metrics.json`` to ``experiments/results/bench_puppet/`` and prints a
 table with the load average before and after (other processes make the numbers noisy).
@@ -103,6 +107,41 @@ def _time(fn, repeat: int) -> tuple[float, float]:
     return first, float(np.median(runs))
 
 
+def _breakdown(puppet: Puppet, times: np.ndarray, args) -> list[tuple[str, float, float]]:
+    """Stages of a puppet frame, jitted over the frames as render_puppet batches them."""
+    import jax
+    import jax.numpy as jnp
+
+    poses = [part_poses(p, times) for p in puppet.parts]
+    program = puppet_program_for(puppet, poses)
+    dtype = jnp.result_type(float)
+    pose = [
+        tuple(jnp.asarray(getattr(pb, f), dtype) for pb in poses)
+        for f in ("points", "tension", "normal")
+    ]
+
+    def surfaces(program, p, t, a):
+        return jax.lax.map(lambda x: program.control_points(*x)[1], (p, t, a))
+
+    def renders(program, p, t, a):
+        def one(x):
+            fine = program.control_points(*x)[1]
+            return program.layers(fine)  # (every part's render, opacity and clip applied)
+
+        return jax.lax.map(one, (p, t, a))
+
+    rows = []
+    for name, fn in (("  bindings+surfaces", surfaces), ("  + part renders", renders)):
+        jitted = jax.jit(fn)
+
+        def run(jitted=jitted):
+            jax.block_until_ready(jitted(program, *pose))
+
+        first, med = _time(run, args.repeat)
+        rows.append((name, first, med))
+    return rows
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--parts", type=int, default=10)
@@ -112,6 +151,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--frames", type=int, default=16)
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--batch-size", type=int, default=8)
+    ap.add_argument("--breakdown", action="store_true", help="time the stages of a frame too")
     args = ap.parse_args(argv)
     out = results_dir("bench_puppet")
     config = vars(args) | {"machine": machine(), "load_before": os.getloadavg()}
@@ -147,6 +187,8 @@ def main(argv=None) -> dict:
 
     first, med = _time(run_scene, args.repeat)
     rows.append(("one-picture scene", first, med))
+    if args.breakdown:
+        rows += _breakdown(puppet, times, args)
     for name, first, med in rows:
         metrics[name] = {"first_s": first, "median_s": med, "fps": args.frames / med}
     metrics["puppet_vs_one_part"] = metrics["puppet"]["fps"] / metrics["one part"]["fps"]
