@@ -359,9 +359,74 @@ def composite(layers: jax.Array, order: jax.Array, background: jax.Array) -> jax
     return jnp.concatenate([colour, a], axis=-1)
 
 
+def _reframed(image: jax.Array, source: tuple, target: tuple) -> jax.Array:
+    """``image`` drawn in the canvas box ``source`` as seen in the box ``target`` (zero
+    outside ``source``); boxes are static ``(x0, y0, x1, y1)``."""
+    sx0, sy0, sx1, sy1 = source
+    tx0, ty0, tx1, ty1 = target
+    out = jnp.zeros((ty1 - ty0, tx1 - tx0, image.shape[-1]), image.dtype)
+    x0, y0, x1, y1 = max(sx0, tx0), max(sy0, ty0), min(sx1, tx1), min(sy1, ty1)
+    if x1 <= x0 or y1 <= y0:
+        return out
+    inner = image[y0 - sy0 : y1 - sy0, x0 - sx0 : x1 - sx0]
+    return out.at[y0 - ty0 : y1 - ty0, x0 - tx0 : x1 - tx0].set(inner)
+
+
+def _window_layers(program: PuppetProgram, positions, antialias: int) -> dict[int, jax.Array]:
+    """Premultiplied RGBA of every visible part in its own window (opacity and clip
+    applied): :meth:`PuppetProgram.layers` without the canvas-sized copies."""
+    need = {i for i, v in enumerate(program.visible) if v}
+    need |= {program.clips[i] for i in need if program.clips[i] >= 0}
+    straight: dict[int, jax.Array] = {}
+    for i in sorted(need):
+        x0, y0, _, _ = program.windows[i]
+        shift = jnp.asarray([x0, y0], positions[i].dtype)
+        straight[i] = program.renderers[i](
+            positions[i] - shift, program.images[i], antialias=antialias
+        )
+    out = {}
+    for i, visible in enumerate(program.visible):
+        if not visible:
+            continue
+        s = straight[i]
+        a = s[..., 3:] * program.opacity[i]
+        c = program.clips[i]
+        if c >= 0:
+            a = a * _reframed(straight[c][..., 3:], program.windows[c], program.windows[i])
+        out[i] = jnp.concatenate([s[..., :3] * a, a], axis=-1)
+    return out
+
+
+def _composite_windows(program: PuppetProgram, layers: dict, order, background) -> jax.Array:
+    """:func:`composite` of parts drawn in their windows: each step of the draw order is a
+    switch over the parts, the chosen part composited "over" inside its own window only."""
+    h, w = program.shape
+    dtype = next(iter(layers.values())).dtype if layers else background.dtype
+    bg = jnp.concatenate([background[:3] * background[3:], background[3:]]).astype(dtype)
+    out = jnp.broadcast_to(bg, (h, w, 4))
+
+    def over(i):
+        def branch(acc):
+            if i not in layers:
+                return acc
+            x0, y0, x1, y1 = program.windows[i]
+            src = layers[i]
+            return acc.at[y0:y1, x0:x1].set(src + (1.0 - src[..., 3:]) * acc[y0:y1, x0:x1])
+
+        return branch
+
+    branches = [over(i) for i in range(len(program.visible))]
+    for j in range(len(branches)):
+        out = jax.lax.switch(order[j], branches, out)
+    a = out[..., 3:]
+    ok = a > 0
+    colour = jnp.where(ok, out[..., :3] / jnp.where(ok, a, 1.0), 0.0)
+    return jnp.concatenate([colour, a], axis=-1)
+
+
 def _frame(program, points, tension, normal, order, background, k):
     _, fine = program.control_points(points, tension, normal)
-    return composite(program.layers(fine, antialias=k), order, background)
+    return _composite_windows(program, _window_layers(program, fine, k), order, background)
 
 
 _frame_jit = jax.jit(_frame, static_argnames=("k",))

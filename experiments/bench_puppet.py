@@ -18,7 +18,9 @@ keyed with a wave. Measured in one process, on the same frame times:
 
 With ``--breakdown``, also where a puppet frame's time goes, in the same batches: the
 bindings and surfaces alone (every part's control points and finest positions), then those
-plus every part's push render (no compositing); the rest of a frame is the compositing.
+plus every part's push render placed on a canvas-sized layer (``PuppetProgram.layers``), and
+the frame composited from those canvas-sized layers (the peer of the frame's compositing in
+each part's own window).
 
 Median of ``--repeat`` runs after a warm-up run (compilation reported separately). Writes
 ``config.json`` and ``metrics.json`` to ``experiments/results/bench_puppet/`` and prints a
@@ -41,7 +43,7 @@ from diffffd import ControlMesh, Pose, Surface  # noqa: E402
 from diffffd._animate import RenderSettings, render_frames  # noqa: E402
 from diffffd._keyframes import Keyframes  # noqa: E402
 from diffffd._puppet import Part, Puppet, part_poses  # noqa: E402
-from diffffd._rig import puppet_program_for, render_puppet  # noqa: E402
+from diffffd._rig import composite, puppet_program_for, render_puppet  # noqa: E402
 
 
 def _square_mesh(n: int, x0: float, y0: float, side: float, seed: int) -> ControlMesh:
@@ -130,8 +132,22 @@ def _breakdown(puppet: Puppet, times: np.ndarray, args) -> list[tuple[str, float
 
         return jax.lax.map(one, (p, t, a))
 
+    def canvas_frames(program, p, t, a):  # the peer of the windowed compositing
+        bg = jnp.zeros(4, dtype)
+
+        def one(x):
+            fine = program.control_points(*x)[1]
+            return composite(program.layers(fine), jnp.arange(len(fine)), bg)
+
+        return jax.lax.map(one, (p, t, a))
+
     rows = []
-    for name, fn in (("  bindings+surfaces", surfaces), ("  + part renders", renders)):
+    steps = (
+        ("  bindings+surfaces", surfaces),
+        ("  + part layers", renders),
+        ("  canvas-layer frame", canvas_frames),
+    )
+    for name, fn in steps:
         jitted = jax.jit(fn)
 
         def run(jitted=jitted):
