@@ -224,6 +224,12 @@ def test_a_clipped_part_has_no_alpha_where_its_clip_has_none():
     assert (layers[1][..., 3] > 0).any() and (layers[0] == 0).all()  # the hidden clip not drawn
     frame = np.asarray(program.frame(*program.rest_pose(), order=[0, 1]))
     assert (frame[..., 3][white == 0] == 0).all()
+    # drawn in boxes (the clip's box is not the pupil's): composited in the boxes alike
+    boxed = puppet_program_for(puppet, [part_poses(p, np.array([0.0])) for p in puppet.parts])
+    assert boxed.windows[0] != boxed.windows[1]
+    in_boxes = np.asarray(boxed.frame(*boxed.rest_pose(), order=[1, 0], background=[0, 0, 1, 0.5]))
+    peer = composite(jnp.asarray(layers), jnp.asarray([1, 0]), jnp.asarray([0, 0, 1, 0.5]))
+    assert np.mean(np.any(np.abs(in_boxes - np.asarray(peer)) > 1e-9, -1)) < 0.01
 
 
 def test_bad_puppets_are_refused():
