@@ -42,6 +42,9 @@ from diffffd._scene import Playback
 
 __all__ = ["PuppetFitSettings", "PuppetFitResult", "fit_puppet"]
 
+#: A fit whose cost fell below this fraction of its start has matched its target.
+_VANISHED = 1e-10
+
 
 @dataclasses.dataclass(frozen=True)
 class PuppetFitSettings:
@@ -261,16 +264,22 @@ def fit_puppet(
     c0, c1, steps = float(c0), float(c1), int(steps)
     converged = bool(result == optx.RESULTS.successful)
     finite = all(bool(np.isfinite(np.asarray(d)).all()) for d in y) and np.isfinite(c1)
-    ok = converged and finite and c1 < c0
+    # A residual that vanished can leave the next linear solve 0/0 (its right-hand side is
+    # zero): the point reached is the answer, not a failure.
+    vanished = finite and c1 <= _VANISHED * c0
+    ok = (converged or vanished) and finite and c1 < c0
     if ok:
-        message = f"converged in {steps} step{'s' if steps != 1 else ''}; cost {c0:.3g} -> {c1:.3g}"
+        how = "converged" if converged else "the residual vanished"
+        message = f"{how} in {steps} step{'s' if steps != 1 else ''}; cost {c0:.3g} -> {c1:.3g}"
     elif not finite:
         message = "the fit gave non-finite positions (check the target and the start pose)"
-    elif not converged:
+    elif result == optx.RESULTS.nonlinear_max_steps_reached:
         message = (
-            f"stopped after {steps} steps without converging (cost {c0:.3g} -> {c1:.3g}); "
+            f"stopped at max_steps={steps} without converging (cost {c0:.3g} -> {c1:.3g}); "
             "raise max_steps or start closer"
         )
+    elif not converged:
+        message = f"the solver failed after {steps} steps ({optx.RESULTS[result]})"
     else:
         message = f"the cost did not go down ({c0:.3g} -> {c1:.3g}): the start is as good"
     if not ok:
