@@ -24,7 +24,8 @@ premultiplied "over" rule ``out = src + (1 - src_alpha) out`` over the backgroun
 order of the frame's time (:meth:`~diffffd._puppet.Puppet.order_at`; the order is data, so
 order changes do not recompile), and converted back to straight alpha. Each part's renderer
 draws into a box of the canvas (:func:`puppet_windows`: for a film, the box its poses reach;
-by default the whole canvas), so a small part shades only its own pixels.
+by default the whole canvas), so a small part shades only its own pixels; in a frame each
+step of the draw order composites its part inside that box only (a switch over the parts).
 """
 
 from __future__ import annotations
