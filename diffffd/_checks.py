@@ -8,15 +8,15 @@ subclass at once; on traced values (inside ``jit``, ``grad``, ``vmap``) they bec
 
 from __future__ import annotations
 
-import equinox as eqx
-import jax
-import jax.numpy as jnp
 import numpy as np
 
 from diffffd._errors import DiffffdError
+from diffffd._lazy import jax_loaded, lazy
 from diffffd._mesh import TENSION_MAX, TENSION_MIN, TENSION_RULE
 
 __all__ = ["checked_finite", "checked_tension", "checked_unit_range", "UNIT_TOLERANCE"]
+
+eqx, jax, jnp = lazy("equinox"), lazy("jax"), lazy("jax.numpy")  # imported on first use
 
 #: Values this far outside [0, 1] are float rounding (e.g. of an antialiased render), not a
 #: wrongly scaled image.
@@ -24,7 +24,7 @@ UNIT_TOLERANCE = 1e-5
 
 
 def _traced(x) -> bool:
-    return isinstance(x, jax.core.Tracer)
+    return jax_loaded() and isinstance(x, jax.core.Tracer)
 
 
 def checked_finite(x, name: str, error: type[DiffffdError], fix: str):
@@ -69,7 +69,10 @@ def checked_unit_range(image, name: str, error: type[DiffffdError]):
             jnp.isfinite(image) & (image >= -UNIT_TOLERANCE) & (image <= 1 + UNIT_TOLERANCE)
         )
         return eqx.error_if(image, bad, f"`{name}` has values outside [0, 1] or NaN; {fix}.")
-    lo, hi = (float(v) for v in jax.device_get((jnp.min(image), jnp.max(image))))
+    if isinstance(image, np.ndarray) or not jax_loaded():
+        lo, hi = float(np.min(image)), float(np.max(image))
+    else:
+        lo, hi = (float(v) for v in jax.device_get((jnp.min(image), jnp.max(image))))
     if not (np.isfinite(lo) and np.isfinite(hi)):
         raise error(f"`{name}` has NaN or infinite values; {fix}.")
     if lo < -UNIT_TOLERANCE or hi > 1 + UNIT_TOLERANCE:

@@ -40,7 +40,7 @@ from jaxtyping import Bool, Float, Int, Real
 from diffffd._errors import DiffffdError
 from diffffd._typing import AnyArray, ArrayInput
 
-__all__ = ["Location", "locate_points", "locate_pixels"]
+__all__ = ["Location", "locate_points", "locate_pixels", "pixel_rows"]
 
 # Work arrays are processed in pieces of about this many (point, candidate) pairs.
 _PAIRS_PER_CHUNK = 1 << 21
@@ -416,3 +416,24 @@ def locate_pixels(
     out_b[pix] = _barycentric(g)
     out_in[pix] = True
     return Location(out_t, out_b, out_in)
+
+
+def pixel_rows(
+    rest: Real[AnyArray, "N 2"] | ArrayInput,
+    triangles: Int[AnyArray, "M 3"] | ArrayInput,
+    shape: tuple[int, ...],
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The pixel centres of an image of ``shape`` that lie in the rest mesh, host NumPy:
+    ``pixels (P,)`` flat indices, ``vertices (P, 3)`` the finest vertices of the triangle
+    each lies in (int64), ``weights (P, 3)`` its barycentric coordinates (float64) (the rows of
+    :class:`diffffd.PullWarp`).
+
+    Examples:
+        >>> pix, vertices, weights = pixel_rows([[0, 0], [3, 0], [0, 3]], [[0, 1, 2]], (4, 4))
+        >>> pix.tolist(), bool(np.allclose(weights.sum(axis=1), 1.0))
+        ([0, 1, 2, 3, 4, 5, 6, 8, 9, 12], True)
+    """
+    loc = locate_pixels(shape, np.asarray(rest), np.asarray(triangles))
+    pix = np.flatnonzero(loc.inside)
+    tri = np.asarray(triangles, dtype=np.int64)
+    return pix, tri[loc.triangle[pix]], np.asarray(loc.barycentric[pix], np.float64)

@@ -16,12 +16,13 @@ import math
 from dataclasses import dataclass
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 
 from diffffd._errors import DiffffdError
+from diffffd._lazy import lazy
+
+jax, jnp = lazy("jax"), lazy("jax.numpy")  # imported on first use: host stencils need neither
 
 __all__ = [
     "Stencil",
@@ -187,7 +188,6 @@ def _take(x, index):
     return x.at[index].get(mode="promise_in_bounds")
 
 
-@jax.custom_jvp
 def factor_product(arrays: FactorArrays, x):
     """``y = S x`` for a :class:`Factor` given as :class:`FactorArrays`.
 
@@ -196,11 +196,23 @@ def factor_product(arrays: FactorArrays, x):
     transpose (what ``grad``/``vjp`` run) is one gather and one scatter per block instead of
     one scatter per entry slot. Differentiable in ``x`` under every transformation; the
     weights are constants."""
+    return _factor_product_jvp_rule()(arrays, x)
+
+
+def _factor_product_value(arrays: FactorArrays, x):
     parts = [_ell_apply(c, w, x) for c, w in zip(arrays.cols, arrays.weights, strict=True)]
     return jnp.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
 
 
-@factor_product.defjvp
+@functools.cache
+def _factor_product_jvp_rule():
+    """:func:`factor_product` as a ``jax.custom_jvp`` (built on first use: importing this
+    module does not import JAX)."""
+    f = jax.custom_jvp(_factor_product_value)
+    f.defjvp(_factor_product_jvp)
+    return f
+
+
 def _factor_product_jvp(primals, tangents):
     arrays, x = primals
     y = factor_product(arrays, x)

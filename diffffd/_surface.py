@@ -37,11 +37,9 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
-from jaxtyping import Array, ArrayLike, Float, Int, Real
+from jaxtyping import Float, Int, Real
 
 from diffffd._checks import checked_finite, checked_tension
 from diffffd._errors import GhostError, MeshError
@@ -51,6 +49,7 @@ from diffffd._ghosts import (
     ghost_positions,
     interior_frames,
 )
+from diffffd._lazy import jax_loaded, lazy
 from diffffd._loop import limit_factor, subdivision_factor
 from diffffd._mesh import ControlMesh, corner_angles, signed_areas
 from diffffd._stencil import (
@@ -63,7 +62,10 @@ from diffffd._stencil import (
     shared_buckets,
 )
 from diffffd._topology import Topology, boundary_loops
-from diffffd._typing import ArrayInput
+from diffffd._typing import AnyArray, ArrayInput
+
+# Imported on first use: building a surface and evaluating it on the host need no JAX.
+jax, jnp = lazy("jax"), lazy("jax.numpy")
 
 __all__ = ["Surface", "SurfaceMap", "evaluate_map"]
 
@@ -263,10 +265,10 @@ class SurfaceMap(NamedTuple):
 
 def evaluate_map(
     surface_map: SurfaceMap,
-    points: Float[ArrayLike, "n 2"],
-    tension: Float[ArrayLike, " k"],
-    normal: Float[ArrayLike, " k"],
-) -> Float[Array, "N 2"]:
+    points: Float[AnyArray, "n 2"],
+    tension: Float[AnyArray, " k"],
+    normal: Float[AnyArray, " k"],
+) -> Float[AnyArray, "N 2"]:
     """Finest positions ``(N, 2)`` of a pose through ``surface_map`` (pure, unchecked).
 
     The traceable core of :meth:`Surface.evaluate`: ``points (n, 2)``, ``tension (k,)`` and
@@ -294,7 +296,12 @@ def evaluate_map(
     return x if surface_map.order is None else x[surface_map.order]
 
 
-_evaluate = jax.jit(evaluate_map)
+@functools.cache
+def _evaluate_jit():
+    """:func:`evaluate_map`, compiled (made on first use: importing this module does not
+    import JAX)."""
+    return jax.jit(evaluate_map)
+
 
 # Surfaces of at most this many finest vertices evaluate concrete poses on the host, with the
 # composed stencil (bench_surface.py: composing it costs at most ~30 ms there, and the CSR
@@ -309,15 +316,14 @@ _HOST_AFTER_CALLS = 3
 
 def _host_eligible(*arrays) -> bool:
     """Concrete arrays on a CPU device (not traced, not on an accelerator)."""
+    if not jax_loaded():  # no JAX array or tracer exists yet
+        return True
     for v in arrays:
         if isinstance(v, jax.core.Tracer):
             return False
         if isinstance(v, jax.Array) and any(d.platform != "cpu" for d in v.devices()):
             return False
     return True
-
-
-_evaluate.__doc__ = "evaluate_map, compiled (its example runs once, under evaluate_map)."
 
 
 def _to_device(a, dtype=None):
@@ -586,7 +592,7 @@ class Surface:
             triangle=f,
         )
 
-    def folds(self, positions: Float[ArrayLike, "N 2"]) -> Int[np.ndarray, " F"]:
+    def folds(self, positions: Float[AnyArray, "N 2"]) -> Int[np.ndarray, " F"]:
         """Finest triangles ``(F,)`` that are inverted or flat in a pose (sorted, host int64).
 
         ``positions`` ``(N, 2)`` are finest positions, e.g. ``surface.evaluate(points)``;
@@ -601,7 +607,7 @@ class Surface:
         bad = ~(signed_areas(pos, self.triangles) > 0)
         return np.flatnonzero(bad).astype(np.int64)
 
-    def fold_message(self, positions: Float[ArrayLike, "N 2"]) -> str | None:
+    def fold_message(self, positions: Float[AnyArray, "N 2"]) -> str | None:
         """One line naming the folds of a pose (:meth:`folds`), or ``None`` if it has none."""
         bad = self.folds(positions)
         if bad.size == 0:
@@ -626,10 +632,10 @@ class Surface:
 
     def ghost_positions(
         self,
-        points: Real[ArrayLike, "n 2"] | ArrayInput | None = None,
+        points: Real[AnyArray, "n 2"] | ArrayInput | None = None,
         *,
-        tension: Real[ArrayLike, " k"] | ArrayInput | None = None,
-        normal: Real[ArrayLike, " k"] | ArrayInput | None = None,
+        tension: Real[AnyArray, " k"] | ArrayInput | None = None,
+        normal: Real[AnyArray, " k"] | ArrayInput | None = None,
     ) -> Float[np.ndarray, "g 2"]:
         """Ghost points ``(g, 2)`` (NumPy, float64) of a pose (the rest pose by default)."""
         p, t, a = self._host_pose(points, tension, normal)
@@ -637,10 +643,10 @@ class Surface:
 
     def extended_points_numpy(
         self,
-        points: Real[ArrayLike, "n 2"] | ArrayInput | None = None,
+        points: Real[AnyArray, "n 2"] | ArrayInput | None = None,
         *,
-        tension: Real[ArrayLike, " k"] | ArrayInput | None = None,
-        normal: Real[ArrayLike, " k"] | ArrayInput | None = None,
+        tension: Real[AnyArray, " k"] | ArrayInput | None = None,
+        normal: Real[AnyArray, " k"] | ArrayInput | None = None,
     ) -> Float[np.ndarray, "n_ext 2"]:
         """Control points followed by ghost points, ``(n + g, 2)`` (NumPy, float64)."""
         p, t, a = self._host_pose(points, tension, normal)
@@ -648,10 +654,10 @@ class Surface:
 
     def interior_frames(
         self,
-        points: Real[ArrayLike, "n 2"] | ArrayInput | None = None,
+        points: Real[AnyArray, "n 2"] | ArrayInput | None = None,
         *,
-        tension: Real[ArrayLike, " k"] | ArrayInput | None = None,
-        normal: Real[ArrayLike, " k"] | ArrayInput | None = None,
+        tension: Real[AnyArray, " k"] | ArrayInput | None = None,
+        normal: Real[AnyArray, " k"] | ArrayInput | None = None,
     ) -> Float[np.ndarray, "ni 2 2"]:
         """Frames ``F`` ``(ni, 2, 2)`` of the interior interpolating vertices (NumPy)."""
         p, t, a = self._host_pose(points, tension, normal)
@@ -787,12 +793,12 @@ class Surface:
 
     def evaluate(
         self,
-        points: Real[ArrayLike, "n 2"] | ArrayInput,
+        points: Real[AnyArray, "n 2"] | ArrayInput,
         *,
-        tension: Real[ArrayLike, " k"] | ArrayInput | None = None,
-        normal: Real[ArrayLike, " k"] | ArrayInput | None = None,
+        tension: Real[AnyArray, " k"] | ArrayInput | None = None,
+        normal: Real[AnyArray, " k"] | ArrayInput | None = None,
         limit: bool = True,
-    ) -> Float[Array, "N 2"]:
+    ) -> Float[AnyArray, "N 2"]:
         """Finest positions ``(N, 2)`` of a pose.
 
         Args:
@@ -826,7 +832,7 @@ class Surface:
         if _host_eligible(x, t, a) and self._host_ready(limit):
             return self._evaluate_host(x, t, a, limit)
         padded, n_b, k_b = self._padded_map(limit)
-        out = _evaluate(
+        out = _evaluate_jit()(
             padded, _pad_rows(x, n_b, 0.0), _pad_rows(t, k_b, 1.0), _pad_rows(a, k_b, 0.0)
         )
         return _take_rows(out, self.n_vertices)
@@ -862,7 +868,7 @@ class Surface:
         with _no_hugepages():
             return (self.limit_stencil if limit else self.level_stencil).to_csr()
 
-    def _evaluate_host(self, x, t, a, limit: bool) -> Array:
+    def _evaluate_host(self, x, t, a, limit: bool) -> AnyArray:
         """Concrete CPU poses: ghosts in NumPy and one ``scipy.sparse`` CSR product of the
         composed stencil (in the pose's dtype), no XLA dispatch and no padding; the same values
         as the jitted path up to float rounding. On this 2-core CPU the composed product beats
@@ -875,13 +881,60 @@ class Surface:
         ext = np.concatenate([p, ghost_positions(self.layout, p, tt, aa, xp=np).astype(dtype)])
         return jax.device_put(self._device[key] @ ext)
 
+    def evaluate_numpy(
+        self,
+        points: Real[AnyArray, "n 2"] | ArrayInput,
+        *,
+        tension: Real[AnyArray, " k"] | ArrayInput | None = None,
+        normal: Real[AnyArray, " k"] | ArrayInput | None = None,
+        limit: bool = True,
+    ) -> Float[np.ndarray, "N 2"]:
+        """Finest positions ``(N, 2)`` of a concrete pose on the host (NumPy, float64): the
+        values of :meth:`evaluate` (same checks) through the composed stencil, without JAX.
+
+        Examples:
+            >>> import numpy as np
+            >>> from diffffd import ControlMesh, Surface
+            >>> points = np.array([[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]])
+            >>> triangles = [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]]
+            >>> surface = Surface(ControlMesh(points, triangles), levels=1)
+            >>> x = surface.evaluate_numpy(points + [2.0, 1.0])
+            >>> bool(np.allclose(x, np.asarray(surface.evaluate(points + [2.0, 1.0]))))
+            True
+        """
+        p = np.asarray(points, dtype=np.float64)
+        n, k = self.mesh.n_points, len(self.mesh.interpolating)
+        if p.shape != (n, 2):
+            raise MeshError(f"`points` must have shape ({n}, 2) for this surface; got {p.shape}.")
+        checked_finite(p, "points", MeshError, "give finite control points (pixels).")
+        for name, val in (("tension", tension), ("normal", normal)):
+            if val is not None and np.shape(val) != (k,):
+                raise MeshError(
+                    f"`{name}` must have shape ({k},), one entry per interpolating vertex in the "
+                    f"order of `mesh.interpolating`; got {np.shape(val)}."
+                )
+        if tension is not None:
+            checked_tension(np.asarray(tension, np.float64), "tension", MeshError)
+        if normal is not None:
+            checked_finite(
+                np.asarray(normal, np.float64),
+                "normal",
+                MeshError,
+                "give finite angles in radians.",
+            )
+        key = ("host", bool(limit))
+        if key not in self._device:
+            self._device[key] = self._composed_csr(limit)
+        ext = self.extended_points_numpy(p, tension=tension, normal=normal)
+        return np.asarray(self._device[key] @ ext)
+
     def extended_points(
         self,
-        points: Real[ArrayLike, "n 2"] | ArrayInput,
+        points: Real[AnyArray, "n 2"] | ArrayInput,
         *,
-        tension: Real[ArrayLike, " k"] | ArrayInput | None = None,
-        normal: Real[ArrayLike, " k"] | ArrayInput | None = None,
-    ) -> Float[Array, "n_ext 2"]:
+        tension: Real[AnyArray, " k"] | ArrayInput | None = None,
+        normal: Real[AnyArray, " k"] | ArrayInput | None = None,
+    ) -> Float[AnyArray, "n_ext 2"]:
         """Control points followed by their ghost points ``(n + g, 2)`` (JAX, differentiable)."""
         x, t, a = self._check_pose(points, tension, normal)
         return _extended(self.surface_map().ghosts, x, t, a)
@@ -892,3 +945,9 @@ class Surface:
             f"ghosts={self.layout.n_ghost}, vertices={self.n_vertices}, "
             f"triangles={self.triangles.shape[0]})"
         )
+
+
+def __getattr__(name: str):
+    if name == "_evaluate":  # the compiled evaluate_map, made on first use
+        return _evaluate_jit()
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -20,24 +20,10 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Bool, Float, Int, Real
 
 from diffffd._errors import ImageError
-from diffffd._locate import locate_pixels
+from diffffd._locate import pixel_rows
 from diffffd._typing import ArrayInput, RestMesh
 
 __all__ = ["PullWarp", "pixel_rows", "sample_bilinear"]
-
-
-def pixel_rows(
-    rest: Real[ArrayLike, "N 2"] | ArrayInput,
-    triangles: Int[ArrayLike, "M 3"] | ArrayInput,
-    shape: tuple[int, ...],
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The pixel centres of an image of ``shape`` that lie in the rest mesh, host NumPy:
-    ``pixels (P,)`` flat indices, ``vertices (P, 3)`` the finest vertices of the triangle
-    each lies in (int64), ``weights (P, 3)`` its barycentric coordinates (float64)."""
-    loc = locate_pixels(shape, np.asarray(rest), np.asarray(triangles))
-    pix = np.flatnonzero(loc.inside)
-    tri = np.asarray(triangles, dtype=np.int64)
-    return pix, tri[loc.triangle[pix]], np.asarray(loc.barycentric[pix], np.float64)
 
 
 def _check_image(image: Array) -> None:

@@ -17,21 +17,20 @@ or after ``max_steps`` iterations (default 500: ``success`` is then False).
 from __future__ import annotations
 
 import numpy as np
-import optimistix as optx
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from diffffd._fit.linear_maps import extended_point_map, laplacian_matrix, observation_matrix
 from diffffd._fit.problem import _Setup, cached
-from diffffd._fit.report import Stage
-from diffffd._fit.residuals import extended_point_map, laplacian_matrix, observation_matrix
-from diffffd._fit.solve import result_of
-from diffffd._pins import _triangle_gradients
+from diffffd._fit.report import HOST_RESULTS, Stage, result_of
 
 __all__ = ["arap_solve"]
 
 
 def _gradient_operator(points: np.ndarray, triangles: np.ndarray):
     """``(G (2m, n), area (m,))``: row ``2f + c`` of ``G @ X`` is column ``c`` of ``J_f``."""
+    from diffffd._pins import _triangle_gradients  # _pins imports JAX: only for ARAP fits
+
     H, area = _triangle_gradients(points, triangles)
     m, n = triangles.shape[0], points.shape[0]
     rows = (2 * np.arange(m)[:, None, None] + np.arange(2)[None, None, :]).repeat(3, 1)
@@ -110,7 +109,7 @@ def arap_solve(setup: _Setup, obs_list, weights, reg, options, start: np.ndarray
     max_steps = 500 if options.max_steps is None else options.max_steps
     atol = 1e-6 if options.atol is None else options.atol
     X = np.array(start, np.float64).ravel()
-    result, steps = optx.RESULTS.nonlinear_max_steps_reached, max_steps
+    result, steps = HOST_RESULTS.nonlinear_max_steps_reached, max_steps
     for k in range(max_steps):
         # One refinement step from the current point: the ``eps I`` shift (for components no
         # data term holds) damps the step but not the fixed point, which solves K u = rhs.
@@ -121,10 +120,10 @@ def arap_solve(setup: _Setup, obs_list, weights, reg, options, start: np.ndarray
         moved = float(np.abs(X_new - X).max(initial=0.0))
         X = X_new
         if not np.isfinite(moved):
-            result, steps = optx.RESULTS.nonfinite, k + 1
+            result, steps = HOST_RESULTS.nonfinite, k + 1
             break
         if moved <= atol:
-            result, steps = optx.RESULTS.successful, k + 1
+            result, steps = HOST_RESULTS.successful, k + 1
             break
 
     norms, cost = {}, 0.0
@@ -142,7 +141,7 @@ def arap_solve(setup: _Setup, obs_list, weights, reg, options, start: np.ndarray
             "steps": steps,
             "cost": cost,
             "message": "local-global iterations",
-            "success": result == optx.RESULTS.successful,
+            "success": result == HOST_RESULTS.successful,
         }
     )
     return result_of(

@@ -27,10 +27,9 @@ import numpy as np
 from jaxtyping import Bool, Float, Real
 
 from diffffd._errors import FitError
-from diffffd._locate import locate_pixels
+from diffffd._locate import locate_pixels, pixel_rows
 from diffffd._surface import Surface
 from diffffd._typing import AnyArray, ArrayInput
-from diffffd._warp import PullWarp
 
 __all__ = ["DisplacementField", "displacement_field"]
 
@@ -173,16 +172,14 @@ def displacement_field(
     """
     shape = tuple(int(s) for s in tuple(shape)[:2])
     target_shape = shape if target_shape is None else tuple(int(s) for s in target_shape[:2])
-    finest = np.asarray(surface.evaluate(points, tension=tension, normal=normal), np.float64)
+    finest = surface.evaluate_numpy(points, tension=tension, normal=normal)  # host, no JAX
     rest = np.asarray(surface.rest, np.float64)
     tri = np.asarray(surface.triangles)
-    warp = PullWarp.build(rest, tri, shape)
-    pix = np.asarray(warp.pixels)
+    pix, vertices, w_ = pixel_rows(rest, tri, shape)
     fwd = np.zeros((shape[0] * shape[1], 2))
     valid = np.zeros(shape[0] * shape[1], bool)
-    w_ = np.asarray(warp.weights, np.float64)
-    fwd[pix] = np.einsum("pk,pkd->pd", w_, finest[np.asarray(warp.vertices)])
-    fwd[pix] -= np.asarray(warp.rest_positions(), np.float64)
+    fwd[pix] = np.einsum("pk,pkd->pd", w_, finest[vertices])
+    fwd[pix] -= np.stack([pix % shape[1], pix // shape[1]], axis=1).astype(np.float64)
     valid[pix] = True
     # Inverse: locate target pixel centres in the deformed mesh (unfolded triangles only).
     x = finest[tri]

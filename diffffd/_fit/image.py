@@ -28,28 +28,29 @@ import dataclasses
 import warnings
 from collections.abc import Callable
 
-import jax.numpy as jnp
 import numpy as np
 
 from diffffd._errors import FitError
+from diffffd._fit.linear_maps import PENALTIES
 from diffffd._fit.observations import _landmark_observations
 from diffffd._fit.options import Pyramid, Regularisation, SolverOptions, as_weight
 from diffffd._fit.problem import (
-    _Problem,
     _Setup,
     cached,
     cached_latest,
     default_dtype,
     regulariser_scales,
-    regulariser_terms,
 )
-from diffffd._fit.report import FitResult, FitWarning, Stage, tree_finite
-from diffffd._fit.residuals import PENALTIES, Photometric, PixelRows, SurfaceArrays
-from diffffd._fit.solve import finish, make_solver, solve
+from diffffd._fit.report import FitResult, FitWarning, Stage, finish, tree_finite
 from diffffd._fit.sparse import HostImageTerm, HostOptions, Penalty, PixelPattern, host_solve
 from diffffd._fit.terms import ImageTerm, LandmarkTerm
+from diffffd._lazy import lazy
+from diffffd._locate import pixel_rows
 from diffffd._surface import Surface
-from diffffd._warp import pixel_rows
+
+# Imported on first use: host solves (the default) need no JAX; the compiled levels import the
+# residual modules and solvers in :func:`_compiled_level`.
+jnp = lazy("jax.numpy")
 
 _GRADIENTS = ("central", "bilinear")
 
@@ -456,10 +457,12 @@ def _host_level(level: LevelData, fit: ImageSettings, y):
     return out, solved[0]
 
 
-def _photometric_module(rows, image: LevelImage, level, pad, dtype, **penalty) -> Photometric:
+def _photometric_module(rows, image: LevelImage, level, pad, dtype, **penalty):
     """The compiled :class:`~diffffd._fit.residuals.Photometric` of one comparison of ``level``
     (``rows``: its padded :class:`PixelRows`; ``penalty``: ``penalty`` and ``penalty_scale``
     where not the defaults)."""
+    from diffffd._fit.residuals import Photometric
+
     T_l = level.photometric.target
     extent = jnp.asarray([T_l.shape[1], T_l.shape[0]], dtype) if pad is not None else None
     gradient = image.gradient
@@ -478,6 +481,10 @@ def _photometric_module(rows, image: LevelImage, level, pad, dtype, **penalty) -
 def _compiled_level(level: LevelData, fit: ImageSettings, y, pad: _Padding | None, dtype):
     """One pyramid level as a compiled optimistix solve (:func:`diffffd._fit.solve.solve`):
     ``(result, y)``."""
+    from diffffd._fit.compiled import _Problem, regulariser_terms
+    from diffffd._fit.residuals import PixelRows, SurfaceArrays
+    from diffffd._fit.solve import make_solver, solve
+
     setup = level.setup
     surf = setup.surface
     n = level.rows.n_pixels
@@ -573,7 +580,7 @@ def fit_pyramid(
     surfaces = _level_surfaces(surface, pyramid, options.on_host)
     for s in surfaces:
         s.check_rest("fit_image")  # the pull warp textures from the rest pose
-    dtype = default_dtype()
+    dtype = default_dtype(host=options.on_host)
     # Every level's data first (host), so padding knows the finest sizes.
     data, warns = _pyramid_levels(setup, surfaces, images, fit)
     pad = None

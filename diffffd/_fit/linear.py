@@ -15,8 +15,8 @@ import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from diffffd._fit.linear_maps import extended_point_map, laplacian_matrix, observation_matrix
 from diffffd._fit.problem import _Setup, cached
-from diffffd._fit.residuals import extended_point_map, laplacian_matrix, observation_matrix
 
 
 def linear_solve(setup: _Setup, obs_list, weights, smoothness):

@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 
-import jax.numpy as jnp
 import numpy as np
-import optimistix as optx
 import scipy.sparse as sp
 
 from diffffd._errors import FitError
@@ -23,19 +21,20 @@ from diffffd._fit.options import Regularisation, SolverOptions
 from diffffd._fit.problem import (
     _as_row_weights,
     _as_xy,
-    _Problem,
     _Setup,
     cached,
     default_dtype,
     regulariser_scales,
-    regulariser_terms,
 )
-from diffffd._fit.report import FitResult, Stage, tree_finite
-from diffffd._fit.residuals import Landmarks, SurfaceArrays
-from diffffd._fit.solve import finish, make_solver, result_of, solve
+from diffffd._fit.report import HOST_RESULTS, FitResult, Stage, finish, result_of, tree_finite
 from diffffd._fit.sparse import HostOptions, host_solve
+from diffffd._lazy import lazy
 from diffffd._locate import locate_points
 from diffffd._surface import Surface
+
+# Imported on first use: linear and host fits need no JAX; the compiled ones import the
+# residual modules and solvers where they build their problem.
+jnp = lazy("jax.numpy")
 
 # --- observation fits (landmarks, pose) ------------------------------------------------------
 
@@ -55,7 +54,10 @@ class _Observations:
     def count(self) -> int:
         return self.target.shape[0]
 
-    def term(self, dtype) -> Landmarks:
+    def term(self, dtype):
+        """The compiled :class:`~diffffd._fit.residuals.Landmarks` term of these rows."""
+        from diffffd._fit.residuals import Landmarks
+
         return Landmarks(
             jnp.asarray(self.vertices, jnp.int32),
             jnp.asarray(self.weights, dtype),
@@ -198,7 +200,10 @@ def _landmark_observations(surface, source_points, target_points, row_weights, n
     return _Observations(name, rows, verts, loc.barycentric, tgt, _as_row_weights(row_weights, p))
 
 
-def _observation_problem(setup, obs_list, weights, reg: Regularisation, dtype) -> _Problem:
+def _observation_problem(setup, obs_list, weights, reg: Regularisation, dtype):
+    from diffffd._fit.compiled import _Problem, regulariser_terms
+    from diffffd._fit.residuals import SurfaceArrays
+
     surface = setup.surface
     terms, scales = regulariser_terms(surface, reg, dtype)
     for obs, w in zip(obs_list, weights, strict=True):
@@ -244,7 +249,7 @@ def fit_observations(
     if setup.free.size and (linear or tree_finite(setup.points0)):
         points, norms, cost = linear_solve(setup, obs_list, weights, reg.smoothness)
         ok = tree_finite(points) and all(np.isfinite(v) for v in norms.values())
-        res = optx.RESULTS.successful if ok else optx.RESULTS.nonfinite
+        res = HOST_RESULTS.successful if ok else HOST_RESULTS.nonfinite
         history.append(
             {"stage": "linear", "steps": 1, "cost": cost, "message": "linear solve", "success": ok}
         )
@@ -270,6 +275,8 @@ def fit_observations(
         y0 = setup.y0_host(points=points)
         solved = host_solve(setup, [], named, reg, scales, y0=y0, options=host)
     else:
+        from diffffd._fit.solve import make_solver, solve  # imports JAX: default_dtype reads it
+
         dtype = default_dtype()
         problem = _observation_problem(setup, obs_list, weights, reg, dtype)
         y0 = setup.y0(points=points, dtype=dtype)

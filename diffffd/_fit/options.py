@@ -37,6 +37,18 @@ SOLVER_NAMES = ("lm", "gn", "bfgs")
 RIGIDITY_MODELS = ("triangles", "arap")
 
 
+def _is_optimistix_solver(m) -> bool:
+    """Whether ``m`` is an optimistix least-squares solver or minimiser (without importing
+    optimistix, nor JAX, when it was never imported: then ``m`` cannot be one)."""
+    import sys
+
+    if "optimistix" not in sys.modules:
+        return False
+    import optimistix as optx
+
+    return isinstance(m, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser))
+
+
 def as_weight(name: str, value) -> float:
     """``value`` as a finite non-negative float, or a :class:`FitError` naming ``name``."""
     try:
@@ -267,15 +279,13 @@ class SolverOptions:
     cg_steps: int | None = None
 
     def __post_init__(self):
-        import optimistix as optx
-
         m = self.method
         if isinstance(m, str):
             if m not in SOLVER_NAMES:
                 raise FitError(
                     f"`solver` must be one of {SOLVER_NAMES} or an optimistix solver; got {m!r}."
                 )
-        elif not isinstance(m, (optx.AbstractLeastSquaresSolver, optx.AbstractMinimiser)):
+        elif not _is_optimistix_solver(m):
             raise FitError(
                 f"`solver` must be one of {SOLVER_NAMES}, an optimistix least-squares solver or "
                 f"minimiser; got {type(m).__name__}."

@@ -11,19 +11,120 @@ from __future__ import annotations
 import dataclasses
 from typing import Any
 
-import jax
 import numpy as np
-import optimistix as optx
 from jaxtyping import Float
 
 from diffffd._errors import FitError, FitWarning
+from diffffd._lazy import jax_loaded, lazy
 from diffffd._mesh import ControlMesh
 
-__all__ = ["FitResult", "FitWarning", "Stage", "plain_message", "tree_finite"]
+__all__ = [
+    "FitResult",
+    "FitWarning",
+    "HOST_RESULTS",
+    "HostResult",
+    "Stage",
+    "finish",
+    "plain_message",
+    "result_name",
+    "result_of",
+    "tree_finite",
+]
+
+# Imported on first use: a fit solved on the host reports without JAX (docs: no JAX on the
+# host path).
+jax, optx = lazy("jax"), lazy("optimistix")
+
+_RESULT_NAMES = (
+    "successful",
+    "nonlinear_max_steps_reached",
+    "nonfinite",
+    "nonlinear_divergence",
+    "singular",
+)
+
+
+class HostResult:
+    """The outcome of a solve run on the host, by its optimistix name (``"successful"``,
+    ``"nonfinite"``, ...): equal to the ``optx.RESULTS`` item of that name, so
+    ``result.result == optx.RESULTS.successful`` reads the same for host and compiled fits,
+    without importing optimistix (nor JAX) for a host fit.
+
+    Examples:
+        >>> HOST_RESULTS.successful == HostResult("successful"), HOST_RESULTS.nonfinite
+        (True, RESULTS.nonfinite)
+    """
+
+    __slots__ = ("name",)
+
+    def __init__(self, name: str):
+        if name not in _RESULT_NAMES:
+            raise ValueError(f"unknown solver outcome {name!r}; one of {_RESULT_NAMES}.")
+        self.name = name
+
+    def __eq__(self, other):
+        if isinstance(other, HostResult):
+            return self.name == other.name
+        if type(other).__name__ == "EnumerationItem":  # an optimistix RESULTS item
+            return bool(other == getattr(optx.RESULTS, self.name))
+        return NotImplemented
+
+    def __ne__(self, other):
+        eq = self.__eq__(other)
+        return eq if eq is NotImplemented else not eq
+
+    def __hash__(self) -> int:
+        return hash(self.name)
+
+    def __repr__(self) -> str:
+        return f"RESULTS.{self.name}"
+
+    @property
+    def item(self):
+        """The ``optx.RESULTS`` item of this outcome (imports optimistix)."""
+        return getattr(optx.RESULTS, self.name)
+
+
+class _HostResults:
+    """``HOST_RESULTS.successful``, ...: the :class:`HostResult` of each outcome."""
+
+    def __getattr__(self, name: str) -> HostResult:
+        if name.startswith("_"):
+            raise AttributeError(name)
+        return HostResult(name)
+
+
+HOST_RESULTS = _HostResults()
+
+
+def result_name(result) -> str:
+    """The optimistix name of a solve's outcome (a :class:`HostResult` or an ``optx.RESULTS``
+    item), ``"unknown"`` for another item.
+
+    Examples:
+        >>> result_name(HOST_RESULTS.nonfinite)
+        'nonfinite'
+    """
+    if isinstance(result, HostResult):
+        return result.name
+    for name in _RESULT_NAMES:
+        if bool(result == getattr(optx.RESULTS, name)):
+            return name
+    return "unknown"
+
+
+def _leaves(tree) -> list:
+    if jax_loaded():
+        return jax.tree_util.tree_leaves(tree)
+    if isinstance(tree, dict):
+        return [x for v in tree.values() for x in _leaves(v)]
+    if isinstance(tree, (tuple, list)):
+        return [x for v in tree for x in _leaves(v)]
+    return [] if tree is None else [tree]
 
 
 def tree_finite(tree) -> bool:
-    return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in jax.tree_util.tree_leaves(tree))
+    return all(bool(np.all(np.isfinite(np.asarray(x)))) for x in _leaves(tree))
 
 
 @dataclasses.dataclass(frozen=True)
@@ -44,29 +145,31 @@ class Stage:
 def plain_message(result, stage: Stage) -> str:
     """What a non-successful optimistix result means, and what to change, in plain words."""
     where, max_steps, solver = stage.where, stage.max_steps, stage.solver
-    if result == optx.RESULTS.nonlinear_max_steps_reached:
+    name = result_name(result)
+    if name == "nonlinear_max_steps_reached":
         return (
             f"{where}: stopped at the step limit (max_steps={max_steps}, the maximum number of "
             "steps per level) before converging. Raise `max_steps`, loosen `atol`/`rtol`, or "
             "start closer to the answer (more pyramid levels, landmarks)."
         )
-    if result == optx.RESULTS.nonfinite:
+    if name == "nonfinite":
         return (
             f"{where}: the fit became non-finite (NaN or inf). Check the start pose "
             "(`points0`, `tension0`, `normal0`) and the images for NaN; if the mesh folds, "
             "raise `foldover` or `smoothness`."
         )
-    if result == optx.RESULTS.nonlinear_divergence:
+    if name == "nonlinear_divergence":
         return (
             f"{where}: the {solver} solver diverged. Raise `smoothness` or `foldover`, use "
             "more pyramid levels, or try solver='lm'."
         )
-    if result == optx.RESULTS.singular:
+    if name == "singular":
         return (
             f"{where}: the linear system of a step was singular (some parameters are not "
             "determined by the data). Raise `smoothness`, or fit fewer unknowns."
         )
-    return f"{where}: the {solver} solver failed ({optx.RESULTS[result]})."
+    why = name if isinstance(result, HostResult) else optx.RESULTS[result]
+    return f"{where}: the {solver} solver failed ({why})."
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -77,8 +180,10 @@ class FitResult:
         points: ``(n, 2)`` fitted control points (pixels), NumPy float64.
         tension: ``(k,)`` fitted tensions (the start values where not fitted).
         normal: ``(k,)`` fitted normals in radians.
-        result: the optimistix ``RESULTS`` item of the last solve (``optx.RESULTS[result]``
-            is optimistix's own message). Linear fits give ``successful`` or ``nonfinite``.
+        result: the outcome of the last solve: the optimistix ``RESULTS`` item of a compiled
+            solve (``optx.RESULTS[result]`` is optimistix's own message), a
+            :class:`HostResult` of a host solve (equal to the ``RESULTS`` item of its name).
+            Linear fits give ``successful`` or ``nonfinite``.
         success: True only if every solve succeeded and everything is finite.
         steps: solver steps of the last (finest) solve; never more than its ``max_steps``
             (1 for a linear solve). ``steps_per_level`` has the others.
@@ -217,3 +322,38 @@ class FitResult:
         lines = [f"fit: {self.message}", f"steps per level: {steps}; residual norms: {res}"]
         lines += [f"warning: {w}" for w in self.warnings]
         return "\n".join(lines)
+
+
+def finish(setup, solved, history, stage: Stage) -> FitResult:
+    """:class:`FitResult` of one nonlinear solve (``solved``: ``(y, result, steps, raw norms,
+    cost)`` as the host and compiled solves return it)."""
+    y, result, steps, norms, cost = solved
+    norms = {k: float(v) for k, v in norms.items()}
+    return result_of(setup.unpack(y), result, int(steps), norms, float(cost), history, stage)
+
+
+def result_of(pose, result, steps, norms, cost, history, stage: Stage) -> FitResult:
+    """:class:`FitResult` with a plain-words message (``pose``: ``(points, tension, normal)``;
+    ``stage``: where the solve ran, e.g. a pyramid level)."""
+    p, t, a = pose
+    ok = result_name(result) == "successful"
+    finite = tree_finite((p, t, a)) and all(np.isfinite(v) for v in norms.values())
+    if ok and not finite:
+        result = HOST_RESULTS.nonfinite if isinstance(result, HostResult) else optx.RESULTS.nonfinite
+        ok = False
+    if ok:
+        message = f"{stage.where}: converged in {steps} step{'s' if steps != 1 else ''}"
+    else:
+        message = plain_message(result, stage)
+    return FitResult(
+        points=p,
+        tension=t,
+        normal=a,
+        result=result,
+        success=ok,
+        steps=steps,
+        residuals=norms,
+        cost=cost,
+        message=message,
+        history=tuple(history),
+    )

@@ -26,18 +26,17 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
-import numpy as np
 import optimistix as optx
 
-from diffffd._fit.options import SolverOptions
-from diffffd._fit.problem import (
+from diffffd._fit.compiled import (
     _half_cost,
     _jacobian_gain,
     _Problem,
     _report,
     _weighted_residuals,
 )
-from diffffd._fit.report import FitResult, Stage, plain_message, tree_finite
+from diffffd._fit.options import SolverOptions
+from diffffd._fit.report import finish, result_of  # noqa: F401 (their home before)
 
 
 class _TruncatedCG(lx.AbstractLinearSolver):
@@ -144,37 +143,3 @@ def solve(solver, y0, problem: _Problem, max_steps: int):
         )
     norms, cost = _report(sol.value, problem)
     return sol.value, sol.result, sol.stats["num_steps"], norms, cost
-
-
-def finish(setup, solved, history, stage: Stage) -> FitResult:
-    """:class:`FitResult` of one nonlinear solve (``solved`` as returned by :func:`solve`)."""
-    y, result, steps, norms, cost = solved
-    norms = {k: float(v) for k, v in norms.items()}
-    return result_of(setup.unpack(y), result, int(steps), norms, float(cost), history, stage)
-
-
-def result_of(pose, result, steps, norms, cost, history, stage: Stage) -> FitResult:
-    """:class:`FitResult` with a plain-words message (``pose``: ``(points, tension, normal)``;
-    ``stage``: where the solve ran, e.g. a pyramid level)."""
-    p, t, a = pose
-    ok = bool(result == optx.RESULTS.successful)
-    finite = tree_finite((p, t, a)) and all(np.isfinite(v) for v in norms.values())
-    if ok and not finite:
-        result = optx.RESULTS.nonfinite
-        ok = False
-    if ok:
-        message = f"{stage.where}: converged in {steps} step{'s' if steps != 1 else ''}"
-    else:
-        message = plain_message(result, stage)
-    return FitResult(
-        points=p,
-        tension=t,
-        normal=a,
-        result=result,
-        success=ok,
-        steps=steps,
-        residuals=norms,
-        cost=cost,
-        message=message,
-        history=tuple(history),
-    )

@@ -45,12 +45,12 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-import optimistix as optx
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
+from diffffd._fit.linear_maps import extended_point_map, laplacian_matrix, rigidity_arrays
 from diffffd._fit.problem import cached
-from diffffd._fit.residuals import extended_point_map, laplacian_matrix, rigidity_arrays
+from diffffd._fit.report import HOST_RESULTS
 from diffffd._mesh import signed_areas
 
 __all__ = ["HostImageTerm", "HostOptions", "Penalty", "PixelPattern", "host_solve", "point_map"]
@@ -701,8 +701,8 @@ def _iterate(lvl, u, options: HostOptions, reuse=None):
     cost, norms, g, hessian = lvl.linearise(u)
     H = hessian()
     if not (np.isfinite(cost) and np.all(np.isfinite(H.data)) and np.all(np.isfinite(g))):
-        return u, optx.RESULTS.nonfinite, 0, norms, cost
-    result = optx.RESULTS.nonlinear_max_steps_reached
+        return u, HOST_RESULTS.nonfinite, 0, norms, cost
+    result = HOST_RESULTS.nonlinear_max_steps_reached
     lam = 1e-3 if method == "lm" else 1e-12
     retries = 0
     step, fresh = _factor(H, lam), True
@@ -737,7 +737,7 @@ def _iterate(lvl, u, options: HostOptions, reuse=None):
                     lam, retries = lam * 10.0, retries + 1
                     step = _factor(H, lam)
                     continue
-                result = optx.RESULTS.successful
+                result = HOST_RESULTS.successful
                 break
             new = lvl.linearise(u + t * du)
         retries = 0
@@ -749,19 +749,19 @@ def _iterate(lvl, u, options: HostOptions, reuse=None):
         u = u + du
         cost, norms, g, hessian = new
         if not (np.isfinite(cost) and np.all(np.isfinite(g))):
-            result = optx.RESULTS.nonfinite
+            result = HOST_RESULTS.nonfinite
             break
         small_step = np.max(np.abs(du), initial=0.0) <= atol
         small_decrease = decrease <= rtol * cost
         if small_step or (small_decrease and fresh):
-            result = optx.RESULTS.successful
+            result = HOST_RESULTS.successful
             break
         # the cost's curvature along the step taken, relative to the model's
         kappa = (-decrease - t * slope) / (t * t * curvature) if curvature > 0 else 1.0
         if not reuse or t < 1.0 or kappa > _REFRESH or small_decrease:
             H = hessian()
             if not np.all(np.isfinite(H.data)):
-                result = optx.RESULTS.nonfinite
+                result = HOST_RESULTS.nonfinite
                 break
             if method == "lm":  # Nielsen's update from the gain ratio of the step taken
                 predicted = -(slope + curvature)
