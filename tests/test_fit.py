@@ -574,15 +574,17 @@ def test_colour_pairs_register_on_both_paths(kwargs, image_pair, image_surface):
 
 
 def test_image_fit_compiles_once_per_level(image_pair, image_surface, lm_fit, monkeypatch):
+    import diffffd._fit.compiled as compiledmod  # the compiled problem (JAX)
+
     calls = []
-    inner = fitmod._weighted_residuals
+    inner = compiledmod._weighted_residuals
 
     def counting(y, problem):
         calls.append(1)
         return inner(y, problem)
 
     src, tgt = (a[:40, :40] for a in image_pair)  # shapes no other test compiles
-    monkeypatch.setattr(fitmod, "_weighted_residuals", counting)
+    monkeypatch.setattr(compiledmod, "_weighted_residuals", counting)
     # The compiled matrix-free path (linear_solver="cg"): traced once per shapes.
     fit_image(image_surface, src, tgt, levels=1, linear_solver="cg", progress=False)
     traced = len(calls)

@@ -158,9 +158,11 @@ def test_image_step_limits_default_per_path(image_surface, monkeypatch):
     fit_image(image_surface, src, tgt, levels=2, progress=False)
     fit_image(image_surface, src, tgt, levels=1, max_steps=7, progress=False)
     assert seen == [100, 100, 7]
-    compiled = imagemod.solve
+    import diffffd._fit.solve as solvemod  # the compiled levels import it when they run
+
+    compiled = solvemod.solve
     monkeypatch.setattr(
-        imagemod, "solve", lambda opt, y, p, steps: seen.append(steps) or compiled(opt, y, p, steps)
+        solvemod, "solve", lambda opt, y, p, steps: seen.append(steps) or compiled(opt, y, p, steps)
     )
     fit_image(image_surface, src, tgt, levels=1, linear_solver="cg", progress=False)
     assert seen == [100, 100, 7, 30]

@@ -9,6 +9,7 @@ the search (and ``initial="dis"`` says what to install); ``diffffd fit`` without
 from __future__ import annotations
 
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -201,3 +202,64 @@ def test_cli_fit_without_mesh(smooth_pair, tmp_path):
     assert scene.mesh.n_points > 4 and len(scene.poses) == 2
     bad = [*args, "-o", str(tmp_path / "x.json"), "--landmarks", str(tmp_path / "p.csv")]
     assert main(bad) == 2 and not (tmp_path / "x.json").exists()
+
+
+def test_host_path_imports_no_jax(tmp_path):
+    """A fresh process registers, writes the field, report and mesh, and runs ``diffffd fit``
+    without ``--mesh``, and never imports JAX (the default host solver needs NumPy/SciPy)."""
+    import subprocess
+    from pathlib import Path
+
+    root = Path(diffffd.__file__).resolve().parents[1]
+    code = f"""
+import sys
+import warnings
+import numpy as np
+from diffffd._fit.register import register
+from diffffd._io.images import write_image
+yy, xx = np.mgrid[0:40, 0:40]
+a = 0.5 + 0.4 * np.sin(xx / 3.0) * np.cos(yy / 4.0)
+b = 0.5 + 0.4 * np.sin((xx - 1.5) / 3.0) * np.cos(yy / 4.0)
+r = register(a, b)
+r.field().save({str(tmp_path / "f.npz")!r}); r.report(); r.mesh()
+assert r.success, r.message
+write_image({str(tmp_path / "a.png")!r}, a); write_image({str(tmp_path / "b.png")!r}, b)
+from diffffd._cli import main
+args = ["fit", "--source", {str(tmp_path / "a.png")!r}, "--target", {str(tmp_path / "b.png")!r}]
+assert main(args + ["-o", {str(tmp_path / "out.json")!r}, "--no-progress"]) == 0
+print(sorted(m for m in sys.modules if m.split(".")[0] in ("jax", "jaxlib", "optimistix")))
+"""
+    env = {**__import__("os").environ, "PYTHONPATH": str(root)}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout[-2000:]
+    assert (tmp_path / "out.warped.png").exists() and (tmp_path / "f.npz").exists()
+
+
+def test_the_host_warped_picture_matches_the_render(smooth_pair):
+    """``diffffd fit`` without ``--mesh`` writes its warped picture on the host (the field's
+    inverse map); it matches the push render of the same fit away from the border."""
+    from diffffd._commands.fit import _warped_on_host
+
+    src, tgt, _ = smooth_pair
+    r = register(src, tgt, settings=RegisterSettings(refine_rounds=0))
+    host = _warped_on_host(r.field(), src)
+    drawn = np.asarray(diffffd.render(r.surface, r.surface.evaluate(r.points), src))
+    inner = _inner(*src.shape, 8)
+    assert np.abs(host - drawn)[inner].max() < 1e-3
+
+
+@pytest.mark.parametrize("n", [16, 24, 32])
+def test_small_pictures_register_without_the_coverage_warning(n):
+    """The made grid's margin scales with the picture: under 48 px it used to trip the image
+    fit's "mostly off the image" check (``success: false``)."""
+    yy, xx = np.mgrid[0:n, 0:n]
+    a = 0.5 + 0.4 * np.sin(xx / 3.0) * np.cos(yy / 4.0)
+    b = 0.5 + 0.4 * np.sin((xx - 1.0) / 3.0) * np.cos(yy / 4.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", diffffd.FitWarning)
+        r = register(a, b)
+    assert r.success and not r.warnings, r.message
+    assert abs(float(np.median(r.field().source_to_target[4:-4, 4:-4, 0])) - 1.0) < 0.1

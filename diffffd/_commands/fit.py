@@ -21,7 +21,6 @@ from diffffd._fit import FitResult, RegisterSettings, fit_image, fit_landmarks, 
 from diffffd._io.images import read_image, write_image
 from diffffd._io.meshfile import save_scene
 from diffffd._keyframes import Pose
-from diffffd._render import render
 from diffffd._scene import Scene
 from diffffd._surface import Surface
 from diffffd._typing import ArrayInput
@@ -251,6 +250,28 @@ def fit_output_paths(path: str | os.PathLike) -> tuple[Path, Path, Path]:
     return out, Path(f"{stem}.warped.png"), Path(f"{stem}.diff.png")
 
 
+def _warped_on_host(field, picture: np.ndarray) -> np.ndarray:
+    """The source ``picture`` pulled onto the target grid through ``field``'s inverse map
+    (bilinear, border extended; 0 off the deformed surface): the picture :func:`diffffd.render`
+    draws of the fit, on the host (NumPy/SciPy: a registration's files need no JAX)."""
+    from scipy.ndimage import map_coordinates
+
+    h, w = field.target_valid.shape
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+    sx = xx + field.target_to_source[..., 0]
+    sy = yy + field.target_to_source[..., 1]
+    pic = picture if picture.ndim == 3 else picture[:, :, None]
+    out = np.stack(
+        [
+            map_coordinates(pic[..., c], [sy, sx], order=1, mode="nearest")
+            for c in range(pic.shape[2])
+        ],
+        axis=-1,
+    )
+    out = np.where(field.target_valid[..., None], out, 0.0)
+    return out[..., 0] if picture.ndim == 2 else out
+
+
 def _difference(warped: np.ndarray, target: np.ndarray) -> np.ndarray:
     wc, _ = split_alpha(warped)
     tc, _ = split_alpha(target)
@@ -310,8 +331,15 @@ def write_fit(
         poses=(Pose(time=0.0), Pose(result.points, result.tension, result.normal, time=1.0)),
         metadata={**metadata, "fit": {**result.report(), **report}},
     )
-    finest = surface.evaluate(result.points, tension=result.tension, normal=result.normal)
-    warped = np.asarray(render(surface, finest, picture, shape=tgt.shape[:2]))
+    dense = None
+    if scene is None:  # a registration: everything on the host, no JAX
+        dense = result.field(picture.shape[:2], target_shape=tgt.shape[:2])
+        warped = _warped_on_host(dense, picture)
+    else:
+        from diffffd._render import render
+
+        finest = surface.evaluate(result.points, tension=result.tension, normal=result.normal)
+        warped = np.asarray(render(surface, finest, picture, shape=tgt.shape[:2]))
     warped = np.clip(np.nan_to_num(warped), 0.0, 1.0)
     written = [out, warped_path, diff_path]
     with OutputSet() as outputs:
@@ -319,6 +347,6 @@ def write_fit(
         write_image(outputs.stage(warped_path), warped)
         write_image(outputs.stage(diff_path), _difference(warped, tgt))
         if field is not None:
-            result.field().save(outputs.stage(field))
+            (result.field() if dense is None else dense).save(outputs.stage(field))
             written.append(Path(field))
     return written

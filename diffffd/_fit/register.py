@@ -1,7 +1,7 @@
 """One-call image registration: :func:`register` (docs/method.md §Registration).
 
 ``register(source, target)`` makes a control mesh covering the source (a regular triangle grid
-one spacing beyond every image edge), estimates the motion quickly (:mod:`diffffd._fit.flow`:
+a margin beyond every image edge), estimates the motion quickly (:mod:`diffffd._fit.flow`:
 OpenCV DIS when installed, else a coarse-to-fine search of this package's own), cuts slits
 along the motion boundaries that estimate shows, fits the mesh to the estimate (one sparse
 linear least-squares solve: the flow at every other pixel as landmarks, weighted by its
@@ -110,18 +110,21 @@ def _auto_spacing(shape) -> float:
 
 
 def grid_mesh(shape: tuple[int, int], spacing: float) -> ControlMesh:
-    """A regular triangle grid covering an ``(H, W)`` image and one ``spacing`` beyond each edge
-    (alternating diagonals).
+    """A regular triangle grid covering an ``(H, W)`` image and a margin beyond each edge
+    (alternating diagonals): ``margin = min(spacing, max(2, min(H, W) / 8))`` px, so that on
+    small pictures most of the mesh still lies over the image; the points are spread evenly
+    over ``[-margin, W - 1 + margin]`` (and likewise in y), at most ``spacing`` apart.
 
     Examples:
         >>> grid_mesh((20, 30), 10.0).n_points
-        30
+        20
     """
     h, w = int(shape[0]), int(shape[1])
-    nx = int(np.ceil((w - 1 + 2 * spacing) / spacing)) + 1
-    ny = int(np.ceil((h - 1 + 2 * spacing) / spacing)) + 1
-    xs = -spacing + np.arange(nx) * spacing
-    ys = -spacing + np.arange(ny) * spacing
+    margin = min(float(spacing), max(2.0, min(h, w) / 8.0))
+    nx = int(np.ceil((w - 1 + 2 * margin) / spacing)) + 1
+    ny = int(np.ceil((h - 1 + 2 * margin) / spacing)) + 1
+    xs = np.linspace(-margin, w - 1 + margin, nx)
+    ys = np.linspace(-margin, h - 1 + margin, ny)
     gx, gy = np.meshgrid(xs, ys)
     points = np.stack([gx.ravel(), gy.ravel()], 1)
     j, i = np.mgrid[0 : ny - 1, 0 : nx - 1]

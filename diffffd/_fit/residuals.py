@@ -52,6 +52,7 @@ from diffffd._fit.linear_maps import (
     extended_point_map,
     laplacian_matrix,
     observation_matrix,
+    rigidity_arrays,
 )
 from diffffd._ghosts import ghost_positions
 from diffffd._surface import Surface, _GhostArrays
@@ -72,6 +73,7 @@ __all__ = [
     "extended_point_map",
     "observation_matrix",
     "laplacian_matrix",
+    "rigidity_arrays",
 ]
 
 
