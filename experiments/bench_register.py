@@ -248,8 +248,9 @@ out, _ = itk_bspline_registration(a, b, [16, 16])
 """
 
 
-def fresh_processes(src, tgt, out):
-    """Wall seconds of a fresh ``diffffd fit`` (no mesh) and a fresh SimpleITK process."""
+def fresh_processes(src, tgt, out, repeats=1):
+    """Wall seconds of a fresh ``diffffd fit`` (no mesh) and a fresh SimpleITK process (the
+    median of ``repeats`` runs each, interleaved), and whether the fit process imported JAX."""
     from skimage import io
 
     a, b = out / "fresh_a.png", out / "fresh_b.png"
@@ -276,12 +277,28 @@ def fresh_processes(src, tgt, out):
             _FRESH_SITK.format(here=os.path.dirname(os.path.abspath(__file__)), a=str(a), b=str(b)),
         ],  # fmt: skip
     }
-    res = {}
-    for name, cmd in cmds.items():
-        t0 = time.perf_counter()
-        subprocess.run(cmd, env=env, check=True, capture_output=True)
-        res[name] = time.perf_counter() - t0
+    runs, codes = {name: [] for name in cmds}, {name: [] for name in cmds}
+    for _ in range(max(1, repeats)):
+        for name, cmd in cmds.items():
+            t0 = time.perf_counter()
+            done = subprocess.run(cmd, env=env, capture_output=True)
+            runs[name].append(time.perf_counter() - t0)
+            if done.returncode not in (0, 1):  # 1: diffffd fit ran, its fit did not succeed
+                raise RuntimeError(f"{name} failed: {done.stderr.decode()[-2000:]}")
+            codes[name].append(done.returncode)
+    res = {name: float(np.median(v)) for name, v in runs.items()}
+    res["runs"], res["exit_codes"] = runs, codes
     res["ratio_diffffd_over_simpleitk"] = res["diffffd_fit"] / res["simpleitk"]
+    argv = ["diffffd", *cmds["diffffd_fit"][3:]]
+    probe = (
+        f"import runpy, sys\nsys.argv = {argv!r}\n"
+        "try:\n    runpy.run_module('diffffd', run_name='__main__')\n"
+        "except SystemExit:\n    pass\n"
+        "print('jax' in sys.modules)\n"
+    )
+    done = subprocess.run([sys.executable, "-c", probe], env=env,
+                          capture_output=True, text=True)  # fmt: skip
+    res["diffffd_fit_imported_jax"] = done.stdout.strip().splitlines()[-1:] == ["True"]
     return res
 
 
@@ -352,7 +369,7 @@ def main(argv=None) -> dict:
         metrics[name] = row
     if args.fresh:
         src, tgt, *_ = make_pair("large", args)
-        metrics["fresh_process"] = fresh_processes(src, tgt, out)
+        metrics["fresh_process"] = fresh_processes(src, tgt, out, args.repeats)
         print("fresh processes", metrics["fresh_process"], flush=True)
     write_json(out / "config.json", {**vars(args), "machine": machine()})
     write_json(out / "metrics.json", metrics)

@@ -35,6 +35,7 @@ from diffffd._surface import Surface
 __all__ = ["RegisterSettings", "register", "grid_mesh"]
 
 INITIAL = ("auto", "dis", "search", "none")
+SLIT_TRUST = 0.1  # both faces of a cut edge: the initial flow's confidence above this
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,6 +64,10 @@ class RegisterSettings:
         slits: cut slits along motion boundaries of the initial estimate (made meshes only).
         slit_jump: the flow difference (px) between neighbouring control triangles that
             counts as a motion boundary.
+        occlusion_weights: weight each source pixel of the photometric refinement by the
+            initial flow's forward-backward confidence (``1 / (1 + e^2)``, ``e`` in px): the
+            pixels that the target occludes, whose flow does not return, pull little, and the
+            mesh there follows its visible neighbours.
 
     Examples:
         >>> RegisterSettings(refine_rounds=0).refine_rounds
@@ -82,6 +87,7 @@ class RegisterSettings:
     refine_fraction: float = 0.1
     slits: bool = True
     slit_jump: float = 3.0
+    occlusion_weights: bool = True
 
     def __post_init__(self):
         if self.initial not in INITIAL:
@@ -247,7 +253,7 @@ def _motion_cuts(mesh: ControlMesh, flow: Flow, jump: float) -> np.ndarray:
     conf = flow.confidence[iy, ix]
     edges, faces = _edge_faces(tri)
     d = np.linalg.norm(fc[faces[:, 0]] - fc[faces[:, 1]], axis=1)
-    trusted = np.maximum(conf[faces[:, 0]], conf[faces[:, 1]]) > 0.1
+    trusted = np.minimum(conf[faces[:, 0]], conf[faces[:, 1]]) > SLIT_TRUST
     sel = edges[(d > jump) & trusted]
     if sel.size == 0:
         return sel.reshape(0, 2)
@@ -340,6 +346,7 @@ def _photometric(surface, source, target, points0, settings, flow, levels, penal
         penalty_scale="auto" if penalty != "l2" else 0.05,
         landmarks=landmarks,
         landmark_weight=settings.flow_weight or 1e-3,
+        pixel_weights=flow.confidence if flow is not None and settings.occlusion_weights else None,
         points0=points0,
         smoothness=settings.smoothness,
         foldover=settings.foldover,
