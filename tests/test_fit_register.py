@@ -8,6 +8,7 @@ the search (and ``initial="dis"`` says what to install); ``diffffd fit`` without
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import warnings
 
@@ -98,12 +99,16 @@ def test_refinement_adds_points_where_the_warp_is():
         return np.stack([amp * np.sin(y / 3.0), 0.0 * y])
 
     tgt = _warped(src, disp)
-    settings = RegisterSettings(spacing=12.0, refine_rounds=1, slits=False)
+    settings = RegisterSettings(spacing=12.0, refine_rounds=1, slits=False, refine_residual=0.0)
     r = register(src, tgt, settings=settings)
     base = grid_mesh((h, w), 12.0).n_points
     new = r.surface.mesh.points[base:]
     assert len(new) > 0
     assert np.all(new[:, 0] < 48.0), new[new[:, 0] >= 48.0]
+    # where the estimate leaves the images agreeing (below refine_residual), no refinement
+    agree = dataclasses.replace(settings, refine_residual=1.0)
+    r = register(src, tgt, settings=agree)
+    assert r.surface.mesh.n_points == base and "no refinement" in r.history[-1]["message"]
 
 
 def test_slits_keep_two_independently_moving_halves_apart():
@@ -212,6 +217,7 @@ def test_host_path_imports_no_jax(tmp_path):
 
     root = Path(diffffd.__file__).resolve().parents[1]
     code = f"""
+import dataclasses
 import sys
 import warnings
 import numpy as np

@@ -61,6 +61,10 @@ class RegisterSettings:
         max_steps: host solver steps per pyramid level and per refinement round.
         refine_rounds: rounds of residual-driven refinement (0: none).
         refine_fraction: at most this share of the control triangles is split per round.
+        refine_residual: refine only where the warped images still disagree after the
+            initial estimate: its median absolute residual at least this (real stereo,
+            non-Lambertian scenes; below it the residual left is noise and refining it costs
+            time for nothing; 0: always).
         slits: cut slits along motion boundaries of the initial estimate (made meshes only).
         slit_jump: the flow difference (px) between neighbouring control triangles that
             counts as a motion boundary.
@@ -85,6 +89,7 @@ class RegisterSettings:
     max_steps: int = 30
     refine_rounds: int = 1
     refine_fraction: float = 0.1
+    refine_residual: float = 0.004
     slits: bool = True
     slit_jump: float = 3.0
     occlusion_weights: bool = True
@@ -94,7 +99,8 @@ class RegisterSettings:
             raise FitError(f"`initial` must be one of {INITIAL}; got {self.initial!r}.")
         if not (self.spacing == "auto" or as_weight("spacing", self.spacing) >= 2):
             raise FitError(f"`spacing` must be 'auto' or at least 2 px; got {self.spacing!r}.")
-        for name in ("smoothness", "flow_smoothness", "flow_weight", "foldover", "slit_jump"):
+        for name in ("smoothness", "flow_smoothness", "flow_weight", "foldover", "slit_jump",
+                     "refine_residual"):  # fmt: skip
             as_weight(name, getattr(self, name))
         for name, lo in (("subdivision", 0), ("max_steps", 1), ("refine_rounds", 0)):
             v = getattr(self, name)
@@ -319,16 +325,37 @@ def _fit_to_flow(surface: Surface, flow: Flow, settings: RegisterSettings) -> Fi
     )
 
 
-def prior_weight(source, target, flow: Flow, largest: float) -> float:
-    """The weight of the initial flow as landmarks: ``largest * clip((m - 0.004) / 0.004, 0,
-    1)`` with ``m`` the median absolute residual ``|target(p + f(p)) - source(p)|`` (grey)."""
+def estimate_residual(source, target, flow: Flow) -> float:
+    """The median absolute residual ``|target(p + f(p)) - source(p)|`` (grey) of the initial
+    flow ``f``: how much the warped images still disagree after the estimate."""
     from diffffd._fit.flow import _sample
 
     h, w = flow.flow.shape[:2]
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     warped = _sample(_grey(target), xx + flow.flow[..., 0], yy + flow.flow[..., 1])
-    m = float(np.median(np.abs(warped - _grey(source))))
+    return float(np.median(np.abs(warped - _grey(source))))
+
+
+def prior_weight(source, target, flow: Flow, largest: float) -> float:
+    """The weight of the initial flow as landmarks: ``largest * clip((m - 0.004) / 0.004, 0,
+    1)`` with ``m`` the median absolute residual ``|target(p + f(p)) - source(p)|`` (grey,
+    :func:`estimate_residual`)."""
+    m = estimate_residual(source, target, flow)
     return largest * float(np.clip((m - 0.004) / 0.004, 0.0, 1.0))
+
+
+def _refine_rounds(source, target, flow, settings: RegisterSettings, notes: list) -> int:
+    """``settings.refine_rounds``, or 0 where the warped images agree after the initial
+    estimate (median residual below ``settings.refine_residual``: the residual left is noise,
+    and new control points would only chase it)."""
+    if flow is None or settings.refine_rounds == 0:
+        return settings.refine_rounds
+    m = estimate_residual(source, target, flow)
+    if m >= settings.refine_residual:
+        return settings.refine_rounds
+    notes.append(f"no refinement: the estimate leaves a median residual {m:.4f} < "
+                 f"refine_residual {settings.refine_residual:g}")  # fmt: skip
+    return 0
 
 
 def _photometric(surface, source, target, points0, settings, flow, levels, penalty):
@@ -547,7 +574,7 @@ def register(
         points0, levels = coarse.points, 1
     result = _photometric(surface, src, tgt, points0, settings, flow, levels, "cauchy")
     stages.append(("photometric", result))
-    for rnd in range(settings.refine_rounds if made else 0):
+    for rnd in range(_refine_rounds(src, tgt, flow, settings, notes) if made else 0):
         out = _refined(result, _face_residuals(result, src, tgt), settings)
         if out is None:
             break
