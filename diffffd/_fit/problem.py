@@ -53,6 +53,7 @@ def __getattr__(name: str):
         return getattr(compiled, name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
+
 # --- host-side caches per surface (topology only) --------------------------------------------
 
 

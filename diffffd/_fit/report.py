@@ -339,7 +339,9 @@ def result_of(pose, result, steps, norms, cost, history, stage: Stage) -> FitRes
     ok = result_name(result) == "successful"
     finite = tree_finite((p, t, a)) and all(np.isfinite(v) for v in norms.values())
     if ok and not finite:
-        result = HOST_RESULTS.nonfinite if isinstance(result, HostResult) else optx.RESULTS.nonfinite
+        result = (
+            HOST_RESULTS.nonfinite if isinstance(result, HostResult) else optx.RESULTS.nonfinite
+        )
         ok = False
     if ok:
         message = f"{stage.where}: converged in {steps} step{'s' if steps != 1 else ''}"

@@ -156,8 +156,6 @@ class Landmarks(eqx.Module):
         return (pos - self.target) * self.row_scale[:, None]
 
 
-
-
 def robust_residual(r: Float[Array, "P C"], penalty: str, scale) -> Float[Array, "P C"]:
     """Residual rows ``r_p`` rescaled so that ``||r~_p||^2 = rho(||r_p||)``.
 
