@@ -269,3 +269,34 @@ def test_small_pictures_register_without_the_coverage_warning(n):
         r = register(a, b)
     assert r.success and not r.warnings, r.message
     assert abs(float(np.median(r.field().source_to_target[4:-4, 4:-4, 0])) - 1.0) < 0.1
+
+
+def test_slit_mesh_gives_one_vertex_per_fan_for_random_cuts():
+    """Against a plain oracle: every vertex gets one copy per fan of its faces (faces joined
+    across uncut edges through it). Random cuts used to hit a key collision in the old
+    union-find (a fan's root corner read as a face), which left corner indices as vertices."""
+    rng = np.random.default_rng(0)
+    m = grid_mesh((79, 64), 6.9)
+    tri = np.asarray(m.triangles)
+    edges, faces = _edge_faces(tri)
+    cuts = edges[rng.choice(len(edges), 36, replace=False)]
+    cut, origin = slit_mesh(m, cuts)
+    cutset = {tuple(e) for e in cuts}
+    fans = 0
+    for v in range(m.n_points):  # flood fill each vertex's faces across its uncut edges
+        own = [int(f) for f in np.flatnonzero((tri == v).any(axis=1))]
+        left = set(own)
+        while left:
+            fans += 1
+            stack = [left.pop()]
+            while stack:
+                f = stack.pop()
+                for (a, b), (f0, f1) in zip(edges, faces, strict=True):
+                    if v in (a, b) and (a, b) not in cutset and f in (f0, f1):
+                        g = int(f1 if f == f0 else f0)
+                        if g in left:
+                            left.remove(g)
+                            stack.append(g)
+    assert cut.n_points == fans
+    assert np.allclose(cut.points, m.points[origin])
+    assert np.array_equal(origin[np.asarray(cut.triangles)], tri)  # same faces, copied corners

@@ -199,47 +199,50 @@ def slit_mesh(mesh: ControlMesh, cut_edges: np.ndarray) -> tuple[ControlMesh, np
     """
     tri = np.asarray(mesh.triangles)
     edges, faces = _edge_faces(tri)
-    cut = {tuple(e) for e in np.sort(np.asarray(cut_edges, np.int64).reshape(-1, 2), axis=1)}
-    keep = np.array([tuple(e) not in cut for e in edges], bool)
-    # faces joined at a vertex when they share an uncut edge through it: label fans per vertex
-    m = tri.shape[0]
+    cut = np.unique(np.sort(np.asarray(cut_edges, np.int64).reshape(-1, 2), axis=1), axis=0)
+    n, m = mesh.n_points, tri.shape[0]
+    keep = ~_rows_in(edges, cut)
+    # the corners (vertex, face) of one fan are joined across the uncut edges through the vertex
+    ke, kf = edges[keep], faces[keep]
+    a = np.concatenate([_corner(tri, kf[:, 0], ke[:, 0]), _corner(tri, kf[:, 0], ke[:, 1])])
+    b = np.concatenate([_corner(tri, kf[:, 1], ke[:, 0]), _corner(tri, kf[:, 1], ke[:, 1])])
+    graph = sp.coo_matrix((np.ones(a.size), (a, b)), shape=(3 * m, 3 * m))
+    from scipy.sparse.csgraph import connected_components
+
+    _, fan = connected_components(graph, directed=False)
     corners = tri.reshape(-1)
-    face_of = np.repeat(np.arange(m), 3)
-    # union-find over (vertex, face) corners, joined across kept edges
-    node = {(int(v), int(f)): k for k, (v, f) in enumerate(zip(corners, face_of, strict=True))}
-    parent = np.arange(corners.size)
+    # one (vertex, fan) pair per copy; the fan a vertex's first corner lies in keeps the vertex,
+    # the others get new vertices in the order their first corner comes
+    pair, first, back = np.unique(corners * (3 * m) + fan, return_index=True, return_inverse=True)
+    owner = pair // (3 * m)
+    order = np.argsort(first, kind="stable")
+    seen = np.zeros(n, bool)
+    new_id = np.empty(pair.size, np.int64)
+    extra = []
+    for q in order:  # pairs in order of their first corner
+        v = int(owner[q])
+        if not seen[v]:
+            seen[v], new_id[q] = True, v
+        else:
+            new_id[q] = n + len(extra)
+            extra.append(v)
+    origin = np.concatenate([np.arange(n), np.asarray(extra, np.int64)])
+    points = np.asarray(mesh.points)[origin]
+    out = ControlMesh(points, new_id[back.reshape(-1)].reshape(-1, 3), layers=mesh.layers)
+    return out, origin
 
-    def find(k):
-        while parent[k] != k:
-            parent[k] = parent[parent[k]]
-            k = parent[k]
-        return k
 
-    for (u, v), (f, g) in zip(edges[keep], faces[keep], strict=True):
-        for x in (int(u), int(v)):
-            a, b = find(node[(x, int(f))]), find(node[(x, int(g))])
-            if a != b:
-                parent[a] = b
-    roots = np.array([find(k) for k in range(corners.size)])
-    points = [p for p in np.asarray(mesh.points)]
-    origin = list(range(mesh.n_points))
-    first: dict[int, int] = {}
-    new_corner = corners.copy()
-    for k in range(corners.size):
-        v, r = int(corners[k]), int(roots[k])
-        if v not in first:
-            first[v] = r
-            continue
-        if first[v] == r:
-            continue
-        key = (v, r)
-        if key not in node:  # a new copy for this fan
-            node[key] = len(points)
-            points.append(points[v])
-            origin.append(v)
-        new_corner[k] = node[key]
-    out = ControlMesh(np.asarray(points), new_corner.reshape(-1, 3), layers=mesh.layers)
-    return out, np.asarray(origin)
+def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """Whether each row ``(a, b)`` of ``rows`` is a row of ``table`` (both int, sorted pairs)."""
+    if table.size == 0:
+        return np.zeros(rows.shape[0], bool)
+    big = int(max(rows.max(initial=0), table.max(initial=0))) + 1
+    return np.isin(rows[:, 0] * big + rows[:, 1], table[:, 0] * big + table[:, 1])
+
+
+def _corner(tri: np.ndarray, face: np.ndarray, vertex: np.ndarray) -> np.ndarray:
+    """The corner index ``3 face + slot`` of ``vertex`` in ``face`` (arrays)."""
+    return 3 * face + np.argmax(tri[face] == vertex[:, None], axis=1)
 
 
 def _motion_cuts(mesh: ControlMesh, flow: Flow, jump: float) -> np.ndarray:
