@@ -135,9 +135,11 @@ def test_slits_keep_two_independently_moving_halves_apart():
 def test_slit_mesh_splits_vertices_along_a_cut_row():
     m = grid_mesh((10, 10), 5.0)
     edges, _ = _edge_faces(m.triangles)
-    on = np.all(np.isclose(m.points[edges][:, :, 1], 5.0), axis=1)
+    y = np.unique(m.points[:, 1])[1]  # the second row of grid points
+    on = np.all(np.isclose(m.points[edges][:, :, 1], y), axis=1)
+    assert on.sum() >= 2
     cut, origin = slit_mesh(m, edges[on])
-    row = np.isclose(m.points[:, 1], 5.0)
+    row = np.isclose(m.points[:, 1], y)
     # the cut runs border to border: every vertex of the row gets exactly one copy
     assert cut.n_points == m.n_points + int(row.sum())
     assert np.allclose(cut.points, m.points[origin])

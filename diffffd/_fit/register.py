@@ -192,7 +192,8 @@ def slit_mesh(mesh: ControlMesh, cut_edges: np.ndarray) -> tuple[ControlMesh, np
     Examples:
         >>> m = grid_mesh((10, 10), 5.0)
         >>> edges, _ = _edge_faces(m.triangles)
-        >>> row = edges[np.all(np.isclose(m.points[edges][:, :, 1], 5.0), axis=1)]
+        >>> y = np.unique(m.points[:, 1])[1]  # the second row of grid points
+        >>> row = edges[np.all(np.isclose(m.points[edges][:, :, 1], y), axis=1)]
         >>> cut, origin = slit_mesh(m, row)
         >>> cut.n_points > m.n_points, origin.shape == (cut.n_points,)
         (True, True)
