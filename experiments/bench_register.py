@@ -23,7 +23,8 @@ round, 10 steps), OpenCV DIS MEDIUM and FAST
 mean EPE, share of pixels off by more than 1 px and 3 px, time. ``--fresh``: the wall time of a
 fresh ``python -m diffffd fit`` process (imports included, no ``--mesh``) against a fresh
 process running the SimpleITK B-spline registration, on the ``large`` pair (256 px), written
-as PNGs first. Writes ``config.json``, ``metrics.json`` and ``error_maps.png`` under
+as PNGs first (the median of ``--repeats`` interleaved runs each, their exit codes, and whether
+the fit process imported JAX; ``--pairs --methods --fresh`` runs only this). Writes ``config.json``, ``metrics.json`` and ``error_maps.png`` under
 ``experiments/results/<name>/``.
 """
 
