@@ -8,7 +8,9 @@ the search (and ``initial="dis"`` says what to install); ``diffffd fit`` without
 
 from __future__ import annotations
 
+import dataclasses
 import sys
+import warnings
 
 import numpy as np
 import pytest
@@ -97,12 +99,16 @@ def test_refinement_adds_points_where_the_warp_is():
         return np.stack([amp * np.sin(y / 3.0), 0.0 * y])
 
     tgt = _warped(src, disp)
-    settings = RegisterSettings(spacing=12.0, refine_rounds=1, slits=False)
+    settings = RegisterSettings(spacing=12.0, refine_rounds=1, slits=False, refine_residual=0.0)
     r = register(src, tgt, settings=settings)
     base = grid_mesh((h, w), 12.0).n_points
     new = r.surface.mesh.points[base:]
     assert len(new) > 0
     assert np.all(new[:, 0] < 48.0), new[new[:, 0] >= 48.0]
+    # where the estimate leaves the images agreeing (below refine_residual), no refinement
+    agree = dataclasses.replace(settings, refine_residual=1.0)
+    r = register(src, tgt, settings=agree)
+    assert r.surface.mesh.n_points == base and "no refinement" in r.history[-1]["message"]
 
 
 def test_slits_keep_two_independently_moving_halves_apart():
@@ -129,9 +135,11 @@ def test_slits_keep_two_independently_moving_halves_apart():
 def test_slit_mesh_splits_vertices_along_a_cut_row():
     m = grid_mesh((10, 10), 5.0)
     edges, _ = _edge_faces(m.triangles)
-    on = np.all(np.isclose(m.points[edges][:, :, 1], 5.0), axis=1)
+    y = np.unique(m.points[:, 1])[1]  # the second row of grid points
+    on = np.all(np.isclose(m.points[edges][:, :, 1], y), axis=1)
+    assert on.sum() >= 2
     cut, origin = slit_mesh(m, edges[on])
-    row = np.isclose(m.points[:, 1], 5.0)
+    row = np.isclose(m.points[:, 1], y)
     # the cut runs border to border: every vertex of the row gets exactly one copy
     assert cut.n_points == m.n_points + int(row.sum())
     assert np.allclose(cut.points, m.points[origin])
@@ -201,3 +209,96 @@ def test_cli_fit_without_mesh(smooth_pair, tmp_path):
     assert scene.mesh.n_points > 4 and len(scene.poses) == 2
     bad = [*args, "-o", str(tmp_path / "x.json"), "--landmarks", str(tmp_path / "p.csv")]
     assert main(bad) == 2 and not (tmp_path / "x.json").exists()
+
+
+def test_host_path_imports_no_jax(tmp_path):
+    """A fresh process registers, writes the field, report and mesh, and runs ``diffffd fit``
+    without ``--mesh``, and never imports JAX (the default host solver needs NumPy/SciPy)."""
+    import subprocess
+    from pathlib import Path
+
+    root = Path(diffffd.__file__).resolve().parents[1]
+    code = f"""
+import dataclasses
+import sys
+import warnings
+import numpy as np
+from diffffd._fit.register import register
+from diffffd._io.images import write_image
+yy, xx = np.mgrid[0:40, 0:40]
+a = 0.5 + 0.4 * np.sin(xx / 3.0) * np.cos(yy / 4.0)
+b = 0.5 + 0.4 * np.sin((xx - 1.5) / 3.0) * np.cos(yy / 4.0)
+r = register(a, b)
+r.field().save({str(tmp_path / "f.npz")!r}); r.report(); r.mesh()
+assert r.success, r.message
+write_image({str(tmp_path / "a.png")!r}, a); write_image({str(tmp_path / "b.png")!r}, b)
+from diffffd._cli import main
+args = ["fit", "--source", {str(tmp_path / "a.png")!r}, "--target", {str(tmp_path / "b.png")!r}]
+assert main(args + ["-o", {str(tmp_path / "out.json")!r}, "--no-progress"]) == 0
+print(sorted(m for m in sys.modules if m.split(".")[0] in ("jax", "jaxlib", "optimistix")))
+"""
+    env = {**__import__("os").environ, "PYTHONPATH": str(root)}
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=300
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "[]", out.stdout[-2000:]
+    assert (tmp_path / "out.warped.png").exists() and (tmp_path / "f.npz").exists()
+
+
+def test_the_host_warped_picture_matches_the_render(smooth_pair):
+    """``diffffd fit`` without ``--mesh`` writes its warped picture on the host (the field's
+    inverse map); it matches the push render of the same fit away from the border."""
+    from diffffd._commands.fit import _warped_on_host
+
+    src, tgt, _ = smooth_pair
+    r = register(src, tgt, settings=RegisterSettings(refine_rounds=0))
+    host = _warped_on_host(r.field(), src)
+    drawn = np.asarray(diffffd.render(r.surface, r.surface.evaluate(r.points), src))
+    inner = _inner(*src.shape, 8)
+    assert np.abs(host - drawn)[inner].max() < 1e-3
+
+
+@pytest.mark.parametrize("n", [16, 24, 32])
+def test_small_pictures_register_without_the_coverage_warning(n):
+    """The made grid's margin scales with the picture: under 48 px it used to trip the image
+    fit's "mostly off the image" check (``success: false``)."""
+    yy, xx = np.mgrid[0:n, 0:n]
+    a = 0.5 + 0.4 * np.sin(xx / 3.0) * np.cos(yy / 4.0)
+    b = 0.5 + 0.4 * np.sin((xx - 1.0) / 3.0) * np.cos(yy / 4.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", diffffd.FitWarning)
+        r = register(a, b)
+    assert r.success and not r.warnings, r.message
+    assert abs(float(np.median(r.field().source_to_target[4:-4, 4:-4, 0])) - 1.0) < 0.1
+
+
+def test_slit_mesh_gives_one_vertex_per_fan_for_random_cuts():
+    """Against a plain oracle: every vertex gets one copy per fan of its faces (faces joined
+    across uncut edges through it). Random cuts used to hit a key collision in the old
+    union-find (a fan's root corner read as a face), which left corner indices as vertices."""
+    rng = np.random.default_rng(0)
+    m = grid_mesh((79, 64), 6.9)
+    tri = np.asarray(m.triangles)
+    edges, faces = _edge_faces(tri)
+    cuts = edges[rng.choice(len(edges), 36, replace=False)]
+    cut, origin = slit_mesh(m, cuts)
+    cutset = {tuple(e) for e in cuts}
+    fans = 0
+    for v in range(m.n_points):  # flood fill each vertex's faces across its uncut edges
+        own = [int(f) for f in np.flatnonzero((tri == v).any(axis=1))]
+        left = set(own)
+        while left:
+            fans += 1
+            stack = [left.pop()]
+            while stack:
+                f = stack.pop()
+                for (a, b), (f0, f1) in zip(edges, faces, strict=True):
+                    if v in (a, b) and (a, b) not in cutset and f in (f0, f1):
+                        g = int(f1 if f == f0 else f0)
+                        if g in left:
+                            left.remove(g)
+                            stack.append(g)
+    assert cut.n_points == fans
+    assert np.allclose(cut.points, m.points[origin])
+    assert np.array_equal(origin[np.asarray(cut.triangles)], tri)  # same faces, copied corners

@@ -1,7 +1,7 @@
 """One-call image registration: :func:`register` (docs/method.md §Registration).
 
 ``register(source, target)`` makes a control mesh covering the source (a regular triangle grid
-one spacing beyond every image edge), estimates the motion quickly (:mod:`diffffd._fit.flow`:
+a margin beyond every image edge), estimates the motion quickly (:mod:`diffffd._fit.flow`:
 OpenCV DIS when installed, else a coarse-to-fine search of this package's own), cuts slits
 along the motion boundaries that estimate shows, fits the mesh to the estimate (one sparse
 linear least-squares solve: the flow at every other pixel as landmarks, weighted by its
@@ -35,6 +35,7 @@ from diffffd._surface import Surface
 __all__ = ["RegisterSettings", "register", "grid_mesh"]
 
 INITIAL = ("auto", "dis", "search", "none")
+SLIT_TRUST = 0.1  # both faces of a cut edge: the initial flow's confidence above this
 
 
 @dataclasses.dataclass(frozen=True)
@@ -60,9 +61,17 @@ class RegisterSettings:
         max_steps: host solver steps per pyramid level and per refinement round.
         refine_rounds: rounds of residual-driven refinement (0: none).
         refine_fraction: at most this share of the control triangles is split per round.
+        refine_residual: refine only where the warped images still disagree after the
+            initial estimate: its median absolute residual at least this (real stereo,
+            non-Lambertian scenes; below it the residual left is noise and refining it costs
+            time for nothing; 0: always).
         slits: cut slits along motion boundaries of the initial estimate (made meshes only).
         slit_jump: the flow difference (px) between neighbouring control triangles that
             counts as a motion boundary.
+        occlusion_weights: weight each source pixel of the photometric refinement by the
+            initial flow's forward-backward confidence (``1 / (1 + e^2)``, ``e`` in px): the
+            pixels that the target occludes, whose flow does not return, pull little, and the
+            mesh there follows its visible neighbours.
 
     Examples:
         >>> RegisterSettings(refine_rounds=0).refine_rounds
@@ -80,15 +89,18 @@ class RegisterSettings:
     max_steps: int = 30
     refine_rounds: int = 1
     refine_fraction: float = 0.1
+    refine_residual: float = 0.004
     slits: bool = True
     slit_jump: float = 3.0
+    occlusion_weights: bool = True
 
     def __post_init__(self):
         if self.initial not in INITIAL:
             raise FitError(f"`initial` must be one of {INITIAL}; got {self.initial!r}.")
         if not (self.spacing == "auto" or as_weight("spacing", self.spacing) >= 2):
             raise FitError(f"`spacing` must be 'auto' or at least 2 px; got {self.spacing!r}.")
-        for name in ("smoothness", "flow_smoothness", "flow_weight", "foldover", "slit_jump"):
+        for name in ("smoothness", "flow_smoothness", "flow_weight", "foldover", "slit_jump",
+                     "refine_residual"):  # fmt: skip
             as_weight(name, getattr(self, name))
         for name, lo in (("subdivision", 0), ("max_steps", 1), ("refine_rounds", 0)):
             v = getattr(self, name)
@@ -110,18 +122,21 @@ def _auto_spacing(shape) -> float:
 
 
 def grid_mesh(shape: tuple[int, int], spacing: float) -> ControlMesh:
-    """A regular triangle grid covering an ``(H, W)`` image and one ``spacing`` beyond each edge
-    (alternating diagonals).
+    """A regular triangle grid covering an ``(H, W)`` image and a margin beyond each edge
+    (alternating diagonals): ``margin = min(spacing, max(2, min(H, W) / 8))`` px, so that on
+    small pictures most of the mesh still lies over the image; the points are spread evenly
+    over ``[-margin, W - 1 + margin]`` (and likewise in y), at most ``spacing`` apart.
 
     Examples:
         >>> grid_mesh((20, 30), 10.0).n_points
-        30
+        20
     """
     h, w = int(shape[0]), int(shape[1])
-    nx = int(np.ceil((w - 1 + 2 * spacing) / spacing)) + 1
-    ny = int(np.ceil((h - 1 + 2 * spacing) / spacing)) + 1
-    xs = -spacing + np.arange(nx) * spacing
-    ys = -spacing + np.arange(ny) * spacing
+    margin = min(float(spacing), max(2.0, min(h, w) / 8.0))
+    nx = int(np.ceil((w - 1 + 2 * margin) / spacing)) + 1
+    ny = int(np.ceil((h - 1 + 2 * margin) / spacing)) + 1
+    xs = np.linspace(-margin, w - 1 + margin, nx)
+    ys = np.linspace(-margin, h - 1 + margin, ny)
     gx, gy = np.meshgrid(xs, ys)
     points = np.stack([gx.ravel(), gy.ravel()], 1)
     j, i = np.mgrid[0 : ny - 1, 0 : nx - 1]
@@ -177,54 +192,58 @@ def slit_mesh(mesh: ControlMesh, cut_edges: np.ndarray) -> tuple[ControlMesh, np
     Examples:
         >>> m = grid_mesh((10, 10), 5.0)
         >>> edges, _ = _edge_faces(m.triangles)
-        >>> row = edges[np.all(np.isclose(m.points[edges][:, :, 1], 5.0), axis=1)]
+        >>> y = np.unique(m.points[:, 1])[1]  # the second row of grid points
+        >>> row = edges[np.all(np.isclose(m.points[edges][:, :, 1], y), axis=1)]
         >>> cut, origin = slit_mesh(m, row)
         >>> cut.n_points > m.n_points, origin.shape == (cut.n_points,)
         (True, True)
     """
     tri = np.asarray(mesh.triangles)
     edges, faces = _edge_faces(tri)
-    cut = {tuple(e) for e in np.sort(np.asarray(cut_edges, np.int64).reshape(-1, 2), axis=1)}
-    keep = np.array([tuple(e) not in cut for e in edges], bool)
-    # faces joined at a vertex when they share an uncut edge through it: label fans per vertex
-    m = tri.shape[0]
+    cut = np.unique(np.sort(np.asarray(cut_edges, np.int64).reshape(-1, 2), axis=1), axis=0)
+    n, m = mesh.n_points, tri.shape[0]
+    keep = ~_rows_in(edges, cut)
+    # the corners (vertex, face) of one fan are joined across the uncut edges through the vertex
+    ke, kf = edges[keep], faces[keep]
+    a = np.concatenate([_corner(tri, kf[:, 0], ke[:, 0]), _corner(tri, kf[:, 0], ke[:, 1])])
+    b = np.concatenate([_corner(tri, kf[:, 1], ke[:, 0]), _corner(tri, kf[:, 1], ke[:, 1])])
+    graph = sp.coo_matrix((np.ones(a.size), (a, b)), shape=(3 * m, 3 * m))
+    from scipy.sparse.csgraph import connected_components
+
+    _, fan = connected_components(graph, directed=False)
     corners = tri.reshape(-1)
-    face_of = np.repeat(np.arange(m), 3)
-    # union-find over (vertex, face) corners, joined across kept edges
-    node = {(int(v), int(f)): k for k, (v, f) in enumerate(zip(corners, face_of, strict=True))}
-    parent = np.arange(corners.size)
+    # one (vertex, fan) pair per copy; the fan a vertex's first corner lies in keeps the vertex,
+    # the others get new vertices in the order their first corner comes
+    pair, first, back = np.unique(corners * (3 * m) + fan, return_index=True, return_inverse=True)
+    owner = pair // (3 * m)
+    order = np.argsort(first, kind="stable")
+    seen = np.zeros(n, bool)
+    new_id = np.empty(pair.size, np.int64)
+    extra = []
+    for q in order:  # pairs in order of their first corner
+        v = int(owner[q])
+        if not seen[v]:
+            seen[v], new_id[q] = True, v
+        else:
+            new_id[q] = n + len(extra)
+            extra.append(v)
+    origin = np.concatenate([np.arange(n), np.asarray(extra, np.int64)])
+    points = np.asarray(mesh.points)[origin]
+    out = ControlMesh(points, new_id[back.reshape(-1)].reshape(-1, 3), layers=mesh.layers)
+    return out, origin
 
-    def find(k):
-        while parent[k] != k:
-            parent[k] = parent[parent[k]]
-            k = parent[k]
-        return k
 
-    for (u, v), (f, g) in zip(edges[keep], faces[keep], strict=True):
-        for x in (int(u), int(v)):
-            a, b = find(node[(x, int(f))]), find(node[(x, int(g))])
-            if a != b:
-                parent[a] = b
-    roots = np.array([find(k) for k in range(corners.size)])
-    points = [p for p in np.asarray(mesh.points)]
-    origin = list(range(mesh.n_points))
-    first: dict[int, int] = {}
-    new_corner = corners.copy()
-    for k in range(corners.size):
-        v, r = int(corners[k]), int(roots[k])
-        if v not in first:
-            first[v] = r
-            continue
-        if first[v] == r:
-            continue
-        key = (v, r)
-        if key not in node:  # a new copy for this fan
-            node[key] = len(points)
-            points.append(points[v])
-            origin.append(v)
-        new_corner[k] = node[key]
-    out = ControlMesh(np.asarray(points), new_corner.reshape(-1, 3), layers=mesh.layers)
-    return out, np.asarray(origin)
+def _rows_in(rows: np.ndarray, table: np.ndarray) -> np.ndarray:
+    """Whether each row ``(a, b)`` of ``rows`` is a row of ``table`` (both int, sorted pairs)."""
+    if table.size == 0:
+        return np.zeros(rows.shape[0], bool)
+    big = int(max(rows.max(initial=0), table.max(initial=0))) + 1
+    return np.isin(rows[:, 0] * big + rows[:, 1], table[:, 0] * big + table[:, 1])
+
+
+def _corner(tri: np.ndarray, face: np.ndarray, vertex: np.ndarray) -> np.ndarray:
+    """The corner index ``3 face + slot`` of ``vertex`` in ``face`` (arrays)."""
+    return 3 * face + np.argmax(tri[face] == vertex[:, None], axis=1)
 
 
 def _motion_cuts(mesh: ControlMesh, flow: Flow, jump: float) -> np.ndarray:
@@ -244,7 +263,7 @@ def _motion_cuts(mesh: ControlMesh, flow: Flow, jump: float) -> np.ndarray:
     conf = flow.confidence[iy, ix]
     edges, faces = _edge_faces(tri)
     d = np.linalg.norm(fc[faces[:, 0]] - fc[faces[:, 1]], axis=1)
-    trusted = np.maximum(conf[faces[:, 0]], conf[faces[:, 1]]) > 0.1
+    trusted = np.minimum(conf[faces[:, 0]], conf[faces[:, 1]]) > SLIT_TRUST
     sel = edges[(d > jump) & trusted]
     if sel.size == 0:
         return sel.reshape(0, 2)
@@ -310,16 +329,37 @@ def _fit_to_flow(surface: Surface, flow: Flow, settings: RegisterSettings) -> Fi
     )
 
 
-def prior_weight(source, target, flow: Flow, largest: float) -> float:
-    """The weight of the initial flow as landmarks: ``largest * clip((m - 0.004) / 0.004, 0,
-    1)`` with ``m`` the median absolute residual ``|target(p + f(p)) - source(p)|`` (grey)."""
+def estimate_residual(source, target, flow: Flow) -> float:
+    """The median absolute residual ``|target(p + f(p)) - source(p)|`` (grey) of the initial
+    flow ``f``: how much the warped images still disagree after the estimate."""
     from diffffd._fit.flow import _sample
 
     h, w = flow.flow.shape[:2]
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
     warped = _sample(_grey(target), xx + flow.flow[..., 0], yy + flow.flow[..., 1])
-    m = float(np.median(np.abs(warped - _grey(source))))
+    return float(np.median(np.abs(warped - _grey(source))))
+
+
+def prior_weight(source, target, flow: Flow, largest: float) -> float:
+    """The weight of the initial flow as landmarks: ``largest * clip((m - 0.004) / 0.004, 0,
+    1)`` with ``m`` the median absolute residual ``|target(p + f(p)) - source(p)|`` (grey,
+    :func:`estimate_residual`)."""
+    m = estimate_residual(source, target, flow)
     return largest * float(np.clip((m - 0.004) / 0.004, 0.0, 1.0))
+
+
+def _refine_rounds(source, target, flow, settings: RegisterSettings, notes: list) -> int:
+    """``settings.refine_rounds``, or 0 where the warped images agree after the initial
+    estimate (median residual below ``settings.refine_residual``: the residual left is noise,
+    and new control points would only chase it)."""
+    if flow is None or settings.refine_rounds == 0:
+        return settings.refine_rounds
+    m = estimate_residual(source, target, flow)
+    if m >= settings.refine_residual:
+        return settings.refine_rounds
+    notes.append(f"no refinement: the estimate leaves a median residual {m:.4f} < "
+                 f"refine_residual {settings.refine_residual:g}")  # fmt: skip
+    return 0
 
 
 def _photometric(surface, source, target, points0, settings, flow, levels, penalty):
@@ -337,6 +377,7 @@ def _photometric(surface, source, target, points0, settings, flow, levels, penal
         penalty_scale="auto" if penalty != "l2" else 0.05,
         landmarks=landmarks,
         landmark_weight=settings.flow_weight or 1e-3,
+        pixel_weights=flow.confidence if flow is not None and settings.occlusion_weights else None,
         points0=points0,
         smoothness=settings.smoothness,
         foldover=settings.foldover,
@@ -537,7 +578,7 @@ def register(
         points0, levels = coarse.points, 1
     result = _photometric(surface, src, tgt, points0, settings, flow, levels, "cauchy")
     stages.append(("photometric", result))
-    for rnd in range(settings.refine_rounds if made else 0):
+    for rnd in range(_refine_rounds(src, tgt, flow, settings, notes) if made else 0):
         out = _refined(result, _face_residuals(result, src, tgt), settings)
         if out is None:
             break
