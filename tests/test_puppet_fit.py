@@ -17,7 +17,7 @@ from diffffd._keyframes import Pose
 from diffffd._puppet import Part, Puppet
 from diffffd._puppet_fit import PuppetFitSettings, fit_puppet
 from diffffd._rig import PuppetProgram, render_puppet
-from tests.test_rig import grid_mesh
+from test_rig import grid_mesh
 
 S = 40
 FLAT = np.array([0.4, 0.5, 0.6])

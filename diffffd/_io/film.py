@@ -9,7 +9,8 @@
   over the animation.
   Every pixel is mapped to its exact nearest palette colour (squared RGB distance) after an
   **ordered dither** (an 8 x 8 Bayer pattern as large as the palette's median colour spacing,
-  fixed to the pixel grid), so gradients do not band and still regions do not shimmer between
+  at most 32 levels, fixed to the pixel grid; colours the palette holds exactly are not
+  dithered), so gradients do not band and still regions do not shimmer between
   frames (``dither=False``: the nearest colour alone; ``dither=True``: Pillow's
   Floyd-Steinberg). GIF times are in hundredths of a second, so frame ``i`` lasts
   ``10 * (round(100 (i + 1) / fps) - round(100 i / fps))`` ms: per-frame durations that add up
@@ -172,8 +173,8 @@ class FilmOptions:
             ``<path>.frames`` next to the output.
         keep_frames: keep the frames folder after a successful GIF/MP4.
         dither: how GIF pixels get their palette colours: ``"ordered"`` (default) adds an
-            8 x 8 Bayer threshold pattern of the palette's colour spacing before the exact
-            nearest colour (smooth gradients do not band, and a still region stays the same
+            8 x 8 Bayer threshold pattern of the palette's colour spacing (at most 32 levels)
+            before the exact nearest colour, to the colours the palette does not hold (smooth gradients do not band, and a still region stays the same
             from frame to frame: the pattern is fixed to the pixel grid); ``False``: the
             nearest colour alone (bands on gradients); ``True``: Pillow's Floyd-Steinberg
             (least banding, but still regions shimmer between frames).
@@ -489,6 +490,11 @@ def _colour_spacing(colours: np.ndarray) -> float:
     return float(np.median(d[:, 1]))
 
 
+#: The ordered dither's largest amplitude (RGB levels): a palette of a few far-apart colours
+#: (a flat picture) would otherwise be dithered between them.
+_MAX_DITHER = 32.0
+
+
 def _ordered_dither(colour: np.ndarray, amplitude: float) -> np.ndarray:
     """``colour`` ``(H, W, 3)`` uint8 plus the 8 x 8 Bayer pattern times ``amplitude``
     (RGB levels, the same offset on the three channels), rounded and clipped to uint8."""
@@ -554,7 +560,7 @@ def _write_gif(
     colours = _global_palette(files, has_alpha)
     used = colours.shape[0]
     stored = _stored_palette(colours)
-    amplitude = _colour_spacing(colours) if dither == "ordered" else 0.0
+    amplitude = min(_colour_spacing(colours), _MAX_DITHER) if dither == "ordered" else 0.0
     if dither is True:
         # Pillow's Floyd-Steinberg against the palette (entries past `used` copy entry 0).
         pal_img = Image.new("P", (1, 1))
@@ -573,7 +579,10 @@ def _write_gif(
                 idx = np.array(q)
                 idx[idx >= used] = 0
             else:
-                idx = nearest(_ordered_dither(colour, amplitude) if amplitude else colour)
+                idx = nearest(colour)
+                if amplitude:  # colours the palette holds exactly stay (a flat grey on black)
+                    inexact = np.any(colours[idx] != colour, axis=-1)
+                    idx = np.where(inexact, nearest(_ordered_dither(colour, amplitude)), idx)
             if has_alpha:
                 idx[alpha < 128] = 255
             im = Image.fromarray(idx, mode="P")
