@@ -8,6 +8,7 @@ import json
 
 import numpy as np
 import pytest
+from test_rig import grid_mesh
 
 from diffffd._cli import main
 from diffffd._errors import ImageError, MeshError
@@ -17,7 +18,6 @@ from diffffd._keyframes import Pose
 from diffffd._puppet import Part, Puppet
 from diffffd._puppet_fit import PuppetFitSettings, fit_puppet
 from diffffd._rig import PuppetProgram, render_puppet
-from test_rig import grid_mesh
 
 S = 40
 FLAT = np.array([0.4, 0.5, 0.6])
