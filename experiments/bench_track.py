@@ -12,7 +12,8 @@ keys ``--keys auto`` keeps at the 0.25 px tolerance and the largest playback err
     python experiments/bench_track.py --frames 40 --no-chained --without-hold  # hold vs none
 
 Films are seeded by their place in ``--pictures`` (camera alone is another film than camera
-second).
+second); ``--seeds`` names the seeds instead, so one film of the 3-film run can be rerun alone:
+``--pictures coffee --seeds 2`` is the coffee film of the first command.
 """
 
 from __future__ import annotations
@@ -205,15 +206,19 @@ def main(argv=None) -> dict:
     p.add_argument("--levels", type=int, default=2, help="subdivision levels")
     p.add_argument("--margin", type=int, default=16, help="mesh margin inside the frame (px)")
     p.add_argument("--tolerance", type=float, default=0.25, help="key tolerance (px)")
+    p.add_argument("--seeds", type=int, nargs="+", help="film seeds (default: 0, 1, 2, ...)")
     p.add_argument("--no-chained", action="store_true", help="skip chained fit_image")
     p.add_argument("--without-hold", action="store_true",
                    help="also track with TrackSettings(hold=False)")  # fmt: skip
     args = p.parse_args(argv)
+    seeds = args.seeds if args.seeds is not None else list(range(len(args.pictures)))
+    if len(seeds) != len(args.pictures):
+        p.error(f"--seeds has {len(seeds)} values for {len(args.pictures)} --pictures")
     out_dir = results_dir("bench_track")
     write_json(out_dir / "config.json", {**vars(args), "machine": machine()})
     films = {}
     for i, name in enumerate(args.pictures):
-        spec = FilmSpec(picture=name, size=args.size, frames=args.frames, seed=i)
+        spec = FilmSpec(picture=name, size=args.size, frames=args.frames, seed=seeds[i])
         films[name] = run_film(spec, args)
         write_json(out_dir / "metrics.json", {"films": films})
     rows = ["| film | method | worst frame (px) | mean (px) | s/frame | vs DeepFlow time |",

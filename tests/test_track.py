@@ -385,3 +385,36 @@ def test_track_cli_makes_a_mesh_and_the_scene_animates(tmp_path, capsys):
     assert len(film_back) == 6 and film_back.fps == pytest.approx(8, rel=0.1)
     inside = film_back.frames[:, 20:28, 20:28]
     assert np.allclose(inside, 0.5, atol=0.02)  # the grey picture, not the reference
+
+
+def test_merge_search_keeps_fewer_keys_than_greedy_within_tolerance(monkeypatch):
+    """A wiggly 40-frame course: the merge search beats greedy insertion and pruning, and the
+    keys it keeps hold the tolerance when the scene's Keyframes play them."""
+    from diffffd._track import keys as keys_mod
+
+    F = 40
+    rng = np.random.default_rng(17)
+    f, ph, a = rng.uniform(0.5, 3, 3), rng.uniform(0, 6, 3), rng.uniform(1, 4, 3)
+    u = np.arange(F) / (F - 1)
+    x = sum(a[i] * np.sin(2 * np.pi * f[i] * u + ph[i]) for i in range(3))
+    rest = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    points = rest + np.stack([x, 0.5 * x], 1)[:, None, :] * np.array([[1.0], [-1.0], [0.5]])
+    points = points + 0.02 * rng.normal(size=points.shape)
+    zeros, times = np.zeros((F, 0)), np.arange(F) / 24.0
+
+    def limit(p, _t, _n):
+        return p
+
+    tol = 0.1
+    merged = keys_mod.select_keys(limit, (points, zeros, zeros), times, tolerance=tol)
+    monkeypatch.setattr(keys_mod, "_merge", lambda frames, best, fitted, tolerance: (frames, best))
+    greedy = keys_mod.select_keys(limit, (points, zeros, zeros), times, tolerance=tol)
+    assert merged.frames[0] == 0 and merged.frames[-1] == F - 1
+    assert merged.frames.size < greedy.frames.size
+    mesh = diffffd.ControlMesh(rest, [[0, 1, 2]])
+    keyed = zip(merged.points, merged.frames, strict=True)
+    poses = [diffffd.Pose(p, time=float(times[i])) for p, i in keyed]
+    played = diffffd.Keyframes(mesh, poses, method="cubic").sample(times).points
+    worst = float(np.linalg.norm(played - points, axis=2).max())
+    assert worst <= tol + 1e-9
+    assert np.isclose(worst, merged.errors.max())

@@ -13,9 +13,14 @@ per-frame noise instead of inheriting its frame's, and fewer keys hold the toler
 
 How the times are chosen: the first and last frames are keys; then, greedily, the frame with
 the largest error becomes a key until every frame is within the tolerance; then a pruning pass
-drops each key whose removal keeps every frame within it. Every step measures the very
-playback the scene will play, so the tolerance holds by construction (the tests check it
-independently through the scene). Small, but not proven minimal.
+drops each key whose removal keeps every frame within it; then a **merge search** (a local
+search over key placements, which a greedy insertion order cannot do) tries to replace each
+pair of neighbouring inner keys by one key anywhere between their neighbours (nearest the
+pair first), and keeps the first placement within the tolerance, until no pair merges. The
+least-squares keys couple every frame, so the error of a placement is not a sum over
+segments and an exact dynamic programme over key times does not apply; every step instead
+measures the very playback the scene will play, so the tolerance holds by construction (the
+tests check it independently through the scene). Small, but not proven minimal.
 """
 
 from __future__ import annotations
@@ -81,6 +86,28 @@ def fit_keys(keys, track, times, method: str, limit: LimitPositions, tracked) ->
     return Keys(keys, kp, kt, kn, errors)
 
 
+def _merge(frames: list, best: Keys, fitted, tolerance: float) -> tuple[list, Keys]:
+    """Replace neighbouring inner keys ``frames[i], frames[i + 1]`` by one key between
+    ``frames[i - 1]`` and ``frames[i + 2]`` while such a placement keeps the tolerance."""
+    if best.errors.max() > tolerance:
+        return frames, best
+    merged = True
+    while merged:
+        merged = False
+        for i in range(1, len(frames) - 2):
+            lo, hi = frames[i - 1] + 1, frames[i + 2] - 1
+            mid = (frames[i] + frames[i + 1]) / 2
+            for c in sorted(range(lo, hi + 1), key=lambda c: (abs(c - mid), c)):
+                trial_frames = [*frames[:i], c, *frames[i + 2 :]]
+                trial = fitted(trial_frames)
+                if trial.errors.max() <= tolerance:
+                    frames, best, merged = trial_frames, trial, True
+                    break
+            if merged:
+                break
+    return frames, best
+
+
 def select_keys(
     limit: LimitPositions,
     track: tuple[np.ndarray, np.ndarray, np.ndarray],
@@ -120,6 +147,7 @@ def select_keys(
         trial = fitted([j for j in frames if j != k])
         if trial.errors.max() <= tolerance:
             frames, best = [j for j in frames if j != k], trial
+    frames, best = _merge(frames, best, fitted, tolerance)
     if best.errors.max() > tolerance:  # every frame a key: the track itself, exactly
         best = Keys(np.arange(F), points.copy(), tension.copy(), normal.copy(), np.zeros(F))
     return best
