@@ -129,11 +129,44 @@ def test_an_occluder_crossing_does_not_break_the_track(surface):
     assert result.success, result.message
     assert err.max() < 0.5, err  # the occluded parts held near their course
     assert err[-1] < 0.15, err  # and the clear frame after it tracked as before
+    l2 = dataclasses.replace(FAST, penalty="l2", penalty_scale=0.05)
     plain = diffffd.track(
-        surface, film, settings=dataclasses.replace(FAST, penalty="l2", penalty_scale=0.05),
-        progress=False,
-    )  # fmt: skip
+        surface, film, settings=dataclasses.replace(l2, occluders=False), progress=False
+    )
     assert err.max() < 0.5 * _errors(plain, surface, 7).max()  # the occluder drags an L2 fit
+    masked = diffffd.track(surface, film, settings=l2, progress=False)
+    assert _errors(masked, surface, 7).max() < 0.5 * _errors(plain, surface, 7).max()
+
+
+def test_the_occluder_mask_covers_the_disc_where_the_texture_matches_it_too(surface):
+    """At the true pose the mask holds the whole disc, also where the texture under it
+    happens to match the disc's brightness (the hull), and little else."""
+    from diffffd._track.core import _Warp
+
+    film = make_film()
+    ref = film[0][:, :, None].astype(np.float64)
+    warp = _Warp(surface, ref, FAST)
+    yy, xx = np.mgrid[0:N, 0:N]
+    disc = (xx - 24) ** 2 + (yy - 22) ** 2 < 8.0**2
+    notch = disc & (xx > 24) & (np.abs(yy - 22) < 3)  # where the texture matches the disc
+    frame = np.where(disc & ~notch, 0.95, film[0])
+    fin = np.asarray(surface.evaluate(np.asarray(surface.mesh.points)), np.float64)
+    unit = np.array([[1.0, 0.0]])
+    hidden = warp.occluder_mask(frame[:, :, None], fin, unit)
+    assert hidden is not None
+    at = warp.pixels
+    assert hidden[(disc & ~notch).reshape(-1)[at]].mean() > 0.95
+    assert hidden[notch.reshape(-1)[at]].mean() > 0.9  # the hull fills the notch
+    near = ((xx - 24) ** 2 + (yy - 22) ** 2 < 12.0**2).reshape(-1)[at]
+    assert not hidden[~near].any()  # grown a few px, no further
+    assert (
+        warp.occluder_mask(
+            film[0][:, :, None].astype(np.float64),
+            np.asarray(fin, np.float64),
+            np.array([[1.0, 0.0]]),
+        )
+        is None
+    )
 
 
 TRUSTED_PX = 2.0  # the worst pixel of a frame reported fine (3.1 px without the hold)

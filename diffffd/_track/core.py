@@ -71,6 +71,9 @@ _KEYS = ("auto", "all")
 _DRAGGED = 1.0  # px: a frame's message says how far its fit dragged the untextured part
 _HIDDEN = 0.1  # a control point with more of its influence on outlier pixels is covered
 _OUTLIER = 0.02  # the smallest residual (intensity) that counts as an outlier (occluder)
+_BLOB = 64  # px: the smallest outlier blob at the predicted pose taken as an occluder
+_GROW = 3  # px: an occluder mask is grown this much (the prediction's error)
+_MASKED = 0.5  # a mask over more of the object than this is the prediction's failure: none
 
 
 def _positive(name: str, value, *, zero: bool = False) -> float:
@@ -122,6 +125,11 @@ class TrackSettings:
         texture: a control point whose seen texture pins it less than this fraction of the
             mesh's median (or than the noise alone) is not held
             (:class:`~diffffd._track.hold.Texture`).
+        occluders: before each frame's fit, mask the occluder out of the photometric term
+            (pixel weight 0): the object pixels whose residual at the predicted pose stands
+            out, without thin bands (a misaligned edge), each blob filled to its convex hull
+            (the parts of the texture that happen to match the occluder are hidden too) and
+            grown by ``_GROW`` px; the hold then also counts them as hidden.
 
     Examples:
         >>> settings = TrackSettings(levels=3, temporal=0.0)
@@ -151,6 +159,7 @@ class TrackSettings:
     fit_normal: bool = False
     hold: bool = True
     texture: float | int = 0.08
+    occluders: bool = True
 
     def __post_init__(self):
         lv = self.levels
@@ -170,6 +179,8 @@ class TrackSettings:
             raise FitError(f"`prior_points` must be a positive integer; got {pp!r}.")
         if not isinstance(self.hold, bool | np.bool_):
             raise FitError(f"`hold` must be True or False; got {self.hold!r}.")
+        if not isinstance(self.occluders, bool | np.bool_):
+            raise FitError(f"`occluders` must be True or False; got {self.occluders!r}.")
 
     def fit_keywords(self) -> dict:
         """The :func:`diffffd.fit_image` keywords of one frame's fit."""
@@ -487,7 +498,34 @@ class _Warp:
         self.control_confidence = self.texture.confidence()
         self.mesh_arrays = (np.asarray(mesh.points, np.float64), np.asarray(mesh.triangles))
 
-    def seen_fill(self, frame: np.ndarray, finest: np.ndarray, gain: np.ndarray):
+    def occluder_mask(self, frame: np.ndarray, finest: np.ndarray, gain: np.ndarray):
+        """``(P,)`` bool, the object pixels an occluder hides at the predicted positions
+        ``finest`` (see ``TrackSettings.occluders``), or ``None`` where none is found."""
+        from scipy import ndimage
+
+        r, valid = _pixel_residuals(self, frame, finest, gain)
+        med = float(np.median(r[valid])) if valid.any() else 0.0
+        spread = 1.4826 * float(np.median(np.abs(r[valid] - med))) if valid.any() else 0.0
+        out = valid & (r > max(med + 4.0 * spread, 4 * _OUTLIER))
+        h, w = self.shape
+        img = np.zeros(h * w, bool)
+        img[self.pixels] = out
+        disc = ndimage.generate_binary_structure(2, 1)
+        img = ndimage.binary_opening(img.reshape(h, w), structure=disc, iterations=2)
+        labels, n = ndimage.label(img)
+        if n == 0:
+            return None
+        sizes = np.bincount(labels.ravel(), minlength=n + 1)
+        mask = np.zeros((h, w), bool)
+        for k in np.flatnonzero(sizes[1:] >= _BLOB) + 1:
+            mask |= _hull(labels == k)
+        mask = ndimage.binary_dilation(mask, structure=disc, iterations=_GROW)
+        hidden = mask.reshape(-1)[self.pixels]
+        if not hidden.any() or hidden.mean() > _MASKED:
+            return None
+        return hidden
+
+    def seen_fill(self, frame: np.ndarray, finest: np.ndarray, gain: np.ndarray, hidden=None):
         """The filler of a frame, or ``None``: the control points that an occluder covers
         (more than ``_HIDDEN`` of their influence on pixels whose residual at the fitted
         positions ``finest`` stands out of the frame's noise) and that the pixels still seen
@@ -496,6 +534,8 @@ class _Warp:
         med = float(np.median(r[valid])) if valid.any() else 0.0
         spread = 1.4826 * float(np.median(np.abs(r[valid] - med))) if valid.any() else 0.0
         seen = valid & (r < max(med + 4.0 * spread, _OUTLIER))
+        if hidden is not None:
+            seen &= ~hidden
         conf = self.texture.confidence(seen)
         conf[self.texture.unseen(seen) <= _HIDDEN] = 1.0  # not covered: its data stands
         if not (conf < 0.5).any():
@@ -519,6 +559,23 @@ class _Warp:
             axis=1,
         )
         return vals, valid
+
+
+def _hull(blob: np.ndarray) -> np.ndarray:
+    """``blob`` (an ``(H, W)`` bool image of one component) filled to its convex hull."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    ys, xs = np.nonzero(blob)
+    y0, y1, x0, x1 = ys.min(), ys.max() + 1, xs.min(), xs.max() + 1
+    try:
+        eq = ConvexHull(np.stack([xs, ys], 1).astype(np.float64)).equations
+    except QhullError:  # a line of pixels: the blob itself
+        return blob
+    gy, gx = np.mgrid[y0:y1, x0:x1]
+    inside = (gx[..., None] * eq[:, 0] + gy[..., None] * eq[:, 1] + eq[:, 2] <= 1e-9).all(-1)
+    out = blob.copy()
+    out[y0:y1, x0:x1] |= inside
+    return out
 
 
 def _checked_surface_levels(surface: Surface, settings: TrackSettings) -> TrackSettings:
@@ -646,11 +703,16 @@ class _Context:
     settings: TrackSettings
 
 
-def _fit_frame(ctx: _Context, frame, start, gain, *, prior: bool, levels: int):
-    """One registration of ``frame`` to the reference from pose ``start``."""
+def _fit_frame(ctx: _Context, frame, start, gain, *, prior: bool, levels: int, hidden=None):
+    """One registration of ``frame`` to the reference from pose ``start``; ``hidden``: the
+    object pixels an occluder hides (weight 0)."""
     surface, warp, reference, settings = ctx.surface, ctx.warp, ctx.reference, ctx.settings
     kw = settings.fit_keywords()
     kw["levels"] = levels
+    if hidden is not None:
+        weights = np.ones(warp.shape)
+        weights.reshape(-1)[warp.pixels[hidden]] = 0.0
+        kw["pixel_weights"] = weights
     if prior and settings.temporal > 0 and warp.prior.size:
         target = _limit(surface, *start)[warp.prior]
         kw["landmarks"] = (warp.prior_rest, target)
@@ -679,7 +741,10 @@ def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None
         vals, valid = warp.sample(frame, _limit(surface, *start))
         if valid.sum() > 16:
             gain = _quantile_gain(warp.values[valid], vals[valid])
-    fit = _fit_frame(ctx, frame, start, gain, prior=prior, levels=levels)
+    hidden = None
+    if settings.occluders:
+        hidden = warp.occluder_mask(frame, _limit(surface, *start), gain)
+    fit = _fit_frame(ctx, frame, start, gain, prior=prior, levels=levels, hidden=hidden)
     pose = (fit.points, fit.tension, fit.normal)
     ok = _solved(fit)
     if settings.gain and ok:
@@ -688,7 +753,7 @@ def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None
             new = _robust_gain(warp.values[valid], vals[valid], gain)
             if np.abs(new - gain).max() > settings.gain_refit:
                 gain = new
-                fit = _fit_frame(ctx, frame, pose, gain, prior=prior, levels=1)
+                fit = _fit_frame(ctx, frame, pose, gain, prior=prior, levels=1, hidden=hidden)
                 pose = (fit.points, fit.tension, fit.normal)
                 ok = _solved(fit)
     if not np.all(np.isfinite(pose[0])):
@@ -696,7 +761,7 @@ def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None
     dragged = 0.0
     fill = None  # the parts an occluder covers and nothing seen holds follow the others
     if warp.texture is not None:
-        fill = warp.seen_fill(frame, _limit(surface, *pose), gain)
+        fill = warp.seen_fill(frame, _limit(surface, *pose), gain, hidden)
     if fill is not None:
         held = fill(pose[0])
         dragged = float(np.linalg.norm(held - pose[0], axis=1).max())
