@@ -36,6 +36,10 @@ tracked outwards from the reference: ``reference + 1, ..., F - 1``, then
    the fit had dragged them is said in the frame's message when above 1 px. Points no
    occluder covers keep what their data say, however weak. Limit: the motion of a hidden
    region without texture is a guess (the continuation of its surroundings').
+6. **Occluder mask** (``settings.occluders``): before the fit, the object pixels whose
+   residual at the predicted pose stands out (a blob, filled to its convex hull, grown a few
+   px) get weight 0 in the fit and count as hidden for the hold, so a part of the texture that
+   happens to look like the occluder is not dragged along with it.
 
 Once every frame is tracked, the control point trajectories are smoothed robustly across all
 frames (``smoothing``; :mod:`diffffd._track.smooth`): per-frame noise and the jumps of points
