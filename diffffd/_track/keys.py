@@ -35,7 +35,8 @@ from diffffd._keyframes import hermite_weights
 
 __all__ = ["Keys", "select_keys", "fit_keys", "LimitPositions"]
 
-#: ``limit(points (n, 2), tension (k,), normal (k,)) -> (N, 2)`` finest limit positions.
+#: ``limit(points (n, 2), tension (k,), normal (k,)) -> (N, 2)`` finest limit positions
+#: (linear in ``points`` for a fixed tension and normal, as a surface's limit map is).
 LimitPositions = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -75,14 +76,22 @@ def fit_keys(keys, track, times, method: str, limit: LimitPositions, tracked) ->
         sol, *_ = np.linalg.lstsq(W, flat, rcond=None)
         return sol.reshape(keys.size, *values.shape[1:])
 
-    kp, kt, kn = lsq(points), np.exp(lsq(np.log(tension))), lsq(normal)
+    kp = lsq(points)
     played_p = np.einsum("fk,knd->fnd", W, kp)
-    played_t = np.exp(W @ np.log(kt)) if kt.shape[1] else tension[:, :0]
-    played_n = W @ kn if kn.shape[1] else normal[:, :0]
-    errors = np.zeros(F)
-    for i in range(F):
-        fin = limit(played_p[i], played_t[i], played_n[i])
-        errors[i] = float(np.sqrt(np.max(np.sum((fin - tracked[i]) ** 2, axis=1))))
+    # Tension and normal the same in every frame (not tracked): the keys and the playback
+    # keep them exactly (the playback weights sum to 1), the limit is then linear in the
+    # points, and the playback's limit positions are the weights times the keys'.
+    fixed = bool(np.all(tension == tension[:1]) and np.all(normal == normal[:1]))
+    if fixed:
+        kt, kn = np.repeat(tension[:1], keys.size, 0), np.repeat(normal[:1], keys.size, 0)
+        fins = np.stack([limit(kp[j], tension[0], normal[0]) for j in range(keys.size)])
+        played = np.einsum("fk,knd->fnd", W, fins)
+    else:
+        kt, kn = np.exp(lsq(np.log(tension))), lsq(normal)
+        played_t = np.exp(W @ np.log(kt)) if kt.shape[1] else tension[:, :0]
+        played_n = W @ kn if kn.shape[1] else normal[:, :0]
+        played = np.stack([limit(played_p[i], played_t[i], played_n[i]) for i in range(F)])
+    errors = np.sqrt(np.max(np.sum((played - tracked) ** 2, axis=2), axis=1))
     return Keys(keys, kp, kt, kn, errors)
 
 
