@@ -129,11 +129,44 @@ def test_an_occluder_crossing_does_not_break_the_track(surface):
     assert result.success, result.message
     assert err.max() < 0.5, err  # the occluded parts held near their course
     assert err[-1] < 0.15, err  # and the clear frame after it tracked as before
+    l2 = dataclasses.replace(FAST, penalty="l2", penalty_scale=0.05)
     plain = diffffd.track(
-        surface, film, settings=dataclasses.replace(FAST, penalty="l2", penalty_scale=0.05),
-        progress=False,
-    )  # fmt: skip
+        surface, film, settings=dataclasses.replace(l2, occluders=False), progress=False
+    )
     assert err.max() < 0.5 * _errors(plain, surface, 7).max()  # the occluder drags an L2 fit
+    masked = diffffd.track(surface, film, settings=l2, progress=False)
+    assert _errors(masked, surface, 7).max() < 0.5 * _errors(plain, surface, 7).max()
+
+
+def test_the_occluder_mask_covers_the_disc_where_the_texture_matches_it_too(surface):
+    """At the true pose the mask holds the whole disc, also where the texture under it
+    happens to match the disc's brightness (the hull), and little else."""
+    from diffffd._track.core import _Warp
+
+    film = make_film()
+    ref = film[0][:, :, None].astype(np.float64)
+    warp = _Warp(surface, ref, FAST)
+    yy, xx = np.mgrid[0:N, 0:N]
+    disc = (xx - 24) ** 2 + (yy - 22) ** 2 < 8.0**2
+    notch = disc & (xx > 24) & (np.abs(yy - 22) < 3)  # where the texture matches the disc
+    frame = np.where(disc & ~notch, 0.95, film[0])
+    fin = np.asarray(surface.evaluate(np.asarray(surface.mesh.points)), np.float64)
+    unit = np.array([[1.0, 0.0]])
+    hidden = warp.occluder_mask(frame[:, :, None], fin, unit)
+    assert hidden is not None
+    at = warp.pixels
+    assert hidden[(disc & ~notch).reshape(-1)[at]].mean() > 0.95
+    assert hidden[notch.reshape(-1)[at]].mean() > 0.9  # the hull fills the notch
+    near = ((xx - 24) ** 2 + (yy - 22) ** 2 < 12.0**2).reshape(-1)[at]
+    assert not hidden[~near].any()  # grown a few px, no further
+    assert (
+        warp.occluder_mask(
+            film[0][:, :, None].astype(np.float64),
+            np.asarray(fin, np.float64),
+            np.array([[1.0, 0.0]]),
+        )
+        is None
+    )
 
 
 TRUSTED_PX = 2.0  # the worst pixel of a frame reported fine (3.1 px without the hold)
@@ -385,3 +418,36 @@ def test_track_cli_makes_a_mesh_and_the_scene_animates(tmp_path, capsys):
     assert len(film_back) == 6 and film_back.fps == pytest.approx(8, rel=0.1)
     inside = film_back.frames[:, 20:28, 20:28]
     assert np.allclose(inside, 0.5, atol=0.02)  # the grey picture, not the reference
+
+
+def test_merge_search_keeps_fewer_keys_than_greedy_within_tolerance(monkeypatch):
+    """A wiggly 40-frame course: the merge search beats greedy insertion and pruning, and the
+    keys it keeps hold the tolerance when the scene's Keyframes play them."""
+    from diffffd._track import keys as keys_mod
+
+    F = 40
+    rng = np.random.default_rng(17)
+    f, ph, a = rng.uniform(0.5, 3, 3), rng.uniform(0, 6, 3), rng.uniform(1, 4, 3)
+    u = np.arange(F) / (F - 1)
+    x = sum(a[i] * np.sin(2 * np.pi * f[i] * u + ph[i]) for i in range(3))
+    rest = np.array([[0.0, 0.0], [10.0, 0.0], [0.0, 10.0]])
+    points = rest + np.stack([x, 0.5 * x], 1)[:, None, :] * np.array([[1.0], [-1.0], [0.5]])
+    points = points + 0.02 * rng.normal(size=points.shape)
+    zeros, times = np.zeros((F, 0)), np.arange(F) / 24.0
+
+    def limit(p, _t, _n):
+        return p
+
+    tol = 0.1
+    merged = keys_mod.select_keys(limit, (points, zeros, zeros), times, tolerance=tol)
+    monkeypatch.setattr(keys_mod, "_merge", lambda frames, best, fitted, tolerance: (frames, best))
+    greedy = keys_mod.select_keys(limit, (points, zeros, zeros), times, tolerance=tol)
+    assert merged.frames[0] == 0 and merged.frames[-1] == F - 1
+    assert merged.frames.size < greedy.frames.size
+    mesh = diffffd.ControlMesh(rest, [[0, 1, 2]])
+    keyed = zip(merged.points, merged.frames, strict=True)
+    poses = [diffffd.Pose(p, time=float(times[i])) for p, i in keyed]
+    played = diffffd.Keyframes(mesh, poses, method="cubic").sample(times).points
+    worst = float(np.linalg.norm(played - points, axis=2).max())
+    assert worst <= tol + 1e-9
+    assert np.isclose(worst, merged.errors.max())

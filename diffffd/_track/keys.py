@@ -13,9 +13,14 @@ per-frame noise instead of inheriting its frame's, and fewer keys hold the toler
 
 How the times are chosen: the first and last frames are keys; then, greedily, the frame with
 the largest error becomes a key until every frame is within the tolerance; then a pruning pass
-drops each key whose removal keeps every frame within it. Every step measures the very
-playback the scene will play, so the tolerance holds by construction (the tests check it
-independently through the scene). Small, but not proven minimal.
+drops each key whose removal keeps every frame within it; then a **merge search** (a local
+search over key placements, which a greedy insertion order cannot do) tries to replace each
+pair of neighbouring inner keys by one key anywhere between their neighbours (nearest the
+pair first), and keeps the first placement within the tolerance, until no pair merges. The
+least-squares keys couple every frame, so the error of a placement is not a sum over
+segments and an exact dynamic programme over key times does not apply; every step instead
+measures the very playback the scene will play, so the tolerance holds by construction (the
+tests check it independently through the scene). Small, but not proven minimal.
 """
 
 from __future__ import annotations
@@ -30,7 +35,8 @@ from diffffd._keyframes import hermite_weights
 
 __all__ = ["Keys", "select_keys", "fit_keys", "LimitPositions"]
 
-#: ``limit(points (n, 2), tension (k,), normal (k,)) -> (N, 2)`` finest limit positions.
+#: ``limit(points (n, 2), tension (k,), normal (k,)) -> (N, 2)`` finest limit positions
+#: (linear in ``points`` for a fixed tension and normal, as a surface's limit map is).
 LimitPositions = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 
@@ -70,15 +76,45 @@ def fit_keys(keys, track, times, method: str, limit: LimitPositions, tracked) ->
         sol, *_ = np.linalg.lstsq(W, flat, rcond=None)
         return sol.reshape(keys.size, *values.shape[1:])
 
-    kp, kt, kn = lsq(points), np.exp(lsq(np.log(tension))), lsq(normal)
+    kp = lsq(points)
     played_p = np.einsum("fk,knd->fnd", W, kp)
-    played_t = np.exp(W @ np.log(kt)) if kt.shape[1] else tension[:, :0]
-    played_n = W @ kn if kn.shape[1] else normal[:, :0]
-    errors = np.zeros(F)
-    for i in range(F):
-        fin = limit(played_p[i], played_t[i], played_n[i])
-        errors[i] = float(np.sqrt(np.max(np.sum((fin - tracked[i]) ** 2, axis=1))))
+    # Tension and normal the same in every frame (not tracked): the keys and the playback
+    # keep them exactly (the playback weights sum to 1), the limit is then linear in the
+    # points, and the playback's limit positions are the weights times the keys'.
+    fixed = bool(np.all(tension == tension[:1]) and np.all(normal == normal[:1]))
+    if fixed:
+        kt, kn = np.repeat(tension[:1], keys.size, 0), np.repeat(normal[:1], keys.size, 0)
+        fins = np.stack([limit(kp[j], tension[0], normal[0]) for j in range(keys.size)])
+        played = np.einsum("fk,knd->fnd", W, fins)
+    else:
+        kt, kn = np.exp(lsq(np.log(tension))), lsq(normal)
+        played_t = np.exp(W @ np.log(kt)) if kt.shape[1] else tension[:, :0]
+        played_n = W @ kn if kn.shape[1] else normal[:, :0]
+        played = np.stack([limit(played_p[i], played_t[i], played_n[i]) for i in range(F)])
+    errors = np.sqrt(np.max(np.sum((played - tracked) ** 2, axis=2), axis=1))
     return Keys(keys, kp, kt, kn, errors)
+
+
+def _merge(frames: list, best: Keys, fitted, tolerance: float) -> tuple[list, Keys]:
+    """Replace neighbouring inner keys ``frames[i], frames[i + 1]`` by one key between
+    ``frames[i - 1]`` and ``frames[i + 2]`` while such a placement keeps the tolerance."""
+    if best.errors.max() > tolerance:
+        return frames, best
+    merged = True
+    while merged:
+        merged = False
+        for i in range(1, len(frames) - 2):
+            lo, hi = frames[i - 1] + 1, frames[i + 2] - 1
+            mid = (frames[i] + frames[i + 1]) / 2
+            for c in sorted(range(lo, hi + 1), key=lambda c: (abs(c - mid), c)):
+                trial_frames = [*frames[:i], c, *frames[i + 2 :]]
+                trial = fitted(trial_frames)
+                if trial.errors.max() <= tolerance:
+                    frames, best, merged = trial_frames, trial, True
+                    break
+            if merged:
+                break
+    return frames, best
 
 
 def select_keys(
@@ -120,6 +156,7 @@ def select_keys(
         trial = fitted([j for j in frames if j != k])
         if trial.errors.max() <= tolerance:
             frames, best = [j for j in frames if j != k], trial
+    frames, best = _merge(frames, best, fitted, tolerance)
     if best.errors.max() > tolerance:  # every frame a key: the track itself, exactly
         best = Keys(np.arange(F), points.copy(), tension.copy(), normal.copy(), np.zeros(F))
     return best
