@@ -25,6 +25,7 @@ __all__ = [
     "write_puppet_animation",
     "puppet_render_settings",
     "write_puppet_fit",
+    "open_puppet",
 ]
 
 
@@ -209,3 +210,18 @@ def write_puppet_fit(
         write_image(outputs.stage(diff_path), _difference(frame, picture))
         save_puppet(out, fitted)
     return result, [out, warped_path, diff_path]
+
+
+def open_puppet(path: str | os.PathLike, *, n_points: int = 120, levels: int = 3) -> Puppet:
+    """The puppet of ``path``: a puppet scene (format 2.0, or a 1.x scene as a one-part
+    puppet) loaded, or a layered picture (``.ora``, ``.psd``, a folder of pictures) made into
+    one part per layer, meshed from its alpha (``n_points``, ``levels``: what
+    :func:`~diffffd.puppet_from_layers` takes)."""
+    from diffffd._io.layers import read_layers
+    from diffffd._io.puppetfile import load_puppet
+    from diffffd._puppet import puppet_from_layers
+
+    path = Path(path)
+    if path.suffix.lower() == ".json":
+        return load_puppet(path)
+    return puppet_from_layers(read_layers(path), n_points=n_points, levels=levels)

@@ -6,7 +6,15 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-__all__ = ["add_edit_parser", "run_edit", "open_document", "build_app", "check_edit_paths"]
+__all__ = [
+    "add_edit_parser",
+    "run_edit",
+    "open_document",
+    "build_app",
+    "check_edit_paths",
+    "is_puppet_input",
+    "open_puppet_document",
+]
 
 #: Pixels above which the editor warns that the picture is large (each pose renders it).
 LARGE_PICTURE_PIXELS = 4096 * 4096
@@ -100,6 +108,8 @@ def open_document(
     src = Path(input_path)
     if not src.exists():
         raise FileNotFoundError(f"{src}: no such file")
+    if is_puppet_input(src):  # a layered picture or a 2.0 scene: the puppet editor
+        return open_puppet_document(src, levels=levels)
     if src.suffix.lower() == ".json":
         scene = load_scene_or_mesh(src)
         image_path = Path(image) if image else scene.image
@@ -139,6 +149,33 @@ def open_document(
     doc = Document(image=img, image_path=Path(image_path).resolve(), levels=lv, state=state)
     if state.mesh is not None:
         doc.surface()  # a mesh without a valid surface is refused here (exit 2)
+    return doc, output
+
+
+def is_puppet_input(src: Path) -> bool:
+    """Whether ``src`` opens as a puppet: a folder, an ``.ora``/``.psd`` file or a 2.0 scene."""
+    from diffffd._io.puppetfile import is_puppet_file
+
+    suffix = src.suffix.lower()
+    return src.is_dir() or suffix in (".ora", ".psd") or (suffix == ".json" and is_puppet_file(src))
+
+
+def open_puppet_document(src: Path, *, levels: int | None = None):
+    """``(PuppetDocument, default output path)`` of a layered picture (made into a puppet as
+    :func:`diffffd._commands.puppet.open_puppet` makes it) or a 2.0 scene."""
+    from diffffd import DiffffdError
+    from diffffd._commands.puppet import open_puppet
+    from diffffd._editor.puppetdoc import puppet_document
+
+    if levels is not None and not 0 <= levels <= 8:
+        raise DiffffdError(f"--levels must be in [0, 8]; got {levels}.")
+    puppet = open_puppet(src, levels=3 if levels is None else levels)
+    if src.suffix.lower() == ".json":
+        output = src
+    else:
+        output = src.parent / f"{src.name.rsplit('.', 1)[0]}.scene.json"
+    doc = puppet_document(puppet, path=src, levels=levels)
+    doc.surface()
     return doc, output
 
 

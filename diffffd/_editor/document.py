@@ -83,6 +83,11 @@ class State:
     #: Edges ``(a, b)``, ``a < b``, connected or flipped by hand: Add and Triangulate keep
     #: them (:mod:`diffffd._editor.constraints`); saved
     constraints: tuple[tuple[int, int], ...] = ()
+    #: A puppet's editor (:mod:`diffffd._editor.puppetdoc`): the puppet (its other parts,
+    #: bindings, draw order, order keys) and the name of the part this state edits; None: a
+    #: one-part document
+    puppet: Any = None
+    active: str | None = None
 
 
 def _frozen(a, dtype=np.float64) -> np.ndarray:

@@ -164,6 +164,18 @@ OPS: dict[str, dict[str, tuple]] = {
         "points": ("xy", MAX_CLICK_POINTS),
         "outline": ("loops", 100, MAX_POLYLINE),
     },
+    # puppets (diffffd._editor.puppetdoc): the active part; a part's visibility, parent and
+    # clip ("": none); a step up (+) or down (-) the draw order; an order key at the time shown
+    "part_select": {"name": ("str", 200)},
+    "part_set": {
+        "name": ("str", 200),
+        "visible": ("bool",),
+        "parent": ("str", 200),
+        "clip": ("str", 200),
+    },
+    "part_move": {"name": ("str", 200), "step": ("int", -1000, 1000)},
+    "order_key": {},
+    "delete_order_key": {"time": ("num", 0.0, 1e5)},
 }
 
 # Fields that may be left out (with their default).
@@ -176,6 +188,7 @@ OPTIONAL: dict[str, dict[str, Any]] = {
     "cancel": {"id": 0},
     "fit": {"landmarks": [], "max_steps": 100},
     "triangulate": {"pin_border": False},
+    "part_set": {"visible": None, "parent": None, "clip": None},
 }
 
 

@@ -65,6 +65,7 @@ from diffffd._editor.protocol import (
     topology_frame,
 )
 from diffffd._editor.selection import move_selection, rest_ghosts
+from diffffd._editor.puppetdoc import PART_OPS, part_edit
 
 __all__ = [
     "EditorApp",
@@ -346,6 +347,7 @@ class EditorApp:
             Route("/static/{path:path}", self.static_file),
             Route("/api/document", self.api_document),
             Route("/api/image", self.api_image),
+            Route("/api/frame", self.api_frame),
             WebSocketRoute("/ws", self.websocket),
         ]
         self.starlette = Starlette(routes=routes, lifespan=self.lifespan)
@@ -474,9 +476,28 @@ class EditorApp:
         if not self._authorized(request):
             return PlainTextResponse("forbidden", 403)
         headers = self._headers(request)
+        if self.document.image is not getattr(self, "_png_of", self.document.image):
+            working = working_picture(self.document.image, self.limits.working_pixels)
+            self.image_png = png_bytes(working)  # a puppet's active part changed
+        self._png_of = self.document.image
         h, w = self.document.image.shape[:2]
         headers["X-Diffffd-Size"] = f"{w} {h}"  # the picture's own size (the PNG may be smaller)
         return Response(self.image_png, media_type="image/png", headers=headers)
+
+    async def api_frame(self, request: Request):
+        """A puppet's composited canvas (PNG, straight RGBA) at the time shown, the active
+        part in its current pose: the frame :func:`diffffd.render_puppet` makes."""
+        if not self._authorized(request):
+            return PlainTextResponse("forbidden", 403)
+        d = self.document
+        if not hasattr(d, "frame"):
+            return PlainTextResponse("this document is not a puppet", 404)
+        async with self.lock:
+            state = d.settled()
+        frame = await asyncio.to_thread(d.frame, state)
+        headers = self._headers(request)
+        headers["X-Diffffd-Version"] = str(d.version)
+        return Response(png_bytes(frame), media_type="image/png", headers=headers)
 
     # -- WebSocket --------------------------------------------------------------------------
     def _origin_ok(self, origin: str | None) -> bool:
@@ -724,6 +745,9 @@ class EditorApp:
             "jobs": dict.fromkeys(self.jobs, "running"),
             "job_ids": {name: job.id for name, job in self.jobs.items()},
         }
+        if hasattr(d, "parts_json"):  # a puppet: its parts panel, and which picture is shown
+            msg["parts"] = d.parts_json()
+            msg["picture"] = d.state.active
         if doc:
             msg["doc"] = d.to_json()
         return msg
@@ -897,6 +921,8 @@ class EditorApp:
             self.net_note = note
         elif op == "fix_tag":
             d.fix_tag(f["vertex"])
+        elif op in PART_OPS:  # a puppet's parts panel (diffffd._editor.puppetdoc)
+            part_edit(d, op, f)
         else:  # pragma: no cover (OPS and this switch disagree)
             raise EditorError(f"op {op!r} is not handled.")
 
@@ -963,7 +989,9 @@ class EditorApp:
     def _write(self, path: Path, what, mesh_only: bool) -> None:
         from diffffd._io.meshfile import save_mesh, save_scene
 
-        if not mesh_only and not os.path.isfile(self.document.image_path):
+        if not mesh_only and hasattr(self.document, "parts_json"):  # a puppet: scene 2.0
+            from diffffd._io.puppetfile import save_puppet as save_scene
+        elif not mesh_only and not os.path.isfile(self.document.image_path):
             raise EditorError(
                 f"the picture {self.document.image_path} was moved or deleted, and the scene "
                 "names it: put it back before saving (the unsaved work stays in the recovery "
@@ -1211,6 +1239,8 @@ class EditorApp:
         from diffffd._scene import playback_times
 
         out, frames, new = plan
+        if hasattr(self.document, "parts_json"):  # a puppet: diffffd animate's film writer
+            return self._export_puppet(state, f, plan, progress)
         scene = self.document.scene(state)  # with the document's playback
         playback = playback_with(scene, **({} if f["fps"] is None else {"fps": f["fps"]}))
         keys = self.document.keyframes(state)  # refuses a scene without keys before any work
@@ -1247,6 +1277,36 @@ class EditorApp:
             f"wrote {self.root.show(result.path)}: {result.n_frames} frames at {playback.fps:g} fps"
         )
         return said + (f"; note: {note}" if note else "")
+
+    def _export_puppet(self, state, f: dict, plan, progress) -> str:
+        """A puppet's film, by the job ``diffffd animate`` runs on its saved scene 2.0
+        (:func:`~diffffd._commands.puppet.write_puppet_animation`)."""
+        from diffffd._commands.puppet import write_puppet_animation
+        from diffffd._puppet import puppet_times
+        from diffffd._scene import Playback
+
+        out, frames, new = plan
+        if frames is None:
+            raise EditorError("a puppet exports as a film (.gif, .mp4, frames/); not as glTF.")
+        puppet = self.document.scene(state)
+        pb = puppet.playback or Playback()
+        if f["fps"] is not None:
+            pb = dataclasses.replace(pb, fps=f["fps"])
+        total = len(puppet_times(puppet, pb))
+        progress(0, total, "rendering")
+        try:
+            result = write_puppet_animation(
+                out,
+                puppet,
+                playback=pb,
+                progress=False,
+                on_frame=lambda i: progress(i + 1, total, "rendering"),
+            )
+        except BaseException:
+            _remove_frames(frames, remove_folder=new)
+            raise
+        self.root.written.add(out)
+        return f"wrote {self.root.show(result.path)}: {result.n_frames} frames at {pb.fps:g} fps"
 
     def _fit(self, state, f: dict, plan, progress):
         """Fit by the job ``diffffd fit`` runs (:func:`~diffffd._commands.fit.fit_scene`,

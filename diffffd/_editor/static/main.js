@@ -9,6 +9,7 @@ import { Tools } from './tools.js';
 import { Timeline } from './timeline.js';
 import { NetEdit } from './netedit.js';
 import { Preview } from './preview.js';
+import { Parts } from './parts.js';
 
 const $ = (id) => document.getElementById(id);
 const token = new URLSearchParams(location.search).get('token') || '';
@@ -94,6 +95,9 @@ async function start() {
   S.size = ok ? own : [img.naturalWidth, img.naturalHeight];
   drawer.setImage(img, S.size);
   drawer.setSize(S.size[0], S.size[1]);
+  hooks.parts = new Parts(net, token, {  // a puppet's parts panel (hidden for one picture)
+    hooks, onPicture: (pic) => { drawer.setImage(pic, S.size); redraw(); } });
+  $('order-key').addEventListener('click', () => net.send('order_key'));
 
   const layout = () => {
     const box = $('stage').getBoundingClientRect();
