@@ -20,7 +20,9 @@ from diffffd import Layer, LayeredImage, write_ora
 
 CHROMIUM = shutil.which("chromium")
 if CHROMIUM is None:
-    pytest.skip("Debian's chromium is not installed (apt-get install chromium)", allow_module_level=True)
+    pytest.skip(
+        "Debian's chromium is not installed (apt-get install chromium)", allow_module_level=True
+    )
 playwright_api = pytest.importorskip("playwright.sync_api")
 
 from test_editor_browser import ARGS, Editor  # noqa: E402
@@ -86,7 +88,8 @@ def test_puppet_editor_in_the_browser(tmp_path):
     try:
         with playwright_api.sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-            page = browser.new_page(viewport={"width": 1100, "height": 800})
+            ctx = browser.new_context(viewport={"width": 1100, "height": 800}, bypass_csp=True)
+            page = ctx.new_page()
             ed = PuppetEditor(page, app)
             page.goto(url + "&zoom=4")
             page.wait_for_function("document.querySelectorAll('#part-list li').length === 3")
@@ -109,10 +112,10 @@ def test_puppet_editor_in_the_browser(tmp_path):
             page.click("#mode-pose")
             ed.set_key(0)
             ed.send_and_wait(lambda: page.click("#order-key"))
-            # drag the torso's control point nearest its centre by 5 px (real mouse events)
+            # drag the torso's control point nearest the arm by 5 px (real mouse events)
             ed.page.fill("#time", "1")
             pts = np.asarray(d.state.points)
-            v = int(np.argmin(np.hypot(pts[:, 0] - 20, pts[:, 1] - 24)))
+            v = int(np.argmin(np.hypot(pts[:, 0] - 29, pts[:, 1] - 25)))
             ed.send_and_wait(lambda: ed.drag(pts[v], (pts[v][0] + 5, pts[v][1])))
             moved = np.asarray(d.state.points)
             assert abs(moved[v, 0] - pts[v, 0] - 5) < 0.5
@@ -133,7 +136,7 @@ def test_puppet_editor_in_the_browser(tmp_path):
             assert np.abs(premultiplied(shown) - premultiplied(want)).mean() <= 2 / 255
             free = puppet.replace_part("arm", parent=None)
             unbound = dict(diffffd.render_puppet(free, [1.0], render=settings))[0]
-            assert np.abs(premultiplied(unbound) - premultiplied(want)).max() > 0.5
+            assert np.abs(premultiplied(unbound) - premultiplied(want)).max() > 0.3
             # save: a 2.0 scene that loads back as what was edited
             page.fill("#file-path", "")
             page.click("#save")

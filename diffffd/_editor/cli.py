@@ -55,10 +55,16 @@ def add_edit_parser(sub):
             "--image) or on SCENE.json. Serves a page on 127.0.0.1 only and prints its URL, "
             "with a per-run secret token, as the first line of standard output. Ctrl-C stops "
             "it (a second Ctrl-C at once); unsaved work is kept in OUT.recovery.json and "
-            "offered at the next start. Paths typed in the page stay inside the root folder."
+            "offered at the next start. Paths typed in the page stay inside the root folder. "
+            "A layered picture (.ora, .psd, a folder of layers) or a puppet scene (format 2.0) "
+            "opens as a puppet, one part active, with a Parts panel; Save writes a 2.0 scene."
         ),
     )
-    p.add_argument("input", metavar="IMAGE|MESH.json|SCENE.json", help="what to edit")
+    p.add_argument(
+        "input",
+        metavar="IMAGE|MESH.json|SCENE.json|LAYERED",
+        help="what to edit (LAYERED: .ora, .psd or a folder of layers)",
+    )
     p.add_argument("--image", default=None, help="source image (for a mesh file, or to override)")
     p.add_argument(
         "-o",

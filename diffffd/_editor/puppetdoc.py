@@ -189,9 +189,7 @@ class PuppetDocument(Document):
         parts = []
         for n in order:
             p: Part = puppet.parts[puppet.index(n)]
-            parts.append(
-                {"name": n, "visible": p.visible, "parent": p.parent, "clip": p.clip}
-            )
+            parts.append({"name": n, "visible": p.visible, "parent": p.parent, "clip": p.clip})
         keys = [{"time": k.time, "order": list(k.order)} for k in puppet.order_keys]
         return {"active": s.active, "parts": parts, "order_keys": keys}
 
@@ -207,6 +205,15 @@ class PuppetDocument(Document):
         pb = s.playback if s.playback is not None else Playback()
         render = RenderSettings(background=None, antialias=pb.antialias)
         return dict(render_puppet(puppet, [s.time], render=render))[0]
+
+    def load_scene(self, scene) -> State:
+        """Replace the document by a loaded puppet (undoable; e.g. a recovery file), its top
+        part active."""
+        if not isinstance(scene, Puppet):
+            raise EditorError("a puppet document opens puppet scenes (format 2.0) only.")
+        state = part_state(scene, scene.names[-1])
+        self.surface(state.mesh)
+        return self.commit(state)
 
     def scene(self, state: State | None = None):
         """The puppet to save (scene 2.0)."""
@@ -235,7 +242,9 @@ def part_edit(document: Document, op: str, f: dict) -> None:
     """Apply a page's part op (``part_select``, ``part_set``, ``part_move``, ``order_key``,
     ``delete_order_key``; fields as :data:`diffffd._editor.protocol.OPS` checks them)."""
     if not isinstance(document, PuppetDocument):
-        raise EditorError(f"{op}: this document is one picture, not a puppet; open a layered picture.")
+        raise EditorError(
+            f"{op}: this document is one picture, not a puppet; open a layered picture."
+        )
     if op == "part_select":
         document.select_part(f["name"])
     elif op == "part_set":

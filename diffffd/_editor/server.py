@@ -64,8 +64,8 @@ from diffffd._editor.protocol import (
     pose_frame,
     topology_frame,
 )
-from diffffd._editor.selection import move_selection, rest_ghosts
 from diffffd._editor.puppetdoc import PART_OPS, part_edit
+from diffffd._editor.selection import move_selection, rest_ghosts
 
 __all__ = [
     "EditorApp",
@@ -416,6 +416,8 @@ class EditorApp:
             return
         from diffffd._io.meshfile import save_scene
 
+        if hasattr(doc, "parts_json"):  # a puppet: a 2.0 scene
+            from diffffd._io.puppetfile import save_puppet as save_scene
         save_scene(self.recovery, doc.scene(state))
         self._recovery_version = version
         self._wrote_recovery = True
@@ -932,6 +934,15 @@ class EditorApp:
         held: the document is not touched)."""
         from diffffd._io.meshfile import load_scene_or_mesh
 
+        if hasattr(self.document, "parts_json"):  # a puppet: its 2.0 scenes (a recovery file)
+            from diffffd._io.puppetfile import is_puppet_file, load_puppet
+
+            if not is_puppet_file(check_regular(path)):
+                raise EditorError(
+                    f"{self.root.show(path)} is not a puppet scene (format 2.0); this editor "
+                    "edits a puppet: start `diffffd edit FILE` for a one-picture scene."
+                )
+            return load_puppet(path)
         if path.suffix.lower() != ".json":
             raise EditorError(f"open a .json mesh or scene file; got {self.root.show(path)!r}.")
         scene = load_scene_or_mesh(check_regular(path))
@@ -1226,6 +1237,8 @@ class EditorApp:
     def _open_job(self, state, f: dict, plan, progress):
         progress(0, 1, f"reading {self.root.show(plan)}")
         scene = self._load(plan)
+        if not hasattr(scene, "mesh"):  # a puppet
+            return scene
         self.document.surface(scene.mesh)
         return scene
 
