@@ -116,7 +116,19 @@ def test_puppet_editor_in_the_browser(tmp_path):
             ed.page.fill("#time", "1")
             pts = np.asarray(d.state.points)
             v = int(np.argmin(np.hypot(pts[:, 0] - 29, pts[:, 1] - 25)))
-            ed.send_and_wait(lambda: ed.drag(pts[v], (pts[v][0] + 5, pts[v][1])))
+            ed.composited()  # the composite is current; while the mouse drags, it follows
+            page.wait_for_function("!window.__diffffd.parts.busy")
+            n0 = page.evaluate("window.__diffffd.puppetFrames")
+            before = d.version
+            m = page.mouse
+            m.move(*ed.screen(*pts[v]))
+            m.down()
+            for k in range(1, 7):
+                m.move(*ed.screen(pts[v][0] + 5 * k / 6, pts[v][1]))
+            page.wait_for_function(f"window.__diffffd.puppetFrames > {n0}", timeout=120_000)
+            assert d.dragging()
+            m.up()
+            page.wait_for_function(f"window.__diffffd.version > {before}", timeout=60_000)
             moved = np.asarray(d.state.points)
             assert abs(moved[v, 0] - pts[v, 0] - 5) < 0.5
             ed.set_key(1)

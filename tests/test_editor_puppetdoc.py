@@ -132,3 +132,18 @@ def test_saved_puppet_reopens_and_recovers(ora, tmp_path):
     assert names(fresh) == ["back", "arm", "torso"]
     with pytest.raises(EditorError, match="not a puppet scene"):
         fresh_app._load(ora)
+
+
+def test_new_mesh_of_the_active_part_keeps_the_puppet(ora, tmp_path):
+    doc, _ = open_document(str(ora), levels=2)
+    part_edit(doc, "part_select", {"name": "torso"})
+    doc.auto_mesh(n_points=12, pin_border=False)  # a fresh state of the new mesh
+    assert doc.state.active == "torso" and doc.puppet.names == ("back", "torso", "arm")
+    mesh = doc.puppet.parts[1].mesh
+    assert mesh is doc.state.mesh
+    rest = doc.positions()  # the new mesh's rest surface lies on the torso's own pixels
+    torso = doc.puppet.parts[1]
+    x, y = np.round(rest.mean(axis=0)).astype(int)
+    assert torso.image[y - torso.offset[1], x - torso.offset[0], 3] == 1
+    saved = diffffd.load_puppet(doc.save(tmp_path / "m.json"))
+    np.testing.assert_array_equal(saved.parts[1].mesh.points, mesh.points)

@@ -83,6 +83,10 @@ class PuppetDocument(Document):
         self.image = self._pictures[key]
 
     def commit(self, new: State) -> State:
+        """As :meth:`Document.commit`; a state made without the puppet (a new mesh: auto-mesh,
+        triangulate, a net tool) is the active part's, the puppet carried over."""
+        if new.puppet is None and self.state.puppet is not None:
+            new = replace(new, puppet=self.state.puppet, active=self.state.active)
         out = super().commit(new)
         self._sync()
         return out

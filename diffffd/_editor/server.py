@@ -488,17 +488,18 @@ class EditorApp:
 
     async def api_frame(self, request: Request):
         """A puppet's composited canvas (PNG, straight RGBA) at the time shown, the active
-        part in its current pose: the frame :func:`diffffd.render_puppet` makes."""
+        part in its current pose (a drag's too: bound parts follow it): the frame
+        :func:`diffffd.render_puppet` makes."""
         if not self._authorized(request):
             return PlainTextResponse("forbidden", 403)
         d = self.document
         if not hasattr(d, "frame"):
             return PlainTextResponse("this document is not a puppet", 404)
         async with self.lock:
-            state = d.settled()
+            state, version = d.state, d.version
         frame = await asyncio.to_thread(d.frame, state)
         headers = self._headers(request)
-        headers["X-Diffffd-Version"] = str(d.version)
+        headers["X-Diffffd-Version"] = str(version)
         return Response(png_bytes(frame), media_type="image/png", headers=headers)
 
     # -- WebSocket --------------------------------------------------------------------------

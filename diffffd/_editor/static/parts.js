@@ -12,11 +12,12 @@ export class Parts {
     this.onPicture = onPicture;  // (img) => the active part's picture, for the drawer
     this.hooks = hooks;
     this.picture = null;
-    this.want = -1;  // the version whose frame is wanted
-    this.have = -1;  // the version of the frame shown
+    this.stale = false;  // the composite shown is older than the document (or the drag)
     this.busy = false;
     hooks.puppetFrames = 0;
     net.on('doc', (m) => this.doc(m));
+    // a pose frame (a drag): the composite follows, one request at a time
+    net.on('frame', () => { if (this.parts) { this.stale = true; this.fetchFrame(); } });
   }
 
   doc(m) {
@@ -29,7 +30,7 @@ export class Parts {
       this.picture = m.picture;
       this.loadPicture();
     }
-    this.want = m.version;
+    this.stale = true;
     this.fetchFrame();
   }
 
@@ -43,11 +44,11 @@ export class Parts {
   }
 
   async fetchFrame() {
-    if (this.busy || this.want === this.have) return;
+    if (this.busy || !this.stale) return;
     this.busy = true;
-    const want = this.want;
+    this.stale = false;
     try {
-      const res = await fetch(`/api/frame?token=${encodeURIComponent(this.token)}&v=${want}`);
+      const res = await fetch(`/api/frame?token=${encodeURIComponent(this.token)}&n=${this.hooks.puppetFrames}`);
       if (res.ok) {
         const img = new Image();
         img.src = URL.createObjectURL(await res.blob());
@@ -58,14 +59,13 @@ export class Parts {
         const g = c.getContext('2d');
         g.clearRect(0, 0, c.width, c.height);
         g.drawImage(img, 0, 0);
-        this.have = Number(res.headers.get('X-Diffffd-Version'));
         this.hooks.puppetFrames += 1;
-        this.hooks.puppetVersion = this.have;
+        this.hooks.puppetVersion = Number(res.headers.get('X-Diffffd-Version'));
       }
     } finally {
       this.busy = false;
     }
-    if (this.want !== this.have) this.fetchFrame();
+    if (this.stale) this.fetchFrame();
   }
 
   list(p) {
