@@ -126,7 +126,7 @@ def test_puppet_editor_in_the_browser(tmp_path):
             for k in range(1, 7):
                 m.move(*ed.screen(pts[v][0] + 5 * k / 6, pts[v][1]))
             page.wait_for_function(f"window.__diffffd.puppetFrames > {n0}", timeout=120_000)
-            assert d.dragging()
+            assert d.dragging
             m.up()
             page.wait_for_function(f"window.__diffffd.version > {before}", timeout=60_000)
             moved = np.asarray(d.state.points)

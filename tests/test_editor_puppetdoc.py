@@ -35,6 +35,10 @@ def ora(tmp_path_factory) -> Path:
     return write_ora(folder / "c.ora", LayeredImage((24, 24), layers))
 
 
+def part(doc, name: str):
+    return doc.puppet.parts[doc.puppet.index(name)]
+
+
 def names(doc) -> list[str]:
     return [p["name"] for p in doc.parts_json()["parts"]]
 
@@ -59,6 +63,9 @@ def test_part_ops_are_undo_steps_and_refusals_change_nothing(ora):
     doc, _ = open_document(str(ora), levels=2)
     part_edit(doc, "part_move", {"name": "arm", "step": -1})
     part_edit(doc, "part_set", {"name": "arm", "visible": False, "parent": "torso", "clip": None})
+    part_edit(doc, "part_set", {"name": "torso", "clip": "back"})
+    part_edit(doc, "part_set", {"name": "torso", "clip": ""})  # "": no clip
+    assert part(doc, "torso").clip is None and doc.undo() and part(doc, "torso").clip == "back"
     part_edit(doc, "part_select", {"name": "torso"})
     assert names(doc) == ["back", "arm", "torso"] and doc.state.active == "torso"
     arm = doc.puppet.parts[doc.puppet.index("arm")]
@@ -74,9 +81,11 @@ def test_part_ops_are_undo_steps_and_refusals_change_nothing(ora):
             part_edit(doc, op, f)
     assert doc.version == version
     assert doc.undo() and doc.state.active == "arm" and doc.image[12, 14, 3] == 1
+    assert doc.undo() and part(doc, "torso").clip is None
     assert doc.undo() and doc.puppet.parts[doc.puppet.index("arm")].parent is None
     assert doc.undo() and names(doc) == ["back", "torso", "arm"]
-    assert doc.redo() and doc.redo() and doc.redo() and doc.state.active == "torso"
+    assert doc.redo() and doc.redo() and doc.redo() and doc.redo()
+    assert doc.state.active == "torso" and part(doc, "torso").clip == "back"
 
 
 def test_order_keys_at_the_time_shown(ora):
