@@ -139,6 +139,9 @@ def test_puppet_editor_in_the_browser(tmp_path):
                 {"time": 0.0, "order": ["back", "arm", "torso"]},
                 {"time": 1.0, "order": ["back", "torso", "arm"]},
             ]
+            page.wait_for_function(
+                "document.querySelectorAll('#order-keys .order-key').length == 2"
+            )
             # the page's composite is render_puppet's of the same pose; the arm follows
             shown = ed.composited()
             puppet = d.puppet

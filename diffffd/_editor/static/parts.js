@@ -113,7 +113,19 @@ export class Parts {
       li.append(vis, pick, up, down, choose('part-parent', q.parent, 'parent'), choose('part-clip', q.clip, 'clip'));
       ul.appendChild(li);
     }
-    const keys = p.order_keys.map((k) => `${k.time}s: ${k.order.join(' < ')}`);
-    $('order-keys').textContent = keys.length ? keys.join('; ') : 'no order keys';
+    const box = $('order-keys');
+    box.replaceChildren();
+    if (!p.order_keys.length) box.textContent = 'no order keys';
+    for (const k of p.order_keys) {  // each: its time and order (bottom first), and a delete
+      const row = document.createElement('div');
+      row.className = 'order-key';
+      row.textContent = `${k.time} s: ${k.order.join(' < ')} `;
+      const del = document.createElement('button');
+      del.textContent = '\u00d7';
+      del.title = `delete the order key at ${k.time} s`;
+      del.addEventListener('click', () => this.net.send('delete_order_key', { time: k.time }));
+      row.appendChild(del);
+      box.appendChild(row);
+    }
   }
 }
