@@ -198,8 +198,10 @@ def test_gradients_match_finite_differences(small_surface):
     def f(x, t, a):
         return s.evaluate(x, tension=t, normal=a)
 
-    check_grads(f, (x, t, a), order=2, modes=("fwd", "rev"), eps=1e-4)
-    check_grads(lambda x: s.evaluate(x, limit=False), (x,), order=1, modes=("fwd", "rev"))
+    # jitted: each derivative program compiles once instead of dispatching op by op
+    check_grads(jax.jit(f), (x, t, a), order=2, modes=("fwd", "rev"), eps=1e-4)
+    level = jax.jit(lambda x: s.evaluate(x, limit=False))
+    check_grads(level, (x,), order=1, modes=("fwd", "rev"))
 
 
 def test_float32_by_default_follows_input_dtype(small_surface):
