@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -90,6 +91,13 @@ def test_shortcuts_work_after_touching_controls_but_not_in_text_fields(editor):
     editor.wait_idle()
 
 
+def _until(condition, timeout: float = 30.0) -> None:
+    """Wait until ``condition()`` holds (or ``timeout`` s pass; the assertion after says)."""
+    deadline = time.monotonic() + timeout
+    while not condition() and time.monotonic() < deadline:
+        time.sleep(0.02)
+
+
 def test_only_edits_enter_the_undo_history(editor):
     page = editor.page
     doc = editor.app.document
@@ -113,9 +121,10 @@ def test_only_edits_enter_the_undo_history(editor):
     editor.wait_idle()
     assert len(doc.undo_stack) == n
     # clicking a key chip, and scrubbing, are not
-    before = editor.version()
     page.click("#keys button >> nth=1")
-    editor.wait_version(before)
+    # (wait for the time itself: a version bump of the selection before may land first)
+    _until(lambda: doc.state.time == 1.0)
+    editor.wait_idle()
     assert doc.state.time == 1.0 and len(doc.undo_stack) == n
     page.locator("#scrub").fill("0.5")
     page.wait_for_function("Math.abs(window.__diffffd.S.time - 0.5) < 1e-9")
@@ -125,6 +134,7 @@ def test_only_edits_enter_the_undo_history(editor):
     assert page.text_content("#redo").startswith("Redo (")
     # a drag is an edit; Rest pose is one more; Ctrl+Z takes it back
     editor.drag_vertex(v, 5, 3)
+    _until(lambda: len(doc.undo_stack) == n + 1)  # (the drag's end lands after its moves)
     assert len(doc.undo_stack) == n + 1
     dragged = np.array(doc.state.points)
     before = editor.version()
