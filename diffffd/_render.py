@@ -569,6 +569,10 @@ def _render(r: Renderer, positions: Array, image: Array, background: Array, k: i
         dx = (pix % ws).astype(dtype) - ax_
         dy = (row0 + pix // ws).astype(dtype) - ay_
         uv = jnp.stack([u0 + j00 * dx + j01 * dy, v0 + j10 * dx + j11 * dy], axis=-1)
+        # Materialize uv once: the sampler's cell (floor) and its weights must come from the
+        # same rounded value; recomputed in two fusions they can round apart and a sample on a
+        # pixel centre then takes the next pixel's value.
+        uv = jax.lax.optimization_barrier(uv)
         value, valid = sample_bilinear(pre_src, uv)
         mask = (z > 0) & valid
         if not has_alpha and k == 1:  # opaque texture, one sample: alpha is the coverage

@@ -3,6 +3,14 @@
 import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
+# The tests check results, not speed: XLA's CPU backend compiles without LLVM's optimizations
+# (about half of the suite's time is compiling; the programs' results are the same). Set
+# DIFFFFD_TEST_XLA_OPT=1 to test with the optimizing backend that users get. Child processes
+# (the CLI tests) inherit the flag.
+if os.environ.get("DIFFFFD_TEST_XLA_OPT", "") in ("", "0"):
+    _flags = os.environ.get("XLA_FLAGS", "")
+    if "xla_backend_optimization_level" not in _flags:
+        os.environ["XLA_FLAGS"] = f"{_flags} --xla_backend_optimization_level=0".strip()
 # No persistent JAX compilation cache in the tests: the user's cache stays clean and the suite
 # does not pay for writing thousands of small entries (tests/test_fit_cache.py checks the cache
 # in child processes with a folder of their own).

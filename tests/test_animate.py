@@ -197,7 +197,7 @@ def test_frame_times():
 _SHARDED = textwrap.dedent(
     """
     import os, sys
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2"
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=2 --xla_backend_optimization_level=0"
     import jax
     jax.config.update("jax_enable_x64", True)
     assert jax.device_count() == 2, jax.devices()
