@@ -6,6 +6,7 @@ hostile requests while the page keeps working. No console errors in any test."""
 from __future__ import annotations
 
 import base64
+import contextlib
 import io
 import json
 import os
@@ -70,6 +71,26 @@ def browser():
         b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
         yield b
         b.close()
+
+
+@contextlib.contextmanager
+def editor_session(app, *, ready: str = "window.__diffffd.version >= 0"):
+    """A browser page on a fresh server of ``app`` (an :class:`Editor`), until the page's
+    ``ready`` expression holds; at the end no console errors, and the browser and server
+    stop. For modules that need an editor of their own (one browser each)."""
+    url, stop = start_in_thread(app)
+    try:
+        with playwright_api.sync_playwright() as p:
+            browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+            ctx = browser.new_context(viewport={"width": 1100, "height": 800}, bypass_csp=True)
+            ed = Editor(ctx.new_page(), app)
+            ed.page.goto(url)
+            ed.page.wait_for_function(f"window.__diffffd && {ready}", timeout=60_000)
+            yield ed
+            ed.no_console_errors()
+            browser.close()
+    finally:
+        stop()
 
 
 class Editor:

@@ -13,12 +13,12 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_editor_browser import ARGS, CHROMIUM, SIZE, Editor, disk_image, interior_vertices
+from test_editor_browser import CHROMIUM, SIZE, disk_image, editor_session, interior_vertices
 
 import diffffd
 from diffffd._cli import main
 from diffffd._editor.document import Document, state_from_scene
-from diffffd._editor.server import EditorApp, start_in_thread
+from diffffd._editor.server import EditorApp
 
 playwright_api = pytest.importorskip("playwright.sync_api")
 if CHROMIUM is None:
@@ -36,19 +36,9 @@ def editor(folder):
     diffffd.write_image(path, disk_image())
     doc = Document(image=diffffd.read_image(path), image_path=path.resolve(), levels=2)
     app = EditorApp(doc, output=folder / "disk.scene.json", recovery=folder / "disk.rec.json")
-    url, stop = start_in_thread(app)
-    with playwright_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        ctx = browser.new_context(viewport={"width": 1100, "height": 800}, bypass_csp=True)
-        page = ctx.new_page()
-        ed = Editor(page, app)
-        page.goto(url)
-        page.wait_for_function("window.__diffffd && window.__diffffd.version >= 0", timeout=60_000)
+    with editor_session(app) as ed:
         ed.auto_mesh(30)
         yield ed
-        ed.no_console_errors()
-        browser.close()
-    stop()
 
 
 def _keys(ed) -> list[float]:

@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 import zoo
 from matplotlib.path import Path as MplPath
-from test_editor_browser import ARGS, CHROMIUM, Editor, disk_image
+from test_editor_browser import CHROMIUM, Editor, disk_image, editor_session
 
 import diffffd
 from diffffd._editor.document import Document, rest_state
-from diffffd._editor.server import EditorApp, start_in_thread
+from diffffd._editor.server import EditorApp
 
 playwright_api = pytest.importorskip("playwright.sync_api")
 if CHROMIUM is None:
@@ -36,20 +36,10 @@ def editor(tmp_path_factory):
     pts, tri = zoo.grid(NX, NX, H)
     doc.commit(rest_state(diffffd.ControlMesh(pts + O, tri)))
     app = EditorApp(doc, output=folder / "net.scene.json", recovery=folder / "net.rec.json")
-    url, stop = start_in_thread(app)
-    with playwright_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        ctx = browser.new_context(viewport={"width": 1100, "height": 800}, bypass_csp=True)
-        page = ctx.new_page()
-        ed = Editor(page, app)
-        page.goto(url)
-        page.wait_for_function("window.__diffffd && window.__diffffd.version >= 0", timeout=60_000)
-        page.locator("#overlay").focus()
-        page.keyboard.press("r")  # Rest mode: the net tools
+    with editor_session(app) as ed:
+        ed.page.locator("#overlay").focus()
+        ed.page.keyboard.press("r")  # Rest mode: the net tools
         yield ed
-        ed.no_console_errors()
-        browser.close()
-    stop()
 
 
 def vertex(i: int, j: int) -> int:

@@ -8,12 +8,12 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from test_editor_browser import ARGS, CHROMIUM, Editor, playwright_api
+from test_editor_browser import editor_session
 
 import diffffd
 from diffffd._cli import main as cli
 from diffffd._editor.document import Document
-from diffffd._editor.server import EditorApp, start_in_thread
+from diffffd._editor.server import EditorApp
 
 SIZE = 128
 
@@ -32,19 +32,8 @@ def setup(tmp_path_factory):
     diffffd.write_image(path, rings())
     doc = Document(image=diffffd.read_image(path), image_path=path.resolve(), levels=2)
     app = EditorApp(doc, output=folder / "rings.scene.json", recovery=folder / "rec.json")
-    url, stop = start_in_thread(app)
-    with playwright_api.sync_playwright() as p:
-        b = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        ctx = b.new_context(viewport={"width": 1100, "height": 800}, bypass_csp=True)
-        page = ctx.new_page()
-        ed = Editor(page, app)
-        page.goto(url)
-        page.wait_for_function("window.__diffffd && window.__diffffd.ready", timeout=60_000)
+    with editor_session(app, ready="window.__diffffd.ready") as ed:
         yield ed, folder, path
-        ed.no_console_errors()
-        ctx.close()
-        b.close()
-    stop()
 
 
 def _previews(page) -> int:

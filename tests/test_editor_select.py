@@ -14,13 +14,13 @@ import numpy as np
 import pytest
 from PIL import Image
 from scipy import ndimage
-from test_editor_browser import ARGS, CHROMIUM, SIZE, Editor, covered_pixels, disk_image
+from test_editor_browser import CHROMIUM, SIZE, covered_pixels, disk_image, editor_session
 
 import diffffd
 from diffffd._editor.document import Document, EditorError, rest_state
 from diffffd._editor.protocol import ProtocolError, parse_message
 from diffffd._editor.selection import move_selection, soft_weight
-from diffffd._editor.server import EditorApp, start_in_thread
+from diffffd._editor.server import EditorApp
 
 # --- the document (no browser) ----------------------------------------------------------------
 
@@ -159,19 +159,9 @@ def editor(tmp_path_factory):
     diffffd.write_image(path, disk_image())
     doc = Document(image=diffffd.read_image(path), image_path=path.resolve(), levels=2)
     app = EditorApp(doc, output=folder / "disk.scene.json", recovery=folder / "disk.rec.json")
-    url, stop = start_in_thread(app)
-    with playwright_api.sync_playwright() as p:
-        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        ctx = browser.new_context(viewport={"width": 1100, "height": 800}, bypass_csp=True)
-        page = ctx.new_page()
-        ed = Editor(page, app)
-        page.goto(url)
-        page.wait_for_function("window.__diffffd && window.__diffffd.version >= 0", timeout=60_000)
+    with editor_session(app) as ed:
         ed.auto_mesh(30)
         yield ed
-        ed.no_console_errors()
-        browser.close()
-    stop()
 
 
 def _box(ed, p, q, modifier: str | None = None):
