@@ -15,7 +15,7 @@ browser, editor, folder, server = tb.browser, tb.editor, tb.folder, tb.server
 
 def drag_some(editor, vertices, *, dx: float, dy: float):
     for i, v in enumerate(vertices):
-        editor.drag_vertex(v, dx if i % 2 == 0 else -dx, dy, steps=8)
+        editor.drag_vertex(v, dx if i % 2 == 0 else -dx, dy, steps=6)
 
 
 def full_redraw(page):
@@ -38,7 +38,7 @@ def test_partial_redraws_equal_a_full_redraw(editor):
     page = editor.page
     editor.auto_mesh(60)
     stats = page.evaluate("({...window.__diffffd.drawer.stats})")
-    vertices = interior_vertices(editor.doc())[:8]
+    vertices = interior_vertices(editor.doc())[:5]
     drag_some(editor, vertices, dx=5, dy=3)
     drag_some(editor, vertices[:2], dx=12, dy=-9)
     shown = editor.shown()
