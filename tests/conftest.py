@@ -4,7 +4,8 @@ import os
 
 os.environ.setdefault("MPLBACKEND", "Agg")
 # The tests check results, not speed: XLA's CPU backend compiles without LLVM's optimizations
-# (about half of the suite's time is compiling; the programs' results are the same). Set
+# (about half of the suite's time is compiling; the operations are the same, only the last bits
+# of rounding can differ where the optimizer fuses a multiply and an add). Set
 # DIFFFFD_TEST_XLA_OPT=1 to test with the optimizing backend that users get. Child processes
 # (the CLI tests) inherit the flag.
 if os.environ.get("DIFFFFD_TEST_XLA_OPT", "") in ("", "0"):
