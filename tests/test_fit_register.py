@@ -19,7 +19,14 @@ import pytest
 import diffffd
 from diffffd._errors import FitError
 from diffffd._fit import flow as flow_module
-from diffffd._fit.register import RegisterSettings, _edge_faces, grid_mesh, register, slit_mesh
+from diffffd._fit.register import (
+    RegisterSettings,
+    _edge_faces,
+    _motion_cuts,
+    grid_mesh,
+    register,
+    slit_mesh,
+)
 
 
 def _texture(h, w, seed=0):
@@ -117,10 +124,7 @@ def test_refinement_adds_points_where_the_warp_is():
     [
         pytest.param("dis", marks=pytest.mark.skipif(
             importlib.util.find_spec("cv2") is None, reason="OpenCV (the flow extra) not installed")),
-        pytest.param("search", marks=pytest.mark.xfail(strict=True, reason=(
-            "regression of 2026-12-22, open under issue 19: with the built-in coarse-to-fine "
-            "search (no OpenCV) the slit mesh's error beside the boundary is 1.47 px against the "
-            "smooth mesh's 1.81 (0.81x; it was 0.54 px before that day's register changes)"))),
+        "search",
     ],
 )  # fmt: skip
 def test_slits_keep_two_independently_moving_halves_apart(initial):
@@ -142,6 +146,26 @@ def test_slits_keep_two_independently_moving_halves_apart(initial):
     smooth = register(src, tgt, settings=RegisterSettings(initial=initial, slits=False))
     # beside the boundary the slit mesh keeps each half's own motion; the smooth one blends
     assert _epe(r, truth, near) < 0.75 * _epe(smooth, truth, near)
+
+
+def test_motion_cuts_follow_a_boundary_of_low_confidence_but_not_an_occluder():
+    # two halves moving apart; beside the boundary every other pixel's confidence is 0 (the
+    # estimate's window straddles both motions); in the top right, an occluder's garbage flow
+    h, w = 48, 64
+    yy, xx = np.mgrid[0:h, 0:w]
+    flow = np.zeros((h, w, 2))
+    flow[..., 0] = np.where(yy < 24, 4.0, -4.0)
+    conf = np.ones((h, w))
+    conf[(np.abs(yy - 23.5) < 6) & ((xx + yy) % 2 == 0)] = 0.0
+    occ = (xx >= 40) & (yy < 16)
+    flow[occ] = 10.0 * np.random.default_rng(0).standard_normal((int(occ.sum()), 2))
+    conf[occ] = 0.0
+    m = grid_mesh((h, w), 8.0)
+    assert np.isclose(m.points[:, 1], 23.5).any()  # a grid row on the boundary
+    cuts = _motion_cuts(m, flow_module.Flow(flow, conf, "search", ""), 3.0)
+    on_row = np.isclose(m.points[:, 1], 23.5)
+    assert len(cuts) == int(on_row.sum()) - 1  # the whole row, border to border
+    assert np.all(on_row[cuts])  # and nothing around the occluder
 
 
 def test_slit_mesh_splits_vertices_along_a_cut_row():

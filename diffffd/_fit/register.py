@@ -35,7 +35,7 @@ from diffffd._surface import Surface
 __all__ = ["RegisterSettings", "register", "grid_mesh"]
 
 INITIAL = ("auto", "dis", "search", "none")
-SLIT_TRUST = 0.1  # both faces of a cut edge: the initial flow's confidence above this
+SLIT_TRUST = 0.1  # both faces of a cut edge: the mean squared confidence near each above this
 
 
 @dataclasses.dataclass(frozen=True)
@@ -247,20 +247,30 @@ def _corner(tri: np.ndarray, face: np.ndarray, vertex: np.ndarray) -> np.ndarray
 
 
 def _motion_cuts(mesh: ControlMesh, flow: Flow, jump: float) -> np.ndarray:
-    """Interior edges of ``mesh`` across which the initial flow jumps by more than ``jump`` px
-    (the median flow of the pixels near each face's centroid on both sides), kept only in
-    chains of at least two edges (single edges are noise)."""
-    from scipy.ndimage import median_filter
+    """Interior edges of ``mesh`` across which the initial flow jumps by more than ``jump`` px,
+    kept only in chains of at least two edges (single edges are noise).
+
+    A face's flow is the confidence-weighted mean (weights ``c^2``, a 7 px box) of the
+    median-filtered (5 px) flow about its centroid, and the face is trusted where that box's
+    mean ``c^2`` exceeds ``SLIT_TRUST``: beside a motion boundary the estimate's confidence
+    dips in a thin band (its window straddles both motions), so one pixel's confidence would
+    leave the boundary uncut, while a face at an occluder's rim reads the confident flow
+    outside the occluder and does not jump against its neighbours there."""
+    from scipy.ndimage import median_filter, uniform_filter
 
     tri = np.asarray(mesh.triangles)
     pts = np.asarray(mesh.points)
+    weight = flow.confidence**2
+    mass = uniform_filter(weight, 7, mode="nearest")
     f = np.stack([median_filter(flow.flow[..., k], 5, mode="nearest") for k in range(2)], -1)
+    f = np.stack([uniform_filter(weight * f[..., k], 7, mode="nearest") for k in range(2)], -1)
+    f /= np.maximum(mass, 1e-12)[..., None]
     h, w = f.shape[:2]
     c = pts[tri].mean(axis=1)
     ix = np.clip(np.rint(c[:, 0]).astype(int), 0, w - 1)
     iy = np.clip(np.rint(c[:, 1]).astype(int), 0, h - 1)
     fc = f[iy, ix]
-    conf = flow.confidence[iy, ix]
+    conf = mass[iy, ix]
     edges, faces = _edge_faces(tri)
     d = np.linalg.norm(fc[faces[:, 0]] - fc[faces[:, 1]], axis=1)
     trusted = np.minimum(conf[faces[:, 0]], conf[faces[:, 1]]) > SLIT_TRUST
