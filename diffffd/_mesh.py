@@ -195,8 +195,34 @@ def _check_edges(triangles: np.ndarray) -> None:
         )
 
 
+def _one_fan_each(triangles: np.ndarray) -> bool:
+    """Whether every vertex's corners form one fan: the corners ``3 f + k`` joined across each
+    interior edge (the two faces' corners at each end; orientation and manifold edges checked
+    before) give one connected component per vertex."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    m = triangles.shape[0]
+    _, _, _, order, start, counts = _edge_runs(triangles)
+    two = np.flatnonzero(counts == 2)
+    i0, i1 = order[start[two]], order[start[two] + 1]  # (a, b) in one face, (b, a) in the other
+
+    def end(i):  # the corner where directed edge i ends
+        return 3 * (i // 3) + (i % 3 + 1) % 3
+
+    a = np.concatenate([i0, end(i0)])
+    b = np.concatenate([end(i1), i1])
+    graph = coo_matrix((np.ones(a.size), (a, b)), shape=(3 * m, 3 * m))
+    _, label = connected_components(graph, directed=False)
+    corners = triangles.ravel().astype(np.int64)
+    fans = np.unique(corners * (3 * m) + label).size
+    return fans == np.unique(corners).size
+
+
 def _check_vertex_fans(triangles: np.ndarray, n: int) -> None:
     """Each vertex's faces must form a single fan (no bowtie / pinched vertex)."""
+    if _one_fan_each(triangles):
+        return  # the common case, vectorised; the walk below names the offender
     # Link of vertex v in face (v, b, c): directed edge b -> c. Orientation is consistent and
     # edges are manifold, so each link vertex has in- and out-degree <= 1: the link is a union
     # of paths and cycles; one fan means exactly one path or exactly one cycle.

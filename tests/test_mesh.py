@@ -158,3 +158,24 @@ def test_replace_revalidates():
     bad[0] = np.nan
     with pytest.raises(MeshError, match="point 0"):
         mesh.replace(points=bad)
+
+
+def test_vectorised_fan_check_agrees_with_the_link_walk(monkeypatch):
+    from diffffd import _mesh
+
+    def walk_accepts(tri, n):  # the oracle: the per-vertex link walk alone
+        with monkeypatch.context() as m:
+            m.setattr(_mesh, "_one_fan_each", lambda t: False)
+            try:
+                _mesh._check_vertex_fans(tri, n)
+            except MeshError:
+                return False
+        return True
+
+    fan_tri = zoo.fan(5)[1]
+    cases = [np.asarray(zoo.VALID[name]()[1]) for name in sorted(zoo.VALID)]
+    cases += [zoo.bowtie()[1], np.concatenate([fan_tri, [[0, 6, 7]]])]  # bowtie; disk + fan
+    for tri in cases:
+        n = int(tri.max()) + 1
+        assert _mesh._one_fan_each(tri) == walk_accepts(tri, n), tri
+    assert not _mesh._one_fan_each(cases[-1]) and not _mesh._one_fan_each(cases[-2])
