@@ -338,3 +338,12 @@ def test_slit_mesh_gives_one_vertex_per_fan_for_random_cuts():
     assert cut.n_points == fans
     assert np.allclose(cut.points, m.points[origin])
     assert np.array_equal(origin[np.asarray(cut.triangles)], tri)  # same faces, copied corners
+
+
+def test_median5_is_scipys_median_filter():
+    from scipy.ndimage import median_filter
+
+    rng = np.random.default_rng(0)
+    for a in (rng.standard_normal((23, 31)).astype(np.float32).astype(float), rng.random((9, 7))):
+        want = median_filter(a, 5, mode="nearest")  # float32 values (the OpenCV path) or not
+        np.testing.assert_array_equal(flow_module.median5(a), want)

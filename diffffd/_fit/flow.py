@@ -82,6 +82,20 @@ def consistency(forward: np.ndarray, backward: np.ndarray) -> np.ndarray:
     return np.where(inside, 1.0 / (1.0 + e2), 0.0)
 
 
+def median5(a: np.ndarray) -> np.ndarray:
+    """The 5 px median filter of a float image (edges replicated): OpenCV's ``medianBlur``
+    where it imports and ``a`` holds float32 values exactly (DIS flow; the same medians, a
+    hundredth of the time), else SciPy's ``median_filter``."""
+    a32 = a.astype(np.float32)
+    if has_opencv() and np.array_equal(a32, a):
+        import cv2
+
+        return cv2.medianBlur(np.ascontiguousarray(a32), 5).astype(np.float64)
+    from scipy.ndimage import median_filter
+
+    return median_filter(a, 5, mode="nearest")
+
+
 def dis_flow(source: np.ndarray, target: np.ndarray) -> Flow:
     """OpenCV DIS (MEDIUM, finest scale 0) forwards and backwards on grey images in [0, 1]."""
     try:

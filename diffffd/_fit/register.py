@@ -26,7 +26,7 @@ import numpy as np
 import scipy.sparse as sp
 
 from diffffd._errors import FitError
-from diffffd._fit.flow import Flow, initial_flow
+from diffffd._fit.flow import Flow, initial_flow, median5
 from diffffd._fit.options import as_weight
 from diffffd._fit.report import FitResult
 from diffffd._mesh import ControlMesh
@@ -256,13 +256,13 @@ def _motion_cuts(mesh: ControlMesh, flow: Flow, jump: float) -> np.ndarray:
     dips in a thin band (its window straddles both motions), so one pixel's confidence would
     leave the boundary uncut, while a face at an occluder's rim reads the confident flow
     outside the occluder and does not jump against its neighbours there."""
-    from scipy.ndimage import median_filter, uniform_filter
+    from scipy.ndimage import uniform_filter
 
     tri = np.asarray(mesh.triangles)
     pts = np.asarray(mesh.points)
     weight = flow.confidence**2
     mass = uniform_filter(weight, 7, mode="nearest")
-    f = np.stack([median_filter(flow.flow[..., k], 5, mode="nearest") for k in range(2)], -1)
+    f = np.stack([median5(flow.flow[..., k]) for k in range(2)], -1)
     f = np.stack([uniform_filter(weight * f[..., k], 7, mode="nearest") for k in range(2)], -1)
     f /= np.maximum(mass, 1e-12)[..., None]
     h, w = f.shape[:2]
