@@ -34,6 +34,7 @@ export function setDoc(msg) {
   S.redo = msg.redo;
   S.dirty = msg.dirty;
   S.output = msg.output;
+  if (msg.parts !== undefined) S.parts = msg.parts;  // a puppet's parts and order keys
   if (Array.isArray(msg.size)) S.size = msg.size;
   const n = nPoints();
   if (S.selected >= n) S.selected = -1;

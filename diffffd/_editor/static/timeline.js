@@ -62,6 +62,8 @@ export class Timeline {
 
   keys() { return (S.doc && S.doc.keys) || []; }
 
+  orderKeys() { return (S.parts && S.parts.order_keys) || []; }
+
   duration() {
     const k = this.keys();
     return k.length ? k[k.length - 1].time : 0;
@@ -92,10 +94,25 @@ export class Timeline {
       });
       box.appendChild(b);
     });
+    // a puppet's order keys on the same row, at their times among the pose keys
+    for (const k of this.orderKeys()) {
+      const b = document.createElement('button');
+      b.textContent = `\u21c5 ${+k.time.toFixed(3)}`;
+      b.title = `order key: from ${k.time} s the parts are drawn ${k.order.join(' < ')} (bottom first); click: go to it; shift-click: delete it`;
+      b.className = 'key order';
+      b.dataset.orderTime = String(k.time);
+      b.addEventListener('click', (e) => {
+        if (e.shiftKey) { this.net.send('delete_order_key', { time: k.time }); return; }
+        this.setTime(k.time, true);
+      });
+      const after = [...box.children].find((c) => Number(c.dataset.time ?? c.dataset.orderTime) > k.time);
+      box.insertBefore(b, after || null);
+    }
     const sel = keys.find((k) => k.time === this.selectedKey);
     $('key-method').disabled = !sel;
     if (sel) $('key-method').value = sel.method;
-    $('scrub').max = String(Math.max(1, this.duration() + 1));
+    const o = this.orderKeys();  // the slider reaches the last order key too
+    $('scrub').max = String(Math.max(1, this.duration() + 1, ...o.map((k) => k.time + 1)));
     if (S.doc) $('method').value = S.doc.method;
     this.showPlayback();
     if (!$('export-path').value && S.output) $('export-path').value = S.output.replace(/\.json$/i, '') + '.gif';
