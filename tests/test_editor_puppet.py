@@ -142,6 +142,9 @@ def test_puppet_editor_in_the_browser(tmp_path):
             page.wait_for_function(
                 "document.querySelectorAll('#order-keys .order-key').length == 2"
             )
+            # and on the timeline, among the pose keys
+            chips = page.eval_on_selector_all("#keys button", "bs => bs.map(b => b.textContent)")
+            assert chips == ["0 ~", "\u21c5 0", "1", "\u21c5 1"]
             # the page's composite is render_puppet's of the same pose; the arm follows
             shown = ed.composited()
             puppet = d.puppet
