@@ -101,7 +101,10 @@ class TrackSettings:
         atol, rtol: the solver's tolerances at the finest level (largest step, px; relative
             cost decrease), looser than a single fit's: a frame's error is far above them.
         smoothness, foldover: the spatial regularisers of each fit
-            (:class:`diffffd.Regularisation`).
+            (:class:`diffffd.Regularisation`). ``smoothness`` is a fifth of
+            :func:`diffffd.fit_image`'s: a film's motion bends over a few control cells, and
+            the Laplacian fights such a bend wherever the texture is weak (on the benchmark's
+            camera film 1e-4 gave 1.00 px worst frame, 2e-5 0.69 px).
         penalty, penalty_scale: the photometric penalty (:class:`diffffd.ImageTerm`).
         temporal: weight of the temporal term (px^2 of deviation from the predicted
             trajectory against the photometric mean squared error); 0 turns it off.
@@ -117,7 +120,9 @@ class TrackSettings:
             control point as a jump.
         surface_levels: the fits' ``Pyramid.surface_levels``.
         gain: compensate a change of brightness and contrast per frame and channel.
-        gain_refit: re-run the finest level when the gain moves more than this.
+        gain_refit: re-run the finest level when the gain moves more than this (the
+            re-estimated gain is kept either way, so the next frames' prediction follows a
+            slow drift).
         inlier: a pixel whose corrected residual is below this (intensity) counts as seen.
         min_confidence: a frame with a smaller fraction of inliers has failed.
         fit_tension, fit_normal: also track tensions and normals.
@@ -145,7 +150,7 @@ class TrackSettings:
     max_steps: int | None = 30
     atol: float | int = 0.01
     rtol: float | int = 1e-3
-    smoothness: float | int = 1e-4
+    smoothness: float | int = 2e-5
     foldover: float | int = 1e-3
     penalty: str = "cauchy"
     penalty_scale: float | str = "auto"
@@ -755,8 +760,9 @@ def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None
         vals, valid = warp.sample(frame, _limit(surface, *pose))
         if valid.sum() > 16:
             new = _robust_gain(warp.values[valid], vals[valid], gain)
-            if np.abs(new - gain).max() > settings.gain_refit:
-                gain = new
+            moved = np.abs(new - gain).max() > settings.gain_refit
+            gain = new  # kept even without a refit: the next frames' prediction follows it
+            if moved:
                 fit = _fit_frame(ctx, frame, pose, gain, prior=prior, levels=1, hidden=hidden)
                 pose = (fit.points, fit.tension, fit.normal)
                 ok = _solved(fit)
