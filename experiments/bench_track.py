@@ -52,6 +52,34 @@ def _track_positions(result, verts, w):
     ]  # fmt: skip
 
 
+def _textured(reference, xy, factor=4.0):
+    """``(P,)`` bool: reference pixels with texture in every direction, the smaller eigenvalue
+    of the structure tensor (Sobel gradient, 3 px window) above ``factor`` times what the
+    reference's noise alone gives (the median over a noise image of its level)."""
+    from scipy import ndimage
+
+    from diffffd._track.hold import noise_level
+
+    def lmin(img):
+        gx, gy = ndimage.sobel(img, 1) / 8, ndimage.sobel(img, 0) / 8
+        jxx, jyy, jxy = (ndimage.gaussian_filter(a, 3.0) for a in (gx * gx, gy * gy, gx * gy))
+        half = (jxx + jyy) / 2
+        return half - np.sqrt(np.maximum(half**2 - (jxx * jyy - jxy**2), 0))
+
+    ref = np.asarray(reference, np.float64)
+    sigma = noise_level(ref[:, :, None])
+    floor = float(np.median(lmin(np.random.default_rng(0).normal(0, sigma, ref.shape))))
+    ij = xy.astype(int)
+    return lmin(ref)[ij[:, 1], ij[:, 0]] > factor * floor
+
+
+def _split(spec, positions, xy, textured):
+    """Worst frame of the mean error over the textured pixels and over the others."""
+    e = [np.linalg.norm(q - true_positions(spec, t, xy), axis=1) for t, q in enumerate(positions)]
+    return {"textured_worst": max(float(v[textured].mean()) for v in e),
+            "flat_worst": max(float(v[~textured].mean()) for v in e)}  # fmt: skip
+
+
 def _errors(spec, positions, xy, occluded_ref):
     """Per-frame mean EPE over all pixels, and over the pixels occluded in that frame."""
     out, occ = [], []
@@ -125,7 +153,10 @@ def run_film(spec: FilmSpec, args) -> dict:
     t0 = time.perf_counter()
     result = diffffd.track(surface, frames, settings=settings, progress=False)
     total = time.perf_counter() - t0
-    err, occ = _errors(spec, _track_positions(result, verts, w), xy, occ_ref)
+    tracked = _track_positions(result, verts, w)
+    err, occ = _errors(spec, tracked, xy, occ_ref)
+    textured = _textured(frames[0], xy)
+    out["textured_fraction"] = float(textured.mean())
     if args.without_hold:  # the track as it was before the hold, same run (warm caches)
         loose = diffffd.TrackSettings(hold=False)
         t0 = time.perf_counter()
@@ -153,6 +184,7 @@ def run_film(spec: FilmSpec, args) -> dict:
         "key_fraction": keys.size / spec.frames,
         "max_key_error": float(key_err.max()),
         "key_seconds": key_secs,
+        **_split(spec, tracked, xy, textured),
     }
     methods = [("deepflow", None), ("dis", None)]
     if not args.no_chained:
@@ -170,6 +202,7 @@ def run_film(spec: FilmSpec, args) -> dict:
             "mean": float(err.mean()),
             "seconds_per_frame": mean,
             "median_seconds": med,
+            **_split(spec, pos, xy, textured),
         }
     return out
 
@@ -232,7 +265,12 @@ def main(argv=None) -> dict:
                     f"| {name} | {method} | {m['worst']:.3f} | {m['mean']:.3f} | "
                     f"{m['seconds_per_frame']:.3f} | {m['seconds_per_frame'] / base:.2f}x |"
                 )
-        d = film["diffffd"]
+        d, df = film["diffffd"], film["deepflow"]
+        rows.append(
+            f"| {name} | textured pixels ({film['textured_fraction']:.2f}) / the others, "
+            f"worst frame | diffffd {d['textured_worst']:.3f} / {d['flat_worst']:.3f} | "
+            f"DeepFlow {df['textured_worst']:.3f} / {df['flat_worst']:.3f} | | |"
+        )
         rows.append(
             f"| {name} | keys auto | {d['keys_kept']} of {args.frames} "
             f"({d['key_fraction']:.2f}) | max playback error {d['max_key_error']:.3f} px | "
