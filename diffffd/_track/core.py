@@ -490,6 +490,7 @@ class _Warp:
         self.prior = _inner_vertices(surface, settings.prior_points, settings.prior_margin)
         self.prior_rest = np.asarray(surface.rest, np.float64)[self.prior]
         self.texture = None
+        self._last = None  # (frame, finest, sample) of the last sample
         if settings.hold:
             self._hold(surface, reference, settings)
 
@@ -553,7 +554,17 @@ class _Warp:
         return fill if fill.active else None
 
     def sample(self, frame: np.ndarray, finest: np.ndarray):
-        """``(values (P, C), valid (P,))``: ``frame`` at the warped object pixels."""
+        """``(values (P, C), valid (P,))``: ``frame`` at the warped object pixels (the last
+        frame and pose asked for again -- the gain, the hold and the score of one fitted pose
+        -- are answered from the last call; treat the arrays as read-only)."""
+        last = self._last
+        if last is not None and last[0] is frame and np.array_equal(last[1], finest):
+            return last[2]
+        out = self._sample(frame, finest)
+        self._last = (frame, np.array(finest, copy=True), out)
+        return out
+
+    def _sample(self, frame: np.ndarray, finest: np.ndarray):
         from scipy.ndimage import map_coordinates
 
         q = np.einsum("pk,pkd->pd", self.weights, finest[self.vertices])
@@ -648,9 +659,13 @@ def _robust_gain(ref: np.ndarray, vals: np.ndarray, start: np.ndarray) -> np.nda
             r = y - (g * x + o)
             s = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3)
             wt = 1.0 / (1.0 + (r / (2.385 * s)) ** 2)
-            A = np.stack([x, np.ones_like(x)], axis=1) * np.sqrt(wt)[:, None]
-            sol, *_ = np.linalg.lstsq(A, y * np.sqrt(wt), rcond=None)
-            g, o = float(sol[0]), float(sol[1])
+            # The weighted least squares line through (x, y), centred (2x2 normal equations).
+            sw = float(wt.sum())
+            mx, my = float((wt * x).sum()) / sw, float((wt * y).sum()) / sw
+            wdx = wt * (x - mx)
+            sxx = float((wdx * (x - mx)).sum())
+            g = float((wdx * (y - my)).sum()) / sxx if sxx > 1e-12 * sw else g
+            o = my - g * mx
         out[ch] = min(max(g, 0.5), 2.0), o
     return out
 
