@@ -120,6 +120,21 @@ def test_reference_in_the_middle_tracks_both_ways(surface):
         assert np.abs(fin - truth(t, 7, x0)).max() < 0.25
 
 
+def test_the_gain_follows_a_slow_brightness_drift(surface):
+    # Contrast lost 1.2 % a frame, less than gain_refit: the gain measured at each fitted pose
+    # is kept and the next frames' prediction follows the drift (before, it stayed at the
+    # first frame's value until the lag passed gain_refit).
+    g = 1.0 - 0.012 * np.arange(7)
+    film = make_film() * g[:, None, None] + 0.03 * (1 - g)[:, None, None]
+    result = diffffd.track(surface, film, settings=FAST, progress=False)
+    assert result.success, result.message
+    for v in (0.3, 0.7):  # a reference intensity, seen in frame t, mapped back by the gain
+        seen = g * v + 0.03 * (1 - g)
+        back = result.gain[:, 0, 0] * seen + result.gain[:, 0, 1]
+        assert np.abs(back - v).max() < 6e-3, back  # 0.0098 at 0.3 before
+    assert _errors(result, surface, 7).max() < 0.1
+
+
 def test_an_occluder_crossing_does_not_break_the_track(surface):
     # A disc covering a fifth of the inner mesh crosses it (and a little noise, 0.01).
     film = make_film(occluder=True)
