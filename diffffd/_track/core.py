@@ -101,7 +101,10 @@ class TrackSettings:
         atol, rtol: the solver's tolerances at the finest level (largest step, px; relative
             cost decrease), looser than a single fit's: a frame's error is far above them.
         smoothness, foldover: the spatial regularisers of each fit
-            (:class:`diffffd.Regularisation`).
+            (:class:`diffffd.Regularisation`). ``smoothness`` is a fifth of
+            :func:`diffffd.fit_image`'s: a film's motion bends over a few control cells, and
+            the Laplacian fights such a bend wherever the texture is weak (on the benchmark's
+            camera film 1e-4 gave 1.00 px worst frame, 2e-5 0.69 px).
         penalty, penalty_scale: the photometric penalty (:class:`diffffd.ImageTerm`).
         temporal: weight of the temporal term (px^2 of deviation from the predicted
             trajectory against the photometric mean squared error); 0 turns it off.
@@ -117,7 +120,9 @@ class TrackSettings:
             control point as a jump.
         surface_levels: the fits' ``Pyramid.surface_levels``.
         gain: compensate a change of brightness and contrast per frame and channel.
-        gain_refit: re-run the finest level when the gain moves more than this.
+        gain_refit: re-run the finest level when the gain moves more than this (the
+            re-estimated gain is kept either way, so the next frames' prediction follows a
+            slow drift).
         inlier: a pixel whose corrected residual is below this (intensity) counts as seen.
         min_confidence: a frame with a smaller fraction of inliers has failed.
         fit_tension, fit_normal: also track tensions and normals.
@@ -145,7 +150,7 @@ class TrackSettings:
     max_steps: int | None = 30
     atol: float | int = 0.01
     rtol: float | int = 1e-3
-    smoothness: float | int = 1e-4
+    smoothness: float | int = 2e-5
     foldover: float | int = 1e-3
     penalty: str = "cauchy"
     penalty_scale: float | str = "auto"
@@ -485,6 +490,7 @@ class _Warp:
         self.prior = _inner_vertices(surface, settings.prior_points, settings.prior_margin)
         self.prior_rest = np.asarray(surface.rest, np.float64)[self.prior]
         self.texture = None
+        self._last = None  # (frame, finest, sample) of the last sample
         if settings.hold:
             self._hold(surface, reference, settings)
 
@@ -548,7 +554,17 @@ class _Warp:
         return fill if fill.active else None
 
     def sample(self, frame: np.ndarray, finest: np.ndarray):
-        """``(values (P, C), valid (P,))``: ``frame`` at the warped object pixels."""
+        """``(values (P, C), valid (P,))``: ``frame`` at the warped object pixels (the last
+        frame and pose asked for again -- the gain, the hold and the score of one fitted pose
+        -- are answered from the last call; treat the arrays as read-only)."""
+        last = self._last
+        if last is not None and last[0] is frame and np.array_equal(last[1], finest):
+            return last[2]
+        out = self._sample(frame, finest)
+        self._last = (frame, np.array(finest, copy=True), out)
+        return out
+
+    def _sample(self, frame: np.ndarray, finest: np.ndarray):
         from scipy.ndimage import map_coordinates
 
         q = np.einsum("pk,pkd->pd", self.weights, finest[self.vertices])
@@ -643,9 +659,13 @@ def _robust_gain(ref: np.ndarray, vals: np.ndarray, start: np.ndarray) -> np.nda
             r = y - (g * x + o)
             s = max(1.4826 * float(np.median(np.abs(r - np.median(r)))), 1e-3)
             wt = 1.0 / (1.0 + (r / (2.385 * s)) ** 2)
-            A = np.stack([x, np.ones_like(x)], axis=1) * np.sqrt(wt)[:, None]
-            sol, *_ = np.linalg.lstsq(A, y * np.sqrt(wt), rcond=None)
-            g, o = float(sol[0]), float(sol[1])
+            # The weighted least squares line through (x, y), centred (2x2 normal equations).
+            sw = float(wt.sum())
+            mx, my = float((wt * x).sum()) / sw, float((wt * y).sum()) / sw
+            wdx = wt * (x - mx)
+            sxx = float((wdx * (x - mx)).sum())
+            g = float((wdx * (y - my)).sum()) / sxx if sxx > 1e-12 * sw else g
+            o = my - g * mx
         out[ch] = min(max(g, 0.5), 2.0), o
     return out
 
@@ -755,8 +775,9 @@ def _attempt(ctx: _Context, frame, start, *, prior: bool, levels: int, gain=None
         vals, valid = warp.sample(frame, _limit(surface, *pose))
         if valid.sum() > 16:
             new = _robust_gain(warp.values[valid], vals[valid], gain)
-            if np.abs(new - gain).max() > settings.gain_refit:
-                gain = new
+            moved = np.abs(new - gain).max() > settings.gain_refit
+            gain = new  # kept even without a refit: the next frames' prediction follows it
+            if moved:
                 fit = _fit_frame(ctx, frame, pose, gain, prior=prior, levels=1, hidden=hidden)
                 pose = (fit.points, fit.tension, fit.normal)
                 ok = _solved(fit)
