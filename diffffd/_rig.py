@@ -31,8 +31,9 @@ step of the draw order composites its part inside that box only (a switch over t
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Iterator, Sequence
-from typing import Any
+from typing import Any, NamedTuple
 
 import equinox as eqx
 import jax
@@ -44,7 +45,8 @@ from diffffd._locate import locate_points
 from diffffd._puppet import Puppet, part_poses, puppet_times
 from diffffd._render import Renderer, _samples
 from diffffd._scene import Playback
-from diffffd._surface import Surface, SurfaceMap, evaluate_map
+from diffffd._stencil import shared_buckets, size_bucket
+from diffffd._surface import Surface, SurfaceMap, _evaluate_jit, _pad_rows, evaluate_map
 
 __all__ = [
     "Binding",
@@ -183,10 +185,122 @@ def _eval_order(parents: Sequence[int]) -> tuple[int, ...]:
     return tuple(order)
 
 
+class _Geometry(eqx.Module):
+    """Per part: the padded surface map, binding and rest points (what places a pose)."""
+
+    maps: tuple[SurfaceMap, ...]
+    bindings: tuple[_BindingArrays | None, ...]
+    pad_rest: tuple[jax.Array, ...]
+    parents: tuple[int, ...] = eqx.field(static=True)
+    sizes: tuple[tuple[int, int, int, int, int], ...] = eqx.field(static=True)
+
+
+def _geometry(puppet: Puppet, surfaces: Sequence[Surface]) -> tuple[_Geometry, list[int]]:
+    """The padded geometry of ``puppet``'s parts and each padded map's output rows."""
+    parents = tuple(-1 if p.parent is None else puppet.index(p.parent) for p in puppet.parts)
+    real = jnp.result_type(float)
+    maps, bindings, rests, sizes, rows = [], [], [], [], []
+    for i, (part, surface) in enumerate(zip(puppet.parts, surfaces, strict=True)):
+        surface.check_rest(f"rendering part {part.name!r}")
+        smap, n_b, k_b = surface._padded_map(True)
+        n, k = part.mesh.n_points, len(part.mesh.interpolating)
+        out = jax.eval_shape(
+            evaluate_map,
+            smap,
+            jax.ShapeDtypeStruct((n_b, 2), real),
+            jax.ShapeDtypeStruct((k_b,), real),
+            jax.ShapeDtypeStruct((k_b,), real),
+        )
+        maps.append(smap)
+        rows.append(int(out.shape[0]))
+        sizes.append((n, k, n_b, k_b, int(surface.n_vertices)))
+        rests.append(jax.device_put(_pad_np(np.asarray(part.mesh.points), n_b).astype(real)))
+        if parents[i] < 0:
+            bindings.append(None)
+            continue
+        parent = surfaces[parents[i]]
+        b = bind_points(part.mesh.points, parent.rest, parent.triangles)
+        eye = np.broadcast_to(np.eye(2), (n_b - n, 2, 2))
+        bindings.append(
+            _BindingArrays(
+                jax.device_put(_pad_np(b.vertices, n_b).astype(np.int32)),
+                jax.device_put(_pad_np(b.weights, n_b).astype(real)),
+                jax.device_put(_pad_np(b.offset, n_b).astype(real)),
+                jax.device_put(np.concatenate([b.rest_inverse, eye]).astype(real)),
+            )
+        )
+    return _Geometry(tuple(maps), tuple(bindings), tuple(rests), parents, tuple(sizes)), rows
+
+
+def _pad_np(a: np.ndarray, rows: int, fill: float = 0.0) -> np.ndarray:
+    a = np.asarray(a)
+    extra = np.full((rows - a.shape[0],) + a.shape[1:], fill, a.dtype)
+    return np.concatenate([a, extra])
+
+
+def _window_side(n: int, limit: int) -> int:
+    """A window side ``n`` rounded up to a size bucket (ratio at most 1.25), at most ``limit``."""
+    return min(size_bucket(n, 8, steps=4), limit)
+
+
+_RENDER_TILES: dict = {}  # (shape, rows, triangles) -> the tiles of the first mesh there
+
+
+def _padded_renderer(uv, surface: Surface, shape: tuple[int, int], rows: int) -> Renderer:
+    """A renderer of ``surface`` textured at ``uv``, into ``shape``, with ``rows`` vertices
+    (the padded map's output) and its triangles padded to a size bucket (padded triangles are
+    degenerate, never drawn): parts of similar size share one compiled render."""
+    tri, layers = np.asarray(surface.triangles), np.asarray(surface.layers)
+    m_b = shared_buckets(("puppet render", shape, rows), (len(tri),))[0]
+    key = (shape, rows, m_b)
+    tiles = _RENDER_TILES.get(key)
+    if tiles is None:
+        r = Renderer.build(uv, tri, layers, shape=shape)
+        _RENDER_TILES[key] = r.tiles
+    else:
+        r = dataclasses.replace(
+            Renderer.build(uv, tri, layers, shape=shape, tile=tiles[0]), tiles=tiles
+        )
+    fields = ("triangles", "rest", "key", "by_key", "lo", "hi", "sign", "closed")
+    return eqx.tree_at(
+        lambda r: tuple(getattr(r, f) for f in fields),
+        r,
+        tuple(
+            jax.device_put(_pad_np(np.asarray(getattr(r, f)), rows if f == "rest" else m_b))
+            for f in fields
+        ),
+    )
+
+
+def _padded_image(image: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """``image`` padded to a size bucket by repeating its last row and column, where that
+    changes no sample: every texture coordinate ``uv`` lies on the picture (a triangle's
+    samples stay in its corners' hull). Else the picture as it is."""
+    h, w = image.shape[:2]
+    lo, hi = uv.min(0), uv.max(0)
+    if lo.min() < -0.5 or hi[0] > w - 0.5 or hi[1] > h - 0.5:
+        return image
+    hb, wb = size_bucket(h, 8, steps=4), size_bucket(w, 8, steps=4)
+    return np.pad(image, ((0, hb - h), (0, wb - w), (0, 0)), mode="edge")
+
+
 class PuppetProgram(eqx.Module):
-    """Everything a puppet frame needs besides the poses: per part its surface map,
-    renderer, picture and binding (device arrays), and the static parent, clip, visibility
-    and opacity of every part. Build once (:meth:`build`), call per frame.
+    """Everything a puppet frame needs besides the poses, as data: per part its padded surface
+    map, binding, renderer and picture, and the window, opacity, clip and visibility of every
+    part (arrays). Build once (:meth:`build`), call per frame.
+
+    Nothing about the puppet's structure is compiled in: a frame runs one compiled step per
+    part (surface, binding, render; keyed only by the part's size buckets and window shape,
+    so parts and puppets of similar size share them) and one compiled composite over the
+    stack of the parts' windows, in a draw order given as data. Reordering, binding, hiding
+    or clipping a part compiles nothing new (a new binding at most its small placement step).
+
+    Attributes:
+        windows: per part, the canvas box ``(x0, y0, x1, y1)`` that holds it (static).
+        origins: ``(P, 2)`` the top-left canvas pixel ``(x, y)`` of each part's render window
+            (the box rounded up to a size bucket, kept on the canvas).
+        opacity, clips, visible: ``(P,)`` arrays (a clip is a part index, ``-1`` none).
+        stack: ``(Hs, Ws)`` the common window shape of the composite's stack of layers.
 
     Examples:
         >>> import numpy as np
@@ -201,18 +315,23 @@ class PuppetProgram(eqx.Module):
     """
 
     maps: tuple[SurfaceMap, ...]
+    bindings: tuple[_BindingArrays | None, ...]
+    pad_rest: tuple[jax.Array, ...]
     renderers: tuple[Renderer, ...]
     images: tuple[jax.Array, ...]
-    bindings: tuple[_BindingArrays | None, ...]
     rest_points: tuple[jax.Array, ...]
     rest_tension: tuple[jax.Array, ...]
     rest_normal: tuple[jax.Array, ...]
+    origins: jax.Array
+    opacity: jax.Array
+    clips: jax.Array
+    visible: jax.Array
     parents: tuple[int, ...] = eqx.field(static=True)
-    clips: tuple[int, ...] = eqx.field(static=True)
-    visible: tuple[bool, ...] = eqx.field(static=True)
-    opacity: tuple[float, ...] = eqx.field(static=True)
+    sizes: tuple[tuple[int, int, int, int, int], ...] = eqx.field(static=True)
+    drawn: tuple[bool, ...] = eqx.field(static=True)
     shape: tuple[int, int] = eqx.field(static=True)
     windows: tuple[tuple[int, int, int, int], ...] = eqx.field(static=True)
+    stack: tuple[int, int] = eqx.field(static=True)
 
     @classmethod
     def build(
@@ -224,57 +343,55 @@ class PuppetProgram(eqx.Module):
     ) -> PuppetProgram:
         """Set up ``puppet`` (host work: surfaces, renderers, bindings).
 
-        ``windows``: per part, the canvas box ``(x0, y0, x1, y1)`` its renderer draws into
-        (default the whole canvas); pixels of a part outside its box are not drawn, so a box
-        must hold every pose it will render (:func:`puppet_windows` finds the boxes of a
-        film). Smaller boxes shade fewer pixels.
+        ``windows``: per part, the canvas box ``(x0, y0, x1, y1)`` it is drawn in (default
+        the whole canvas); the part renders into that box rounded up to a size bucket (kept
+        on the canvas), so a box must hold every pose it will render (:func:`puppet_windows`
+        finds the boxes of a film). Smaller boxes shade fewer pixels.
         """
         if not isinstance(puppet, Puppet):
             raise DiffffdError(f"`puppet` must be a diffffd.Puppet; got {type(puppet).__name__}.")
-        parts = puppet.parts
         if surfaces is None:
-            surfaces = [Surface(p.mesh, levels=puppet.levels) for p in parts]
-        parents = tuple(-1 if p.parent is None else puppet.index(p.parent) for p in parts)
-        clips = tuple(-1 if p.clip is None else puppet.index(p.clip) for p in parts)
-        real = jnp.result_type(float)
+            surfaces = [Surface(p.mesh, levels=puppet.levels) for p in puppet.parts]
+        return cls._assemble(puppet, surfaces, _geometry(puppet, surfaces), windows)
+
+    @classmethod
+    def _assemble(cls, puppet, surfaces, geometry, windows) -> PuppetProgram:
+        geo, rows = geometry
+        parts = puppet.parts
         h, w = puppet.shape
         windows = tuple((0, 0, w, h) for _ in parts) if windows is None else tuple(windows)
-        maps, renderers, bindings = [], [], []
-        for i, (part, surface) in enumerate(zip(parts, surfaces, strict=True)):
-            surface.check_rest(f"rendering part {part.name!r}")
-            maps.append(surface.surface_map())
+        windows = tuple(tuple(int(v) for v in box) for box in windows)
+        real = jnp.result_type(float)
+        renderers, images, origins = [], [], []
+        for part, surface, box, n_rows in zip(parts, surfaces, windows, rows, strict=True):
+            x0, y0, x1, y1 = box
+            hb, wb = _window_side(y1 - y0, h), _window_side(x1 - x0, w)
+            origins.append((min(x0, w - wb), min(y0, h - hb)))
             uv = np.asarray(surface.rest) - np.asarray(part.offset, np.float64)
-            x0, y0, x1, y1 = windows[i]
-            renderers.append(
-                Renderer.build(uv, surface.triangles, surface.layers, shape=(y1 - y0, x1 - x0))
-            )
-            if parents[i] < 0:
-                bindings.append(None)
-                continue
-            parent = surfaces[parents[i]]
-            b = bind_points(part.mesh.points, parent.rest, parent.triangles)
-            bindings.append(
-                _BindingArrays(
-                    jnp.asarray(b.vertices, jnp.int32),
-                    jnp.asarray(b.weights, real),
-                    jnp.asarray(b.offset, real),
-                    jnp.asarray(b.rest_inverse, real),
-                )
-            )
+            renderers.append(_padded_renderer(uv, surface, (hb, wb), n_rows))
+            images.append(jax.device_put(_padded_image(np.asarray(part.image), uv)))
+        clips = [-1 if p.clip is None else puppet.index(p.clip) for p in parts]
+        drawn = {i for i, p in enumerate(parts) if p.visible}
+        drawn |= {clips[i] for i in drawn if clips[i] >= 0}
         return cls(
-            maps=tuple(maps),
+            maps=geo.maps,
+            bindings=geo.bindings,
+            pad_rest=geo.pad_rest,
             renderers=tuple(renderers),
-            images=tuple(jnp.asarray(p.image) for p in parts),
-            bindings=tuple(bindings),
+            images=tuple(images),
             rest_points=tuple(jnp.asarray(p.mesh.points, real) for p in parts),
             rest_tension=tuple(jnp.asarray(p.mesh.tension, real) for p in parts),
             rest_normal=tuple(jnp.asarray(p.mesh.normal, real) for p in parts),
-            parents=parents,
-            clips=clips,
-            visible=tuple(p.visible for p in parts),
-            opacity=tuple(p.opacity for p in parts),
+            origins=jax.device_put(np.asarray(origins, np.int32).reshape(-1, 2)),
+            opacity=jax.device_put(np.asarray([p.opacity for p in parts], real)),
+            clips=jax.device_put(np.asarray(clips, np.int32)),
+            visible=jax.device_put(np.asarray([p.visible for p in parts], bool)),
+            parents=geo.parents,
+            sizes=geo.sizes,
+            drawn=tuple(i in drawn for i in range(len(parts))),
             shape=puppet.shape,
-            windows=tuple(tuple(int(v) for v in box) for box in windows),
+            windows=windows,
+            stack=(max(r.shape[0] for r in renderers), max(r.shape[1] for r in renderers)),
         )
 
     def rest_pose(self) -> tuple[tuple[jax.Array, ...], ...]:
@@ -287,60 +404,132 @@ class PuppetProgram(eqx.Module):
 
         ``points[i]`` is part ``i``'s own pose (canvas pixels); returns two tuples of arrays.
         """
-        n = len(self.maps)
-        ctrl: list[Any] = [None] * n
-        fine: list[Any] = [None] * n
-        for i in _eval_order(self.parents):
-            p = jnp.asarray(points[i])
-            if self.parents[i] >= 0:
-                p = bound_points(self.bindings[i], fine[self.parents[i]]) + (
-                    p - self.rest_points[i].astype(p.dtype)
-                )
-            ctrl[i] = p
-            fine[i] = evaluate_map(
-                self.maps[i], p, jnp.asarray(tension[i], p.dtype), jnp.asarray(normal[i], p.dtype)
-            )
-        return tuple(ctrl), tuple(fine)
+        ctrl, fine = _placed(self, points, tension, normal)
+        return (
+            tuple(c[: s[0]] for c, s in zip(ctrl, self.sizes, strict=True)),
+            tuple(f[: s[4]] for f, s in zip(fine, self.sizes, strict=True)),
+        )
+
+    def render_part(self, i: int, positions: Any, *, antialias: bool | int = 1) -> jax.Array:
+        """Part ``i`` deformed to its finest ``positions`` ``(N, 2)``, straight RGBA
+        ``(H, W, 4)`` on the canvas (transparent outside its window; no opacity or clip)."""
+        s = self._window_render(i, positions, antialias)
+        return _on_canvas(_fit_to(s, self.stack), self.origins[i], self.shape)
+
+    def _window_render(self, i: int, positions: Any, antialias) -> jax.Array:
+        x = positions if isinstance(positions, jax.Array) else jnp.asarray(positions)
+        x = _pad_rows(x, self.renderers[i].rest.shape[0], 0.0)
+        return _shifted_render(self.renderers[i], x, self.images[i], self.origins[i], antialias)
 
     def layers(self, positions: Sequence[Any], *, antialias: int = 1) -> jax.Array:
         """The premultiplied RGBA ``(P, H, W, 4)`` of every part as drawn (opacity and clip
         applied; hidden parts zero) for finest ``positions`` (one array per part)."""
-        h, w = self.shape
-        need = {i for i, v in enumerate(self.visible) if v}
-        need |= {self.clips[i] for i in need if self.clips[i] >= 0}
-        straight: dict[int, jax.Array] = {}
-        for i in sorted(need):
-            x0, y0, x1, y1 = self.windows[i]
-            shift = jnp.asarray([x0, y0], positions[i].dtype)
-            s = self.renderers[i](positions[i] - shift, self.images[i], antialias=antialias)
-            straight[i] = jnp.pad(s, ((y0, h - y1), (x0, w - x1), (0, 0)))
-        dtype = jnp.result_type(*(v.dtype for v in straight.values()))
-        out = []
-        for i in range(len(self.maps)):
-            if not self.visible[i]:
-                out.append(jnp.zeros((h, w, 4), dtype))
-                continue
-            s = straight[i]
-            a = s[..., 3:] * self.opacity[i]
-            if self.clips[i] >= 0:
-                a = a * straight[self.clips[i]][..., 3:]
-            out.append(jnp.concatenate([s[..., :3] * a, a], axis=-1))
-        return jnp.stack(out)
+        dtype = jnp.result_type(*(jnp.asarray(p).dtype for p in positions), jnp.float32)
+        straight = [
+            _fit_to(self._window_render(i, positions[i], antialias), self.stack)
+            if self.drawn[i]
+            else jnp.zeros(self.stack + (4,), dtype)
+            for i in range(len(self.maps))
+        ]
+        data = (self.origins, self.opacity, self.clips, self.visible)
+        return _canvas_layers(tuple(straight), data, self.shape)
 
     def frame(self, points, tension, normal, *, order, background=None, antialias=1) -> jax.Array:
         """One frame ``(H, W, 4)`` (straight alpha) of a pose (one array per part of points,
         tensions, normals) drawn in ``order`` (part indices, bottom first), over
         ``background`` (``None``: transparent; else 4 straight RGBA values)."""
-        bg = jnp.zeros(4) if background is None else jnp.asarray(background)
-        return _frame_jit(
-            self,
-            tuple(points),
-            tuple(tension),
-            tuple(normal),
-            jnp.asarray(order, jnp.int32),
-            bg,
-            _samples(antialias),
+        bg = np.zeros(4) if background is None else np.asarray(background, np.float64)
+        pose = [[np.asarray(a)[None] for a in arrays] for arrays in (points, tension, normal)]
+        orders = np.asarray(order, np.int32)[None]
+        return _render_batch(self, pose, orders, bg, _samples(antialias))[0]
+
+
+def _shifted_render(renderer, x, image, origin, antialias):
+    """``renderer`` of finest positions ``x`` (canvas pixels) in its window at ``origin``."""
+    if isinstance(x, jax.core.Tracer):
+        return renderer(x - origin.astype(x.dtype), image, antialias=antialias)
+    return _shifted_render_jit(renderer, x, image, origin, _samples(antialias))
+
+
+@functools.partial(jax.jit, static_argnames=("k",))
+def _shifted_render_jit(renderer, x, image, origin, k):
+    return renderer(x - origin.astype(x.dtype), image, antialias=k)
+
+
+def _fit_to(s: jax.Array, stack: tuple[int, int]) -> jax.Array:
+    """A window's image padded (transparent) to the stack's window shape."""
+    return jnp.pad(s, ((0, stack[0] - s.shape[0]), (0, stack[1] - s.shape[1]), (0, 0)))
+
+
+def _on_canvas(s: jax.Array, origin: jax.Array, shape: tuple[int, int]) -> jax.Array:
+    """A window's image ``(Hs, Ws, C)`` at ``origin`` ``(x, y)`` on a zero canvas ``shape``."""
+    h, w = shape
+    canvas = jnp.zeros((h + s.shape[0], w + s.shape[1], s.shape[2]), s.dtype)
+    zero = jnp.zeros((), origin.dtype)
+    return jax.lax.dynamic_update_slice(canvas, s, (origin[1], origin[0], zero))[:h, :w]
+
+
+def _placed(geo, points, tension, normal) -> tuple[list, list]:
+    """Padded control points and finest positions of every part, parents first (traced)."""
+    n = len(geo.maps)
+    ctrl: list[Any] = [None] * n
+    fine: list[Any] = [None] * n
+    for i in _eval_order(geo.parents):
+        _, _, n_b, k_b, _ = geo.sizes[i]
+        p = points[i] if isinstance(points[i], jax.Array) else np.asarray(points[i])
+        dtype = p.dtype if jnp.issubdtype(p.dtype, jnp.floating) else jnp.result_type(float)
+        p = _pad_rows(_as(p, dtype), n_b, 0.0)
+        if geo.parents[i] >= 0:
+            p = _place_one(geo.bindings[i], fine[geo.parents[i]], p, geo.pad_rest[i])
+        t = _pad_rows(_as(tension[i], dtype), k_b, 1.0)
+        a = _pad_rows(_as(normal[i], dtype), k_b, 0.0)
+        ctrl[i] = p
+        fine[i] = _evaluate_jit()(geo.maps[i], p, t, a)
+    return ctrl, fine
+
+
+def _place(binding, parent_fine, points, rest):
+    """A bound part's control points: its spots on the parent plus its own offset."""
+    return bound_points(binding, parent_fine) + (points - rest.astype(points.dtype))
+
+
+_place_one = jax.jit(_place)
+
+
+def _as(x, dtype):
+    """``x`` in ``dtype``: a host cast for concrete arrays (no eager XLA op per shape)."""
+    if isinstance(x, jax.core.Tracer) or (isinstance(x, jax.Array) and x.dtype == dtype):
+        return x if x.dtype == dtype else x.astype(dtype)
+    return jax.device_put(np.asarray(x, dtype))
+
+
+def _drawn(straight: jax.Array, program: Any) -> jax.Array:
+    """Premultiplied RGBA ``(P, Hs, Ws, 4)`` of the parts' straight window renders
+    ``straight`` ``(P, Hs, Ws, 4)`` as drawn: times the opacity, times the clip part's alpha
+    (placed from its window into this one), zero where hidden (all data, traced)."""
+    h, w = program.shape
+    _, hs, ws, _ = straight.shape
+    origins, clips = program.origins, program.clips
+    zero = jnp.zeros((), origins.dtype)
+
+    def clipped(i, a):
+        c = jnp.maximum(clips[i], 0)
+        canvas = jnp.zeros((h + hs, w + ws), a.dtype)
+        canvas = jax.lax.dynamic_update_slice(
+            canvas, straight[c, ..., 3], (origins[c, 1], origins[c, 0])
         )
+        win = jax.lax.dynamic_slice(canvas, (origins[i, 1], origins[i, 0]), (hs, ws))
+        return a * win[..., None]
+
+    out = []
+    for i in range(straight.shape[0]):
+        s = straight[i]
+        a = s[..., 3:] * program.opacity[i].astype(s.dtype)
+        a = jax.lax.cond(clips[i] >= 0, lambda a, i=i: clipped(i, a), lambda a: a, a)
+        a = jnp.where(program.visible[i], a, jnp.zeros((), a.dtype))
+        out.append(jnp.concatenate([s[..., :3] * a, a], axis=-1))
+    del zero
+    return jnp.stack(out)
 
 
 def composite(layers: jax.Array, order: jax.Array, background: jax.Array) -> jax.Array:
@@ -354,127 +543,158 @@ def composite(layers: jax.Array, order: jax.Array, background: jax.Array) -> jax
         return src + (1.0 - src[..., 3:]) * acc
 
     out = jax.lax.fori_loop(0, order.shape[0], over, out)
+    return _straight(out)
+
+
+def _straight(out: jax.Array) -> jax.Array:
     a = out[..., 3:]
     ok = a > 0
     colour = jnp.where(ok, out[..., :3] / jnp.where(ok, a, 1.0), 0.0)
     return jnp.concatenate([colour, a], axis=-1)
 
 
-def _reframed(image: jax.Array, source: tuple, target: tuple) -> jax.Array:
-    """``image`` drawn in the canvas box ``source`` as seen in the box ``target`` (zero
-    outside ``source``); boxes are static ``(x0, y0, x1, y1)``."""
-    sx0, sy0, sx1, sy1 = source
-    tx0, ty0, tx1, ty1 = target
-    out = jnp.zeros((ty1 - ty0, tx1 - tx0, image.shape[-1]), image.dtype)
-    x0, y0, x1, y1 = max(sx0, tx0), max(sy0, ty0), min(sx1, tx1), min(sy1, ty1)
-    if x1 <= x0 or y1 <= y0:
-        return out
-    inner = image[y0 - sy0 : y1 - sy0, x0 - sx0 : x1 - sx0]
-    return out.at[y0 - ty0 : y1 - ty0, x0 - tx0 : x1 - tx0].set(inner)
+def _composite_windows(pre, origins, order, background, shape) -> jax.Array:
+    """:func:`composite` of premultiplied window layers ``pre`` ``(P, Hs, Ws, 4)`` at
+    ``origins``: each step of the draw order composites its part "over" inside its window
+    only (on a canvas padded by one window, cut back at the end)."""
+    h, w = shape
+    _, hs, ws, _ = pre.shape
+    bg = jnp.concatenate([background[:3] * background[3:], background[3:]]).astype(pre.dtype)
+    out = jnp.broadcast_to(bg, (h + hs, w + ws, 4))
+    zero = jnp.zeros((), origins.dtype)
+
+    def over(j, acc):
+        i = order[j]
+        at = (origins[i, 1], origins[i, 0], zero)
+        src = pre[i]
+        win = jax.lax.dynamic_slice(acc, at, (hs, ws, 4))
+        return jax.lax.dynamic_update_slice(acc, src + (1.0 - src[..., 3:]) * win, at)
+
+    out = jax.lax.fori_loop(0, order.shape[0], over, out)
+    return _straight(out[:h, :w])
 
 
-def _window_layers(program: PuppetProgram, positions, antialias: int) -> dict[int, jax.Array]:
-    """Premultiplied RGBA of every visible part in its own window (opacity and clip
-    applied): :meth:`PuppetProgram.layers` without the canvas-sized copies."""
-    need = {i for i, v in enumerate(program.visible) if v}
-    need |= {program.clips[i] for i in need if program.clips[i] >= 0}
-    straight: dict[int, jax.Array] = {}
-    for i in sorted(need):
-        x0, y0, _, _ = program.windows[i]
-        shift = jnp.asarray([x0, y0], positions[i].dtype)
-        straight[i] = program.renderers[i](
-            positions[i] - shift, program.images[i], antialias=antialias
+# -- the compiled steps: one per part's size buckets, one composite per stack shape ----------
+
+
+@jax.jit
+def _surface_step(smap, points, tension, normal):
+    return jax.vmap(evaluate_map, (None, 0, 0, 0))(smap, points, tension, normal)
+
+
+_place_step = jax.jit(jax.vmap(_place, (None, 0, 0, None)))
+
+
+@functools.partial(jax.jit, static_argnames=("k", "stack"))
+def _render_step(renderer, fine, image, origin, k, stack):
+    shift = origin.astype(fine.dtype)
+    return jax.lax.map(lambda x: _fit_to(renderer(x - shift, image, antialias=k), stack), fine)
+
+
+@functools.partial(jax.jit, static_argnames=("shape",))
+def _composite_step(layers, program_data, orders, background, shape):
+    origins, opacity, clips, visible = program_data
+    view = _CompositeView(origins, opacity, clips, visible, shape)
+
+    def one(args):
+        s, order = args
+        return _composite_windows(_drawn(s, view), origins, order, background, shape)
+
+    return jax.lax.map(one, (jnp.stack(layers, axis=1), orders))
+
+
+@functools.partial(jax.jit, static_argnames=("shape",))
+def _canvas_layers(straight, program_data, shape):
+    view = _CompositeView(*program_data, shape)
+    pre = _drawn(jnp.stack(straight), view)
+    return jnp.stack([_on_canvas(pre[i], view.origins[i], shape) for i in range(len(pre))])
+
+
+class _CompositeView(NamedTuple):
+    origins: Any
+    opacity: Any
+    clips: Any
+    visible: Any
+    shape: tuple[int, int]
+
+
+def _fine_batch(geo, points, tension, normal) -> list:
+    """Padded finest positions ``(B, R, 2)`` of every part for a batch of poses (per part
+    ``(B, n, 2)``, ``(B, k)``, ``(B, k)`` host or device arrays), one compiled step per part."""
+    dtype = jnp.result_type(float)
+    fine: list[Any] = [None] * len(geo.maps)
+    for i in _eval_order(geo.parents):
+        _, _, n_b, k_b, _ = geo.sizes[i]
+        p = _pad_batch(points[i], n_b, 0.0, dtype)
+        if geo.parents[i] >= 0:
+            p = _place_step(geo.bindings[i], fine[geo.parents[i]], p, geo.pad_rest[i])
+        t, a = _pad_batch(tension[i], k_b, 1.0, dtype), _pad_batch(normal[i], k_b, 0.0, dtype)
+        fine[i] = _surface_step(geo.maps[i], p, t, a)
+    return fine
+
+
+def _pad_batch(x, rows: int, fill: float, dtype) -> jax.Array:
+    x = np.asarray(x, dtype)
+    extra = np.full((x.shape[0], rows - x.shape[1]) + x.shape[2:], fill, dtype)
+    return jax.device_put(np.concatenate([x, extra], axis=1))
+
+
+def _render_batch(program: PuppetProgram, pose, orders, background, k: int) -> jax.Array:
+    """Frames ``(B, H, W, 4)`` of a batch of poses (``pose``: points, tensions, normals, each
+    a list per part of ``(B, ...)`` arrays) drawn in ``orders`` ``(B, P)``."""
+    fine = _fine_batch(program, *pose)
+    dtype = jnp.result_type(float)
+    b = np.shape(orders)[0]
+    layers = tuple(
+        _render_step(r, x, img, o, k=k, stack=program.stack)
+        if drawn
+        else jax.device_put(np.zeros((b,) + program.stack + (4,), dtype))
+        for r, x, img, o, drawn in zip(
+            program.renderers, fine, program.images, program.origins, program.drawn, strict=True
         )
-    out = {}
-    for i, visible in enumerate(program.visible):
-        if not visible:
-            continue
-        s = straight[i]
-        a = s[..., 3:] * program.opacity[i]
-        c = program.clips[i]
-        if c >= 0:
-            a = a * _reframed(straight[c][..., 3:], program.windows[c], program.windows[i])
-        out[i] = jnp.concatenate([s[..., :3] * a, a], axis=-1)
-    return out
-
-
-def _composite_windows(program: PuppetProgram, layers: dict, order, background) -> jax.Array:
-    """:func:`composite` of parts drawn in their windows: each step of the draw order is a
-    switch over the parts, the chosen part composited "over" inside its own window only."""
-    h, w = program.shape
-    dtype = next(iter(layers.values())).dtype if layers else background.dtype
-    bg = jnp.concatenate([background[:3] * background[3:], background[3:]]).astype(dtype)
-    out = jnp.broadcast_to(bg, (h, w, 4))
-
-    def over(i):
-        def branch(acc):
-            if i not in layers:
-                return acc
-            x0, y0, x1, y1 = program.windows[i]
-            src = layers[i]
-            return acc.at[y0:y1, x0:x1].set(src + (1.0 - src[..., 3:]) * acc[y0:y1, x0:x1])
-
-        return branch
-
-    branches = [over(i) for i in range(len(program.visible))]
-    for j in range(len(branches)):
-        out = jax.lax.switch(order[j], branches, out)
-    a = out[..., 3:]
-    ok = a > 0
-    colour = jnp.where(ok, out[..., :3] / jnp.where(ok, a, 1.0), 0.0)
-    return jnp.concatenate([colour, a], axis=-1)
-
-
-def _frame(program, points, tension, normal, order, background, k):
-    _, fine = program.control_points(points, tension, normal)
-    return _composite_windows(program, _window_layers(program, fine, k), order, background)
-
-
-_frame_jit = jax.jit(_frame, static_argnames=("k",))
-
-
-def _batch(program, points, tension, normal, orders, background, k):
-    def one(args):
-        p, t, a, o = args
-        return _frame(program, p, t, a, o, background, k)
-
-    return jax.lax.map(one, (points, tension, normal, orders))
-
-
-_batch_jit = jax.jit(_batch, static_argnames=("k",))
-
-
-def _fine_batch(program, points, tension, normal):
-    def one(args):
-        return program.control_points(*args)[1]
-
-    return jax.lax.map(one, (points, tension, normal))
-
-
-_fine_batch_jit = jax.jit(_fine_batch)
+    )
+    data = (program.origins, program.opacity, program.clips, program.visible)
+    bg = jax.device_put(np.asarray(background, dtype))
+    return _composite_step(
+        layers, data, jax.device_put(np.asarray(orders, np.int32)), bg, program.shape
+    )
 
 
 def puppet_windows(program: PuppetProgram, poses: Sequence[Any]) -> tuple[tuple[int, ...], ...]:
     """Per part, the canvas box ``(x0, y0, x1, y1)`` that holds its finest mesh in every
     pose of ``poses`` (one :class:`~diffffd.PoseBatch` per part, bound parts placed on their
     parents), one pixel of margin, cut to the canvas (for :meth:`PuppetProgram.build`)."""
-    dtype = jnp.result_type(float)
-    args = [
-        tuple(jnp.asarray(getattr(pb, f), dtype) for pb in poses)
-        for f in ("points", "tension", "normal")
-    ]
-    fine = _fine_batch_jit(program, *args)
-    h, w = program.shape
+    return _boxes(program, poses, program.shape)
+
+
+_WINDOW_BATCH = 8  # poses per compiled surface step when finding the boxes
+
+
+def _boxes(geo, poses: Sequence[Any], shape: tuple[int, int]) -> tuple[tuple[int, ...], ...]:
+    h, w = shape
+    n = len(np.asarray(poses[0].points))
+    lo = np.full((len(poses), 2), np.inf)
+    hi = np.full((len(poses), 2), -np.inf)
+    for s in range(0, n, _WINDOW_BATCH):
+        sel = np.minimum(np.arange(s, s + _WINDOW_BATCH), n - 1)
+        args = [
+            [np.asarray(getattr(pb, f))[sel] for pb in poses]
+            for f in ("points", "tension", "normal")
+        ]
+        for i, x in enumerate(_fine_batch(geo, *args)):
+            x = np.asarray(x)[:, : geo.sizes[i][4]].reshape(-1, 2)
+            x = x[np.isfinite(x).all(1)]
+            if len(x):
+                lo[i] = np.minimum(lo[i], x.min(0))
+                hi[i] = np.maximum(hi[i], x.max(0))
     boxes = []
-    for x in fine:
-        x = np.asarray(x).reshape(-1, 2)
-        x = x[np.isfinite(x).all(1)]
-        if len(x) == 0:
+    for a, b in zip(lo, hi, strict=True):
+        if not np.isfinite(a).all():
             boxes.append((0, 0, 1, 1))
             continue
-        lo, hi = np.floor(x.min(0)) - 1, np.ceil(x.max(0)) + 2
-        x0, y0 = int(np.clip(lo[0], 0, w - 1)), int(np.clip(lo[1], 0, h - 1))
-        x1, y1 = int(np.clip(hi[0], x0 + 1, w)), int(np.clip(hi[1], y0 + 1, h))
+        a, b = np.floor(a) - 1, np.ceil(b) + 2
+        x0, y0 = int(np.clip(a[0], 0, w - 1)), int(np.clip(a[1], 0, h - 1))
+        x1, y1 = int(np.clip(b[0], x0 + 1, w)), int(np.clip(b[1], y0 + 1, h))
         boxes.append((x0, y0, x1, y1))
     return tuple(boxes)
 
@@ -483,8 +703,9 @@ def puppet_program_for(puppet: Puppet, poses: Sequence[Any]) -> PuppetProgram:
     """A :class:`PuppetProgram` of ``puppet`` whose parts are drawn only in the boxes their
     ``poses`` (one :class:`~diffffd.PoseBatch` per part) reach (:func:`puppet_windows`)."""
     surfaces = [Surface(p.mesh, levels=puppet.levels) for p in puppet.parts]
-    whole = PuppetProgram.build(puppet, surfaces=surfaces)
-    return PuppetProgram.build(puppet, surfaces=surfaces, windows=puppet_windows(whole, poses))
+    geometry = _geometry(puppet, surfaces)
+    windows = _boxes(geometry[0], poses, puppet.shape)
+    return PuppetProgram._assemble(puppet, surfaces, geometry, windows)
 
 
 def _background_rgba(background: Any) -> tuple[np.ndarray, bool]:
@@ -551,18 +772,15 @@ def render_puppet(
 
 
 def _frames(program, poses, orders, bg, opaque, render) -> Iterator[tuple[int, np.ndarray]]:
-    dtype = jnp.result_type(float)
     n, batch = len(orders), render.batch_size
-    bgj = jnp.asarray(bg, dtype)
+    k = _samples(render.antialias)
     for s in range(0, n, batch):
         sel = np.arange(s, min(s + batch, n))
         sel_p = np.concatenate([sel, np.repeat(sel[-1:], batch - len(sel))])
-        args = [
-            tuple(jnp.asarray(np.asarray(getattr(pb, f))[sel_p], dtype) for pb in poses)
+        pose = [
+            [np.asarray(getattr(pb, f))[sel_p] for pb in poses]
             for f in ("points", "tension", "normal")
         ]
-        out = np.asarray(
-            _batch_jit(program, *args, jnp.asarray(orders[sel_p]), bgj, render.antialias)
-        )
+        out = np.asarray(_render_batch(program, pose, orders[sel_p], bg, k))
         for j, i in enumerate(sel):
             yield int(i), (out[j, ..., :3] if opaque else out[j])

@@ -3,7 +3,6 @@ through chains, draw-order keys, clipping, and the layered-file goal (diffffd._r
 
 from __future__ import annotations
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -36,32 +35,20 @@ from diffffd._surface import Surface
 
 S = 32  # canvas side
 
-# Jitted once per program (eager evaluation would compile every primitive on its own).
-_control = jax.jit(lambda program, p, t, a: program.control_points(p, t, a))
-_layers = jax.jit(lambda program, fine: program.layers(fine))
-
-
-# The rest layers in one compiled call (one compile per program, not two).
-def _rest_fine_and_layers(program):
-    fine = program.control_points(*program.rest_pose())[1]
-    return fine, program.layers(fine)
-
-
-_rest_layers = jax.jit(_rest_fine_and_layers)
-
-
+# Eager calls: the program runs its compiled per-part steps (shared by parts and programs of
+# the same size buckets) instead of one compile of the whole puppet per test.
 def control_points(program, points, tension, normal):
-    return _control(program, tuple(points), tuple(tension), tuple(normal))
+    return program.control_points(tuple(points), tuple(tension), tuple(normal))
 
 
 def layers_of(program, fine):
-    return _layers(program, tuple(fine))
+    return program.layers(tuple(fine))
 
 
 def rest_layers(program):
-    """The fine rest positions of the parts and their layers, in one compiled call."""
-    fine, layers = _rest_layers(program)
-    return fine, np.asarray(layers)
+    """The fine rest positions of the parts and their layers."""
+    fine = program.control_points(*program.rest_pose())[1]
+    return fine, np.asarray(program.layers(fine))
 
 
 def grid_mesh(x0, y0, x1, y1, nx=3, ny=3):
@@ -219,7 +206,7 @@ def test_a_clipped_part_has_no_alpha_where_its_clip_has_none():
     puppet = Puppet([eye_white, pupil], (S, S), levels=1)
     program = PuppetProgram.build(puppet)
     fine, layers = rest_layers(program)
-    white = np.asarray(program.renderers[0](fine[0], program.images[0]))[..., 3]
+    white = np.asarray(program.render_part(0, fine[0]))[..., 3]
     assert (layers[1][..., 3][white == 0] == 0).all()
     assert (layers[1][..., 3] > 0).any() and (layers[0] == 0).all()  # the hidden clip not drawn
     frame = np.asarray(program.frame(*program.rest_pose(), order=[0, 1]))
