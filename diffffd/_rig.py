@@ -426,9 +426,9 @@ class PuppetProgram(eqx.Module):
         applied; hidden parts zero) for finest ``positions`` (one array per part)."""
         dtype = jnp.result_type(*(jnp.asarray(p).dtype for p in positions), jnp.float32)
         straight = [
-            _fit_to(self._window_render(i, positions[i], antialias), self.stack)
+            self._window_render(i, positions[i], antialias)
             if self.drawn[i]
-            else jnp.zeros(self.stack + (4,), dtype)
+            else _zeros(self.renderers[i].shape + (4,), jnp.dtype(dtype))
             for i in range(len(self.maps))
         ]
         data = (self.origins, self.opacity, self.clips, self.visible)
@@ -438,10 +438,15 @@ class PuppetProgram(eqx.Module):
         """One frame ``(H, W, 4)`` (straight alpha) of a pose (one array per part of points,
         tensions, normals) drawn in ``order`` (part indices, bottom first), over
         ``background`` (``None``: transparent; else 4 straight RGBA values)."""
+        dtype = jnp.result_type(float)
         bg = np.zeros(4) if background is None else np.asarray(background, np.float64)
-        pose = [[np.asarray(a)[None] for a in arrays] for arrays in (points, tension, normal)]
-        orders = np.asarray(order, np.int32)[None]
-        return _render_batch(self, pose, orders, bg, _samples(antialias))[0]
+        return _frame_one(
+            self,
+            (points, tension, normal),
+            jax.device_put(np.asarray(order, np.int32)),
+            jax.device_put(bg.astype(dtype)),
+            _samples(antialias),
+        )
 
 
 def _shifted_render(renderer, x, image, origin, antialias):
@@ -510,7 +515,6 @@ def _drawn(straight: jax.Array, program: Any) -> jax.Array:
     h, w = program.shape
     _, hs, ws, _ = straight.shape
     origins, clips = program.origins, program.clips
-    zero = jnp.zeros((), origins.dtype)
 
     def clipped(i, a):
         c = jnp.maximum(clips[i], 0)
@@ -528,7 +532,6 @@ def _drawn(straight: jax.Array, program: Any) -> jax.Array:
         a = jax.lax.cond(clips[i] >= 0, lambda a, i=i: clipped(i, a), lambda a: a, a)
         a = jnp.where(program.visible[i], a, jnp.zeros((), a.dtype))
         out.append(jnp.concatenate([s[..., :3] * a, a], axis=-1))
-    del zero
     return jnp.stack(out)
 
 
@@ -574,40 +577,30 @@ def _composite_windows(pre, origins, order, background, shape) -> jax.Array:
     return _straight(out[:h, :w])
 
 
-# -- the compiled steps: one per part's size buckets, one composite per stack shape ----------
-
-
-@jax.jit
-def _surface_step(smap, points, tension, normal):
-    return jax.vmap(evaluate_map, (None, 0, 0, 0))(smap, points, tension, normal)
-
-
-_place_step = jax.jit(jax.vmap(_place, (None, 0, 0, None)))
-
-
-@functools.partial(jax.jit, static_argnames=("k", "stack"))
-def _render_step(renderer, fine, image, origin, k, stack):
-    shift = origin.astype(fine.dtype)
-    return jax.lax.map(lambda x: _fit_to(renderer(x - shift, image, antialias=k), stack), fine)
+# -- the compiled steps: one per part's size buckets, one composite per stack of windows ------
+# Frames are stepped one by one from Python (a few dispatches per part and frame, small next
+# to a frame's work), so no compiled step depends on the batch size or on the puppet.
 
 
 @functools.partial(jax.jit, static_argnames=("shape",))
-def _composite_step(layers, program_data, orders, background, shape):
-    origins, opacity, clips, visible = program_data
-    view = _CompositeView(origins, opacity, clips, visible, shape)
-
-    def one(args):
-        s, order = args
-        return _composite_windows(_drawn(s, view), origins, order, background, shape)
-
-    return jax.lax.map(one, (jnp.stack(layers, axis=1), orders))
+def _composite_one(layers, program_data, order, background, shape):
+    view = _CompositeView(*program_data, shape)
+    return _composite_windows(
+        _drawn(_stacked(layers), view), view.origins, order, background, shape
+    )
 
 
 @functools.partial(jax.jit, static_argnames=("shape",))
 def _canvas_layers(straight, program_data, shape):
     view = _CompositeView(*program_data, shape)
-    pre = _drawn(jnp.stack(straight), view)
+    pre = _drawn(_stacked(straight), view)
     return jnp.stack([_on_canvas(pre[i], view.origins[i], shape) for i in range(len(pre))])
+
+
+def _stacked(layers) -> jax.Array:
+    """Window images of several shapes padded (transparent) to the largest, stacked."""
+    hs, ws = max(x.shape[0] for x in layers), max(x.shape[1] for x in layers)
+    return jnp.stack([_fit_to(x, (hs, ws)) for x in layers])
 
 
 class _CompositeView(NamedTuple):
@@ -618,46 +611,45 @@ class _CompositeView(NamedTuple):
     shape: tuple[int, int]
 
 
-def _fine_batch(geo, points, tension, normal) -> list:
-    """Padded finest positions ``(B, R, 2)`` of every part for a batch of poses (per part
-    ``(B, n, 2)``, ``(B, k)``, ``(B, k)`` host or device arrays), one compiled step per part."""
+def _fine_one(geo, points, tension, normal) -> list:
+    """Padded finest positions ``(R, 2)`` of every part for one pose (per part ``(n, 2)``,
+    ``(k,)``, ``(k,)`` host arrays), one compiled step per part's size buckets."""
     dtype = jnp.result_type(float)
     fine: list[Any] = [None] * len(geo.maps)
     for i in _eval_order(geo.parents):
         _, _, n_b, k_b, _ = geo.sizes[i]
-        p = _pad_batch(points[i], n_b, 0.0, dtype)
+        p = _pad_host(points[i], n_b, 0.0, dtype)
         if geo.parents[i] >= 0:
-            p = _place_step(geo.bindings[i], fine[geo.parents[i]], p, geo.pad_rest[i])
-        t, a = _pad_batch(tension[i], k_b, 1.0, dtype), _pad_batch(normal[i], k_b, 0.0, dtype)
-        fine[i] = _surface_step(geo.maps[i], p, t, a)
+            p = _place_one(geo.bindings[i], fine[geo.parents[i]], p, geo.pad_rest[i])
+        t, a = _pad_host(tension[i], k_b, 1.0, dtype), _pad_host(normal[i], k_b, 0.0, dtype)
+        fine[i] = _evaluate_jit()(geo.maps[i], p, t, a)
     return fine
 
 
-def _pad_batch(x, rows: int, fill: float, dtype) -> jax.Array:
+def _pad_host(x, rows: int, fill: float, dtype) -> jax.Array:
     x = np.asarray(x, dtype)
-    extra = np.full((x.shape[0], rows - x.shape[1]) + x.shape[2:], fill, dtype)
-    return jax.device_put(np.concatenate([x, extra], axis=1))
+    extra = np.full((rows - x.shape[0],) + x.shape[1:], fill, dtype)
+    return jax.device_put(np.concatenate([x, extra]))
 
 
-def _render_batch(program: PuppetProgram, pose, orders, background, k: int) -> jax.Array:
-    """Frames ``(B, H, W, 4)`` of a batch of poses (``pose``: points, tensions, normals, each
-    a list per part of ``(B, ...)`` arrays) drawn in ``orders`` ``(B, P)``."""
-    fine = _fine_batch(program, *pose)
-    dtype = jnp.result_type(float)
-    b = np.shape(orders)[0]
+def _frame_one(program: PuppetProgram, pose, order, background, k: int) -> jax.Array:
+    """One frame ``(H, W, 4)`` (a device array, not waited for) of one pose (``pose``:
+    points, tensions, normals, each a list per part of host arrays) drawn in ``order``."""
+    fine = _fine_one(program, *pose)
+    zero = jnp.dtype(jnp.result_type(float))
     layers = tuple(
-        _render_step(r, x, img, o, k=k, stack=program.stack)
-        if drawn
-        else jax.device_put(np.zeros((b,) + program.stack + (4,), dtype))
+        _shifted_render_jit(r, x, img, o, k) if drawn else _zeros(r.shape + (4,), zero)
         for r, x, img, o, drawn in zip(
             program.renderers, fine, program.images, program.origins, program.drawn, strict=True
         )
     )
     data = (program.origins, program.opacity, program.clips, program.visible)
-    bg = jax.device_put(np.asarray(background, dtype))
-    return _composite_step(
-        layers, data, jax.device_put(np.asarray(orders, np.int32)), bg, program.shape
-    )
+    return _composite_one(layers, data, order, background, program.shape)
+
+
+@functools.lru_cache(maxsize=64)
+def _zeros(shape: tuple[int, ...], dtype) -> jax.Array:
+    return jax.device_put(np.zeros(shape, dtype))
 
 
 def puppet_windows(program: PuppetProgram, poses: Sequence[Any]) -> tuple[tuple[int, ...], ...]:
@@ -667,22 +659,16 @@ def puppet_windows(program: PuppetProgram, poses: Sequence[Any]) -> tuple[tuple[
     return _boxes(program, poses, program.shape)
 
 
-_WINDOW_BATCH = 8  # poses per compiled surface step when finding the boxes
-
-
 def _boxes(geo, poses: Sequence[Any], shape: tuple[int, int]) -> tuple[tuple[int, ...], ...]:
     h, w = shape
     n = len(np.asarray(poses[0].points))
     lo = np.full((len(poses), 2), np.inf)
     hi = np.full((len(poses), 2), -np.inf)
-    for s in range(0, n, _WINDOW_BATCH):
-        sel = np.minimum(np.arange(s, s + _WINDOW_BATCH), n - 1)
-        args = [
-            [np.asarray(getattr(pb, f))[sel] for pb in poses]
-            for f in ("points", "tension", "normal")
-        ]
-        for i, x in enumerate(_fine_batch(geo, *args)):
-            x = np.asarray(x)[:, : geo.sizes[i][4]].reshape(-1, 2)
+    fields = [[np.asarray(getattr(pb, f)) for pb in poses] for f in ("points", "tension", "normal")]
+    for j in range(n):
+        fine = _fine_one(geo, *([x[j] for x in field] for field in fields))
+        for i, x in enumerate(fine):
+            x = np.asarray(x)[: geo.sizes[i][4]]
             x = x[np.isfinite(x).all(1)]
             if len(x):
                 lo[i] = np.minimum(lo[i], x.min(0))
@@ -772,15 +758,24 @@ def render_puppet(
 
 
 def _frames(program, poses, orders, bg, opaque, render) -> Iterator[tuple[int, np.ndarray]]:
+    """The frames, dispatched ``render.batch_size`` at a time (then fetched in order)."""
+    dtype = jnp.result_type(float)
     n, batch = len(orders), render.batch_size
     k = _samples(render.antialias)
+    bgj = jax.device_put(np.asarray(bg, dtype))
+    fields = [[np.asarray(getattr(pb, f)) for pb in poses] for f in ("points", "tension", "normal")]
     for s in range(0, n, batch):
-        sel = np.arange(s, min(s + batch, n))
-        sel_p = np.concatenate([sel, np.repeat(sel[-1:], batch - len(sel))])
-        pose = [
-            [np.asarray(getattr(pb, f))[sel_p] for pb in poses]
-            for f in ("points", "tension", "normal")
+        sel = range(s, min(s + batch, n))
+        out = [
+            _frame_one(
+                program,
+                [[x[j] for x in field] for field in fields],
+                jax.device_put(np.asarray(orders[j], np.int32)),
+                bgj,
+                k,
+            )
+            for j in sel
         ]
-        out = np.asarray(_render_batch(program, pose, orders[sel_p], bg, k))
-        for j, i in enumerate(sel):
-            yield int(i), (out[j, ..., :3] if opaque else out[j])
+        for j, frame in zip(sel, out, strict=True):
+            frame = np.asarray(frame)
+            yield int(j), (frame[..., :3] if opaque else frame)
