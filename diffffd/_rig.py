@@ -23,9 +23,16 @@ visibility); hidden parts are not drawn. The parts are then composited bottom fi
 premultiplied "over" rule ``out = src + (1 - src_alpha) out`` over the background, in the
 order of the frame's time (:meth:`~diffffd._puppet.Puppet.order_at`; the order is data, so
 order changes do not recompile), and converted back to straight alpha. Each part's renderer
-draws into a box of the canvas (:func:`puppet_windows`: for a film, the box its poses reach;
-by default the whole canvas), so a small part shades only its own pixels; in a frame each
-step of the draw order composites its part inside that box only (a switch over the parts).
+draws into a window of the canvas that holds its box (:func:`puppet_windows`: for a film, the
+box its poses reach; by default the whole canvas), the box rounded up to a size bucket, so a
+small part shades only about its own pixels; in a frame each step of the draw order
+composites its part inside that window only.
+
+**Compiled pieces** (docs/method.md, Puppets). A frame is stepped part by part from Python
+through small compiled steps keyed by size buckets only (surface map, binding placement,
+push render), then one compiled composite over the stack of windows whose order, origins,
+opacity, clips and visibility are arrays: puppets of similar part sizes share them, and
+reordering, binding, hiding or moving parts compiles nothing new.
 """
 
 from __future__ import annotations
@@ -301,6 +308,8 @@ class PuppetProgram(eqx.Module):
             (the box rounded up to a size bucket, kept on the canvas).
         opacity, clips, visible: ``(P,)`` arrays (a clip is a part index, ``-1`` none).
         stack: ``(Hs, Ws)`` the common window shape of the composite's stack of layers.
+        slot_part, part_slot: ``(P,)`` which part each slot of that stack holds (the parts
+            sorted by window shape), and each part's slot.
 
     Examples:
         >>> import numpy as np
@@ -326,12 +335,15 @@ class PuppetProgram(eqx.Module):
     opacity: jax.Array
     clips: jax.Array
     visible: jax.Array
+    slot_part: jax.Array
+    part_slot: jax.Array
     parents: tuple[int, ...] = eqx.field(static=True)
     sizes: tuple[tuple[int, int, int, int, int], ...] = eqx.field(static=True)
     drawn: tuple[bool, ...] = eqx.field(static=True)
     shape: tuple[int, int] = eqx.field(static=True)
     windows: tuple[tuple[int, int, int, int], ...] = eqx.field(static=True)
     stack: tuple[int, int] = eqx.field(static=True)
+    slots: tuple[int, ...] = eqx.field(static=True)
 
     @classmethod
     def build(
@@ -373,6 +385,10 @@ class PuppetProgram(eqx.Module):
         clips = [-1 if p.clip is None else puppet.index(p.clip) for p in parts]
         drawn = {i for i, p in enumerate(parts) if p.visible}
         drawn |= {clips[i] for i in drawn if clips[i] >= 0}
+        # The composite's stack holds the parts sorted by window shape (a canonical order:
+        # reordering parts does not change its compiled shapes); which part is in which
+        # slot is data.
+        slots = sorted(range(len(parts)), key=lambda i: (renderers[i].shape, i))
         return cls(
             maps=geo.maps,
             bindings=geo.bindings,
@@ -386,12 +402,15 @@ class PuppetProgram(eqx.Module):
             opacity=jax.device_put(np.asarray([p.opacity for p in parts], real)),
             clips=jax.device_put(np.asarray(clips, np.int32)),
             visible=jax.device_put(np.asarray([p.visible for p in parts], bool)),
+            slot_part=jax.device_put(np.asarray(slots, np.int32)),
+            part_slot=jax.device_put(np.argsort(slots).astype(np.int32)),
             parents=geo.parents,
             sizes=geo.sizes,
             drawn=tuple(i in drawn for i in range(len(parts))),
             shape=puppet.shape,
             windows=windows,
             stack=(max(r.shape[0] for r in renderers), max(r.shape[1] for r in renderers)),
+            slots=tuple(slots),
         )
 
     def rest_pose(self) -> tuple[tuple[jax.Array, ...], ...]:
@@ -431,8 +450,17 @@ class PuppetProgram(eqx.Module):
             else _zeros(self.renderers[i].shape + (4,), jnp.dtype(dtype))
             for i in range(len(self.maps))
         ]
-        data = (self.origins, self.opacity, self.clips, self.visible)
-        return _canvas_layers(tuple(straight), data, self.shape)
+        return _canvas_layers(tuple(straight[i] for i in self.slots), self._data(), self.shape)
+
+    def _data(self) -> tuple[jax.Array, ...]:
+        return (
+            self.origins,
+            self.opacity,
+            self.clips,
+            self.visible,
+            self.slot_part,
+            self.part_slot,
+        )
 
     def frame(self, points, tension, normal, *, order, background=None, antialias=1) -> jax.Array:
         """One frame ``(H, W, 4)`` (straight alpha) of a pose (one array per part of points,
@@ -508,29 +536,30 @@ def _as(x, dtype):
     return jax.device_put(np.asarray(x, dtype))
 
 
-def _drawn(straight: jax.Array, program: Any) -> jax.Array:
-    """Premultiplied RGBA ``(P, Hs, Ws, 4)`` of the parts' straight window renders
-    ``straight`` ``(P, Hs, Ws, 4)`` as drawn: times the opacity, times the clip part's alpha
-    (placed from its window into this one), zero where hidden (all data, traced)."""
-    h, w = program.shape
-    _, hs, ws, _ = straight.shape
-    origins, clips = program.origins, program.clips
+def _drawn(stack: jax.Array, view: Any) -> jax.Array:
+    """Premultiplied RGBA ``(P, Hs, Ws, 4)`` of the parts' straight window renders ``stack``
+    ``(P, Hs, Ws, 4)`` as drawn: times the opacity, times the clip part's alpha (placed from
+    its window into this one), zero where hidden. Slot ``j`` of the stack holds part
+    ``view.slot_part[j]`` (part ``i`` is in slot ``view.part_slot[i]``); all of it data."""
+    h, w = view.shape
+    _, hs, ws, _ = stack.shape
+    origins, clips = view.origins, view.clips
 
     def clipped(i, a):
         c = jnp.maximum(clips[i], 0)
         canvas = jnp.zeros((h + hs, w + ws), a.dtype)
-        canvas = jax.lax.dynamic_update_slice(
-            canvas, straight[c, ..., 3], (origins[c, 1], origins[c, 0])
-        )
+        clip_alpha = stack[view.part_slot[c], ..., 3]
+        canvas = jax.lax.dynamic_update_slice(canvas, clip_alpha, (origins[c, 1], origins[c, 0]))
         win = jax.lax.dynamic_slice(canvas, (origins[i, 1], origins[i, 0]), (hs, ws))
         return a * win[..., None]
 
     out = []
-    for i in range(straight.shape[0]):
-        s = straight[i]
-        a = s[..., 3:] * program.opacity[i].astype(s.dtype)
+    for j in range(stack.shape[0]):
+        i = view.slot_part[j]
+        s = stack[j]
+        a = s[..., 3:] * view.opacity[i].astype(s.dtype)
         a = jax.lax.cond(clips[i] >= 0, lambda a, i=i: clipped(i, a), lambda a: a, a)
-        a = jnp.where(program.visible[i], a, jnp.zeros((), a.dtype))
+        a = jnp.where(view.visible[i], a, jnp.zeros((), a.dtype))
         out.append(jnp.concatenate([s[..., :3] * a, a], axis=-1))
     return jnp.stack(out)
 
@@ -556,20 +585,21 @@ def _straight(out: jax.Array) -> jax.Array:
     return jnp.concatenate([colour, a], axis=-1)
 
 
-def _composite_windows(pre, origins, order, background, shape) -> jax.Array:
+def _composite_windows(pre, view, order, background) -> jax.Array:
     """:func:`composite` of premultiplied window layers ``pre`` ``(P, Hs, Ws, 4)`` at
     ``origins``: each step of the draw order composites its part "over" inside its window
     only (on a canvas padded by one window, cut back at the end)."""
-    h, w = shape
+    h, w = view.shape
     _, hs, ws, _ = pre.shape
     bg = jnp.concatenate([background[:3] * background[3:], background[3:]]).astype(pre.dtype)
     out = jnp.broadcast_to(bg, (h + hs, w + ws, 4))
+    origins = view.origins
     zero = jnp.zeros((), origins.dtype)
 
     def over(j, acc):
         i = order[j]
         at = (origins[i, 1], origins[i, 0], zero)
-        src = pre[i]
+        src = pre[view.part_slot[i]]
         win = jax.lax.dynamic_slice(acc, at, (hs, ws, 4))
         return jax.lax.dynamic_update_slice(acc, src + (1.0 - src[..., 3:]) * win, at)
 
@@ -585,16 +615,16 @@ def _composite_windows(pre, origins, order, background, shape) -> jax.Array:
 @functools.partial(jax.jit, static_argnames=("shape",))
 def _composite_one(layers, program_data, order, background, shape):
     view = _CompositeView(*program_data, shape)
-    return _composite_windows(
-        _drawn(_stacked(layers), view), view.origins, order, background, shape
-    )
+    return _composite_windows(_drawn(_stacked(layers), view), view, order, background)
 
 
 @functools.partial(jax.jit, static_argnames=("shape",))
-def _canvas_layers(straight, program_data, shape):
+def _canvas_layers(layers, program_data, shape):
     view = _CompositeView(*program_data, shape)
-    pre = _drawn(_stacked(straight), view)
-    return jnp.stack([_on_canvas(pre[i], view.origins[i], shape) for i in range(len(pre))])
+    pre = _drawn(_stacked(layers), view)
+    return jnp.stack(
+        [_on_canvas(pre[view.part_slot[i]], view.origins[i], shape) for i in range(len(pre))]
+    )
 
 
 def _stacked(layers) -> jax.Array:
@@ -608,6 +638,8 @@ class _CompositeView(NamedTuple):
     opacity: Any
     clips: Any
     visible: Any
+    slot_part: Any
+    part_slot: Any
     shape: tuple[int, int]
 
 
@@ -643,8 +675,8 @@ def _frame_one(program: PuppetProgram, pose, order, background, k: int) -> jax.A
             program.renderers, fine, program.images, program.origins, program.drawn, strict=True
         )
     )
-    data = (program.origins, program.opacity, program.clips, program.visible)
-    return _composite_one(layers, data, order, background, program.shape)
+    layers = tuple(layers[i] for i in program.slots)
+    return _composite_one(layers, program._data(), order, background, program.shape)
 
 
 @functools.lru_cache(maxsize=64)

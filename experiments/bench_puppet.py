@@ -16,6 +16,13 @@ keyed with a wave. Measured in one process, on the same frame times:
 - **one-picture scene**: :func:`diffffd.render_frames` of that one part's mesh and RGB image
   (the path of 1.x scenes).
 
+With ``--edits``, instead: what the editor pays (it renders each change with
+:func:`diffffd.render_puppet`, one frame, a fresh program): the first frame of the puppet in
+a fresh process (compile and render), the same frame again, then one structure change at a
+time on the now warm process: two parts swapped in the draw order, a part bound to another
+parent, a part hidden, and a pose moved (every part's box changes). Run it once per source
+tree (``PYTHONPATH``) for a before/after pair.
+
 With ``--breakdown``, also where a puppet frame's time goes, in the same batches: the
 bindings and surfaces alone (every part's control points and finest positions), then those
 plus every part's push render placed on a canvas-sized layer (``PuppetProgram.layers``), and
@@ -158,6 +165,36 @@ def _breakdown(puppet: Puppet, times: np.ndarray, args) -> list[tuple[str, float
     return rows
 
 
+def _edits(puppet: Puppet) -> list[tuple[str, float]]:
+    """Seconds of one render_puppet frame (as the editor draws a change) per edit, in order."""
+    import dataclasses
+
+    def frame(pup):
+        t0 = time.perf_counter()
+        dict(render_puppet(pup, [0.25]))
+        return time.perf_counter() - t0
+
+    parts = list(puppet.parts)
+    swapped = parts[:]
+    swapped[3], swapped[4] = swapped[4], swapped[3]
+    reordered = dataclasses.replace(puppet, parts=swapped)
+    rebound = reordered.replace_part("part6", parent="part0")
+    hidden = rebound.replace_part("part2", visible=False)
+    moved = hidden.replace_part(
+        "part1",
+        poses=[dataclasses.replace(p, points=p.points + [9.0, 5.0]) for p in parts[1].poses],
+    )
+    rows = [("first frame (fresh)", frame(puppet)), ("same frame again", frame(puppet))]
+    for name, pup in (
+        ("two parts swapped", reordered),
+        ("a part re-bound", rebound),
+        ("a part hidden", hidden),
+        ("a pose moved", moved),
+    ):
+        rows.append((name, frame(pup)))
+    return rows
+
+
 def main(argv=None) -> dict:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--parts", type=int, default=10)
@@ -168,11 +205,20 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--breakdown", action="store_true", help="time the stages of a frame too")
+    ap.add_argument("--edits", action="store_true", help="time the editor's edits instead")
     args = ap.parse_args(argv)
-    out = results_dir("bench_puppet")
+    out = results_dir("bench_puppet_edits" if args.edits else "bench_puppet")
     config = vars(args) | {"machine": machine(), "load_before": os.getloadavg()}
     write_json(out / "config.json", config)
     puppet, one = build(args.parts, args.points, args.size, args.levels)
+    if args.edits:
+        rows = _edits(puppet)
+        metrics = dict(rows) | {"load_after": os.getloadavg()}
+        write_json(out / "metrics.json", metrics)
+        for name, sec in rows:
+            print(f"{name:<22} {sec:>8.2f} s")
+        print(f"load average before {config['load_before']}, after {metrics['load_after']}")
+        return metrics
     times = np.linspace(0.0, 1.0, args.frames)
     render = RenderSettings(batch_size=args.batch_size)
     metrics: dict = {
