@@ -258,7 +258,7 @@ def _padded_renderer(uv, surface: Surface, shape: tuple[int, int], rows: int) ->
     (the padded map's output) and its triangles padded to a size bucket (padded triangles are
     degenerate, never drawn): parts of similar size share one compiled render."""
     tri, layers = np.asarray(surface.triangles), np.asarray(surface.layers)
-    m_b = shared_buckets(("puppet render", shape, rows), (len(tri),))[0]
+    m_b = shared_buckets(("puppet render", shape, rows), (len(tri),), steps=8, headroom=1.05)[0]
     key = (shape, rows, m_b)
     tiles = _RENDER_TILES.get(key)
     if tiles is None:
@@ -337,6 +337,7 @@ class PuppetProgram(eqx.Module):
     visible: jax.Array
     slot_part: jax.Array
     part_slot: jax.Array
+    part_origins: tuple[jax.Array, ...]
     parents: tuple[int, ...] = eqx.field(static=True)
     sizes: tuple[tuple[int, int, int, int, int], ...] = eqx.field(static=True)
     drawn: tuple[bool, ...] = eqx.field(static=True)
@@ -377,6 +378,11 @@ class PuppetProgram(eqx.Module):
         renderers, images, origins = [], [], []
         for part, surface, box, n_rows in zip(parts, surfaces, windows, rows, strict=True):
             x0, y0, x1, y1 = box
+            if not (0 <= x0 < x1 <= w and 0 <= y0 < y1 <= h):
+                raise DiffffdError(
+                    f"the window {box} of part {part.name!r} is not a box on the {w} x {h} "
+                    "canvas; give (x0, y0, x1, y1) with 0 <= x0 < x1 <= W, 0 <= y0 < y1 <= H."
+                )
             hb, wb = _window_side(y1 - y0, h), _window_side(x1 - x0, w)
             origins.append((min(x0, w - wb), min(y0, h - hb)))
             uv = np.asarray(surface.rest) - np.asarray(part.offset, np.float64)
@@ -404,6 +410,7 @@ class PuppetProgram(eqx.Module):
             visible=jax.device_put(np.asarray([p.visible for p in parts], bool)),
             slot_part=jax.device_put(np.asarray(slots, np.int32)),
             part_slot=jax.device_put(np.argsort(slots).astype(np.int32)),
+            part_origins=tuple(jax.device_put(np.asarray(o, np.int32)) for o in origins),
             parents=geo.parents,
             sizes=geo.sizes,
             drawn=tuple(i in drawn for i in range(len(parts))),
@@ -433,12 +440,14 @@ class PuppetProgram(eqx.Module):
         """Part ``i`` deformed to its finest ``positions`` ``(N, 2)``, straight RGBA
         ``(H, W, 4)`` on the canvas (transparent outside its window; no opacity or clip)."""
         s = self._window_render(i, positions, antialias)
-        return _on_canvas(_fit_to(s, self.stack), self.origins[i], self.shape)
+        return _on_canvas(_fit_to(s, self.stack), self.part_origins[i], self.shape)
 
     def _window_render(self, i: int, positions: Any, antialias) -> jax.Array:
         x = positions if isinstance(positions, jax.Array) else jnp.asarray(positions)
         x = _pad_rows(x, self.renderers[i].rest.shape[0], 0.0)
-        return _shifted_render(self.renderers[i], x, self.images[i], self.origins[i], antialias)
+        return _shifted_render(
+            self.renderers[i], x, self.images[i], self.part_origins[i], antialias
+        )
 
     def layers(self, positions: Sequence[Any], *, antialias: int = 1) -> jax.Array:
         """The premultiplied RGBA ``(P, H, W, 4)`` of every part as drawn (opacity and clip
@@ -495,7 +504,8 @@ def _fit_to(s: jax.Array, stack: tuple[int, int]) -> jax.Array:
 
 
 def _on_canvas(s: jax.Array, origin: jax.Array, shape: tuple[int, int]) -> jax.Array:
-    """A window's image ``(Hs, Ws, C)`` at ``origin`` ``(x, y)`` on a zero canvas ``shape``."""
+    """A window's image ``(Hs, Ws, C)`` at ``origin`` ``(x, y)`` on a zero canvas ``shape``
+    (padded by the window, so any window fits, and cut back)."""
     h, w = shape
     canvas = jnp.zeros((h + s.shape[0], w + s.shape[1], s.shape[2]), s.dtype)
     zero = jnp.zeros((), origin.dtype)
@@ -536,32 +546,68 @@ def _as(x, dtype):
     return jax.device_put(np.asarray(x, dtype))
 
 
-def _drawn(stack: jax.Array, view: Any) -> jax.Array:
-    """Premultiplied RGBA ``(P, Hs, Ws, 4)`` of the parts' straight window renders ``stack``
-    ``(P, Hs, Ws, 4)`` as drawn: times the opacity, times the clip part's alpha (placed from
-    its window into this one), zero where hidden. Slot ``j`` of the stack holds part
-    ``view.slot_part[j]`` (part ``i`` is in slot ``view.part_slot[i]``); all of it data."""
-    h, w = view.shape
-    _, hs, ws, _ = stack.shape
-    origins, clips = view.origins, view.clips
+def _groups(layers) -> list[tuple[int, jax.Array]]:
+    """The window images (in slot order: sorted by shape) as stacks of equal shape, each with
+    the slot of its first image."""
+    out, start = [], 0
+    while start < len(layers):
+        end = start
+        while end < len(layers) and layers[end].shape == layers[start].shape:
+            end += 1
+        out.append((start, jnp.stack(layers[start:end])))
+        start = end
+    return out
 
-    def clipped(i, a):
-        c = jnp.maximum(clips[i], 0)
-        canvas = jnp.zeros((h + hs, w + ws), a.dtype)
-        clip_alpha = stack[view.part_slot[c], ..., 3]
-        canvas = jax.lax.dynamic_update_slice(canvas, clip_alpha, (origins[c, 1], origins[c, 0]))
-        win = jax.lax.dynamic_slice(canvas, (origins[i, 1], origins[i, 0]), (hs, ws))
-        return a * win[..., None]
+
+def _group_of(groups) -> jax.Array:
+    """The group of every slot, as an array (to switch on a slot that is data)."""
+    return jnp.asarray(sum(([g] * len(x) for g, (_, x) in enumerate(groups)), []), jnp.int32)
+
+
+def _drawn(groups, view: Any) -> list[tuple[int, jax.Array]]:
+    """Premultiplied RGBA of the parts' straight window renders (``groups``, see
+    :func:`_groups`) as drawn: times the opacity, times the clip part's alpha (placed from its
+    window into this one), zero where hidden. Slot ``j`` holds part ``view.slot_part[j]``
+    (part ``i`` is in slot ``view.part_slot[i]``); all of it data."""
+    h, w = view.shape
+    origins, clips = view.origins, view.clips
+    group_of = _group_of(groups)
+
+    def clip_canvas(c, dtype):
+        """Part ``c``'s alpha on the canvas (a switch over the groups of its slot)."""
+        slot = view.part_slot[c]
+
+        def place(start, stack):
+            def branch(slot):
+                alpha = stack[slot - start, ..., 3].astype(dtype)
+                return jax.lax.dynamic_update_slice(
+                    jnp.zeros((h, w), dtype), alpha, (origins[c, 1], origins[c, 0])
+                )
+
+            return branch
+
+        return jax.lax.switch(group_of[slot], [place(*g) for g in groups], slot)
 
     out = []
-    for j in range(stack.shape[0]):
-        i = view.slot_part[j]
-        s = stack[j]
-        a = s[..., 3:] * view.opacity[i].astype(s.dtype)
-        a = jax.lax.cond(clips[i] >= 0, lambda a, i=i: clipped(i, a), lambda a: a, a)
-        a = jnp.where(view.visible[i], a, jnp.zeros((), a.dtype))
-        out.append(jnp.concatenate([s[..., :3] * a, a], axis=-1))
-    return jnp.stack(out)
+    for start, stack in groups:
+        _, hs, ws, _ = stack.shape
+        pre = []
+        for local in range(stack.shape[0]):
+            i = view.slot_part[start + local]
+            s = stack[local]
+            a = s[..., 3:] * view.opacity[i].astype(s.dtype)
+
+            def clipped(a, i=i, hs=hs, ws=ws):
+                win = jax.lax.dynamic_slice(
+                    clip_canvas(clips[i], a.dtype), (origins[i, 1], origins[i, 0]), (hs, ws)
+                )
+                return a * win[..., None]
+
+            a = jax.lax.cond(clips[i] >= 0, clipped, lambda a: a, a)
+            a = jnp.where(view.visible[i], a, jnp.zeros((), a.dtype))
+            pre.append(jnp.concatenate([s[..., :3] * a, a], axis=-1))
+        out.append((start, jnp.stack(pre)))
+    return out
 
 
 def composite(layers: jax.Array, order: jax.Array, background: jax.Array) -> jax.Array:
@@ -586,25 +632,36 @@ def _straight(out: jax.Array) -> jax.Array:
 
 
 def _composite_windows(pre, view, order, background) -> jax.Array:
-    """:func:`composite` of premultiplied window layers ``pre`` ``(P, Hs, Ws, 4)`` at
-    ``origins``: each step of the draw order composites its part "over" inside its window
-    only (on a canvas padded by one window, cut back at the end)."""
+    """:func:`composite` of premultiplied window layers ``pre`` (see :func:`_drawn`): each
+    step of the draw order composites its part "over" inside its own window only (a switch
+    over the groups of window shapes)."""
     h, w = view.shape
-    _, hs, ws, _ = pre.shape
-    bg = jnp.concatenate([background[:3] * background[3:], background[3:]]).astype(pre.dtype)
-    out = jnp.broadcast_to(bg, (h + hs, w + ws, 4))
+    dtype = pre[0][1].dtype
+    bg = jnp.concatenate([background[:3] * background[3:], background[3:]]).astype(dtype)
+    out = jnp.broadcast_to(bg, (h, w, 4))
     origins = view.origins
     zero = jnp.zeros((), origins.dtype)
+    group_of = _group_of(pre)
+
+    def over_in(start, stack):
+        _, hs, ws, _ = stack.shape
+
+        def branch(acc, i):
+            at = (origins[i, 1], origins[i, 0], zero)
+            src = stack[view.part_slot[i] - start]
+            win = jax.lax.dynamic_slice(acc, at, (hs, ws, 4))
+            return jax.lax.dynamic_update_slice(acc, src + (1.0 - src[..., 3:]) * win, at)
+
+        return branch
+
+    branches = [over_in(*g) for g in pre]
 
     def over(j, acc):
         i = order[j]
-        at = (origins[i, 1], origins[i, 0], zero)
-        src = pre[view.part_slot[i]]
-        win = jax.lax.dynamic_slice(acc, at, (hs, ws, 4))
-        return jax.lax.dynamic_update_slice(acc, src + (1.0 - src[..., 3:]) * win, at)
+        return jax.lax.switch(group_of[view.part_slot[i]], branches, acc, i)
 
     out = jax.lax.fori_loop(0, order.shape[0], over, out)
-    return _straight(out[:h, :w])
+    return _straight(out)
 
 
 # -- the compiled steps: one per part's size buckets, one composite per stack of windows ------
@@ -615,22 +672,18 @@ def _composite_windows(pre, view, order, background) -> jax.Array:
 @functools.partial(jax.jit, static_argnames=("shape",))
 def _composite_one(layers, program_data, order, background, shape):
     view = _CompositeView(*program_data, shape)
-    return _composite_windows(_drawn(_stacked(layers), view), view, order, background)
+    return _composite_windows(_drawn(_groups(layers), view), view, order, background)
 
 
 @functools.partial(jax.jit, static_argnames=("shape",))
 def _canvas_layers(layers, program_data, shape):
     view = _CompositeView(*program_data, shape)
-    pre = _drawn(_stacked(layers), view)
-    return jnp.stack(
-        [_on_canvas(pre[view.part_slot[i]], view.origins[i], shape) for i in range(len(pre))]
-    )
-
-
-def _stacked(layers) -> jax.Array:
-    """Window images of several shapes padded (transparent) to the largest, stacked."""
-    hs, ws = max(x.shape[0] for x in layers), max(x.shape[1] for x in layers)
-    return jnp.stack([_fit_to(x, (hs, ws)) for x in layers])
+    slots = []
+    for start, stack in _drawn(_groups(layers), view):
+        for local in range(stack.shape[0]):
+            origin = view.origins[view.slot_part[start + local]]
+            slots.append(_on_canvas(stack[local], origin, shape))
+    return jnp.stack(slots)[view.part_slot]
 
 
 class _CompositeView(NamedTuple):
@@ -672,7 +725,12 @@ def _frame_one(program: PuppetProgram, pose, order, background, k: int) -> jax.A
     layers = tuple(
         _shifted_render_jit(r, x, img, o, k) if drawn else _zeros(r.shape + (4,), zero)
         for r, x, img, o, drawn in zip(
-            program.renderers, fine, program.images, program.origins, program.drawn, strict=True
+            program.renderers,
+            fine,
+            program.images,
+            program.part_origins,
+            program.drawn,
+            strict=True,
         )
     )
     layers = tuple(layers[i] for i in program.slots)
