@@ -35,6 +35,7 @@ from diffffd._surface import Surface
 
 S = 32  # canvas side
 
+
 # Eager calls: the program runs its compiled per-part steps (shared by parts and programs of
 # the same size buckets) instead of one compile of the whole puppet per test.
 def control_points(program, points, tension, normal):
