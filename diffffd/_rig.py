@@ -737,6 +737,78 @@ def _frame_one(program: PuppetProgram, pose, order, background, k: int) -> jax.A
     return _composite_one(layers, program._data(), order, background, program.shape)
 
 
+# Films: each compiled step vmapped over a batch of frames (``RenderSettings.batch_size``,
+# the last batch padded by repeating its last frame), so a frame costs a few dispatches per part
+# and batch instead of per frame. Used for films of at least two batches; shorter ones step
+# frame by frame (no compile for the batch size).
+
+
+@jax.jit
+def _fine_batch(surface_map, points, tension, normal):
+    return jax.vmap(evaluate_map, in_axes=(None, 0, 0, 0))(surface_map, points, tension, normal)
+
+
+@jax.jit
+def _place_batch(binding, parent_fine, points, rest):
+    return jax.vmap(_place, in_axes=(None, 0, 0, None))(binding, parent_fine, points, rest)
+
+
+@functools.partial(jax.jit, static_argnames=("k",))
+def _render_batch(renderer, x, image, origin, k):
+    def one(xx):
+        return renderer(xx - origin.astype(xx.dtype), image, antialias=k)
+
+    return jax.vmap(one)(x)
+
+
+@functools.partial(jax.jit, static_argnames=("shape",))
+def _composite_batch(layers, program_data, orders, background, shape):
+    view = _CompositeView(*program_data, shape)
+
+    def one(frame_layers, order):
+        return _composite_windows(_drawn(_groups(frame_layers), view), view, order, background)
+
+    return jax.vmap(one)(layers, orders)
+
+
+def _frames_batch(program: PuppetProgram, poses, orders, background, k: int) -> jax.Array:
+    """Frames ``(B, H, W, 4)`` (a device array) of ``B`` poses: ``poses`` is (points,
+    tensions, normals), each a list per part of host arrays ``(B, ...)``; ``orders (B, P)``."""
+    dtype = jnp.result_type(float)
+    points, tension, normal = poses
+    fine: list[Any] = [None] * len(program.maps)
+    for i in _eval_order(program.parents):
+        _, _, n_b, k_b, _ = program.sizes[i]
+        p = _pad_batch(points[i], n_b, 0.0, dtype)
+        if program.parents[i] >= 0:
+            p = _place_batch(program.bindings[i], fine[program.parents[i]], p, program.pad_rest[i])
+        t = _pad_batch(tension[i], k_b, 1.0, dtype)
+        a = _pad_batch(normal[i], k_b, 0.0, dtype)
+        fine[i] = _fine_batch(program.maps[i], p, t, a)
+    b = len(orders)
+    layers = tuple(
+        _render_batch(r, x, img, o, k) if drawn else _zeros((b, *r.shape, 4), jnp.dtype(dtype))
+        for r, x, img, o, drawn in zip(
+            program.renderers,
+            fine,
+            program.images,
+            program.part_origins,
+            program.drawn,
+            strict=True,
+        )
+    )
+    layers = tuple(layers[i] for i in program.slots)
+    orders = jax.device_put(np.asarray(orders, np.int32))
+    return _composite_batch(layers, program._data(), orders, background, program.shape)
+
+
+def _pad_batch(x, rows: int, fill: float, dtype) -> jax.Array:
+    """Host ``(B, n, ...)`` padded along axis 1 to ``rows`` rows of ``fill``, on the device."""
+    x = np.asarray(x, dtype)
+    extra = np.full((x.shape[0], rows - x.shape[1]) + x.shape[2:], fill, dtype)
+    return jax.device_put(np.concatenate([x, extra], axis=1))
+
+
 @functools.lru_cache(maxsize=64)
 def _zeros(shape: tuple[int, ...], dtype) -> jax.Array:
     return jax.device_put(np.zeros(shape, dtype))
@@ -854,6 +926,15 @@ def _frames(program, poses, orders, bg, opaque, render) -> Iterator[tuple[int, n
     k = _samples(render.antialias)
     bgj = jax.device_put(np.asarray(bg, dtype))
     fields = [[np.asarray(getattr(pb, f)) for pb in poses] for f in ("points", "tension", "normal")]
+    if n >= 2 * batch > 2:  # a film: batches of frames (see _frames_batch)
+        for s in range(0, n, batch):
+            sel = list(range(s, min(s + batch, n)))
+            pick = sel + [sel[-1]] * (batch - len(sel))  # the last batch padded
+            pose = [[x[pick] for x in field] for field in fields]
+            out = np.asarray(_frames_batch(program, pose, orders[pick], bgj, k))
+            for m, j in enumerate(sel):
+                yield int(j), (out[m][..., :3] if opaque else out[m])
+        return
     for s in range(0, n, batch):
         sel = range(s, min(s + batch, n))
         out = [

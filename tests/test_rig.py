@@ -3,6 +3,8 @@ through chains, draw-order keys, clipping, and the layered-file goal (diffffd._r
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -297,3 +299,25 @@ def test_moving_the_arm_reveals_the_torso_of_a_three_layer_ora(tmp_path):
     assert np.abs(rest[revealed][:, :3] - arm_colour).max() < 1e-6  # the arm there at rest
     psnr = _psnr(moved[revealed][:, :3], torso_canvas[revealed][:, :3])
     assert psnr > 40, psnr
+
+
+def test_films_in_batches_equal_frames_one_by_one(chain):
+    """A film of at least two batches is rendered batch by batch (each step vmapped over the
+    frames, the last batch padded); its frames are the frame-by-frame ones."""
+    puppet, _ = chain
+    body = puppet.parts[0]
+    moved = body.mesh.points + np.array([1.5, -1.0])
+    parts = [
+        dataclasses.replace(body, poses=(Pose(time=0.0), Pose(moved, time=1.0))),
+        *puppet.parts[1:],
+    ]
+    film = Puppet(
+        parts, puppet.shape, levels=1, order_keys=[OrderKey(0.5, ["arm", "body", "hand"])]
+    )
+    times = np.linspace(0.0, 1.0, 5)
+    batched = dict(render_puppet(film, times, render=RenderSettings(batch_size=2)))
+    single = dict(render_puppet(film, times, render=RenderSettings(batch_size=8)))
+    assert sorted(batched) == list(range(5))
+    for i in range(5):
+        np.testing.assert_allclose(batched[i], single[i], atol=1e-9)
+    assert np.abs(batched[0] - batched[4]).max() > 0.1  # the film moves
