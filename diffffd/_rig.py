@@ -737,7 +737,8 @@ def _frame_one(program: PuppetProgram, pose, order, background, k: int) -> jax.A
     return _composite_one(layers, program._data(), order, background, program.shape)
 
 
-# Films: each compiled step vmapped over a batch of frames (``RenderSettings.batch_size``,
+# Films: each compiled step mapped (lax.map: a loop inside one program; vmapped gathers and
+# scatters are slower on the CPU) over a batch of frames (``RenderSettings.batch_size``,
 # the last batch padded by repeating its last frame), so a frame costs a few dispatches per part
 # and batch instead of per frame. Used for films of at least two batches; shorter ones step
 # frame by frame (no compile for the batch size).
@@ -745,12 +746,12 @@ def _frame_one(program: PuppetProgram, pose, order, background, k: int) -> jax.A
 
 @jax.jit
 def _fine_batch(surface_map, points, tension, normal):
-    return jax.vmap(evaluate_map, in_axes=(None, 0, 0, 0))(surface_map, points, tension, normal)
+    return jax.lax.map(lambda a: evaluate_map(surface_map, *a), (points, tension, normal))
 
 
 @jax.jit
 def _place_batch(binding, parent_fine, points, rest):
-    return jax.vmap(_place, in_axes=(None, 0, 0, None))(binding, parent_fine, points, rest)
+    return jax.lax.map(lambda a: _place(binding, *a, rest), (parent_fine, points))
 
 
 @functools.partial(jax.jit, static_argnames=("k",))
@@ -758,7 +759,7 @@ def _render_batch(renderer, x, image, origin, k):
     def one(xx):
         return renderer(xx - origin.astype(xx.dtype), image, antialias=k)
 
-    return jax.vmap(one)(x)
+    return jax.lax.map(one, x)
 
 
 @functools.partial(jax.jit, static_argnames=("shape",))
@@ -768,7 +769,7 @@ def _composite_batch(layers, program_data, orders, background, shape):
     def one(frame_layers, order):
         return _composite_windows(_drawn(_groups(frame_layers), view), view, order, background)
 
-    return jax.vmap(one)(layers, orders)
+    return jax.lax.map(lambda a: one(*a), (layers, orders))
 
 
 def _frames_batch(program: PuppetProgram, poses, orders, background, k: int) -> jax.Array:
