@@ -234,98 +234,89 @@ def _factor_product_jvp(primals, tangents):
 
 
 class ComposedArrays(NamedTuple):
-    """A composed stencil on the device as ELL tables: rows up to the ``split`` width in one
-    block, wider rows (next to interpolating vertices) in a second, each block entry-major
-    ``cols``/``weights`` ``(K_b, R_b)`` (padding: weight 0, the row's own last column) and
-    ``order`` the position of each output row among the blocks' concatenated rows: one fused
-    loop of contiguous gathers and multiply-adds per block (on this CPU 3-15x faster than one
-    ``(R, K, 2)`` gather and a sum) and one gather of rows, for the value. The same entries
+    """A composed stencil on the device in hybrid ELL/COO form: each row's first ``K``
+    entries in one entry-major ELL table ``cols``/``weights`` ``(K, R)`` (padding: weight 0,
+    the row's own last column), the entries past them (the few wide rows next to interpolating
+    vertices) as a row-sorted COO list ``overflow`` (padding: weight 0 on the last row). The
+    value is one fused loop of contiguous gathers and multiply-adds (on this CPU 3-15x faster
+    than one ``(R, K, 2)`` gather and a sum) plus one sorted segment sum. The same entries
     ordered by column (``t_cols`` sorted) with their ``t_rows``/``t_weights`` give the tangent
     map, whose transpose (``grad``/``vjp``) is then one gather and one sorted segment sum."""
 
-    cols: tuple
-    weights: tuple
-    order: jax.Array
+    cols: jax.Array
+    weights: jax.Array
+    overflow: StencilArrays
     t_rows: jax.Array
     t_cols: jax.Array
     t_weights: jax.Array
 
 
+# A COO entry costs about this many ELL cells (a gather, a multiply and a scatter-add).
+_COO_COST = 4
+
+
 def composed_split(counts: np.ndarray) -> int:
-    """The width that splits rows of ``counts`` entries into the narrow and the wide block
-    with the fewest table cells (narrow rows padded to it, wide ones to the widest)."""
+    """The ELL width for rows of ``counts`` entries: the fewest table cells plus
+    :data:`_COO_COST` per entry past it (those go to the COO list)."""
     counts = np.asarray(counts)
     if counts.size == 0:
         return 1
-    widths = np.unique(counts)
-    top = int(widths[-1])
-    cells = [int((counts <= w).sum()) * int(w) + int((counts > w).sum()) * top for w in widths]
-    return int(widths[int(np.argmin(cells))])
-
-
-def _ell_block(m, sel, n_rows: int, width: int, col_map):
-    """The ELL table ``(width, n_rows)`` of the CSR rows ``sel`` of ``m`` (see above)."""
-    counts = np.diff(m.indptr)[sel]
-    starts = m.indptr[sel]
-    cc = np.zeros((n_rows, width), dtype=np.int64)
-    ww = np.zeros((n_rows, width), dtype=np.float64)
-    if sel.size:
-        slot = np.arange(width)
-        idx = starts[:, None] + np.minimum(slot[None, :], np.maximum(counts, 1)[:, None] - 1)
-        real = slot[None, :] < counts[:, None]
-        cc[: sel.size] = np.where(counts[:, None] > 0, col_map[m.indices[idx]], 0)
-        ww[: sel.size] = np.where(real, m.data[idx], 0.0)
-    return np.ascontiguousarray(cc.T).astype(np.uint32), np.ascontiguousarray(ww.T)
+    widths = np.unique(np.maximum(counts, 1))
+    cost = [counts.size * int(w) + _COO_COST * int(np.maximum(counts - w, 0).sum()) for w in widths]
+    return int(widths[int(np.argmin(cost))])
 
 
 def composed_arrays(
     matrix: sp.spmatrix,
     *,
-    split=None,
+    width=None,
     rows=None,
-    block_rows=None,
-    widths=None,
+    overflow=None,
     entries=None,
     col_map=None,
     n_in=None,
 ) -> ComposedArrays:
-    """``matrix`` (CSR-like, ``(R, C)``) as :class:`ComposedArrays`: rows of at most ``split``
-    entries (default :func:`composed_split`) in the first block, the others in the second,
-    padded to ``block_rows`` rows of ``widths`` entries; ``rows`` output rows (at least
-    ``R``); ``entries`` column-ordered entries (at least the nnz); columns renumbered by
-    ``col_map`` (old -> new) into ``n_in`` columns (the padding entries of the column-ordered
-    list sit on the last one, weight 0)."""
+    """``matrix`` (CSR-like, ``(R, C)``) as :class:`ComposedArrays`: ``rows`` rows (at least
+    ``R``) of ``width`` ELL entries (default :func:`composed_split`), the entries past them in
+    a COO list of ``overflow`` entries, ``entries`` column-ordered entries (at least the nnz);
+    columns renumbered by ``col_map`` (old -> new) into ``n_in`` columns (the padding entries
+    of the column-ordered list sit on the last one, weight 0)."""
     m = sp.csr_matrix(matrix)
     m.sum_duplicates()
     m.sort_indices()
     r, nnz = m.shape[0], m.nnz
     counts = np.diff(m.indptr)
-    split = composed_split(counts) if split is None else int(split)
-    sels = (np.flatnonzero(counts <= split), np.flatnonzero(counts > split))
-    own_w = (split, int(counts.max()) if r else 1)
-    own = [(s.size, w) for s, w in zip(sels, own_w, strict=True)]
+    k = composed_split(counts) if width is None else int(width)
+    extra = np.maximum(counts - k, 0)
+    n_over = int(extra.sum())
     rb = r if rows is None else int(rows)
-    brows = [o[0] for o in own] if block_rows is None else [int(v) for v in block_rows]
-    bw = [max(o[1], 1) for o in own] if widths is None else [int(v) for v in widths]
+    ob = n_over if overflow is None else int(overflow)
     eb = nnz if entries is None else int(entries)
     n_in = m.shape[1] if n_in is None else int(n_in)
-    small = [
-        b < o[0] or w < (o[1] if o[0] else 0) for (b, w, o) in zip(brows, bw, own, strict=True)
-    ]
-    if rb < r or eb < nnz or any(small):
+    if rb < r or ob < n_over or eb < nnz or k < 1:
         raise DiffffdError(
-            f"composed_arrays: the map has {r} rows, blocks of {own} (rows, width) and {nnz} "
-            f"entries; it cannot be padded to {rb} rows, blocks of "
-            f"{list(zip(brows, bw, strict=True))}, {eb} entries. Pass sizes at least the map's own (e.g. "
-            "from shared_buckets of those sizes)."
+            f"composed_arrays: the map has {r} rows, {n_over} entries past width {k} and "
+            f"{nnz} entries; it cannot be padded to {rb} rows, {ob} overflow entries, {eb} "
+            "entries. Pass sizes at least the map's own (e.g. from shared_buckets of those "
+            "sizes) and a width of at least 1."
         )
     cmap = np.arange(m.shape[1]) if col_map is None else np.asarray(col_map)
-    blocks = [_ell_block(m, s, b, w, cmap) for s, b, w in zip(sels, brows, bw, strict=True)]
-    order = np.zeros(rb, dtype=np.uint32)
-    order[sels[0]] = np.arange(sels[0].size)
-    order[sels[1]] = brows[0] + np.arange(sels[1].size)
     c = cmap[m.indices]
     row_of = np.repeat(np.arange(r), counts)
+    slot = np.arange(nnz) - m.indptr[row_of]
+    ell = slot < k
+    cc = np.zeros((k, rb), dtype=np.uint32)
+    ww = np.zeros((k, rb), dtype=np.float64)
+    last = np.zeros(rb, dtype=np.int64)
+    has = counts > 0
+    last[:r][has] = c[m.indptr[:-1][has] + np.minimum(counts[has], k) - 1]
+    cc[:] = last[None, :]
+    cc[slot[ell], row_of[ell]] = c[ell]
+    ww[slot[ell], row_of[ell]] = m.data[ell]
+    o_rows = np.full(ob, max(rb - 1, 0), dtype=np.uint32)
+    o_cols = np.zeros(ob, dtype=np.uint32)
+    o_w = np.zeros(ob, dtype=np.float64)
+    o_rows[:n_over], o_cols[:n_over], o_w[:n_over] = row_of[~ell], c[~ell], m.data[~ell]
     by_col = np.argsort(c, kind="stable")
     # Unsigned indices: no negative-index wrap-around (a compare and a select per entry, which
     # XLA constant-folds for seconds when the table is baked into a program).
@@ -335,9 +326,10 @@ def composed_arrays(
     tr[:nnz], tc[:nnz], tw[:nnz] = row_of[by_col], c[by_col], m.data[by_col]
     put = jax.device_put
     return ComposedArrays(
-        tuple(put(cc) for cc, _ in blocks),
-        tuple(put(ww) for _, ww in blocks),
-        *(put(a) for a in (order, tr, tc, tw)),
+        put(cc),
+        put(ww),
+        StencilArrays(put(o_rows), put(o_cols), put(o_w)),
+        *(put(a) for a in (tr, tc, tw)),
     )
 
 
@@ -350,8 +342,10 @@ def composed_product(arrays: ComposedArrays, x):
 
 
 def _composed_value(arrays: ComposedArrays, x):
-    parts = [_ell_apply(c, w, x) for c, w in zip(arrays.cols, arrays.weights, strict=True)]
-    return _take(jnp.concatenate(parts, axis=0), arrays.order)
+    y = _ell_apply(arrays.cols, arrays.weights, x)
+    if arrays.overflow.rows.shape[0] == 0:
+        return y
+    return y + _coo_product(arrays.overflow, x, y.shape[0])
 
 
 @functools.cache
@@ -367,7 +361,7 @@ def _composed_jvp(primals, tangents):
     t = tangents[1]
     w = arrays.t_weights.astype(t.dtype)
     g = t.at[arrays.t_cols].get(mode="promise_in_bounds", indices_are_sorted=True)
-    ty = jnp.zeros((arrays.order.shape[0],) + t.shape[1:], dtype=t.dtype)
+    ty = jnp.zeros((arrays.cols.shape[1],) + t.shape[1:], dtype=t.dtype)
     return y, ty.at[arrays.t_rows].add(w[:, None] * g, mode="promise_in_bounds")
 
 

@@ -818,21 +818,18 @@ class Surface:
         nb, ni, ns = lay.border_p.size, lay.interior_p.size, lay.spoke_p.size
         csr = self._stencil_csr(limit)
         counts = np.diff(csr.indptr)
-        split = composed_split(counts)
-        narrow = int((counts <= split).sum())
-        sizes = (n, k, nb, ni, ns, self.n_vertices, narrow, counts.size - narrow)
-        sizes += (split, int(counts.max()) if counts.size else 1, csr.nnz)
-        n_b, k_b, nb_b, ni_b, ns_b, rows_b, *blocks, entries_b = shared_buckets(
+        width = composed_split(counts)
+        over = int(np.maximum(counts - width, 0).sum())
+        n_b, k_b, nb_b, ni_b, ns_b, rows_b, width_b, over_b, entries_b = shared_buckets(
             ("evaluate composed", bool(limit)),
-            sizes,
-            steps=4,  # a finer grid: a table's size is its rows times its width
+            (n, k, nb, ni, ns, self.n_vertices, width, over, csr.nnz),
+            steps=4,  # a finer grid: the table's size is its rows times its width
         )
         comp = composed_arrays(
             csr,
-            split=split,
+            width=width_b,
             rows=rows_b,
-            block_rows=blocks[:2],
-            widths=blocks[2:],
+            overflow=over_b,
             entries=entries_b,
             col_map=_extended_columns(n, nb, ns, n_b, nb_b),
             n_in=n_b + 2 * nb_b + ns_b,
