@@ -266,8 +266,8 @@ class SurfaceMap(NamedTuple):
         >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
         >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
         >>> smap = diffffd.Surface(mesh, levels=1).surface_map()
-        >>> isinstance(smap, diffffd.SurfaceMap), len(smap.stages)  # level 1, then the limit
-        (True, 2)
+        >>> isinstance(smap, diffffd.SurfaceMap), smap.composed is not None  # small: composed
+        (True, True)
     """
 
     stages: tuple[FactorArrays, ...]
