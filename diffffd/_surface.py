@@ -346,9 +346,11 @@ _HOST_VERTICES = 16384
 _HOST_VERTICES_MAX = 300_000
 _HOST_AFTER_CALLS = 3
 # Surfaces of at most this many finest vertices evaluate on the device through the composed
-# stencil (one ELL gather, SurfaceMap.composed) instead of the factors: its program compiles
-# several times faster and runs at least as fast there (bench_surface.py, "composed" columns).
-_COMPOSED_VERTICES = 16384
+# stencil (hybrid ELL/COO tables, SurfaceMap.composed) instead of the factors: its program has
+# a third of the ops and compiles 1.5-5x faster at every size measured; its forward and VJP
+# are within noise of the factors' up to ~4k finest vertices, mixed at 7k-16k (bench_surface.py,
+# "composed" rows; one loaded 2-core run). Above this the factors.
+_COMPOSED_VERTICES = 8192
 
 
 def _uses_composed(n_vertices: int) -> bool:
