@@ -256,9 +256,9 @@ class SurfaceMap(NamedTuple):
     is written from row ``block_starts[b]`` on, over the padding of the block before it (a
     chain of ``dynamic_update_slice``, whose transpose is slicing, where a gather's would be a
     scatter: the VJP of a padded map costs about what its value does). Small surfaces carry
-    instead ``composed``, the composed stencil as one ELL table (``stages`` empty): one gather,
-    one multiply, one sum, a program that compiles in a fraction of the factorized one's time
-    (see :data:`_COMPOSED_VERTICES`).
+    instead ``composed``, the composed stencil as hybrid ELL/COO tables (``stages`` empty,
+    :class:`~diffffd._stencil.ComposedArrays`): a third of the factorized program's ops, which
+    compiles 1.5-5x faster (see :data:`_COMPOSED_VERTICES`).
 
     Examples:
         >>> import numpy as np
