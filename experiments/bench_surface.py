@@ -18,14 +18,18 @@ lowering + compile time. Writes
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
+
+# Compile times are measured: no persistent compilation cache (set before diffffd is imported).
+os.environ.setdefault("DIFFFFD_NO_COMPILE_CACHE", "1")
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, __import__("os").path.dirname(__file__))
+sys.path.insert(0, os.path.dirname(__file__))
 from _common import jittered_grid_mesh, machine, results_dir, timeit, write_json  # noqa: E402
 
 import diffffd._surface as _surface_module  # noqa: E402
