@@ -258,7 +258,7 @@ class SurfaceMap(NamedTuple):
     scatter: the VJP of a padded map costs about what its value does). Small surfaces carry
     instead ``composed``, the composed stencil as hybrid ELL/COO tables (``stages`` empty,
     :class:`~diffffd._stencil.ComposedArrays`): a third of the factorized program's ops, which
-    compiles 1.5-5x faster (see :data:`_COMPOSED_VERTICES`).
+    compiles 1.5-3x faster (see :data:`_COMPOSED_VERTICES`).
 
     Examples:
         >>> import numpy as np
@@ -347,9 +347,10 @@ _HOST_VERTICES_MAX = 300_000
 _HOST_AFTER_CALLS = 3
 # Surfaces of at most this many finest vertices evaluate on the device through the composed
 # stencil (hybrid ELL/COO tables, SurfaceMap.composed) instead of the factors: its program has
-# a third of the ops and compiles 1.5-5x faster at every size measured; its forward and VJP
-# are within noise of the factors' up to ~4k finest vertices, mixed at 7k-16k (bench_surface.py,
-# "composed" rows; one loaded 2-core run). Above this the factors.
+# a third of the ops and compiles 1.5-3x faster at every size measured; its VJP is as fast or
+# faster up to here, its forward as fast up to ~2k finest vertices and up to 2.4x slower at
+# 4k-7k (tenths of a millisecond either way; bench_surface.py, "composed" rows). Above this
+# the factors, whose forward pulls ahead.
 _COMPOSED_VERTICES = 8192
 
 
