@@ -31,6 +31,10 @@ __all__ = [
     "factor_arrays",
     "factor_product",
     "compose",
+    "ComposedArrays",
+    "composed_arrays",
+    "composed_split",
+    "composed_product",
     "StencilArrays",
     "size_bucket",
     "shared_buckets",
@@ -227,6 +231,138 @@ def _factor_product_jvp(primals, tangents):
         _coo_product(coo, t, c.shape[1]) for coo, c in zip(arrays.coo, arrays.cols, strict=True)
     ]
     return y, jnp.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
+
+
+class ComposedArrays(NamedTuple):
+    """A composed stencil on the device in hybrid ELL/COO form: each row's first ``K``
+    entries in one entry-major ELL table ``cols``/``weights`` ``(K, R)`` (padding: weight 0,
+    the row's own last column), the entries past them (the few wide rows next to interpolating
+    vertices) as a row-sorted COO list ``overflow`` (padding: weight 0 on the last row). The
+    value is one fused loop of contiguous gathers and multiply-adds (on this CPU 3-15x faster
+    than one ``(R, K, 2)`` gather and a sum) plus one sorted segment sum. The same entries
+    ordered by column (``t_cols`` sorted) with their ``t_rows``/``t_weights`` give the tangent
+    map, whose transpose (``grad``/``vjp``) is then one gather and one sorted segment sum."""
+
+    cols: jax.Array
+    weights: jax.Array
+    overflow: StencilArrays
+    t_rows: jax.Array
+    t_cols: jax.Array
+    t_weights: jax.Array
+
+
+# A COO entry costs about this many ELL cells (a gather, a multiply and a scatter-add).
+_COO_COST = 4
+
+
+def composed_split(counts: np.ndarray) -> int:
+    """The ELL width for rows of ``counts`` entries: the fewest table cells plus
+    :data:`_COO_COST` per entry past it (those go to the COO list)."""
+    counts = np.asarray(counts)
+    if counts.size == 0:
+        return 1
+    widths = np.unique(np.maximum(counts, 1))
+    cost = [counts.size * int(w) + _COO_COST * int(np.maximum(counts - w, 0).sum()) for w in widths]
+    return int(widths[int(np.argmin(cost))])
+
+
+def composed_arrays(
+    matrix: sp.spmatrix,
+    *,
+    width=None,
+    rows=None,
+    overflow=None,
+    entries=None,
+    col_map=None,
+    n_in=None,
+) -> ComposedArrays:
+    """``matrix`` (CSR-like, ``(R, C)``) as :class:`ComposedArrays`: ``rows`` rows (at least
+    ``R``) of ``width`` ELL entries (default :func:`composed_split`), the entries past them in
+    a COO list of ``overflow`` entries, ``entries`` column-ordered entries (at least the nnz);
+    columns renumbered by ``col_map`` (old -> new) into ``n_in`` columns (the padding entries
+    of the column-ordered list sit on the last one, weight 0)."""
+    m = sp.csr_matrix(matrix)
+    m.sum_duplicates()
+    m.sort_indices()
+    r, nnz = m.shape[0], m.nnz
+    counts = np.diff(m.indptr)
+    k = composed_split(counts) if width is None else int(width)
+    extra = np.maximum(counts - k, 0)
+    n_over = int(extra.sum())
+    rb = r if rows is None else int(rows)
+    ob = n_over if overflow is None else int(overflow)
+    eb = nnz if entries is None else int(entries)
+    n_in = m.shape[1] if n_in is None else int(n_in)
+    if rb < r or ob < n_over or eb < nnz or k < 1:
+        raise DiffffdError(
+            f"composed_arrays: the map has {r} rows, {n_over} entries past width {k} and "
+            f"{nnz} entries; it cannot be padded to {rb} rows, {ob} overflow entries, {eb} "
+            "entries. Pass sizes at least the map's own (e.g. from shared_buckets of those "
+            "sizes) and a width of at least 1."
+        )
+    cmap = np.arange(m.shape[1]) if col_map is None else np.asarray(col_map)
+    c = cmap[m.indices]
+    row_of = np.repeat(np.arange(r), counts)
+    slot = np.arange(nnz) - m.indptr[row_of]
+    ell = slot < k
+    cc = np.zeros((k, rb), dtype=np.uint32)
+    ww = np.zeros((k, rb), dtype=np.float64)
+    last = np.zeros(rb, dtype=np.int64)
+    has = counts > 0
+    last[:r][has] = c[m.indptr[:-1][has] + np.minimum(counts[has], k) - 1]
+    cc[:] = last[None, :]
+    cc[slot[ell], row_of[ell]] = c[ell]
+    ww[slot[ell], row_of[ell]] = m.data[ell]
+    o_rows = np.full(ob, max(rb - 1, 0), dtype=np.uint32)
+    o_cols = np.zeros(ob, dtype=np.uint32)
+    o_w = np.zeros(ob, dtype=np.float64)
+    o_rows[:n_over], o_cols[:n_over], o_w[:n_over] = row_of[~ell], c[~ell], m.data[~ell]
+    by_col = np.argsort(c, kind="stable")
+    # Unsigned indices: no negative-index wrap-around (a compare and a select per entry, which
+    # XLA constant-folds for seconds when the table is baked into a program).
+    tr = np.full(eb, max(rb - 1, 0), dtype=np.uint32)
+    tc = np.full(eb, max(n_in - 1, 0), dtype=np.uint32)
+    tw = np.zeros(eb, dtype=np.float64)
+    tr[:nnz], tc[:nnz], tw[:nnz] = row_of[by_col], c[by_col], m.data[by_col]
+    put = jax.device_put
+    return ComposedArrays(
+        put(cc),
+        put(ww),
+        StencilArrays(put(o_rows), put(o_cols), put(o_w)),
+        *(put(a) for a in (tr, tc, tw)),
+    )
+
+
+def composed_product(arrays: ComposedArrays, x):
+    """``y = S x`` for a composed stencil given as :class:`ComposedArrays`: one fused loop of
+    gathers and multiply-adds over the table (the value); the tangent map is computed
+    from the column-ordered entries (see :class:`ComposedArrays`). Differentiable in ``x``
+    under every transformation; the weights are constants."""
+    return _composed_jvp_rule()(arrays, x)
+
+
+def _composed_value(arrays: ComposedArrays, x):
+    y = _ell_apply(arrays.cols, arrays.weights, x)
+    if arrays.overflow.rows.shape[0] == 0:
+        return y
+    return y + _coo_product(arrays.overflow, x, y.shape[0])
+
+
+@functools.cache
+def _composed_jvp_rule():
+    f = jax.custom_jvp(_composed_value)
+    f.defjvp(_composed_jvp)
+    return f
+
+
+def _composed_jvp(primals, tangents):
+    arrays, x = primals
+    y = composed_product(arrays, x)
+    t = tangents[1]
+    w = arrays.t_weights.astype(t.dtype)
+    g = t.at[arrays.t_cols].get(mode="promise_in_bounds", indices_are_sorted=True)
+    ty = jnp.zeros((arrays.cols.shape[1],) + t.shape[1:], dtype=t.dtype)
+    return y, ty.at[arrays.t_rows].add(w[:, None] * g, mode="promise_in_bounds")
 
 
 def compose(matrices: list[sp.spmatrix]) -> sp.csr_matrix:
