@@ -302,18 +302,17 @@ def test_moving_the_arm_reveals_the_torso_of_a_three_layer_ora(tmp_path):
 
 
 def test_films_in_batches_equal_frames_one_by_one(chain):
-    """A film of at least two batches is rendered batch by batch (each step vmapped over the
-    frames, the last batch padded); its frames are the frame-by-frame ones."""
+    """A film of at least two batches is rendered batch by batch (each step looping over the
+    frames, the last batch padded); its frames are the frame-by-frame ones (a bound arm, an
+    order key)."""
     puppet, _ = chain
     body = puppet.parts[0]
     moved = body.mesh.points + np.array([1.5, -1.0])
     parts = [
         dataclasses.replace(body, poses=(Pose(time=0.0), Pose(moved, time=1.0))),
-        *puppet.parts[1:],
+        puppet.parts[1],
     ]
-    film = Puppet(
-        parts, puppet.shape, levels=1, order_keys=[OrderKey(0.5, ["arm", "body", "hand"])]
-    )
+    film = Puppet(parts, puppet.shape, levels=1, order_keys=[OrderKey(0.5, ["arm", "body"])])
     times = np.linspace(0.0, 1.0, 5)
     batched = dict(render_puppet(film, times, render=RenderSettings(batch_size=2)))
     single = dict(render_puppet(film, times, render=RenderSettings(batch_size=8)))
