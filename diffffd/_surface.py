@@ -53,14 +53,10 @@ from diffffd._lazy import jax_loaded, lazy
 from diffffd._loop import limit_factor, subdivision_factor
 from diffffd._mesh import ControlMesh, corner_angles, signed_areas
 from diffffd._stencil import (
-    ComposedArrays,
     Factor,
     FactorArrays,
     Stencil,
     compose,
-    composed_arrays,
-    composed_product,
-    composed_split,
     factor_arrays,
     factor_product,
     shared_buckets,
@@ -255,10 +251,7 @@ class SurfaceMap(NamedTuple):
     each of the last stage's (padded) blocks of rows starts in the finest vertices: block ``b``
     is written from row ``block_starts[b]`` on, over the padding of the block before it (a
     chain of ``dynamic_update_slice``, whose transpose is slicing, where a gather's would be a
-    scatter: the VJP of a padded map costs about what its value does). Small surfaces carry
-    instead ``composed``, the composed stencil as hybrid ELL/COO tables (``stages`` empty,
-    :class:`~diffffd._stencil.ComposedArrays`): a third of the factorized program's ops, which
-    compiles 1.5-3x faster (see :data:`_COMPOSED_VERTICES`).
+    scatter: the VJP of a padded map costs about what its value does).
 
     Examples:
         >>> import numpy as np
@@ -266,14 +259,13 @@ class SurfaceMap(NamedTuple):
         >>> points = [[0, 0], [15, 0], [15, 15], [0, 15], [7.5, 7.5]]
         >>> mesh = diffffd.ControlMesh(points, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
         >>> smap = diffffd.Surface(mesh, levels=1).surface_map()
-        >>> isinstance(smap, diffffd.SurfaceMap), smap.composed is not None  # small: composed
-        (True, True)
+        >>> isinstance(smap, diffffd.SurfaceMap), len(smap.stages)  # level 1, then the limit
+        (True, 2)
     """
 
     stages: tuple[FactorArrays, ...]
     ghosts: _GhostArrays
     block_starts: jax.Array | None = None
-    composed: ComposedArrays | None = None
 
 
 def evaluate_map(
@@ -304,8 +296,6 @@ def evaluate_map(
         (True, True)
     """
     x = _extended(surface_map.ghosts, points, tension, normal)
-    if surface_map.composed is not None:
-        return composed_product(surface_map.composed, x)
     if not surface_map.stages:  # level 0 without the limit: the control points themselves
         return x
     *inner, last = surface_map.stages
@@ -345,18 +335,6 @@ _HOST_VERTICES = 16384
 # jitted path.
 _HOST_VERTICES_MAX = 300_000
 _HOST_AFTER_CALLS = 3
-# Surfaces of at most this many finest vertices evaluate on the device through the composed
-# stencil (hybrid ELL/COO tables, SurfaceMap.composed) instead of the factors: its program has
-# a third of the ops and compiles 1.5-3x faster at every size measured; its VJP is as fast or
-# faster up to here, its forward as fast up to ~2k finest vertices and up to 2.4x slower at
-# 4k-7k (tenths of a millisecond either way; bench_surface.py, "composed" rows). Above this
-# the factors, whose forward pulls ahead.
-_COMPOSED_VERTICES = 8192
-
-
-def _uses_composed(n_vertices: int) -> bool:
-    """Whether a surface of ``n_vertices`` finest vertices gets the composed map."""
-    return n_vertices <= _COMPOSED_VERTICES
 
 
 def _host_eligible(*arrays) -> bool:
@@ -415,28 +393,6 @@ def _take_rows(x, rows: int):
     if isinstance(x, jax.core.Tracer):
         return x[:rows]
     return jax.device_put(np.ascontiguousarray(np.asarray(x)[:rows]))
-
-
-def _pad_host(a, size, fill=0):
-    """``a`` with entries of ``fill`` appended up to ``size``, as a device array."""
-    a = np.asarray(a)
-    extra = np.full((size - a.shape[0],) + a.shape[1:], fill, dtype=a.dtype)
-    return jax.device_put(np.concatenate([a, extra]))
-
-
-def _padded_ghosts(lay: GhostLayout, nb_b: int, ni_b: int, ns_b: int) -> _GhostArrays:
-    """The ghost layout's arrays padded to ``nb_b`` border, ``ni_b`` interior interpolating
-    vertices and ``ns_b`` spokes (see :meth:`Surface._padded_map`)."""
-    sizes = {"border": nb_b, "interior": ni_b, "spoke": ns_b}
-    return _GhostArrays(
-        *(_pad_host(getattr(lay, f), sizes[f.split("_")[0]]) for f in _GhostArrays._fields)
-    )
-
-
-def _extended_columns(n: int, nb: int, ns: int, n_b: int, nb_b: int) -> np.ndarray:
-    """Where each extended column (points, 2 ``nb`` border ghosts, ``ns`` spoke ghosts) sits
-    among the padded ones (``n_b`` points, then ``2 nb_b`` border ghosts, then the spokes')."""
-    return np.concatenate([np.arange(n), n_b + np.arange(2 * nb), n_b + 2 * nb_b + np.arange(ns)])
 
 
 class Surface:
@@ -748,12 +704,8 @@ class Surface:
         if key not in self._device:
             lay = self.layout
             gh = _GhostArrays(*(jnp.asarray(getattr(lay, name)) for name in _GhostArrays._fields))
-            if _uses_composed(self.n_vertices):
-                comp = composed_arrays(self._stencil_csr(limit))
-                self._device[key] = SurfaceMap((), gh, None, comp)
-            else:
-                stages = tuple(factor_arrays(f) for f in self._factors(limit))
-                self._device[key] = SurfaceMap(stages, gh)
+            stages = tuple(factor_arrays(f) for f in self._factors(limit))
+            self._device[key] = SurfaceMap(stages, gh)
         return self._device[key]
 
     @_eager
@@ -769,9 +721,6 @@ class Surface:
         """
         key = ("padded", bool(limit), bool(jax.config.read("jax_enable_x64")))
         if key in self._device:
-            return self._device[key]
-        if _uses_composed(self.n_vertices):
-            self._device[key] = self._padded_composed(limit)
             return self._device[key]
         lay = self.layout
         n, k = self.mesh.n_points, len(self.mesh.interpolating)
@@ -790,9 +739,29 @@ class Surface:
         padded_rows = iter(padded[6 : 6 + len(rows)])
         padded_heads = iter(padded[6 + len(rows) :])
 
-        gh = _padded_ghosts(lay, nb_b, ni_b, ns_b)
+        def pad(a, size, fill=0):
+            a = np.asarray(a)
+            extra = np.full((size - a.shape[0],) + a.shape[1:], fill, dtype=a.dtype)
+            return jax.device_put(np.concatenate([a, extra]))
+
+        gh = _GhostArrays(
+            border_slot=pad(lay.border_slot, nb_b),
+            border_p=pad(lay.border_p, nb_b),
+            border_a=pad(lay.border_a, nb_b),
+            border_b=pad(lay.border_b, nb_b),
+            interior_slot=pad(lay.interior_slot, ni_b),
+            interior_p=pad(lay.interior_p, ni_b),
+            spoke_islot=pad(lay.spoke_islot, ns_b),
+            spoke_p=pad(lay.spoke_p, ns_b),
+            spoke_q=pad(lay.spoke_q, ns_b),
+            spoke_w=pad(lay.spoke_w, ns_b),
+            spoke_se=pad(lay.spoke_se, ns_b),
+            border_spread=pad(lay.border_spread, nb_b),
+        )
         # Extended columns: points (n_b), then 2 nb_b border ghosts, then ns_b spoke ghosts.
-        where = _extended_columns(n, nb, ns, n_b, nb_b)
+        where = np.concatenate(
+            [np.arange(n), n_b + np.arange(2 * nb), n_b + 2 * nb_b + np.arange(ns)]
+        )
         stages = []
         for f in factors:
             f_rows = [next(padded_rows) for _ in f.cols]
@@ -811,33 +780,6 @@ class Surface:
         sm = SurfaceMap(tuple(stages), gh, real)
         self._device[key] = (sm, n_b, k_b)
         return self._device[key]
-
-    def _padded_composed(self, limit: bool) -> tuple[SurfaceMap, int, int]:
-        """:meth:`_padded_map` for surfaces with the composed map: its ELL table padded to a
-        bucket of rows, width and entries (padded rows are zero and are cut off by
-        :meth:`evaluate`), the ghosts as in the factorized map."""
-        lay = self.layout
-        n, k = self.mesh.n_points, len(self.mesh.interpolating)
-        nb, ni, ns = lay.border_p.size, lay.interior_p.size, lay.spoke_p.size
-        csr = self._stencil_csr(limit)
-        counts = np.diff(csr.indptr)
-        width = composed_split(counts)
-        over = int(np.maximum(counts - width, 0).sum())
-        n_b, k_b, nb_b, ni_b, ns_b, rows_b, width_b, over_b, entries_b = shared_buckets(
-            ("evaluate composed", bool(limit)),
-            (n, k, nb, ni, ns, self.n_vertices, width, over, csr.nnz),
-            steps=4,  # a finer grid: the table's size is its rows times its width
-        )
-        comp = composed_arrays(
-            csr,
-            width=width_b,
-            rows=rows_b,
-            overflow=over_b,
-            entries=entries_b,
-            col_map=_extended_columns(n, nb, ns, n_b, nb_b),
-            n_in=n_b + 2 * nb_b + ns_b,
-        )
-        return SurfaceMap((), _padded_ghosts(lay, nb_b, ni_b, ns_b), None, comp), n_b, k_b
 
     def _check_pose(self, points, tension, normal):
         x = points if isinstance(points, jax.Array) else _to_device(points)
@@ -947,13 +889,6 @@ class Surface:
 
             threading.Thread(target=compose_later, daemon=True).start()
         return False
-
-    def _stencil_csr(self, limit: bool) -> sp.csr_matrix:
-        """The composed stencil (CSR, float64), cached with the host path's."""
-        key = ("host", bool(limit))
-        if key not in self._device:
-            self._device[key] = self._composed_csr(limit)
-        return self._device[key]
 
     def _composed_csr(self, limit: bool) -> sp.csr_matrix:
         with _no_hugepages():

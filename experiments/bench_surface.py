@@ -7,79 +7,27 @@ a concrete pose (float32: the host path with the composed stencil where the surf
 after its background composition), the same inside ``jax.jit`` (the factorized JAX path) and
 its VJP with respect to the control points (jitted); and, in the
 same process on the same data, the stencil as a ``scipy.sparse`` CSR matrix applied to the
-extended control points (forward) and its transpose to the cotangent (VJP). The jitted
-forward and VJP are measured for both device maps, factorized and composed (one ELL table,
-``SurfaceMap.composed``; the library picks it up to ``_COMPOSED_VERTICES`` finest vertices,
-``--composed-max`` caps where this script tries it), each with its StableHLO op count and its
-lowering + compile time. Writes
+extended control points (forward) and its transpose to the cotangent (VJP). Writes
 ``config.json`` and ``metrics.json`` to ``experiments/results/bench_surface/``.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
-
-# Compile times are measured: no persistent compilation cache (set before diffffd is imported).
-os.environ.setdefault("DIFFFFD_NO_COMPILE_CACHE", "1")
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-sys.path.insert(0, os.path.dirname(__file__))
+sys.path.insert(0, __import__("os").path.dirname(__file__))
 from _common import jittered_grid_mesh, machine, results_dir, timeit, write_json  # noqa: E402
 
-import diffffd._surface as _surface_module  # noqa: E402
 from diffffd import ControlMesh, Surface  # noqa: E402
 
 
-def device_paths(surface, pose, *, composed_max: int) -> dict:
-    """Jitted forward and VJP of ``surface.evaluate`` through the factorized and the composed
-    map (forced, whatever the library's size choice): op count, compile time, run time."""
-    out = {}
-    keep = _surface_module._COMPOSED_VERTICES
-    ct = jnp.ones((surface.n_vertices, 2), dtype=pose.dtype)
-    try:
-        for name, limit in (("factorized", 0), ("composed", 1 << 62)):
-            if name == "composed" and surface.n_vertices > composed_max:
-                continue
-            _surface_module._COMPOSED_VERTICES = limit
-            for key in [k for k in surface._device if k and k[0] == "padded"]:
-                del surface._device[key]
-            t0 = time.perf_counter()
-            lowered = jax.jit(lambda x: surface.evaluate(x)).lower(pose)
-            fwd = lowered.compile()
-            compile_s = time.perf_counter() - t0
-            ops = sum("stablehlo." in line for line in lowered.as_text().splitlines())
-            t0 = time.perf_counter()
-            bwd = (
-                jax.jit(lambda x, c: jax.vjp(surface.evaluate, x)[1](c)[0])
-                .lower(pose, ct)
-                .compile()
-            )
-            vjp_compile_s = time.perf_counter() - t0
-            fwd(pose).block_until_ready()
-            bwd(pose, ct).block_until_ready()
-            out[name] = {
-                "stablehlo_ops": int(ops),
-                "compile_forward_s": compile_s,
-                "compile_vjp_s": vjp_compile_s,
-                "forward_s": timeit(lambda: fwd(pose).block_until_ready()),  # noqa: B023
-                "vjp_s": timeit(lambda: bwd(pose, ct).block_until_ready()),  # noqa: B023
-            }
-    finally:
-        _surface_module._COMPOSED_VERTICES = keep
-        for key in [k for k in surface._device if k and k[0] == "padded"]:
-            del surface._device[key]
-    return out
-
-
-def run_case(
-    n_points: int, levels: int, *, n_tags: int = 8, seed: int = 0, composed_max: int = 300_000
-) -> dict:
+def run_case(n_points: int, levels: int, *, n_tags: int = 8, seed: int = 0) -> dict:
     pts, tri = jittered_grid_mesh(n_points, seed=seed)
     mesh0 = ControlMesh(pts, tri)
     rng = np.random.default_rng(seed)
@@ -130,10 +78,6 @@ def run_case(
     t_sp_fwd = timeit(lambda: S @ x_ext)
     t_sp_bwd = timeit(lambda: St @ ct_np)
     err = float(np.abs(np.asarray(surface.evaluate(pose)) - S @ x_ext).max())
-    paths = device_paths(surface, pose, composed_max=composed_max)
-    for p in paths.values():
-        p["forward_over_scipy"] = p["forward_s"] / t_sp_fwd
-        p["vjp_over_scipy_vjp"] = p["vjp_s"] / t_sp_bwd
     return {
         "control_points": int(mesh.n_points),
         "levels": levels,
@@ -153,10 +97,6 @@ def run_case(
         "vjp_over_forward": t_bwd / t_fwd,
         "vjp_over_jitted_forward": t_bwd / t_jit,
         "max_abs_diff_vs_scipy": err,
-        "device_maps": paths,
-        "library_map": "composed"
-        if _surface_module._uses_composed(surface.n_vertices)
-        else "factorized",
     }
 
 
@@ -176,12 +116,6 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", type=int, nargs="+", default=[100, 1000, 10000])
     parser.add_argument("--levels", type=int, nargs="+", default=[1, 2, 3, 4])
-    parser.add_argument(
-        "--composed-max",
-        type=int,
-        default=300_000,
-        help="largest finest vertex count at which the composed device map is measured",
-    )
     args = parser.parse_args(argv)
     out = results_dir("bench_surface")
     write_json(out / "config.json", {"sizes": args.sizes, "levels": args.levels, **machine()})
@@ -194,7 +128,7 @@ def main(argv=None) -> int:
     print(header)
     for n in args.sizes:
         for L in args.levels:
-            r = run_case(n, L, composed_max=args.composed_max)
+            r = run_case(n, L)
             rows.append(r)
             print(
                 f"{r['control_points']:>7} {L:>2} {r['finest_vertices']:>10} {r['stencil_nnz']:>10} "
@@ -205,14 +139,6 @@ def main(argv=None) -> int:
                 f"{r['vjp_over_jitted_forward']:>7.2f}",
                 flush=True,
             )
-            for name, p in r["device_maps"].items():
-                print(
-                    f"{'':>10} {name:>10}: {p['stablehlo_ops']:>5} ops, compile fwd "
-                    f"{p['compile_forward_s']:.2f} s vjp {p['compile_vjp_s']:.2f} s; fwd "
-                    f"{1e3 * p['forward_s']:.3f} ms ({p['forward_over_scipy']:.2f}x CSR), vjp "
-                    f"{1e3 * p['vjp_s']:.3f} ms ({p['vjp_over_scipy_vjp']:.2f}x CSR^T)",
-                    flush=True,
-                )
             write_json(out / "metrics.json", rows)
     return 0
 

@@ -15,7 +15,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
-import diffffd._surface as surfmod
 from diffffd import ControlMesh, Surface, evaluate_map, mesh_from_points, set_interpolating
 from diffffd._loop import limit_factor, subdivision_factor
 from diffffd._topology import Topology, boundary_loops
@@ -108,16 +107,9 @@ def test_surface_never_builds_the_finest_edges_but_can():
     assert s.limit_factor.shape == (s.n_vertices, s.n_vertices)
 
 
-@pytest.fixture
-def factorized(monkeypatch):
-    """Every surface gets the factorized map (small ones get the composed one by default,
-    tests/test_composed_map.py)."""
-    monkeypatch.setattr(surfmod, "_COMPOSED_VERTICES", 0)
-
-
 @pytest.mark.parametrize("levels", [0, 1, 3])
 @pytest.mark.parametrize("limit", [True, False])
-def test_factor_evaluation_equals_the_composed_stencil(levels, limit, factorized):
+def test_factor_evaluation_equals_the_composed_stencil(levels, limit):
     mesh = set_interpolating(
         mesh_from_points(np.random.default_rng(2).uniform(0, 80, (40, 2))), [4, 9]
     )
@@ -127,7 +119,6 @@ def test_factor_evaluation_equals_the_composed_stencil(levels, limit, factorized
     t, a = np.array([1.5, 0.7]), np.array([0.2, -0.1])
     st_ = s.limit_stencil if limit else s.level_stencil
     host = st_.to_csr() @ s.extended_points_numpy(pose, tension=t, normal=a)
-    assert s.surface_map(limit=limit).composed is None  # the factors
     padded = np.asarray(s.evaluate(pose, tension=t, normal=a, limit=limit))
     plain = np.asarray(
         evaluate_map(s.surface_map(limit=limit), jnp.asarray(pose), jnp.asarray(t), jnp.asarray(a))
@@ -136,7 +127,7 @@ def test_factor_evaluation_equals_the_composed_stencil(levels, limit, factorized
     np.testing.assert_allclose(plain, host, atol=1e-10)
 
 
-def test_factor_evaluation_gradients(factorized):
+def test_factor_evaluation_gradients():
     mesh = set_interpolating(ControlMesh(*zoo.with_slit()[:2]), [2])
     s = Surface(mesh, levels=2)
     pts = jnp.asarray(mesh.points)
@@ -150,13 +141,13 @@ def test_factor_evaluation_gradients(factorized):
     def plain(p, t, a):
         return jnp.sum(w * evaluate_map(s.surface_map(), p, t, a))
 
-    # jitted: one compile per mode, not op-by-op dispatch; one mode each (the factorized
-    # programs are the dear ones to compile; the composed map's: tests/test_composed_map.py)
-    for f, mode in ((padded, "rev"), (plain, "fwd")):
-        check_grads(jax.jit(f), (pts, t0, a0), order=1, modes=(mode,), atol=1e-6, rtol=1e-6)
+    for f in (padded, plain):  # jitted: one compile per mode, not op-by-op dispatch
+        check_grads(
+            jax.jit(f), (pts, t0, a0), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6
+        )
     # Without tags the map is the limit stencil itself: its Jacobian is the stencil.
     plain_surface = Surface(ControlMesh(*zoo.with_slit()[:2]), levels=2)
-    jac = jax.jit(jax.jacfwd(plain_surface.evaluate))(pts)
+    jac = jax.jacfwd(lambda p: plain_surface.evaluate(p))(pts)
     dense = plain_surface.limit_stencil.to_csr().toarray()
     np.testing.assert_allclose(np.asarray(jac)[:, 0, :, 0], dense, atol=1e-12)
 

@@ -89,5 +89,4 @@ def test_padded_evaluation_equals_the_stencil_and_differentiates(net):
     def loss(x, t, a):
         return jnp.sum(s.evaluate(x, tension=t, normal=a)[:50] ** 2)
 
-    # jitted: one compile per mode instead of op-by-op dispatch
-    check_grads(jax.jit(loss), (x, jnp.asarray(t), jnp.asarray(a)), order=1, modes=("fwd", "rev"))
+    check_grads(loss, (x, jnp.asarray(t), jnp.asarray(a)), order=1, modes=("fwd", "rev"))
