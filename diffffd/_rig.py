@@ -721,9 +721,16 @@ def _frame_one(program: PuppetProgram, pose, order, background, k: int) -> jax.A
     """One frame ``(H, W, 4)`` (a device array, not waited for) of one pose (``pose``:
     points, tensions, normals, each a list per part of host arrays) drawn in ``order``."""
     fine = _fine_one(program, *pose)
+    layers = _slot_layers(program, fine, lambda r, x, img, o: _shifted_render_jit(r, x, img, o, k))
+    return _composite_one(layers, program._data(), order, background, program.shape)
+
+
+def _slot_layers(program: PuppetProgram, fine, render, batch: tuple[int, ...] = ()) -> tuple:
+    """Every part's window drawn by ``render(renderer, positions, image, origin)`` (zeros
+    for a part not drawn; ``batch``: leading frame axes), in the composite's slot order."""
     zero = jnp.dtype(jnp.result_type(float))
     layers = tuple(
-        _shifted_render_jit(r, x, img, o, k) if drawn else _zeros(r.shape + (4,), zero)
+        render(r, x, img, o) if drawn else _zeros((*batch, *r.shape, 4), zero)
         for r, x, img, o, drawn in zip(
             program.renderers,
             fine,
@@ -733,8 +740,7 @@ def _frame_one(program: PuppetProgram, pose, order, background, k: int) -> jax.A
             strict=True,
         )
     )
-    layers = tuple(layers[i] for i in program.slots)
-    return _composite_one(layers, program._data(), order, background, program.shape)
+    return tuple(layers[i] for i in program.slots)
 
 
 # Films: each compiled step mapped (lax.map: a loop inside one program; vmapped gathers and
@@ -786,19 +792,8 @@ def _frames_batch(program: PuppetProgram, poses, orders, background, k: int) -> 
         t = _pad_batch(tension[i], k_b, 1.0, dtype)
         a = _pad_batch(normal[i], k_b, 0.0, dtype)
         fine[i] = _fine_batch(program.maps[i], p, t, a)
-    b = len(orders)
-    layers = tuple(
-        _render_batch(r, x, img, o, k) if drawn else _zeros((b, *r.shape, 4), jnp.dtype(dtype))
-        for r, x, img, o, drawn in zip(
-            program.renderers,
-            fine,
-            program.images,
-            program.part_origins,
-            program.drawn,
-            strict=True,
-        )
-    )
-    layers = tuple(layers[i] for i in program.slots)
+    render = functools.partial(_render_batch, k=k)
+    layers = _slot_layers(program, fine, render, (len(orders),))
     orders = jax.device_put(np.asarray(orders, np.int32))
     return _composite_batch(layers, program._data(), orders, background, program.shape)
 
