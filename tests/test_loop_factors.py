@@ -142,9 +142,7 @@ def test_factor_evaluation_gradients():
         return jnp.sum(w * evaluate_map(s.surface_map(), p, t, a))
 
     for f in (padded, plain):  # jitted: one compile per mode, not op-by-op dispatch
-        check_grads(
-            jax.jit(f), (pts, t0, a0), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6
-        )
+        check_grads(jax.jit(f), (pts, t0, a0), order=1, modes=("fwd", "rev"), atol=1e-6, rtol=1e-6)
     # Without tags the map is the limit stencil itself: its Jacobian is the stencil.
     plain_surface = Surface(ControlMesh(*zoo.with_slit()[:2]), levels=2)
     jac = jax.jacfwd(lambda p: plain_surface.evaluate(p))(pts)
