@@ -43,10 +43,11 @@ silhouette (coverage is the fraction of covered samples) and the boundaries betw
 overlapping parts alike. It costs about ``k^2`` times a plain render.
 
 **Implementation.** Everything per frame is one jitted JAX function. Each triangle's pixel
-bounding box is cut into ``tile x tile`` blocks; the first block of every triangle is tested in
-dense ``(m, tile, tile)`` pieces, the remaining blocks of the larger triangles in fixed-size
-chunks of a ``lax.while_loop``, so a triangle of any size is drawn; the keys are scatter-maxed
-into an int32 z-buffer. Shading (texture coordinates, bilinear sampling, compositing) runs on
+bounding box is cut into ``tile x tile`` blocks, listed flat for all triangles; dense passes draw
+the first ``capacity`` blocks (planned from the rest pose) and, only where a pose needs them, four
+quarters more; blocks past those go in fixed-size chunks of a ``lax.while_loop`` (loops cost far
+more per block on XLA:CPU), so a triangle of any size is drawn; the keys are scatter-maxed into
+an int32 z-buffer. Shading (texture coordinates, bilinear sampling, compositing) runs on
 bands of rows for large outputs. Under ``jax.vmap`` (a batch of poses) the z-buffer is built
 pose by pose (a ``lax.map``: batched scatters are slower on CPU) and the shading is batched.
 """
@@ -76,6 +77,14 @@ __all__ = ["Renderer", "render", "render_mesh"]
 # first pass.
 _CHUNK_PIXELS = 1 << 16
 _FIRST_PASS_PIXELS = 1 << 22
+# The fixed cost of a pixel block in candidate pixels and the stretch of the rest triangles
+# the tile cost model assumes (a tile that just fits the rest triangles is a bad bet); the
+# margin of the first dense pass over the rest pose's blocks (measured: bench_render_gl.py).
+_BLOCK_COST = 5.0
+_TILE_STRETCH = 1.1
+_CAPACITY_MARGIN = 1.05
+# At most this many dense passes (unrolled) before the loop takes the remaining blocks.
+_DENSE_PASSES = 8
 # Samples shaded at once; larger outputs are shaded in bands of rows.
 _SHADE_SAMPLES = 1 << 20
 # The largest output Renderer.build accepts (8192 x 8192); larger is taken for a mistake.
@@ -104,22 +113,39 @@ def _edge_topology(
     return lo, hi, sign, boundary
 
 
+def _blocks(c: Float[np.ndarray, "M 3 2"], tile: int, stretch: float) -> Float[np.ndarray, " M"]:
+    """Expected pixel blocks of side ``tile`` a triangle with corners ``c`` needs when a pose
+    stretches it by ``stretch`` and places it at random on the pixel grid: a box of extent
+    ``L`` holds ``floor(L) + 1`` pixel centres along an axis with probability ``frac(L)``,
+    else ``floor(L)``."""
+    extent = (c.max(axis=1) - c.min(axis=1)) * stretch
+    whole, frac = np.floor(extent), extent - np.floor(extent)
+    per_axis = frac * np.ceil((whole + 1.0) / tile) + (1.0 - frac) * np.ceil(whole / tile)
+    return np.prod(np.maximum(per_axis, 1.0), axis=-1)
+
+
 def _default_tile(
     rest: Float[np.ndarray, "N 2"], triangles: Int[np.ndarray, "M 3"], scale: float | int
 ) -> int:
     """Block size minimising a cost model of the rasterizer on the rest triangles scaled by
-    ``scale``: every triangle tests one dense block; larger ones test their extra blocks at
-    about twice the cost per pixel plus a fixed cost per block (search and gathers)."""
+    ``scale``: a block costs a fixed amount (its triangle's edge data, gathered) plus a test
+    and a z-buffer update per candidate pixel, measured at about five candidates' worth."""
     c = rest[triangles] * scale
-    bw = np.maximum(np.floor(c[..., 0].max(1)) - np.ceil(c[..., 0].min(1)) + 1.0, 1.0)
-    bh = np.maximum(np.floor(c[..., 1].max(1)) - np.ceil(c[..., 1].min(1)) + 1.0, 1.0)
     best, best_cost = 2, np.inf
     for tile in (2, 4, 8, 16, 32, 64):
-        blocks = np.ceil(bw / tile) * np.ceil(bh / tile)
-        cost = tile * tile * len(c) + (2.0 * tile * tile + 16.0) * np.sum(blocks - 1.0)
+        cost = np.sum(_blocks(c, tile, _TILE_STRETCH)) * (tile * tile + _BLOCK_COST)
         if cost < best_cost:
             best, best_cost = tile, cost
     return best
+
+
+def _default_capacity(
+    rest: Float[np.ndarray, "N 2"], triangles: Int[np.ndarray, "M 3"], scale: float | int, tile: int
+) -> int:
+    """Blocks of the rasterizer's first dense pass: those of the rest triangles scaled by
+    ``scale``, with a small margin (the passes after it take poses that stretch further)."""
+    blocks = float(np.sum(_blocks(rest[triangles] * scale, tile, 1.0)))
+    return int(min(np.ceil(_CAPACITY_MARGIN * blocks) + 64, 2**30))
 
 
 class Renderer(eqx.Module):
@@ -133,6 +159,9 @@ class Renderer(eqx.Module):
         shape: ``(H, W)`` of the output.
         tiles: side of the rasterizer's pixel blocks for 1, 2, 3, ... samples per axis (a
             speed knob with no effect on the output).
+        capacities: blocks of the rasterizer's dense pass for 1, 2, 3, ... samples per axis
+            (a speed knob with no effect on the output: a pose that needs more blocks draws
+            the rest in a slower loop).
         triangles, rest, key, by_key, lo, hi, sign, closed: static topology as arrays.
 
     Examples:
@@ -154,6 +183,7 @@ class Renderer(eqx.Module):
 
     shape: tuple[int, int] = eqx.field(static=True)
     tiles: tuple[int, ...] = eqx.field(static=True)
+    capacities: tuple[int, ...] = eqx.field(static=True)
     triangles: Int[Array, "M 3"]
     rest: Float[Array, "N 2"]
     key: Int[Array, " M"]
@@ -225,9 +255,10 @@ class Renderer(eqx.Module):
         if tile is None:
             tiles = tuple(_default_tile(rest, tri, k) for k in range(1, 5))
         elif isinstance(tile, int | np.integer) and 1 <= tile <= 256:
-            tiles = (int(tile),)
+            tiles = (int(tile),) * 4
         else:
             raise DiffffdError(f"`tile` must be an integer in [1, 256]; got {tile!r}.")
+        capacities = tuple(_default_capacity(rest, tri, k, t) for k, t in enumerate(tiles, 1))
         order = np.lexsort((np.arange(m), layers))  # by layer, then triangle index
         key = np.empty(m, np.int64)
         key[order] = np.arange(1, m + 1)
@@ -242,6 +273,7 @@ class Renderer(eqx.Module):
         return cls(
             shape=(h, w),
             tiles=tiles,
+            capacities=capacities,
             triangles=dev(tri, i32),
             rest=dev(rest, real),
             key=dev(key, i32),
@@ -374,7 +406,13 @@ def _edge_hits(sx, sy, lx, ly, own, px, py):
 
 
 def _rasterize(
-    r: Renderer, positions: Array, h: int, w: int, tile: int, count: bool = False
+    r: Renderer,
+    positions: Array,
+    h: int,
+    w: int,
+    tile: int,
+    capacity: int,
+    count: bool = False,
 ) -> Int[Array, " HW"]:
     """Z-buffer ``(h * w,)`` int32 of the winning triangle key per pixel (0 = empty), or with
     ``count`` the number of triangles covering each pixel."""
@@ -439,36 +477,74 @@ def _rasterize(
     edges = (sx, sy, lx, ly, own)
     zbuf = jnp.zeros(h * w, jnp.int32)
 
-    # First block of every triangle, in pieces of at most _FIRST_PASS_PIXELS candidates (one
-    # piece is faster than a loop; the bound keeps the temporaries of huge renders small).
-    first = (r.key, x0, y0, jnp.minimum(bw, tile), jnp.minimum(bh, tile), *edges)
-    per = max(1, _FIRST_PASS_PIXELS // (tile * tile))
-    if per >= m:
-        idx, keys = block_keys(*first[:5], first[5:])
-        zbuf = combine(zbuf, idx, keys)
-    else:
-        pieces = -(-m // per)
-        pad = pieces * per - m
-        first = tuple(jnp.pad(v, [(0, pad)] + [(0, 0)] * (v.ndim - 1)) for v in first)
-
-        def first_blocks(i, zb):
-            part = tuple(jax.lax.dynamic_slice_in_dim(v, i * per, per) for v in first)
-            idx, keys = block_keys(*part[:5], part[5:])
-            return combine(zb, idx, keys)
-
-        zbuf = jax.lax.fori_loop(0, pieces, first_blocks, zbuf)
-
-    # Remaining blocks of the triangles larger than one block.
-    extra = jnp.where(bw > 0, ntx * nty - 1, 0)
-    ends = jnp.cumsum(extra)
-    total = ends[-1]
-    too_many = jnp.sum(extra.astype(jnp.float32)) > 2.0**31 - 2.0**24
+    # The blocks of all triangles in one flat list: triangle t owns [start_t, end_t).
+    blocks = jnp.where(bw > 0, ntx * nty, 0)
+    too_many = jnp.sum(blocks.astype(jnp.float32)) > 2.0**31 - 2.0**24
+    # (An associative scan: XLA's CPU cumsum is several times slower.)
+    ends = jax.lax.associative_scan(jnp.add, blocks)
     total = eqx.error_if(
-        total,
+        ends[-1],
         too_many,
         "render: the deformed mesh covers more than 2**31 pixel blocks; "
         "the positions are probably diverged.",
     )
+    starts = ends - blocks
+
+    def draw(zb, k, t):
+        """Draw the blocks ``k`` (flat numbers) of triangles ``t``; ``k >= total``: none."""
+        ok = k < total
+        b = k - _take(starts, t)
+        nx = jnp.maximum(_take(ntx, t), 1)
+        bx, by = b % nx, b // nx
+        ox = _take(x0, t) + bx * tile
+        oy = _take(y0, t) + by * tile
+        rw = jnp.where(ok, jnp.minimum(_take(bw, t) - bx * tile, tile), 0)
+        rh = jnp.minimum(_take(bh, t) - by * tile, tile)
+        e = tuple(_take(v, t) for v in edges)
+        # Gathered once per block: fused into the per-pixel loop they would be redone for
+        # every candidate pixel.
+        key = _take(r.key, t)
+        idx, keys = block_keys(key, ox, oy, rw, rh, e)
+        return combine(zb, idx, keys)
+
+    def dense(zb, base: int, size: int):
+        """Draw blocks ``[base, base + size)`` in one vectorized pass. The owner of block
+        ``k`` is the last triangle starting at or before ``k``: a max-scan of the starts
+        marked in the range, from the owner of ``base``."""
+        # (A count, not a binary search: that is a loop of dynamic slices, and with many of
+        # them XLA:CPU 0.10 named one of its own like one of JAX's in a fusion, whose
+        # kernel then called itself until the stack overflowed.)
+        first = jnp.sum(ends <= base, dtype=jnp.int32)
+        at = jnp.where(starts >= base, starts - base, size)  # (negative ones would wrap)
+        marks = (
+            jnp.zeros(size, jnp.int32)
+            .at[at]
+            .max(jnp.arange(1, m + 1, dtype=jnp.int32), mode="drop")
+            .at[0]
+            .max(first + 1)
+        )
+        owner = jnp.clip(jax.lax.associative_scan(jnp.maximum, marks) - 1, 0, m - 1)
+        return draw(zb, base + jnp.arange(size, dtype=jnp.int32), owner)
+
+    # Dense passes over the first blocks, each run only where the blocks reach it: the
+    # planned capacity, then four quarters of it for poses that stretch further (a pass costs
+    # its size whether its blocks are used or not; a loop costs far more per block on CPU).
+    per = max(1, _FIRST_PASS_PIXELS // (tile * tile))
+    segments, covered = [], 0
+    for size in (capacity, *[-(-capacity // 4)] * 4):
+        while size > 0 and len(segments) < _DENSE_PASSES:
+            segments.append((covered, min(size, per)))
+            covered, size = covered + min(size, per), size - per
+    for start, size in segments:
+        if start == 0:
+            zbuf = dense(zbuf, 0, size)
+        else:
+            zbuf = jax.lax.cond(
+                total > start, functools.partial(dense, base=start, size=size), lambda zb: zb, zbuf
+            )
+
+    # Blocks past those (a pose stretched far beyond the rest, a huge output): chunks of a
+    # loop, their owners found by binary search.
     chunk = max(1, _CHUNK_PIXELS // (tile * tile))
     lane = jnp.arange(chunk, dtype=jnp.int32)
 
@@ -476,20 +552,15 @@ def _rasterize(
         base, zb = carry
         k = base + lane
         t = jnp.clip(jnp.searchsorted(ends, k, side="right"), 0, m - 1).astype(jnp.int32)
-        ok = k < total
-        b = k - (ends[t] - extra[t]) + 1  # block number within the triangle (block 0 done)
-        bx = b % jnp.maximum(ntx[t], 1)
-        by = b // jnp.maximum(ntx[t], 1)
-        ox = x0[t] + bx * tile
-        oy = y0[t] + by * tile
-        rw = jnp.where(ok, jnp.minimum(bw[t] - bx * tile, tile), 0)
-        rh = jnp.minimum(bh[t] - by * tile, tile)
-        e = tuple(v[t] for v in edges)
-        idx, keys = block_keys(r.key[t], ox, oy, rw, rh, e)
-        return base + chunk, combine(zb, idx, keys)
+        return base + chunk, draw(zb, k, t)
 
-    _, zbuf = jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(0), zbuf))
+    _, zbuf = jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(covered), zbuf))
     return zbuf
+
+
+def _take(x, index):
+    """``x[index]`` along the first axis for indices in range by construction."""
+    return x.at[index].get(mode="clip")
 
 
 # --- shading -----------------------------------------------------------------------------------
@@ -536,8 +607,7 @@ def _render(r: Renderer, positions: Array, image: Array, background: Array, k: i
     h, w = r.shape
     hs, ws = h * k, w * k
     pos_k = positions * k + (k - 1) / 2.0 if k > 1 else positions
-    tile = r.tiles[min(k, len(r.tiles)) - 1]
-    zbuf = _zbuffer(hs, ws, tile, False)(r, jax.lax.stop_gradient(pos_k))
+    zbuf = _zbuffer(hs, ws, *_plan(r, k), False)(r, jax.lax.stop_gradient(pos_k))
     # One row of the eight texture-map values per z-buffer key (row 0: no triangle; any
     # finite row, masked below), so a pixel gathers one contiguous row instead of a triangle
     # index and then eight scattered values.
@@ -607,11 +677,19 @@ _render_jit = jax.jit(_render, static_argnames=("k",))
 @jax.jit
 def _count_jit(r: Renderer, positions: Array) -> Array:
     h, w = r.shape
-    return _zbuffer(h, w, r.tiles[0], True)(r, jax.lax.stop_gradient(positions))
+    return _zbuffer(h, w, *_plan(r, 1), True)(r, jax.lax.stop_gradient(positions))
+
+
+def _plan(r: Renderer, k: int) -> tuple[int, int]:
+    """Block side and dense-pass capacity for ``k`` samples per axis (past the planned
+    counts: the last plan's tile, its capacity scaled by the samples)."""
+    i = min(k, len(r.tiles)) - 1
+    scale = (k / (i + 1)) ** 2
+    return r.tiles[i], int(min(np.ceil(r.capacities[i] * scale), 2**30))
 
 
 @functools.cache
-def _zbuffer(h: int, w: int, tile: int, count: bool):
+def _zbuffer(h: int, w: int, tile: int, capacity: int, count: bool):
     """:func:`_rasterize` for one static configuration, vmapped as a sequential ``lax.map``.
 
     Batched scatters and gathers are about three times slower on CPU than a loop over the
@@ -621,7 +699,7 @@ def _zbuffer(h: int, w: int, tile: int, count: bool):
 
     @jax.custom_batching.custom_vmap
     def zbuffer(r, positions):
-        return _rasterize(r, positions, h, w, tile, count)
+        return _rasterize(r, positions, h, w, tile, capacity, count)
 
     @zbuffer.def_vmap
     def zbuffer_vmap(axis_size, in_batched, r, positions):
@@ -732,7 +810,20 @@ def render(
     return renderer(pos, image, background=background, antialias=antialias)
 
 
-_BUCKET_TILES: dict = {}
+_PLANS: dict = {}
+
+
+def shared_plan(key: Any, build) -> Renderer:
+    """``build(tile)`` with the rasterizer plan (tiles, capacities: static, so part of the
+    compiled render) of the first renderer built under ``key``: renderers of similar meshes
+    share one compiled render. ``build(None)`` plans the first one."""
+    plan = _PLANS.get(key)
+    if plan is None:
+        r = build(None)
+        _PLANS[key] = (r.tiles, r.capacities)
+        return r
+    r = build(plan[0][0])
+    return dataclasses.replace(r, tiles=plan[0], capacities=plan[1])
 
 
 def _surface_renderer(surface: Any, shape: tuple[int, ...]) -> tuple[Renderer, int]:
@@ -746,16 +837,14 @@ def _surface_renderer(surface: Any, shape: tuple[int, ...]) -> tuple[Renderer, i
         rest = np.asarray(surface.rest)
         tri = np.asarray(surface.triangles)
         n_b, m_b = shared_buckets(("render", (h, w)), (len(rest), len(tri)))
-        # The tile sizes (static) of the first mesh in these buckets serve the later ones:
-        # one compiled render per bucket, and no cost model per edit.
-        tiles = _BUCKET_TILES.get((h, w, n_b, m_b))
-        layers = np.asarray(surface.layers)
-        if tiles is None:
-            r = Renderer.build(rest, tri, layers, shape=(h, w))
-            _BUCKET_TILES[(h, w, n_b, m_b)] = r.tiles
-        else:
-            r = Renderer.build(rest, tri, layers, shape=(h, w), tile=tiles[0])
-            r = dataclasses.replace(r, tiles=tiles)
+        # The rasterizer plan (static: tiles, capacities) of the first mesh in these buckets
+        # serves the later ones: one compiled render per bucket, and no cost model per edit.
+        r = shared_plan(
+            ("surface", h, w, n_b, m_b),
+            lambda tile: Renderer.build(
+                rest, tri, np.asarray(surface.layers), shape=(h, w), tile=tile
+            ),
+        )
 
         def pad(a, size):
             a = np.asarray(a)

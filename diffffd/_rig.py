@@ -50,7 +50,7 @@ import numpy as np
 from diffffd._errors import DiffffdError, ImageError
 from diffffd._locate import locate_points
 from diffffd._puppet import Puppet, part_poses, puppet_times
-from diffffd._render import Renderer, _samples
+from diffffd._render import Renderer, _samples, shared_plan
 from diffffd._scene import Playback
 from diffffd._stencil import shared_buckets, size_bucket
 from diffffd._surface import Surface, SurfaceMap, _evaluate_jit, _pad_rows, evaluate_map
@@ -250,24 +250,16 @@ def _window_side(n: int, limit: int) -> int:
     return min(size_bucket(n, 8, steps=4), limit)
 
 
-_RENDER_TILES: dict = {}  # (shape, rows, triangles) -> the tiles of the first mesh there
-
-
 def _padded_renderer(uv, surface: Surface, shape: tuple[int, int], rows: int) -> Renderer:
     """A renderer of ``surface`` textured at ``uv``, into ``shape``, with ``rows`` vertices
     (the padded map's output) and its triangles padded to a size bucket (padded triangles are
     degenerate, never drawn): parts of similar size share one compiled render."""
     tri, layers = np.asarray(surface.triangles), np.asarray(surface.layers)
     m_b = shared_buckets(("puppet render", shape, rows), (len(tri),), steps=8, headroom=1.05)[0]
-    key = (shape, rows, m_b)
-    tiles = _RENDER_TILES.get(key)
-    if tiles is None:
-        r = Renderer.build(uv, tri, layers, shape=shape)
-        _RENDER_TILES[key] = r.tiles
-    else:
-        r = dataclasses.replace(
-            Renderer.build(uv, tri, layers, shape=shape, tile=tiles[0]), tiles=tiles
-        )
+    r = shared_plan(
+        ("puppet", shape, rows, m_b),
+        lambda tile: Renderer.build(uv, tri, layers, shape=shape, tile=tile),
+    )
     fields = ("triangles", "rest", "key", "by_key", "lo", "hi", "sign", "closed")
     return eqx.tree_at(
         lambda r: tuple(getattr(r, f) for f in fields),

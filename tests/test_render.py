@@ -6,6 +6,8 @@ crack-free-coverage, gradients, no-retrace.
 
 from __future__ import annotations
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -166,6 +168,24 @@ def test_coverage_of_random_deformation_matches_locate(monkeypatch, mesh, render
     monkeypatch.setattr(render_module, "_FIRST_PASS_PIXELS", 10 * 3 * 3)
     pieces = Renderer.build(rest, tri, shape=(H, W), tile=3)  # new static config: retraced
     np.testing.assert_array_equal(np.asarray(pieces.coverage_count(jnp.asarray(moved))), count)
+
+
+@pytest.mark.parametrize("capacity", [1, 7, 40, 100_000])
+def test_rasterizer_capacity_changes_nothing(mesh, renderer, capacity):
+    """Blocks past the planned dense pass (a pose stretched beyond the rest: the extra dense
+    passes, then the loop), or a pass far larger than needed, give the same z-buffer."""
+    rest, tri = mesh
+    moved = jnp.asarray(rest + np.random.default_rng(4).uniform(-0.4, 0.4, rest.shape))
+    img = jnp.asarray(smooth_image(H, W))
+    planned = dataclasses.replace(renderer, tiles=(3,) * 4)
+    other = dataclasses.replace(planned, capacities=(capacity,) * 4)
+    np.testing.assert_array_equal(
+        np.asarray(other.coverage_count(moved)), np.asarray(planned.coverage_count(moved))
+    )
+    for k in (1, 2):
+        np.testing.assert_array_equal(
+            np.asarray(other(moved, img, antialias=k)), np.asarray(planned(moved, img, antialias=k))
+        )
 
 
 def test_large_triangles_use_extra_blocks():
