@@ -60,6 +60,7 @@ from diffffd._stencil import (
     factor_arrays,
     factor_product,
     shared_buckets,
+    transposed_sizes,
 )
 from diffffd._topology import Topology, boundary_loops
 from diffffd._typing import AnyArray, ArrayInput
@@ -247,11 +248,11 @@ class SurfaceMap(NamedTuple):
     A pytree of arrays (no Python objects), so it can be passed into ``jit``, ``vmap``,
     ``shard_map`` or an ``eqx.Module`` and evaluated with :func:`evaluate_map`; get one from
     :meth:`Surface.surface_map`. ``stages`` are the factors of the map, applied in order
-    (one per level, then the limit masks); ``block_starts``, where not ``None``, says where
-    each of the last stage's (padded) blocks of rows starts in the finest vertices: block ``b``
-    is written from row ``block_starts[b]`` on, over the padding of the block before it (a
-    chain of ``dynamic_update_slice``, whose transpose is slicing, where a gather's would be a
-    scatter: the VJP of a padded map costs about what its value does).
+    (one per level, then the limit masks), each with its transposed tables (what the VJP
+    applies, :func:`~diffffd._stencil.factor_product`). In a padded map
+    (:meth:`Surface._padded_map`) the last stage writes each of its (padded) blocks of rows
+    from the block's unpadded start on, over the padding of the block before it, so the
+    finest vertices come first, in order.
 
     Examples:
         >>> import numpy as np
@@ -265,7 +266,6 @@ class SurfaceMap(NamedTuple):
 
     stages: tuple[FactorArrays, ...]
     ghosts: _GhostArrays
-    block_starts: jax.Array | None = None
 
 
 def evaluate_map(
@@ -296,27 +296,9 @@ def evaluate_map(
         (True, True)
     """
     x = _extended(surface_map.ghosts, points, tension, normal)
-    if not surface_map.stages:  # level 0 without the limit: the control points themselves
-        return x
-    *inner, last = surface_map.stages
-    for stage in inner:
+    for stage in surface_map.stages:  # none: level 0 without the limit (the control points)
         x = factor_product(stage, x)
-    if surface_map.block_starts is None:
-        return factor_product(last, x)
-    return _assemble(last, x, surface_map.block_starts)
-
-
-def _assemble(stage, x, starts):
-    """The last stage's blocks, each written from row ``starts[b]`` on (see
-    :class:`SurfaceMap`); rows after the last block's real ones hold padding."""
-    blocks = [
-        factor_product(FactorArrays((c,), (w,), (coo,)), x)
-        for c, w, coo in zip(stage.cols, stage.weights, stage.coo, strict=True)
-    ]
-    out = jnp.zeros((sum(b.shape[0] for b in blocks), x.shape[1]), dtype=x.dtype)
-    for b, block in enumerate(blocks):
-        out = jax.lax.dynamic_update_slice(out, block, (starts[b], jnp.zeros((), starts.dtype)))
-    return out
+    return x
 
 
 @functools.cache
@@ -715,9 +697,11 @@ class Surface:
 
         Padded control points are zeros, padded tags have tension 1 and normal 0, padded ghosts
         sit on control point 0 and no stencil column refers to them; each stage's blocks of
-        rows are padded (zero rows), and ``order`` gathers the finest vertices, in order, out
-        of the last stage's padded rows (its own padding repeats row 0, cut off by
-        :meth:`evaluate`).
+        rows are padded (zero rows), and the last stage writes its blocks from their unpadded
+        starts, so the finest vertices come first (the padding after them is cut off by
+        :meth:`evaluate`). Each stage's transposed tables (what the VJP applies) are padded
+        too: their width and rest length are bucketed, padded entries weigh 0, and the padded
+        input rows get zero cotangents.
         """
         key = ("padded", bool(limit), bool(jax.config.read("jax_enable_x64")))
         if key in self._device:
@@ -731,13 +715,20 @@ class Surface:
         # the rules (7 and 4, docs/method.md §Stencils).
         rows = [c.shape[1] for f in factors for c in f.cols]
         heads = [f.cols[0].shape[0] for f in factors]
+        # The transposed tables (the VJP's): each factor's width (tight: the work grows with
+        # it) and rest of entries past it.
+        t_sizes = [transposed_sizes(f) for f in factors]
+        t_widths, t_rests = [w for w, _ in t_sizes], [r for _, r in t_sizes]
         padded = shared_buckets(
             ("evaluate", bool(limit), self.levels),
-            (n, k, nb, ni, ns, self.n_vertices, *rows, *heads),
+            (n, k, nb, ni, ns, self.n_vertices, *rows, *heads, *t_rests, *t_widths),
+            tight=len(t_widths),
         )
         n_b, k_b, nb_b, ni_b, ns_b = padded[:5]
         padded_rows = iter(padded[6 : 6 + len(rows)])
-        padded_heads = iter(padded[6 + len(rows) :])
+        padded_heads = iter(padded[6 + len(rows) : 6 + len(rows) + len(factors)])
+        padded_rests = iter(padded[6 + len(rows) + len(factors) : 6 + len(rows) + 2 * len(factors)])
+        padded_widths = iter(padded[6 + len(rows) + 2 * len(factors) :])
 
         def pad(a, size, fill=0):
             a = np.asarray(a)
@@ -762,22 +753,32 @@ class Surface:
         where = np.concatenate(
             [np.arange(n), n_b + np.arange(2 * nb), n_b + 2 * nb_b + np.arange(ns)]
         )
+        n_in = n_b + 2 * nb_b + ns_b
         stages = []
-        for f in factors:
+        for i, f in enumerate(factors):
             f_rows = [next(padded_rows) for _ in f.cols]
             widths = [next(padded_heads)] + [c.shape[0] for c in f.cols[1:]]
-            stages.append(factor_arrays(f, rows=f_rows, widths=widths, col_map=where))
+            stages.append(
+                factor_arrays(
+                    f,
+                    rows=f_rows,
+                    widths=widths,
+                    col_map=where,
+                    n_in=n_in,
+                    # The last stage's blocks, written one after the other over the padding
+                    # before them (a chain of dynamic_update_slice).
+                    assemble=i == len(factors) - 1,
+                    t_rest=next(padded_rests),
+                    t_width=next(padded_widths),
+                )
+            )
             # Where each output row of this stage sits in its padded output.
             starts = np.cumsum([0] + f_rows[:-1])
             where = np.concatenate(
                 [s0 + np.arange(c.shape[1]) for s0, c in zip(starts, f.cols, strict=True)]
             )
-        # The last stage's blocks, written one after the other over the padding before them.
-        real = None
-        if factors:
-            real = np.cumsum([0] + [c.shape[1] for c in factors[-1].cols[:-1]]).astype(np.int32)
-            real = jax.device_put(real)
-        sm = SurfaceMap(tuple(stages), gh, real)
+            n_in = int(sum(f_rows))
+        sm = SurfaceMap(tuple(stages), gh)
         self._device[key] = (sm, n_b, k_b)
         return self._device[key]
 
