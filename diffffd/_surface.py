@@ -722,6 +722,7 @@ class Surface:
         padded = shared_buckets(
             ("evaluate", bool(limit), self.levels),
             (n, k, nb, ni, ns, self.n_vertices, *rows, *heads, *t_rests, *t_widths),
+            steps=8,  # a fine grid: padded rows cost forward and VJP time at every size
             tight=len(t_widths),
         )
         n_b, k_b, nb_b, ni_b, ns_b = padded[:5]
