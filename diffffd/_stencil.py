@@ -399,7 +399,8 @@ def _product_value(x, *tables, transpose, n_blocks, assembled):
     return out
 
 
-def _product_shape(x, *tables, transpose, n_blocks, assembled):
+def _output_rows(x, tables, transpose: bool, n_blocks: int) -> int:
+    """The rows of the product, after checking that ``x`` fits the map."""
     cols, _, t_cols, *_ = _tables(tables, n_blocks)
     n_out, n_in = sum(int(c.shape[1]) for c in cols), int(t_cols.shape[1])
     need = n_out if transpose else n_in
@@ -408,7 +409,22 @@ def _product_shape(x, *tables, transpose, n_blocks, assembled):
             f"factor_product: `x` must have shape ({need}, d) for this map"
             f"{' (transposed)' if transpose else ''}; got {tuple(x.shape)}."
         )
-    return x.update(shape=(n_in if transpose else n_out, x.shape[1]))
+    return n_in if transpose else n_out
+
+
+def _product_shape(x, *tables, transpose, n_blocks, assembled):
+    return x.update(shape=(_output_rows(x, tables, transpose, n_blocks), x.shape[1]))
+
+
+def _product_impl(x, *tables, **params):
+    """The primitive outside any transformation (checked, then compiled)."""
+    _output_rows(x, tables, params["transpose"], params["n_blocks"])
+    return _product_jit()(x, *tables, **params)
+
+
+@functools.cache
+def _product_jit():
+    return jax.jit(_product_value, static_argnames=("transpose", "n_blocks", "assembled"))
 
 
 def _product_jvp(primals, tangents, **params):
@@ -457,7 +473,7 @@ def _product_primitive():
     from jax.interpreters import batching, mlir
 
     p = Primitive("diffffd_factor_product")
-    p.def_impl(jax.jit(_product_value, static_argnames=("transpose", "n_blocks", "assembled")))
+    p.def_impl(_product_impl)
     p.def_abstract_eval(_product_shape)
     mlir.register_lowering(p, mlir.lower_fun(_product_value, multiple_results=False))
     _ad().primitive_jvps[p] = _product_jvp
