@@ -111,11 +111,11 @@ class TrackSettings:
         prior_points: how many finest rest vertices carry the temporal term.
         prior_margin: those vertices keep this far (px) inside the limit border (so they lie
             on a pyramid's coarser surfaces too).
-        smoothing: strength (in frames^4) of the final robust temporal smoothing of the
-            control point trajectories (:mod:`diffffd._track.smooth`); 0 turns it off. The
-            default suits motion that is smooth over a few frames (a film at its own frame
-            rate); it bends a motion that turns within a handful of frames (e.g. 0.25 px of
-            bias on a 2.5 px swing over 7 frames): lower it (0.25) for such films.
+        smoothing: strength (in frames^6) of the final robust temporal smoothing of the
+            control point trajectories (:mod:`diffffd._track.smooth`: third differences, so a
+            course of constant acceleration is kept, to the film's last frame); 0 turns it
+            off. The default suits motion that is smooth over a few frames (a film at its own
+            frame rate); lower it (0.25) for a motion that turns within a handful of frames.
         outlier: the distance (px) at which that smoothing starts to treat a frame's
             control point as a jump.
         surface_levels: the fits' ``Pyramid.surface_levels``.
