@@ -75,6 +75,11 @@ _KEYS = ("auto", "all")
 _DRAGGED = 1.0  # px: a frame's message says how far its fit dragged the untextured part
 _HIDDEN = 0.1  # a control point with more of its influence on outlier pixels is covered
 _OUTLIER = 0.02  # the smallest residual (intensity) that counts as an outlier (occluder)
+# The smallest residual at the predicted pose that the occluder mask takes (the frame's own
+# noise sets the threshold above it: median + 4 robust deviations). 0.08 left a disc of 0.85
+# over a sky of 0.8 unmasked, and it dragged the sky it crossed: camera's last frame 0.62 px,
+# 0.41 px at 0.04 (isolated noise pixels above it go with the opening and the blob size).
+_MASK_FLOOR = 0.04
 _BLOB = 64  # px: the smallest outlier blob at the predicted pose taken as an occluder
 _GROW = 3  # px: an occluder mask is grown this much (the prediction's error)
 _MASKED = 0.5  # a mask over more of the object than this is the prediction's failure: none
@@ -516,7 +521,7 @@ class _Warp:
         r, valid = _pixel_residuals(self, frame, finest, gain)
         med = float(np.median(r[valid])) if valid.any() else 0.0
         spread = 1.4826 * float(np.median(np.abs(r[valid] - med))) if valid.any() else 0.0
-        out = valid & (r > max(med + 4.0 * spread, 4 * _OUTLIER))
+        out = valid & (r > max(med + 4.0 * spread, _MASK_FLOOR))
         h, w = self.shape
         img = np.zeros(h * w, bool)
         img[self.pixels] = out
