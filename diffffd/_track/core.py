@@ -162,7 +162,7 @@ class TrackSettings:
     temporal: float | int = 1e-5
     prior_points: int = 256
     prior_margin: float | int = 4.0
-    smoothing: float | int = 12.0
+    smoothing: float | int = 100.0
     outlier: float | int = 0.5
     surface_levels: object = "auto"
     gain: bool = True

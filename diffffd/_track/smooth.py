@@ -12,7 +12,8 @@ frame's confidence (a failed frame counts ``1e-3``), ``w_t`` Cauchy weights
 ``1 / (1 + (r_t / s)^2)`` of the distance ``r_t`` to the current solution (``s`` =
 ``outlier`` px; a few reweighting rounds started from a running median over five frames, so
 a jump is replaced by its neighbours' course instead of being spread over them), and the
-reference frame held at the rest pose. ``lam`` in frames^6. The third difference is zero on
+reference frame held at the rest pose. ``lam`` in frames^6 (the smoothing passes motions slower
+than about ``lam^(-1/6)`` radians per frame). The third difference is zero on
 any course of constant acceleration, so the smoothing keeps such a course exactly, at the
 ends of the film too: a second-difference penalty there is a natural spline's end condition
 (no acceleration at the last frame) and bends a motion that still accelerates when the film
