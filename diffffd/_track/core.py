@@ -75,6 +75,11 @@ _KEYS = ("auto", "all")
 _DRAGGED = 1.0  # px: a frame's message says how far its fit dragged the untextured part
 _HIDDEN = 0.1  # a control point with more of its influence on outlier pixels is covered
 _OUTLIER = 0.02  # the smallest residual (intensity) that counts as an outlier (occluder)
+# The smallest residual at the predicted pose that the occluder mask takes (the frame's own
+# noise sets the threshold above it: median + 4 robust deviations). 0.08 left a disc of 0.85
+# over a sky of 0.8 unmasked, and it dragged the sky it crossed: camera's last frame 0.62 px,
+# 0.41 px at 0.04 (isolated noise pixels above it go with the opening and the blob size).
+_MASK_FLOOR = 0.04
 _BLOB = 64  # px: the smallest outlier blob at the predicted pose taken as an occluder
 _GROW = 3  # px: an occluder mask is grown this much (the prediction's error)
 _MASKED = 0.5  # a mask over more of the object than this is the prediction's failure: none
@@ -111,11 +116,11 @@ class TrackSettings:
         prior_points: how many finest rest vertices carry the temporal term.
         prior_margin: those vertices keep this far (px) inside the limit border (so they lie
             on a pyramid's coarser surfaces too).
-        smoothing: strength (in frames^4) of the final robust temporal smoothing of the
-            control point trajectories (:mod:`diffffd._track.smooth`); 0 turns it off. The
-            default suits motion that is smooth over a few frames (a film at its own frame
-            rate); it bends a motion that turns within a handful of frames (e.g. 0.25 px of
-            bias on a 2.5 px swing over 7 frames): lower it (0.25) for such films.
+        smoothing: strength (in frames^6) of the final robust temporal smoothing of the
+            control point trajectories (:mod:`diffffd._track.smooth`: third differences, so a
+            course of constant acceleration is kept, to the film's last frame); 0 turns it
+            off. The default suits motion that is smooth over a few frames (a film at its own
+            frame rate); lower it (0.25) for a motion that turns within a handful of frames.
         outlier: the distance (px) at which that smoothing starts to treat a frame's
             control point as a jump.
         surface_levels: the fits' ``Pyramid.surface_levels``.
@@ -157,7 +162,7 @@ class TrackSettings:
     temporal: float | int = 1e-5
     prior_points: int = 256
     prior_margin: float | int = 4.0
-    smoothing: float | int = 12.0
+    smoothing: float | int = 100.0
     outlier: float | int = 0.5
     surface_levels: object = "auto"
     gain: bool = True
@@ -516,7 +521,7 @@ class _Warp:
         r, valid = _pixel_residuals(self, frame, finest, gain)
         med = float(np.median(r[valid])) if valid.any() else 0.0
         spread = 1.4826 * float(np.median(np.abs(r[valid] - med))) if valid.any() else 0.0
-        out = valid & (r > max(med + 4.0 * spread, 4 * _OUTLIER))
+        out = valid & (r > max(med + 4.0 * spread, _MASK_FLOOR))
         h, w = self.shape
         img = np.zeros(h * w, bool)
         img[self.pixels] = out
