@@ -113,38 +113,46 @@ def _edge_topology(
     return lo, hi, sign, boundary
 
 
-def _blocks(c: Float[np.ndarray, "M 3 2"], tile: int, stretch: float) -> Float[np.ndarray, " M"]:
-    """Expected pixel blocks of side ``tile`` a triangle with corners ``c`` needs when a pose
+def _extents(
+    rest: Float[np.ndarray, "N 2"], triangles: Int[np.ndarray, "M 3"]
+) -> Float[np.ndarray, "M 2"]:
+    """Bounding-box width and height of every rest triangle (corner by corner: a reduction
+    over the corner axis of ``rest[triangles]`` is several times slower)."""
+    a, b, c = (rest[triangles[:, i]] for i in range(3))
+    return np.maximum(np.maximum(a, b), c) - np.minimum(np.minimum(a, b), c)
+
+
+def _blocks(extent: Float[np.ndarray, "M 2"], tile: int, stretch: float) -> Float[np.ndarray, " M"]:
+    """Expected pixel blocks of side ``tile`` a triangle of box ``extent`` needs when a pose
     stretches it by ``stretch`` and places it at random on the pixel grid: a box of extent
     ``L`` holds ``floor(L) + 1`` pixel centres along an axis with probability ``frac(L)``,
     else ``floor(L)``."""
-    extent = (c.max(axis=1) - c.min(axis=1)) * stretch
-    whole, frac = np.floor(extent), extent - np.floor(extent)
+    extent = extent * stretch
+    whole = np.floor(extent)
+    frac = extent - whole
     per_axis = frac * np.ceil((whole + 1.0) / tile) + (1.0 - frac) * np.ceil(whole / tile)
-    return np.prod(np.maximum(per_axis, 1.0), axis=-1)
+    per_axis = np.maximum(per_axis, 1.0)
+    return per_axis[:, 0] * per_axis[:, 1]
 
 
-def _default_tile(
-    rest: Float[np.ndarray, "N 2"], triangles: Int[np.ndarray, "M 3"], scale: float | int
-) -> int:
-    """Block size minimising a cost model of the rasterizer on the rest triangles scaled by
-    ``scale``: a block costs a fixed amount (its triangle's edge data, gathered) plus a test
-    and a z-buffer update per candidate pixel, measured at about five candidates' worth."""
-    c = rest[triangles] * scale
+def _default_tile(extent: Float[np.ndarray, "M 2"]) -> int:
+    """Block size minimising a cost model of the rasterizer on rest triangles of box
+    ``extent`` (in samples): a block costs a fixed amount (its triangle's edge data,
+    gathered) plus a test and a z-buffer update per candidate pixel, measured at about five
+    candidates' worth."""
     best, best_cost = 2, np.inf
     for tile in (2, 4, 8, 16, 32, 64):
-        cost = np.sum(_blocks(c, tile, _TILE_STRETCH)) * (tile * tile + _BLOCK_COST)
+        cost = np.sum(_blocks(extent, tile, _TILE_STRETCH)) * (tile * tile + _BLOCK_COST)
         if cost < best_cost:
             best, best_cost = tile, cost
     return best
 
 
-def _default_capacity(
-    rest: Float[np.ndarray, "N 2"], triangles: Int[np.ndarray, "M 3"], scale: float | int, tile: int
-) -> int:
-    """Blocks of the rasterizer's first dense pass: those of the rest triangles scaled by
-    ``scale``, with a small margin (the passes after it take poses that stretch further)."""
-    blocks = float(np.sum(_blocks(rest[triangles] * scale, tile, 1.0)))
+def _default_capacity(extent: Float[np.ndarray, "M 2"], tile: int) -> int:
+    """Blocks of the rasterizer's first dense pass over the further blocks (past each
+    triangle's first): those of the rest triangles of box ``extent`` (in samples), with a
+    small margin (the passes after it take poses that stretch further)."""
+    blocks = float(np.sum(_blocks(extent, tile, 1.0) - 1.0))
     return int(min(np.ceil(_CAPACITY_MARGIN * blocks) + 64, 2**30))
 
 
@@ -252,13 +260,14 @@ class Renderer(eqx.Module):
                 f"`shape` {h} x {w} is {h * w} pixels; at most {_MAX_OUTPUT_PIXELS} "
                 "(8192 x 8192) can be rendered. Give a smaller output shape."
             )
+        extent = _extents(rest, tri)
         if tile is None:
-            tiles = tuple(_default_tile(rest, tri, k) for k in range(1, 5))
+            tiles = tuple(_default_tile(extent * k) for k in range(1, 5))
         elif isinstance(tile, int | np.integer) and 1 <= tile <= 256:
             tiles = (int(tile),) * 4
         else:
             raise DiffffdError(f"`tile` must be an integer in [1, 256]; got {tile!r}.")
-        capacities = tuple(_default_capacity(rest, tri, k, t) for k, t in enumerate(tiles, 1))
+        capacities = tuple(_default_capacity(extent * k, t) for k, t in enumerate(tiles, 1))
         order = np.lexsort((np.arange(m), layers))  # by layer, then triangle index
         key = np.empty(m, np.int64)
         key[order] = np.arange(1, m + 1)
@@ -290,15 +299,29 @@ class Renderer(eqx.Module):
     ) -> Renderer:
         """:meth:`build` from a ``diffffd.Surface`` (reads ``rest``, ``triangles``, ``layers``).
 
-        Raises MeshError (naming the control triangle) if the surface's rest folds."""
+        Raises MeshError (naming the control triangle) if the surface's rest folds. Built once
+        per surface, output ``(H, W)`` and tile (kept on the surface: a surface's rest and
+        triangles never change)."""
         _check_rest(surface, "rendering")
-        return cls.build(
-            np.asarray(surface.rest),
-            np.asarray(surface.triangles),
-            np.asarray(surface.layers),
-            shape=shape,
-            tile=tile,
-        )
+
+        def build() -> Renderer:
+            return cls.build(
+                np.asarray(surface.rest),
+                np.asarray(surface.triangles),
+                np.asarray(surface.layers),
+                shape=shape,
+                tile=tile,
+            )
+
+        cache = getattr(surface, "__dict__", {}).setdefault("_built_renderers", {})
+        try:
+            key = (tuple(int(v) for v in tuple(shape)[:2]), tile)
+            hash(key)
+        except (TypeError, ValueError):
+            return build()  # (which names the bad argument)
+        if key not in cache:
+            cache[key] = build()
+        return cache[key]
 
     def __call__(
         self,
@@ -477,8 +500,28 @@ def _rasterize(
     edges = (sx, sy, lx, ly, own)
     zbuf = jnp.zeros(h * w, jnp.int32)
 
-    # The blocks of all triangles in one flat list: triangle t owns [start_t, end_t).
-    blocks = jnp.where(bw > 0, ntx * nty, 0)
+    # First block of every triangle, in pieces of at most _FIRST_PASS_PIXELS candidates (one
+    # piece is faster than a loop; the bound keeps the temporaries of huge renders small).
+    first = (r.key, x0, y0, jnp.minimum(bw, tile), jnp.minimum(bh, tile), *edges)
+    per = max(1, _FIRST_PASS_PIXELS // (tile * tile))
+    if per >= m:
+        idx, keys = block_keys(*first[:5], first[5:])
+        zbuf = combine(zbuf, idx, keys)
+    else:
+        pieces = -(-m // per)
+        pad = pieces * per - m
+        first = tuple(jnp.pad(v, [(0, pad)] + [(0, 0)] * (v.ndim - 1)) for v in first)
+
+        def first_blocks(i, zb):
+            part = tuple(jax.lax.dynamic_slice_in_dim(v, i * per, per) for v in first)
+            idx, keys = block_keys(*part[:5], part[5:])
+            return combine(zb, idx, keys)
+
+        zbuf = jax.lax.fori_loop(0, pieces, first_blocks, zbuf)
+
+    # The further blocks of all triangles in one flat list: triangle t owns [start_t, end_t)
+    # of it, its blocks 1, 2, ... (block 0 is drawn above).
+    blocks = jnp.where(bw > 0, ntx * nty - 1, 0)
     too_many = jnp.sum(blocks.astype(jnp.float32)) > 2.0**31 - 2.0**24
     # (An associative scan: XLA's CPU cumsum is several times slower.)
     ends = jax.lax.associative_scan(jnp.add, blocks)
@@ -493,7 +536,7 @@ def _rasterize(
     def draw(zb, k, t):
         """Draw the blocks ``k`` (flat numbers) of triangles ``t``; ``k >= total``: none."""
         ok = k < total
-        b = k - _take(starts, t)
+        b = k - _take(starts, t) + 1
         nx = jnp.maximum(_take(ntx, t), 1)
         bx, by = b % nx, b // nx
         ox = _take(x0, t) + bx * tile
@@ -529,7 +572,6 @@ def _rasterize(
     # Dense passes over the first blocks, each run only where the blocks reach it: the
     # planned capacity, then four quarters of it for poses that stretch further (a pass costs
     # its size whether its blocks are used or not; a loop costs far more per block on CPU).
-    per = max(1, _FIRST_PASS_PIXELS // (tile * tile))
     segments, covered = [], 0
     for size in (capacity, *[-(-capacity // 4)] * 4):
         while size > 0 and len(segments) < _DENSE_PASSES:
