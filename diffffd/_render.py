@@ -43,8 +43,9 @@ silhouette (coverage is the fraction of covered samples) and the boundaries betw
 overlapping parts alike. It costs about ``k^2`` times a plain render.
 
 **Implementation.** Everything per frame is one jitted JAX function. Each triangle's pixel
-bounding box is cut into ``tile x tile`` blocks, listed flat for all triangles; dense passes draw
-the first ``capacity`` blocks (planned from the rest pose) and, only where a pose needs them, four
+bounding box is cut into ``tile x tile`` blocks; one dense pass draws every triangle's first
+block, and the further blocks, listed flat for all triangles, go in dense passes over the first
+``capacity`` of them (planned from the rest pose) and, only where a pose needs them, four
 quarters more; blocks past those go in fixed-size chunks of a ``lax.while_loop`` (loops cost far
 more per block on XLA:CPU), so a triangle of any size is drawn; the keys are scatter-maxed into
 an int32 z-buffer. Shading (texture coordinates, bilinear sampling, compositing) runs on

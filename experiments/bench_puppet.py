@@ -16,6 +16,11 @@ keyed with a wave. Measured in one process, on the same frame times:
 - **one-picture scene**: :func:`diffffd.render_frames` of that one part's mesh and RGB image
   (the path of 1.x scenes).
 
+With ``--stages``, also the film's own compiled steps (``diffffd._rig``: the surfaces, the
+bindings' placements, each part's window render, the composite), each timed on its own
+arguments as :func:`diffffd.render_puppet` passes them (median of 5 calls after one), in
+milliseconds per frame.
+
 With ``--edits``, instead: what the editor pays (it renders each change with
 :func:`diffffd.render_puppet`, one frame, a fresh program): the first frame of the puppet in
 a fresh process (compile and render), the same frame again, then one structure change at a
@@ -165,6 +170,56 @@ def _breakdown(puppet: Puppet, times: np.ndarray, args) -> list[tuple[str, float
     return rows
 
 
+def _stages(puppet: Puppet, times: np.ndarray, args) -> dict[str, float]:
+    """Milliseconds per frame of each compiled step of one :func:`render_puppet` film (the
+    steps wrapped for one film, then restored)."""
+    import jax
+
+    from diffffd import _rig
+
+    steps = {
+        "surfaces": "_fine_batch",
+        "placements": "_place_batch",
+        "composite": "_composite_batch",
+    }
+    spent: dict[str, float] = {}
+    calls = {"render": 0}
+    originals = {n: getattr(_rig, n) for n in (*steps.values(), "_render_batch")}
+
+    def timed(name, fn):
+        def call(*a, **k):
+            out = jax.block_until_ready(fn(*a, **k))
+            runs = []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                jax.block_until_ready(fn(*a, **k))
+                runs.append(time.perf_counter() - t0)
+            spent[name] = spent.get(name, 0.0) + float(np.median(runs))
+            return out
+
+        return call
+
+    def render(*a, **k):
+        part = calls["render"] % len(puppet.parts)
+        calls["render"] += 1
+        return timed(f"render part {part}", originals["_render_batch"])(*a, **k)
+
+    program = puppet_program_for(puppet, [part_poses(p, times) for p in puppet.parts])
+    render_settings = RenderSettings(batch_size=args.batch_size)
+    for _ in render_puppet(puppet, times, render=render_settings, program=program):
+        pass  # (compiled once, untimed)
+    try:
+        for label, name in steps.items():
+            setattr(_rig, name, timed(label, originals[name]))
+        _rig._render_batch = render
+        for _ in render_puppet(puppet, times, render=render_settings, program=program):
+            pass
+    finally:
+        for name, fn in originals.items():
+            setattr(_rig, name, fn)
+    return {name: 1e3 * sec / len(times) for name, sec in spent.items()}
+
+
 def _edits(puppet: Puppet) -> list[tuple[str, float]]:
     """Seconds of one render_puppet frame (as the editor draws a change) per edit, in order."""
     import dataclasses
@@ -205,6 +260,7 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--batch-size", type=int, default=8)
     ap.add_argument("--breakdown", action="store_true", help="time the stages of a frame too")
+    ap.add_argument("--stages", action="store_true", help="time the film's compiled steps too")
     ap.add_argument("--edits", action="store_true", help="time the editor's edits instead")
     args = ap.parse_args(argv)
     out = results_dir("bench_puppet_edits" if args.edits else "bench_puppet")
@@ -254,6 +310,8 @@ def main(argv=None) -> dict:
     for name, first, med in rows:
         metrics[name] = {"first_s": first, "median_s": med, "fps": args.frames / med}
     metrics["puppet_vs_one_part"] = metrics["puppet"]["fps"] / metrics["one part"]["fps"]
+    if args.stages:
+        metrics["stages_ms_per_frame"] = _stages(puppet, times, args)
     metrics["load_after"] = os.getloadavg()
     write_json(out / "metrics.json", metrics)
     print(
@@ -262,6 +320,8 @@ def main(argv=None) -> dict:
     print(f"{'what':<20} {'first run s':>12} {'median s':>10} {'frames/s':>9}")
     for name, first, med in rows:
         print(f"{name:<20} {first:>12.2f} {med:>10.3f} {args.frames / med:>9.1f}")
+    for name, ms in metrics.get("stages_ms_per_frame", {}).items():
+        print(f"  {name:<18} {ms:>8.2f} ms a frame")
     print(f"load average before {config['load_before']}, after {metrics['load_after']}")
     return metrics
 
