@@ -316,22 +316,15 @@ def _transposed_tables(t_in, t_out, t_w, n_in, width, rest, dtype):
 
 
 def _ell_apply(cols, weights, x):
-    """``sum_k w[k] * x[c[k]]`` per output row: for a few columns one 1-D gather per column
-    and slot (contiguous, fused with the multiply-adds), else one row gather per slot."""
+    """``sum_k w[k] * x[c[k]]`` per output row: one row gather per slot (every coordinate of
+    a row read with one index), fused with the multiply-adds. Row gathers beat one 1-D gather
+    per coordinate and slot by 2-15 % forward at every size measured, and made the VJP
+    1.0-1.4x faster together with the row-wise rest (``bench_surface.py`` sizes, float32)."""
     w = weights.astype(x.dtype)
-    if x.shape[1] > 4:
-        total = w[0][:, None] * _take(x, cols[0])
-        for k in range(1, cols.shape[0]):
-            total = total + w[k][:, None] * _take(x, cols[k])
-        return total
-    acc = []
-    for j in range(x.shape[1]):
-        xj = x[:, j]
-        total = w[0] * _take(xj, cols[0])
-        for k in range(1, cols.shape[0]):
-            total = total + w[k] * _take(xj, cols[k])
-        acc.append(total)
-    return jnp.stack(acc, axis=1)
+    total = w[0][:, None] * _take(x, cols[0])
+    for k in range(1, cols.shape[0]):
+        total = total + w[k][:, None] * _take(x, cols[k])
+    return total
 
 
 def _take(x, index):
@@ -389,7 +382,7 @@ def _product_value(x, *tables, transpose, n_blocks, assembled):
     cols, weights, t_cols, t_weights, rest, starts = _tables(tables, n_blocks)
     if transpose:
         y = _ell_apply(t_cols, t_weights, x)
-        return y + _coo_product(rest, x, y.shape[0]) if rest.rows.shape[0] else y
+        return _coo_add(y, rest, x) if rest.rows.shape[0] else y
     parts = [_ell_apply(c, w, x) for c, w in zip(cols, weights, strict=True)]
     if not assembled:
         return jnp.concatenate(parts, axis=0) if len(parts) > 1 else parts[0]
@@ -490,16 +483,13 @@ def compose(matrices: list[sp.spmatrix]) -> sp.csr_matrix:
     return out
 
 
-def _coo_product(coo: StencilArrays, x, n_out: int):
+def _coo_add(y, coo: StencilArrays, x):
+    """``y`` plus ``sum w * x[cols]`` per row of a row-sorted COO list: one row gather and
+    one sorted scatter-add of whole rows into ``y`` itself (in place: no zeroed output and no
+    extra add, one scatter for all coordinates, not one per coordinate)."""
     w = coo.weights.astype(x.dtype)
-    return jnp.stack(
-        [
-            jax.ops.segment_sum(
-                w * _take(x[:, j], coo.cols), coo.rows, num_segments=n_out, indices_are_sorted=True
-            )
-            for j in range(x.shape[1])
-        ],
-        axis=1,
+    return y.at[coo.rows].add(
+        w[:, None] * _take(x, coo.cols), indices_are_sorted=True, mode="promise_in_bounds"
     )
 
 

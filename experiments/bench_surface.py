@@ -22,7 +22,7 @@ import jax.numpy as jnp
 import numpy as np
 
 sys.path.insert(0, __import__("os").path.dirname(__file__))
-from _common import jittered_grid_mesh, machine, results_dir, timeit, write_json  # noqa: E402
+from _common import jittered_grid_mesh, machine, results_dir, write_json  # noqa: E402
 
 from diffffd import ControlMesh, Surface  # noqa: E402
 
@@ -67,16 +67,13 @@ def run_case(n_points: int, levels: int, *, n_tags: int = 8, seed: int = 0) -> d
     fwd()
     fwd()
     host_ready = _wait_for_host(surface)
-    t_fwd = timeit(fwd)
-    t_jit = timeit(jit_fwd)
-    t_bwd = timeit(bwd)
-
     S = surface.limit_stencil.to_csr().astype(np.float32)
     St = S.T.tocsr()
     x_ext = surface.extended_points_numpy(np.asarray(pose, dtype=np.float64)).astype(np.float32)
     ct_np = np.ones((surface.n_vertices, 2), dtype=np.float32)
-    t_sp_fwd = timeit(lambda: S @ x_ext)
-    t_sp_bwd = timeit(lambda: St @ ct_np)
+    t_fwd, t_jit, t_bwd, t_sp_fwd, t_sp_bwd = _timings(
+        [fwd, jit_fwd, bwd, lambda: S @ x_ext, lambda: St @ ct_np]
+    )
     err = float(np.abs(np.asarray(surface.evaluate(pose)) - S @ x_ext).max())
     return {
         "control_points": int(mesh.n_points),
@@ -98,6 +95,27 @@ def run_case(n_points: int, levels: int, *, n_tags: int = 8, seed: int = 0) -> d
         "vjp_over_jitted_forward": t_bwd / t_jit,
         "max_abs_diff_vs_scipy": err,
     }
+
+
+def _timings(fns, *, rounds: int = 7, round_s: float = 2e-3, warm: int = 3) -> list[float]:
+    """Median seconds per call of each of ``fns`` (each blocks until its result is ready):
+    ``warm`` untimed calls each, then ``rounds`` rounds that time every function in turn over
+    ``number`` calls (chosen per function so that a round lasts about ``round_s``)."""
+    numbers = []
+    for fn in fns:
+        for _ in range(warm):
+            fn()
+        t0 = time.perf_counter()
+        fn()
+        numbers.append(max(1, min(1000, int(round_s / max(time.perf_counter() - t0, 1e-7)))))
+    times = [[] for _ in fns]
+    for _ in range(rounds):
+        for fn, number, out in zip(fns, numbers, times, strict=True):
+            t0 = time.perf_counter()
+            for _ in range(number):
+                fn()
+            out.append((time.perf_counter() - t0) / number)
+    return [float(np.median(t)) for t in times]
 
 
 def _wait_for_host(surface, timeout: float = 60.0) -> bool:
