@@ -558,19 +558,19 @@ def _rasterize(
         # (A count, not a binary search: that is a loop of dynamic slices, and with many of
         # them XLA:CPU 0.10 named one of its own like one of JAX's in a fusion, whose
         # kernel then called itself until the stack overflowed.)
-        first = jnp.sum(ends <= base, dtype=jnp.int32)
+        owner0 = jnp.sum(ends <= base, dtype=jnp.int32)
         at = jnp.where(starts >= base, starts - base, size)  # (negative ones would wrap)
         marks = (
             jnp.zeros(size, jnp.int32)
             .at[at]
             .max(jnp.arange(1, m + 1, dtype=jnp.int32), mode="drop")
             .at[0]
-            .max(first + 1)
+            .max(owner0 + 1)
         )
         owner = jnp.clip(jax.lax.associative_scan(jnp.maximum, marks) - 1, 0, m - 1)
         return draw(zb, base + jnp.arange(size, dtype=jnp.int32), owner)
 
-    # Dense passes over the first blocks, each run only where the blocks reach it: the
+    # Dense passes over the list, each run only where its blocks reach: the
     # planned capacity, then four quarters of it for poses that stretch further (a pass costs
     # its size whether its blocks are used or not; a loop costs far more per block on CPU).
     segments, covered = [], 0
