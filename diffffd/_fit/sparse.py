@@ -36,8 +36,9 @@ promises a decrease (twice at most), else the point is converged (for images the
 central-difference Jacobian is not the exact derivative, and the model's accuracy ends there). It also stops when
 no parameter moves more than ``atol`` (for images ``atol * 2^l`` px on the pyramid level
 downscaled ``2^l``: a warm start needs no finer answer than its pixels) or the cost decreases
-by less than ``rtol`` relatively. On image levels the factored matrix is kept across steps
-while it models the cost well (:func:`_iterate`; docs/method.md §Solvers).
+by less than ``rtol`` relatively. On image levels the factored matrix is kept across steps as
+the preconditioner of CG on each step's current matrix (:func:`_iterate`; docs/method.md
+§Solvers).
 """
 
 from __future__ import annotations
@@ -56,9 +57,10 @@ from diffffd._mesh import signed_areas
 __all__ = ["HostImageTerm", "HostOptions", "Penalty", "PixelPattern", "host_solve", "point_map"]
 
 _BACKTRACKS = 4  # halvings of a step that does not decrease the cost
-# A kept Gauss-Newton matrix is rebuilt after a step along which the cost curves more than
-# this many times the model (at a unit step: a gain ratio below 1/2).
-_REFRESH = 1.5
+# Image levels solve each step's damped system by CG preconditioned with a kept factor, to
+# this relative (preconditioned) residual; past this many iterations the matrix is refactored.
+_CG_RTOL = 1e-1
+_CG_STEPS = 20
 AUTO_SCALE = 4.0  # penalty_scale="auto": this many robust standard deviations of the residuals
 
 TRACES = {"host": 0}  # host solves run (no tracing at all; counted for the tests)
@@ -110,15 +112,20 @@ class PixelPattern:
         self._pairs = None
 
     def pairs(self):
-        """``(a, b, slot, ww, structure)``, see the class."""
+        """``(a, b, sums, structure)``: the level's vertex pairs ``(a, b)``, ``sums`` the
+        sparse ``(pairs, P)`` matrix of the products ``w_k w_l`` (a pixel's contribution to
+        each of its nine pairs: ``sums @ d`` adds per-pixel values ``d`` into the pairs) and
+        the CSR structure of the ``(2N, 2N)`` block matrix; see the class."""
         if self._pairs is None:
             n = self.n_vertices
             key = (self.V[:, :, None] * n + self.V[:, None, :]).reshape(-1)
             pairs, slot = np.unique(key, return_inverse=True)
             ww = (self.W[:, :, None] * self.W[:, None, :]).reshape(-1)
             a, b = pairs // n, pairs % n
-            slot = slot.reshape(-1).astype(np.int32 if a.size < 2**31 else np.int64)
-            self._pairs = (a, b, slot, ww, _block_structure(a, b, n))
+            p = self.V.shape[0]
+            pixel = np.repeat(np.arange(p), 9)
+            sums = sp.csr_matrix((ww, (slot.reshape(-1), pixel)), shape=(a.size, p))
+            self._pairs = (a, b, sums, _block_structure(a, b, n))
         return self._pairs
 
 
@@ -279,10 +286,9 @@ class HostImageTerm:
             dxx = omega * np.einsum("cp,cp->p", jx, jx)
             dxy = omega * np.einsum("cp,cp->p", jx, jy)
             dyy = omega * np.einsum("cp,cp->p", jy, jy)
-            a, _, slot, ww, structure = self.pattern.pairs()
-            m = a.size
-            out = [np.bincount(slot, ww * np.repeat(d, 9), minlength=m) for d in (dxx, dxy, dyy)]
-            return (structure, *out)
+            _, _, sums, structure = self.pattern.pairs()
+            out = sums @ np.stack([dxx, dxy, dyy], axis=1)
+            return (structure, out[:, 0], out[:, 1], out[:, 2])
 
         return float(np.einsum("p,p->", self.pixel_sq, rho)), grad, blocks
 
@@ -594,9 +600,10 @@ class _Level:
         return cost
 
     def linearise(self, y):
-        """``(cost, norms, g, hessian)`` at ``y``: ``g`` half the gradient, ``hessian()`` the
-        sparse Gauss-Newton matrix, built only when called (its sparse products cost more
-        than the pass over the pixels that gives ``g``)."""
+        """``(cost, norms, g, hessian)`` at ``y``: ``g`` half the gradient, ``hessian`` the
+        sparse Gauss-Newton matrix (:class:`_GaussNewtonMatrix`: ``hessian()`` builds it,
+        ``hessian.matvec(v)`` multiplies without building it), built only when asked (its
+        sparse products cost more than the pass over the pixels that gives ``g``)."""
         x, fin, G = self.pose(y, True)
         g = np.zeros(self.size)
         if not (np.all(np.isfinite(fin)) and np.all(np.isfinite(x))):
@@ -617,20 +624,54 @@ class _Level:
         jacobians = []  # of the observation and fold-over terms, for H
         cost += self._other_terms(y, x, fin, G, norms, g, jacobians)
 
-        def hessian() -> sp.csr_matrix:
-            H = self.H_const
-            if pending:
-                built = [(w, blocks()) for w, blocks in pending]
-                Hn = sum(
-                    _block_matrix(blk[0], w * blk[1], w * blk[2], w * blk[3], self.N)
-                    for w, blk in built
-                )
-                H = H + GT @ (Hn @ G)
-            for J in jacobians:
-                H = H + J.T @ J
-            return sp.csr_matrix(H)
-
+        hessian = _GaussNewtonMatrix(self.H_const, G, GT, pending, jacobians, self.N)
         return cost, norms, g, hessian
+
+
+class _GaussNewtonMatrix:
+    """The Gauss-Newton matrix ``H = H_const + G^T Hn G + sum J^T J`` at one point, built only
+    when asked: calling it gives the sparse matrix (two sparse-sparse products), ``matvec(v)``
+    its product with a vector (three sparse matrix-vector products, no sparse-sparse one).
+    ``Hn`` (the pixels summed into the finest vertex blocks) is assembled once, on first use.
+    """
+
+    def __init__(self, H_const, G, GT, pending, jacobians, n_vertices):
+        self.H_const, self.G, self.GT = H_const, G, GT
+        self.pending, self.jacobians, self.N = pending, jacobians, n_vertices
+        self._Hn = None
+
+    def _finest(self):
+        if self._Hn is None and self.pending:
+            built = [(w, blocks()) for w, blocks in self.pending]
+            self._Hn = sum(
+                _block_matrix(blk[0], w * blk[1], w * blk[2], w * blk[3], self.N)
+                for w, blk in built
+            )
+        return self._Hn
+
+    def __call__(self) -> sp.csr_matrix:
+        H = self.H_const
+        Hn = self._finest()
+        if Hn is not None:
+            H = H + self.GT @ (Hn @ self.G)
+        for J in self.jacobians:
+            H = H + J.T @ J
+        return sp.csr_matrix(H)
+
+    def matvec(self, v: np.ndarray) -> np.ndarray:
+        out = self.H_const @ v
+        Hn = self._finest()
+        if Hn is not None:
+            out += self.GT @ (Hn @ (self.G @ v))
+        for J in self.jacobians:
+            out += J.T @ (J @ v)
+        return out
+
+
+def _damping(H: sp.spmatrix) -> np.ndarray:
+    """Marquardt's scaling: ``diag(H)``, at least ``1e-12`` of its largest entry."""
+    d = H.diagonal()
+    return np.maximum(d, 1e-12 * max(float(d.max(initial=0.0)), 1e-300))
 
 
 def _factor(H: sp.spmatrix, lam: float):
@@ -643,9 +684,7 @@ def _factor(H: sp.spmatrix, lam: float):
     SuperLU's time, but one factorisation in a few takes 50 times longer when the BLAS
     threads wait for a busy core (seen on this 2-core machine even when quiet).
     """
-    d = H.diagonal()
-    d = np.maximum(d, 1e-12 * max(float(d.max(initial=0.0)), 1e-300))
-    A = (H + sp.diags(lam * d)).tocsc()
+    A = (H + sp.diags(lam * _damping(H))).tocsc()
     try:
         # symmetric positive definite: symmetric mode, minimum degree on A^T + A, no pivoting
         lu = spla.splu(
@@ -680,19 +719,54 @@ def _decreases(new, cost) -> bool:
     return bool(np.isfinite(new[0]) and new[0] < cost)
 
 
+def _pcg(apply, g: np.ndarray, step, rtol: float, max_steps: int):
+    """``x`` with ``apply(x) ~ -g`` by conjugate gradients preconditioned with ``step`` (``r
+    -> -M r``, the factored step of an earlier matrix), started at ``step(g)``; converged
+    when the preconditioned residual ``r^T M r`` is below ``rtol^2`` of its value at ``x =
+    0``. ``None`` when it is not within ``max_steps`` iterations (or ``apply`` is not
+    positive along a search direction)."""
+    x = step(g)  # M b, b = -g
+    rz0 = -float(g @ x)  # b^T M b
+    if not rz0 > 0:
+        return x if rz0 == 0 else None
+    r = -g - apply(x)
+    z = -step(r)
+    rz = float(r @ z)
+    p = z
+    for _ in range(max_steps):
+        if rz <= rtol * rtol * rz0:
+            return x
+        Ap = apply(p)
+        pAp = float(p @ Ap)
+        if not pAp > 0:
+            return None
+        alpha = rz / pAp
+        x = x + alpha * p
+        r = r - alpha * Ap
+        z = -step(r)
+        rz, rz_old = float(r @ z), rz
+        p = z + (rz / rz_old) * p
+    return x if rz <= rtol * rtol * rz0 else None
+
+
+def _damped(matvec, ridge: np.ndarray):
+    """``v -> matvec(v) + ridge * v``."""
+    return lambda v: matvec(v) + ridge * v
+
+
 def _iterate(lvl, u, options: HostOptions, reuse=None):
     """Damped Gauss-Newton steps from ``u``; ``(u, result, steps, norms, cost)``.
 
     ``reuse`` (default: when the level has image terms) keeps the factored Gauss-Newton
-    matrix across steps while its model of the cost along the step is not too flat (the
-    cost's curvature along the step at most ``_REFRESH`` times the model's): a step then costs
+    matrix across steps as a preconditioner: each later step solves the damped system of the
+    *current* matrix by conjugate gradients preconditioned with the kept factor (matrix-free
+    products ``G^T Hn G v``, :class:`_GaussNewtonMatrix`; to ``_CG_RTOL``), so a step costs
     one pass over the pixels (cost and gradient at the trial point, which is the next step's
-    gradient when the step is taken), not the sparse products and the factorisation of a new
-    matrix. It is rebuilt after a poor or shortened step, when a step with it does not
-    decrease the cost, and before the decrease test may stop the solve. The gradient is always
-    exact, so the minimiser is the same. (Lengthening the steps where the model is stiffer
-    than the cost, as the IRLS model of a redescending penalty is, was tried: more steps on
-    the real-photograph benchmark, not fewer.)
+    gradient when the step is taken) and a few products, not the sparse-sparse products and
+    the factorisation of a new matrix. The matrix is rebuilt and refactored only when CG does
+    not converge within ``_CG_STEPS`` iterations (the kept factor no longer resembles the
+    current matrix) or LM raises its damping after a failed step. Without ``reuse`` every step
+    builds and factors a new matrix (landmark and pose fits, where that is cheap).
     """
     method, max_steps, rtol, atol = options.method, options.max_steps, options.rtol, options.atol
     if reuse is None:
@@ -705,17 +779,25 @@ def _iterate(lvl, u, options: HostOptions, reuse=None):
     result = HOST_RESULTS.nonlinear_max_steps_reached
     lam = 1e-3 if method == "lm" else 1e-12
     retries = 0
-    step, fresh = _factor(H, lam), True
+    step, damp, fresh = _factor(H, lam), _damping(H), True
     while steps < max_steps:
         steps += 1
-        du = step(g)
+        du = None
+        if not fresh:  # the kept factor preconditions CG on the current matrix
+            damped = _damped(hessian.matvec, lam * damp)
+            du = _pcg(damped, g, step, _CG_RTOL, _CG_STEPS)
+            if du is None:  # no longer a good preconditioner: a new matrix and factor
+                H = hessian()
+                if not np.all(np.isfinite(H.data)):
+                    result = HOST_RESULTS.nonfinite
+                    break
+                step, damp, fresh = _factor(H, lam), _damping(H), True
+        if fresh:
+            du = step(g)
+        model = H.dot if fresh else hessian.matvec  # the current Gauss-Newton matrix
         t = 1.0
         new = lvl.linearise(u + du) if reuse else None
         if new is None or not _decreases(new, cost):
-            if not fresh:  # the kept matrix's step does not decrease the cost: rebuild it here
-                H = hessian()
-                step, fresh = _factor(H, lam), True
-                continue
             # Backtracking: halves of the step until the cost decreases (trials cost a third
             # of a step: positions and samples only).
             t, c_new = (0.5 if reuse else 1.0), np.inf
@@ -732,10 +814,13 @@ def _iterate(lvl, u, options: HostOptions, reuse=None):
                 # again; else the Gauss-Newton model (whose central-difference Jacobian is not
                 # the exact derivative for images) has reached the accuracy it can give:
                 # converged.
-                promised = -(2.0 * float(np.sum(g * du)) + float(np.sum(du * (H @ du))))
+                promised = -(2.0 * float(np.sum(g * du)) + float(np.sum(du * model(du))))
                 if method == "lm" and retries < 2 and promised > 100.0 * rtol * cost:
                     lam, retries = lam * 10.0, retries + 1
-                    step = _factor(H, lam)
+                    if not fresh:
+                        H = hessian()
+                        damp = _damping(H)
+                    step, fresh = _factor(H, lam), True
                     continue
                 result = HOST_RESULTS.successful
                 break
@@ -743,7 +828,7 @@ def _iterate(lvl, u, options: HostOptions, reuse=None):
         retries = 0
         # The model along the step: cost(u + s du) ~ cost + s slope + s^2 curvature.
         slope = 2.0 * float(np.sum(g * du))
-        curvature = float(np.sum(du * (H @ du)))
+        curvature = float(np.sum(du * model(du)))
         decrease = cost - new[0]
         du = t * du
         u = u + du
@@ -751,23 +836,19 @@ def _iterate(lvl, u, options: HostOptions, reuse=None):
         if not (np.isfinite(cost) and np.all(np.isfinite(g))):
             result = HOST_RESULTS.nonfinite
             break
-        small_step = np.max(np.abs(du), initial=0.0) <= atol
-        small_decrease = decrease <= rtol * cost
-        if small_step or (small_decrease and fresh):
+        if np.max(np.abs(du), initial=0.0) <= atol or decrease <= rtol * cost:
             result = HOST_RESULTS.successful
             break
-        # the cost's curvature along the step taken, relative to the model's
-        kappa = (-decrease - t * slope) / (t * t * curvature) if curvature > 0 else 1.0
-        if not reuse or t < 1.0 or kappa > _REFRESH or small_decrease:
+        if method == "lm":  # Nielsen's update from the gain ratio of the step taken
+            predicted = -(slope + curvature)
+            gain = decrease / predicted if predicted > 0 else 0.0
+            lam *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3) if t == 1.0 else 2.0 / t
+        if reuse:
+            fresh = False
+        else:
             H = hessian()
             if not np.all(np.isfinite(H.data)):
                 result = HOST_RESULTS.nonfinite
                 break
-            if method == "lm":  # Nielsen's update from the gain ratio of the step taken
-                predicted = -(slope + curvature)
-                gain = decrease / predicted if predicted > 0 else 0.0
-                lam *= max(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3) if t == 1.0 else 2.0 / t
-            step, fresh = _factor(H, lam), True
-        else:
-            fresh = False
+            step, damp = _factor(H, lam), _damping(H)
     return u, result, steps, norms, cost
