@@ -59,7 +59,7 @@ __all__ = ["HostImageTerm", "HostOptions", "Penalty", "PixelPattern", "host_solv
 _BACKTRACKS = 4  # halvings of a step that does not decrease the cost
 # Image levels solve each step's damped system by CG preconditioned with a kept factor, to
 # this relative (preconditioned) residual; past this many iterations the matrix is refactored.
-_CG_RTOL = 1e-1
+_CG_RTOL = 3e-1
 _CG_STEPS = 20
 AUTO_SCALE = 4.0  # penalty_scale="auto": this many robust standard deviations of the residuals
 
