@@ -429,20 +429,11 @@ def _edge_hits(sx, sy, lx, ly, own, px, py):
     return jnp.all((g > 0) | ((g == 0) & own), axis=-1)
 
 
-def _rasterize(
-    r: Renderer,
-    positions: Array,
-    h: int,
-    w: int,
-    tile: int,
-    capacity: int,
-    count: bool = False,
-) -> Int[Array, " HW"]:
-    """Z-buffer ``(h * w,)`` int32 of the winning triangle key per pixel (0 = empty), or with
-    ``count`` the number of triangles covering each pixel."""
-    pos = jax.lax.stop_gradient(positions)
+def _triangle_boxes(r: Renderer, pos: Array, h: int, w: int, tile: int) -> tuple:
+    """Per triangle of the pose ``pos``: pixel box origin ``x0, y0`` and size ``bw, bh``
+    (0 where nothing is drawn: folded to a line, off the output, not finite), its blocks per
+    axis ``ntx, nty`` and the edge data ``(sx, sy, lx, ly, own)`` of :func:`_edge_hits`."""
     dtype = pos.dtype
-    m = r.triangles.shape[0]
     x, y = pos[:, 0], pos[:, 1]
     cx, cy = x[r.triangles], y[r.triangles]  # (M, 3)
     finite = jnp.all(jnp.isfinite(cx) & jnp.isfinite(cy), axis=1)
@@ -476,6 +467,52 @@ def _rasterize(
     bh = jnp.where(visible, bh, 0)
     ntx = (bw + tile - 1) // tile
     nty = (bh + tile - 1) // tile
+    return x0, y0, bw, bh, ntx, nty, (sx, sy, lx, ly, own)
+
+
+def _dense_segments(capacity: int, per: int) -> tuple[list[tuple[int, int]], int]:
+    """The rasterizer's dense passes ``(start, size)`` over the flat block list: the planned
+    ``capacity``, then four quarters of it, each cut to passes of at most ``per`` blocks (at
+    most ``_DENSE_PASSES`` in all); and the blocks they cover."""
+    segments, covered = [], 0
+    for size in (capacity, *[-(-capacity // 4)] * 4):
+        while size > 0 and len(segments) < _DENSE_PASSES:
+            segments.append((covered, min(size, per)))
+            covered, size = covered + min(size, per), size - per
+    return segments, covered
+
+
+def _in_pieces(zbuf: Array, rows: tuple, per: int, draw) -> Array:
+    """``draw(zbuf, rows)`` over the rows (per triangle, first axis) in pieces of at most
+    ``per`` (one piece is faster than a loop; the bound keeps huge renders' temporaries small)."""
+    m = rows[0].shape[0]
+    if per >= m:
+        return draw(zbuf, rows)
+    pieces = -(-m // per)
+    pad = pieces * per - m
+    rows = tuple(jnp.pad(v, [(0, pad)] + [(0, 0)] * (v.ndim - 1)) for v in rows)
+
+    def piece(i, zb):
+        return draw(zb, tuple(jax.lax.dynamic_slice_in_dim(v, i * per, per) for v in rows))
+
+    return jax.lax.fori_loop(0, pieces, piece, zbuf)
+
+
+def _rasterize(
+    r: Renderer,
+    positions: Array,
+    h: int,
+    w: int,
+    tile: int,
+    capacity: int,
+    count: bool = False,
+) -> Int[Array, " HW"]:
+    """Z-buffer ``(h * w,)`` int32 of the winning triangle key per pixel (0 = empty), or with
+    ``count`` the number of triangles covering each pixel."""
+    pos = jax.lax.stop_gradient(positions)
+    dtype = pos.dtype
+    m = r.triangles.shape[0]
+    x0, y0, bw, bh, ntx, nty, edges = _triangle_boxes(r, pos, h, w, tile)
 
     ax = jnp.arange(tile, dtype=jnp.int32)
     none = h * w  # scatter index that is dropped
@@ -498,27 +535,15 @@ def _rasterize(
             return zb.at[idx].add(1, mode="drop")
         return zb.at[idx].max(keys, mode="drop")
 
-    edges = (sx, sy, lx, ly, own)
     zbuf = jnp.zeros(h * w, jnp.int32)
 
     # First block of every triangle, in pieces of at most _FIRST_PASS_PIXELS candidates (one
     # piece is faster than a loop; the bound keeps the temporaries of huge renders small).
     first = (r.key, x0, y0, jnp.minimum(bw, tile), jnp.minimum(bh, tile), *edges)
     per = max(1, _FIRST_PASS_PIXELS // (tile * tile))
-    if per >= m:
-        idx, keys = block_keys(*first[:5], first[5:])
-        zbuf = combine(zbuf, idx, keys)
-    else:
-        pieces = -(-m // per)
-        pad = pieces * per - m
-        first = tuple(jnp.pad(v, [(0, pad)] + [(0, 0)] * (v.ndim - 1)) for v in first)
-
-        def first_blocks(i, zb):
-            part = tuple(jax.lax.dynamic_slice_in_dim(v, i * per, per) for v in first)
-            idx, keys = block_keys(*part[:5], part[5:])
-            return combine(zb, idx, keys)
-
-        zbuf = jax.lax.fori_loop(0, pieces, first_blocks, zbuf)
+    zbuf = _in_pieces(
+        zbuf, first, per, lambda zb, part: combine(zb, *block_keys(*part[:5], part[5:]))
+    )
 
     # The further blocks of all triangles in one flat list: triangle t owns [start_t, end_t)
     # of it, its blocks 1, 2, ... (block 0 is drawn above).
@@ -573,11 +598,7 @@ def _rasterize(
     # Dense passes over the list, each run only where its blocks reach: the
     # planned capacity, then four quarters of it for poses that stretch further (a pass costs
     # its size whether its blocks are used or not; a loop costs far more per block on CPU).
-    segments, covered = [], 0
-    for size in (capacity, *[-(-capacity // 4)] * 4):
-        while size > 0 and len(segments) < _DENSE_PASSES:
-            segments.append((covered, min(size, per)))
-            covered, size = covered + min(size, per), size - per
+    segments, covered = _dense_segments(capacity, per)
     for start, size in segments:
         if start == 0:
             zbuf = dense(zbuf, 0, size)

@@ -193,21 +193,37 @@ def _rest_length(counts: np.ndarray, width: int | None) -> int:
     return int(np.maximum(counts - width, 0).sum())
 
 
-def factor_arrays(
-    factor: Factor,
-    *,
-    rows=None,
-    widths=None,
-    col_map=None,
-    n_in=None,
-    assemble: bool = False,
-    t_width=None,
-    t_rest=None,
-    dtype=None,
-) -> FactorArrays:
+@dataclass(frozen=True, eq=False)
+class Padding:
+    """How :func:`factor_arrays` pads a factor (every field optional; ``None``: no padding).
+
+    Attributes:
+        rows: per block, the padded row count (at least the block's own).
+        widths: per block, the padded entries per row (at least the block's own).
+        col_map: ``(n_in_old,)`` new input row of every old column (injective).
+        n_in: padded input rows.
+        assemble: write the blocks from their unpadded starts (the last stage of a map).
+        t_width: entries per input row of the transposed ELL table.
+        t_rest: entries of the transposed rest (past ``t_width``).
+
+    Examples:
+        >>> Padding(rows=[4], t_width=2).rows
+        [4]
+    """
+
+    rows: list[int] | tuple[int, ...] | None = None
+    widths: list[int] | tuple[int, ...] | None = None
+    col_map: np.ndarray | None = None
+    n_in: int | None = None
+    assemble: bool = False
+    t_width: int | None = None
+    t_rest: int | None = None
+
+
+def factor_arrays(factor: Factor, padding: Padding | None = None, *, dtype=None) -> FactorArrays:
     """``factor`` and its transpose as :class:`FactorArrays`, built on the host.
 
-    Each block is padded to ``rows[b]`` rows of ``widths[b]`` entries (weight 0) and its
+    ``padding`` (a :class:`Padding`, default none): each block is padded to ``rows[b]`` rows of ``widths[b]`` entries (weight 0) and its
     columns renumbered by ``col_map`` (old column -> new) into ``n_in`` input rows (default
     the factor's own, or one past the largest mapped column); with ``assemble`` the blocks are
     written from their unpadded starts (``FactorArrays.starts``: the rows of the real map come
@@ -219,10 +235,13 @@ def factor_arrays(
     Examples:
         >>> import numpy as np
         >>> f = Factor((np.array([[0, 1], [1, 2]]),), (np.array([[0.5, 0.5], [0.5, 0.5]]),), 3)
-        >>> a = factor_arrays(f, rows=[4])
+        >>> a = factor_arrays(f, Padding(rows=[4]))
         >>> a.cols[0].shape, a.t_cols.shape  # 4 output rows (2 of padding), 3 input rows
         ((2, 4), (2, 3))
     """
+    pad = Padding() if padding is None else padding
+    rows, widths, col_map, n_in = pad.rows, pad.widths, pad.col_map, pad.n_in
+    assemble, t_width, t_rest = pad.assemble, pad.t_width, pad.t_rest
     t_width0, _ = transposed_sizes(factor)
     n_in = (
         int(factor.n_in if col_map is None else np.max(col_map, initial=-1) + 1)

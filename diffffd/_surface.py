@@ -55,6 +55,7 @@ from diffffd._mesh import ControlMesh, corner_angles, signed_areas
 from diffffd._stencil import (
     Factor,
     FactorArrays,
+    Padding,
     Stencil,
     compose,
     factor_arrays,
@@ -762,15 +763,17 @@ class Surface:
             stages.append(
                 factor_arrays(
                     f,
-                    rows=f_rows,
-                    widths=widths,
-                    col_map=where,
-                    n_in=n_in,
-                    # The last stage's blocks, written one after the other over the padding
-                    # before them (a chain of dynamic_update_slice).
-                    assemble=i == len(factors) - 1,
-                    t_rest=next(padded_rests),
-                    t_width=next(padded_widths),
+                    Padding(
+                        rows=f_rows,
+                        widths=widths,
+                        col_map=where,
+                        n_in=n_in,
+                        # The last stage's blocks, written one after the other over the
+                        # padding before them (a chain of dynamic_update_slice).
+                        assemble=i == len(factors) - 1,
+                        t_rest=next(padded_rests),
+                        t_width=next(padded_widths),
+                    ),
                 )
             )
             # Where each output row of this stage sits in its padded output.

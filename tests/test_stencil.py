@@ -24,6 +24,7 @@ from diffffd._errors import DiffffdError
 from diffffd._stencil import (
     Factor,
     FactorArrays,
+    Padding,
     factor_arrays,
     factor_product,
     transposed_sizes,
@@ -82,7 +83,7 @@ def dense(factor: Factor, pad: dict) -> np.ndarray:
 @given(padded_factors(), st.integers(0, 2**31 - 1))
 def test_the_product_and_its_transpose_equal_the_dense_map(case, seed):
     factor, pad = case
-    arrays = factor_arrays(factor, **pad)
+    arrays = factor_arrays(factor, Padding(**pad))
     d = dense(factor, pad)
     rng = np.random.default_rng(seed)
     x = rng.normal(size=(d.shape[1], 2))
@@ -109,7 +110,7 @@ def test_vmap_of_the_product_its_vjp_and_a_batch_of_tables():
     factor = Factor((rng.integers(0, 6, (3, 5)),), (rng.normal(size=(3, 5)),), 6)
     pad = {"rows": [7], "widths": [4], "col_map": np.arange(6), "n_in": 6, "assemble": False,
            "t_width": 2, "t_rest": 8}  # fmt: skip
-    arrays = factor_arrays(factor, **pad)
+    arrays = factor_arrays(factor, Padding(**pad))
     d = dense(factor, pad)
     xs = jnp.asarray(rng.normal(size=(4, 6, 2)))
     cts = jnp.asarray(rng.normal(size=(4, 7, 2)))
@@ -123,7 +124,7 @@ def test_vmap_of_the_product_its_vjp_and_a_batch_of_tables():
     np.testing.assert_allclose(np.asarray(out), np.einsum("ij,jdb->idb", d, wide))
     # a batch of tables (two maps of the same shapes) falls back to plain JAX ops
     other = factor_arrays(Factor((rng.integers(0, 6, (3, 5)),), (rng.normal(size=(3, 5)),), 6),
-                          **pad)  # fmt: skip
+                          Padding(**pad))  # fmt: skip
     both = jax.tree.map(lambda a, b: jnp.stack([a, b]), arrays, other)
     ys = jax.vmap(factor_product)(both, xs[:2])
     np.testing.assert_allclose(np.asarray(ys[1]), np.asarray(factor_product(other, xs[1])))
@@ -137,11 +138,11 @@ def test_bad_tables_and_inputs_are_refused():
     factor = Factor((np.array([[0, 1, 1]]),), (np.ones((1, 3)),), 2)
     assert transposed_sizes(factor) == (2, 0)
     with pytest.raises(DiffffdError, match="rest entries"):
-        factor_arrays(factor, t_width=1, t_rest=0)
+        factor_arrays(factor, Padding(t_width=1, t_rest=0))
     with pytest.raises(DiffffdError, match="cannot be padded"):
-        factor_arrays(factor, rows=[2])
+        factor_arrays(factor, Padding(rows=[2]))
     with pytest.raises(DiffffdError, match="`col_map`"):
-        factor_arrays(factor, col_map=np.array([0, 5]), n_in=3)
+        factor_arrays(factor, Padding(col_map=np.array([0, 5]), n_in=3))
     arrays = factor_arrays(factor)
     with pytest.raises(DiffffdError, match=r"shape \(2, d\)"):
         factor_product(arrays, jnp.ones((3, 2)))
