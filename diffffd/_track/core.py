@@ -37,9 +37,9 @@ tracked outwards from the reference: ``reference + 1, ..., F - 1``, then
    occluder covers keep what their data say, however weak. Limit: the motion of a hidden
    region without texture is a guess (the continuation of its surroundings').
 6. **Occluder mask** (``settings.occluders``): before the fit, the object pixels whose
-   residual at the predicted pose, averaged over a few px, stands out (a blob, filled to its
-   convex hull, grown a px) get weight 0 in the fit and count as hidden for the hold, so a
-   part of the texture that happens to look like the occluder is not dragged along with it.
+   residual at the predicted pose stands out (a blob, filled to its convex hull, grown a few
+   px) get weight 0 in the fit and count as hidden for the hold, so a part of the texture that
+   happens to look like the occluder is not dragged along with it.
 
 Once every frame is tracked, the control point trajectories are smoothed robustly across all
 frames (``smoothing``; :mod:`diffffd._track.smooth`): per-frame noise and the jumps of points
@@ -75,15 +75,13 @@ _KEYS = ("auto", "all")
 _DRAGGED = 1.0  # px: a frame's message says how far its fit dragged the untextured part
 _HIDDEN = 0.1  # a control point with more of its influence on outlier pixels is covered
 _OUTLIER = 0.02  # the smallest residual (intensity) that counts as an outlier (occluder)
-# The smallest residual at the predicted pose, signed and averaged over _MASK_BLUR px, that
-# the occluder mask takes (the frame's own noise sets the threshold above it: median + 4
-# robust deviations). A disc 0.05 brighter than the sky it crosses stands out of the noise
-# (0.014) by too little pixel by pixel: tested pixel by pixel (floor 0.04) 0-55 % of it was
-# masked in camera's last frames (seed 3) and the sky beside it dragged 2 px; averaged, all.
-_MASK_FLOOR = 0.02
-_MASK_BLUR = 1.5
+# The smallest residual at the predicted pose that the occluder mask takes (the frame's own
+# noise sets the threshold above it: median + 4 robust deviations). 0.08 left a disc of 0.85
+# over a sky of 0.8 unmasked, and it dragged the sky it crossed: camera's last frame 0.62 px,
+# 0.41 px at 0.04 (isolated noise pixels above it go with the opening and the blob size).
+_MASK_FLOOR = 0.04
 _BLOB = 64  # px: the smallest outlier blob at the predicted pose taken as an occluder
-_GROW = 1  # px: an occluder mask is grown this much (the average widens it already)
+_GROW = 3  # px: an occluder mask is grown this much (the prediction's error)
 _MASKED = 0.5  # a mask over more of the object than this is the prediction's failure: none
 
 
@@ -108,11 +106,10 @@ class TrackSettings:
         atol, rtol: the solver's tolerances at the finest level (largest step, px; relative
             cost decrease), looser than a single fit's: a frame's error is far above them.
         smoothness, foldover: the spatial regularisers of each fit
-            (:class:`diffffd.Regularisation`). ``smoothness`` is 0.15 of
+            (:class:`diffffd.Regularisation`). ``smoothness`` is a fifth of
             :func:`diffffd.fit_image`'s: a film's motion bends over a few control cells, and
             the Laplacian fights such a bend wherever the texture is weak (on the benchmark's
-            camera film 1e-4 gave 1.00 px worst frame, 2e-5 0.69 px); lower still lets a
-            flat region an occluder crosses drift (``tests/test_track.py``: 3.05 px at 1e-5).
+            camera film 1e-4 gave 1.00 px worst frame, 2e-5 0.69 px).
         penalty, penalty_scale: the photometric penalty (:class:`diffffd.ImageTerm`).
         temporal: weight of the temporal term (px^2 of deviation from the predicted
             trajectory against the photometric mean squared error); 0 turns it off.
@@ -143,9 +140,8 @@ class TrackSettings:
             mesh's median (or than the noise alone) is not held
             (:class:`~diffffd._track.hold.Texture`).
         occluders: before each frame's fit, mask the occluder out of the photometric term
-            (pixel weight 0): the object pixels whose residual at the predicted pose (signed,
-            averaged over ``_MASK_BLUR`` px) stands out, without thin bands (a misaligned
-            edge), each blob filled to its convex hull
+            (pixel weight 0): the object pixels whose residual at the predicted pose stands
+            out, without thin bands (a misaligned edge), each blob filled to its convex hull
             (the parts of the texture that happen to match the occluder are hidden too) and
             grown by ``_GROW`` px; the hold then also counts them as hidden.
 
@@ -159,7 +155,7 @@ class TrackSettings:
     max_steps: int | None = 30
     atol: float | int = 0.01
     rtol: float | int = 1e-3
-    smoothness: float | int = 1.5e-5
+    smoothness: float | int = 2e-5
     foldover: float | int = 1e-3
     penalty: str = "cauchy"
     penalty_scale: float | str = "auto"
@@ -522,7 +518,7 @@ class _Warp:
         ``finest`` (see ``TrackSettings.occluders``), or ``None`` where none is found."""
         from scipy import ndimage
 
-        r, valid = self._averaged_residuals(frame, finest, gain, _MASK_BLUR)
+        r, valid = _pixel_residuals(self, frame, finest, gain)
         med = float(np.median(r[valid])) if valid.any() else 0.0
         spread = 1.4826 * float(np.median(np.abs(r[valid] - med))) if valid.any() else 0.0
         out = valid & (r > max(med + 4.0 * spread, _MASK_FLOOR))
@@ -543,25 +539,6 @@ class _Warp:
         if not hidden.any() or hidden.mean() > _MASKED:
             return None
         return hidden
-
-    def _averaged_residuals(self, frame, finest, gain, sigma: float):
-        """``(r (P,), valid (P,))``: each object pixel's brightness-corrected residual, signed
-        and averaged over the valid object pixels around it (a Gaussian of ``sigma`` px,
-        normalised), then its norm over channels / sqrt(C)."""
-        from scipy.ndimage import gaussian_filter
-
-        vals, valid = self.sample(frame, finest)
-        d = self.values - _corrected(vals, gain)
-        h, w = self.shape
-        c = d.shape[1]
-        img = np.zeros((h * w, c))
-        wt = np.zeros(h * w)
-        img[self.pixels[valid]] = d[valid]
-        wt[self.pixels[valid]] = 1.0
-        num = gaussian_filter(img.reshape(h, w, c), (sigma, sigma, 0), mode="constant")
-        den = gaussian_filter(wt.reshape(h, w), sigma, mode="constant")
-        m = num.reshape(-1, c)[self.pixels] / np.maximum(den.reshape(-1)[self.pixels, None], 1e-6)
-        return np.linalg.norm(m, axis=1) / np.sqrt(c), valid
 
     def seen_fill(self, frame: np.ndarray, finest: np.ndarray, gain: np.ndarray, hidden=None):
         """The filler of a frame, or ``None``: the control points that an occluder covers
