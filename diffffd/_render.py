@@ -45,10 +45,9 @@ overlapping parts alike. It costs about ``k^2`` times a plain render.
 **Implementation.** Everything per frame is one jitted JAX function. Each triangle's pixel
 bounding box is cut into ``tile x tile`` blocks; one dense pass draws every triangle's first
 block, and the further blocks, listed flat for all triangles, go in dense passes over the first
-``capacity`` of them (planned from the rest pose) and, only where a pose needs them, four
-quarters more; blocks past those go in fixed-size chunks of a ``lax.while_loop`` (loops cost far
-more per block on XLA:CPU), so a triangle of any size is drawn; the keys are scatter-maxed into
-an int32 z-buffer. Shading (texture coordinates, bilinear sampling, compositing) runs on
+``capacity`` of them (planned from the rest pose) and, only as far as a pose needs, passes of a
+quarter of it in a ``lax.while_loop``, so a triangle of any size is drawn; the keys are
+scatter-maxed into an int32 z-buffer. Shading (texture coordinates, bilinear sampling, compositing) runs on
 bands of rows for large outputs. Under ``jax.vmap`` (a batch of poses) the z-buffer is built
 pose by pose (a ``lax.map``: batched scatters are slower on CPU) and the shading is batched.
 """
@@ -471,14 +470,14 @@ def _triangle_boxes(r: Renderer, pos: Array, h: int, w: int, tile: int) -> tuple
 
 
 def _dense_segments(capacity: int, per: int) -> tuple[list[tuple[int, int]], int]:
-    """The rasterizer's dense passes ``(start, size)`` over the flat block list: the planned
-    ``capacity``, then four quarters of it, each cut to passes of at most ``per`` blocks (at
-    most ``_DENSE_PASSES`` in all); and the blocks they cover."""
+    """The rasterizer's unrolled dense passes ``(start, size)`` over the flat block list: the
+    planned ``capacity`` cut to passes of at most ``per`` blocks (at most ``_DENSE_PASSES``);
+    and the blocks they cover."""
     segments, covered = [], 0
-    for size in (capacity, *[-(-capacity // 4)] * 4):
-        while size > 0 and len(segments) < _DENSE_PASSES:
-            segments.append((covered, min(size, per)))
-            covered, size = covered + min(size, per), size - per
+    while covered < capacity and len(segments) < _DENSE_PASSES:
+        size = min(capacity - covered, per)
+        segments.append((covered, size))
+        covered += size
     return segments, covered
 
 
@@ -576,7 +575,7 @@ def _rasterize(
         idx, keys = block_keys(key, ox, oy, rw, rh, e)
         return combine(zb, idx, keys)
 
-    def dense(zb, base: int, size: int):
+    def dense(zb, base: int | Array, size: int):
         """Draw blocks ``[base, base + size)`` in one vectorized pass. The owner of block
         ``k`` is the last triangle starting at or before ``k``: a max-scan of the starts
         marked in the range, from the owner of ``base``."""
@@ -595,9 +594,10 @@ def _rasterize(
         owner = jnp.clip(jax.lax.associative_scan(jnp.maximum, marks) - 1, 0, m - 1)
         return draw(zb, base + jnp.arange(size, dtype=jnp.int32), owner)
 
-    # Dense passes over the list, each run only where its blocks reach: the
-    # planned capacity, then four quarters of it for poses that stretch further (a pass costs
-    # its size whether its blocks are used or not; a loop costs far more per block on CPU).
+    # Dense passes over the list: the planned capacity (a pass costs its size whether its
+    # blocks are used or not; small chunks of a loop cost far more per block on CPU), then,
+    # only as far as a pose that stretches further needs, passes of a quarter of it in a loop
+    # (one body: compiled once).
     segments, covered = _dense_segments(capacity, per)
     for start, size in segments:
         if start == 0:
@@ -606,17 +606,11 @@ def _rasterize(
             zbuf = jax.lax.cond(
                 total > start, functools.partial(dense, base=start, size=size), lambda zb: zb, zbuf
             )
-
-    # Blocks past those (a pose stretched far beyond the rest, a huge output): chunks of a
-    # loop, their owners found by binary search.
-    chunk = max(1, _CHUNK_PIXELS // (tile * tile))
-    lane = jnp.arange(chunk, dtype=jnp.int32)
+    step = min(max(-(-capacity // 4), _CHUNK_PIXELS // (tile * tile), 1), per)
 
     def body(carry):
         base, zb = carry
-        k = base + lane
-        t = jnp.clip(jnp.searchsorted(ends, k, side="right"), 0, m - 1).astype(jnp.int32)
-        return base + chunk, draw(zb, k, t)
+        return base + step, dense(zb, base, step)
 
     _, zbuf = jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(covered), zbuf))
     return zbuf

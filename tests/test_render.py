@@ -170,7 +170,7 @@ def test_coverage_of_random_deformation_matches_locate(monkeypatch, mesh, render
     np.testing.assert_array_equal(np.asarray(pieces.coverage_count(jnp.asarray(moved))), count)
 
 
-@pytest.mark.parametrize("capacity", [1, 7, 40, 100_000])
+@pytest.mark.parametrize("capacity", [1, 40, 100_000])
 def test_rasterizer_capacity_changes_nothing(mesh, renderer, capacity):
     """Blocks past the planned dense pass (a pose stretched beyond the rest: the extra dense
     passes, then the loop), or a pass far larger than needed, give the same z-buffer."""

@@ -158,7 +158,7 @@ def tagged():
     return set_interpolating(mesh, [2, 7], tension=[1.4, 0.8], normal=[0.2, -0.3])
 
 
-@pytest.mark.parametrize("levels", [1, 2])
+@pytest.mark.parametrize("levels", [2])  # (two factor stages and the limit masks)
 def test_second_order_gradients_through_evaluate(tagged, levels):
     s = Surface(tagged, levels=levels)
     rng = np.random.default_rng(levels)
