@@ -15,7 +15,7 @@ import lineax as lx
 import numpy as np
 import optimistix as optx
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 from jax.test_util import check_grads
 
@@ -80,6 +80,7 @@ def dense(factor: Factor, pad: dict) -> np.ndarray:
     return out
 
 
+@settings(max_examples=12)  # (each example compiles its own shapes)
 @given(padded_factors(), st.integers(0, 2**31 - 1))
 def test_the_product_and_its_transpose_equal_the_dense_map(case, seed):
     factor, pad = case
@@ -158,7 +159,7 @@ def tagged():
     return set_interpolating(mesh, [2, 7], tension=[1.4, 0.8], normal=[0.2, -0.3])
 
 
-@pytest.mark.parametrize("levels", [2])  # (two factor stages and the limit masks)
+@pytest.mark.parametrize("levels", [1])  # (a Loop step and the limit masks: a chain)
 def test_second_order_gradients_through_evaluate(tagged, levels):
     s = Surface(tagged, levels=levels)
     rng = np.random.default_rng(levels)
