@@ -50,6 +50,12 @@ quarter of it in a ``lax.while_loop``, so a triangle of any size is drawn; the k
 scatter-maxed into an int32 z-buffer. Shading (texture coordinates, bilinear sampling, compositing) runs on
 bands of rows for large outputs. Under ``jax.vmap`` (a batch of poses) the z-buffer is built
 pose by pose (a ``lax.map``: batched scatters are slower on CPU) and the shading is batched.
+
+**Diverged poses.** A pose whose triangles need more than about ``2**31`` pixel blocks (block
+numbers are int32; only a diverged pose, triangles spread over the whole output, gets there)
+renders as NaN everywhere and counts coverage -1 everywhere, at once, instead of running for
+hours (writing such a frame to a film is refused, :mod:`diffffd._io.film`). It is a value, not
+a runtime error check: those (``equinox.error_if``) made the render's compile three times longer.
 """
 
 from __future__ import annotations
@@ -89,6 +95,9 @@ _DENSE_PASSES = 8
 _SHADE_SAMPLES = 1 << 20
 # The largest output Renderer.build accepts (8192 x 8192); larger is taken for a mistake.
 _MAX_OUTPUT_PIXELS = 1 << 26
+# More pixel blocks than this in one pose (int32 block numbers) is a diverged pose: the render
+# is NaN, the coverage -1 (an equinox error_if here tripled the render's compile time).
+_MAX_BLOCKS = 2.0**31 - 2.0**24
 
 
 def _edge_topology(
@@ -547,15 +556,10 @@ def _rasterize(
     # The further blocks of all triangles in one flat list: triangle t owns [start_t, end_t)
     # of it, its blocks 1, 2, ... (block 0 is drawn above).
     blocks = jnp.where(bw > 0, ntx * nty - 1, 0)
-    too_many = jnp.sum(blocks.astype(jnp.float32)) > 2.0**31 - 2.0**24
+    too_many = jnp.sum(blocks.astype(jnp.float32)) > _MAX_BLOCKS
     # (An associative scan: XLA's CPU cumsum is several times slower.)
     ends = jax.lax.associative_scan(jnp.add, blocks)
-    total = eqx.error_if(
-        ends[-1],
-        too_many,
-        "render: the deformed mesh covers more than 2**31 pixel blocks; "
-        "the positions are probably diverged.",
-    )
+    total = jnp.where(too_many, 0, ends[-1])  # (then no further blocks: marked -1 below)
     starts = ends - blocks
 
     def draw(zb, k, t):
@@ -613,7 +617,7 @@ def _rasterize(
         return base + step, dense(zb, base, step)
 
     _, zbuf = jax.lax.while_loop(lambda c: c[0] < total, body, (jnp.int32(covered), zbuf))
-    return zbuf
+    return jnp.where(too_many, -1, zbuf)
 
 
 def _take(x, index):
@@ -645,6 +649,11 @@ def _texture_maps(r: Renderer, positions: Array, dtype) -> tuple[Array, ...]:
     return p[:, 0, 0], p[:, 0, 1], uv[:, 0, 0], uv[:, 0, 1], j00, j01, j10, j11
 
 
+def _nan_if(flag: Array, x: Array) -> Array:
+    """``x``, or NaN everywhere where the scalar ``flag`` is set (fused into ``x``'s pass)."""
+    return jnp.where(flag, jnp.asarray(jnp.nan, x.dtype), x)
+
+
 def _premultiplied(image: Array) -> Array:
     """``(..., C)`` image with straight alpha last -> premultiplied."""
     alpha = image[..., -1:]
@@ -666,6 +675,7 @@ def _render(r: Renderer, positions: Array, image: Array, background: Array, k: i
     hs, ws = h * k, w * k
     pos_k = positions * k + (k - 1) / 2.0 if k > 1 else positions
     zbuf = _zbuffer(hs, ws, *_plan(r, k), False)(r, jax.lax.stop_gradient(pos_k))
+    diverged = zbuf[0] < 0
     # One row of the eight texture-map values per z-buffer key (row 0: no triangle; any
     # finite row, masked below), so a pixel gathers one contiguous row instead of a triangle
     # index and then eight scattered values.
@@ -691,7 +701,8 @@ def _render(r: Renderer, positions: Array, image: Array, background: Array, k: i
             )
         else:
             bg_, bg_pre_ = bg, bg_pre
-        row = table.at[z].get(mode="promise_in_bounds")  # keys are 0..M by construction
+        # Keys are 0..M by construction (-1 everywhere: a diverged pose, drawn as NaN).
+        row = table.at[jnp.maximum(z, 0)].get(mode="promise_in_bounds")
         ax_, ay_, u0, v0, j00, j01, j10, j11 = (row[:, i] for i in range(8))
         pix = jnp.arange(z.shape[0], dtype=jnp.int32)
         dx = (pix % ws).astype(dtype) - ax_
@@ -705,7 +716,7 @@ def _render(r: Renderer, positions: Array, image: Array, background: Array, k: i
         mask = (z > 0) & valid
         if not has_alpha and k == 1:  # opaque texture, one sample: alpha is the coverage
             flat_bg = bg_.reshape(-1, c) if bg_image else bg_
-            return jnp.where(mask[:, None], value, flat_bg).reshape(rows, w, c)
+            return _nan_if(diverged, jnp.where(mask[:, None], value, flat_bg).reshape(rows, w, c))
         cover = mask.astype(dtype)[:, None]
         pre = (value * cover).reshape(rows // k, k, w, k, c).mean(axis=(1, 3))
         if has_alpha:
@@ -713,9 +724,9 @@ def _render(r: Renderer, positions: Array, image: Array, background: Array, k: i
             a = out[..., -1:]
             ok = a > 0
             colour = jnp.where(ok, out[..., :-1] / jnp.where(ok, a, 1.0), 0.0)
-            return jnp.concatenate([colour, a], axis=-1)
+            return _nan_if(diverged, jnp.concatenate([colour, a], axis=-1))
         alpha = cover.reshape(rows // k, k, w, k, 1).mean(axis=(1, 3))
-        return pre + (1.0 - alpha) * bg_
+        return _nan_if(diverged, pre + (1.0 - alpha) * bg_)
 
     # Shade in bands of output rows so that large outputs keep small temporaries.
     if bands == 1:

@@ -201,6 +201,25 @@ def test_large_triangles_use_extra_blocks():
     np.testing.assert_allclose(out[expected], np.asarray(img)[expected], atol=1e-9)
 
 
+def test_a_diverged_pose_renders_nan_and_is_refused_as_a_frame(monkeypatch):
+    """Past the block budget (lowered here; int32 block numbers in use) the render is NaN
+    and the coverage -1 everywhere, a film refuses the frame; a pose within it is drawn."""
+    from diffffd._io.film import _to_uint8
+
+    monkeypatch.setattr(render_module, "_MAX_BLOCKS", 200.0)
+    rest = np.array([[-5.0, -3.0], [70.0, 2.0], [10.0, 60.0], [66.0, 62.0]])
+    tri = np.array([[0, 1, 2], [1, 3, 2]])
+    img = jnp.asarray(smooth_image(64, 64))
+    r = Renderer.build(rest, tri, shape=(61, 67), tile=2)  # a new shape: compiled afresh
+    out = np.asarray(r(jnp.asarray(rest), img))  # ~1000 blocks per triangle
+    assert np.isnan(out).all()
+    assert (np.asarray(r.coverage_count(jnp.asarray(rest))) == -1).all()
+    with pytest.raises(ImageError, match="NaN"):
+        _to_uint8(out)
+    small = np.asarray(r(jnp.asarray(0.2 * rest + 20.0), img))  # ~60 blocks
+    assert np.isfinite(small).all() and (small > 0).any()
+
+
 # --- layers, folds -----------------------------------------------------------------------------
 
 
