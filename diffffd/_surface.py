@@ -355,6 +355,43 @@ def _eager(method):
     return wrapper
 
 
+def _morton(pos: np.ndarray) -> np.ndarray:
+    """Z-order keys of 2-D positions (16 bits a coordinate over their bounding box)."""
+    lo, hi = pos.min(axis=0), pos.max(axis=0)
+    q = ((pos - lo) / np.maximum(hi - lo, 1e-12) * 65535).astype(np.uint64)
+    key = np.zeros(pos.shape[0], dtype=np.uint64)
+    for b in range(16):
+        for j in range(2):
+            key |= ((q[:, j] >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + j)
+    return key
+
+
+def _locality_order(factor: Factor, pos: np.ndarray):
+    """``factor`` with the rows of each block sorted by the Z-order of their rest positions
+    ``pos`` (the factor's output rows), and per block the new row of each old row.
+
+    The level-by-level numbering (old vertices, then edge points, recursively) puts mesh
+    neighbours far apart; the transposed tables of a level gather the cotangent of the next,
+    larger level at those rows, so the VJP of a deep surface spent most of its time waiting
+    for memory. :meth:`Surface._padded_map` sorts the intermediate levels this way (the order
+    is internal: the finest level, the public one, is not reordered), which made the jitted
+    VJP 6-25 % faster at 1 024 and 10 000 control points, levels 3-4 (``bench_surface.py``
+    sizes, old and new in one process); the forward products stay bitwise the same (each row
+    keeps its entries, in order)."""
+    cols, weights, inv = [], [], []
+    first = 0
+    for c, w in zip(factor.cols, factor.weights, strict=True):
+        r = c.shape[1]
+        order = np.argsort(_morton(pos[first : first + r]), kind="stable")
+        cols.append(c[:, order])
+        weights.append(w[:, order])
+        where = np.empty(r, dtype=np.int64)
+        where[order] = np.arange(r)
+        inv.append(where)
+        first += r
+    return Factor(tuple(cols), tuple(weights), factor.n_in), inv
+
+
 def _pad_rows(x, rows: int, fill: float):
     """``x`` with rows of ``fill`` appended up to ``rows`` (host copy for concrete arrays, so
     no per-shape eager XLA op is compiled; traced ops under a transformation)."""
@@ -757,8 +794,18 @@ class Surface:
         )
         n_in = n_b + 2 * nb_b + ns_b
         stages = []
+        # Levels 1 .. L-1 (the inputs of the last two stages stay in the public order: the
+        # limit stage maps each finest vertex from its own neighbourhood, which a reordered
+        # level L would scatter) are reordered for locality (_locality_order).
+        n_sorted = len(factors) - 2
+        pos = self.extended_points_numpy() if n_sorted > 0 else None
         for i, f in enumerate(factors):
             f_rows = [next(padded_rows) for _ in f.cols]
+            last = i == len(factors) - 1
+            reorder = i < n_sorted
+            if reorder:
+                pos = f.apply(pos)  # rest positions of this level, in the factor's order
+                f, new_rows = _locality_order(f, pos)
             widths = [next(padded_heads)] + [c.shape[0] for c in f.cols[1:]]
             stages.append(
                 factor_arrays(
@@ -770,7 +817,7 @@ class Surface:
                         n_in=n_in,
                         # The last stage's blocks, written one after the other over the
                         # padding before them (a chain of dynamic_update_slice).
-                        assemble=i == len(factors) - 1,
+                        assemble=last,
                         t_rest=next(padded_rests),
                         t_width=next(padded_widths),
                     ),
@@ -779,7 +826,10 @@ class Surface:
             # Where each output row of this stage sits in its padded output.
             starts = np.cumsum([0] + f_rows[:-1])
             where = np.concatenate(
-                [s0 + np.arange(c.shape[1]) for s0, c in zip(starts, f.cols, strict=True)]
+                [
+                    s0 + (new_rows[b] if reorder else np.arange(c.shape[1]))
+                    for b, (s0, c) in enumerate(zip(starts, f.cols, strict=True))
+                ]
             )
             n_in = int(sum(f_rows))
         sm = SurfaceMap(tuple(stages), gh)
