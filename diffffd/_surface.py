@@ -371,13 +371,17 @@ def _locality_order(factor: Factor, pos: np.ndarray):
     ``pos`` (the factor's output rows), and per block the new row of each old row.
 
     The level-by-level numbering (old vertices, then edge points, recursively) puts mesh
-    neighbours far apart; the transposed tables of a level gather the cotangent of the next,
-    larger level at those rows, so the VJP of a deep surface spent most of its time waiting
-    for memory. :meth:`Surface._padded_map` sorts the intermediate levels this way (the order
-    is internal: the finest level, the public one, is not reordered), which made the jitted
-    VJP 6-25 % faster at 1 024 and 10 000 control points, levels 3-4 (``bench_surface.py``
-    sizes, old and new in one process); the forward products stay bitwise the same (each row
-    keeps its entries, in order)."""
+    neighbours far apart, and the transposed tables of a level gather the cotangent of the
+    next, four times larger level at those rows: at 10 000 control points, level 4, the
+    transposed product of level 3 -> 4 took 35 ms against 12 ms for its forward product on
+    as many table cells. :meth:`Surface._padded_map` sorts the intermediate levels this way
+    (internal rows: the finest level, the public one, keeps its order). Old and new order in
+    one process, interleaved (``bench_surface.py`` sizes, four runs): the jitted VJP 3-10 %
+    faster at 10 000 control points level 4, 0-22 % at level 3, 3-31 % at 1 024 points
+    levels 3-4 (level 4: neutral in one of two runs), unchanged within noise at 100 points.
+    Sorting level ``L-1`` too was slower, and level ``L`` (read out of order by the limit
+    stage) made the forward 1.5x slower. The forward products stay bitwise the same (each
+    row keeps its entries, in order)."""
     cols, weights, inv = [], [], []
     first = 0
     for c, w in zip(factor.cols, factor.weights, strict=True):
