@@ -161,7 +161,11 @@ def _solve(y0, problem: _Problem, max_steps: int, cg_steps: int):
         return 0.5 * sum(jnp.sum(r**2) for r in _residuals(y, problem))
 
     sol = optx.least_squares(fn, solver, y0, problem, max_steps=max_steps, throw=False)
-    return sol.value, sol.result, sol.stats["num_steps"], cost(y0), cost(sol.value)
+    # Both costs in one (vmapped) trace of the frame: each trace is another copy of the
+    # renders in the compiled program.
+    ends = jax.tree.map(lambda a, b: jnp.stack([a, b]), y0, sol.value)
+    c0, c1 = jax.vmap(cost)(ends)
+    return sol.value, sol.result, sol.stats["num_steps"], c0, c1
 
 
 def _target(target: Any, puppet: Puppet, background: Any) -> tuple[np.ndarray, bool, np.ndarray]:
