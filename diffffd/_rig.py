@@ -623,37 +623,56 @@ def _straight(out: jax.Array) -> jax.Array:
     return jnp.concatenate([colour, a], axis=-1)
 
 
-def _composite_windows(pre, view, order, background) -> jax.Array:
+# The side of the blocks the composite steps over, in pixels (measured on the puppet of
+# experiments/bench_puppet.py: 16 and 64 are no faster).
+_COMPOSITE_TILE = 32
+
+
+def _composite_windows(pre, view, order, background, tile: int = _COMPOSITE_TILE) -> jax.Array:
     """:func:`composite` of premultiplied window layers ``pre`` (see :func:`_drawn`): each
-    step of the draw order composites its part "over" inside its own window only (a switch
-    over the groups of window shapes)."""
+    step of the draw order composites its part "over" inside its own window only.
+
+    Every window is cut into ``tile x tile`` blocks (the last ones padded with transparency,
+    which "over" leaves exactly as it is: ``0 + (1 - 0) acc``), and a step composites its
+    part's blocks one after the other. Every update has the one block shape, so the canvas
+    (padded by a block, cut at the end) is updated in place: no branch over window shapes
+    (which copied the whole canvas in and out of the branch at every step)."""
+    t = tile
     h, w = view.shape
     dtype = pre[0][1].dtype
     bg = jnp.concatenate([background[:3] * background[3:], background[3:]]).astype(dtype)
-    out = jnp.broadcast_to(bg, (h, w, 4))
+    out = jnp.broadcast_to(bg, (h + t, w + t, 4))
+    blocks, first, across, count = [], [], [], []
+    for _, stack in pre:
+        n, hs, ws, _ = stack.shape
+        ny, nx = -(-hs // t), -(-ws // t)
+        padded = jnp.pad(stack, ((0, 0), (0, ny * t - hs), (0, nx * t - ws), (0, 0)))
+        padded = padded.reshape(n, ny, t, nx, t, 4).transpose(0, 1, 3, 2, 4, 5)
+        for _ in range(n):  # per slot: its first block, blocks per row, blocks
+            first.append(sum(count))
+            across.append(nx)
+            count.append(ny * nx)
+        blocks.append(padded.reshape(n * ny * nx, t, t, 4))
+    blocks = jnp.concatenate(blocks)
+    first, across, count = (jnp.asarray(np.asarray(v, np.int32)) for v in (first, across, count))
     origins = view.origins
     zero = jnp.zeros((), origins.dtype)
-    group_of = _group_of(pre)
 
-    def over_in(start, stack):
-        _, hs, ws, _ = stack.shape
+    def step(j, acc):
+        i = order[j]
+        s = view.part_slot[i]
+        b0, nx = first[s], across[s]
 
-        def branch(acc, i):
-            at = (origins[i, 1], origins[i, 0], zero)
-            src = stack[view.part_slot[i] - start]
-            win = jax.lax.dynamic_slice(acc, at, (hs, ws, 4))
+        def block(m, acc):
+            src = jax.lax.dynamic_index_in_dim(blocks, b0 + m, keepdims=False)
+            at = (origins[i, 1] + (m // nx) * t, origins[i, 0] + (m % nx) * t, zero)
+            win = jax.lax.dynamic_slice(acc, at, (t, t, 4))
             return jax.lax.dynamic_update_slice(acc, src + (1.0 - src[..., 3:]) * win, at)
 
-        return branch
+        return jax.lax.fori_loop(0, count[s], block, acc)
 
-    branches = [over_in(*g) for g in pre]
-
-    def over(j, acc):
-        i = order[j]
-        return jax.lax.switch(group_of[view.part_slot[i]], branches, acc, i)
-
-    out = jax.lax.fori_loop(0, order.shape[0], over, out)
-    return _straight(out)
+    out = jax.lax.fori_loop(0, order.shape[0], step, out)
+    return _straight(out[:h, :w])
 
 
 # -- the compiled steps: one per part's size buckets, one composite per stack of windows ------
