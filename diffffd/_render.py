@@ -55,7 +55,9 @@ pose by pose (a ``lax.map``: batched scatters are slower on CPU) and the shading
 numbers are int32; only a diverged pose, triangles spread over the whole output, gets there)
 renders as NaN everywhere and counts coverage -1 everywhere, at once, instead of running for
 hours (writing such a frame to a film is refused, :mod:`diffffd._io.film`). It is a value, not
-a runtime error check: those (``equinox.error_if``) made the render's compile three times longer.
+a runtime error check: ``equinox.error_if`` calls back into Python, and a program with a
+callback gets a new persistent-cache key in every process (:mod:`diffffd._cache`), so every
+process compiled its renders again.
 """
 
 from __future__ import annotations
@@ -96,7 +98,7 @@ _SHADE_SAMPLES = 1 << 20
 # The largest output Renderer.build accepts (8192 x 8192); larger is taken for a mistake.
 _MAX_OUTPUT_PIXELS = 1 << 26
 # More pixel blocks than this in one pose (int32 block numbers) is a diverged pose: the render
-# is NaN, the coverage -1 (an equinox error_if here tripled the render's compile time).
+# is NaN, the coverage -1 (no equinox error_if: its callback kept renders out of the cache).
 _MAX_BLOCKS = 2.0**31 - 2.0**24
 
 
