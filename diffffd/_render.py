@@ -380,7 +380,8 @@ class Renderer(eqx.Module):
 
     def coverage_count(self, positions: Real[ArrayLike, "N 2"] | ArrayInput) -> Int[Array, "H W"]:
         """How many deformed triangles cover each pixel centre ``(H, W)`` (int32), by the fill
-        rule of the renderer (a diagnostic: 1 everywhere inside a mesh without overlaps)."""
+        rule of the renderer (a diagnostic: 1 everywhere inside a mesh without overlaps; -1
+        everywhere for a diverged pose, see the module docstring)."""
         positions = jnp.asarray(positions)
         _check_positions(self, positions)
         h, w = self.shape

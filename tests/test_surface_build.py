@@ -110,7 +110,7 @@ def test_every_vertex_of_a_jittered_grid_can_be_tagged(seed, amount):
             continue
         assert set(s.rest_folds) <= own
         _exact(s, pose, [v])
-    if refused:
+    if refused:  # (tagging every vertex would meet the same refusal)
         return
     every = list(range(mesh.n_points))
     s = Surface(_tagged(mesh, every), levels=2)
