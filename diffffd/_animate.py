@@ -51,7 +51,7 @@ from diffffd._checks import UNIT_TOLERANCE, checked_unit_range
 from diffffd._deprecate import settings_keywords
 from diffffd._errors import DiffffdError, FoldWarning, ImageError, KeyframeError
 from diffffd._keyframes import MAX_FRAMES, PoseBatch, check_frame_count, frame_times
-from diffffd._render import Renderer
+from diffffd._render import Renderer, render_unchecked
 from diffffd._scene import Scene, keyframes_from_scene, playback_times, scene_pose
 from diffffd._surface import Surface, SurfaceMap, evaluate_map
 from diffffd._typing import ArrayInput
@@ -262,7 +262,11 @@ class FrameProgram(eqx.Module):
 def _frames_of(program, image, points, tension, normal, background, antialias, vmap):
     def one(p, t, a):
         positions = evaluate_map(program.surface_map, p, t, a)
-        return program.renderer(positions, image, background=background, antialias=antialias)
+        # (Unchecked: the image and poses were checked on the host; a traced check would
+        # keep the film's program out of the persistent cache.)
+        return render_unchecked(
+            program.renderer, positions, image, background=background, antialias=antialias
+        )
 
     if vmap:
         return jax.vmap(one)(points, tension, normal)

@@ -746,6 +746,20 @@ def _render(r: Renderer, positions: Array, image: Array, background: Array, k: i
 _render_jit = jax.jit(_render, static_argnames=("k",))
 
 
+def render_unchecked(
+    renderer: Renderer, positions: Array, image: Array, *, background=None, antialias=False
+) -> Array:
+    """``renderer(positions, image, ...)`` without its value checks, for compiled callers
+    (films, puppets) whose inputs were checked on the host: on traced values a check is an
+    ``equinox.error_if``, whose Python callback keeps the whole program out of JAX's
+    persistent cache (a new key in every process). Shapes are still checked."""
+    image = jnp.asarray(image)
+    _check_image(image)
+    c = 1 if image.ndim == 2 else image.shape[2]
+    bg = _background(background, c, image.dtype, renderer.shape)
+    return _render(renderer, jnp.asarray(positions), image, bg, _samples(antialias))
+
+
 @jax.jit
 def _count_jit(r: Renderer, positions: Array) -> Array:
     h, w = r.shape

@@ -50,7 +50,7 @@ import numpy as np
 from diffffd._errors import DiffffdError, ImageError
 from diffffd._locate import locate_points
 from diffffd._puppet import Puppet, part_poses, puppet_times
-from diffffd._render import Renderer, _samples, shared_plan
+from diffffd._render import Renderer, _samples, render_unchecked, shared_plan
 from diffffd._scene import Playback
 from diffffd._stencil import shared_buckets, size_bucket
 from diffffd._surface import Surface, SurfaceMap, _evaluate_jit, _pad_rows, evaluate_map
@@ -481,13 +481,13 @@ class PuppetProgram(eqx.Module):
 def _shifted_render(renderer, x, image, origin, antialias):
     """``renderer`` of finest positions ``x`` (canvas pixels) in its window at ``origin``."""
     if isinstance(x, jax.core.Tracer):
-        return renderer(x - origin.astype(x.dtype), image, antialias=antialias)
+        return render_unchecked(renderer, x - origin.astype(x.dtype), image, antialias=antialias)
     return _shifted_render_jit(renderer, x, image, origin, _samples(antialias))
 
 
 @functools.partial(jax.jit, static_argnames=("k",))
 def _shifted_render_jit(renderer, x, image, origin, k):
-    return renderer(x - origin.astype(x.dtype), image, antialias=k)
+    return render_unchecked(renderer, x - origin.astype(x.dtype), image, antialias=k)
 
 
 def _fit_to(s: jax.Array, stack: tuple[int, int]) -> jax.Array:
@@ -774,7 +774,7 @@ def _place_batch(binding, parent_fine, points, rest):
 @functools.partial(jax.jit, static_argnames=("k",))
 def _render_batch(renderer, x, image, origin, k):
     def one(xx):
-        return renderer(xx - origin.astype(xx.dtype), image, antialias=k)
+        return render_unchecked(renderer, xx - origin.astype(xx.dtype), image, antialias=k)
 
     return jax.lax.map(one, x)
 

@@ -840,3 +840,20 @@ def test_gif_ordered_dither_bands_less_and_keeps_still_frames_still(tmp_path):
     assert FilmOptions().dither == "ordered" and FilmOptions(dither=True).dither is True
     with pytest.raises(DiffffdError, match="`dither` must be 'ordered', True or False"):
         FilmOptions(dither="fs")
+
+
+def test_the_film_program_has_no_python_callbacks():
+    """A film's compiled batch (evaluate + render) calls nothing back in Python: a callback
+    (a traced ``equinox.error_if`` check) gives the program a new persistent-cache key in
+    every process, so every ``diffffd animate`` would compile it again."""
+    from diffffd._animate import FrameProgram, _Plan, _render_batch
+
+    pts = np.array([[1.0, 1.0], [14.0, 1.0], [14.0, 14.0], [1.0, 14.0], [7.5, 7.5]])
+    mesh = ControlMesh(pts, [[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
+    program = FrameProgram.build(Surface(mesh, levels=1), shape=(16, 16))
+    batch = (np.stack([pts, pts + 1]), np.ones((2, 0)), np.zeros((2, 0)))
+    text = _render_batch.lower(
+        program, np.zeros((16, 16, 3)), *batch, np.zeros(3), plan=_Plan(1, False)
+    ).as_text()
+    assert "render" in text.lower() or "scatter" in text  # (the program is there)
+    assert "callback" not in text.lower()
