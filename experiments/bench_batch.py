@@ -1,15 +1,18 @@
 """Benchmark: batch throughput (items per second) of a plain loop versus 1 and 2 Dask workers.
 
     python experiments/bench_batch.py [--pairs 16] [--size 128] [--scenes 8] [--workers 1 2]
-        [--repeats 1] [--jobs fit animate] [--name bench_batch]
+        [--repeats 1] [--jobs fit register animate] [--name bench_batch]
 
-Two jobs, each on the same items in every configuration:
+Three jobs, each on the same items in every configuration:
 
 - **fit**: ``--pairs`` registrations of ``--size``² pictures (scikit-image's ``camera`` and
   ``coins`` photos, shifted, under different smooth synthetic warps of up to 3 px), one shared
   control mesh (``diffffd.mesh_from_image`` of the whole picture, about 200 points), the
   defaults of ``diffffd fit`` (LM, 3 pyramid levels); each item writes the fitted scene, the
   warped picture and the difference, as ``diffffd fit`` does.
+- **register**: the same ``--pairs`` pairs without a mesh: rows of ``diffffd fit --batch``
+  with no mesh column, so each item is a :func:`diffffd.register` with its defaults (the mesh
+  made from the pictures, host solvers, no JAX import), writing its files alike.
 - **animate**: ``--scenes`` films (GIF, 12 frames at 12 fps) of scenes on that mesh with three
   keyed poses each.
 
@@ -34,7 +37,8 @@ kept in ``metrics.json`` as ``JOB-warmup`` (a cold first run: what a first batch
 Configurations are interleaved (loop, loop-x2, dask-1, dask-2, loop, ...) ``--repeats`` times and the
 median is kept. The load average is recorded before and after each run: the machine is shared,
 and other processes on its cores depress the ratios (what a second worker can win depends on a
-free core). Goal (issue 24): 2 workers >= 1.7x the loop's items per second (fit).
+free core). Goal (issue 24): 2 workers >= 1.7x the loop's items per second (batch
+registration: the fit and register jobs).
 
 Writes ``config.json`` and ``metrics.json`` under ``experiments/results/<name>/`` and prints a
 table.
@@ -89,12 +93,15 @@ def make_data(folder: Path, *, pairs: int, size: int, scenes: int) -> dict:
     mesh, _ = diffffd.mesh_from_image(np.ones(photos[0].shape[:2], bool), n_points=200, levels=3)
     diffffd.save_mesh(folder / "mesh.json", mesh)
     fit_lines = ["source,target,mesh,output"]
+    register_lines = ["source,target,output"]
     for i in range(pairs):
         src = photos[i % 2]
         diffffd.write_image(folder / f"src{i:03d}.png", src)
         diffffd.write_image(folder / f"tgt{i:03d}.png", _warped(src, rng))
         fit_lines.append(f"src{i:03d}.png,tgt{i:03d}.png,mesh.json,out/fit{i:03d}.json")
+        register_lines.append(f"src{i:03d}.png,tgt{i:03d}.png,out/register{i:03d}.json")
     (folder / "pairs.csv").write_text("\n".join(fit_lines) + "\n")
+    (folder / "registrations.csv").write_text("\n".join(register_lines) + "\n")
     film_lines = ["scene,output"]
     for i in range(scenes):
         d = rng.normal(0, 2.0, (3, mesh.n_points, 2))
@@ -116,6 +123,9 @@ def make_data(folder: Path, *, pairs: int, size: int, scenes: int) -> dict:
 # --- a child process: one configuration ---------------------------------------------------------
 
 
+_CSV = {"fit": "pairs.csv", "register": "registrations.csv", "animate": "scenes.csv"}
+
+
 def child(args) -> dict:
     from diffffd._commands.batch import (
         AnimateSettings,
@@ -129,11 +139,11 @@ def child(args) -> dict:
     )
     from diffffd._commands.fit import FitSettings
 
-    csv = Path(args.data) / ("pairs.csv" if args.job == "fit" else "scenes.csv")
+    csv = Path(args.data) / _CSV[args.job]
     t0 = time.perf_counter()
     if args.workers == 0:  # the plain loop (over every --child-parts-th row from --child-part)
         k, parts = args.child_part, args.child_parts
-        if args.job == "fit":
+        if args.job in ("fit", "register"):
             outs = [fit_row(row, FitSettings()) for row in read_fit_rows(csv)[k::parts]]
         else:
             outs = [animate_row(row, AnimateSettings()) for row in read_film_rows(csv)[k::parts]]
@@ -142,7 +152,7 @@ def child(args) -> dict:
         workers = sorted({o["worker"] for o in outs})
     else:
         batch = BatchSettings(workers=args.workers, resume=False, progress=False, results=None)
-        run = batch_fit if args.job == "fit" else batch_animate
+        run = batch_animate if args.job == "animate" else batch_fit
         report = run(csv, batch=batch)
         seconds = [i.seconds for i in report.items]
         failed = [i.message for i in report.items if i.status == "failed"]
@@ -190,7 +200,7 @@ def main(argv=None) -> dict:
     p.add_argument("--scenes", type=int, default=8)
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2])
     p.add_argument("--repeats", type=int, default=1)
-    p.add_argument("--jobs", nargs="+", choices=("fit", "animate"), default=["fit", "animate"])
+    p.add_argument("--jobs", nargs="+", choices=tuple(_CSV), default=["fit", "register", "animate"])
     p.add_argument("--name", default="bench_batch")
     p.add_argument(
         "--warmup",
@@ -204,7 +214,7 @@ def main(argv=None) -> dict:
         default=None,
         help="XLA_FLAGS of every configuration (e.g. --xla_cpu_multi_thread_eigen=false)",
     )
-    p.add_argument("--child", choices=("fit", "animate"), default=None, help=argparse.SUPPRESS)
+    p.add_argument("--child", choices=tuple(_CSV), default=None, help=argparse.SUPPRESS)
     p.add_argument("--child-workers", type=int, default=0, help=argparse.SUPPRESS)
     p.add_argument("--data", default=None, help=argparse.SUPPRESS)
     p.add_argument("--child-part", type=int, default=0, help=argparse.SUPPRESS)
@@ -245,7 +255,7 @@ def main(argv=None) -> dict:
 def summarise(runs: dict, args) -> dict:
     metrics: dict = {"jobs": {}}
     for job, by_workers in runs.items():
-        n = args.pairs if job.startswith("fit") else args.scenes
+        n = args.scenes if job.startswith("animate") else args.pairs
         rows = {}
         for w, rs in by_workers.items():
             work = float(np.median([r["work_s"] for r in rs]))
@@ -268,9 +278,12 @@ def summarise(runs: dict, args) -> dict:
             row["ratio_vs_loop"] = row["items_per_s"] / loop["items_per_s"]
             row["ratio_vs_loop_process"] = row["items_per_s_process"] / loop["items_per_s_process"]
         metrics["jobs"][job] = rows
-    fit = metrics["jobs"].get("fit", {})
-    if "dask-2" in fit:
-        metrics["goal_2_workers_1.7x_loop"] = bool(fit["dask-2"]["ratio_vs_loop"] >= 1.7)
+    for job in ("fit", "register"):
+        rows = metrics["jobs"].get(job, {})
+        if "dask-2" in rows:
+            metrics[f"goal_{job}_2_workers_1.7x_loop"] = bool(
+                rows["dask-2"]["ratio_vs_loop"] >= 1.7
+            )
     return metrics
 
 
@@ -286,8 +299,10 @@ def print_table(metrics: dict) -> None:
                 f"{r['items_per_s_process']:18.3f} {r['ratio_vs_loop_process']:6.2f} "
                 f"{r['median_item_s']:13.2f}  {r['load_before']} -> {r['load_after']}"
             )
-    if "goal_2_workers_1.7x_loop" in metrics:
-        print(f"goal (fit, 2 workers >= 1.7x loop): {metrics['goal_2_workers_1.7x_loop']}")
+    for job in ("fit", "register"):
+        if f"goal_{job}_2_workers_1.7x_loop" in metrics:
+            met = metrics[f"goal_{job}_2_workers_1.7x_loop"]
+            print(f"goal ({job}, 2 workers >= 1.7x loop): {met}")
 
 
 if __name__ == "__main__":
