@@ -76,36 +76,39 @@ def _exact(surface, pose, tags):
         np.testing.assert_allclose(out[tags], pose[tags], atol=1e-10)
 
 
-def _largest_angles(mesh) -> np.ndarray:
-    """The largest interior angle (degrees) of every control triangle."""
-    p = np.asarray(mesh.points)[np.asarray(mesh.triangles)]  # (M, 3, 2)
-    worst = np.zeros(len(p))
+def _widest_angle_at(mesh) -> np.ndarray:
+    """Per control vertex, the widest interior angle (degrees) at it in its triangles."""
+    tri = np.asarray(mesh.triangles)
+    p = np.asarray(mesh.points)[tri]  # (M, 3, 2)
+    widest = np.zeros(mesh.n_points)
     for i in range(3):
         u, w = p[:, (i + 1) % 3] - p[:, i], p[:, (i + 2) % 3] - p[:, i]
         cos = np.sum(u * w, 1) / (np.linalg.norm(u, axis=1) * np.linalg.norm(w, axis=1))
-        worst = np.maximum(worst, np.degrees(np.arccos(np.clip(cos, -1, 1))))
-    return worst
+        np.maximum.at(widest, tri[:, i], np.degrees(np.arccos(np.clip(cos, -1, 1))))
+    return widest
 
 
 @settings(max_examples=6)
 @given(st.integers(0, 10**6), st.floats(0.0, 0.3))
 @example(seed=227379, amount=0.296875)  # vertex 15 is the 164-degree apex of a sliver
+@example(seed=9797, amount=0.296875)  # vertex 25: 162 degrees, the fold in the next triangle
 def test_every_vertex_of_a_jittered_grid_can_be_tagged(seed, amount):
-    """Every vertex can be tagged (exact, no new folds), except the apex of a sliver (a
-    control triangle with an angle over 150 degrees, which Hypothesis finds at the largest
-    jitters): that one is refused by a GhostError naming it and the sliver."""
+    """Every vertex can be tagged (exact, no new folds), except the apex of a sliver (an
+    angle over 150 degrees at it in one of its control triangles, which Hypothesis finds at
+    the largest jitters): that one is refused by a GhostError naming it and a triangle of its
+    own (the one its ghosts fold, which need not be the sliver)."""
     mesh = _jittered(seed, amount)
     assume(mesh is not None)
     own = set(Surface(mesh, levels=2).rest_folds)
     pose = mesh.points + np.random.default_rng(seed).normal(scale=2.0, size=mesh.points.shape)
-    largest = _largest_angles(mesh)
+    widest = _widest_angle_at(mesh)
     refused = []
     for v in range(mesh.n_points):
         try:
             s = Surface(_tagged(mesh, [v]), levels=2)
         except GhostError as e:
             assert e.vertex == v and v in mesh.triangles[e.triangle], str(e)
-            assert largest[e.triangle] > 150.0, str(e)
+            assert widest[v] > 150.0, str(e)
             refused.append(v)
             continue
         assert set(s.rest_folds) <= own
