@@ -332,6 +332,15 @@ def _host_eligible(*arrays) -> bool:
     return True
 
 
+def _host_float(a) -> np.ndarray:
+    """A host value as a NumPy array of JAX's dtype for it (float64 -> float32 without x64;
+    integers -> the default float)."""
+    arr = np.asarray(a)
+    if arr.dtype.kind != "f":
+        return arr.astype(jnp.result_type(float))
+    return arr.astype(jax.dtypes.canonicalize_dtype(arr.dtype), copy=False)
+
+
 def _to_device(a, dtype=None):
     """A host value as a device array, converted on the host (``jnp.asarray`` with a new
     dtype compiles one small XLA conversion per shape: a stall for each new topology)."""
@@ -408,6 +417,20 @@ def _pad_rows(x, rows: int, fill: float):
     out = np.full((rows,) + host.shape[1:], fill, dtype=host.dtype)
     out[: host.shape[0]] = host
     return jax.device_put(out)
+
+
+def _padded_input(x, rows: int, fill: float):
+    """:func:`_pad_rows` for an argument of a jitted call: a concrete array is padded on the
+    host and passed as a NumPy array (the call's own transfer is several times cheaper than
+    ``jax.device_put``)."""
+    if isinstance(x, jax.core.Tracer):
+        return _pad_rows(x, rows, fill)
+    host = np.asarray(x)
+    if host.shape[0] == rows:
+        return host
+    out = np.full((rows,) + host.shape[1:], fill, dtype=host.dtype)
+    out[: host.shape[0]] = host
+    return out
 
 
 def _take_rows(x, rows: int):
@@ -841,7 +864,9 @@ class Surface:
         return self._device[key]
 
     def _check_pose(self, points, tension, normal):
-        x = points if isinstance(points, jax.Array) else _to_device(points)
+        # Host values stay NumPy arrays (in JAX's float dtype): a jitted call takes them as
+        # they are, and a device copy here costs more than a small evaluation.
+        x = points if isinstance(points, jax.Array) else _host_float(points)
         if not jnp.issubdtype(x.dtype, jnp.floating):
             x = x.astype(jnp.result_type(float))
         n = self.mesh.n_points
@@ -855,7 +880,7 @@ class Surface:
             if val is None:
                 v = self._own_tags(name, x.dtype)
             else:
-                v = val if isinstance(val, jax.Array) else _to_device(val, x.dtype)
+                v = val if isinstance(val, jax.Array) else np.asarray(val, dtype=x.dtype)
                 v = v if v.dtype == x.dtype else v.astype(x.dtype)
             if v.shape != (k,):
                 raise MeshError(
@@ -917,10 +942,8 @@ class Surface:
         if _host_eligible(x, t, a) and self._host_ready(limit):
             return self._evaluate_host(x, t, a, limit)
         padded, n_b, k_b = self._padded_map(limit)
-        out = _evaluate_jit()(
-            padded, _pad_rows(x, n_b, 0.0), _pad_rows(t, k_b, 1.0), _pad_rows(a, k_b, 0.0)
-        )
-        return _take_rows(out, self.n_vertices)
+        args = (_padded_input(x, n_b, 0.0), _padded_input(t, k_b, 1.0), _padded_input(a, k_b, 0.0))
+        return _take_rows(_evaluate_jit()(padded, *args), self.n_vertices)
 
     def _host_ready(self, limit: bool) -> bool:
         """Whether concrete poses evaluate on the host (:meth:`_evaluate_host`): small surfaces
