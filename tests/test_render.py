@@ -40,6 +40,14 @@ def smooth_image(h, w, c=3, seed=0):
     return np.stack(chans, -1)
 
 
+def assert_same_render(a, b):
+    """Two renders of one z-buffer by two compiled programs: equal up to their rounding (the
+    tests compile XLA's CPU code unoptimized and with the elemental emitter, tests/conftest.py,
+    where the last bit of a bilinear sample can differ between programs that fuse it
+    differently; 1e-14 is far below any change of the covering triangle or of its sample)."""
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=1e-14)
+
+
 def psnr(a, b):
     mse = np.mean((np.asarray(a) - np.asarray(b)) ** 2)
     return np.inf if mse == 0 else 10 * np.log10(1.0 / mse)
@@ -183,9 +191,7 @@ def test_rasterizer_capacity_changes_nothing(mesh, renderer, capacity):
         np.asarray(other.coverage_count(moved)), np.asarray(planned.coverage_count(moved))
     )
     for k in (1, 2):
-        np.testing.assert_array_equal(
-            np.asarray(other(moved, img, antialias=k)), np.asarray(planned(moved, img, antialias=k))
-        )
+        assert_same_render(other(moved, img, antialias=k), planned(moved, img, antialias=k))
 
 
 def test_large_triangles_use_extra_blocks():
@@ -454,7 +460,7 @@ def test_vmap_over_poses(mesh, renderer, image):
     poses = jnp.stack([jnp.asarray(rest), jnp.asarray(rest * 0.9 + 2.0)])
     batch = jax.vmap(lambda p: renderer(p, image))(poses)
     for i in range(2):
-        np.testing.assert_array_equal(np.asarray(batch[i]), np.asarray(renderer(poses[i], image)))
+        assert_same_render(batch[i], renderer(poses[i], image))
 
 
 def test_new_positions_do_not_recompile(mesh, renderer, image):
@@ -479,7 +485,7 @@ def test_render_surface_wrapper(mesh, image):
     out = render(s, jnp.asarray(rest), image, shape=(40, 50))
     assert out.shape == (40, 50, 3)
     r = Renderer.from_surface(s, shape=(40, 50))
-    np.testing.assert_array_equal(np.asarray(r(jnp.asarray(rest), image)), np.asarray(out))
+    assert_same_render(r(jnp.asarray(rest), image), out)
 
 
 def test_bad_input(mesh, renderer, image):
